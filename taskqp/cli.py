@@ -1,0 +1,94 @@
+"""Command line: ``taskqp run FILE [--solver reference|qp] [--dt S] [--duration S] [--json]``.
+
+``--json`` prints exactly one JSON object (the run metrics) on stdout; the
+default is a readable table. Errors defined by taskqp are printed as one line
+on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from .errors import TaskqpError
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--solver", choices=("reference", "qp"), default="reference",
+                   help="reference: Eq. 3.18 closed form; qp: strict-priority QP (proxsuite)")
+    p.add_argument("--law", choices=("eq318", "task_priority"), default=None,
+                   help="reference mode: the seed's Eq. 3.18 or the classical task-priority form")
+    p.add_argument("--backend", default=None,
+                   help="QP back-end: proxsuite (default), daqp, osqp, quadprog, proxqp")
+    p.add_argument("--dt", type=float, default=None, help="control period (s)")
+    p.add_argument("--duration", type=float, default=None, help="simulated time (s)")
+    p.add_argument("--json", action="store_true", help="print one JSON object of metrics")
+
+
+def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
+    scen = factory()
+    options: dict[str, Any] = {}
+    if args.law is not None:
+        options["law"] = args.law
+    if args.backend is not None:
+        options["backend"] = args.backend
+    result = scen.run(args.solver, dt=args.dt, duration=args.duration, **options)
+    if args.json:
+        print(json.dumps(_jsonable(result.metrics)))
+    else:
+        print(f"{scen.name} — {scen.robot.name}, solver={args.solver}")
+        if scen.description:
+            print(scen.description)
+        print(result.summary())
+    return 0
+
+
+def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
+    """``python tasks/FILE.py`` entry: the options of ``taskqp run``."""
+    parser = argparse.ArgumentParser(description="run this task definition")
+    _add_run_options(parser)
+    args = parser.parse_args(list(argv))
+    try:
+        code = _run(factory, args)
+    except TaskqpError as exc:
+        print(f"taskqp: error: {exc}", file=sys.stderr)
+        code = 2
+    raise SystemExit(code)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="taskqp", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a task definition file headless and print its metrics")
+    run.add_argument("file", help="a task definition file (tasks/*.py)")
+    _add_run_options(run)
+    args = parser.parse_args(None if argv is None else list(argv))
+    try:
+        if args.command == "run":
+            from .scenario import load_scenario
+
+            return _run(load_scenario(args.file), args)
+    except TaskqpError as exc:
+        print(f"taskqp: error: {exc}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,179 @@
+"""Scenarios: what a task definition file in ``tasks/`` describes.
+
+A task file defines ``scenario() -> Scenario`` (a fresh one per call: tasks
+and obstacles are stateful) and ends with::
+
+    if __name__ == "__main__":
+        taskqp.run_main(scenario)
+
+so that ``python FILE`` and ``taskqp run FILE`` behave the same.
+:class:`Waypoints` is the callback for a sequence of goals (a drilling
+pattern, a path through via-points).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .controller import Controller
+from .errors import InputError, TaskqpError
+from .robot import Robot
+from .simulate import Callback, SimulationResult, simulate
+from .tasks import PoseTask, Task
+from .validation import as_float, as_quaternion, as_vector
+
+
+@dataclass
+class Scenario:
+    """A robot, a task stack, a start configuration and how long to run.
+
+    ``clearance_margin`` (m) is the clearance the scenario promises to keep
+    when it has an avoidance task (checked by the test suite);
+    ``controller_options`` are passed to :class:`Controller` (e.g. damping).
+    """
+
+    name: str
+    robot: Robot
+    tasks: list[Task]
+    q0: np.ndarray
+    duration: float
+    dt: float = 0.01
+    callbacks: list[Callback] = field(default_factory=list)
+    description: str = ""
+    position_tolerance: float = 1e-3
+    orientation_tolerance: float = 1e-2
+    clearance_margin: float | None = None
+    controller_options: dict[str, Any] = field(default_factory=dict)
+    obstacles: list[Any] = field(default_factory=list)
+
+    def controller(self, solver: str = "reference", **options: Any) -> Controller:
+        opts = {**self.controller_options, **options}
+        return Controller(self.robot, self.tasks, solver=solver, dt=self.dt, **opts)
+
+    def run(
+        self,
+        solver: str = "reference",
+        *,
+        dt: float | None = None,
+        duration: float | None = None,
+        **options: Any,
+    ) -> SimulationResult:
+        """Simulate this scenario with the given solver; returns the result."""
+        ctrl = self.controller(solver, **options)
+        return simulate(
+            ctrl,
+            self.q0,
+            self.duration if duration is None else duration,
+            self.dt if dt is None else dt,
+            self.callbacks,
+            position_tolerance=self.position_tolerance,
+            orientation_tolerance=self.orientation_tolerance,
+        )
+
+
+class Waypoints:
+    """Callback visiting a sequence of goals with one PoseTask.
+
+    Each cycle it reads the task's errors of the previous cycle; when the
+    current goal is within tolerance (m, rad) for ``hold`` seconds it moves
+    the task to the next one. ``metrics()`` reports ``waypoints_reached`` /
+    ``waypoints_total``, ``reached`` (all of them) and ``time_to_reach`` (s,
+    when the last one was reached).
+    """
+
+    def __init__(
+        self,
+        task: PoseTask,
+        targets: Sequence[tuple[Any, Any]],
+        *,
+        position_tolerance: float = 1e-3,
+        orientation_tolerance: float = 1e-2,
+        hold: float = 0.0,
+    ) -> None:
+        if not isinstance(task, PoseTask):
+            raise InputError("task: Waypoints drives a PoseTask")
+        if len(targets) == 0:
+            raise InputError("targets: at least one waypoint is needed")
+        self.task = task
+        self.targets = []
+        for i, (pos, quat) in enumerate(targets):
+            p = as_vector(f"targets[{i}] position", pos, 3)
+            qt = None if quat is None else as_quaternion(f"targets[{i}] quaternion", quat)
+            self.targets.append((p, qt))
+        self.pos_tol = as_float("position_tolerance", position_tolerance, minimum=0, strict=True)
+        self.ori_tol = as_float("orientation_tolerance", orientation_tolerance, minimum=0, strict=True)
+        self.hold = as_float("hold", hold, minimum=0.0)
+        self.index = 0
+        self.reached_at: list[float] = []
+        self._since: float | None = None
+        self.task.set_target(*self.targets[0])
+
+    def _met(self) -> bool:
+        err = self.task.errors()
+        if "position_error" not in err:
+            return False
+        ok = err["position_error"] <= self.pos_tol
+        if "orientation_error" in err:
+            ok = ok and err["orientation_error"] <= self.ori_tol
+        return bool(ok)
+
+    def __call__(self, t: float, q: np.ndarray) -> None:
+        if self.index >= len(self.targets) or not self._met():
+            self._since = None
+            return
+        if self._since is None:
+            self._since = t
+        if t - self._since < self.hold:
+            return
+        self.reached_at.append(t)
+        self.index += 1
+        self._since = None
+        if self.index < len(self.targets):
+            self.task.set_target(*self.targets[self.index])
+
+    def metrics(self) -> dict[str, Any]:
+        done = len(self.reached_at)
+        total = len(self.targets)
+        return {
+            "reached": done == total,
+            "time_to_reach": self.reached_at[-1] if done == total else None,
+            "waypoints_reached": done,
+            "waypoints_total": total,
+        }
+
+
+def load_scenario(path: str | Path) -> Callable[[], Scenario]:
+    """The ``scenario`` function of a task definition file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"task file {str(path)!r} does not exist")
+    name = f"taskqp_task_{path.stem}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise InputError(f"task file {str(path)!r} cannot be imported")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except TaskqpError:
+        raise
+    except Exception as exc:
+        raise InputError(f"task file {str(path)!r} failed to import: {exc!r}") from exc
+    factory = getattr(module, "scenario", None)
+    if not callable(factory):
+        raise InputError(f"task file {str(path)!r} defines no scenario() function")
+    return factory
+
+
+def run_main(factory: Callable[[], Scenario], argv: Sequence[str] | None = None) -> int:
+    """Entry point for ``python tasks/FILE.py [--solver ...] [--json]``."""
+    from .cli import run_scenario_cli
+
+    return run_scenario_cli(factory, list(sys.argv[1:] if argv is None else argv))

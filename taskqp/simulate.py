@@ -1,0 +1,209 @@
+"""Closed-loop kinematic simulation with a per-cycle log and run metrics.
+
+``simulate(ctrl, q0, duration, dt, callback=None)`` runs ``n = round(duration
+/ dt)`` cycles: ``callback(t, q)`` (move obstacles, change targets), then
+``q̇ = ctrl.step(q, t)`` (timed: that is the cycle time), then
+``q ← q ⊕ q̇ dt`` (pinocchio ``integrate``, revolute and prismatic alike).
+
+Metrics (``SimulationResult.metrics``):
+
+* ``reached`` — the primary pose task (the first PoseTask in the stack) is
+  within ``position_tolerance`` (m) and ``orientation_tolerance`` (rad) at the
+  end; with a :class:`~taskqp.scenario.Waypoints` callback, every waypoint
+  was reached in turn;
+* ``time_to_reach`` — first time (s) the final goal was met and stayed met
+  until the end (None if never);
+* ``final_position_error`` (m), ``final_orientation_error`` (rad, None for a
+  position-only task);
+* ``min_clearance`` — smallest signed robot–obstacle distance over the run
+  (m, None without an avoidance task), ``collisions`` — cycles with
+  clearance < 0;
+* ``joint_limit_violations`` — cycles where some joint is beyond its position
+  limit by more than 1e-9 (rad or m);
+* ``cycle_us_median``, ``cycle_us_p99`` — controller cycle time (µs);
+* ``fallbacks`` — cycles whose solver took a documented fallback.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .controller import Controller
+from .errors import InputError
+from .tasks import PoseTask
+from .validation import as_float
+
+Callback = Callable[[float, np.ndarray], Any]
+
+
+@dataclass
+class SimulationResult:
+    """``metrics``: dict of run metrics; ``log``: per-cycle arrays."""
+
+    metrics: dict[str, Any]
+    log: dict[str, np.ndarray] = field(repr=False)
+
+    def summary(self) -> str:
+        """The metrics as an aligned two-column table."""
+        width = max(len(k) for k in self.metrics)
+        lines = []
+        for key, value in self.metrics.items():
+            if isinstance(value, float):
+                text = f"{value:.6g}"
+            else:
+                text = str(value)
+            lines.append(f"{key:<{width}}  {text}")
+        return "\n".join(lines)
+
+
+def _callbacks(callback: Callback | Sequence[Callback] | None) -> list[Callback]:
+    if callback is None:
+        return []
+    if callable(callback):
+        return [callback]
+    cbs = list(callback)
+    for i, cb in enumerate(cbs):
+        if not callable(cb):
+            raise InputError(f"callback[{i}]: not callable")
+    return cbs
+
+
+def simulate(
+    ctrl: Controller,
+    q0: Any,
+    duration: float,
+    dt: float,
+    callback: Callback | Sequence[Callback] | None = None,
+    *,
+    position_tolerance: float = 1e-3,
+    orientation_tolerance: float = 1e-2,
+) -> SimulationResult:
+    """Run ``ctrl`` in closed loop from ``q0`` for ``duration`` s at period ``dt`` s."""
+    if not isinstance(ctrl, Controller):
+        raise InputError(f"ctrl: expected a taskqp Controller, got {type(ctrl).__name__}")
+    robot = ctrl.robot
+    q = robot.check_configuration(q0, "q0").copy()
+    duration = as_float("duration", duration, minimum=0.0, strict=True)
+    dt = as_float("dt", dt, minimum=0.0, strict=True)
+    pos_tol = as_float("position_tolerance", position_tolerance, minimum=0.0, strict=True)
+    ori_tol = as_float("orientation_tolerance", orientation_tolerance, minimum=0.0, strict=True)
+    n = max(1, round(duration / dt))
+    if n > 50_000_000:
+        raise InputError(f"duration/dt: {n} cycles is more than this simulator logs")
+    ctrl.dt = dt
+    cbs = _callbacks(callback)
+    pose = next((task for task in ctrl.tasks if isinstance(task, PoseTask)), None)
+
+    log_t = np.empty(n)
+    log_q = np.empty((n, robot.nq))
+    log_qdot = np.empty((n, robot.nv))
+    log_cycle = np.empty(n)
+    log_pos = np.full(n, np.nan)
+    log_ori = np.full(n, np.nan)
+    log_clear = np.full(n, np.nan)
+    log_active = np.zeros(n, dtype=int)
+    log_fallback = np.zeros(n, dtype=bool)
+    statuses: dict[str, int] = {}
+    lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
+    perf = time.perf_counter
+
+    for k in range(n):
+        t = k * dt
+        for cb in cbs:
+            cb(t, q)
+        t0 = perf()
+        qdot = ctrl.step(q, t)
+        log_cycle[k] = (perf() - t0) * 1e6
+        log_t[k] = t
+        log_q[k] = q
+        log_qdot[k] = qdot
+        status = ctrl.last_status
+        if status != "ok":
+            statuses[status] = statuses.get(status, 0) + 1
+            log_fallback[k] = status.startswith("fallback")
+        if pose is not None:
+            err = pose.errors()
+            log_pos[k] = err.get("position_error", np.nan)
+            log_ori[k] = err.get("orientation_error", np.nan)
+        clearance = np.inf
+        active = 0
+        for task in ctrl.tasks:
+            err = task.errors()
+            if "clearance" in err:
+                clearance = min(clearance, err["clearance"])
+                active += int(err.get("active_points", 0))
+        if np.isfinite(clearance):
+            log_clear[k] = clearance
+        log_active[k] = active
+        q = robot.integrate(q, qdot, dt)
+
+    # final state after the last integration step
+    final_pos = final_ori = None
+    if pose is not None:
+        robot.update(q)
+        p, quat = robot.frame_pose(None, pose.frame)  # type: ignore[arg-type]
+        final_pos = float(np.linalg.norm(pose.position - p))
+        if pose.quaternion is not None:
+            from .tasks import quaternion_angle
+
+            final_ori = quaternion_angle(quat, pose.quaternion)
+    log = {
+        "t": log_t,
+        "q": log_q,
+        "qdot": log_qdot,
+        "cycle_us": log_cycle,
+        "position_error": log_pos,
+        "orientation_error": log_ori,
+        "clearance": log_clear,
+        "active_points": log_active,
+        "fallback": log_fallback,
+        "q_final": q,
+    }
+    met = (log_pos <= pos_tol) & (np.isnan(log_ori) | (log_ori <= ori_tol))
+    goal_ok = (
+        final_pos is not None
+        and final_pos <= pos_tol
+        and (final_ori is None or final_ori <= ori_tol)
+    )
+    time_to_reach = None
+    if goal_ok:
+        # first cycle from which the goal stayed met to the end
+        not_met = np.flatnonzero(~met)
+        first = int(not_met[-1]) + 1 if not_met.size else 0
+        time_to_reach = float(log_t[first]) if first < n else float(n * dt)
+    reached = bool(goal_ok)
+    metrics: dict[str, Any] = {}
+    for cb in cbs:
+        extra = getattr(cb, "metrics", None)
+        if callable(extra):
+            more = extra()
+            if "reached" in more:
+                reached = reached and bool(more.pop("reached"))
+                if "time_to_reach" in more:
+                    time_to_reach = more.pop("time_to_reach") if reached else None
+            metrics.update(more)
+    violations = int(np.count_nonzero(np.any((log_q < lo) | (log_q > hi), axis=1)))
+    clear = log_clear[np.isfinite(log_clear)]
+    metrics = {
+        "reached": reached,
+        "time_to_reach": time_to_reach if reached else None,
+        "final_position_error": final_pos,
+        "final_orientation_error": final_ori,
+        "min_clearance": float(clear.min()) if clear.size else None,
+        "collisions": int(np.count_nonzero(clear < 0.0)),
+        "joint_limit_violations": violations,
+        "cycle_us_median": float(np.median(log_cycle)),
+        "cycle_us_p99": float(np.percentile(log_cycle, 99)),
+        "fallbacks": int(np.count_nonzero(log_fallback)),
+        "cycles": n,
+        "solver": ctrl.solver_name,
+        **metrics,
+    }
+    if statuses:
+        metrics["statuses"] = statuses
+    return SimulationResult(metrics, log)
