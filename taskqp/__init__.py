@@ -13,7 +13,7 @@ from . import laws
 from .controller import Controller
 from .errors import FrameError, InputError, ObstacleError, RobotError, SolverError, TaskqpError
 from .robot import Robot, load_robot
-from .scenario import Scenario, Waypoints, load_scenario, run_main
+from .scenario import PathFollower, Scenario, Waypoints, load_scenario, run_main
 from .simulate import SimulationResult, simulate
 from .tasks import JointLimits, PoseTask, PostureTask, Task
 from .terms import Constraint, Objective, SolveResult
@@ -51,6 +51,7 @@ __all__ = [
     "JointLimits",
     "Objective",
     "ObstacleError",
+    "PathFollower",
     "PoseTask",
     "PostureTask",
     "Robot",

@@ -26,8 +26,9 @@ the secondary task::
 with all secondary rows stacked in J_S, ẋ_S.
 
 Joint limits (a ``kind="joint_limits"`` constraint) are applied after the law:
-q̇ is scaled uniformly (direction kept) into the bounds, then clipped where
-even q̇ = 0 is outside them; the scale is reported in ``info["scale"]``.
+q̇ is scaled uniformly (direction kept) under the velocity limits, then each
+joint is clipped to its position-derived bound; the scale is reported in
+``info["scale"]``.
 Other inequality constraints are ignored by this closed-form solver (the QP
 solver enforces them); the avoidance task gives the law its repulsive terms.
 """
@@ -52,17 +53,25 @@ def _blocks(term: Objective) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(term.J[i : i + b], term.xdot[i : i + b]) for i in range(0, term.rows, b)]
 
 
-def saturate(qdot: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, float]:
-    """Scale q̇ uniformly into [lower, upper], then clip; returns (q̇, scale).
+def saturate(
+    qdot: np.ndarray, lower: np.ndarray, upper: np.ndarray, velocity: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
+    """Scale q̇ uniformly under the velocity limits, then clip into [lower, upper].
 
-    The scale is the largest s in [0, 1] with lower ≤ s q̇ ≤ upper on every
-    joint whose bounds contain zero; clipping handles joints beyond a limit.
+    ``velocity`` (nv,) are the |q̇| limits (rad/s or m/s; None: derive the
+    scale from the bounds themselves, which stalls every joint when one sits
+    at a bound). The scale is the largest s in [0, 1] with |s q̇| ≤ velocity;
+    the clip then stops joints at their position bounds. Returns (q̇, s).
     """
+    if velocity is None:
+        up, lo = upper, lower
+    else:
+        up, lo = velocity, -velocity
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(
             qdot > 0,
-            np.where(upper >= 0, upper / qdot, np.inf),
-            np.where(qdot < 0, np.where(lower <= 0, lower / qdot, np.inf), np.inf),
+            np.where(up >= 0, up / qdot, np.inf),
+            np.where(qdot < 0, np.where(lo <= 0, lo / qdot, np.inf), np.inf),
         )
     scale = float(min(1.0, np.min(ratio))) if ratio.size else 1.0
     scale = max(scale, 0.0)
@@ -138,7 +147,7 @@ class ReferenceSolver:
             qdot = np.zeros(self.nv)
             status = "fallback:safe_stop(non-finite law output)"
         if limits is not None:
-            qdot, scale = saturate(qdot, limits.lower, limits.upper)
+            qdot, scale = saturate(qdot, limits.lower, limits.upper, limits.velocity)
             info["scale"] = scale
             if scale < 1.0:
                 status = status if status != "ok" else "ok:saturated"
@@ -146,7 +155,11 @@ class ReferenceSolver:
 
 
 def _intersect(a: Constraint, b: Constraint) -> Constraint:
+    if a.velocity is None or b.velocity is None:
+        velocity = a.velocity if b.velocity is None else b.velocity
+    else:
+        velocity = np.minimum(a.velocity, b.velocity)
     return Constraint(
         a.name, None, np.maximum(a.lower, b.lower), np.minimum(a.upper, b.upper),
-        a.priority, kind="joint_limits",
+        a.priority, kind="joint_limits", velocity=velocity,
     )

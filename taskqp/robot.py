@@ -46,8 +46,15 @@ def _erd_share() -> Path:
 
 
 def robots_dir() -> Path:
-    """The folder of robot description files shipped with taskqp (``robots/``)."""
-    return Path(str(importlib.resources.files("taskqp.robots")))
+    """The folder of robot description files shipped with taskqp (``robots/``).
+
+    Installed, it is the package ``taskqp.robots`` inside the wheel; run from
+    a source checkout without installing, it is the repository's ``robots/``.
+    """
+    try:
+        return Path(str(importlib.resources.files("taskqp.robots")))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "robots"
 
 
 class Robot:
@@ -172,8 +179,8 @@ class Robot:
             if np.isnan(self._q).any():
                 raise InputError("q: no configuration given and none computed yet")
             return
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.nq,) or not np.all(np.isfinite(q)):
+        if not (isinstance(q, np.ndarray) and q.dtype == np.float64 and q.shape == (self.nq,)
+                and np.isfinite(q).all()):
             q = self.check_configuration(q)
         self.update(q)
 

@@ -149,6 +149,45 @@ class Waypoints:
         }
 
 
+class PathFollower:
+    """Callback moving a PoseTask's target along a path ``path(t)`` each cycle.
+
+    ``path(t)`` returns ``(position, quaternion_or_None)`` or ``(position,
+    quaternion_or_None, velocity)`` with ``velocity`` the path's own
+    velocity [m/s (; rad/s)] used as feed-forward (see ``PoseTask.set_target``).
+    ``metrics()`` reports the position tracking error along the path
+    (``tracking_error_rms``, ``tracking_error_max``, m) measured at each cycle
+    against the target of that cycle, skipping the first ``settle`` seconds.
+    """
+
+    def __init__(self, task: PoseTask, path: Callable[[float], tuple[Any, ...]], *,
+                 settle: float = 0.0) -> None:
+        if not isinstance(task, PoseTask):
+            raise InputError("task: PathFollower drives a PoseTask")
+        if not callable(path):
+            raise InputError("path: must be a callable t -> (position, quaternion[, velocity])")
+        self.task = task
+        self.path = path
+        self.settle = as_float("settle", settle, minimum=0.0)
+        self._sq_sum = 0.0
+        self._count = 0
+        self._max = 0.0
+
+    def __call__(self, t: float, q: np.ndarray) -> None:
+        err = self.task.errors().get("position_error")
+        if err is not None and t >= self.settle + 1e-12:
+            self._sq_sum += err * err
+            self._count += 1
+            self._max = max(self._max, err)
+        target = self.path(t)
+        velocity = target[2] if len(target) > 2 else None
+        self.task.set_target(target[0], target[1], velocity=velocity)
+
+    def metrics(self) -> dict[str, Any]:
+        rms = float(np.sqrt(self._sq_sum / self._count)) if self._count else None
+        return {"tracking_error_rms": rms, "tracking_error_max": self._max if self._count else None}
+
+
 def load_scenario(path: str | Path) -> Callable[[], Scenario]:
     """The ``scenario`` function of a task definition file."""
     path = Path(path)

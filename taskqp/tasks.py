@@ -92,6 +92,7 @@ class PoseTask(Task):
         self.hard = bool(hard)
         self.position = as_vector("position", position, 3)
         self.quaternion = None if quaternion is None else as_quaternion("quaternion", quaternion)
+        self.feedforward: np.ndarray | None = None
         self._fid = -1
         self._errors: dict[str, float] = {}
         self.current_position = np.full(3, np.nan)
@@ -101,13 +102,21 @@ class PoseTask(Task):
     def oriented(self) -> bool:
         return self.quaternion is not None
 
-    def set_target(self, position: Any, quaternion: Any = None) -> None:
+    def set_target(self, position: Any, quaternion: Any = None, *,
+                   velocity: Any = None) -> None:
         """New goal: position (3,) m and, for a 6-D task, quaternion (w, x, y, z).
 
         A task built position-only stays position-only; a 6-D task keeps its
-        previous orientation goal when ``quaternion`` is None.
+        previous orientation goal when ``quaternion`` is None. ``velocity`` is
+        an optional feed-forward of the target's own motion, [ṗ_d (m/s); ω_d
+        (rad/s)] (3 or 6 values as the task's rows), added to the P-control
+        terms of Eqs 3.8/3.10 before the bounds of 3.12/3.13 — for tracking a
+        moving target without the steady lag ṗ_d/kv. None (the default) is the
+        source's law exactly; the feed-forward is cleared by every call.
         """
         self.position = as_vector("position", position, 3)
+        rows = 3 if self.quaternion is None else 6
+        self.feedforward = None if velocity is None else as_vector("velocity", velocity, rows)
         if quaternion is not None:
             if self.quaternion is None:
                 raise InputError(
@@ -123,12 +132,17 @@ class PoseTask(Task):
 
     def desired_velocity(self, p: np.ndarray, quat: np.ndarray) -> np.ndarray:
         """ẋ of Eq. 3.11 with the bounds of 3.12/3.13, world frame."""
-        pdot = laws.bound_velocity(laws.position_control(p, self.position, self.kv), self.v_max)
+        ff = self.feedforward
+        pdot = laws.position_control(p, self.position, self.kv)
+        if ff is not None:
+            pdot = pdot + ff[:3]
+        pdot = laws.bound_velocity(pdot, self.v_max)
         if self.quaternion is None:
             return pdot
-        omega = laws.bound_velocity(
-            laws.orientation_control(quat, self.quaternion, self.kw), self.w_max
-        )
+        omega = laws.orientation_control(quat, self.quaternion, self.kw)
+        if ff is not None:
+            omega = omega + ff[3:]
+        omega = laws.bound_velocity(omega, self.w_max)
         return laws.stacked_velocity(pdot, omega)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
@@ -252,4 +266,7 @@ class JointLimits(Task):
             upper = np.clip(k * (self._qmax - q), -vmax, vmax)
         else:
             lower, upper = -vmax, vmax
-        return [Constraint(self.name, None, lower, upper, self.priority, kind="joint_limits")]
+        return [
+            Constraint(self.name, None, lower, upper, self.priority, kind="joint_limits",
+                       velocity=vmax)
+        ]

@@ -66,6 +66,7 @@ class Constraint:
     priority: int = 0
     kind: str = "general"
     capacity: int = 0
+    velocity: np.ndarray | None = None  # joint_limits only: the pure |q̇| bound (nv,)
 
     @property
     def rows(self) -> int:

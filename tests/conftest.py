@@ -1,0 +1,34 @@
+"""Shared fixtures: robots are loaded once per session (pinocchio parsing is slow-ish)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import taskqp
+
+
+@pytest.fixture(scope="session")
+def panda() -> taskqp.Robot:
+    return taskqp.load_robot("panda")
+
+
+@pytest.fixture(scope="session")
+def ur5() -> taskqp.Robot:
+    return taskqp.load_robot("ur5")
+
+
+@pytest.fixture(scope="session")
+def boom() -> taskqp.Robot:
+    return taskqp.load_robot("drill_boom")
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20261213)
+
+
+def random_configuration(robot: taskqp.Robot, rng: np.random.Generator) -> np.ndarray:
+    lo = np.where(np.isfinite(robot.lower), robot.lower, -np.pi)
+    hi = np.where(np.isfinite(robot.upper), robot.upper, np.pi)
+    return lo + (hi - lo) * rng.uniform(0.05, 0.95, robot.nq)
