@@ -58,23 +58,21 @@ def saturate(
 ) -> tuple[np.ndarray, float]:
     """Scale q̇ uniformly under the velocity limits, then clip into [lower, upper].
 
-    ``velocity`` (nv,) are the |q̇| limits (rad/s or m/s; None: derive the
-    scale from the bounds themselves, which stalls every joint when one sits
-    at a bound). The scale is the largest s in [0, 1] with |s q̇| ≤ velocity;
-    the clip then stops joints at their position bounds. Returns (q̇, s).
+    ``velocity`` (nv,) are the |q̇| limits (rad/s or m/s, inf = none). The
+    scale is the largest s in [0, 1] with |s q̇| ≤ velocity (direction kept);
+    the clip then stops joints at their position-derived bounds. Without
+    ``velocity`` the scale comes from the bounds themselves (a joint sitting
+    at a bound then stops every joint). Returns (q̇, s).
     """
-    if velocity is None:
-        up, lo = upper, lower
+    if velocity is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            peak = float(np.max(np.abs(qdot) / velocity, initial=0.0))
     else:
-        up, lo = velocity, -velocity
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(
-            qdot > 0,
-            np.where(up >= 0, up / qdot, np.inf),
-            np.where(qdot < 0, np.where(lo <= 0, lo / qdot, np.inf), np.inf),
-        )
-    scale = float(min(1.0, np.min(ratio))) if ratio.size else 1.0
-    scale = max(scale, 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(qdot > 0, qdot / np.maximum(upper, 0.0),
+                             np.where(qdot < 0, qdot / np.minimum(lower, 0.0), 0.0))
+        peak = float(np.max(ratio, initial=0.0))
+    scale = 1.0 / peak if peak > 1.0 else 1.0
     return np.clip(qdot * scale, lower, upper), scale
 
 
@@ -133,7 +131,10 @@ class ReferenceSolver:
         J_G, x_G, secondary, limits = self.split(terms)
         lam = self.damping
         if self.law == "eq318":
-            qdot = laws.null_space_law(J_G, x_G, secondary, lam)
+            if lam > 0.0:
+                qdot = _eq318_damped(J_G, x_G, secondary, lam)
+            else:
+                qdot = laws.null_space_law(J_G, x_G, secondary, lam)
         else:
             if secondary:
                 J_S = np.vstack([J for J, _ in secondary])
@@ -149,9 +150,48 @@ class ReferenceSolver:
         if limits is not None:
             qdot, scale = saturate(qdot, limits.lower, limits.upper, limits.velocity)
             info["scale"] = scale
-            if scale < 1.0:
-                status = status if status != "ok" else "ok:saturated"
+            if scale < 1.0 and status == "ok":
+                status = "ok:saturated"
         return SolveResult(qdot, status, info)
+
+
+def _eq318_damped(
+    J: np.ndarray, x: np.ndarray, secondary: list[tuple[np.ndarray, np.ndarray]], lam: float
+) -> np.ndarray:
+    """Eq. 3.18 for λ > 0 with the secondary blocks batched by size.
+
+    Same arithmetic as :func:`taskqp.laws.null_space_law` (a linear solve of
+    J Jᵀ + λ² I per block), with the per-point solves of equal-size blocks
+    done in one batched call instead of a Python loop over points.
+    """
+    lam2 = lam * lam
+    m = J.shape[0]
+    A = J @ J.T
+    A.flat[:: m + 1] += lam2
+    Jp = np.linalg.solve(A, J).T if m else np.zeros((J.shape[1], 0))
+    qdot = Jp @ x
+    if not secondary:
+        return qdot
+    z = np.zeros(J.shape[1])
+    by_size: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for pair in secondary:
+        by_size.setdefault(pair[0].shape[0], []).append(pair)
+    for b, pairs in by_size.items():
+        if len(pairs) == 1 or b > 8:
+            for Jo, xo in pairs:
+                Ao = Jo @ Jo.T
+                Ao.flat[:: b + 1] += lam2
+                z += Jo.T @ np.linalg.solve(Ao, xo)
+            continue
+        Js = np.stack([p[0] for p in pairs])  # (k, b, n)
+        xs = np.stack([p[1] for p in pairs])  # (k, b)
+        As = Js @ Js.transpose(0, 2, 1)
+        As += lam2 * np.eye(b)
+        y = np.linalg.solve(As, xs[:, :, None])[:, :, 0]
+        z += np.einsum("kbn,kb->n", Js, y)
+    # (I − J̃ J) z without forming the projector
+    qdot += z - Jp @ (J @ z)
+    return qdot
 
 
 def _intersect(a: Constraint, b: Constraint) -> Constraint:

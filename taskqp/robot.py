@@ -203,7 +203,8 @@ class Robot:
         """(6, nv) world-aligned Jacobian of ``frame``: rows [linear; angular]."""
         fid = self.frame_id(frame)
         self._ensure(q)
-        return pin.getFrameJacobian(self.model, self.data, fid, _LWA)
+        J = pin.getFrameJacobian(self.model, self.data, fid, _LWA)
+        return J if J.ndim == 2 else J.reshape(6, self.nv)  # pinocchio gives (6,) when nv == 1
 
     def joint_placements(self, q: Any = None) -> Any:
         """World placements of all joints (pinocchio ``data.oMi``, index = joint id)."""
@@ -365,7 +366,9 @@ def load_robot(spec: str | Path) -> Robot:
         try:
             n = int(text.split(":", 1)[1])
         except ValueError:
-            raise RobotError(f"robot spec {text!r}: expected 'planar:N' with N an integer") from None
+            raise RobotError(
+                f"robot spec {text!r}: expected 'planar:N' with N an integer"
+            ) from None
         if n < 1 or n > 500:
             raise RobotError(f"robot spec {text!r}: N must be between 1 and 500")
         return load_dh(dh.planar_table(n), name=f"planar{n}")

@@ -108,7 +108,9 @@ class Waypoints:
             qt = None if quat is None else as_quaternion(f"targets[{i}] quaternion", quat)
             self.targets.append((p, qt))
         self.pos_tol = as_float("position_tolerance", position_tolerance, minimum=0, strict=True)
-        self.ori_tol = as_float("orientation_tolerance", orientation_tolerance, minimum=0, strict=True)
+        self.ori_tol = as_float(
+            "orientation_tolerance", orientation_tolerance, minimum=0, strict=True
+        )
         self.hold = as_float("hold", hold, minimum=0.0)
         self.index = 0
         self.reached_at: list[float] = []

@@ -94,7 +94,7 @@ class PoseTask(Task):
         self.quaternion = None if quaternion is None else as_quaternion("quaternion", quaternion)
         self.feedforward: np.ndarray | None = None
         self._fid = -1
-        self._errors: dict[str, float] = {}
+        self._errors: dict[str, float] | None = {}
         self.current_position = np.full(3, np.nan)
         self.current_quaternion = np.full(4, np.nan)
 
@@ -132,18 +132,11 @@ class PoseTask(Task):
 
     def desired_velocity(self, p: np.ndarray, quat: np.ndarray) -> np.ndarray:
         """ẋ of Eq. 3.11 with the bounds of 3.12/3.13, world frame."""
-        ff = self.feedforward
-        pdot = laws.position_control(p, self.position, self.kv)
-        if ff is not None:
-            pdot = pdot + ff[:3]
-        pdot = laws.bound_velocity(pdot, self.v_max)
-        if self.quaternion is None:
-            return pdot
-        omega = laws.orientation_control(quat, self.quaternion, self.kw)
-        if ff is not None:
-            omega = omega + ff[3:]
-        omega = laws.bound_velocity(omega, self.w_max)
-        return laws.stacked_velocity(pdot, omega)
+        oriented = self.quaternion is not None
+        return laws.pose_velocity(
+            p, quat if oriented else None, self.position, self.quaternion,
+            self.kv, self.kw, self.v_max, self.w_max, self.feedforward, check=False,
+        )
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         p, quat = robot.frame_pose(None, self.frame)  # type: ignore[arg-type]
@@ -152,14 +145,20 @@ class PoseTask(Task):
         J = robot.frame_jacobian(None, self.frame)  # type: ignore[arg-type]
         if self.quaternion is None:
             J = J[:3]
-        self._errors = {"position_error": float(np.linalg.norm(self.position - p))}
-        if self.quaternion is not None:
-            self._errors["orientation_error"] = quaternion_angle(quat, self.quaternion)
+        self._errors = None  # computed on demand from the stored pose
         if self.hard:
             return [Constraint(self.name, J, xdot, xdot.copy(), self.priority, kind="equality")]
         return [Objective(self.name, J, xdot, self.weight, self.priority)]
 
     def errors(self) -> dict[str, float]:
+        """``position_error`` (m) and ``orientation_error`` (rad) of the last cycle."""
+        if self._errors is None:
+            p, quat = self.current_position, self.current_quaternion
+            d = self.position - p
+            err = {"position_error": float(np.sqrt(d @ d))}
+            if self.quaternion is not None:
+                err["orientation_error"] = quaternion_angle(quat, self.quaternion)
+            self._errors = err
         return self._errors
 
 

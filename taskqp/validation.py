@@ -69,7 +69,9 @@ def as_quaternion(name: str, value: Any) -> np.ndarray:
     quat = as_vector(name, value, 4)
     norm = float(np.linalg.norm(quat))
     if abs(norm - 1.0) > 1e-6:
-        raise InputError(f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {norm:.6g}")
+        raise InputError(
+            f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {norm:.6g}"
+        )
     return quat / norm
 
 

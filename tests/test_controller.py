@@ -92,9 +92,7 @@ def test_task_priority_law_option(panda, rng) -> None:
     pose = _pose_task(panda)
     ctrl = taskqp.Controller(panda, [pose], law="task_priority", damping=0.0)
     J2, x2 = rng.normal(size=(1, 7)), rng.normal(size=1)
-    terms = ctrl.terms(panda.neutral()) + [
-        Objective("s", J2, x2, role="avoidance", block=1)
-    ]
+    terms = [*ctrl.terms(panda.neutral()), Objective("s", J2, x2, role="avoidance", block=1)]
     qdot = ctrl.solver.solve(terms).qdot
     assert np.allclose(J2 @ qdot, x2, atol=1e-9)  # 7-6 = 1 spare dof meets a 1-D task
 

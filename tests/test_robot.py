@@ -126,7 +126,7 @@ def test_bad_robot_specs(spec: str) -> None:
 def test_malformed_urdf(tmp_path) -> None:
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='x'><link name='a'></robot")
-    with pytest.raises(taskqp.RobotError, match="bad.urdf"):
+    with pytest.raises(taskqp.RobotError, match=r"bad\.urdf"):
         taskqp.load_robot(str(bad))
 
 

@@ -1,0 +1,614 @@
+"""Serial robots described by standard Denavit-Hartenberg tables.
+
+Convention (standard DH, "distal"): DH frame ``i`` is obtained from frame
+``i-1`` by ::
+
+    T_i = T_{i-1} · Rot_z(θ_i) · Trans_z(d_i) · Trans_x(a_i) · Rot_x(α_i)
+
+Joint ``i`` acts about (revolute) or along (prismatic) the axis ``z_{i-1}``.
+The table holds the constants ``theta, d, a, alpha``; the joint's own variable
+is the constant plus the joint position ``q_i``: ``θ_i = theta + q_i`` for a
+revolute joint, ``d_i = d + q_i`` for a prismatic joint. Frame 0 is placed in
+the world by the table's ``base`` transform, the tool frame is DH frame ``n``
+times the table's ``tool`` transform.
+
+Units: metres and radians (velocities in m/s and rad/s). A table file may
+write its angles in degrees (``angle_unit = "deg"``); everything is converted
+to radians on loading, so a :class:`DHTable` is always in radians.
+
+Pinocchio model (see :func:`build_model`): joint ``i`` is a ``JointModelRZ``
+(revolute) or ``JointModelPZ`` (prismatic) placed in its parent joint frame at
+
+    M_i = P_{i-1} · Rot_z(theta_i) · Trans_z(d_i),
+    P_k = Trans_x(a_k) · Rot_x(α_k),  P_0 = base.
+
+Rotations and translations about the same z axis commute, so
+``Rot_z(theta + q) Trans_z(d) = Rot_z(theta) Trans_z(d) Rot_z(q)`` and
+``Rot_z(theta) Trans_z(d + q) = Rot_z(theta) Trans_z(d) Trans_z(q)``: the joint
+motion is the last factor and the constant offset folds into the placement.
+The frame of pinocchio joint ``i`` (after its motion) is therefore
+``T_{i-1} Rot_z(θ_i) Trans_z(d_i)`` and DH frame ``i`` is that frame times
+``P_i``.
+
+Frames added to the model (``OP_FRAME``): ``"base"`` (DH frame 0, on the
+universe), ``"link_1" .. "link_n"`` (DH frame ``i``, on joint ``i``) and the
+tool frame (``DHTable.ee_frame``, default ``"tool"``, on joint ``n``). Every
+joint also gets a ``JOINT`` frame with its own name.
+
+Table files are TOML; ``robots/drill_boom.toml`` documents every key in its
+header.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InputError, RobotError
+from .validation import as_float
+
+__all__ = [
+    "CapsuleSpec",
+    "DHJoint",
+    "DHTable",
+    "build_model",
+    "dh_transform",
+    "load_dh_table",
+    "planar_table",
+]
+
+JointType = Literal["revolute", "prismatic"]
+_JOINT_TYPES = ("revolute", "prismatic")
+
+# Placeholder inertia of every body. Pinocchio needs a body per joint; taskqp
+# only uses kinematics, so masses do not matter beyond being positive.
+_BODY_MASS = 1.0  # kg
+_BODY_INERTIA = 1e-2  # kg m^2, isotropic
+
+
+def _frozen_array(value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64)
+    if arr.shape != shape:
+        raise RobotError(f"expected an array of shape {shape}, got {arr.shape}")
+    arr.setflags(write=False)
+    return arr
+
+
+# ----------------------------------------------------------------------------
+# Homogeneous transforms
+# ----------------------------------------------------------------------------
+
+
+def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
+    """The 4x4 standard DH transform ``Rot_z(theta) Trans_z(d) Trans_x(a) Rot_x(alpha)``.
+
+    ``theta`` and ``alpha`` in radians, ``d`` and ``a`` in metres. It maps
+    coordinates in DH frame ``i`` to coordinates in frame ``i-1``.
+    """
+    ct, st = math.cos(theta), math.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def _rot_z_trans_z(theta: float, d: float) -> np.ndarray:
+    """``Rot_z(theta) Trans_z(d)`` as a 4x4 matrix."""
+    return dh_transform(theta, d, 0.0, 0.0)
+
+
+def _trans_x_rot_x(a: float, alpha: float) -> np.ndarray:
+    """``Trans_x(a) Rot_x(alpha)`` as a 4x4 matrix."""
+    return dh_transform(0.0, 0.0, a, alpha)
+
+
+def _se3(T: np.ndarray) -> pin.SE3:
+    return pin.SE3(np.array(T[:3, :3]), np.array(T[:3, 3]))
+
+
+def _transform_point(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return T[:3, :3] @ p + T[:3, 3]
+
+
+def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """URDF roll-pitch-yaw: ``R = Rot_z(yaw) Rot_y(pitch) Rot_x(roll)`` (radians)."""
+    return pin.rpy.rpyToMatrix(roll, pitch, yaw)
+
+
+# ----------------------------------------------------------------------------
+# Data classes
+# ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class CapsuleSpec:
+    """A link capsule, expressed in the frame of the pinocchio joint carrying the link.
+
+    ``joint`` is the joint name; ``p0`` and ``p1`` (3,) are the ends of the
+    capsule's segment in that joint's frame (m); ``radius`` in metres.
+    A capsule with ``p0 == p1`` is a sphere.
+    """
+
+    joint: str
+    p0: np.ndarray
+    p1: np.ndarray
+    radius: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p0", _frozen_array(self.p0, (3,)))
+        object.__setattr__(self, "p1", _frozen_array(self.p1, (3,)))
+        object.__setattr__(self, "radius", float(self.radius))
+
+
+@dataclass(frozen=True)
+class DHJoint:
+    """One row of a standard DH table (metres, radians).
+
+    ``theta, d, a, alpha`` are the DH constants of link ``i``. For the joint's
+    own variable the constant is an offset added to the joint position:
+    revolute ``θ_i = theta + q_i``, prismatic ``d_i = d + q_i``.
+    ``lower``/``upper`` bound ``q_i`` (rad or m), ``velocity`` bounds ``|q̇_i|``
+    (rad/s or m/s). ``radius`` is the radius of the link's collision capsule
+    (m, 0 = no capsule). ``capsule`` optionally gives the segment ends
+    ``(p0, p1)`` explicitly, in DH frame ``i`` (rigidly attached to the link,
+    metres); without it the segment runs from the origin of DH frame ``i-1``
+    (for a prismatic joint: where it is when ``q_i = 0``, so the segment
+    slides with the joint) to the origin of DH frame ``i``.
+
+    Construction checks every field and raises :class:`RobotError`.
+    """
+
+    name: str
+    type: JointType
+    theta: float
+    d: float
+    a: float
+    alpha: float
+    lower: float
+    upper: float
+    velocity: float
+    radius: float = 0.0
+    capsule: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise RobotError(f"joint name must be a non-empty string, got {self.name!r}")
+        where = f"joint {self.name!r}"
+        if self.type not in _JOINT_TYPES:
+            raise RobotError(f"{where}: type must be 'revolute' or 'prismatic', got {self.type!r}")
+        for key in ("theta", "d", "a", "alpha", "lower", "upper", "velocity", "radius"):
+            if isinstance(getattr(self, key), str):
+                raise RobotError(f"{where}: {key}: expected a number, got a string")
+            try:
+                value = as_float(f"{where}: {key}", getattr(self, key))
+            except InputError as exc:
+                raise RobotError(str(exc)) from None
+            object.__setattr__(self, key, value)
+        if self.lower > self.upper:
+            raise RobotError(
+                f"{where}: lower limit {self.lower} is greater than upper limit {self.upper}"
+            )
+        if self.velocity <= 0.0:
+            raise RobotError(f"{where}: velocity limit must be > 0, got {self.velocity}")
+        if self.radius < 0.0:
+            raise RobotError(f"{where}: radius must be >= 0, got {self.radius}")
+        if self.capsule is not None:
+            try:
+                ends = np.array(self.capsule, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise RobotError(
+                    f"{where}: capsule must be two points [[x, y, z], [x, y, z]]"
+                ) from None
+            if ends.shape != (2, 3):
+                raise RobotError(
+                    f"{where}: capsule must be two points of 3 coordinates, got shape {ends.shape}"
+                )
+            if not np.all(np.isfinite(ends)):
+                raise RobotError(f"{where}: capsule contains NaN or inf")
+            object.__setattr__(
+                self, "capsule", (tuple(map(float, ends[0])), tuple(map(float, ends[1])))
+            )
+
+    @property
+    def is_revolute(self) -> bool:
+        return self.type == "revolute"
+
+    def transform(self, q: float) -> np.ndarray:
+        """``T_{i-1 -> i}`` (4x4) at joint position ``q`` (rad or m)."""
+        if self.is_revolute:
+            return dh_transform(self.theta + q, self.d, self.a, self.alpha)
+        return dh_transform(self.theta, self.d + q, self.a, self.alpha)
+
+
+@dataclass(frozen=True, eq=False)
+class DHTable:
+    """A serial robot as a standard DH table (metres, radians).
+
+    ``base`` (4x4) places DH frame 0 in the world (world <- frame 0);
+    ``tool`` (4x4) places the tool frame in DH frame ``n`` (frame n <- tool).
+    ``ee_frame`` names the tool frame in the pinocchio model.
+    """
+
+    name: str
+    description: str
+    joints: tuple[DHJoint, ...]
+    base: np.ndarray = field(default_factory=lambda: np.eye(4))
+    tool: np.ndarray = field(default_factory=lambda: np.eye(4))
+    ee_frame: str = "tool"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise RobotError(f"robot name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.description, str):
+            raise RobotError("description must be a string")
+        joints = tuple(self.joints)
+        if not joints:
+            raise RobotError(f"robot {self.name!r}: needs at least one joint")
+        for j in joints:
+            if not isinstance(j, DHJoint):
+                raise RobotError(f"robot {self.name!r}: joints must be DHJoint, got {j!r}")
+        object.__setattr__(self, "joints", joints)
+        names = [j.name for j in joints]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise RobotError(f"robot {self.name!r}: duplicate joint names {dup}")
+        if not isinstance(self.ee_frame, str) or not self.ee_frame:
+            raise RobotError(f"robot {self.name!r}: ee_frame must be a non-empty string")
+        frames = ["base", *(f"link_{i + 1}" for i in range(len(joints)))]
+        if self.ee_frame in frames:
+            raise RobotError(
+                f"robot {self.name!r}: ee_frame {self.ee_frame!r} clashes with a frame "
+                "that build_model adds (base, link_1..link_n)"
+            )
+        clash = sorted(set(names) & {*frames, self.ee_frame})
+        if clash:
+            raise RobotError(
+                f"robot {self.name!r}: joint names {clash} clash with frame names "
+                "(base, link_1..link_n, ee_frame)"
+            )
+        for key in ("base", "tool"):
+            T = np.array(getattr(self, key), dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise RobotError(f"robot {self.name!r}: {key} must be a finite 4x4 matrix")
+            R = T[:3, :3]
+            if (
+                not np.allclose(R.T @ R, np.eye(3), atol=1e-9)
+                or np.linalg.det(R) < 0
+                or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0])
+            ):
+                raise RobotError(
+                    f"robot {self.name!r}: {key} must be a rigid homogeneous transform"
+                )
+            T.setflags(write=False)
+            object.__setattr__(self, key, T)
+
+    @property
+    def n(self) -> int:
+        """Number of joints."""
+        return len(self.joints)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([j.lower for j in self.joints])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([j.upper for j in self.joints])
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return np.array([j.velocity for j in self.joints])
+
+    def dh_frames(self, q: Sequence[float] | np.ndarray) -> list[np.ndarray]:
+        """World poses (4x4) of DH frames ``0..n`` at ``q`` (a plain matrix product)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.n,):
+            raise InputError(f"q: expected shape ({self.n},), got {q.shape}")
+        T = self.base.copy()
+        out = [T]
+        for joint, qi in zip(self.joints, q, strict=True):
+            T = T @ joint.transform(float(qi))
+            out.append(T)
+        return out
+
+    def forward(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
+        """World pose (4x4) of the tool frame at ``q``."""
+        return self.dh_frames(q)[-1] @ self.tool
+
+
+# ----------------------------------------------------------------------------
+# Planar arms
+# ----------------------------------------------------------------------------
+
+
+def planar_table(
+    n: int,
+    link_length: float | None = None,
+    radius: float = 0.03,
+    *,
+    limit: float = 2.9,
+    velocity: float = 2.0,
+) -> DHTable:
+    """An arm of ``n`` revolute links in the world x-y plane (all ``alpha = 0``).
+
+    Every joint turns about the world z axis; ``link_length`` (m, default
+    ``1/n`` so the total reach is 1 m) is each link's ``a``. Limits are
+    ``±limit`` rad, velocity limits ``velocity`` rad/s, capsule radius
+    ``radius`` m (0 = no capsules). Joints are named ``joint_1..joint_n``; the
+    tool frame ``"tool"`` sits at the end of the last link, its x axis along it.
+    """
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        raise InputError(f"n: number of links must be an int >= 1, got {n!r}")
+    n = int(n)
+    length = (
+        1.0 / n
+        if link_length is None
+        else as_float("link_length", link_length, minimum=0.0, strict=True)
+    )
+    radius = as_float("radius", radius, minimum=0.0)
+    limit = as_float("limit", limit, minimum=0.0, strict=True)
+    velocity = as_float("velocity", velocity, minimum=0.0, strict=True)
+    joints = tuple(
+        DHJoint(
+            name=f"joint_{i + 1}",
+            type="revolute",
+            theta=0.0,
+            d=0.0,
+            a=length,
+            alpha=0.0,
+            lower=-limit,
+            upper=limit,
+            velocity=velocity,
+            radius=radius,
+        )
+        for i in range(n)
+    )
+    return DHTable(
+        name=f"planar_{n}",
+        description=f"planar arm of {n} revolute links of {length:g} m (reach {n * length:g} m)",
+        joints=joints,
+    )
+
+
+# ----------------------------------------------------------------------------
+# Pinocchio model
+# ----------------------------------------------------------------------------
+
+
+def _link_segment(joint: DHJoint) -> tuple[np.ndarray, np.ndarray]:
+    """The capsule segment of ``joint``'s link in the pinocchio joint frame."""
+    P = _trans_x_rot_x(joint.a, joint.alpha)  # joint frame <- DH frame i
+    if joint.capsule is not None:
+        p0, p1 = (np.array(p, dtype=np.float64) for p in joint.capsule)
+        return _transform_point(P, p0), _transform_point(P, p1)
+    # origin of DH frame i-1 (at q = 0 for a prismatic joint) -> origin of frame i
+    return np.array([0.0, 0.0, -joint.d]), P[:3, 3].copy()
+
+
+def build_model(table: DHTable) -> tuple[pin.Model, list[CapsuleSpec]]:
+    """A pinocchio model of ``table`` and the capsules of its links.
+
+    Joint ``i`` (``JointModelRZ``/``JointModelPZ``, named as in the table) is
+    placed at ``M_i = P_{i-1} Rot_z(theta_i) Trans_z(d_i)`` in joint ``i-1``'s
+    frame (see the module docstring). Position and velocity limits come from
+    the table. Frames: ``"base"``, ``"link_1".."link_n"`` (DH frames) and the
+    tool frame ``table.ee_frame``, plus a ``JOINT`` frame per joint. Capsules
+    (only links with ``radius > 0``; a zero-length segment is a sphere) are
+    expressed in the frame of the joint carrying the link. Bodies get a
+    placeholder inertia (1 kg at the capsule's midpoint): enough for
+    pinocchio, not meant for dynamics.
+    """
+    if not isinstance(table, DHTable):
+        raise RobotError(f"build_model expects a DHTable, got {type(table).__name__}")
+    model = pin.Model()
+    model.name = table.name
+    model.addFrame(pin.Frame("base", 0, 0, _se3(table.base), pin.FrameType.OP_FRAME))
+
+    capsules: list[CapsuleSpec] = []
+    parent = 0
+    P_prev = table.base
+    for i, joint in enumerate(table.joints):
+        jm = pin.JointModelRZ() if joint.is_revolute else pin.JointModelPZ()
+        M = P_prev @ _rot_z_trans_z(joint.theta, joint.d)
+        jid = model.addJoint(parent, jm, _se3(M), joint.name)
+        P = _trans_x_rot_x(joint.a, joint.alpha)
+        p0, p1 = _link_segment(joint)
+        inertia = pin.Inertia(_BODY_MASS, 0.5 * (p0 + p1), _BODY_INERTIA * np.eye(3))
+        model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
+        joint_frame = model.addJointFrame(jid)
+        model.addFrame(
+            pin.Frame(f"link_{i + 1}", jid, joint_frame, _se3(P), pin.FrameType.OP_FRAME)
+        )
+        if joint.radius > 0.0:
+            capsules.append(CapsuleSpec(joint.name, p0, p1, joint.radius))
+        parent = jid
+        P_prev = P
+
+    last_frame = model.getFrameId(f"link_{table.n}")
+    model.addFrame(
+        pin.Frame(
+            table.ee_frame, parent, last_frame, _se3(P_prev @ table.tool), pin.FrameType.OP_FRAME
+        )
+    )
+
+    model.lowerPositionLimit = table.lower
+    model.upperPositionLimit = table.upper
+    # Same convention as pinocchio's URDF parser: both hold the magnitude.
+    model.velocityLimit = table.velocity
+    model.lowerVelocityLimit = table.velocity
+    return model, capsules
+
+
+# ----------------------------------------------------------------------------
+# TOML files
+# ----------------------------------------------------------------------------
+
+_TOP_KEYS = {"name", "description", "angle_unit", "ee_frame", "base", "tool", "joints"}
+_TRANSFORM_KEYS = {"xyz", "rpy", "quaternion"}
+_JOINT_REQUIRED = ("name", "type", "theta", "d", "a", "alpha", "lower", "upper", "velocity")
+_JOINT_OPTIONAL = ("radius", "capsule")
+_CAPSULE_KEYS = {"p0", "p1"}
+
+
+class _FileError(Exception):
+    """Internal: a problem in a table file, re-raised as RobotError with the path."""
+
+
+def _number(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _FileError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise _FileError(f"{where}: must be finite, got {x}")
+    return x
+
+
+def _numbers(where: str, value: Any, size: int) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != size:
+        raise _FileError(f"{where}: expected a list of {size} numbers, got {value!r}")
+    return np.array([_number(f"{where}[{k}]", v) for k, v in enumerate(value)])
+
+
+def _string(where: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise _FileError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _check_keys(
+    where: str, data: Mapping[str, Any], allowed: set[str], required: Sequence[str] = ()
+) -> None:
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise _FileError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise _FileError(f"{where}: missing required key(s) {missing}")
+
+
+def _read_transform(where: str, data: Any, scale: float) -> np.ndarray:
+    if not isinstance(data, dict):
+        raise _FileError(f"{where}: expected a table with keys xyz, rpy or quaternion")
+    _check_keys(where, data, _TRANSFORM_KEYS)
+    if "rpy" in data and "quaternion" in data:
+        raise _FileError(f"{where}: give either rpy or quaternion, not both")
+    T = np.eye(4)
+    if "xyz" in data:
+        T[:3, 3] = _numbers(f"{where}.xyz", data["xyz"], 3)
+    if "rpy" in data:
+        r, p, y = _numbers(f"{where}.rpy", data["rpy"], 3) * scale
+        T[:3, :3] = _rpy_matrix(r, p, y)
+    if "quaternion" in data:
+        w, x, y, z = _numbers(f"{where}.quaternion", data["quaternion"], 4)
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if abs(norm - 1.0) > 1e-6:
+            raise _FileError(
+                f"{where}.quaternion: (w, x, y, z) must have unit norm, got norm {norm:.6g}"
+            )
+        T[:3, :3] = pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix()
+    return T
+
+
+def _read_joint(k: int, data: Any, scale: float) -> DHJoint:
+    where = f"joints[{k}]"
+    if not isinstance(data, dict):
+        raise _FileError(f"{where}: expected a table ([[joints]])")
+    if isinstance(data.get("name"), str):
+        where = f"joints[{k}] ({data['name']!r})"
+    _check_keys(where, data, {*_JOINT_REQUIRED, *_JOINT_OPTIONAL}, _JOINT_REQUIRED)
+    name = _string(f"{where}.name", data["name"])
+    jtype = _string(f"{where}.type", data["type"])
+    if jtype not in _JOINT_TYPES:
+        raise _FileError(f"{where}.type: must be 'revolute' or 'prismatic', got {jtype!r}")
+    values = {key: _number(f"{where}.{key}", data[key]) for key in _JOINT_REQUIRED[2:]}
+    values["theta"] *= scale
+    values["alpha"] *= scale
+    if jtype == "revolute":  # limits in the angle unit of the file
+        for key in ("lower", "upper", "velocity"):
+            values[key] *= scale
+    radius = _number(f"{where}.radius", data.get("radius", 0.0))
+    capsule = None
+    if "capsule" in data:
+        cap = data["capsule"]
+        if not isinstance(cap, dict):
+            raise _FileError(f"{where}.capsule: expected a table {{ p0 = [...], p1 = [...] }}")
+        _check_keys(f"{where}.capsule", cap, _CAPSULE_KEYS, ("p0", "p1"))
+        p0 = _numbers(f"{where}.capsule.p0", cap["p0"], 3)
+        p1 = _numbers(f"{where}.capsule.p1", cap["p1"], 3)
+        capsule = (tuple(p0), tuple(p1))
+    try:
+        return DHJoint(
+            name=name,
+            type=jtype,
+            radius=radius,
+            capsule=capsule,
+            **values,  # type: ignore[arg-type]
+        )
+    except RobotError as exc:
+        raise _FileError(f"joints[{k}]: {exc}") from None
+
+
+def _parse_table(data: dict[str, Any], default_name: str) -> DHTable:
+    _check_keys("top level", data, _TOP_KEYS, ("joints",))
+    unit = _string("angle_unit", data.get("angle_unit", "rad"))
+    if unit not in ("rad", "deg"):
+        raise _FileError(f"angle_unit: must be 'rad' or 'deg', got {unit!r}")
+    scale = math.pi / 180.0 if unit == "deg" else 1.0
+    name = _string("name", data.get("name", default_name))
+    description = _string("description", data.get("description", ""))
+    ee_frame = _string("ee_frame", data.get("ee_frame", "tool"))
+    base = _read_transform("base", data["base"], scale) if "base" in data else np.eye(4)
+    tool = _read_transform("tool", data["tool"], scale) if "tool" in data else np.eye(4)
+    rows = data["joints"]
+    if not isinstance(rows, list) or not rows:
+        raise _FileError("joints: expected at least one [[joints]] table")
+    joints = tuple(_read_joint(k, row, scale) for k, row in enumerate(rows))
+    try:
+        return DHTable(
+            name=name,
+            description=description,
+            joints=joints,
+            base=base,
+            tool=tool,
+            ee_frame=ee_frame,
+        )
+    except RobotError as exc:
+        raise _FileError(str(exc)) from None
+
+
+def load_dh_table(path: str | Path) -> DHTable:
+    """Read a DH table from a TOML file (format: header of ``robots/drill_boom.toml``).
+
+    Raises :class:`RobotError` naming the file and the problem: missing file,
+    TOML syntax, missing or unknown keys, wrong types, NaN/inf, ``lower >
+    upper``, non-positive velocity, duplicate names.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise RobotError(f"DH table file {str(p)!r} does not exist") from None
+    except OSError as exc:
+        raise RobotError(f"DH table file {str(p)!r} cannot be read: {exc}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise RobotError(f"DH table file {str(p)!r} is not UTF-8 text: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RobotError(f"DH table file {str(p)!r}: TOML syntax error: {exc}") from None
+    try:
+        return _parse_table(data, p.stem)
+    except _FileError as exc:
+        raise RobotError(f"DH table file {str(p)!r}: {exc}") from None

@@ -1,0 +1,555 @@
+"""The seed's equations (3.3-3.18) as small, pure numpy functions.
+
+Nothing here knows about pinocchio, robots or tasks: every function takes
+plain arrays and returns a new float64 array (or a float). They are called
+once per control cycle with small matrices, so argument checks are kept
+light: shapes and the signs of scalar parameters are checked and raise
+:class:`taskqp.errors.InputError` naming the argument; the *contents* of
+arrays (NaN/inf) are not scanned, except where a NaN would otherwise be
+silently turned into a plausible number.
+
+Units: metres, radians, seconds. Quaternions are scalar-first ``(w, x, y, z)``.
+A Jacobian ``J`` is an ``(m, n)`` matrix mapping joint velocities ``q̇``
+(n,) to task velocities ``ẋ`` (m,); a pose Jacobian has rows
+``[linear (3); angular (3)]``, world-aligned.
+
+Equations (numbers as in the seed, chapter 3):
+
+* 3.3  ``J⁺ = Jᵀ (J Jᵀ)⁻¹`` right pseudo-inverse (here: Moore-Penrose in general)
+* 3.5/3.6 ``J̃ = Jᵀ (J Jᵀ + λ² I)⁻¹`` damped right pseudo-inverse
+* 3.7  ``q̇ = J̃ ẋ + (I − J̃ J) z``
+* 3.8  ``ṗ = k_v (p_d − p)``
+* 3.9  ``e_O = η ε_d − η_d ε − S(ε_d) ε``
+* 3.10 ``ω = k_w e_O``
+* 3.11 ``ẋ = [ṗ; ω]`` (and :func:`pose_velocity`: 3.8–3.13 fused for the control loop)
+* 3.12/3.13 ``v ← v v_max / max|v|`` when ``max|v| > v_max``
+* 3.16 ``U = ½ µ (1/ρ − 1/ρ₀)²`` for ``ρ ≤ ρ₀``, else 0
+* 3.17 ``|ẋ_O| = µ (1/ρ − 1/ρ₀) / ρ²`` for ``ρ ≤ ρ₀``, else 0
+* 3.18 ``q̇ = J̃_G ẋ + Σᵢ (I − J̃_G J_G) J̃_Oi ẋ_Oi``
+
+plus the classical task-priority law (Maciejewski & Klein 1985; Chiaverini
+1997) ``q̇ = J̃ ẋ + (J_O P)~ (ẋ_O − J_O J̃ ẋ)``, ``P = I − J̃ J``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .errors import InputError
+
+__all__ = [
+    "RHO_MIN",
+    "bound_velocity",
+    "damped_pinv",
+    "null_space_law",
+    "null_space_projector",
+    "orientation_control",
+    "pose_velocity",
+    "position_control",
+    "quaternion_error",
+    "repulsive_potential",
+    "repulsive_speed",
+    "stacked_velocity",
+    "task_priority_law",
+]
+
+#: Default floor (m) applied to the distance ρ in Eqs. 3.16/3.17, so that
+#: contact (ρ = 0) and penetration (ρ < 0) give a large but finite repulsion.
+RHO_MIN = 1e-3
+
+_EPS = float(np.finfo(np.float64).eps)
+_UNIT_TOL = 1e-6  # same tolerance as validation.as_quaternion
+
+
+# --------------------------------------------------------------------- checks
+def _scalar(name: str, value: Any, *, minimum: float = 0.0, strict: bool = False) -> float:
+    """``value`` as a finite float ``>= minimum`` (``>`` when strict), else InputError."""
+    if isinstance(value, bool):
+        raise InputError(f"{name}: expected a number, got a bool")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise InputError(f"{name}: must be finite, got {x}")
+    if x < minimum or (strict and x == minimum):
+        rel = ">" if strict else ">="
+        raise InputError(f"{name}: must be {rel} {minimum:g}, got {x:g}")
+    return x
+
+
+def _float_array(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 array (no copy when it already is one)."""
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: cannot be read as an array of numbers ({exc})") from None
+
+
+def _matrix(name: str, value: Any, cols: int | None = None) -> np.ndarray:
+    arr = _float_array(name, value)
+    if arr.ndim != 2:
+        raise InputError(f"{name}: expected a 2-D (m, n) matrix, got shape {arr.shape}")
+    if cols is not None and arr.shape[1] != cols:
+        raise InputError(f"{name}: expected {cols} columns, got shape {arr.shape}")
+    return arr
+
+
+def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
+    arr = _float_array(name, value)
+    if arr.ndim != 1 or (size is not None and arr.shape[0] != size):
+        want = "N" if size is None else str(size)
+        raise InputError(f"{name}: expected shape ({want},), got {arr.shape}")
+    return arr
+
+
+# ------------------------------------------------------ Eqs 3.3, 3.5-3.7
+def _pinv_svd(J: np.ndarray) -> np.ndarray:
+    """Moore-Penrose pseudo-inverse with lstsq's rank rule.
+
+    Singular values below ``max(m, n) · eps · σ_max`` are treated as zero
+    (the default of ``np.linalg.lstsq`` and of MATLAB's ``pinv``; numpy's
+    ``pinv`` default of ``1e-15 · σ_max`` keeps rounding noise as rank).
+    """
+    m, n = J.shape
+    if m == 0 or n == 0:
+        return np.zeros((n, m))
+    try:
+        U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    except np.linalg.LinAlgError:
+        raise InputError("J: singular value decomposition failed (NaN or inf in J?)") from None
+    tol = max(m, n) * _EPS * s[0]
+    r = int(np.count_nonzero(s > tol))
+    if r == 0:
+        return np.zeros((n, m))
+    return (Vt[:r].T / s[:r]) @ U[:, :r].T
+
+
+def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
+    """Damped right pseudo-inverse ``J̃ = Jᵀ (J Jᵀ + λ² I)⁻¹`` (Eq. 3.6).
+
+    Parameters
+    ----------
+    J : (m, n) array
+        Task Jacobian (units: task velocity per joint velocity).
+    damping : float
+        λ >= 0, in the units of the singular values of ``J`` (m/rad for a
+        linear Jacobian of a revolute arm). ``λ = 0`` gives Eq. 3.3, computed
+        as the Moore-Penrose pseudo-inverse (SVD, rank cut-off
+        ``max(m, n)·eps·σ_max`` as in ``np.linalg.lstsq``), so it is also
+        defined for rank-deficient ``J``.
+
+    Returns
+    -------
+    (n, m) array
+        For ``λ > 0`` the result is obtained with a linear solve of the
+        smaller of the two (equivalent) normal systems,
+        ``(J Jᵀ + λ² I) X = J`` (m <= n) or ``(Jᵀ J + λ² I) X = Jᵀ`` (m > n),
+        never with an explicit inverse. Its singular values are
+        ``σ / (σ² + λ²) <= 1 / (2λ)``: bounded near singularities.
+
+    Raises
+    ------
+    InputError
+        ``J`` not 2-D, ``damping`` negative or not finite.
+    """
+    J = _matrix("J", J)
+    lam = _scalar("damping", damping)
+    if lam == 0.0:
+        return _pinv_svd(J)
+    m, n = J.shape
+    lam2 = lam * lam
+    if m <= n:
+        A = J @ J.T
+        A.flat[:: m + 1] += lam2
+        return np.linalg.solve(A, J).T
+    A = J.T @ J
+    A.flat[:: n + 1] += lam2
+    return np.linalg.solve(A, J.T)
+
+
+def _damped_apply(J: np.ndarray, x: np.ndarray, lam: float) -> np.ndarray:
+    """``J̃ x`` (Eq. 3.6 applied to a vector) without forming ``J̃``; J checked by caller."""
+    m, n = J.shape
+    if lam == 0.0:
+        return _pinv_svd(J) @ x
+    lam2 = lam * lam
+    if m == 1:  # one row (e.g. along a collision line): a scalar division
+        row = J[0]
+        return row * (float(x[0]) / (float(row @ row) + lam2))
+    if m <= n:
+        A = J @ J.T
+        A.flat[:: m + 1] += lam2
+        return J.T @ np.linalg.solve(A, x)
+    A = J.T @ J
+    A.flat[:: n + 1] += lam2
+    return np.linalg.solve(A, J.T @ x)
+
+
+def null_space_projector(J: ArrayLike, damping: float) -> np.ndarray:
+    """``P = I − J̃ J`` (Eq. 3.7), (n, n), dimensionless.
+
+    With ``damping = 0`` it is the orthogonal projector onto the null space
+    of ``J`` (``J P = 0``, ``P² = P = Pᵀ``). With damping > 0 it is *not* an
+    exact projector: ``J P = λ² (J Jᵀ + λ² I)⁻¹ J ≠ 0``.
+    """
+    J = _matrix("J", J)
+    P = damped_pinv(J, damping) @ J
+    np.negative(P, out=P)
+    P.flat[:: J.shape[1] + 1] += 1.0
+    return P
+
+
+# --------------------------------------------------------- Eqs 3.8-3.13
+def position_control(p: ArrayLike, p_desired: ArrayLike, kv: float) -> np.ndarray:
+    """Proportional position controller ``ṗ = k_v (p_d − p)`` (Eq. 3.8).
+
+    ``p``, ``p_desired`` in m, same 1-D shape (normally (3,)); ``kv >= 0`` in
+    1/s; returns ``ṗ`` in m/s.
+    """
+    p = _vector("p", p)
+    p_desired = _vector("p_desired", p_desired, p.shape[0])
+    gain = _scalar("kv", kv)
+    return gain * (p_desired - p)
+
+
+def _unit_quaternion(name: str, value: Any) -> np.ndarray:
+    q = _vector(name, value, 4)
+    n2 = float(q @ q)
+    if not abs(n2 - 1.0) <= 2.0 * _UNIT_TOL:  # also rejects NaN
+        raise InputError(
+            f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {math.sqrt(n2):.6g}"
+        )
+    return q
+
+
+def quaternion_error(quat: ArrayLike, quat_desired: ArrayLike) -> np.ndarray:
+    """Orientation error ``e_O = η ε_d − η_d ε − S(ε_d) ε`` (Eq. 3.9), (3,).
+
+    ``quat = σ = (η, ε)`` is the current and ``quat_desired = σ_d = (η_d, ε_d)``
+    the desired orientation, unit quaternions, scalar-first ``(w, x, y, z)``
+    (norm within ~1e-6 of one, else InputError). ``S(a) b = a × b``.
+
+    ``e_O`` is the vector part of ``σ_d ⊗ σ⁻¹`` (the rotation ``R_d Rᵀ``
+    that takes the current to the desired orientation, expressed in the
+    world frame): ``e_O = sin(θ/2) u`` for that rotation's angle θ and unit
+    axis u. So ``ω = k_w e_O`` (Eq. 3.10) is a world-frame angular velocity
+    and ``Ṙ = S(ω) R`` converges to ``R_d``. When ``σ · σ_d < 0``, ``σ_d``
+    is negated first (same rotation), so θ <= π: the error points the short
+    way round. Dimensionless (|e_O| <= 1).
+    """
+    q = _unit_quaternion("quat", quat)
+    qd = _unit_quaternion("quat_desired", quat_desired)
+    return _quaternion_error(q, qd)
+
+
+def _quaternion_error(q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """Eq. 3.9 on already validated unit quaternions (the hot-path kernel)."""
+    w, x, y, z = q.tolist()
+    wd, xd, yd, zd = qd.tolist()
+    if w * wd + x * xd + y * yd + z * zd < 0.0:
+        wd, xd, yd, zd = -wd, -xd, -yd, -zd
+    # η ε_d − η_d ε − ε_d × ε
+    return np.array(
+        [
+            w * xd - wd * x - (yd * z - zd * y),
+            w * yd - wd * y - (zd * x - xd * z),
+            w * zd - wd * z - (xd * y - yd * x),
+        ]
+    )
+
+
+def orientation_control(quat: ArrayLike, quat_desired: ArrayLike, kw: float) -> np.ndarray:
+    """Proportional orientation controller ``ω = k_w e_O`` (Eq. 3.10).
+
+    ``kw >= 0`` in rad/s per unit of ``e_O``; returns the world-frame angular
+    velocity (rad/s), (3,). See :func:`quaternion_error`.
+    """
+    gain = _scalar("kw", kw)
+    return gain * quaternion_error(quat, quat_desired)
+
+
+def stacked_velocity(pdot: ArrayLike, omega: ArrayLike) -> np.ndarray:
+    """Task velocity ``ẋ = [ṗ; ω]`` (Eq. 3.11), (6,): m/s then rad/s."""
+    pdot = _vector("pdot", pdot, 3)
+    omega = _vector("omega", omega, 3)
+    return np.concatenate((pdot, omega))
+
+
+def bound_velocity(v: ArrayLike, v_max: float | None) -> np.ndarray:
+    """Bound a velocity by its largest component (Eqs. 3.12/3.13).
+
+    ``v ← v · v_max / max|v|`` when ``max|v| > v_max`` (max-abs of the
+    components, *not* the Euclidean norm), else ``v`` unchanged; the
+    direction is kept. ``v_max > 0`` in the units of ``v`` (m/s for ṗ,
+    rad/s for ω); ``v_max = None`` means no bound.
+
+    Returns a float64 array; when no scaling is needed this may be the
+    input array itself (no copy), so do not modify the result in place
+    if you still need ``v``.
+    """
+    arr = _float_array("v", v)
+    if v_max is None or arr.size == 0:
+        return arr
+    vmax = _scalar("v_max", v_max, strict=True)
+    if np.isnan(arr).any():
+        raise InputError("v: contains NaN")
+    return _bound(arr, vmax)
+
+
+def _bound(v: np.ndarray, v_max: float | None) -> np.ndarray:
+    """Eqs. 3.12/3.13 on a validated array and bound (the hot-path kernel)."""
+    if v_max is None:
+        return v
+    peak = float(np.max(np.abs(v)))
+    return v * (v_max / peak) if peak > v_max else v
+
+
+def pose_velocity(
+    p: ArrayLike,
+    quat: ArrayLike | None,
+    p_desired: ArrayLike,
+    quat_desired: ArrayLike | None,
+    kv: float,
+    kw: float,
+    v_max: float | None = None,
+    w_max: float | None = None,
+    feedforward: ArrayLike | None = None,
+    *,
+    check: bool = True,
+) -> np.ndarray:
+    """End-effector path control velocity, Eqs. 3.8–3.13 in one call.
+
+    ``ẋ = [bound(k_v (p_d − p) + ṗ_ff, v_max); bound(k_w e_O + ω_ff, w_max)]``
+    (m/s; rad/s), the orientation rows only when both quaternions are given.
+    ``feedforward`` is an optional [ṗ_ff; ω_ff] of the goal's own motion (3 or
+    6 values; None = the source's law exactly). Equal to composing
+    :func:`position_control`, :func:`orientation_control`,
+    :func:`bound_velocity` and :func:`stacked_velocity`; ``check=False`` skips
+    the argument checks for callers that validated once (a task in the
+    control loop).
+    """
+    if check:
+        p = _vector("p", p, 3)
+        p_desired = _vector("p_desired", p_desired, 3)
+        kv = _scalar("kv", kv)
+        kw = _scalar("kw", kw)
+        if v_max is not None:
+            v_max = _scalar("v_max", v_max, strict=True)
+        if w_max is not None:
+            w_max = _scalar("w_max", w_max, strict=True)
+        if (quat is None) != (quat_desired is None):
+            raise InputError("quat, quat_desired: give both or neither")
+        if quat is not None:
+            quat = _unit_quaternion("quat", quat)
+            quat_desired = _unit_quaternion("quat_desired", quat_desired)
+        if feedforward is not None:
+            feedforward = _vector("feedforward", feedforward, 3 if quat is None else 6)
+    pdot = kv * (np.asarray(p_desired) - np.asarray(p))
+    if feedforward is not None:
+        pdot = pdot + feedforward[:3]  # type: ignore[index]
+    pdot = _bound(pdot, v_max)
+    if quat is None:
+        return pdot
+    omega = kw * _quaternion_error(quat, quat_desired)  # type: ignore[arg-type]
+    if feedforward is not None:
+        omega = omega + feedforward[3:]  # type: ignore[index]
+    return np.concatenate((pdot, _bound(omega, w_max)))
+
+
+# --------------------------------------------------------- Eqs 3.16/3.17
+def _repulsion_terms(
+    rho: ArrayLike, rho0: float, mu: float, rho_min: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(clamped ρ, max(1/ρ − 1/ρ₀, 0), µ) after checking the parameters."""
+    r0 = _scalar("rho0", rho0, strict=True)
+    m = _scalar("mu", mu)
+    rmin = _scalar("rho_min", rho_min, strict=True)
+    if rmin >= r0:
+        raise InputError(f"rho_min: must be < rho0 ({r0:g}), got {rmin:g}")
+    r = _float_array("rho", rho)
+    if np.isnan(r).any():
+        raise InputError("rho: contains NaN")
+    r = np.maximum(r, rmin)
+    # 1/ρ − 1/ρ₀ is negative exactly when ρ > ρ₀: clipping at 0 is the
+    # "else 0" branch, and ρ = +inf gives 0 as well.
+    d = np.maximum(1.0 / r - 1.0 / r0, 0.0)
+    return r, d, m
+
+
+def _as_result(values: np.ndarray) -> Any:
+    return float(values) if values.ndim == 0 else values
+
+
+def repulsive_potential(
+    rho: ArrayLike, rho0: float, mu: float, rho_min: float = RHO_MIN
+) -> Any:
+    """Repulsive potential ``U = ½ µ (1/ρ − 1/ρ₀)²`` for ρ <= ρ₀, else 0 (Eq. 3.16).
+
+    ``rho`` (m): a distance or an array of distances (vectorised, same shape
+    out; a float for scalar input). ``rho0 > 0`` (m) is the influence
+    distance, ``mu >= 0`` the gain (m⁴/s, so that −dU/dρ of Eq. 3.17 is a
+    speed in m/s). ρ is first clamped to ``rho_min`` (default
+    :data:`RHO_MIN` = 1e-3 m, ``0 < rho_min < rho0``), so contact (ρ = 0) and
+    penetration (ρ < 0) give the finite value ``U(rho_min)``; the same floor
+    as :func:`repulsive_speed`, so that speed = −dU/dρ for ρ > rho_min.
+    """
+    _, d, m = _repulsion_terms(rho, rho0, mu, rho_min)
+    return _as_result(0.5 * m * d * d)
+
+
+def repulsive_speed(rho: ArrayLike, rho0: float, mu: float, rho_min: float = RHO_MIN) -> Any:
+    """Repulsion speed ``µ (1/ρ − 1/ρ₀) / ρ²`` for ρ <= ρ₀, else 0 (Eq. 3.17).
+
+    The magnitude of ``ẋ_O = −∇U`` (m/s); multiply by the unit direction of
+    the collision line (from the obstacle towards the robot point) to get
+    ``ẋ_O``. It is >= 0, decreasing in ρ, and continuous at ρ₀ (where it is
+    0). Vectorised over ``rho`` like :func:`repulsive_potential`.
+
+    The formula diverges as ρ → 0: ρ is clamped to ``rho_min`` (default
+    :data:`RHO_MIN` = 1e-3 m, must satisfy ``0 < rho_min < rho0``), so for
+    contact or penetration (ρ <= rho_min) the result is the finite value
+    ``µ (1/rho_min − 1/ρ₀) / rho_min²`` — for µ = 1e-4 and ρ₀ = 0.3 about
+    1e2 m/s, i.e. "as fast as the bounds allow". Choose ``rho_min`` to set
+    the saturation.
+    """
+    r, d, m = _repulsion_terms(rho, rho0, mu, rho_min)
+    return _as_result(m * d / (r * r))
+
+
+# ------------------------------------------------------ Eq 3.18 and TP law
+def _avoidance_block(i: int, J_O: Any, xdot_O: Any, n: int) -> tuple[np.ndarray, np.ndarray]:
+    J = _float_array(f"avoidance[{i}] J_O", J_O)
+    if J.ndim == 1:
+        J = J.reshape(1, -1)
+    if J.ndim != 2 or J.shape[1] != n:
+        raise InputError(f"avoidance[{i}] J_O: expected shape (k, {n}), got {J.shape}")
+    x = _float_array(f"avoidance[{i}] xdot_O", xdot_O)
+    if x.ndim > 1 or x.size != J.shape[0]:
+        raise InputError(
+            f"avoidance[{i}] xdot_O: expected shape ({J.shape[0]},) to match J_O, got {x.shape}"
+        )
+    return J, x.reshape(-1)
+
+
+def null_space_law(
+    J_goal: ArrayLike,
+    xdot_goal: ArrayLike,
+    avoidance: Sequence[tuple[ArrayLike, ArrayLike]],
+    damping: float,
+) -> np.ndarray:
+    """Collision-free path control ``q̇ = J̃_G ẋ + Σᵢ (I − J̃_G J_G) J̃_Oi ẋ_Oi`` (Eq. 3.18).
+
+    Parameters
+    ----------
+    J_goal : (m, n) array
+        Goal (end-effector) Jacobian ``J_G``.
+    xdot_goal : (m,) array
+        Desired goal velocity ``ẋ`` (Eq. 3.11).
+    avoidance : sequence of ``(J_Oi, ẋ_Oi)`` pairs
+        One per obstacle avoidance point: ``J_Oi`` (k, n) — (3, n) for a
+        point's linear Jacobian, (1, n) (or (n,)) for the component along the
+        collision line — and ``ẋ_Oi`` (k,) (Eq. 3.17). Empty: ``q̇ = J̃_G ẋ``.
+    damping : float
+        λ >= 0, used for ``J̃_G`` and every ``J̃_Oi`` (see :func:`damped_pinv`).
+
+    Returns
+    -------
+    (n,) array
+        Joint velocity ``q̇`` (rad/s or m/s per joint).
+
+    Notes
+    -----
+    Each avoidance velocity is resolved on its own (``J̃_Oi ẋ_Oi``) and
+    then projected; the motion of the avoidance point caused by the goal
+    term is not compensated, so ``J_Oi q̇ = ẋ_Oi`` is in general *not*
+    met even when the null space would allow it (see
+    :func:`task_priority_law`). With damping 0 and full-row-rank ``J_G``,
+    ``J_G q̇ = ẋ`` exactly.
+    """
+    J = _matrix("J_goal", J_goal)
+    m, n = J.shape
+    x = _vector("xdot_goal", xdot_goal, m)
+    lam = _scalar("damping", damping)
+    if len(avoidance) == 0:
+        return _damped_apply(J, x, lam)
+    z = np.zeros(n)
+    for i, pair in enumerate(avoidance):
+        try:
+            J_O, xdot_O = pair
+        except (TypeError, ValueError):
+            raise InputError(f"avoidance[{i}]: expected a (J_O, xdot_O) pair") from None
+        Jo, xo = _avoidance_block(i, J_O, xdot_O, n)
+        z += _damped_apply(Jo, xo, lam)
+    # J̃ ẋ + (I − J̃ J) z = z + J̃ (ẋ − J z): one solve, no n×n projector
+    return z + _damped_apply(J, x - J @ z, lam)
+
+
+def task_priority_law(
+    J_goal: ArrayLike,
+    xdot_goal: ArrayLike,
+    J_secondary: ArrayLike,
+    xdot_secondary: ArrayLike,
+    damping: float,
+) -> np.ndarray:
+    """Classical two-level task-priority law (Maciejewski & Klein; Chiaverini).
+
+    ``q̇ = J̃ ẋ + (J_O P)~ (ẋ_O − J_O J̃ ẋ)``, ``P = I − J̃ J``, where ``~`` is
+    :func:`damped_pinv` with the same ``damping`` for both inverses.
+
+    ``J_goal`` (m, n), ``xdot_goal`` (m,), ``J_secondary`` (k, n) (or (n,)
+    for one row), ``xdot_secondary`` (k,). Returns ``q̇`` (n,).
+
+    Unlike Eq. 3.18 the secondary term compensates the secondary-task motion
+    caused by the primary one. With damping 0 the secondary task is met in
+    the least-squares sense inside the null space of ``J_goal``: exactly when
+    ``J_O`` restricted to that null space has full row rank (e.g. 8 joints,
+    a 6-D pose task and a 1-D task along the collision line), never at the
+    expense of the primary task. Undamped, the null space is taken from the
+    SVD of ``J_goal`` (``(J_O P)⁺ = N (J_O N)⁺`` for an orthonormal
+    null-space basis N), which avoids treating rounding noise in ``J_O P``
+    as rank. With damping > 0, ``P`` is not an exact projector.
+    """
+    J = _matrix("J_goal", J_goal)
+    m, n = J.shape
+    x = _vector("xdot_goal", xdot_goal, m)
+    Jo = _float_array("J_secondary", J_secondary)
+    if Jo.ndim == 1:
+        Jo = Jo.reshape(1, -1)
+    if Jo.ndim != 2 or Jo.shape[1] != n:
+        raise InputError(f"J_secondary: expected shape (k, {n}), got {Jo.shape}")
+    xo = _float_array("xdot_secondary", xdot_secondary)
+    if xo.ndim > 1 or xo.size != Jo.shape[0]:
+        raise InputError(
+            f"xdot_secondary: expected shape ({Jo.shape[0]},) to match J_secondary, got {xo.shape}"
+        )
+    xo = xo.reshape(-1)
+    lam = _scalar("damping", damping)
+
+    if lam > 0.0:
+        Jp = damped_pinv(J, lam)
+        qdot = Jp @ x
+        JoP = Jo - (Jo @ Jp) @ J  # J_O (I − J̃ J)
+        return qdot + _damped_apply(JoP, xo - Jo @ qdot, lam)
+
+    # damping 0: one SVD of J gives both J⁺ and an orthonormal null-space basis.
+    if m == 0:
+        r, Jp, N = 0, np.zeros((n, 0)), np.eye(n)
+    else:
+        try:
+            U, s, Vt = np.linalg.svd(J, full_matrices=True)
+        except np.linalg.LinAlgError:
+            raise InputError("J_goal: SVD failed (NaN or inf in J_goal?)") from None
+        tol = max(m, n) * _EPS * s[0] if s.size else 0.0
+        r = int(np.count_nonzero(s > tol))
+        Jp = (Vt[:r].T / s[:r]) @ U[:, :r].T
+        N = Vt[r:].T
+    qdot = Jp @ x
+    if r == n:
+        return qdot
+    return qdot + N @ _damped_apply(Jo @ N, xo - Jo @ qdot, 0.0)
