@@ -39,6 +39,14 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dt", type=float, default=None, help="control period (s)")
     p.add_argument("--duration", type=float, default=None, help="simulated time (s)")
     p.add_argument("--json", action="store_true", help="print one JSON object of metrics")
+    p.add_argument("--viz", action="store_true",
+                   help="show the run live in meshcat (starts a server, prints its URL)")
+    p.add_argument("--zmq-url", default=None,
+                   help="attach to a running meshcat server instead of starting one")
+    p.add_argument("--record", metavar="OUT.html", default=None,
+                   help="write a self-contained HTML animation of the run")
+    p.add_argument("--ghost", choices=("reference", "qp"), default=None,
+                   help="also show this solver's run on the same task as a ghost robot")
 
 
 def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
@@ -48,7 +56,21 @@ def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
         options["law"] = args.law
     if args.backend is not None:
         options["backend"] = args.backend
-    result = scen.run(args.solver, dt=args.dt, duration=args.duration, **options)
+    viewer = None
+    if args.viz or args.record or args.zmq_url:
+        from .viz import Viewer
+
+        viewer = Viewer(
+            zmq_url=args.zmq_url,
+            live=bool(args.viz or args.zmq_url),
+            record=args.record,
+            label=args.solver,
+            announce=sys.stderr if args.json else sys.stdout,
+        )
+        if args.ghost is not None:
+            ghost = factory().run(args.ghost, dt=args.dt, duration=args.duration)
+            viewer.add_ghost(ghost.log, label=args.ghost)
+    result = scen.run(args.solver, dt=args.dt, duration=args.duration, viewer=viewer, **options)
     if args.json:
         print(json.dumps(_jsonable(result.metrics)))
     else:

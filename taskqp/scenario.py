@@ -25,7 +25,7 @@ import numpy as np
 from .controller import Controller
 from .errors import InputError, TaskqpError
 from .robot import Robot
-from .simulate import Callback, SimulationResult, simulate
+from .simulate import Callback, SimulationResult, Viewer, simulate
 from .tasks import PoseTask, Task
 from .validation import as_float, as_quaternion, as_vector
 
@@ -63,6 +63,7 @@ class Scenario:
         *,
         dt: float | None = None,
         duration: float | None = None,
+        viewer: Viewer | None = None,
         **options: Any,
     ) -> SimulationResult:
         """Simulate this scenario with the given solver; returns the result."""
@@ -75,6 +76,7 @@ class Scenario:
             self.callbacks,
             position_tolerance=self.position_tolerance,
             orientation_tolerance=self.orientation_tolerance,
+            viewer=viewer,
         )
 
 

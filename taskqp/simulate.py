@@ -29,7 +29,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -39,6 +39,21 @@ from .tasks import PoseTask
 from .validation import as_float
 
 Callback = Callable[[float, np.ndarray], Any]
+
+
+class Viewer(Protocol):
+    """What ``simulate(..., viewer=...)`` drives (see :mod:`taskqp.viz`).
+
+    ``start`` before the first cycle, ``update`` after every cycle (outside
+    the timed part; a viewer throttles itself to its display rate),
+    ``finish`` once at the end, also when the run is interrupted.
+    """
+
+    def start(self, ctrl: Controller, q0: np.ndarray) -> None: ...
+
+    def update(self, t: float, q: np.ndarray, qdot: np.ndarray, ctrl: Controller) -> None: ...
+
+    def finish(self) -> None: ...
 
 
 @dataclass
@@ -82,8 +97,12 @@ def simulate(
     *,
     position_tolerance: float = 1e-3,
     orientation_tolerance: float = 1e-2,
+    viewer: Viewer | None = None,
 ) -> SimulationResult:
-    """Run ``ctrl`` in closed loop from ``q0`` for ``duration`` s at period ``dt`` s."""
+    """Run ``ctrl`` in closed loop from ``q0`` for ``duration`` s at period ``dt`` s.
+
+    ``viewer`` (e.g. :class:`taskqp.viz.Viewer`) is shown the run live.
+    """
     if not isinstance(ctrl, Controller):
         raise InputError(f"ctrl: expected a taskqp Controller, got {type(ctrl).__name__}")
     robot = ctrl.robot
@@ -111,36 +130,43 @@ def simulate(
     statuses: dict[str, int] = {}
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
     perf = time.perf_counter
-
-    for k in range(n):
-        t = k * dt
-        for cb in cbs:
-            cb(t, q)
-        t0 = perf()
-        qdot = ctrl.step(q, t)
-        log_cycle[k] = (perf() - t0) * 1e6
-        log_t[k] = t
-        log_q[k] = q
-        log_qdot[k] = qdot
-        status = ctrl.last_status
-        if status != "ok":
-            statuses[status] = statuses.get(status, 0) + 1
-            log_fallback[k] = status.startswith("fallback")
-        if pose is not None:
-            err = pose.errors()
-            log_pos[k] = err.get("position_error", np.nan)
-            log_ori[k] = err.get("orientation_error", np.nan)
-        clearance = np.inf
-        active = 0
-        for task in ctrl.tasks:
-            err = task.errors()
-            if "clearance" in err:
-                clearance = min(clearance, err["clearance"])
-                active += int(err.get("active_points", 0))
-        if np.isfinite(clearance):
-            log_clear[k] = clearance
-        log_active[k] = active
-        q = robot.integrate(q, qdot, dt)
+    if viewer is not None:
+        viewer.start(ctrl, q)
+    try:
+        for k in range(n):
+            t = k * dt
+            for cb in cbs:
+                cb(t, q)
+            t0 = perf()
+            qdot = ctrl.step(q, t)
+            log_cycle[k] = (perf() - t0) * 1e6
+            log_t[k] = t
+            log_q[k] = q
+            log_qdot[k] = qdot
+            status = ctrl.last_status
+            if status != "ok":
+                statuses[status] = statuses.get(status, 0) + 1
+                log_fallback[k] = status.startswith("fallback")
+            if pose is not None:
+                err = pose.errors()
+                log_pos[k] = err.get("position_error", np.nan)
+                log_ori[k] = err.get("orientation_error", np.nan)
+            clearance = np.inf
+            active = 0
+            for task in ctrl.tasks:
+                err = task.errors()
+                if "clearance" in err:
+                    clearance = min(clearance, err["clearance"])
+                    active += int(err.get("active_points", 0))
+            if np.isfinite(clearance):
+                log_clear[k] = clearance
+            log_active[k] = active
+            if viewer is not None:
+                viewer.update(t, q, qdot, ctrl)
+            q = robot.integrate(q, qdot, dt)
+    finally:
+        if viewer is not None:
+            viewer.finish()
 
     # final state after the last integration step
     final_pos = final_ori = None
