@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.linalg.lapack import dposv as _dposv
 
 from .errors import InputError
 
@@ -109,6 +110,23 @@ def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
 
 
 # ------------------------------------------------------ Eqs 3.3, 3.5-3.7
+def spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Solve ``A X = B`` for symmetric positive definite ``A`` (Cholesky, LAPACK dposv).
+
+    ``J Jᵀ + λ² I`` with λ > 0 is SPD; Cholesky is the stable and cheap
+    choice (about 1 µs from Python for 6×6, a quarter of ``np.linalg.solve``).
+    Falls back to an LU solve if the factorisation fails (A not numerically
+    positive definite).
+    """
+    if A.shape[0] == 0:
+        return np.zeros(B.shape)
+    _, X, info = _dposv(A, B)
+    if info != 0:
+        return np.linalg.solve(A, B)
+    return X
+
+
+
 def _pinv_svd(J: np.ndarray) -> np.ndarray:
     """Moore-Penrose pseudo-inverse with lstsq's rank rule.
 
@@ -167,10 +185,10 @@ def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
     if m <= n:
         A = J @ J.T
         A.flat[:: m + 1] += lam2
-        return np.linalg.solve(A, J).T
+        return spd_solve(A, J).T
     A = J.T @ J
     A.flat[:: n + 1] += lam2
-    return np.linalg.solve(A, J.T)
+    return spd_solve(A, J.T)
 
 
 def _damped_apply(J: np.ndarray, x: np.ndarray, lam: float) -> np.ndarray:
@@ -185,10 +203,10 @@ def _damped_apply(J: np.ndarray, x: np.ndarray, lam: float) -> np.ndarray:
     if m <= n:
         A = J @ J.T
         A.flat[:: m + 1] += lam2
-        return J.T @ np.linalg.solve(A, x)
+        return J.T @ spd_solve(A, x)
     A = J.T @ J
     A.flat[:: n + 1] += lam2
-    return np.linalg.solve(A, J.T @ x)
+    return spd_solve(A, J.T @ x)
 
 
 def null_space_projector(J: ArrayLike, damping: float) -> np.ndarray:

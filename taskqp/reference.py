@@ -168,7 +168,7 @@ def _eq318_damped(
     m = J.shape[0]
     A = J @ J.T
     A.flat[:: m + 1] += lam2
-    Jp = np.linalg.solve(A, J).T if m else np.zeros((J.shape[1], 0))
+    Jp = laws.spd_solve(A, J).T
     qdot = Jp @ x
     if not secondary:
         return qdot
@@ -181,7 +181,7 @@ def _eq318_damped(
             for Jo, xo in pairs:
                 Ao = Jo @ Jo.T
                 Ao.flat[:: b + 1] += lam2
-                z += Jo.T @ np.linalg.solve(Ao, xo)
+                z += Jo.T @ laws.spd_solve(Ao, xo)
             continue
         Js = np.stack([p[0] for p in pairs])  # (k, b, n)
         xs = np.stack([p[1] for p in pairs])  # (k, b)
