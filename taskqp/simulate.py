@@ -20,7 +20,9 @@ Metrics (``SimulationResult.metrics``):
   clearance < 0;
 * ``joint_limit_violations`` — cycles where some joint is beyond its position
   limit by more than 1e-9 (rad or m);
-* ``cycle_us_median``, ``cycle_us_p99`` — controller cycle time (µs);
+* ``cycle_us_median``, ``cycle_us_p99`` — controller cycle time (µs): the
+  wall time of ``ctrl.step`` (or the ``last_cycle_us`` an adapter of a peer
+  library reports for its own solve);
 * ``fallbacks`` — cycles whose solver took a documented fallback.
 """
 
@@ -103,8 +105,11 @@ def simulate(
 
     ``viewer`` (e.g. :class:`taskqp.viz.Viewer`) is shown the run live.
     """
-    if not isinstance(ctrl, Controller):
-        raise InputError(f"ctrl: expected a taskqp Controller, got {type(ctrl).__name__}")
+    if not all(hasattr(ctrl, a) for a in ("robot", "tasks", "step", "dt", "last_status")):
+        raise InputError(
+            f"ctrl: expected a taskqp Controller (or an object with robot, tasks, dt, "
+            f"step(q, t) and last_status), got {type(ctrl).__name__}"
+        )
     robot = ctrl.robot
     q = robot.check_configuration(q0, "q0").copy()
     duration = as_float("duration", duration, minimum=0.0, strict=True)
@@ -139,7 +144,9 @@ def simulate(
                 cb(t, q)
             t0 = perf()
             qdot = ctrl.step(q, t)
-            log_cycle[k] = (perf() - t0) * 1e6
+            elapsed = (perf() - t0) * 1e6
+            # an adapter that does bookkeeping outside its own solve reports its cycle time
+            log_cycle[k] = getattr(ctrl, "last_cycle_us", None) or elapsed
             log_t[k] = t
             log_q[k] = q
             log_qdot[k] = qdot
@@ -227,7 +234,7 @@ def simulate(
         "cycle_us_p99": float(np.percentile(log_cycle, 99)),
         "fallbacks": int(np.count_nonzero(log_fallback)),
         "cycles": n,
-        "solver": ctrl.solver_name,
+        "solver": getattr(ctrl, "solver_name", type(ctrl).__name__),
         **metrics,
     }
     if statuses:
