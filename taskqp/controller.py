@@ -14,6 +14,7 @@ documented fallback, reported in ``controller.last_status``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -106,11 +107,13 @@ class Controller:
 
     def step(self, q: Any, t: float = 0.0) -> np.ndarray:
         """Joint velocity (nv,) for configuration ``q`` at time ``t`` (s)."""
-        if not isinstance(t, int | float | np.floating) or not np.isfinite(t):
+        if not isinstance(t, int | float | np.floating) or not math.isfinite(t):
             raise InputError(f"t: expected a finite time in seconds, got {t!r}")
         terms = self.terms(q, float(t))
         result = self.solver.solve(terms)
-        if not np.all(np.isfinite(result.qdot)):  # solvers guarantee this; belt and braces
+        # solvers guarantee a finite command; belt and braces (a sum overflowing to inf
+        # means entries near 1e308, an unbounded command, and takes the safe stop too)
+        if not math.isfinite(result.qdot.sum()):
             result = SolveResult(np.zeros(self.robot.nv), "fallback:safe_stop(non-finite)", {})
         self.last_terms = terms
         self.last_result = result

@@ -15,6 +15,7 @@ angular velocity in rad/s, both in world axes.
 from __future__ import annotations
 
 import importlib.resources
+import math
 import site
 import sys
 from pathlib import Path
@@ -27,6 +28,7 @@ from .errors import FrameError, InputError, RobotError
 from .validation import as_array, as_vector
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_WXYZ = np.array([3, 0, 1, 2])
 
 
 def _erd_share() -> Path:
@@ -118,6 +120,7 @@ class Robot:
                     self._support[jid, j0 : j0 + model.joints[anc].nv] = True
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q = np.full(self.nq, np.nan)
+        self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
 
     # ------------------------------------------------------------------ set-up
     def frame_id(self, frame: str) -> int:
@@ -158,7 +161,17 @@ class Robot:
         return np.clip(q, self.lower, self.upper)
 
     def check_configuration(self, q: Any, name: str = "q") -> np.ndarray:
-        """``q`` as a finite (nq,) float64 array, or InputError."""
+        """``q`` as a finite (nq,) float64 array, or InputError.
+
+        A float64 array of the right shape is returned as it is (no copy).
+        """
+        if (
+            isinstance(q, np.ndarray)
+            and q.dtype == np.float64
+            and q.shape == (self.nq,)
+            and math.isfinite(q.sum())  # one reduction; huge-but-finite values take the slow path
+        ):
+            return q
         return as_vector(name, q, self.nq)
 
     # -------------------------------------------------------------- kinematics
@@ -168,21 +181,20 @@ class Robot:
         Skipped when ``q`` is the configuration of the previous call. ``q``
         must already be a validated (nq,) float array.
         """
-        if np.array_equal(q, self._q):
+        key = q.tobytes()
+        if key == self._q_key:
             return
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
         self._q = np.array(q, dtype=float)
+        self._q_key = key
 
     def _ensure(self, q: Any) -> None:
         if q is None:
-            if np.isnan(self._q).any():
+            if not self._q_key:
                 raise InputError("q: no configuration given and none computed yet")
             return
-        if not (isinstance(q, np.ndarray) and q.dtype == np.float64 and q.shape == (self.nq,)
-                and np.isfinite(q).all()):
-            q = self.check_configuration(q)
-        self.update(q)
+        self.update(self.check_configuration(q))
 
     def frame_placement(self, q: Any, frame: str) -> pin.SE3:
         """World placement of ``frame`` at ``q`` (q=None: the cached cycle)."""
@@ -193,8 +205,7 @@ class Robot:
     def frame_pose(self, q: Any, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """``(position (3,) m, quaternion (4,) scalar-first)`` of ``frame`` in the world."""
         M = self.frame_placement(q, frame)
-        x, y, z, w = pin.Quaternion(M.rotation).coeffs()
-        quat = np.array([w, x, y, z])
+        quat = pin.Quaternion(M.rotation).coeffs()[_WXYZ]  # coeffs() is (x, y, z, w)
         if quat[0] < 0:
             quat = -quat
         return M.translation.copy(), quat

@@ -261,8 +261,8 @@ class JointLimits(Task):
         vmax = self._vmax
         if self.position:
             k = self.gain / dt
-            lower = np.clip(k * (self._qmin - q), -vmax, vmax)
-            upper = np.clip(k * (self._qmax - q), -vmax, vmax)
+            lower = np.maximum(np.minimum(k * (self._qmin - q), vmax), -vmax)
+            upper = np.minimum(np.maximum(k * (self._qmax - q), -vmax), vmax)
         else:
             lower, upper = -vmax, vmax
         return [

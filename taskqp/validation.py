@@ -6,6 +6,7 @@ Each helper returns a clean float64 array (or float) or raises
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -16,6 +17,15 @@ from .errors import InputError
 
 def as_array(name: str, value: Any, shape: Sequence[int | None] | None = None) -> np.ndarray:
     """``value`` as a finite float64 array of the given shape (None = any size)."""
+    if (
+        isinstance(value, np.ndarray)
+        and value.dtype == np.float64
+        and shape is not None
+        and value.ndim == len(shape)
+        and all(s is None or s == d for s, d in zip(shape, value.shape, strict=False))
+        and math.isfinite(value.sum())
+    ):
+        return value.copy()  # fast path for clean arrays (hot loop: targets set every cycle)
     try:
         arr = np.array(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -1,0 +1,643 @@
+"""QP mode (taskqp.qp): agreement with the reference formulas, constraints, fallbacks.
+
+Reference values are computed here with plain numpy (pinv, solve), never with
+taskqp.laws, so that the QP and the closed-form laws are checked independently.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import qpsolvers
+
+import taskqp
+from taskqp.controller import Controller
+from taskqp.errors import InputError, SolverError
+from taskqp.qp import BACKENDS, QPSolver
+from taskqp.tasks import JointLimits, PoseTask, PostureTask, Task
+from taskqp.terms import Constraint, Objective, Term
+
+TIGHT = {"eps_abs": 1e-12, "max_iter": 1000}
+
+
+# ----------------------------------------------------------------- references
+def dls(J: np.ndarray, xdot: np.ndarray, lam: float) -> np.ndarray:
+    """Eq. 3.5: J^T (J J^T + lam^2 I)^-1 xdot."""
+    return J.T @ np.linalg.solve(J @ J.T + lam**2 * np.eye(J.shape[0]), xdot)
+
+
+def classical(J1: np.ndarray, x1: np.ndarray, J2: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """q = J1+ x1 + (J2 P1)+ (x2 - J2 J1+ x1), P1 = I - J1+ J1 (undamped)."""
+    J1p = np.linalg.pinv(J1)
+    P1 = np.eye(J1.shape[1]) - J1p @ J1
+    q1 = J1p @ x1
+    return q1 + np.linalg.pinv(J2 @ P1, rcond=1e-10) @ (x2 - J2 @ q1)
+
+
+def eq318(J1: np.ndarray, x1: np.ndarray, J2: np.ndarray, x2: np.ndarray, lam: float) -> np.ndarray:
+    """Eq. 3.18 with one avoidance block: J~1 x1 + (I - J~1 J1) J~2 x2."""
+    J1d = J1.T @ np.linalg.inv(J1 @ J1.T + lam**2 * np.eye(J1.shape[0]))
+    J2d = J2.T @ np.linalg.inv(J2 @ J2.T + lam**2 * np.eye(J2.shape[0]))
+    return J1d @ x1 + (np.eye(J1.shape[1]) - J1d @ J1) @ (J2d @ x2)
+
+
+def box(n: int, v: float, priority: int = 0) -> Constraint:
+    return Constraint(
+        "limits", None, -v * np.ones(n), v * np.ones(n), priority=priority, kind="joint_limits"
+    )
+
+
+def reference_qp(
+    H: np.ndarray,
+    g: np.ndarray,
+    C: np.ndarray | None = None,
+    lo: np.ndarray | None = None,
+    up: np.ndarray | None = None,
+) -> np.ndarray:
+    """min 1/2 x'Hx + g'x s.t. lo <= Cx <= up, by quadprog (exact active set)."""
+    G = h = None
+    if C is not None:
+        fin_u, fin_l = np.isfinite(up), np.isfinite(lo)
+        G = np.vstack([C[fin_u], -C[fin_l]])
+        h = np.concatenate([up[fin_u], -lo[fin_l]])
+    x = qpsolvers.solve_qp(H, g, G, h, solver="quadprog")
+    assert x is not None
+    return x
+
+
+# ------------------------------------------------------------- construction
+def test_constructor_checks() -> None:
+    with pytest.raises(SolverError, match="unknown QP back-end"):
+        QPSolver(7, backend="cplex")
+    with pytest.raises(InputError, match="nv"):
+        QPSolver(0)
+    with pytest.raises(InputError, match="damping"):
+        QPSolver(7, damping=-1.0)
+    with pytest.raises(InputError, match="strictly convex"):
+        QPSolver(7, damping=0.0, regularization=0.0)
+    s = QPSolver(7)
+    assert s.settings()["backend"] == "proxsuite"
+    assert set(BACKENDS) == {"proxsuite", "proxqp", "daqp", "osqp", "quadprog"}
+
+
+def test_bad_terms_raise_clear_errors(rng: np.random.Generator) -> None:
+    s = QPSolver(7)
+    with pytest.raises(InputError, match="pose: J"):
+        s.solve([Objective("pose", rng.standard_normal((6, 5)), np.zeros(6))])
+    with pytest.raises(InputError, match="xdot"):
+        s.solve([Objective("pose", rng.standard_normal((6, 7)), np.zeros(5))])
+    with pytest.raises(InputError, match="identity"):
+        s.solve([Constraint("c", None, np.zeros(3), np.ones(3))])
+    with pytest.raises(InputError, match="terms\\[0\\]"):
+        s.solve(["not a term"])  # type: ignore[list-item]
+    with pytest.raises(InputError, match="nv"):
+        s.solve([], nv=6)
+
+
+# ------------------------------------------------------- agreement, item 2
+@pytest.mark.parametrize("shape", [(6, 7), (6, 8), (3, 7), (6, 6)])
+@pytest.mark.parametrize("lam", [0.01, 0.1])
+def test_one_level_equals_damped_least_squares(
+    rng: np.random.Generator, shape: tuple[int, int], lam: float
+) -> None:
+    """One level with damping lambda gives J~ xdot of Eq. 3.5 (to 1e-8)."""
+    s = QPSolver(shape[1], lam, regularization=0.0, **TIGHT)
+    for _ in range(5):
+        J = rng.standard_normal(shape)
+        xdot = rng.standard_normal(shape[0])
+        res = s.solve([Objective("pose", J, xdot)])
+        assert res.status == "ok"
+        np.testing.assert_allclose(res.qdot, dls(J, xdot, lam), rtol=0, atol=1e-8)
+
+
+def test_one_level_dls_with_inactive_limits_and_near_singular(rng: np.random.Generator) -> None:
+    """Inactive joint-limit rows change nothing; near a singularity the damping acts."""
+    lam = 0.01
+    U, _, Vt = np.linalg.svd(rng.standard_normal((6, 7)))
+    J = U @ np.diag([3.0, 2.0, 1.0, 0.5, 0.1, 1e-4]) @ Vt[:6]
+    xdot = rng.standard_normal(6)
+    s = QPSolver(7, lam, regularization=0.0, **TIGHT)
+    ref = dls(J, xdot, lam)
+    res = s.solve([Objective("pose", J, xdot), box(7, 10 * np.abs(ref).max())])
+    assert res.status == "ok"
+    np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("rows", [(3, 4, 7), (6, 2, 8), (6, 1, 8), (2, 3, 7)])
+def test_two_equality_levels_equal_classical_task_priority(
+    rng: np.random.Generator, rows: tuple[int, int, int]
+) -> None:
+    """No damping, no active inequality: q = J1+ x1 + (J2 P1)+ (x2 - J2 J1+ x1)."""
+    m1, m2, n = rows
+    s = QPSolver(n, 0.0, regularization=1e-14, **TIGHT)
+    for _ in range(5):
+        J1, x1 = rng.standard_normal((m1, n)), rng.standard_normal(m1)
+        J2, x2 = rng.standard_normal((m2, n)), rng.standard_normal(m2)
+        s.reset()  # undamped flat directions are decided by the start point: start cold
+        res = s.solve(
+            [Objective("primary", J1, x1, priority=0), Objective("secondary", J2, x2, priority=1)]
+        )
+        assert res.status == "ok"
+        assert res.info["levels"] == 2
+        ref = classical(J1, x1, J2, x2)
+        np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(J1 @ res.qdot, x1, rtol=0, atol=1e-8)  # primary exact
+
+
+def test_lower_level_never_degrades_higher_level(rng: np.random.Generator) -> None:
+    """Strict priorities: a huge weight at level 1 does not move level 0's task velocity."""
+    n = 7
+    J1, x1 = rng.standard_normal((4, n)), rng.standard_normal(4)
+    J2, x2 = rng.standard_normal((5, n)), 100 * rng.standard_normal(5)
+    alone = QPSolver(n, 0.01, **TIGHT).solve([Objective("p", J1, x1)]).qdot
+    res = QPSolver(n, 0.01, **TIGHT).solve(
+        [Objective("p", J1, x1, priority=0), Objective("s", J2, x2, weight=1e6, priority=1)]
+    )
+    np.testing.assert_allclose(J1 @ res.qdot, J1 @ alone, rtol=0, atol=1e-8)
+    # ... whereas the same weight in one level trades the two off
+    same = QPSolver(n, 0.01, **TIGHT).solve(
+        [Objective("p", J1, x1), Objective("s", J2, x2, weight=1e6)]
+    )
+    assert np.linalg.norm(J1 @ same.qdot - J1 @ alone) > 1e-2
+
+
+def test_three_levels_and_weights_within_a_level(rng: np.random.Generator) -> None:
+    """Three levels, two weighted objectives in the middle one, against a numpy cascade."""
+    n, lam = 9, 0.0
+    J1, x1 = rng.standard_normal((3, n)), rng.standard_normal(3)
+    Ja, xa = rng.standard_normal((2, n)), rng.standard_normal(2)
+    Jb, xb = rng.standard_normal((2, n)), rng.standard_normal(2)
+    J3, x3 = rng.standard_normal((4, n)), rng.standard_normal(4)
+    wa, wb = 2.0, 0.5
+    res = QPSolver(n, lam, regularization=1e-14, **TIGHT).solve(
+        [
+            Objective("top", J1, x1, priority=0),
+            Objective("a", Ja, xa, weight=wa, priority=3),
+            Objective("b", Jb, xb, weight=wb, priority=3),
+            Objective("low", J3, x3, priority=7),
+        ]
+    )
+    # numpy: the middle level is the stacked weighted task
+    J2 = np.vstack([math.sqrt(wa) * Ja, math.sqrt(wb) * Jb])
+    x2 = np.concatenate([math.sqrt(wa) * xa, math.sqrt(wb) * xb])
+    q = np.linalg.pinv(J1) @ x1
+    N = np.linalg.svd(J1)[2][3:].T  # null space of J1
+    for Jk, xk in ((J2, x2), (J3, x3)):
+        z = np.linalg.pinv(Jk @ N) @ (xk - Jk @ q)
+        q = q + N @ z
+        N = N @ np.linalg.svd(Jk @ N)[2][Jk.shape[0] :].T
+    np.testing.assert_allclose(res.qdot, q, rtol=0, atol=1e-7)
+
+
+# ------------------------------------------------- QP hierarchy vs Eq. 3.18
+def boom_case(boom: taskqp.Robot) -> tuple[np.ndarray, ...]:
+    """Drill boom: 6-D pose task at the tool, a 3-D avoidance velocity at a link point."""
+    q = np.array([0.3, -0.2, 0.9, 0.5, 0.3, -0.4, 1.0, 0.2])
+    J1 = boom.frame_jacobian(q, boom.ee_frame)
+    x1 = np.array([0.05, -0.1, 0.08, 0.05, -0.02, 0.1])
+    jid = boom.joint_id("feed_tilt")
+    point = boom.joint_placements(q)[jid].translation + np.array([0.0, 0.0, 0.2])
+    J2 = boom.point_jacobian(q, jid, point)
+    x2 = np.array([0.0, 0.0, 0.15])  # push the point up (the obstacle is below)
+    return J1, x1, J2, x2
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.01])
+def test_qp_hierarchy_differs_from_eq_318(boom: taskqp.Robot, lam: float) -> None:
+    """Two levels (pose, obstacle point): the QP compensates what Eq. 3.18 does not.
+
+    Eq. 3.18 resolves the avoidance velocity on its own and projects it; the QP
+    minimises the avoidance residual over the null space of the pose task,
+    counting the motion of the point the pose term causes. On the 8-DOF boom
+    (2-D null space, 3-D avoidance velocity) neither meets x2 exactly, but the
+    QP's residual is the smallest possible with the pose task intact.
+    """
+    J1, x1, J2, x2 = boom_case(boom)
+    s = QPSolver(8, lam, regularization=1e-14, **TIGHT)
+    res = s.solve(
+        [
+            Objective("pose", J1, x1, priority=0),
+            Objective("avoid", J2, x2, priority=1, role="avoidance", block=3),
+        ]
+    )
+    q_qp = res.qdot
+    q_eq = eq318(J1, x1, J2, x2, lam)
+    if lam == 0.0:
+        np.testing.assert_allclose(q_qp, classical(J1, x1, J2, x2), rtol=0, atol=1e-7)
+    r_qp = np.linalg.norm(J2 @ q_qp - x2)
+    r_eq = np.linalg.norm(J2 @ q_eq - x2)
+    diff = np.linalg.norm(q_qp - q_eq)
+    # the primary task velocity is the same (exactly when undamped)
+    primary = J1 @ (dls(J1, x1, lam) if lam else np.linalg.pinv(J1) @ x1)
+    np.testing.assert_allclose(J1 @ q_qp, primary, rtol=0, atol=1e-8)
+    assert r_qp < r_eq - 1e-3  # the QP meets the avoidance velocity better ...
+    assert diff > 1e-2  # ... with a clearly different joint velocity
+    print(
+        f"lambda={lam}: |q_qp - q_318| = {diff:.4f}, avoidance residual "
+        f"QP {r_qp:.4f} vs Eq.3.18 {r_eq:.4f} (|x2| = {np.linalg.norm(x2):.3f})"
+    )
+
+
+def test_qp_hierarchy_meets_line_task_eq_318_does_not(boom: taskqp.Robot) -> None:
+    """The 1-D task along the collision line fits the 2-D null space: QP exact, 3.18 not."""
+    J1, x1, J2, _ = boom_case(boom)
+    n_line = np.array([0.0, 0.0, 1.0])
+    Jl, xl = n_line @ J2, np.array([0.15])
+    res = QPSolver(8, 0.0, regularization=1e-14, **TIGHT).solve(
+        [Objective("pose", J1, x1, priority=0), Objective("line", Jl[None, :], xl, priority=1)]
+    )
+    assert abs(float(Jl @ res.qdot) - 0.15) < 1e-8
+    q_eq = eq318(J1, x1, Jl[None, :], xl, 0.0)
+    assert abs(float(Jl @ q_eq) - 0.15) > 1e-3
+
+
+# ---------------------------------------------------- constraints and limits
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_joint_limit_box_is_respected_and_optimal(rng: np.random.Generator, backend: str) -> None:
+    n, lam = 7, 0.01
+    s = QPSolver(n, lam, backend)
+    for _ in range(10):
+        J, xdot = rng.standard_normal((6, n)), 3 * rng.standard_normal(6)
+        lo, up = -rng.uniform(0.05, 0.5, n), rng.uniform(0.05, 0.5, n)
+        lim = Constraint("limits", None, lo, up, kind="joint_limits")
+        res = s.solve([Objective("pose", J, xdot), lim])
+        assert res.status == "ok"
+        assert np.all(res.qdot >= lo) and np.all(res.qdot <= up)  # exact: final clip
+        ref = reference_qp(J.T @ J + lam**2 * np.eye(n), -J.T @ xdot, np.eye(n), lo, up)
+        np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-5)
+
+
+def test_joint_limits_apply_at_every_level(rng: np.random.Generator) -> None:
+    """A joint-limit term binds level 0 even when given a low priority."""
+    n = 7
+    J, xdot = rng.standard_normal((6, n)), 5 * rng.standard_normal(6)
+    res = QPSolver(n).solve([Objective("pose", J, xdot, priority=0), box(n, 0.1, priority=9)])
+    assert res.status == "ok"
+    assert res.info["levels"] == 1
+    assert np.abs(res.qdot).max() <= 0.1
+    assert np.abs(res.qdot).max() == pytest.approx(0.1)
+
+
+def test_general_constraint_rows_and_infinite_bounds(rng: np.random.Generator) -> None:
+    n, lam = 7, 0.01
+    J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
+    C = rng.standard_normal((3, n))
+    lo = np.array([-np.inf, 0.2, -0.1])
+    up = np.array([0.05, np.inf, 0.1])
+    res = QPSolver(n, lam).solve([Objective("pose", J, xdot), Constraint("c", C, lo, up)])
+    assert res.status == "ok"
+    c = C @ res.qdot
+    assert np.all(c >= lo - 1e-7) and np.all(c <= up + 1e-7)
+    ref = reference_qp(J.T @ J + lam**2 * np.eye(n), -J.T @ xdot, C, lo, up)
+    np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-6)
+
+
+def test_hard_equality_task(rng: np.random.Generator) -> None:
+    """A hard task (equality rows) holds exactly; the objective uses what is left."""
+    n = 7
+    J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
+    post = rng.standard_normal(n)
+    res = QPSolver(n, 0.01, **TIGHT).solve(
+        [
+            Constraint("pose", J, xdot, xdot.copy(), kind="equality"),
+            Objective("posture", np.eye(n), post, priority=1),
+        ]
+    )
+    assert res.status == "ok"
+    np.testing.assert_allclose(J @ res.qdot, xdot, rtol=0, atol=1e-8)
+
+
+def test_objectives_marked_not_qp_are_ignored(rng: np.random.Generator) -> None:
+    n = 7
+    J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
+    other = Objective("ref only", rng.standard_normal((3, n)), 9 * np.ones(3), qp=False)
+    s = QPSolver(n, 0.01, **TIGHT)
+    np.testing.assert_allclose(
+        s.solve([Objective("pose", J, xdot), other]).qdot, dls(J, xdot, 0.01), atol=1e-8
+    )
+
+
+# --------------------------------------------------- persistence, warm start
+def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator) -> None:
+    """0..10 active avoidance rows in a 10-row reservation: one QP object, no re-init."""
+    n, lam, cap = 7, 0.01, 10
+    s = QPSolver(n, lam, eps_abs=1e-10)
+    J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
+    lim = box(n, 1.0)
+    counts = [3, 0, 10, 7, 1, 10, 0, 5, 2, 9]
+    qps = None
+    for k in counts:
+        C = rng.standard_normal((k, n))
+        lo = -0.05 * rng.uniform(size=k)  # q = 0 feasible, as for avoidance rows beyond rho_s
+        avoid = Constraint("avoid", C, lo, np.full(k, np.inf), kind="avoidance", capacity=cap)
+        res = s.solve([Objective("pose", J, xdot), lim, avoid])
+        assert res.status == "ok"
+        if qps is None:
+            qps = s.qp_objects
+            rebuilds = s.rebuilds
+        assert s.rebuilds == rebuilds == 1
+        assert s.replans == 1
+        assert s.qp_objects.keys() == qps.keys()
+        assert all(s.qp_objects[key] is qps[key] for key in qps)
+        ref = reference_qp(
+            J.T @ J + lam**2 * np.eye(n),
+            -J.T @ xdot,
+            np.vstack([np.eye(n), C]),
+            np.concatenate([-np.ones(n), lo]),
+            np.concatenate([np.ones(n), np.full(k, np.inf)]),
+        )
+        np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-6)
+
+
+def test_outgrowing_capacity_grows_once(rng: np.random.Generator) -> None:
+    n = 7
+    s = QPSolver(n)
+    J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
+    for k in [2, 12, 3, 12, 8]:
+        avoid = Constraint(
+            "avoid",
+            rng.standard_normal((k, n)),
+            -np.ones(k),
+            np.ones(k),
+            kind="avoidance",
+            capacity=4,
+        )
+        assert s.solve([Objective("pose", J, xdot), avoid]).status == "ok"
+    assert s.rebuilds == 2  # 4 rows, then 12 rows (sticky)
+
+
+def test_warm_start_across_cycles(rng: np.random.Generator) -> None:
+    """A slowly moving problem: one QP object, warm solves no dearer than cold ones."""
+    n, lam = 7, 0.01
+    s = QPSolver(n, lam)
+    J0, x0 = rng.standard_normal((6, n)), rng.standard_normal(6)
+    dJ, dx = rng.standard_normal((6, n)), rng.standard_normal(6)
+    lim = box(n, 0.3)
+    warm, cold = [], []
+    for k in range(200):
+        t = 0.005 * k
+        terms = [Objective("pose", J0 + 0.2 * math.sin(t) * dJ, x0 + 0.5 * math.cos(t) * dx), lim]
+        res = s.solve(terms)
+        assert res.status == "ok"
+        warm.append(res.info["iterations"])
+        if k % 20 == 0:
+            fresh = QPSolver(n, lam).solve(terms)
+            cold.append(fresh.info["iterations"])
+            np.testing.assert_allclose(res.qdot, fresh.qdot, rtol=0, atol=1e-6)
+    assert s.rebuilds == 1 and len(s.qp_objects) == 1
+    assert np.median(warm[1:]) <= np.median(cold)
+    # an unchanged problem is solved from the previous result at once
+    assert s.solve(terms).info["iterations"] <= 1
+
+
+def test_two_level_rebuilds_stay_constant(rng: np.random.Generator) -> None:
+    n = 8
+    s = QPSolver(n, 0.01)
+    for _ in range(30):
+        terms = [
+            Objective("pose", rng.standard_normal((6, n)), rng.standard_normal(6), priority=0),
+            Objective("line", rng.standard_normal((1, n)), rng.standard_normal(1), priority=1),
+            box(n, 0.5),
+        ]
+        assert s.solve(terms).status == "ok"
+    assert s.rebuilds == 2 and s.replans == 1
+
+
+# ------------------------------------------------------------- back-ends
+def random_stack(rng: np.random.Generator, n: int) -> list[Constraint | Objective]:
+    J1, x1 = rng.standard_normal((4, n)), rng.standard_normal(4)
+    J2, x2 = rng.standard_normal((3, n)), rng.standard_normal(3)
+    C = rng.standard_normal((2, n))
+    return [
+        Objective("primary", J1, x1, priority=0),
+        Constraint("hard", C, np.array([-0.3, -np.inf]), np.array([0.3, 0.2]), priority=0),
+        Objective("secondary", J2, x2, weight=2.0, priority=1),
+        Objective("posture", np.eye(n), rng.standard_normal(n), weight=1e-2, priority=1),
+        box(n, 0.6),
+    ]
+
+
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "proxsuite"])
+def test_backends_agree_on_well_posed_problems(rng: np.random.Generator, backend: str) -> None:
+    n = 8
+    native = QPSolver(n, 0.05, **TIGHT)
+    other = QPSolver(n, 0.05, backend, eps_abs=1e-9)
+    tol = 1e-4 if backend == "osqp" else 1e-6
+    for _ in range(8):
+        terms = random_stack(rng, n)
+        a, b = native.solve(terms), other.solve(terms)
+        assert a.status == b.status == "ok"
+        np.testing.assert_allclose(b.qdot, a.qdot, rtol=0, atol=tol)
+
+
+# ------------------------------------------------------------- fallbacks
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_infeasible_hard_level_is_relaxed_lexicographically(
+    rng: np.random.Generator, backend: str
+) -> None:
+    """A hard 6-D equality that joint velocity limits cannot meet: least violation, finite."""
+    n, v = 7, 0.2
+    J, xdot = rng.standard_normal((6, n)), 5 * rng.standard_normal(6)
+    terms = [
+        box(n, v),
+        Constraint("pose_hard", J, xdot, xdot.copy(), priority=0, kind="equality"),
+        Objective("posture", np.eye(n), rng.standard_normal(n), priority=1),
+    ]
+    s = QPSolver(n, 0.01, backend)
+    # the lexicographic answer: least-squares violation inside the box
+    ref = reference_qp(
+        J.T @ J + 1e-9 * np.eye(n), -J.T @ xdot, np.eye(n), -v * np.ones(n), v * np.ones(n)
+    )
+    for _ in range(3):  # first cycle detects, later cycles go straight to the slack step
+        res = s.solve(terms)
+        assert res.status.startswith("fallback:") and "relaxed" in res.status
+        assert "pose_hard" in str(res.info["fallback"])
+        assert np.all(np.isfinite(res.qdot))
+        assert np.abs(res.qdot).max() <= v
+        np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-5)
+    # feasible again: back to "ok", exact equality
+    small = 0.01 * xdot
+    terms[1] = Constraint("pose_hard", J, small, small.copy(), priority=0, kind="equality")
+    for _ in range(2):
+        res = s.solve(terms)
+        assert res.status == "ok"
+        np.testing.assert_allclose(J @ res.qdot, small, rtol=0, atol=1e-6)
+
+
+def test_infeasible_lower_level_keeps_the_level_above(rng: np.random.Generator) -> None:
+    n = 7
+    J1, x1 = rng.standard_normal((4, n)), rng.standard_normal(4)
+    c = rng.standard_normal((1, n))
+    alone = QPSolver(n, 0.01, **TIGHT).solve([Objective("top", J1, x1)]).qdot
+    res = QPSolver(n, 0.01).solve(
+        [
+            Objective("top", J1, x1, priority=0),
+            Constraint(
+                "impossible",
+                np.vstack([c, c]),
+                np.array([1.0, -np.inf]),
+                np.array([np.inf, -1.0]),
+                priority=1,
+            ),
+            Objective("low", np.eye(n), np.ones(n), priority=1),
+        ]
+    )
+    assert res.status.startswith("fallback:")
+    np.testing.assert_allclose(J1 @ res.qdot, J1 @ alone, rtol=0, atol=1e-6)
+    assert np.all(np.isfinite(res.qdot))
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+def test_crossed_bounds_and_nan_take_the_fallback(rng: np.random.Generator) -> None:
+    n = 7
+    J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
+    s = QPSolver(n)
+    crossed = Constraint("crossed", rng.standard_normal((1, n)), np.array([1.0]), np.array([-1.0]))
+    res = s.solve([Objective("pose", J, xdot), crossed, box(n, 0.5)])
+    assert res.status.startswith("fallback:") and np.all(np.isfinite(res.qdot))
+    assert np.abs(res.qdot).max() <= 0.5
+    Jn = J.copy()
+    Jn[2, 3] = np.nan
+    res = s.solve([Objective("pose", Jn, xdot), box(n, 0.5)])
+    assert res.status == "fallback:safe_stop" and "pose" in str(res.info["fallback"])
+    np.testing.assert_array_equal(res.qdot, np.zeros(n))
+    res = s.solve([Objective("pose", J, np.full(6, np.inf)), box(n, 0.5)])
+    assert res.status == "fallback:safe_stop"
+    # the safe stop respects a box that excludes zero (a joint beyond its limit moves back)
+    lim = Constraint("limits", None, 0.1 * np.ones(n), 0.3 * np.ones(n), kind="joint_limits")
+    res = s.solve([Objective("pose", Jn, xdot), lim])
+    np.testing.assert_allclose(res.qdot, 0.1 * np.ones(n))
+    # and the next good cycle is fine again
+    assert s.solve([Objective("pose", J, xdot), box(n, 0.5)]).status == "ok"
+
+
+def test_time_budget_skips_lower_levels(rng: np.random.Generator) -> None:
+    n = 7
+    J1, x1 = rng.standard_normal((3, n)), rng.standard_normal(3)
+    terms = [
+        Objective("a", J1, x1, priority=0),
+        Objective("b", rng.standard_normal((2, n)), np.ones(2), priority=1),
+        Objective("c", rng.standard_normal((2, n)), np.ones(2), priority=2),
+    ]
+    res = QPSolver(n, 0.01, time_budget_us=1e-3).solve(terms)
+    assert res.status == "fallback:time_budget"
+    assert res.info["levels_solved"] == 1
+    np.testing.assert_allclose(res.qdot, dls(J1, x1, 0.01), atol=1e-6)
+
+
+# ------------------------------------------------------ closed loop (robots)
+def _run_against_limits(robot: taskqp.Robot, steps: int, dt: float) -> tuple[float, float]:
+    q = robot.neutral()
+    p, _ = robot.frame_pose(q, robot.ee_frame)
+    far = p + np.array([3.0, -2.0, 2.5])  # out of reach: the arm stretches into its limits
+    beyond = np.where(np.arange(robot.nq) % 2 == 0, robot.upper + 0.5, robot.lower - 0.5)
+    tasks = [
+        PoseTask(None, far, None, kv=20.0, priority=0),
+        PostureTask(beyond, gain=20.0, priority=1),
+        JointLimits(),
+    ]
+    ctrl = Controller(robot, tasks, solver="qp", damping=0.01, dt=dt)
+    worst_pos, worst_vel = -np.inf, -np.inf
+    at_limit = 0
+    for k in range(steps):
+        qdot = ctrl.step(q, k * dt)
+        assert np.all(np.isfinite(qdot))
+        worst_vel = max(worst_vel, float(np.max(np.abs(qdot) - robot.velocity_limit)))
+        q = robot.integrate(q, qdot, dt)
+        worst_pos = max(worst_pos, float(np.max(q - robot.upper)), float(np.max(robot.lower - q)))
+        at_limit = max(at_limit, int(np.sum((q >= robot.upper - 1e-9) | (q <= robot.lower + 1e-9))))
+    assert at_limit >= 2, "the run should actually push joints onto their limits"
+    return worst_pos, worst_vel
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["drill_boom", "panda"])
+def test_closed_loop_hard_joint_limits_never_exceeded(name: str) -> None:
+    """Long runs pushing into the limits: position and velocity limits hold (to rounding)."""
+    robot = taskqp.load_robot(name)
+    if name == "drill_boom":
+        assert robot.prismatic.any()
+    worst_pos, worst_vel = _run_against_limits(robot, 3000, 0.01)
+    assert worst_pos <= 1e-12
+    assert worst_vel <= 1e-12
+
+
+class PointRows(Task):
+    """Hard obstacle rows for points fixed on the Panda's links (a stand-in for
+    ObstacleAvoidance): n_i^T J_Oi qdot >= -xi (rho_i - rho_s) / (rho0 - rho_s)
+    for the points with rho_i < rho0 (a varying number, padded to 10)."""
+
+    def __init__(
+        self,
+        center: np.ndarray,
+        radius: float,
+        rho0: float = 0.4,
+        rho_s: float = 0.05,
+        xi: float = 0.5,
+    ) -> None:
+        super().__init__(name="obstacle")
+        self.center, self.radius = center, radius
+        self.rho0, self.rho_s, self.xi = rho0, rho_s, xi
+        self.ids = np.repeat(np.arange(3, 8), 2)
+        self.offsets = np.tile([[0.0, 0.0, 0.0], [0.0, 0.0, 0.08]], (5, 1))
+        self.counts: set[int] = set()
+
+    def points(self, robot: taskqp.Robot, q: np.ndarray | None) -> np.ndarray:
+        oMi = robot.joint_placements(q)
+        return np.array([oMi[int(j)].act(o) for j, o in zip(self.ids, self.offsets, strict=True)])
+
+    def clearance(self, robot: taskqp.Robot, q: np.ndarray) -> float:
+        d = np.linalg.norm(self.points(robot, q) - self.center, axis=1)
+        return float(d.min() - self.radius)
+
+    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        pts = self.points(robot, None)
+        d = pts - self.center
+        dist = np.linalg.norm(d, axis=1)
+        rho = dist - self.radius
+        near = rho < self.rho0
+        self.counts.add(int(near.sum()))
+        n = d[near] / dist[near, None]
+        C = np.einsum("ki,kij->kj", n, robot.point_jacobians(None, self.ids[near], pts[near]))
+        lower = -self.xi * (rho[near] - self.rho_s) / (self.rho0 - self.rho_s)
+        return [
+            Constraint(
+                "obstacle", C, lower, np.full(lower.shape, np.inf), kind="avoidance", capacity=10
+            )
+        ]
+
+
+@pytest.mark.slow
+def test_closed_loop_obstacle_rows_keep_clearance(panda: taskqp.Robot) -> None:
+    """A sphere in the wrist's way: without the rows the arm goes through it; with them
+    the clearance of every obstacle avoidance point stays above rho_s."""
+    dt = 0.01
+    q0 = panda.neutral()
+    p0, quat0 = panda.frame_pose(q0, "panda_hand")
+    rows = PointRows(p0 + np.array([0.0, 0.15, -0.1]), 0.08, rho0=0.25)
+
+    def run(with_rows: bool) -> tuple[float, set[str], int]:
+        pose = PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0)
+        tasks: list[Task] = [pose, PostureTask(q0.copy(), weight=1e-4), JointLimits()]
+        if with_rows:
+            tasks.append(rows)
+        ctrl = Controller(panda, tasks, solver="qp", damping=0.01, dt=dt)
+        q, worst, statuses = q0.copy(), np.inf, set()
+        for k in range(600):
+            t = k * dt
+            w = 2 * math.pi * 0.5
+            pose.set_target(p0 + 0.1 * np.array([0.0, math.sin(w * t), math.cos(w * t) - 1.0]))
+            q = panda.integrate(q, ctrl.step(q, t), dt)
+            statuses.add(ctrl.last_status)
+            worst = min(worst, rows.clearance(panda, q))
+        return worst, statuses, ctrl.solver.rebuilds
+
+    free, _, _ = run(False)
+    kept, statuses, rebuilds = run(True)
+    assert free < 0.0  # the unconstrained task collides
+    assert kept >= rows.rho_s
+    assert statuses == {"ok"}
+    assert len(rows.counts) >= 2  # the number of rows near the obstacle varies ...
+    assert rebuilds == 1  # ... and the QP is never rebuilt
