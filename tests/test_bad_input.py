@@ -50,9 +50,10 @@ def panda_ctrl():
     q = robot.neutral()
     p, quat = robot.frame_pose(q, "panda_hand")
     pose = taskqp.PoseTask("panda_hand", p, quat, kv=2.0, kw=2.0, v_max=1.0)
+    stack = [pose, taskqp.PostureTask(q, 1.0, priority=1), taskqp.JointLimits()]
     ctrls = {
-        "reference": taskqp.Controller(robot, [pose, taskqp.PostureTask(q, 1.0, priority=1),
-                                               taskqp.JointLimits()]),
+        "reference": taskqp.Controller(robot, stack),
+        "qp": taskqp.Controller(robot, stack, solver="qp"),
     }
     return robot, pose, ctrls
 
