@@ -1,0 +1,370 @@
+"""Obstacle avoidance: obstacle avoidance points and the repulsion of Eq. 3.17.
+
+Each cycle :class:`ObstacleAvoidance` queries the distances between the
+robot's collision geometry and the obstacles (:mod:`taskqp.distance`) and,
+for every obstacle avoidance point i within the influence distance ρ₀ (one
+per link–obstacle pair), builds the secondary task of Eq. 3.15,
+``J_Oi q̇ = ẋ_Oi``, with the repulsion of Eq. 3.17::
+
+    ẋ_Oi = µ (1/ρᵢ − 1/ρ₀) (1/ρᵢ²) · nᵢ      for ρᵢ <= ρ₀, else 0      (3.17)
+
+where ρᵢ is the signed distance (m), nᵢ the unit direction of the collision
+line from the obstacle towards the robot point, and J_Oi the (3, nv) linear
+Jacobian of the robot point, fixed on its link. Points beyond ρ₀ contribute
+nothing. µ is in m⁴/s so that ẋ_Oi is in m/s. Contact and penetration
+(ρᵢ <= ``rho_min``, default 1 mm) saturate at the finite speed
+``µ (1/rho_min − 1/ρ₀)/rho_min²`` (see :func:`taskqp.laws.repulsive_speed`).
+
+Forms, side by side (J_G, ẋ the goal task of Eq. 3.14; ~ the damped
+pseudo-inverse of Eq. 3.6; P = I − J̃_G J_G):
+
+=====================================  ===================================================
+``form="point"`` with the reference    Eq. 3.18 exactly: q̇ = J̃_G ẋ + Σᵢ P J̃_Oi ẋ_Oi, each
+solver (default)                       J̃_Oi the damped pseudo-inverse of the 3×n J_Oi.
+                                       The motion the goal causes at the point is not
+                                       compensated, so J_Oi q̇ = ẋ_Oi is generally not met.
+``form="line"`` with the reference     the same law with the 1×n row nᵢᵀ J_Oi and the
+solver                                 scalar speed |ẋ_Oi|: only the component along the
+                                       collision line is prescribed, sideways motion of
+                                       the point is left free (z_i = (nᵢᵀJ_Oi)~ |ẋ_Oi|).
+reference solver with                  the classical task-priority form (Maciejewski &
+``law="task_priority"``                Klein 1985; Chiaverini 1997) over the stacked
+                                       rows: q̇ = J̃_G ẋ + (J_O P)~ (ẋ_O − J_O J̃_G ẋ). It
+                                       compensates the goal-induced motion and meets
+                                       ẋ_O exactly in the null space where that has the
+                                       rank. On the 8-DOF boom with a 6-D pose task the
+                                       null space is 2-D: a 3-D ẋ_O cannot be met, the
+                                       1-D line form of one point can.
+QP solver, ``hard=False``              the rows as a least-squares objective at
+                                       ``priority`` with ``weight``.
+QP solver, ``hard=True``               the velocity damper nᵢᵀ J_Oi q̇ >= −ξ (ρᵢ − ρ_s) /
+                                       (ρ₀ − ρ_s) (m/s): the approach speed along the
+                                       collision line is at most ξ at ρ₀, zero at the
+                                       security distance ρ_s and negative (pushing away)
+                                       inside it — a bound on velocity, not on a
+                                       displacement. The objective is still emitted
+                                       (``qp=False``) for the reference law.
+=====================================  ===================================================
+
+(Which law the reference solver uses is chosen on the solver / Controller,
+not here; this task only supplies the rows.)
+
+Obstacle avoidance points can also be supplied directly as ``(J_Oi, ẋ_Oi)``
+pairs (:meth:`ObstacleAvoidance.from_pairs`, :meth:`set_pairs`), bypassing
+the distance query.
+
+Logged per cycle (``errors()``): ``clearance`` (min signed distance robot–
+obstacles, m; exact below the query horizon, see :mod:`taskqp.distance`),
+``active_points``, ``penetrating`` (pairs with ρ < 0), ``fallback_normals``,
+``dropped_constraints`` (points beyond ``capacity`` left out of the hard
+constraint), ``max_repulsive_speed`` (m/s) and ``empty_obstacles``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from . import laws
+from .collision import RobotGeometry
+from .distance import AvoidancePoints, DistanceQuery
+from .errors import InputError
+from .obstacles import Obstacle
+from .robot import Robot
+from .tasks import Task
+from .terms import Constraint, Objective, Term
+from .validation import as_float
+
+log = logging.getLogger("taskqp.avoidance")
+
+__all__ = ["ObstacleAvoidance"]
+
+Form = Literal["point", "line"]
+
+
+class ObstacleAvoidance(Task):
+    """Repulsion of obstacle avoidance points (Eqs. 3.15–3.17); see the module docstring.
+
+    Parameters
+    ----------
+    obstacles : Obstacle or sequence of Obstacle
+        The obstacles (they may move between cycles: ``set_pose``/``set_points``).
+    rho0 : float
+        Influence distance ρ₀ (m, > 0).
+    mu : float
+        Repulsion gain µ (m⁴/s, >= 0) of Eq. 3.17.
+    form : "point" | "line"
+        3 rows J_Oi per point (Eq. 3.18 as written) or 1 row nᵢᵀ J_Oi.
+    hard : bool
+        Also emit the velocity-damper constraint for the QP (the objective is
+        then for the reference law only).
+    rho_s : float | None
+        Security distance ρ_s (m, 0 <= ρ_s < ρ₀) of the damper; default 0.2 ρ₀.
+    xi : float
+        Damper speed ξ (m/s, > 0): the allowed approach speed at ρ₀.
+    rho_min : float
+        Distance floor (m) of Eq. 3.17 (contact/penetration saturation).
+    capacity : int
+        Rows reserved for the hard constraint; the closest ``capacity``
+        points are kept when more are active (the rest are counted in
+        ``dropped_constraints``).
+    geometry : RobotGeometry | dict | None
+        The robot's collision geometry: a RobotGeometry, options for one
+        (e.g. ``{"source": "fitted"}``), or None for ``RobotGeometry(robot)``.
+    horizon : float | None
+        Distance query horizon (m, default 2 ρ₀; see :mod:`taskqp.distance`).
+    per : "link" | "shape"
+        One avoidance point per link–obstacle pair (default) or per shape.
+    """
+
+    def __init__(
+        self,
+        obstacles: Obstacle | Sequence[Obstacle],
+        rho0: float,
+        mu: float,
+        *,
+        form: Form = "point",
+        hard: bool = False,
+        rho_s: float | None = None,
+        xi: float = 0.5,
+        rho_min: float = laws.RHO_MIN,
+        capacity: int = 16,
+        geometry: RobotGeometry | dict[str, Any] | None = None,
+        horizon: float | None = None,
+        per: Literal["link", "shape"] = "link",
+        priority: int = 0,
+        weight: float = 1.0,
+        name: str | None = None,
+    ) -> None:
+        super().__init__(priority=priority, weight=weight, name=name or "obstacle_avoidance")
+        if form not in ("point", "line"):
+            raise InputError(f"form: expected 'point' or 'line', got {form!r}")
+        self.form: Form = form
+        self.hard = bool(hard)
+        self.rho0 = as_float("rho0", rho0, minimum=0.0, strict=True)
+        self.mu = as_float("mu", mu, minimum=0.0)
+        self.rho_min = as_float("rho_min", rho_min, minimum=0.0, strict=True)
+        if self.rho_min >= self.rho0:
+            raise InputError(f"rho_min: must be < rho0 ({self.rho0:g} m), got {self.rho_min:g}")
+        self.rho_s = 0.2 * self.rho0 if rho_s is None else as_float("rho_s", rho_s, minimum=0.0)
+        if self.rho_s >= self.rho0:
+            raise InputError(f"rho_s: must be < rho0 ({self.rho0:g} m), got {self.rho_s:g}")
+        self.xi = as_float("xi", xi, minimum=0.0, strict=True)
+        if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) \
+                or capacity < 0:
+            raise InputError(f"capacity: expected an int >= 0, got {capacity!r}")
+        self.capacity = int(capacity)
+        if per not in ("link", "shape"):
+            raise InputError(f"per: expected 'link' or 'shape', got {per!r}")
+        self.per = per
+        self.horizon = horizon
+        if isinstance(obstacles, Obstacle):
+            obstacles = [obstacles]
+        try:
+            self._obstacles: list[Obstacle] = list(obstacles)
+        except TypeError:
+            raise InputError(f"obstacles: expected an obstacle or a sequence of obstacles, got "
+                             f"{type(obstacles).__name__}") from None
+        for i, o in enumerate(self._obstacles):
+            if not isinstance(o, Obstacle):
+                raise InputError(f"obstacles[{i}]: expected a taskqp obstacle (Sphere, Box, "
+                                 f"Capsule, Plane, PointCloud, ...), got {type(o).__name__}")
+        if geometry is not None and not isinstance(geometry, RobotGeometry | dict):
+            raise InputError(f"geometry: expected a RobotGeometry, a dict of options or None, got "
+                             f"{type(geometry).__name__}")
+        self._geometry_spec = geometry
+        self.geometry: RobotGeometry | None = geometry if isinstance(geometry,
+                                                                     RobotGeometry) else None
+        self.query: DistanceQuery | None = None
+        self.points: AvoidancePoints = AvoidancePoints.empty()
+        self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
+        self._nv = 0
+        self._errors: dict[str, float] = {"clearance": math.inf, "active_points": 0.0}
+        self._was_penetrating = False
+
+    # ---------------------------------------------------------- direct pairs
+    @classmethod
+    def from_pairs(
+        cls,
+        pairs: Sequence[tuple[Any, Any]],
+        *,
+        distances: Any = None,
+        priority: int = 0,
+        weight: float = 1.0,
+        name: str | None = None,
+    ) -> ObstacleAvoidance:
+        """An avoidance task fed with given obstacle avoidance points
+        ``[(J_Oi, ẋ_Oi), ...]`` instead of distance queries (see :meth:`set_pairs`)."""
+        task = cls([], 1.0, 0.0, priority=priority, weight=weight, name=name)
+        task.set_pairs(pairs, distances=distances)
+        return task
+
+    def set_pairs(self, pairs: Sequence[tuple[Any, Any]] | None, *, distances: Any = None) -> None:
+        """Use these obstacle avoidance points from now on (None: back to distance queries).
+
+        ``pairs`` is a sequence of ``(J_Oi, ẋ_Oi)``: J_Oi (b, nv) — b = 3 for a
+        point's linear Jacobian, 1 (or an (nv,) row) along the collision line —
+        and ẋ_Oi (b,) m/s; every pair must have the same b. ``distances`` (k,),
+        m, optional, only feeds the logged clearance (inf when not given).
+        Not available with ``hard=True`` (the damper needs ρᵢ and nᵢ).
+        """
+        if pairs is None:
+            self._pairs = None
+            return
+        if self.hard:
+            raise InputError(f"{self.name}: set_pairs cannot be combined with hard=True (the "
+                             "velocity damper needs distances and normals)")
+        Js, xs = [], []
+        block = 0
+        for i, pair in enumerate(pairs):
+            try:
+                J_O, x_O = pair
+            except (TypeError, ValueError):
+                raise InputError(f"pairs[{i}]: expected a (J_Oi, xdot_Oi) pair") from None
+            J = np.array(J_O, dtype=float)
+            if J.ndim == 1:
+                J = J.reshape(1, -1)
+            x = np.array(x_O, dtype=float).reshape(-1)
+            if J.ndim != 2 or x.shape[0] != J.shape[0]:
+                raise InputError(f"pairs[{i}]: J_Oi {J.shape} and xdot_Oi {x.shape} do not match")
+            if block and J.shape[0] != block:
+                raise InputError(f"pairs[{i}]: every J_Oi must have {block} rows, got "
+                                 f"{J.shape[0]}")
+            if Js and J.shape[1] != Js[0].shape[1]:
+                raise InputError(f"pairs[{i}]: J_Oi has {J.shape[1]} columns, pairs[0] has "
+                                 f"{Js[0].shape[1]}")
+            if not (np.all(np.isfinite(J)) and np.all(np.isfinite(x))):
+                raise InputError(f"pairs[{i}]: J_Oi or xdot_Oi contains NaN or inf")
+            block = J.shape[0]
+            Js.append(J)
+            xs.append(x)
+        clearance = math.inf
+        if distances is not None:
+            d = np.array(distances, dtype=float).reshape(-1)
+            if d.shape[0] != len(Js) or not np.all(np.isfinite(d)):
+                raise InputError(f"distances: expected {len(Js)} finite values, got {d.shape}")
+            clearance = float(d.min()) if d.size else math.inf
+        nv = Js[0].shape[1] if Js else self._nv
+        if self._nv and Js and nv != self._nv:
+            raise InputError(f"pairs: J_Oi must have nv = {self._nv} columns, got {nv}")
+        J_all = np.vstack(Js) if Js else np.zeros((0, nv))
+        x_all = np.concatenate(xs) if xs else np.zeros(0)
+        self._pairs = (J_all, x_all, max(block, 1), clearance)
+
+    # ------------------------------------------------------------- obstacles
+    @property
+    def obstacles(self) -> list[Obstacle]:
+        return list(self._obstacles)
+
+    def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        """Replace the obstacle list between cycles."""
+        self._obstacles = list(obstacles)
+        if self.query is not None:
+            self.query.set_obstacles(self._obstacles)
+
+    def add_obstacle(self, obstacle: Obstacle) -> None:
+        self.set_obstacles([*self._obstacles, obstacle])
+
+    # ------------------------------------------------------------------ task
+    def bind(self, robot: Robot) -> None:
+        self._nv = robot.nv
+        spec = self._geometry_spec
+        if isinstance(spec, RobotGeometry):
+            if spec.robot.model.nv != robot.nv or spec.robot.model.njoints != robot.model.njoints:
+                raise InputError(f"{self.name}: the RobotGeometry was built for robot "
+                                 f"{spec.robot.name!r}, not {robot.name!r}")
+            self.geometry = spec
+        elif isinstance(spec, dict):
+            self.geometry = RobotGeometry(robot, **spec)
+        else:
+            self.geometry = RobotGeometry(robot)
+        self.query = DistanceQuery(self.geometry, self._obstacles, self.rho0,
+                                   horizon=self.horizon, per=self.per)
+        self._empty_J = np.zeros((0, robot.nv))
+        self._empty_x = np.zeros(0)
+        if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
+            raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "
+                             f"{robot.name!r} has nv = {robot.nv}")
+
+    def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        if self.query is None or self._nv != robot.nv:
+            self.bind(robot)
+        if self._pairs is not None:
+            return self._pair_terms()
+        assert self.query is not None
+        ap = self.query.compute(robot)
+        self.points = ap
+        k = len(ap)
+        if k:
+            J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)  # (k, 3, nv)
+            speed = np.asarray(laws.repulsive_speed(ap.distances, self.rho0, self.mu,
+                                                    self.rho_min), dtype=float)
+            if self.form == "point":
+                J = J3.reshape(3 * k, robot.nv)
+                xdot = (speed[:, None] * ap.normals).reshape(-1)
+            else:
+                J = np.einsum("ki,kin->kn", ap.normals, J3)
+                xdot = speed
+            vmax = float(speed.max())
+        else:
+            J3 = None
+            J, xdot, vmax = self._empty_J, self._empty_x, 0.0
+        block = 3 if self.form == "point" else 1
+        out: list[Term] = [Objective(self.name, J, xdot, self.weight, self.priority,
+                                     role="avoidance", block=block, qp=not self.hard)]
+        dropped = 0
+        if self.hard:
+            kc = min(k, self.capacity)
+            dropped = k - kc
+            if kc:
+                assert J3 is not None
+                n = ap.normals[:kc]
+                C = np.einsum("ki,kin->kn", n, J3[:kc])
+                lower = -self.xi * (ap.distances[:kc] - self.rho_s) / (self.rho0 - self.rho_s)
+                upper = np.full(kc, np.inf)
+            else:
+                C, lower, upper = self._empty_J, self._empty_x, self._empty_x
+            out.append(Constraint(f"{self.name}.damper", C, lower, upper, self.priority,
+                                  kind="avoidance", capacity=self.capacity))
+        if dropped and not getattr(self, "_warned_capacity", False):
+            log.warning("%s: %d active points, capacity %d: the farthest %d are left out of the "
+                        "hard constraint", self.name, k, self.capacity, dropped)
+            self._warned_capacity = True
+        penetrating = ap.penetrating > 0
+        if penetrating and not self._was_penetrating:
+            log.warning("%s: robot and obstacle overlap (clearance %.4g m, %d pair(s)); the "
+                        "repulsion saturates at rho_min = %g m", self.name, ap.clearance,
+                        ap.penetrating, self.rho_min)
+        self._was_penetrating = penetrating
+        self._errors = {
+            "clearance": float(ap.clearance),
+            "active_points": float(k),
+            "penetrating": float(ap.penetrating),
+            "fallback_normals": float(ap.fallback_normals),
+            "dropped_constraints": float(dropped),
+            "max_repulsive_speed": vmax,
+            "empty_obstacles": float(ap.empty_obstacles),
+        }
+        return out
+
+    def _pair_terms(self) -> list[Term]:
+        assert self._pairs is not None
+        J, xdot, block, clearance = self._pairs
+        self._errors = {
+            "clearance": clearance,
+            "active_points": float(J.shape[0] // block),
+            "max_repulsive_speed": float(np.abs(xdot).max()) if xdot.size else 0.0,
+        }
+        return [Objective(self.name, J, xdot, self.weight, self.priority, role="avoidance",
+                          block=block, qp=True)]
+
+    def errors(self) -> dict[str, float]:
+        return self._errors
+
+    def __repr__(self) -> str:
+        return (f"ObstacleAvoidance(name={self.name!r}, {len(self._obstacles)} obstacles, "
+                f"rho0={self.rho0:g}, mu={self.mu:g}, form={self.form!r}, hard={self.hard})")

@@ -1,0 +1,656 @@
+"""The robot's collision geometry: which shapes ride on which links.
+
+A :class:`RobotGeometry` is a list of :class:`RobotShape` — one coal geometry
+each, rigidly attached to the body of one pinocchio joint at a fixed
+placement — built from one of three sources:
+
+* ``"urdf"``: the URDF collision elements (``robot.collision_model``, a
+  pinocchio GeometryModel). With ``merge_capsules=True`` (default) a
+  cylinder whose two flat ends carry spheres of its radius — how Franka's
+  ``panda_collision.urdf`` writes capsules — becomes one coal Capsule.
+* ``"dh"``: the link capsules of a DH table (``robot.capsules``).
+* ``"fitted"``: one capsule per link enclosing that link's collision (or
+  visual) geometry: axis = principal axis of the link's vertices, radius =
+  largest distance from it, ends the shortest that still enclose every
+  vertex. Links without geometry get a capsule of ``radius`` from their
+  joint's origin to the next joint's origin (``fit="joints"`` does this for
+  every link).
+
+``source="auto"`` takes ``"dh"`` when the robot has DH capsules, else
+``"urdf"`` when it has collision elements, else ``"fitted"`` from joints.
+
+The user can then :meth:`~RobotGeometry.add_capsule` / ``add_sphere`` /
+``add_box`` / ``add_cylinder`` / :meth:`~RobotGeometry.add` any coal geometry,
+:meth:`~RobotGeometry.remove` a shape, :meth:`~RobotGeometry.override` all
+shapes of a link, and :meth:`~RobotGeometry.exclude` (or ``include``) links.
+Shapes are positioned in the frame named by ``frame`` (any pinocchio frame —
+a link, a joint, the tool — or a joint id); they move with that frame's
+parent joint.
+
+Shapes on the fixed base (pinocchio joint 0, "universe") cannot move away
+from anything: they are dropped unless ``include_fixed=True``, and even then
+:mod:`taskqp.distance` uses them only for the clearance, never as obstacle
+avoidance points.
+
+Per cycle, :meth:`RobotGeometry.update` (after ``robot.update(q)``) reads the
+world placement of each joint carrying a shape once (a loop over those joints,
+not over shapes) and computes every shape's world pose, capsule segment ends
+and bounding sphere in a few batched numpy expressions; the coal transforms
+are written lazily, only for shapes a distance query actually hands to coal.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from .errors import FrameError, InputError
+from .obstacles import quaternion_to_matrix, z_to_direction
+from .robot import Robot
+from .validation import as_float, as_quaternion, as_vector
+
+log = logging.getLogger("taskqp.collision")
+
+__all__ = ["RobotGeometry", "RobotShape", "fit_capsule", "shape_kind"]
+
+Source = Literal["auto", "urdf", "dh", "fitted", "none"]
+
+
+def shape_kind(geometry: coal.CollisionGeometry) -> str:
+    """``"capsule"``, ``"sphere"``, ``"cylinder"``, ``"box"``, ``"convex"``,
+    ``"mesh"``, ``"halfspace"`` or ``"other"`` for a coal geometry."""
+    if isinstance(geometry, coal.Capsule):
+        return "capsule"
+    if isinstance(geometry, coal.Sphere):
+        return "sphere"
+    if isinstance(geometry, coal.Cylinder):
+        return "cylinder"
+    if isinstance(geometry, coal.Box):
+        return "box"
+    if isinstance(geometry, coal.ConvexBase):
+        return "convex"
+    if isinstance(geometry, coal.BVHModelBase):
+        return "mesh"
+    if isinstance(geometry, coal.Halfspace):
+        return "halfspace"
+    return "other"
+
+
+@dataclass(eq=False)
+class RobotShape:
+    """One collision shape rigidly attached to a robot body.
+
+    ``placement`` (4, 4) is the pose of the coal geometry's local frame in the
+    frame of pinocchio joint ``joint_id``. For capsules and spheres ``p0``,
+    ``p1`` (3,) are the segment ends in the joint frame and ``radius`` (m)
+    its radius (a sphere has ``p0 == p1``); :mod:`taskqp.distance` uses them
+    for exact point-cloud queries. ``bound_center`` (joint frame) and
+    ``bound_radius`` (m) describe an enclosing sphere; ``aabb`` the coal
+    geometry's local bounding box (lo, hi).
+    """
+
+    name: str
+    link: str
+    joint_id: int
+    joint_name: str
+    geometry: coal.CollisionGeometry
+    placement: np.ndarray
+    kind: str
+    radius: float = 0.0
+    p0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    p1: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bound_center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bound_radius: float = 0.0
+    aabb: tuple[np.ndarray, np.ndarray] = field(
+        default_factory=lambda: (np.zeros(3), np.zeros(3)))
+    enabled: bool = True
+
+    @property
+    def segment_like(self) -> bool:
+        """True for capsules and spheres (exact point-cloud path)."""
+        return self.kind in ("capsule", "sphere")
+
+
+def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, :3] = R
+    M[:3, 3] = t
+    return M
+
+
+def _local_bounds(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, float, np.ndarray,
+                                                               np.ndarray]:
+    """(centre, radius) of an enclosing sphere and (lo, hi) of the local AABB."""
+    geometry.computeLocalAABB()
+    box = geometry.aabb_local
+    lo, hi = np.array(box.min_), np.array(box.max_)
+    c = 0.5 * (lo + hi)
+    r = float(geometry.aabb_radius)
+    return c, r, lo, hi
+
+
+def _surface_samples(geometry: coal.CollisionGeometry, kind: str) -> np.ndarray:
+    """Points on (or enclosing-tight around) a shape, in its local frame."""
+    if kind == "mesh":
+        return np.asarray(geometry.vertices(), dtype=float).reshape(-1, 3)
+    if kind == "convex":
+        return np.asarray(geometry.points(), dtype=float).reshape(-1, 3)
+    if kind == "sphere":
+        r = float(geometry.radius)
+        return np.vstack([np.eye(3) * r, -np.eye(3) * r])
+    if kind in ("capsule", "cylinder"):
+        r, h = float(geometry.radius), float(geometry.halfLength)
+        ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+        ring = np.c_[r * np.cos(ang), r * np.sin(ang), np.zeros(16)]
+        up = np.array([0.0, 0.0, h])
+        if kind == "capsule":
+            tips = np.array([[0.0, 0.0, h + r], [0.0, 0.0, -h - r]])
+            return np.vstack([ring + up, ring - up, tips])
+        return np.vstack([ring + up, ring - up])
+    if kind == "box":
+        hs = np.asarray(geometry.halfSide, dtype=float)
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        return signs * hs
+    _, _, lo, hi = _local_bounds(geometry)
+    signs = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    return lo + signs * (hi - lo)
+
+
+def fit_capsule(points: np.ndarray, min_radius: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The capsule (p0, p1, radius) along the principal axis of ``points``
+    (k, 3) that encloses all of them, radius >= ``min_radius`` (m).
+
+    Axis: the principal direction through the centroid. Radius: the largest
+    distance of a point from that axis. Ends: the shortest segment on the
+    axis whose capsule still contains every point (point i needs the segment
+    to reach within ``sqrt(r² − ρᵢ²)`` of its projection). A short cluster
+    becomes a sphere around the middle, its radius re-measured to enclose.
+    """
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    if P.shape[0] == 0:
+        raise InputError("fit_capsule: no points")
+    c = P.mean(axis=0)
+    X = P - c
+    if P.shape[0] >= 2 and float(np.abs(X).max()) > 0:
+        _, _, Vt = np.linalg.svd(X, full_matrices=False)
+        u = Vt[0]
+    else:
+        u = np.array([0.0, 0.0, 1.0])
+    t = X @ u
+    perp = X - t[:, None] * u
+    rho = np.linalg.norm(perp, axis=1)
+    r = max(float(rho.max()), min_radius)
+    slack = np.sqrt(np.maximum(r * r - rho * rho, 0.0))
+    a = float(np.min(t + slack))
+    b = float(np.max(t - slack))
+    if a > b:
+        a = b = 0.5 * (a + b)
+    p0, p1 = c + a * u, c + b * u
+    # re-measure (covers the sphere case and rounding)
+    ab = p1 - p0
+    L2 = float(ab @ ab)
+    s = np.clip(((P - p0) @ ab) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(P.shape[0])
+    d = np.linalg.norm(P - (p0 + s[:, None] * ab), axis=1)
+    return p0, p1, max(r, float(d.max()), min_radius)
+
+
+class RobotGeometry:
+    """The robot's collision shapes and their world poses (see the module docstring).
+
+    Parameters
+    ----------
+    robot : Robot
+    source : "auto" | "urdf" | "dh" | "fitted" | "none"
+        Where the shapes come from; ``"none"`` starts empty (add your own).
+    merge_capsules : bool
+        URDF: merge cylinder + two end spheres into one capsule.
+    fit : "collision" | "visual" | "joints"
+        For ``source="fitted"``: the geometry whose vertices are enclosed, or
+        capsules between consecutive joint origins.
+    radius : float
+        Radius (m) of capsules fitted between joint origins.
+    padding : float
+        Added to every capsule/sphere radius (m), e.g. a safety margin.
+    exclude : iterable of str
+        Links (or shape or joint names) to leave out from the start.
+    include_fixed : bool
+        Keep shapes on the fixed base (joint 0) for the clearance.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        source: Source = "auto",
+        *,
+        merge_capsules: bool = True,
+        fit: Literal["collision", "visual", "joints"] = "collision",
+        radius: float = 0.05,
+        padding: float = 0.0,
+        exclude: Iterable[str] = (),
+        include_fixed: bool = False,
+    ) -> None:
+        self.robot = robot
+        self.model = robot.model
+        self.padding = as_float("padding", padding, minimum=0.0)
+        self.include_fixed = bool(include_fixed)
+        self._shapes: list[RobotShape] = []
+        self.version = 0
+        self._built_version = -1
+        self._stamp = 0
+        rad = as_float("radius", radius, minimum=0.0, strict=True)
+        if source == "auto":
+            if robot.capsules:
+                source = "dh"
+            elif robot.collision_model is not None and robot.collision_model.ngeoms > 0:
+                source = "urdf"
+            else:
+                source = "fitted"
+                fit = "joints"
+        if source == "dh":
+            self._from_dh()
+        elif source == "urdf":
+            if robot.collision_model is None:
+                raise InputError(f"RobotGeometry: robot {robot.name!r} has no URDF collision "
+                                 "elements (source='urdf')")
+            self._from_geometry_model(robot.collision_model, merge_capsules)
+        elif source == "fitted":
+            self._fitted(fit, rad)
+        elif source != "none":
+            raise InputError(f"RobotGeometry: source must be 'auto', 'urdf', 'dh', 'fitted' or "
+                             f"'none', got {source!r}")
+        self.source = source
+        for item in exclude:
+            self.exclude(item)
+
+    # ---------------------------------------------------------- building
+    def _resolve(self, frame: str | int) -> tuple[int, np.ndarray, str]:
+        """(joint id, frame placement in the joint frame (4, 4), link name)."""
+        model = self.model
+        if isinstance(frame, int | np.integer) and not isinstance(frame, bool):
+            jid = int(frame)
+            if not 0 <= jid < model.njoints:
+                raise FrameError(f"joint id {jid} is not in robot {self.robot.name!r} "
+                                 f"(0..{model.njoints - 1})")
+            return jid, np.eye(4), str(model.names[jid])
+        if not isinstance(frame, str):
+            raise InputError(f"frame: expected a frame/joint name or a joint id, got {frame!r}")
+        if model.existFrame(frame):
+            f = model.frames[model.getFrameId(frame)]
+            return int(f.parentJoint), np.array(f.placement.homogeneous), frame
+        if model.existJointName(frame):
+            return int(model.getJointId(frame)), np.eye(4), frame
+        raise FrameError(f"frame {frame!r} is not in robot {self.robot.name!r}; known frames: "
+                         + ", ".join(sorted({f.name for f in model.frames})))
+
+    def _unique_name(self, name: str) -> str:
+        names = {s.name for s in self._shapes}
+        if name not in names:
+            return name
+        k = 1
+        while f"{name}_{k}" in names:
+            k += 1
+        return f"{name}_{k}"
+
+    def _append(self, name: str, link: str, jid: int, geometry: coal.CollisionGeometry,
+                placement: np.ndarray, p0: np.ndarray | None = None,
+                p1: np.ndarray | None = None, radius: float = 0.0) -> RobotShape | None:
+        if jid == 0 and not self.include_fixed:
+            log.info("RobotGeometry: shape %r is on the fixed base; left out", name)
+            return None
+        kind = shape_kind(geometry)
+        if kind == "halfspace":
+            raise InputError(f"shape {name!r}: a half-space cannot be a robot part")
+        c, r, lo, hi = _local_bounds(geometry)
+        R, t = placement[:3, :3], placement[:3, 3]
+        if kind in ("capsule", "sphere") and p0 is None:
+            h = float(geometry.halfLength) if kind == "capsule" else 0.0
+            p0 = t - h * R[:, 2]
+            p1 = t + h * R[:, 2]
+            radius = float(geometry.radius)
+        shape = RobotShape(
+            name=self._unique_name(name), link=link, joint_id=jid,
+            joint_name=str(self.model.names[jid]), geometry=geometry,
+            placement=np.array(placement, dtype=float), kind=kind, radius=float(radius),
+            p0=np.zeros(3) if p0 is None else np.array(p0, dtype=float),
+            p1=np.zeros(3) if p1 is None else np.array(p1, dtype=float),
+            bound_center=R @ c + t, bound_radius=r, aabb=(lo, hi),
+        )
+        self._shapes.append(shape)
+        self.version += 1
+        return shape
+
+    def _capsule(self, name: str, link: str, jid: int, frame_M: np.ndarray, p0: np.ndarray,
+                 p1: np.ndarray, radius: float) -> RobotShape | None:
+        """A capsule (sphere when p0 == p1) given in a frame at ``frame_M`` in the joint frame."""
+        R_f, t_f = frame_M[:3, :3], frame_M[:3, 3]
+        a, b = R_f @ p0 + t_f, R_f @ p1 + t_f
+        r = radius + self.padding
+        L = float(np.linalg.norm(b - a))
+        if L > 1e-12:
+            geom = coal.Capsule(r, L)
+            M = _homogeneous(z_to_direction(b - a), 0.5 * (a + b))
+        else:
+            geom = coal.Sphere(r)
+            M = _homogeneous(np.eye(3), a)
+        return self._append(name, link, jid, geom, M, a, b, r)
+
+    def _from_dh(self) -> None:
+        if not self.robot.capsules:
+            raise InputError(f"RobotGeometry: robot {self.robot.name!r} has no DH capsules "
+                             "(source='dh')")
+        for k, spec in enumerate(self.robot.capsules):
+            joint = spec.joint
+            jid, M, link = self._resolve(joint)
+            name = getattr(spec, "name", None) or f"{link}_capsule"
+            if float(spec.radius) <= 0:
+                continue
+            self._capsule(name if name else f"capsule_{k}", link, jid, M,
+                          np.asarray(spec.p0, float), np.asarray(spec.p1, float),
+                          float(spec.radius))
+
+    def _from_geometry_model(self, gm: pin.GeometryModel, merge: bool) -> None:
+        model = self.model
+        objs = list(gm.geometryObjects)
+        used = [False] * len(objs)
+        if merge:
+            for i, go in enumerate(objs):
+                g = go.geometry
+                if not isinstance(g, coal.Cylinder) or used[i]:
+                    continue
+                M = np.array(go.placement.homogeneous)
+                axis, c = M[:3, 2], M[:3, 3]
+                r, h = float(g.radius), float(g.halfLength)
+                ends = [c - h * axis, c + h * axis]
+                # URDF rpy rounding tilts some axes by ~1e-3 rad: match the
+                # end spheres within 2 % of the capsule's size
+                tol = max(1e-6, 0.02 * (h + r))
+                found: list[int] = []
+                for end in ends:
+                    for j, other in enumerate(objs):
+                        og = other.geometry
+                        if (j != i and not used[j] and j not in found
+                                and isinstance(og, coal.Sphere)
+                                and other.parentJoint == go.parentJoint
+                                and other.parentFrame == go.parentFrame
+                                and abs(float(og.radius) - r) <= 1e-9 * max(r, 1.0)
+                                and np.linalg.norm(
+                                    np.array(other.placement.translation) - end) <= tol):
+                            found.append(j)
+                            break
+                if len(found) == 2:
+                    used[i] = used[found[0]] = used[found[1]] = True
+                    link = str(model.frames[go.parentFrame].name)
+                    # the segment joins the sphere centres (they are what
+                    # the URDF's capsule is made of)
+                    a = np.array(objs[found[0]].placement.translation)
+                    b = np.array(objs[found[1]].placement.translation)
+                    self._capsule(self._base_name(go.name), link, int(go.parentJoint),
+                                  np.eye(4), a, b, r)
+        for i, go in enumerate(objs):
+            if used[i]:
+                continue
+            link = str(model.frames[go.parentFrame].name)
+            g = go.geometry
+            M = np.array(go.placement.homogeneous)
+            if self.padding > 0 and isinstance(g, coal.Sphere | coal.Capsule):
+                g = coal.Sphere(float(g.radius) + self.padding) if isinstance(
+                    g, coal.Sphere) else coal.Capsule(float(g.radius) + self.padding,
+                                                      2 * float(g.halfLength))
+            self._append(go.name, link, int(go.parentJoint), g, M)
+
+    @staticmethod
+    def _base_name(name: str) -> str:
+        head, _, tail = name.rpartition("_")
+        return head if tail.isdigit() and head else name
+
+    def _fitted(self, fit: str, radius: float) -> None:
+        model = self.model
+        gm = None
+        if fit == "collision":
+            gm = self.robot.collision_model
+        elif fit == "visual":
+            gm = self.robot.visual_model
+        elif fit != "joints":
+            raise InputError(f"fit: expected 'collision', 'visual' or 'joints', got {fit!r}")
+        per_link: dict[tuple[int, str], list[np.ndarray]] = {}
+        if gm is not None:
+            for go in gm.geometryObjects:
+                g = go.geometry
+                pts = _surface_samples(g, shape_kind(g))
+                M = np.array(go.placement.homogeneous)
+                link = str(model.frames[go.parentFrame].name)
+                key = (int(go.parentJoint), link)
+                per_link.setdefault(key, []).append(pts @ M[:3, :3].T + M[:3, 3])
+        covered = {jid for jid, _ in per_link}
+        for (jid, link), chunks in per_link.items():
+            p0, p1, r = fit_capsule(np.vstack(chunks))
+            self._capsule(f"{link}_fitted", link, jid, np.eye(4), p0, p1, r)
+        # links without geometry: joint origin -> child joint origins
+        for jid in range(1, model.njoints):
+            if jid in covered:
+                continue
+            children = [c for c in range(1, model.njoints) if model.parents[c] == jid]
+            ends = [np.array(model.jointPlacements[c].translation) for c in children]
+            if not ends:
+                ends = [np.array(f.placement.translation) for f in model.frames
+                        if f.parentJoint == jid and f.type != pin.FrameType.JOINT]
+            # no offset to any child (e.g. intersecting wrist axes): a sphere
+            far = max(ends, key=lambda e: float(np.linalg.norm(e)), default=np.zeros(3))
+            name = str(model.names[jid])
+            self._capsule(f"{name}_fitted", name, jid, np.eye(4), np.zeros(3), far, radius)
+
+    # --------------------------------------------------------------- API
+    def add(self, name: str, frame: str | int, geometry: coal.CollisionGeometry,
+            placement: Any = None, *, link: str | None = None) -> RobotShape | None:
+        """Attach any coal geometry at ``placement`` (4×4 or pin.SE3, default
+        identity) in ``frame``; returns the new shape (None if it is on the
+        fixed base and ``include_fixed`` is False)."""
+        if not isinstance(geometry, coal.CollisionGeometry):
+            raise InputError(f"shape {name!r}: geometry must be a coal CollisionGeometry, got "
+                             f"{type(geometry).__name__}")
+        jid, M_f, lk = self._resolve(frame)
+        if placement is None:
+            P = np.eye(4)
+        elif isinstance(placement, pin.SE3):
+            P = np.array(placement.homogeneous)
+        else:
+            P = np.asarray(placement, dtype=float)
+            if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+                raise InputError(f"shape {name!r}: placement must be a finite 4x4 matrix")
+        return self._append(name, link or lk, jid, geometry, M_f @ P)
+
+    def add_capsule(self, frame: str | int, p0: Any, p1: Any, radius: float, *,
+                    name: str | None = None, link: str | None = None) -> RobotShape | None:
+        """A capsule around the segment ``p0``–``p1`` (m, in ``frame``), radius > 0 (m)."""
+        a = as_vector("p0", p0, 3)
+        b = as_vector("p1", p1, 3)
+        r = as_float("radius", radius, minimum=0.0, strict=True)
+        jid, M, lk = self._resolve(frame)
+        return self._capsule(name or f"{lk}_capsule", link or lk, jid, M, a, b, r)
+
+    def add_sphere(self, frame: str | int, center: Any, radius: float, *,
+                   name: str | None = None, link: str | None = None) -> RobotShape | None:
+        """A sphere at ``center`` (m, in ``frame``), radius > 0 (m)."""
+        c = as_vector("center", center, 3)
+        r = as_float("radius", radius, minimum=0.0, strict=True)
+        jid, M, lk = self._resolve(frame)
+        return self._capsule(name or f"{lk}_sphere", link or lk, jid, M, c, c, r)
+
+    def add_box(self, frame: str | int, center: Any, size: Any,
+                quaternion: Any = (1.0, 0.0, 0.0, 0.0), *, name: str | None = None,
+                link: str | None = None) -> RobotShape | None:
+        """A box of full edge lengths ``size`` (3,) m at ``center``/``quaternion`` in ``frame``."""
+        c = as_vector("center", center, 3)
+        s = as_vector("size", size, 3)
+        if not np.all(s > 0):
+            raise InputError(f"size: every edge length must be > 0, got {s.tolist()}")
+        R = quaternion_to_matrix(as_quaternion("quaternion", quaternion))
+        return self.add(name or f"{frame}_box", frame, coal.Box(*s.tolist()), _homogeneous(R, c),
+                        link=link)
+
+    def add_cylinder(self, frame: str | int, p0: Any, p1: Any, radius: float, *,
+                     name: str | None = None, link: str | None = None) -> RobotShape | None:
+        """A flat-ended cylinder with axis ``p0``–``p1`` (m, in ``frame``), radius > 0 (m)."""
+        a = as_vector("p0", p0, 3)
+        b = as_vector("p1", p1, 3)
+        r = as_float("radius", radius, minimum=0.0, strict=True)
+        L = float(np.linalg.norm(b - a))
+        if L <= 1e-12:
+            raise InputError("add_cylinder: p0 and p1 coincide (zero length)")
+        M = _homogeneous(z_to_direction(b - a), 0.5 * (a + b))
+        return self.add(name or f"{frame}_cylinder", frame, coal.Cylinder(r, L), M, link=link)
+
+    def _matching(self, key: str) -> list[RobotShape]:
+        return [s for s in self._shapes if key in (s.name, s.link, s.joint_name)]
+
+    def remove(self, name: str) -> None:
+        """Remove the shape called ``name`` (or every shape of the link ``name``)."""
+        hit = self._matching(name)
+        if not hit:
+            raise FrameError(f"RobotGeometry: no shape or link called {name!r}; shapes: "
+                             + ", ".join(self.names))
+        self._shapes = [s for s in self._shapes if s not in hit]
+        self.version += 1
+
+    def override(self, link: str, kind: Literal["capsule", "sphere", "box", "cylinder"],
+                 **params: Any) -> RobotShape | None:
+        """Replace every shape of ``link`` by one new shape given in that link's
+        frame, e.g. ``override("panda_link5", "capsule", p0=..., p1=..., radius=...)``."""
+        adders = {"capsule": self.add_capsule, "sphere": self.add_sphere, "box": self.add_box,
+                  "cylinder": self.add_cylinder}
+        if kind not in adders:
+            raise InputError(f"override: kind must be one of {sorted(adders)}, got {kind!r}")
+        self._resolve(link)
+        self._shapes = [s for s in self._shapes if s.link != link]
+        self.version += 1
+        return adders[kind](link, link=link, **params)
+
+    def exclude(self, *names: str) -> None:
+        """Leave links (or shapes, or all shapes of a joint) out of distance queries."""
+        self._set_enabled(names, False)
+
+    def include(self, *names: str) -> None:
+        """Undo :meth:`exclude`."""
+        self._set_enabled(names, True)
+
+    def _set_enabled(self, names: Sequence[str], value: bool) -> None:
+        for n in names:
+            hit = self._matching(n)
+            if not hit:
+                raise FrameError(f"RobotGeometry: no shape, link or joint called {n!r}; links: "
+                                 + ", ".join(self.links))
+            for s in hit:
+                s.enabled = value
+        self.version += 1
+
+    @property
+    def shapes(self) -> list[RobotShape]:
+        """A copy of the shape list."""
+        return list(self._shapes)
+
+    @property
+    def shapes_view(self) -> list[RobotShape]:
+        """The shape list itself (do not modify; use add/remove/override)."""
+        return self._shapes
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self._shapes]
+
+    @property
+    def links(self) -> list[str]:
+        """Link names, in order of first appearance."""
+        return list(dict.fromkeys(s.link for s in self._shapes))
+
+    def __len__(self) -> int:
+        return len(self._shapes)
+
+    def __iter__(self) -> Iterator[RobotShape]:
+        return iter(self._shapes)
+
+    def __getitem__(self, i: int) -> RobotShape:
+        return self._shapes[i]
+
+    def __repr__(self) -> str:
+        return (f"RobotGeometry({self.robot.name!r}, source={self.source!r}, "
+                f"{len(self._shapes)} shapes on {len(self.links)} links)")
+
+    # ----------------------------------------------------------- per cycle
+    def _build(self) -> None:
+        """Pack the shape tables into arrays (after any add/remove/exclude)."""
+        sh = self._shapes
+        n = len(sh)
+        self._jid = np.array([s.joint_id for s in sh], dtype=np.int64)
+        self._joints = sorted(set(self._jid.tolist()))
+        self._Rl = np.array([s.placement[:3, :3] for s in sh]).reshape(n, 3, 3)
+        # local points per shape: [origin of the coal frame, p0, p1, bound centre]
+        self._loc = np.array([[s.placement[:3, 3], s.p0, s.p1, s.bound_center]
+                              for s in sh]).reshape(n, 4, 3)
+        self.radius = np.array([s.radius for s in sh], dtype=float)
+        self.bound_radius = np.array([s.bound_radius for s in sh], dtype=float)
+        self.enabled = np.array([s.enabled for s in sh], dtype=bool)
+        self.segment_like = np.array([s.segment_like for s in sh], dtype=bool)
+        links = self.links
+        index = {lk: i for i, lk in enumerate(links)}
+        self.link_index = np.array([index[s.link] for s in sh], dtype=np.int64)
+        self.joint_ids = self._jid
+        self._Rj = np.zeros((self.model.njoints, 3, 3))
+        self._tj = np.zeros((self.model.njoints, 3))
+        self._tf = [coal.Transform3s() for _ in sh]
+        self._tf_stamp = np.full(n, -1, dtype=np.int64)
+        self.R = np.zeros((n, 3, 3))
+        self._world = np.zeros((n, 4, 3))
+        self.t = self._world[:, 0]
+        self.A = self._world[:, 1]
+        self.B = self._world[:, 2]
+        self.centers = self._world[:, 3]
+        self._built_version = self.version
+
+    def ensure_built(self) -> None:
+        if self._built_version != self.version:
+            self._build()
+
+    def update(self, robot: Robot | None = None) -> None:
+        """World poses of every shape from ``robot.data.oMi`` (``robot.update(q)``
+        must have run): rotations ``R`` (n, 3, 3), translations ``t`` (n, 3),
+        segment ends ``A``, ``B`` (n, 3) (capsules/spheres; m) and bounding
+        sphere centres ``centers`` (n, 3)."""
+        self.ensure_built()
+        oMi = (robot or self.robot).data.oMi
+        Rj, tj = self._Rj, self._tj
+        for j in self._joints:  # one read per joint that carries shapes
+            M = oMi[j]
+            Rj[j] = M.rotation
+            tj[j] = M.translation
+        Rg = Rj[self._jid]
+        np.matmul(Rg, self._Rl, out=self.R)
+        # all four local points of every shape in one batched product: (n, 4, 3)
+        np.matmul(self._loc, Rg.transpose(0, 2, 1), out=self._world)
+        self._world += tj[self._jid][:, None, :]
+        self._stamp += 1
+
+    def transform(self, i: int) -> coal.Transform3s:
+        """The coal world transform of shape ``i`` for the current cycle (written lazily)."""
+        tf = self._tf[i]
+        if self._tf_stamp[i] != self._stamp:
+            tf.setRotation(self.R[i])
+            tf.setTranslation(self.t[i])
+            self._tf_stamp[i] = self._stamp
+        return tf
+
+    def world_aabb(self, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World bounding box (lo, hi) of the (masked) shapes' bounding spheres, m."""
+        c, r = self.centers, self.bound_radius
+        if mask is not None:
+            c, r = c[mask], r[mask]
+        if c.shape[0] == 0:
+            return np.full(3, math.inf), np.full(3, -math.inf)
+        return (c - r[:, None]).min(axis=0), (c + r[:, None]).max(axis=0)

@@ -1,0 +1,249 @@
+"""ObstacleAvoidance: terms of Eq. 3.17 (point and line forms), the velocity damper,
+given (J_Oi, ẋ_Oi) pairs, penetration and bad input; with both solvers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp import laws
+from taskqp.avoidance import ObstacleAvoidance
+from taskqp.collision import RobotGeometry
+from taskqp.controller import Controller
+from taskqp.errors import InputError, ObstacleError
+from taskqp.obstacles import Box, Plane, PointCloud, Sphere
+from taskqp.tasks import PoseTask
+from taskqp.terms import Constraint, Objective
+
+RHO0, MU = 0.3, 1e-4
+
+
+@pytest.fixture
+def hand_setup(panda):
+    q = panda.neutral()
+    panda.update(q)
+    p, _ = panda.frame_pose(q, "panda_hand")
+    return panda, q, p
+
+
+def test_point_form_terms(hand_setup) -> None:
+    robot, q, p = hand_setup
+    task = ObstacleAvoidance([Sphere(p + np.array([0.15, 0, 0]), 0.05)], RHO0, MU)
+    task.bind(robot)
+    (obj,) = task.terms(robot, q, 0.0, 0.01)
+    ap = task.points
+    k = len(ap)
+    assert k > 0 and isinstance(obj, Objective)
+    assert obj.role == "avoidance" and obj.block == 3 and obj.qp
+    assert obj.J.shape == (3 * k, robot.nv) and obj.xdot.shape == (3 * k,)
+    J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
+    np.testing.assert_allclose(obj.J, J3.reshape(3 * k, robot.nv))
+    speed = laws.repulsive_speed(ap.distances, RHO0, MU)
+    np.testing.assert_allclose(obj.xdot.reshape(k, 3), speed[:, None] * ap.normals)
+    # Eq. 3.17 pushes each robot point away from its obstacle
+    for i in range(k):
+        assert obj.xdot[3 * i : 3 * i + 3] @ (ap.robot_points[i] - ap.obstacle_points[i]) > 0
+    err = task.errors()
+    assert err["active_points"] == k
+    assert err["clearance"] == pytest.approx(ap.distances.min())
+
+
+def test_line_form_terms(hand_setup) -> None:
+    robot, q, p = hand_setup
+    task = ObstacleAvoidance(Sphere(p + np.array([0.15, 0, 0]), 0.05), RHO0, MU, form="line")
+    task.bind(robot)
+    (obj,) = task.terms(robot, q, 0.0, 0.01)
+    ap = task.points
+    k = len(ap)
+    assert obj.block == 1 and obj.J.shape == (k, robot.nv)
+    J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
+    np.testing.assert_allclose(obj.J, np.einsum("ki,kin->kn", ap.normals, J3))
+    np.testing.assert_allclose(obj.xdot, laws.repulsive_speed(ap.distances, RHO0, MU))
+
+
+def test_hard_constraint_is_a_velocity_damper(hand_setup) -> None:
+    robot, q, p = hand_setup
+    task = ObstacleAvoidance([Sphere(p + np.array([0.15, 0, 0]), 0.05)], RHO0, MU, hard=True,
+                             rho_s=0.02, xi=0.4, capacity=3, priority=1)
+    task.bind(robot)
+    obj, con = task.terms(robot, q, 0.0, 0.01)
+    assert not obj.qp and isinstance(con, Constraint)
+    assert con.kind == "avoidance" and con.capacity == 3 and con.priority == 1
+    ap = task.points
+    kc = min(len(ap), 3)
+    assert con.rows == kc
+    J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
+    np.testing.assert_allclose(con.C, np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc]))
+    np.testing.assert_allclose(con.lower, -0.4 * (ap.distances[:kc] - 0.02) / (RHO0 - 0.02))
+    assert np.all(np.isinf(con.upper))
+    assert task.errors()["dropped_constraints"] == len(ap) - kc
+    # the closest points are the ones kept
+    assert np.all(ap.distances[:kc] <= ap.distances.min() + 1e-12) or kc == len(ap) or \
+        np.all(np.diff(ap.distances) >= 0)
+
+
+def test_nothing_in_range_gives_zero_rows(hand_setup) -> None:
+    robot, q, p = hand_setup
+    task = ObstacleAvoidance([Sphere(p + np.array([3.0, 0, 0]), 0.05)], RHO0, MU, hard=True)
+    task.bind(robot)
+    obj, con = task.terms(robot, q, 0.0, 0.01)
+    assert obj.J.shape == (0, robot.nv) and obj.xdot.shape == (0,)
+    assert con.C.shape == (0, robot.nv) and con.lower.shape == (0,) and con.upper.shape == (0,)
+    assert task.errors()["active_points"] == 0
+    assert task.errors()["clearance"] > RHO0
+
+
+def test_reference_solver_applies_eq_318(hand_setup) -> None:
+    robot, q, p = hand_setup
+    pose = PoseTask("panda_hand", p + np.array([0.2, 0, 0]), None)
+    avoid = ObstacleAvoidance([Sphere(p + np.array([0.12, 0.0, 0.0]), 0.05)], RHO0, MU)
+    ctrl = Controller(robot, [pose, avoid], damping=0.01)
+    qdot = ctrl.step(q)
+    (goal,) = pose.terms(robot, q, 0.0, 0.01)
+    (obj,) = avoid.terms(robot, q, 0.0, 0.01)
+    pairs = [(obj.J[i : i + 3], obj.xdot[i : i + 3]) for i in range(0, obj.rows, 3)]
+    expected = laws.null_space_law(goal.J, goal.xdot, pairs, 0.01)
+    np.testing.assert_allclose(qdot, expected, atol=1e-12)
+
+
+def test_from_pairs_and_set_pairs(panda) -> None:
+    nv = panda.nv
+    rng = np.random.default_rng(0)
+    pairs = [(rng.normal(size=(3, nv)), rng.normal(size=3)) for _ in range(2)]
+    task = ObstacleAvoidance.from_pairs(pairs, distances=[0.2, 0.1])
+    q = panda.neutral()
+    panda.update(q)
+    task.bind(panda)
+    (obj,) = task.terms(panda, q, 0.0, 0.01)
+    assert obj.block == 3 and obj.rows == 6
+    np.testing.assert_allclose(obj.J[3:], pairs[1][0])
+    assert task.errors() == {"clearance": 0.1, "active_points": 2.0,
+                             "max_repulsive_speed": pytest.approx(np.abs(obj.xdot).max())}
+    task.set_pairs([(rng.normal(size=nv), 0.3)])  # one row along a collision line
+    (obj,) = task.terms(panda, q, 0.0, 0.01)
+    assert obj.block == 1 and obj.J.shape == (1, nv)
+    task.set_pairs([])
+    (obj,) = task.terms(panda, q, 0.0, 0.01)
+    assert obj.J.shape == (0, nv)
+    with pytest.raises(InputError, match="rows"):
+        task.set_pairs([(np.zeros((3, nv)), np.zeros(3)), (np.zeros((1, nv)), [0.0])])
+    with pytest.raises(InputError, match="NaN"):
+        task.set_pairs([(np.full((3, nv), np.nan), np.zeros(3))])
+    with pytest.raises(InputError, match="columns"):
+        task.set_pairs([(np.zeros((3, nv + 1)), np.zeros(3))])
+    hard = ObstacleAvoidance([], RHO0, MU, hard=True)
+    with pytest.raises(InputError, match="hard"):
+        hard.set_pairs(pairs)
+
+
+@pytest.mark.parametrize("solver", ["reference", "qp"])
+def test_penetrating_at_start_is_finite(hand_setup, solver, caplog) -> None:
+    robot, q, p = hand_setup
+    obstacles = [Sphere(p, 0.08), Box(p + np.array([0, 0, -0.1]), [0.1, 0.1, 0.1]),
+                 PointCloud(p + np.zeros((3, 3))), Plane((0, 0, 1), p[2] - 0.05)]
+    avoid = ObstacleAvoidance(obstacles, RHO0, MU, hard=solver == "qp")
+    ctrl = Controller(robot, [PoseTask("panda_hand", p + np.array([0.1, 0, 0]), None), avoid],
+                      solver=solver)
+    qdot = ctrl.step(q)
+    assert np.all(np.isfinite(qdot))
+    err = avoid.errors()
+    assert err["clearance"] < 0 and err["penetrating"] >= 1
+    assert math.isfinite(err["max_repulsive_speed"])
+    assert "overlap" in caplog.text
+    for term in ctrl.last_terms:
+        for arr in (getattr(term, "J", None), getattr(term, "xdot", None),
+                    getattr(term, "C", None), getattr(term, "lower", None)):
+            if arr is not None:
+                assert np.all(np.isfinite(arr))
+
+
+def test_empty_and_nan_clouds_never_give_nan(hand_setup) -> None:
+    robot, q, p = hand_setup
+    cloud = PointCloud(np.zeros((0, 3)), on_invalid="drop")
+    avoid = ObstacleAvoidance([cloud], RHO0, MU)
+    ctrl = Controller(robot, [PoseTask("panda_hand", p, None), avoid])
+    assert np.all(np.isfinite(ctrl.step(q)))
+    assert avoid.errors()["empty_obstacles"] == 1
+    cloud.set_points(np.vstack([p + np.array([0.1, 0, 0]), [np.nan, 0, 0]]))
+    assert np.all(np.isfinite(ctrl.step(q)))
+    assert avoid.errors()["active_points"] >= 1
+    strict = PointCloud(p[None] + [0.1, 0, 0])
+    with pytest.raises(ObstacleError, match="NaN"):
+        strict.set_points([[np.nan, 0, 0]])
+
+
+def test_obstacles_moving_between_cycles(hand_setup) -> None:
+    robot, q, p = hand_setup
+    s = Sphere(p + np.array([1.0, 0, 0]), 0.05)
+    avoid = ObstacleAvoidance([s], RHO0, MU)
+    avoid.bind(robot)
+    avoid.terms(robot, q, 0.0, 0.01)
+    assert avoid.errors()["active_points"] == 0
+    s.set_pose(p + np.array([0.15, 0, 0]))
+    avoid.terms(robot, q, 0.01, 0.01)
+    assert avoid.errors()["active_points"] > 0
+    avoid.add_obstacle(Sphere(p + np.array([0, 0.15, 0]), 0.05))
+    avoid.terms(robot, q, 0.02, 0.01)
+    assert set(avoid.points.obstacle_indices.tolist()) == {0, 1}
+
+
+def test_geometry_options(panda, boom) -> None:
+    q = panda.neutral()
+    panda.update(q)
+    p, _ = panda.frame_pose(q, "panda_hand")
+    task = ObstacleAvoidance([Sphere(p + np.array([0.15, 0, 0]), 0.05)], RHO0, MU,
+                             geometry={"source": "fitted", "fit": "joints", "radius": 0.06})
+    task.bind(panda)
+    assert task.geometry is not None and task.geometry.source == "fitted"
+    geom = RobotGeometry(panda)
+    geom.exclude("panda_hand", "panda_leftfinger", "panda_rightfinger")
+    task = ObstacleAvoidance([Sphere(p + np.array([0.15, 0, 0]), 0.05)], RHO0, MU, geometry=geom)
+    task.bind(panda)
+    task.terms(panda, q, 0.0, 0.01)
+    assert not {"panda_hand", "panda_leftfinger"} & set(task.points.links)
+    with pytest.raises(InputError, match="built for robot"):
+        ObstacleAvoidance([], RHO0, MU, geometry=geom).bind(boom)
+
+
+def test_closed_loop_qp_damper_keeps_clear_of_a_sphere(panda) -> None:
+    """Drive the hand at a sphere below it: the QP's velocity damper holds the clearance
+    near rho_s (first order; a few mm of second-order drift at most); the reference law
+    stays finite (Eq. 3.18 lets the primary task win, so it may touch)."""
+    q0 = panda.neutral()
+    panda.update(q0)
+    p, _ = panda.frame_pose(q0, "panda_hand")
+    for solver in ("qp", "reference"):
+        sphere = Sphere(p + np.array([0.03, 0.0, -0.30]), 0.05)
+        avoid = ObstacleAvoidance([sphere], 0.15, 2e-4, hard=solver == "qp", rho_s=0.02, xi=0.3)
+        pose = PoseTask("panda_hand", p + np.array([0.0, 0.0, -0.45]), None, kv=2.0, v_max=0.3)
+        ctrl = Controller(panda, [pose, avoid], solver=solver, dt=0.01)
+        res = taskqp.simulate(ctrl, q0, 2.0, 0.01)
+        assert np.all(np.isfinite(res.log["qdot"]))
+        assert res.log["clearance"][0] > 0.1
+        if solver == "qp":
+            assert res.metrics["min_clearance"] >= 0.015
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"rho0": 0.0}, "rho0"),
+        ({"mu": -1.0}, "mu"),
+        ({"form": "plane"}, "form"),
+        ({"rho_s": 0.5}, "rho_s"),
+        ({"xi": 0.0}, "xi"),
+        ({"capacity": -1}, "capacity"),
+        ({"rho_min": 0.5}, "rho_min"),
+        ({"per": "joint"}, "per"),
+        ({"geometry": "capsules"}, "geometry"),
+        ({"obstacles": ["sphere"]}, "obstacles"),
+        ({"obstacles": 3}, "obstacles"),
+    ],
+)
+def test_bad_arguments(kwargs, match) -> None:
+    args = {"obstacles": [], "rho0": RHO0, "mu": MU} | kwargs
+    with pytest.raises(InputError, match=match):
+        ObstacleAvoidance(**args)
