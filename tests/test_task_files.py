@@ -64,3 +64,25 @@ def test_task_file_runs_as_script() -> None:
         capture_output=True, text=True, check=True, timeout=120,
     ).stdout
     assert "cycle_us_median" in json.loads(out)
+
+
+def _without_avoidance(scen: taskqp.Scenario) -> int:
+    """Turn every avoidance task into a pure clearance monitor (no repulsion, no damper)."""
+    count = 0
+    for task in scen.tasks:
+        if isinstance(task, taskqp.ObstacleAvoidance):
+            task.mu = 0.0
+            task.hard = False
+            count += 1
+    return count
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_avoidance_scenes_collide_without_avoidance(factory, solver: str) -> None:
+    """The same scene with the avoidance switched off collides: the margin means something."""
+    scen = factory()
+    if scen.clearance_margin is None:
+        pytest.skip(f"{scen.name} has no avoidance task")
+    assert _without_avoidance(scen) > 0
+    m = scen.run(solver).metrics
+    assert m["min_clearance"] is not None and m["min_clearance"] < 0.0, m
