@@ -1,4 +1,6 @@
-"""Command line: ``taskqp run FILE [--solver reference|qp] [--dt S] [--duration S] [--json]``.
+"""Command line: ``taskqp run FILE``, ``taskqp design PATTERN`` (and, below, compare/bench).
+
+``taskqp run FILE [--solver reference|qp] [--dt S] [--duration S] [--json]``.
 
 ``--json`` prints exactly one JSON object (the run metrics) on stdout; the
 default is a readable table. Errors defined by taskqp are printed as one line
@@ -95,12 +97,19 @@ def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args_list = sys.argv[1:] if argv is None else list(argv)
+    if args_list[:1] == ["design"]:  # its own argument parser
+        from .design import design_main
+
+        return design_main(args_list[1:])
     parser = argparse.ArgumentParser(prog="taskqp", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("design", add_help=False,
+                   help="optimise a DH robot's structure for a drilling pattern (taskqp design -h)")
     run = sub.add_parser("run", help="run a task definition file headless and print its metrics")
     run.add_argument("file", help="a task definition file (tasks/*.py)")
     _add_run_options(run)
-    args = parser.parse_args(None if argv is None else list(argv))
+    args = parser.parse_args(args_list)
     try:
         if args.command == "run":
             from .scenario import load_scenario

@@ -1,0 +1,554 @@
+"""Drilling patterns: the holes a drill boom must reach, as data.
+
+A :class:`DrillPattern` is a list of :class:`Hole` s, each a collar point
+(where the drill bit touches the rock, world frame, m) and a drilling
+direction (unit vector, the tool's z axis), optionally a full tool
+orientation. ``orientation`` says what the holes ask of the tool:
+
+- ``"direction"`` — position and drilling direction; the roll of the tool
+  about the drilling axis is free (a 5-D requirement per hole);
+- ``"full"`` — position and the full tool orientation (6-D), the rotation
+  given per hole (a quaternion, or the direction plus a roll angle);
+- ``"position"`` — the collar point only (3-D).
+
+Tool convention (the drill boom's, ``robots/drill_boom.toml``): tool z is the
+drilling direction (into the rock), tool x points "down" — world −z made
+orthogonal to z — turned by the hole's ``roll`` about z, tool y = z × x.
+
+Pattern files are TOML; the format is documented in the header of
+``robots/patterns/tunnel_5x5.toml``. :func:`load_pattern` reads a path or
+the name of a shipped pattern, :func:`write_pattern` writes one,
+:func:`tunnel_pattern` generates the shipped tunnel-face patterns (cut,
+stoping holes, contour holes with look-out, lifters).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InputError
+from .validation import as_array, as_float, as_quaternion, as_vector
+
+__all__ = [
+    "ORIENTATIONS",
+    "DrillPattern",
+    "Hole",
+    "hole_rotation",
+    "load_pattern",
+    "lookout_direction",
+    "pattern_names",
+    "patterns_dir",
+    "tunnel_pattern",
+    "write_pattern",
+]
+
+Orientation = Literal["direction", "full", "position"]
+ORIENTATIONS: tuple[str, ...] = ("direction", "full", "position")
+
+_DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr = np.array(arr, dtype=np.float64)
+    arr.setflags(write=False)
+    return arr
+
+
+def hole_rotation(direction: Any, roll: float = 0.0) -> np.ndarray:
+    """The tool rotation (3x3, columns = tool x, y, z in world axes) for a hole.
+
+    z = ``direction`` (normalised), x = world down made orthogonal to z and
+    turned by ``roll`` (rad) about z, y = z × x. When the direction is
+    (nearly) vertical, world +x takes the place of "down".
+    """
+    d = as_vector("direction", direction, 3)
+    norm = float(np.linalg.norm(d))
+    if norm < 1e-12:
+        raise InputError("direction: must be a non-zero vector")
+    z = d / norm
+    ref = _DOWN if abs(float(z @ _DOWN)) < 1.0 - 1e-9 else np.array([1.0, 0.0, 0.0])
+    x0 = ref - (ref @ z) * z
+    x0 /= np.linalg.norm(x0)
+    y0 = np.cross(z, x0)
+    r = as_float("roll", roll)
+    x = math.cos(r) * x0 + math.sin(r) * y0
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def lookout_direction(yaw: float, pitch: float) -> np.ndarray:
+    """Drilling direction with look-out angles (rad) from the tunnel axis +x.
+
+    ``yaw`` turns it towards +y (left), ``pitch`` towards +z (up):
+    direction ∝ (1, tan(yaw), tan(pitch)), normalised. Both must be within
+    ±80° (a drilling direction has a forward component).
+    """
+    yaw = as_float("lookout yaw", yaw)
+    pitch = as_float("lookout pitch", pitch)
+    limit = math.radians(80.0)
+    if abs(yaw) > limit or abs(pitch) > limit:
+        raise InputError(f"lookout: angles must be within ±80 deg, got ({yaw}, {pitch}) rad")
+    d = np.array([1.0, math.tan(yaw), math.tan(pitch)])
+    return d / np.linalg.norm(d)
+
+
+@dataclass(frozen=True, eq=False)
+class Hole:
+    """One hole: collar ``position`` (3,) m in the world, unit ``direction`` (3,).
+
+    ``rotation`` (3x3) is the full tool orientation asked for (its z column
+    is ``direction``), or None when only the direction is given. ``kind`` is
+    free text ("cut", "stoping", "contour", "lifter", ...).
+    """
+
+    name: str
+    position: np.ndarray
+    direction: np.ndarray
+    rotation: np.ndarray | None = None
+    kind: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError(f"hole name must be a non-empty string, got {self.name!r}")
+        where = f"hole {self.name!r}"
+        if not isinstance(self.kind, str):
+            raise InputError(f"{where}: kind must be a string")
+        object.__setattr__(
+            self, "position", _frozen(as_vector(f"{where}: position", self.position, 3))
+        )
+        d = as_vector(f"{where}: direction", self.direction, 3)
+        norm = float(np.linalg.norm(d))
+        if norm < 1e-12:
+            raise InputError(f"{where}: direction must be a non-zero vector")
+        object.__setattr__(self, "direction", _frozen(d / norm))
+        if self.rotation is not None:
+            R = as_array(f"{where}: rotation", self.rotation, (3, 3))
+            if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+                raise InputError(f"{where}: rotation must be a proper rotation matrix")
+            if float(R[:, 2] @ self.direction) < 1.0 - 1e-6:
+                raise InputError(f"{where}: the rotation's z axis must be the drilling direction")
+            U, _, Vt = np.linalg.svd(R)  # re-orthonormalise within the tolerance
+            object.__setattr__(self, "rotation", _frozen(U @ Vt))
+
+
+@dataclass(frozen=True, eq=False)
+class DrillPattern:
+    """A named list of holes and what they ask of the tool (``orientation``).
+
+    ``profile`` (k, 2) is an optional polyline (y, z) in m of the tunnel
+    contour on the face, used for plots only.
+    """
+
+    name: str
+    holes: tuple[Hole, ...]
+    orientation: Orientation = "direction"
+    description: str = ""
+    profile: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError(f"pattern name must be a non-empty string, got {self.name!r}")
+        holes = tuple(self.holes)
+        if not holes:
+            raise InputError(f"pattern {self.name!r}: has no holes")
+        for h in holes:
+            if not isinstance(h, Hole):
+                raise InputError(f"pattern {self.name!r}: holes must be Hole, got {h!r}")
+        names = [h.name for h in holes]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InputError(f"pattern {self.name!r}: duplicate hole names {dup}")
+        object.__setattr__(self, "holes", holes)
+        if self.orientation not in ORIENTATIONS:
+            raise InputError(
+                f"pattern {self.name!r}: orientation must be one of {ORIENTATIONS}, "
+                f"got {self.orientation!r}"
+            )
+        if self.orientation == "full":
+            missing = [h.name for h in holes if h.rotation is None]
+            if missing:
+                raise InputError(
+                    f"pattern {self.name!r}: orientation 'full' needs a rotation for every "
+                    f"hole; missing for {missing[:5]}"
+                )
+        if self.profile is not None:
+            prof = as_array(f"pattern {self.name!r}: profile", self.profile, (None, 2))
+            object.__setattr__(self, "profile", _frozen(prof))
+
+    def __len__(self) -> int:
+        return len(self.holes)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(H, 3) collar points, m."""
+        return np.array([h.position for h in self.holes])
+
+    @property
+    def directions(self) -> np.ndarray:
+        """(H, 3) unit drilling directions."""
+        return np.array([h.direction for h in self.holes])
+
+    @property
+    def rotations(self) -> np.ndarray:
+        """(H, 3, 3) tool rotations (``hole_rotation(direction)`` where none is given)."""
+        return np.array(
+            [h.rotation if h.rotation is not None else hole_rotation(h.direction)
+             for h in self.holes]
+        )
+
+    def with_orientation(self, orientation: str) -> DrillPattern:
+        """The same holes asking for ``orientation`` (missing rotations: roll 0)."""
+        holes = self.holes
+        if orientation == "full":
+            holes = tuple(
+                h if h.rotation is not None
+                else Hole(h.name, h.position, h.direction, hole_rotation(h.direction), h.kind)
+                for h in holes
+            )
+        return DrillPattern(self.name, holes, orientation,  # type: ignore[arg-type]
+                            self.description, self.profile)
+
+    def translated(self, offset: Any) -> DrillPattern:
+        """The pattern moved by ``offset`` (3,) m (e.g. a face further away)."""
+        off = as_vector("offset", offset, 3)
+        holes = tuple(
+            Hole(h.name, h.position + off, h.direction, h.rotation, h.kind) for h in self.holes
+        )
+        prof = self.profile
+        if prof is not None:
+            prof = prof + off[1:]
+        return DrillPattern(self.name, holes, self.orientation, self.description, prof)
+
+
+# ----------------------------------------------------------------------------
+# Files
+# ----------------------------------------------------------------------------
+
+_TOP_KEYS = {"name", "description", "angle_unit", "orientation", "face", "holes"}
+_FACE_KEYS = {"profile"}
+_HOLE_KEYS = {"name", "kind", "position", "direction", "lookout", "roll", "quaternion"}
+
+
+def patterns_dir() -> Path:
+    """The folder of the drilling patterns shipped with taskqp (``robots/patterns``)."""
+    from .robot import robots_dir
+
+    return robots_dir() / "patterns"
+
+
+def pattern_names() -> list[str]:
+    """Names of the shipped patterns (file stems in :func:`patterns_dir`)."""
+    folder = patterns_dir()
+    return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
+
+
+def _num(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise InputError(f"{where}: must be finite, got {x}")
+    return x
+
+
+def _nums(where: str, value: Any, size: int) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != size:
+        raise InputError(f"{where}: expected a list of {size} numbers, got {value!r}")
+    return np.array([_num(f"{where}[{k}]", v) for k, v in enumerate(value)])
+
+
+def _str(where: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise InputError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _keys(where: str, data: Any, allowed: set[str], required: Sequence[str] = ()) -> None:
+    if not isinstance(data, dict):
+        raise InputError(f"{where}: expected a table")
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InputError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise InputError(f"{where}: missing required key(s) {missing}")
+
+
+def _read_hole(k: int, data: Any, scale: float) -> Hole:
+    where = f"holes[{k}]"
+    if isinstance(data, dict) and isinstance(data.get("name"), str):
+        where = f"holes[{k}] ({data['name']!r})"
+    _keys(where, data, _HOLE_KEYS, ("position",))
+    name = _str(f"{where}.name", data.get("name", f"H{k + 1:02d}"))
+    kind = _str(f"{where}.kind", data.get("kind", ""))
+    position = _nums(f"{where}.position", data["position"], 3)
+    given = [key for key in ("direction", "lookout", "quaternion") if key in data]
+    if len(given) != 1:
+        raise InputError(
+            f"{where}: give exactly one of direction, lookout or quaternion, got {given}"
+        )
+    rotation = None
+    if "quaternion" in data:
+        if "roll" in data:
+            raise InputError(f"{where}: roll is implied by the quaternion; give one of them")
+        w, x, y, z = as_quaternion(f"{where}.quaternion", _nums(f"{where}.quaternion",
+                                                                 data["quaternion"], 4))
+        rotation = pin.Quaternion(w, x, y, z).toRotationMatrix()
+        direction = rotation[:, 2]
+    elif "lookout" in data:
+        yaw, pitch = _nums(f"{where}.lookout", data["lookout"], 2) * scale
+        direction = lookout_direction(yaw, pitch)
+    else:
+        direction = _nums(f"{where}.direction", data["direction"], 3)
+        if np.linalg.norm(direction) < 1e-12:
+            raise InputError(f"{where}.direction: must be a non-zero vector")
+    if "roll" in data:
+        rotation = hole_rotation(direction, _num(f"{where}.roll", data["roll"]) * scale)
+    return Hole(name, position, direction, rotation, kind)
+
+
+def _parse(data: dict[str, Any], default_name: str) -> DrillPattern:
+    _keys("top level", data, _TOP_KEYS, ("holes",))
+    unit = _str("angle_unit", data.get("angle_unit", "rad"))
+    if unit not in ("rad", "deg"):
+        raise InputError(f"angle_unit: must be 'rad' or 'deg', got {unit!r}")
+    scale = math.pi / 180.0 if unit == "deg" else 1.0
+    name = _str("name", data.get("name", default_name))
+    description = _str("description", data.get("description", ""))
+    orientation = _str("orientation", data.get("orientation", "direction"))
+    if orientation not in ORIENTATIONS:
+        raise InputError(f"orientation: must be one of {ORIENTATIONS}, got {orientation!r}")
+    profile = None
+    if "face" in data:
+        _keys("face", data["face"], _FACE_KEYS)
+        if "profile" in data["face"]:
+            rows = data["face"]["profile"]
+            if not isinstance(rows, list) or len(rows) < 2:
+                raise InputError("face.profile: expected a list of at least two [y, z] points")
+            profile = np.array([_nums(f"face.profile[{i}]", r, 2) for i, r in enumerate(rows)])
+    rows = data["holes"]
+    if not isinstance(rows, list) or not rows:
+        raise InputError("holes: expected at least one [[holes]] table")
+    holes = tuple(_read_hole(k, row, scale) for k, row in enumerate(rows))
+    if orientation == "full":
+        holes = tuple(
+            h if h.rotation is not None
+            else Hole(h.name, h.position, h.direction, hole_rotation(h.direction), h.kind)
+            for h in holes
+        )
+    return DrillPattern(name, holes, orientation, description, profile)  # type: ignore[arg-type]
+
+
+def load_pattern(spec: str | Path) -> DrillPattern:
+    """Read a drilling pattern: a TOML file path, or the name of a shipped pattern.
+
+    Raises :class:`InputError` naming the file and the problem (missing file,
+    TOML syntax, unknown or missing keys, wrong types, zero directions, no
+    holes, duplicate hole names).
+    """
+    if not isinstance(spec, str | Path):
+        raise InputError(f"pattern: expected a name or a path, got {type(spec).__name__}")
+    path = Path(spec)
+    if not path.suffix and not path.exists():
+        shipped = patterns_dir() / f"{spec}.toml"
+        if not shipped.is_file():
+            raise InputError(
+                f"pattern {str(spec)!r}: no such file and no shipped pattern of that name "
+                f"(shipped: {', '.join(pattern_names()) or 'none'})"
+            )
+        path = shipped
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"pattern file {str(path)!r} does not exist") from None
+    except OSError as exc:
+        raise InputError(f"pattern file {str(path)!r} cannot be read: {exc}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(f"pattern file {str(path)!r}: not valid TOML: {exc}") from None
+    try:
+        return _parse(data, path.stem)
+    except InputError as exc:
+        raise InputError(f"pattern file {str(path)!r}: {exc}") from None
+
+
+def _f(x: float) -> str:
+    return repr(float(x))
+
+
+def _vec(v: Iterable[float], digits: int | None = None) -> str:
+    vals = [float(x) for x in v]
+    if digits is not None:
+        vals = [round(x, digits) + 0.0 for x in vals]
+    return "[" + ", ".join(_f(x) for x in vals) + "]"
+
+
+def write_pattern(
+    pattern: DrillPattern,
+    path: str | Path,
+    *,
+    header: str = "",
+    lookout: bool = False,
+    digits: int | None = None,
+) -> Path:
+    """Write ``pattern`` as a TOML file :func:`load_pattern` reads back.
+
+    Holes with a full rotation are written as quaternions (w, x, y, z);
+    the others as ``direction`` vectors, or with ``lookout=True`` as look-out
+    angles in degrees (holes drilling forward, direction x > 0).
+    ``digits`` rounds positions (m) and look-out angles (deg) to that many
+    decimals (None: full precision). ``header`` is written as comment lines
+    at the top. Returns the path.
+    """
+    if not isinstance(pattern, DrillPattern):
+        raise InputError(f"write_pattern expects a DrillPattern, got {type(pattern).__name__}")
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    if lines:
+        lines.append("")
+    lines += [
+        f"name = {json.dumps(pattern.name, ensure_ascii=False)}",
+        f"description = {json.dumps(pattern.description, ensure_ascii=False)}",
+    ]
+    if lookout:
+        lines.append('angle_unit = "deg"')
+    lines += [f'orientation = "{pattern.orientation}"', ""]
+    if pattern.profile is not None:
+        pts = ", ".join(_vec(p, 4 if digits is None else digits) for p in pattern.profile)
+        lines += ["[face]", f"profile = [{pts}]", ""]
+    for h in pattern.holes:
+        lines += ["[[holes]]", f"name = {json.dumps(h.name)}", f"kind = {json.dumps(h.kind)}",
+                  f"position = {_vec(h.position, digits)}"]
+        if h.rotation is not None:
+            x, y, z, w = pin.Quaternion(np.array(h.rotation)).coeffs()
+            lines.append(f"quaternion = {_vec([w, x, y, z])}")
+        elif lookout:
+            d = h.direction
+            if d[0] <= 0.0:
+                raise InputError(f"hole {h.name!r}: look-out angles need a forward direction")
+            angles = np.degrees([math.atan2(d[1], d[0]), math.atan2(d[2], d[0])])
+            lines.append(f"lookout = {_vec(angles, digits)}")
+        else:
+            lines.append(f"direction = {_vec(h.direction)}")
+        lines.append("")
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines), encoding="utf-8")
+    return out
+
+
+# ----------------------------------------------------------------------------
+# A generated tunnel face
+# ----------------------------------------------------------------------------
+
+
+def tunnel_profile(width: float, wall_height: float, height: float,
+                   n_arc: int = 24) -> np.ndarray:
+    """(k, 2) polyline (y, z) of a D-shaped tunnel contour, m, floor at z = 0.
+
+    Vertical walls at y = ±width/2 up to ``wall_height``, a circular roof arch
+    through the wall tops and the crown at ``height``.
+    """
+    half = width / 2.0
+    zc = (half * half + wall_height * wall_height - height * height) / (2 * (wall_height - height))
+    radius = height - zc
+    phi_top = math.atan2(half, wall_height - zc)
+    phis = np.linspace(phi_top, -phi_top, n_arc)
+    arch = np.column_stack([radius * np.sin(phis), zc + radius * np.cos(phis)])
+    return np.vstack([[[half, 0.0]], arch, [[-half, 0.0]]])
+
+
+def tunnel_pattern(
+    face_x: float = 7.0,
+    *,
+    width: float = 5.0,
+    wall_height: float = 3.5,
+    height: float = 5.0,
+    lookout: float = math.radians(3.0),
+    cut_center: tuple[float, float] = (0.0, 1.8),
+    name: str | None = None,
+) -> DrillPattern:
+    """A drilling pattern for a D-shaped tunnel face (the shipped patterns).
+
+    The face is the plane x = ``face_x`` (m), ``width`` × ``height`` (m),
+    vertical walls up to ``wall_height``. Holes, collared on the face:
+
+    - a parallel-hole cut at ``cut_center`` (y, z): one empty relief hole and
+      three sections of four charged holes at 0.15, 0.3√2 and 0.6 m from it,
+      all parallel to the tunnel axis +x;
+    - stoping (helper) holes on a 0.9 m grid, parallel to the axis;
+    - contour holes 0.15 m inside the walls and roof at about 0.6 m spacing,
+      looking out by ``lookout`` (rad) along the contour's outward normal;
+    - lifters 0.25 m above the floor looking down by ``lookout`` (the two
+      corner lifters also sideways).
+    """
+    face_x = as_float("face_x", face_x)
+    half = width / 2.0
+    inset = 0.15
+    cy, cz = cut_center
+    holes: list[Hole] = []
+
+    def add(kind: str, prefix: str, y: float, z: float, direction: np.ndarray) -> None:
+        count = sum(1 for h in holes if h.kind == kind) + 1
+        holes.append(Hole(f"{prefix}{count:02d}", [face_x, y, z], direction, None, kind))
+
+    axis = np.array([1.0, 0.0, 0.0])
+    # cut
+    add("relief", "R", cy, cz, axis)
+    for r, angles in ((0.15, (0, 90, 180, 270)), (0.3 * math.sqrt(2), (45, 135, 225, 315)),
+                      (0.6, (0, 90, 180, 270))):
+        for a in angles:
+            t = math.radians(a)
+            add("cut", "C", cy + r * math.cos(t), cz + r * math.sin(t), axis)
+    # contour: walls then roof arch (offset inwards by the inset)
+    zc = (half * half + wall_height * wall_height - height * height) / (2 * (wall_height - height))
+    radius = height - zc
+    for side in (1.0, -1.0):
+        for z in (1.0, 1.65, 2.3, 2.95):
+            n = np.array([0.0, side, 0.0])
+            add("contour", "K", side * (half - inset), z,
+                math.cos(lookout) * axis + math.sin(lookout) * n)
+    phi_top = math.atan2(half, wall_height - zc)
+    n_roof = max(3, round((radius - inset) * 2 * phi_top / 0.6) + 1)
+    for phi in np.linspace(phi_top, -phi_top, n_roof):
+        n = np.array([0.0, math.sin(phi), math.cos(phi)])
+        y = (radius - inset) * math.sin(phi)
+        z = zc + (radius - inset) * math.cos(phi)
+        add("contour", "K", y, z, math.cos(lookout) * axis + math.sin(lookout) * n)
+    # lifters
+    n_lift = 6
+    for k, y in enumerate(np.linspace(-(half - inset), half - inset, n_lift)):
+        side = 0.0 if 0 < k < n_lift - 1 else math.copysign(1.0, y)
+        d = lookout_direction(lookout * side, -lookout)
+        add("lifter", "L", float(y), 0.25, d)
+    # stoping holes on a grid, clear of the cut, the contour and the lifters
+    contour_pts = [h.position[1:] for h in holes if h.kind in ("contour", "lifter")]
+    for z in np.arange(1.0, height, 0.9):
+        for y in 0.9 * np.arange(-math.floor(half / 0.9), math.floor(half / 0.9) + 1):
+            p = np.array([y, z])
+            if math.hypot(y - cy, z - cz) < 1.0:
+                continue
+            inside = (z <= wall_height and abs(y) <= half - 0.7) or (
+                z > wall_height and math.hypot(y, z - zc) <= radius - 0.7
+            )
+            if not inside or min(np.linalg.norm(p - c) for c in contour_pts) < 0.55:
+                continue
+            add("stoping", "S", float(y), float(z), axis)
+    profile = tunnel_profile(width, wall_height, height)
+    return DrillPattern(
+        name or f"tunnel_{width:g}x{height:g}",
+        tuple(holes),
+        "direction",
+        f"D-shaped tunnel face {width:g} m x {height:g} m at x = {face_x:g} m: parallel-hole "
+        f"cut, stoping holes, contour holes and lifters with {math.degrees(lookout):g} deg "
+        "look-out",
+        profile,
+    )
