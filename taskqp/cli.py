@@ -49,6 +49,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="write a self-contained HTML animation of the run")
     p.add_argument("--ghost", choices=("reference", "qp"), default=None,
                    help="also show this solver's run on the same task as a ghost robot")
+    p.add_argument("--realtime", type=float, default=None, metavar="FACTOR",
+                   help="live view: pace the simulation at FACTOR x real time (1 = real time)")
+    p.add_argument("--viz-wait", action="store_true",
+                   help="live view: wait for a browser to connect before running")
 
 
 def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
@@ -68,6 +72,8 @@ def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
             record=args.record,
             label=args.solver,
             announce=sys.stderr if args.json else sys.stdout,
+            realtime=args.realtime,
+            wait_for_browser=args.viz_wait,
         )
         if args.ghost is not None:
             ghost = factory().run(args.ghost, dt=args.dt, duration=args.duration)

@@ -1,0 +1,410 @@
+"""taskqp.viz: a real meshcat server, checked in a real headless Chromium.
+
+The browser tests screenshot the live page (served by the meshcat server
+the Viewer starts) and the recorded HTML file (file:// URL), and check
+pixel colours where the viewer's camera (``Viewer.camera.project``) says
+the robot's links and the obstacles are. They skip only when no Chromium
+binary is installed (Debian: ``apt-get install chromium chromium-driver``;
+``.ci/run`` does it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import taskqp
+from taskqp import viz
+
+ROOT = Path(__file__).resolve().parent.parent
+PLANAR_LINE = ROOT / "tasks" / "planar_line.py"
+W, H = 800, 600
+
+CHROMIUM = shutil.which("chromium") or viz.find_chromium()
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="no chromium binary found: install the Debian packages chromium and "
+    "chromium-driver (.ci/run does) to run the headless-browser tests",
+)
+
+
+# ----------------------------------------------------------------- helpers
+def _png(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as img:
+        return np.asarray(img.convert("RGB"), dtype=int)
+
+
+def _is_blue(px: np.ndarray) -> np.ndarray:  # the robot (viz.ROBOT_COLOR, shaded)
+    r, g, b = px[..., 0], px[..., 1], px[..., 2]
+    return (b > r + 45) & (b > g + 15)
+
+
+def _is_red(px: np.ndarray) -> np.ndarray:  # obstacles (viz.OBSTACLE_COLOR)
+    r, g, b = px[..., 0], px[..., 1], px[..., 2]
+    return (r > g + 60) & (r > b + 60)
+
+
+def _is_green(px: np.ndarray) -> np.ndarray:
+    r, g, b = px[..., 0], px[..., 1], px[..., 2]
+    return (g > r + 50) & (g > b + 40)
+
+
+def _is_orange(px: np.ndarray) -> np.ndarray:  # the translucent ghost over the floor
+    r, g, b = px[..., 0], px[..., 1], px[..., 2]
+    return (r > b + 35) & (g > b + 10) & (r >= g)
+
+
+def _fraction(img: np.ndarray, xy: np.ndarray, pred, half: int = 4) -> float:
+    """Fraction of pixels within ``half`` px of xy that satisfy ``pred``."""
+    x, y = (round(float(c)) for c in xy)
+    assert half <= x < W - half and half <= y < H - half, f"point {x, y} is off screen"
+    return float(pred(img[y - half: y + half + 1, x - half: x + half + 1]).mean())
+
+
+def _link_midpoints(robot: taskqp.Robot, q: np.ndarray) -> np.ndarray:
+    """World midpoints of the DH link capsules at q."""
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, q)
+    out = []
+    for cap in robot.capsules:
+        M = data.oMi[robot.model.getJointId(cap.joint)]
+        out.append(M.act(0.5 * (np.asarray(cap.p0) + np.asarray(cap.p1))))
+    return np.asarray(out)
+
+
+def _server_children(pid: int | None = None) -> list[int]:
+    """meshcat server processes whose parent is ``pid`` (default: this process)."""
+    pid = os.getpid() if pid is None else pid
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ")
+            status = Path(f"/proc/{entry}/status").read_text()
+        except OSError:
+            continue
+        ppid = int(status.split("PPid:")[1].split()[0])
+        state = status.split("State:")[1].split()[0]
+        if b"meshcat.servers.zmqserver" in cmd and ppid == pid and state != "Z":
+            found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return status.split("State:")[1].split()[0] != "Z"
+
+
+def _scene(box_color=(0.1, 0.75, 0.2)):
+    """The planar 5-link line task plus a red ball and a green box near the line."""
+    scen = taskqp.load_scenario(PLANAR_LINE)()
+    ball = taskqp.Sphere([0.75, 0.20, 0.0], 0.07, name="ball")
+    box = taskqp.Box([0.25, -0.45, 0.0], [0.16, 0.12, 0.10], name="crate")
+    box.color = box_color  # viz reads an optional colour attribute
+    scen.tasks.append(taskqp.ObstacleAvoidance([ball, box], rho0=0.15, mu=0.0005))
+    return scen, ball, box
+
+
+# ------------------------------------------------------------ browser tests
+@needs_chromium
+@pytest.mark.browser
+def test_live_page_draws_robot_and_obstacles_where_the_camera_says(tmp_path):
+    scen, ball, box = _scene()
+    robot = scen.robot
+    ctrl = scen.controller("reference")
+    viewer = viz.Viewer(label="reference", announce=None)
+    try:
+        assert viewer.url and viewer.url.startswith("http://")
+        assert viewer.server_pid is not None and _alive(viewer.server_pid)
+        viewer.start(ctrl, scen.q0)
+        shot = viz.screenshot(viewer.url, tmp_path / "live0.png", width=W, height=H)
+        img = _png(shot)
+        cam = viewer.camera
+        mids = cam.project(_link_midpoints(robot, scen.q0), W, H)
+        for i, xy in enumerate(mids):
+            assert _fraction(img, xy, _is_blue) > 0.5, f"link {i} not drawn at {xy}"
+        assert _fraction(img, cam.project(ball.position, W, H)[0], _is_red) > 0.8
+        assert _fraction(img, cam.project(box.position, W, H)[0], _is_green) > 0.8
+        # a background pixel far from everything is neither robot nor obstacle
+        corner = img[5:25, 5:25]
+        assert not _is_blue(corner).any() and not _is_red(corner).any()
+
+        # the robot moves: one simulated second later it is drawn at the new place
+        q = scen.q0.copy()
+        for k in range(100):
+            t = k * scen.dt
+            for cb in scen.callbacks:
+                cb(t, q)
+            qdot = ctrl.step(q, t)
+            viewer.update(t, q, qdot, ctrl)
+            q = robot.integrate(q, qdot, scen.dt)
+        time.sleep(viewer.period)  # past the wall-clock throttle
+        t = 100 * scen.dt
+        qdot = ctrl.step(q, t)
+        viewer.update(t, q, qdot, ctrl)
+        assert viewer.shown_t == pytest.approx(t)
+        assert any("/taskqp/avoidance/" in p for p in viewer.scene_paths())
+        img = _png(viz.screenshot(viewer.url, tmp_path / "live1.png", width=W, height=H))
+        for i, xy in enumerate(cam.project(_link_midpoints(robot, q), W, H)):
+            assert _fraction(img, xy, _is_blue) > 0.5, f"moved link {i} not drawn at {xy}"
+    finally:
+        viewer.finish()
+    assert not _server_children()
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_recording_is_a_self_contained_animation(tmp_path):
+    scen, ball, _ = _scene()
+    out = tmp_path / "run.html"
+    viewer = viz.Viewer(live=False, record=out, label="reference", announce=None)
+    res = scen.run("reference", duration=3.0, viewer=viewer)
+    assert viewer.server_pid is None  # recording needs no server
+    assert viewer.frames_recorded == 90  # 30 Hz over 3 s of simulated time
+    html = out.read_text(encoding="utf-8")
+    assert "MeshCat.Viewer" in html and "<script src" not in html
+    assert "http://" not in html.split("<script>")[0]
+    cam = viewer.camera
+    q_end = res.log["q"][-1]
+    q_start = scen.q0
+    end = _png(viz.screenshot(f"{out}#t=end", tmp_path / "end.png", width=W, height=H))
+    start = _png(viz.screenshot(f"{out}#t=0", tmp_path / "start.png", width=W, height=H))
+    for i, xy in enumerate(cam.project(_link_midpoints(scen.robot, q_end), W, H)):
+        assert _fraction(end, xy, _is_blue) > 0.5, f"final link {i} not at {xy}"
+    for i, xy in enumerate(cam.project(_link_midpoints(scen.robot, q_start), W, H)):
+        assert _fraction(start, xy, _is_blue) > 0.5, f"initial link {i} not at {xy}"
+    # the tool moved: where it ended up is empty at t = 0
+    tool_end = cam.project(scen.robot.frame_pose(q_end, "tool")[0], W, H)[0]
+    assert _fraction(start, tool_end, _is_blue, half=2) < 0.2
+    for img in (start, end):
+        assert _fraction(img, cam.project(ball.position, W, H)[0], _is_red) > 0.8
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_ghost_replays_another_run_in_sync(tmp_path):
+    scen, _, _ = _scene()
+    # the other run: the same task from a different start, as a ghost
+    other = taskqp.load_scenario(PLANAR_LINE)()
+    other.q0 = np.array([-0.3, 0.9, 0.6, 0.5, 0.4])
+    other.tasks[1].set_target(other.q0)
+    ghost = other.run("qp", duration=2.0)
+    out = tmp_path / "ghost.html"
+    viewer = viz.Viewer(live=False, record=out, label="reference", announce=None)
+    viewer.add_ghost(ghost.log, label="qp")
+    scen.run("reference", duration=2.0, viewer=viewer)
+    assert any(p.startswith("/taskqp/ghost/qp/") for p in viewer.scene_paths())
+    cam = viewer.camera
+    img = _png(viz.screenshot(f"{out}#t=0", tmp_path / "ghost0.png", width=W, height=H))
+    mids = cam.project(_link_midpoints(scen.robot, other.q0), W, H)
+    assert max(_fraction(img, xy, _is_orange) for xy in mids) > 0.5
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_cli_record_and_render(tmp_path):
+    out = tmp_path / "out.html"
+    proc = subprocess.run(
+        [sys.executable, "-m", "taskqp.cli", "run", str(PLANAR_LINE), "--record", str(out),
+         "--duration", "1"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert out.is_file() and out.stat().st_size > 100_000
+    assert "recording written" in proc.stdout
+    img = _png(viz.screenshot(f"{out}#t=end", tmp_path / "cli.png", width=W, height=H))
+    assert _is_blue(img).mean() > 0.01  # the robot is in the picture
+    # --json keeps stdout a single JSON object (the viewer talks on stderr)
+    proc = subprocess.run(
+        [sys.executable, "-m", "taskqp.cli", "run", str(PLANAR_LINE), "--record",
+         str(tmp_path / "two.html"), "--duration", "0.5", "--ghost", "qp", "--json"],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["cycles"] == 50
+    assert (tmp_path / "two.html").is_file()
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_wait_for_a_browser_then_pace_to_real_time(tmp_path):
+    scen = taskqp.load_scenario(PLANAR_LINE)()
+    viewer = viz.Viewer(announce=None, wait_for_browser=True, realtime=1.0)
+    out: dict[str, float] = {}
+
+    def run() -> None:
+        t0 = time.monotonic()
+        scen.run("reference", duration=1.0, viewer=viewer)
+        out["wall"] = time.monotonic() - t0
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    try:
+        time.sleep(0.5)
+        assert thread.is_alive() and viewer.frames_drawn == 1  # the first frame, then waiting
+        img = _png(viz.screenshot(viewer.url, tmp_path / "wait.png", width=W, height=H))
+        assert _is_blue(img).mean() > 0.01
+    finally:
+        thread.join(60)
+    assert out["wall"] >= 1.0  # one simulated second took at least a second
+    assert viewer.frames_drawn > 10  # drawn at the display rate while it ran
+
+
+# --------------------------------------------------- server lifetime tests
+@pytest.mark.browser
+def test_server_stopped_after_finish_and_after_an_exception():
+    scen = taskqp.load_scenario(PLANAR_LINE)()
+    viewer = viz.Viewer(announce=None)
+    pid = viewer.server_pid
+    assert pid is not None and _alive(pid)
+    scen.run("reference", duration=0.3, viewer=viewer)
+    assert not _alive(pid)
+
+    def boom(t, q):
+        if t >= 0.2:
+            raise RuntimeError("callback failed")
+
+    viewer = viz.Viewer(announce=None)
+    pid = viewer.server_pid
+    ctrl = scen.controller("reference")
+    with pytest.raises(RuntimeError, match="callback failed"):
+        taskqp.simulate(ctrl, scen.q0, 1.0, scen.dt, [*scen.callbacks, boom], viewer=viewer)
+    assert not _alive(pid)
+    viewer.finish()  # idempotent
+    assert not _server_children()
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_server_stopped_on_ctrl_c_and_when_the_parent_is_killed():
+    cmd = [sys.executable, "-m", "taskqp.cli", "run", str(PLANAR_LINE), "--viz",
+           "--duration", "100000"]
+    for how in (signal.SIGINT, signal.SIGKILL):
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            line = proc.stdout.readline()
+            assert "http://" in line, line
+            deadline = time.monotonic() + 10
+            servers = _server_children(proc.pid)
+            while not servers and time.monotonic() < deadline:
+                time.sleep(0.05)
+                servers = _server_children(proc.pid)
+            assert servers, "no meshcat server child found"
+            time.sleep(0.3)  # the run is going
+            proc.send_signal(how)
+            proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            proc.stdout.close()
+            proc.stderr.close()
+        deadline = time.monotonic() + 10
+        while any(_alive(s) for s in servers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(_alive(s) for s in servers), f"server left running after {how!r}"
+
+
+@pytest.mark.browser
+def test_attach_to_a_running_server_and_leave_it_running():
+    owner = viz.Viewer(announce=None)
+    try:
+        guest = viz.Viewer(zmq_url=owner.zmq_url, announce=None)
+        assert guest.server_pid is None and guest.url == owner.url
+        scen = taskqp.load_scenario(PLANAR_LINE)()
+        scen.run("reference", duration=0.3, viewer=guest)
+        assert _alive(owner.server_pid)
+    finally:
+        owner.finish()
+    with pytest.raises(viz.VizError, match="no meshcat server answered"):
+        viz.Viewer(zmq_url="tcp://127.0.0.1:5", announce=None, connect_timeout=0.5)
+
+
+# ----------------------------------------------------------- no browser
+def test_update_is_throttled_and_cheap_when_not_drawing():
+    scen = taskqp.load_scenario(PLANAR_LINE)()
+    viewer = viz.Viewer(live=False, record=None, announce=None, rate=10.0)
+    ctrl = scen.controller("reference")
+    viewer.start(ctrl, scen.q0)
+    q, qdot = scen.q0, np.zeros(scen.robot.nv)
+    viewer.update(0.0, q, qdot, ctrl)
+    t0 = time.perf_counter()
+    n = 20000
+    for _ in range(n):
+        viewer.update(0.05, q, qdot, ctrl)  # within the same 1/rate interval
+    per_call = (time.perf_counter() - t0) / n
+    assert per_call < 5e-6, f"{per_call * 1e6:.2f} µs per skipped update"
+    viewer.finish()
+
+
+def test_recorded_frames_follow_simulated_time(tmp_path):
+    scen = taskqp.load_scenario(PLANAR_LINE)()
+    out = tmp_path / "r.html"
+    viewer = viz.Viewer(live=False, record=out, announce=None, rate=20.0)
+    scen.run("reference", duration=1.0, viewer=viewer)
+    assert viewer.frames_recorded == 20
+    assert viewer.frames_drawn == 2  # the first and the final state (no live view)
+    assert out.stat().st_size > 100_000
+
+
+def test_viewer_draws_every_obstacle_kind(tmp_path):
+    robot = taskqp.load_robot("panda")
+    q0 = robot.neutral()
+    rng = np.random.default_rng(0)
+    cloud = taskqp.PointCloud(rng.uniform([0.6, -0.2, 0.0], [0.7, 0.2, 0.4], (300, 3)))
+    cloud.colors = rng.uniform(0, 1, (300, 3))
+    obstacles = [
+        taskqp.Sphere([0.5, 0.3, 0.3], 0.05),
+        taskqp.Box([0.5, -0.3, 0.1], [0.1, 0.1, 0.2]),
+        taskqp.Capsule([0.3, 0.4, 0.0], [0.3, 0.4, 0.3], 0.03),
+        taskqp.Cylinder([0.2, -0.4, 0.0], [0.2, -0.4, 0.2], 0.04),
+        taskqp.Plane([0.0, 0.0, -1.0], 0.0),
+        taskqp.ConvexMesh(rng.uniform(-0.05, 0.05, (20, 3)), position=[0.4, 0.0, 0.7]),
+        taskqp.Mesh([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], [[0, 1, 2]], position=[0.2, 0.2, 0.8]),
+        cloud,
+    ]
+    hand = taskqp.PoseTask("panda_hand", [0.4, 0.0, 0.5], [0.0, 1.0, 0.0, 0.0], kv=2.0, kw=2.0)
+    avoid = taskqp.ObstacleAvoidance(obstacles, rho0=0.1, mu=0.001)
+    ctrl = taskqp.Controller(robot, [hand, avoid, taskqp.PostureTask(q0, priority=1)])
+    viewer = viz.Viewer(live=False, record=tmp_path / "all.html", announce=None)
+
+    def move(t, q):
+        obstacles[0].set_pose([0.5, 0.3 - 0.1 * t, 0.3])
+        if t > 0.2:
+            cloud.set_points(np.asarray(cloud.points) + 0.001)
+
+    taskqp.simulate(ctrl, q0, 0.5, 0.01, move, viewer=viewer)
+    paths = viewer.scene_paths()
+    for i in range(len(obstacles)):
+        assert any(p.startswith(f"/taskqp/obstacles/{i}_") for p in paths), i
+    assert sum("/cloud_" in p for p in paths) > 1  # changed points are recorded as snapshots
+    assert sum(p.startswith("/taskqp/robot/") for p in paths) >= 8  # the Panda's meshes
+    assert any(p.startswith("/taskqp/goal/") for p in paths)
+
+
+def test_bad_arguments():
+    with pytest.raises(taskqp.InputError, match="rate"):
+        viz.Viewer(live=False, rate=0.0)
+    viewer = viz.Viewer(live=False, announce=None)
+    with pytest.raises(taskqp.InputError, match="add_ghost"):
+        viewer.add_ghost({"t": [0.0, 0.1], "q": np.zeros((3, 5))})
+    with pytest.raises(taskqp.InputError, match="add_ghost"):
+        viewer.add_ghost({"q": np.zeros((3, 5))})
+    scen = taskqp.load_scenario(PLANAR_LINE)()
+    viewer.add_ghost({"t": [0.0], "q": np.zeros((1, 3))})  # wrong nq for this robot
+    with pytest.raises(taskqp.InputError, match="nq"):
+        viewer.start(scen.controller("reference"), scen.q0)
