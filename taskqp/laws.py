@@ -517,8 +517,10 @@ def task_priority_law(
 ) -> np.ndarray:
     """Classical two-level task-priority law (Maciejewski & Klein; Chiaverini).
 
-    ``q̇ = J̃ ẋ + (J_O P)~ (ẋ_O − J_O J̃ ẋ)``, ``P = I − J̃ J``, where ``~`` is
-    :func:`damped_pinv` with the same ``damping`` for both inverses.
+    ``q̇ = J̃ ẋ + (J_O P)~ (ẋ_O − J_O J̃ ẋ)``, ``P = I − J⁺ J``, where ``~`` is
+    :func:`damped_pinv` with the same ``damping`` for both inverses and ``P``
+    the *exact* orthogonal projector onto the null space of ``J`` (the
+    singularity-robust form of Chiaverini 1997).
 
     ``J_goal`` (m, n), ``xdot_goal`` (m,), ``J_secondary`` (k, n) (or (n,)
     for one row), ``xdot_secondary`` (k,). Returns ``q̇`` (n,).
@@ -531,7 +533,12 @@ def task_priority_law(
     expense of the primary task. Undamped, the null space is taken from the
     SVD of ``J_goal`` (``(J_O P)⁺ = N (J_O N)⁺`` for an orthonormal
     null-space basis N), which avoids treating rounding noise in ``J_O P``
-    as rank. With damping > 0, ``P`` is not an exact projector.
+    as rank. The same basis is used with damping: the damped ``I − J̃ J`` is
+    not a projector (its eigenvalues along the task directions are
+    λ²/(σ² + λ²), not 0), and ``(J_O (I − J̃J))~`` amplifies those small
+    components by up to ~1/λ, which destroys the primary task in closed loop;
+    with the exact ``P`` the secondary term lies in null(J) and cannot
+    disturb it.
     """
     J = _matrix("J_goal", J_goal)
     m, n = J.shape
@@ -549,13 +556,8 @@ def task_priority_law(
     xo = xo.reshape(-1)
     lam = _scalar("damping", damping)
 
-    if lam > 0.0:
-        Jp = damped_pinv(J, lam)
-        qdot = Jp @ x
-        JoP = Jo - (Jo @ Jp) @ J  # J_O (I − J̃ J)
-        return qdot + _damped_apply(JoP, xo - Jo @ qdot, lam)
-
-    # damping 0: one SVD of J gives both J⁺ and an orthonormal null-space basis.
+    # One SVD of J gives the (damped) pseudo-inverse and an orthonormal basis N
+    # of the exact null space, P = N Nᵀ = I − J⁺J.
     if m == 0:
         r, Jp, N = 0, np.zeros((n, 0)), np.eye(n)
     else:
@@ -565,9 +567,11 @@ def task_priority_law(
             raise InputError("J_goal: SVD failed (NaN or inf in J_goal?)") from None
         tol = max(m, n) * _EPS * s[0] if s.size else 0.0
         r = int(np.count_nonzero(s > tol))
-        Jp = (Vt[:r].T / s[:r]) @ U[:, :r].T
+        gains = s[:r] / (s[:r] ** 2 + lam * lam)  # σ/(σ² + λ²): Eq. 3.6 in the SVD basis
+        Jp = (Vt[:r].T * gains) @ U[:, :r].T
         N = Vt[r:].T
     qdot = Jp @ x
     if r == n:
         return qdot
-    return qdot + N @ _damped_apply(Jo @ N, xo - Jo @ qdot, 0.0)
+    # (J_O P)~ = N (J_O N)~ for P = N Nᵀ: the secondary term lies in null(J) exactly
+    return qdot + N @ _damped_apply(Jo @ N, xo - Jo @ qdot, lam)

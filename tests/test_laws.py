@@ -502,14 +502,14 @@ def test_task_priority_damped_matches_formula(seed, lam):
     J1, x1 = rng.standard_normal((6, 8)), rng.standard_normal(6)
     J2, x2 = rng.standard_normal((3, 8)), rng.standard_normal(3)
     J1d = svd_damped_pinv(J1, lam)
-    P = np.eye(8) - J1d @ J1
+    P = np.eye(8) - np.linalg.pinv(J1) @ J1  # exact projector (singularity-robust form)
     expected = J1d @ x1 + svd_damped_pinv(J2 @ P, lam) @ (x2 - J2 @ J1d @ x1)
     got = laws.task_priority_law(J1, x1, J2, x2, lam)
-    # J_O P has a singular value much smaller than λ (P is not an exact
-    # projector), where σ/(σ²+λ²) has slope 1/λ²: rounding in forming J_O P
-    # (≈1e-16·‖J‖) is amplified by ~1/λ² in both computations (checked
-    # against exact rational arithmetic: the reference's error dominates).
-    np.testing.assert_allclose(got, expected, rtol=1e-8, atol=1e-10 + 1e-12 / lam**2)
+    # the test forms J2 P explicitly: its rounding (≈1e-16·‖J‖) in the zero
+    # singular direction is amplified by up to 1/λ² in σ/(σ²+λ²)
+    np.testing.assert_allclose(got, expected, rtol=1e-8, atol=1e-10 + 1e-14 / lam**2)
+    # the secondary term lies in null(J1): the primary velocity is J̃1 ẋ1's
+    np.testing.assert_allclose(J1 @ got, J1 @ (J1d @ x1), atol=1e-9)
 
 
 def test_task_priority_meets_secondary_where_eq_3_18_does_not():
