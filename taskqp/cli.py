@@ -104,14 +104,26 @@ def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = sys.argv[1:] if argv is None else list(argv)
-    if args_list[:1] == ["design"]:  # its own argument parser
+    if args_list[:1] == ["design"]:  # these have their own argument parsers
         from .design import design_main
 
         return design_main(args_list[1:])
+    if args_list[:1] == ["compare"]:
+        from .compare import compare_main
+
+        return compare_main(args_list[1:])
+    if args_list[:1] == ["bench"]:
+        from .bench import bench_main
+
+        return bench_main(args_list[1:])
     parser = argparse.ArgumentParser(prog="taskqp", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("design", add_help=False,
                    help="optimise a DH robot's structure for a drilling pattern (taskqp design -h)")
+    sub.add_parser("compare", add_help=False,
+                   help="run solvers and peers (pink, mink) on task files; write a report")
+    sub.add_parser("bench", add_help=False,
+                   help="per-cycle benchmark against pink and mink, plus scaling sweeps")
     run = sub.add_parser("run", help="run a task definition file headless and print its metrics")
     run.add_argument("file", help="a task definition file (tasks/*.py)")
     _add_run_options(run)

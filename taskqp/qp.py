@@ -135,7 +135,7 @@ Solver engineering
 * Joint limits are plain inequality rows ``I q̇``, not proxsuite box
   constraints (those looped forever in proxsuite 0.8.0, see NOTES.md).
 * Settings chosen for control (measured on the Panda problem of
-  ``comparisons/bench_qp.py``):
+  ``taskqp/bench_qp.py``):
 
   - ``eps_abs = 1e-7``, ``eps_rel = 0``: against an exact active-set
     solution (quadprog) q̇ is off by ≤ 3e-6 rad/s on the benchmark run

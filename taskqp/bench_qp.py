@@ -29,7 +29,7 @@ median and 99th percentile after a warm-up; the ratio is peer / taskqp.
 
 Usage::
 
-    python comparisons/bench_qp.py [--cycles 3000] [--dt 0.01] [--core N] [--json]
+    python -m taskqp.bench_qp [--cycles 3000] [--dt 0.01] [--core N] [--json]
                                    [--only taskqp,pink,mink] [--real-avoidance] [--profile]
 """
 

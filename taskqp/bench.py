@@ -1,0 +1,454 @@
+"""``taskqp bench``: per-cycle cost of the solvers and the peers, and how it scales.
+
+Four parts, all in one run on one pinned core (the machine is noisy: compare
+figures *within* one run — the ratios — not across runs):
+
+1. ``panda`` — the QP issue's benchmark (Franka Panda, pose task on a moving
+   target + posture + joint position and velocity limits; taskqp's QP mode,
+   with 10 synthetic and 10 real obstacle avoidance points, against
+   ``pink.solve_ik`` and ``mink.solve_ik`` with daqp and proxqp). One
+   implementation: :mod:`taskqp.bench_qp`, run through its own command line
+   with ``--json``.
+2. ``dof`` — cycle time against the number of joints: planar chains of 3 to
+   60 links, a position task on a moving target at the top priority, a
+   posture task below, joint limits; taskqp reference (Eq. 3.18), taskqp QP
+   (strict cascade), pink and mink (through :mod:`taskqp.peers`).
+3. ``points`` — cycle time against the number of obstacle avoidance points
+   (1 to 100) on the Panda: k points fixed on the links (exact k, no
+   distance query, so this is the law's/QP's own scaling), for Eq. 3.18
+   (one damped 3×n pseudo-inverse per point), the QP with the points as a
+   least-squares objective and the QP with them as hard damper rows.
+4. ``cloud`` — cycle time against point-cloud size (10³ to 10⁶ points, a
+   noisy wall in front of the Panda's hand): the full cycle of the QP with
+   hard avoidance, taskqp's distance query included (KD-tree, exact point
+   distances), with the cloud static and with the cloud replaced every cycle
+   (up to 10⁵ points), and pink's SelfCollisionBarrier on coal's OcTree of
+   the same points (mink has no point-cloud geom).
+
+``--json`` prints one JSON object (every figure and a description of the
+machine); ``--out DIR`` writes ``DIR/bench.json`` and the plot
+``DIR/bench.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import bench_qp
+from .controller import Controller
+from .errors import InputError, TaskqpError
+from .robot import Robot, load_robot
+from .tasks import JointLimits, PoseTask, PostureTask, Task
+from .terms import Constraint, Objective, Term
+
+__all__ = ["PARTS", "bench_cloud", "bench_dof", "bench_main", "bench_panda", "bench_points"]
+
+PARTS = ("panda", "dof", "points", "cloud")
+DOFS = (3, 5, 10, 20, 30, 45, 60)
+POINTS = (1, 2, 5, 10, 20, 50, 100)
+CLOUDS = (1_000, 10_000, 100_000, 1_000_000)
+
+
+def _stats(us: np.ndarray) -> dict[str, float]:
+    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
+            "mean_us": float(np.mean(us))}
+
+
+def _loop(ctrl: Any, q0: np.ndarray, cycles: int, warmup: int, dt: float,
+          before: Callable[[int, float], None] | None = None) -> dict[str, Any]:
+    """Closed loop; times ``ctrl.step`` (or the peer's own ``last_cycle_us``)."""
+    robot = ctrl.robot
+    q = q0.copy()
+    times = np.empty(cycles)
+    statuses: dict[str, int] = {}
+    perf = time.perf_counter
+    for k in range(cycles):
+        t = k * dt
+        if before is not None:
+            before(k, t)
+        t0 = perf()
+        qdot = ctrl.step(q, t)
+        el = (perf() - t0) * 1e6
+        times[k] = getattr(ctrl, "last_cycle_us", None) or el
+        st = ctrl.last_status
+        statuses[st] = statuses.get(st, 0) + 1
+        q = robot.integrate(q, qdot, dt)
+    out: dict[str, Any] = _stats(times[warmup:])
+    out["statuses"] = statuses
+    return out
+
+
+# ------------------------------------------------------------------ panda
+def bench_panda(cycles: int = 3000, warmup: int = 200, core: int | None = None,
+                real_avoidance: bool = True) -> dict[str, Any]:
+    """Part 1: the QP issue's Panda benchmark (its JSON report)."""
+    argv = ["--cycles", str(cycles), "--warmup", str(warmup), "--json"]
+    if core is not None:
+        argv += ["--core", str(core)]
+    if real_avoidance:
+        argv.append("--real-avoidance")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = bench_qp.main(argv)
+    if code:
+        raise InputError(f"bench_qp exited with {code}")
+    text = buf.getvalue().strip().splitlines()
+    return json.loads(text[-1])
+
+
+# -------------------------------------------------------------------- dof
+def _planar_setup(n: int, dt: float) -> tuple[Robot, list[Task], np.ndarray, Callable[..., Any]]:
+    robot = load_robot(f"planar:{n}")
+    k = np.arange(n)
+    q0 = 0.9 * np.pi / n * np.cos(0.7 * k) + 0.1  # a bent arm, away from the straight singularity
+    q0 = np.clip(q0, robot.lower + 0.1, robot.upper - 0.1)
+    p0, _ = robot.frame_pose(q0, robot.ee_frame)
+    pose = PoseTask(robot.ee_frame, p0, kv=10.0, name="tool")
+    posture = PostureTask(q0.copy(), gain=1.0, priority=1)
+    tasks: list[Task] = [pose, posture, JointLimits()]
+
+    def move(_k: int, t: float) -> None:
+        w = 2 * np.pi * 0.5
+        pose.set_target(p0 + 0.05 * np.array([np.sin(w * t), np.cos(w * t) - 1.0, 0.0]))
+
+    return robot, tasks, q0, move
+
+
+def _controllers(kind: str, robot: Robot, tasks: list[Task], dt: float) -> Any:
+    from .peers import MinkController, PinkController
+
+    if kind in ("reference", "qp"):
+        return Controller(robot, tasks, solver=kind, damping=0.01, dt=dt)
+    if kind == "pink":
+        return PinkController(robot, tasks, dt=dt, damping=0.01)
+    if kind == "mink":
+        return MinkController(robot, tasks, dt=dt, damping=0.01)
+    raise InputError(kind)
+
+
+def bench_dof(dofs: Sequence[int] = DOFS, cycles: int = 400, warmup: int = 50,
+              dt: float = 0.01, solvers: Sequence[str] = ("reference", "qp", "pink", "mink")
+              ) -> list[dict[str, Any]]:
+    """Part 2: cycle time against the number of joints (planar chains)."""
+    rows = []
+    for n in dofs:
+        for kind in solvers:
+            robot, tasks, q0, move = _planar_setup(n, dt)
+            row: dict[str, Any] = {"dof": n, "solver": kind}
+            try:
+                ctrl = _controllers(kind, robot, tasks, dt)
+                row.update(_loop(ctrl, q0, cycles, warmup, dt, move))
+            except TaskqpError as exc:
+                row["error"] = str(exc)
+            rows.append(row)
+    return rows
+
+
+# ----------------------------------------------------------------- points
+class SyntheticAvoidance(Task):
+    """k obstacle avoidance points fixed on the robot's links (no distance query).
+
+    Point i sits on the body of joint ``2 + i mod (njoints − 2)`` at an offset
+    drawn once; its collision-line direction nᵢ and distance ρᵢ ∈ (ρ_s, ρ₀)
+    are fixed. Each cycle: J_Oi from ``robot.point_jacobians``, the Eq. 3.17
+    repulsion as an avoidance objective (3 rows per point) and, with
+    ``hard=True``, the velocity damper rows nᵢᵀJ_Oi q̇ ≥ −ξ(ρᵢ − ρ_s)/(ρ₀ − ρ_s)
+    for the QP — the rows :class:`taskqp.ObstacleAvoidance` emits.
+    """
+
+    def __init__(self, k: int, *, hard: bool, rho0: float = 0.2, rho_s: float = 0.03,
+                 xi: float = 0.3, mu: float = 1e-4, seed: int = 0) -> None:
+        super().__init__(name="synthetic_avoidance", priority=0)
+        self.k, self.hard = int(k), bool(hard)
+        self.rho0, self.rho_s, self.xi, self.mu = rho0, rho_s, xi, mu
+        self.rng = np.random.default_rng(seed)
+
+    def bind(self, robot: Robot) -> None:
+        nj = robot.model.njoints
+        self.joint_ids = 2 + np.arange(self.k) % max(1, nj - 2)
+        self.offsets = self.rng.uniform(-0.05, 0.05, (self.k, 3))
+        n = self.rng.normal(size=(self.k, 3))
+        self.normals = n / np.linalg.norm(n, axis=1, keepdims=True)
+        self.rho = self.rng.uniform(self.rho_s + 0.02, self.rho0 - 0.01, self.k)
+
+    def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        from . import laws
+
+        oMi = robot.data.oMi
+        pts = np.array([oMi[int(j)].act(o) for j, o in zip(self.joint_ids, self.offsets,
+                                                                strict=True)])
+        J3 = robot.point_jacobians(None, self.joint_ids, pts)
+        speed = np.asarray(laws.repulsive_speed(self.rho, self.rho0, self.mu), dtype=float)
+        out: list[Term] = [Objective(self.name, J3.reshape(3 * self.k, robot.nv),
+                                     (speed[:, None] * self.normals).reshape(-1), 1.0, 0,
+                                     role="avoidance", block=3, qp=not self.hard)]
+        if self.hard:
+            C = np.einsum("ki,kin->kn", self.normals, J3)
+            lower = -self.xi * (self.rho - self.rho_s) / (self.rho0 - self.rho_s)
+            out.append(Constraint(f"{self.name}.damper", C, lower, np.full(self.k, np.inf), 0,
+                                  kind="avoidance", capacity=self.k))
+        return out
+
+
+def _panda_setup(dt: float) -> tuple[Robot, PoseTask, list[Task], np.ndarray, Callable[..., Any]]:
+    robot = load_robot("panda")
+    q0 = robot.neutral()
+    p0, quat0 = robot.frame_pose(q0, "panda_hand")
+    pose = PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0)
+    tasks: list[Task] = [pose, PostureTask(q0.copy(), gain=1.0, priority=1), JointLimits()]
+
+    def move(_k: int, t: float) -> None:
+        w = 2 * np.pi * 0.5
+        pose.set_target(p0 + 0.1 * np.array([0.0, np.sin(w * t), np.cos(w * t) - 1.0]))
+
+    return robot, pose, tasks, q0, move
+
+
+def bench_points(points: Sequence[int] = POINTS, cycles: int = 400, warmup: int = 50,
+                 dt: float = 0.01) -> list[dict[str, Any]]:
+    """Part 3: cycle time against the number of obstacle avoidance points (Panda)."""
+    rows = []
+    for k in points:
+        for kind in ("reference", "qp", "qp-hard"):
+            robot, _, tasks, q0, move = _panda_setup(dt)
+            tasks.append(SyntheticAvoidance(k, hard=kind == "qp-hard"))
+            solver = "reference" if kind == "reference" else "qp"
+            ctrl = Controller(robot, tasks, solver=solver, damping=0.01, dt=dt)
+            row: dict[str, Any] = {"points": k, "solver": kind}
+            row.update(_loop(ctrl, q0, cycles, warmup, dt, move))
+            rows.append(row)
+    return rows
+
+
+# ------------------------------------------------------------------ cloud
+def _wall(n: int, center: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """n points on a 1 m × 1 m wall (plane x = const) around ``center``, 1 cm noise."""
+    pts = np.empty((n, 3))
+    pts[:, 0] = center[0] + rng.normal(0.0, 0.01, n)
+    pts[:, 1] = center[1] + rng.uniform(-0.5, 0.5, n)
+    pts[:, 2] = center[2] + rng.uniform(-0.5, 0.5, n)
+    return pts
+
+
+def bench_cloud(sizes: Sequence[int] = CLOUDS, cycles: int = 200, warmup: int = 30,
+                dt: float = 0.01, replace_max: int = 100_000, pink_max: int = 100_000,
+                ) -> list[dict[str, Any]]:
+    """Part 4: cycle time against point-cloud size (QP with hard avoidance; pink)."""
+    from .avoidance import ObstacleAvoidance
+    from .obstacles import PointCloud
+
+    rows = []
+    for n in sizes:
+        variants = ["qp-hard static"]
+        if n <= replace_max:
+            variants.append("qp-hard replaced")
+        if n <= pink_max:
+            variants.append("pink static")
+        for kind in variants:
+            robot, _, tasks, q0, move = _panda_setup(dt)
+            p0, _ = robot.frame_pose(q0, "panda_hand")
+            rng = np.random.default_rng(n)
+            pts = _wall(n, p0 + np.array([0.22, 0.0, 0.0]), rng)
+            cloud = PointCloud(pts, resolution=0.02)
+            avoid = ObstacleAvoidance([cloud], rho0=0.2, mu=1e-4, hard=True, rho_s=0.05,
+                                      xi=0.3)
+            tasks.append(avoid)
+            seen = {"min": np.inf, "active": 0.0}
+            row: dict[str, Any] = {"points": n, "solver": kind}
+            frames = [_wall(n, p0 + np.array([0.22, 0.0, 0.0]), rng) for _ in range(3)] \
+                if kind.endswith("replaced") else []
+
+            def before(k: int, t: float, frames: list[np.ndarray] = frames,
+                       cloud: PointCloud = cloud, move: Callable[..., Any] = move,
+                       avoid: Any = avoid, seen: dict[str, float] = seen) -> None:
+                err = avoid.errors()
+                if k:
+                    seen["min"] = min(seen["min"], err.get("clearance", np.inf))
+                    seen["active"] = max(seen["active"], err.get("active_points", 0.0))
+                move(k, t)
+                if frames:
+                    cloud.set_points(frames[k % len(frames)])
+
+            try:
+                t_build = time.perf_counter()
+                if kind.startswith("pink"):
+                    from .peers import PinkController
+
+                    ctrl: Any = PinkController(robot, tasks, dt=dt, damping=0.01)
+                else:
+                    ctrl = Controller(robot, tasks, solver="qp", damping=0.01, dt=dt)
+                row["setup_ms"] = (time.perf_counter() - t_build) * 1e3
+                row.update(_loop(ctrl, q0, cycles, warmup, dt, before))
+                row["index"] = cloud.index_info.get("index")
+                row["min_clearance"] = seen["min"]
+                row["max_active_points"] = seen["active"]
+            except TaskqpError as exc:
+                row["error"] = str(exc)
+            rows.append(row)
+    return rows
+
+
+# ------------------------------------------------------------------- plot
+def plot_bench(report: dict[str, Any], path: str | Path, dpi: int = 90) -> Path:
+    """The three scaling sweeps (log–log) and the Panda figures in one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(13.0, 3.4))
+    panda = report.get("panda") or {}
+    ax = axes[0]
+    rows = [r for r in panda.get("results", []) if "median_us" in r]
+    if rows:
+        names = [r["name"] for r in rows]
+        y = np.arange(len(rows))
+        ax.barh(y, [r["median_us"] for r in rows], color="#4c72b0")
+        ax.errorbar([r["p99_us"] for r in rows], y, fmt="|", color="k", ms=10,
+                    label="p99")
+        ax.set_yticks(y, names, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel("µs per cycle (median, p99)", fontsize=8)
+        ax.legend(fontsize=7)
+    ax.set_title("Panda cycle (QP issue benchmark)", fontsize=9)
+    specs = [("dof", "dof", "joints (planar chain)"),
+             ("points", "points", "obstacle avoidance points (Panda)"),
+             ("cloud", "points", "point-cloud size (Panda, hard avoidance)")]
+    for ax, (part, xkey, label) in zip(axes[1:], specs, strict=True):
+        data = [r for r in report.get(part) or [] if "median_us" in r]
+        for solver in dict.fromkeys(r["solver"] for r in data):
+            rs = sorted((r for r in data if r["solver"] == solver), key=lambda r: r[xkey])
+            ax.loglog([r[xkey] for r in rs], [r["median_us"] for r in rs], "o-", ms=3,
+                      lw=1.2, label=solver)
+        xs = sorted({r[xkey] for r in data})
+        if xs and part != "cloud":
+            from matplotlib.ticker import NullFormatter
+
+            ax.set_xticks(xs, [str(x) for x in xs])
+            ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel(label, fontsize=8)
+        ax.set_ylabel("median µs per cycle", fontsize=8)
+        ax.set_title(f"cycle time vs {label.split(' (')[0]}", fontsize=9)
+        if data:
+            ax.legend(fontsize=6)
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    from .compare import _save
+
+    path = Path(path)
+    _save(fig, path, dpi)
+    return path
+
+
+# -------------------------------------------------------------------- CLI
+def _print_table(report: dict[str, Any]) -> None:
+    mach = report["machine"]
+    print(f"taskqp bench — {mach['cpu']}, {mach['cores']} cores, pinned to core "
+          f"{report['core']}; medians (p99) in µs per cycle")
+    panda = report.get("panda")
+    if panda:
+        print("\n[panda] " + panda.get("problem", ""))
+        for r in panda.get("results", []):
+            if "median_us" in r:
+                print(f"  {r['name']:<15}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
+                      f"× taskqp {r.get('ratio_to_taskqp', float('nan')):5.2f}")
+            else:
+                print(f"  {r['name']:<15}{r.get('error', '')}")
+    for part, key in (("dof", "dof"), ("points", "points"), ("cloud", "points")):
+        rows = report.get(part)
+        if not rows:
+            continue
+        print(f"\n[{part}]")
+        solvers = list(dict.fromkeys(r["solver"] for r in rows))
+        xs = list(dict.fromkeys(r[key] for r in rows))
+        print(f"  {key:>9}" + "".join(f"{s:>20}" for s in solvers))
+        for x in xs:
+            cells = []
+            for s in solvers:
+                r = next((r for r in rows if r[key] == x and r["solver"] == s), None)
+                if r is None:
+                    cells.append(f"{'':>20}")
+                elif "median_us" in r:
+                    cells.append(f"{r['median_us']:>11.1f} ({r['p99_us']:>6.0f})")
+                else:
+                    cells.append(f"{'error':>20}")
+            print(f"  {x:>9}" + "".join(cells))
+
+
+def bench_main(argv: Sequence[str] | None = None) -> int:
+    """``taskqp bench [--json] [--out DIR] [--quick] [--only PARTS]``; returns the exit code."""
+    p = argparse.ArgumentParser(prog="taskqp bench", description=__doc__.splitlines()[0])
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--out", default=None, help="write bench.json and bench.png to this folder")
+    p.add_argument("--only", default=",".join(PARTS),
+                   help=f"comma-separated subset of {','.join(PARTS)}")
+    p.add_argument("--cycles", type=int, default=3000, help="Panda benchmark cycles")
+    p.add_argument("--scaling-cycles", type=int, default=400, help="cycles per scaling point")
+    p.add_argument("--quick", action="store_true",
+                   help="few cycles and sizes (a smoke test, not a measurement)")
+    p.add_argument("--core", type=int, default=None, help="CPU to pin to (default: the last)")
+    args = p.parse_args(None if argv is None else list(argv))
+    parts = [s.strip() for s in args.only.split(",") if s.strip()]
+    for part in parts:
+        if part not in PARTS:
+            p.error(f"--only: unknown part {part!r} (choose from {', '.join(PARTS)})")
+    from .compare import _jsonable, machine_description
+
+    saved = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    core = args.core if args.core is not None else (saved[-1] if saved else None)
+    if core is not None and saved is not None:
+        os.sched_setaffinity(0, {core})
+    quick = args.quick
+    sc = 60 if quick else args.scaling_cycles
+    warm = 10 if quick else 50
+    report: dict[str, Any] = {"machine": machine_description(), "core": core,
+                              "note": "one core, noisy shared VM: compare ratios within this "
+                                      "run, not absolute figures across runs"}
+    t0 = time.perf_counter()
+    try:
+        if "panda" in parts:
+            try:
+                report["panda"] = bench_panda(200 if quick else args.cycles,
+                                              50 if quick else 200, core)
+            except (InputError, ImportError) as exc:
+                report["panda"] = {"error": str(exc)}
+        if "dof" in parts:
+            report["dof"] = bench_dof((3, 10) if quick else DOFS, sc, warm)
+        if "points" in parts:
+            report["points"] = bench_points((1, 10) if quick else POINTS, sc, warm)
+        if "cloud" in parts:
+            report["cloud"] = bench_cloud((1000,) if quick else CLOUDS, max(30, sc // 2), warm)
+    finally:
+        if saved is not None:
+            os.sched_setaffinity(0, set(saved))
+    report["wall_s"] = time.perf_counter() - t0
+    report = _jsonable(report)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench.json").write_text(json.dumps(report, indent=1))
+        plot_bench(report, out / "bench.png")
+    if args.json:
+        print(json.dumps(report))
+    else:
+        _print_table(report)
+        if args.out:
+            print(f"\nwrote {Path(args.out) / 'bench.json'} and {Path(args.out) / 'bench.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(bench_main())
+
