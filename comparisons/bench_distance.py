@@ -2,10 +2,13 @@
 
 Measures
 
-1. primitive pairs: one coal distance query (functor call + reading the
-   witness points, as :class:`taskqp.distance.DistanceQuery` does it) per pair
-   type, and the marginal cost of one more pair inside a full
-   ``DistanceQuery.compute`` (broad phase, narrow phase, normals, grouping);
+1. primitive pairs, per pair type: one coal call from Python (functor call +
+   reading the witness points, as the per-pair loop does it for octree
+   pairs), and the per-pair cost inside one ``pin.computeDistances`` over 16
+   pairs (how :class:`taskqp.distance.DistanceQuery` runs every non-cloud
+   pair), reading back the distance only and with the witness points; then
+   the marginal cost of one more pair inside a full ``DistanceQuery.compute``
+   (broad phase, narrow phase, normals, grouping);
 2. the drill boom's link capsules (the 6 of its DH table plus 2 added here —
    a feed cradle and the rock drill — to make 8) against a 100,000-point
    tunnel cloud, per control cycle along a smooth joint trajectory:
@@ -39,6 +42,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import coal  # noqa: E402
 import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
 
 import taskqp  # noqa: E402
 from taskqp.collision import RobotGeometry  # noqa: E402
@@ -79,8 +83,9 @@ def _cube() -> tuple[np.ndarray, np.ndarray]:
     return V, T
 
 
-def primitive_pairs(reps: int) -> dict[str, dict[str, float]]:
-    """Per-pair time (µs) of the coal call as DistanceQuery makes it."""
+def primitive_pairs(reps: int) -> dict[str, dict[str, Any]]:
+    """Per-pair time (µs): the coal call from Python (as the per-pair loop makes it) and
+    inside one ``pin.computeDistances`` over 16 pairs (as DistanceQuery makes it)."""
     V, T = _cube()
     robot_caps = coal.Capsule(0.1, 0.8)
     cases: list[tuple[str, coal.CollisionGeometry, Any]] = [
@@ -96,7 +101,7 @@ def primitive_pairs(reps: int) -> dict[str, dict[str, float]]:
     ]
     req = coal.DistanceRequest()
     req.enable_signed_distance = True
-    out: dict[str, dict[str, float]] = {}
+    out: dict[str, dict[str, Any]] = {}
     rng = np.random.default_rng(0)
     for name, shape, obs in cases:
         functor = coal.ComputeDistance(shape, obs.geometry)
@@ -115,7 +120,38 @@ def primitive_pairs(reps: int) -> dict[str, dict[str, float]]:
                 res.getNearestPoint2()
                 res.normal  # noqa: B018
             batch.append((time.perf_counter() - t0) * 1e6 / len(poses))
-        out[name] = stats(batch)
+        # the same 16 relative poses as 16 pairs of one pinocchio GeometryModel
+        gm = pin.GeometryModel()
+        for k, p in enumerate(poses):
+            gm.addGeometryObject(pin.GeometryObject(f"shape{k}", 0, pin.SE3(np.eye(3), p), shape))
+        o = gm.addGeometryObject(pin.GeometryObject("obstacle", 0, pin.SE3(obs.rotation,
+                                                                           obs.position),
+                                                    obs.geometry))
+        for k in range(len(poses)):
+            gm.addCollisionPair(pin.CollisionPair(k, o))
+        gd = gm.createData()
+        for r in gd.distanceRequests:
+            r.enable_signed_distance = True
+        results = list(gd.distanceResults)
+        model = pin.Model()
+        data = model.createData()
+        pin.updateGeometryPlacements(model, data, gm, gd)
+        cpp, cpp_w = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            pin.computeDistances(gm, gd)
+            [x.min_distance for x in results]
+            t1 = time.perf_counter()
+            [(x.getNearestPoint1(), x.getNearestPoint2()) for x in results]
+            t2 = time.perf_counter()
+            cpp.append((t1 - t0) * 1e6 / len(poses))
+            cpp_w.append((t2 - t0) * 1e6 / len(poses))
+        agree = max(abs(x.min_distance - functor(coal.Transform3s(np.eye(3), p), tf_o, req,
+                                                  coal.DistanceResult()))
+                    for x, p in zip(results, poses, strict=True))
+        out[name] = {**stats(batch), "pinocchio_median": float(np.median(cpp)),
+                     "pinocchio_with_witness_median": float(np.median(cpp_w)),
+                     "max_difference_m": float(agree)}
     return out
 
 
@@ -284,10 +320,13 @@ def main(argv: list[str] | None = None) -> int:
         print()
         return 0
     print(f"taskqp distance benchmark — one core ({core}), coal {result['coal']}")
-    print("\n1. primitive pairs: one coal query incl. reading witness points and normal")
-    print(f"   {'pair':32s} {'median µs':>10s} {'p99 µs':>8s}")
+    print("\n1. primitive pairs, µs a pair: coal called from Python (incl. reading witness "
+          "points and normal)\n   vs inside one pin.computeDistances over 16 pairs (reading "
+          "the distance; and the witness points)")
+    print(f"   {'pair':32s} {'Python':>8s} {'p99':>8s} {'pinocchio':>10s} {'+witness':>9s}")
     for name, s in result["primitive_pairs_us"].items():
-        print(f"   {name:32s} {s['median']:10.2f} {s['p99']:8.2f}")
+        print(f"   {name:32s} {s['median']:8.2f} {s['p99']:8.2f} {s['pinocchio_median']:10.2f} "
+              f"{s['pinocchio_with_witness_median']:9.2f}")
     ov = result["query_overhead"]
     print(f"   DistanceQuery.compute, 1 pair: {ov['one_pair_query_us']:.1f} µs; 64 pairs: "
           f"{ov['64_pairs_query_us']:.1f} µs -> {ov['marginal_us_per_pair']:.2f} µs per extra "

@@ -57,7 +57,9 @@ Logged per cycle (``errors()``): ``clearance`` (min signed distance robot–
 obstacles, m; exact below the query horizon, see :mod:`taskqp.distance`),
 ``active_points``, ``penetrating`` (pairs with ρ < 0), ``fallback_normals``,
 ``dropped_constraints`` (points beyond ``capacity`` left out of the hard
-constraint), ``max_repulsive_speed`` (m/s) and ``empty_obstacles``.
+constraint), ``max_repulsive_speed`` (m/s) and ``empty_obstacles``. An
+overlap (a pair with ρ < 0) is logged once when the episode starts and once
+when it ends, with its length in cycles and its deepest clearance.
 """
 
 from __future__ import annotations
@@ -184,7 +186,8 @@ class ObstacleAvoidance(Task):
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
         self._nv = 0
         self._errors: dict[str, float] = {"clearance": math.inf, "active_points": 0.0}
-        self._was_penetrating = False
+        self._overlap_cycles = 0  # length of the current overlap episode (0: none)
+        self._overlap_min = math.inf
 
     # ---------------------------------------------------------- direct pairs
     @classmethod
@@ -301,15 +304,20 @@ class ObstacleAvoidance(Task):
         k = len(ap)
         if k:
             J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)  # (k, 3, nv)
-            speed = np.asarray(laws.repulsive_speed(ap.distances, self.rho0, self.mu,
-                                                    self.rho_min), dtype=float)
+            # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
+            # construction and the distances are finite): a few rows, plain floats
+            rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
+            dist = ap.distances.tolist()
+            speeds = [mu * max(1.0 / r - inv0, 0.0) / (r * r)
+                      for r in (x if x > rmin else rmin for x in dist)]
+            speed = np.array(speeds)
             if self.form == "point":
                 J = J3.reshape(3 * k, robot.nv)
                 xdot = (speed[:, None] * ap.normals).reshape(-1)
             else:
                 J = np.einsum("ki,kin->kn", ap.normals, J3)
                 xdot = speed
-            vmax = float(speed.max())
+            vmax = max(speeds)
         else:
             J3 = None
             J, xdot, vmax = self._empty_J, self._empty_x, 0.0
@@ -322,9 +330,10 @@ class ObstacleAvoidance(Task):
             dropped = k - kc
             if kc:
                 assert J3 is not None
-                n = ap.normals[:kc]
-                C = np.einsum("ki,kin->kn", n, J3[:kc])
-                lower = -self.xi * (ap.distances[:kc] - self.rho_s) / (self.rho0 - self.rho_s)
+                # n_i^T J_Oi: the collision-line rows of the damper
+                C = np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc])
+                scale, rs = -self.xi / (self.rho0 - self.rho_s), self.rho_s
+                lower = np.array([scale * (x - rs) for x in dist[:kc]])
                 upper = np.full(kc, np.inf)
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
@@ -334,12 +343,7 @@ class ObstacleAvoidance(Task):
             log.warning("%s: %d active points, capacity %d: the farthest %d are left out of the "
                         "hard constraint", self.name, k, self.capacity, dropped)
             self._warned_capacity = True
-        penetrating = ap.penetrating > 0
-        if penetrating and not self._was_penetrating:
-            log.warning("%s: robot and obstacle overlap (clearance %.4g m, %d pair(s)); the "
-                        "repulsion saturates at rho_min = %g m", self.name, ap.clearance,
-                        ap.penetrating, self.rho_min)
-        self._was_penetrating = penetrating
+        self._log_overlap(ap)
         self._errors = {
             "clearance": float(ap.clearance),
             "active_points": float(k),
@@ -350,6 +354,23 @@ class ObstacleAvoidance(Task):
             "empty_obstacles": float(ap.empty_obstacles),
         }
         return out
+
+    def _log_overlap(self, ap: AvoidancePoints) -> None:
+        """One warning when an overlap episode starts and one message when it ends
+        (with its length in cycles and its deepest clearance), not one per cycle."""
+        if ap.penetrating > 0:
+            if self._overlap_cycles == 0:
+                log.warning("%s: robot and obstacle overlap (clearance %.4g m, %d pair(s)); the "
+                            "repulsion saturates at rho_min = %g m", self.name, ap.clearance,
+                            ap.penetrating, self.rho_min)
+                self._overlap_min = ap.clearance
+            self._overlap_cycles += 1
+            self._overlap_min = min(self._overlap_min, ap.clearance)
+        elif self._overlap_cycles:
+            log.warning("%s: overlap ended after %d cycle(s) (deepest clearance %.4g m); "
+                        "clearance now %.4g m", self.name, self._overlap_cycles,
+                        self._overlap_min, ap.clearance)
+            self._overlap_cycles = 0
 
     def _pair_terms(self) -> list[Term]:
         assert self._pairs is not None

@@ -34,9 +34,11 @@ avoidance points.
 
 Per cycle, :meth:`RobotGeometry.update` (after ``robot.update(q)``) reads the
 world placement of each joint carrying a shape once (a loop over those joints,
-not over shapes) and computes every shape's world pose, capsule segment ends
-and bounding sphere in a few batched numpy expressions; the coal transforms
-are written lazily, only for shapes a distance query actually hands to coal.
+not over shapes, through cached element proxies of ``data.oMi``) and computes
+every shape's origin, capsule segment ends and bounding sphere centre in one
+batched product; rotations and coal transforms are formed lazily, only when
+something reads them (:mod:`taskqp.distance` hands the robot's placements to
+pinocchio directly and needs neither for its primitive and mesh pairs).
 """
 
 from __future__ import annotations
@@ -590,10 +592,15 @@ class RobotGeometry:
         n = len(sh)
         self._jid = np.array([s.joint_id for s in sh], dtype=np.int64)
         self._joints = sorted(set(self._jid.tolist()))
+        slot = {j: k for k, j in enumerate(self._joints)}
+        # row of each shape's joint in the stacked joint placements _H
+        self._slot = np.array([slot[j] for j in self._jid.tolist()], dtype=np.intp)
         self._Rl = np.array([s.placement[:3, :3] for s in sh]).reshape(n, 3, 3)
-        # local points per shape: [origin of the coal frame, p0, p1, bound centre]
-        self._loc = np.array([[s.placement[:3, 3], s.p0, s.p1, s.bound_center]
-                              for s in sh]).reshape(n, 4, 3)
+        # local points per shape, homogeneous (n, 4, 4): [origin of the coal
+        # frame, p0, p1, bound centre], each row (x, y, z, 1)
+        self._loc_h = np.ones((n, 4, 4))
+        self._loc_h[:, :, :3] = np.array([[s.placement[:3, 3], s.p0, s.p1, s.bound_center]
+                                          for s in sh]).reshape(n, 4, 3)
         self.radius = np.array([s.radius for s in sh], dtype=float)
         self.bound_radius = np.array([s.bound_radius for s in sh], dtype=float)
         self.enabled = np.array([s.enabled for s in sh], dtype=bool)
@@ -602,16 +609,18 @@ class RobotGeometry:
         index = {lk: i for i, lk in enumerate(links)}
         self.link_index = np.array([index[s.link] for s in sh], dtype=np.int64)
         self.joint_ids = self._jid
-        self._Rj = np.zeros((self.model.njoints, 3, 3))
-        self._tj = np.zeros((self.model.njoints, 3))
+        self._H = np.zeros((len(self._joints), 4, 4))  # world placements of those joints
+        self._H[:, 3, 3] = 1.0
+        self._oMi: tuple[Any, list[Any]] | None = None  # (data, [oMi[j] for j in _joints])
         self._tf = [coal.Transform3s() for _ in sh]
-        self._tf_stamp = np.full(n, -1, dtype=np.int64)
-        self.R = np.zeros((n, 3, 3))
-        self._world = np.zeros((n, 4, 3))
-        self.t = self._world[:, 0]
-        self.A = self._world[:, 1]
-        self.B = self._world[:, 2]
-        self.centers = self._world[:, 3]
+        self._tf_stamp = [-1] * n
+        self._R = np.zeros((n, 3, 3))
+        self._R_stamp = -1
+        self._world_h = np.zeros((n, 4, 4))
+        self.t = self._world_h[:, 0, :3]
+        self.A = self._world_h[:, 1, :3]
+        self.B = self._world_h[:, 2, :3]
+        self.centers = self._world_h[:, 3, :3]
         self._built_version = self.version
 
     def ensure_built(self) -> None:
@@ -620,22 +629,32 @@ class RobotGeometry:
 
     def update(self, robot: Robot | None = None) -> None:
         """World poses of every shape from ``robot.data.oMi`` (``robot.update(q)``
-        must have run): rotations ``R`` (n, 3, 3), translations ``t`` (n, 3),
-        segment ends ``A``, ``B`` (n, 3) (capsules/spheres; m) and bounding
-        sphere centres ``centers`` (n, 3)."""
+        must have run): translations ``t`` (n, 3), segment ends ``A``, ``B``
+        (n, 3) (capsules/spheres; m), bounding sphere centres ``centers`` (n, 3)
+        and, computed on first access, rotations ``R`` (n, 3, 3)."""
         self.ensure_built()
-        oMi = (robot or self.robot).data.oMi
-        Rj, tj = self._Rj, self._tj
-        for j in self._joints:  # one read per joint that carries shapes
-            M = oMi[j]
-            Rj[j] = M.rotation
-            tj[j] = M.translation
-        Rg = Rj[self._jid]
-        np.matmul(Rg, self._Rl, out=self.R)
-        # all four local points of every shape in one batched product: (n, 4, 3)
-        np.matmul(self._loc, Rg.transpose(0, 2, 1), out=self._world)
-        self._world += tj[self._jid][:, None, :]
+        data = (robot or self.robot).data
+        src = self._oMi
+        if src is None or src[0] is not data:
+            # element proxies of data.oMi: they read the current placement on
+            # access (and keep data alive), ~5x cheaper than indexing oMi each cycle
+            oMi = data.oMi
+            src = self._oMi = (data, [oMi[j] for j in self._joints])
+        H = self._H
+        for k, M in enumerate(src[1]):  # one read per joint that carries shapes
+            H[k] = M.homogeneous
+        # all four local points of every shape in one batched product:
+        # (n, 4, 4) @ (n, 4, 4), rows x_h -> (H x_h)^T
+        np.matmul(self._loc_h, H[self._slot].transpose(0, 2, 1), out=self._world_h)
         self._stamp += 1
+
+    @property
+    def R(self) -> np.ndarray:
+        """World rotations (n, 3, 3) of the shapes' coal frames for the current cycle."""
+        if self._R_stamp != self._stamp:
+            np.matmul(self._H[self._slot, :3, :3], self._Rl, out=self._R)
+            self._R_stamp = self._stamp
+        return self._R
 
     def transform(self, i: int) -> coal.Transform3s:
         """The coal world transform of shape ``i`` for the current cycle (written lazily)."""

@@ -122,7 +122,10 @@ def spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
         return np.zeros(B.shape)
     _, X, info = _dposv(A, B)
     if info != 0:
-        return np.linalg.solve(A, B)
+        try:
+            return np.linalg.solve(A, B)
+        except np.linalg.LinAlgError:  # singular: the least-squares solution
+            return np.linalg.lstsq(A, B, rcond=None)[0]
     return X
 
 
@@ -178,7 +181,7 @@ def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
     """
     J = _matrix("J", J)
     lam = _scalar("damping", damping)
-    if lam == 0.0:
+    if lam * lam == 0.0:  # λ = 0, or so small that λ² underflows: Eq. 3.3
         return _pinv_svd(J)
     m, n = J.shape
     lam2 = lam * lam
@@ -194,7 +197,7 @@ def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
 def _damped_apply(J: np.ndarray, x: np.ndarray, lam: float) -> np.ndarray:
     """``J̃ x`` (Eq. 3.6 applied to a vector) without forming ``J̃``; J checked by caller."""
     m, n = J.shape
-    if lam == 0.0:
+    if lam * lam == 0.0:  # λ = 0, or so small that λ² underflows: Eq. 3.3
         return _pinv_svd(J) @ x
     lam2 = lam * lam
     if m == 1:  # one row (e.g. along a collision line): a scalar division

@@ -131,7 +131,7 @@ class ReferenceSolver:
         J_G, x_G, secondary, limits = self.split(terms)
         lam = self.damping
         if self.law == "eq318":
-            if lam > 0.0:
+            if lam * lam > 0.0:
                 qdot = _eq318_damped(J_G, x_G, secondary, lam)
             else:
                 qdot = laws.null_space_law(J_G, x_G, secondary, lam)

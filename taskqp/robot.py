@@ -29,6 +29,10 @@ from .validation import as_array, as_vector
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _WXYZ = np.array([3, 0, 1, 2])
+# p @ _SKEW is the row-major flattened skew matrix S(p) = [[0, -z, y], [z, 0, -x], [-y, x, 0]]
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1] = _SKEW[0, 5] = _SKEW[1, 6] = -1.0
+_SKEW[1, 2] = _SKEW[2, 3] = _SKEW[0, 7] = 1.0
 
 
 def _erd_share() -> Path:
@@ -229,22 +233,30 @@ class Robot:
         and currently at ``points[i]`` (world, m). Its velocity is
         v_p = v_O − (p − O) × ω expressed through the world-frame spatial
         Jacobian ``data.J``: J_p = J_v − S(p) J_ω over the columns that move
-        that body. One vectorised expression for all points.
+        that body. One vectorised expression for all points: the skew
+        matrices S(pᵢ) come from one (k, 3) @ (3, 9) product and S(pᵢ) J_ω
+        from one batched matmul (``np.cross`` costs ~5x more at these sizes).
         """
         self._ensure(q)
-        ids = np.asarray(joint_ids, dtype=int).reshape(-1)
+        ids = np.asarray(joint_ids, dtype=np.intp).reshape(-1)
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         if ids.shape[0] != pts.shape[0]:
             raise InputError(
                 f"point_jacobians: {ids.shape[0]} joint ids but {pts.shape[0]} points"
             )
-        if ids.size and (ids.min() < 0 or ids.max() >= self.model.njoints):
-            raise InputError("point_jacobians: joint id out of range")
+        if ids.size:
+            if ids.size <= 64:  # a few points: Python's min/max beat two numpy reductions
+                listed = ids.tolist()
+                lo, hi = min(listed), max(listed)
+            else:
+                lo, hi = int(ids.min()), int(ids.max())
+            if lo < 0 or hi >= self.model.njoints:
+                raise InputError("point_jacobians: joint id out of range")
         J = self.data.J  # (6, nv), spatial velocity at the world origin, world axes
-        Jv, Jw = J[:3], J[3:]
-        # cross(p, Jw[:, k]) for every point and column: (k, 3, nv)
-        cross = np.cross(pts[:, :, None], Jw[None, :, :], axis=1)
-        return (Jv[None, :, :] - cross) * self._support[ids][:, None, :]
+        S = (pts @ _SKEW).reshape(-1, 3, 3)  # S(p_i) (k, 3, 3), S(p) w = p x w
+        out = J[:3] - S @ J[3:]  # (k, 3, nv)
+        out *= self._support[ids][:, None, :]
+        return out
 
     def point_jacobian(self, q: Any, joint_id: int, point: Any) -> np.ndarray:
         """(3, nv) linear Jacobian of one point fixed on the body of ``joint_id``."""

@@ -247,3 +247,26 @@ def test_bad_arguments(kwargs, match) -> None:
     args = {"obstacles": [], "rho0": RHO0, "mu": MU} | kwargs
     with pytest.raises(InputError, match=match):
         ObstacleAvoidance(**args)
+
+
+def test_overlap_is_logged_once_per_episode(hand_setup, caplog) -> None:
+    """One warning when an overlap starts, one message when it ends (with its length in
+    cycles), not one per cycle."""
+    robot, q, p = hand_setup
+    sphere = Sphere(p, 0.08)
+    task = ObstacleAvoidance([sphere], RHO0, MU)
+    task.bind(robot)
+    with caplog.at_level("WARNING", logger="taskqp.avoidance"):
+        for k in range(5):
+            task.terms(robot, q, 0.01 * k, 0.01)
+        assert caplog.text.count("overlap (clearance") == 1
+        assert "ended" not in caplog.text
+        sphere.set_pose(p + np.array([0.0, 0.0, 2.0]))
+        for k in range(3):
+            task.terms(robot, q, 0.05 + 0.01 * k, 0.01)
+        assert caplog.text.count("overlap ended after 5 cycle(s)") == 1
+        sphere.set_pose(p)
+        task.terms(robot, q, 0.1, 0.01)
+        task.terms(robot, q, 0.11, 0.01)
+    assert caplog.text.count("overlap (clearance") == 2
+    assert task.errors()["penetrating"] >= 1
