@@ -70,12 +70,13 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
+import pinocchio as pin
 
 from . import laws
 from .collision import RobotGeometry
 from .distance import AvoidancePoints, DistanceQuery
 from .errors import InputError
-from .obstacles import Obstacle
+from .obstacles import Obstacle, PointCloud
 from .robot import Robot
 from .tasks import Task
 from .terms import Constraint, Objective, Term
@@ -108,6 +109,14 @@ class ObstacleAvoidance(Task):
         Security distance ρ_s (m, 0 <= ρ_s < ρ₀) of the damper; default 0.2 ρ₀.
     xi : float
         Damper speed ξ (m/s, > 0): the allowed approach speed at ρ₀.
+    obstacle_velocity : bool
+        Damper only: account for moving obstacles. The distance changes as
+        ρ̇ᵢ = nᵢᵀ (J_Oi q̇ − v_i), v_i the obstacle's velocity at its witness
+        point, so the bound becomes nᵢᵀ J_Oi q̇ >= −ξ (ρᵢ − ρ_s)/(ρ₀ − ρ_s)
+        + nᵢᵀ v_i. v_i is estimated each cycle from the obstacle's pose at
+        this cycle and the previous one (linear and angular velocity, m/s
+        and rad/s); point clouds count as static. Eq. 3.17's repulsion is
+        left as the source writes it.
     rho_min : float
         Distance floor (m) of Eq. 3.17 (contact/penetration saturation).
     capacity : int
@@ -138,11 +147,13 @@ class ObstacleAvoidance(Task):
         geometry: RobotGeometry | dict[str, Any] | None = None,
         horizon: float | None = None,
         per: Literal["link", "shape"] = "link",
+        obstacle_velocity: bool = True,
         priority: int = 0,
         weight: float = 1.0,
         name: str | None = None,
     ) -> None:
         super().__init__(priority=priority, weight=weight, name=name or "obstacle_avoidance")
+        self.obstacle_velocity = bool(obstacle_velocity)
         if form not in ("point", "line"):
             raise InputError(f"form: expected 'point' or 'line', got {form!r}")
         self.form: Form = form
@@ -186,6 +197,7 @@ class ObstacleAvoidance(Task):
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
         self._nv = 0
         self._errors: dict[str, float] = {"clearance": math.inf, "active_points": 0.0}
+        self._motion = _ObstacleMotion()
         self._overlap_cycles = 0  # length of the current overlap episode (0: none)
         self._overlap_min = math.inf
 
@@ -299,6 +311,8 @@ class ObstacleAvoidance(Task):
         if self._pairs is not None:
             return self._pair_terms()
         assert self.query is not None
+        if self.hard and self.obstacle_velocity:
+            self._motion.observe(self._obstacles, t)
         ap = self.query.compute(robot)
         self.points = ap
         k = len(ap)
@@ -334,6 +348,8 @@ class ObstacleAvoidance(Task):
                 C = np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc])
                 scale, rs = -self.xi / (self.rho0 - self.rho_s), self.rho_s
                 lower = np.array([scale * (x - rs) for x in dist[:kc]])
+                if self.obstacle_velocity:
+                    lower += self._motion.approach(ap, kc)
                 upper = np.full(kc, np.inf)
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
@@ -389,3 +405,43 @@ class ObstacleAvoidance(Task):
     def __repr__(self) -> str:
         return (f"ObstacleAvoidance(name={self.name!r}, {len(self._obstacles)} obstacles, "
                 f"rho0={self.rho0:g}, mu={self.mu:g}, form={self.form!r}, hard={self.hard})")
+
+
+class _ObstacleMotion:
+    """Velocities of the obstacles, by finite differences of their poses between cycles."""
+
+    def __init__(self) -> None:
+        self._last: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}
+        self.linear: list[np.ndarray] = []
+        self.angular: list[np.ndarray] = []
+        self.origin: list[np.ndarray] = []
+
+    def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
+        """Record the poses at time ``t`` (s) and update the velocity estimates."""
+        self.linear, self.angular, self.origin = [], [], []
+        zero = np.zeros(3)
+        for obs in obstacles:
+            p, R = obs.position, obs.rotation
+            v = w = zero
+            prev = self._last.get(id(obs))
+            if prev is not None and t > prev[0] and not isinstance(obs, PointCloud):
+                step = t - prev[0]
+                v = (p - prev[1]) / step
+                w = pin.log3(R @ prev[2].T) / step
+            self._last[id(obs)] = (t, p.copy(), R.copy())
+            self.linear.append(v)
+            self.angular.append(w)
+            self.origin.append(p)
+
+    def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray:
+        """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in."""
+        out = np.zeros(k)
+        if not self.linear:
+            return out
+        for i in range(k):
+            o = int(ap.obstacle_indices[i])
+            v, w = self.linear[o], self.angular[o]
+            if v is not w:  # a moving obstacle (both are the shared zero otherwise)
+                vel = v + np.cross(w, ap.obstacle_points[i] - self.origin[o])
+                out[i] = float(ap.normals[i] @ vel)
+        return out

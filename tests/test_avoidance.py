@@ -270,3 +270,26 @@ def test_overlap_is_logged_once_per_episode(hand_setup, caplog) -> None:
         task.terms(robot, q, 0.11, 0.01)
     assert caplog.text.count("overlap (clearance") == 2
     assert task.errors()["penetrating"] >= 1
+
+
+def test_damper_accounts_for_obstacle_velocity() -> None:
+    """A sphere moving toward a link raises the damper's lower bound by nᵀv."""
+    import taskqp
+
+    robot = taskqp.load_robot("planar:2")
+    q = np.array([0.3, 0.2])
+    robot.update(q)
+    ball = taskqp.Sphere([0.3, 0.45, 0.0], 0.05)
+    still = taskqp.ObstacleAvoidance([ball], rho0=0.4, mu=1e-4, hard=True, rho_s=0.02,
+                                     obstacle_velocity=False)
+    moving = taskqp.ObstacleAvoidance([ball], rho0=0.4, mu=1e-4, hard=True, rho_s=0.02)
+    still.bind(robot)
+    moving.bind(robot)
+    dt, v = 0.01, np.array([0.0, -0.2, 0.0])  # m/s toward the arm
+    moving.terms(robot, q, 0.0, dt)
+    ball.set_pose(np.array([0.3, 0.45, 0.0]) + v * dt)
+    c_moving = next(t for t in moving.terms(robot, q, dt, dt) if isinstance(t, taskqp.Constraint))
+    c_still = next(t for t in still.terms(robot, q, dt, dt) if isinstance(t, taskqp.Constraint))
+    n = moving.points.normals[: c_moving.rows]
+    np.testing.assert_allclose(c_moving.lower - c_still.lower, n @ v, atol=1e-9)
+    assert np.all(n @ v > 0)  # closing in: the arm must move away faster

@@ -67,12 +67,14 @@ def test_task_file_runs_as_script() -> None:
 
 
 def _without_avoidance(scen: taskqp.Scenario) -> int:
-    """Turn every avoidance task into a pure clearance monitor (no repulsion, no damper)."""
+    """Turn every avoidance task into a pure clearance monitor: it still measures the
+    distances each cycle (so the run reports its clearance) but hands no term to the
+    solver — no repulsion, no damper, and no zero-velocity objective either."""
     count = 0
     for task in scen.tasks:
         if isinstance(task, taskqp.ObstacleAvoidance):
-            task.mu = 0.0
-            task.hard = False
+            measure = task.terms
+            task.terms = lambda robot, q, t, dt, _m=measure: (_m(robot, q, t, dt), [])[1]
             count += 1
     return count
 

@@ -1,0 +1,99 @@
+"""The drill boom drilling in a scanned tunnel, past a rock bolt hanging from the roof.
+
+The tunnel — walls at y = ±3 m, roof at 5.5 m, the face at x = 7 m — is a
+point cloud of about 10⁵ points, as a scanner on the carrier would give it
+(4 cm spacing, 1 cm noise). The boom collars 8 holes of the pattern, each a
+full pose 0.3 m in front of the face (the drilling direction with look-out
+angles), one after the other. A rock bolt with its plate and a strand of
+mesh (7 cm radius), left hanging 1.3 m down from the roof, stands in the way
+of the feed beam on its way to the top hole: without avoidance the beam runs
+into it.
+
+The pose task has the top priority. The obstacle avoidance points of the 8
+link capsules within ρ₀ = 0.4 m of the cloud or the bolt are pushed away by
+Eq. 3.17 in its null space (Eq. 3.18) — here in the form along the
+collision line (``form="line"``): with a 6-D pose task the 8-DOF boom has a
+2-D null space, which can meet a 1-D repulsion per point but not a 3-D one
+— and in QP mode kept out by the velocity damper (hard, ρ_s = 0.1 m).
+"""
+
+import numpy as np
+
+import taskqp
+
+FACE_X = 7.0
+STANDOFF = 0.3  # m in front of the face: the collaring position of the bit
+BOLT_TOP = (3.0, -0.6, 5.5)  # m, where the rock bolt leaves the roof
+BOLT_TIP = (3.0, -0.6, 4.2)  # m, its lower end, in the feed's way to the top hole
+MAX_LOOKOUT = np.radians(3.0)
+HOLES = [(0.0, 2.5), (1.2, 3.7), (2.3, 2.5), (1.2, 1.0), (-1.2, 1.0), (-2.3, 2.5),
+         (-1.2, 3.7), (0.0, 4.6)]
+
+
+def hole_pose(y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Collaring position and tool quaternion (w, x, y, z) of a hole at (y, z) on the face."""
+    ly = MAX_LOOKOUT * y / 2.5
+    lz = MAX_LOOKOUT * (z - 2.5) / 2.5
+    zt = np.array([1.0, np.tan(ly), np.tan(lz)])
+    zt /= np.linalg.norm(zt)
+    down = np.array([0.0, 0.0, -1.0])
+    xt = down - (down @ zt) * zt
+    xt /= np.linalg.norm(xt)
+    R = np.column_stack([xt, np.cross(zt, xt), zt])
+    w = 0.5 * np.sqrt(1.0 + np.trace(R))
+    quat = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
+                     (R[1, 0] - R[0, 1]) / (4 * w)])
+    position = np.array([FACE_X, y, z]) - STANDOFF * zt
+    return position, quat
+
+
+def tunnel_cloud(spacing: float = 0.04, noise: float = 0.01, seed: int = 7) -> np.ndarray:
+    """Walls, roof and face of the tunnel as an (N, 3) point cloud (m)."""
+    rng = np.random.default_rng(seed)
+    xs = np.arange(0.0, FACE_X, spacing)
+    ys = np.arange(-3.0, 3.0 + 1e-9, spacing)
+    zs = np.arange(0.0, 5.5 + 1e-9, spacing)
+    parts = []
+    for wall_y in (-3.0, 3.0):
+        X, Z = np.meshgrid(xs, zs)
+        parts.append(np.column_stack([X.ravel(), np.full(X.size, wall_y), Z.ravel()]))
+    X, Y = np.meshgrid(xs, ys)
+    parts.append(np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, 5.5)]))
+    Y, Z = np.meshgrid(ys, zs)
+    parts.append(np.column_stack([np.full(Y.size, FACE_X), Y.ravel(), Z.ravel()]))
+    cloud = np.vstack(parts)
+    return cloud + rng.normal(scale=noise, size=cloud.shape)
+
+
+def scenario() -> taskqp.Scenario:
+    robot = taskqp.load_robot("drill_boom")
+    q0 = robot.neutral()
+    holes = [hole_pose(y, z) for y, z in HOLES]
+    bit = taskqp.PoseTask("tool", *holes[0], kv=1.5, kw=1.5, v_max=0.5, w_max=0.25,
+                          name="drill_bit")
+    cloud = taskqp.PointCloud(tunnel_cloud(), name="tunnel_scan")
+    bolt = taskqp.Capsule(BOLT_TOP, BOLT_TIP, 0.07, name="rock_bolt")
+    avoid = taskqp.ObstacleAvoidance([cloud, bolt], rho0=0.4, mu=2e-2, form="line",
+                                     hard=True, rho_s=0.1, xi=0.3)
+    posture = taskqp.PostureTask(q0, gain=0.5, priority=2)
+    return taskqp.Scenario(
+        name="drill_tunnel",
+        robot=robot,
+        tasks=[bit, avoid, posture, taskqp.JointLimits()],
+        q0=q0,
+        duration=50.0,
+        dt=0.02,
+        callbacks=[taskqp.Waypoints(bit, holes, position_tolerance=5e-3,
+                                    orientation_tolerance=1e-2)],
+        description=f"drill boom collaring {len(holes)} holes in a scanned tunnel "
+        "(1e5-point cloud) past a rock bolt hanging from the roof",
+        position_tolerance=5e-3,
+        orientation_tolerance=1e-2,
+        clearance_margin=0.015,
+        controller_options={"damping": 0.02},
+        obstacles=[cloud, bolt],
+    )
+
+
+if __name__ == "__main__":
+    taskqp.run_main(scenario)
