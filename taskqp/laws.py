@@ -42,6 +42,7 @@ from numpy.typing import ArrayLike
 from scipy.linalg.lapack import dposv as _dposv
 
 from .errors import InputError
+from .validation import as_float
 
 __all__ = [
     "RHO_MIN",
@@ -70,18 +71,7 @@ _UNIT_TOL = 1e-6  # same tolerance as validation.as_quaternion
 # --------------------------------------------------------------------- checks
 def _scalar(name: str, value: Any, *, minimum: float = 0.0, strict: bool = False) -> float:
     """``value`` as a finite float ``>= minimum`` (``>`` when strict), else InputError."""
-    if isinstance(value, bool):
-        raise InputError(f"{name}: expected a number, got a bool")
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise InputError(f"{name}: must be finite, got {x}")
-    if x < minimum or (strict and x == minimum):
-        rel = ">" if strict else ">="
-        raise InputError(f"{name}: must be {rel} {minimum:g}, got {x:g}")
-    return x
+    return as_float(name, value, minimum=minimum, strict=strict)
 
 
 def _float_array(name: str, value: Any) -> np.ndarray:

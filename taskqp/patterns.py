@@ -84,6 +84,15 @@ def hole_rotation(direction: Any, roll: float = 0.0) -> np.ndarray:
     return np.column_stack([x, np.cross(z, x), z])
 
 
+def hole_pose(position: Any, direction: Any, roll: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(position (3,), quaternion (w, x, y, z))`` of the tool for a hole — the
+    target of a ``PoseTask`` — with the tool axes of :func:`hole_rotation`."""
+    R = hole_rotation(direction, roll)
+    x, y, z, w = pin.Quaternion(R).coeffs()
+    quat = np.array([w, x, y, z])
+    return as_vector("position", position, 3), quat if w >= 0 else -quat
+
+
 def lookout_direction(yaw: float, pitch: float) -> np.ndarray:
     """Drilling direction with look-out angles (rad) from the tunnel axis +x.
 

@@ -190,6 +190,7 @@ import numpy as np
 
 from .errors import InputError, SolverError
 from .terms import Constraint, Objective, SolveResult, Term
+from .validation import as_float
 
 __all__ = ["BACKENDS", "BIG", "QPSolver"]
 
@@ -377,16 +378,7 @@ class QPSolver:
 
     @staticmethod
     def _positive(name: str, value: Any, allow_zero: bool = False) -> float:
-        if isinstance(value, bool):
-            raise InputError(f"{name}: expected a number, got a bool")
-        try:
-            x = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"{name}: expected a number, got {value!r}") from None
-        if not math.isfinite(x) or x < 0.0 or (x == 0.0 and not allow_zero):
-            rel = ">=" if allow_zero else ">"
-            raise InputError(f"{name}: must be finite and {rel} 0, got {value!r}")
-        return x
+        return as_float(name, value, minimum=0.0, strict=not allow_zero)
 
     # ---------------------------------------------------------------- public
     @property

@@ -13,6 +13,8 @@ freedom to stay near mid-range, and the joint limits bound the motion.
 import numpy as np
 
 import taskqp
+from taskqp import patterns
+from taskqp.patterns import lookout_direction
 
 FACE_X = 7.0  # m, distance of the face from the swing axis
 FACE_HALF_WIDTH = 2.5  # m
@@ -32,22 +34,13 @@ PATTERN = [
 def hole_pose(y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
     """Bit position on the face and tool quaternion (w, x, y, z) for a hole.
 
-    Tool convention of robots/drill_boom.toml: z along the drilling direction
-    (into the rock), x as close to world "down" as the direction allows.
+    The drilling direction looks outward in proportion to the hole's offset
+    from the face centre; the tool convention of robots/drill_boom.toml is z
+    along the drilling direction, x as close to world "down" as it allows.
     """
-    ly = MAX_LOOKOUT * y / FACE_HALF_WIDTH
-    lz = MAX_LOOKOUT * (z - FACE_CENTER_Z) / FACE_HALF_WIDTH
-    direction = np.array([1.0, np.tan(ly), np.tan(lz)])
-    zt = direction / np.linalg.norm(direction)
-    down = np.array([0.0, 0.0, -1.0])
-    xt = down - (down @ zt) * zt
-    xt /= np.linalg.norm(xt)
-    yt = np.cross(zt, xt)
-    R = np.column_stack([xt, yt, zt])
-    w = 0.5 * np.sqrt(max(0.0, 1.0 + np.trace(R)))
-    quat = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-                     (R[1, 0] - R[0, 1]) / (4 * w)])
-    return np.array([FACE_X, y, z]), quat / np.linalg.norm(quat)
+    direction = lookout_direction(MAX_LOOKOUT * y / FACE_HALF_WIDTH,
+                                  MAX_LOOKOUT * (z - FACE_CENTER_Z) / FACE_HALF_WIDTH)
+    return patterns.hole_pose([FACE_X, y, z], direction)
 
 
 def scenario() -> taskqp.Scenario:

@@ -20,6 +20,8 @@ collision line (``form="line"``): with a 6-D pose task the 8-DOF boom has a
 import numpy as np
 
 import taskqp
+from taskqp import patterns
+from taskqp.patterns import lookout_direction
 
 FACE_X = 7.0
 STANDOFF = 0.3  # m in front of the face: the collaring position of the bit
@@ -32,19 +34,8 @@ HOLES = [(0.0, 2.5), (1.2, 3.7), (2.3, 2.5), (1.2, 1.0), (-1.2, 1.0), (-2.3, 2.5
 
 def hole_pose(y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
     """Collaring position and tool quaternion (w, x, y, z) of a hole at (y, z) on the face."""
-    ly = MAX_LOOKOUT * y / 2.5
-    lz = MAX_LOOKOUT * (z - 2.5) / 2.5
-    zt = np.array([1.0, np.tan(ly), np.tan(lz)])
-    zt /= np.linalg.norm(zt)
-    down = np.array([0.0, 0.0, -1.0])
-    xt = down - (down @ zt) * zt
-    xt /= np.linalg.norm(xt)
-    R = np.column_stack([xt, np.cross(zt, xt), zt])
-    w = 0.5 * np.sqrt(1.0 + np.trace(R))
-    quat = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-                     (R[1, 0] - R[0, 1]) / (4 * w)])
-    position = np.array([FACE_X, y, z]) - STANDOFF * zt
-    return position, quat
+    direction = lookout_direction(MAX_LOOKOUT * y / 2.5, MAX_LOOKOUT * (z - 2.5) / 2.5)
+    return patterns.hole_pose(np.array([FACE_X, y, z]) - STANDOFF * direction, direction)
 
 
 def tunnel_cloud(spacing: float = 0.04, noise: float = 0.01, seed: int = 7) -> np.ndarray:

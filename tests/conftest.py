@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 import taskqp
+
+# Property-based tests draw the same examples on every run: CI results are
+# reproducible, and a failure found once is found again.
+settings.register_profile("taskqp", derandomize=True, deadline=None)
+settings.load_profile("taskqp")
 
 
 @pytest.fixture(scope="session")

@@ -528,3 +528,17 @@ def test_design_main_table_and_errors(capsys) -> None:
     assert "no shipped pattern" in capsys.readouterr().err
     assert design.design_main(["tunnel_5x5", "--weights", "bogus=1"]) == 2
     assert "weights" in capsys.readouterr().err
+
+
+def test_hole_pose_quaternion_matches_hole_rotation() -> None:
+    import pinocchio as pin
+
+    from taskqp.patterns import hole_pose, hole_rotation, lookout_direction
+
+    direction = lookout_direction(0.04, -0.03)
+    p, quat = hole_pose([7.0, 1.0, 2.0], direction, roll=0.2)
+    w, x, y, z = quat
+    R = pin.Quaternion(w, x, y, z).toRotationMatrix()
+    np.testing.assert_allclose(R, hole_rotation(direction, 0.2), atol=1e-12)
+    np.testing.assert_allclose(R[:, 2], direction / np.linalg.norm(direction), atol=1e-12)
+    assert quat[0] >= 0 and np.allclose(p, [7.0, 1.0, 2.0])

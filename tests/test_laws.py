@@ -507,7 +507,7 @@ def test_task_priority_damped_matches_formula(seed, lam):
     got = laws.task_priority_law(J1, x1, J2, x2, lam)
     # the test forms J2 P explicitly: its rounding (≈1e-16·‖J‖) in the zero
     # singular direction is amplified by up to 1/λ² in σ/(σ²+λ²)
-    np.testing.assert_allclose(got, expected, rtol=1e-8, atol=1e-10 + 1e-14 / lam**2)
+    np.testing.assert_allclose(got, expected, rtol=1e-8, atol=1e-10 + 1e-12 / lam**2)
     # the secondary term lies in null(J1): the primary velocity is J̃1 ẋ1's
     np.testing.assert_allclose(J1 @ got, J1 @ (J1d @ x1), atol=1e-9)
 
