@@ -163,9 +163,13 @@ def bench_taskqp(
         from taskqp.obstacles import Sphere
 
         # the real task: coal distances link-sphere, one point per link within rho0
-        # (10 here), the velocity damper as hard rows (capacity 10)
+        # (10 here), the velocity damper as hard rows (capacity 10). With the real
+        # link geometry the synthetic sphere's place overlaps the arm at q0
+        # (clearance -27 mm), so it sits 10 cm further out: 58 mm clear at q0,
+        # and the target circle brings the hand towards it.
         avoid = ObstacleAvoidance(
-            [Sphere(center, 0.08)], 0.6, 1e-4, hard=True, rho_s=0.05, xi=0.5, capacity=10
+            [Sphere(center + np.array([0.0, 0.10, 0.0]), 0.08)], 0.6, 1e-4, hard=True,
+            rho_s=0.05, xi=0.5, capacity=10,
         )
         tasks.append(avoid)
     ctrl = Controller(robot, tasks, solver="qp", damping=0.01, dt=dt)
