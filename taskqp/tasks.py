@@ -181,7 +181,7 @@ class PostureTask(Task):
         self.target_q = as_vector("target_q", target_q)
         self.gain = as_float("gain", gain, minimum=0.0)
         self._eye: np.ndarray | None = None
-        self._errors: dict[str, float] = {}
+        self._dq: np.ndarray | None = None
 
     def bind(self, robot: Robot) -> None:
         if self.target_q.shape != (robot.nq,):
@@ -199,12 +199,14 @@ class PostureTask(Task):
             dq = self.target_q - q
         else:
             dq = robot.difference(q, self.target_q)
-        self._errors = {"posture_error": float(np.linalg.norm(dq))}
+        self._dq = dq
         assert self._eye is not None, "bind() not called"
         return [Objective(self.name, self._eye, self.gain * dq, self.weight, self.priority)]
 
     def errors(self) -> dict[str, float]:
-        return self._errors
+        """``posture_error``: |q_target − q| of the last cycle (rad or m)."""
+        dq = self._dq
+        return {} if dq is None else {"posture_error": float(np.sqrt(dq @ dq))}
 
 
 class JointLimits(Task):
@@ -243,8 +245,8 @@ class JointLimits(Task):
         self.margin = as_float("margin", margin, minimum=0.0)
         self.velocity_scale = as_float("velocity_scale", velocity_scale, minimum=0.0, strict=True)
         self._vmax = np.empty(0)
-        self._qmin = np.empty(0)
-        self._qmax = np.empty(0)
+        self._vmin = np.empty(0)
+        self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
 
     def bind(self, robot: Robot) -> None:
         if robot.nq != robot.nv:
@@ -254,15 +256,17 @@ class JointLimits(Task):
             )
         vmax = robot.velocity_limit * self.velocity_scale
         self._vmax = np.where((vmax > 0) & self.velocity, vmax, np.inf)
-        self._qmin = robot.lower + self.margin
-        self._qmax = robot.upper - self.margin
+        self._vmin = -self._vmax
+        self._limits = np.vstack([robot.lower + self.margin, robot.upper - self.margin])
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         vmax = self._vmax
         if self.position:
-            k = self.gain / dt
-            lower = np.maximum(np.minimum(k * (self._qmin - q), vmax), -vmax)
-            upper = np.minimum(np.maximum(k * (self._qmax - q), -vmax), vmax)
+            bounds = self._limits - q  # both rows in one pass
+            bounds *= self.gain / dt
+            np.minimum(bounds, vmax, out=bounds)
+            np.maximum(bounds, self._vmin, out=bounds)
+            lower, upper = bounds
         else:
             lower, upper = -vmax, vmax
         return [
