@@ -7,59 +7,48 @@ strict-priority QP solved with proxsuite (``solver="qp"``).
 
 from __future__ import annotations
 
-from typing import Any
-
 from . import laws
+from .avoidance import ObstacleAvoidance
+from .collision import RobotGeometry
 from .controller import Controller
 from .errors import FrameError, InputError, ObstacleError, RobotError, SolverError, TaskqpError
+from .obstacles import Box, Capsule, ConvexMesh, Cylinder, Mesh, Obstacle, Plane, PointCloud, Sphere
+from .qp import QPSolver
 from .robot import Robot, load_robot
 from .scenario import PathFollower, Scenario, Waypoints, load_scenario, run_main
 from .simulate import SimulationResult, simulate
 from .tasks import JointLimits, PoseTask, PostureTask, Task
 from .terms import Constraint, Objective, SolveResult
 
-_LAZY = {
-    # obstacles and avoidance (coal) are imported on first use
-    "ObstacleAvoidance": "avoidance",
-    "Sphere": "obstacles",
-    "Box": "obstacles",
-    "Capsule": "obstacles",
-    "Cylinder": "obstacles",
-    "Plane": "obstacles",
-    "ConvexMesh": "obstacles",
-    "Mesh": "obstacles",
-    "PointCloud": "obstacles",
-    "RobotGeometry": "collision",
-    "QPSolver": "qp",
-}
-
-
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'taskqp' has no attribute {name!r}")
-    import importlib
-
-    return getattr(importlib.import_module(f".{module}", __name__), name)
-
-
 __all__ = [
+    "Box",
+    "Capsule",
     "Constraint",
     "Controller",
+    "ConvexMesh",
+    "Cylinder",
     "FrameError",
     "InputError",
     "JointLimits",
+    "Mesh",
     "Objective",
+    "Obstacle",
+    "ObstacleAvoidance",
     "ObstacleError",
     "PathFollower",
+    "Plane",
+    "PointCloud",
     "PoseTask",
     "PostureTask",
+    "QPSolver",
     "Robot",
     "RobotError",
+    "RobotGeometry",
     "Scenario",
     "SimulationResult",
     "SolveResult",
     "SolverError",
+    "Sphere",
     "Task",
     "TaskqpError",
     "Waypoints",
@@ -68,5 +57,4 @@ __all__ = [
     "load_scenario",
     "run_main",
     "simulate",
-    *_LAZY,
 ]

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
+from .qp import QPSolver
 from .reference import ReferenceSolver
 from .robot import Robot
 from .tasks import Task
@@ -85,8 +86,6 @@ class Controller:
                 )
             self.solver = ReferenceSolver(robot.nv, self.damping, law)  # type: ignore[arg-type]
         else:
-            from .qp import QPSolver
-
             self.solver = QPSolver(robot.nv, self.damping, backend, **solver_options)
         self.last_terms: list[Term] = []
         self.last_result: SolveResult | None = None
