@@ -404,7 +404,8 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     for part in parts:
         if part not in PARTS:
             p.error(f"--only: unknown part {part!r} (choose from {', '.join(PARTS)})")
-    from .compare import _jsonable, machine_description
+    from .compare import machine_description
+    from .jsonable import jsonable
 
     saved = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     core = args.core if args.core is not None else (saved[-1] if saved else None)
@@ -434,7 +435,7 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
         if saved is not None:
             os.sched_setaffinity(0, set(saved))
     report["wall_s"] = time.perf_counter() - t0
-    report = _jsonable(report)
+    report = jsonable(report)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -11,24 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from .errors import TaskqpError
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+from .jsonable import jsonable
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -80,7 +68,7 @@ def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
             viewer.add_ghost(ghost.log, label=args.ghost)
     result = scen.run(args.solver, dt=args.dt, duration=args.duration, viewer=viewer, **options)
     if args.json:
-        print(json.dumps(_jsonable(result.metrics)))
+        print(json.dumps(jsonable(result.metrics)))
     else:
         print(f"{scen.name} — {scen.robot.name}, solver={args.solver}")
         if scen.description:

@@ -79,6 +79,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, TaskqpError
+from .jsonable import jsonable
 from .peers import (
     MinkController,
     PeerUnavailableError,
@@ -428,27 +429,13 @@ def trajectory_metrics(
 
 
 # -------------------------------------------------------------------- runs
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if hasattr(value, "item") and callable(value.item):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def _decimate(log: dict[str, np.ndarray], max_points: int) -> dict[str, list[Any]]:
     n = len(log["t"])
     step = max(1, math.ceil(n / max_points))
     keys = ("t", "q", "position_error", "orientation_error", "clearance")
     out: dict[str, Any] = {k: np.asarray(log[k])[::step].tolist() for k in keys}
     out["cycle_us"] = np.asarray(log["cycle_us"]).tolist()
-    return _jsonable(out)
+    return jsonable(out)
 
 
 _SIM_KEYS = ("reached", "time_to_reach", "final_position_error", "final_orientation_error",
@@ -487,11 +474,11 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
                                           settle=None if follower is None else follower.settle))
         metrics["duration"] = float(duration)
         metrics["dt"] = float(dt)
-        row["metrics"] = _jsonable(metrics)
+        row["metrics"] = jsonable(metrics)
         if job.get("keep_log"):
             row["log"] = _decimate(res.log, 1500)
-            row["log"]["lower"] = _jsonable(robot.lower)
-            row["log"]["upper"] = _jsonable(robot.upper)
+            row["log"]["lower"] = jsonable(robot.lower)
+            row["log"]["upper"] = jsonable(robot.upper)
     except NotApplicableError as exc:
         row.update(status="n/a", reason=str(exc))
     except PeerUnavailableError as exc:
@@ -929,7 +916,7 @@ def write_report(
     solvers = list(dict.fromkeys(r["solver"] for r in results))
     # raw results (logs go to the plots, not to the JSON)
     slim = [{k: v for k, v in r.items() if k != "log"} for r in results]
-    (out / "results.json").write_text(json.dumps(_jsonable({"meta": meta, "runs": slim}),
+    (out / "results.json").write_text(json.dumps(jsonable({"meta": meta, "runs": slim}),
                                                  indent=1))
     keys: list[str] = []
     for r in slim:
@@ -942,7 +929,7 @@ def write_report(
     for r in slim:
         m = r.get("metrics", {})
         writer.writerow([r["file"], r["run"], r["solver"], r["status"], r.get("reason", ""),
-                         *(_jsonable(m.get(k)) for k in keys)])
+                         *(jsonable(m.get(k)) for k in keys)])
     (out / "results.csv").write_text(buf.getvalue())
 
     lines = ["# taskqp comparison report", ""]

@@ -24,7 +24,7 @@ from .errors import InputError
 from .qp import QPSolver
 from .reference import ReferenceSolver
 from .robot import Robot
-from .tasks import Task
+from .tasks import Task, as_task_list
 from .terms import SolveResult, Term
 from .validation import as_float
 
@@ -61,14 +61,7 @@ class Controller:
     ) -> None:
         if not isinstance(robot, Robot):
             raise InputError(f"robot: expected a taskqp Robot, got {type(robot).__name__}")
-        if isinstance(tasks, Task):
-            tasks = [tasks]
-        tasks = list(tasks)
-        if not tasks:
-            raise InputError("tasks: the task stack is empty")
-        for i, task in enumerate(tasks):
-            if not isinstance(task, Task):
-                raise InputError(f"tasks[{i}]: expected a taskqp Task, got {type(task).__name__}")
+        tasks = as_task_list(tasks)
         if solver not in SOLVERS:
             raise InputError(f"solver: expected one of {SOLVERS}, got {solver!r}")
         self.robot = robot

@@ -108,6 +108,7 @@ from scipy.optimize import least_squares
 
 from . import dh
 from .errors import InputError, RobotError, SolverError, TaskqpError
+from .jsonable import jsonable
 from .patterns import DrillPattern, Hole, load_pattern
 from .validation import as_array, as_float
 
@@ -1381,20 +1382,6 @@ def _default_free(table: dh.DHTable) -> list[str]:
     return [*names, "base.x", "base.y", "base.z"]
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if hasattr(value, "item") and callable(value.item):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def design_main(argv: Sequence[str] | None = None) -> int:
     """``taskqp design PATTERN [--robot R] [--free SPEC ...] [--weights K=V,...] --out DIR``.
 
@@ -1462,12 +1449,12 @@ def design_main(argv: Sequence[str] | None = None) -> int:
             if not args.no_plot:
                 result.files["plot"] = str(plot_design(result, out / "design.png"))
             result.files["json"] = str(out / "design.json")
-            (out / "design.json").write_text(json.dumps(_jsonable(result.to_dict()), indent=2))
+            (out / "design.json").write_text(json.dumps(jsonable(result.to_dict()), indent=2))
     except TaskqpError as exc:
         print(f"taskqp: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(_jsonable(result.to_dict())))
+        print(json.dumps(jsonable(result.to_dict())))
     else:
         print(result.summary())
     return 0 if result.all_reached else 1

@@ -109,7 +109,7 @@ import pinocchio as pin
 
 from .errors import InputError, SolverError
 from .robot import Robot
-from .tasks import JointLimits, PoseTask, PostureTask, Task
+from .tasks import JointLimits, PoseTask, PostureTask, Task, as_task_list
 from .validation import as_float
 
 __all__ = [
@@ -305,14 +305,7 @@ class _PeerBase:
         else:
             raise InputError(f"scenario_or_robot: expected a taskqp Scenario or Robot, got "
                              f"{type(scenario_or_robot).__name__}")
-        if isinstance(tasks, Task):
-            tasks = [tasks]
-        tasks = list(tasks)
-        if not tasks:
-            raise InputError("tasks: the task stack is empty")
-        for i, task in enumerate(tasks):
-            if not isinstance(task, Task):
-                raise InputError(f"tasks[{i}]: expected a taskqp Task, got {type(task).__name__}")
+        tasks = as_task_list(tasks)
         self.robot = robot
         self.tasks = tasks
         self.dt = as_float("dt", 0.01 if dt is None else dt, minimum=0.0, strict=True)

@@ -50,6 +50,23 @@ class Task:
         return f"{type(self).__name__}(name={self.name!r}, priority={self.priority})"
 
 
+def as_task_list(tasks: Any) -> list[Task]:
+    """A task or a sequence of tasks as a non-empty list of Task, or InputError."""
+    if isinstance(tasks, Task):
+        return [tasks]
+    try:
+        out = list(tasks)
+    except TypeError:
+        raise InputError(f"tasks: expected a task or a sequence of tasks, got "
+                         f"{type(tasks).__name__}") from None
+    if not out:
+        raise InputError("tasks: the task stack is empty")
+    for i, task in enumerate(out):
+        if not isinstance(task, Task):
+            raise InputError(f"tasks[{i}]: expected a taskqp Task, got {type(task).__name__}")
+    return out
+
+
 def quaternion_angle(quat: np.ndarray, quat_desired: np.ndarray) -> float:
     """Rotation angle (rad) between two unit quaternions, the short way."""
     c = min(1.0, abs(float(quat @ quat_desired)))

@@ -24,6 +24,7 @@ import taskqp
 from taskqp import design
 from taskqp.dh import build_model, load_dh_table, planar_table
 from taskqp.errors import InputError, RobotError, TaskqpError
+from taskqp.jsonable import jsonable
 from taskqp.patterns import (
     DrillPattern,
     Hole,
@@ -156,7 +157,7 @@ def test_optimised_boom_reaches_every_hole(far_design: design.DesignResult,
 
 
 def test_far_design_report_and_json(far_design: design.DesignResult) -> None:
-    d = json.loads(json.dumps(design._jsonable(far_design.to_dict())))
+    d = json.loads(json.dumps(jsonable(far_design.to_dict())))
     assert d["before"]["reached"] < d["holes"] == d["after"]["reached"] == 51
     assert d["after"]["min_joint_margin"] > 0.0
     assert set(d["parameters"]) == set(FREE_BOOM)
