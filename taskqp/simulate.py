@@ -23,7 +23,13 @@ Metrics (``SimulationResult.metrics``):
 * ``cycle_us_median``, ``cycle_us_p99`` — controller cycle time (µs): the
   wall time of ``ctrl.step`` (or the ``last_cycle_us`` an adapter of a peer
   library reports for its own solve);
-* ``fallbacks`` — cycles whose solver took a documented fallback.
+* ``fallbacks`` — cycles whose solver took a documented fallback (and
+  ``statuses``, the count of every status other than ``"ok"``).
+
+The log (``SimulationResult.log``) holds per-cycle arrays: ``t``, ``q``,
+``qdot``, ``cycle_us``, ``position_error``, ``orientation_error`` (of the
+primary pose task), ``clearance``, ``active_points``, ``fallback`` (bool)
+and ``status`` (the solver's status string), plus ``q_final``.
 """
 
 from __future__ import annotations
@@ -132,6 +138,7 @@ def simulate(
     log_clear = np.full(n, np.nan)
     log_active = np.zeros(n, dtype=int)
     log_fallback = np.zeros(n, dtype=bool)
+    log_status = np.full(n, "ok", dtype=object)  # the solver's status of every cycle
     statuses: dict[str, int] = {}
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
     perf = time.perf_counter
@@ -152,6 +159,7 @@ def simulate(
             log_qdot[k] = qdot
             status = ctrl.last_status
             if status != "ok":
+                log_status[k] = status
                 statuses[status] = statuses.get(status, 0) + 1
                 log_fallback[k] = status.startswith("fallback")
             if pose is not None:
@@ -195,6 +203,7 @@ def simulate(
         "clearance": log_clear,
         "active_points": log_active,
         "fallback": log_fallback,
+        "status": log_status,
         "q_final": q,
     }
     met = (log_pos <= pos_tol) & (np.isnan(log_ori) | (log_ori <= ori_tol))

@@ -193,3 +193,12 @@ def test_point_cloud_that_jumps_onto_the_arm_or_goes_empty(solver: str) -> None:
             assert err["penetrating"] >= 1 and err["clearance"] < 0
         if k >= 2:
             assert err["empty_obstacles"] == 1 and err["active_points"] == 0
+
+
+def test_fallbacks_are_in_the_cycle_log_and_the_metrics(panda) -> None:
+    q, _, tasks = _panda_stack(panda)
+    ctrl = taskqp.Controller(panda, tasks, solver="qp", dt=0.01, time_budget_us=1e-3)
+    res = taskqp.simulate(ctrl, q, 0.1, 0.01)
+    assert list(res.log["status"]) == ["fallback:time_budget"] * 10
+    assert res.metrics["fallbacks"] == 10
+    assert res.metrics["statuses"] == {"fallback:time_budget": 10}
