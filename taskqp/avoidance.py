@@ -412,36 +412,34 @@ class _ObstacleMotion:
 
     def __init__(self) -> None:
         self._last: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}
-        self.linear: list[np.ndarray] = []
-        self.angular: list[np.ndarray] = []
-        self.origin: list[np.ndarray] = []
+        self.linear = np.zeros((0, 3))  # (n_obstacles, 3) m/s
+        self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
+        self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
+        self.moving = False
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
         """Record the poses at time ``t`` (s) and update the velocity estimates."""
-        self.linear, self.angular, self.origin = [], [], []
-        zero = np.zeros(3)
-        for obs in obstacles:
+        n = len(obstacles)
+        if self.linear.shape[0] != n:
+            self.linear, self.angular, self.origin = np.zeros((3, n, 3))
+        self.linear[:] = 0.0
+        self.angular[:] = 0.0
+        for i, obs in enumerate(obstacles):
             p, R = obs.position, obs.rotation
-            v = w = zero
             prev = self._last.get(id(obs))
             if prev is not None and t > prev[0] and not isinstance(obs, PointCloud):
                 step = t - prev[0]
-                v = (p - prev[1]) / step
-                w = pin.log3(R @ prev[2].T) / step
+                self.linear[i] = (p - prev[1]) / step
+                self.angular[i] = pin.log3(R @ prev[2].T) / step
             self._last[id(obs)] = (t, p.copy(), R.copy())
-            self.linear.append(v)
-            self.angular.append(w)
-            self.origin.append(p)
+            self.origin[i] = p
+        self.moving = bool(self.linear.any() or self.angular.any())
 
     def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray:
         """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in."""
-        out = np.zeros(k)
-        if not self.linear:
-            return out
-        for i in range(k):
-            o = int(ap.obstacle_indices[i])
-            v, w = self.linear[o], self.angular[o]
-            if v is not w:  # a moving obstacle (both are the shared zero otherwise)
-                vel = v + np.cross(w, ap.obstacle_points[i] - self.origin[o])
-                out[i] = float(ap.normals[i] @ vel)
-        return out
+        if not self.moving:
+            return np.zeros(k)
+        idx = ap.obstacle_indices[:k]
+        w, r = self.angular[idx], ap.obstacle_points[:k] - self.origin[idx]
+        vel = self.linear[idx] + np.cross(w, r)  # velocity of each witness point
+        return np.einsum("ki,ki->k", ap.normals[:k], vel)
