@@ -43,14 +43,16 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import pinocchio as pin
 
+from . import tomlfields as fields
 from .errors import InputError, RobotError
 from .validation import as_float
 
@@ -466,36 +468,10 @@ class _FileError(Exception):
     """Internal: a problem in a table file, re-raised as RobotError with the path."""
 
 
-def _number(where: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise _FileError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise _FileError(f"{where}: must be finite, got {x}")
-    return x
-
-
-def _numbers(where: str, value: Any, size: int) -> np.ndarray:
-    if not isinstance(value, list) or len(value) != size:
-        raise _FileError(f"{where}: expected a list of {size} numbers, got {value!r}")
-    return np.array([_number(f"{where}[{k}]", v) for k, v in enumerate(value)])
-
-
-def _string(where: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise _FileError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
-    return value
-
-
-def _check_keys(
-    where: str, data: Mapping[str, Any], allowed: set[str], required: Sequence[str] = ()
-) -> None:
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise _FileError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise _FileError(f"{where}: missing required key(s) {missing}")
+_number = partial(fields.number, error=_FileError)
+_numbers = partial(fields.numbers, error=_FileError)
+_string = partial(fields.string, error=_FileError)
+_check_keys = partial(fields.check_keys, error=_FileError)
 
 
 def _read_transform(where: str, data: Any, scale: float) -> np.ndarray:

@@ -27,14 +27,16 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import pinocchio as pin
 
+from . import tomlfields as fields
 from .errors import InputError
 from .validation import as_array, as_float, as_quaternion, as_vector
 
@@ -259,36 +261,10 @@ def pattern_names() -> list[str]:
     return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
 
 
-def _num(where: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InputError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise InputError(f"{where}: must be finite, got {x}")
-    return x
-
-
-def _nums(where: str, value: Any, size: int) -> np.ndarray:
-    if not isinstance(value, list) or len(value) != size:
-        raise InputError(f"{where}: expected a list of {size} numbers, got {value!r}")
-    return np.array([_num(f"{where}[{k}]", v) for k, v in enumerate(value)])
-
-
-def _str(where: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise InputError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
-    return value
-
-
-def _keys(where: str, data: Any, allowed: set[str], required: Sequence[str] = ()) -> None:
-    if not isinstance(data, dict):
-        raise InputError(f"{where}: expected a table")
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise InputError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise InputError(f"{where}: missing required key(s) {missing}")
+_num = partial(fields.number, error=InputError)
+_nums = partial(fields.numbers, error=InputError)
+_str = partial(fields.string, error=InputError)
+_keys = partial(fields.check_keys, error=InputError)
 
 
 def _read_hole(k: int, data: Any, scale: float) -> Hole:
