@@ -24,7 +24,7 @@ from .errors import InputError
 from .qp import QPSolver
 from .reference import ReferenceSolver
 from .robot import Robot
-from .tasks import Task, as_task_list
+from .tasks import Task, as_task_list, merged_errors
 from .terms import SolveResult, Term
 from .validation import as_float
 
@@ -113,11 +113,7 @@ class Controller:
 
     def errors(self) -> dict[str, float]:
         """The error measures every task reported in the last cycle."""
-        out: dict[str, float] = {}
-        for task in self.tasks:
-            for key, value in task.errors().items():
-                out.setdefault(key, value)
-        return out
+        return merged_errors(self.tasks)
 
     def __repr__(self) -> str:
         return (

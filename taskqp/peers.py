@@ -109,7 +109,7 @@ import pinocchio as pin
 
 from .errors import InputError, SolverError
 from .robot import Robot
-from .tasks import JointLimits, PoseTask, PostureTask, Task, as_task_list
+from .tasks import JointLimits, PoseTask, PostureTask, Task, as_task_list, merged_errors
 from .validation import as_float
 
 __all__ = [
@@ -334,11 +334,7 @@ class _PeerBase:
             task.terms(robot, q, t, self.dt)
 
     def errors(self) -> dict[str, float]:
-        out: dict[str, float] = {}
-        for task in self.tasks:
-            for key, value in task.errors().items():
-                out.setdefault(key, value)
-        return out
+        return merged_errors(self.tasks)
 
     def step(self, q: Any, t: float = 0.0) -> np.ndarray:
         """Joint velocity (nv,) from the peer's ``solve_ik`` at ``q``."""

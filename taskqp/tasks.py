@@ -16,6 +16,7 @@ Obstacle avoidance lives in :mod:`taskqp.avoidance`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,15 @@ def as_task_list(tasks: Any) -> list[Task]:
     for i, task in enumerate(out):
         if not isinstance(task, Task):
             raise InputError(f"tasks[{i}]: expected a taskqp Task, got {type(task).__name__}")
+    return out
+
+
+def merged_errors(tasks: Sequence[Task]) -> dict[str, float]:
+    """The error measures of every task's last cycle; the first task to report a key wins."""
+    out: dict[str, float] = {}
+    for task in tasks:
+        for key, value in task.errors().items():
+            out.setdefault(key, value)
     return out
 
 
