@@ -411,7 +411,7 @@ class _ObstacleMotion:
     """Velocities of the obstacles, by finite differences of their poses between cycles."""
 
     def __init__(self) -> None:
-        self._last: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}
+        self._last: dict[int, tuple[float, np.ndarray, np.ndarray, int]] = {}
         self.linear = np.zeros((0, 3))  # (n_obstacles, 3) m/s
         self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
         self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
@@ -425,13 +425,17 @@ class _ObstacleMotion:
         self.linear[:] = 0.0
         self.angular[:] = 0.0
         for i, obs in enumerate(obstacles):
-            p, R = obs.position, obs.rotation
             prev = self._last.get(id(obs))
+            if prev is not None and prev[3] == obs.version:  # not moved since: at rest
+                self._last[id(obs)] = (t, *prev[1:])
+                self.origin[i] = prev[1]
+                continue
+            p, R = obs.position, obs.rotation
             if prev is not None and t > prev[0] and not isinstance(obs, PointCloud):
                 step = t - prev[0]
                 self.linear[i] = (p - prev[1]) / step
                 self.angular[i] = pin.log3(R @ prev[2].T) / step
-            self._last[id(obs)] = (t, p.copy(), R.copy())
+            self._last[id(obs)] = (t, p.copy(), R.copy(), obs.version)
             self.origin[i] = p
         self.moving = bool(self.linear.any() or self.angular.any())
 
