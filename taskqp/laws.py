@@ -261,18 +261,31 @@ def quaternion_error(quat: ArrayLike, quat_desired: ArrayLike) -> np.ndarray:
 
 def _quaternion_error(q: np.ndarray, qd: np.ndarray) -> np.ndarray:
     """Eq. 3.9 on already validated unit quaternions (the hot-path kernel)."""
-    w, x, y, z = q.tolist()
-    wd, xd, yd, zd = qd.tolist()
+    return np.array(_quaternion_error_floats(q.tolist(), qd.tolist()))
+
+
+def _quaternion_error_floats(q: list[float], qd: list[float]) -> list[float]:
+    """Eq. 3.9 on plain floats ``(w, x, y, z)``: ``η ε_d − η_d ε − ε_d × ε``."""
+    w, x, y, z = q
+    wd, xd, yd, zd = qd
     if w * wd + x * xd + y * yd + z * zd < 0.0:
         wd, xd, yd, zd = -wd, -xd, -yd, -zd
-    # η ε_d − η_d ε − ε_d × ε
-    return np.array(
-        [
-            w * xd - wd * x - (yd * z - zd * y),
-            w * yd - wd * y - (zd * x - xd * z),
-            w * zd - wd * z - (xd * y - yd * x),
-        ]
-    )
+    return [
+        w * xd - wd * x - (yd * z - zd * y),
+        w * yd - wd * y - (zd * x - xd * z),
+        w * zd - wd * z - (xd * y - yd * x),
+    ]
+
+
+def _bound_floats(v: list[float], v_max: float | None) -> list[float]:
+    """Eqs. 3.12/3.13 on plain floats (scale by v_max / max|vᵢ| when above)."""
+    if v_max is None:
+        return v
+    peak = max(abs(c) for c in v)
+    if peak > v_max:
+        s = v_max / peak
+        return [c * s for c in v]
+    return v
 
 
 def orientation_control(quat: ArrayLike, quat_desired: ArrayLike, kw: float) -> np.ndarray:
@@ -361,16 +374,24 @@ def pose_velocity(
             quat_desired = _unit_quaternion("quat_desired", quat_desired)
         if feedforward is not None:
             feedforward = _vector("feedforward", feedforward, 3 if quat is None else 6)
-    pdot = kv * (np.asarray(p_desired) - np.asarray(p))
-    if feedforward is not None:
-        pdot = pdot + feedforward[:3]  # type: ignore[index]
-    pdot = _bound(pdot, v_max)
+    # six components: plain floats and one array at the end beat a dozen tiny numpy ops
+    x, y, z = np.asarray(p, dtype=np.float64).tolist()
+    xd, yd, zd = np.asarray(p_desired, dtype=np.float64).tolist()
+    pdot = [kv * (xd - x), kv * (yd - y), kv * (zd - z)]
+    ff = None if feedforward is None else np.asarray(feedforward, dtype=np.float64).tolist()
+    if ff is not None:
+        pdot = [a + b for a, b in zip(pdot, ff, strict=False)]
+    pdot = _bound_floats(pdot, v_max)
     if quat is None:
-        return pdot
-    omega = kw * _quaternion_error(quat, quat_desired)  # type: ignore[arg-type]
-    if feedforward is not None:
-        omega = omega + feedforward[3:]  # type: ignore[index]
-    return np.concatenate((pdot, _bound(omega, w_max)))
+        return np.array(pdot)
+    e = _quaternion_error_floats(
+        np.asarray(quat, dtype=np.float64).tolist(),
+        np.asarray(quat_desired, dtype=np.float64).tolist(),
+    )
+    omega = [kw * e[0], kw * e[1], kw * e[2]]
+    if ff is not None:
+        omega = [a + b for a, b in zip(omega, ff[3:], strict=True)]
+    return np.array(pdot + _bound_floats(omega, w_max))
 
 
 # --------------------------------------------------------- Eqs 3.16/3.17

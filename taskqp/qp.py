@@ -205,6 +205,7 @@ _OBJ, _CON, _SKIP = 0, 1, 2
 _PRECONDITION = False  # see "Settings" in the module docstring
 _NO_LEVELS: frozenset[int] = frozenset()
 _SLACK_REG = 1e-9  # weight of ½‖q̇‖² in the slack step (keeps it strictly convex)
+_min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
 
 
 class _ReplanError(Exception):
@@ -233,21 +234,30 @@ class _Plan:
     """
 
     __slots__ = (
+        "AtA",
         "C",
+        "H",
         "J",
         "Jx",
+        "JxT",
+        "M",
+        "M_last",
         "boxes",
         "c_const",
+        "key0",
         "l",
         "levels",
         "n_terms",
         "names",
+        "neg_g",
         "nv",
         "row_owner",
+        "single",
         "specs",
         "u",
         "vacated",
         "version",
+        "width",
         "x",
     )
 
@@ -430,6 +440,8 @@ class QPSolver:
             self._fill(plan, terms)
         self.cycles += 1
         try:
+            if plan.single and not self._sticky:
+                return self._solve_single(plan, t0)
             return self._cascade(plan, t0)
         finally:
             plan.vacated.clear()
@@ -543,6 +555,16 @@ class QPSolver:
                     if sp[6] == "joint_limits":
                         plan.boxes.append((plan.l[s:e], plan.u[s:e]))
         plan.c_const = all(sp[0] != _CON or sp[2] for sp in specs)
+        # one level on the persistent proxsuite QP: _solve_single's buffers
+        plan.single = len(levels) == 1 and self.backend == "proxsuite"
+        plan.JxT = plan.Jx.T
+        plan.M = np.empty((n + 1, n + 1))  # Jxᵀ Jx = [[AᵀA, Aᵀb], [bᵀA, bᵀb]]
+        plan.AtA = plan.M[:n, :n]
+        plan.neg_g = plan.M[:n, n]  # Aᵀb = −g
+        plan.M_last = plan.M[n]
+        plan.H = np.empty((n, n))
+        plan.width = np.empty(mc)  # u − l
+        plan.key0 = (0, n, mc)
         plan.row_owner = np.asarray(row_owner, dtype=int)
         plan.names = names
         self._plan_version += 1
@@ -617,11 +639,54 @@ class QPSolver:
                 raise _ReplanError
 
     # -------------------------------------------------------------- cascade
-    def _cascade(self, plan: _Plan, t0: int) -> SolveResult:
+    def _solve_single(self, plan: _Plan, t0: int) -> SolveResult:
+        """One level on proxsuite, nothing relaxed: the cascade's level 0, lean.
+
+        The same QP as :meth:`_cascade` for a one-level plan (``H = AᵀA + dI``,
+        ``g = −Aᵀb``, every hard row), assembled into the plan's buffers. Anything
+        off the plain path — NaN/inf, crossed bounds, a failed solve — is handed
+        to :meth:`_cascade`, which reports it (a failed solve is not repeated).
+        """
+        lo, up, C = plan.l, plan.u, plan.C
+        if lo.shape[0]:
+            width = plan.width
+            np.subtract(up, lo, out=width)
+            if not _min(width) >= 0.0:  # NaN or crossed bounds
+                return self._cascade(plan, t0)
+            if not (plan.c_const or math.isfinite(_sum(C, None))):
+                return self._cascade(plan, t0)
+        np.matmul(plan.JxT, plan.Jx, out=plan.M)
+        if not math.isfinite(_sum(plan.M_last)):  # NaN/inf anywhere in A or b (0·NaN = NaN)
+            return self._cascade(plan, t0)
+        H = plan.H
+        np.add(plan.AtA, self._dI0, out=H)
+        key = plan.key0
+        if plan.vacated:
+            self._clear_duals(key, plan.vacated)
+        z, iters = self._qp(key, H, -plan.neg_g, C, lo, up, not plan.c_const, plan.version)
+        if z is None or not math.isfinite(_sum(z)):
+            return self._cascade(plan, t0, failed=iters)
+        for bl, bu in plan.boxes:
+            np.maximum(z, bl, out=z)
+            np.minimum(z, bu, out=z)
+        info: dict[str, float | int | str] = {
+            "backend": "proxsuite",
+            "levels": 1,
+            "levels_solved": 1,
+            "iterations": iters,
+            "rebuilds": self.rebuilds,
+            "relaxed_rows": 0,
+            "solve_us": (time.perf_counter_ns() - t0) * 1e-3,
+        }
+        return SolveResult(z, "ok", info)
+
+    def _cascade(self, plan: _Plan, t0: int, failed: int | None = None) -> SolveResult:
+        """Every level in turn (module docstring). ``failed``: level 0's QP was just
+        tried by :meth:`_solve_single` and failed after that many iterations."""
         n, d = self.nv, self._d
         reasons: list[str] = []
         details: list[str] = []
-        iters = 0
+        iters = 0 if failed is None else failed
         relaxed_rows = 0
         lo, up, C = plan.l, plan.u, plan.C
         Jx = plan.Jx
@@ -697,7 +762,7 @@ class QPSolver:
                 return self._safe_stop(plan, t0, f"nonfinite:{self._nonfinite_terms(plan)}", iters)
             key = (k, nz, m1)
             z = None
-            if k not in self._sticky and k not in crossed:
+            if k not in self._sticky and k not in crossed and (k or failed is None):
                 if plan.vacated:
                     self._clear_duals(key, plan.vacated)
                 z, it = self._qp(key, H, g, Cz, lz, uz, c_changed, plan.version)
@@ -863,54 +928,76 @@ class QPSolver:
         """
         if self.backend != "proxsuite":
             return self._qp_generic(key, H, g, C, lo, up, x0)
-        proxqp = self._proxqp
         qp = self._qps.get(key)
         nin = C.shape[0]
+        proxqp = self._proxqp
         if qp is None:
-            nz = H.shape[0]
-            qp = proxqp.dense.QP(nz, 0, nin)
-            s = qp.settings
-            s.eps_abs = self.eps_abs
-            s.eps_rel = 0.0
-            s.max_iter = self.max_iter
-            s.verbose = False
-            s.compute_timings = False
-            # without the duality-gap test a warm start is accepted as optimal when a bound
-            # loosens (stale active rows: primal and dual residuals are both zero)
-            s.check_duality_gap = True
-            s.eps_duality_gap_abs = self.eps_abs
-            s.eps_duality_gap_rel = 0.0
-            s.eps_primal_inf = 1e-8  # the default 1e-4 flags feasible, degenerate QPs
-            s.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            if nin:
-                qp.init(H, g, None, None, C, lo, up, _PRECONDITION, mu_in=self.mu_in)
-            else:
-                qp.init(H, g, None, None, None, None, None, _PRECONDITION)
-            self._qps[key] = qp
-            self._c_sent[key] = version
-            self.rebuilds += 1
+            qp = self._new_qp(key, H, g, C, lo, up, version)
             qp.solve()  # a fresh object starts from zeros
+            return self._qp_result(key, qp)
+        if not nin:
+            qp.update(H=H, g=g)
+        elif c_changed or self._c_sent.get(key) != version:
+            qp.update(H=H, g=g, C=C, l=lo, u=up, mu_in=self.mu_in)
+            self._c_sent[key] = version
         else:
-            if not nin:
-                qp.update(H=H, g=g)
-            elif c_changed or self._c_sent.get(key) != version:
-                qp.update(H=H, g=g, C=C, l=lo, u=up, mu_in=self.mu_in)
-                self._c_sent[key] = version
-            else:
-                qp.update(H=H, g=g, l=lo, u=up, mu_in=self.mu_in)
-            seed = self._seed.pop(key, None) if self._seed else None
-            if x0 is not None or seed is not None or key in self._cold:
-                self._cold.discard(key)
-                if x0 is not None:
-                    seed = (x0, np.zeros(nin))
-                elif seed is None:
-                    seed = (np.zeros(H.shape[0]), np.zeros(nin))
-                qp.solve(seed[0], None, seed[1])
-                # solve(x, y, z) leaves initial_guess at WARM_START (restart from that
-                # guess every later solve); put the warm start from the last result back
-                qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            else:
-                qp.solve()
+            qp.update(H=H, g=g, l=lo, u=up, mu_in=self.mu_in)
+        if x0 is None and not self._seed and not self._cold:
+            qp.solve()  # steady state: warm start from the last result
+            return self._qp_result(key, qp)
+        seed = self._seed.pop(key, None)
+        if x0 is not None or seed is not None or key in self._cold:
+            self._cold.discard(key)
+            if x0 is not None:
+                seed = (x0, np.zeros(nin))
+            elif seed is None:
+                seed = (np.zeros(H.shape[0]), np.zeros(nin))
+            qp.solve(seed[0], None, seed[1])
+            # solve(x, y, z) leaves initial_guess at WARM_START (restart from that
+            # guess every later solve); put the warm start from the last result back
+            qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        else:
+            qp.solve()
+        return self._qp_result(key, qp)
+
+    def _new_qp(
+        self,
+        key: tuple[Any, ...],
+        H: np.ndarray,
+        g: np.ndarray,
+        C: np.ndarray,
+        lo: np.ndarray,
+        up: np.ndarray,
+        version: int,
+    ) -> Any:
+        """A proxsuite dense QP with the control settings of the module docstring."""
+        proxqp = self._proxqp
+        nin = C.shape[0]
+        qp = proxqp.dense.QP(H.shape[0], 0, nin)
+        s = qp.settings
+        s.eps_abs = self.eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = self.max_iter
+        s.verbose = False
+        s.compute_timings = False
+        # without the duality-gap test a warm start is accepted as optimal when a bound
+        # loosens (stale active rows: primal and dual residuals are both zero)
+        s.check_duality_gap = True
+        s.eps_duality_gap_abs = self.eps_abs
+        s.eps_duality_gap_rel = 0.0
+        s.eps_primal_inf = 1e-8  # the default 1e-4 flags feasible, degenerate QPs
+        s.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        if nin:
+            qp.init(H, g, None, None, C, lo, up, _PRECONDITION, mu_in=self.mu_in)
+        else:
+            qp.init(H, g, None, None, None, None, None, _PRECONDITION)
+        self._qps[key] = qp
+        self._c_sent[key] = version
+        self.rebuilds += 1
+        return qp
+
+    def _qp_result(self, key: tuple[Any, ...], qp: Any) -> tuple[np.ndarray | None, int]:
+        """(x, iterations) of a proxsuite solve, x = None when it did not succeed."""
         res = qp.results
         info = res.info
         status = info.status

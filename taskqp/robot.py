@@ -28,7 +28,7 @@ from .errors import FrameError, InputError, RobotError
 from .validation import as_array, as_vector
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-_WXYZ = np.array([3, 0, 1, 2])
+_XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
 # p @ _SKEW is the row-major flattened skew matrix S(p) = [[0, -z, y], [z, 0, -x], [-y, x, 0]]
 _SKEW = np.zeros((3, 9))
 _SKEW[2, 1] = _SKEW[0, 5] = _SKEW[1, 6] = -1.0
@@ -208,11 +208,11 @@ class Robot:
 
     def frame_pose(self, q: Any, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """``(position (3,) m, quaternion (4,) scalar-first)`` of ``frame`` in the world."""
-        M = self.frame_placement(q, frame)
-        quat = pin.Quaternion(M.rotation).coeffs()[_WXYZ]  # coeffs() is (x, y, z, w)
+        xyzquat = pin.SE3ToXYZQUAT(self.frame_placement(q, frame))
+        quat = xyzquat[_XYZQUAT_WXYZ]
         if quat[0] < 0:
             quat = -quat
-        return M.translation.copy(), quat
+        return xyzquat[:3], quat
 
     def frame_jacobian(self, q: Any, frame: str) -> np.ndarray:
         """(6, nv) world-aligned Jacobian of ``frame``: rows [linear; angular]."""

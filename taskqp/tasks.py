@@ -293,7 +293,7 @@ class JointLimits(Task):
             bounds *= self.gain / dt
             np.minimum(bounds, vmax, out=bounds)
             np.maximum(bounds, self._vmin, out=bounds)
-            lower, upper = bounds
+            lower, upper = bounds[0], bounds[1]
         else:
             lower, upper = -vmax, vmax
         return [

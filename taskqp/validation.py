@@ -44,6 +44,14 @@ def as_array(name: str, value: Any, shape: Sequence[int | None] | None = None) -
 
 def as_vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
     """``value`` as a finite 1-D float64 array of length ``size``."""
+    if (
+        value.__class__ is np.ndarray
+        and value.dtype == np.float64
+        and value.ndim == 1
+        and (size is None or value.shape[0] == size)
+        and math.isfinite(value.sum())  # huge-but-finite values overflow: slow path decides
+    ):
+        return value.copy()  # fast path for clean arrays (targets set every cycle)
     return as_array(name, value, (size,))
 
 

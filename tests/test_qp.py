@@ -392,6 +392,35 @@ def test_warm_start_across_cycles(rng: np.random.Generator) -> None:
     assert s.solve(terms).info["iterations"] <= 1
 
 
+def test_single_level_path_matches_an_exact_qp(rng: np.random.Generator) -> None:
+    """The lean one-level path (weights, padded general rows, a box) against quadprog."""
+    n, lam, v = 7, 0.05, 0.4
+    s = QPSolver(n, lam, **TIGHT)
+    for k in range(40):
+        J, x = rng.standard_normal((6, n)), 3.0 * rng.standard_normal(6)
+        target = rng.standard_normal(n)
+        m = k % 4  # 0..3 active rows of a term reserving 3: padding comes and goes
+        C = rng.standard_normal((m, n))
+        lower = -0.1 * rng.random(m)
+        terms: list[Term] = [
+            Objective("pose", J, x),
+            Objective("posture", np.eye(n), target, weight=1e-2),
+            Constraint("rows", C, lower, np.full(m, np.inf), capacity=3),
+            box(n, v),
+        ]
+        res = s.solve(terms)
+        assert res.status == "ok" and s._plan is not None and s._plan.single
+        H = J.T @ J + 1e-2 * np.eye(n) + lam**2 * np.eye(n)
+        g = -(J.T @ x + 1e-2 * target)
+        Cs = np.vstack([C, np.eye(n)])
+        ref = reference_qp(
+            H, g, Cs, np.concatenate([lower, -v * np.ones(n)]),
+            np.concatenate([np.full(m, np.inf), v * np.ones(n)]),
+        )
+        np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-7)
+    assert s.rebuilds == 1 and s.replans == 1
+
+
 def test_two_level_rebuilds_stay_constant(rng: np.random.Generator) -> None:
     n = 8
     s = QPSolver(n, 0.01)
