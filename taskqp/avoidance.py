@@ -300,6 +300,8 @@ class ObstacleAvoidance(Task):
         self.query = DistanceQuery(self.geometry, self._obstacles, self.rho0,
                                    horizon=self.horizon, per=self.per)
         self._empty_J = np.zeros((0, robot.nv))
+        self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
+        self._no_upper.flags.writeable = False
         self._empty_x = np.zeros(0)
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
             raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "
@@ -317,7 +319,7 @@ class ObstacleAvoidance(Task):
         self.points = ap
         k = len(ap)
         if k:
-            J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)  # (k, 3, nv)
+            J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
             # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
             # construction and the distances are finite): a few rows, plain floats
             rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
@@ -347,10 +349,15 @@ class ObstacleAvoidance(Task):
                 # n_i^T J_Oi: the collision-line rows of the damper
                 C = np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc])
                 scale, rs = -self.xi / (self.rho0 - self.rho_s), self.rho_s
-                lower = np.array([scale * (x - rs) for x in dist[:kc]])
+                lower = ap.distances[:kc] - rs
+                lower *= scale
                 if self.obstacle_velocity:
-                    lower += self._motion.approach(ap, kc)
-                upper = np.full(kc, np.inf)
+                    closing = self._motion.approach(ap, kc)
+                    if closing is not None:
+                        lower += closing
+                upper = self._no_upper[:kc]
+                if upper.shape[0] < kc:  # capacity raised after bind
+                    upper = np.full(kc, np.inf)
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
             out.append(Constraint(f"{self.name}.damper", C, lower, upper, self.priority,
@@ -412,37 +419,51 @@ class _ObstacleMotion:
 
     def __init__(self) -> None:
         self._last: dict[int, tuple[float, np.ndarray, np.ndarray, int]] = {}
+        self._order: tuple[int, ...] = ()  # ids of the obstacles the rows belong to
         self.linear = np.zeros((0, 3))  # (n_obstacles, 3) m/s
         self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
         self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
         self.moving = False
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
-        """Record the poses at time ``t`` (s) and update the velocity estimates."""
-        n = len(obstacles)
-        if self.linear.shape[0] != n:
-            self.linear, self.angular, self.origin = np.zeros((3, n, 3))
-        self.linear[:] = 0.0
-        self.angular[:] = 0.0
+        """Record the poses at time ``t`` (s) and update the velocity estimates.
+
+        An obstacle whose pose version did not change since the last call is at
+        rest: its rows are zero (and only rewritten when the list changed or
+        something moved in the previous cycle)."""
+        order = tuple(map(id, obstacles))
+        relist = order != self._order
+        if relist:
+            self._order = order
+            self.linear, self.angular, self.origin = np.zeros((3, len(order), 3))
+        elif self.moving:
+            self.linear[:] = 0.0
+            self.angular[:] = 0.0
+        moving = False
+        last = self._last
         for i, obs in enumerate(obstacles):
-            prev = self._last.get(id(obs))
+            key = order[i]
+            prev = last.get(key)
             if prev is not None and prev[3] == obs.version:  # not moved since: at rest
-                self._last[id(obs)] = (t, *prev[1:])
-                self.origin[i] = prev[1]
+                last[key] = (t, prev[1], prev[2], prev[3])
+                if relist:
+                    self.origin[i] = prev[1]
                 continue
             p, R = obs.position, obs.rotation
             if prev is not None and t > prev[0] and not isinstance(obs, PointCloud):
                 step = t - prev[0]
                 self.linear[i] = (p - prev[1]) / step
                 self.angular[i] = pin.log3(R @ prev[2].T) / step
-            self._last[id(obs)] = (t, p.copy(), R.copy(), obs.version)
+                moving = moving or bool(self.linear[i].any() or self.angular[i].any())
+            last[key] = (t, p.copy(), R.copy(), obs.version)
             self.origin[i] = p
-        self.moving = bool(self.linear.any() or self.angular.any())
+        self.moving = moving
 
-    def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray:
-        """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in."""
+    def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray | None:
+        """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in
+        (None when nothing moves)."""
         if not self.moving:
-            return np.zeros(k)
+            return None
         idx = ap.obstacle_indices[:k]
         w, r = self.angular[idx], ap.obstacle_points[:k] - self.origin[idx]
         vel = self.linear[idx] + np.cross(w, r)  # velocity of each witness point

@@ -617,10 +617,11 @@ class RobotGeometry:
         self._R = np.zeros((n, 3, 3))
         self._R_stamp = -1
         self._world_h = np.zeros((n, 4, 4))
-        self.t = self._world_h[:, 0, :3]
-        self.A = self._world_h[:, 1, :3]
-        self.B = self._world_h[:, 2, :3]
-        self.centers = self._world_h[:, 3, :3]
+        self._t = self._world_h[:, 0, :3]
+        self._A = self._world_h[:, 1, :3]
+        self._B = self._world_h[:, 2, :3]
+        self._centers = self._world_h[:, 3, :3]
+        self._pending: Any = None  # pinocchio data whose placements update() has not read yet
         self._built_version = self.version
 
     def ensure_built(self) -> None:
@@ -628,12 +629,19 @@ class RobotGeometry:
             self._build()
 
     def update(self, robot: Robot | None = None) -> None:
-        """World poses of every shape from ``robot.data.oMi`` (``robot.update(q)``
-        must have run): translations ``t`` (n, 3), segment ends ``A``, ``B``
-        (n, 3) (capsules/spheres; m), bounding sphere centres ``centers`` (n, 3)
-        and, computed on first access, rotations ``R`` (n, 3, 3)."""
+        """Mark the world poses of every shape for this cycle (``robot.update(q)``
+        must have run). They are read from ``robot.data.oMi`` on first access,
+        so a cycle that needs none of them (primitive pairs only, whose narrow
+        phase pinocchio places itself) costs nothing: translations ``t`` (n, 3),
+        segment ends ``A``, ``B`` (n, 3) (capsules/spheres; m), bounding sphere
+        centres ``centers`` (n, 3) and rotations ``R`` (n, 3, 3). Read them
+        before the robot moves to another configuration."""
         self.ensure_built()
-        data = (robot or self.robot).data
+        self._pending = (robot or self.robot).data
+        self._stamp += 1
+
+    def _read_placements(self) -> None:
+        data, self._pending = self._pending, None
         src = self._oMi
         if src is None or src[0] is not data:
             # element proxies of data.oMi: they read the current placement on
@@ -646,11 +654,37 @@ class RobotGeometry:
         # all four local points of every shape in one batched product:
         # (n, 4, 4) @ (n, 4, 4), rows x_h -> (H x_h)^T
         np.matmul(self._loc_h, H[self._slot].transpose(0, 2, 1), out=self._world_h)
-        self._stamp += 1
+
+    def _world(self, view: np.ndarray) -> np.ndarray:
+        if self._pending is not None:
+            self._read_placements()
+        return view
+
+    @property
+    def t(self) -> np.ndarray:
+        """World origins (n, 3) of the shapes' coal frames (m)."""
+        return self._world(self._t)
+
+    @property
+    def A(self) -> np.ndarray:
+        """World segment start (n, 3) of capsules/spheres (m)."""
+        return self._world(self._A)
+
+    @property
+    def B(self) -> np.ndarray:
+        """World segment end (n, 3) of capsules/spheres (m)."""
+        return self._world(self._B)
+
+    @property
+    def centers(self) -> np.ndarray:
+        """World bounding-sphere centres (n, 3) (m)."""
+        return self._world(self._centers)
 
     @property
     def R(self) -> np.ndarray:
         """World rotations (n, 3, 3) of the shapes' coal frames for the current cycle."""
+        if self._pending is not None:
+            self._read_placements()
         if self._R_stamp != self._stamp:
             np.matmul(self._H[self._slot, :3, :3], self._Rl, out=self._R)
             self._R_stamp = self._stamp

@@ -373,6 +373,7 @@ class _ObstacleState:
         self.empty = np.zeros(n, dtype=bool)
         self.is_cloud = np.array([isinstance(o, PointCloud) for o in obstacles], dtype=bool)
         self.is_plane = [isinstance(o, Plane) for o in obstacles]
+        self.any_plane = any(self.is_plane)
         self.primitive = np.array([isinstance(o, _PrimitiveObstacle) for o in obstacles],
                                   dtype=bool)
         self.plane_normal = np.zeros((n, 3))
@@ -509,11 +510,20 @@ class _PinocchioPairs:
         self.versions = [o.version for o in self.obstacles]
         self.active = np.zeros((gm.ngeoms, gm.ngeoms), dtype=bool)
         self.pairs_block = self.active[:n_s, n_s:]  # (n_s, n_p) view: pair (i, p)
+        self._near: np.ndarray | None = None  # the mask of the last run and its pair ids
+        self._pids: list[int] = []
 
     def run(self, robot: Robot, near: np.ndarray, rho0: float, horizon: float
             ) -> _PinBatch | None:
         """Exact distances of the pairs ``near`` (n_s, n_p) marks."""
-        pids = np.flatnonzero(near).tolist()  # shape-major = pair index i * n_p + p
+        gm, gd = self.gm, self.gd
+        if near is self._near:  # the same mask object as last cycle (the layout's, never
+            pids = self._pids  # written): the active pairs are already set
+        else:
+            pids = np.flatnonzero(near).tolist()  # shape-major = pair index i * n_p + p
+            self.pairs_block[...] = near
+            gd.setActiveCollisionPairs(gm, self.active)
+            self._near, self._pids = near, pids
         if not pids:
             return None
         versions = self.versions
@@ -521,9 +531,6 @@ class _PinocchioPairs:
             if o.version != versions[p]:  # moved: rewrite its placement
                 versions[p] = o.version
                 self.objects[p].placement = pin.SE3(o.rotation, o.position)
-        self.pairs_block[...] = near
-        gm, gd = self.gm, self.gd
-        gd.setActiveCollisionPairs(gm, self.active)
         pin.updateGeometryPlacements(robot.model, robot.data, gm, gd)
         pin.computeDistances(gm, gd)
         res, pkey, pij, cheap = self.results, self.pair_key, self.pair_ij, self.pair_cheap
@@ -796,7 +803,7 @@ class DistanceQuery:
         is_plane = self._state.is_plane
         used = 0
         if min(map(abs, d)) > _EPS_WITNESS:
-            norm = np.sqrt(np.einsum("ij,ij->i", n, n))
+            norm = np.sqrt(np.add.reduce(n * n, 1))
             if min(d) < 0:  # (p_r - p_o)/rho: flip the penetrating rows
                 norm *= np.sign(d)
             n /= norm[:, None]
@@ -813,7 +820,8 @@ class DistanceQuery:
                     used += 1
                 else:
                     n[r] = np.nan
-        if any(is_plane[j] for j in obs):  # a plane's collision line is its free direction
+        if self._state.any_plane and any(is_plane[j] for j in obs):
+            # a plane's collision line is its free direction
             free = self._state.free_direction
             for r, j in enumerate(obs):
                 if is_plane[j]:
@@ -1054,9 +1062,8 @@ class DistanceQuery:
             sel = sorted(b0.best.values())  # by distance, then group (keys are unique)
             if not sel:
                 return self._empty(clearance, exact, penetrating, pairs, empty)
-            dist_l = [s[0] for s in sel]
-            ob_l = [s[4] for s in sel]
-            pr, po, n, foot_r, used = b0.witness([s[2] for s in sel], dist_l, ob_l, self)
+            dist_l, _, payloads, sh_l, ob_l = (list(c) for c in zip(*sel, strict=True))
+            pr, po, n, foot_r, used = b0.witness(payloads, dist_l, ob_l, self)
         else:  # a group may span paths (a cloud's KD and octree rows): the first wins ties
             merged: dict[int, tuple[_Entry, int]] = {}
             for bi, b in enumerate(batches):
@@ -1084,13 +1091,13 @@ class DistanceQuery:
                 foot_r = np.concatenate([x[3] if x[3] is not None else np.zeros(x[0].shape[0])
                                          for x in parts])[inv]
             used = sum(x[4] for x in parts)
-        sh_l = [s[3] for s in sel]
+            sh_l = [s[3] for s in sel]
         jid_of = self._jid_list
         ints = np.array([sh_l, ob_l, [jid_of[i] for i in sh_l]], dtype=np.int64)
         sh, ob, jid = ints[0], ints[1], ints[2]
         dist = np.array(dist_l)
         fallbacks = used
-        if not math.isfinite(float(n.sum())):
+        if not math.isfinite(float(np.add.reduce(n, None))):
             # NaN witness points (never seen) give NaN normals: drop those rows
             ok = np.isfinite(po).all(axis=1) & np.isfinite(pr).all(axis=1)
             if not ok.all():

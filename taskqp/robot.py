@@ -122,6 +122,7 @@ class Robot:
                 if anc > 0:
                     j0 = model.joints[anc].idx_v
                     self._support[jid, j0 : j0 + model.joints[anc].nv] = True
+        self._support_f = self._support.astype(float)
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q = np.full(self.nq, np.nan)
         self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
@@ -235,7 +236,8 @@ class Robot:
         Jacobian ``data.J``: J_p = J_v − S(p) J_ω over the columns that move
         that body. One vectorised expression for all points: the skew
         matrices S(pᵢ) come from one (k, 3) @ (3, 9) product and S(pᵢ) J_ω
-        from one batched matmul (``np.cross`` costs ~5x more at these sizes).
+        from one (3k, 3) @ (3, nv) product (``np.cross`` costs ~5x more at
+        these sizes).
         """
         self._ensure(q)
         ids = np.asarray(joint_ids, dtype=np.intp).reshape(-1)
@@ -252,10 +254,18 @@ class Robot:
                 lo, hi = int(ids.min()), int(ids.max())
             if lo < 0 or hi >= self.model.njoints:
                 raise InputError("point_jacobians: joint id out of range")
+        return self.point_jacobians_unchecked(ids, pts)
+
+    def point_jacobians_unchecked(self, joint_ids: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """:meth:`point_jacobians` at the cached cycle without the argument checks:
+        ``joint_ids`` (k,) valid integer ids, ``points`` (k, 3) float (for callers
+        whose inputs come from taskqp itself, e.g. the distance query)."""
         J = self.data.J  # (6, nv), spatial velocity at the world origin, world axes
-        S = (pts @ _SKEW).reshape(-1, 3, 3)  # S(p_i) (k, 3, 3), S(p) w = p x w
-        out = J[:3] - S @ J[3:]  # (k, 3, nv)
-        out *= self._support[ids][:, None, :]
+        k = points.shape[0]
+        S = (points @ _SKEW).reshape(3 * k, 3)  # S(p_i) stacked (3k, 3), S(p) w = p x w
+        out = (S @ J[3:]).reshape(k, 3, self.nv)  # S(p_i) J_w, one matrix product
+        np.subtract(J[:3], out, out=out)  # (k, 3, nv)
+        out *= self._support_f[joint_ids][:, None, :]
         return out
 
     def point_jacobian(self, q: Any, joint_id: int, point: Any) -> np.ndarray:
