@@ -196,7 +196,8 @@ class ObstacleAvoidance(Task):
         self.points: AvoidancePoints = AvoidancePoints.empty()
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
         self._nv = 0
-        self._errors: dict[str, float] = {"clearance": math.inf, "active_points": 0.0}
+        self._errors: dict[str, float] | None = {"clearance": math.inf, "active_points": 0.0}
+        self._cycle: tuple[int, int, float] = (0, 0, 0.0)  # active, dropped, max speed
         self._motion = _ObstacleMotion()
         self._overlap_cycles = 0  # length of the current overlap episode (0: none)
         self._overlap_min = math.inf
@@ -301,6 +302,7 @@ class ObstacleAvoidance(Task):
                                    horizon=self.horizon, per=self.per)
         self._empty_J = np.zeros((0, robot.nv))
         self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
+        self._damper_name = f"{self.name}.damper"
         self._no_upper.flags.writeable = False
         self._empty_x = np.zeros(0)
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
@@ -347,7 +349,7 @@ class ObstacleAvoidance(Task):
             if kc:
                 assert J3 is not None
                 # n_i^T J_Oi: the collision-line rows of the damper
-                C = np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc])
+                C = np.matmul(ap.normals[:kc, None, :], J3[:kc]).reshape(kc, -1)
                 scale, rs = -self.xi / (self.rho0 - self.rho_s), self.rho_s
                 lower = ap.distances[:kc] - rs
                 lower *= scale
@@ -360,22 +362,15 @@ class ObstacleAvoidance(Task):
                     upper = np.full(kc, np.inf)
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
-            out.append(Constraint(f"{self.name}.damper", C, lower, upper, self.priority,
+            out.append(Constraint(self._damper_name, C, lower, upper, self.priority,
                                   kind="avoidance", capacity=self.capacity))
         if dropped and not getattr(self, "_warned_capacity", False):
             log.warning("%s: %d active points, capacity %d: the farthest %d are left out of the "
                         "hard constraint", self.name, k, self.capacity, dropped)
             self._warned_capacity = True
         self._log_overlap(ap)
-        self._errors = {
-            "clearance": float(ap.clearance),
-            "active_points": float(k),
-            "penetrating": float(ap.penetrating),
-            "fallback_normals": float(ap.fallback_normals),
-            "dropped_constraints": float(dropped),
-            "max_repulsive_speed": vmax,
-            "empty_obstacles": float(ap.empty_obstacles),
-        }
+        self._errors = None
+        self._cycle = (k, dropped, vmax)  # errors() builds the dict on demand
         return out
 
     def _log_overlap(self, ap: AvoidancePoints) -> None:
@@ -407,6 +402,21 @@ class ObstacleAvoidance(Task):
                           block=block, qp=True)]
 
     def errors(self) -> dict[str, float]:
+        """``clearance`` (m), ``active_points``, ``penetrating`` pairs,
+        ``fallback_normals``, ``dropped_constraints``, ``max_repulsive_speed``
+        (m/s) and ``empty_obstacles`` of the last cycle."""
+        if self._errors is None:
+            ap = self.points
+            k, dropped, vmax = self._cycle
+            self._errors = {
+                "clearance": float(ap.clearance),
+                "active_points": float(k),
+                "penetrating": float(ap.penetrating),
+                "fallback_normals": float(ap.fallback_normals),
+                "dropped_constraints": float(dropped),
+                "max_repulsive_speed": vmax,
+                "empty_obstacles": float(ap.empty_obstacles),
+            }
         return self._errors
 
     def __repr__(self) -> str:

@@ -512,6 +512,7 @@ class _PinocchioPairs:
         self.pairs_block = self.active[:n_s, n_s:]  # (n_s, n_p) view: pair (i, p)
         self._near: np.ndarray | None = None  # the mask of the last run and its pair ids
         self._pids: list[int] = []
+        self._rows: list[tuple[Any, bool, int, int, int]] = []
 
     def run(self, robot: Robot, near: np.ndarray, rho0: float, horizon: float
             ) -> _PinBatch | None:
@@ -524,6 +525,9 @@ class _PinocchioPairs:
             self.pairs_block[...] = near
             gd.setActiveCollisionPairs(gm, self.active)
             self._near, self._pids = near, pids
+            # per active pair: (result proxy, culled on its distance?, group key, shape, obstacle)
+            self._rows = [(self.results[p], self.pair_cheap[p], self.pair_key[p], *self.pair_ij[p])
+                          for p in pids]
         if not pids:
             return None
         versions = self.versions
@@ -533,24 +537,21 @@ class _PinocchioPairs:
                 self.objects[p].placement = pin.SE3(o.rotation, o.position)
         pin.updateGeometryPlacements(robot.model, robot.data, gm, gd)
         pin.computeDistances(gm, gd)
-        res, pkey, pij, cheap = self.results, self.pair_key, self.pair_ij, self.pair_cheap
         dl: list[float] = []
         best: dict[int, _Entry] = {}
         lb = math.inf
-        for pid in pids:  # shape-major: ties in a group go to the first shape
-            x = res[pid]
+        for x, cheap, key, i, j in self._rows:  # shape-major: ties in a group go to the first
             dk = x.min_distance
-            if dk > horizon and cheap[pid]:  # culled on its exact distance
+            if dk > horizon and cheap:  # culled on its exact distance
                 if dk < lb:
                     lb = dk
                 continue
             dl.append(dk)
-            if -math.inf < dk <= rho0:  # witness points are read later, if selected
-                key = pkey[pid]
-                if key >= 0:
-                    cur = best.get(key)
-                    if cur is None or dk < cur[0]:
-                        best[key] = (dk, key, x, *pij[pid])
+            # witness points are read later, if selected; key < 0: on the fixed base
+            if key >= 0 and -math.inf < dk <= rho0:
+                cur = best.get(key)
+                if cur is None or dk < cur[0]:
+                    best[key] = (dk, key, x, i, j)
         batch = _PinBatch(dl, best)
         batch.lb, batch.pairs = lb, len(pids)
         return batch

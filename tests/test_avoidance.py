@@ -76,7 +76,9 @@ def test_hard_constraint_is_a_velocity_damper(hand_setup) -> None:
     kc = min(len(ap), 3)
     assert con.rows == kc
     J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
-    np.testing.assert_allclose(con.C, np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc]))
+    np.testing.assert_allclose(
+        con.C, np.einsum("ki,kin->kn", ap.normals[:kc], J3[:kc]), rtol=1e-12, atol=1e-15
+    )
     np.testing.assert_allclose(con.lower, -0.4 * (ap.distances[:kc] - 0.02) / (RHO0 - 0.02))
     assert np.all(np.isinf(con.upper))
     assert task.errors()["dropped_constraints"] == len(ap) - kc
