@@ -47,12 +47,19 @@ def soak(solver: str, cycles: int, dt: float = 0.01) -> dict[str, object]:
     rss0 = heap0 = None
     perf = time.perf_counter
     w = 2 * np.pi * 0.2
+    statuses: dict[str, int] = {}
+    nonfinite = 0
     for k in range(cycles):
         t = k * dt
         pose.set_target(p0 + 0.1 * np.array([0.0, np.sin(w * t), np.cos(w * t) - 1.0]))
         t0 = perf()
         qdot = ctrl.step(q, t)
         times[k % chunk] = perf() - t0
+        status = ctrl.last_status
+        if status != "ok":
+            statuses[status] = statuses.get(status, 0) + 1
+        if not np.isfinite(qdot).all():
+            nonfinite += 1
         q = robot.integrate(q, qdot, dt)
         if (k + 1) % chunk == 0:
             rss, heap = _rss_mib(), float(sys.getallocatedblocks())
@@ -69,6 +76,8 @@ def soak(solver: str, cycles: int, dt: float = 0.01) -> dict[str, object]:
     report["p99_first_us"] = tenths[0]["p99_us"]  # type: ignore[index]
     report["p99_last_us"] = tenths[-1]["p99_us"]  # type: ignore[index]
     report["fallback_status"] = ctrl.last_status
+    report["non_ok_cycles"] = statuses  # status -> cycles (every cycle not "ok")
+    report["nonfinite_commands"] = nonfinite
     return report
 
 
@@ -76,9 +85,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=1_000_000)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--core", type=int, default=None,
+                        help="CPU to pin to (default: the last one available)")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
+        core = sorted(os.sched_getaffinity(0))[-1] if args.core is None else args.core
+        os.sched_setaffinity(0, {core})
     results = [soak(s, args.cycles) for s in ("reference", "qp")]
     if args.json:
         print(json.dumps(results))
@@ -86,7 +98,9 @@ def main() -> int:
     for r in results:
         print(f"{r['solver']:>9}: {r['cycles']} cycles; RSS growth {r['rss_growth_mib']:.3f} MiB, "
               f"Python heap blocks {r['heap_block_growth']:+.0f}; p99 first tenth "
-              f"{r['p99_first_us']:.1f} us, last tenth {r['p99_last_us']:.1f} us")
+              f"{r['p99_first_us']:.1f} us, last tenth {r['p99_last_us']:.1f} us; "
+              f"non-ok cycles {r['non_ok_cycles'] or 0}, non-finite commands "
+              f"{r['nonfinite_commands']}")
         print("           medians per tenth (us): "
               + " ".join(f"{x['median_us']:.0f}" for x in r["tenths"]))  # type: ignore[union-attr]
     return 0

@@ -56,7 +56,7 @@ import pinocchio as pin
 from .errors import FrameError, InputError
 from .obstacles import quaternion_to_matrix, z_to_direction
 from .robot import Robot
-from .validation import as_float, as_quaternion, as_vector
+from .validation import MAX_EXTENT, as_float, as_quaternion, as_vector
 
 log = logging.getLogger("taskqp.collision")
 
@@ -310,6 +310,14 @@ class RobotGeometry:
         kind = shape_kind(geometry)
         if kind == "halfspace":
             raise InputError(f"shape {name!r}: a half-space cannot be a robot part")
+        if not (np.abs(placement) <= MAX_EXTENT).all():  # NaN compares False
+            raise InputError(f"shape {name!r} on {link!r}: its placement is NaN, inf or beyond "
+                             f"±{MAX_EXTENT:g} m")
+        for attr in ("radius", "halfLength", "halfSide"):
+            size = np.asarray(getattr(geometry, attr, 1.0), dtype=float)
+            if not ((size >= 0.0) & (size <= MAX_EXTENT)).all():
+                raise InputError(f"shape {name!r} on {link!r}: {attr} {size} is negative, "
+                                 "NaN or out of range")
         c, r, lo, hi = _local_bounds(geometry)
         R, t = placement[:3, :3], placement[:3, 3]
         if kind in ("capsule", "sphere") and p0 is None:

@@ -50,7 +50,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .errors import InputError, ObstacleError
-from .validation import as_array, as_float, as_quaternion, as_vector
+from .validation import MAX_EXTENT, as_array, as_float, as_quaternion, as_vector
 
 log = logging.getLogger("taskqp.obstacles")
 
@@ -128,13 +128,19 @@ def z_to_direction(direction: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- validation
 def _checked(cls: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
-    """Run a validation helper, re-raising its InputError as ObstacleError."""
+    """Run a validation helper, re-raising its InputError as ObstacleError; a
+    number beyond ±MAX_EXTENT in the result is an ObstacleError too."""
     try:
-        return fn(*args, **kwargs)
+        out = fn(*args, **kwargs)
     except ObstacleError:
         raise
     except InputError as exc:
         raise ObstacleError(f"{cls}: {exc}") from None
+    peak = abs(out) if isinstance(out, float) else float(np.abs(out).max(initial=0.0))
+    if peak > MAX_EXTENT:
+        raise ObstacleError(f"{cls}: {args[0]}: {peak:g} exceeds {MAX_EXTENT:g} m in magnitude "
+                            "(coordinates and sizes must lie within a workspace)")
+    return out
 
 
 def _positive(cls: str, name: str, value: Any) -> float:
@@ -605,7 +611,11 @@ def read_mesh_file(path: str | Path, *, scale: float = 1.0) -> tuple[np.ndarray,
         raise ObstacleError(f"mesh file {str(p)!r} holds no triangles")
     if not np.all(np.isfinite(V)):
         raise ObstacleError(f"mesh file {str(p)!r}: a vertex coordinate is NaN or inf")
-    return V * s, T
+    V = V * s
+    if float(np.abs(V).max()) > MAX_EXTENT:
+        raise ObstacleError(f"mesh file {str(p)!r}: a vertex lies beyond ±{MAX_EXTENT:g} m "
+                            "(after scaling)")
+    return V, T
 
 
 def _parse_stl(p: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
@@ -795,18 +805,27 @@ class PointCloud(Obstacle):
         if P.ndim != 2 or P.shape[1] != 3:
             raise ObstacleError(f"{self.name}: {arg} must have shape (N, 3), got {P.shape}")
         bad = 0
-        # fast path: the sum of finite numbers is finite (NaN/inf propagate)
-        if not math.isfinite(float(P.sum())):
-            finite = np.isfinite(P).all(axis=1)
-            bad = int(P.shape[0] - np.count_nonzero(finite))
+        lo = hi = np.zeros(3)
+        if P.shape[0]:
+            # per-column reductions (a reduction over axis 0 of an (N, 3) array
+            # is ~10x slower); NaN propagates, so one test covers NaN, inf and range
+            lo = np.array([P[:, 0].min(), P[:, 1].min(), P[:, 2].min()])
+            hi = np.array([P[:, 0].max(), P[:, 1].max(), P[:, 2].max()])
+            if not (lo.min() >= -MAX_EXTENT and hi.max() <= MAX_EXTENT):
+                valid = (np.abs(P) <= MAX_EXTENT).all(axis=1)  # False for NaN
+                bad = int(P.shape[0] - np.count_nonzero(valid))
         if bad:
             if self.on_invalid == "raise":
                 raise ObstacleError(
-                    f"{self.name}: {arg} has {bad} point(s) with NaN or inf coordinates "
-                    "(pass on_invalid='drop' to drop them)")
-            log.warning("%s: dropped %d point(s) with NaN/inf coordinates of %d", self.name, bad,
-                        P.shape[0])
-            P = P[finite]
+                    f"{self.name}: {arg} has {bad} point(s) with NaN, inf or out-of-range "
+                    f"(beyond ±{MAX_EXTENT:g} m) coordinates (pass on_invalid='drop' to drop "
+                    "them)")
+            log.warning("%s: dropped %d point(s) with NaN/inf/out-of-range coordinates of %d",
+                        self.name, bad, P.shape[0])
+            P = np.ascontiguousarray(P[valid])
+            if P.shape[0]:
+                lo = np.array([P[:, 0].min(), P[:, 1].min(), P[:, 2].min()])
+                hi = np.array([P[:, 0].max(), P[:, 1].max(), P[:, 2].max()])
         self.dropped = bad
         if P.shape[0] == 0:
             if self.on_invalid == "raise":
@@ -819,11 +838,7 @@ class PointCloud(Obstacle):
         else:
             self._was_empty = False
         self._points = P
-        if P.shape[0]:
-            # per-column reductions (a reduction over axis 0 of an (N, 3) array
-            # is ~10x slower); the sphere around the box encloses every point
-            lo = np.array([P[:, 0].min(), P[:, 1].min(), P[:, 2].min()])
-            hi = np.array([P[:, 0].max(), P[:, 1].max(), P[:, 2].max()])
+        if P.shape[0]:  # the sphere around the box encloses every point
             c, r = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
         else:
             c, r = np.zeros(3), -math.inf

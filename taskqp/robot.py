@@ -25,7 +25,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import FrameError, InputError, RobotError
-from .validation import as_array, as_vector
+from .validation import MAX_EXTENT, as_array, as_vector
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
@@ -94,6 +94,7 @@ class Robot:
         self.capsules = list(capsules or [])
         self.nq = int(model.nq)
         self.nv = int(model.nv)
+        self._check_placements(model, name)
         names: list[str] = []
         for jid in range(1, model.njoints):
             names.extend([model.names[jid]] * model.joints[jid].nv)
@@ -126,6 +127,19 @@ class Robot:
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q = np.full(self.nq, np.nan)
         self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
+
+    @staticmethod
+    def _check_placements(model: pin.Model, name: str) -> None:
+        """RobotError for a joint or frame placement that is NaN/inf or beyond
+        ±MAX_EXTENT m (a malformed file: kinematics would be NaN or meaningless)."""
+        placed = [(str(model.names[j]), model.jointPlacements[j]) for j in range(model.njoints)]
+        placed += [(str(f.name), f.placement) for f in model.frames]
+        H = np.array([M.homogeneous for _, M in placed])
+        bad = ~(np.abs(H) <= MAX_EXTENT).all(axis=(1, 2))  # NaN compares False
+        if bad.any():
+            which = placed[int(np.flatnonzero(bad)[0])][0]
+            raise RobotError(f"{name}: the placement of {which!r} is NaN, inf or beyond "
+                             f"±{MAX_EXTENT:g} m")
 
     # ------------------------------------------------------------------ set-up
     def frame_id(self, frame: str) -> int:
@@ -318,6 +332,8 @@ def load_urdf(
         except Exception:  # missing meshes: kinematics still usable
             geoms.append(None)
     collision, visual = geoms
+    if collision is not None:
+        _check_collision_elements(path, model, collision)
     if locked_joints:
         q_ref = pin.neutral(model)
         lock_ids = []
@@ -346,6 +362,29 @@ def load_urdf(
         neutral=neutral,
         source=str(path),
     )
+
+
+def _check_collision_elements(path: Path, model: pin.Model, collision: pin.GeometryModel) -> None:
+    """RobotError when a link has fewer collision objects than ``<collision>``
+    elements in the file: urdfdom skips an element it cannot parse (a NaN in its
+    origin, say) with a message on stderr, which would leave that part of the
+    robot invisible to obstacle avoidance."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise RobotError(f"URDF file {str(path)!r} could not be parsed: {exc}") from None
+    have: dict[str, int] = {}
+    for go in collision.geometryObjects:
+        link = str(model.frames[go.parentFrame].name)
+        have[link] = have.get(link, 0) + 1
+    for link in root.iter("link"):
+        name = link.get("name", "")
+        want = len(link.findall("collision"))
+        if have.get(name, 0) < want:
+            raise RobotError(f"URDF file {str(path)!r}: link {name!r} has {want} collision "
+                             f"element(s) but only {have.get(name, 0)} could be read")
 
 
 def load_dh(path_or_table: Any, name: str | None = None) -> Robot:

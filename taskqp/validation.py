@@ -14,6 +14,12 @@ import numpy as np
 
 from .errors import InputError
 
+#: Largest coordinate, size or distance (m) taskqp accepts in a robot or an
+#: obstacle. Larger values are beyond any workspace (10,000 km) and their
+#: squares, which kinematics and distance queries form, would lose the
+#: millimetres that matter or overflow.
+MAX_EXTENT = 1e7
+
 
 def as_array(name: str, value: Any, shape: Sequence[int | None] | None = None) -> np.ndarray:
     """``value`` as a finite float64 array of the given shape (None = any size)."""

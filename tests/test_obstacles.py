@@ -292,7 +292,7 @@ def test_mesh_file_errors(tmp_path: Path) -> None:
         (lambda: Mesh(CUBE_V, [[0, 0, 1]]), "zero area"),
         (lambda: Mesh(CUBE_V, [[0.5, 1, 2]]), "integer"),
         (lambda: PointCloud(np.zeros((0, 3))), "empty"),
-        (lambda: PointCloud([[0, 0, np.nan]]), "NaN or inf"),
+        (lambda: PointCloud([[0, 0, np.nan]]), "NaN, inf"),
         (lambda: PointCloud(np.zeros((5, 2))), "shape"),
         (lambda: PointCloud(np.zeros((5, 3)), resolution=0.0), "resolution"),
         (lambda: PointCloud(np.zeros((5, 3)), method="voxels"), "method"),
