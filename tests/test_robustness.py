@@ -143,6 +143,81 @@ def test_bounded_velocities_at_singular_configurations(spec: str) -> None:
         assert np.linalg.norm(qdot) <= np.linalg.norm(xdot) / (2 * lam) + 1e-6, solver
 
 
+# interior singular configurations (σ_min = 0 away from the workspace boundary):
+# Nelder–Mead from these starts; the Panda's elbow is kept bent (q4 <= -1.2 rad)
+_INTERIOR_STARTS = {
+    "panda": ([0.2, 0.05, 0.1, -2.0, 0.1, 1.8, 0.5], {3: -1.2}),
+    "ur5": ([0.3, -1.3, 1.4, -1.2, 0.05, 0.4], {}),  # the wrist: q5 -> 0
+}
+
+
+def _interior_singular_configuration(robot: taskqp.Robot) -> np.ndarray:
+    from scipy.optimize import minimize
+
+    start, caps = _INTERIOR_STARTS[robot.name]
+    lo, hi = robot.lower.copy(), robot.upper.copy()
+    for j, cap in caps.items():
+        hi[j] = cap
+
+    def sigma_min(q: np.ndarray) -> float:
+        J = robot.frame_jacobian(np.clip(q, lo, hi), robot.ee_frame)
+        return float(np.linalg.svd(J, compute_uv=False)[-1])
+
+    res = minimize(sigma_min, np.array(start), method="Nelder-Mead",
+                   options={"xatol": 1e-10, "fatol": 1e-13, "maxiter": 20000, "maxfev": 20000})
+    return np.clip(res.x, lo, hi)
+
+
+@pytest.mark.parametrize("solver", ["reference", "qp"])
+@pytest.mark.parametrize("spec", ["panda", "ur5"])
+def test_path_through_a_singular_configuration(spec: str, solver: str) -> None:
+    """A 6-D pose path whose configuration passes through a singular one (σ_min/σ_max
+    below 1e-3 on the way): q̇ stays finite and within the velocity limits, the
+    tracking error stays small while crossing and is back below 0.1 mm after."""
+    robot = taskqp.load_robot(spec)
+    ee = robot.ee_frame
+    qs = _interior_singular_configuration(robot)
+    sigma = np.linalg.svd(robot.frame_jacobian(qs, ee), compute_uv=False)
+    assert sigma[-1] < 1e-6 * sigma[0], sigma  # really singular
+    d = np.random.default_rng(1).standard_normal(robot.nv)
+    d /= np.linalg.norm(d)
+    lo, hi = robot.lower + 0.05, robot.upper - 0.05
+    ends = np.stack([qs - 0.4 * d, qs + 0.4 * d])
+    d[((ends < lo) | (ends > hi)).any(axis=0)] = 0.0  # joints near a limit stay put
+    qa, qb, T = qs - 0.4 * d, qs + 0.4 * d, 4.0  # through qs at t = T/2
+
+    def q_path(t: float) -> np.ndarray:
+        return qa + min(max(t / T, 0.0), 1.0) * (qb - qa)
+
+    def path(t: float):
+        q = q_path(t)
+        p, quat = robot.frame_pose(q, ee)
+        velocity = robot.frame_jacobian(q, ee) @ (qb - qa) / T if t < T else np.zeros(6)
+        return p, quat, velocity
+
+    p0, quat0 = robot.frame_pose(qa, ee)
+    pose = taskqp.PoseTask(ee, p0, quat0, kv=5.0, kw=5.0)
+    posture = taskqp.PostureTask(qa.copy(), gain=2.0, priority=1)  # the redundancy follows too
+
+    def move_posture(t: float, q: np.ndarray) -> None:
+        posture.set_target(q_path(t))
+
+    ctrl = taskqp.Controller(robot, [pose, posture, taskqp.JointLimits()], solver=solver,
+                             damping=0.02)
+    res = taskqp.simulate(ctrl, qa, T + 1.5, 0.01,
+                          [taskqp.PathFollower(pose, path), move_posture])
+    qdot, t = res.log["qdot"], res.log["t"]
+    assert np.all(np.isfinite(qdot))
+    assert np.all(np.abs(qdot) <= robot.velocity_limit + 1e-9)
+    ratio = [(lambda s: s[-1] / s[0])(np.linalg.svd(robot.frame_jacobian(q, ee),
+                                                     compute_uv=False)) for q in res.log["q"]]
+    assert min(ratio) < 1e-3, min(ratio)  # the run went through the singularity
+    err, ori = res.log["position_error"], res.log["orientation_error"]
+    assert err.max() < 5e-3 and ori.max() < 2e-2
+    assert err[t > T + 0.5].max() < 1e-4 and ori[t > T + 0.5].max() < 1e-3
+    assert set(res.log["status"]) == {"ok"}
+
+
 def test_drill_boom_has_no_singularity_within_its_limits() -> None:
     """The 8-DOF boom's tool Jacobian keeps full rank over its joint ranges (its two
     redundant joints): the smallest σ_min found by Nelder–Mead from 15 random starts
