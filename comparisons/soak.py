@@ -62,12 +62,14 @@ def soak(solver: str, cycles: int, dt: float = 0.01) -> dict[str, object]:
             nonfinite += 1
         q = robot.integrate(q, qdot, dt)
         if (k + 1) % chunk == 0:
+            # statistics first: their temporaries (copies of the 10^5 times) raise the
+            # heap once; read after them, every tenth's RSS includes that alike
+            median, p99 = np.median(times) * 1e6, np.percentile(times, 99) * 1e6
             rss, heap = _rss_mib(), float(sys.getallocatedblocks())
             if rss0 is None:
                 rss0, heap0 = rss, heap
             report["tenths"].append({  # type: ignore[union-attr]
-                "median_us": float(np.median(times) * 1e6),
-                "p99_us": float(np.percentile(times, 99) * 1e6),
+                "median_us": float(median), "p99_us": float(p99),
                 "rss_mib": rss, "heap_blocks": heap,
             })
     tenths = report["tenths"]

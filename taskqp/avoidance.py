@@ -80,7 +80,7 @@ from .obstacles import Obstacle, PointCloud
 from .robot import Robot
 from .tasks import Task
 from .terms import Constraint, Objective, Term
-from .validation import as_float
+from .validation import as_float, as_optional_float
 
 log = logging.getLogger("taskqp.avoidance")
 
@@ -117,6 +117,14 @@ class ObstacleAvoidance(Task):
         this cycle and the previous one (linear and angular velocity, m/s
         and rad/s); point clouds count as static. Eq. 3.17's repulsion is
         left as the source writes it.
+    max_age : float | None
+        Point clouds that received no new points (``set_points``) for more
+        than this many seconds of the controller's clock ``t`` count as stale:
+        ``errors()`` reports ``stale_obstacles`` and ``max_obstacle_age`` (s)
+        and a warning is logged when such an episode starts and ends. Their
+        last points stay in use (an obstacle never vanishes because its sensor
+        went quiet); acting on it — slowing down, stopping — is the
+        application's call. None (default): not watched.
     rho_min : float
         Distance floor (m) of Eq. 3.17 (contact/penetration saturation).
     capacity : int
@@ -148,12 +156,15 @@ class ObstacleAvoidance(Task):
         horizon: float | None = None,
         per: Literal["link", "shape"] = "link",
         obstacle_velocity: bool = True,
+        max_age: float | None = None,
         priority: int = 0,
         weight: float = 1.0,
         name: str | None = None,
     ) -> None:
         super().__init__(priority=priority, weight=weight, name=name or "obstacle_avoidance")
         self.obstacle_velocity = bool(obstacle_velocity)
+        self.max_age = as_optional_float("max_age", max_age, minimum=0.0, strict=True)
+        self._ages = _CloudAges()
         if form not in ("point", "line"):
             raise InputError(f"form: expected 'point' or 'line', got {form!r}")
         self.form: Form = form
@@ -317,6 +328,8 @@ class ObstacleAvoidance(Task):
         assert self.query is not None
         if self.hard and self.obstacle_velocity:
             self._motion.observe(self._obstacles, t)
+        if self.max_age is not None:
+            self._watch_ages(t)
         ap = self.query.compute(robot)
         self.points = ap
         k = len(ap)
@@ -417,11 +430,51 @@ class ObstacleAvoidance(Task):
                 "max_repulsive_speed": vmax,
                 "empty_obstacles": float(ap.empty_obstacles),
             }
+            if self.max_age is not None:
+                self._errors["stale_obstacles"] = float(self._ages.stale)
+                self._errors["max_obstacle_age"] = self._ages.oldest
         return self._errors
+
+    def _watch_ages(self, t: float) -> None:
+        """Count the point clouds not updated for more than ``max_age`` s; log when a
+        stale episode starts and ends (their last points stay in use meanwhile)."""
+        ages = self._ages
+        was = ages.stale
+        assert self.max_age is not None
+        ages.observe(self._obstacles, t, self.max_age)
+        if ages.stale and not was:
+            log.warning("%s: %d point cloud(s) not updated for %.3g s (max_age %g s); their "
+                        "last points stay in use", self.name, ages.stale, ages.oldest,
+                        self.max_age)
+        elif was and not ages.stale:
+            log.warning("%s: point clouds updated again", self.name)
 
     def __repr__(self) -> str:
         return (f"ObstacleAvoidance(name={self.name!r}, {len(self._obstacles)} obstacles, "
                 f"rho0={self.rho0:g}, mu={self.mu:g}, form={self.form!r}, hard={self.hard})")
+
+
+class _CloudAges:
+    """How long each point cloud has gone without new points (s, controller clock)."""
+
+    def __init__(self) -> None:
+        self._seen: dict[int, tuple[int, float]] = {}  # id -> (points_version, time it changed)
+        self.stale = 0  # clouds older than max_age at the last observe
+        self.oldest = 0.0  # the largest age, s
+
+    def observe(self, obstacles: Sequence[Obstacle], t: float, max_age: float) -> None:
+        stale, oldest = 0, 0.0
+        for obs in obstacles:
+            if not isinstance(obs, PointCloud):
+                continue
+            key = id(obs)
+            seen = self._seen.get(key)
+            if seen is None or seen[0] != obs.points_version or t < seen[1]:  # new points
+                self._seen[key] = seen = (obs.points_version, t)  # (or the clock went back)
+            age = t - seen[1]
+            oldest = max(oldest, age)
+            stale += age > max_age
+        self.stale, self.oldest = stale, oldest
 
 
 class _ObstacleMotion:

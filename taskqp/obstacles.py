@@ -790,6 +790,7 @@ class PointCloud(Obstacle):
         self._was_empty = False
         super().__init__(None, position, quaternion, bound_center=np.zeros(3),
                          bound_radius=-math.inf, name=name)
+        self.points_version = 0
         self._store(points, "points")
         self._replaced = False
 
@@ -853,6 +854,7 @@ class PointCloud(Obstacle):
         self._replaced = True
         self.geometry_version += 1
         self.version += 1
+        self.points_version += 1  # counts set_points calls (ObstacleAvoidance's max_age)
 
     def set_points(self, points: Any) -> None:
         """Replace the points (N, 3), m, in the cloud's frame.

@@ -270,6 +270,41 @@ def test_point_cloud_that_jumps_onto_the_arm_or_goes_empty(solver: str) -> None:
             assert err["empty_obstacles"] == 1 and err["active_points"] == 0
 
 
+@pytest.mark.parametrize("solver", ["reference", "qp"])
+def test_stale_point_cloud_is_reported_and_kept(solver: str, caplog) -> None:
+    """A cloud whose sensor goes quiet: with ``max_age`` the staleness is counted and
+    logged once per episode, the last points keep the arm away meanwhile, and a new
+    set_points ends the episode."""
+    robot = taskqp.load_robot("planar:3")
+    q = np.array([0.3, 0.4, 0.3])
+    robot.update(q)
+    mid = robot.frame_pose(q, "link_2")[0]
+    blob = np.random.default_rng(2).normal(scale=0.01, size=(200, 3)) + mid + [0.0, 0.12, 0.0]
+    cloud = taskqp.PointCloud(blob)
+    avoid = taskqp.ObstacleAvoidance([cloud], rho0=0.2, mu=1e-3, hard=True, rho_s=0.02,
+                                     max_age=0.055)
+    tool = taskqp.PoseTask("tool", robot.frame_pose(q, "tool")[0])
+    ctrl = taskqp.Controller(robot, [tool, avoid, taskqp.JointLimits()], solver=solver)
+    dt, seen = 0.01, []
+    with caplog.at_level("WARNING", logger="taskqp.avoidance"):
+        for k in range(30):
+            t = k * dt
+            if k < 10 or k >= 25:  # the sensor publishes, goes quiet for 15 cycles, returns
+                cloud.set_points(blob)
+            qdot = ctrl.step(q, t)
+            assert np.all(np.isfinite(qdot))
+            q = robot.integrate(q, qdot, dt)
+            err = avoid.errors()
+            seen.append(err["stale_obstacles"])
+            assert err["active_points"] >= 1  # the last points are still avoided
+            assert err["max_obstacle_age"] == pytest.approx(
+                0.0 if (k < 10 or k >= 25) else t - 9 * dt, abs=1e-9)
+    assert seen == [0.0] * 15 + [1.0] * 10 + [0.0] * 5  # stale once the age exceeds 0.055 s
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum("not updated" in m for m in messages) == 1
+    assert sum("updated again" in m for m in messages) == 1
+
+
 def test_fallbacks_are_in_the_cycle_log_and_the_metrics(panda) -> None:
     q, _, tasks = _panda_stack(panda)
     ctrl = taskqp.Controller(panda, tasks, solver="qp", dt=0.01, time_budget_us=1e-3)
