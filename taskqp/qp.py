@@ -176,6 +176,12 @@ Solver engineering
 * Per cycle the numpy work is a few stacked products per level; terms are
   copied into preallocated buffers, no Python loop runs over joints, and the
   assembly plan is rebuilt only when the structure of the terms changes.
+  A one-level plan on proxsuite (the common case) goes through
+  ``_solve_single``: the same QP assembled into the plan's own buffers with
+  one product ``[A | b]ᵀ[A | b]``; anything off the plain path (NaN/inf,
+  crossed bounds, a failed solve, a relaxed level) is handed to the cascade,
+  which does not repeat a solve that just failed. On the Panda benchmark the
+  whole cycle takes ≈ 50 µs, of which ≈ 24 µs is ``solve`` (≈ 12 in proxsuite).
 """
 
 from __future__ import annotations

@@ -126,17 +126,21 @@ def _mutate_lines(text: str, data: st.DataObject) -> str:
     return "\n".join(lines)
 
 
-@SETTINGS
-@given(data=st.data())
-def test_malformed_urdf(tmp_path_factory: pytest.TempPathFactory, data: st.DataObject) -> None:
-    text = URDF
+def _mutated(text: str, data: st.DataObject) -> str:
+    """One to three rounds of number or line mutations of ``text``."""
     for _ in range(data.draw(st.integers(1, 3))):
         if data.draw(st.booleans()):
             text = _mutate_numbers(text, data)
         else:
             text = _mutate_lines(text, data)
+    return text
+
+
+@SETTINGS
+@given(data=st.data())
+def test_malformed_urdf(tmp_path_factory: pytest.TempPathFactory, data: st.DataObject) -> None:
     path = tmp_path_factory.mktemp("urdf") / "arm3.urdf"
-    path.write_text(text)
+    path.write_text(_mutated(URDF, data))
     _checked_robot(path)
 
 
@@ -153,14 +157,8 @@ def test_intact_urdf_template_loads(tmp_path: Path) -> None:
 @SETTINGS
 @given(data=st.data())
 def test_malformed_dh_table(tmp_path_factory: pytest.TempPathFactory, data: st.DataObject) -> None:
-    text = (robots_dir() / "drill_boom.toml").read_text()
-    for _ in range(data.draw(st.integers(1, 3))):
-        if data.draw(st.booleans()):
-            text = _mutate_numbers(text, data)
-        else:
-            text = _mutate_lines(text, data)
     path = tmp_path_factory.mktemp("dh") / "boom.toml"
-    path.write_text(text)
+    path.write_text(_mutated((robots_dir() / "drill_boom.toml").read_text(), data))
     _checked_robot(path)
 
 
