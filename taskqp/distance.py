@@ -1033,16 +1033,19 @@ class DistanceQuery:
                   lb_clouds: float, empty: int) -> AvoidancePoints:
         """Clearance over all computed pairs and the culled bounds; avoidance
         points for the closest candidate of each group (see :class:`_Batch`)."""
-        if batches:
+        if not batches:
+            dmin, penetrating, pairs, n_bad = math.inf, 0, 0, 0
+        elif len(batches) == 1:
+            b0 = batches[0]
+            dmin, penetrating, pairs, n_bad = b0.dmin, b0.n_neg, b0.pairs, b0.n_bad
+        else:
             dmin = min(b.dmin for b in batches)
             penetrating = sum(b.n_neg for b in batches)
             pairs = sum(b.pairs for b in batches)
             n_bad = sum(b.n_bad for b in batches)
-            if n_bad:  # belt and braces: never hand a NaN on
-                log.warning("distance query: %d pair(s) with a non-finite coal distance dropped",
-                            n_bad)
-        else:
-            dmin, penetrating, pairs = math.inf, 0, 0
+        if n_bad:  # belt and braces: never hand a NaN on
+            log.warning("distance query: %d pair(s) with a non-finite coal distance dropped",
+                        n_bad)
         # clearance over every computed pair and the bounds of the culled ones
         # (> H, and H for point-cloud pairs without a point within H): the
         # bounds are needed only when no computed pair is within the horizon
