@@ -675,16 +675,7 @@ class QPSolver:
         for bl, bu in plan.boxes:
             np.maximum(z, bl, out=z)
             np.minimum(z, bu, out=z)
-        info: dict[str, float | int | str] = {
-            "backend": "proxsuite",
-            "levels": 1,
-            "levels_solved": 1,
-            "iterations": iters,
-            "rebuilds": self.rebuilds,
-            "relaxed_rows": 0,
-            "solve_us": (time.perf_counter_ns() - t0) * 1e-3,
-        }
-        return SolveResult(z, "ok", info)
+        return SolveResult(z, "ok", self._info(t0, 1, 1, iters, 0))
 
     def _cascade(self, plan: _Plan, t0: int, failed: int | None = None) -> SolveResult:
         """Every level in turn (module docstring). ``failed``: level 0's QP was just
@@ -809,15 +800,7 @@ class QPSolver:
         for bl, bu in plan.boxes:
             qd = np.minimum(np.maximum(qd, bl), bu)
         status = "ok" if not reasons else "fallback:" + "+".join(dict.fromkeys(reasons))
-        info: dict[str, float | int | str] = {
-            "backend": self.backend,
-            "levels": len(plan.levels),
-            "levels_solved": solved,
-            "iterations": iters,
-            "rebuilds": self.rebuilds,
-            "relaxed_rows": relaxed_rows,
-            "solve_us": (time.perf_counter_ns() - t0) * 1e-3,
-        }
+        info = self._info(t0, len(plan.levels), solved, iters, relaxed_rows)
         if details:
             info["fallback"] = "; ".join(details)
         return SolveResult(qd, status, info)
@@ -1116,17 +1099,22 @@ class QPSolver:
             qd = np.minimum(np.maximum(qd, bl), bu)
         if not np.all(np.isfinite(qd)):
             qd = np.zeros(self.nv)
-        info: dict[str, float | int | str] = {
+        info = self._info(t0, len(plan.levels), 0, iters, 0)
+        info["fallback"] = f"safe stop: {why}"
+        return SolveResult(qd, "fallback:safe_stop", info)
+
+    def _info(self, t0: int, levels: int, solved: int, iters: int, relaxed_rows: int
+              ) -> dict[str, float | int | str]:
+        """The cycle's ``SolveResult.info`` (``solve_us`` measured from ``t0``, ns)."""
+        return {
             "backend": self.backend,
-            "levels": len(plan.levels),
-            "levels_solved": 0,
+            "levels": levels,
+            "levels_solved": solved,
             "iterations": iters,
             "rebuilds": self.rebuilds,
-            "relaxed_rows": 0,
+            "relaxed_rows": relaxed_rows,
             "solve_us": (time.perf_counter_ns() - t0) * 1e-3,
-            "fallback": f"safe stop: {why}",
         }
-        return SolveResult(qd, "fallback:safe_stop", info)
 
     @staticmethod
     def _in_boxes(plan: _Plan, rows: np.ndarray) -> np.ndarray:

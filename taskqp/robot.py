@@ -116,14 +116,14 @@ class Robot:
         self._frame_ids: dict[str, int] = {}
         self.ee_frame = ee_frame
         self.frame_id(ee_frame)  # validates
-        # support[j, k] is True when velocity k moves the body of joint j.
-        self._support = np.zeros((model.njoints, self.nv), dtype=bool)
+        # support[j, k] is 1.0 when velocity k moves the body of joint j, else 0.0
+        # (a float mask: point Jacobians multiply by it)
+        self._support = np.zeros((model.njoints, self.nv))
         for jid in range(1, model.njoints):
             for anc in model.supports[jid]:
                 if anc > 0:
                     j0 = model.joints[anc].idx_v
-                    self._support[jid, j0 : j0 + model.joints[anc].nv] = True
-        self._support_f = self._support.astype(float)
+                    self._support[jid, j0 : j0 + model.joints[anc].nv] = 1.0
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q = np.full(self.nq, np.nan)
         self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
@@ -279,7 +279,7 @@ class Robot:
         S = (points @ _SKEW).reshape(3 * k, 3)  # S(p_i) stacked (3k, 3), S(p) w = p x w
         out = (S @ J[3:]).reshape(k, 3, self.nv)  # S(p_i) J_w, one matrix product
         np.subtract(J[:3], out, out=out)  # (k, 3, nv)
-        out *= self._support_f[joint_ids][:, None, :]
+        out *= self._support[joint_ids][:, None, :]
         return out
 
     def point_jacobian(self, q: Any, joint_id: int, point: Any) -> np.ndarray:
