@@ -313,8 +313,8 @@ class ObstacleAvoidance(Task):
                                    horizon=self.horizon, per=self.per)
         self._empty_J = np.zeros((0, robot.nv))
         self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
-        self._damper_name = f"{self.name}.damper"
         self._no_upper.flags.writeable = False
+        self._damper_name = f"{self.name}.damper"
         self._empty_x = np.zeros(0)
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
             raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "

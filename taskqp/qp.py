@@ -931,10 +931,7 @@ class QPSolver:
             self._c_sent[key] = version
         else:
             qp.update(H=H, g=g, l=lo, u=up, mu_in=self.mu_in)
-        if x0 is None and not self._seed and not self._cold:
-            qp.solve()  # steady state: warm start from the last result
-            return self._qp_result(key, qp)
-        seed = self._seed.pop(key, None)
+        seed = self._seed.pop(key, None) if self._seed else None
         if x0 is not None or seed is not None or key in self._cold:
             self._cold.discard(key)
             if x0 is not None:
@@ -946,7 +943,7 @@ class QPSolver:
             # guess every later solve); put the warm start from the last result back
             qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         else:
-            qp.solve()
+            qp.solve()  # steady state: warm start from the last result
         return self._qp_result(key, qp)
 
     def _new_qp(
