@@ -205,6 +205,12 @@ BIG = 1e20
 _HALF_BIG = 0.5 * BIG
 
 #: Back-end names :class:`QPSolver` accepts.
+# Rows of the levels above, seen from a lower level, admit the level above's answer with
+# this margin (rad/s or m/s; far below every back-end's tolerance): at a degenerate vertex
+# (more active rows than free variables) an exact active-set solver such as quadprog
+# otherwise declares the level infeasible, or not, by the last bits of the data.
+_INHERIT_MARGIN = 1e-10
+
 BACKENDS = ("proxsuite", "proxqp", "daqp", "osqp", "quadprog")
 
 _OBJ, _CON, _SKIP = 0, 1, 2
@@ -754,6 +760,14 @@ class QPSolver:
                 cq = Ck @ qd
                 lz = (lo_eff if full else lo_eff[:m1]) - cq
                 uz = (up_eff if full else up_eff[:m1]) - cq
+                # The rows of the levels above hold at qd to the solver's tolerance, not
+                # exactly: on another CPU (FMA, BLAS kernel) qd may sit 1e-13 outside an
+                # active bound, and an exact active-set back-end (quadprog) then declares
+                # this level infeasible at z = 0. The level's feasible set must contain
+                # the answer of the level above, so those rows are widened to admit z = 0.
+                n0 = lev.n0
+                np.minimum(lz[:n0], -_INHERIT_MARGIN, out=lz[:n0])
+                np.maximum(uz[:n0], _INHERIT_MARGIN, out=uz[:n0])
                 c_changed = True
             if not math.isfinite(float(last.sum())):
                 return self._safe_stop(plan, t0, f"nonfinite:{self._nonfinite_terms(plan)}", iters)
@@ -1039,20 +1053,51 @@ class QPSolver:
             x0 = self._warm.get(key)
         if name != "quadprog" and x0 is not None and x0.shape == g.shape:
             kw["initvals"] = x0
+        qps = self._qpsolvers
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                x = self._qpsolvers.solve_qp(H, g, G, h, A, b, solver=name, **kw)
+                sol = qps.solve_problem(qps.Problem(H, g, G, h, A, b), solver=name, **kw)
         except Exception:  # back-ends raise assorted errors on infeasible input
-            x = None
-        if x is None or not np.all(np.isfinite(x)):
+            sol = None
+        x = self._judge(sol)
+        if x is None:
             self._warm.pop(key, None)
             return None, 0
-        x = np.asarray(x, dtype=np.float64)
-        if G is not None and float((G @ x - h).max()) > 1e3 * max(self.eps_abs, 1e-9):
-            return None, 0  # e.g. osqp stopping at max_iter on an infeasible problem
         self._warm[key] = x
         return x, 0
+
+    def _judge(self, sol: Any) -> np.ndarray | None:
+        """The solution's x if its residuals say it solves the QP, else None.
+
+        The back-end's status flag alone is not the judge: at a degenerate vertex
+        (more active rows than free variables, the common case in a lower level of
+        the cascade) proxqp's infeasibility test, whose threshold the qpsolvers
+        route cannot set, flags QPs it has solved to ``pri_res = 0``,
+        ``dua_res = 1e-12``. A solution not flagged as found is accepted when the
+        back-end reports KKT residuals (and duality gap) within the tolerance. The
+        primal residual is then recomputed here, the same for every back-end (osqp
+        stopping at max_iter on an infeasible problem also reports a solution).
+        """
+        if sol is None or sol.x is None:
+            return None
+        tol = 1e3 * max(self.eps_abs, 1e-9)
+        if not sol.found:
+            info = sol.extras.get("info") if isinstance(sol.extras, dict) else None
+            pri = getattr(info, "pri_res", getattr(info, "prim_res", None))
+            dua = getattr(info, "dua_res", getattr(info, "dual_res", None))
+            gap = getattr(info, "duality_gap", 0.0)
+            if pri is None or dua is None or not max(abs(pri), abs(dua), abs(gap)) <= tol:
+                return None
+        x = np.asarray(sol.x, dtype=np.float64)
+        if not np.all(np.isfinite(x)):
+            return None
+        pb = sol.problem
+        if pb.G is not None and float((pb.G @ x - pb.h).max()) > tol:
+            return None
+        if pb.A is not None and float(np.abs(pb.A @ x - pb.b).max()) > tol:
+            return None
+        return x
 
     # ---------------------------------------------------------------- helpers
     def _clear_duals(self, key: tuple[Any, ...], rows: list[int]) -> None:

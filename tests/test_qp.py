@@ -461,6 +461,37 @@ def test_backends_agree_on_well_posed_problems(rng: np.random.Generator, backend
         np.testing.assert_allclose(b.qdot, a.qdot, rtol=0, atol=tol)
 
 
+class _OtherCPU(QPSolver):
+    """A solver whose level-0 answers carry the rounding of another CPU (FMA, BLAS kernel).
+
+    Each level-0 x leaves the solver 1e-13 rad/s off (outward of active bounds as
+    often as inward): far below every tolerance, and enough to flip an exact
+    active-set back-end's feasibility verdict of the next level at a degenerate vertex.
+    """
+
+    def _qp(self, key, *args, **kwargs):  # type: ignore[no-untyped-def]
+        x, it = super()._qp(key, *args, **kwargs)
+        if x is not None and key[0] == 0:
+            x = x * (1.0 + 1e-14) + 1e-13
+        return x, it
+
+
+@pytest.mark.parametrize("backend", ["proxsuite", "quadprog", "daqp"])
+def test_lower_levels_do_not_hang_on_the_last_bits_of_the_level_above(
+    rng: np.random.Generator, backend: str
+) -> None:
+    """Issue 12: quadprog read a solved level 1 as infeasible on another machine."""
+    n = 8
+    for _ in range(40):
+        terms = random_stack(rng, n)
+        exact = QPSolver(n, 0.05, **TIGHT).solve(terms)
+        nudged = _OtherCPU(n, 0.05, backend, eps_abs=1e-9).solve(terms)
+        if exact.status != "ok":
+            continue  # not a well-posed problem for the native solver either
+        assert nudged.status == "ok", nudged.info.get("fallback")
+        np.testing.assert_allclose(nudged.qdot, exact.qdot, rtol=0, atol=1e-6)
+
+
 # ------------------------------------------------------------- fallbacks
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_infeasible_hard_level_is_relaxed_lexicographically(
