@@ -1,4 +1,4 @@
-"""Benchmark: task-based structure optimisation of the drill boom (taskqp.design).
+"""Benchmark: task-based structure optimisation of the drill boom (taskqp.design.structure).
 
 Problems with hundreds of unknowns — one 8-joint configuration per hole plus
 the free structure parameters — solved by scipy's least_squares (trf, sparse
@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from taskqp import design
-from taskqp.patterns import DrillPattern, load_pattern
+from taskqp.design import structure as design
+from taskqp.model.patterns import DrillPattern, load_pattern
 
 FREE_6 = ["boom_extension.d", "boom_swing.a", "feed_tilt.a", "feed_roll.d",
           "feed_extension.a", "base.z"]
@@ -85,7 +85,7 @@ def run_case(label: str, pattern: DrillPattern, free: list[str],
 
 
 def compare(pattern: DrillPattern, free: list[str]) -> list[dict[str, Any]]:
-    """The same joint problem (taskqp.design's options) with a dense exact trust
+    """The same joint problem (taskqp.design.structure's options) with a dense exact trust
     region and with finite differences grouped by the sparsity pattern."""
     table = design.load_table("drill_boom")
     free_list = design.free_parameters(table, free)

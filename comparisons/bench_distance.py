@@ -5,7 +5,7 @@ Measures
 1. primitive pairs, per pair type: one coal call from Python (functor call +
    reading the witness points, as the per-pair loop does it for octree
    pairs), and the per-pair cost inside one ``pin.computeDistances`` over 16
-   pairs (how :class:`taskqp.distance.DistanceQuery` runs every non-cloud
+   pairs (how :class:`taskqp.geometry.distance.DistanceQuery` runs every non-cloud
    pair), reading back the distance only and with the witness points; then
    the marginal cost of one more pair inside a full ``DistanceQuery.compute``
    (broad phase, narrow phase, normals, grouping);
@@ -45,9 +45,8 @@ import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 
 import taskqp  # noqa: E402
-from taskqp.collision import RobotGeometry  # noqa: E402
-from taskqp.distance import DistanceQuery  # noqa: E402
-from taskqp.obstacles import (  # noqa: E402
+from taskqp.geometry.distance import DistanceQuery  # noqa: E402
+from taskqp.geometry.obstacles import (  # noqa: E402
     Box,
     Capsule,
     ConvexMesh,
@@ -57,6 +56,7 @@ from taskqp.obstacles import (  # noqa: E402
     PointCloud,
     Sphere,
 )
+from taskqp.geometry.robot_geometry import RobotGeometry  # noqa: E402
 
 
 def pin_core(cpu: int | None) -> str:

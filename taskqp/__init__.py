@@ -7,18 +7,39 @@ strict-priority QP solved with proxsuite (``solver="qp"``).
 
 from __future__ import annotations
 
-from . import laws
-from .avoidance import ObstacleAvoidance
-from .collision import RobotGeometry
-from .controller import Controller
-from .errors import FrameError, InputError, ObstacleError, RobotError, SolverError, TaskqpError
-from .obstacles import Box, Capsule, ConvexMesh, Cylinder, Mesh, Obstacle, Plane, PointCloud, Sphere
-from .qp import QPSolver
-from .robot import Robot, load_robot
-from .scenario import PathFollower, Scenario, Waypoints, load_scenario, run_main
-from .simulate import SimulationResult, simulate
-from .tasks import JointLimits, PoseTask, PostureTask, Task
-from .terms import Constraint, Objective, SolveResult
+from taskqp import laws
+from taskqp.cli.main import run_main
+from taskqp.controller import Controller
+from taskqp.errors import (
+    FrameError,
+    InputError,
+    ObstacleError,
+    RobotError,
+    SolverError,
+    TaskqpError,
+)
+from taskqp.geometry.obstacles import (
+    Box,
+    Capsule,
+    ConvexMesh,
+    Cylinder,
+    Mesh,
+    Obstacle,
+    Plane,
+    PointCloud,
+    Sphere,
+)
+from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.limits.joint_limits import JointLimits
+from taskqp.model.robot import Robot, load_robot
+from taskqp.sim.scenario import PathFollower, Scenario, Waypoints, load_scenario
+from taskqp.sim.simulate import SimulationResult, simulate
+from taskqp.solvers.qp import QPSolver
+from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.tasks.base import Task
+from taskqp.tasks.pose import PoseTask
+from taskqp.tasks.posture import PostureTask
+from taskqp.terms import Constraint, Objective, SolveResult
 
 __all__ = [
     "Box",

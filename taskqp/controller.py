@@ -6,7 +6,7 @@ tasks it is given (nothing is added behind the user's back). One cycle:
 1. ``robot.update(q)``: FK, joint Jacobians, frame placements (once);
 2. every task turns that state into terms (its J and ẋ, or bounds);
 3. the solver turns the terms into q̇ — the closed-form law of Eq. 3.18
-   (:mod:`taskqp.reference`) or the strict-priority QP (:mod:`taskqp.qp`).
+   (:mod:`taskqp.solvers.reference`) or the strict-priority QP (:mod:`taskqp.solvers.qp`).
 
 The command is always finite: a solver that cannot produce one takes its
 documented fallback, reported in ``controller.last_status``.
@@ -20,13 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .qp import QPSolver
-from .reference import ReferenceSolver
-from .robot import Robot
-from .tasks import Task, as_task_list, merged_errors
-from .terms import SolveResult, Term
-from .validation import as_float
+from taskqp.errors import InputError
+from taskqp.model.robot import Robot
+from taskqp.solvers.qp import QPSolver
+from taskqp.solvers.reference import ReferenceSolver
+from taskqp.tasks.base import Task, as_task_list, merged_errors
+from taskqp.terms import SolveResult, Term
+from taskqp.validation import as_float
 
 SOLVERS = ("reference", "qp")
 

@@ -41,8 +41,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg.lapack import dposv as _dposv
 
-from .errors import InputError
-from .validation import as_float
+from taskqp.errors import InputError
+from taskqp.validation import as_float
 
 __all__ = [
     "RHO_MIN",

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from taskqp.errors import InputError
 
 #: Largest coordinate, size or distance (m) taskqp accepts in a robot or an
 #: obstacle. Larger values are beyond any workspace (10,000 km) and their

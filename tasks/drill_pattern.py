@@ -13,8 +13,8 @@ freedom to stay near mid-range, and the joint limits bound the motion.
 import numpy as np
 
 import taskqp
-from taskqp import patterns
-from taskqp.patterns import lookout_direction
+from taskqp.model import patterns
+from taskqp.model.patterns import lookout_direction
 
 FACE_X = 7.0  # m, distance of the face from the swing axis
 FACE_HALF_WIDTH = 2.5  # m

@@ -20,8 +20,8 @@ collision line (``form="line"``): with a 6-D pose task the 8-DOF boom has a
 import numpy as np
 
 import taskqp
-from taskqp import patterns
-from taskqp.patterns import lookout_direction
+from taskqp.model import patterns
+from taskqp.model.patterns import lookout_direction
 
 FACE_X = 7.0
 STANDOFF = 0.3  # m in front of the face: the collaring position of the bit

@@ -10,12 +10,12 @@ import pytest
 
 import taskqp
 from taskqp import laws
-from taskqp.avoidance import ObstacleAvoidance
-from taskqp.collision import RobotGeometry
 from taskqp.controller import Controller
 from taskqp.errors import InputError, ObstacleError
-from taskqp.obstacles import Box, Plane, PointCloud, Sphere
-from taskqp.tasks import PoseTask
+from taskqp.geometry.obstacles import Box, Plane, PointCloud, Sphere
+from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.tasks.pose import PoseTask
 from taskqp.terms import Constraint, Objective
 
 RHO0, MU = 0.3, 1e-4
@@ -222,7 +222,7 @@ def test_closed_loop_qp_damper_keeps_clear_of_a_sphere(panda) -> None:
         avoid = ObstacleAvoidance([sphere], 0.15, 2e-4, hard=solver == "qp", rho_s=0.02, xi=0.3)
         pose = PoseTask("panda_hand", p + np.array([0.0, 0.0, -0.45]), None, kv=2.0, v_max=0.3)
         ctrl = Controller(panda, [pose, avoid], solver=solver, dt=0.01)
-        res = taskqp.simulate(ctrl, q0, 2.0, 0.01)
+        res = taskqp.sim.simulate(ctrl, q0, 2.0, 0.01)
         assert np.all(np.isfinite(res.log["qdot"]))
         assert res.log["clearance"][0] > 0.1
         if solver == "qp":
@@ -258,7 +258,7 @@ def test_overlap_is_logged_once_per_episode(hand_setup, caplog) -> None:
     sphere = Sphere(p, 0.08)
     task = ObstacleAvoidance([sphere], RHO0, MU)
     task.bind(robot)
-    with caplog.at_level("WARNING", logger="taskqp.avoidance"):
+    with caplog.at_level("WARNING", logger="taskqp.tasks.avoidance"):
         for k in range(5):
             task.terms(robot, q, 0.01 * k, 0.01)
         assert caplog.text.count("overlap (clearance") == 1

@@ -1,4 +1,4 @@
-"""The comparison harness (taskqp.compare), the peer adapters (taskqp.peers), taskqp bench."""
+"""The comparison harness (taskqp.eval.compare), the peer adapters (taskqp.eval.peers), bench."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import taskqp
-from taskqp import compare, peers
-from taskqp.compare import (
+from taskqp.errors import TaskqpError
+from taskqp.eval import compare, peers
+from taskqp.eval.compare import (
     NotApplicableError,
     compare_main,
     default_task_files,
@@ -20,7 +21,6 @@ from taskqp.compare import (
     sweep,
     trajectory_metrics,
 )
-from taskqp.errors import TaskqpError
 
 ROOT = Path(__file__).resolve().parent.parent
 PINK = peers.peer_available("pink")[0]
@@ -112,7 +112,7 @@ def test_metrics_agree_with_simulate_on_a_colliding_run() -> None:
     circle = taskqp.Sphere(p0 + np.array([0.0, -0.1, 0.0]), 0.04)
     tasks = [taskqp.PoseTask("tool", p0 + np.array([0.0, -0.2, 0.0]), kv=4.0),
              taskqp.ObstacleAvoidance([circle], rho0=0.1, mu=0.0)]  # measures only
-    res = taskqp.simulate(taskqp.Controller(robot, tasks), q0, 1.0, 0.01)
+    res = taskqp.sim.simulate(taskqp.Controller(robot, tasks), q0, 1.0, 0.01)
     m = trajectory_metrics(res.log, lower=robot.lower, upper=robot.upper, dt=0.01)
     assert res.metrics["collisions"] > 0
     for key in ("collisions", "min_clearance", "joint_limit_violations", "cycle_us_median"):
@@ -303,7 +303,7 @@ def test_peers_hold_the_damper_distance_and_refuse_what_they_cannot_pose(tmp_pat
     for name in ("pink", "mink", "qp-hard"):
         scen = factory()
         scen.tasks[0].set_target(np.array([0.35, 0.45, 0.0]))  # the goal is inside the circle
-        res = taskqp.simulate(make_controller(name, scen), scen.q0, 1.5, 0.01)
+        res = taskqp.sim.simulate(make_controller(name, scen), scen.q0, 1.5, 0.01)
         assert res.metrics["collisions"] == 0, name
         assert res.metrics["min_clearance"] >= 0.02 - 2e-3, (name, res.metrics["min_clearance"])
     # a wall (half-space): pink's coal Halfspace and mink's plane geom hold ρ_s like the QP
@@ -317,7 +317,7 @@ def test_peers_hold_the_damper_distance_and_refuse_what_they_cannot_pose(tmp_pat
                                           xi=0.3),
                  taskqp.PostureTask(q, gain=0.5, priority=1), taskqp.JointLimits()]
         scen = taskqp.Scenario("wall", robot, tasks, q, 2.0, 0.01, obstacles=[wall])
-        res = taskqp.simulate(make_controller(name, scen), q, 2.0, 0.01)
+        res = taskqp.sim.simulate(make_controller(name, scen), q, 2.0, 0.01)
         assert res.metrics["min_clearance"] == pytest.approx(0.03, abs=1e-4), name
     cloud = taskqp.PointCloud(np.random.default_rng(0).uniform(-1, 1, (50, 3)))
     tasks = [taskqp.PoseTask("tool", [0.5, 0.5, 0.0]),
@@ -338,7 +338,7 @@ def test_peers_hold_the_damper_distance_and_refuse_what_they_cannot_pose(tmp_pat
 # ------------------------------------------------------------------ bench
 def test_bench_json_has_machine_and_scaling(capsys: pytest.CaptureFixture[str],
                                             tmp_path: Path) -> None:
-    from taskqp.bench import bench_main
+    from taskqp.eval.bench import bench_main
 
     assert bench_main(["--quick", "--only", "dof,points", "--json", "--out",
                        str(tmp_path)]) == 0

@@ -7,7 +7,7 @@ import pytest
 
 import taskqp
 from taskqp import laws
-from taskqp.reference import ReferenceSolver, saturate
+from taskqp.solvers.reference import ReferenceSolver, saturate
 from taskqp.terms import Objective
 
 
@@ -66,7 +66,7 @@ def test_closed_loop_pose_converges(spec: str) -> None:
     scale = 1.0 if spec != "drill_boom" else 5.0
     pose = _pose_task(robot, dp=tuple(scale * np.array([0.05, -0.04, 0.05])))
     ctrl = taskqp.Controller(robot, [pose, taskqp.JointLimits()], damping=0.01)
-    res = taskqp.simulate(ctrl, robot.neutral(), 6.0, 0.01)
+    res = taskqp.sim.simulate(ctrl, robot.neutral(), 6.0, 0.01)
     assert res.metrics["reached"], res.metrics
     assert res.metrics["final_orientation_error"] < 1e-3
     assert res.metrics["joint_limit_violations"] == 0
@@ -111,7 +111,7 @@ def test_joint_limits_never_exceeded_reference(boom) -> None:
     """Drive every joint against its upper limit: reference mode saturates, never exceeds."""
     target = boom.upper + 1.0
     ctrl = taskqp.Controller(boom, [taskqp.PostureTask(target, 5.0), taskqp.JointLimits()])
-    res = taskqp.simulate(ctrl, boom.neutral(), 20.0, 0.01)
+    res = taskqp.sim.simulate(ctrl, boom.neutral(), 20.0, 0.01)
     assert res.metrics["joint_limit_violations"] == 0
     np.testing.assert_allclose(res.log["q_final"], boom.upper, atol=1e-6)
 

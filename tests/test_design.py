@@ -1,4 +1,4 @@
-"""Task-based structure optimisation (taskqp.design) and drilling patterns (taskqp.patterns).
+"""Structure optimisation (taskqp.design.structure) and drilling patterns (taskqp.model.patterns).
 
 - a pattern the stock drill boom cannot fully reach becomes reachable, checked
   by an independent damped-least-squares IK (written here, on the public Robot
@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 
 import taskqp
-from taskqp import design
-from taskqp.dh import build_model, load_dh_table, planar_table
+from taskqp.design import structure as design
 from taskqp.errors import InputError, RobotError, TaskqpError
 from taskqp.jsonable import jsonable
-from taskqp.patterns import (
+from taskqp.model.dh import build_model, load_dh_table, planar_table
+from taskqp.model.patterns import (
     DrillPattern,
     Hole,
     load_pattern,
@@ -34,7 +34,7 @@ from taskqp.patterns import (
     tunnel_pattern,
     write_pattern,
 )
-from taskqp.robot import robots_dir
+from taskqp.model.robot import robots_dir
 
 DRILL_BOOM = robots_dir() / "drill_boom.toml"
 FREE_BOOM = [
@@ -53,7 +53,7 @@ def rot_z(t: float) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------
-# An IK that shares nothing with taskqp.design: damped least squares on the
+# An IK that shares nothing with taskqp.design.structure: damped least squares on the
 # public Robot API (frame_pose / frame_jacobian), clipped to the joint limits.
 # ----------------------------------------------------------------------------
 
@@ -534,7 +534,7 @@ def test_design_main_table_and_errors(capsys) -> None:
 def test_hole_pose_quaternion_matches_hole_rotation() -> None:
     import pinocchio as pin
 
-    from taskqp.patterns import hole_pose, hole_rotation, lookout_direction
+    from taskqp.model.patterns import hole_pose, hole_rotation, lookout_direction
 
     direction = lookout_direction(0.04, -0.03)
     p, quat = hole_pose([7.0, 1.0, 2.0], direction, roll=0.2)

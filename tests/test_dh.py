@@ -1,4 +1,4 @@
-"""Tests of taskqp.dh: DH tables, their pinocchio models, capsules and table files.
+"""Tests of taskqp.model.dh: DH tables, their pinocchio models, capsules and table files.
 
 Kinematics are checked against an independently written product of
 elementary 4x4 matrices (Rot_z, Trans_z, Trans_x, Rot_x), Jacobians against
@@ -15,7 +15,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from taskqp.dh import (
+from taskqp.errors import InputError, RobotError
+from taskqp.model.dh import (
     CapsuleSpec,
     DHJoint,
     DHTable,
@@ -24,7 +25,6 @@ from taskqp.dh import (
     load_dh_table,
     planar_table,
 )
-from taskqp.errors import InputError, RobotError
 
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 DRILL_BOOM = ROBOTS / "drill_boom.toml"
@@ -57,7 +57,7 @@ def ref_dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
 
 
 def ref_frames(table: DHTable, q: np.ndarray) -> list[np.ndarray]:
-    """World poses of DH frames 0..n, written without taskqp.dh's helpers."""
+    """World poses of DH frames 0..n, written without taskqp.model.dh's helpers."""
     T = np.array(table.base)
     out = [T]
     for j, qi in zip(table.joints, q, strict=True):

@@ -12,10 +12,9 @@ import pytest
 from conftest import random_configuration
 
 import taskqp
-from taskqp.collision import RobotGeometry, fit_capsule
-from taskqp.distance import AvoidancePoints, DistanceQuery, avoidance_points
 from taskqp.errors import FrameError, InputError
-from taskqp.obstacles import (
+from taskqp.geometry.distance import AvoidancePoints, DistanceQuery, avoidance_points
+from taskqp.geometry.obstacles import (
     Box,
     Capsule,
     ConvexMesh,
@@ -26,6 +25,7 @@ from taskqp.obstacles import (
     Sphere,
     quaternion_to_matrix,
 )
+from taskqp.geometry.robot_geometry import RobotGeometry, fit_capsule
 
 # --------------------------------------------------------------------- helpers
 
@@ -604,7 +604,7 @@ def test_fixed_base_shapes_count_for_clearance_only(panda) -> None:
 def test_top_level_names() -> None:
     assert taskqp.Sphere is Sphere and taskqp.PointCloud is PointCloud
     assert taskqp.RobotGeometry is RobotGeometry
-    from taskqp.avoidance import ObstacleAvoidance
+    from taskqp.tasks.avoidance import ObstacleAvoidance
 
     assert taskqp.ObstacleAvoidance is ObstacleAvoidance
 
@@ -753,7 +753,7 @@ def test_moving_and_toggled_solid_obstacles(panda) -> None:
 
 
 def test_coal_loop_fallback_when_pinocchio_refuses(link, monkeypatch, caplog) -> None:
-    import taskqp.distance as distance
+    import taskqp.geometry.distance as distance
 
     def refuse(*args, **kwargs):
         raise RuntimeError("no such pair type")
@@ -807,7 +807,7 @@ def test_point_jacobians_equal_the_cross_product_form(panda, rng) -> None:
 
 
 def test_coal_loop_fallback_culls_like_pinocchio(link, monkeypatch) -> None:
-    import taskqp.distance as distance
+    import taskqp.geometry.distance as distance
 
     g = one_shape(link, "capsule", p0=[0, 0, 0], p1=[0.5, 0, 0], radius=0.05)
     far = Box([0.25, 3.0, 0.0], [0.2, 0.2, 0.2])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from taskqp.errors import InputError, ObstacleError
-from taskqp.obstacles import (
+from taskqp.geometry.obstacles import (
     Box,
     Capsule,
     ConvexMesh,

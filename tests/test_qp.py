@@ -1,4 +1,4 @@
-"""QP mode (taskqp.qp): agreement with the reference formulas, constraints, fallbacks.
+"""QP mode (taskqp.solvers.qp): agreement with the reference formulas, constraints, fallbacks.
 
 Reference values are computed here with plain numpy (pinv, solve), never with
 taskqp.laws, so that the QP and the closed-form laws are checked independently.
@@ -15,8 +15,11 @@ import qpsolvers
 import taskqp
 from taskqp.controller import Controller
 from taskqp.errors import InputError, SolverError
-from taskqp.qp import BACKENDS, QPSolver
-from taskqp.tasks import JointLimits, PoseTask, PostureTask, Task
+from taskqp.limits.joint_limits import JointLimits
+from taskqp.solvers.qp import BACKENDS, QPSolver
+from taskqp.tasks.base import Task
+from taskqp.tasks.pose import PoseTask
+from taskqp.tasks.posture import PostureTask
 from taskqp.terms import Constraint, Objective, Term
 
 TIGHT = {"eps_abs": 1e-12, "max_iter": 1000}

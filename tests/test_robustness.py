@@ -95,7 +95,7 @@ def test_planar_arm_crosses_its_stretched_singularity(solver: str) -> None:
     tool = taskqp.PoseTask("tool", [0.6, 0, 0], kv=5.0)
     follower = taskqp.PathFollower(tool, path, settle=0.0)
     ctrl = taskqp.Controller(robot, [tool, taskqp.JointLimits()], solver=solver, damping=0.05)
-    res = taskqp.simulate(ctrl, q0, 8.0, 0.01, [follower], position_tolerance=2e-3)
+    res = taskqp.sim.simulate(ctrl, q0, 8.0, 0.01, [follower], position_tolerance=2e-3)
     assert np.all(np.isfinite(res.log["qdot"]))
     assert np.abs(res.log["qdot"]).max() <= robot.velocity_limit.max() + 1e-9
     err = res.log["position_error"]
@@ -204,7 +204,7 @@ def test_path_through_a_singular_configuration(spec: str, solver: str) -> None:
 
     ctrl = taskqp.Controller(robot, [pose, posture, taskqp.JointLimits()], solver=solver,
                              damping=0.02)
-    res = taskqp.simulate(ctrl, qa, T + 1.5, 0.01,
+    res = taskqp.sim.simulate(ctrl, qa, T + 1.5, 0.01,
                           [taskqp.PathFollower(pose, path), move_posture])
     qdot, t = res.log["qdot"], res.log["t"]
     assert np.all(np.isfinite(qdot))
@@ -286,7 +286,7 @@ def test_stale_point_cloud_is_reported_and_kept(solver: str, caplog) -> None:
     tool = taskqp.PoseTask("tool", robot.frame_pose(q, "tool")[0])
     ctrl = taskqp.Controller(robot, [tool, avoid, taskqp.JointLimits()], solver=solver)
     dt, seen = 0.01, []
-    with caplog.at_level("WARNING", logger="taskqp.avoidance"):
+    with caplog.at_level("WARNING", logger="taskqp.tasks.avoidance"):
         for k in range(30):
             t = k * dt
             if k < 10 or k >= 25:  # the sensor publishes, goes quiet for 15 cycles, returns
@@ -308,7 +308,7 @@ def test_stale_point_cloud_is_reported_and_kept(solver: str, caplog) -> None:
 def test_fallbacks_are_in_the_cycle_log_and_the_metrics(panda) -> None:
     q, _, tasks = _panda_stack(panda)
     ctrl = taskqp.Controller(panda, tasks, solver="qp", dt=0.01, time_budget_us=1e-3)
-    res = taskqp.simulate(ctrl, q, 0.1, 0.01)
+    res = taskqp.sim.simulate(ctrl, q, 0.1, 0.01)
     assert list(res.log["status"]) == ["fallback:time_budget"] * 10
     assert res.metrics["fallbacks"] == 10
     assert res.metrics["statuses"] == {"fallback:time_budget": 10}

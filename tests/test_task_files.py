@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import taskqp
-from taskqp.cli import main
+from taskqp.cli.main import main
 
 TASKS = sorted((Path(__file__).resolve().parent.parent / "tasks").glob("*.py"))
 SOLVERS = ["reference", "qp"]

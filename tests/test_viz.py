@@ -1,4 +1,4 @@
-"""taskqp.viz: a real meshcat server, checked in a real headless Chromium.
+"""taskqp.viz.viewer: a real meshcat server, checked in a real headless Chromium.
 
 The browser tests screenshot the live page (served by the meshcat server
 the Viewer starts) and the recorded HTML file (file:// URL), and check
@@ -25,7 +25,7 @@ import pinocchio as pin
 import pytest
 
 import taskqp
-from taskqp import viz
+from taskqp.viz import viewer as viz
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANAR_LINE = ROOT / "tasks" / "planar_line.py"
@@ -222,7 +222,7 @@ def test_ghost_replays_another_run_in_sync(tmp_path):
 def test_cli_record_and_render(tmp_path):
     out = tmp_path / "out.html"
     proc = subprocess.run(
-        [sys.executable, "-m", "taskqp.cli", "run", str(PLANAR_LINE), "--record", str(out),
+        [sys.executable, "-m", "taskqp.cli.main", "run", str(PLANAR_LINE), "--record", str(out),
          "--duration", "1"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert out.is_file() and out.stat().st_size > 100_000
@@ -231,7 +231,7 @@ def test_cli_record_and_render(tmp_path):
     assert _is_blue(img).mean() > 0.01  # the robot is in the picture
     # --json keeps stdout a single JSON object (the viewer talks on stderr)
     proc = subprocess.run(
-        [sys.executable, "-m", "taskqp.cli", "run", str(PLANAR_LINE), "--record",
+        [sys.executable, "-m", "taskqp.cli.main", "run", str(PLANAR_LINE), "--record",
          str(tmp_path / "two.html"), "--duration", "0.5", "--ghost", "qp", "--json"],
         capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -282,7 +282,7 @@ def test_server_stopped_after_finish_and_after_an_exception():
     pid = viewer.server_pid
     ctrl = scen.controller("reference")
     with pytest.raises(RuntimeError, match="callback failed"):
-        taskqp.simulate(ctrl, scen.q0, 1.0, scen.dt, [*scen.callbacks, boom], viewer=viewer)
+        taskqp.sim.simulate(ctrl, scen.q0, 1.0, scen.dt, [*scen.callbacks, boom], viewer=viewer)
     assert not _alive(pid)
     viewer.finish()  # idempotent
     assert not _server_children()
@@ -291,7 +291,7 @@ def test_server_stopped_after_finish_and_after_an_exception():
 @pytest.mark.browser
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_server_stopped_on_ctrl_c_and_when_the_parent_is_killed():
-    cmd = [sys.executable, "-m", "taskqp.cli", "run", str(PLANAR_LINE), "--viz",
+    cmd = [sys.executable, "-m", "taskqp.cli.main", "run", str(PLANAR_LINE), "--viz",
            "--duration", "100000"]
     for how in (signal.SIGINT, signal.SIGKILL):
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -387,7 +387,7 @@ def test_viewer_draws_every_obstacle_kind(tmp_path):
         if t > 0.2:
             cloud.set_points(np.asarray(cloud.points) + 0.001)
 
-    taskqp.simulate(ctrl, q0, 0.5, 0.01, move, viewer=viewer)
+    taskqp.sim.simulate(ctrl, q0, 0.5, 0.01, move, viewer=viewer)
     paths = viewer.scene_paths()
     for i in range(len(obstacles)):
         assert any(p.startswith(f"/taskqp/obstacles/{i}_") for p in paths), i

@@ -9,7 +9,7 @@ Metrics (``SimulationResult.metrics``):
 
 * ``reached`` — the primary pose task (the first PoseTask in the stack) is
   within ``position_tolerance`` (m) and ``orientation_tolerance`` (rad) at the
-  end; with a :class:`~taskqp.scenario.Waypoints` callback, every waypoint
+  end; with a :class:`~taskqp.sim.scenario.Waypoints` callback, every waypoint
   was reached in turn;
 * ``time_to_reach`` — first time (s) the final goal was met and stayed met
   until the end (None if never);
@@ -41,10 +41,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .controller import Controller
-from .errors import InputError
-from .tasks import PoseTask
-from .validation import as_float
+from taskqp.controller import Controller
+from taskqp.errors import InputError
+from taskqp.tasks.pose import PoseTask
+from taskqp.validation import as_float
 
 Callback = Callable[[float, np.ndarray], Any]
 
@@ -190,7 +190,7 @@ def simulate(
         p, quat = robot.frame_pose(None, pose.frame)  # type: ignore[arg-type]
         final_pos = float(np.linalg.norm(pose.position - p))
         if pose.quaternion is not None:
-            from .tasks import quaternion_angle
+            from taskqp.tasks.pose import quaternion_angle
 
             final_ori = quaternion_angle(quat, pose.quaternion)
     log = {

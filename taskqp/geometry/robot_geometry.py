@@ -29,7 +29,7 @@ parent joint.
 
 Shapes on the fixed base (pinocchio joint 0, "universe") cannot move away
 from anything: they are dropped unless ``include_fixed=True``, and even then
-:mod:`taskqp.distance` uses them only for the clearance, never as obstacle
+:mod:`taskqp.geometry.distance` uses them only for the clearance, never as obstacle
 avoidance points.
 
 Per cycle, :meth:`RobotGeometry.update` (after ``robot.update(q)``) reads the
@@ -37,7 +37,7 @@ world placement of each joint carrying a shape once (a loop over those joints,
 not over shapes, through cached element proxies of ``data.oMi``) and computes
 every shape's origin, capsule segment ends and bounding sphere centre in one
 batched product; rotations and coal transforms are formed lazily, only when
-something reads them (:mod:`taskqp.distance` hands the robot's placements to
+something reads them (:mod:`taskqp.geometry.distance` hands the robot's placements to
 pinocchio directly and needs neither for its primitive and mesh pairs).
 """
 
@@ -53,12 +53,12 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from .errors import FrameError, InputError
-from .obstacles import quaternion_to_matrix, z_to_direction
-from .robot import Robot
-from .validation import MAX_EXTENT, as_float, as_quaternion, as_vector
+from taskqp.errors import FrameError, InputError
+from taskqp.geometry.obstacles import quaternion_to_matrix, z_to_direction
+from taskqp.model.robot import Robot
+from taskqp.validation import MAX_EXTENT, as_float, as_quaternion, as_vector
 
-log = logging.getLogger("taskqp.collision")
+log = logging.getLogger("taskqp.geometry.robot_geometry")
 
 __all__ = ["RobotGeometry", "RobotShape", "fit_capsule", "shape_kind"]
 
@@ -92,7 +92,7 @@ class RobotShape:
     ``placement`` (4, 4) is the pose of the coal geometry's local frame in the
     frame of pinocchio joint ``joint_id``. For capsules and spheres ``p0``,
     ``p1`` (3,) are the segment ends in the joint frame and ``radius`` (m)
-    its radius (a sphere has ``p0 == p1``); :mod:`taskqp.distance` uses them
+    its radius (a sphere has ``p0 == p1``); :mod:`taskqp.geometry.distance` uses them
     for exact point-cloud queries. ``bound_center`` (joint frame) and
     ``bound_radius`` (m) describe an enclosing sphere; ``aabb`` the coal
     geometry's local bounding box (lo, hi).

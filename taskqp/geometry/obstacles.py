@@ -49,10 +49,10 @@ import coal
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from .errors import InputError, ObstacleError
-from .validation import MAX_EXTENT, as_array, as_float, as_quaternion, as_vector
+from taskqp.errors import InputError, ObstacleError
+from taskqp.validation import MAX_EXTENT, as_array, as_float, as_quaternion, as_vector
 
-log = logging.getLogger("taskqp.obstacles")
+log = logging.getLogger("taskqp.geometry.obstacles")
 
 __all__ = [
     "Box",
@@ -723,7 +723,7 @@ class PointCloud(Obstacle):
     * ``"kdtree"`` (default): a scipy ``cKDTree`` over the points. Capsule and
       sphere robot parts are queried *exactly* against the points themselves
       (distance to a point minus the part's radius) by
-      :mod:`taskqp.distance`; other robot shapes (boxes, cylinders, meshes) use
+      :mod:`taskqp.geometry.distance`; other robot shapes (boxes, cylinders, meshes) use
       a coal octree of the same points, built on first need.
     * ``"octree"``: a coal ``OcTree`` with cells of ``resolution`` (m); every
       robot shape is queried through coal. Points become occupied cubes, so
@@ -734,7 +734,7 @@ class PointCloud(Obstacle):
     index stale. It is rebuilt lazily at the next distance query and, after a
     ``set_points``, only from the points inside the box the query needs (the
     union of one box per robot capsule, grown by the query horizon and by
-    ``crop_margin``, m, see :mod:`taskqp.distance`); a later query whose box is not covered
+    ``crop_margin``, m, see :mod:`taskqp.geometry.distance`); a later query whose box is not covered
     rebuilds it from all points (a cloud that stays put pays that once).
     Moving the cloud (:meth:`set_pose`) rebuilds nothing.
     ``index_info`` reports the index kind, build count and the last build's

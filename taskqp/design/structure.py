@@ -106,11 +106,11 @@ import pinocchio as pin
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
-from . import dh
-from .errors import InputError, RobotError, SolverError, TaskqpError
-from .jsonable import jsonable
-from .patterns import DrillPattern, Hole, load_pattern
-from .validation import as_array, as_float
+from taskqp.errors import InputError, RobotError, SolverError, TaskqpError
+from taskqp.jsonable import jsonable
+from taskqp.model import dh
+from taskqp.model.patterns import DrillPattern, Hole, load_pattern
+from taskqp.validation import as_array, as_float
 
 __all__ = [
     "DesignProblem",
@@ -390,7 +390,7 @@ def _table_with(table: dh.DHTable, params: Sequence[_Param], p: np.ndarray,
 def load_table(robot: Any) -> dh.DHTable:
     """A DH table from a DHTable, ``"drill_boom"``, ``"planar:N"``, a ``.toml`` path,
     or a :class:`taskqp.Robot` loaded from a DH table file."""
-    from .robot import Robot, robots_dir
+    from taskqp.model.robot import Robot, robots_dir
 
     if isinstance(robot, dh.DHTable):
         return robot

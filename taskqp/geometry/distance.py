@@ -109,13 +109,13 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from .collision import RobotGeometry
-from .errors import InputError
-from .obstacles import Box, Capsule, Cylinder, Obstacle, Plane, PointCloud, Sphere
-from .robot import Robot
-from .validation import as_float
+from taskqp.errors import InputError
+from taskqp.geometry.obstacles import Box, Capsule, Cylinder, Obstacle, Plane, PointCloud, Sphere
+from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.model.robot import Robot
+from taskqp.validation import as_float
 
-log = logging.getLogger("taskqp.distance")
+log = logging.getLogger("taskqp.geometry.distance")
 
 __all__ = ["AvoidancePoints", "DistanceQuery", "avoidance_points", "segment_points_distance"]
 

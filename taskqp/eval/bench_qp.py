@@ -29,7 +29,7 @@ median and 99th percentile after a warm-up; the ratio is peer / taskqp.
 
 Usage::
 
-    python -m taskqp.bench_qp [--cycles 3000] [--dt 0.01] [--core N] [--json]
+    python -m taskqp.eval.bench_qp [--cycles 3000] [--dt 0.01] [--core N] [--json]
                                    [--only taskqp,pink,mink] [--real-avoidance] [--profile]
 """
 
@@ -51,8 +51,9 @@ import numpy as np
 
 import taskqp
 from taskqp.controller import Controller
-from taskqp.robot import Robot
-from taskqp.tasks import JointLimits, PoseTask, PostureTask, Task
+from taskqp.limits import JointLimits
+from taskqp.model.robot import Robot
+from taskqp.tasks import PoseTask, PostureTask, Task
 from taskqp.terms import Constraint, Term
 
 KV = 10.0  # 1/s, position and orientation gains of the pose task
@@ -159,8 +160,8 @@ def bench_taskqp(
         obs = PointObstacleRows(center, 0.08)
         tasks.append(obs)
     elif obstacles:
-        from taskqp.avoidance import ObstacleAvoidance
-        from taskqp.obstacles import Sphere
+        from taskqp.geometry.obstacles import Sphere
+        from taskqp.tasks.avoidance import ObstacleAvoidance
 
         # the real task: coal distances link-sphere, one point per link within rho0
         # (10 here), the velocity damper as hard rows (capacity 10). With the real

@@ -3,11 +3,11 @@
 ::
 
     viewer = taskqp.viz.Viewer()                       # starts a meshcat server, prints its URL
-    taskqp.simulate(ctrl, q0, 5.0, 0.01, viewer=viewer)
+    taskqp.sim.simulate(ctrl, q0, 5.0, 0.01, viewer=viewer)
 
     taskqp.viz.Viewer(live=False, record="run.html")   # no server: an offline HTML animation
 
-:class:`Viewer` implements the viewer protocol of :func:`taskqp.simulate`
+:class:`Viewer` implements the viewer protocol of :func:`taskqp.sim.simulate`
 (``start``/``update``/``finish``). It draws, under the meshcat path
 ``/taskqp``:
 
@@ -21,7 +21,7 @@
 * the goal of every :class:`~taskqp.tasks.PoseTask` (a frame triad, or a
   sphere for a position-only task) and the end-effector path traced so far;
 * every active obstacle avoidance point of an
-  :class:`~taskqp.avoidance.ObstacleAvoidance` task (its ``points``) as a
+  :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` task (its ``points``) as a
   rod from the obstacle point to the robot point, coloured by distance: red
   at contact, yellow at ρ₀/2, green at ρ₀;
 * the commanded end-effector velocity J q̇ as an arrow (length = the
@@ -48,7 +48,7 @@ end: the page replays the run at its real speed.
 Server lifetime: ``Viewer()`` starts ``meshcat.servers.zmqserver`` as a
 child process (or, with ``zmq_url``, attaches to a running server it then
 leaves alone). The child is stopped in :meth:`finish`, which
-:func:`~taskqp.simulate` calls also on exceptions and Ctrl-C; it is also
+:func:`~taskqp.sim.simulate` calls also on exceptions and Ctrl-C; it is also
 stopped when the Viewer is garbage-collected or the interpreter exits, and —
 on Linux — dies with its parent even when that is killed outright
 (``PR_SET_PDEATHSIG``).
@@ -98,8 +98,8 @@ with warnings.catch_warnings():  # meshcat 0.3.2 imports a deprecated pyzmq modu
     import meshcat
     import meshcat.geometry as mg
 
-from .errors import InputError, TaskqpError
-from .tasks import PoseTask
+from taskqp.errors import InputError, TaskqpError
+from taskqp.tasks.pose import PoseTask
 
 __all__ = [
     "Camera",
@@ -962,7 +962,7 @@ class _Trace:
 
 
 class Viewer:
-    """Meshcat viewer for :func:`taskqp.simulate` (see the module docstring).
+    """Meshcat viewer for :func:`taskqp.sim.simulate` (see the module docstring).
 
     Parameters
     ----------

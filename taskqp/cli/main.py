@@ -15,8 +15,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from .errors import TaskqpError
-from .jsonable import jsonable
+from taskqp.errors import TaskqpError
+from taskqp.jsonable import jsonable
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
         options["backend"] = args.backend
     viewer = None
     if args.viz or args.record or args.zmq_url:
-        from .viz import Viewer
+        from taskqp.viz.viewer import Viewer
 
         viewer = Viewer(
             zmq_url=args.zmq_url,
@@ -77,6 +77,11 @@ def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
     return 0
 
 
+def run_main(factory: Callable[[], Any], argv: Sequence[str] | None = None) -> int:
+    """Entry point for ``python tasks/FILE.py [--solver ...] [--json]``."""
+    return run_scenario_cli(factory, list(sys.argv[1:] if argv is None else argv))
+
+
 def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
     """``python tasks/FILE.py`` entry: the options of ``taskqp run``."""
     parser = argparse.ArgumentParser(description="run this task definition")
@@ -93,15 +98,15 @@ def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = sys.argv[1:] if argv is None else list(argv)
     if args_list[:1] == ["design"]:  # these have their own argument parsers
-        from .design import design_main
+        from taskqp.design.structure import design_main
 
         return design_main(args_list[1:])
     if args_list[:1] == ["compare"]:
-        from .compare import compare_main
+        from taskqp.eval.compare import compare_main
 
         return compare_main(args_list[1:])
     if args_list[:1] == ["bench"]:
-        from .bench import bench_main
+        from taskqp.eval.bench import bench_main
 
         return bench_main(args_list[1:])
     parser = argparse.ArgumentParser(prog="taskqp", description=__doc__.splitlines()[0])
@@ -118,7 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(args_list)
     try:
         if args.command == "run":
-            from .scenario import load_scenario
+            from taskqp.sim.scenario import load_scenario
 
             return _run(load_scenario(args.file), args)
     except TaskqpError as exc:

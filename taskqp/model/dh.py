@@ -52,9 +52,9 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
-from . import tomlfields as fields
-from .errors import InputError, RobotError
-from .validation import as_float
+from taskqp.errors import InputError, RobotError
+from taskqp.model import tomlfields as fields
+from taskqp.validation import as_float
 
 __all__ = [
     "CapsuleSpec",

@@ -36,9 +36,9 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
-from . import tomlfields as fields
-from .errors import InputError
-from .validation import as_array, as_float, as_quaternion, as_vector
+from taskqp.errors import InputError
+from taskqp.model import tomlfields as fields
+from taskqp.validation import as_array, as_float, as_quaternion, as_vector
 
 __all__ = [
     "ORIENTATIONS",
@@ -250,7 +250,7 @@ _HOLE_KEYS = {"name", "kind", "position", "direction", "lookout", "roll", "quate
 
 def patterns_dir() -> Path:
     """The folder of the drilling patterns shipped with taskqp (``robots/patterns``)."""
-    from .robot import robots_dir
+    from taskqp.model.robot import robots_dir
 
     return robots_dir() / "patterns"
 

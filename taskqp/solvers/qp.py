@@ -194,9 +194,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError, SolverError
-from .terms import Constraint, Objective, SolveResult, Term
-from .validation import as_float
+from taskqp.errors import InputError, SolverError
+from taskqp.terms import Constraint, Objective, SolveResult, Term
+from taskqp.validation import as_float
 
 __all__ = ["BACKENDS", "BIG", "QPSolver"]
 

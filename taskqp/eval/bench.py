@@ -7,12 +7,12 @@ figures *within* one run — the ratios — not across runs):
    target + posture + joint position and velocity limits; taskqp's QP mode,
    with 10 synthetic and 10 real obstacle avoidance points, against
    ``pink.solve_ik`` and ``mink.solve_ik`` with daqp and proxqp). One
-   implementation: :mod:`taskqp.bench_qp`, run through its own command line
+   implementation: :mod:`taskqp.eval.bench_qp`, run through its own command line
    with ``--json``.
 2. ``dof`` — cycle time against the number of joints: planar chains of 3 to
    60 links, a position task on a moving target at the top priority, a
    posture task below, joint limits; taskqp reference (Eq. 3.18), taskqp QP
-   (strict cascade), pink and mink (through :mod:`taskqp.peers`).
+   (strict cascade), pink and mink (through :mod:`taskqp.eval.peers`).
 3. ``points`` — cycle time against the number of obstacle avoidance points
    (1 to 100) on the Panda: k points fixed on the links (exact k, no
    distance query, so this is the law's/QP's own scaling), for Eq. 3.18
@@ -44,12 +44,15 @@ from typing import Any
 
 import numpy as np
 
-from . import bench_qp
-from .controller import Controller
-from .errors import InputError, TaskqpError
-from .robot import Robot, load_robot
-from .tasks import JointLimits, PoseTask, PostureTask, Task
-from .terms import Constraint, Objective, Term
+from taskqp.controller import Controller
+from taskqp.errors import InputError, TaskqpError
+from taskqp.eval import bench_qp
+from taskqp.limits.joint_limits import JointLimits
+from taskqp.model.robot import Robot, load_robot
+from taskqp.tasks.base import Task
+from taskqp.tasks.pose import PoseTask
+from taskqp.tasks.posture import PostureTask
+from taskqp.terms import Constraint, Objective, Term
 
 __all__ = ["PARTS", "bench_cloud", "bench_dof", "bench_main", "bench_panda", "bench_points"]
 
@@ -125,7 +128,7 @@ def _planar_setup(n: int, dt: float) -> tuple[Robot, list[Task], np.ndarray, Cal
 
 
 def _controllers(kind: str, robot: Robot, tasks: list[Task], dt: float) -> Any:
-    from .peers import MinkController, PinkController
+    from taskqp.eval.peers import MinkController, PinkController
 
     if kind in ("reference", "qp"):
         return Controller(robot, tasks, solver=kind, damping=0.01, dt=dt)
@@ -182,7 +185,7 @@ class SyntheticAvoidance(Task):
         self.rho = self.rng.uniform(self.rho_s + 0.02, self.rho0 - 0.01, self.k)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        from . import laws
+        from taskqp import laws
 
         oMi = robot.data.oMi
         pts = np.array([oMi[int(j)].act(o) for j, o in zip(self.joint_ids, self.offsets,
@@ -244,8 +247,8 @@ def bench_cloud(sizes: Sequence[int] = CLOUDS, cycles: int = 200, warmup: int = 
                 dt: float = 0.01, replace_max: int = 100_000, pink_max: int = 100_000,
                 ) -> list[dict[str, Any]]:
     """Part 4: cycle time against point-cloud size (QP with hard avoidance; pink)."""
-    from .avoidance import ObstacleAvoidance
-    from .obstacles import PointCloud
+    from taskqp.geometry.obstacles import PointCloud
+    from taskqp.tasks.avoidance import ObstacleAvoidance
 
     rows = []
     for n in sizes:
@@ -282,7 +285,7 @@ def bench_cloud(sizes: Sequence[int] = CLOUDS, cycles: int = 200, warmup: int = 
             try:
                 t_build = time.perf_counter()
                 if kind.startswith("pink"):
-                    from .peers import PinkController
+                    from taskqp.eval.peers import PinkController
 
                     ctrl: Any = PinkController(robot, tasks, dt=dt, damping=0.01)
                 else:
@@ -345,7 +348,7 @@ def plot_bench(report: dict[str, Any], path: str | Path, dpi: int = 90) -> Path:
         ax.grid(alpha=0.3, which="both")
         ax.tick_params(labelsize=7)
     fig.tight_layout()
-    from .compare import _save
+    from taskqp.eval.compare import _save
 
     path = Path(path)
     _save(fig, path, dpi)
@@ -404,8 +407,8 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     for part in parts:
         if part not in PARTS:
             p.error(f"--only: unknown part {part!r} (choose from {', '.join(PARTS)})")
-    from .compare import machine_description
-    from .jsonable import jsonable
+    from taskqp.eval.compare import machine_description
+    from taskqp.jsonable import jsonable
 
     saved = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     core = args.core if args.core is not None else (saved[-1] if saved else None)

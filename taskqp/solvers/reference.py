@@ -39,9 +39,9 @@ from typing import Literal
 
 import numpy as np
 
-from . import laws
-from .errors import InputError
-from .terms import Constraint, Objective, SolveResult, Term
+from taskqp import laws
+from taskqp.errors import InputError
+from taskqp.terms import Constraint, Objective, SolveResult, Term
 
 Law = Literal["eq318", "task_priority"]
 

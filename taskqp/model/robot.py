@@ -2,7 +2,7 @@
 
 ``load_robot(spec)`` builds a :class:`Robot` from a built-in name
 (``"panda"``, ``"ur5"``, ``"drill_boom"``, ``"planar:N"``), a URDF file or a
-DH table file (``robots/*.toml`` format, see :mod:`taskqp.dh`).
+DH table file (``robots/*.toml`` format, see :mod:`taskqp.model.dh`).
 
 Kinematics are computed once per control cycle: :meth:`Robot.update` runs
 forward kinematics, all joint Jacobians and the frame placements for a
@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from .errors import FrameError, InputError, RobotError
-from .validation import MAX_EXTENT, as_array, as_vector
+from taskqp.errors import FrameError, InputError, RobotError
+from taskqp.validation import MAX_EXTENT, as_array, as_vector
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
@@ -60,7 +60,7 @@ def robots_dir() -> Path:
     try:
         return Path(str(importlib.resources.files("taskqp.robots")))
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parent.parent / "robots"
+        return Path(__file__).resolve().parents[2] / "robots"
 
 
 class Robot:
@@ -389,7 +389,7 @@ def _check_collision_elements(path: Path, model: pin.Model, collision: pin.Geome
 
 def load_dh(path_or_table: Any, name: str | None = None) -> Robot:
     """A Robot from a DH table file (``robots/*.toml`` format) or a DHTable."""
-    from . import dh
+    from taskqp.model import dh
 
     table = path_or_table
     if not isinstance(path_or_table, dh.DHTable):
@@ -433,7 +433,7 @@ def load_robot(spec: str | Path) -> Robot:
     if text == "drill_boom":
         return load_dh(robots_dir() / "drill_boom.toml", name="drill_boom")
     if text.startswith("planar:"):
-        from . import dh
+        from taskqp.model import dh
 
         try:
             n = int(text.split(":", 1)[1])

@@ -1,7 +1,7 @@
 """Obstacle avoidance: obstacle avoidance points and the repulsion of Eq. 3.17.
 
 Each cycle :class:`ObstacleAvoidance` queries the distances between the
-robot's collision geometry and the obstacles (:mod:`taskqp.distance`) and,
+robot's collision geometry and the obstacles (:mod:`taskqp.geometry.distance`) and,
 for every obstacle avoidance point i within the influence distance ρ₀ (one
 per link–obstacle pair), builds the secondary task of Eq. 3.15,
 ``J_Oi q̇ = ẋ_Oi``, with the repulsion of Eq. 3.17::
@@ -54,7 +54,7 @@ pairs (:meth:`ObstacleAvoidance.from_pairs`, :meth:`set_pairs`), bypassing
 the distance query.
 
 Logged per cycle (``errors()``): ``clearance`` (min signed distance robot–
-obstacles, m; exact below the query horizon, see :mod:`taskqp.distance`),
+obstacles, m; exact below the query horizon, see :mod:`taskqp.geometry.distance`),
 ``active_points``, ``penetrating`` (pairs with ρ < 0), ``fallback_normals``,
 ``dropped_constraints`` (points beyond ``capacity`` left out of the hard
 constraint), ``max_repulsive_speed`` (m/s) and ``empty_obstacles``. An
@@ -72,17 +72,17 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
-from . import laws
-from .collision import RobotGeometry
-from .distance import AvoidancePoints, DistanceQuery
-from .errors import InputError
-from .obstacles import Obstacle, PointCloud
-from .robot import Robot
-from .tasks import Task
-from .terms import Constraint, Objective, Term
-from .validation import as_float, as_optional_float
+from taskqp import laws
+from taskqp.errors import InputError
+from taskqp.geometry.distance import AvoidancePoints, DistanceQuery
+from taskqp.geometry.obstacles import Obstacle, PointCloud
+from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.model.robot import Robot
+from taskqp.tasks.base import Task
+from taskqp.terms import Constraint, Objective, Term
+from taskqp.validation import as_float, as_optional_float
 
-log = logging.getLogger("taskqp.avoidance")
+log = logging.getLogger("taskqp.tasks.avoidance")
 
 __all__ = ["ObstacleAvoidance"]
 
@@ -135,7 +135,7 @@ class ObstacleAvoidance(Task):
         The robot's collision geometry: a RobotGeometry, options for one
         (e.g. ``{"source": "fitted"}``), or None for ``RobotGeometry(robot)``.
     horizon : float | None
-        Distance query horizon (m, default 2 ρ₀; see :mod:`taskqp.distance`).
+        Distance query horizon (m, default 2 ρ₀; see :mod:`taskqp.geometry.distance`).
     per : "link" | "shape"
         One avoidance point per link–obstacle pair (default) or per shape.
     """

@@ -1,7 +1,7 @@
 r"""Adapters that pose taskqp's task objects to the peer libraries pink and mink.
 
 :class:`PinkController` and :class:`MinkController` implement the
-controller-like protocol :func:`taskqp.simulate` accepts (``robot``,
+controller-like protocol :func:`taskqp.sim.simulate` accepts (``robot``,
 ``tasks``, ``dt``, ``step(q, t) -> q̇``, ``last_status``, ``solver_name``,
 ``last_cycle_us``). Every cycle they read taskqp's own task objects — the
 PoseTask's target, frame, gains, bounds and feed-forward, the PostureTask's
@@ -52,7 +52,7 @@ What cannot be posed, and what is approximated
   same flattening the comparison's "qp-weighted" variant applies to taskqp.
 * ObstacleAvoidance: the peers have no repulsive objective (Eq. 3.17); they
   pose taskqp's *hard* form, the velocity damper
-  ``nᵀ J_O q̇ ≥ −ξ (ρ − ρ_s)/(ρ₀ − ρ_s)`` (see :mod:`taskqp.avoidance`):
+  ``nᵀ J_O q̇ ≥ −ξ (ρ − ρ_s)/(ρ₀ − ρ_s)`` (see :mod:`taskqp.tasks.avoidance`):
 
   - pink: ``SelfCollisionBarrier`` over an obstacle × robot-shape collision
     model built from the same coal geometries (the task's RobotGeometry and
@@ -107,10 +107,13 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
-from .errors import InputError, SolverError
-from .robot import Robot
-from .tasks import JointLimits, PoseTask, PostureTask, Task, as_task_list, merged_errors
-from .validation import as_float
+from taskqp.errors import InputError, SolverError
+from taskqp.limits.joint_limits import JointLimits
+from taskqp.model.robot import Robot
+from taskqp.tasks.base import Task, as_task_list, merged_errors
+from taskqp.tasks.pose import PoseTask
+from taskqp.tasks.posture import PostureTask
+from taskqp.validation import as_float
 
 __all__ = [
     "PEERS",
@@ -128,7 +131,7 @@ __all__ = [
 #: Peer library names the comparison knows.
 PEERS = ("pink", "mink")
 
-log = logging.getLogger("taskqp.peers")
+log = logging.getLogger("taskqp.eval.peers")
 
 
 class PeerError(SolverError):
@@ -198,7 +201,7 @@ class _Problem:
 
     def __init__(self, robot: Robot, tasks: Sequence[Task], priority_weight: float,
                  peer: str) -> None:
-        from .avoidance import ObstacleAvoidance
+        from taskqp.tasks.avoidance import ObstacleAvoidance
 
         if robot.nq != robot.nv:
             raise PeerUnsupportedError(f"{peer}: robot {robot.name!r} has nq != nv "
@@ -289,7 +292,7 @@ class _PeerBase:
         damping: float | None,
         priority_weight: float,
     ) -> None:
-        from .scenario import Scenario
+        from taskqp.sim.scenario import Scenario
 
         if isinstance(scenario_or_robot, Scenario):
             scen = scenario_or_robot
@@ -384,7 +387,7 @@ def _se3(R: np.ndarray, p: np.ndarray) -> pin.SE3:
 
 
 def _pink_obstacle_geometry(obstacle: Any) -> Any:
-    from .obstacles import PointCloud
+    from taskqp.geometry.obstacles import PointCloud
 
     if isinstance(obstacle, PointCloud):
         return obstacle.octree() if not obstacle.is_empty else None
@@ -403,7 +406,7 @@ class PinkController(_PeerBase):
     solver : str
         qpsolvers back-end for pink (``"daqp"``, ``"proxqp"``, ``"osqp"``, ...).
     dt : float, optional
-        Control period (s); :func:`taskqp.simulate` sets it.
+        Control period (s); :func:`taskqp.sim.simulate` sets it.
     damping : float, optional
         taskqp's λ; pink's damping is λ².
     priority_weight : float
@@ -681,7 +684,7 @@ def _mujoco_obstacle(spec: Any, i: int, obstacle: Any) -> str:
     """A mocap body carrying the obstacle's geom; returns the body name."""
     import mujoco
 
-    from .obstacles import Plane, PointCloud
+    from taskqp.geometry.obstacles import Plane, PointCloud
 
     if isinstance(obstacle, PointCloud):
         raise PeerUnsupportedError(f"mink: obstacle {obstacle.name!r} is a point cloud; MuJoCo "
@@ -702,7 +705,7 @@ def _mujoco_obstacle(spec: Any, i: int, obstacle: Any) -> str:
 
 def _plane_pose(obstacle: Any) -> tuple[np.ndarray, np.ndarray]:
     """MuJoCo plane pose: local z along the free direction, origin on the plane."""
-    from .obstacles import rotation_to_quaternion, z_to_direction
+    from taskqp.geometry.obstacles import rotation_to_quaternion, z_to_direction
 
     free = obstacle.free_direction
     point = obstacle.offset * obstacle.normal
@@ -721,7 +724,7 @@ def mujoco_model(
     The robot's own URDF (meshes stripped, joints taskqp locked made fixed,
     ``fusestatic="false"``) or, for a DH robot, :func:`urdf_from_model`.
     Adds a site ``taskqp_<frame>`` per pinocchio frame in ``frames``, a geom
-    per robot shape (:class:`taskqp.collision.RobotShape`) on its link, and a
+    per robot shape (:class:`taskqp.geometry.robot_geometry.RobotShape`) on its link, and a
     mocap body with a geom per obstacle. Raises PeerUnsupportedError when the
     MuJoCo forward kinematics of the sites differ from pinocchio's by more
     than 1e-9 m (then retries with the URDF written from the pinocchio model).
@@ -913,7 +916,7 @@ class MinkController(_PeerBase):
         return out
 
     def _update_obstacles(self) -> None:
-        from .obstacles import Plane
+        from taskqp.geometry.obstacles import Plane
 
         data = self.configuration.data
         for k, (o, mid, version) in enumerate(self._mocap):

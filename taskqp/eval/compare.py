@@ -17,9 +17,9 @@ Solver variants (:data:`SOLVERS`)
 ``qp-strict``      QP with the file's strict priorities; avoidance as an objective
 ``qp-hard``        QP with strict priorities and the obstacle avoidance as hard
                    velocity-damper constraints (n/a without an avoidance task)
-``pink``           :class:`taskqp.peers.PinkController` (``pink:proxqp`` etc. pick
+``pink``           :class:`taskqp.eval.peers.PinkController` (``pink:proxqp`` etc. pick
                    the QP back-end; default daqp)
-``mink``           :class:`taskqp.peers.MinkController` (``mink:proxqp`` ...)
+``mink``           :class:`taskqp.eval.peers.MinkController` (``mink:proxqp`` ...)
 =================  ==============================================================
 
 A variant that cannot pose a file's tasks is reported "n/a" with the reason;
@@ -41,7 +41,7 @@ until it is collision-free.
 Metrics (:func:`trajectory_metrics`, on the simulation log)
 ------------------------------------------------------------
 ``reached``, ``time_to_reach``, ``final_position_error``,
-``final_orientation_error`` (from :func:`taskqp.simulate`), and from the
+``final_orientation_error`` (from :func:`taskqp.sim.simulate`), and from the
 log: ``tracking_error_rms`` (m, RMS position error after the path
 follower's settle time; None when the file has no path), ``min_clearance``
 (m), ``collisions`` (cycles with clearance < 0), ``joint_limit_violations``
@@ -78,9 +78,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError, TaskqpError
-from .jsonable import jsonable
-from .peers import (
+from taskqp.errors import InputError, TaskqpError
+from taskqp.eval.peers import (
     MinkController,
     PeerUnavailableError,
     PeerUnsupportedError,
@@ -88,9 +87,10 @@ from .peers import (
     flatten_weights,
     peer_available,
 )
-from .scenario import PathFollower, Scenario, Waypoints, load_scenario
-from .simulate import simulate
-from .tasks import PoseTask
+from taskqp.jsonable import jsonable
+from taskqp.sim.scenario import PathFollower, Scenario, Waypoints, load_scenario
+from taskqp.sim.simulate import simulate
+from taskqp.tasks.pose import PoseTask
 
 __all__ = [
     "DEFAULT_SOLVERS",
@@ -116,7 +116,7 @@ class NotApplicableError(TaskqpError):
 
 # ---------------------------------------------------------------- variants
 def _avoidance_tasks(scen: Scenario) -> list[Any]:
-    from .avoidance import ObstacleAvoidance
+    from taskqp.tasks.avoidance import ObstacleAvoidance
 
     return [t for t in scen.tasks if isinstance(t, ObstacleAvoidance)]
 
@@ -205,7 +205,7 @@ def make_controller(name: str, scenario: Scenario, *,
                     priority_weight: float = PRIORITY_WEIGHT) -> Any:
     """The controller of solver variant ``name`` for ``scenario`` (mutates its tasks).
 
-    Raises :class:`NotApplicableError` or :class:`taskqp.peers.PeerUnavailableError`.
+    Raises :class:`NotApplicableError` or :class:`taskqp.eval.peers.PeerUnavailableError`.
     """
     return solver_spec(name).build(scenario, priority_weight)
 
@@ -288,7 +288,7 @@ def randomise(
     """
     if run == 0:
         return {"nominal": True}
-    from .obstacles import Plane
+    from taskqp.geometry.obstacles import Plane
 
     rng = np.random.default_rng([int(seed), int(run), zlib.crc32(key.encode())])
     info: dict[str, Any] = {"nominal": False}
@@ -550,7 +550,7 @@ def _init_worker(counter: Any, cores: list[int]) -> None:
 
 def default_task_files() -> list[Path]:
     """Every ``*.py`` in the repository's ``tasks/`` folder (run from a checkout)."""
-    here = Path(__file__).resolve().parent.parent / "tasks"
+    here = Path(__file__).resolve().parents[2] / "tasks"
     cwd = Path.cwd() / "tasks"
     folder = cwd if cwd.is_dir() else here
     return sorted(p for p in folder.glob("*.py") if not p.name.startswith("_"))
@@ -953,7 +953,7 @@ def write_report(
         "(largest). Cycle times are measured inside the runs on a noisy shared machine: "
         "compare them within this report only (see `taskqp bench`).",
         "",
-        "pink and mink are given the same problem through `taskqp.peers`: the same model and "
+        "pink and mink are given the same problem through `taskqp.eval.peers`: the same model and "
         "frame, FrameTask targets one step along taskqp's desired task velocity (gain 1, cost "
         "√w), damping λ², lower priority levels as weights × "
         f"{meta.get('priority_weight', PRIORITY_WEIGHT):g} per level (as `qp-weighted`), and "

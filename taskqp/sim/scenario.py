@@ -22,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from .controller import Controller
-from .errors import InputError, TaskqpError
-from .robot import Robot
-from .simulate import Callback, SimulationResult, Viewer, simulate
-from .tasks import PoseTask, Task
-from .validation import as_float, as_quaternion, as_vector
+from taskqp.controller import Controller
+from taskqp.errors import InputError, TaskqpError
+from taskqp.model.robot import Robot
+from taskqp.sim.simulate import Callback, SimulationResult, Viewer, simulate
+from taskqp.tasks.base import Task
+from taskqp.tasks.pose import PoseTask
+from taskqp.validation import as_float, as_quaternion, as_vector
 
 
 @dataclass
@@ -213,10 +214,3 @@ def load_scenario(path: str | Path) -> Callable[[], Scenario]:
     if not callable(factory):
         raise InputError(f"task file {str(path)!r} defines no scenario() function")
     return factory
-
-
-def run_main(factory: Callable[[], Scenario], argv: Sequence[str] | None = None) -> int:
-    """Entry point for ``python tasks/FILE.py [--solver ...] [--json]``."""
-    from .cli import run_scenario_cli
-
-    return run_scenario_cli(factory, list(sys.argv[1:] if argv is None else argv))

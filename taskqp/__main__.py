@@ -1,0 +1,7 @@
+"""``python -m taskqp ...``: the ``taskqp`` command line."""
+
+import sys
+
+from taskqp.cli.main import main
+
+sys.exit(main())
