@@ -23,9 +23,9 @@ from taskqp.geometry.obstacles import (
     Plane,
     PointCloud,
     Sphere,
-    quaternion_to_matrix,
 )
 from taskqp.geometry.robot_geometry import RobotGeometry, fit_capsule
+from taskqp.spatial import quaternion_to_matrix
 
 # --------------------------------------------------------------------- helpers
 

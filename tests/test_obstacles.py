@@ -20,11 +20,10 @@ from taskqp.geometry.obstacles import (
     Plane,
     PointCloud,
     Sphere,
-    quaternion_to_matrix,
     read_mesh_file,
-    rotation_to_quaternion,
-    z_to_direction,
 )
+from taskqp.spatial import matrix_to_quaternion as rotation_to_quaternion
+from taskqp.spatial import quaternion_to_matrix, z_to_direction
 
 REQ = coal.DistanceRequest()
 REQ.enable_signed_distance = True

@@ -90,6 +90,7 @@ from taskqp.eval.peers import (
 from taskqp.jsonable import jsonable
 from taskqp.sim.scenario import PathFollower, Scenario, Waypoints, load_scenario
 from taskqp.sim.simulate import simulate
+from taskqp.spatial import rotate_quaternion
 from taskqp.tasks.pose import PoseTask
 
 __all__ = [
@@ -226,15 +227,6 @@ def _range_projector(J: np.ndarray) -> np.ndarray:
     return Uk @ Uk.T
 
 
-def _rotate(quat: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    import pinocchio as pin
-
-    R = pin.Quaternion(quat[0], quat[1], quat[2], quat[3]).toRotationMatrix()
-    x, y, z, w = pin.Quaternion(pin.exp3(phi) @ R).coeffs()
-    out = np.array([w, x, y, z])
-    return out / np.linalg.norm(out)
-
-
 def _scenario_obstacles(scen: Scenario) -> list[Any]:
     out: list[Any] = []
     seen: set[int] = set()
@@ -323,7 +315,7 @@ def randomise(
             new = []
             for p, quat in cb.targets:
                 d, phi = shift_for(task)
-                new.append((p + d, None if quat is None else _rotate(quat, phi)))
+                new.append((p + d, None if quat is None else rotate_quaternion(quat, phi)))
                 goal_shifts.append(float(np.linalg.norm(d)))
             cb.targets = new
             if cb.index < len(new):
@@ -343,7 +335,7 @@ def randomise(
     for task in scen.tasks:
         if isinstance(task, PoseTask) and id(task) not in driven:
             d, phi = shift_for(task)
-            quat = None if task.quaternion is None else _rotate(task.quaternion, phi)
+            quat = None if task.quaternion is None else rotate_quaternion(task.quaternion, phi)
             task.set_target(task.position + d, quat)
             goal_shifts.append(float(np.linalg.norm(d)))
     info["goal_shifts"] = [round(v, 5) for v in goal_shifts]

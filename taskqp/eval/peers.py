@@ -110,6 +110,7 @@ import pinocchio as pin
 from taskqp.errors import InputError, SolverError
 from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot
+from taskqp.spatial import matrix_to_quaternion
 from taskqp.tasks.base import Task, as_task_list, merged_errors
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
@@ -629,11 +630,6 @@ def _urdf_for_mujoco(robot: Robot) -> tuple[str, bool]:
     return urdf_from_model(robot.model, robot.name), True
 
 
-def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    x, y, z, w = pin.Quaternion(np.asarray(R, dtype=float)).coeffs()
-    return np.array([w, x, y, z])
-
-
 def _convex_vertices(geometry: Any) -> np.ndarray:
     pts = geometry.points() if callable(getattr(geometry, "points", None)) else geometry.points
     return np.array([np.asarray(p, dtype=float) for p in pts]).reshape(-1, 3)
@@ -659,7 +655,7 @@ def _add_geom(spec: Any, parent: Any, name: str, kind: str, geometry: Any, R: np
             g.fromto = np.concatenate([shape.p0, shape.p1])
         return
     g.pos = np.asarray(p, dtype=float)
-    g.quat = _quat_wxyz(R)
+    g.quat = matrix_to_quaternion(R)
     if isinstance(geometry, coal.Sphere):
         g.type, g.size = G.mjGEOM_SPHERE, [geometry.radius, 0.0, 0.0]
     elif isinstance(geometry, coal.Capsule):
@@ -705,11 +701,11 @@ def _mujoco_obstacle(spec: Any, i: int, obstacle: Any) -> str:
 
 def _plane_pose(obstacle: Any) -> tuple[np.ndarray, np.ndarray]:
     """MuJoCo plane pose: local z along the free direction, origin on the plane."""
-    from taskqp.geometry.obstacles import rotation_to_quaternion, z_to_direction
+    from taskqp.spatial import matrix_to_quaternion, z_to_direction
 
     free = obstacle.free_direction
     point = obstacle.offset * obstacle.normal
-    return point, rotation_to_quaternion(z_to_direction(free))
+    return point, matrix_to_quaternion(z_to_direction(free))
 
 
 def mujoco_model(
@@ -763,7 +759,7 @@ def mujoco_model(
                 site = body.add_site()
                 site.name = f"taskqp_{frame}"
                 site.pos = np.array(f.placement.translation)
-                site.quat = _quat_wxyz(f.placement.rotation)
+                site.quat = matrix_to_quaternion(f.placement.rotation)
                 info["sites"][frame] = site.name
             for k, s in enumerate(shapes):
                 body = spec.body(_body_name(robot, int(s.joint_id), generated))
@@ -943,7 +939,7 @@ class MinkController(_PeerBase):
         for task, ft, sid in (*self._frames, *self._constraints):
             R = data.site_xmat[sid].reshape(3, 3)
             T = _target_step(task, R, data.site_xpos[sid], dt)
-            ft.set_target(mink.SE3(wxyz_xyz=np.concatenate([_quat_wxyz(T.rotation),
+            ft.set_target(mink.SE3(wxyz_xyz=np.concatenate([matrix_to_quaternion(T.rotation),
                                                               T.translation])))
         for task, pt in self._postures:
             alpha = task.gain * dt

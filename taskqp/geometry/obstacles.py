@@ -50,6 +50,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from taskqp.errors import InputError, ObstacleError
+from taskqp.spatial import matrix_to_quaternion, quaternion_to_matrix, z_to_direction
 from taskqp.validation import MAX_EXTENT, as_array, as_float, as_quaternion, as_vector
 
 log = logging.getLogger("taskqp.geometry.obstacles")
@@ -64,66 +65,9 @@ __all__ = [
     "Plane",
     "PointCloud",
     "Sphere",
-    "quaternion_to_matrix",
-    "rotation_to_quaternion",
-    "z_to_direction",
 ]
 
 _IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
-
-
-# ----------------------------------------------------------------- rotations
-def quaternion_to_matrix(quat: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a unit quaternion ``(w, x, y, z)``."""
-    w, x, y, z = (float(v) for v in quat)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` (w >= 0) of a rotation matrix (Shepperd's method)."""
-    m = np.asarray(R, dtype=float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    out = np.array(q)
-    out /= np.linalg.norm(out)
-    return -out if out[0] < 0 else out
-
-
-def z_to_direction(direction: np.ndarray) -> np.ndarray:
-    """A rotation (3, 3) whose third column is the unit vector ``direction``.
-
-    Used to place coal's capsules and cylinders, whose axis is the local z.
-    The first column is chosen continuous in ``direction`` except at −z.
-    """
-    u = np.asarray(direction, dtype=float)
-    u = u / np.linalg.norm(u)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(u @ z)
-    if c > 1.0 - 1e-12:
-        return np.eye(3)
-    if c < -1.0 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])
-    v = np.cross(z, u)
-    s2 = float(v @ v)
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + K + K @ K * ((1.0 - c) / s2)
 
 
 # ---------------------------------------------------------------- validation
@@ -211,7 +155,7 @@ class Obstacle:
     @property
     def quaternion(self) -> np.ndarray:
         """World orientation of the local frame, (w, x, y, z)."""
-        return rotation_to_quaternion(self._R)
+        return matrix_to_quaternion(self._R)
 
     def _apply_pose(self, position: np.ndarray, quaternion: np.ndarray | None) -> None:
         self._p = position
@@ -323,7 +267,7 @@ class _Axial(Obstacle):
                 f"{self.name}: set_segment keeps the length {self.length:g} m, got {length:g} m"
             )
         R = z_to_direction(b - a) if length > 1e-12 else self._R
-        self.set_pose(0.5 * (a + b), rotation_to_quaternion(R))
+        self.set_pose(0.5 * (a + b), matrix_to_quaternion(R))
 
 
 class Capsule(_Axial):
@@ -338,7 +282,7 @@ class Capsule(_Axial):
 
     def __init__(self, p0: Any, p1: Any, radius: float, *, name: str | None = None) -> None:
         c, R, length = self._init_axis("Capsule", p0, p1, radius, allow_zero_length=True)
-        super().__init__(coal.Capsule(self.radius, length), c, rotation_to_quaternion(R),
+        super().__init__(coal.Capsule(self.radius, length), c, matrix_to_quaternion(R),
                          bound_center=np.zeros(3), bound_radius=0.5 * length + self.radius,
                          name=name)
 
@@ -351,7 +295,7 @@ class Cylinder(_Axial):
 
     def __init__(self, p0: Any, p1: Any, radius: float, *, name: str | None = None) -> None:
         c, R, length = self._init_axis("Cylinder", p0, p1, radius, allow_zero_length=False)
-        super().__init__(coal.Cylinder(self.radius, length), c, rotation_to_quaternion(R),
+        super().__init__(coal.Cylinder(self.radius, length), c, matrix_to_quaternion(R),
                          bound_center=np.zeros(3),
                          bound_radius=math.hypot(0.5 * length, self.radius), name=name)
 

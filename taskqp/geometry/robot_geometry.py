@@ -54,8 +54,8 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import FrameError, InputError
-from taskqp.geometry.obstacles import quaternion_to_matrix, z_to_direction
 from taskqp.model.robot import Robot
+from taskqp.spatial import quaternion_to_matrix, z_to_direction
 from taskqp.validation import MAX_EXTENT, as_float, as_quaternion, as_vector
 
 log = logging.getLogger("taskqp.geometry.robot_geometry")

@@ -38,6 +38,7 @@ import pinocchio as pin
 
 from taskqp.errors import InputError
 from taskqp.model import tomlfields as fields
+from taskqp.spatial import matrix_to_quaternion
 from taskqp.validation import as_array, as_float, as_quaternion, as_vector
 
 __all__ = [
@@ -89,10 +90,7 @@ def hole_rotation(direction: Any, roll: float = 0.0) -> np.ndarray:
 def hole_pose(position: Any, direction: Any, roll: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """``(position (3,), quaternion (w, x, y, z))`` of the tool for a hole — the
     target of a ``PoseTask`` — with the tool axes of :func:`hole_rotation`."""
-    R = hole_rotation(direction, roll)
-    x, y, z, w = pin.Quaternion(R).coeffs()
-    quat = np.array([w, x, y, z])
-    return as_vector("position", position, 3), quat if w >= 0 else -quat
+    return as_vector("position", position, 3), matrix_to_quaternion(hole_rotation(direction, roll))
 
 
 def lookout_direction(yaw: float, pitch: float) -> np.ndarray:

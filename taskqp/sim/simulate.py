@@ -190,7 +190,7 @@ def simulate(
         p, quat = robot.frame_pose(None, pose.frame)  # type: ignore[arg-type]
         final_pos = float(np.linalg.norm(pose.position - p))
         if pose.quaternion is not None:
-            from taskqp.tasks.pose import quaternion_angle
+            from taskqp.spatial import quaternion_angle
 
             final_ori = quaternion_angle(quat, pose.quaternion)
     log = {

@@ -9,15 +9,10 @@ import numpy as np
 from taskqp import laws
 from taskqp.errors import InputError
 from taskqp.model.robot import Robot
+from taskqp.spatial import quaternion_angle
 from taskqp.tasks.base import Task
 from taskqp.terms import Constraint, Objective, Term
 from taskqp.validation import as_float, as_optional_float, as_quaternion, as_vector
-
-
-def quaternion_angle(quat: np.ndarray, quat_desired: np.ndarray) -> float:
-    """Rotation angle (rad) between two unit quaternions, the short way."""
-    c = min(1.0, abs(float(quat @ quat_desired)))
-    return 2.0 * float(np.arccos(c))
 
 
 class PoseTask(Task):

@@ -99,6 +99,7 @@ with warnings.catch_warnings():  # meshcat 0.3.2 imports a deprecated pyzmq modu
     import meshcat.geometry as mg
 
 from taskqp.errors import InputError, TaskqpError
+from taskqp.spatial import matrices_to_quaternions_xyzw, quaternion_to_matrix
 from taskqp.tasks.pose import PoseTask
 
 __all__ = [
@@ -356,53 +357,6 @@ def _homogeneous(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     M[:3, :3] = R
     M[:3, 3] = p
     return M
-
-
-def _quat_wxyz_to_matrix(quat: np.ndarray) -> np.ndarray:
-    w, x, y, z = (float(v) for v in quat)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def _matrices_to_quaternions(R: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) rotations -> (n, 4) quaternions (x, y, z, w), sign-continuous."""
-    n = R.shape[0]
-    q = np.empty((n, 4))
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    cases = np.select(
-        [tr > 0, (R[:, 0, 0] >= R[:, 1, 1]) & (R[:, 0, 0] >= R[:, 2, 2]), R[:, 1, 1] >= R[:, 2, 2]],
-        [0, 1, 2], 3)
-    for c in range(4):
-        m = cases == c
-        if not np.any(m):
-            continue
-        r = R[m]
-        if c == 0:
-            s = 2.0 * np.sqrt(tr[m] + 1.0)
-            x, y, z, w = ((r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
-                          (r[:, 1, 0] - r[:, 0, 1]) / s, 0.25 * s)
-        elif c == 1:
-            s = 2.0 * np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2])
-            x, y, z, w = (0.25 * s, (r[:, 0, 1] + r[:, 1, 0]) / s,
-                          (r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 2, 1] - r[:, 1, 2]) / s)
-        elif c == 2:
-            s = 2.0 * np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2])
-            x, y, z, w = ((r[:, 0, 1] + r[:, 1, 0]) / s, 0.25 * s,
-                          (r[:, 1, 2] + r[:, 2, 1]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s)
-        else:
-            s = 2.0 * np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1])
-            x, y, z, w = ((r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 1, 2] + r[:, 2, 1]) / s,
-                          0.25 * s, (r[:, 1, 0] - r[:, 0, 1]) / s)
-        q[m] = np.column_stack([x, y, z, w])
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    if n > 1:  # short-way interpolation between consecutive keys
-        flips = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
-        sign = np.cumprod(np.where(flips, -1.0, 1.0))
-        q[1:] *= sign[:, None]
-    return q
 
 
 def _f32(values: Any) -> umsgpack.Ext:
@@ -801,7 +755,7 @@ class _Recorder:
             pos = Ms[:, :3, 3]
             scale = np.linalg.norm(Ms[:, :3, :3], axis=1)  # column norms
             R = Ms[:, :3, :3] / scale[:, None, :]
-            quat = _matrices_to_quaternions(R)
+            quat = matrices_to_quaternions_xyzw(R)
             times = _f32(T[ks])
             tracks = [
                 {"name": ".position", "type": "vector3", "times": times, "values": _f32(pos)},
@@ -1625,7 +1579,7 @@ class Viewer:
             self._obstacle_frame(item)
         # goals
         for task, path in zip(self._poses, self._goal_paths, strict=True):
-            R = np.eye(3) if task.quaternion is None else _quat_wxyz_to_matrix(task.quaternion)
+            R = np.eye(3) if task.quaternion is None else quaternion_to_matrix(task.quaternion)
             self._place(path, _homogeneous(R, task.position))
             if self._recording:
                 self._extent.append(np.asarray(task.position, dtype=float))
