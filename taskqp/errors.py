@@ -33,3 +33,24 @@ class ObstacleError(InputError):
 
 class SolverError(TaskqpError):
     """A solver cannot be built or is asked for an unknown back-end."""
+
+
+class VizError(TaskqpError):
+    """The meshcat server could not be started or reached."""
+
+
+class PeerError(SolverError):
+    """A peer library (pink, mink) cannot be used for this problem."""
+
+
+class PeerUnavailableError(PeerError):
+    """The peer library (pink, or mink with mujoco) is not installed."""
+
+
+class PeerUnsupportedError(PeerError):
+    """The task stack contains something the peer library cannot express."""
+
+
+class NotApplicableError(TaskqpError):
+    """A comparison variant cannot pose this task file's problem (reported "n/a")."""
+

@@ -78,7 +78,7 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.errors import InputError, TaskqpError
+from taskqp.errors import InputError, NotApplicableError, TaskqpError
 from taskqp.eval.peers import (
     MinkController,
     PeerUnavailableError,
@@ -109,10 +109,6 @@ __all__ = [
 ]
 
 PRIORITY_WEIGHT = 1e-4  #: weight factor per priority level for the weighted variants
-
-
-class NotApplicableError(TaskqpError):
-    """This solver variant cannot pose this task file's problem (reported "n/a")."""
 
 
 # ---------------------------------------------------------------- variants

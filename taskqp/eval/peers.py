@@ -107,7 +107,13 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
-from taskqp.errors import InputError, SolverError
+from taskqp.errors import (
+    InputError,
+    PeerError,
+    PeerUnavailableError,
+    PeerUnsupportedError,
+    SolverError,
+)
 from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot
 from taskqp.spatial import matrix_to_quaternion
@@ -133,18 +139,6 @@ __all__ = [
 PEERS = ("pink", "mink")
 
 log = logging.getLogger("taskqp.eval.peers")
-
-
-class PeerError(SolverError):
-    """A peer library cannot be used for this problem."""
-
-
-class PeerUnavailableError(PeerError):
-    """The peer library (pink, or mink with mujoco) is not installed."""
-
-
-class PeerUnsupportedError(PeerError):
-    """The task stack contains something the peer library cannot express."""
 
 
 # ------------------------------------------------------------------ imports

@@ -98,7 +98,7 @@ with warnings.catch_warnings():  # meshcat 0.3.2 imports a deprecated pyzmq modu
     import meshcat
     import meshcat.geometry as mg
 
-from taskqp.errors import InputError, TaskqpError
+from taskqp.errors import InputError, VizError
 from taskqp.spatial import matrices_to_quaternions_xyzw, quaternion_to_matrix
 from taskqp.tasks.pose import PoseTask
 
@@ -132,10 +132,6 @@ GRID_COLOR = (0.62, 0.65, 0.70)
 BACKGROUND_TOP = (0.97, 0.98, 1.00)
 BACKGROUND_BOTTOM = (0.80, 0.84, 0.90)
 _DEFAULT_MESH_COLOR = (0.9, 0.9, 0.9, 1.0)  # pinocchio's colour when the URDF gives none
-
-
-class VizError(TaskqpError):
-    """The meshcat server could not be started or reached."""
 
 
 # ================================================================ helpers
