@@ -30,16 +30,18 @@ from taskqp.geometry.obstacles import (
     Sphere,
 )
 from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.limits.base import Limit
 from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot, load_robot
 from taskqp.sim.scenario import PathFollower, Scenario, Waypoints, load_scenario
 from taskqp.sim.simulate import SimulationResult, simulate
 from taskqp.solvers.qp import QPSolver
+from taskqp.stack import Marker, MarkerKind, StackItem
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
-from taskqp.terms import Constraint, Objective, SolveResult
+from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Use
 
 __all__ = [
     "Box",
@@ -50,7 +52,11 @@ __all__ = [
     "Cylinder",
     "FrameError",
     "InputError",
+    "JointBounds",
     "JointLimits",
+    "Limit",
+    "Marker",
+    "MarkerKind",
     "Mesh",
     "Objective",
     "Obstacle",
@@ -65,13 +71,17 @@ __all__ = [
     "Robot",
     "RobotError",
     "RobotGeometry",
+    "Role",
     "Scenario",
+    "Sense",
     "SimulationResult",
     "SolveResult",
     "SolverError",
     "Sphere",
+    "StackItem",
     "Task",
     "TaskqpError",
+    "Use",
     "Waypoints",
     "laws",
     "load_robot",

@@ -22,9 +22,10 @@ import numpy as np
 
 from taskqp.errors import InputError
 from taskqp.model.robot import Robot
+from taskqp.solvers.base import Solver
 from taskqp.solvers.qp import QPSolver
 from taskqp.solvers.reference import ReferenceSolver
-from taskqp.tasks.base import Task, as_task_list, merged_errors
+from taskqp.stack import StackItem, as_stack, merged_errors
 from taskqp.terms import SolveResult, Term
 from taskqp.validation import as_float
 
@@ -37,7 +38,8 @@ class Controller:
     Parameters
     ----------
     robot: the Robot to control.
-    tasks: the task stack (PoseTask, PostureTask, JointLimits, ObstacleAvoidance, ...).
+    tasks: the stack: tasks (PoseTask, PostureTask, ObstacleAvoidance, ...) and limits
+        (JointLimits).
     solver: ``"reference"`` (Eq. 3.18, closed form) or ``"qp"`` (proxsuite cascade).
     damping: λ of the damped pseudo-inverse (Eq. 3.6) / the QP's λ²‖q̇‖² term.
     dt: control period (s), used by joint position limits (stop within one cycle).
@@ -50,7 +52,7 @@ class Controller:
     def __init__(
         self,
         robot: Robot,
-        tasks: Sequence[Task],
+        tasks: Sequence[StackItem],
         solver: str = "reference",
         damping: float = 0.01,
         *,
@@ -61,7 +63,7 @@ class Controller:
     ) -> None:
         if not isinstance(robot, Robot):
             raise InputError(f"robot: expected a taskqp Robot, got {type(robot).__name__}")
-        tasks = as_task_list(tasks)
+        tasks = as_stack(tasks)
         if solver not in SOLVERS:
             raise InputError(f"solver: expected one of {SOLVERS}, got {solver!r}")
         self.robot = robot
@@ -71,7 +73,7 @@ class Controller:
         self.dt = as_float("dt", dt, minimum=0.0, strict=True)
         for task in tasks:
             task.bind(robot)
-        self.solver: Any
+        self.solver: Solver
         if solver == "reference":
             if solver_options:
                 raise InputError(

@@ -1,8 +1,25 @@
-"""What a task hands to a solver each cycle: objective and constraint terms.
+"""What a task hands to a solver each cycle: typed objective and constraint terms.
 
 Both solvers consume the same terms. A task never talks to a solver directly
 and a solver never reaches back into pinocchio or coal: kinematics and distance
 queries happen inside the tasks, the solvers only see matrices.
+
+Three term types, each with a fixed meaning — no string flags:
+
+* :class:`Objective` — ``weight ‖J q̇ − ẋ‖²``, an ordinary task
+  (:attr:`Role.TASK`) or obstacle avoidance points (:attr:`Role.AVOIDANCE`,
+  Eq. 3.15, one block of rows per point);
+* :class:`Constraint` — ``lower ≤ C q̇ ≤ upper``, an inequality or an
+  equality (:class:`Sense`);
+* :class:`JointBounds` — ``lower ≤ q̇ ≤ upper`` on every joint (the identity
+  rows of joint limits), with the pure velocity limits the closed-form law
+  scales against.
+
+:class:`Use` says which solvers honour a term: a hard avoidance task gives the
+QP a damper constraint (``Use.QP``) and the closed-form law its repulsion
+objective in its place (``Use.REFERENCE``). A solver that meets a term it is
+meant to honour but cannot (the closed-form law and an inequality) raises
+:class:`~taskqp.errors.SolverError`; it never ignores one silently.
 
 All velocities are in the units of the task space: m/s for linear rows, rad/s
 for angular rows, and the joint's own unit (rad/s or m/s) for joint rows.
@@ -11,26 +28,44 @@ for angular rows, and the joint's own unit (rad/s or m/s) for joint rows.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from enum import Enum
 
 import numpy as np
 
-Role = Literal["task", "avoidance"]
+__all__ = ["Constraint", "JointBounds", "Objective", "Role", "Sense", "SolveResult", "Term", "Use"]
+
+
+class Role(Enum):
+    """What an objective's rows are."""
+
+    TASK = "task"  #: an ordinary task (pose, posture, ...): part of the goal or a lower level
+    AVOIDANCE = "avoidance"  #: obstacle avoidance points, ``block`` rows each (Eqs 3.15/3.18)
+
+
+class Use(Enum):
+    """Which solvers honour a term."""
+
+    BOTH = "both"
+    REFERENCE = "reference"  #: the closed-form law only (stands in for a QP-only constraint)
+    QP = "qp"  #: the QP only (the closed-form law gets a REFERENCE term in its place)
+
+
+class Sense(Enum):
+    """How a constraint's bounds bind."""
+
+    INEQUALITY = "inequality"  #: lower ≤ C q̇ ≤ upper (±inf for an open side)
+    EQUALITY = "equality"  #: C q̇ = lower (= upper): a hard task
 
 
 @dataclass(slots=True)
 class Objective:
-    """A least-squares term ``weight * ||J qdot - xdot||^2``.
+    """A least-squares term ``weight · ‖J q̇ − ẋ‖²``.
 
-    ``role == "task"``: an ordinary task (pose, posture, ...).
-    ``role == "avoidance"``: obstacle avoidance points of Eq. 3.15; rows come
-    in consecutive blocks of ``block`` rows, one block per point (3 rows for
-    the point form J_Oi, 1 row for the form along the collision line). The
-    reference solver applies a separate damped pseudo-inverse to each block
-    (Eq. 3.18); the QP treats the stacked rows as one least-squares term.
-
-    ``qp`` is False for terms that only the reference law uses (an avoidance
-    task whose QP form is a hard constraint emits both, see ObstacleAvoidance).
+    ``role`` is :attr:`Role.TASK` for an ordinary task, :attr:`Role.AVOIDANCE`
+    for obstacle avoidance points: rows in consecutive blocks of ``block`` rows,
+    one block per point (3 for the point form J_Oi, 1 along the collision
+    line). The reference solver applies a separate damped pseudo-inverse to
+    each block (Eq. 3.18); the QP treats the stacked rows as one term.
     """
 
     name: str
@@ -38,9 +73,9 @@ class Objective:
     xdot: np.ndarray  # (m,)
     weight: float = 1.0
     priority: int = 0
-    role: Role = "task"
+    role: Role = Role.TASK
     block: int = 0  # rows per avoidance point; 0 = not split
-    qp: bool = True
+    use: Use = Use.BOTH
 
     @property
     def rows(self) -> int:
@@ -49,41 +84,61 @@ class Objective:
 
 @dataclass(slots=True)
 class Constraint:
-    """Linear inequalities ``lower <= C qdot <= upper`` on the joint velocity.
+    """Linear rows ``lower ≤ C q̇ ≤ upper`` on the joint velocity, at ``priority``
+    and binding every level below it.
 
-    ``C is None`` means the identity (a box on qdot itself, e.g. joint limits);
-    use ``-inf``/``inf`` for an unbounded side. ``capacity`` is the number of
-    rows the solver should reserve for this constraint (a term whose row count
-    varies between cycles, like obstacle avoidance points, pads to it so the
-    QP is not rebuilt when the count changes). ``kind`` is informational and
-    lets the reference solver recognise joint limits ("joint_limits").
+    ``C is None`` means the identity (a box on q̇ itself). ``capacity`` is the
+    number of rows the QP reserves (a term whose row count varies between
+    cycles, like obstacle avoidance points, pads to it so the QP is not
+    rebuilt when the count changes).
     """
 
     name: str
-    C: np.ndarray | None  # (m, nv) or None for identity
+    C: np.ndarray | None  # (m, nv) or None for the identity
     lower: np.ndarray  # (m,)
     upper: np.ndarray  # (m,)
     priority: int = 0
-    kind: str = "general"
+    sense: Sense = Sense.INEQUALITY
     capacity: int = 0
-    velocity: np.ndarray | None = None  # joint_limits only: the pure |q̇| bound (nv,)
+    use: Use = Use.BOTH
 
     @property
     def rows(self) -> int:
         return int(self.lower.shape[0])
 
 
-Term = Objective | Constraint
+@dataclass(slots=True)
+class JointBounds:
+    """Bounds on every joint velocity, ``lower ≤ q̇ ≤ upper`` (nv,), always hard.
+
+    ``velocity`` (nv,) are the pure |q̇| limits (rad/s or m/s, inf = none): the
+    closed-form law scales q̇ uniformly under them before it clips to
+    ``lower``/``upper`` (which also hold the position-derived bounds).
+    """
+
+    name: str
+    lower: np.ndarray  # (nv,)
+    upper: np.ndarray  # (nv,)
+    velocity: np.ndarray | None = None  # (nv,)
+    priority: int = 0
+
+    @property
+    def rows(self) -> int:
+        return int(self.lower.shape[0])
+
+
+Term = Objective | Constraint | JointBounds
 
 
 @dataclass(slots=True)
 class SolveResult:
     """What a solver returns each cycle.
 
-    ``status`` is ``"ok"`` or ``"fallback:<reason>"`` when a documented
-    fallback was taken (relaxed level, safe stop, saturation, ...); ``info``
-    carries solver details for the cycle log (iterations, levels, scaling).
-    ``qdot`` is always finite.
+    ``status`` is ``"ok"`` (``"ok:saturated"`` when the closed-form law was
+    scaled under the joint limits) or ``"fallback:<reason>"`` when a documented
+    fallback was taken (relaxed level, safe stop, ...); ``info`` carries solver
+    details for the cycle log (iterations, levels, scaling). ``qdot`` is
+    always finite.
     """
 
     qdot: np.ndarray

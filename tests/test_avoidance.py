@@ -16,7 +16,7 @@ from taskqp.geometry.obstacles import Box, Plane, PointCloud, Sphere
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.pose import PoseTask
-from taskqp.terms import Constraint, Objective
+from taskqp.terms import Constraint, Objective, Role, Use
 
 RHO0, MU = 0.3, 1e-4
 
@@ -37,7 +37,7 @@ def test_point_form_terms(hand_setup) -> None:
     ap = task.points
     k = len(ap)
     assert k > 0 and isinstance(obj, Objective)
-    assert obj.role == "avoidance" and obj.block == 3 and obj.qp
+    assert obj.role is Role.AVOIDANCE and obj.block == 3 and obj.use is Use.BOTH
     assert obj.J.shape == (3 * k, robot.nv) and obj.xdot.shape == (3 * k,)
     J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
     np.testing.assert_allclose(obj.J, J3.reshape(3 * k, robot.nv))
@@ -70,8 +70,8 @@ def test_hard_constraint_is_a_velocity_damper(hand_setup) -> None:
                              rho_s=0.02, xi=0.4, capacity=3, priority=1)
     task.bind(robot)
     obj, con = task.terms(robot, q, 0.0, 0.01)
-    assert not obj.qp and isinstance(con, Constraint)
-    assert con.kind == "avoidance" and con.capacity == 3 and con.priority == 1
+    assert obj.use is Use.REFERENCE and isinstance(con, Constraint)
+    assert con.use is Use.QP and con.capacity == 3 and con.priority == 1
     ap = task.points
     kc = min(len(ap), 3)
     assert con.rows == kc

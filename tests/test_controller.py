@@ -8,7 +8,7 @@ import pytest
 import taskqp
 from taskqp import laws
 from taskqp.solvers.reference import ReferenceSolver, saturate
-from taskqp.terms import Objective
+from taskqp.terms import Objective, Role
 
 
 def _pose_task(robot: taskqp.Robot, dp=(0.1, -0.05, 0.08)) -> taskqp.PoseTask:
@@ -29,8 +29,8 @@ def test_reference_equals_null_space_law(panda, rng) -> None:
     pairs.append((rng.normal(size=(1, 7)), rng.normal(size=1)))
     avoid = [
         Objective("avoid", np.vstack([J for J, _ in pairs[:4]]),
-                  np.concatenate([x for _, x in pairs[:4]]), role="avoidance", block=3),
-        Objective("avoid_line", pairs[4][0], pairs[4][1], role="avoidance", block=1),
+                  np.concatenate([x for _, x in pairs[:4]]), role=Role.AVOIDANCE, block=3),
+        Objective("avoid_line", pairs[4][0], pairs[4][1], role=Role.AVOIDANCE, block=1),
     ]
     ctrl = taskqp.Controller(panda, [pose], solver="reference", damping=0.05)
     for _ in range(5):
@@ -92,7 +92,7 @@ def test_task_priority_law_option(panda, rng) -> None:
     pose = _pose_task(panda)
     ctrl = taskqp.Controller(panda, [pose], law="task_priority", damping=0.0)
     J2, x2 = rng.normal(size=(1, 7)), rng.normal(size=1)
-    terms = [*ctrl.terms(panda.neutral()), Objective("s", J2, x2, role="avoidance", block=1)]
+    terms = [*ctrl.terms(panda.neutral()), Objective("s", J2, x2, role=Role.AVOIDANCE, block=1)]
     qdot = ctrl.solver.solve(terms).qdot
     assert np.allclose(J2 @ qdot, x2, atol=1e-9)  # 7-6 = 1 spare dof meets a 1-D task
 

@@ -20,7 +20,7 @@ from taskqp.solvers.qp import BACKENDS, QPSolver
 from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
-from taskqp.terms import Constraint, Objective, Term
+from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, Term, Use
 
 TIGHT = {"eps_abs": 1e-12, "max_iter": 1000}
 
@@ -47,9 +47,7 @@ def eq318(J1: np.ndarray, x1: np.ndarray, J2: np.ndarray, x2: np.ndarray, lam: f
 
 
 def box(n: int, v: float, priority: int = 0) -> Constraint:
-    return Constraint(
-        "limits", None, -v * np.ones(n), v * np.ones(n), priority=priority, kind="joint_limits"
-    )
+    return JointBounds("limits", -v * np.ones(n), v * np.ones(n), priority=priority)
 
 
 def reference_qp(
@@ -95,8 +93,6 @@ def test_bad_terms_raise_clear_errors(rng: np.random.Generator) -> None:
         s.solve([Constraint("c", None, np.zeros(3), np.ones(3))])
     with pytest.raises(InputError, match="terms\\[0\\]"):
         s.solve(["not a term"])  # type: ignore[list-item]
-    with pytest.raises(InputError, match="nv"):
-        s.solve([], nv=6)
 
 
 # ------------------------------------------------------- agreement, item 2
@@ -222,7 +218,7 @@ def test_qp_hierarchy_differs_from_eq_318(boom: taskqp.Robot, lam: float) -> Non
     res = s.solve(
         [
             Objective("pose", J1, x1, priority=0),
-            Objective("avoid", J2, x2, priority=1, role="avoidance", block=3),
+            Objective("avoid", J2, x2, priority=1, role=Role.AVOIDANCE, block=3),
         ]
     )
     q_qp = res.qdot
@@ -264,7 +260,7 @@ def test_joint_limit_box_is_respected_and_optimal(rng: np.random.Generator, back
     for _ in range(10):
         J, xdot = rng.standard_normal((6, n)), 3 * rng.standard_normal(6)
         lo, up = -rng.uniform(0.05, 0.5, n), rng.uniform(0.05, 0.5, n)
-        lim = Constraint("limits", None, lo, up, kind="joint_limits")
+        lim = JointBounds("limits", lo, up)
         res = s.solve([Objective("pose", J, xdot), lim])
         assert res.status == "ok"
         assert np.all(res.qdot >= lo) and np.all(res.qdot <= up)  # exact: final clip
@@ -304,7 +300,7 @@ def test_hard_equality_task(rng: np.random.Generator) -> None:
     post = rng.standard_normal(n)
     res = QPSolver(n, 0.01, **TIGHT).solve(
         [
-            Constraint("pose", J, xdot, xdot.copy(), kind="equality"),
+            Constraint("pose", J, xdot, xdot.copy(), sense=Sense.EQUALITY),
             Objective("posture", np.eye(n), post, priority=1),
         ]
     )
@@ -315,7 +311,7 @@ def test_hard_equality_task(rng: np.random.Generator) -> None:
 def test_objectives_marked_not_qp_are_ignored(rng: np.random.Generator) -> None:
     n = 7
     J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
-    other = Objective("ref only", rng.standard_normal((3, n)), 9 * np.ones(3), qp=False)
+    other = Objective("ref only", rng.standard_normal((3, n)), 9 * np.ones(3), use=Use.REFERENCE)
     s = QPSolver(n, 0.01, **TIGHT)
     np.testing.assert_allclose(
         s.solve([Objective("pose", J, xdot), other]).qdot, dls(J, xdot, 0.01), atol=1e-8
@@ -334,7 +330,7 @@ def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator) 
     for k in counts:
         C = rng.standard_normal((k, n))
         lo = -0.05 * rng.uniform(size=k)  # q = 0 feasible, as for avoidance rows beyond rho_s
-        avoid = Constraint("avoid", C, lo, np.full(k, np.inf), kind="avoidance", capacity=cap)
+        avoid = Constraint("avoid", C, lo, np.full(k, np.inf), capacity=cap)
         res = s.solve([Objective("pose", J, xdot), lim, avoid])
         assert res.status == "ok"
         if qps is None:
@@ -364,8 +360,7 @@ def test_outgrowing_capacity_grows_once(rng: np.random.Generator) -> None:
             rng.standard_normal((k, n)),
             -np.ones(k),
             np.ones(k),
-            kind="avoidance",
-            capacity=4,
+                        capacity=4,
         )
         assert s.solve([Objective("pose", J, xdot), avoid]).status == "ok"
     assert s.rebuilds == 2  # 4 rows, then 12 rows (sticky)
@@ -505,7 +500,7 @@ def test_infeasible_hard_level_is_relaxed_lexicographically(
     J, xdot = rng.standard_normal((6, n)), 5 * rng.standard_normal(6)
     terms = [
         box(n, v),
-        Constraint("pose_hard", J, xdot, xdot.copy(), priority=0, kind="equality"),
+        Constraint("pose_hard", J, xdot, xdot.copy(), priority=0, sense=Sense.EQUALITY),
         Objective("posture", np.eye(n), rng.standard_normal(n), priority=1),
     ]
     s = QPSolver(n, 0.01, backend)
@@ -522,7 +517,7 @@ def test_infeasible_hard_level_is_relaxed_lexicographically(
         np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-5)
     # feasible again: back to "ok", exact equality
     small = 0.01 * xdot
-    terms[1] = Constraint("pose_hard", J, small, small.copy(), priority=0, kind="equality")
+    terms[1] = Constraint("pose_hard", J, small, small.copy(), priority=0, sense=Sense.EQUALITY)
     for _ in range(2):
         res = s.solve(terms)
         assert res.status == "ok"
@@ -569,7 +564,7 @@ def test_crossed_bounds_and_nan_take_the_fallback(rng: np.random.Generator) -> N
     res = s.solve([Objective("pose", J, np.full(6, np.inf)), box(n, 0.5)])
     assert res.status == "fallback:safe_stop"
     # the safe stop respects a box that excludes zero (a joint beyond its limit moves back)
-    lim = Constraint("limits", None, 0.1 * np.ones(n), 0.3 * np.ones(n), kind="joint_limits")
+    lim = JointBounds("limits", 0.1 * np.ones(n), 0.3 * np.ones(n))
     res = s.solve([Objective("pose", Jn, xdot), lim])
     np.testing.assert_allclose(res.qdot, 0.1 * np.ones(n))
     # and the next good cycle is fine again
@@ -667,7 +662,7 @@ class PointRows(Task):
         lower = -self.xi * (rho[near] - self.rho_s) / (self.rho0 - self.rho_s)
         return [
             Constraint(
-                "obstacle", C, lower, np.full(lower.shape, np.inf), kind="avoidance", capacity=10
+                "obstacle", C, lower, np.full(lower.shape, np.inf), capacity=10
             )
         ]
 

@@ -52,7 +52,7 @@ from taskqp.model.robot import Robot, load_robot
 from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
-from taskqp.terms import Constraint, Objective, Term
+from taskqp.terms import Constraint, Objective, Role, Term, Use
 
 __all__ = ["PARTS", "bench_cloud", "bench_dof", "bench_main", "bench_panda", "bench_points"]
 
@@ -194,12 +194,13 @@ class SyntheticAvoidance(Task):
         speed = np.asarray(laws.repulsive_speed(self.rho, self.rho0, self.mu), dtype=float)
         out: list[Term] = [Objective(self.name, J3.reshape(3 * self.k, robot.nv),
                                      (speed[:, None] * self.normals).reshape(-1), 1.0, 0,
-                                     role="avoidance", block=3, qp=not self.hard)]
+                                     role=Role.AVOIDANCE, block=3,
+                                     use=Use.REFERENCE if self.hard else Use.BOTH)]
         if self.hard:
             C = np.einsum("ki,kin->kn", self.normals, J3)
             lower = -self.xi * (self.rho - self.rho_s) / (self.rho0 - self.rho_s)
             out.append(Constraint(f"{self.name}.damper", C, lower, np.full(self.k, np.inf), 0,
-                                  kind="avoidance", capacity=self.k))
+                                  capacity=self.k, use=Use.QP))
         return out
 
 

@@ -134,7 +134,6 @@ class PointObstacleRows(Task):
                 C,
                 lower,
                 np.full(lower.shape, np.inf),
-                kind="avoidance",
                 capacity=10,
             )
         ]

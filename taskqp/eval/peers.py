@@ -117,7 +117,9 @@ from taskqp.errors import (
 from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot
 from taskqp.spatial import matrix_to_quaternion
-from taskqp.tasks.base import Task, as_task_list, merged_errors
+from taskqp.stack import as_stack as as_task_list
+from taskqp.stack import merged_errors
+from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
 from taskqp.validation import as_float

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from taskqp.errors import InputError
+from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
-from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Term
+from taskqp.terms import JointBounds, Term
 from taskqp.validation import as_float
 
 
-class JointLimits(Task):
+class JointLimits(Limit):
     """Joint position and velocity limits as bounds on q̇ (rad/s or m/s).
 
     lower = clip(gain (q_min + margin − q)/dt, −v_max, v_max) and
@@ -38,7 +38,7 @@ class JointLimits(Task):
         priority: int = 0,
         name: str | None = None,
     ) -> None:
-        super().__init__(priority=priority, weight=1.0, name=name or "joint_limits")
+        super().__init__(priority=priority, name=name or "joint_limits")
         self.position = bool(position)
         self.velocity = bool(velocity)
         self.gain = as_float("gain", gain, minimum=0.0, strict=True)
@@ -71,7 +71,4 @@ class JointLimits(Task):
             lower, upper = bounds[0], bounds[1]
         else:
             lower, upper = -vmax, vmax
-        return [
-            Constraint(self.name, None, lower, upper, self.priority, kind="joint_limits",
-                       velocity=vmax)
-        ]
+        return [JointBounds(self.name, lower, upper, vmax, self.priority)]

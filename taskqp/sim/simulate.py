@@ -7,14 +7,17 @@
 
 Metrics (``SimulationResult.metrics``):
 
-* ``reached`` — the primary pose task (the first PoseTask in the stack) is
-  within ``position_tolerance`` (m) and ``orientation_tolerance`` (rad) at the
-  end; with a :class:`~taskqp.sim.scenario.Waypoints` callback, every waypoint
-  was reached in turn;
+* ``reached`` — every task that declares a goal (``task.goal``: frame tasks
+  by default, any task built with ``goal=True``) meets it at the end: a pose
+  within ``position_tolerance`` (m) and ``orientation_tolerance`` (rad), another
+  task's error within its ``tolerance``; with a
+  :class:`~taskqp.sim.scenario.Waypoints` callback, every waypoint was reached
+  in turn. A stack with no goal task is never "reached";
 * ``time_to_reach`` — first time (s) the final goal was met and stayed met
   until the end (None if never);
 * ``final_position_error`` (m), ``final_orientation_error`` (rad, None for a
-  position-only task);
+  position-only task) — of the primary goal (the first goal task reporting a
+  ``position_error``);
 * ``min_clearance`` — smallest signed robot–obstacle distance over the run
   (m, None without an avoidance task), ``collisions`` — cycles with
   clearance < 0;
@@ -28,7 +31,7 @@ Metrics (``SimulationResult.metrics``):
 
 The log (``SimulationResult.log``) holds per-cycle arrays: ``t``, ``q``,
 ``qdot``, ``cycle_us``, ``position_error``, ``orientation_error`` (of the
-primary pose task), ``clearance``, ``active_points``, ``fallback`` (bool)
+primary goal), ``clearance``, ``active_points``, ``fallback`` (bool)
 and ``status`` (the solver's status string), plus ``q_final``.
 """
 
@@ -43,7 +46,7 @@ import numpy as np
 
 from taskqp.controller import Controller
 from taskqp.errors import InputError
-from taskqp.tasks.pose import PoseTask
+from taskqp.tasks.base import Task
 from taskqp.validation import as_float
 
 Callback = Callable[[float, np.ndarray], Any]
@@ -127,7 +130,8 @@ def simulate(
         raise InputError(f"duration/dt: {n} cycles is more than this simulator logs")
     ctrl.dt = dt
     cbs = _callbacks(callback)
-    pose = next((task for task in ctrl.tasks if isinstance(task, PoseTask)), None)
+    goals = [task for task in ctrl.tasks if isinstance(task, Task) and task.goal]
+    pose = next((task for task in goals if "position_error" in task.measures()), None)
 
     log_t = np.empty(n)
     log_q = np.empty((n, robot.nq))
@@ -138,6 +142,7 @@ def simulate(
     log_clear = np.full(n, np.nan)
     log_active = np.zeros(n, dtype=int)
     log_fallback = np.zeros(n, dtype=bool)
+    log_met = np.zeros(n, dtype=bool)
     log_status = np.full(n, "ok", dtype=object)  # the solver's status of every cycle
     statuses: dict[str, int] = {}
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
@@ -166,6 +171,8 @@ def simulate(
                 err = pose.errors()
                 log_pos[k] = err.get("position_error", np.nan)
                 log_ori[k] = err.get("orientation_error", np.nan)
+            if goals:
+                log_met[k] = all(task.goal_met(pos_tol, ori_tol) for task in goals)
             clearance = np.inf
             active = 0
             for task in ctrl.tasks:
@@ -184,15 +191,18 @@ def simulate(
             viewer.finish()
 
     # final state after the last integration step
-    final_pos = final_ori = None
-    if pose is not None:
+    final_pos: float | None = None
+    final_ori: float | None = None
+    goal_ok = bool(goals)
+    if goals:
         robot.update(q)
-        p, quat = robot.frame_pose(None, pose.frame)  # type: ignore[arg-type]
-        final_pos = float(np.linalg.norm(pose.position - p))
-        if pose.quaternion is not None:
-            from taskqp.spatial import quaternion_angle
-
-            final_ori = quaternion_angle(quat, pose.quaternion)
+        for task in goals:  # each goal's error at the final state
+            task.last_error = task.error(robot, q)
+            goal_ok = goal_ok and task.goal_met(pos_tol, ori_tol)
+    if pose is not None:
+        err = pose.errors()
+        final_pos = err.get("position_error")
+        final_ori = err.get("orientation_error")
     log = {
         "t": log_t,
         "q": log_q,
@@ -206,12 +216,7 @@ def simulate(
         "status": log_status,
         "q_final": q,
     }
-    met = (log_pos <= pos_tol) & (np.isnan(log_ori) | (log_ori <= ori_tol))
-    goal_ok = (
-        final_pos is not None
-        and final_pos <= pos_tol
-        and (final_ori is None or final_ori <= ori_tol)
-    )
+    met = log_met
     time_to_reach = None
     if goal_ok:
         # first cycle from which the goal stayed met to the end
@@ -249,3 +254,4 @@ def simulate(
     if statuses:
         metrics["statuses"] = statuses
     return SimulationResult(metrics, log)
+

@@ -15,7 +15,7 @@ Level ``k`` (k = 0 is the highest priority) is the k-th smallest distinct
   scaled by the square root of its weight (``A = √w J``, ``b = √w ẋ``), so
   ``‖A_k q̇ − b_k‖² = Σ_w w ‖J q̇ − ẋ‖²``;
 * ``l_k ≤ C_k q̇ ≤ u_k``: the hard constraints *introduced* at level k;
-* ``l_L ≤ C_L q̇ ≤ u_L``: joint-limit constraints (``kind == "joint_limits"``),
+* ``l_L ≤ C_L q̇ ≤ u_L``: joint-limit constraints (:class:`~taskqp.terms.JointBounds`),
   which apply at every level whatever their priority;
 * ``d = max(λ², ε)``: the damping λ of Eq. 3.5 squared, floored by
   ``regularization`` ε so that every QP is strictly convex.
@@ -195,7 +195,7 @@ from typing import Any
 import numpy as np
 
 from taskqp.errors import InputError, SolverError
-from taskqp.terms import Constraint, Objective, SolveResult, Term
+from taskqp.terms import Constraint, JointBounds, Objective, SolveResult, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["BACKENDS", "BIG", "QPSolver"]
@@ -432,16 +432,13 @@ class QPSolver:
         self._sticky.clear()
         self._plan = None
 
-    def solve(self, terms: Sequence[Term], nv: int | None = None) -> SolveResult:
+    def solve(self, terms: Sequence[Term]) -> SolveResult:
         """Joint velocity q̇ (nv,) for this cycle's terms; always finite.
 
-        ``nv``, if given, must equal the solver's. Raises
-        :class:`~taskqp.errors.InputError` for terms of the wrong type or
+        Raises :class:`~taskqp.errors.InputError` for terms of the wrong type or
         shape; NaN/inf values give a safe stop instead (reported in status).
         """
         t0 = time.perf_counter_ns()
-        if nv is not None and nv != self.nv:
-            raise InputError(f"nv: solver built for nv={self.nv}, solve called with nv={nv}")
         plan = self._plan
         try:
             if plan is None or len(terms) != plan.n_terms:
@@ -471,31 +468,35 @@ class QPSolver:
         limits: list[tuple[int, int]] = []
         for i, t in enumerate(terms):
             if isinstance(t, Objective):
-                if not t.qp:
+                if t.use is Use.REFERENCE:
                     continue
                 J = _as_matrix(f"{t.name}: J", t.J, None, n)
                 _as_rows(f"{t.name}: xdot", t.xdot, J.shape[0])
                 self._positive(f"{t.name}: weight", t.weight, allow_zero=True)
                 objs.setdefault(self._priority(t), []).append((i, J.shape[0]))
-            elif isinstance(t, Constraint):
+            elif isinstance(t, Constraint | JointBounds):
+                if isinstance(t, Constraint) and t.use is Use.REFERENCE:
+                    continue
+                C = t.C if isinstance(t, Constraint) else None
                 lower = np.asarray(t.lower, dtype=np.float64)
                 if lower.ndim != 1:
                     raise InputError(f"{t.name}: lower: expected a 1-D array, got {lower.shape}")
                 m = lower.shape[0]
                 _as_rows(f"{t.name}: upper", t.upper, m)
-                if t.C is None:
+                if C is None:
                     if m != n:
                         raise InputError(
-                            f"{t.name}: C is None (identity) but lower has {m} "
+                            f"{t.name}: identity bounds (C is None) but lower has {m} "
                             f"rows, expected nv={n}"
                         )
                     rows = n
                 else:
-                    _as_matrix(f"{t.name}: C", t.C, m, n)
+                    assert isinstance(t, Constraint)
+                    _as_matrix(f"{t.name}: C", C, m, n)
                     key = (i, t.name)
                     rows = max(int(t.capacity or 0), m, self._caps.get(key, 0))
                     self._caps[key] = rows
-                if t.kind == "joint_limits":
+                if isinstance(t, JointBounds):
                     limits.append((i, rows))
                 else:
                     cons.setdefault(self._priority(t), []).append((i, rows))
@@ -514,9 +515,10 @@ class QPSolver:
         def place_constraint(i: int, rows: int) -> None:
             nonlocal mc
             t = terms[i]
-            assert isinstance(t, Constraint)
-            # code, priority, identity, capacity, start, stop, kind, rows last cycle
-            specs[i] = [_CON, t.priority, t.C is None, rows, mc, mc + rows, t.kind, -1]
+            assert isinstance(t, Constraint | JointBounds)
+            ident = not isinstance(t, Constraint) or t.C is None
+            # code, priority, identity, capacity, start, stop, term class, rows last cycle
+            specs[i] = [_CON, t.priority, ident, rows, mc, mc + rows, t.__class__, -1]
             row_owner.extend([i] * rows)
             mc += rows
 
@@ -564,7 +566,7 @@ class QPSolver:
                 sp.extend([plan.l[s:e], plan.u[s:e], plan.C[s:e]])
                 if sp[2]:
                     plan.C[s:e] = eye
-                    if sp[6] == "joint_limits":
+                    if sp[6] is JointBounds:
                         plan.boxes.append((plan.l[s:e], plan.u[s:e]))
         plan.c_const = all(sp[0] != _CON or sp[2] for sp in specs)
         # one level on the persistent proxsuite QP: _solve_single's buffers
@@ -602,7 +604,7 @@ class QPSolver:
         for t, sp in zip(terms, plan.specs, strict=True):
             code = sp[0]
             if code == _OBJ:
-                if t.__class__ is not Objective or t.priority != sp[1] or not t.qp:
+                if t.__class__ is not Objective or t.priority != sp[1] or t.use is Use.REFERENCE:
                     raise _ReplanError
                 Jt, xt = t.J, t.xdot
                 if Jt.shape != sp[2] or xt.shape != sp[3]:
@@ -617,10 +619,9 @@ class QPSolver:
                     mul(xt, sw, out=sp[7])
             elif code == _CON:
                 if (
-                    t.__class__ is not Constraint
+                    t.__class__ is not sp[6]
                     or t.priority != sp[1]
-                    or (t.C is None) != sp[2]
-                    or t.kind != sp[6]
+                    or (sp[6] is Constraint and (t.C is None) != sp[2])
                 ):
                     raise _ReplanError
                 lt, ut = t.lower, t.upper
@@ -647,7 +648,7 @@ class QPSolver:
                         sp[9][m:] = BIG
                         sp[10][m:] = 0.0
                 sp[7] = m
-            elif t.__class__ is not Objective or t.qp:
+            elif getattr(t, "use", None) is not Use.REFERENCE:
                 raise _ReplanError
 
     # -------------------------------------------------------------- cascade
@@ -1163,7 +1164,7 @@ class QPSolver:
         mask = np.zeros(rows.shape, dtype=bool)
         for i in np.unique(plan.row_owner[rows]):
             sp = plan.specs[int(i)]
-            if sp[6] == "joint_limits":
+            if sp[6] is JointBounds:
                 mask |= plan.row_owner[rows] == i
         return mask
 

@@ -25,23 +25,26 @@ the secondary task::
 
 with all secondary rows stacked in J_S, ẋ_S.
 
-Joint limits (a ``kind="joint_limits"`` constraint) are applied after the law:
+Joint bounds (:class:`~taskqp.terms.JointBounds`) are applied after the law:
 q̇ is scaled uniformly (direction kept) under the velocity limits, then each
 joint is clipped to its position-derived bound; the scale is reported in
-``info["scale"]``.
-Other inequality constraints are ignored by this closed-form solver (the QP
-solver enforces them); the avoidance task gives the law its repulsive terms.
+``info["scale"]``. Terms marked ``Use.QP`` are the QP's alone (a hard
+avoidance task's damper: its ``Use.REFERENCE`` repulsion objective stands in
+for it here). An inequality constraint meant for this solver is something a
+closed form cannot honour: :class:`~taskqp.errors.SolverError`, never a
+silently dropped row.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
 
 from taskqp import laws
-from taskqp.errors import InputError
-from taskqp.terms import Constraint, Objective, SolveResult, Term
+from taskqp.errors import InputError, SolverError
+from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
 
 Law = Literal["eq318", "task_priority"]
 
@@ -89,33 +92,46 @@ class ReferenceSolver:
         self.law: Law = law
 
     def split(
-        self, terms: list[Term]
-    ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]], Constraint | None]:
-        """(J_G, ẋ_G, secondary (J_i, ẋ_i) pairs, joint-limit constraint)."""
+        self, terms: Sequence[Term]
+    ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]], JointBounds | None]:
+        """(J_G, ẋ_G, secondary (J_i, ẋ_i) pairs, joint bounds); raises SolverError for a
+        term this closed-form law cannot honour."""
         goals: list[Objective] = []
+        avoidance: list[tuple[np.ndarray, np.ndarray]] = []
+        limits: JointBounds | None = None
         for term in terms:
-            if isinstance(term, Objective) and term.role == "task":
-                goals.append(term)
-            elif isinstance(term, Constraint) and term.kind == "equality" and term.C is not None:
-                goals.append(Objective(term.name, term.C, term.lower, 1.0, term.priority))
+            if term.__class__ is Objective:
+                if term.use is Use.QP:
+                    continue
+                if term.role is Role.TASK:
+                    goals.append(term)
+                else:
+                    avoidance.extend(_blocks(term))
+            elif term.__class__ is JointBounds:
+                limits = term if limits is None else _intersect(limits, term)
+            elif term.__class__ is Constraint:
+                if term.use is Use.QP:
+                    continue
+                if term.sense is Sense.EQUALITY and term.C is not None:
+                    goals.append(Objective(term.name, term.C, term.lower, 1.0, term.priority))
+                else:
+                    raise SolverError(
+                        f"{term.name}: the reference solver (closed form, Eq. 3.18) cannot "
+                        f"honour an inequality constraint; use solver='qp', or mark the term "
+                        f"use=Use.QP with an objective standing in for it"
+                    )
+            else:
+                raise SolverError(f"the reference solver does not know the term "
+                                  f"{type(term).__name__} ({getattr(term, 'name', '?')})")
         top = min((g.priority for g in goals), default=0)
         rows_J, rows_x = [], []
-        secondary: list[tuple[np.ndarray, np.ndarray]] = []
+        lower_levels: list[tuple[int, tuple[np.ndarray, np.ndarray]]] = []
         for g in goals:
             if g.priority == top:
                 s = np.sqrt(g.weight)
                 rows_J.append(g.J * s if g.weight != 1.0 else g.J)
                 rows_x.append(g.xdot * s if g.weight != 1.0 else g.xdot)
-        limits: Constraint | None = None
-        avoidance: list[tuple[np.ndarray, np.ndarray]] = []
-        lower_levels: list[tuple[int, tuple[np.ndarray, np.ndarray]]] = []
-        for term in terms:
-            if isinstance(term, Objective) and term.role == "avoidance":
-                avoidance.extend(_blocks(term))
-            elif isinstance(term, Constraint) and term.kind == "joint_limits":
-                limits = term if limits is None else _intersect(limits, term)
-        for g in goals:
-            if g.priority != top and g.rows:
+            elif g.rows:
                 lower_levels.append((g.priority, (g.J, g.xdot)))
         lower_levels.sort(key=lambda item: item[0])
         secondary = avoidance + [pair for _, pair in lower_levels]
@@ -127,7 +143,10 @@ class ReferenceSolver:
             x_G = np.zeros(0)
         return J_G, x_G, secondary, limits
 
-    def solve(self, terms: list[Term]) -> SolveResult:
+    def reset(self) -> None:
+        """Nothing to forget: the closed form keeps no state between cycles."""
+
+    def solve(self, terms: Sequence[Term]) -> SolveResult:
         J_G, x_G, secondary, limits = self.split(terms)
         lam = self.damping
         if self.law == "eq318":
@@ -194,12 +213,10 @@ def _eq318_damped(
     return qdot
 
 
-def _intersect(a: Constraint, b: Constraint) -> Constraint:
+def _intersect(a: JointBounds, b: JointBounds) -> JointBounds:
     if a.velocity is None or b.velocity is None:
         velocity = a.velocity if b.velocity is None else b.velocity
     else:
         velocity = np.minimum(a.velocity, b.velocity)
-    return Constraint(
-        a.name, None, np.maximum(a.lower, b.lower), np.minimum(a.upper, b.upper),
-        a.priority, kind="joint_limits", velocity=velocity,
-    )
+    return JointBounds(a.name, np.maximum(a.lower, b.lower), np.minimum(a.upper, b.upper),
+                       velocity, a.priority)

@@ -43,7 +43,7 @@ QP solver, ``hard=True``               the velocity damper nᵢᵀ J_Oi q̇ >= �
                                        security distance ρ_s and negative (pushing away)
                                        inside it — a bound on velocity, not on a
                                        displacement. The objective is still emitted
-                                       (``qp=False``) for the reference law.
+                                       (``Use.REFERENCE``) for the reference law.
 =====================================  ===================================================
 
 (Which law the reference solver uses is chosen on the solver / Controller,
@@ -79,7 +79,7 @@ from taskqp.geometry.obstacles import Obstacle, PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Objective, Term
+from taskqp.terms import Constraint, Objective, Role, Term, Use
 from taskqp.validation import as_float, as_optional_float
 
 log = logging.getLogger("taskqp.tasks.avoidance")
@@ -353,8 +353,9 @@ class ObstacleAvoidance(Task):
             J3 = None
             J, xdot, vmax = self._empty_J, self._empty_x, 0.0
         block = 3 if self.form == "point" else 1
+        use = Use.REFERENCE if self.hard else Use.BOTH  # hard: the QP takes the damper instead
         out: list[Term] = [Objective(self.name, J, xdot, self.weight, self.priority,
-                                     role="avoidance", block=block, qp=not self.hard)]
+                                     Role.AVOIDANCE, block, use)]
         dropped = 0
         if self.hard:
             kc = min(k, self.capacity)
@@ -376,7 +377,7 @@ class ObstacleAvoidance(Task):
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
             out.append(Constraint(self._damper_name, C, lower, upper, self.priority,
-                                  kind="avoidance", capacity=self.capacity))
+                                  capacity=self.capacity, use=Use.QP))
         if dropped and not getattr(self, "_warned_capacity", False):
             log.warning("%s: %d active points, capacity %d: the farthest %d are left out of the "
                         "hard constraint", self.name, k, self.capacity, dropped)
@@ -411,8 +412,7 @@ class ObstacleAvoidance(Task):
             "active_points": float(J.shape[0] // block),
             "max_repulsive_speed": float(np.abs(xdot).max()) if xdot.size else 0.0,
         }
-        return [Objective(self.name, J, xdot, self.weight, self.priority, role="avoidance",
-                          block=block, qp=True)]
+        return [Objective(self.name, J, xdot, self.weight, self.priority, Role.AVOIDANCE, block)]
 
     def errors(self) -> dict[str, float]:
         """``clearance`` (m), ``active_points``, ``penetrating`` pairs,

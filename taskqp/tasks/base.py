@@ -1,76 +1,164 @@
-"""The task base class and the checks of a task stack.
+"""The task contract: a task is its error and its Jacobian.
 
-A task turns the current configuration into solver terms
-(:mod:`taskqp.terms`): its Jacobian J and desired velocity ẋ as a
-least-squares objective, or bounds as a constraint. The same task objects feed
-the reference solver (Eq. 3.18) and the QP solver.
+A subclass implements two methods, called after ``robot.update(q)``:
+
+* ``error(robot, q) -> e (m,)`` — desired minus current, in the task's own
+  coordinates (m, rad, ...): what the P-control of Eqs 3.8/3.10 multiplies;
+* ``jacobian(robot, q) -> J (m, nv)`` — the Jacobian of the current task
+  coordinates x(q), so that for a fixed target ė = −J q̇.
+
+The base class does the rest, the same for every task:
+
+* the desired velocity ``ẋ = bound(gain · e + ẋ_ff, v_max)`` (Eqs 3.8/3.10,
+  bounded by the largest component as in Eqs 3.12/3.13), per row group when a
+  task has groups with their own gains and bounds (a pose: linear rows kv and
+  v_max, angular rows kw and w_max); ``feedforward`` is an optional velocity of
+  the target's own motion added before the bound;
+* the term: ``Objective(J, ẋ)`` at ``priority`` with ``weight``, or, with
+  ``hard=True``, the equality ``J q̇ = ẋ`` that the QP's lower levels must
+  respect (the closed-form law uses it as a goal objective);
+* the log (``errors()``: ``<name>_error`` = ‖e‖ unless a task names its own
+  measures), the goal test behind ``simulate``'s ``reached`` (``goal=True``:
+  ‖e‖ within ``tolerance``), viewer markers and the peer adapters' mapping
+  (pink and mink are handed the same error and Jacobian).
+
+A task that needs something else (obstacle avoidance points: many blocks and a
+damper constraint) overrides :meth:`terms` itself.
 
 Every task takes ``priority`` (int, 0 = highest) and ``weight`` (float > 0,
-relative within a priority level). Tasks that can also be hard constraints
-take ``hard``: in QP mode a hard task is an equality/inequality its level and
-all levels below must respect; the reference law, being closed-form, always
-uses the objective form.
+relative within a priority level).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from taskqp.errors import InputError
-from taskqp.model.robot import Robot
-from taskqp.terms import Term
-from taskqp.validation import as_float, as_priority
+from taskqp.stack import StackItem
+from taskqp.terms import Constraint, Objective, Sense, Term
+from taskqp.validation import as_float, as_optional_float
+
+if TYPE_CHECKING:
+    from taskqp.model.robot import Robot
+
+__all__ = ["Task", "bound_floats"]
+
+#: One row group of a task's velocity: rows [start, stop), gain (1/s), bound (task units/s).
+Group = tuple[int, int, float, float | None]
 
 
-class Task:
-    """Base class: a named term generator with a priority level and a weight."""
+def bound_floats(v: list[float], v_max: float | None) -> list[float]:
+    """Eqs. 3.12/3.13 on plain floats: ``v · v_max / max|vᵢ|`` when ``max|vᵢ| > v_max``."""
+    if v_max is None or not v:
+        return v
+    peak = max(abs(c) for c in v)
+    if peak > v_max:
+        s = v_max / peak
+        return [c * s for c in v]
+    return v
 
-    def __init__(self, *, priority: int = 0, weight: float = 1.0, name: str | None = None) -> None:
-        self.priority = as_priority(priority)
+
+class Task(StackItem):
+    """Base class of tasks (see the module docstring for the two methods to implement).
+
+    Parameters
+    ----------
+    gain : float
+        Proportional gain (1/s) of the error, Eqs 3.8/3.10.
+    v_max : float or None
+        Bound of the desired velocity's largest component (task units/s), Eqs 3.12/3.13.
+    priority, weight : int, float
+        Strict level (0 = highest) and weight within the level.
+    hard : bool
+        QP mode: an equality ``J q̇ = ẋ`` instead of an objective.
+    goal : bool or None
+        Whether ``simulate``'s ``reached`` waits for this task (None: the class default,
+        True for frame tasks, False for posture-like tasks).
+    tolerance : float or None
+        Goal tolerance on ‖e‖ (task units; None: ``simulate``'s position tolerance).
+    """
+
+    #: class default of ``goal``: does reaching the run's goal mean driving this error to zero?
+    has_goal = False
+
+    def __init__(
+        self,
+        *,
+        gain: float = 1.0,
+        v_max: float | None = None,
+        priority: int = 0,
+        weight: float = 1.0,
+        hard: bool = False,
+        goal: bool | None = None,
+        tolerance: float | None = None,
+        name: str | None = None,
+    ) -> None:
+        super().__init__(priority=priority, name=name)
         self.weight = as_float("weight", weight, minimum=0.0, strict=True)
-        self.name = name or type(self).__name__
+        self.gain = as_float("gain", gain, minimum=0.0)
+        self.v_max = as_optional_float("v_max", v_max, minimum=0.0, strict=True)
+        self.hard = bool(hard)
+        self.goal = type(self).has_goal if goal is None else bool(goal)
+        self.tolerance = as_optional_float("tolerance", tolerance, minimum=0.0, strict=True)
+        self.feedforward: np.ndarray | None = None
+        self.last_error: np.ndarray | None = None  # e of the last cycle
 
-    def bind(self, robot: Robot) -> None:
-        """Resolve names against ``robot`` once, before the first cycle."""
+    # ------------------------------------------------------- the two methods
+    def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """e (m,): desired minus current task coordinates (``robot.update(q)`` has run)."""
+        raise NotImplementedError(f"{type(self).__name__}.error")
+
+    def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """J (m, nv): Jacobian of the current task coordinates (ė = −J q̇, fixed target)."""
+        raise NotImplementedError(f"{type(self).__name__}.jacobian")
+
+    # ----------------------------------------------------------- base class
+    def groups(self) -> tuple[Group, ...] | None:
+        """Row groups with their own gain and bound; None: one group (``gain``, ``v_max``)."""
+        return None
+
+    def velocity(self, e: np.ndarray) -> np.ndarray:
+        """ẋ = bound(gain · e + ẋ_ff, v_max) per row group (Eqs 3.8/3.10, 3.12/3.13)."""
+        groups = self.groups()
+        ff = self.feedforward
+        if groups is None:
+            if self.v_max is None:
+                xdot = self.gain * e
+                return xdot if ff is None else xdot + ff
+            groups = ((0, e.shape[0], self.gain, self.v_max),)
+        vals = e.tolist()
+        ffl = None if ff is None else ff.tolist()
+        out: list[float] = []
+        for start, stop, k, vmax in groups:
+            v = [k * c for c in vals[start:stop]]
+            if ffl is not None:
+                v = [a + b for a, b in zip(v, ffl[start:stop], strict=True)]
+            out += bound_floats(v, vmax)
+        return np.array(out)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        """The solver terms for this cycle (``robot.update(q)`` has run)."""
-        raise NotImplementedError
+        e = self.error(robot, q)
+        J = self.jacobian(robot, q)
+        self.last_error = e
+        xdot = self.velocity(e)
+        if self.hard:
+            return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
+        return [Objective(self.name, J, xdot, self.weight, self.priority)]
+
+    def measures(self) -> tuple[str, ...]:
+        """The keys :meth:`errors` reports (known before the first cycle)."""
+        return (f"{self.name}_error",)
 
     def errors(self) -> dict[str, float]:
-        """Error measures of the last cycle, for the log (name -> value)."""
-        return {}
+        """``<name>_error``: ‖e‖ of the last cycle (task units)."""
+        e = self.last_error
+        return {} if e is None else {f"{self.name}_error": float(np.sqrt(e @ e))}
 
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r}, priority={self.priority})"
-
-
-def as_task_list(tasks: Any) -> list[Task]:
-    """A task or a sequence of tasks as a non-empty list of Task, or InputError."""
-    if isinstance(tasks, Task):
-        return [tasks]
-    try:
-        out = list(tasks)
-    except TypeError:
-        raise InputError(f"tasks: expected a task or a sequence of tasks, got "
-                         f"{type(tasks).__name__}") from None
-    if not out:
-        raise InputError("tasks: the task stack is empty")
-    for i, task in enumerate(out):
-        if not isinstance(task, Task):
-            raise InputError(f"tasks[{i}]: expected a taskqp Task, got {type(task).__name__}")
-    return out
-
-
-def merged_errors(tasks: Sequence[Task]) -> dict[str, float]:
-    """The error measures of every task's last cycle; the first task to report a key wins."""
-    out: dict[str, float] = {}
-    for task in tasks:
-        for key, value in task.errors().items():
-            out.setdefault(key, value)
-    return out
-
-
+    def goal_met(self, position_tolerance: float, orientation_tolerance: float) -> bool:
+        """Whether the last cycle's error is within the goal tolerance."""
+        e = self.last_error
+        if e is None:
+            return False
+        tol = position_tolerance if self.tolerance is None else self.tolerance
+        return float(np.sqrt(e @ e)) <= tol

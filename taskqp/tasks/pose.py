@@ -2,30 +2,38 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from taskqp import laws
 from taskqp.errors import InputError
-from taskqp.model.robot import Robot
 from taskqp.spatial import quaternion_angle
-from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Objective, Term
+from taskqp.stack import Marker, MarkerKind
+from taskqp.tasks.base import Group, Task
 from taskqp.validation import as_float, as_optional_float, as_quaternion, as_vector
+
+if TYPE_CHECKING:
+    from taskqp.model.robot import Robot
+
+__all__ = ["PoseTask"]
 
 
 class PoseTask(Task):
     """End-effector path control, Eqs 3.8–3.13.
 
-    ẋ = [bound(kv (p_d − p), v_max); bound(kw e_O, w_max)] with e_O the
-    quaternion error of Eq. 3.9 and the bounds of Eqs 3.12/3.13; J the
+    e = [p_d − p; e_O] with e_O the quaternion error of Eq. 3.9, J the
     world-aligned frame Jacobian (6 rows, or the 3 linear rows when
-    ``quaternion`` is None). ``kv``/``kw`` in 1/s, ``v_max`` in m/s,
-    ``w_max`` in rad/s. ``set_target`` moves the goal between cycles (a path
-    is a target changed every cycle). ``hard=True`` makes the QP treat
-    J q̇ = ẋ as an equality constraint.
+    ``quaternion`` is None), and ẋ = [bound(kv e_p, v_max); bound(kw e_O,
+    w_max)] (Eqs 3.8/3.10 with the bounds of 3.12/3.13). ``kv``/``kw`` in 1/s,
+    ``v_max`` in m/s, ``w_max`` in rad/s. ``set_target`` moves the goal between
+    cycles (a path is a target changed every cycle). ``hard=True`` makes the QP
+    treat J q̇ = ẋ as an equality constraint. The run's goal: position within
+    ``position_tolerance`` (m) and orientation within ``orientation_tolerance``
+    (rad) of ``simulate``.
     """
+
+    has_goal = True
 
     def __init__(
         self,
@@ -40,26 +48,34 @@ class PoseTask(Task):
         priority: int = 0,
         weight: float = 1.0,
         hard: bool = False,
+        goal: bool | None = None,
         name: str | None = None,
     ) -> None:
-        super().__init__(priority=priority, weight=weight, name=name or "pose")
+        kv = as_float("kv", kv, minimum=0.0)  # named as the caller wrote it
+        super().__init__(gain=kv, v_max=v_max, priority=priority, weight=weight, hard=hard,
+                         goal=goal, name=name or "pose")
         self.frame = frame
-        self.kv = as_float("kv", kv, minimum=0.0)
+        self.kv = self.gain
         self.kw = as_float("kw", kw, minimum=0.0)
-        self.v_max = as_optional_float("v_max", v_max, minimum=0.0, strict=True)
         self.w_max = as_optional_float("w_max", w_max, minimum=0.0, strict=True)
-        self.hard = bool(hard)
         self.position = as_vector("position", position, 3)
         self.quaternion = None if quaternion is None else as_quaternion("quaternion", quaternion)
-        self.feedforward: np.ndarray | None = None
-        self._fid = -1
-        self._errors: dict[str, float] | None = {}
         self.current_position = np.full(3, np.nan)
         self.current_quaternion = np.full(4, np.nan)
+
+    def _make_groups(self) -> tuple[Group, ...]:
+        linear: Group = (0, 3, self.kv, self.v_max)
+        if self.quaternion is None:
+            return (linear,)
+        return (linear, (3, 6, self.kw, self.w_max))
 
     @property
     def oriented(self) -> bool:
         return self.quaternion is not None
+
+    @property
+    def rows(self) -> int:
+        return 3 if self.quaternion is None else 6
 
     def set_target(self, position: Any, quaternion: Any = None, *,
                    velocity: Any = None) -> None:
@@ -72,52 +88,75 @@ class PoseTask(Task):
         terms of Eqs 3.8/3.10 before the bounds of 3.12/3.13 — for tracking a
         moving target without the steady lag ṗ_d/kv. None (the default) is the
         source's law exactly; the feed-forward is cleared by every call.
+        Atomic: every argument is checked before anything changes.
         """
-        self.position = as_vector("position", position, 3)
-        rows = 3 if self.quaternion is None else 6
-        self.feedforward = None if velocity is None else as_vector("velocity", velocity, rows)
+        p = as_vector("position", position, 3)
+        ff = None if velocity is None else as_vector("velocity", velocity, self.rows)
+        quat = self.quaternion
         if quaternion is not None:
-            if self.quaternion is None:
+            if quat is None:
                 raise InputError(
                     f"{self.name}: quaternion given to a position-only PoseTask; "
                     "build it with a quaternion to control orientation"
                 )
-            self.quaternion = as_quaternion("quaternion", quaternion)
+            quat = as_quaternion("quaternion", quaternion)
+        self.position, self.feedforward, self.quaternion = p, ff, quat
 
     def bind(self, robot: Robot) -> None:
         if self.frame is None:
             self.frame = robot.ee_frame
-        self._fid = robot.frame_id(self.frame)
+        robot.frame_id(self.frame)  # raises FrameError for an unknown frame
+
+    # ------------------------------------------------------- the two methods
+    def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """[p_d − p (m); e_O (Eq. 3.9)] — or p_d − p alone for a position-only task."""
+        assert self.frame is not None, "bind() not called"
+        p, quat = robot.frame_pose(None, self.frame)
+        self.current_position, self.current_quaternion = p, quat
+        x, y, z = p.tolist()
+        xd, yd, zd = self.position.tolist()
+        e = [xd - x, yd - y, zd - z]
+        if self.quaternion is not None:
+            e += laws._quaternion_error_floats(quat.tolist(), self.quaternion.tolist())
+        return np.array(e)
+
+    def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """World-aligned frame Jacobian (6, nv), or its linear rows (3, nv)."""
+        assert self.frame is not None, "bind() not called"
+        J = robot.frame_jacobian(None, self.frame)
+        return J if self.quaternion is not None else J[:3]
+
+    def groups(self) -> tuple[Group, ...]:
+        return self._make_groups()
 
     def desired_velocity(self, p: np.ndarray, quat: np.ndarray) -> np.ndarray:
-        """ẋ of Eq. 3.11 with the bounds of 3.12/3.13, world frame."""
-        oriented = self.quaternion is not None
-        return laws.pose_velocity(
-            p, quat if oriented else None, self.position, self.quaternion,
-            self.kv, self.kw, self.v_max, self.w_max, self.feedforward, check=False,
-        )
+        """ẋ of Eq. 3.11 with the bounds of 3.12/3.13, world frame, at pose (p, quat)."""
+        e = [float(a - b) for a, b in zip(self.position, p, strict=True)]
+        if self.quaternion is not None:
+            e += laws._quaternion_error_floats(list(map(float, quat)), self.quaternion.tolist())
+        return self.velocity(np.array(e))
 
-    def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        p, quat = robot.frame_pose(None, self.frame)  # type: ignore[arg-type]
-        self.current_position, self.current_quaternion = p, quat
-        xdot = self.desired_velocity(p, quat)
-        J = robot.frame_jacobian(None, self.frame)  # type: ignore[arg-type]
-        if self.quaternion is None:
-            J = J[:3]
-        self._errors = None  # computed on demand from the stored pose
-        if self.hard:
-            return [Constraint(self.name, J, xdot, xdot.copy(), self.priority, kind="equality")]
-        return [Objective(self.name, J, xdot, self.weight, self.priority)]
+    # ------------------------------------------------------------- reporting
+    def measures(self) -> tuple[str, ...]:
+        return ("position_error",) if self.quaternion is None else (
+            "position_error", "orientation_error")
 
     def errors(self) -> dict[str, float]:
         """``position_error`` (m) and ``orientation_error`` (rad) of the last cycle."""
-        if self._errors is None:
-            p, quat = self.current_position, self.current_quaternion
-            d = self.position - p
-            err = {"position_error": float(np.sqrt(d @ d))}
-            if self.quaternion is not None:
-                err["orientation_error"] = quaternion_angle(quat, self.quaternion)
-            self._errors = err
-        return self._errors
+        e = self.last_error
+        if e is None:
+            return {}
+        err = {"position_error": float(np.sqrt(e[:3] @ e[:3]))}
+        if self.quaternion is not None:
+            err["orientation_error"] = quaternion_angle(self.current_quaternion, self.quaternion)
+        return err
 
+    def goal_met(self, position_tolerance: float, orientation_tolerance: float) -> bool:
+        err = self.errors()
+        if not err:
+            return False
+        return err["position_error"] <= position_tolerance and (
+            err.get("orientation_error", 0.0) <= orientation_tolerance)
 
+    def markers(self) -> list[Marker]:
+        return [Marker(MarkerKind.FRAME, self.position, self.quaternion, label=self.name)]

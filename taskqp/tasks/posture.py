@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from taskqp.errors import InputError
-from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
-from taskqp.terms import Objective, Term
-from taskqp.validation import as_float, as_vector
+from taskqp.validation import as_vector
+
+if TYPE_CHECKING:
+    from taskqp.model.robot import Robot
+
+__all__ = ["PostureTask"]
 
 
 class PostureTask(Task):
-    """Joint-space attraction: ẋ = gain (q_target − q), J = I (gain in 1/s).
+    """Joint-space attraction: e = q_target ⊖ q, J = I, ẋ = gain e (gain in 1/s).
 
-    Used at a low priority (or a small weight) to resolve redundancy.
+    Used at a low priority (or a small weight) to resolve redundancy; not a
+    goal of the run unless built with ``goal=True``.
     """
 
     def __init__(
@@ -26,13 +30,14 @@ class PostureTask(Task):
         *,
         priority: int = 0,
         weight: float = 1.0,
+        goal: bool | None = None,
+        tolerance: float | None = None,
         name: str | None = None,
     ) -> None:
-        super().__init__(priority=priority, weight=weight, name=name or "posture")
+        super().__init__(gain=gain, priority=priority, weight=weight, goal=goal,
+                         tolerance=tolerance, name=name or "posture")
         self.target_q = as_vector("target_q", target_q)
-        self.gain = as_float("gain", gain, minimum=0.0)
-        self._eye: np.ndarray | None = None
-        self._dq: np.ndarray | None = None
+        self._eye = np.empty((0, 0))
 
     def bind(self, robot: Robot) -> None:
         if self.target_q.shape != (robot.nq,):
@@ -45,18 +50,19 @@ class PostureTask(Task):
     def set_target(self, target_q: Any) -> None:
         self.target_q = as_vector("target_q", target_q, self.target_q.shape[0])
 
-    def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+    def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """q_target ⊖ q (nv,), rad or m (pinocchio ``difference`` when nq != nv)."""
         if robot.nq == robot.nv:
-            dq = self.target_q - q
-        else:
-            dq = robot.difference(q, self.target_q)
-        self._dq = dq
-        assert self._eye is not None, "bind() not called"
-        return [Objective(self.name, self._eye, self.gain * dq, self.weight, self.priority)]
+            return self.target_q - q
+        return robot.difference(q, self.target_q)
+
+    def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        return self._eye
+
+    def measures(self) -> tuple[str, ...]:
+        return ("posture_error",)
 
     def errors(self) -> dict[str, float]:
-        """``posture_error``: |q_target − q| of the last cycle (rad or m)."""
-        dq = self._dq
-        return {} if dq is None else {"posture_error": float(np.sqrt(dq @ dq))}
-
-
+        """``posture_error``: |q_target ⊖ q| of the last cycle (rad or m)."""
+        e = self.last_error
+        return {} if e is None else {"posture_error": float(np.sqrt(e @ e))}
