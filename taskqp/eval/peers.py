@@ -226,7 +226,7 @@ class _Problem:
                     raise PeerUnsupportedError(f"{peer}: more than one JointLimits task")
                 self.limits = task
             elif isinstance(task, ObstacleAvoidance):
-                if task._pairs is not None:
+                if task.direct_pairs:
                     raise PeerUnsupportedError(
                         f"{peer}: ObstacleAvoidance {task.name!r} is fed avoidance points "
                         "directly (from_pairs): there is no geometry to pose")

@@ -282,6 +282,11 @@ class ObstacleAvoidance(Task):
         x_all = np.concatenate(xs) if xs else np.zeros(0)
         self._pairs = (J_all, x_all, max(block, 1), clearance)
 
+    @property
+    def direct_pairs(self) -> bool:
+        """True while the task is fed given (J_Oi, ẋ_Oi) pairs instead of distance queries."""
+        return self._pairs is not None
+
     # ------------------------------------------------------------- obstacles
     @property
     def obstacles(self) -> list[Obstacle]:
