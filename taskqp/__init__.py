@@ -39,6 +39,7 @@ from taskqp.solvers.qp import QPSolver
 from taskqp.stack import Marker, MarkerKind, StackItem
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.base import Task
+from taskqp.tasks.com import ComTask
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Use
@@ -46,6 +47,7 @@ from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveR
 __all__ = [
     "Box",
     "Capsule",
+    "ComTask",
     "Constraint",
     "Controller",
     "ConvexMesh",
