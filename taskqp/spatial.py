@@ -113,8 +113,8 @@ def z_to_direction(direction: np.ndarray) -> np.ndarray:
     if c < -1.0 + 1e-12:
         return np.diag([1.0, -1.0, -1.0])
     K = skew(np.cross(z, u))
-    s2 = 1.0 - c * c
-    return np.eye(3) + K + K @ K * ((1.0 - c) / s2)
+    R: np.ndarray = np.eye(3) + K + K @ K * ((1.0 - c) / (1.0 - c * c))
+    return R
 
 
 def skew(v: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -213,4 +213,4 @@ def load_scenario(path: str | Path) -> Callable[[], Scenario]:
     factory = getattr(module, "scenario", None)
     if not callable(factory):
         raise InputError(f"task file {str(path)!r} defines no scenario() function")
-    return factory
+    return cast("Callable[[], Scenario]", factory)

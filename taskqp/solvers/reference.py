@@ -187,8 +187,8 @@ def _eq318_damped(
     m = J.shape[0]
     A = J @ J.T
     A.flat[:: m + 1] += lam2
-    Jp = laws.spd_solve(A, J).T
-    qdot = Jp @ x
+    Jp: np.ndarray = laws.spd_solve(A, J).T
+    qdot: np.ndarray = Jp @ x
     if not secondary:
         return qdot
     z = np.zeros(J.shape[1])

@@ -245,7 +245,8 @@ class ObstacleAvoidance(Task):
         if self.hard:
             raise InputError(f"{self.name}: set_pairs cannot be combined with hard=True (the "
                              "velocity damper needs distances and normals)")
-        Js, xs = [], []
+        Js: list[np.ndarray] = []
+        xs: list[np.ndarray] = []
         block = 0
         for i, pair in enumerate(pairs):
             try:
@@ -535,4 +536,5 @@ class _ObstacleMotion:
         idx = ap.obstacle_indices[:k]
         w, r = self.angular[idx], ap.obstacle_points[:k] - self.origin[idx]
         vel = self.linear[idx] + np.cross(w, r)  # velocity of each witness point
-        return np.einsum("ki,ki->k", ap.normals[:k], vel)
+        closing: np.ndarray = np.einsum("ki,ki->k", ap.normals[:k], vel)
+        return closing

@@ -13,8 +13,7 @@ from taskqp.validation import as_vector
 
 
 class ComTask(Task):
-    """e = c_d − c(q), J = ∂c/∂q (3, nv): the robot's centre of mass (m) moves to ``target``.
-
+    """e = c_d − c(q), J = ∂c/∂q (3, nv): the robot's centre of mass (m) moves to ``target``;
     ``gain`` (1/s), ``v_max`` (m/s), ``priority``, ``weight``, ``hard``, ``goal``,
     ``tolerance`` (m) and ``name`` are the :class:`~taskqp.tasks.base.Task` options.
     """
@@ -24,7 +23,8 @@ class ComTask(Task):
         self.target = as_vector("target", target, 3)
 
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
-        return self.target - pin.centerOfMass(robot.model, robot.data, pin.POSITION, False)
+        e: np.ndarray = self.target - pin.centerOfMass(robot.model, robot.data, pin.POSITION)
+        return e
 
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         return np.array(pin.jacobianCenterOfMass(robot.model, robot.data, False))

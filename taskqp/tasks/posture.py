@@ -52,9 +52,9 @@ class PostureTask(Task):
 
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         """q_target ⊖ q (nv,), rad or m (pinocchio ``difference`` when nq != nv)."""
-        if robot.nq == robot.nv:
-            return self.target_q - q
-        return robot.difference(q, self.target_q)
+        e: np.ndarray = (self.target_q - q if robot.nq == robot.nv
+                         else robot.difference(q, self.target_q))
+        return e
 
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         return self._eye
