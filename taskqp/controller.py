@@ -9,12 +9,19 @@ tasks it is given (nothing is added behind the user's back). One cycle:
    (:mod:`taskqp.solvers.reference`) or the strict-priority QP (:mod:`taskqp.solvers.qp`).
 
 The command is always finite: a solver that cannot produce one takes its
-documented fallback, reported in ``controller.last_status``.
+documented fallback, reported in ``controller.last_status``. It is also never
+over a joint's velocity limit (``robot.velocity_limit``, rad/s or m/s): the
+output guard scales a command that would be (direction kept; with JointLimits in
+the stack it never has to) and reports ``"ok:saturated"`` with the scale in
+``last_result.info["velocity_guard"]``. Items added to ``ctrl.tasks`` between
+cycles are bound at the next cycle.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
+import numbers
 from collections.abc import Sequence
 from typing import Any
 
@@ -30,6 +37,18 @@ from taskqp.terms import SolveResult, Term
 from taskqp.validation import as_float
 
 SOLVERS = ("reference", "qp")
+
+#: Largest damping λ accepted (λ² must stay finite; λ ≈ 1 already all but stops the robot).
+MAX_DAMPING = 1e6
+
+_max = np.maximum.reduce
+_GUARD_TOL = 1e-6  # relative overshoot a QP's tolerance explains (scaled, not reported)
+
+
+def _qp_options() -> set[str]:
+    """The keyword options :class:`QPSolver` takes beyond nv, damping and backend."""
+    params = inspect.signature(QPSolver.__init__).parameters
+    return {n for n, p in params.items() if p.kind is p.KEYWORD_ONLY}
 
 
 class Controller:
@@ -57,33 +76,55 @@ class Controller:
         damping: float = 0.01,
         *,
         dt: float = 0.01,
-        law: str = "eq318",
-        backend: str = "proxsuite",
+        law: str | None = None,
+        backend: str | None = None,
         **solver_options: Any,
     ) -> None:
         if not isinstance(robot, Robot):
             raise InputError(f"robot: expected a taskqp Robot, got {type(robot).__name__}")
-        tasks = as_stack(tasks)
+        stack = as_stack(tasks)
         if solver not in SOLVERS:
             raise InputError(f"solver: expected one of {SOLVERS}, got {solver!r}")
         self.robot = robot
-        self.tasks = tasks
+        self.tasks = stack
         self.solver_name = solver
         self.damping = as_float("damping", damping, minimum=0.0)
+        if self.damping > MAX_DAMPING:
+            raise InputError(f"damping: must be <= {MAX_DAMPING:g} (λ² must stay finite; "
+                             f"λ ≈ 1 already all but stops the robot), got {damping!r}")
         self.dt = as_float("dt", dt, minimum=0.0, strict=True)
-        for task in tasks:
-            task.bind(robot)
+        self._bound: list[int] = []
+        self._bind_new()
+        # the output guard (module docstring): |q̇_i| <= the robot's velocity limit
+        v = np.asarray(robot.velocity_limit, dtype=float)
+        self._inv_vmax = np.where(np.isfinite(v) & (v > 0), 1.0 / np.where(v > 0, v, 1.0), 0.0)
         self.solver: Solver
         if solver == "reference":
-            if solver_options:
-                raise InputError(
-                    f"solver options {sorted(solver_options)} apply to solver='qp' only"
-                )
-            self.solver = ReferenceSolver(robot.nv, self.damping, law)  # type: ignore[arg-type]
+            if backend is not None or solver_options:
+                given = sorted([*solver_options, *(["backend"] if backend is not None else [])])
+                raise InputError(f"{', '.join(given)}: apply to solver='qp' only")
+            self.solver = ReferenceSolver(robot.nv, self.damping, law or "eq318")  # type: ignore[arg-type]
         else:
-            self.solver = QPSolver(robot.nv, self.damping, backend, **solver_options)
+            if law is not None:
+                raise InputError("law: applies to solver='reference' only (the QP has no law)")
+            known = _qp_options()
+            unknown = sorted(set(solver_options) - known)
+            if unknown:
+                raise InputError(f"solver options {unknown}: unknown; the QP solver takes "
+                                 f"{', '.join(sorted(known))}")
+            self.solver = QPSolver(robot.nv, self.damping, backend or "proxsuite",
+                                   **solver_options)
         self.last_terms: list[Term] = []
         self.last_result: SolveResult | None = None
+
+    def _bind_new(self) -> None:
+        """Bind the stack's items not bound yet (``ctrl.tasks`` may change between cycles)."""
+        stack = as_stack(self.tasks)
+        ids = [id(item) for item in stack]
+        for item, key in zip(stack, ids, strict=True):
+            if key not in self._bound:
+                item.bind(self.robot)
+        self._bound = ids
 
     @property
     def last_status(self) -> str:
@@ -92,23 +133,42 @@ class Controller:
     def terms(self, q: Any, t: float = 0.0) -> list[Term]:
         """The terms of every task at ``q`` (runs the kinematics once)."""
         q = self.robot.check_configuration(q)
+        tasks = self.tasks
+        if len(tasks) != len(self._bound) or any(
+                id(a) != b for a, b in zip(tasks, self._bound, strict=True)):
+            self._bind_new()
         self.robot.update(q)
         out: list[Term] = []
         dt = self.dt
-        for task in self.tasks:
+        for task in tasks:
             out.extend(task.terms(self.robot, q, t, dt))
         return out
 
     def step(self, q: Any, t: float = 0.0) -> np.ndarray:
         """Joint velocity (nv,) for configuration ``q`` at time ``t`` (s)."""
-        if not isinstance(t, int | float | np.floating) or not math.isfinite(t):
+        if t.__class__ is not float and (
+                isinstance(t, bool) or not isinstance(t, numbers.Real)):
             raise InputError(f"t: expected a finite time in seconds, got {t!r}")
-        terms = self.terms(q, float(t))
+        t = float(t)
+        if not math.isfinite(t):
+            raise InputError(f"t: expected a finite time in seconds, got {t!r}")
+        terms = self.terms(q, t)
         result = self.solver.solve(terms)
+        qdot = result.qdot
         # solvers guarantee a finite command; belt and braces (a sum overflowing to inf
         # means entries near 1e308, an unbounded command, and takes the safe stop too)
-        if not math.isfinite(result.qdot.sum()):
+        if not math.isfinite(qdot.sum()):
             result = SolveResult(np.zeros(self.robot.nv), "fallback:safe_stop(non-finite)", {})
+        else:
+            peak = float(_max(np.abs(qdot) * self._inv_vmax, initial=0.0))
+            if peak > 1.0:  # the output guard: scale under every joint's velocity limit
+                result.qdot = qdot * (1.0 / peak)
+                if peak > 1.0 + _GUARD_TOL:  # more than a QP's tolerance over: report it
+                    if result.status == "ok":
+                        result.status = "ok:saturated"
+                    info = result.info if result.info is not None else {}
+                    info["velocity_guard"] = 1.0 / peak
+                    result.info = info
         self.last_terms = terms
         self.last_result = result
         return result.qdot

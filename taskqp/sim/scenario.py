@@ -26,7 +26,7 @@ from taskqp.controller import Controller
 from taskqp.errors import InputError, TaskqpError
 from taskqp.model.robot import Robot
 from taskqp.sim.simulate import Callback, SimulationResult, Viewer, simulate
-from taskqp.tasks.base import Task
+from taskqp.stack import StackItem
 from taskqp.tasks.pose import PoseTask
 from taskqp.validation import as_float, as_quaternion, as_vector
 
@@ -42,7 +42,7 @@ class Scenario:
 
     name: str
     robot: Robot
-    tasks: list[Task]
+    tasks: list[StackItem]
     q0: np.ndarray
     duration: float
     dt: float = 0.01

@@ -1,0 +1,64 @@
+"""Controller guards (issue 12): named errors for bad options, the output velocity guard,
+items added between cycles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp.solvers.reference import ReferenceSolver
+
+
+def _stack(robot, q, gain=1.0):
+    p, quat = robot.frame_pose(q, robot.ee_frame)
+    return [taskqp.PoseTask(None, p + np.array([0.2, 0.1, -0.1]), quat, gain, gain)]
+
+
+def test_bad_options_are_named(panda) -> None:
+    q = panda.neutral()
+    with pytest.raises(taskqp.InputError, match="damping"):
+        taskqp.Controller(panda, _stack(panda, q), damping=1e200)
+    with pytest.raises(taskqp.InputError, match="law"):
+        taskqp.Controller(panda, _stack(panda, q), solver="qp", law="eq318")
+    with pytest.raises(taskqp.InputError, match="backend"):
+        taskqp.Controller(panda, _stack(panda, q), solver="reference", backend="daqp")
+    with pytest.raises(taskqp.InputError, match="max_iters.*max_iter"):
+        taskqp.Controller(panda, _stack(panda, q), solver="qp", max_iters=5)
+
+
+def test_time_accepts_any_real_number_but_not_bool(panda) -> None:
+    q = panda.neutral()
+    ctrl = taskqp.Controller(panda, _stack(panda, q))
+    a = ctrl.step(q, t=np.int64(1))
+    assert np.array_equal(a, ctrl.step(q, t=1.0))
+    for bad in (True, float("nan"), "1", None):
+        with pytest.raises(taskqp.InputError, match="t:"):
+            ctrl.step(q, t=bad)
+
+
+def test_items_added_between_cycles_are_bound(panda) -> None:
+    q = panda.neutral()
+    ctrl = taskqp.Controller(panda, _stack(panda, q), solver="qp")
+    ctrl.step(q)
+    ctrl.tasks.append(taskqp.PostureTask(q, 0.5, priority=1))
+    ctrl.tasks.append(taskqp.JointLimits())
+    assert np.all(np.isfinite(ctrl.step(q)))
+    assert "posture_error" in ctrl.errors()
+
+
+@pytest.mark.parametrize("solver", ["reference", "qp"])
+def test_output_guard_keeps_every_joint_under_its_velocity_limit(panda, solver: str) -> None:
+    """No JointLimits in the stack and a gain of 1e3: the command is scaled (direction kept)."""
+    q = panda.neutral()
+    ctrl = taskqp.Controller(panda, _stack(panda, q, gain=1e3), solver=solver)
+    qdot = ctrl.step(q)
+    vmax = panda.velocity_limit
+    assert np.all(np.abs(qdot) <= vmax * (1 + 1e-12))
+    assert ctrl.last_status == "ok:saturated"
+    scale = ctrl.last_result.info["velocity_guard"]
+    assert 0 < scale < 1
+    if solver == "reference":  # the unguarded law, scaled: the same direction
+        raw = ReferenceSolver(panda.nv, ctrl.damping).solve(ctrl.last_terms).qdot
+        np.testing.assert_allclose(qdot, raw * scale, rtol=1e-12, atol=0)
+        assert np.isclose(np.max(np.abs(raw) / vmax) * scale, 1.0)
