@@ -23,7 +23,7 @@ def test_bad_options_are_named(panda) -> None:
         taskqp.Controller(panda, _stack(panda, q), solver="qp", law="eq318")
     with pytest.raises(taskqp.InputError, match="backend"):
         taskqp.Controller(panda, _stack(panda, q), solver="reference", backend="daqp")
-    with pytest.raises(taskqp.InputError, match="max_iters.*max_iter"):
+    with pytest.raises(taskqp.InputError, match=r"max_iters.*max_iter"):
         taskqp.Controller(panda, _stack(panda, q), solver="qp", max_iters=5)
 
 
