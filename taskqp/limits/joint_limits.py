@@ -17,8 +17,11 @@ class JointLimits(Limit):
     lower = clip(gain (q_min + margin − q)/dt, −v_max, v_max) and
     upper = clip(gain (q_max − margin − q)/dt, −v_max, v_max): with gain = 1
     a joint moving at its bound reaches its position limit exactly at the end
-    of the cycle, never beyond. Revolute and prismatic joints alike. A
-    configuration already beyond a limit gets bounds that move it back.
+    of the cycle, never beyond. Revolute and prismatic joints alike; joints
+    without one position coordinate (continuous joints, stored as cos/sin, and
+    floating bases) get their velocity bounds only. A configuration already
+    beyond a limit gets bounds that move it back. A ``margin`` of more than
+    half a joint's range is refused (``InputError``): it would forbid motion.
 
     In QP mode these are hard inequality rows (always applied, whatever the
     priority). The reference law is closed-form and has no inequalities: it
@@ -51,24 +54,44 @@ class JointLimits(Limit):
         self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
 
     def bind(self, robot: Robot) -> None:
-        if robot.nq != robot.nv:
-            raise InputError(
-                f"JointLimits: robot {robot.name!r} has nq={robot.nq} != nv={robot.nv} "
-                "(continuous joints); position limits need nq == nv"
-            )
         vmax = robot.velocity_limit * self.velocity_scale
         self._vmax = np.where((vmax > 0) & self.velocity, vmax, np.inf)
         self._vmin = -self._vmax
-        self._limits = np.vstack([robot.lower + self.margin, robot.upper - self.margin])
+        # position bounds on the joints with one coordinate and one velocity (revolute,
+        # prismatic); continuous joints (cos, sin) and free flyers get velocity bounds only
+        qi, vi = [], []
+        for joint in robot.model.joints[1:]:
+            if joint.nq == 1 and joint.nv == 1:
+                qi.append(joint.idx_q)
+                vi.append(joint.idx_v)
+        self._qi = np.asarray(qi, dtype=int)
+        self._vi = np.asarray(vi, dtype=int)
+        self._all = robot.nq == robot.nv and len(qi) == robot.nv and bool(
+            np.array_equal(self._qi, np.arange(robot.nv)) and np.array_equal(self._vi, self._qi))
+        lo, hi = robot.lower[self._qi], robot.upper[self._qi]
+        if self.position:
+            narrow = np.flatnonzero(hi - lo < 2.0 * self.margin)
+            if narrow.size:
+                names = ", ".join(robot.joint_names[int(self._vi[i])] for i in narrow[:5])
+                raise InputError(f"margin: {self.margin:g} is more than half the range of "
+                                 f"joint(s) {names}: no velocity would be allowed")
+        self._limits = np.vstack([lo + self.margin, hi - self.margin])
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        vmax = self._vmax
-        if self.position:
-            bounds = self._limits - q  # both rows in one pass
+        vmax, vmin = self._vmax, self._vmin
+        if not self.position:
+            return [JointBounds(self.name, vmin, vmax, vmax, self.priority)]
+        if self._all:  # every joint has one coordinate: both rows in one pass
+            bounds = self._limits - q
             bounds *= self.gain / dt
             np.minimum(bounds, vmax, out=bounds)
-            np.maximum(bounds, self._vmin, out=bounds)
-            lower, upper = bounds[0], bounds[1]
-        else:
-            lower, upper = -vmax, vmax
+            np.maximum(bounds, vmin, out=bounds)
+            return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority)]
+        vi = self._vi
+        bounds = self._limits - q[self._qi]
+        bounds *= self.gain / dt
+        np.minimum(bounds, vmax[vi], out=bounds)
+        np.maximum(bounds, vmin[vi], out=bounds)
+        lower, upper = vmin.copy(), vmax.copy()
+        lower[vi], upper[vi] = bounds[0], bounds[1]
         return [JointBounds(self.name, lower, upper, vmax, self.priority)]
