@@ -18,7 +18,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -208,9 +208,30 @@ def load_scenario(path: str | Path) -> Callable[[], Scenario]:
         spec.loader.exec_module(module)
     except TaskqpError:
         raise
+    except SystemExit as exc:
+        raise InputError(f"task file {str(path)!r} called sys.exit({exc.code!r}) while being "
+                         "imported: run it under `if __name__ == \"__main__\":`") from None
     except Exception as exc:
         raise InputError(f"task file {str(path)!r} failed to import: {exc!r}") from exc
     factory = getattr(module, "scenario", None)
     if not callable(factory):
         raise InputError(f"task file {str(path)!r} defines no scenario() function")
-    return cast("Callable[[], Scenario]", factory)
+    where = str(path)
+
+    def checked() -> Scenario:
+        """The file's ``scenario()``, its failures as InputError naming the file."""
+        try:
+            scen = factory()
+        except TaskqpError:
+            raise
+        except SystemExit as exc:
+            raise InputError(f"{where}: scenario() called sys.exit({exc.code!r})") from None
+        except Exception as exc:  # user code: any failure is the file's, reported as such
+            raise InputError(f"{where}: scenario() raised {exc!r}") from exc
+        if not isinstance(scen, Scenario):
+            raise InputError(f"{where}: scenario() returned {type(scen).__name__}, expected a "
+                             "taskqp.Scenario")
+        return scen
+
+    checked.__doc__ = getattr(factory, "__doc__", None) or checked.__doc__
+    return checked

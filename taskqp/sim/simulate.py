@@ -51,6 +51,9 @@ from taskqp.validation import as_float
 
 Callback = Callable[[float, np.ndarray], Any]
 
+#: Largest per-cycle log a run may allocate (bytes); longer runs are refused up front.
+MAX_LOG_BYTES = 2 * 2**30
+
 
 class Viewer(Protocol):
     """What ``simulate(..., viewer=...)`` drives (see :mod:`taskqp.viz`).
@@ -92,6 +95,9 @@ def _callbacks(callback: Callback | Sequence[Callback] | None) -> list[Callback]
         return []
     if callable(callback):
         return [callback]
+    if not isinstance(callback, Sequence) or isinstance(callback, str | bytes):
+        raise InputError(f"callback: expected a callable (t, q) or a sequence of them, got "
+                         f"{type(callback).__name__}")
     cbs = list(callback)
     for i, cb in enumerate(cbs):
         if not callable(cb):
@@ -126,8 +132,10 @@ def simulate(
     pos_tol = as_float("position_tolerance", position_tolerance, minimum=0.0, strict=True)
     ori_tol = as_float("orientation_tolerance", orientation_tolerance, minimum=0.0, strict=True)
     n = max(1, round(duration / dt))
-    if n > 50_000_000:
-        raise InputError(f"duration/dt: {n} cycles is more than this simulator logs")
+    log_bytes = n * (robot.nq + robot.nv + 8) * 8  # q, q̇ and eight scalars per cycle
+    if n > 50_000_000 or log_bytes > MAX_LOG_BYTES:
+        raise InputError(f"duration/dt: {n} cycles would log {log_bytes / 2**30:.1f} GiB "
+                         f"(limit {MAX_LOG_BYTES / 2**30:.0f} GiB): shorten the run or raise dt")
     ctrl.dt = dt
     cbs = _callbacks(callback)
     goals = [task for task in ctrl.tasks if isinstance(task, Task) and task.goal]
