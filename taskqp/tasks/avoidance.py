@@ -88,6 +88,9 @@ __all__ = ["ObstacleAvoidance"]
 
 Form = Literal["point", "line"]
 
+#: Smallest damper band ρ₀ − ρ_s as a fraction of ρ₀ (keeps the damper's slope ≤ 100 ξ/ρ₀).
+MIN_DAMPER_BAND = 0.01
+
 
 class ObstacleAvoidance(Task):
     """Repulsion of obstacle avoidance points (Eqs. 3.15–3.17); see the module docstring.
@@ -106,7 +109,7 @@ class ObstacleAvoidance(Task):
         Also emit the velocity-damper constraint for the QP (the objective is
         then for the reference law only).
     rho_s : float | None
-        Security distance ρ_s (m, 0 <= ρ_s < ρ₀) of the damper; default 0.2 ρ₀.
+        Security distance ρ_s (m, 0 <= ρ_s <= 0.99 ρ₀) of the damper; default 0.2 ρ₀.
     xi : float
         Damper speed ξ (m/s, > 0): the allowed approach speed at ρ₀.
     obstacle_velocity : bool
@@ -175,8 +178,11 @@ class ObstacleAvoidance(Task):
         if self.rho_min >= self.rho0:
             raise InputError(f"rho_min: must be < rho0 ({self.rho0:g} m), got {self.rho_min:g}")
         self.rho_s = 0.2 * self.rho0 if rho_s is None else as_float("rho_s", rho_s, minimum=0.0)
-        if self.rho_s >= self.rho0:
-            raise InputError(f"rho_s: must be < rho0 ({self.rho0:g} m), got {self.rho_s:g}")
+        if self.rho_s > (1.0 - MIN_DAMPER_BAND) * self.rho0:
+            # the damper's slope ξ/(ρ₀ − ρ_s) would make the QP arbitrarily stiff (issue 12:
+            # ρ_s = ρ₀ − 1e-12 took seconds per cycle)
+            raise InputError(f"rho_s: must be <= {1.0 - MIN_DAMPER_BAND:g} rho0 "
+                             f"({(1.0 - MIN_DAMPER_BAND) * self.rho0:g} m), got {self.rho_s:g}")
         self.xi = as_float("xi", xi, minimum=0.0, strict=True)
         if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) \
                 or capacity < 0:

@@ -11,12 +11,21 @@ from taskqp.errors import InputError
 from taskqp.spatial import quaternion_angle
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.base import Group, Task
-from taskqp.validation import as_float, as_optional_float, as_quaternion, as_vector
+from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
 
 __all__ = ["PoseTask"]
+
+
+def _in_workspace(p: np.ndarray) -> np.ndarray:
+    """``p`` (m) if every coordinate is within ±MAX_EXTENT, else InputError (issue 12: a
+    target 1e20 m away made every cycle ill-conditioned)."""
+    if not (abs(p[0]) <= MAX_EXTENT and abs(p[1]) <= MAX_EXTENT and abs(p[2]) <= MAX_EXTENT):
+        raise InputError(f"position: {p.tolist()} lies beyond {MAX_EXTENT:g} m (targets must "
+                         "lie within a workspace)")
+    return p
 
 
 class PoseTask(Task):
@@ -58,7 +67,7 @@ class PoseTask(Task):
         self.kv = self.gain
         self.kw = as_float("kw", kw, minimum=0.0)
         self.w_max = as_optional_float("w_max", w_max, minimum=0.0, strict=True)
-        self.position = as_vector("position", position, 3)
+        self.position = _in_workspace(as_vector("position", position, 3))
         self.quaternion = None if quaternion is None else as_quaternion("quaternion", quaternion)
         self.current_position = np.full(3, np.nan)
         self.current_quaternion = np.full(4, np.nan)
@@ -90,7 +99,7 @@ class PoseTask(Task):
         source's law exactly; the feed-forward is cleared by every call.
         Atomic: every argument is checked before anything changes.
         """
-        p = as_vector("position", position, 3)
+        p = _in_workspace(as_vector("position", position, 3))
         ff = None if velocity is None else as_vector("velocity", velocity, self.rows)
         quat = self.quaternion
         if quaternion is not None:

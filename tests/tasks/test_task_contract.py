@@ -96,3 +96,28 @@ def test_both_solvers_honour_joint_bounds() -> None:
                                [1.0, -1.0, 0.5], atol=1e-6)
     np.testing.assert_allclose(ReferenceSolver(n, 0.0).solve(terms).qdot, [1.0, -1.0, 0.25],
                                atol=1e-12)
+
+
+def test_degenerate_but_finite_values_are_refused(panda) -> None:
+    """Issue 12 item 4: values that passed validation made cycles take seconds."""
+    with pytest.raises(taskqp.InputError, match="rho_s"):
+        taskqp.ObstacleAvoidance([taskqp.Sphere([1, 0, 0], 0.1)], 0.2, 1e-4, hard=True,
+                                 rho_s=0.2 - 1e-12)
+    taskqp.ObstacleAvoidance([taskqp.Sphere([1, 0, 0], 0.1)], 0.2, 1e-4, hard=True, rho_s=0.198)
+    with pytest.raises(taskqp.InputError, match="position"):
+        taskqp.PoseTask("panda_hand", [1e20, 0, 0])
+    pose = taskqp.PoseTask("panda_hand", [0.3, 0, 0.5])
+    with pytest.raises(taskqp.InputError, match="position"):
+        pose.set_target([0, -2e7, 0])
+    np.testing.assert_array_equal(pose.position, [0.3, 0, 0.5])  # atomic: unchanged
+
+
+def test_set_target_is_atomic() -> None:
+    """Issue 12 item 10: a bad quaternion or velocity leaves the old target in place."""
+    pose = taskqp.PoseTask("panda_hand", [0.3, 0, 0.5], [1, 0, 0, 0])
+    for kwargs in ({"quaternion": [0, 0, 0, 0]}, {"velocity": [1, 2]}):
+        with pytest.raises(taskqp.InputError):
+            pose.set_target([0.4, 0.1, 0.2], **kwargs)
+        np.testing.assert_array_equal(pose.position, [0.3, 0, 0.5])
+        np.testing.assert_array_equal(pose.quaternion, [1, 0, 0, 0])
+        assert pose.feedforward is None
