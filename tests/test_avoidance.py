@@ -108,7 +108,12 @@ def test_reference_solver_applies_eq_318(hand_setup) -> None:
     (obj,) = avoid.terms(robot, q, 0.0, 0.01)
     pairs = [(obj.J[i : i + 3], obj.xdot[i : i + 3]) for i in range(0, obj.rows, 3)]
     expected = laws.null_space_law(goal.J, goal.xdot, pairs, 0.01)
-    np.testing.assert_allclose(qdot, expected, atol=1e-12)
+    # the law itself, exactly; the controller's output guard then scales a command over
+    # the Panda's velocity limits (this one asks 68 rad/s of joint 6), direction kept
+    np.testing.assert_allclose(ctrl.solver.solve(ctrl.last_terms).qdot, expected, atol=1e-12)
+    scale = ctrl.last_result.info["velocity_guard"]
+    np.testing.assert_allclose(qdot, scale * expected, rtol=1e-12, atol=1e-15)
+    assert np.max(np.abs(qdot) / robot.velocity_limit) == pytest.approx(1.0)
 
 
 def test_from_pairs_and_set_pairs(panda) -> None:
