@@ -28,6 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from taskqp.design import structure as design
+from taskqp.design.solve import solver_options
 from taskqp.model.patterns import DrillPattern, load_pattern
 
 FREE_6 = ["boom_extension.d", "boom_swing.a", "feed_tilt.a", "feed_roll.d",
@@ -85,7 +86,7 @@ def run_case(label: str, pattern: DrillPattern, free: list[str],
 
 
 def compare(pattern: DrillPattern, free: list[str]) -> list[dict[str, Any]]:
-    """The same joint problem (taskqp.design.structure's options) with a dense exact trust
+    """The same joint problem (taskqp.design.solve.solver_options) with a dense exact trust
     region and with finite differences grouped by the sparsity pattern."""
     table = design.load_table("drill_boom")
     free_list = design.free_parameters(table, free)
@@ -95,22 +96,17 @@ def compare(pattern: DrillPattern, free: list[str]) -> list[dict[str, Any]]:
     )
     problem = design.DesignProblem(table, pattern, free_list, weights)
     x0 = problem.pack(None, Q0)
-    lo, hi = problem.bounds()
-    common = {"bounds": (lo, hi), "method": "trf", "x_scale": "jac", "ftol": 1e-8,
-              "xtol": 1e-8, "gtol": 1e-8, "max_nfev": 500}
+    sparse = solver_options(problem, 1e-8, 500, dense=False)
     variants = {
-        "analytic sparse (lsmr)": {"jac": problem.jacobian, "tr_solver": "lsmr",
-                                   "tr_options": {"regularize": False}},
-        "analytic dense (exact)": {"jac": lambda x: problem.jacobian(x).toarray(),
-                                   "tr_solver": "exact"},
+        "analytic sparse (lsmr)": sparse,
+        "analytic dense (exact)": solver_options(problem, 1e-8, 500, dense=True),
         "finite differences + jac_sparsity (lsmr)": {
-            "jac": "2-point", "jac_sparsity": problem.sparsity(), "tr_solver": "lsmr",
-            "tr_options": {"regularize": False}},
+            **sparse, "jac": "2-point", "jac_sparsity": problem.sparsity()},
     }
     out = []
     for name, kw in variants.items():
         t0 = time.perf_counter()
-        r = least_squares(problem.residuals, x0, **common, **kw)
+        r = least_squares(problem.residuals, x0, **kw)
         dt = time.perf_counter() - t0
         pos, _ = problem.hole_errors(r.x)
         out.append({"variant": name, "unknowns": problem.n_unknowns, "time_s": dt,

@@ -33,7 +33,6 @@ plus the classical task-priority law (Maciejewski & Klein 1985; Chiaverini
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -42,10 +41,11 @@ from numpy.typing import ArrayLike
 from scipy.linalg.lapack import dposv as _dposv
 
 from taskqp.errors import InputError
-from taskqp.validation import as_float
+from taskqp.validation import as_float, float_array, matrix_view, quaternion_view, vector_view
 
 __all__ = [
     "RHO_MIN",
+    "bound_floats",
     "bound_velocity",
     "damped_pinv",
     "null_space_law",
@@ -54,6 +54,7 @@ __all__ = [
     "pose_velocity",
     "position_control",
     "quaternion_error",
+    "quaternion_error_floats",
     "repulsive_potential",
     "repulsive_speed",
     "stacked_velocity",
@@ -65,38 +66,6 @@ __all__ = [
 RHO_MIN = 1e-3
 
 _EPS = float(np.finfo(np.float64).eps)
-_UNIT_TOL = 1e-6  # same tolerance as validation.as_quaternion
-
-
-# --------------------------------------------------------------------- checks
-def _scalar(name: str, value: Any, *, minimum: float = 0.0, strict: bool = False) -> float:
-    """``value`` as a finite float ``>= minimum`` (``>`` when strict), else InputError."""
-    return as_float(name, value, minimum=minimum, strict=strict)
-
-
-def _float_array(name: str, value: Any) -> np.ndarray:
-    """``value`` as a float64 array (no copy when it already is one)."""
-    try:
-        return np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name}: cannot be read as an array of numbers ({exc})") from None
-
-
-def _matrix(name: str, value: Any, cols: int | None = None) -> np.ndarray:
-    arr = _float_array(name, value)
-    if arr.ndim != 2:
-        raise InputError(f"{name}: expected a 2-D (m, n) matrix, got shape {arr.shape}")
-    if cols is not None and arr.shape[1] != cols:
-        raise InputError(f"{name}: expected {cols} columns, got shape {arr.shape}")
-    return arr
-
-
-def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
-    arr = _float_array(name, value)
-    if arr.ndim != 1 or (size is not None and arr.shape[0] != size):
-        want = "N" if size is None else str(size)
-        raise InputError(f"{name}: expected shape ({want},), got {arr.shape}")
-    return arr
 
 
 # ------------------------------------------------------ Eqs 3.3, 3.5-3.7
@@ -110,14 +79,14 @@ def spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """
     if A.shape[0] == 0:
         return np.zeros(B.shape)
+    X: np.ndarray
     _, X, info = _dposv(A, B)
     if info != 0:
         try:
             return np.linalg.solve(A, B)
         except np.linalg.LinAlgError:  # singular: the least-squares solution
-            return np.linalg.lstsq(A, B, rcond=None)[0]
+            X = np.linalg.lstsq(A, B, rcond=None)[0]
     return X
-
 
 
 def _pinv_svd(J: np.ndarray) -> np.ndarray:
@@ -138,7 +107,8 @@ def _pinv_svd(J: np.ndarray) -> np.ndarray:
     r = int(np.count_nonzero(s > tol))
     if r == 0:
         return np.zeros((n, m))
-    return (Vt[:r].T / s[:r]) @ U[:, :r].T
+    pinv: np.ndarray = (Vt[:r].T / s[:r]) @ U[:, :r].T
+    return pinv
 
 
 def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
@@ -169,8 +139,8 @@ def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
     InputError
         ``J`` not 2-D, ``damping`` negative or not finite.
     """
-    J = _matrix("J", J)
-    lam = _scalar("damping", damping)
+    J = matrix_view("J", J)
+    lam = as_float("damping", damping, minimum=0.0)
     if lam * lam == 0.0:  # λ = 0, or so small that λ² underflows: Eq. 3.3
         return _pinv_svd(J)
     m, n = J.shape
@@ -187,16 +157,20 @@ def damped_pinv(J: ArrayLike, damping: float) -> np.ndarray:
 def _damped_apply(J: np.ndarray, x: np.ndarray, lam: float) -> np.ndarray:
     """``J̃ x`` (Eq. 3.6 applied to a vector) without forming ``J̃``; J checked by caller."""
     m, n = J.shape
+    out: np.ndarray
     if lam * lam == 0.0:  # λ = 0, or so small that λ² underflows: Eq. 3.3
-        return _pinv_svd(J) @ x
+        out = _pinv_svd(J) @ x
+        return out
     lam2 = lam * lam
     if m == 1:  # one row (e.g. along a collision line): a scalar division
         row = J[0]
-        return row * (float(x[0]) / (float(row @ row) + lam2))
+        out = row * (float(x[0]) / (float(row @ row) + lam2))
+        return out
     if m <= n:
         A = J @ J.T
         A.flat[:: m + 1] += lam2
-        return J.T @ spd_solve(A, x)
+        out = J.T @ spd_solve(A, x)
+        return out
     A = J.T @ J
     A.flat[:: n + 1] += lam2
     return spd_solve(A, J.T @ x)
@@ -209,8 +183,8 @@ def null_space_projector(J: ArrayLike, damping: float) -> np.ndarray:
     of ``J`` (``J P = 0``, ``P² = P = Pᵀ``). With damping > 0 it is *not* an
     exact projector: ``J P = λ² (J Jᵀ + λ² I)⁻¹ J ≠ 0``.
     """
-    J = _matrix("J", J)
-    P = damped_pinv(J, damping) @ J
+    J = matrix_view("J", J)
+    P: np.ndarray = damped_pinv(J, damping) @ J
     np.negative(P, out=P)
     P.flat[:: J.shape[1] + 1] += 1.0
     return P
@@ -223,20 +197,11 @@ def position_control(p: ArrayLike, p_desired: ArrayLike, kv: float) -> np.ndarra
     ``p``, ``p_desired`` in m, same 1-D shape (normally (3,)); ``kv >= 0`` in
     1/s; returns ``ṗ`` in m/s.
     """
-    p = _vector("p", p)
-    p_desired = _vector("p_desired", p_desired, p.shape[0])
-    gain = _scalar("kv", kv)
-    return gain * (p_desired - p)
-
-
-def _unit_quaternion(name: str, value: Any) -> np.ndarray:
-    q = _vector(name, value, 4)
-    n2 = float(q @ q)
-    if not abs(n2 - 1.0) <= 2.0 * _UNIT_TOL:  # also rejects NaN
-        raise InputError(
-            f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {math.sqrt(n2):.6g}"
-        )
-    return q
+    p = vector_view("p", p)
+    p_desired = vector_view("p_desired", p_desired, p.shape[0])
+    gain = as_float("kv", kv, minimum=0.0)
+    pdot: np.ndarray = gain * (p_desired - p)
+    return pdot
 
 
 def quaternion_error(quat: ArrayLike, quat_desired: ArrayLike) -> np.ndarray:
@@ -254,18 +219,22 @@ def quaternion_error(quat: ArrayLike, quat_desired: ArrayLike) -> np.ndarray:
     is negated first (same rotation), so θ <= π: the error points the short
     way round. Dimensionless (|e_O| <= 1).
     """
-    q = _unit_quaternion("quat", quat)
-    qd = _unit_quaternion("quat_desired", quat_desired)
+    q = quaternion_view("quat", quat)
+    qd = quaternion_view("quat_desired", quat_desired)
     return _quaternion_error(q, qd)
 
 
 def _quaternion_error(q: np.ndarray, qd: np.ndarray) -> np.ndarray:
     """Eq. 3.9 on already validated unit quaternions (the hot-path kernel)."""
-    return np.array(_quaternion_error_floats(q.tolist(), qd.tolist()))
+    return np.array(quaternion_error_floats(q.tolist(), qd.tolist()))
 
 
-def _quaternion_error_floats(q: list[float], qd: list[float]) -> list[float]:
-    """Eq. 3.9 on plain floats ``(w, x, y, z)``: ``η ε_d − η_d ε − ε_d × ε``."""
+def quaternion_error_floats(q: list[float], qd: list[float]) -> list[float]:
+    """Eq. 3.9 on plain floats ``(w, x, y, z)``: ``η ε_d − η_d ε − ε_d × ε``.
+
+    The unchecked kernel of :func:`quaternion_error` for callers that
+    validated their unit quaternions once (a task in the control loop).
+    """
     w, x, y, z = q
     wd, xd, yd, zd = qd
     if w * wd + x * xd + y * yd + z * zd < 0.0:
@@ -277,9 +246,12 @@ def _quaternion_error_floats(q: list[float], qd: list[float]) -> list[float]:
     ]
 
 
-def _bound_floats(v: list[float], v_max: float | None) -> list[float]:
-    """Eqs. 3.12/3.13 on plain floats (scale by v_max / max|vᵢ| when above)."""
-    if v_max is None:
+def bound_floats(v: list[float], v_max: float | None) -> list[float]:
+    """Eqs. 3.12/3.13 on plain floats: ``v · v_max / max|vᵢ|`` when ``max|vᵢ| > v_max``.
+
+    The unchecked kernel of :func:`bound_velocity` (``v_max`` > 0 or None).
+    """
+    if v_max is None or not v:
         return v
     peak = max(abs(c) for c in v)
     if peak > v_max:
@@ -294,14 +266,14 @@ def orientation_control(quat: ArrayLike, quat_desired: ArrayLike, kw: float) -> 
     ``kw >= 0`` in rad/s per unit of ``e_O``; returns the world-frame angular
     velocity (rad/s), (3,). See :func:`quaternion_error`.
     """
-    gain = _scalar("kw", kw)
+    gain = as_float("kw", kw, minimum=0.0)
     return gain * quaternion_error(quat, quat_desired)
 
 
 def stacked_velocity(pdot: ArrayLike, omega: ArrayLike) -> np.ndarray:
     """Task velocity ``ẋ = [ṗ; ω]`` (Eq. 3.11), (6,): m/s then rad/s."""
-    pdot = _vector("pdot", pdot, 3)
-    omega = _vector("omega", omega, 3)
+    pdot = vector_view("pdot", pdot, 3)
+    omega = vector_view("omega", omega, 3)
     return np.concatenate((pdot, omega))
 
 
@@ -317,10 +289,10 @@ def bound_velocity(v: ArrayLike, v_max: float | None) -> np.ndarray:
     input array itself (no copy), so do not modify the result in place
     if you still need ``v``.
     """
-    arr = _float_array("v", v)
+    arr = float_array("v", v)
     if v_max is None or arr.size == 0:
         return arr
-    vmax = _scalar("v_max", v_max, strict=True)
+    vmax = as_float("v_max", v_max, minimum=0.0, strict=True)
     if np.isnan(arr).any():
         raise InputError("v: contains NaN")
     return _bound(arr, vmax)
@@ -359,21 +331,21 @@ def pose_velocity(
     control loop).
     """
     if check:
-        p = _vector("p", p, 3)
-        p_desired = _vector("p_desired", p_desired, 3)
-        kv = _scalar("kv", kv)
-        kw = _scalar("kw", kw)
+        p = vector_view("p", p, 3)
+        p_desired = vector_view("p_desired", p_desired, 3)
+        kv = as_float("kv", kv, minimum=0.0)
+        kw = as_float("kw", kw, minimum=0.0)
         if v_max is not None:
-            v_max = _scalar("v_max", v_max, strict=True)
+            v_max = as_float("v_max", v_max, minimum=0.0, strict=True)
         if w_max is not None:
-            w_max = _scalar("w_max", w_max, strict=True)
+            w_max = as_float("w_max", w_max, minimum=0.0, strict=True)
         if (quat is None) != (quat_desired is None):
             raise InputError("quat, quat_desired: give both or neither")
         if quat is not None:
-            quat = _unit_quaternion("quat", quat)
-            quat_desired = _unit_quaternion("quat_desired", quat_desired)
+            quat = quaternion_view("quat", quat)
+            quat_desired = quaternion_view("quat_desired", quat_desired)
         if feedforward is not None:
-            feedforward = _vector("feedforward", feedforward, 3 if quat is None else 6)
+            feedforward = vector_view("feedforward", feedforward, 3 if quat is None else 6)
     # six components: plain floats and one array at the end beat a dozen tiny numpy ops
     x, y, z = np.asarray(p, dtype=np.float64).tolist()
     xd, yd, zd = np.asarray(p_desired, dtype=np.float64).tolist()
@@ -381,17 +353,17 @@ def pose_velocity(
     ff = None if feedforward is None else np.asarray(feedforward, dtype=np.float64).tolist()
     if ff is not None:
         pdot = [a + b for a, b in zip(pdot, ff, strict=False)]
-    pdot = _bound_floats(pdot, v_max)
+    pdot = bound_floats(pdot, v_max)
     if quat is None:
         return np.array(pdot)
-    e = _quaternion_error_floats(
+    e = quaternion_error_floats(
         np.asarray(quat, dtype=np.float64).tolist(),
         np.asarray(quat_desired, dtype=np.float64).tolist(),
     )
     omega = [kw * e[0], kw * e[1], kw * e[2]]
     if ff is not None:
         omega = [a + b for a, b in zip(omega, ff[3:], strict=True)]
-    return np.array(pdot + _bound_floats(omega, w_max))
+    return np.array(pdot + bound_floats(omega, w_max))
 
 
 # --------------------------------------------------------- Eqs 3.16/3.17
@@ -399,12 +371,12 @@ def _repulsion_terms(
     rho: ArrayLike, rho0: float, mu: float, rho_min: float
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """(clamped ρ, max(1/ρ − 1/ρ₀, 0), µ) after checking the parameters."""
-    r0 = _scalar("rho0", rho0, strict=True)
-    m = _scalar("mu", mu)
-    rmin = _scalar("rho_min", rho_min, strict=True)
+    r0 = as_float("rho0", rho0, minimum=0.0, strict=True)
+    m = as_float("mu", mu, minimum=0.0)
+    rmin = as_float("rho_min", rho_min, minimum=0.0, strict=True)
     if rmin >= r0:
         raise InputError(f"rho_min: must be < rho0 ({r0:g}), got {rmin:g}")
-    r = _float_array("rho", rho)
+    r = float_array("rho", rho)
     if np.isnan(r).any():
         raise InputError("rho: contains NaN")
     r = np.maximum(r, rmin)
@@ -455,16 +427,18 @@ def repulsive_speed(rho: ArrayLike, rho0: float, mu: float, rho_min: float = RHO
 
 
 # ------------------------------------------------------ Eq 3.18 and TP law
-def _avoidance_block(i: int, J_O: Any, xdot_O: Any, n: int) -> tuple[np.ndarray, np.ndarray]:
-    J = _float_array(f"avoidance[{i}] J_O", J_O)
+def _secondary_task(J_name: str, J_O: Any, x_name: str, xdot_O: Any, n: int,
+                    match: str) -> tuple[np.ndarray, np.ndarray]:
+    """A lower-priority task's ``(J (k, n), ẋ (k,))``; a 1-D J is one row (shapes checked)."""
+    J = float_array(J_name, J_O)
     if J.ndim == 1:
         J = J.reshape(1, -1)
     if J.ndim != 2 or J.shape[1] != n:
-        raise InputError(f"avoidance[{i}] J_O: expected shape (k, {n}), got {J.shape}")
-    x = _float_array(f"avoidance[{i}] xdot_O", xdot_O)
+        raise InputError(f"{J_name}: expected shape (k, {n}), got {J.shape}")
+    x = float_array(x_name, xdot_O)
     if x.ndim > 1 or x.size != J.shape[0]:
         raise InputError(
-            f"avoidance[{i}] xdot_O: expected shape ({J.shape[0]},) to match J_O, got {x.shape}"
+            f"{x_name}: expected shape ({J.shape[0]},) to match {match}, got {x.shape}"
         )
     return J, x.reshape(-1)
 
@@ -504,10 +478,10 @@ def null_space_law(
     :func:`task_priority_law`). With damping 0 and full-row-rank ``J_G``,
     ``J_G q̇ = ẋ`` exactly.
     """
-    J = _matrix("J_goal", J_goal)
+    J = matrix_view("J_goal", J_goal)
     m, n = J.shape
-    x = _vector("xdot_goal", xdot_goal, m)
-    lam = _scalar("damping", damping)
+    x = vector_view("xdot_goal", xdot_goal, m)
+    lam = as_float("damping", damping, minimum=0.0)
     if len(avoidance) == 0:
         return _damped_apply(J, x, lam)
     z = np.zeros(n)
@@ -516,10 +490,12 @@ def null_space_law(
             J_O, xdot_O = pair
         except (TypeError, ValueError):
             raise InputError(f"avoidance[{i}]: expected a (J_O, xdot_O) pair") from None
-        Jo, xo = _avoidance_block(i, J_O, xdot_O, n)
+        Jo, xo = _secondary_task(f"avoidance[{i}] J_O", J_O, f"avoidance[{i}] xdot_O", xdot_O,
+                                 n, "J_O")
         z += _damped_apply(Jo, xo, lam)
     # J̃ ẋ + (I − J̃ J) z = z + J̃ (ẋ − J z): one solve, no n×n projector
-    return z + _damped_apply(J, x - J @ z, lam)
+    qdot: np.ndarray = z + _damped_apply(J, x - J @ z, lam)
+    return qdot
 
 
 def task_priority_law(
@@ -554,21 +530,12 @@ def task_priority_law(
     with the exact ``P`` the secondary term lies in null(J) and cannot
     disturb it.
     """
-    J = _matrix("J_goal", J_goal)
+    J = matrix_view("J_goal", J_goal)
     m, n = J.shape
-    x = _vector("xdot_goal", xdot_goal, m)
-    Jo = _float_array("J_secondary", J_secondary)
-    if Jo.ndim == 1:
-        Jo = Jo.reshape(1, -1)
-    if Jo.ndim != 2 or Jo.shape[1] != n:
-        raise InputError(f"J_secondary: expected shape (k, {n}), got {Jo.shape}")
-    xo = _float_array("xdot_secondary", xdot_secondary)
-    if xo.ndim > 1 or xo.size != Jo.shape[0]:
-        raise InputError(
-            f"xdot_secondary: expected shape ({Jo.shape[0]},) to match J_secondary, got {xo.shape}"
-        )
-    xo = xo.reshape(-1)
-    lam = _scalar("damping", damping)
+    x = vector_view("xdot_goal", xdot_goal, m)
+    Jo, xo = _secondary_task("J_secondary", J_secondary, "xdot_secondary", xdot_secondary, n,
+                             "J_secondary")
+    lam = as_float("damping", damping, minimum=0.0)
 
     # One SVD of J gives the (damped) pseudo-inverse and an orthonormal basis N
     # of the exact null space, P = N Nᵀ = I − J⁺J.
@@ -584,8 +551,9 @@ def task_priority_law(
         gains = s[:r] / (s[:r] ** 2 + lam * lam)  # σ/(σ² + λ²): Eq. 3.6 in the SVD basis
         Jp = (Vt[:r].T * gains) @ U[:, :r].T
         N = Vt[r:].T
-    qdot = Jp @ x
+    qdot: np.ndarray = Jp @ x
     if r == n:
         return qdot
     # (J_O P)~ = N (J_O N)~ for P = N Nᵀ: the secondary term lies in null(J) exactly
-    return qdot + N @ _damped_apply(Jo @ N, xo - Jo @ qdot, lam)
+    qdot = qdot + N @ _damped_apply(Jo @ N, xo - Jo @ qdot, lam)
+    return qdot

@@ -22,6 +22,7 @@ import pytest
 
 import taskqp
 from taskqp.design import structure as design
+from taskqp.design.parameters import describe_parameter, table_with
 from taskqp.errors import InputError, RobotError, TaskqpError
 from taskqp.jsonable import jsonable
 from taskqp.model.dh import build_model, load_dh_table, planar_table
@@ -284,8 +285,8 @@ def test_planar_base_pose_recovered() -> None:
     base's z axis too), so it stays fixed and every q1 absorbs it."""
     true = planar_table(2, 0.5)
     names = ("base.x", "base.y", "base.yaw")
-    shifted = design._table_with(true, [design._describe(true, n) for n in names],
-                                 np.array([0.3, -0.2, 0.4]))
+    shifted = table_with(true, [describe_parameter(true, n) for n in names],
+                         np.array([0.3, -0.2, 0.4]))
     base = np.eye(4)
     base[:3, :3] = rot_z(0.4)
     base[:3, 3] = [0.3, -0.2, 0.0]

@@ -42,19 +42,30 @@ header.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError, RobotError
-from taskqp.model import tomlfields as fields
-from taskqp.validation import as_float
+from taskqp.spatial import quaternion_to_matrix
+from taskqp.validation import (
+    angle_unit_scale,
+    as_float,
+    as_members,
+    as_name,
+    check_keys,
+    field_number,
+    field_numbers,
+    field_quaternion,
+    field_string,
+    read_toml,
+    vector_view,
+)
 
 __all__ = [
     "CapsuleSpec",
@@ -67,12 +78,16 @@ __all__ = [
 ]
 
 JointType = Literal["revolute", "prismatic"]
-_JOINT_TYPES = ("revolute", "prismatic")
+_JOINT_TYPES: tuple[JointType, ...] = ("revolute", "prismatic")
 
 # Placeholder inertia of every body. Pinocchio needs a body per joint; taskqp
 # only uses kinematics, so masses do not matter beyond being positive.
 _BODY_MASS = 1.0  # kg
 _BODY_INERTIA = 1e-2  # kg m^2, isotropic
+
+
+def _is_joint_type(value: object) -> TypeGuard[JointType]:
+    return value in _JOINT_TYPES
 
 
 def _frozen_array(value: Any, shape: tuple[int, ...]) -> np.ndarray:
@@ -121,12 +136,8 @@ def _se3(T: np.ndarray) -> pin.SE3:
 
 
 def _transform_point(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return T[:3, :3] @ p + T[:3, 3]
-
-
-def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """URDF roll-pitch-yaw: ``R = Rot_z(yaw) Rot_y(pitch) Rot_x(roll)`` (radians)."""
-    return pin.rpy.rpyToMatrix(roll, pitch, yaw)
+    point: np.ndarray = T[:3, :3] @ p + T[:3, 3]
+    return point
 
 
 # ----------------------------------------------------------------------------
@@ -185,18 +196,14 @@ class DHJoint:
     capsule: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise RobotError(f"joint name must be a non-empty string, got {self.name!r}")
-        where = f"joint {self.name!r}"
-        if self.type not in _JOINT_TYPES:
+        name = as_name("joint", self.name, error=RobotError)
+        where = f"joint {name!r}"
+        if not _is_joint_type(self.type):
             raise RobotError(f"{where}: type must be 'revolute' or 'prismatic', got {self.type!r}")
         for key in ("theta", "d", "a", "alpha", "lower", "upper", "velocity", "radius"):
             if isinstance(getattr(self, key), str):
                 raise RobotError(f"{where}: {key}: expected a number, got a string")
-            try:
-                value = as_float(f"{where}: {key}", getattr(self, key))
-            except InputError as exc:
-                raise RobotError(str(exc)) from None
+            value = as_float(f"{where}: {key}", getattr(self, key), error=RobotError)
             object.__setattr__(self, key, value)
         if self.lower > self.upper:
             raise RobotError(
@@ -251,21 +258,13 @@ class DHTable:
     ee_frame: str = "tool"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise RobotError(f"robot name must be a non-empty string, got {self.name!r}")
+        as_name("robot", self.name, error=RobotError)
         if not isinstance(self.description, str):
             raise RobotError("description must be a string")
-        joints = tuple(self.joints)
-        if not joints:
-            raise RobotError(f"robot {self.name!r}: needs at least one joint")
-        for j in joints:
-            if not isinstance(j, DHJoint):
-                raise RobotError(f"robot {self.name!r}: joints must be DHJoint, got {j!r}")
+        joints = as_members(f"robot {self.name!r}", self.joints, DHJoint, "joint",
+                            "needs at least one joint", error=RobotError)
         object.__setattr__(self, "joints", joints)
         names = [j.name for j in joints]
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            raise RobotError(f"robot {self.name!r}: duplicate joint names {dup}")
         if not isinstance(self.ee_frame, str) or not self.ee_frame:
             raise RobotError(f"robot {self.name!r}: ee_frame must be a non-empty string")
         frames = ["base", *(f"link_{i + 1}" for i in range(len(joints)))]
@@ -315,9 +314,7 @@ class DHTable:
 
     def dh_frames(self, q: Sequence[float] | np.ndarray) -> list[np.ndarray]:
         """World poses (4x4) of DH frames ``0..n`` at ``q`` (a plain matrix product)."""
-        q = np.asarray(q, dtype=np.float64)
-        if q.shape != (self.n,):
-            raise InputError(f"q: expected shape ({self.n},), got {q.shape}")
+        q = vector_view("q", q, self.n)
         T = self.base.copy()
         out = [T]
         for joint, qi in zip(self.joints, q, strict=True):
@@ -327,7 +324,8 @@ class DHTable:
 
     def forward(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
         """World pose (4x4) of the tool frame at ``q``."""
-        return self.dh_frames(q)[-1] @ self.tool
+        T: np.ndarray = self.dh_frames(q)[-1] @ self.tool
+        return T
 
 
 # ----------------------------------------------------------------------------
@@ -464,50 +462,41 @@ _JOINT_OPTIONAL = ("radius", "capsule")
 _CAPSULE_KEYS = {"p0", "p1"}
 
 
-class _FileError(Exception):
-    """Internal: a problem in a table file, re-raised as RobotError with the path."""
-
-
-_number = partial(fields.number, error=_FileError)
-_numbers = partial(fields.numbers, error=_FileError)
-_string = partial(fields.string, error=_FileError)
-_check_keys = partial(fields.check_keys, error=_FileError)
+_number = partial(field_number, error=RobotError)
+_numbers = partial(field_numbers, error=RobotError)
+_string = partial(field_string, error=RobotError)
+_check_keys = partial(check_keys, error=RobotError)
 
 
 def _read_transform(where: str, data: Any, scale: float) -> np.ndarray:
     if not isinstance(data, dict):
-        raise _FileError(f"{where}: expected a table with keys xyz, rpy or quaternion")
+        raise RobotError(f"{where}: expected a table with keys xyz, rpy or quaternion")
     _check_keys(where, data, _TRANSFORM_KEYS)
     if "rpy" in data and "quaternion" in data:
-        raise _FileError(f"{where}: give either rpy or quaternion, not both")
+        raise RobotError(f"{where}: give either rpy or quaternion, not both")
     T = np.eye(4)
     if "xyz" in data:
         T[:3, 3] = _numbers(f"{where}.xyz", data["xyz"], 3)
     if "rpy" in data:
         r, p, y = _numbers(f"{where}.rpy", data["rpy"], 3) * scale
-        T[:3, :3] = _rpy_matrix(r, p, y)
+        T[:3, :3] = pin.rpy.rpyToMatrix(r, p, y)  # URDF: Rot_z(yaw) Rot_y(pitch) Rot_x(roll)
     if "quaternion" in data:
-        w, x, y, z = _numbers(f"{where}.quaternion", data["quaternion"], 4)
-        norm = math.sqrt(w * w + x * x + y * y + z * z)
-        if abs(norm - 1.0) > 1e-6:
-            raise _FileError(
-                f"{where}.quaternion: (w, x, y, z) must have unit norm, got norm {norm:.6g}"
-            )
-        T[:3, :3] = pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix()
+        quat = field_quaternion(f"{where}.quaternion", data["quaternion"], error=RobotError)
+        T[:3, :3] = quaternion_to_matrix(quat)
     return T
 
 
 def _read_joint(k: int, data: Any, scale: float) -> DHJoint:
     where = f"joints[{k}]"
     if not isinstance(data, dict):
-        raise _FileError(f"{where}: expected a table ([[joints]])")
+        raise RobotError(f"{where}: expected a table ([[joints]])")
     if isinstance(data.get("name"), str):
         where = f"joints[{k}] ({data['name']!r})"
     _check_keys(where, data, {*_JOINT_REQUIRED, *_JOINT_OPTIONAL}, _JOINT_REQUIRED)
     name = _string(f"{where}.name", data["name"])
     jtype = _string(f"{where}.type", data["type"])
-    if jtype not in _JOINT_TYPES:
-        raise _FileError(f"{where}.type: must be 'revolute' or 'prismatic', got {jtype!r}")
+    if not _is_joint_type(jtype):
+        raise RobotError(f"{where}.type: must be 'revolute' or 'prismatic', got {jtype!r}")
     values = {key: _number(f"{where}.{key}", data[key]) for key in _JOINT_REQUIRED[2:]}
     values["theta"] *= scale
     values["alpha"] *= scale
@@ -519,29 +508,32 @@ def _read_joint(k: int, data: Any, scale: float) -> DHJoint:
     if "capsule" in data:
         cap = data["capsule"]
         if not isinstance(cap, dict):
-            raise _FileError(f"{where}.capsule: expected a table {{ p0 = [...], p1 = [...] }}")
+            raise RobotError(f"{where}.capsule: expected a table {{ p0 = [...], p1 = [...] }}")
         _check_keys(f"{where}.capsule", cap, _CAPSULE_KEYS, ("p0", "p1"))
-        p0 = _numbers(f"{where}.capsule.p0", cap["p0"], 3)
-        p1 = _numbers(f"{where}.capsule.p1", cap["p1"], 3)
-        capsule = (tuple(p0), tuple(p1))
+        x0, y0, z0 = _numbers(f"{where}.capsule.p0", cap["p0"], 3)
+        x1, y1, z1 = _numbers(f"{where}.capsule.p1", cap["p1"], 3)
+        capsule = ((x0, y0, z0), (x1, y1, z1))
     try:
         return DHJoint(
             name=name,
             type=jtype,
+            theta=values["theta"],
+            d=values["d"],
+            a=values["a"],
+            alpha=values["alpha"],
+            lower=values["lower"],
+            upper=values["upper"],
+            velocity=values["velocity"],
             radius=radius,
             capsule=capsule,
-            **values,  # type: ignore[arg-type]
         )
-    except RobotError as exc:
-        raise _FileError(f"joints[{k}]: {exc}") from None
+    except RobotError as exc:  # the row's own checks, named by its index
+        raise RobotError(f"joints[{k}]: {exc}") from None
 
 
 def _parse_table(data: dict[str, Any], default_name: str) -> DHTable:
     _check_keys("top level", data, _TOP_KEYS, ("joints",))
-    unit = _string("angle_unit", data.get("angle_unit", "rad"))
-    if unit not in ("rad", "deg"):
-        raise _FileError(f"angle_unit: must be 'rad' or 'deg', got {unit!r}")
-    scale = math.pi / 180.0 if unit == "deg" else 1.0
+    scale = angle_unit_scale(data, error=RobotError)
     name = _string("name", data.get("name", default_name))
     description = _string("description", data.get("description", ""))
     ee_frame = _string("ee_frame", data.get("ee_frame", "tool"))
@@ -549,19 +541,16 @@ def _parse_table(data: dict[str, Any], default_name: str) -> DHTable:
     tool = _read_transform("tool", data["tool"], scale) if "tool" in data else np.eye(4)
     rows = data["joints"]
     if not isinstance(rows, list) or not rows:
-        raise _FileError("joints: expected at least one [[joints]] table")
+        raise RobotError("joints: expected at least one [[joints]] table")
     joints = tuple(_read_joint(k, row, scale) for k, row in enumerate(rows))
-    try:
-        return DHTable(
-            name=name,
-            description=description,
-            joints=joints,
-            base=base,
-            tool=tool,
-            ee_frame=ee_frame,
-        )
-    except RobotError as exc:
-        raise _FileError(str(exc)) from None
+    return DHTable(
+        name=name,
+        description=description,
+        joints=joints,
+        base=base,
+        tool=tool,
+        ee_frame=ee_frame,
+    )
 
 
 def load_dh_table(path: str | Path) -> DHTable:
@@ -572,19 +561,8 @@ def load_dh_table(path: str | Path) -> DHTable:
     upper``, non-positive velocity, duplicate names.
     """
     p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise RobotError(f"DH table file {str(p)!r} does not exist") from None
-    except OSError as exc:
-        raise RobotError(f"DH table file {str(p)!r} cannot be read: {exc}") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise RobotError(f"DH table file {str(p)!r} is not UTF-8 text: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RobotError(f"DH table file {str(p)!r}: TOML syntax error: {exc}") from None
+    data = read_toml(p, "DH table file", error=RobotError)
     try:
         return _parse_table(data, p.stem)
-    except _FileError as exc:
+    except RobotError as exc:  # a problem in the file's contents: name the file
         raise RobotError(f"DH table file {str(p)!r}: {exc}") from None

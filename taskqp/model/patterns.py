@@ -24,22 +24,30 @@ stoping holes, contour holes with look-out, lifters).
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
-from collections.abc import Iterable
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
-import pinocchio as pin
 
 from taskqp.errors import InputError
-from taskqp.model import tomlfields as fields
-from taskqp.spatial import matrix_to_quaternion
-from taskqp.validation import as_array, as_float, as_quaternion, as_vector
+from taskqp.model.tomlwrite import toml_list, toml_preamble, toml_string, write_text
+from taskqp.spatial import matrix_to_quaternion, quaternion_to_matrix
+from taskqp.validation import (
+    angle_unit_scale,
+    as_array,
+    as_float,
+    as_members,
+    as_name,
+    as_vector,
+    check_keys,
+    field_number,
+    field_numbers,
+    field_quaternion,
+    field_string,
+    read_toml,
+)
 
 __all__ = [
     "ORIENTATIONS",
@@ -55,9 +63,14 @@ __all__ = [
 ]
 
 Orientation = Literal["direction", "full", "position"]
-ORIENTATIONS: tuple[str, ...] = ("direction", "full", "position")
+ORIENTATIONS: tuple[Orientation, ...] = ("direction", "full", "position")
 
 _DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def is_orientation(value: object) -> TypeGuard[Orientation]:
+    """Whether ``value`` is one of :data:`ORIENTATIONS`."""
+    return value in ORIENTATIONS
 
 
 def _frozen(arr: np.ndarray) -> np.ndarray:
@@ -84,7 +97,8 @@ def hole_rotation(direction: Any, roll: float = 0.0) -> np.ndarray:
     y0 = np.cross(z, x0)
     r = as_float("roll", roll)
     x = math.cos(r) * x0 + math.sin(r) * y0
-    return np.column_stack([x, np.cross(z, x), z])
+    R: np.ndarray = np.column_stack([x, np.cross(z, x), z])
+    return R
 
 
 def hole_pose(position: Any, direction: Any, roll: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -106,7 +120,8 @@ def lookout_direction(yaw: float, pitch: float) -> np.ndarray:
     if abs(yaw) > limit or abs(pitch) > limit:
         raise InputError(f"lookout: angles must be within ±80 deg, got ({yaw}, {pitch}) rad")
     d = np.array([1.0, math.tan(yaw), math.tan(pitch)])
-    return d / np.linalg.norm(d)
+    direction: np.ndarray = d / np.linalg.norm(d)
+    return direction
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,9 +140,8 @@ class Hole:
     kind: str = ""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise InputError(f"hole name must be a non-empty string, got {self.name!r}")
-        where = f"hole {self.name!r}"
+        name = as_name("hole", self.name)
+        where = f"hole {name!r}"
         if not isinstance(self.kind, str):
             raise InputError(f"{where}: kind must be a string")
         object.__setattr__(
@@ -163,24 +177,10 @@ class DrillPattern:
     profile: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise InputError(f"pattern name must be a non-empty string, got {self.name!r}")
-        holes = tuple(self.holes)
-        if not holes:
-            raise InputError(f"pattern {self.name!r}: has no holes")
-        for h in holes:
-            if not isinstance(h, Hole):
-                raise InputError(f"pattern {self.name!r}: holes must be Hole, got {h!r}")
-        names = [h.name for h in holes]
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            raise InputError(f"pattern {self.name!r}: duplicate hole names {dup}")
+        as_name("pattern", self.name)
+        holes = as_members(f"pattern {self.name!r}", self.holes, Hole, "hole", "has no holes")
         object.__setattr__(self, "holes", holes)
-        if self.orientation not in ORIENTATIONS:
-            raise InputError(
-                f"pattern {self.name!r}: orientation must be one of {ORIENTATIONS}, "
-                f"got {self.orientation!r}"
-            )
+        _checked_orientation(self.name, self.orientation)
         if self.orientation == "full":
             missing = [h.name for h in holes if h.rotation is None]
             if missing:
@@ -215,15 +215,9 @@ class DrillPattern:
 
     def with_orientation(self, orientation: str) -> DrillPattern:
         """The same holes asking for ``orientation`` (missing rotations: roll 0)."""
-        holes = self.holes
-        if orientation == "full":
-            holes = tuple(
-                h if h.rotation is not None
-                else Hole(h.name, h.position, h.direction, hole_rotation(h.direction), h.kind)
-                for h in holes
-            )
-        return DrillPattern(self.name, holes, orientation,  # type: ignore[arg-type]
-                            self.description, self.profile)
+        wanted = _checked_orientation(self.name, orientation)
+        holes = _with_rotations(self.holes) if wanted == "full" else self.holes
+        return DrillPattern(self.name, holes, wanted, self.description, self.profile)
 
     def translated(self, offset: Any) -> DrillPattern:
         """The pattern moved by ``offset`` (3,) m (e.g. a face further away)."""
@@ -235,6 +229,23 @@ class DrillPattern:
         if prof is not None:
             prof = prof + off[1:]
         return DrillPattern(self.name, holes, self.orientation, self.description, prof)
+
+
+def _checked_orientation(pattern: str, value: object) -> Orientation:
+    if not is_orientation(value):
+        raise InputError(
+            f"pattern {pattern!r}: orientation must be one of {ORIENTATIONS}, got {value!r}"
+        )
+    return value
+
+
+def _with_rotations(holes: tuple[Hole, ...]) -> tuple[Hole, ...]:
+    """``holes``, each without a rotation given the roll-0 one of :func:`hole_rotation`."""
+    return tuple(
+        h if h.rotation is not None
+        else Hole(h.name, h.position, h.direction, hole_rotation(h.direction), h.kind)
+        for h in holes
+    )
 
 
 # ----------------------------------------------------------------------------
@@ -259,20 +270,14 @@ def pattern_names() -> list[str]:
     return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
 
 
-_num = partial(fields.number, error=InputError)
-_nums = partial(fields.numbers, error=InputError)
-_str = partial(fields.string, error=InputError)
-_keys = partial(fields.check_keys, error=InputError)
-
-
 def _read_hole(k: int, data: Any, scale: float) -> Hole:
     where = f"holes[{k}]"
     if isinstance(data, dict) and isinstance(data.get("name"), str):
         where = f"holes[{k}] ({data['name']!r})"
-    _keys(where, data, _HOLE_KEYS, ("position",))
-    name = _str(f"{where}.name", data.get("name", f"H{k + 1:02d}"))
-    kind = _str(f"{where}.kind", data.get("kind", ""))
-    position = _nums(f"{where}.position", data["position"], 3)
+    check_keys(where, data, _HOLE_KEYS, ("position",))
+    name = field_string(f"{where}.name", data.get("name", f"H{k + 1:02d}"))
+    kind = field_string(f"{where}.kind", data.get("kind", ""))
+    position = field_numbers(f"{where}.position", data["position"], 3)
     given = [key for key in ("direction", "lookout", "quaternion") if key in data]
     if len(given) != 1:
         raise InputError(
@@ -282,52 +287,45 @@ def _read_hole(k: int, data: Any, scale: float) -> Hole:
     if "quaternion" in data:
         if "roll" in data:
             raise InputError(f"{where}: roll is implied by the quaternion; give one of them")
-        w, x, y, z = as_quaternion(f"{where}.quaternion", _nums(f"{where}.quaternion",
-                                                                 data["quaternion"], 4))
-        rotation = pin.Quaternion(w, x, y, z).toRotationMatrix()
+        rotation = quaternion_to_matrix(field_quaternion(f"{where}.quaternion", data["quaternion"]))
         direction = rotation[:, 2]
     elif "lookout" in data:
-        yaw, pitch = _nums(f"{where}.lookout", data["lookout"], 2) * scale
+        yaw, pitch = field_numbers(f"{where}.lookout", data["lookout"], 2) * scale
         direction = lookout_direction(yaw, pitch)
     else:
-        direction = _nums(f"{where}.direction", data["direction"], 3)
+        direction = field_numbers(f"{where}.direction", data["direction"], 3)
         if np.linalg.norm(direction) < 1e-12:
             raise InputError(f"{where}.direction: must be a non-zero vector")
     if "roll" in data:
-        rotation = hole_rotation(direction, _num(f"{where}.roll", data["roll"]) * scale)
+        rotation = hole_rotation(direction, field_number(f"{where}.roll", data["roll"]) * scale)
     return Hole(name, position, direction, rotation, kind)
 
 
 def _parse(data: dict[str, Any], default_name: str) -> DrillPattern:
-    _keys("top level", data, _TOP_KEYS, ("holes",))
-    unit = _str("angle_unit", data.get("angle_unit", "rad"))
-    if unit not in ("rad", "deg"):
-        raise InputError(f"angle_unit: must be 'rad' or 'deg', got {unit!r}")
-    scale = math.pi / 180.0 if unit == "deg" else 1.0
-    name = _str("name", data.get("name", default_name))
-    description = _str("description", data.get("description", ""))
-    orientation = _str("orientation", data.get("orientation", "direction"))
-    if orientation not in ORIENTATIONS:
+    check_keys("top level", data, _TOP_KEYS, ("holes",))
+    scale = angle_unit_scale(data)
+    name = field_string("name", data.get("name", default_name))
+    description = field_string("description", data.get("description", ""))
+    orientation = field_string("orientation", data.get("orientation", "direction"))
+    if not is_orientation(orientation):
         raise InputError(f"orientation: must be one of {ORIENTATIONS}, got {orientation!r}")
     profile = None
     if "face" in data:
-        _keys("face", data["face"], _FACE_KEYS)
+        check_keys("face", data["face"], _FACE_KEYS)
         if "profile" in data["face"]:
             rows = data["face"]["profile"]
             if not isinstance(rows, list) or len(rows) < 2:
                 raise InputError("face.profile: expected a list of at least two [y, z] points")
-            profile = np.array([_nums(f"face.profile[{i}]", r, 2) for i, r in enumerate(rows)])
+            profile = np.array(
+                [field_numbers(f"face.profile[{i}]", r, 2) for i, r in enumerate(rows)]
+            )
     rows = data["holes"]
     if not isinstance(rows, list) or not rows:
         raise InputError("holes: expected at least one [[holes]] table")
     holes = tuple(_read_hole(k, row, scale) for k, row in enumerate(rows))
     if orientation == "full":
-        holes = tuple(
-            h if h.rotation is not None
-            else Hole(h.name, h.position, h.direction, hole_rotation(h.direction), h.kind)
-            for h in holes
-        )
-    return DrillPattern(name, holes, orientation, description, profile)  # type: ignore[arg-type]
+        holes = _with_rotations(holes)
+    return DrillPattern(name, holes, orientation, description, profile)
 
 
 def load_pattern(spec: str | Path) -> DrillPattern:
@@ -348,31 +346,11 @@ def load_pattern(spec: str | Path) -> DrillPattern:
                 f"(shipped: {', '.join(pattern_names()) or 'none'})"
             )
         path = shipped
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"pattern file {str(path)!r} does not exist") from None
-    except OSError as exc:
-        raise InputError(f"pattern file {str(path)!r} cannot be read: {exc}") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"pattern file {str(path)!r}: not valid TOML: {exc}") from None
+    data = read_toml(path, "pattern file")
     try:
         return _parse(data, path.stem)
-    except InputError as exc:
+    except InputError as exc:  # a problem in the file's contents: name the file
         raise InputError(f"pattern file {str(path)!r}: {exc}") from None
-
-
-def _f(x: float) -> str:
-    return repr(float(x))
-
-
-def _vec(v: Iterable[float], digits: int | None = None) -> str:
-    vals = [float(x) for x in v]
-    if digits is not None:
-        vals = [round(x, digits) + 0.0 for x in vals]
-    return "[" + ", ".join(_f(x) for x in vals) + "]"
 
 
 def write_pattern(
@@ -394,38 +372,28 @@ def write_pattern(
     """
     if not isinstance(pattern, DrillPattern):
         raise InputError(f"write_pattern expects a DrillPattern, got {type(pattern).__name__}")
-    lines = [f"# {line}".rstrip() for line in header.splitlines()]
-    if lines:
-        lines.append("")
-    lines += [
-        f"name = {json.dumps(pattern.name, ensure_ascii=False)}",
-        f"description = {json.dumps(pattern.description, ensure_ascii=False)}",
-    ]
+    lines = toml_preamble(header, pattern.name, pattern.description)
     if lookout:
         lines.append('angle_unit = "deg"')
     lines += [f'orientation = "{pattern.orientation}"', ""]
     if pattern.profile is not None:
-        pts = ", ".join(_vec(p, 4 if digits is None else digits) for p in pattern.profile)
+        pts = ", ".join(toml_list(p, 4 if digits is None else digits) for p in pattern.profile)
         lines += ["[face]", f"profile = [{pts}]", ""]
     for h in pattern.holes:
-        lines += ["[[holes]]", f"name = {json.dumps(h.name)}", f"kind = {json.dumps(h.kind)}",
-                  f"position = {_vec(h.position, digits)}"]
+        lines += ["[[holes]]", f"name = {toml_string(h.name)}", f"kind = {toml_string(h.kind)}",
+                  f"position = {toml_list(h.position, digits)}"]
         if h.rotation is not None:
-            x, y, z, w = pin.Quaternion(np.array(h.rotation)).coeffs()
-            lines.append(f"quaternion = {_vec([w, x, y, z])}")
+            lines.append(f"quaternion = {toml_list(matrix_to_quaternion(h.rotation))}")
         elif lookout:
             d = h.direction
             if d[0] <= 0.0:
                 raise InputError(f"hole {h.name!r}: look-out angles need a forward direction")
             angles = np.degrees([math.atan2(d[1], d[0]), math.atan2(d[2], d[0])])
-            lines.append(f"lookout = {_vec(angles, digits)}")
+            lines.append(f"lookout = {toml_list(angles, digits)}")
         else:
-            lines.append(f"direction = {_vec(h.direction)}")
+            lines.append(f"direction = {toml_list(h.direction)}")
         lines.append("")
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines), encoding="utf-8")
-    return out
+    return write_text(path, "\n".join(lines))
 
 
 # ----------------------------------------------------------------------------
@@ -481,7 +449,8 @@ def tunnel_pattern(
 
     def add(kind: str, prefix: str, y: float, z: float, direction: np.ndarray) -> None:
         count = sum(1 for h in holes if h.kind == kind) + 1
-        holes.append(Hole(f"{prefix}{count:02d}", [face_x, y, z], direction, None, kind))
+        holes.append(Hole(f"{prefix}{count:02d}", np.array([face_x, y, z]), direction, None,
+                          kind))
 
     axis = np.array([1.0, 0.0, 0.0])
     # cut

@@ -177,7 +177,8 @@ class Robot:
         finite = np.isfinite(mid)
         on_limit = (q <= self.lower) | (q >= self.upper)
         q = np.where(finite & on_limit, mid, q)
-        return np.clip(q, self.lower, self.upper)
+        clipped: np.ndarray = np.clip(q, self.lower, self.upper)
+        return clipped
 
     def check_configuration(self, q: Any, name: str = "q") -> np.ndarray:
         """``q`` as a finite (nq,) float64 array, or InputError.
@@ -233,7 +234,7 @@ class Robot:
         """(6, nv) world-aligned Jacobian of ``frame``: rows [linear; angular]."""
         fid = self.frame_id(frame)
         self._ensure(q)
-        J = pin.getFrameJacobian(self.model, self.data, fid, _LWA)
+        J: np.ndarray = pin.getFrameJacobian(self.model, self.data, fid, _LWA)
         return J if J.ndim == 2 else J.reshape(6, self.nv)  # pinocchio gives (6,) when nv == 1
 
     def joint_placements(self, q: Any = None) -> Any:
@@ -277,28 +278,35 @@ class Robot:
         J = self.data.J  # (6, nv), spatial velocity at the world origin, world axes
         k = points.shape[0]
         S = (points @ _SKEW).reshape(3 * k, 3)  # S(p_i) stacked (3k, 3), S(p) w = p x w
-        out = (S @ J[3:]).reshape(k, 3, self.nv)  # S(p_i) J_w, one matrix product
+        out: np.ndarray = (S @ J[3:]).reshape(k, 3, self.nv)  # S(p_i) J_w, one matrix product
         np.subtract(J[:3], out, out=out)  # (k, 3, nv)
         out *= self._support[joint_ids][:, None, :]
         return out
 
     def point_jacobian(self, q: Any, joint_id: int, point: Any) -> np.ndarray:
         """(3, nv) linear Jacobian of one point fixed on the body of ``joint_id``."""
-        return self.point_jacobians(q, [joint_id], as_vector("point", point, 3))[0]
+        J: np.ndarray = self.point_jacobians(q, [joint_id], as_vector("point", point, 3))[0]
+        return J
 
     def integrate(self, q: np.ndarray, qdot: np.ndarray, dt: float) -> np.ndarray:
         """q ⊕ q̇·dt on the configuration manifold (revolute and prismatic alike)."""
-        return pin.integrate(self.model, q, qdot * dt)
+        q_next: np.ndarray = pin.integrate(self.model, q, qdot * dt)
+        return q_next
 
     def difference(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
         """Tangent vector from q0 to q1 (nv,)."""
-        return pin.difference(self.model, q0, q1)
+        v: np.ndarray = pin.difference(self.model, q0, q1)
+        return v
 
     def __repr__(self) -> str:
         return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, ee_frame={self.ee_frame!r})"
 
 
 # ---------------------------------------------------------------------- loading
+# What pinocchio's C++ parsers raise through boost.python: std::invalid_argument as
+# ValueError (an invalid URDF model, a mesh not found), other std::exceptions as RuntimeError.
+_PINOCCHIO_ERRORS = (ValueError, RuntimeError)
+
 _PANDA_READY = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
 _UR5_READY = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 
@@ -323,13 +331,13 @@ def load_urdf(
     dirs = [str(d) for d in (package_dirs or [])]
     try:
         model = pin.buildModelFromUrdf(str(path))
-    except Exception as exc:  # pinocchio raises RuntimeError/ValueError on bad XML
+    except _PINOCCHIO_ERRORS as exc:  # not a valid URDF model
         raise RobotError(f"URDF file {str(path)!r} could not be parsed: {exc}") from None
     geoms: list[pin.GeometryModel | None] = []
     for kind in (pin.GeometryType.COLLISION, pin.GeometryType.VISUAL):
         try:
             geoms.append(pin.buildGeomFromUrdf(model, str(path), kind, package_dirs=dirs))
-        except Exception:  # missing meshes: kinematics still usable
+        except _PINOCCHIO_ERRORS:  # missing meshes: kinematics still usable
             geoms.append(None)
     collision, visual = geoms
     if collision is not None:
@@ -377,8 +385,8 @@ def _check_collision_elements(path: Path, model: pin.Model, collision: pin.Geome
         raise RobotError(f"URDF file {str(path)!r} could not be parsed: {exc}") from None
     have: dict[str, int] = {}
     for go in collision.geometryObjects:
-        link = str(model.frames[go.parentFrame].name)
-        have[link] = have.get(link, 0) + 1
+        parent = str(model.frames[go.parentFrame].name)
+        have[parent] = have.get(parent, 0) + 1
     for link in root.iter("link"):
         name = link.get("name", "")
         want = len(link.findall("collision"))

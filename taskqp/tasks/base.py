@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from taskqp import laws
 from taskqp.stack import StackItem
 from taskqp.terms import Constraint, Objective, Sense, Term
 from taskqp.validation import as_float, as_optional_float
@@ -42,21 +43,10 @@ from taskqp.validation import as_float, as_optional_float
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
 
-__all__ = ["Task", "bound_floats"]
+__all__ = ["Task"]
 
 #: One row group of a task's velocity: rows [start, stop), gain (1/s), bound (task units/s).
 Group = tuple[int, int, float, float | None]
-
-
-def bound_floats(v: list[float], v_max: float | None) -> list[float]:
-    """Eqs. 3.12/3.13 on plain floats: ``v · v_max / max|vᵢ|`` when ``max|vᵢ| > v_max``."""
-    if v_max is None or not v:
-        return v
-    peak = max(abs(c) for c in v)
-    if peak > v_max:
-        s = v_max / peak
-        return [c * s for c in v]
-    return v
 
 
 class Task(StackItem):
@@ -134,7 +124,7 @@ class Task(StackItem):
             v = [k * c for c in vals[start:stop]]
             if ffl is not None:
                 v = [a + b for a, b in zip(v, ffl[start:stop], strict=True)]
-            out += bound_floats(v, vmax)
+            out += laws.bound_floats(v, vmax)
         return np.array(out)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:

@@ -126,7 +126,7 @@ class PoseTask(Task):
         xd, yd, zd = self.position.tolist()
         e = [xd - x, yd - y, zd - z]
         if self.quaternion is not None:
-            e += laws._quaternion_error_floats(quat.tolist(), self.quaternion.tolist())
+            e += laws.quaternion_error_floats(quat.tolist(), self.quaternion.tolist())
         return np.array(e)
 
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
@@ -142,7 +142,7 @@ class PoseTask(Task):
         """ẋ of Eq. 3.11 with the bounds of 3.12/3.13, world frame, at pose (p, quat)."""
         e = [float(a - b) for a, b in zip(self.position, p, strict=True)]
         if self.quaternion is not None:
-            e += laws._quaternion_error_floats(list(map(float, quat)), self.quaternion.tolist())
+            e += laws.quaternion_error_floats(list(map(float, quat)), self.quaternion.tolist())
         return self.velocity(np.array(e))
 
     # ------------------------------------------------------------- reporting
