@@ -15,6 +15,11 @@ output guard scales a command that would be (direction kept; with JointLimits in
 the stack it never has to) and reports ``"ok:saturated"`` with the scale in
 ``last_result.info["velocity_guard"]``. Items added to ``ctrl.tasks`` between
 cycles are bound at the next cycle.
+
+Threading: a Controller is for one thread. Several controllers may share one
+Robot in several threads: each holds ``robot.lock`` while it evaluates a cycle's
+kinematics and tasks (the robot's pinocchio ``data`` is one buffer); other code
+reading ``robot.data`` concurrently must hold it too.
 """
 
 from __future__ import annotations
@@ -137,11 +142,13 @@ class Controller:
         if len(tasks) != len(self._bound) or any(
                 id(a) != b for a, b in zip(tasks, self._bound, strict=True)):
             self._bind_new()
-        self.robot.update(q)
         out: list[Term] = []
         dt = self.dt
-        for task in tasks:
-            out.extend(task.terms(self.robot, q, t, dt))
+        robot = self.robot
+        with robot.lock:  # kinematics and tasks share robot.data (threading: module docstring)
+            robot.update(q)
+            for task in tasks:
+                out.extend(task.terms(robot, q, t, dt))
         return out
 
     def step(self, q: Any, t: float = 0.0) -> np.ndarray:

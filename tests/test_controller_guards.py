@@ -62,3 +62,33 @@ def test_output_guard_keeps_every_joint_under_its_velocity_limit(panda, solver: 
         raw = ReferenceSolver(panda.nv, ctrl.damping).solve(ctrl.last_terms).qdot
         np.testing.assert_allclose(qdot, raw * scale, rtol=1e-12, atol=0)
         assert np.isclose(np.max(np.abs(raw) / vmax) * scale, 1.0)
+
+
+def test_controllers_sharing_a_robot_in_threads_get_the_single_threaded_answers() -> None:
+    """Issue 12 item 2: two controllers, one Robot, two threads: no raced kinematics."""
+    import sys
+    import threading
+
+    robot = taskqp.load_robot("panda")
+    rng = np.random.default_rng(3)
+    qs = [robot.neutral() + 0.3 * rng.standard_normal(robot.nq) for _ in range(2)]
+    ctrls = [taskqp.Controller(robot, _stack(robot, q)) for q in qs]
+    expected = [c.step(q) for c, q in zip(ctrls, qs, strict=True)]
+    wrong = [0, 0]
+
+    def run(i: int) -> None:
+        for _ in range(300):
+            if not np.array_equal(ctrls[i].step(qs[i]), expected[i]):
+                wrong[i] += 1
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    try:
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert wrong == [0, 0]

@@ -45,3 +45,21 @@ def test_margin_wider_than_half_a_range_is_refused(panda) -> None:
     with pytest.raises(taskqp.InputError, match="margin"):
         taskqp.JointLimits(margin=2.0).bind(panda)
     taskqp.JointLimits(margin=0.05).bind(panda)
+
+
+def test_missing_velocity_limits_get_the_documented_default(tmp_path, caplog) -> None:
+    """Issue 12 item 3: URDF velocity="0" left a joint unbounded (7.89e5 rad/s commanded)."""
+    from taskqp.model.robot import DEFAULT_VELOCITY
+
+    path = tmp_path / "zero.urdf"
+    path.write_text(URDF.replace('velocity="2.0"', 'velocity="0"'))
+    with caplog.at_level("WARNING"):
+        r = taskqp.load_robot(str(path))
+    assert r.velocity_limit.tolist() == [1.0, DEFAULT_VELOCITY]
+    assert "elbow" in caplog.text
+    q = r.neutral()
+    p, _ = r.frame_pose(q, r.ee_frame)
+    for solver in ("reference", "qp"):  # no JointLimits: the controller's guard alone
+        qd = taskqp.Controller(r, [taskqp.PoseTask(None, p + np.array([0, 0, 3.0]), kv=1e4)],
+                               solver=solver).step(q)
+        assert np.all(np.abs(qd) <= r.velocity_limit * (1 + 1e-12))

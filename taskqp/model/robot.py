@@ -15,9 +15,11 @@ angular velocity in rad/s, both in world axes.
 from __future__ import annotations
 
 import importlib.resources
+import logging
 import math
 import site
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,15 @@ import pinocchio as pin
 
 from taskqp.errors import FrameError, InputError, RobotError
 from taskqp.validation import MAX_EXTENT, as_array, as_vector
+
+log = logging.getLogger(__name__)
+
+#: Velocity limit given to a revolute/continuous joint whose description has none (rad/s).
+DEFAULT_VELOCITY = 1.0
+#: ... and to a prismatic joint (m/s).
+DEFAULT_PRISMATIC_VELOCITY = 0.5
+#: Largest velocity limit taken from a description (rad/s or m/s); larger ones are "none".
+MAX_VELOCITY = 1000.0
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
@@ -94,6 +105,8 @@ class Robot:
         self.capsules = list(capsules or [])
         self.nq = int(model.nq)
         self.nv = int(model.nv)
+        if self.nv == 0:
+            raise RobotError(f"{name}: the model has no joints (nv = 0): nothing to control")
         self._check_placements(model, name)
         names: list[str] = []
         for jid in range(1, model.njoints):
@@ -103,7 +116,6 @@ class Robot:
         self.joint_names = names
         self.lower = np.array(model.lowerPositionLimit, dtype=float)
         self.upper = np.array(model.upperPositionLimit, dtype=float)
-        self.velocity_limit = np.array(model.velocityLimit, dtype=float)
         if np.any(self.lower > self.upper):
             raise RobotError(f"{name}: a lower joint limit is above its upper limit")
         # Joints whose type allows motion along a straight line (prismatic, m).
@@ -113,6 +125,10 @@ class Robot:
             if "JointModelP" in short:
                 j0 = model.joints[jid].idx_v
                 self.prismatic[j0 : j0 + model.joints[jid].nv] = True
+        self.velocity_limit = self._velocity_limits(model, name)
+        #: held by a Controller while it evaluates a cycle (kinematics and tasks read and
+        #: write ``data``): controllers sharing this robot in several threads take turns
+        self.lock = threading.Lock()
         self._frame_ids: dict[str, int] = {}
         self.ee_frame = ee_frame
         self.frame_id(ee_frame)  # validates
@@ -127,6 +143,25 @@ class Robot:
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q = np.full(self.nq, np.nan)
         self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
+
+    def _velocity_limits(self, model: pin.Model, name: str) -> np.ndarray:
+        """The model's joint velocity limits (nv,), every one finite and > 0.
+
+        A description that leaves a limit out, or gives 0, a negative, NaN or
+        infinite value (URDF ``velocity="0"`` is common for "unspecified"), gets
+        :data:`DEFAULT_VELOCITY` (rad/s) or :data:`DEFAULT_PRISMATIC_VELOCITY`
+        (m/s) for that joint, with a warning naming it: no joint is ever unbounded.
+        """
+        v = np.array(model.velocityLimit, dtype=float)
+        bad = ~(np.isfinite(v) & (v > 0.0) & (v <= MAX_VELOCITY))
+        if bad.any():
+            v[bad] = np.where(self.prismatic[bad], DEFAULT_PRISMATIC_VELOCITY, DEFAULT_VELOCITY)
+            joints = sorted(dict.fromkeys(self.joint_names[i] for i in np.flatnonzero(bad)))
+            log.warning("%s: joint(s) %s have no usable velocity limit; using %g rad/s "
+                        "(%g m/s prismatic): set robot.velocity_limit for the real ones", name,
+                        ", ".join(joints[:8]) + (" ..." if len(joints) > 8 else ""),
+                        DEFAULT_VELOCITY, DEFAULT_PRISMATIC_VELOCITY)
+        return v
 
     @staticmethod
     def _check_placements(model: pin.Model, name: str) -> None:
