@@ -1,4 +1,4 @@
-"""taskqp.viz.viewer: a real meshcat server, checked in a real headless Chromium.
+"""taskqp.viz: a real meshcat server, checked in a real headless Chromium.
 
 The browser tests screenshot the live page (served by the meshcat server
 the Viewer starts) and the recorded HTML file (file:// URL), and check
@@ -25,7 +25,8 @@ import pinocchio as pin
 import pytest
 
 import taskqp
-from taskqp.viz import viewer as viz
+from taskqp import viz
+from taskqp.errors import VizError
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANAR_LINE = ROOT / "tasks" / "planar_line.py"
@@ -47,12 +48,12 @@ def _png(path: Path) -> np.ndarray:
         return np.asarray(img.convert("RGB"), dtype=int)
 
 
-def _is_blue(px: np.ndarray) -> np.ndarray:  # the robot (viz.ROBOT_COLOR, shaded)
+def _is_blue(px: np.ndarray) -> np.ndarray:  # the robot (viz.style.ROBOT_COLOR, shaded)
     r, g, b = px[..., 0], px[..., 1], px[..., 2]
     return (b > r + 45) & (b > g + 15)
 
 
-def _is_red(px: np.ndarray) -> np.ndarray:  # obstacles (viz.OBSTACLE_COLOR)
+def _is_red(px: np.ndarray) -> np.ndarray:  # obstacles (viz.style.OBSTACLE_COLOR)
     r, g, b = px[..., 0], px[..., 1], px[..., 2]
     return (r > g + 60) & (r > b + 60)
 
@@ -330,7 +331,7 @@ def test_attach_to_a_running_server_and_leave_it_running():
         assert _alive(owner.server_pid)
     finally:
         owner.finish()
-    with pytest.raises(viz.VizError, match="no meshcat server answered"):
+    with pytest.raises(VizError, match="no meshcat server answered"):
         viz.Viewer(zmq_url="tcp://127.0.0.1:5", announce=None, connect_timeout=0.5)
 
 

@@ -71,6 +71,8 @@ class Task(StackItem):
 
     #: class default of ``goal``: does reaching the run's goal mean driving this error to zero?
     has_goal = False
+    #: the robot frame the task moves, if it is a frame task (viewers trace its path)
+    frame: str | None = None
 
     def __init__(
         self,

@@ -168,4 +168,4 @@ class PoseTask(Task):
             err.get("orientation_error", 0.0) <= orientation_tolerance)
 
     def markers(self) -> list[Marker]:
-        return [Marker(MarkerKind.FRAME, self.position, self.quaternion, label=self.name)]
+        return [Marker(MarkerKind.FRAME, self.position, self.quaternion)]
