@@ -36,7 +36,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -47,8 +46,13 @@ import numpy as np
 from taskqp.controller import Controller
 from taskqp.errors import InputError, TaskqpError
 from taskqp.eval import bench_qp
+from taskqp.eval.machine import cpu_affinity, machine_description, pin_to_cores
+from taskqp.eval.peer_common import PeerController
+from taskqp.eval.plots import save_png
+from taskqp.jsonable import jsonable
 from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot, load_robot
+from taskqp.stack import StackItem
 from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
@@ -67,8 +71,8 @@ def _stats(us: np.ndarray) -> dict[str, float]:
             "mean_us": float(np.mean(us))}
 
 
-def _loop(ctrl: Any, q0: np.ndarray, cycles: int, warmup: int, dt: float,
-          before: Callable[[int, float], None] | None = None) -> dict[str, Any]:
+def _loop(ctrl: Controller | PeerController, q0: np.ndarray, cycles: int, warmup: int,
+          dt: float, before: Callable[[int, float], None] | None = None) -> dict[str, Any]:
     """Closed loop; times ``ctrl.step`` (or the peer's own ``last_cycle_us``)."""
     robot = ctrl.robot
     q = q0.copy()
@@ -82,7 +86,8 @@ def _loop(ctrl: Any, q0: np.ndarray, cycles: int, warmup: int, dt: float,
         t0 = perf()
         qdot = ctrl.step(q, t)
         el = (perf() - t0) * 1e6
-        times[k] = getattr(ctrl, "last_cycle_us", None) or el
+        own = ctrl.last_cycle_us if isinstance(ctrl, PeerController) else None
+        times[k] = own or el
         st = ctrl.last_status
         statuses[st] = statuses.get(st, 0) + 1
         q = robot.integrate(q, qdot, dt)
@@ -110,7 +115,8 @@ def bench_panda(cycles: int = 3000, warmup: int = 200, core: int | None = None,
 
 
 # -------------------------------------------------------------------- dof
-def _planar_setup(n: int, dt: float) -> tuple[Robot, list[Task], np.ndarray, Callable[..., Any]]:
+def _planar_setup(n: int, dt: float
+                  ) -> tuple[Robot, list[StackItem], np.ndarray, Callable[..., Any]]:
     robot = load_robot(f"planar:{n}")
     k = np.arange(n)
     q0 = 0.9 * np.pi / n * np.cos(0.7 * k) + 0.1  # a bent arm, away from the straight singularity
@@ -118,7 +124,7 @@ def _planar_setup(n: int, dt: float) -> tuple[Robot, list[Task], np.ndarray, Cal
     p0, _ = robot.frame_pose(q0, robot.ee_frame)
     pose = PoseTask(robot.ee_frame, p0, kv=10.0, name="tool")
     posture = PostureTask(q0.copy(), gain=1.0, priority=1)
-    tasks: list[Task] = [pose, posture, JointLimits()]
+    tasks: list[StackItem] = [pose, posture, JointLimits()]
 
     def move(_k: int, t: float) -> None:
         w = 2 * np.pi * 0.5
@@ -127,7 +133,8 @@ def _planar_setup(n: int, dt: float) -> tuple[Robot, list[Task], np.ndarray, Cal
     return robot, tasks, q0, move
 
 
-def _controllers(kind: str, robot: Robot, tasks: list[Task], dt: float) -> Any:
+def _controllers(kind: str, robot: Robot, tasks: list[StackItem], dt: float
+                 ) -> Controller | PeerController:
     from taskqp.eval.peers import MinkController, PinkController
 
     if kind in ("reference", "qp"):
@@ -204,12 +211,14 @@ class SyntheticAvoidance(Task):
         return out
 
 
-def _panda_setup(dt: float) -> tuple[Robot, PoseTask, list[Task], np.ndarray, Callable[..., Any]]:
+def _panda_setup(dt: float
+                 ) -> tuple[Robot, PoseTask, list[StackItem], np.ndarray, Callable[..., Any]]:
     robot = load_robot("panda")
     q0 = robot.neutral()
     p0, quat0 = robot.frame_pose(q0, "panda_hand")
     pose = PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0)
-    tasks: list[Task] = [pose, PostureTask(q0.copy(), gain=1.0, priority=1), JointLimits()]
+    tasks: list[StackItem] = [pose, PostureTask(q0.copy(), gain=1.0, priority=1),
+                              JointLimits()]
 
     def move(_k: int, t: float) -> None:
         w = 2 * np.pi * 0.5
@@ -288,7 +297,8 @@ def bench_cloud(sizes: Sequence[int] = CLOUDS, cycles: int = 200, warmup: int = 
                 if kind.startswith("pink"):
                     from taskqp.eval.peers import PinkController
 
-                    ctrl: Any = PinkController(robot, tasks, dt=dt, damping=0.01)
+                    ctrl: Controller | PeerController = PinkController(robot, tasks, dt=dt,
+                                                                       damping=0.01)
                 else:
                     ctrl = Controller(robot, tasks, solver="qp", damping=0.01, dt=dt)
                 row["setup_ms"] = (time.perf_counter() - t_build) * 1e3
@@ -349,10 +359,8 @@ def plot_bench(report: dict[str, Any], path: str | Path, dpi: int = 90) -> Path:
         ax.grid(alpha=0.3, which="both")
         ax.tick_params(labelsize=7)
     fig.tight_layout()
-    from taskqp.eval.compare import _save
-
     path = Path(path)
-    _save(fig, path, dpi)
+    save_png(fig, path, dpi)
     return path
 
 
@@ -408,13 +416,10 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     for part in parts:
         if part not in PARTS:
             p.error(f"--only: unknown part {part!r} (choose from {', '.join(PARTS)})")
-    from taskqp.eval.compare import machine_description
-    from taskqp.jsonable import jsonable
-
-    saved = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    saved = cpu_affinity()
     core = args.core if args.core is not None else (saved[-1] if saved else None)
     if core is not None and saved is not None:
-        os.sched_setaffinity(0, {core})
+        pin_to_cores({core})
     quick = args.quick
     sc = 60 if quick else args.scaling_cycles
     warm = 10 if quick else 50
@@ -437,7 +442,7 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
             report["cloud"] = bench_cloud((1000,) if quick else CLOUDS, max(30, sc // 2), warm)
     finally:
         if saved is not None:
-            os.sched_setaffinity(0, set(saved))
+            pin_to_cores(set(saved))
     report["wall_s"] = time.perf_counter() - t0
     report = jsonable(report)
     if args.out:

@@ -36,6 +36,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -53,6 +54,8 @@ import taskqp
 from taskqp.controller import Controller
 from taskqp.limits import JointLimits
 from taskqp.model.robot import Robot
+from taskqp.solvers.qp import QPSolver
+from taskqp.stack import StackItem
 from taskqp.tasks import PoseTask, PostureTask, Task
 from taskqp.terms import Constraint, Term
 
@@ -145,7 +148,7 @@ def bench_taskqp(
     q = robot.neutral()
     p0, quat0 = robot.frame_pose(q, "panda_hand")
     pose = PoseTask("panda_hand", p0, quat0, kv=KV, kw=KV)
-    tasks: list[Task] = [
+    tasks: list[StackItem] = [
         pose,
         PostureTask(q.copy(), gain=1.0, weight=POSTURE_WEIGHT),
         JointLimits(),
@@ -195,7 +198,7 @@ def bench_taskqp(
         "solve": solve,
         "err": err,
         "statuses": statuses,
-        "rebuilds": ctrl.solver.rebuilds,
+        "rebuilds": ctrl.solver.rebuilds if isinstance(ctrl.solver, QPSolver) else None,
     }
     if obs is not None:
         out["min_clearance"] = obs.min_clearance
@@ -369,10 +372,12 @@ def main(argv: list[str] | None = None) -> int:
             )
     if "pink" in which:
         for s in ("daqp", "proxqp"):
-            runs.append((f"pink/{s}", lambda s=s: bench_pink(robot, args.cycles, args.dt, s)))
+            run = functools.partial(bench_pink, robot, args.cycles, args.dt, s)
+            runs.append((f"pink/{s}", run))
     if "mink" in which:
         for s in ("daqp", "proxqp"):
-            runs.append((f"mink/{s}", lambda s=s: bench_mink(robot, args.cycles, args.dt, s)))
+            run = functools.partial(bench_mink, robot, args.cycles, args.dt, s)
+            runs.append((f"mink/{s}", run))
 
     rows = []
     for name, fn in runs:

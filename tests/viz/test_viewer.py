@@ -28,7 +28,7 @@ import taskqp
 from taskqp import viz
 from taskqp.errors import VizError
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PLANAR_LINE = ROOT / "tasks" / "planar_line.py"
 W, H = 800, 600
 

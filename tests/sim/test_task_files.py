@@ -12,7 +12,7 @@ import pytest
 import taskqp
 from taskqp.cli.main import main
 
-TASKS = sorted((Path(__file__).resolve().parent.parent / "tasks").glob("*.py"))
+TASKS = sorted((Path(__file__).resolve().parents[2] / "tasks").glob("*.py"))
 SOLVERS = ["reference", "qp"]
 
 

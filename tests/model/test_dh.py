@@ -26,7 +26,7 @@ from taskqp.model.dh import (
     planar_table,
 )
 
-ROBOTS = Path(__file__).resolve().parents[1] / "robots"
+ROBOTS = Path(__file__).resolve().parents[2] / "robots"
 DRILL_BOOM = ROBOTS / "drill_boom.toml"
 
 # ----------------------------------------------------------------------------

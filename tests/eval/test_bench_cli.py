@@ -1,0 +1,37 @@
+"""``taskqp bench`` and the QP benchmark script it runs (taskqp.eval.bench, bench_qp)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from taskqp.cli.main import main
+
+
+def test_bench_json_has_machine_and_scaling(capsys: pytest.CaptureFixture[str],
+                                            tmp_path: Path) -> None:
+    from taskqp.eval.bench import bench_main
+
+    assert bench_main(["--quick", "--only", "dof,points", "--json", "--out",
+                       str(tmp_path)]) == 0
+    data = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert data["machine"]["cpu"] and data["machine"]["versions"]["numpy"]
+    assert {r["dof"] for r in data["dof"]} == {3, 10}
+    assert all(math.isfinite(r["median_us"]) for r in data["points"])
+    assert (tmp_path / "bench.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "bench.json").read_text())["dof"]
+
+
+def test_bench_help_and_the_qp_script_entry_point(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["bench", "--help"])
+    assert stop.value.code == 0
+    assert "--only" in capsys.readouterr().out
+    out = subprocess.run([sys.executable, "-m", "taskqp.eval.bench_qp", "--help"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "--real-avoidance" in out
