@@ -50,10 +50,9 @@ from typing import Any
 
 import numpy as np
 
-import taskqp
 from taskqp.controller import Controller
 from taskqp.limits import JointLimits
-from taskqp.model.robot import Robot
+from taskqp.model.robot import Robot, load_robot
 from taskqp.solvers.qp import QPSolver
 from taskqp.stack import StackItem
 from taskqp.tasks import PoseTask, PostureTask, Task
@@ -348,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     cores = sorted(os.sched_getaffinity(0))
     core = cores[-1] if args.core is None else args.core
     os.sched_setaffinity(0, {core})
-    robot = taskqp.load_robot("panda")
+    robot = load_robot("panda")
     which = {s.strip() for s in args.only.split(",")}
 
     if args.profile:
