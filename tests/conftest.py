@@ -14,6 +14,13 @@ settings.register_profile("taskqp", derandomize=True, deadline=None)
 settings.load_profile("taskqp")
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Headless-browser tests are slow tests too (``pytest -m "not slow"`` skips both)."""
+    for item in items:
+        if item.get_closest_marker("browser") is not None:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def panda() -> taskqp.Robot:
     return taskqp.load_robot("panda")

@@ -273,6 +273,7 @@ def _closed_loop(err, R0: Rotation, qd: np.ndarray, kw=2.0, dt=0.01, steps=1500)
     return (from_wxyz(qd) * R.inv()).magnitude()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("goal_angle_deg", [120.0, 170.0])
 def test_closed_loop_converges_and_flipped_sign_does_not(goal_angle_deg):
     rng = np.random.default_rng(int(goal_angle_deg))

@@ -168,6 +168,7 @@ def _interior_singular_configuration(robot: taskqp.Robot) -> np.ndarray:
     return np.clip(res.x, lo, hi)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["reference", "qp"])
 @pytest.mark.parametrize("spec", ["panda", "ur5"])
 def test_path_through_a_singular_configuration(spec: str, solver: str) -> None:

@@ -139,6 +139,7 @@ def test_stock_boom_cannot_reach_far_pattern(far_design: design.DesignResult) ->
         assert not ik_reaches(robot, hole, starts, tol=1e-3), hole.name
 
 
+@pytest.mark.slow
 def test_optimised_boom_reaches_every_hole(far_design: design.DesignResult,
                                            tmp_path: Path) -> None:
     res = far_design
@@ -503,6 +504,7 @@ def test_other_bad_input() -> None:
 # ----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_design_main_writes_files_and_json(tmp_path: Path, capsys) -> None:
     far = load_pattern("tunnel_5x5_far")
     small = DrillPattern("corners", tuple(h for h in far.holes

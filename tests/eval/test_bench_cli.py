@@ -13,6 +13,7 @@ import pytest
 from taskqp.cli.main import main
 
 
+@pytest.mark.slow
 def test_bench_json_has_machine_and_scaling(capsys: pytest.CaptureFixture[str],
                                             tmp_path: Path) -> None:
     from taskqp.eval.bench import bench_main

@@ -65,6 +65,7 @@ def test_variants_build_and_report_na(tmp_path: Path) -> None:
         make_controller("nonsense", line())
 
 
+@pytest.mark.slow
 @needs_pink
 @needs_mink
 def test_small_sweep_end_to_end(tmp_path: Path) -> None:

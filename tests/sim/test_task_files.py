@@ -12,6 +12,8 @@ import pytest
 import taskqp
 from taskqp.cli.main import main
 
+pytestmark = pytest.mark.slow  # every test here runs whole task files
+
 TASKS = sorted((Path(__file__).resolve().parents[2] / "tasks").glob("*.py"))
 SOLVERS = ["reference", "qp"]
 
