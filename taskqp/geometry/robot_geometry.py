@@ -2,7 +2,8 @@
 
 A :class:`RobotGeometry` is a list of :class:`RobotShape` — one coal geometry
 each, rigidly attached to the body of one pinocchio joint at a fixed
-placement — built from one of three sources:
+placement (:mod:`taskqp.geometry.robot_shapes`) — built from one of three
+sources (:mod:`taskqp.geometry.geometry_sources`):
 
 * ``"urdf"``: the URDF collision elements (``robot.collision_model``, a
   pinocchio GeometryModel). With ``merge_capsules=True`` (default) a
@@ -45,8 +46,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Literal
 
 import coal
@@ -54,154 +54,24 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import FrameError, InputError
+from taskqp.geometry.geometry_sources import SegmentPart, dh_parts, fitted_parts, urdf_parts
+from taskqp.geometry.robot_shapes import (
+    RobotShape,
+    fit_capsule,
+    homogeneous,
+    make_shape,
+    resolve_frame,
+    shape_kind,
+)
 from taskqp.model.robot import Robot
 from taskqp.spatial import quaternion_to_matrix, z_to_direction
-from taskqp.validation import MAX_EXTENT, as_float, as_quaternion, as_vector
+from taskqp.validation import as_float, as_quaternion, as_vector
 
 log = logging.getLogger("taskqp.geometry.robot_geometry")
 
 __all__ = ["RobotGeometry", "RobotShape", "fit_capsule", "shape_kind"]
 
 Source = Literal["auto", "urdf", "dh", "fitted", "none"]
-
-
-def shape_kind(geometry: coal.CollisionGeometry) -> str:
-    """``"capsule"``, ``"sphere"``, ``"cylinder"``, ``"box"``, ``"convex"``,
-    ``"mesh"``, ``"halfspace"`` or ``"other"`` for a coal geometry."""
-    if isinstance(geometry, coal.Capsule):
-        return "capsule"
-    if isinstance(geometry, coal.Sphere):
-        return "sphere"
-    if isinstance(geometry, coal.Cylinder):
-        return "cylinder"
-    if isinstance(geometry, coal.Box):
-        return "box"
-    if isinstance(geometry, coal.ConvexBase):
-        return "convex"
-    if isinstance(geometry, coal.BVHModelBase):
-        return "mesh"
-    if isinstance(geometry, coal.Halfspace):
-        return "halfspace"
-    return "other"
-
-
-@dataclass(eq=False)
-class RobotShape:
-    """One collision shape rigidly attached to a robot body.
-
-    ``placement`` (4, 4) is the pose of the coal geometry's local frame in the
-    frame of pinocchio joint ``joint_id``. For capsules and spheres ``p0``,
-    ``p1`` (3,) are the segment ends in the joint frame and ``radius`` (m)
-    its radius (a sphere has ``p0 == p1``); :mod:`taskqp.geometry.distance` uses them
-    for exact point-cloud queries. ``bound_center`` (joint frame) and
-    ``bound_radius`` (m) describe an enclosing sphere; ``aabb`` the coal
-    geometry's local bounding box (lo, hi).
-    """
-
-    name: str
-    link: str
-    joint_id: int
-    joint_name: str
-    geometry: coal.CollisionGeometry
-    placement: np.ndarray
-    kind: str
-    radius: float = 0.0
-    p0: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    p1: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    bound_center: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    bound_radius: float = 0.0
-    aabb: tuple[np.ndarray, np.ndarray] = field(
-        default_factory=lambda: (np.zeros(3), np.zeros(3)))
-    enabled: bool = True
-
-    @property
-    def segment_like(self) -> bool:
-        """True for capsules and spheres (exact point-cloud path)."""
-        return self.kind in ("capsule", "sphere")
-
-
-def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    M = np.eye(4)
-    M[:3, :3] = R
-    M[:3, 3] = t
-    return M
-
-
-def _local_bounds(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, float, np.ndarray,
-                                                               np.ndarray]:
-    """(centre, radius) of an enclosing sphere and (lo, hi) of the local AABB."""
-    geometry.computeLocalAABB()
-    box = geometry.aabb_local
-    lo, hi = np.array(box.min_), np.array(box.max_)
-    c = 0.5 * (lo + hi)
-    r = float(geometry.aabb_radius)
-    return c, r, lo, hi
-
-
-def _surface_samples(geometry: coal.CollisionGeometry, kind: str) -> np.ndarray:
-    """Points on (or enclosing-tight around) a shape, in its local frame."""
-    if kind == "mesh":
-        return np.asarray(geometry.vertices(), dtype=float).reshape(-1, 3)
-    if kind == "convex":
-        return np.asarray(geometry.points(), dtype=float).reshape(-1, 3)
-    if kind == "sphere":
-        r = float(geometry.radius)
-        return np.vstack([np.eye(3) * r, -np.eye(3) * r])
-    if kind in ("capsule", "cylinder"):
-        r, h = float(geometry.radius), float(geometry.halfLength)
-        ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
-        ring = np.c_[r * np.cos(ang), r * np.sin(ang), np.zeros(16)]
-        up = np.array([0.0, 0.0, h])
-        if kind == "capsule":
-            tips = np.array([[0.0, 0.0, h + r], [0.0, 0.0, -h - r]])
-            return np.vstack([ring + up, ring - up, tips])
-        return np.vstack([ring + up, ring - up])
-    if kind == "box":
-        hs = np.asarray(geometry.halfSide, dtype=float)
-        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-        return signs * hs
-    _, _, lo, hi = _local_bounds(geometry)
-    signs = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    return lo + signs * (hi - lo)
-
-
-def fit_capsule(points: np.ndarray, min_radius: float = 0.0
-                ) -> tuple[np.ndarray, np.ndarray, float]:
-    """The capsule (p0, p1, radius) along the principal axis of ``points``
-    (k, 3) that encloses all of them, radius >= ``min_radius`` (m).
-
-    Axis: the principal direction through the centroid. Radius: the largest
-    distance of a point from that axis. Ends: the shortest segment on the
-    axis whose capsule still contains every point (point i needs the segment
-    to reach within ``sqrt(r² − ρᵢ²)`` of its projection). A short cluster
-    becomes a sphere around the middle, its radius re-measured to enclose.
-    """
-    P = np.asarray(points, dtype=float).reshape(-1, 3)
-    if P.shape[0] == 0:
-        raise InputError("fit_capsule: no points")
-    c = P.mean(axis=0)
-    X = P - c
-    if P.shape[0] >= 2 and float(np.abs(X).max()) > 0:
-        _, _, Vt = np.linalg.svd(X, full_matrices=False)
-        u = Vt[0]
-    else:
-        u = np.array([0.0, 0.0, 1.0])
-    t = X @ u
-    perp = X - t[:, None] * u
-    rho = np.linalg.norm(perp, axis=1)
-    r = max(float(rho.max()), min_radius)
-    slack = np.sqrt(np.maximum(r * r - rho * rho, 0.0))
-    a = float(np.min(t + slack))
-    b = float(np.max(t - slack))
-    if a > b:
-        a = b = 0.5 * (a + b)
-    p0, p1 = c + a * u, c + b * u
-    # re-measure (covers the sphere case and rounding)
-    ab = p1 - p0
-    L2 = float(ab @ ab)
-    s = np.clip(((P - p0) @ ab) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(P.shape[0])
-    d = np.linalg.norm(P - (p0 + s[:, None] * ab), axis=1)
-    return p0, p1, max(r, float(d.max()), min_radius)
 
 
 class RobotGeometry:
@@ -257,17 +127,25 @@ class RobotGeometry:
                 source = "fitted"
                 fit = "joints"
         if source == "dh":
-            self._from_dh()
+            parts = dh_parts(robot)
         elif source == "urdf":
             if robot.collision_model is None:
                 raise InputError(f"RobotGeometry: robot {robot.name!r} has no URDF collision "
                                  "elements (source='urdf')")
-            self._from_geometry_model(robot.collision_model, merge_capsules)
+            parts = urdf_parts(robot, robot.collision_model, merge_capsules, self.padding)
         elif source == "fitted":
-            self._fitted(fit, rad)
-        elif source != "none":
+            parts = fitted_parts(robot, fit, rad)
+        elif source == "none":
+            parts = []
+        else:
             raise InputError(f"RobotGeometry: source must be 'auto', 'urdf', 'dh', 'fitted' or "
                              f"'none', got {source!r}")
+        for part in parts:
+            if isinstance(part, SegmentPart):
+                self._capsule(part.name, part.link, part.joint_id, part.frame, part.p0, part.p1,
+                              part.radius)
+            else:
+                self._append(part.name, part.link, part.joint_id, part.geometry, part.placement)
         self.source = source
         for item in exclude:
             self.exclude(item)
@@ -275,22 +153,7 @@ class RobotGeometry:
     # ---------------------------------------------------------- building
     def _resolve(self, frame: str | int) -> tuple[int, np.ndarray, str]:
         """(joint id, frame placement in the joint frame (4, 4), link name)."""
-        model = self.model
-        if isinstance(frame, int | np.integer) and not isinstance(frame, bool):
-            jid = int(frame)
-            if not 0 <= jid < model.njoints:
-                raise FrameError(f"joint id {jid} is not in robot {self.robot.name!r} "
-                                 f"(0..{model.njoints - 1})")
-            return jid, np.eye(4), str(model.names[jid])
-        if not isinstance(frame, str):
-            raise InputError(f"frame: expected a frame/joint name or a joint id, got {frame!r}")
-        if model.existFrame(frame):
-            f = model.frames[model.getFrameId(frame)]
-            return int(f.parentJoint), np.array(f.placement.homogeneous), frame
-        if model.existJointName(frame):
-            return int(model.getJointId(frame)), np.eye(4), frame
-        raise FrameError(f"frame {frame!r} is not in robot {self.robot.name!r}; known frames: "
-                         + ", ".join(sorted({f.name for f in model.frames})))
+        return resolve_frame(self.model, self.robot.name, frame)
 
     def _unique_name(self, name: str) -> str:
         names = {s.name for s in self._shapes}
@@ -307,32 +170,9 @@ class RobotGeometry:
         if jid == 0 and not self.include_fixed:
             log.info("RobotGeometry: shape %r is on the fixed base; left out", name)
             return None
-        kind = shape_kind(geometry)
-        if kind == "halfspace":
-            raise InputError(f"shape {name!r}: a half-space cannot be a robot part")
-        if not (np.abs(placement) <= MAX_EXTENT).all():  # NaN compares False
-            raise InputError(f"shape {name!r} on {link!r}: its placement is NaN, inf or beyond "
-                             f"±{MAX_EXTENT:g} m")
-        for attr in ("radius", "halfLength", "halfSide"):
-            size = np.asarray(getattr(geometry, attr, 1.0), dtype=float)
-            if not ((size >= 0.0) & (size <= MAX_EXTENT)).all():
-                raise InputError(f"shape {name!r} on {link!r}: {attr} {size} is negative, "
-                                 "NaN or out of range")
-        c, r, lo, hi = _local_bounds(geometry)
-        R, t = placement[:3, :3], placement[:3, 3]
-        if kind in ("capsule", "sphere") and p0 is None:
-            h = float(geometry.halfLength) if kind == "capsule" else 0.0
-            p0 = t - h * R[:, 2]
-            p1 = t + h * R[:, 2]
-            radius = float(geometry.radius)
-        shape = RobotShape(
-            name=self._unique_name(name), link=link, joint_id=jid,
-            joint_name=str(self.model.names[jid]), geometry=geometry,
-            placement=np.array(placement, dtype=float), kind=kind, radius=float(radius),
-            p0=np.zeros(3) if p0 is None else np.array(p0, dtype=float),
-            p1=np.zeros(3) if p1 is None else np.array(p1, dtype=float),
-            bound_center=R @ c + t, bound_radius=r, aabb=(lo, hi),
-        )
+        shape = make_shape(name, link, jid, str(self.model.names[jid]), geometry, placement, p0,
+                           p1, radius)
+        shape.name = self._unique_name(name)
         self._shapes.append(shape)
         self.version += 1
         return shape
@@ -346,116 +186,11 @@ class RobotGeometry:
         L = float(np.linalg.norm(b - a))
         if L > 1e-12:
             geom = coal.Capsule(r, L)
-            M = _homogeneous(z_to_direction(b - a), 0.5 * (a + b))
+            M = homogeneous(z_to_direction(b - a), 0.5 * (a + b))
         else:
             geom = coal.Sphere(r)
-            M = _homogeneous(np.eye(3), a)
+            M = homogeneous(np.eye(3), a)
         return self._append(name, link, jid, geom, M, a, b, r)
-
-    def _from_dh(self) -> None:
-        if not self.robot.capsules:
-            raise InputError(f"RobotGeometry: robot {self.robot.name!r} has no DH capsules "
-                             "(source='dh')")
-        for k, spec in enumerate(self.robot.capsules):
-            joint = spec.joint
-            jid, M, link = self._resolve(joint)
-            name = getattr(spec, "name", None) or f"{link}_capsule"
-            if float(spec.radius) <= 0:
-                continue
-            self._capsule(name if name else f"capsule_{k}", link, jid, M,
-                          np.asarray(spec.p0, float), np.asarray(spec.p1, float),
-                          float(spec.radius))
-
-    def _from_geometry_model(self, gm: pin.GeometryModel, merge: bool) -> None:
-        model = self.model
-        objs = list(gm.geometryObjects)
-        used = [False] * len(objs)
-        if merge:
-            for i, go in enumerate(objs):
-                g = go.geometry
-                if not isinstance(g, coal.Cylinder) or used[i]:
-                    continue
-                M = np.array(go.placement.homogeneous)
-                axis, c = M[:3, 2], M[:3, 3]
-                r, h = float(g.radius), float(g.halfLength)
-                ends = [c - h * axis, c + h * axis]
-                # URDF rpy rounding tilts some axes by ~1e-3 rad: match the
-                # end spheres within 2 % of the capsule's size
-                tol = max(1e-6, 0.02 * (h + r))
-                found: list[int] = []
-                for end in ends:
-                    for j, other in enumerate(objs):
-                        og = other.geometry
-                        if (j != i and not used[j] and j not in found
-                                and isinstance(og, coal.Sphere)
-                                and other.parentJoint == go.parentJoint
-                                and other.parentFrame == go.parentFrame
-                                and abs(float(og.radius) - r) <= 1e-9 * max(r, 1.0)
-                                and np.linalg.norm(
-                                    np.array(other.placement.translation) - end) <= tol):
-                            found.append(j)
-                            break
-                if len(found) == 2:
-                    used[i] = used[found[0]] = used[found[1]] = True
-                    link = str(model.frames[go.parentFrame].name)
-                    # the segment joins the sphere centres (they are what
-                    # the URDF's capsule is made of)
-                    a = np.array(objs[found[0]].placement.translation)
-                    b = np.array(objs[found[1]].placement.translation)
-                    self._capsule(self._base_name(go.name), link, int(go.parentJoint),
-                                  np.eye(4), a, b, r)
-        for i, go in enumerate(objs):
-            if used[i]:
-                continue
-            link = str(model.frames[go.parentFrame].name)
-            g = go.geometry
-            M = np.array(go.placement.homogeneous)
-            if self.padding > 0 and isinstance(g, coal.Sphere | coal.Capsule):
-                g = coal.Sphere(float(g.radius) + self.padding) if isinstance(
-                    g, coal.Sphere) else coal.Capsule(float(g.radius) + self.padding,
-                                                      2 * float(g.halfLength))
-            self._append(go.name, link, int(go.parentJoint), g, M)
-
-    @staticmethod
-    def _base_name(name: str) -> str:
-        head, _, tail = name.rpartition("_")
-        return head if tail.isdigit() and head else name
-
-    def _fitted(self, fit: str, radius: float) -> None:
-        model = self.model
-        gm = None
-        if fit == "collision":
-            gm = self.robot.collision_model
-        elif fit == "visual":
-            gm = self.robot.visual_model
-        elif fit != "joints":
-            raise InputError(f"fit: expected 'collision', 'visual' or 'joints', got {fit!r}")
-        per_link: dict[tuple[int, str], list[np.ndarray]] = {}
-        if gm is not None:
-            for go in gm.geometryObjects:
-                g = go.geometry
-                pts = _surface_samples(g, shape_kind(g))
-                M = np.array(go.placement.homogeneous)
-                link = str(model.frames[go.parentFrame].name)
-                key = (int(go.parentJoint), link)
-                per_link.setdefault(key, []).append(pts @ M[:3, :3].T + M[:3, 3])
-        covered = {jid for jid, _ in per_link}
-        for (jid, link), chunks in per_link.items():
-            p0, p1, r = fit_capsule(np.vstack(chunks))
-            self._capsule(f"{link}_fitted", link, jid, np.eye(4), p0, p1, r)
-        # links without geometry: joint origin -> child joint origins
-        for jid in range(1, model.njoints):
-            if jid in covered:
-                continue
-            children = [c for c in range(1, model.njoints) if model.parents[c] == jid]
-            ends = [np.array(model.jointPlacements[c].translation) for c in children]
-            if not ends:
-                ends = [np.array(f.placement.translation) for f in model.frames
-                        if f.parentJoint == jid and f.type != pin.FrameType.JOINT]
-            # no offset to any child (e.g. intersecting wrist axes): a sphere
-            far = max(ends, key=lambda e: float(np.linalg.norm(e)), default=np.zeros(3))
-            name = str(model.names[jid])
-            self._capsule(f"{name}_fitted", name, jid, np.eye(4), np.zeros(3), far, radius)
 
     # --------------------------------------------------------------- API
     def add(self, name: str, frame: str | int, geometry: coal.CollisionGeometry,
@@ -503,7 +238,7 @@ class RobotGeometry:
         if not np.all(s > 0):
             raise InputError(f"size: every edge length must be > 0, got {s.tolist()}")
         R = quaternion_to_matrix(as_quaternion("quaternion", quaternion))
-        return self.add(name or f"{frame}_box", frame, coal.Box(*s.tolist()), _homogeneous(R, c),
+        return self.add(name or f"{frame}_box", frame, coal.Box(*s.tolist()), homogeneous(R, c),
                         link=link)
 
     def add_cylinder(self, frame: str | int, p0: Any, p1: Any, radius: float, *,
@@ -515,7 +250,7 @@ class RobotGeometry:
         L = float(np.linalg.norm(b - a))
         if L <= 1e-12:
             raise InputError("add_cylinder: p0 and p1 coincide (zero length)")
-        M = _homogeneous(z_to_direction(b - a), 0.5 * (a + b))
+        M = homogeneous(z_to_direction(b - a), 0.5 * (a + b))
         return self.add(name or f"{frame}_cylinder", frame, coal.Cylinder(r, L), M, link=link)
 
     def _matching(self, key: str) -> list[RobotShape]:
@@ -534,8 +269,9 @@ class RobotGeometry:
                  **params: Any) -> RobotShape | None:
         """Replace every shape of ``link`` by one new shape given in that link's
         frame, e.g. ``override("panda_link5", "capsule", p0=..., p1=..., radius=...)``."""
-        adders = {"capsule": self.add_capsule, "sphere": self.add_sphere, "box": self.add_box,
-                  "cylinder": self.add_cylinder}
+        adders: dict[str, Callable[..., RobotShape | None]] = {
+            "capsule": self.add_capsule, "sphere": self.add_sphere, "box": self.add_box,
+            "cylinder": self.add_cylinder}
         if kind not in adders:
             raise InputError(f"override: kind must be one of {sorted(adders)}, got {kind!r}")
         self._resolve(link)

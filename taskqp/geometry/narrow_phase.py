@@ -1,0 +1,260 @@
+"""Narrow phase shared by every pair set: coal in C++ through pinocchio, and
+the batched output of one narrow-phase path.
+
+A *pair* has two sides: side ``a`` is always a robot shape (an index into
+:class:`~taskqp.geometry.robot_geometry.RobotGeometry`), side ``b`` an
+obstacle (robot–obstacle pairs, :mod:`taskqp.geometry.distance`) or a robot
+shape (robot–robot pairs, :mod:`taskqp.geometry.self_distance`). Pairs are
+*grouped* (per link pair, or per shape pair): a :class:`Batch` keeps the
+closest candidate of each group, and witness points are read only for the
+candidates finally selected (:mod:`taskqp.geometry.selection`).
+
+:class:`PinocchioPairs` holds one ``pinocchio.GeometryModel`` with a fixed
+list of pairs; each cycle the pairs the broad phase keeps are activated, and
+one ``pin.updateGeometryPlacements`` + ``pin.computeDistances`` computes them
+with signed distances. Only the activated pairs are read (inactive pairs hold
+stale results). Side a is always the pair's first object: witness point 1
+lies on side a and coal's normal points from a to b.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+__all__ = [
+    "EPS_WITNESS",
+    "PRIMITIVES",
+    "Batch",
+    "CoalBatch",
+    "Entry",
+    "NormalRule",
+    "PinBatch",
+    "PinocchioPairs",
+    "Witness",
+    "coal_normals",
+    "pinocchio_supports",
+]
+
+EPS_WITNESS = 1e-7  # m: below this |ρ| the witness difference has no usable direction
+#: coal primitives: a pair of two is cheaper to compute in C++ than to bound in numpy
+PRIMITIVES = frozenset(("sphere", "capsule", "box", "cylinder"))
+
+Entry = tuple[float, int, Any, int, int]  # (d, group key, payload, side a, side b)
+# (p_a (k, 3), p_b (k, 3), n (k, 3), foot radius (k,) | None, rows that took coal's normal)
+Witness = tuple[np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None", int]
+# (d, side b, p_a, p_b, coal's normal b -> a or None) -> (unit normals b -> a, coal normals used)
+NormalRule = Callable[[list[float], list[int], np.ndarray, np.ndarray, "np.ndarray | None"],
+                      tuple[np.ndarray, int]]
+
+
+def pinocchio_supports(geometries: Iterable[coal.CollisionGeometry]) -> bool:
+    """True when pinocchio's narrow phase can pair these coal geometries: all
+    but octrees (``pin.computeDistances`` returns no distance for them; the
+    per-pair coal loop handles octree pairs, with the octree first)."""
+    return not any(isinstance(g, coal.OcTree) for g in geometries)
+
+
+class Batch:
+    """Narrow-phase output of one path (pinocchio, coal loop, KD-tree cloud).
+
+    ``dmin``, ``n_neg``, ``n_bad``: the smallest finite distance, the number of
+    negative ones and of non-finite ones over the pairs the path computed
+    within the horizon (they feed the clearance); ``lb`` the smallest exact
+    distance of pairs it computed but culled (primitive pairs beyond the
+    horizon); ``pairs``: how many it computed. ``best``: per group key the
+    closest candidate — a pair with ``d <= ρ₀`` that can move — as ``(d,
+    key, payload, a, b)``. :meth:`witness` gives, for the payloads of the
+    candidates finally selected, ``(p_a (k, 3), p_b (k, 3), n (k, 3),
+    foot_r (k,) | None, used)``: ``n`` is NaN where no direction is known yet
+    (the fallbacks fill it); ``foot_r`` the capsule radius of point-cloud
+    rows, whose ``p_a`` is then the axis foot (robot point = foot − r n,
+    formed once the normal is final); ``used`` how many rows took coal's own
+    normal (a fallback, counted).
+    """
+
+    __slots__ = ("best", "dmin", "lb", "n_bad", "n_neg", "pairs")
+
+    def __init__(self, dl: list[float], best: dict[int, Entry]) -> None:
+        self.lb = math.inf  # smallest exact distance of pairs culled beyond the horizon
+        total = sum(dl)
+        if not dl:
+            self.dmin, self.n_neg, self.n_bad = math.inf, 0, 0
+        elif total != total or total in (math.inf, -math.inf):  # a NaN or an inf somewhere
+            good = [x for x in dl if math.isfinite(x)]
+            self.dmin = min(good, default=math.inf)
+            self.n_neg = sum(x < 0 for x in good)
+            self.n_bad = len(dl) - len(good)
+        else:
+            self.dmin = min(dl)
+            self.n_neg = sum(x < 0 for x in dl) if self.dmin < 0 else 0
+            self.n_bad = 0
+        self.pairs = len(dl)
+        self.best = best
+
+    @staticmethod
+    def group(dl: list[float], shapes: list[int], obs: list[int], gkey: list[int], n_o: int,
+              rho0: float) -> dict[int, Entry]:
+        """The closest candidate per group (``gkey[shape] * n_o + obs``; a
+        negative ``gkey`` — the fixed base — is clearance only); payload = the row."""
+        best: dict[int, Entry] = {}
+        for r, dk in enumerate(dl):
+            if -math.inf < dk <= rho0:
+                i = shapes[r]
+                g = gkey[i]
+                if g >= 0:  # the fixed base cannot move away: clearance only
+                    key = g * n_o + obs[r]
+                    cur = best.get(key)
+                    if cur is None or dk < cur[0]:
+                        best[key] = (dk, key, r, i, obs[r])
+        return best
+
+    def witness(self, payloads: list[Any], d: list[float], b: list[int],
+                normals: NormalRule) -> Witness:
+        raise NotImplementedError
+
+
+class PinBatch(Batch):
+    """pinocchio results: the payloads are result proxies, read on selection."""
+
+    __slots__ = ()
+
+    def witness(self, payloads: list[Any], d: list[float], b: list[int],
+                normals: NormalRule) -> Witness:
+        # side a first: point 1 on side a, coal's normal a -> b
+        pr = np.array([x.getNearestPoint1() for x in payloads])
+        po = np.array([x.getNearestPoint2() for x in payloads])
+        nc = None  # coal's normal is only needed at touching contact
+        if min(map(abs, d)) <= EPS_WITNESS:
+            nc = -np.array([x.normal for x in payloads])
+        n, used = normals(d, b, pr, po, nc)
+        return pr, po, n, None, used
+
+
+class CoalBatch(Batch):
+    """Coal results of the Python loop: witness points and coal's normal
+    (oriented b -> a) as arrays over the candidates."""
+
+    __slots__ = ("nc", "po", "pr")
+
+    def __init__(self, dl: list[float], best: dict[int, Entry], pr: np.ndarray,
+                 po: np.ndarray, nc: np.ndarray) -> None:
+        super().__init__(dl, best)
+        self.pr, self.po, self.nc = pr, po, nc
+
+    def witness(self, payloads: list[Any], d: list[float], b: list[int],
+                normals: NormalRule) -> Witness:
+        pr, po, nc = self.pr[payloads], self.po[payloads], self.nc[payloads]
+        n, used = normals(d, b, pr, po, nc)
+        return pr, po, n, None, used
+
+
+def coal_normals(d: list[float], b: list[int], pr: np.ndarray, po: np.ndarray,
+                 nc: np.ndarray | None, no_coal: Sequence[bool] | None = None
+                 ) -> tuple[np.ndarray, int]:
+    """Unit normals (b → a) of coal rows (a :data:`NormalRule`): from the
+    witness points, ``(p_a − p_b)/ρ``; where |ρ| is too small for a direction,
+    coal's own normal ``nc`` (oriented b → a) when it is a finite unit vector
+    and ``no_coal[b[row]]`` is not set, else NaN (for the later fallbacks).
+    Returns ``(n, number of rows that took coal's normal)``."""
+    n = pr - po
+    used = 0
+    if min(map(abs, d)) > EPS_WITNESS:
+        norm = np.sqrt(np.add.reduce(n * n, 1))
+        if min(d) < 0:  # (p_a - p_b)/rho: flip the penetrating rows
+            norm *= np.sign(d)
+        n /= norm[:, None]
+        return n, used
+    assert nc is not None
+    for r, dr in enumerate(d):
+        if abs(dr) > EPS_WITNESS:
+            n[r] /= math.copysign(math.sqrt(float(n[r] @ n[r])), dr)
+            continue
+        c = nc[r]  # touching contact: coal's normal when it is a unit vector
+        cn = math.sqrt(float(c @ c))
+        if math.isfinite(cn) and abs(cn - 1.0) < 1e-3 and not (no_coal and no_coal[b[r]]):
+            n[r] = c / cn
+            used += 1
+        else:
+            n[r] = np.nan
+    return n, used
+
+
+class PinocchioPairs:
+    """A fixed list of pairs of the geometry objects of one GeometryModel,
+    computed by coal in C++ (see the module docstring).
+
+    ``objects[p]`` = (first, second) object indices of pair p (first <
+    second, side a first); ``keys[p]`` its group key (< 0: clearance only),
+    ``cheap[p]`` whether it is computed whatever its bound and culled on its
+    exact distance (two primitives), ``sides[p]`` = (a, b) as the caller
+    numbers them. The activation mask ``near`` passed to :meth:`run` lists the
+    pairs in this order (any shape; its C-order elements are the pairs).
+    pinocchio clears each result before its call (no stale pruning).
+    """
+
+    def __init__(self, gm: pin.GeometryModel, objects: Sequence[tuple[int, int]],
+                 keys: list[int], cheap: list[bool], sides: list[tuple[int, int]]) -> None:
+        for first, second in objects:
+            gm.addCollisionPair(pin.CollisionPair(first, second))
+        gd = gm.createData()
+        for req in gd.distanceRequests:
+            req.enable_signed_distance = True
+        self.gm, self.gd = gm, gd
+        self.pair_key, self.pair_cheap, self.pair_sides = keys, cheap, sides
+        self._first = np.array([f for f, _ in objects], dtype=np.intp)
+        self._second = np.array([s for _, s in objects], dtype=np.intp)
+        # element proxies: they read the current result on access (~5x cheaper
+        # than indexing gd.distanceResults every cycle)
+        self.results = list(gd.distanceResults)
+        self.active = np.zeros((gm.ngeoms, gm.ngeoms), dtype=bool)
+        self._near: np.ndarray | None = None  # the mask of the last run and its pair ids
+        self._pids: list[int] = []
+        self._rows: list[tuple[Any, bool, int, int, int]] = []
+
+    def _place(self) -> None:
+        """Rewrite the placements of objects on joint 0 that moved (subclasses)."""
+
+    def run(self, model: pin.Model, data: pin.Data, near: np.ndarray, rho0: float,
+            horizon: float) -> PinBatch | None:
+        """Exact distances of the pairs ``near`` marks (``model``/``data``: the
+        robot whose joints carry the shapes, ``update(q)`` done)."""
+        gm, gd = self.gm, self.gd
+        if near is self._near:  # the same mask object as last cycle (the layout's, never
+            pids = self._pids  # written): the active pairs are already set
+        else:
+            pids = np.flatnonzero(near).tolist()  # in pair order
+            self.active[self._first, self._second] = near.ravel()
+            gd.setActiveCollisionPairs(gm, self.active)
+            self._near, self._pids = near, pids
+            # per active pair: (result proxy, culled on its distance?, group key, a, b)
+            self._rows = [(self.results[p], self.pair_cheap[p], self.pair_key[p],
+                           *self.pair_sides[p]) for p in pids]
+        if not pids:
+            return None
+        self._place()
+        pin.updateGeometryPlacements(model, data, gm, gd)
+        pin.computeDistances(gm, gd)
+        dl: list[float] = []
+        best: dict[int, Entry] = {}
+        lb = math.inf
+        for x, cheap, key, i, j in self._rows:  # in pair order: ties in a group go to the first
+            dk = x.min_distance
+            if dk > horizon and cheap:  # culled on its exact distance
+                if dk < lb:
+                    lb = dk
+                continue
+            dl.append(dk)
+            # witness points are read later, if selected; key < 0: clearance only
+            if key >= 0 and -math.inf < dk <= rho0:
+                cur = best.get(key)
+                if cur is None or dk < cur[0]:
+                    best[key] = (dk, key, x, i, j)
+        batch = PinBatch(dl, best)
+        batch.lb, batch.pairs = lb, len(pids)
+        return batch

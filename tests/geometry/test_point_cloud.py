@@ -1,0 +1,59 @@
+"""Point-cloud obstacles: points, the lazily built index, the drop policy, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from taskqp.errors import ObstacleError
+from taskqp.geometry.point_cloud import PointCloud
+
+
+def test_point_cloud_points_and_index(rng) -> None:
+    P = rng.uniform(-1, 1, (1000, 3))
+    pc = PointCloud(P)
+    assert pc.size == 1000
+    assert not pc.points.flags.writeable
+    tree, pts = pc.kdtree()
+    assert tree is not None and pts.shape == (1000, 3)
+    assert pc.index_info["builds"] == 1
+    assert pc.kdtree()[0] is tree  # cached
+    pc.set_pose([1, 0, 0])
+    assert pc.kdtree()[0] is tree  # a pose change rebuilds nothing
+    np.testing.assert_allclose(pc.world_points(), P + np.array([1, 0, 0]))
+    pc.set_points(P[:10])
+    assert pc.size == 10
+    _, pts2 = pc.kdtree((np.full(3, -0.1), np.full(3, 0.1)))  # cropped after set_points
+    assert pc.index_info["cropped"]
+    assert pts2.shape[0] <= 10
+    assert pc.octree() is not None and pc.geometry is not None
+
+
+def test_point_cloud_drop_policy(caplog) -> None:
+    pc = PointCloud([[0, 0, 0], [np.nan, 0, 0], [1, 1, 1]], on_invalid="drop")
+    assert pc.size == 2 and pc.dropped == 1
+    assert "NaN" in caplog.text
+    pc.set_points(np.zeros((0, 3)))
+    assert pc.is_empty
+    _, r = pc.bounding_sphere()
+    assert r == -math.inf
+    assert "empty" in caplog.text
+    pc.set_points([[np.nan, np.nan, np.nan]])
+    assert pc.is_empty
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda: PointCloud(np.zeros((0, 3))), "empty"),
+        (lambda: PointCloud([[0, 0, np.nan]]), "NaN, inf"),
+        (lambda: PointCloud(np.zeros((5, 2))), "shape"),
+        (lambda: PointCloud(np.zeros((5, 3)), resolution=0.0), "resolution"),
+        (lambda: PointCloud(np.zeros((5, 3)), method="voxels"), "method"),
+    ],
+)
+def test_bad_input_raises_obstacle_error(make, match) -> None:
+    with pytest.raises(ObstacleError, match=match):
+        make()
