@@ -38,13 +38,18 @@ from taskqp.sim.simulate import SimulationResult, simulate
 from taskqp.solvers.qp import QPSolver
 from taskqp.stack import Marker, MarkerKind, StackItem
 from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.tasks.axis_align import AxisAlignTask, TargetSequence
 from taskqp.tasks.base import Task
 from taskqp.tasks.com import ComTask
+from taskqp.tasks.look_at import LookAtTask
+from taskqp.tasks.orientation import OrientationTask
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
+from taskqp.tasks.relative_frame import RelativeFrameTask
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Use
 
 __all__ = [
+    "AxisAlignTask",
     "Box",
     "Capsule",
     "ComTask",
@@ -57,6 +62,7 @@ __all__ = [
     "JointBounds",
     "JointLimits",
     "Limit",
+    "LookAtTask",
     "Marker",
     "MarkerKind",
     "Mesh",
@@ -64,12 +70,14 @@ __all__ = [
     "Obstacle",
     "ObstacleAvoidance",
     "ObstacleError",
+    "OrientationTask",
     "PathFollower",
     "Plane",
     "PointCloud",
     "PoseTask",
     "PostureTask",
     "QPSolver",
+    "RelativeFrameTask",
     "Robot",
     "RobotError",
     "RobotGeometry",
@@ -81,6 +89,7 @@ __all__ = [
     "SolverError",
     "Sphere",
     "StackItem",
+    "TargetSequence",
     "Task",
     "TaskqpError",
     "Use",

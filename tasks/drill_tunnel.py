@@ -3,39 +3,46 @@
 The tunnel — walls at y = ±3 m, roof at 5.5 m, the face at x = 7 m — is a
 point cloud of about 10⁵ points, as a scanner on the carrier would give it
 (4 cm spacing, 1 cm noise). The boom collars 8 holes of the pattern, each a
-full pose 0.3 m in front of the face (the drilling direction with look-out
-angles), one after the other. A rock bolt with its plate and a strand of
+position 0.3 m in front of the face and the drilling direction with look-out
+angles, one after the other. A rock bolt with its plate and a strand of
 mesh (7 cm radius), left hanging 1.3 m down from the roof, stands in the way
 of the feed beam on its way to the top hole: without avoidance the beam runs
 into it.
 
-The pose task has the top priority. The obstacle avoidance points of the 8
-link capsules within ρ₀ = 0.4 m of the cloud or the bolt are pushed away by
-Eq. 3.17 in its null space (Eq. 3.18) — here in the form along the
-collision line (``form="line"``): with a 6-D pose task the 8-DOF boom has a
-2-D null space, which can meet a 1-D repulsion per point but not a 3-D one
-— and in QP mode kept out by the velocity damper (hard, ρ_s = 0.1 m).
+A hole asks for five things: the bit's position and the drilling axis (the
+tool's z); the feed's roll about that axis is free. The bit is an
+``AxisAlignTask`` (5 rows) at the top priority. The obstacle avoidance points
+of the 8 link capsules within ρ₀ = 0.4 m of the cloud or the bolt are pushed
+away by Eq. 3.17 in its null space (Eq. 3.18) — here in the form along the
+collision line (``form="line"``): with the 5-D task the 8-DOF boom has a 3-D
+null space (a full 6-D pose would leave 2-D), which can meet a 1-D repulsion
+per point but not a 3-D one — and in QP mode kept out by the velocity damper
+(hard, ρ_s = 0.1 m). ``HOLE_DOF = 6`` (or ``scenario(hole_dof=6)``) gives the
+full 6-D ``PoseTask`` (tool x as close to world "down" as the direction
+allows), for comparison.
 """
 
 import numpy as np
 
 import taskqp
-from taskqp.model import patterns
 from taskqp.model.patterns import lookout_direction
+from taskqp.tasks.axis_align import drill_holes
 
 FACE_X = 7.0
 STANDOFF = 0.3  # m in front of the face: the collaring position of the bit
 BOLT_TOP = (3.0, -0.6, 5.5)  # m, where the rock bolt leaves the roof
 BOLT_TIP = (3.0, -0.6, 4.2)  # m, its lower end, in the feed's way to the top hole
 MAX_LOOKOUT = np.radians(3.0)
+#: 5: the hole as position + drilling direction (AxisAlignTask, roll free); 6: a full pose
+HOLE_DOF = 5
 HOLES = [(0.0, 2.5), (1.2, 3.7), (2.3, 2.5), (1.2, 1.0), (-1.2, 1.0), (-2.3, 2.5),
          (-1.2, 3.7), (0.0, 4.6)]
 
 
-def hole_pose(y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
-    """Collaring position and tool quaternion (w, x, y, z) of a hole at (y, z) on the face."""
+def hole(y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Collaring position and unit drilling direction of a hole at (y, z) on the face."""
     direction = lookout_direction(MAX_LOOKOUT * y / 2.5, MAX_LOOKOUT * (z - 2.5) / 2.5)
-    return patterns.hole_pose(np.array([FACE_X, y, z]) - STANDOFF * direction, direction)
+    return np.array([FACE_X, y, z]) - STANDOFF * direction, direction
 
 
 def tunnel_cloud(spacing: float = 0.04, noise: float = 0.01, seed: int = 7) -> np.ndarray:
@@ -56,12 +63,14 @@ def tunnel_cloud(spacing: float = 0.04, noise: float = 0.01, seed: int = 7) -> n
     return cloud + rng.normal(scale=noise, size=cloud.shape)
 
 
-def scenario() -> taskqp.Scenario:
+def scenario(hole_dof: int | None = None) -> taskqp.Scenario:
+    """The tunnel with 5-D holes (``hole_dof`` None: :data:`HOLE_DOF`) or 6-D ones."""
+    dof = HOLE_DOF if hole_dof is None else hole_dof
     robot = taskqp.load_robot("drill_boom")
     q0 = robot.neutral()
-    holes = [hole_pose(y, z) for y, z in HOLES]
-    bit = taskqp.PoseTask("tool", *holes[0], kv=1.5, kw=1.5, v_max=0.5, w_max=0.25,
-                          name="drill_bit")
+    bit, holes = drill_holes("tool", [hole(y, z) for y, z in HOLES], dof,
+                             position_tolerance=5e-3, orientation_tolerance=1e-2,
+                             kv=1.5, kw=1.5, v_max=0.5, w_max=0.25, name="drill_bit")
     cloud = taskqp.PointCloud(tunnel_cloud(), name="tunnel_scan")
     bolt = taskqp.Capsule(BOLT_TOP, BOLT_TIP, 0.07, name="rock_bolt")
     avoid = taskqp.ObstacleAvoidance([cloud, bolt], rho0=0.4, mu=2e-2, form="line",
@@ -74,9 +83,8 @@ def scenario() -> taskqp.Scenario:
         q0=q0,
         duration=50.0,
         dt=0.02,
-        callbacks=[taskqp.Waypoints(bit, holes, position_tolerance=5e-3,
-                                    orientation_tolerance=1e-2)],
-        description=f"drill boom collaring {len(holes)} holes in a scanned tunnel "
+        callbacks=[holes],
+        description=f"drill boom collaring {len(HOLES)} holes ({dof}-D) in a scanned tunnel "
         "(1e5-point cloud) past a rock bolt hanging from the roof",
         position_tolerance=5e-3,
         orientation_tolerance=1e-2,

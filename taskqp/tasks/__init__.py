@@ -1,9 +1,24 @@
 """Tasks: the base class and one module per task."""
 
 from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.tasks.axis_align import AxisAlignTask, TargetSequence
 from taskqp.tasks.base import Task
 from taskqp.tasks.com import ComTask
+from taskqp.tasks.look_at import LookAtTask
+from taskqp.tasks.orientation import OrientationTask
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
+from taskqp.tasks.relative_frame import RelativeFrameTask
 
-__all__ = ["ComTask", "ObstacleAvoidance", "PoseTask", "PostureTask", "Task"]
+__all__ = [
+    "AxisAlignTask",
+    "ComTask",
+    "LookAtTask",
+    "ObstacleAvoidance",
+    "OrientationTask",
+    "PoseTask",
+    "PostureTask",
+    "RelativeFrameTask",
+    "TargetSequence",
+    "Task",
+]

@@ -1,0 +1,236 @@
+"""5-D frame task: a point and one tool axis, the roll about that axis free."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from taskqp.errors import InputError
+from taskqp.model.patterns import hole_pose
+from taskqp.stack import Marker, MarkerKind
+from taskqp.tasks._frames import (
+    ToolAxis,
+    as_point,
+    as_unit,
+    bound_frame,
+    frame_goal_met,
+    pose_errors,
+    pose_groups,
+    task_options,
+)
+from taskqp.tasks.base import Group, Task
+from taskqp.tasks.pose import PoseTask
+from taskqp.validation import as_float, as_optional_float, as_vector
+
+if TYPE_CHECKING:
+    from taskqp.model.robot import Robot
+
+__all__ = ["AxisAlignTask", "TargetSequence", "drill_holes"]
+
+
+class AxisAlignTask(Task):
+    """A frame's origin to ``position`` and its tool ``axis`` along ``direction``: 5 rows.
+
+    The roll about the axis is left free (a drilling hole, a spray nozzle, a
+    screwdriver: one spare degree of freedom over a full pose). With
+    a = R(q)·``axis`` the tool axis in the world and b1, b2 = R(q)·l1, R(q)·l2
+    the frame-fixed basis of the plane ⊥ a (:mod:`taskqp.tasks._frames`)::
+
+        e = [p_d − p ;  b1·φ ;  b2·φ]      φ = θ u, the rotation taking a to d
+        J = [J_v ;  b1ᵀ J_ω ;  b2ᵀ J_ω]    (5, nv)
+
+    with J_v, J_ω the world-aligned frame Jacobian rows, θ = ∠(a, d) ∈ [0, π]
+    (rad) and u = (a × d)/|a × d|. ẋ = [bound(kv e_p, v_max); bound(kw e_a,
+    w_max)] (Eqs 3.8/3.10 with the bounds of 3.12/3.13: ``kv``, ``kw`` 1/s,
+    ``v_max`` m/s, ``w_max`` rad/s). Signs: e is desired − current; the angular
+    rows are the components of ω ⊥ a, and θ̇ = −(e_a/θ)ᵀ J_a q̇ exactly, so
+    rows met as asked, ω⊥ = kw θ u, turn the axis straight at d with
+    θ̇ = −kw θ (the bound w_max scales ω, not its direction) — from 90° or from
+    a = −d alike (there the turn is about b1: e_a = [π, 0], no NaN);
+    ė = −J q̇ holds to first order in θ (the contract's sign).
+
+    ``axis`` is a unit vector in the frame's own axes (normalised; default the
+    tool z), ``direction`` a world direction (normalised), ``position`` m.
+    The run's goal: position within ``position_tolerance`` (m) and the axis
+    angle θ within ``orientation_tolerance`` (rad). Reports ``position_error``
+    (m) and ``orientation_error`` (θ, rad); ``tolerance`` (m) replaces the position one.
+    Task options: :data:`~taskqp.tasks._frames.TASK_OPTIONS`.
+    """
+
+    has_goal = True
+
+    def __init__(self, frame: str | None, position: Any, direction: Any,
+                 axis: Any = (0.0, 0.0, 1.0), kv: float = 1.0, kw: float = 1.0,
+                 v_max: float | None = None, w_max: float | None = None,
+                 **options: Any) -> None:
+        kv = as_float("kv", kv, minimum=0.0)
+        super().__init__(gain=kv, v_max=v_max, **task_options(options, "axis_align"))
+        self.frame = frame
+        self.kv = self.gain
+        self.kw = as_float("kw", kw, minimum=0.0)
+        self.w_max = as_optional_float("w_max", w_max, minimum=0.0, strict=True)
+        self.tool = ToolAxis(axis, "axis")
+        self.axis = self.tool.axis
+        self.position = as_point("position", position)
+        self.direction = as_unit("direction", direction)
+        self.angle = float("nan")  # θ of the last cycle (rad)
+        self._omega_d: np.ndarray | None = None  # ω_d of the feed-forward (rad/s)
+        self._rows = np.zeros((5, 6))  # J = rows @ [J_v; J_ω]
+        self._rows[:3, :3] = np.eye(3)
+
+    def set_target(self, position: Any, direction: Any, velocity: Any = None) -> None:
+        """New goal: ``position`` (3,) m and a world ``direction`` for the axis (normalised).
+
+        ``velocity`` is an optional feed-forward of the goal's own motion: ṗ_d (3,) m/s,
+        or [ṗ_d; ω_d] (6,) with ω_d (rad/s) the world angular velocity of the
+        direction (its component ⊥ the axis is used); cleared by every call.
+        Atomic: every argument is checked before anything changes.
+        """
+        p = as_point("position", position)
+        d = as_unit("direction", direction)
+        ff = None if velocity is None else as_vector("velocity", velocity)
+        if ff is not None and ff.shape[0] not in (3, 6):
+            raise InputError(f"velocity: expected 3 values (m/s) or 6 (m/s, rad/s), got "
+                             f"{ff.shape[0]}")
+        self.position, self.direction = p, d
+        self.feedforward = None if ff is None else np.concatenate((ff[:3], np.zeros(2)))
+        self._omega_d = None if ff is None or ff.shape[0] == 3 else ff[3:]
+
+    def bind(self, robot: Robot) -> None:
+        self.frame = bound_frame(robot, self.frame)
+
+    # ------------------------------------------------------- the two methods
+    def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """[p_d − p (m); b1·φ, b2·φ (rad)] (5,)."""
+        assert self.frame is not None, "bind() not called"
+        M = robot.frame_placement(None, self.frame)
+        tool = self.tool
+        tool.update(M.rotation)
+        e1, e2, self.angle = tool.error(self.direction.tolist())
+        x, y, z = M.translation.tolist()
+        xd, yd, zd = self.position.tolist()
+        w = self._omega_d
+        if w is not None and self.feedforward is not None:  # ω_d on this cycle's basis
+            self.feedforward[3:] = (float(np.dot(tool.b1, w)), float(np.dot(tool.b2, w)))
+        return np.array([xd - x, yd - y, zd - z, e1, e2])
+
+    def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """[J_v; b1ᵀ J_ω; b2ᵀ J_ω] (5, nv)."""
+        assert self.frame is not None, "bind() not called"
+        self.tool.update(robot.frame_placement(None, self.frame).rotation)
+        rows = self._rows
+        rows[3, 3:] = self.tool.b1
+        rows[4, 3:] = self.tool.b2
+        J: np.ndarray = rows @ robot.frame_jacobian(None, self.frame)
+        return J
+
+    def groups(self) -> tuple[Group, ...]:
+        return pose_groups(self.kv, self.v_max, self.kw, self.w_max, (3, 5))
+
+    # ------------------------------------------------------------- reporting
+    def measures(self) -> tuple[str, ...]:
+        return ("position_error", "orientation_error")
+
+    def errors(self) -> dict[str, float]:
+        """``position_error`` (m) and ``orientation_error`` — the axis angle θ (rad)."""
+        return pose_errors(self.last_error, self.angle)
+
+    def goal_met(self, position_tolerance: float, orientation_tolerance: float) -> bool:
+        return frame_goal_met(self.errors(), self.tolerance, position_tolerance,
+                              orientation_tolerance)
+
+    def markers(self) -> list[Marker]:
+        return [Marker(MarkerKind.POINT, self.position),
+                Marker(MarkerKind.AXIS, self.position, direction=self.direction, label="axis")]
+
+
+class TargetSequence:
+    """Callback visiting goals in turn with one task (a drilling pattern, via-points).
+
+    Each target is the arguments of ``task.set_target``: ``(position, direction)`` for an
+    :class:`AxisAlignTask`, ``(position, quaternion)`` for a PoseTask or a
+    RelativeFrameTask, ``(quaternion,)``, ``(point,)``... The task's own ``set_target``
+    checks every target up front (InputError naming ``targets[i]``). Each cycle, when
+    ``task.goal_met(position_tolerance, orientation_tolerance)`` (m, rad) — the run's
+    own goal test — has held for ``hold`` seconds, the task moves to the next target;
+    a PoseTask is visited as :class:`taskqp.Waypoints` visits it. ``metrics()``:
+    ``reached`` (all of them), ``time_to_reach`` (s, when the last one was met),
+    ``waypoints_reached``, ``waypoints_total``.
+    """
+
+    def __init__(self, task: Task, targets: Sequence[Sequence[Any]], *,
+                 position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
+                 hold: float = 0.0) -> None:
+        set_target = getattr(task, "set_target", None)
+        if not isinstance(task, Task) or not callable(set_target):
+            raise InputError(f"task: expected a Task with a set_target method, got "
+                             f"{type(task).__name__}")
+        if len(targets) == 0:
+            raise InputError("targets: at least one target is needed")
+        self.tolerances = (
+            as_float("position_tolerance", position_tolerance, minimum=0.0, strict=True),
+            as_float("orientation_tolerance", orientation_tolerance, minimum=0.0, strict=True))
+        self.hold = as_float("hold", hold, minimum=0.0)
+        self.targets: list[tuple[Any, ...]] = []
+        for i, target in enumerate(targets):
+            try:
+                set_target(*target)
+            except (InputError, TypeError) as exc:
+                raise InputError(f"targets[{i}]: {exc}") from None
+            self.targets.append(tuple(v if v is None else np.array(v, dtype=float)
+                                      for v in target))
+        self.task = task
+        self._set_target: Callable[..., None] = set_target
+        self.index = 0
+        self.reached_at: list[float] = []
+        self._since: float | None = None
+        set_target(*self.targets[0])
+
+    def __call__(self, t: float, q: np.ndarray) -> None:
+        met = self.index < len(self.targets) and self.task.goal_met(*self.tolerances)
+        since = None if not met else t if self._since is None else self._since
+        if since is not None and t - since >= self.hold:  # held long enough: the next goal
+            self.reached_at.append(t)
+            self.index, since = self.index + 1, None
+            if self.index < len(self.targets):
+                self._set_target(*self.targets[self.index])
+        self._since = since
+
+    def metrics(self) -> dict[str, Any]:
+        done, total = len(self.reached_at), len(self.targets)
+        return {"reached": done == total,
+                "time_to_reach": self.reached_at[-1] if done == total else None,
+                "waypoints_reached": done, "waypoints_total": total}
+
+
+def drill_holes(frame: str | None, holes: Sequence[tuple[Any, Any]], hole_dof: int = 5, *,
+                position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
+                hold: float = 0.0, **gains: Any) -> tuple[Task, TargetSequence]:
+    """A drill bit's task and the callback drilling ``holes`` in turn.
+
+    ``holes``: (collar point (3,) m, drilling direction (3,)) pairs, the frame's z the
+    drilling axis. ``hole_dof=5`` — what a hole asks: an :class:`AxisAlignTask`, the
+    roll about the drilling axis free. ``hole_dof=6`` — a full pose, for comparison: a
+    :class:`~taskqp.tasks.pose.PoseTask` whose goal rotation is
+    :func:`taskqp.model.patterns.hole_pose`'s (tool x as close to world "down" as the
+    direction allows, roll 0). Both visited by a :class:`TargetSequence`; ``gains``
+    (``kv``, ``kw``, ``v_max``, ``w_max`` and the Task options), the tolerances (m,
+    rad) and ``hold`` (s) are the same for both.
+    """
+    targets = [(as_point(f"holes[{i}] position", p), as_unit(f"holes[{i}] direction", d))
+               for i, (p, d) in enumerate(holes)]
+    if not targets:
+        raise InputError("holes: at least one hole is needed")
+    task: Task
+    if hole_dof == 5:
+        task = AxisAlignTask(frame, *targets[0], **gains)
+    elif hole_dof == 6:
+        targets = [hole_pose(p, d) for p, d in targets]
+        task = PoseTask(frame, *targets[0], **gains)
+    else:
+        raise InputError(f"hole_dof: 5 (position and drilling direction) or 6 (full pose), "
+                         f"got {hole_dof!r}")
+    return task, TargetSequence(task, targets, position_tolerance=position_tolerance,
+                                orientation_tolerance=orientation_tolerance, hold=hold)
