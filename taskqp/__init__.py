@@ -38,7 +38,7 @@ from taskqp.sim.simulate import SimulationResult, simulate
 from taskqp.solvers.qp import QPSolver
 from taskqp.stack import Marker, MarkerKind, StackItem
 from taskqp.tasks.avoidance import ObstacleAvoidance
-from taskqp.tasks.axis_align import AxisAlignTask, TargetSequence
+from taskqp.tasks.axis_align import AxisAlignTask
 from taskqp.tasks.base import Task
 from taskqp.tasks.com import ComTask
 from taskqp.tasks.look_at import LookAtTask
@@ -89,7 +89,6 @@ __all__ = [
     "SolverError",
     "Sphere",
     "StackItem",
-    "TargetSequence",
     "Task",
     "TaskqpError",
     "Use",

@@ -22,7 +22,7 @@ import numpy as np
 
 import taskqp
 from taskqp.model.patterns import lookout_direction
-from taskqp.tasks.axis_align import drill_holes
+from taskqp.sim.drilling import drill_holes
 
 FACE_X = 7.0  # m, distance of the face from the swing axis
 FACE_HALF_WIDTH = 2.5  # m

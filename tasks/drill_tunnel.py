@@ -26,7 +26,7 @@ import numpy as np
 
 import taskqp
 from taskqp.model.patterns import lookout_direction
-from taskqp.tasks.axis_align import drill_holes
+from taskqp.sim.drilling import drill_holes
 
 FACE_X = 7.0
 STANDOFF = 0.3  # m in front of the face: the collaring position of the bit

@@ -8,11 +8,14 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 from taskqp.eval.variants import avoidance_tasks
 from taskqp.geometry.obstacles import Obstacle, Plane
 from taskqp.sim.scenario import PathFollower, Scenario, Waypoints
 from taskqp.spatial import rotate_quaternion
+from taskqp.tasks.axis_align import AxisAlignTask
+from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
 
 __all__ = ["randomise", "start_clearance"]
@@ -130,7 +133,7 @@ def _shift_goals(scen: Scenario, q_nominal: np.ndarray, rng: np.random.Generator
     robot = scen.robot
     driven: set[int] = set()
 
-    def shift_for(task: PoseTask) -> tuple[np.ndarray, np.ndarray]:
+    def shift_for(task: Task) -> tuple[np.ndarray, np.ndarray]:
         J = robot.frame_jacobian(q_nominal, task.frame or robot.ee_frame)
         d = _range_projector(J[:3]) @ _ball(rng, shift)
         phi = _range_projector(J[3:]) @ _ball(rng, rotation)
@@ -138,16 +141,14 @@ def _shift_goals(scen: Scenario, q_nominal: np.ndarray, rng: np.random.Generator
 
     goal_shifts = []
     for cb in scen.callbacks:
-        if isinstance(cb, Waypoints):
+        if isinstance(cb, Waypoints) and isinstance(cb.task, PoseTask | AxisAlignTask):
             task = cb.task
             new = []
-            for p, quat in cb.targets:
+            for p, rot in cb.targets:  # (position, quaternion or None | drilling direction)
                 d, phi = shift_for(task)
-                new.append((p + d, None if quat is None else rotate_quaternion(quat, phi)))
+                new.append((p + d, _turned(task, rot, phi)))
                 goal_shifts.append(float(np.linalg.norm(d)))
-            cb.targets = new
-            if cb.index < len(new):
-                task.set_target(*new[cb.index])
+            cb.retarget(new)
             driven.add(id(task))
         elif isinstance(cb, PathFollower):
             d, _ = shift_for(cb.task)
@@ -167,6 +168,16 @@ def _shift_goals(scen: Scenario, q_nominal: np.ndarray, rng: np.random.Generator
             item.set_target(item.position + d, quat)
             goal_shifts.append(float(np.linalg.norm(d)))
     return goal_shifts
+
+
+def _turned(task: Task, rot: np.ndarray | None, phi: np.ndarray) -> np.ndarray | None:
+    """A waypoint's orientation part turned by the rotation vector ``phi`` (rad)."""
+    if rot is None:
+        return None
+    if isinstance(task, AxisAlignTask):  # a direction
+        turned: np.ndarray = pin.exp3(phi) @ rot
+        return turned
+    return rotate_quaternion(rot, phi)
 
 
 def _perturbed_start(scen: Scenario, q_nominal: np.ndarray, rng: np.random.Generator,

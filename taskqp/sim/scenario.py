@@ -27,8 +27,9 @@ from taskqp.errors import InputError, TaskqpError
 from taskqp.model.robot import Robot
 from taskqp.sim.simulate import Callback, SimulationResult, Viewer, simulate
 from taskqp.stack import StackItem
+from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
-from taskqp.validation import as_float, as_quaternion, as_vector
+from taskqp.validation import as_float
 
 
 @dataclass
@@ -82,70 +83,77 @@ class Scenario:
 
 
 class Waypoints:
-    """Callback visiting a sequence of goals with one PoseTask.
+    """Callback visiting goals in turn with one task (a drilling pattern, via-points).
 
-    Each cycle it reads the task's errors of the previous cycle; when the
-    current goal is within tolerance (m, rad) for ``hold`` seconds it moves
-    the task to the next one. ``metrics()`` reports ``waypoints_reached`` /
-    ``waypoints_total``, ``reached`` (all of them) and ``time_to_reach`` (s,
-    when the last one was reached).
+    Each target is the arguments of ``task.set_target``: ``(position, quaternion)``
+    for a :class:`~taskqp.tasks.pose.PoseTask` (quaternion None keeps a
+    position-only task so), ``(position, direction)`` for an
+    :class:`~taskqp.tasks.axis_align.AxisAlignTask`, ``(quaternion,)``,
+    ``(point,)``... The task's own ``set_target`` checks every target up front
+    (InputError naming ``targets[i]``). Each cycle, when
+    ``task.goal_met(position_tolerance, orientation_tolerance)`` (m, rad) — the
+    run's own goal test — has held for ``hold`` seconds, the task moves to the
+    next target. ``metrics()`` reports ``waypoints_reached`` /
+    ``waypoints_total``, ``reached`` (all of them) and ``time_to_reach`` (s, when
+    the last one was reached).
     """
 
     def __init__(
         self,
-        task: PoseTask,
-        targets: Sequence[tuple[Any, Any]],
+        task: Task,
+        targets: Sequence[Sequence[Any]],
         *,
         position_tolerance: float = 1e-3,
         orientation_tolerance: float = 1e-2,
         hold: float = 0.0,
     ) -> None:
-        if not isinstance(task, PoseTask):
-            raise InputError("task: Waypoints drives a PoseTask")
+        set_target = getattr(task, "set_target", None)
+        if not isinstance(task, Task) or not callable(set_target):
+            raise InputError(f"task: expected a Task with a set_target method, got "
+                             f"{type(task).__name__}")
         if len(targets) == 0:
             raise InputError("targets: at least one waypoint is needed")
-        self.task = task
-        self.targets = []
-        for i, (pos, quat) in enumerate(targets):
-            p = as_vector(f"targets[{i}] position", pos, 3)
-            qt = None if quat is None else as_quaternion(f"targets[{i}] quaternion", quat)
-            self.targets.append((p, qt))
         self.pos_tol = as_float("position_tolerance", position_tolerance, minimum=0, strict=True)
         self.ori_tol = as_float(
             "orientation_tolerance", orientation_tolerance, minimum=0, strict=True
         )
         self.hold = as_float("hold", hold, minimum=0.0)
+        self.targets: list[tuple[Any, ...]] = []
+        for i, target in enumerate(targets):
+            try:
+                set_target(*target)
+            except (InputError, TypeError) as exc:  # TypeError: wrong number of values
+                raise InputError(f"targets[{i}]: {exc}") from None
+            self.targets.append(tuple(v if v is None else np.array(v, dtype=float)
+                                      for v in target))
+        self.task = task
+        self._set_target: Callable[..., None] = set_target
         self.index = 0
         self.reached_at: list[float] = []
         self._since: float | None = None
-        self.task.set_target(*self.targets[0])
+        set_target(*self.targets[0])
 
-    def _met(self) -> bool:
-        err = self.task.errors()
-        if "position_error" not in err:
-            return False
-        ok = err["position_error"] <= self.pos_tol
-        if "orientation_error" in err:
-            ok = ok and err["orientation_error"] <= self.ori_tol
-        return bool(ok)
+    def retarget(self, targets: Sequence[Sequence[Any]]) -> None:
+        """Replace the targets (same count), keeping the progress; the current one applies."""
+        if len(targets) != len(self.targets):
+            raise InputError(f"targets: expected {len(self.targets)}, got {len(targets)}")
+        checked = Waypoints(self.task, targets, hold=self.hold)
+        self.targets = checked.targets
+        if self.index < len(self.targets):
+            self._set_target(*self.targets[self.index])
 
     def __call__(self, t: float, q: np.ndarray) -> None:
-        if self.index >= len(self.targets) or not self._met():
-            self._since = None
-            return
-        if self._since is None:
-            self._since = t
-        if t - self._since < self.hold:
-            return
-        self.reached_at.append(t)
-        self.index += 1
-        self._since = None
-        if self.index < len(self.targets):
-            self.task.set_target(*self.targets[self.index])
+        met = self.index < len(self.targets) and self.task.goal_met(self.pos_tol, self.ori_tol)
+        since = None if not met else t if self._since is None else self._since
+        if since is not None and t - since >= self.hold:  # held long enough: the next goal
+            self.reached_at.append(t)
+            self.index, since = self.index + 1, None
+            if self.index < len(self.targets):
+                self._set_target(*self.targets[self.index])
+        self._since = since
 
     def metrics(self) -> dict[str, Any]:
-        done = len(self.reached_at)
-        total = len(self.targets)
+        done, total = len(self.reached_at), len(self.targets)
         return {
             "reached": done == total,
             "time_to_reach": self.reached_at[-1] if done == total else None,

@@ -1,7 +1,7 @@
 """Tasks: the base class and one module per task."""
 
 from taskqp.tasks.avoidance import ObstacleAvoidance
-from taskqp.tasks.axis_align import AxisAlignTask, TargetSequence
+from taskqp.tasks.axis_align import AxisAlignTask
 from taskqp.tasks.base import Task
 from taskqp.tasks.com import ComTask
 from taskqp.tasks.look_at import LookAtTask
@@ -19,6 +19,5 @@ __all__ = [
     "PoseTask",
     "PostureTask",
     "RelativeFrameTask",
-    "TargetSequence",
     "Task",
 ]

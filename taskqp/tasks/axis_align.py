@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from taskqp.errors import InputError
-from taskqp.model.patterns import hole_pose
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks._frames import (
     ToolAxis,
@@ -21,13 +19,12 @@ from taskqp.tasks._frames import (
     task_options,
 )
 from taskqp.tasks.base import Group, Task
-from taskqp.tasks.pose import PoseTask
 from taskqp.validation import as_float, as_optional_float, as_vector
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
 
-__all__ = ["AxisAlignTask", "TargetSequence", "drill_holes"]
+__all__ = ["AxisAlignTask"]
 
 
 class AxisAlignTask(Task):
@@ -144,93 +141,3 @@ class AxisAlignTask(Task):
     def markers(self) -> list[Marker]:
         return [Marker(MarkerKind.POINT, self.position),
                 Marker(MarkerKind.AXIS, self.position, direction=self.direction, label="axis")]
-
-
-class TargetSequence:
-    """Callback visiting goals in turn with one task (a drilling pattern, via-points).
-
-    Each target is the arguments of ``task.set_target``: ``(position, direction)`` for an
-    :class:`AxisAlignTask`, ``(position, quaternion)`` for a PoseTask or a
-    RelativeFrameTask, ``(quaternion,)``, ``(point,)``... The task's own ``set_target``
-    checks every target up front (InputError naming ``targets[i]``). Each cycle, when
-    ``task.goal_met(position_tolerance, orientation_tolerance)`` (m, rad) — the run's
-    own goal test — has held for ``hold`` seconds, the task moves to the next target;
-    a PoseTask is visited as :class:`taskqp.Waypoints` visits it. ``metrics()``:
-    ``reached`` (all of them), ``time_to_reach`` (s, when the last one was met),
-    ``waypoints_reached``, ``waypoints_total``.
-    """
-
-    def __init__(self, task: Task, targets: Sequence[Sequence[Any]], *,
-                 position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
-                 hold: float = 0.0) -> None:
-        set_target = getattr(task, "set_target", None)
-        if not isinstance(task, Task) or not callable(set_target):
-            raise InputError(f"task: expected a Task with a set_target method, got "
-                             f"{type(task).__name__}")
-        if len(targets) == 0:
-            raise InputError("targets: at least one target is needed")
-        self.tolerances = (
-            as_float("position_tolerance", position_tolerance, minimum=0.0, strict=True),
-            as_float("orientation_tolerance", orientation_tolerance, minimum=0.0, strict=True))
-        self.hold = as_float("hold", hold, minimum=0.0)
-        self.targets: list[tuple[Any, ...]] = []
-        for i, target in enumerate(targets):
-            try:
-                set_target(*target)
-            except (InputError, TypeError) as exc:
-                raise InputError(f"targets[{i}]: {exc}") from None
-            self.targets.append(tuple(v if v is None else np.array(v, dtype=float)
-                                      for v in target))
-        self.task = task
-        self._set_target: Callable[..., None] = set_target
-        self.index = 0
-        self.reached_at: list[float] = []
-        self._since: float | None = None
-        set_target(*self.targets[0])
-
-    def __call__(self, t: float, q: np.ndarray) -> None:
-        met = self.index < len(self.targets) and self.task.goal_met(*self.tolerances)
-        since = None if not met else t if self._since is None else self._since
-        if since is not None and t - since >= self.hold:  # held long enough: the next goal
-            self.reached_at.append(t)
-            self.index, since = self.index + 1, None
-            if self.index < len(self.targets):
-                self._set_target(*self.targets[self.index])
-        self._since = since
-
-    def metrics(self) -> dict[str, Any]:
-        done, total = len(self.reached_at), len(self.targets)
-        return {"reached": done == total,
-                "time_to_reach": self.reached_at[-1] if done == total else None,
-                "waypoints_reached": done, "waypoints_total": total}
-
-
-def drill_holes(frame: str | None, holes: Sequence[tuple[Any, Any]], hole_dof: int = 5, *,
-                position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
-                hold: float = 0.0, **gains: Any) -> tuple[Task, TargetSequence]:
-    """A drill bit's task and the callback drilling ``holes`` in turn.
-
-    ``holes``: (collar point (3,) m, drilling direction (3,)) pairs, the frame's z the
-    drilling axis. ``hole_dof=5`` — what a hole asks: an :class:`AxisAlignTask`, the
-    roll about the drilling axis free. ``hole_dof=6`` — a full pose, for comparison: a
-    :class:`~taskqp.tasks.pose.PoseTask` whose goal rotation is
-    :func:`taskqp.model.patterns.hole_pose`'s (tool x as close to world "down" as the
-    direction allows, roll 0). Both visited by a :class:`TargetSequence`; ``gains``
-    (``kv``, ``kw``, ``v_max``, ``w_max`` and the Task options), the tolerances (m,
-    rad) and ``hold`` (s) are the same for both.
-    """
-    targets = [(as_point(f"holes[{i}] position", p), as_unit(f"holes[{i}] direction", d))
-               for i, (p, d) in enumerate(holes)]
-    if not targets:
-        raise InputError("holes: at least one hole is needed")
-    task: Task
-    if hole_dof == 5:
-        task = AxisAlignTask(frame, *targets[0], **gains)
-    elif hole_dof == 6:
-        targets = [hole_pose(p, d) for p, d in targets]
-        task = PoseTask(frame, *targets[0], **gains)
-    else:
-        raise InputError(f"hole_dof: 5 (position and drilling direction) or 6 (full pose), "
-                         f"got {hole_dof!r}")
-    return task, TargetSequence(task, targets, position_tolerance=position_tolerance,
-                                orientation_tolerance=orientation_tolerance, hold=hold)

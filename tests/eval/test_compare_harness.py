@@ -117,3 +117,19 @@ def test_missing_peer_is_reported_unavailable(monkeypatch: pytest.MonkeyPatch,
     assert "| pink | unavailable |" in report.read_text()
 
 
+
+
+def test_randomised_drill_holes_move_with_their_directions() -> None:
+    """The 5-D drilling waypoints are shifted and turned like pose waypoints."""
+    from taskqp.sim.scenario import Waypoints
+
+    path = Path(__file__).resolve().parents[2] / "tasks" / "drill_pattern.py"
+    nominal, varied = taskqp.load_scenario(path)(), taskqp.load_scenario(path)()
+    info = randomise(varied, 7, 1, key="drill_pattern.py")
+    a = next(cb for cb in nominal.callbacks if isinstance(cb, Waypoints))
+    b = next(cb for cb in varied.callbacks if isinstance(cb, Waypoints))
+    assert len(info["goal_shifts"]) == len(a.targets) == len(b.targets)
+    for (p0, d0), (p1, d1) in zip(a.targets, b.targets, strict=True):
+        assert 0 < np.linalg.norm(p1 - p0) <= 0.05 + 1e-12
+        assert abs(np.linalg.norm(d1) - 1.0) < 1e-12 and 0 < np.arccos(min(1.0, d0 @ d1)) <= 0.05
+    np.testing.assert_array_equal(b.task.position, b.targets[0][0])  # the current one applies

@@ -1,4 +1,4 @@
-"""AxisAlignTask, TargetSequence and drill_holes (taskqp.tasks.axis_align)."""
+"""AxisAlignTask (taskqp.tasks.axis_align), Waypoints over it and drill_holes (taskqp.sim)."""
 
 from __future__ import annotations
 
@@ -171,20 +171,20 @@ def test_arguments_are_checked_and_set_target_is_atomic() -> None:
         np.testing.assert_array_equal(task.direction, [1, 0, 0])
         assert task.feedforward is None
     with pytest.raises(taskqp.InputError, match="set_target"):
-        taskqp.TargetSequence(taskqp.JointLimits(), [([0, 0, 0], [1, 0, 0])])
+        taskqp.Waypoints(taskqp.JointLimits(), [([0, 0, 0], [1, 0, 0])])
     with pytest.raises(taskqp.InputError, match=r"targets\[1\]: direction"):
-        taskqp.TargetSequence(task, [([0.3, 0, 0.5], [0, 1, 0]), ([0.3, 0, 0.5], [0, 0, 0])])
+        taskqp.Waypoints(task, [([0.3, 0, 0.5], [0, 1, 0]), ([0.3, 0, 0.5], [0, 0, 0])])
     with pytest.raises(taskqp.InputError, match=r"targets\[0\]"):  # wrong number of values
-        taskqp.TargetSequence(task, [([0.3, 0, 0.5],)])
+        taskqp.Waypoints(task, [([0.3, 0, 0.5],)])
 
 
-def test_target_sequence_visits_its_goals(panda) -> None:
+def test_waypoints_visit_axis_goals(panda) -> None:
     q0 = panda.neutral()
     p0, R0 = placement(panda, q0)
     goals = [(p0 + np.array([0.05, 0, 0]), R0 @ pin.exp3(np.array([0.3, 0, 0]))[:, 2]),
              (p0 + np.array([0.0, 0.05, -0.05]), R0 @ pin.exp3(np.array([0, -0.3, 0]))[:, 2])]
     task = taskqp.AxisAlignTask("panda_hand", *goals[1], kv=3.0, kw=3.0)
-    visit = taskqp.TargetSequence(task, goals, position_tolerance=1e-3, orientation_tolerance=1e-3)
+    visit = taskqp.Waypoints(task, goals, position_tolerance=1e-3, orientation_tolerance=1e-3)
     np.testing.assert_array_equal(task.position, goals[0][0])  # starts at the first
     stack = [task, taskqp.PostureTask(q0, 0.1, priority=1), taskqp.JointLimits()]
     res = taskqp.simulate(taskqp.Controller(panda, stack, solver="qp"), q0, 6.0, 0.01, visit,
