@@ -27,6 +27,10 @@ log = logging.getLogger("taskqp.geometry.obstacles")
 __all__ = ["CloudMethod", "PointCloud", "Region"]
 
 CloudMethod = Literal["kdtree", "octree"]
+
+#: Cells an octree addresses on each side of its origin (octomap: 16 levels, 2¹⁵ a side),
+#: less a margin for the cells the points fall into.
+OCTREE_CELLS = 32000.0
 Region = tuple[np.ndarray, np.ndarray]  # (lo, hi): (3,) each, or (m, 3) for m boxes
 
 
@@ -109,6 +113,7 @@ class PointCloud(Obstacle):
         self._tree: cKDTree | None = None
         self._tree_valid = False
         self._octree_valid = False
+        self._warned_resolution = False
         self._tree_points = np.zeros((0, 3))
         self._tree_box: Region | None = None
         self._octree: Any = None
@@ -286,13 +291,33 @@ class PointCloud(Obstacle):
         t0 = time.perf_counter()
         P, oct_box = self._crop(box)
         self.last_crop_ms = (time.perf_counter() - t0) * 1e3
-        self._octree = coal.makeOctree(P, self.resolution) if P.shape[0] else None
+        self._octree = coal.makeOctree(P, self._octree_resolution(P)) if P.shape[0] else None
         self._octree_box = oct_box
         self._octree_valid = True
         self._geometry = self._octree
         self.geometry_version += 1
         self._note_build(t0, P.shape[0])
         return self._octree
+
+    def _octree_resolution(self, P: np.ndarray) -> float:
+        """The cell size (m) to build ``P``'s octree with: ``resolution``, or coarser when a
+        point lies beyond the octree's reach.
+
+        coal's octree (octomap, 16 levels) addresses ±32768 cells about the origin;
+        a point beyond ``32768·resolution`` crashes the process in the distance query
+        (a 1e-4 m resolution reaches 3.3 m). Cells are then grown until every point
+        fits — distances only get smaller, the safe side — with one warning.
+        """
+        reach = float(np.abs(P).max())
+        if reach < OCTREE_CELLS * self.resolution:
+            return self.resolution
+        coarse = reach / OCTREE_CELLS * 1.001
+        if not self._warned_resolution:
+            log.warning("%s: octree resolution %g m cannot index points %.3g m from the "
+                        "cloud frame's origin; cells of %.3g m are used instead", self.name,
+                        self.resolution, reach, coarse)
+            self._warned_resolution = True
+        return coarse
 
     def _note_build(self, t0: float, n: int) -> None:
         self.builds += 1

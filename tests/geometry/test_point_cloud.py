@@ -57,3 +57,26 @@ def test_point_cloud_drop_policy(caplog) -> None:
 def test_bad_input_raises_obstacle_error(make, match) -> None:
     with pytest.raises(ObstacleError, match=match):
         make()
+
+
+@pytest.mark.parametrize(("robot", "method", "resolution"), [
+    ("drill_boom", "octree", 1e-4), ("panda", "octree", 1e-5), ("ur5", "kdtree", 1e-5)])
+def test_fine_octrees_do_not_crash_the_process(robot: str, method: str, resolution: float
+                                                ) -> None:
+    """Issue 12 item 1: coal's octree addresses ±32768 cells; a point beyond that crashed
+    the interpreter. Run in a child process: a regression kills the child, not the suite."""
+    import subprocess
+    import sys
+
+    code = f"""
+import numpy as np, taskqp
+r = taskqp.load_robot({robot!r}); q = r.neutral(); p, _ = r.frame_pose(q, r.ee_frame)
+c = taskqp.PointCloud([p + [0.03, 0, 0]], resolution={resolution!r}, method={method!r})
+ctrl = taskqp.Controller(r, [taskqp.PoseTask(None, p), taskqp.ObstacleAvoidance([c], 0.15, 2e-4)])
+assert np.all(np.isfinite(ctrl.step(q)))
+print("clearance", ctrl.errors()["clearance"])
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "cells of" in out.stderr  # the coarsening is logged
