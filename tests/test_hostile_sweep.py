@@ -85,7 +85,7 @@ def build(case: dict) -> tuple[taskqp.Controller, np.ndarray]:
     if case["limits"] is not None:
         stack.append(taskqp.JointLimits(margin=case["limits"]))
     if case["avoid"]:
-        ball = taskqp.Sphere(p + [case["ball_offset"], 0.0, 0.0], 0.05)
+        ball = taskqp.Sphere(p + np.array([case["ball_offset"], 0.0, 0.0]), 0.05)
         stack.append(taskqp.ObstacleAvoidance(
             [ball], case["rho0"], case["mu"], hard=case["hard_avoid"],
             rho_s=case["rho_s_frac"] * case["rho0"]))
