@@ -2,6 +2,12 @@
 
 ``taskqp run FILE [--solver reference|qp] [--dt S] [--duration S] [--json]``.
 
+``taskqp robots [--json] [--all] [--check]`` lists the robots loadable by
+name: DOF (nq/nv, fixed base and with ``floating_base=True``), default
+end-effector frame, source. It reads the URDF text only (quick); ``--check``
+loads every robot (slow: tens of seconds) and reports the ones that fail;
+``--all`` also lists the names the installed example-robot-data lacks.
+
 ``--json`` prints exactly one JSON object (the run metrics) on stdout; the
 default is a readable table. Errors defined by taskqp are printed as one line
 on stderr with exit code 2.
@@ -77,6 +83,51 @@ def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
     return 0
 
 
+def _dof(nq: int | None, nv: int | None, n: str) -> str:
+    return f"{n}/{n}" if nq is None or nv is None else f"{nq}/{nv}"
+
+
+def robots_main(args: argparse.Namespace) -> int:
+    """``taskqp robots``: the catalogue of :mod:`taskqp.model.catalog`."""
+    from taskqp.model import catalog
+    from taskqp.model.robot import load_robot, robots_dir
+
+    rows = catalog.list_robots(robots_dir(), include_unavailable=args.all)
+    statuses = [r.status for r in rows]
+    if args.check:
+        print(f"taskqp robots --check: loading {len(rows)} robots (tens of seconds) ...",
+              file=sys.stderr)
+        for i, r in enumerate(rows):
+            if r.status.startswith("unavailable"):
+                continue
+            name = "planar:3" if r.name == "planar:N" else r.name
+            try:
+                load_robot(name, floating_base=r.status == "floating base only")
+            except TaskqpError as exc:
+                statuses[i] = f"fails: {exc}"
+    if args.json:
+        out = [{**r.as_dict(), "status": st} for r, st in zip(rows, statuses, strict=True)]
+        print(json.dumps({"example_robot_data": catalog.erd_version(), "robots": out}))
+        return 0
+    table = [("name", "nq/nv", "floating", "ee frame", "source")]
+    for r, st in zip(rows, statuses, strict=True):
+        source = r.source if st == "ok" else f"{r.source}  [{st}]"
+        floating = ("N+7/N+6" if r.name == "planar:N"
+                    else _dof(r.nq_floating, r.nv_floating, "-"))
+        table.append((r.name, _dof(r.nq, r.nv, "N" if r.name == "planar:N" else "-"),
+                      floating, r.ee_frame or "-", source))
+    widths = [max(len(row[k]) for row in table) for k in range(4)]
+    for row in table:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=False)) + "  " + row[4])
+    ok = sum(st == "ok" for st in statuses)
+    free = sum(st == "floating base only" for st in statuses)
+    print(f"\n{len(rows)} robots: {ok} loadable with a fixed base, {free} with "
+          "floating_base=True only, the others unavailable here. floating = the DOF of "
+          f"load_robot(name, floating_base=True). example-robot-data {catalog.erd_version()}"
+          + ("" if args.check else "; DOF read from the URDFs (--check loads each one)."))
+    return 0
+
+
 def run_main(factory: Callable[[], Any], argv: Sequence[str] | None = None) -> int:
     """Entry point for ``python tasks/FILE.py [--solver ...] [--json]``."""
     return run_scenario_cli(factory, list(sys.argv[1:] if argv is None else argv))
@@ -120,12 +171,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     run = sub.add_parser("run", help="run a task definition file headless and print its metrics")
     run.add_argument("file", help="a task definition file (tasks/*.py)")
     _add_run_options(run)
+    robots = sub.add_parser("robots", help="list the robots loadable by name (DOF, ee frame)")
+    robots.add_argument("--json", action="store_true", help="print one JSON object")
+    robots.add_argument("--all", action="store_true",
+                        help="also list the names the installed example-robot-data lacks")
+    robots.add_argument("--check", action="store_true",
+                        help="load every robot to find the ones that fail (slow)")
     args = parser.parse_args(args_list)
     try:
         if args.command == "run":
             from taskqp.sim.scenario import load_scenario
 
             return _run(load_scenario(args.file), args)
+        if args.command == "robots":
+            return robots_main(args)
     except TaskqpError as exc:
         print(f"taskqp: error: {exc}", file=sys.stderr)
         return 2

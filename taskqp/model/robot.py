@@ -1,8 +1,25 @@
 """Robots: a pinocchio model plus limits, collision geometry and a kinematics cache.
 
-``load_robot(spec)`` builds a :class:`Robot` from a built-in name
-(``"panda"``, ``"ur5"``, ``"drill_boom"``, ``"planar:N"``), a URDF file or a
-DH table file (``robots/*.toml`` format, see :mod:`taskqp.model.dh`).
+``load_robot(spec, floating_base=False)`` builds a :class:`Robot` from a name
+— taskqp's own ``"drill_boom"`` and ``"planar:N"``, or any robot of
+example-robot-data's table (``"panda"``, ``"ur5"``, ``"ur10"``, ``"talos"``,
+``"solo12"``, ...; the catalogue and its rules are in
+:mod:`taskqp.model.catalog`, ``taskqp robots`` lists it) — a URDF file or a DH
+table file (``robots/*.toml`` format, see :mod:`taskqp.model.dh`).
+
+``floating_base=True`` puts a free-flyer root joint (pinocchio
+``JointModelFreeFlyer``, named ``root_joint``) under the robot, for every
+kind of spec (URDF, DH table, ``planar:N``): 7 more coordinates and 6 more
+velocities (``nq == nv + 1`` when the other joints have one coordinate each,
+:attr:`Robot.floating_base` is True). Its configuration is
+``(x, y, z, qx, qy, qz, qw)`` (pinocchio's order; the base starts at the
+origin, unrotated, unless the SRDF reference posture places it), its
+velocity the base twist ``[v; ω]`` in the base frame (pinocchio's
+convention), integrated on SE(3) by ``pin.integrate``. Its position limits
+are ±inf on the translation and ±1 on the quaternion components (no bound:
+:class:`~taskqp.limits.JointLimits` bounds only one-coordinate joints), its
+velocity limits :data:`FLOATING_BASE_LINEAR_VELOCITY` (m/s) and
+:data:`FLOATING_BASE_ANGULAR_VELOCITY` (rad/s).
 
 Kinematics are computed once per control cycle: :meth:`Robot.update` runs
 forward kinematics, all joint Jacobians and the frame placements for a
@@ -17,9 +34,8 @@ from __future__ import annotations
 import importlib.resources
 import logging
 import math
-import site
-import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +43,7 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import FrameError, InputError, RobotError
+from taskqp.model import catalog
 from taskqp.validation import MAX_EXTENT, as_array, as_vector
 
 log = logging.getLogger(__name__)
@@ -37,6 +54,10 @@ DEFAULT_VELOCITY = 1.0
 DEFAULT_PRISMATIC_VELOCITY = 0.5
 #: Largest velocity limit taken from a description (rad/s or m/s); larger ones are "none".
 MAX_VELOCITY = 1000.0
+#: Velocity limit of a floating base's translation (m/s, each axis) ...
+FLOATING_BASE_LINEAR_VELOCITY = 1.0
+#: ... and of its rotation (rad/s, each axis).
+FLOATING_BASE_ANGULAR_VELOCITY = 1.0
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
@@ -46,20 +67,7 @@ _SKEW[2, 1] = _SKEW[0, 5] = _SKEW[1, 6] = -1.0
 _SKEW[1, 2] = _SKEW[2, 3] = _SKEW[0, 7] = 1.0
 
 
-def _erd_share() -> Path:
-    """The ``share`` folder of example-robot-data (its URDFs and meshes)."""
-    roots = [Path(sys.prefix), *map(Path, site.getsitepackages())]
-    for root in roots:
-        for cand in (
-            root / "cmeel.prefix" / "share",
-            *root.glob("lib/python*/site-packages/cmeel.prefix/share"),
-        ):
-            if (cand / "example-robot-data" / "robots").is_dir():
-                return cand
-    raise RobotError(
-        "example-robot-data is not installed (pip install example-robot-data): "
-        "the 'panda' and 'ur5' models come from it"
-    )
+_erd_share = catalog.erd_share  # the name this module had for it
 
 
 def robots_dir() -> Path:
@@ -81,7 +89,12 @@ class Robot:
     ``joint_names`` (length nv), ``lower``/``upper`` (nq, rad or m),
     ``velocity_limit`` (nv, rad/s or m/s), ``ee_frame``. ``collision_model``
     and ``visual_model`` are pinocchio GeometryModels when the description has
-    them (URDF), else None; ``capsules`` lists the link capsules of DH robots.
+    them (URDF), else None — the visual one is read from its meshes at its first
+    use (``visual_loader``: mesh files take seconds to read and a headless run
+    never draws them); ``capsules`` lists the link capsules of DH robots.
+    ``floating_base`` is True when the root joint is a free flyer (its 7
+    coordinates and 6 velocities come first); ``srdf`` is the path of the SRDF
+    the robot's reference posture came from ("" if none).
     """
 
     def __init__(
@@ -95,13 +108,17 @@ class Robot:
         capsules: list[Any] | None = None,
         neutral: np.ndarray | None = None,
         source: str = "",
+        srdf: str = "",
+        visual_loader: Callable[[], pin.GeometryModel | None] | None = None,
     ) -> None:
         self.model = model
         self.data = model.createData()
         self.name = name
         self.source = source
+        self.srdf = srdf
         self.collision_model = collision_model
-        self.visual_model = visual_model
+        self._visual_model = visual_model
+        self._visual_loader = visual_loader if visual_model is None else None
         self.capsules = list(capsules or [])
         self.nq = int(model.nq)
         self.nv = int(model.nv)
@@ -201,19 +218,35 @@ class Robot:
     def frame_names(self) -> list[str]:
         return [f.name for f in self.model.frames]
 
+    @property
+    def visual_model(self) -> pin.GeometryModel | None:
+        """The visual GeometryModel (None: the description has none or its meshes
+        are missing), read at the first use."""
+        loader = self._visual_loader
+        if loader is not None:
+            self._visual_loader = None
+            self._visual_model = loader()
+        return self._visual_model
+
+    @visual_model.setter
+    def visual_model(self, value: pin.GeometryModel | None) -> None:
+        self._visual_loader = None
+        self._visual_model = value
+
+    @property
+    def floating_base(self) -> bool:
+        """Whether the root joint is a free flyer (``load_robot(..., floating_base=True)``)."""
+        return bool(self.model.njoints > 1
+                    and self.model.joints[1].shortname() == "JointModelFreeFlyer")
+
     def neutral(self) -> np.ndarray:
-        """A valid configuration inside the joint limits (a preset posture for
-        built-in robots, else pinocchio's neutral clipped to the limits and
-        moved to mid-range for joints whose neutral sits on a limit)."""
+        """A valid configuration inside the joint limits (a preset or reference
+        posture for catalogue robots, else pinocchio's neutral — a free flyer at
+        the origin, unrotated — with each one-coordinate joint clipped to its
+        limits and moved to mid-range when its neutral sits on a limit)."""
         if self._neutral is not None:
             return self._neutral.copy()
-        q = pin.neutral(self.model)
-        mid = 0.5 * (self.lower + self.upper)
-        finite = np.isfinite(mid)
-        on_limit = (q <= self.lower) | (q >= self.upper)
-        q = np.where(finite & on_limit, mid, q)
-        clipped: np.ndarray = np.clip(q, self.lower, self.upper)
-        return clipped
+        return _clip_neutral(self.model, pin.neutral(self.model), self.lower, self.upper)
 
     def check_configuration(self, q: Any, name: str = "q") -> np.ndarray:
         """``q`` as a finite (nq,) float64 array, or InputError.
@@ -337,13 +370,94 @@ class Robot:
         return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, ee_frame={self.ee_frame!r})"
 
 
+def _one_coordinate(model: pin.Model) -> np.ndarray:
+    """Mask (nq,) of the coordinates of joints with one coordinate (revolute, prismatic)."""
+    mask = np.zeros(model.nq, dtype=bool)
+    for joint in model.joints[1:]:
+        if joint.nq == 1:
+            mask[joint.idx_q] = True
+    return mask
+
+
+def _clip_neutral(model: pin.Model, q: np.ndarray, lower: np.ndarray,
+                  upper: np.ndarray) -> np.ndarray:
+    """``q`` with each one-coordinate joint clipped into its limits (moved to
+    mid-range when it sits on one); the other joints' coordinates (free flyer,
+    continuous: a unit quaternion, cos/sin) normalised by pinocchio."""
+    one = _one_coordinate(model)
+    with np.errstate(invalid="ignore"):  # -inf + inf (a free flyer's translation)
+        mid = 0.5 * (lower + upper)
+    on_limit = (q <= lower) | (q >= upper)
+    q = np.where(one & np.isfinite(mid) & on_limit, mid, q)
+    q = np.where(one, np.clip(q, lower, upper), q)
+    out: np.ndarray = pin.normalize(model, q)
+    return out
+
+
 # ---------------------------------------------------------------------- loading
 # What pinocchio's C++ parsers raise through boost.python: std::invalid_argument as
 # ValueError (an invalid URDF model, a mesh not found), other std::exceptions as RuntimeError.
 _PINOCCHIO_ERRORS = (ValueError, RuntimeError)
 
-_PANDA_READY = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
-_UR5_READY = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+_PANDA_READY = np.array(catalog.PANDA_READY)
+_UR5_READY = np.array(catalog.UR_READY)
+
+
+def _set_free_flyer_limits(model: pin.Model) -> None:
+    """The free flyer's limits (module docstring): position ±inf (translation) and ±1
+    (quaternion), velocity FLOATING_BASE_LINEAR_VELOCITY / FLOATING_BASE_ANGULAR_VELOCITY."""
+    joint = model.joints[1]
+    lo, hi = np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit)
+    q0 = joint.idx_q
+    lo[q0 : q0 + 3], hi[q0 : q0 + 3] = -np.inf, np.inf
+    lo[q0 + 3 : q0 + 7], hi[q0 + 3 : q0 + 7] = -1.0, 1.0
+    model.lowerPositionLimit, model.upperPositionLimit = lo, hi
+    v = np.array(model.velocityLimit)
+    v0 = joint.idx_v
+    v[v0 : v0 + 3] = FLOATING_BASE_LINEAR_VELOCITY
+    v[v0 + 3 : v0 + 6] = FLOATING_BASE_ANGULAR_VELOCITY
+    model.velocityLimit = v
+    if hasattr(model, "lowerVelocityLimit"):  # pinocchio >= 3.4 keeps both (magnitudes)
+        lv = np.array(model.lowerVelocityLimit)
+        lv[v0 : v0 + 6] = v[v0 : v0 + 6]
+        model.lowerVelocityLimit = lv
+
+
+def _with_free_flyer(model: pin.Model) -> pin.Model:
+    """``model`` (fixed base, e.g. a DH table's) mounted on a free-flyer root joint."""
+    base = pin.Model()
+    jid = base.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root_joint")
+    base.addJointFrame(jid)
+    out = pin.appendModel(base, model, base.getFrameId("root_joint"), pin.SE3.Identity())
+    out.name = model.name
+    _set_free_flyer_limits(out)
+    return out
+
+
+def _reference_posture(model: pin.Model, srdf: Path, posture: str | None,
+                       name: str) -> np.ndarray | None:
+    """The SRDF's ``posture`` (or its first ``group_state``) as a (nq,) configuration
+    of ``model`` (joints it does not name at pinocchio's neutral); None if it has none."""
+    chosen = catalog.srdf_posture_name(srdf, posture)
+    if chosen is None:
+        return None
+    try:
+        pin.loadReferenceConfigurations(model, str(srdf), False)
+    except _PINOCCHIO_ERRORS as exc:
+        raise RobotError(f"{name}: SRDF file {str(srdf)!r} could not be read: {exc}") from None
+    if chosen not in model.referenceConfigurations:
+        return None
+    return np.array(model.referenceConfigurations[chosen], dtype=float)
+
+
+def _configuration_by_joint(full: pin.Model, q_full: np.ndarray, reduced: pin.Model) -> np.ndarray:
+    """``q_full`` (a configuration of ``full``) restricted to the joints of ``reduced``."""
+    q: np.ndarray = pin.neutral(reduced)
+    for jid in range(1, reduced.njoints):
+        joint = reduced.joints[jid]
+        src = full.joints[full.getJointId(reduced.names[jid])]
+        q[joint.idx_q : joint.idx_q + joint.nq] = q_full[src.idx_q : src.idx_q + src.nq]
+    return q
 
 
 def load_urdf(
@@ -354,57 +468,99 @@ def load_urdf(
     locked_joints: dict[str, float] | None = None,
     name: str | None = None,
     neutral: np.ndarray | None = None,
+    floating_base: bool = False,
+    srdf: str | Path | None = None,
+    posture: str | None = None,
 ) -> Robot:
     """A Robot from a URDF file (collision and visual geometry loaded when present).
 
     ``locked_joints`` maps joint names to fixed values (e.g. gripper fingers);
-    ``ee_frame`` defaults to the last frame of the tree.
+    ``ee_frame`` defaults to the last frame of the tree. ``floating_base``: a
+    free-flyer root joint (module docstring). ``srdf``/``posture``: the neutral
+    configuration is that SRDF reference posture (``posture`` or the file's
+    first ``group_state``), clipped into the limits. ``neutral`` (a preset,
+    (nq,) — or the joints' part alone for a floating base) wins over both.
     """
     path = Path(path)
     if not path.is_file():
         raise RobotError(f"URDF file {str(path)!r} does not exist")
     dirs = [str(d) for d in (package_dirs or [])]
     try:
-        model = pin.buildModelFromUrdf(str(path))
+        if floating_base:
+            model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer())
+        else:
+            model = pin.buildModelFromUrdf(str(path))
     except _PINOCCHIO_ERRORS as exc:  # not a valid URDF model
         raise RobotError(f"URDF file {str(path)!r} could not be parsed: {exc}") from None
-    geoms: list[pin.GeometryModel | None] = []
-    for kind in (pin.GeometryType.COLLISION, pin.GeometryType.VISUAL):
-        try:
-            geoms.append(pin.buildGeomFromUrdf(model, str(path), kind, package_dirs=dirs))
-        except _PINOCCHIO_ERRORS:  # missing meshes: kinematics still usable
-            geoms.append(None)
-    collision, visual = geoms
+    label = name or path.stem
+    if model.nv == 0:
+        raise RobotError(f"{label}: the model has no joints (nv = 0): load it with "
+                         "floating_base=True to move it as a free body")
+    collision = _geometry(model, path, pin.GeometryType.COLLISION, dirs)
     if collision is not None:
         _check_collision_elements(path, model, collision)
+    srdf_file = None if srdf is None else Path(srdf)
+    if srdf_file is not None and not srdf_file.is_file():
+        raise RobotError(f"{label}: SRDF file {str(srdf_file)!r} does not exist")
+    q_posture = None
+    if srdf_file is not None and neutral is None:
+        q_posture = _reference_posture(model, srdf_file, posture, label)
+    full = model
+    lock_ids: list[int] = []
+    q_ref = pin.neutral(model) if q_posture is None else q_posture.copy()
     if locked_joints:
-        q_ref = pin.neutral(model)
-        lock_ids = []
         for jname, value in locked_joints.items():
             if not model.existJointName(jname):
                 raise FrameError(f"locked joint {jname!r} is not in {str(path)!r}")
             jid = model.getJointId(jname)
             q_ref[model.joints[jid].idx_q] = value
             lock_ids.append(jid)
-        present = [g for g in geoms if g is not None]
-        if present:
-            model, reduced = pin.buildReducedModel(model, present, lock_ids, q_ref)
-            it = iter(reduced)
-            collision = next(it) if collision is not None else None
-            visual = next(it) if visual is not None else None
+        if collision is not None:
+            model, (collision,) = pin.buildReducedModel(model, [collision], lock_ids, q_ref)
         else:
             model = pin.buildReducedModel(model, lock_ids, q_ref)
+        if q_posture is not None:
+            q_posture = _configuration_by_joint(full, q_posture, model)
+
+    def visual() -> pin.GeometryModel | None:  # read at its first use (Robot.visual_model)
+        gm = _geometry(full, path, pin.GeometryType.VISUAL, dirs)
+        if gm is None or not lock_ids:
+            return gm
+        reduced: pin.GeometryModel = pin.buildReducedModel(full, [gm], lock_ids, q_ref)[1][0]
+        return reduced
     if ee_frame is None:
         ee_frame = model.frames[len(model.frames) - 1].name
+    if floating_base:
+        _set_free_flyer_limits(model)
+    q0 = None
+    if neutral is not None:
+        q0 = np.asarray(neutral, dtype=float)
+        if floating_base and q0.shape == (model.nq - 7,):
+            q0 = np.concatenate([pin.neutral(model)[:7], q0])
+    elif q_posture is not None:
+        lo, hi = np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit)
+        one = _one_coordinate(model)
+        q0 = pin.normalize(model, np.where(one, np.clip(q_posture, lo, hi), q_posture))
     return Robot(
         model,
         ee_frame,
-        name=name or path.stem,
+        name=label,
         collision_model=collision,
-        visual_model=visual,
-        neutral=neutral,
+        neutral=q0,
         source=str(path),
+        srdf="" if srdf_file is None else str(srdf_file),
+        visual_loader=visual,
     )
+
+
+def _geometry(model: pin.Model, path: Path, kind: Any, dirs: list[str]) -> pin.GeometryModel | None:
+    """The URDF's collision or visual GeometryModel; None when its meshes cannot be
+    read (missing files: the kinematics are still usable)."""
+    try:
+        gm: pin.GeometryModel = pin.buildGeomFromUrdf(model, str(path), kind, package_dirs=dirs)
+    except _PINOCCHIO_ERRORS:
+        return None
+    return gm
 
 
 def _check_collision_elements(path: Path, model: pin.Model, collision: pin.GeometryModel) -> None:
@@ -430,14 +586,18 @@ def _check_collision_elements(path: Path, model: pin.Model, collision: pin.Geome
                              f"element(s) but only {have.get(name, 0)} could be read")
 
 
-def load_dh(path_or_table: Any, name: str | None = None) -> Robot:
-    """A Robot from a DH table file (``robots/*.toml`` format) or a DHTable."""
+def load_dh(path_or_table: Any, name: str | None = None, *,
+            floating_base: bool = False) -> Robot:
+    """A Robot from a DH table file (``robots/*.toml`` format) or a DHTable;
+    ``floating_base``: on a free-flyer root joint (its base frame ``"base"``)."""
     from taskqp.model import dh
 
     table = path_or_table
     if not isinstance(path_or_table, dh.DHTable):
         table = dh.load_dh_table(path_or_table)
     model, capsules = dh.build_model(table)
+    if floating_base:
+        model = _with_free_flyer(model)
     return Robot(
         model,
         table.ee_frame,
@@ -447,34 +607,50 @@ def load_dh(path_or_table: Any, name: str | None = None) -> Robot:
     )
 
 
-def load_robot(spec: str | Path) -> Robot:
+def load_catalog_robot(entry: catalog.Entry, *, floating_base: bool = False) -> Robot:
+    """A robot of the catalogue (:mod:`taskqp.model.catalog`) from example-robot-data's
+    files: its end-effector frame, locked joints, neutral configuration and collision
+    geometry by the catalogue's rules; RobotError when it cannot be loaded here."""
+    urdf = catalog.urdf_path(entry)
+    locked = catalog.locked_joints(entry)
+    ee = entry.ee_frame or catalog.urdf_summary(urdf, locked).ee_frame
+    return load_urdf(
+        urdf,
+        ee,
+        package_dirs=[str(catalog.erd_share())],
+        locked_joints=locked or None,
+        name=entry.name,
+        neutral=None if entry.neutral is None else np.array(entry.neutral),
+        floating_base=floating_base,
+        srdf=catalog.srdf_path(entry),
+        posture=entry.posture,
+    )
+
+
+def load_robot(name_or_path: str | Path, floating_base: bool = False) -> Robot:
     """Load a robot by name or file.
 
-    ``"panda"`` (Franka Panda, 7 arm joints, fingers locked, ee ``panda_hand``),
-    ``"ur5"`` (ee ``tool0``), ``"drill_boom"`` (8-DOF rock-drilling boom, DH
-    table ``robots/drill_boom.toml``), ``"planar:N"`` (N revolute links in the
-    x–y plane), a ``.urdf`` path, or a ``.toml`` DH table path.
+    Names: ``"panda"`` (Franka Panda, 7 arm joints, fingers locked, ee
+    ``panda_hand``), ``"ur5"`` (ee ``tool0``), every other robot of
+    example-robot-data's table (``"ur10"``, ``"talos"``, ``"solo12"``, ...:
+    :mod:`taskqp.model.catalog`, ``taskqp robots``), ``"drill_boom"`` (8-DOF
+    rock-drilling boom, DH table ``robots/drill_boom.toml``), ``"planar:N"``
+    (N revolute links in the x–y plane). Files: a ``.urdf`` path, or a
+    ``.toml`` DH table path. ``floating_base=True`` mounts any of them on a
+    free-flyer root joint (module docstring).
     """
-    if not isinstance(spec, str | Path):
-        raise RobotError(f"robot spec must be a name or a path, got {type(spec).__name__}")
-    text = str(spec)
-    if text == "panda":
-        share = _erd_share()
-        urdf = share / "example-robot-data/robots/panda_description/urdf/panda_collision.urdf"
-        return load_urdf(
-            urdf,
-            "panda_hand",
-            package_dirs=[str(share)],
-            locked_joints={"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0},
-            name="panda",
-            neutral=_PANDA_READY,
-        )
-    if text == "ur5":
-        share = _erd_share()
-        urdf = share / "example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
-        return load_urdf(urdf, "tool0", package_dirs=[str(share)], name="ur5", neutral=_UR5_READY)
+    if not isinstance(name_or_path, str | Path):
+        raise RobotError(f"robot: expected a name or a path, got {type(name_or_path).__name__}")
+    if not isinstance(floating_base, bool | np.bool_):
+        raise InputError(f"floating_base: expected True or False, got {floating_base!r}")
+    floating = bool(floating_base)
+    text = str(name_or_path)
+    known = catalog.entry(text) if isinstance(name_or_path, str) else None
+    if known is not None:
+        return load_catalog_robot(known, floating_base=floating)
     if text == "drill_boom":
-        return load_dh(robots_dir() / "drill_boom.toml", name="drill_boom")
+        return load_dh(robots_dir() / "drill_boom.toml", name="drill_boom",
+                       floating_base=floating)
     if text.startswith("planar:"):
         from taskqp.model import dh
 
@@ -486,17 +662,18 @@ def load_robot(spec: str | Path) -> Robot:
             ) from None
         if n < 1 or n > 500:
             raise RobotError(f"robot spec {text!r}: N must be between 1 and 500")
-        return load_dh(dh.planar_table(n), name=f"planar{n}")
+        return load_dh(dh.planar_table(n), name=f"planar{n}", floating_base=floating)
     path = Path(text)
     if path.suffix.lower() == ".urdf":
-        return load_urdf(path)
+        return load_urdf(path, floating_base=floating)
     if path.suffix.lower() == ".toml":
         if not path.is_file():
             raise RobotError(f"DH table file {text!r} does not exist")
-        return load_dh(path)
+        return load_dh(path, floating_base=floating)
     raise RobotError(
-        f"unknown robot {text!r}: use 'panda', 'ur5', 'drill_boom', 'planar:N', "
-        "or a path to a .urdf or .toml (DH table) file"
+        f"unknown robot {text!r}: use 'drill_boom', 'planar:N', a robot of the installed "
+        f"example-robot-data {catalog.erd_version()} ({', '.join(catalog.names())}; "
+        "`taskqp robots` lists them), or a path to a .urdf or .toml (DH table) file"
     )
 
 
