@@ -46,6 +46,7 @@ from taskqp.tasks.orientation import OrientationTask
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
 from taskqp.tasks.relative_frame import RelativeFrameTask
+from taskqp.tasks.self_collision import SelfCollisionAvoidance
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Use
 
 __all__ = [
@@ -83,6 +84,7 @@ __all__ = [
     "RobotGeometry",
     "Role",
     "Scenario",
+    "SelfCollisionAvoidance",
     "Sense",
     "SimulationResult",
     "SolveResult",

@@ -14,6 +14,7 @@ from taskqp.eval.variants import avoidance_tasks
 from taskqp.geometry.obstacles import Obstacle, Plane
 from taskqp.sim.scenario import PathFollower, Scenario, Waypoints
 from taskqp.spatial import rotate_quaternion
+from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.axis_align import AxisAlignTask
 from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask
@@ -36,10 +37,14 @@ def _range_projector(J: np.ndarray) -> np.ndarray:
     return Uk @ Uk.T
 
 
+def _obstacle_tasks(scen: Scenario) -> list[ObstacleAvoidance]:
+    return [t for t in avoidance_tasks(scen) if isinstance(t, ObstacleAvoidance)]
+
+
 def _scenario_obstacles(scen: Scenario) -> list[Obstacle]:
     out: list[Obstacle] = []
     seen: set[int] = set()
-    for o in [*scen.obstacles, *(o for t in avoidance_tasks(scen) for o in t.obstacles)]:
+    for o in [*scen.obstacles, *(o for t in _obstacle_tasks(scen) for o in t.obstacles)]:
         if id(o) not in seen:
             seen.add(id(o))
             out.append(o)
@@ -60,8 +65,8 @@ def _offset_obstacle(obstacle: Obstacle, delta: np.ndarray) -> None:
 
 
 def start_clearance(scen: Scenario, q: np.ndarray) -> float:
-    """The smallest clearance (m) of the scenario's avoidance tasks at ``q`` (inf: none)."""
-    tasks = avoidance_tasks(scen)
+    """The smallest robot–obstacle clearance (m) of the scenario at ``q`` (inf: none)."""
+    tasks = _obstacle_tasks(scen)
     if not tasks:
         return math.inf
     robot = scen.robot

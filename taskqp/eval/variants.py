@@ -11,7 +11,7 @@ from taskqp.eval.mink_adapter import MinkController
 from taskqp.eval.peer_common import PeerController, flatten_weights
 from taskqp.eval.pink_adapter import PinkController
 from taskqp.sim.scenario import Scenario
-from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.tasks.avoidance_points import AvoidancePointsTask
 from taskqp.tasks.base import Task
 
 __all__ = [
@@ -31,9 +31,9 @@ PRIORITY_WEIGHT = 1e-4  #: weight factor per priority level for the weighted var
 AnyController = Controller | PeerController
 
 
-def avoidance_tasks(scen: Scenario) -> list[ObstacleAvoidance]:
-    """The scenario's obstacle avoidance tasks."""
-    return [t for t in scen.tasks if isinstance(t, ObstacleAvoidance)]
+def avoidance_tasks(scen: Scenario) -> list[AvoidancePointsTask]:
+    """The scenario's avoidance tasks (obstacles and self-collision alike)."""
+    return [t for t in scen.tasks if isinstance(t, AvoidancePointsTask)]
 
 
 def _set_hard(scen: Scenario, hard: bool) -> None:

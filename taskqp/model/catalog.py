@@ -276,6 +276,7 @@ ENTRIES: dict[str, Entry] = {e.name: e for e in (
 #: taskqp's own robots, not URDFs: (name, description)
 BUILTIN: tuple[tuple[str, str], ...] = (
     ("drill_boom", "8-DOF rock-drilling boom (DH table robots/drill_boom.toml)"),
+    ("jumbo_twin_booms", "two drill booms on one carrier, 16 DOF (robots/jumbo_twin_booms.toml)"),
     ("planar:N", "N revolute links in the x-y plane (DH, N = 1..500)"),
 )
 
@@ -514,20 +515,23 @@ def builtin_info(robots_folder: Path) -> list[RobotInfo]:
     from taskqp.model import dh
 
     rows = []
-    path = robots_folder / "drill_boom.toml"
-    try:
-        table = dh.load_dh_table(path)
-        n: int | None = table.n
-        ee: str | None = table.ee_frame
-        status = "ok"
-    except RobotError as exc:
-        n, ee, status = None, None, f"unavailable: {exc}"
-    rows.append(RobotInfo("drill_boom", n, n, None if n is None else n + 7,
-                          None if n is None else n + 6, ee, f"taskqp: {path.name}", status,
-                          False, BUILTIN[0][1]))
-    planar = dh.planar_table(1)
-    rows.append(RobotInfo("planar:N", None, None, None, None, planar.ee_frame,
-                          "taskqp: DH table built in code", "ok", False, BUILTIN[1][1]))
+    for name, description in BUILTIN:
+        if name == "planar:N":
+            planar = dh.planar_table(1)
+            rows.append(RobotInfo(name, None, None, None, None, planar.ee_frame,
+                                  "taskqp: DH table built in code", "ok", False, description))
+            continue
+        path = robots_folder / f"{name}.toml"
+        try:
+            table = dh.load_dh_table(path)
+            n: int | None = table.dof
+            ee: str | None = table.ee_frame
+            status = "ok"
+        except RobotError as exc:
+            n, ee, status = None, None, f"unavailable: {exc}"
+        rows.append(RobotInfo(name, n, n, None if n is None else n + 7,
+                              None if n is None else n + 6, ee, f"taskqp: {path.name}", status,
+                              False, description))
     return rows
 
 

@@ -35,8 +35,24 @@ universe), ``"link_1" .. "link_n"`` (DH frame ``i``, on joint ``i``) and the
 tool frame (``DHTable.ee_frame``, default ``"tool"``, on joint ``n``). Every
 joint also gets a ``JOINT`` frame with its own name.
 
+Several chains on one base (a twin-boom jumbo: two booms on one carrier)
+--------------------------------------------------------------------------
+A table may carry further serial chains (``DHTable.chains``, each a DHTable
+of its own without chains), all mounted on the world — the fixed carrier —
+in ONE pinocchio model: the table's own joints first (pinocchio joints
+``1..n``), then each chain's joints in order, each chain's first joint a
+child of the universe. A chain named ``c`` adds the frames ``"c_base"``,
+``"c_link_1"`` .. ``"c_link_m"`` and its own tool frame (its ``ee_frame``);
+the table's own frames keep their names, and the robot's default
+end-effector frame is the table's ``ee_frame``. Joint names are unique over
+all chains, and no frame name clashes with another or with a joint name.
+The limits (:attr:`DHTable.lower`, ``upper``, ``velocity``) run over every
+joint in model order (:attr:`DHTable.dof` of them); :attr:`DHTable.n`,
+:meth:`DHTable.dh_frames` and :meth:`DHTable.forward` are the table's own
+chain (a chain's are its own DHTable's).
+
 Table files are TOML; ``robots/drill_boom.toml`` documents every key in its
-header.
+header, ``robots/jumbo_twin_booms.toml`` the ``[[chains]]`` of a second chain.
 """
 
 from __future__ import annotations
@@ -247,7 +263,10 @@ class DHTable:
 
     ``base`` (4x4) places DH frame 0 in the world (world <- frame 0);
     ``tool`` (4x4) places the tool frame in DH frame ``n`` (frame n <- tool).
-    ``ee_frame`` names the tool frame in the pinocchio model.
+    ``ee_frame`` names the tool frame in the pinocchio model. ``chains`` are
+    further serial chains mounted on the world in the same model (each a
+    DHTable without chains; its ``name`` prefixes its frames, see the module
+    docstring).
     """
 
     name: str
@@ -256,6 +275,7 @@ class DHTable:
     base: np.ndarray = field(default_factory=lambda: np.eye(4))
     tool: np.ndarray = field(default_factory=lambda: np.eye(4))
     ee_frame: str = "tool"
+    chains: tuple[DHTable, ...] = ()
 
     def __post_init__(self) -> None:
         as_name("robot", self.name, error=RobotError)
@@ -294,23 +314,74 @@ class DHTable:
                 )
             T.setflags(write=False)
             object.__setattr__(self, key, T)
+        self._check_chains()
+
+    def _check_chains(self) -> None:
+        """The chains: DHTables without chains of their own, distinct names, joint and
+        frame names unique over the whole model."""
+        if isinstance(self.chains, DHTable) or not isinstance(self.chains, tuple | list):
+            raise RobotError(f"robot {self.name!r}: chains must be a sequence of DHTables")
+        if not self.chains:
+            object.__setattr__(self, "chains", ())
+            return
+        chains = as_members(f"robot {self.name!r}", self.chains, DHTable, "chain", "",
+                            error=RobotError)
+        object.__setattr__(self, "chains", chains)
+        for c in chains:
+            if c.chains:
+                raise RobotError(f"robot {self.name!r}: chain {c.name!r} has chains of its own "
+                                 "(every chain is mounted on the world)")
+        joints = [j.name for j in self.all_joints]
+        dup = sorted({n for n in joints if joints.count(n) > 1})
+        if dup:
+            raise RobotError(f"robot {self.name!r}: duplicate joint names {dup} across chains")
+        frames = [f for _, names in self.frame_names() for f in names]
+        dup = sorted({n for n in frames if frames.count(n) > 1} | (set(frames) & set(joints)))
+        if dup:
+            raise RobotError(f"robot {self.name!r}: frame names {dup} clash across chains "
+                             "(<chain>_base, <chain>_link_k, the ee_frames, joint names)")
+
+    def frame_names(self) -> list[tuple[DHTable, list[str]]]:
+        """Each chain (the table itself first) with the frames build_model adds for it:
+        its base, its DH frames 1..n and its tool frame."""
+        out = [(self, ["base", *(f"link_{i + 1}" for i in range(self.n)), self.ee_frame])]
+        for c in self.chains:
+            out.append((c, [f"{c.name}_base", *(f"{c.name}_link_{i + 1}" for i in range(c.n)),
+                            c.ee_frame]))
+        return out
 
     @property
     def n(self) -> int:
-        """Number of joints."""
+        """Number of joints of the table's own chain (all of them without ``chains``)."""
         return len(self.joints)
 
     @property
+    def all_joints(self) -> tuple[DHJoint, ...]:
+        """Every joint of the model: the table's own, then each chain's (model order)."""
+        out = self.joints
+        for c in self.chains:
+            out = out + c.joints
+        return out
+
+    @property
+    def dof(self) -> int:
+        """Number of joints of the model (the table's own and every chain's)."""
+        return len(self.all_joints)
+
+    @property
     def lower(self) -> np.ndarray:
-        return np.array([j.lower for j in self.joints])
+        """Lower limits of every joint, model order (:attr:`all_joints`)."""
+        return np.array([j.lower for j in self.all_joints])
 
     @property
     def upper(self) -> np.ndarray:
-        return np.array([j.upper for j in self.joints])
+        """Upper limits of every joint, model order (:attr:`all_joints`)."""
+        return np.array([j.upper for j in self.all_joints])
 
     @property
     def velocity(self) -> np.ndarray:
-        return np.array([j.velocity for j in self.joints])
+        """Velocity limits of every joint, model order (:attr:`all_joints`)."""
+        return np.array([j.velocity for j in self.all_joints])
 
     def dh_frames(self, q: Sequence[float] | np.ndarray) -> list[np.ndarray]:
         """World poses (4x4) of DH frames ``0..n`` at ``q`` (a plain matrix product)."""
@@ -397,6 +468,33 @@ def _link_segment(joint: DHJoint) -> tuple[np.ndarray, np.ndarray]:
     return np.array([0.0, 0.0, -joint.d]), P[:3, 3].copy()
 
 
+def _add_chain(model: pin.Model, chain: DHTable, frames: list[str],
+               capsules: list[CapsuleSpec]) -> None:
+    """Append ``chain``'s joints to ``model``, mounted on the universe, with the
+    frames ``frames`` (base, DH frames 1..n, tool); its link capsules go to ``capsules``."""
+    model.addFrame(pin.Frame(frames[0], 0, 0, _se3(chain.base), pin.FrameType.OP_FRAME))
+    parent = 0
+    P_prev = chain.base
+    for i, joint in enumerate(chain.joints):
+        jm = pin.JointModelRZ() if joint.is_revolute else pin.JointModelPZ()
+        M = P_prev @ _rot_z_trans_z(joint.theta, joint.d)
+        jid = model.addJoint(parent, jm, _se3(M), joint.name)
+        P = _trans_x_rot_x(joint.a, joint.alpha)
+        p0, p1 = _link_segment(joint)
+        inertia = pin.Inertia(_BODY_MASS, 0.5 * (p0 + p1), _BODY_INERTIA * np.eye(3))
+        model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
+        joint_frame = model.addJointFrame(jid)
+        model.addFrame(pin.Frame(frames[i + 1], jid, joint_frame, _se3(P),
+                                 pin.FrameType.OP_FRAME))
+        if joint.radius > 0.0:
+            capsules.append(CapsuleSpec(joint.name, p0, p1, joint.radius))
+        parent = jid
+        P_prev = P
+    last_frame = model.getFrameId(frames[chain.n])
+    model.addFrame(pin.Frame(frames[-1], parent, last_frame, _se3(P_prev @ chain.tool),
+                             pin.FrameType.OP_FRAME))
+
+
 def build_model(table: DHTable) -> tuple[pin.Model, list[CapsuleSpec]]:
     """A pinocchio model of ``table`` and the capsules of its links.
 
@@ -404,7 +502,9 @@ def build_model(table: DHTable) -> tuple[pin.Model, list[CapsuleSpec]]:
     placed at ``M_i = P_{i-1} Rot_z(theta_i) Trans_z(d_i)`` in joint ``i-1``'s
     frame (see the module docstring). Position and velocity limits come from
     the table. Frames: ``"base"``, ``"link_1".."link_n"`` (DH frames) and the
-    tool frame ``table.ee_frame``, plus a ``JOINT`` frame per joint. Capsules
+    tool frame ``table.ee_frame``, plus a ``JOINT`` frame per joint; then the
+    same for each chain of ``table.chains`` (prefixed by its name, mounted on
+    the universe, see the module docstring). Capsules
     (only links with ``radius > 0``; a zero-length segment is a sphere) are
     expressed in the frame of the joint carrying the link. Bodies get a
     placeholder inertia (1 kg at the capsule's midpoint): enough for
@@ -414,35 +514,9 @@ def build_model(table: DHTable) -> tuple[pin.Model, list[CapsuleSpec]]:
         raise RobotError(f"build_model expects a DHTable, got {type(table).__name__}")
     model = pin.Model()
     model.name = table.name
-    model.addFrame(pin.Frame("base", 0, 0, _se3(table.base), pin.FrameType.OP_FRAME))
-
     capsules: list[CapsuleSpec] = []
-    parent = 0
-    P_prev = table.base
-    for i, joint in enumerate(table.joints):
-        jm = pin.JointModelRZ() if joint.is_revolute else pin.JointModelPZ()
-        M = P_prev @ _rot_z_trans_z(joint.theta, joint.d)
-        jid = model.addJoint(parent, jm, _se3(M), joint.name)
-        P = _trans_x_rot_x(joint.a, joint.alpha)
-        p0, p1 = _link_segment(joint)
-        inertia = pin.Inertia(_BODY_MASS, 0.5 * (p0 + p1), _BODY_INERTIA * np.eye(3))
-        model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
-        joint_frame = model.addJointFrame(jid)
-        model.addFrame(
-            pin.Frame(f"link_{i + 1}", jid, joint_frame, _se3(P), pin.FrameType.OP_FRAME)
-        )
-        if joint.radius > 0.0:
-            capsules.append(CapsuleSpec(joint.name, p0, p1, joint.radius))
-        parent = jid
-        P_prev = P
-
-    last_frame = model.getFrameId(f"link_{table.n}")
-    model.addFrame(
-        pin.Frame(
-            table.ee_frame, parent, last_frame, _se3(P_prev @ table.tool), pin.FrameType.OP_FRAME
-        )
-    )
-
+    for chain, frames in table.frame_names():
+        _add_chain(model, chain, frames, capsules)
     model.lowerPositionLimit = table.lower
     model.upperPositionLimit = table.upper
     # Same convention as pinocchio's URDF parser: both hold the magnitude.
@@ -455,7 +529,9 @@ def build_model(table: DHTable) -> tuple[pin.Model, list[CapsuleSpec]]:
 # TOML files
 # ----------------------------------------------------------------------------
 
-_TOP_KEYS = {"name", "description", "angle_unit", "ee_frame", "base", "tool", "joints"}
+_TOP_KEYS = {"name", "description", "angle_unit", "ee_frame", "base", "tool", "joints",
+             "chains"}
+_CHAIN_KEYS = {"name", "ee_frame", "base", "tool", "joints"}
 _TRANSFORM_KEYS = {"xyz", "rpy", "quaternion"}
 _JOINT_REQUIRED = ("name", "type", "theta", "d", "a", "alpha", "lower", "upper", "velocity")
 _JOINT_OPTIONAL = ("radius", "capsule")
@@ -486,12 +562,12 @@ def _read_transform(where: str, data: Any, scale: float) -> np.ndarray:
     return T
 
 
-def _read_joint(k: int, data: Any, scale: float) -> DHJoint:
-    where = f"joints[{k}]"
+def _read_joint(k: int, data: Any, scale: float, prefix: str = "") -> DHJoint:
+    where = f"{prefix}joints[{k}]"
     if not isinstance(data, dict):
-        raise RobotError(f"{where}: expected a table ([[joints]])")
+        raise RobotError(f"{where}: expected a table ([[{prefix}joints]])")
     if isinstance(data.get("name"), str):
-        where = f"joints[{k}] ({data['name']!r})"
+        where = f"{prefix}joints[{k}] ({data['name']!r})"
     _check_keys(where, data, {*_JOINT_REQUIRED, *_JOINT_OPTIONAL}, _JOINT_REQUIRED)
     name = _string(f"{where}.name", data["name"])
     jtype = _string(f"{where}.type", data["type"])
@@ -528,7 +604,7 @@ def _read_joint(k: int, data: Any, scale: float) -> DHJoint:
             capsule=capsule,
         )
     except RobotError as exc:  # the row's own checks, named by its index
-        raise RobotError(f"joints[{k}]: {exc}") from None
+        raise RobotError(f"{prefix}joints[{k}]: {exc}") from None
 
 
 def _parse_table(data: dict[str, Any], default_name: str) -> DHTable:
@@ -539,10 +615,10 @@ def _parse_table(data: dict[str, Any], default_name: str) -> DHTable:
     ee_frame = _string("ee_frame", data.get("ee_frame", "tool"))
     base = _read_transform("base", data["base"], scale) if "base" in data else np.eye(4)
     tool = _read_transform("tool", data["tool"], scale) if "tool" in data else np.eye(4)
-    rows = data["joints"]
-    if not isinstance(rows, list) or not rows:
-        raise RobotError("joints: expected at least one [[joints]] table")
-    joints = tuple(_read_joint(k, row, scale) for k, row in enumerate(rows))
+    joints = _read_joints(data["joints"], scale, "")
+    chains = data.get("chains", [])
+    if not isinstance(chains, list) or (not chains and "chains" in data):
+        raise RobotError("chains: expected at least one [[chains]] table")
     return DHTable(
         name=name,
         description=description,
@@ -550,7 +626,34 @@ def _parse_table(data: dict[str, Any], default_name: str) -> DHTable:
         base=base,
         tool=tool,
         ee_frame=ee_frame,
+        chains=tuple(_read_chain(k, c, scale) for k, c in enumerate(chains)),
     )
+
+
+def _read_joints(rows: Any, scale: float, prefix: str) -> tuple[DHJoint, ...]:
+    if not isinstance(rows, list) or not rows:
+        raise RobotError(f"{prefix}joints: expected at least one [[{prefix}joints]] table")
+    return tuple(_read_joint(k, row, scale, prefix) for k, row in enumerate(rows))
+
+
+def _read_chain(k: int, data: Any, scale: float) -> DHTable:
+    """One ``[[chains]]`` table: a further chain on the world (see the module docstring)."""
+    where = f"chains[{k}]"
+    if not isinstance(data, dict):
+        raise RobotError(f"{where}: expected a table ([[chains]])")
+    if isinstance(data.get("name"), str):
+        where = f"chains[{k}] ({data['name']!r})"
+    _check_keys(where, data, _CHAIN_KEYS, ("name", "joints"))
+    name = _string(f"{where}.name", data["name"])
+    ee_frame = _string(f"{where}.ee_frame", data.get("ee_frame", f"{name}_tool"))
+    base = _read_transform(f"{where}.base", data["base"], scale) if "base" in data else np.eye(4)
+    tool = _read_transform(f"{where}.tool", data["tool"], scale) if "tool" in data else np.eye(4)
+    joints = _read_joints(data["joints"], scale, f"chains[{k}].")
+    try:
+        return DHTable(name=name, description="", joints=joints, base=base, tool=tool,
+                       ee_frame=ee_frame)
+    except RobotError as exc:  # the chain's own checks, named by its index
+        raise RobotError(f"{where}: {exc}") from None
 
 
 def load_dh_table(path: str | Path) -> DHTable:

@@ -48,6 +48,9 @@ from taskqp.validation import MAX_EXTENT, as_array, as_vector
 
 log = logging.getLogger(__name__)
 
+#: taskqp's own robots shipped as DH tables in ``robots/`` (loadable by name).
+SHIPPED_DH = ("drill_boom", "jumbo_twin_booms")
+
 #: Velocity limit given to a revolute/continuous joint whose description has none (rad/s).
 DEFAULT_VELOCITY = 1.0
 #: ... and to a prismatic joint (m/s).
@@ -648,9 +651,8 @@ def load_robot(name_or_path: str | Path, floating_base: bool = False) -> Robot:
     known = catalog.entry(text) if isinstance(name_or_path, str) else None
     if known is not None:
         return load_catalog_robot(known, floating_base=floating)
-    if text == "drill_boom":
-        return load_dh(robots_dir() / "drill_boom.toml", name="drill_boom",
-                       floating_base=floating)
+    if text in SHIPPED_DH:
+        return load_dh(robots_dir() / f"{text}.toml", name=text, floating_base=floating)
     if text.startswith("planar:"):
         from taskqp.model import dh
 
@@ -671,7 +673,8 @@ def load_robot(name_or_path: str | Path, floating_base: bool = False) -> Robot:
             raise RobotError(f"DH table file {text!r} does not exist")
         return load_dh(path, floating_base=floating)
     raise RobotError(
-        f"unknown robot {text!r}: use 'drill_boom', 'planar:N', a robot of the installed "
+        f"unknown robot {text!r}: use {', '.join(repr(n) for n in SHIPPED_DH)}, 'planar:N', "
+        "a robot of the installed "
         f"example-robot-data {catalog.erd_version()} ({', '.join(catalog.names())}; "
         "`taskqp robots` lists them), or a path to a .urdf or .toml (DH table) file"
     )

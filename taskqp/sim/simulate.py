@@ -18,9 +18,9 @@ Metrics (``SimulationResult.metrics``):
 * ``final_position_error`` (m), ``final_orientation_error`` (rad, None for a
   position-only task) — of the primary goal (the first goal task reporting a
   ``position_error``);
-* ``min_clearance`` — smallest signed robot–obstacle distance over the run
-  (m, None without an avoidance task), ``collisions`` — cycles with
-  clearance < 0;
+* ``min_clearance`` — smallest signed distance over the run reported by the
+  avoidance tasks (robot–obstacle, and link–link for self-collision; m, None
+  without an avoidance task), ``collisions`` — cycles with clearance < 0;
 * ``joint_limit_violations`` — cycles where some joint is beyond its position
   limit by more than 1e-9 (rad or m);
 * ``cycle_us_median``, ``cycle_us_p99`` — controller cycle time (µs): the

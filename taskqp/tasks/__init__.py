@@ -1,6 +1,7 @@
 """Tasks: the base class and one module per task."""
 
 from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.tasks.avoidance_points import AvoidancePointsTask
 from taskqp.tasks.axis_align import AxisAlignTask
 from taskqp.tasks.base import Task
 from taskqp.tasks.com import ComTask
@@ -9,8 +10,10 @@ from taskqp.tasks.orientation import OrientationTask
 from taskqp.tasks.pose import PoseTask
 from taskqp.tasks.posture import PostureTask
 from taskqp.tasks.relative_frame import RelativeFrameTask
+from taskqp.tasks.self_collision import SelfCollisionAvoidance
 
 __all__ = [
+    "AvoidancePointsTask",
     "AxisAlignTask",
     "ComTask",
     "LookAtTask",
@@ -19,5 +22,6 @@ __all__ = [
     "PoseTask",
     "PostureTask",
     "RelativeFrameTask",
+    "SelfCollisionAvoidance",
     "Task",
 ]

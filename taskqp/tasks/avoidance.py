@@ -60,6 +60,10 @@ obstacles, m; exact below the query horizon, see :mod:`taskqp.geometry.distance`
 constraint), ``max_repulsive_speed`` (m/s) and ``empty_obstacles``. An
 overlap (a pair with ρ < 0) is logged once when the episode starts and once
 when it ends, with its length in cycles and its deepest clearance.
+
+The rows, the damper, the capacity and the overlap log are built by
+:class:`~taskqp.tasks.avoidance_points.AvoidancePointsTask`, the base this task
+shares with :class:`~taskqp.tasks.self_collision.SelfCollisionAvoidance`.
 """
 
 from __future__ import annotations
@@ -67,6 +71,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -78,21 +83,16 @@ from taskqp.geometry.distance import AvoidancePoints, DistanceQuery
 from taskqp.geometry.obstacles import Obstacle, PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
-from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Objective, Role, Term, Use
-from taskqp.validation import as_float, as_optional_float
+from taskqp.tasks.avoidance_points import MIN_DAMPER_BAND, AvoidancePointsTask, Form
+from taskqp.terms import Objective, Role, Term
+from taskqp.validation import as_optional_float
 
 log = logging.getLogger("taskqp.tasks.avoidance")
 
-__all__ = ["ObstacleAvoidance"]
-
-Form = Literal["point", "line"]
-
-#: Smallest damper band ρ₀ − ρ_s as a fraction of ρ₀ (keeps the damper's slope ≤ 100 ξ/ρ₀).
-MIN_DAMPER_BAND = 0.01
+__all__ = ["MIN_DAMPER_BAND", "ObstacleAvoidance"]
 
 
-class ObstacleAvoidance(Task):
+class ObstacleAvoidance(AvoidancePointsTask):
     """Repulsion of obstacle avoidance points (Eqs. 3.15–3.17); see the module docstring.
 
     Parameters
@@ -164,30 +164,13 @@ class ObstacleAvoidance(Task):
         weight: float = 1.0,
         name: str | None = None,
     ) -> None:
-        super().__init__(priority=priority, weight=weight, name=name or "obstacle_avoidance")
+        super().__init__(rho0, mu, form=form, hard=hard, rho_s=rho_s, xi=xi, rho_min=rho_min,
+                         capacity=capacity, overflow="drop", geometry=geometry,
+                         priority=priority, weight=weight, name=name or "obstacle_avoidance",
+                         logger=log, subject="robot and obstacle")
         self.obstacle_velocity = bool(obstacle_velocity)
         self.max_age = as_optional_float("max_age", max_age, minimum=0.0, strict=True)
         self._ages = _CloudAges()
-        if form not in ("point", "line"):
-            raise InputError(f"form: expected 'point' or 'line', got {form!r}")
-        self.form: Form = form
-        self.hard = bool(hard)
-        self.rho0 = as_float("rho0", rho0, minimum=0.0, strict=True)
-        self.mu = as_float("mu", mu, minimum=0.0)
-        self.rho_min = as_float("rho_min", rho_min, minimum=0.0, strict=True)
-        if self.rho_min >= self.rho0:
-            raise InputError(f"rho_min: must be < rho0 ({self.rho0:g} m), got {self.rho_min:g}")
-        self.rho_s = 0.2 * self.rho0 if rho_s is None else as_float("rho_s", rho_s, minimum=0.0)
-        if self.rho_s > (1.0 - MIN_DAMPER_BAND) * self.rho0:
-            # the damper's slope ξ/(ρ₀ − ρ_s) would make the QP arbitrarily stiff (issue 12:
-            # ρ_s = ρ₀ − 1e-12 took seconds per cycle)
-            raise InputError(f"rho_s: must be <= {1.0 - MIN_DAMPER_BAND:g} rho0 "
-                             f"({(1.0 - MIN_DAMPER_BAND) * self.rho0:g} m), got {self.rho_s:g}")
-        self.xi = as_float("xi", xi, minimum=0.0, strict=True)
-        if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) \
-                or capacity < 0:
-            raise InputError(f"capacity: expected an int >= 0, got {capacity!r}")
-        self.capacity = int(capacity)
         if per not in ("link", "shape"):
             raise InputError(f"per: expected 'link' or 'shape', got {per!r}")
         self.per = per
@@ -203,21 +186,11 @@ class ObstacleAvoidance(Task):
             if not isinstance(o, Obstacle):
                 raise InputError(f"obstacles[{i}]: expected a taskqp obstacle (Sphere, Box, "
                                  f"Capsule, Plane, PointCloud, ...), got {type(o).__name__}")
-        if geometry is not None and not isinstance(geometry, RobotGeometry | dict):
-            raise InputError(f"geometry: expected a RobotGeometry, a dict of options or None, got "
-                             f"{type(geometry).__name__}")
-        self._geometry_spec = geometry
-        self.geometry: RobotGeometry | None = geometry if isinstance(geometry,
-                                                                     RobotGeometry) else None
         self.query: DistanceQuery | None = None
         self.points: AvoidancePoints = AvoidancePoints.empty()
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
-        self._nv = 0
         self._errors: dict[str, float] | None = {"clearance": math.inf, "active_points": 0.0}
-        self._cycle: tuple[int, int, float] = (0, 0, 0.0)  # active, dropped, max speed
         self._motion = _ObstacleMotion()
-        self._overlap_cycles = 0  # length of the current overlap episode (0: none)
-        self._overlap_min = math.inf
 
     # ---------------------------------------------------------- direct pairs
     @classmethod
@@ -310,24 +283,9 @@ class ObstacleAvoidance(Task):
 
     # ------------------------------------------------------------------ task
     def bind(self, robot: Robot) -> None:
-        self._nv = robot.nv
-        spec = self._geometry_spec
-        if isinstance(spec, RobotGeometry):
-            if spec.robot.model.nv != robot.nv or spec.robot.model.njoints != robot.model.njoints:
-                raise InputError(f"{self.name}: the RobotGeometry was built for robot "
-                                 f"{spec.robot.name!r}, not {robot.name!r}")
-            self.geometry = spec
-        elif isinstance(spec, dict):
-            self.geometry = RobotGeometry(robot, **spec)
-        else:
-            self.geometry = RobotGeometry(robot)
-        self.query = DistanceQuery(self.geometry, self._obstacles, self.rho0,
+        geometry = self.bind_geometry(robot)
+        self.query = DistanceQuery(geometry, self._obstacles, self.rho0,
                                    horizon=self.horizon, per=self.per)
-        self._empty_J = np.zeros((0, robot.nv))
-        self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
-        self._no_upper.flags.writeable = False
-        self._damper_name = f"{self.name}.damper"
-        self._empty_x = np.zeros(0)
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
             raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "
                              f"{robot.name!r} has nv = {robot.nv}")
@@ -344,77 +302,14 @@ class ObstacleAvoidance(Task):
             self._watch_ages(t)
         ap = self.query.compute(robot)
         self.points = ap
-        k = len(ap)
-        if k:
+        J3 = None
+        if len(ap):
             J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
-            # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
-            # construction and the distances are finite): a few rows, plain floats
-            rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
-            dist = ap.distances.tolist()
-            speeds = [mu * max(1.0 / r - inv0, 0.0) / (r * r)
-                      for r in (x if x > rmin else rmin for x in dist)]
-            speed = np.array(speeds)
-            if self.form == "point":
-                J = J3.reshape(3 * k, robot.nv)
-                xdot = (speed[:, None] * ap.normals).reshape(-1)
-            else:
-                J = np.einsum("ki,kin->kn", ap.normals, J3)
-                xdot = speed
-            vmax = max(speeds)
-        else:
-            J3 = None
-            J, xdot, vmax = self._empty_J, self._empty_x, 0.0
-        block = 3 if self.form == "point" else 1
-        use = Use.REFERENCE if self.hard else Use.BOTH  # hard: the QP takes the damper instead
-        out: list[Term] = [Objective(self.name, J, xdot, self.weight, self.priority,
-                                     Role.AVOIDANCE, block, use)]
-        dropped = 0
-        if self.hard:
-            kc = min(k, self.capacity)
-            dropped = k - kc
-            if kc:
-                assert J3 is not None
-                # n_i^T J_Oi: the collision-line rows of the damper
-                C = np.matmul(ap.normals[:kc, None, :], J3[:kc]).reshape(kc, -1)
-                scale, rs = -self.xi / (self.rho0 - self.rho_s), self.rho_s
-                lower = ap.distances[:kc] - rs
-                lower *= scale
-                if self.obstacle_velocity:
-                    closing = self._motion.approach(ap, kc)
-                    if closing is not None:
-                        lower += closing
-                upper = self._no_upper[:kc]
-                if upper.shape[0] < kc:  # capacity raised after bind
-                    upper = np.full(kc, np.inf)
-            else:
-                C, lower, upper = self._empty_J, self._empty_x, self._empty_x
-            out.append(Constraint(self._damper_name, C, lower, upper, self.priority,
-                                  capacity=self.capacity, use=Use.QP))
-        if dropped and not getattr(self, "_warned_capacity", False):
-            log.warning("%s: %d active points, capacity %d: the farthest %d are left out of the "
-                        "hard constraint", self.name, k, self.capacity, dropped)
-            self._warned_capacity = True
-        self._log_overlap(ap)
-        self._errors = None
-        self._cycle = (k, dropped, vmax)  # errors() builds the dict on demand
+        closing = partial(self._motion.approach, ap) if self.obstacle_velocity else None
+        out = self.point_terms(J3, ap.distances, ap.normals, closing)
+        self.log_overlap(ap.penetrating, ap.clearance)
+        self._errors = None  # errors() builds the dict on demand
         return out
-
-    def _log_overlap(self, ap: AvoidancePoints) -> None:
-        """One warning when an overlap episode starts and one message when it ends
-        (with its length in cycles and its deepest clearance), not one per cycle."""
-        if ap.penetrating > 0:
-            if self._overlap_cycles == 0:
-                log.warning("%s: robot and obstacle overlap (clearance %.4g m, %d pair(s)); the "
-                            "repulsion saturates at rho_min = %g m", self.name, ap.clearance,
-                            ap.penetrating, self.rho_min)
-                self._overlap_min = ap.clearance
-            self._overlap_cycles += 1
-            self._overlap_min = min(self._overlap_min, ap.clearance)
-        elif self._overlap_cycles:
-            log.warning("%s: overlap ended after %d cycle(s) (deepest clearance %.4g m); "
-                        "clearance now %.4g m", self.name, self._overlap_cycles,
-                        self._overlap_min, ap.clearance)
-            self._overlap_cycles = 0
 
     def _pair_terms(self) -> list[Term]:
         assert self._pairs is not None
@@ -432,16 +327,8 @@ class ObstacleAvoidance(Task):
         (m/s) and ``empty_obstacles`` of the last cycle."""
         if self._errors is None:
             ap = self.points
-            k, dropped, vmax = self._cycle
-            self._errors = {
-                "clearance": float(ap.clearance),
-                "active_points": float(k),
-                "penetrating": float(ap.penetrating),
-                "fallback_normals": float(ap.fallback_normals),
-                "dropped_constraints": float(dropped),
-                "max_repulsive_speed": vmax,
-                "empty_obstacles": float(ap.empty_obstacles),
-            }
+            self._errors = self.cycle_errors(ap.clearance, ap.penetrating, ap.fallback_normals)
+            self._errors["empty_obstacles"] = float(ap.empty_obstacles)
             if self.max_age is not None:
                 self._errors["stale_obstacles"] = float(self._ages.stale)
                 self._errors["max_obstacle_age"] = self._ages.oldest

@@ -74,7 +74,7 @@ def _without_avoidance(scen: taskqp.Scenario) -> int:
     solver — no repulsion, no damper, and no zero-velocity objective either."""
     count = 0
     for task in scen.tasks:
-        if isinstance(task, taskqp.ObstacleAvoidance):
+        if isinstance(task, taskqp.tasks.AvoidancePointsTask):
             measure = task.terms
             task.terms = lambda robot, q, t, dt, _m=measure: (_m(robot, q, t, dt), [])[1]
             count += 1

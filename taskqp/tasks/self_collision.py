@@ -1,0 +1,274 @@
+"""Self-collision avoidance: link–link pairs of one robot as obstacle avoidance points.
+
+Each cycle :class:`SelfCollisionAvoidance` queries the distances between the
+robot's own links (:class:`~taskqp.geometry.self_distance.SelfDistanceQuery`:
+adjacent links and the ``exclude`` list left out) and treats every link pair
+i within the influence distance ρ₀ as an obstacle avoidance point of the
+source's multiple-point law (Eqs 3.15–3.18) — the second link plays the
+obstacle, but it moves too. With p_a, p_b the witness points on the two links
+(fixed on their bodies), ρᵢ their signed distance and nᵢ the unit normal from
+b towards a (``p_a − p_b = ρᵢ nᵢ``), the point's secondary task is the
+velocity of p_a *relative to* p_b::
+
+    J_i = J_a(p_a) − J_b(p_b)                   (3, nv)            (3.15, relative)
+    ẋ_i = µ (1/ρᵢ − 1/ρ₀) (1/ρᵢ²) · nᵢ          for ρᵢ <= ρ₀      (3.17)
+
+so that ``ρ̇ᵢ = nᵢᵀ J_i q̇``: the repulsion pushes the two links apart along
+the collision line, whichever of them moves. The forms are
+:class:`~taskqp.tasks.avoidance.ObstacleAvoidance`'s, from the same code
+(:mod:`taskqp.tasks.avoidance_points`):
+
+=====================================  ===================================================
+reference solver, ``form="point"``     Eq. 3.18: q̇ = J̃_G ẋ + Σᵢ (I − J̃_G J_G) J̃_i ẋ_i
+(default)                              with the relative J_i of each link pair
+reference solver, ``form="line"``      the same with the row nᵢᵀ J_i and the speed |ẋ_i|
+QP solver, ``hard=False``              the rows as a least-squares objective at
+                                       ``priority`` with ``weight``
+QP solver, ``hard=True``               the velocity damper on the pair distance,
+                                       ρ̇ᵢ = nᵢᵀ (J_a − J_b) q̇ >= −ξ (ρᵢ − ρ_s)/(ρ₀ − ρ_s)
+                                       (m/s), binding this level and those below; the
+                                       objective stays for the reference law
+                                       (``Use.REFERENCE``)
+=====================================  ===================================================
+
+A hard constraint never drops a row: when more pairs are active than
+``capacity``, the capacity is raised to the number of pairs the query can
+return (its link pairs, or shape pairs with ``per="shape"``), the QP replans
+once, and a warning says so (``capacity_growths`` counts it).
+
+Which pairs
+-----------
+Every pair of links with shapes but adjacent ones (same or parent/child
+pinocchio joints; ``adjacent=True`` keeps parent/child pairs) and the
+``exclude`` list (SRDF ``disable_collisions`` style, either order). Pairs
+that overlap in every posture (Franka's link1/link3 capsules) cannot be
+pushed apart and must be excluded: ``SelfDistanceQuery.always_within``
+finds them. ``between=(links_a, links_b)`` keeps only pairs with one link in
+each group — e.g. the two booms of a twin-boom jumbo, leaving each boom's
+own links out (its feed beam overhangs its boom head by design).
+
+Logged per cycle (``errors()``): ``self_clearance`` (m, the minimum signed
+link–link distance over the pair set; exact below the query horizon) and the
+same value as ``clearance`` — the key the simulation's ``min_clearance`` and
+``collisions`` read —, ``active_pairs`` (= ``active_points``), ``penetrating``
+(shape pairs with ρ < 0), ``fallback_normals``, ``dropped_constraints``
+(always 0), ``max_repulsive_speed`` (m/s), ``capacity`` (damper rows
+reserved) and ``pairs_checked``. An overlap is logged once when it starts and
+once when it ends. Markers: the witness points of the closest pairs.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from taskqp import laws
+from taskqp.errors import FrameError, InputError
+from taskqp.geometry.results import SelfAvoidancePoints
+from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.geometry.self_distance import SelfDistanceQuery
+from taskqp.geometry.self_pairs import LinkPair
+from taskqp.geometry.self_pairs import _link_pairs as link_pairs
+from taskqp.model.robot import Robot
+from taskqp.stack import Marker, MarkerKind
+from taskqp.tasks.avoidance_points import AvoidancePointsTask, Form
+from taskqp.terms import Term
+
+log = logging.getLogger("taskqp.tasks.self_collision")
+
+__all__ = ["SelfCollisionAvoidance"]
+
+
+def _exclusions(pairs: Any) -> list[LinkPair]:
+    """``exclude`` as (link, link) pairs, checked now rather than at ``bind``."""
+    if isinstance(pairs, str):
+        raise InputError(f"exclude: expected a sequence of (link, link) pairs, got {pairs!r}")
+    try:
+        return link_pairs(pairs)
+    except TypeError:
+        raise InputError(f"exclude: expected a sequence of (link, link) pairs, got "
+                         f"{type(pairs).__name__}") from None
+
+
+def _link_group(name: str, group: Any) -> tuple[str, ...]:
+    if isinstance(group, str):
+        raise InputError(f"{name}: expected a sequence of link names, got the string {group!r}")
+    try:
+        links = tuple(group)
+    except TypeError:
+        raise InputError(f"{name}: expected a sequence of link names, got "
+                         f"{type(group).__name__}") from None
+    if not links or not all(isinstance(x, str) for x in links):
+        raise InputError(f"{name}: expected a non-empty sequence of link names, got {group!r}")
+    return links
+
+
+class SelfCollisionAvoidance(AvoidancePointsTask):
+    """Repulsion of link–link avoidance points (Eqs 3.15–3.18 with relative Jacobians);
+    see the module docstring.
+
+    Parameters
+    ----------
+    rho0 : float
+        Influence distance ρ₀ (m, > 0): link pairs closer than this are avoidance points.
+    mu : float
+        Repulsion gain µ (m⁴/s, >= 0) of Eq. 3.17.
+    hard : bool
+        Also emit the velocity damper on the pair distances for the QP.
+    rho_s : float | None
+        Security distance ρ_s (m, 0 <= ρ_s <= 0.99 ρ₀) of the damper; default 0.2 ρ₀.
+    xi : float
+        Damper speed ξ (m/s, > 0): the allowed closing speed of a pair at ρ₀.
+    form : "point" | "line"
+        3 rows J_i per pair (Eq. 3.18 as written) or 1 row nᵢᵀ J_i.
+    exclude : sequence of (str, str)
+        Link pairs never checked (either order; names are frames of the model).
+    between : (sequence of str, sequence of str) | None
+        Only check pairs with one link in each group (the groups must not share a link).
+    adjacent : bool
+        Also check links on parent/child joints (default False).
+    capacity : int
+        Damper rows reserved in the QP; raised when more pairs are active (never dropped).
+    geometry : RobotGeometry | dict | None
+        The robot's collision geometry, options for one, or None for ``RobotGeometry(robot)``.
+    horizon : float | None
+        Distance query horizon (m, >= ρ₀, default 2 ρ₀).
+    per : "link" | "shape"
+        One avoidance point per link pair (default) or per shape pair.
+    rho_min : float
+        Distance floor (m) of Eq. 3.17 (contact/penetration saturation).
+    marked_pairs : int
+        How many of the closest pairs the viewer marks (both witness points).
+    """
+
+    def __init__(
+        self,
+        rho0: float,
+        mu: float,
+        *,
+        hard: bool = False,
+        rho_s: float | None = None,
+        xi: float = 0.5,
+        form: Form = "point",
+        exclude: Sequence[LinkPair] = (),
+        between: tuple[Sequence[str], Sequence[str]] | None = None,
+        adjacent: bool = False,
+        capacity: int = 16,
+        geometry: RobotGeometry | dict[str, Any] | None = None,
+        horizon: float | None = None,
+        per: Literal["link", "shape"] = "link",
+        rho_min: float = laws.RHO_MIN,
+        marked_pairs: int = 3,
+        priority: int = 0,
+        weight: float = 1.0,
+        name: str | None = None,
+    ) -> None:
+        super().__init__(rho0, mu, form=form, hard=hard, rho_s=rho_s, xi=xi, rho_min=rho_min,
+                         capacity=capacity, overflow="grow", geometry=geometry,
+                         priority=priority, weight=weight, name=name or "self_collision",
+                         logger=log, subject="robot links")
+        self.exclude = _exclusions(exclude)
+        self.between: tuple[tuple[str, ...], tuple[str, ...]] | None = None
+        if between is not None:
+            if not isinstance(between, tuple | list) or len(between) != 2:
+                raise InputError(f"between: expected two groups of link names, got {between!r}")
+            ga, gb = (_link_group(f"between[{i}]", g) for i, g in enumerate(between))
+            shared = sorted(set(ga) & set(gb))
+            if shared:
+                raise InputError(f"between: the groups share the link(s) {shared}")
+            self.between = (ga, gb)
+        self.adjacent = bool(adjacent)
+        if per not in ("link", "shape"):
+            raise InputError(f"per: expected 'link' or 'shape', got {per!r}")
+        self.per: Literal["link", "shape"] = per
+        self.horizon = horizon
+        if isinstance(marked_pairs, bool) or not isinstance(marked_pairs, int) \
+                or marked_pairs < 0:
+            raise InputError(f"marked_pairs: expected an int >= 0, got {marked_pairs!r}")
+        self.marked_pairs = marked_pairs
+        self.query: SelfDistanceQuery | None = None
+        self.points: SelfAvoidancePoints = SelfAvoidancePoints.empty()
+        self._errors: dict[str, float] | None = None
+
+    # ------------------------------------------------------------------ task
+    def bind(self, robot: Robot) -> None:
+        geometry = self.bind_geometry(robot)
+        exclude = [*self.exclude, *self._outside_groups(geometry)]
+        self.query = SelfDistanceQuery(geometry, self.rho0, exclude=exclude,
+                                       adjacent=self.adjacent, horizon=self.horizon,
+                                       per=self.per)
+        self.points = SelfAvoidancePoints.empty()
+        self._errors = None
+
+    def _outside_groups(self, geometry: RobotGeometry) -> list[LinkPair]:
+        """With ``between``: every link pair of the geometry not joining the two groups."""
+        if self.between is None:
+            return []
+        links = list(geometry.links)
+        for i, group in enumerate(self.between):
+            unknown = [x for x in group if x not in links]
+            if unknown:
+                raise FrameError(f"between[{i}]: robot {geometry.robot.name!r} has no link with "
+                                 f"shapes called {unknown}; links with shapes: "
+                                 + ", ".join(links))
+        a, b = (set(g) for g in self.between)
+        return [(x, y) for i, x in enumerate(links) for y in links[i + 1:]
+                if not ((x in a and y in b) or (x in b and y in a))]
+
+    def capacity_bound(self) -> int:
+        """The most pairs one cycle can give: the query's link pairs (shape pairs with
+        ``per="shape"``)."""
+        assert self.query is not None, "bind() not called"
+        pairs = self.query.pairs
+        return len(pairs.link_pairs) if self.per == "link" else len(pairs)
+
+    def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        if self.query is None or self._nv != robot.nv:
+            self.bind(robot)
+        assert self.query is not None
+        pts = self.query.compute(robot)
+        self.points = pts
+        J3 = pts.relative_jacobians(robot) if len(pts) else None  # (k, 3, nv)
+        out = self.point_terms(J3, pts.distances, pts.normals)
+        self.log_overlap(pts.penetrating, pts.clearance)
+        self._errors = None  # errors() builds the dict on demand
+        return out
+
+    # ------------------------------------------------------------- reporting
+    def measures(self) -> tuple[str, ...]:
+        return ("self_clearance", "clearance", "active_pairs", "active_points", "penetrating",
+                "fallback_normals", "dropped_constraints", "max_repulsive_speed", "capacity",
+                "pairs_checked")
+
+    def errors(self) -> dict[str, float]:
+        """``self_clearance`` and ``clearance`` (m), ``active_pairs``/``active_points``,
+        ``penetrating``, ``fallback_normals``, ``dropped_constraints``,
+        ``max_repulsive_speed`` (m/s), ``capacity`` and ``pairs_checked`` of the last
+        cycle (before the first: the clearance is inf)."""
+        if self._errors is None:
+            pts = self.points
+            err = self.cycle_errors(pts.clearance, pts.penetrating, pts.fallback_normals)
+            self._errors = {"self_clearance": err["clearance"], **err,
+                            "active_pairs": err["active_points"],
+                            "capacity": float(self.capacity),
+                            "pairs_checked": float(pts.pairs_checked)}
+        return self._errors
+
+    def markers(self) -> list[Marker]:
+        """Both witness points of the ``marked_pairs`` closest pairs of the last cycle."""
+        pts = self.points
+        out: list[Marker] = []
+        for i in range(min(len(pts), self.marked_pairs)):
+            label = f"{pts.links_a[i]}–{pts.links_b[i]}"
+            out.append(Marker(MarkerKind.POINT, pts.points_a[i].copy(), label=label))
+            out.append(Marker(MarkerKind.POINT, pts.points_b[i].copy(), label=label))
+        return out
+
+    def __repr__(self) -> str:
+        pairs = "unbound" if self.query is None else f"{len(self.query.pairs.link_pairs)} pairs"
+        return (f"SelfCollisionAvoidance(name={self.name!r}, {pairs}, rho0={self.rho0:g}, "
+                f"mu={self.mu:g}, form={self.form!r}, hard={self.hard})")
+
