@@ -7,6 +7,7 @@ taskqp.laws, so that the QP and the closed-form laws are checked independently.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -407,7 +408,7 @@ def test_single_level_path_matches_an_exact_qp(rng: np.random.Generator) -> None
             box(n, v),
         ]
         res = s.solve(terms)
-        assert res.status == "ok" and s._plan is not None and s._plan.single
+        assert res.status == "ok" and s.plan is not None and s.plan.single
         H = J.T @ J + 1e-2 * np.eye(n) + lam**2 * np.eye(n)
         g = -(J.T @ x + 1e-2 * target)
         Cs = np.vstack([C, np.eye(n)])
@@ -430,6 +431,81 @@ def test_two_level_rebuilds_stay_constant(rng: np.random.Generator) -> None:
         ]
         assert s.solve(terms).status == "ok"
     assert s.rebuilds == 2 and s.replans == 1
+
+
+def test_replanning_is_decided_by_the_structure_of_the_terms(rng: np.random.Generator) -> None:
+    """Values refill the plan; class, priority, use, shape or form of C replan it."""
+    n = 7
+    s = QPSolver(n, 0.01, **TIGHT)
+    J, x = rng.standard_normal((6, n)), rng.standard_normal(6)
+    C = rng.standard_normal((1, n))
+    hard = Constraint("hard", C, np.array([-0.1]), np.array([0.1]))
+    ident = Constraint("box", None, -np.ones(n), np.ones(n))
+    plans = []
+    for terms in (
+        [Objective("pose", J, x), hard],
+        [Objective("pose", J + 0.1, 2 * x, weight=3.0), hard],  # values only
+        [Objective("pose", J[:3], x[:3]), hard],  # another shape
+        [Objective("pose", J[:3], x[:3], priority=1), hard],  # another priority
+        [Objective("pose", J[:3], x[:3], priority=1), box(n, 0.1)],  # another class
+        [Objective("pose", J[:3], x[:3], priority=1), ident],  # identity C, not joint limits
+    ):
+        s.solve(terms)
+        plans.append(s.replans)
+    assert plans == [1, 1, 2, 3, 4, 5]
+    # a constraint handed to the closed-form law only is no longer honoured
+    s.solve([Objective("pose", J, x), hard])
+    ref = Constraint("hard", C, hard.lower, hard.upper, use=Use.REFERENCE)
+    free = s.solve([Objective("pose", J, x), ref])
+    assert s.replans == 7
+    np.testing.assert_allclose(free.qdot, dls(J, x, 0.01), rtol=0, atol=1e-8)
+    # a value the plan cannot take raises on any cycle, not only when a plan is built
+    with pytest.raises(InputError, match="pose: weight"):
+        s.solve([Objective("pose", J, x, weight=-1.0), hard])
+    with pytest.raises(InputError, match="terms"):
+        s.solve(t for t in [Objective("pose", J, x), hard])  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="hard: C"):
+        s.solve([Objective("pose", J, x), Constraint("hard", C[:, :3], hard.lower, hard.upper)])
+
+
+def test_slack_qps_are_kept_by_their_own_size(rng: np.random.Generator) -> None:
+    """Two plans whose level 1 has the same (level, n_z, n_in) but another split between
+    the rows above and its own: each gets a slack QP of its size (a shared one raised
+    proxsuite's "wrong argument size")."""
+    n = 7
+    J, x = rng.standard_normal((4, n)), rng.standard_normal(4)
+    c = rng.standard_normal((1, n))
+
+    def stack(m0: int, m1: int, tag: str) -> list[Term]:
+        C1 = np.vstack([c, c, rng.standard_normal((m1 - 2, n))])  # two rows contradict
+        return [
+            Objective("top", J, x),
+            Constraint("a" + tag, rng.standard_normal((m0, n)), -np.ones(m0), np.ones(m0)),
+            Constraint(
+                "b" + tag,
+                C1,
+                np.r_[1.0, -np.inf, -np.ones(m1 - 2)],
+                np.r_[np.inf, -1.0, np.ones(m1 - 2)],
+                priority=1,
+            ),
+            Objective("low", np.eye(n), np.ones(n), priority=1),
+        ]
+
+    s = QPSolver(n)
+    for terms in (stack(2, 3, ""), stack(1, 4, "2"), stack(2, 3, "")):
+        res = s.solve(terms)
+        assert res.status == "fallback:relaxed"
+        assert np.all(np.isfinite(res.qdot))
+    assert {k for k in s.qp_objects if k[0] == "slack"} == {("slack", 1, 6, 5), ("slack", 1, 7, 5)}
+
+
+def test_plan_is_read_only(rng: np.random.Generator) -> None:
+    s = QPSolver(7)
+    assert s.plan is None
+    s.solve([Objective("pose", rng.standard_normal((6, 7)), np.zeros(6))])
+    assert s.plan is not None and s.plan.single
+    with pytest.raises(AttributeError):
+        s.plan = None  # type: ignore[misc]
 
 
 # ------------------------------------------------------------- back-ends
@@ -459,19 +535,25 @@ def test_backends_agree_on_well_posed_problems(rng: np.random.Generator, backend
         np.testing.assert_allclose(b.qdot, a.qdot, rtol=0, atol=tol)
 
 
-class _OtherCPU(QPSolver):
+def _other_cpu(*args: Any, **kwargs: Any) -> QPSolver:
     """A solver whose level-0 answers carry the rounding of another CPU (FMA, BLAS kernel).
 
     Each level-0 x leaves the solver 1e-13 rad/s off (outward of active bounds as
     often as inward): far below every tolerance, and enough to flip an exact
     active-set back-end's feasibility verdict of the next level at a degenerate vertex.
+    The nudge goes in at the solver's back-end seam ``_qp``, which every QP passes.
     """
+    solver = QPSolver(*args, **kwargs)
+    real_qp = solver._qp
 
-    def _qp(self, key, *args, **kwargs):  # type: ignore[no-untyped-def]
-        x, it = super()._qp(key, *args, **kwargs)
+    def qp(key, *args, **kwargs):  # type: ignore[no-untyped-def]
+        x, it = real_qp(key, *args, **kwargs)
         if x is not None and key[0] == 0:
             x = x * (1.0 + 1e-14) + 1e-13
         return x, it
+
+    solver._qp = qp
+    return solver
 
 
 @pytest.mark.parametrize("backend", ["proxsuite", "quadprog", "daqp"])
@@ -483,7 +565,7 @@ def test_lower_levels_do_not_hang_on_the_last_bits_of_the_level_above(
     for _ in range(40):
         terms = random_stack(rng, n)
         exact = QPSolver(n, 0.05, **TIGHT).solve(terms)
-        nudged = _OtherCPU(n, 0.05, backend, eps_abs=1e-9).solve(terms)
+        nudged = _other_cpu(n, 0.05, backend, eps_abs=1e-9).solve(terms)
         if exact.status != "ok":
             continue  # not a well-posed problem for the native solver either
         assert nudged.status == "ok", nudged.info.get("fallback")

@@ -1,0 +1,566 @@
+r"""The cascade of the QP mode: levels, null-space locks, lexicographic relaxation, fallbacks.
+
+:class:`Cascade` solves one QP per priority level over the plan buffers
+(:mod:`taskqp.solvers.qp_plan`) with a back-end of :mod:`taskqp.solvers.qp_backends`,
+and returns the cycle's :class:`~taskqp.terms.SolveResult`.
+
+Notation
+--------
+Level ``k`` (k = 0 is the highest priority) is the k-th smallest distinct
+``priority`` among the terms. For level ``k``:
+
+* ``A_k q̇ ≈ b_k``: the stacked objective rows of level k, each objective
+  scaled by the square root of its weight (``A = √w J``, ``b = √w ẋ``), so
+  ``‖A_k q̇ − b_k‖² = Σ_w w ‖J q̇ − ẋ‖²``;
+* ``l_k ≤ C_k q̇ ≤ u_k``: the hard constraints *introduced* at level k;
+* ``l_L ≤ C_L q̇ ≤ u_L``: joint-limit constraints (:class:`~taskqp.terms.JointBounds`),
+  which apply at every level whatever their priority;
+* ``d = max(λ², ε)``: the damping λ of Eq. 3.5 squared, floored by
+  ``regularization`` ε so that every QP is strictly convex.
+
+The cascade
+-----------
+Level k solves ::
+
+    q̇*_k = argmin_q̇  ½‖A_k q̇ − b_k‖² + ½ d ‖q̇‖²
+           s.t.   A_j q̇ = A_j q̇*_{k−1}             for every level j < k   (locks)
+                  l'_j ≤ C_j q̇ ≤ u'_j                for every level j ≤ k
+                  l_L ≤ C_L q̇ ≤ u_L
+
+The locks keep the task velocity each higher level achieved (``A_j q̇*`` is
+unique for a least-squares level, even when q̇* is not). They are not handed
+to the QP as equality rows: they are eliminated. With ``Z_k`` an orthonormal
+basis of the null space of the stacked lock rows ``[A_0; …; A_{k−1}]`` (built
+level by level, ``Z_{k+1} = Z_k · null(A_k Z_k)`` from an SVD, singular
+values below ``rank_tol · σ_max`` counting as zero), every feasible point is
+``q̇ = q̇*_{k−1} + Z_k z`` and level k is the QP in ``z`` (size n − rank) ::
+
+    min_z  ½ zᵀ (Z_kᵀ A_kᵀ A_k Z_k + d I) z + zᵀ Z_kᵀ (A_kᵀ (A_k q̇*_{k−1} − b_k) + d q̇*_{k−1})
+    s.t.   l − C q̇*_{k−1} ≤ C Z_k z ≤ u − C q̇*_{k−1}       (all hard rows of levels ≤ k)
+
+(``Z_kᵀ Z_k = I`` turns ``d ‖q̇*_{k−1} + Z_k z‖²`` into ``d‖z‖²`` plus a
+linear term). Eliminating the locks keeps each QP small, free of equality
+rows and of rank-deficient lock rows (which active-set back-ends reject), and
+makes the locks hold exactly rather than to the solver tolerance. Level 0 has
+``Z_0 = I``, ``q̇*_{−1} = 0``: with a single level the problem is one QP, and
+with nothing but one objective it is the damped least-squares velocity of
+Eq. 3.5, ``q̇ = (JᵀJ + λ²I)⁻¹Jᵀẋ = Jᵀ(JJᵀ + λ²I)⁻¹ẋ = J̃ẋ``.
+
+With λ = 0 and no active inequality, two levels give
+``q̇ = J₁⁺ẋ₁ + Z(J₂Z)⁺(ẋ₂ − J₂J₁⁺ẋ₁)``, and ``Z(J₂Z)⁺ = (J₂P₁)⁺`` for
+``P₁ = ZZᵀ = I − J₁⁺J₁``: the classical task-priority solution (Maciejewski &
+Klein; Chiaverini). It is *not* Eq. 3.18, ``q̇ = J̃₁ẋ₁ + (I − J̃₁J₁)J̃₂ẋ₂``,
+which projects the secondary velocity resolved on its own and does not
+compensate the secondary-task motion the primary term causes.
+
+Example (``tests/test_qp.py::test_qp_hierarchy_differs_from_eq_318``): the
+8-DOF drill boom at q = (0.3, −0.2, 0.9, 0.5, 0.3, −0.4, 1.0, 0.2), a 6-D pose
+task ẋ₁ = (0.05, −0.1, 0.08 m/s; 0.05, −0.02, 0.1 rad/s) at level 0 and a
+point 0.2 m above the ``feed_tilt`` joint asked to move at ẋ_O = (0, 0, 0.15)
+m/s at level 1 (λ = 0). The pose term alone drags the point at
+(0.053, −0.216, 0.060) m/s. Eq. 3.18 leaves that drag in place: the point
+moves at (0.042, −0.217, 0.068) m/s, an error ‖J_O q̇ − ẋ_O‖ = 0.236 m/s,
+larger than ‖ẋ_O‖ itself. The QP hierarchy compensates it within the 2-D
+null space: (0.001, −0.0005, 0.152) m/s, error 0.0025 m/s; both keep the pose
+task exactly; the joint velocities differ by ‖Δq̇‖ = 1.44 (the QP needs
+‖q̇‖ = 1.45 against 0.16, beyond this boom's velocity limits; with
+``JointLimits`` in the stack the QP stays within them and the error is
+0.13 m/s). For the 1-D task along the collision line, nᵀJ_O q̇ = 0.15 m/s,
+which the null space can meet: the QP meets it exactly, Eq. 3.18 gives
+0.061 m/s (``test_qp_hierarchy_meets_line_task_eq_318_does_not``).
+With damping λ = 0.01 the figures change in the third digit. With λ > 0 the
+damping acts at every level on the whole q̇; the
+locks keep the (damped) task velocity of the levels above, not their full
+objective value (which with damping has a unique minimiser and would leave
+no freedom to the levels below).
+
+A level with hard constraints but no objective is merged into the next level
+that has an objective (its constraints join that level's new rows); trailing
+constraint-only levels form a last level whose objective is the damping only.
+Once the locks use up every degree of freedom (``rank = n``), the remaining
+levels are not solved; their hard rows are only checked.
+
+Infeasible levels (lexicographic relaxation)
+--------------------------------------------
+Hard rows are hard *within their level*: if level k's QP fails because its
+new rows ``l_k ≤ C_k q̇ ≤ u_k`` cannot hold together with everything above,
+the standard HQP slack step runs: ::
+
+    min_{z, w}  ½‖w‖² + ½ ε_s ‖q̇‖²   s.t.  rows of levels < k and joint limits on q̇,
+                                           l_k ≤ C_k q̇ − w ≤ u_k,  q̇ = q̇*_{k−1} + Z_k z
+
+(``ε_s = 1e-9``; always feasible, and ``w*`` is unique). Each violated row's
+bound is moved to the value ``c* = C_k q̇`` it reached (``l' = min(l, c*)``,
+``u' = max(u, c*)``, widened by ``τ = max(1e-7, 100·eps_abs)``; rows violated
+by less than τ count as met) and level k is solved again with the relaxed
+bounds, warm-started from the slack solution; every lower level keeps them.
+The level's objective is thus minimised among the least-violating points, as
+in the lexicographic HQP. The result reports ``status = "fallback:relaxed"``
+and names the relaxed terms and the violation in ``info["fallback"]``.
+Detecting infeasibility costs proxsuite its iteration cap (≈ 1–2 ms with
+``max_iter = 50``, once), so a level relaxed in one cycle goes straight to the
+slack step in the next (≈ 0.15–0.3 ms a cycle) until its rows hold again.
+Rows with ``lower > upper`` are sent to the slack step directly (joint-limit
+rows with ``lower > upper`` are set to their midpoint:
+``"fallback:inconsistent_bounds"``).
+
+Fallback chain when something else fails (reported in ``status``/``info``):
+
+1. the slack QP or the re-solve fails → the level keeps the slack solution,
+   or, if there is none, the level and all below are dropped (q̇ of the
+   level above; ``"fallback:dropped_level"``);
+2. level 0 cannot be solved at all, or an input is NaN/inf → safe stop
+   ``q̇ = 0`` clipped into the joint-limit box (``"fallback:safe_stop"``);
+3. ``time_budget_us`` exceeded → the levels not yet solved are skipped
+   (``"fallback:time_budget"``).
+
+Finally q̇ is clipped into every identity joint-limit box (``C is None``):
+those bounds stop a joint exactly at its limit within one cycle and the clip
+removes the solver's tolerance-sized violations, so joint limits hold to
+rounding. q̇ is always finite.
+
+The one-level path
+------------------
+A one-level plan on proxsuite (the common case) goes through
+:meth:`Cascade.single`: the same QP assembled into the plan's own buffers with
+one product ``[A | b]ᵀ[A | b]``; anything off the plain path (NaN/inf, crossed
+bounds, a failed solve, a relaxed level) is handed to :meth:`Cascade.run`,
+which does not repeat a solve that just failed. Per cycle the numpy work is a
+few stacked products per level; no Python loop runs over joints.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Set
+from typing import NamedTuple
+
+import numpy as np
+
+from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall
+from taskqp.solvers.qp_plan import Level, Plan
+from taskqp.terms import SolveResult
+
+__all__ = ["Cascade"]
+
+# Rows of the levels above, seen from a lower level, admit the level above's answer with
+# this margin (rad/s or m/s; far below every back-end's tolerance): at a degenerate vertex
+# (more active rows than free variables) an exact active-set solver such as quadprog
+# otherwise declares the level infeasible, or not, by the last bits of the data.
+_INHERIT_MARGIN = 1e-10
+_SLACK_REG = 1e-9  # weight of ½‖q̇‖² in the slack step (keeps it strictly convex)
+_NO_LEVELS: frozenset[int] = frozenset()
+_min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
+
+#: One level's QP in its variable z: (H, g, C, lo, up, C changed, A Z, finiteness probe).
+_LevelQP = tuple[
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, np.ndarray, np.ndarray
+]
+
+
+def _slack_key(key: Key, lev: Level) -> Key:
+    """The key of level ``key``'s slack QP: its own size, ``(n_z + m_new, n_in)``.
+
+    (Keyed by the level's key alone, a new plan with the same ``(level, n_z,
+    n_in)`` but another split of old and new rows met a slack QP of the wrong size.)
+    """
+    return ("slack", key[0], key[1] + lev.m1 - lev.n0, key[2])
+
+
+class _Slack(NamedTuple):
+    """What the slack step of a level gives: ``z`` None when it failed."""
+
+    z: np.ndarray | None
+    msg: str
+    iters: int
+    nrel: int  # rows relaxed
+
+
+class _Run:
+    """The state of one pass down the levels (:meth:`Cascade.run`)."""
+
+    __slots__ = (
+        "Z",
+        "crossed",
+        "details",
+        "iters",
+        "lo",
+        "nz",
+        "qd",
+        "reasons",
+        "relaxed_rows",
+        "solved",
+        "stop",
+        "up",
+    )
+
+    def __init__(self, plan: Plan, nv: int, failed: int | None) -> None:
+        self.qd = np.zeros(nv)  # q̇*_{k−1}
+        self.Z: np.ndarray | None = None  # null-space basis of the locks (None: identity)
+        self.nz = nv  # columns of Z: the freedom left
+        self.lo, self.up = plan.l, plan.u  # replaced by copies when a level is relaxed
+        self.iters = 0 if failed is None else failed
+        self.solved = 0
+        self.relaxed_rows = 0
+        self.reasons: list[str] = []
+        self.details: list[str] = []
+        self.crossed: Set[int] = _NO_LEVELS  # levels with rows lower > upper
+        self.stop: str | None = None  # why the cascade ends in a safe stop
+
+    def note(self, reason: str, detail: str) -> None:
+        self.reasons.append(reason)
+        self.details.append(detail)
+
+
+class Cascade:
+    """The strict-priority cascade over a plan (module docstring).
+
+    ``d`` is the damping ``max(λ², ε)``; ``relax_tol`` the slack step's τ.
+    ``sticky`` holds the levels relaxed in the last cycle, which go straight
+    to the slack step.
+    """
+
+    __slots__ = ("_eye", "backend", "budget", "d", "dI0", "nv", "rank_tol", "relax_tol", "sticky")
+
+    def __init__(
+        self,
+        nv: int,
+        d: float,
+        rank_tol: float,
+        relax_tol: float,
+        budget: float | None,
+        backend: Backend,
+    ) -> None:
+        self.nv, self.d, self.rank_tol, self.relax_tol = nv, d, rank_tol, relax_tol
+        self.budget = budget  # time_budget_us
+        self.backend = backend
+        self.dI0 = d * np.eye(nv)
+        self.sticky: set[int] = set()
+        self._eye: dict[int, np.ndarray] = {}
+
+    # ------------------------------------------------------- one-level path
+    def single(self, plan: Plan, t0: int, qp: QPCall) -> SolveResult:
+        """One level on proxsuite, nothing relaxed: the cascade's level 0, lean.
+
+        The same QP as :meth:`run` for a one-level plan (``H = AᵀA + dI``,
+        ``g = −Aᵀb``, every hard row), assembled into the plan's buffers. Anything
+        off the plain path — NaN/inf, crossed bounds, a failed solve — is handed
+        to :meth:`run`, which reports it (a failed solve is not repeated).
+        """
+        lo, up, C = plan.l, plan.u, plan.C
+        if lo.shape[0]:
+            width = plan.width
+            np.subtract(up, lo, out=width)
+            if not _min(width) >= 0.0:  # NaN or crossed bounds
+                return self.run(plan, t0, qp)
+            if not (plan.c_const or math.isfinite(_sum(C, None))):
+                return self.run(plan, t0, qp)
+        np.matmul(plan.JxT, plan.Jx, out=plan.M)
+        if not math.isfinite(_sum(plan.M_last)):  # NaN/inf anywhere in A or b (0·NaN = NaN)
+            return self.run(plan, t0, qp)
+        H = plan.H
+        np.add(plan.AtA, self.dI0, out=H)
+        key = plan.key0
+        if plan.vacated:
+            self.backend.clear_duals((key, _slack_key(key, plan.levels[0])), plan.vacated)
+        z, iters = qp(key, H, -plan.neg_g, C, lo, up, not plan.c_const, plan.version, None)
+        if z is None or not math.isfinite(_sum(z)):
+            return self.run(plan, t0, qp, failed=iters)
+        for bl, bu in plan.boxes:
+            np.maximum(z, bl, out=z)
+            np.minimum(z, bu, out=z)
+        return SolveResult(z, "ok", self.info(t0, 1, 1, iters, 0))
+
+    # --------------------------------------------------------------- levels
+    def run(self, plan: Plan, t0: int, qp: QPCall, failed: int | None = None) -> SolveResult:
+        """Every level in turn (module docstring). ``failed``: level 0's QP was just
+        tried by :meth:`single` and failed after that many iterations."""
+        r = _Run(plan, self.nv, failed)
+        why = self._screen(plan, r)
+        if why is not None:
+            return self.safe_stop(plan, t0, why, r.iters)
+        budget = self.budget
+        last = len(plan.levels) - 1
+        for k, lev in enumerate(plan.levels):
+            if k and budget is not None and (time.perf_counter_ns() - t0) * 1e-3 > budget:
+                r.note("time_budget", f"levels {k}..{last} skipped (budget {budget:g} us)")
+                break
+            if r.nz == 0:  # no freedom left: only check the new rows
+                self._check_only(k, lev, plan, r)
+                continue
+            if not self._solve_level(k, lev, plan, r, qp, failed, k < last):
+                if r.stop is not None:
+                    return self.safe_stop(plan, t0, r.stop, r.iters)
+                break  # this level and all below dropped
+        return self._finish(plan, t0, r)
+
+    def _screen(self, plan: Plan, r: _Run) -> str | None:
+        """Why to stop at once (NaN bounds, NaN/inf rows), else None; crossed bounds.
+
+        Objectives are checked per level, through H and g.
+        """
+        lo, up = plan.l, plan.u
+        gap = float((up - lo).min()) if lo.shape[0] else 0.0
+        if math.isnan(gap) or not (plan.c_const or math.isfinite(float(plan.C.sum()))):
+            return f"nonfinite:{plan.nonfinite_terms()}"
+        if gap < 0.0:
+            r.crossed = self._uncross(plan, r)
+        return None
+
+    @staticmethod
+    def _uncross(plan: Plan, r: _Run) -> set[int]:
+        """Joint-limit rows with lower > upper go to their midpoint; the levels whose
+        own rows cross (they go straight to the slack step)."""
+        lo, up = plan.l, plan.u
+        rows = np.flatnonzero(up < lo)
+        box_rows = rows[plan.in_boxes(rows)]
+        if box_rows.size:  # joint limits are never relaxed: meet halfway
+            mid = 0.5 * (lo[box_rows] + up[box_rows])
+            lo[box_rows] = mid
+            up[box_rows] = mid
+            r.note("inconsistent_bounds", "joint limits lower > upper: " + plan.owners(box_rows))
+        return {
+            k for k, lev in enumerate(plan.levels) if np.any((rows >= lev.n0) & (rows < lev.m1))
+        }
+
+    def _check_only(self, k: int, lev: Level, plan: Plan, r: _Run) -> None:
+        """A level with no freedom left: its new rows are only checked."""
+        if lev.m1 > lev.n0:
+            c = plan.C[lev.n0 : lev.m1] @ r.qd
+            v = np.maximum(r.lo[lev.n0 : lev.m1] - c, c - r.up[lev.n0 : lev.m1])
+            if float(v.max()) > self.relax_tol:
+                r.note("relaxed", f"level {k} ({', '.join(lev.names)}): no freedom left")
+
+    def _solve_level(
+        self, k: int, lev: Level, plan: Plan, r: _Run, qp: QPCall, failed: int | None, lock: bool
+    ) -> bool:
+        """Level k's QP, relaxed if need be; False when the cascade ends here
+        (``r.stop`` set: safe stop; else the level and those below are dropped)."""
+        H, g, Cz, lz, uz, c_changed, AZ, probe = (
+            self._top_qp(lev, plan, r) if r.Z is None else self._lower_qp(lev, plan, r, r.Z)
+        )
+        if not math.isfinite(float(probe.sum())):
+            r.stop = f"nonfinite:{plan.nonfinite_terms()}"
+            return False
+        key = (k, r.nz, lev.m1)
+        z = None
+        if k not in self.sticky and k not in r.crossed and (k or failed is None):
+            if plan.vacated:
+                self.backend.clear_duals((key, _slack_key(key, lev)), plan.vacated)
+            z, it = qp(key, H, g, Cz, lz, uz, c_changed, plan.version, None)
+            r.iters += it
+        if z is None:  # infeasible (or failed): lexicographic relaxation of its new rows
+            if r.lo is plan.l:
+                r.lo, r.up = plan.l.copy(), plan.u.copy()
+            z = self._settle(k, plan, r, self._relax(lev, plan, r, qp, key, H, g, c_changed))
+            if z is None:
+                return False
+        r.qd = z if r.Z is None else r.qd + r.Z @ z
+        r.solved += 1
+        if lock and lev.o1 > lev.o0:  # lock this level for the ones below
+            self._lock(r, AZ)
+        return True
+
+    def _top_qp(self, lev: Level, plan: Plan, r: _Run) -> _LevelQP:
+        """The first level solved (``Z = I``, ``q̇*_{−1} = 0``): the QP in q̇."""
+        n, m1 = self.nv, lev.m1
+        Ab = plan.Jx[lev.o0 : lev.o1]  # [A | b]
+        M = Ab.T @ Ab  # [[AᵀA, Aᵀb], [bᵀA, bᵀb]]
+        H = M[:n, :n] + self.dI0
+        g = np.negative(M[:n, n])
+        last = M[n]  # NaN/inf anywhere in A or b shows here (0·NaN = NaN)
+        if m1 == plan.l.shape[0]:
+            Cz, lz, uz = plan.C, r.lo, r.up
+        else:
+            Cz, lz, uz = plan.C[:m1], r.lo[:m1], r.up[:m1]
+        return H, g, Cz, lz, uz, not plan.c_const, Ab[:, :n], last
+
+    def _lower_qp(self, lev: Level, plan: Plan, r: _Run, Z: np.ndarray) -> _LevelQP:
+        """A level below the locks: the QP in z, ``q̇ = q̇*_{k−1} + Z z``."""
+        n, m1, qd = self.nv, lev.m1, r.qd
+        Ab = plan.Jx[lev.o0 : lev.o1]
+        A, b = Ab[:, :n], Ab[:, n]
+        AZ = A @ Z
+        H = AZ.T @ AZ + self._dI(Z.shape[1])
+        g = Z.T @ (A.T @ (A @ qd - b) + self.d * qd)
+        full = m1 == plan.l.shape[0]
+        Ck = plan.C if full else plan.C[:m1]
+        cq = Ck @ qd
+        lz = (r.lo if full else r.lo[:m1]) - cq
+        uz = (r.up if full else r.up[:m1]) - cq
+        # The rows of the levels above hold at qd to the solver's tolerance, not
+        # exactly: on another CPU (FMA, BLAS kernel) qd may sit 1e-13 outside an
+        # active bound, and an exact active-set back-end (quadprog) then declares
+        # this level infeasible at z = 0. The level's feasible set must contain
+        # the answer of the level above, so those rows are widened to admit z = 0.
+        n0 = lev.n0
+        np.minimum(lz[:n0], -_INHERIT_MARGIN, out=lz[:n0])
+        np.maximum(uz[:n0], _INHERIT_MARGIN, out=uz[:n0])
+        return H, g, Ck @ Z, lz, uz, True, AZ, g
+
+    def _lock(self, r: _Run, AZ: np.ndarray) -> None:
+        """``Z ← Z · null(A_k Z)`` (singular values below ``rank_tol · σ_max`` are zero)."""
+        _, S, Vt = np.linalg.svd(AZ, full_matrices=True)
+        rank = int(np.count_nonzero(self.rank_tol * S[0] < S)) if S.size and S[0] > 0 else 0
+        N = Vt[rank:].T
+        r.Z = N if r.Z is None else r.Z @ N
+        r.nz = r.Z.shape[1]
+
+    def _finish(self, plan: Plan, t0: int, r: _Run) -> SolveResult:
+        qd = r.qd
+        if not math.isfinite(float(qd.sum())):
+            return self.safe_stop(plan, t0, "nonfinite solution", r.iters)
+        for bl, bu in plan.boxes:
+            qd = np.minimum(np.maximum(qd, bl), bu)
+        status = "ok" if not r.reasons else "fallback:" + "+".join(dict.fromkeys(r.reasons))
+        info = self.info(t0, len(plan.levels), r.solved, r.iters, r.relaxed_rows)
+        if r.details:
+            info["fallback"] = "; ".join(r.details)
+        return SolveResult(qd, status, info)
+
+    # ----------------------------------------------------------- relaxation
+    def _settle(self, k: int, plan: Plan, r: _Run, rel: _Slack) -> np.ndarray | None:
+        """Book level k's slack step; its z, or None when the level cannot be solved
+        (``r.stop`` set for level 0)."""
+        r.iters += rel.iters
+        if rel.z is None:
+            if k == 0:
+                r.stop = f"level 0 ({rel.msg})"
+            else:
+                r.note("dropped_level", f"levels {k}..{len(plan.levels) - 1} dropped: {rel.msg}")
+            return None
+        if rel.nrel:
+            self.sticky.add(k)
+            r.note("relaxed", f"level {k}: {rel.msg}")
+            r.relaxed_rows += rel.nrel
+        else:
+            self.sticky.discard(k)
+            if rel.msg:
+                r.note("slack_only", f"level {k}: {rel.msg}")
+        return rel.z
+
+    def _relax(
+        self, lev: Level, plan: Plan, r: _Run, qp: QPCall, key: Key, H: Arr, g: Arr, c_changed: bool
+    ) -> _Slack:
+        """Slack step of the level; relaxes ``r.lo``/``r.up`` in place, then re-solves."""
+        n0, m1 = lev.n0, lev.m1
+        Z = r.Z
+        resend = c_changed or Z is not None
+        if m1 == n0:  # nothing to relax: retry once from a cold start (the failure marked it)
+            z, it = self._resolve(plan, r, qp, key, H, g, m1, resend)
+            if z is None:
+                return _Slack(None, "QP failed (no hard rows of its own to relax)", it, 0)
+            return _Slack(z, "", it, 0)
+        Zm = np.eye(self.nv) if Z is None else Z
+        Cnew, cq_new = plan.C[n0:m1] @ Zm, plan.C[n0:m1] @ r.qd
+        zs, iters = self._slack_qp(lev, plan, r, qp, key, Zm, Cnew, cq_new)
+        if zs is None:
+            return _Slack(None, "slack QP failed", iters, 0)
+        z_slack = zs[: Zm.shape[1]]
+        nrel, msg = self._widen(lev, plan, r, cq_new + Cnew @ z_slack)
+        spoilt = self.backend.spoilt(key)  # the failed attempt spoilt the warm start
+        z, it = self._resolve(plan, r, qp, key, H, g, m1, resend, z_slack if spoilt else None)
+        iters += it
+        if z is None:
+            note = "re-solve after relaxation failed: objective of the level skipped"
+            return _Slack(z_slack, (msg + "; " if msg else "") + note, iters, nrel)
+        return _Slack(z, msg, iters, nrel)
+
+    @staticmethod
+    def _slack_qp(
+        lev: Level,
+        plan: Plan,
+        r: _Run,
+        qp: QPCall,
+        key: Key,
+        Zm: np.ndarray,
+        Cnew: np.ndarray,
+        cq_new: np.ndarray,
+    ) -> tuple[np.ndarray | None, int]:
+        """``min ½‖w‖² + ½ε_s‖q̇‖²`` over (z, w), the level's new rows softened by w."""
+        n0, m1 = lev.n0, lev.m1
+        m, nz = m1 - n0, Zm.shape[1]
+        C, qd, lo, up = plan.C, r.qd, r.lo, r.up
+        Cold, cq_old = C[:n0] @ Zm, C[:n0] @ qd
+        Hs = np.zeros((nz + m, nz + m))
+        Hs.flat[:: nz + m + 1] = 1.0
+        Hs.flat[: nz * (nz + m + 1) : nz + m + 1] = _SLACK_REG
+        gs = np.zeros(nz + m)
+        gs[:nz] = _SLACK_REG * (Zm.T @ qd)
+        Cs = np.zeros((m1, nz + m))
+        Cs[:n0, :nz] = Cold
+        Cs[n0:, :nz] = Cnew
+        Cs[n0:, nz:] = -np.eye(m)
+        ls = np.concatenate([lo[:n0] - cq_old, lo[n0:m1] - cq_new])
+        us = np.concatenate([up[:n0] - cq_old, up[n0:m1] - cq_new])
+        return qp(_slack_key(key, lev), Hs, gs, Cs, ls, us, True, plan.version, None)
+
+    def _widen(self, lev: Level, plan: Plan, r: _Run, c: np.ndarray) -> tuple[int, str]:
+        """Move each violated bound of the level's new rows to ``c* ± τ``; (rows, message)."""
+        sl = slice(lev.n0, lev.m1)
+        lo, up, tol = r.lo, r.up, self.relax_tol
+        below = c < lo[sl] - tol
+        above = c > up[sl] + tol
+        viol = below | above
+        nrel = int(np.count_nonzero(viol))
+        if not nrel:
+            return 0, ""
+        lo[sl] = np.where(below, c - tol, lo[sl])
+        up[sl] = np.where(above, c + tol, up[sl])
+        # rows given with lower > upper but met by the slack step at c
+        crossed = lo[sl] > up[sl]
+        if np.any(crossed):
+            lo[sl] = np.where(crossed, np.minimum(lo[sl], c - tol), lo[sl])
+            up[sl] = np.where(crossed, np.maximum(up[sl], c + tol), up[sl])
+        rows = np.flatnonzero(viol) + lev.n0
+        worst = np.maximum(plan.l[sl] - c, c - plan.u[sl])
+        return nrel, (
+            f"relaxed {nrel} row(s) of {plan.owners(rows)} "
+            f"(violation up to {float(worst.max()):.3g})"
+        )
+
+    @staticmethod
+    def _resolve(
+        plan: Plan, r: _Run, qp: QPCall, key: Key, H: Arr, g: Arr, m1: int, c_changed: bool,
+        x0: Arr | None = None,
+    ) -> tuple[Arr | None, int]:
+        """The level's QP again, over rows ``[0, m1)`` with the (relaxed) bounds."""
+        Ck = plan.C[:m1]
+        if r.Z is None:
+            return qp(key, H, g, Ck, r.lo[:m1], r.up[:m1], c_changed, plan.version, x0)
+        cq = Ck @ r.qd
+        return qp(key, H, g, Ck @ r.Z, r.lo[:m1] - cq, r.up[:m1] - cq, c_changed, plan.version, x0)
+
+    # -------------------------------------------------------------- helpers
+    def _dI(self, n: int) -> np.ndarray:
+        """``d·I`` (n, n), cached."""
+        dI = self._eye.get(n)
+        if dI is None:
+            dI = self._eye[n] = self.d * np.eye(n)
+        return dI
+
+    def safe_stop(self, plan: Plan, t0: int, why: str, iters: int) -> SolveResult:
+        """``q̇ = 0`` clipped into the joint-limit boxes (``"fallback:safe_stop"``)."""
+        qd = np.zeros(self.nv)
+        for bl, bu in plan.boxes:
+            qd = np.minimum(np.maximum(qd, bl), bu)
+        if not np.all(np.isfinite(qd)):
+            qd = np.zeros(self.nv)
+        info = self.info(t0, len(plan.levels), 0, iters, 0)
+        info["fallback"] = f"safe stop: {why}"
+        return SolveResult(qd, "fallback:safe_stop", info)
+
+    def info(
+        self, t0: int, levels: int, solved: int, iters: int, relaxed_rows: int
+    ) -> dict[str, float | int | str]:
+        """The cycle's ``SolveResult.info`` (``solve_us`` measured from ``t0``, ns)."""
+        return {
+            "backend": self.backend.name,
+            "levels": levels,
+            "levels_solved": solved,
+            "iterations": iters,
+            "rebuilds": self.backend.rebuilds,
+            "relaxed_rows": relaxed_rows,
+            "solve_us": (time.perf_counter_ns() - t0) * 1e-3,
+        }

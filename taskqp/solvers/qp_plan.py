@@ -1,0 +1,517 @@
+r"""The assembly plan of the QP mode: where each term's rows go, and the levels.
+
+:func:`build_plan` validates one cycle's terms and lays their rows out in
+stacked, preallocated buffers; every later cycle :meth:`Plan.fill` copies the
+new values into them. The plan is rebuilt only when the structure of the
+terms changes.
+
+Layout
+------
+* ``Jx = [J | x]`` holds the objective rows, level by level, each objective
+  scaled by the square root of its weight (``A = √w J``, ``b = √w ẋ``); ``J``
+  and ``x`` are views of it, so one product ``Jxᵀ Jx`` gives ``AᵀA`` and
+  ``Aᵀb`` at once.
+* ``C``, ``l``, ``u`` hold the constraint rows: joint limits
+  (:class:`~taskqp.terms.JointBounds`, which apply at every level) first, then
+  the constraints by level. Identity rows (``C is None``) are written as
+  ``I`` once, at plan time.
+* A level with hard constraints but no objective is merged into the next
+  level that has an objective (its constraints join that level's new rows);
+  trailing constraint-only levels form a last level whose objective is the
+  damping only (:class:`Level`).
+* A constraint whose row count varies (obstacle avoidance points) is padded
+  to its ``capacity`` with zero rows bounded by ±``BIG``, so a changing
+  number of active points changes no size. A term that outgrows its capacity
+  grows the reservation once (sticky, kept by the solver), then stays.
+* Each term has a typed slot (:class:`ObjectiveSlot`, :class:`RowsSlot`,
+  :class:`IdentitySlot`, :class:`SkipSlot`) created at plan time, holding
+  the views into the buffers its rows go to: a cycle's fill allocates nothing.
+
+Does a cycle fit the plan?
+--------------------------
+:meth:`Plan.fill` answers it explicitly, term by term (:meth:`ObjectiveSlot.fill`
+and the others): the same number of terms, and for each the same class,
+priority and use (a term marked :attr:`~taskqp.terms.Use.REFERENCE` is
+skipped), the same shapes (``J`` (m, nv) and ``xdot`` (m,) of an objective;
+``lower``/``upper`` of a box or of joint limits), the same form of ``C``
+(identity or a matrix), and for a padded constraint a row count within its
+capacity. A term that does not fit makes ``fill`` return False and the solver
+builds a new plan, which validates every term (:class:`~taskqp.errors.InputError`
+naming the term and the field). Nothing is decided by catching exceptions:
+values the plan cannot take (a negative weight) raise
+:class:`~taskqp.errors.InputError` from the fill itself.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from taskqp.errors import InputError
+from taskqp.solvers.qp_backends import BIG
+from taskqp.terms import Constraint, JointBounds, Objective, Term, Use
+from taskqp.validation import as_float
+
+__all__ = [
+    "IdentitySlot",
+    "Level",
+    "ObjectiveSlot",
+    "Plan",
+    "RowsSlot",
+    "SkipSlot",
+    "Slot",
+    "build_plan",
+]
+
+
+class Level:
+    """Row ranges of one level of the cascade inside the plan buffers."""
+
+    __slots__ = ("m1", "n0", "names", "o0", "o1", "priority")
+
+    def __init__(self, o0: int, o1: int, n0: int, m1: int, priority: int, names: list[str]) -> None:
+        self.o0, self.o1 = o0, o1  # objective rows [o0, o1)
+        self.n0, self.m1 = n0, m1  # new constraint rows [n0, m1); all rows [0, m1)
+        self.priority = priority
+        self.names = names  # names of the constraints introduced here
+
+
+# ------------------------------------------------------------------ slots
+_REFERENCE = Use.REFERENCE  # one global lookup per term in the fill
+
+
+def _sqrt_weight(name: str, w: Any) -> float:
+    """√w of an objective weight (the fill's path off positive floats)."""
+    if isinstance(w, float) and not w < 0.0:  # NaN and inf pass: the cascade's safe stop
+        return math.sqrt(w)
+    return math.sqrt(as_float(f"{name}: weight", w, minimum=0.0))
+
+
+class ObjectiveSlot:
+    """Objective rows ``[start, stop)`` of ``Jx``: views ``J`` (m, nv) and ``x`` (m,)."""
+
+    __slots__ = ("J", "J_shape", "kind", "priority", "start", "stop", "x", "x_shape")
+
+    def __init__(self, t: Objective, start: int, Jx: np.ndarray) -> None:
+        m, n = t.J.shape
+        self.kind = type(t)
+        self.priority = t.priority
+        self.start, self.stop = start, start + m
+        self.J_shape, self.x_shape = (m, n), (m,)
+        self.J, self.x = Jx[start : start + m, :n], Jx[start : start + m, n]
+
+    def fill(self, t: Term) -> bool:
+        """Copy ``√w J``, ``√w ẋ``; False when ``t`` does not fit the slot."""
+        if type(t) is not self.kind or t.priority != self.priority or t.use is _REFERENCE:
+            return False
+        Jt, xt = t.J, t.xdot
+        if Jt.shape != self.J_shape or xt.shape != self.x_shape:
+            return False
+        w = t.weight
+        if w == 1.0:
+            self.J[...] = Jt
+            self.x[...] = xt
+        else:
+            sw = math.sqrt(w) if w.__class__ is float and w > 0.0 else _sqrt_weight(t.name, w)
+            np.multiply(Jt, sw, out=self.J)
+            np.multiply(xt, sw, out=self.x)
+        return True
+
+    def finite(self) -> bool:
+        return bool(np.isfinite(self.J).all() and np.isfinite(self.x).all())
+
+
+class _RowsBase:
+    """Constraint rows ``[start, stop)`` of ``C``, ``l``, ``u`` (views)."""
+
+    __slots__ = ("C", "lower", "priority", "start", "stop", "upper")
+
+    def __init__(self, priority: int, start: int, rows: int, plan: Plan) -> None:
+        self.priority = priority
+        self.start, self.stop = start, start + rows
+        self.lower, self.upper = plan.l[start : start + rows], plan.u[start : start + rows]
+        self.C = plan.C[start : start + rows]
+
+    def finite(self) -> bool:
+        """Finite rows and bounds that are not NaN (±inf bounds are open sides)."""
+        return bool(
+            np.isfinite(self.C).all()
+            and not np.isnan(self.lower).any()
+            and not np.isnan(self.upper).any()
+        )
+
+
+class RowsSlot(_RowsBase):
+    """A :class:`~taskqp.terms.Constraint` with a matrix ``C``, padded to its capacity."""
+
+    __slots__ = ("capacity", "kind", "last", "nv", "vacated")
+
+    def __init__(self, t: Constraint, start: int, capacity: int, plan: Plan) -> None:
+        super().__init__(t.priority, start, capacity, plan)
+        self.kind = type(t)
+        self.capacity = capacity
+        self.nv = plan.nv
+        self.last = -1  # rows filled last cycle
+        self.vacated = plan.vacated  # the plan's list of rows turned into padding
+
+    def fill(self, t: Term) -> bool:
+        """Copy ``C``, ``lower``, ``upper`` and pad; False when ``t`` does not fit."""
+        if type(t) is not self.kind or t.priority != self.priority or t.use is _REFERENCE:
+            return False
+        Ct, lt, ut = t.C, t.lower, t.upper
+        if Ct is None:
+            return False
+        shape = lt.shape
+        if len(shape) != 1 or ut.shape != shape:
+            return False
+        m = shape[0]
+        if m > self.capacity or Ct.shape != (m, self.nv):
+            return False
+        if m == self.capacity:
+            self.lower[...] = lt
+            self.upper[...] = ut
+            self.C[...] = Ct
+        else:  # fewer rows than reserved: pad with zero rows, ±BIG bounds
+            self.lower[:m] = lt
+            self.upper[:m] = ut
+            self.C[:m] = Ct
+            if m != self.last:
+                self._pad(m)
+        self.last = m
+        return True
+
+    def _pad(self, m: int) -> None:
+        """Rows ``m..capacity`` become padding (the solver clears their multipliers)."""
+        if m < self.last:
+            self.vacated.extend(range(self.start + m, self.start + self.last))
+        self.lower[m:] = -BIG
+        self.upper[m:] = BIG
+        self.C[m:] = 0.0
+
+
+class IdentitySlot(_RowsBase):
+    """Identity rows ``lower ≤ q̇ ≤ upper``: :class:`~taskqp.terms.JointBounds` (binding
+    every level, and clipped to) or a :class:`~taskqp.terms.Constraint` with ``C is None``
+    (at its level)."""
+
+    __slots__ = ("kind", "shape")
+
+    def __init__(self, t: Constraint | JointBounds, start: int, plan: Plan) -> None:
+        super().__init__(t.priority, start, plan.nv, plan)
+        self.kind = type(t)
+        self.shape = (plan.nv,)
+        self.C[...] = np.eye(plan.nv)
+
+    @property
+    def joint_limits(self) -> bool:
+        return issubclass(self.kind, JointBounds)
+
+    def fill(self, t: Term) -> bool:
+        """Copy ``lower``, ``upper``; False when ``t`` does not fit."""
+        if type(t) is not self.kind or t.priority != self.priority:
+            return False
+        if isinstance(t, Constraint) and (t.C is not None or t.use is _REFERENCE):
+            return False
+        lt, ut = t.lower, t.upper
+        if lt.shape != self.shape or ut.shape != self.shape:
+            return False
+        self.lower[...] = lt
+        self.upper[...] = ut
+        return True
+
+
+class SkipSlot:
+    """A term the QP does not honour (``use = Use.REFERENCE``): no rows."""
+
+    __slots__ = ()
+
+    def fill(self, t: Term) -> bool:
+        return isinstance(t, Objective | Constraint) and t.use is Use.REFERENCE
+
+    def finite(self) -> bool:
+        return True
+
+
+Slot = ObjectiveSlot | RowsSlot | IdentitySlot | SkipSlot
+_SKIP = SkipSlot()
+
+
+# ------------------------------------------------------------------- plan
+class Plan:
+    """Where each term's rows go in the stacked buffers, and the levels (module docstring).
+
+    ``slots[i]`` is term i's slot. ``boxes`` are the (lower, upper) views of the
+    joint-limit rows, which q̇ is finally clipped into; ``c_const`` says that
+    ``C`` never changes between cycles (identity rows only). The remaining
+    buffers are the one-level path's (:meth:`~taskqp.solvers.qp_cascade.Cascade.single`):
+    ``M = Jxᵀ Jx`` with its views ``AtA``, ``neg_g = Aᵀb`` and ``M_last``, ``H``
+    and ``width = u − l``.
+    """
+
+    __slots__ = (
+        "AtA",
+        "C",
+        "H",
+        "J",
+        "Jx",
+        "JxT",
+        "M",
+        "M_last",
+        "boxes",
+        "c_const",
+        "fills",
+        "key0",
+        "l",
+        "levels",
+        "n_terms",
+        "names",
+        "neg_g",
+        "nv",
+        "row_owner",
+        "single",
+        "slots",
+        "u",
+        "vacated",
+        "version",
+        "width",
+        "x",
+    )
+
+    def __init__(self, nv: int, mo: int, mc: int, version: int) -> None:
+        n = self.nv = nv
+        self.version = version
+        self.slots: list[Slot] = []
+        self.fills: list[Callable[[Term], bool]] = []  # the slots' fill methods, bound once
+        self.levels: list[Level] = []
+        self.names: list[str] = []
+        self.n_terms = 0
+        self.vacated: list[int] = []  # rows turned into padding this cycle
+        self.boxes: list[tuple[np.ndarray, np.ndarray]] = []  # joint-limit bounds
+        self.single = False
+        self.c_const = True
+        self.row_owner = np.zeros(mc, dtype=int)
+        self.Jx = np.zeros((mo, n + 1))
+        self.J = self.Jx[:, :n]
+        self.x = self.Jx[:, n]
+        self.JxT = self.Jx.T
+        self.C = np.zeros((mc, n))
+        self.l = np.full(mc, -BIG)
+        self.u = np.full(mc, BIG)
+        self.M = np.empty((n + 1, n + 1))  # Jxᵀ Jx = [[AᵀA, Aᵀb], [bᵀA, bᵀb]]
+        self.AtA = self.M[:n, :n]
+        self.neg_g = self.M[:n, n]  # Aᵀb = −g
+        self.M_last = self.M[n]
+        self.H = np.empty((n, n))
+        self.width = np.empty(mc)  # u − l
+        self.key0 = (0, n, mc)
+
+    def fill(self, terms: Sequence[Term]) -> bool:
+        """Copy this cycle's term values into the buffers; False when they do not fit.
+
+        Objective rows are written scaled by √weight (``A = √w J``, ``b = √w ẋ``).
+        After False the buffers are partly written: build a new plan.
+        """
+        if terms.__class__ is not list and not isinstance(terms, Sequence):
+            return False  # build_plan says what is wrong
+        if len(terms) != self.n_terms:
+            return False
+        for t, fill in zip(terms, self.fills, strict=False):  # noqa: SIM110 - lengths checked
+            if not fill(t):
+                return False
+        return True
+
+    def nonfinite_terms(self) -> str:
+        """Names of the terms whose rows hold NaN/inf (NaN bounds), for the fallback."""
+        bad = [self.names[i] for i, slot in enumerate(self.slots) if not slot.finite()]
+        return ", ".join(bad) or "?"
+
+    def owners(self, rows: np.ndarray) -> str:
+        """Names of the terms owning constraint ``rows``, in row order."""
+        owners = dict.fromkeys(int(i) for i in self.row_owner[rows])
+        return ", ".join(self.names[i] for i in owners)
+
+    def in_boxes(self, rows: np.ndarray) -> np.ndarray:
+        """Mask of the constraint ``rows`` that belong to joint limits."""
+        mask = np.zeros(rows.shape, dtype=bool)
+        for i in np.unique(self.row_owner[rows]):
+            slot = self.slots[int(i)]
+            if isinstance(slot, IdentitySlot) and slot.joint_limits:
+                mask |= self.row_owner[rows] == i
+        return mask
+
+
+# ------------------------------------------------------------- validation
+def _priority(t: Term) -> int:
+    p = t.priority
+    if isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 0:
+        raise InputError(f"{t.name}: priority: expected an int >= 0, got {p!r}")
+    return int(p)
+
+
+def _check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> tuple[int, ...]:
+    """The shape of ``value``, a real numpy array of ``shape`` (None: any size)."""
+    dims = ", ".join("m" if s is None else str(s) for s in shape)
+    want = f"({dims},)" if len(shape) == 1 else f"({dims})"
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf":
+        raise InputError(f"{name}: expected a real numpy array of shape {want}, got {value!r:.60}")
+    got: tuple[int, ...] = value.shape
+    if len(got) != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, got, strict=True)
+    ):
+        raise InputError(f"{name}: expected shape {want}, got {got}")
+    return got
+
+
+def _check_objective(t: Objective, n: int) -> int:
+    """Rows of a valid objective."""
+    m = _check_array(f"{t.name}: J", t.J, (None, n))[0]
+    _check_array(f"{t.name}: xdot", t.xdot, (m,))
+    as_float(f"{t.name}: weight", t.weight, minimum=0.0)
+    return m
+
+
+def _check_rows(t: Constraint | JointBounds, n: int) -> int:
+    """Rows of a valid constraint or joint-limit term (``lower``'s length)."""
+    lower = t.lower
+    if not isinstance(lower, np.ndarray) or lower.ndim != 1:
+        got = lower.shape if isinstance(lower, np.ndarray) else type(lower).__name__
+        raise InputError(f"{t.name}: lower: expected a 1-D array, got {got}")
+    m = _check_array(f"{t.name}: lower", lower, (None,))[0]
+    _check_array(f"{t.name}: upper", t.upper, (m,))
+    C = t.C if isinstance(t, Constraint) else None
+    if C is None:
+        if m != n:
+            raise InputError(
+                f"{t.name}: identity bounds (C is None) but lower has {m} rows, expected nv={n}"
+            )
+    else:
+        _check_array(f"{t.name}: C", C, (m, n))
+    return m
+
+
+class _Groups:
+    """The valid terms to lay out: (term index, rows) by kind and priority."""
+
+    __slots__ = ("cons", "limits", "objs")
+
+    def __init__(self) -> None:
+        self.objs: dict[int, list[tuple[int, int]]] = {}  # priority -> [(term index, rows)]
+        self.cons: dict[int, list[tuple[int, int]]] = {}
+        self.limits: list[tuple[int, int]] = []
+
+
+def _classify(terms: Sequence[Term], n: int, caps: dict[tuple[int, str], int]) -> _Groups:
+    """Validate the terms and group those the QP honours; grows ``caps`` (sticky)."""
+    if not isinstance(terms, Sequence):
+        raise InputError(
+            f"terms: expected a list of Objective/Constraint, got {type(terms).__name__}"
+        )
+    groups = _Groups()
+    for i, t in enumerate(terms):
+        if isinstance(t, Objective):
+            if t.use is not Use.REFERENCE:
+                m = _check_objective(t, n)
+                groups.objs.setdefault(_priority(t), []).append((i, m))
+        elif isinstance(t, JointBounds):
+            groups.limits.append((i, _check_rows(t, n)))
+        elif isinstance(t, Constraint):
+            if t.use is not Use.REFERENCE:
+                m = _check_rows(t, n)
+                if t.C is not None:
+                    key = (i, t.name)
+                    m = caps[key] = max(int(t.capacity or 0), m, caps.get(key, 0))
+                groups.cons.setdefault(_priority(t), []).append((i, m))
+        else:
+            raise InputError(
+                f"terms[{i}]: expected an Objective or a Constraint, got {type(t).__name__}"
+            )
+    return groups
+
+
+# ----------------------------------------------------------------- layout
+class _Layout:
+    """Row ranges of the terms (``place[i] = (start, rows)``) and the levels."""
+
+    __slots__ = ("levels", "mc", "mo", "place", "row_owner")
+
+    def __init__(self) -> None:
+        self.place: dict[int, tuple[int, int]] = {}
+        self.levels: list[Level] = []
+        self.row_owner: list[int] = []
+        self.mc = self.mo = 0  # constraint rows, objective rows
+
+    def constraint(self, i: int, rows: int) -> None:
+        self.place[i] = (self.mc, rows)
+        self.row_owner.extend([i] * rows)
+        self.mc += rows
+
+    def objective(self, i: int, rows: int) -> None:
+        self.place[i] = (self.mo, rows)
+        self.mo += rows
+
+
+def _lay_out(terms: Sequence[Term], groups: _Groups) -> _Layout:
+    """Joint limits first, then level by level (constraint-only levels merged down)."""
+    lay = _Layout()
+    for i, rows in groups.limits:
+        lay.constraint(i, rows)
+    pending_from = lay.mc
+    pending_names: list[str] = []
+    for p in sorted(set(groups.objs) | set(groups.cons)):
+        for i, rows in groups.cons.get(p, []):
+            lay.constraint(i, rows)
+            pending_names.append(terms[i].name)
+        if p in groups.objs:
+            o0 = lay.mo
+            for i, rows in groups.objs[p]:
+                lay.objective(i, rows)
+            lay.levels.append(Level(o0, lay.mo, pending_from, lay.mc, p, pending_names))
+            pending_from, pending_names = lay.mc, []
+    if pending_names or not lay.levels:
+        p = max(groups.cons) if groups.cons else 0
+        lay.levels.append(Level(lay.mo, lay.mo, pending_from, lay.mc, p, pending_names))
+    return lay
+
+
+def _slot(t: Term, place: tuple[int, int] | None, plan: Plan) -> Slot:
+    if place is None:
+        return _SKIP
+    start, rows = place
+    if isinstance(t, Objective):
+        return ObjectiveSlot(t, start, plan.Jx)
+    if isinstance(t, JointBounds) or t.C is None:
+        slot = IdentitySlot(t, start, plan)
+        if slot.joint_limits:
+            plan.boxes.append((slot.lower, slot.upper))
+        return slot
+    plan.c_const = False
+    return RowsSlot(t, start, rows, plan)
+
+
+def build_plan(
+    terms: Sequence[Term],
+    nv: int,
+    caps: dict[tuple[int, str], int],
+    version: int,
+    single_ok: bool,
+) -> Plan:
+    """Validate the terms and lay out their rows (on a change of structure).
+
+    ``caps`` holds the sticky row reservations of padded constraints (grown
+    here); ``single_ok``: the back-end can take the one-level path.
+    Raises :class:`~taskqp.errors.InputError` for terms of the wrong type or shape.
+    """
+    groups = _classify(terms, nv, caps)
+    lay = _lay_out(terms, groups)
+    plan = Plan(nv, lay.mo, lay.mc, version)
+    plan.n_terms = len(terms)
+    plan.names = [getattr(t, "name", "?") for t in terms]
+    plan.levels = lay.levels
+    plan.row_owner = np.asarray(lay.row_owner, dtype=int)
+    plan.slots = [_slot(t, lay.place.get(i), plan) for i, t in enumerate(terms)]
+    plan.fills = [slot.fill for slot in plan.slots]
+    plan.single = len(lay.levels) == 1 and single_ok
+    return plan
