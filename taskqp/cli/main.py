@@ -9,19 +9,39 @@ loads every robot (slow: tens of seconds) and reports the ones that fail;
 ``--all`` also lists the names the installed example-robot-data lacks.
 
 ``--json`` prints exactly one JSON object (the run metrics) on stdout; the
-default is a readable table. Errors defined by taskqp are printed as one line
-on stderr with exit code 2.
+default is a readable table. Anything else written to stdout during the run —
+a ``print`` in the task file, a QP back-end's own messages (OSQP's "Polishing
+not needed"), at the C level too — goes to stderr (:mod:`taskqp.boundary`).
+
+Errors are one line on stderr, never a traceback (:func:`taskqp.boundary.guarded`):
+exit code 2 for a taskqp error — an argument refused before anything runs
+(``--backend`` without ``--solver qp``, ``--law`` with it, a non-positive
+``--dt``/``--duration``/``--realtime``, a ``--record`` path that is a folder or
+cannot be written, a ``--zmq-url`` that is not ``tcp://HOST:PORT``), or an
+exception raised by the task file's code during the run (a callback, a custom
+task), reported as that file's error with its line; 130 after Ctrl-C
+("interrupted"), 143 after SIGTERM, the meshcat server stopped either way.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import TracebackType
 from typing import Any
 
-from taskqp.errors import TaskqpError
+from taskqp.boundary import (
+    StdoutToStderr,
+    check_number,
+    check_output_file,
+    check_zmq_url,
+    guarded,
+)
+from taskqp.errors import InputError, TaskqpError
 from taskqp.jsonable import jsonable
 
 
@@ -49,32 +69,95 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="live view: wait for a browser to connect before running")
 
 
-def _run(factory: Callable[[], Any], args: argparse.Namespace) -> int:
-    scen = factory()
+def _check_run_options(args: argparse.Namespace) -> None:
+    """Refuse contradictory or impossible options before anything is loaded or run."""
+    if args.backend is not None and args.solver != "qp":
+        raise InputError(f"--backend {args.backend}: applies to --solver qp only (the "
+                         f"{args.solver!r} solver has no QP back-end)")
+    if args.law is not None and args.solver != "reference":
+        raise InputError(f"--law {args.law}: applies to --solver reference only (the QP has "
+                         "no law)")
+    for option, value in (("--dt", args.dt), ("--duration", args.duration),
+                          ("--realtime", args.realtime)):
+        check_number(option, value, low=0.0, strict_low=True)
+    if args.record is not None:
+        check_output_file("--record", args.record)
+    if args.zmq_url is not None:
+        check_zmq_url("--zmq-url", args.zmq_url)
+
+
+def _task_file_line(tb: TracebackType | None, file: str | None) -> int | None:
+    """The line of ``file`` deepest in the traceback ``tb`` (None: not in it)."""
+    if file is None:
+        return None
+    target = os.path.realpath(file)
+    line = None
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if name == file or os.path.realpath(name) == target:
+            line = tb.tb_lineno
+        tb = tb.tb_next
+    return line
+
+
+def _as_task_file_error(exc: BaseException, file: str | None) -> InputError | None:
+    """``exc`` raised through the task file's code, as an InputError naming the file and
+    line; None when the task file is not in its traceback (then it is taskqp's own)."""
+    line = _task_file_line(exc.__traceback__, file)
+    if line is None:
+        return None
+    what = str(exc) if isinstance(exc, TaskqpError) else f"{type(exc).__name__}: {exc}"
+    return InputError(f"task file {file!r} line {line}: {what} (raised during the run)")
+
+
+def _simulate(scen: Any, args: argparse.Namespace, file: str | None,
+              options: dict[str, Any], viewer: Any = None, solver: str | None = None) -> Any:
+    try:
+        return scen.run(solver or args.solver, dt=args.dt, duration=args.duration,
+                        viewer=viewer, **options)
+    except Exception as exc:  # user code runs in here: its failure is the task file's
+        mapped = _as_task_file_error(exc, file)
+        if mapped is None:
+            raise
+        raise mapped from exc
+
+
+def _run(get_factory: Callable[[], Callable[[], Any]], args: argparse.Namespace,
+         file: str | None = None) -> int:
+    """Run the scenario ``get_factory()`` as the options say; ``file`` is the task file
+    (to report its errors). With ``--json`` stdout carries the JSON object alone."""
+    _check_run_options(args)
     options: dict[str, Any] = {}
     if args.law is not None:
         options["law"] = args.law
     if args.backend is not None:
         options["backend"] = args.backend
     viewer = None
-    if args.viz or args.record or args.zmq_url:
-        from taskqp.viz.viewer import Viewer
+    with StdoutToStderr(args.json):
+        try:
+            factory = get_factory()
+            scen = factory()
+            if args.viz or args.record or args.zmq_url:
+                from taskqp.viz.viewer import Viewer
 
-        viewer = Viewer(
-            zmq_url=args.zmq_url,
-            live=bool(args.viz or args.zmq_url),
-            record=args.record,
-            label=args.solver,
-            announce=sys.stderr if args.json else sys.stdout,
-            realtime=args.realtime,
-            wait_for_browser=args.viz_wait,
-        )
-        if args.ghost is not None:
-            ghost = factory().run(args.ghost, dt=args.dt, duration=args.duration)
-            viewer.add_ghost(ghost.log, label=args.ghost)
-    result = scen.run(args.solver, dt=args.dt, duration=args.duration, viewer=viewer, **options)
+                viewer = Viewer(
+                    zmq_url=args.zmq_url,
+                    live=bool(args.viz or args.zmq_url),
+                    record=args.record,
+                    label=args.solver,
+                    announce=sys.stderr if args.json else sys.stdout,
+                    realtime=args.realtime,
+                    wait_for_browser=args.viz_wait,
+                )
+                if args.ghost is not None:
+                    ghost = _simulate(factory(), args, file, {}, solver=args.ghost)
+                    viewer.add_ghost(ghost.log, label=args.ghost)
+            result = _simulate(scen, args, file, options, viewer)
+        finally:
+            if viewer is not None:
+                viewer.finish()  # idempotent: stops the server after a failure too
     if args.json:
-        print(json.dumps(jsonable(result.metrics)))
+        print(json.dumps(jsonable(result.metrics)), flush=True)
     else:
         print(f"{scen.name} — {scen.robot.name}, solver={args.solver}")
         if scen.description:
@@ -92,19 +175,20 @@ def robots_main(args: argparse.Namespace) -> int:
     from taskqp.model import catalog
     from taskqp.model.robot import load_robot, robots_dir
 
-    rows = catalog.list_robots(robots_dir(), include_unavailable=args.all)
-    statuses = [r.status for r in rows]
-    if args.check:
-        print(f"taskqp robots --check: loading {len(rows)} robots (tens of seconds) ...",
-              file=sys.stderr)
-        for i, r in enumerate(rows):
-            if r.status.startswith("unavailable"):
-                continue
-            name = "planar:3" if r.name == "planar:N" else r.name
-            try:
-                load_robot(name, floating_base=r.status == "floating base only")
-            except TaskqpError as exc:
-                statuses[i] = f"fails: {exc}"
+    with StdoutToStderr(args.json):  # what loading prints is not the JSON
+        rows = catalog.list_robots(robots_dir(), include_unavailable=args.all)
+        statuses = [r.status for r in rows]
+        if args.check:
+            print(f"taskqp robots --check: loading {len(rows)} robots (tens of seconds) ...",
+                  file=sys.stderr)
+            for i, r in enumerate(rows):
+                if r.status.startswith("unavailable"):
+                    continue
+                name = "planar:3" if r.name == "planar:N" else r.name
+                try:
+                    load_robot(name, floating_base=r.status == "floating base only")
+                except TaskqpError as exc:
+                    statuses[i] = f"fails: {exc}"
     if args.json:
         out = [{**r.as_dict(), "status": st} for r, st in zip(rows, statuses, strict=True)]
         print(json.dumps({"example_robot_data": catalog.erd_version(), "robots": out}))
@@ -138,12 +222,9 @@ def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(description="run this task definition")
     _add_run_options(parser)
     args = parser.parse_args(list(argv))
-    try:
-        code = _run(factory, args)
-    except TaskqpError as exc:
-        print(f"taskqp: error: {exc}", file=sys.stderr)
-        code = 2
-    raise SystemExit(code)
+    code = getattr(factory, "__code__", None)
+    file = None if code is None else code.co_filename
+    raise SystemExit(guarded(lambda: _run(lambda: factory, args, file)))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -178,17 +259,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     robots.add_argument("--check", action="store_true",
                         help="load every robot to find the ones that fail (slow)")
     args = parser.parse_args(args_list)
-    try:
+
+    def body() -> int:
         if args.command == "run":
             from taskqp.sim.scenario import load_scenario
 
-            return _run(load_scenario(args.file), args)
+            file = str(Path(args.file))
+            return _run(lambda: load_scenario(file), args, file)
         if args.command == "robots":
             return robots_main(args)
-    except TaskqpError as exc:
-        print(f"taskqp: error: {exc}", file=sys.stderr)
-        return 2
-    return 1
+        return 1
+
+    return guarded(body)
 
 
 if __name__ == "__main__":

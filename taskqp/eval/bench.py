@@ -26,8 +26,15 @@ figures *within* one run — the ratios — not across runs):
    the same points (mink has no point-cloud geom).
 
 ``--json`` prints one JSON object (every figure and a description of the
-machine); ``--out DIR`` writes ``DIR/bench.json`` and the plot
-``DIR/bench.png``.
+machine) — anything else printed meanwhile goes to stderr; ``--out DIR``
+writes ``DIR/bench.json`` and the plot ``DIR/bench.png``.
+
+Checked before anything runs (one-line error, exit code 2): ``--core`` is
+one of the CPUs this process may use, ``--cycles``/``--scaling-cycles`` ≥ 1,
+``--out`` a folder that can be written; a non-empty ``--out`` that holds no
+previous ``taskqp bench`` output (``.taskqp-bench.json`` or a bench.json) is
+refused unless ``--force``, and only bench.json/bench.png are replaced there.
+Ctrl-C: "interrupted", exit code 130, the CPU affinity restored.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from taskqp.boundary import OutputDir, StdoutToStderr, check_number, guarded
 from taskqp.controller import Controller
 from taskqp.errors import InputError, TaskqpError
 from taskqp.eval import bench_qp
@@ -399,11 +407,29 @@ def _print_table(report: dict[str, Any]) -> None:
             print(f"  {x:>9}" + "".join(cells))
 
 
+#: What ``taskqp bench --out`` writes.
+OUTPUTS = ("bench.json", "bench.png")
+
+
+def previous_outputs(folder: Path) -> list[str] | None:
+    """The files of a ``taskqp bench`` output in ``folder`` written before manifests
+    (a bench.json with a machine description and the pinned core), or None."""
+    try:
+        data = json.loads((folder / "bench.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or "machine" not in data or "core" not in data:
+        return None
+    return list(OUTPUTS)
+
+
 def bench_main(argv: Sequence[str] | None = None) -> int:
     """``taskqp bench [--json] [--out DIR] [--quick] [--only PARTS]``; returns the exit code."""
     p = argparse.ArgumentParser(prog="taskqp bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--out", default=None, help="write bench.json and bench.png to this folder")
+    p.add_argument("--force", action="store_true",
+                   help="write into a non-empty --out that holds no previous bench output")
     p.add_argument("--only", default=",".join(PARTS),
                    help=f"comma-separated subset of {','.join(PARTS)}")
     p.add_argument("--cycles", type=int, default=3000, help="Panda benchmark cycles")
@@ -416,10 +442,19 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     for part in parts:
         if part not in PARTS:
             p.error(f"--only: unknown part {part!r} (choose from {', '.join(PARTS)})")
+    return guarded(lambda: _bench(args, parts))
+
+
+def _bench(args: argparse.Namespace, parts: list[str]) -> int:
+    check_number("--cycles", args.cycles, low=1)
+    check_number("--scaling-cycles", args.scaling_cycles, low=1)
     saved = cpu_affinity()
+    if args.core is not None and saved is not None and args.core not in saved:
+        raise InputError(f"--core {args.core}: not a CPU this process may run on (usable: "
+                         f"{', '.join(map(str, saved))})")
+    out = None if args.out is None else OutputDir(args.out, "bench", force=args.force,
+                                                  recognise=previous_outputs, forced=OUTPUTS)
     core = args.core if args.core is not None else (saved[-1] if saved else None)
-    if core is not None and saved is not None:
-        pin_to_cores({core})
     quick = args.quick
     sc = 60 if quick else args.scaling_cycles
     warm = 10 if quick else 50
@@ -427,35 +462,39 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
                               "note": "one core, noisy shared VM: compare ratios within this "
                                       "run, not absolute figures across runs"}
     t0 = time.perf_counter()
-    try:
-        if "panda" in parts:
-            try:
-                report["panda"] = bench_panda(200 if quick else args.cycles,
-                                              50 if quick else 200, core)
-            except (InputError, ImportError) as exc:
-                report["panda"] = {"error": str(exc)}
-        if "dof" in parts:
-            report["dof"] = bench_dof((3, 10) if quick else DOFS, sc, warm)
-        if "points" in parts:
-            report["points"] = bench_points((1, 10) if quick else POINTS, sc, warm)
-        if "cloud" in parts:
-            report["cloud"] = bench_cloud((1000,) if quick else CLOUDS, max(30, sc // 2), warm)
-    finally:
-        if saved is not None:
-            pin_to_cores(set(saved))
-    report["wall_s"] = time.perf_counter() - t0
-    report = jsonable(report)
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "bench.json").write_text(json.dumps(report, indent=1))
-        plot_bench(report, out / "bench.png")
+    with StdoutToStderr(args.json):
+        try:
+            if core is not None and saved is not None:
+                pin_to_cores({core})
+            if "panda" in parts:
+                try:
+                    report["panda"] = bench_panda(200 if quick else args.cycles,
+                                                  50 if quick else 200, core)
+                except (InputError, ImportError) as exc:
+                    report["panda"] = {"error": str(exc)}
+            if "dof" in parts:
+                report["dof"] = bench_dof((3, 10) if quick else DOFS, sc, warm)
+            if "points" in parts:
+                report["points"] = bench_points((1, 10) if quick else POINTS, sc, warm)
+            if "cloud" in parts:
+                report["cloud"] = bench_cloud((1000,) if quick else CLOUDS, max(30, sc // 2),
+                                              warm)
+        finally:
+            if saved is not None:
+                pin_to_cores(set(saved))
+        report["wall_s"] = time.perf_counter() - t0
+        report = jsonable(report)
+        if out is not None:
+            out.clear()
+            (out.path / "bench.json").write_text(json.dumps(report, indent=1))
+            plot_bench(report, out.path / "bench.png")
+            out.commit([out.path / name for name in OUTPUTS])
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(report), flush=True)
     else:
         _print_table(report)
-        if args.out:
-            print(f"\nwrote {Path(args.out) / 'bench.json'} and {Path(args.out) / 'bench.png'}")
+        if out is not None:
+            print(f"\nwrote {out.path / 'bench.json'} and {out.path / 'bench.png'}")
     return 0
 
 

@@ -346,6 +346,10 @@ def main(argv: list[str] | None = None) -> int:
 
     cores = sorted(os.sched_getaffinity(0))
     core = cores[-1] if args.core is None else args.core
+    if core not in cores:
+        print(f"taskqp: error: --core {core}: not a CPU this process may run on (usable: "
+              f"{', '.join(map(str, cores))})", file=sys.stderr)
+        return 2
     os.sched_setaffinity(0, {core})
     robot = load_robot("panda")
     which = {s.strip() for s in args.only.split(",")}

@@ -56,6 +56,23 @@ processes, each pinned to its own core when there are enough cores. The
 machine is noisy: compare cycle times within one report, and use
 ``taskqp bench`` for timing.
 
+Guards (the rules of :mod:`taskqp.boundary` and :mod:`taskqp.eval.runs`)
+---------------------------------------------------------------------------
+Checked before the sweep, each a one-line error with exit code 2: the task
+files exist, the solver names, ``--runs``/``--workers`` ≥ 1, ``--duration``,
+``--dt`` and ``--timeout`` finite and > 0 (0 no longer means "the file's
+value"), ``--dpi`` from 20 to 600, and ``--out``: a folder that can be
+written. A non-empty ``--out`` that holds no previous ``taskqp compare``
+output (its manifest ``.taskqp-compare.json``, or a ``results.json`` written
+by ``taskqp compare``) is refused unless ``--force``; the previous compare
+outputs (report, results, plots) are removed just before the new ones are
+written — no stale plot survives — and other files are kept. ``--workers``
+beyond the usable cores are capped (a warning); each run is stopped after
+``--timeout`` s (default 600) and reported as "timeout"; workers die with the
+command (Ctrl-C: "interrupted", exit code 130; SIGTERM: 143; SIGKILL: the
+kernel kills them). The exit code is 1 when no run succeeded and some failed
+(error or timeout), with a summary on stderr.
+
 Where it lives
 --------------
 This module is the command line and gathers the harness's names. The solver
@@ -69,17 +86,21 @@ the jobs and sweeps in :mod:`taskqp.eval.runs`, the report in
 from __future__ import annotations
 
 import argparse
+import json
+import re
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from taskqp.errors import InputError, NotApplicableError, TaskqpError
+from taskqp.boundary import OutputDir, check_number, error, guarded
+from taskqp.errors import InputError, NotApplicableError
 from taskqp.eval.machine import machine_description
 from taskqp.eval.metrics import summarise, trajectory_metrics
 from taskqp.eval.randomisation import randomise, start_clearance
-from taskqp.eval.report import write_report
-from taskqp.eval.runs import Job, default_task_files, run_one, sweep
+from taskqp.eval.report import DPI_RANGE, write_report
+from taskqp.eval.runs import DEFAULT_TIMEOUT, Job, default_task_files, run_one, sweep
 from taskqp.eval.variants import (
     DEFAULT_SOLVERS,
     PRIORITY_WEIGHT,
@@ -145,44 +166,115 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--priority-weight", type=float, default=PRIORITY_WEIGHT,
                    help="weight factor per priority level for qp-weighted, pink and mink")
     p.add_argument("--no-plots", action="store_true", help="tables and raw results only")
-    p.add_argument("--dpi", type=int, default=80, help="PNG resolution (default 80)")
+    p.add_argument("--dpi", type=int, default=80,
+                   help=f"PNG resolution, {DPI_RANGE[0]} to {DPI_RANGE[1]} (default 80)")
+    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
+                   help=f"seconds one run may take before it is stopped and reported as "
+                        f"'timeout' (default {DEFAULT_TIMEOUT:g})")
+    p.add_argument("--force", action="store_true",
+                   help="write into a non-empty --out that holds no previous compare output "
+                        "(the files compare writes are replaced, other files kept)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
-def compare_main(argv: Sequence[str] | None = None) -> int:
-    """``taskqp compare``; returns the exit code (2 on a taskqp error)."""
-    args = build_parser().parse_args(None if argv is None else list(argv))
+#: Names ``taskqp compare`` writes in ``--out`` (plots: ``plots/*.png`` named in report.md).
+OUTPUTS = ("report.md", "results.json", "results.csv", "plots/cycle_times.png")
+
+
+def previous_outputs(folder: Path) -> list[str] | None:
+    """The files of a ``taskqp compare`` output in ``folder`` written before manifests
+    (its ``results.json`` says the command), or None."""
     try:
-        files = [Path(f) for f in args.files] or default_task_files()
-        if not files:
-            raise InputError("no task files given and none found in tasks/")
-        for f in files:
-            if not f.is_file():
-                raise InputError(f"task file {str(f)!r} does not exist")
-        solvers = _split(args.solvers) or list(DEFAULT_SOLVERS)
-        rand = {"q0_spread": args.q0_spread, "goal_shift": args.goal_shift,
-                "goal_rotation": args.goal_rotation, "obstacle_shift": args.obstacle_shift}
-        t0 = time.perf_counter()
-        results = sweep(files, solvers, runs=args.runs, seed=args.seed, workers=args.workers,
-                        duration=args.duration, dt=args.dt, randomise_options=rand,
-                        priority_weight=args.priority_weight, progress=not args.quiet)
-        meta = {
-            "command": "taskqp compare " + " ".join(sys.argv[1:] if argv is None else argv),
-            "files": [f.name for f in files], "solvers": solvers, "runs": args.runs,
-            "seed": args.seed, "workers": args.workers, "randomise": rand,
-            "priority_weight": args.priority_weight, "wall_s": time.perf_counter() - t0,
-        }
-        report = write_report(results, args.out, meta=meta, plots=not args.no_plots,
-                              dpi=args.dpi)
-    except TaskqpError as exc:
-        print(f"taskqp: error: {exc}", file=sys.stderr)
-        return 2
+        meta = json.loads((folder / "results.json").read_text()).get("meta", {})
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not str(meta.get("command", "")).startswith("taskqp compare"):
+        return None
+    try:
+        report = (folder / "report.md").read_text()
+    except OSError:
+        report = ""
+    plots = re.findall(r"\]\((plots/[^)\s]+\.png)\)", report)
+    return list(dict.fromkeys([*OUTPUTS, *plots]))
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    for option, value in (("--runs", args.runs), ("--workers", args.workers)):
+        check_number(option, value, low=1)
+    for option, value in (("--duration", args.duration), ("--dt", args.dt),
+                          ("--timeout", args.timeout),
+                          ("--priority-weight", args.priority_weight)):
+        check_number(option, value, low=0.0, strict_low=True)
+    for option, value in (("--q0-spread", args.q0_spread), ("--goal-shift", args.goal_shift),
+                          ("--goal-rotation", args.goal_rotation),
+                          ("--obstacle-shift", args.obstacle_shift)):
+        check_number(option, value, low=0.0)
+    check_number("--dpi", args.dpi, low=DPI_RANGE[0], high=DPI_RANGE[1])
+
+
+def _failed(results: list[dict[str, Any]]) -> str | None:
+    """A summary when no run succeeded and some failed (error/timeout), else None."""
+    if any(r["status"] == "ok" for r in results):
+        return None
+    bad = [r for r in results if r["status"] in ("error", "timeout")]
+    if not bad:
+        return None
+    first = bad[0]
+    return (f"no run succeeded: {len(bad)} of {len(results)} failed "
+            f"({sum(r['status'] == 'error' for r in bad)} error, "
+            f"{sum(r['status'] == 'timeout' for r in bad)} timeout); first: {first['file']} "
+            f"{first['solver']} run {first['run']}: {first['reason']}")
+
+
+def compare_main(argv: Sequence[str] | None = None) -> int:
+    """``taskqp compare``; returns the exit code (0 ok, 1 every run failed, 2 a taskqp
+    error, 130 interrupted)."""
+    args = build_parser().parse_args(None if argv is None else list(argv))
+    return guarded(lambda: _compare(args, argv))
+
+
+def _compare(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+    _check_options(args)
+    files = [Path(f) for f in args.files] or default_task_files()
+    if not files:
+        raise InputError("no task files given and none found in tasks/")
+    for f in files:
+        if not f.is_file():
+            raise InputError(f"task file {str(f)!r} does not exist")
+    solvers = _split(args.solvers) or list(DEFAULT_SOLVERS)
+    for name in solvers:
+        solver_spec(name)
+    out = OutputDir(args.out, "compare", force=args.force, recognise=previous_outputs,
+                    forced=OUTPUTS)
+    rand = {"q0_spread": args.q0_spread, "goal_shift": args.goal_shift,
+            "goal_rotation": args.goal_rotation, "obstacle_shift": args.obstacle_shift}
+    t0 = time.perf_counter()
+    results = sweep(files, solvers, runs=args.runs, seed=args.seed, workers=args.workers,
+                    duration=args.duration, dt=args.dt, randomise_options=rand,
+                    priority_weight=args.priority_weight, progress=not args.quiet,
+                    timeout=args.timeout)
+    meta = {
+        "command": "taskqp compare " + " ".join(sys.argv[1:] if argv is None else argv),
+        "files": [f.name for f in files], "solvers": solvers, "runs": args.runs,
+        "seed": args.seed, "workers": args.workers, "timeout": args.timeout,
+        "randomise": rand, "priority_weight": args.priority_weight,
+        "wall_s": time.perf_counter() - t0,
+    }
+    out.clear()
+    written: list[Path] = []
+    report = write_report(results, out.path, meta=meta, plots=not args.no_plots, dpi=args.dpi,
+                          written=written)
+    out.commit(written)
     counts: dict[str, int] = {}
     for r in results:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
     print(f"{len(results)} runs ({', '.join(f'{v} {k}' for k, v in counts.items())}); "
           f"report: {report}")
+    failed = _failed(results)
+    if failed is not None:
+        error(failed)
+        return 1
     return 0
 
 

@@ -16,7 +16,11 @@ from taskqp.eval.plots import plot_cycles, plot_file
 from taskqp.eval.variants import PRIORITY_WEIGHT, solver_spec
 from taskqp.jsonable import jsonable
 
-__all__ = ["write_report"]
+__all__ = ["DPI_RANGE", "write_report"]
+
+#: The PNG resolutions accepted (dots per inch): below, the plots are unreadable;
+#: above, a report's figures take hundreds of megabytes.
+DPI_RANGE = (20, 600)
 
 
 def _fmt(value: Any, scale: float = 1.0, digits: int = 3) -> str:
@@ -70,11 +74,13 @@ def _table_row(solver: str, s: dict[str, Any]) -> list[str]:
     return cells
 
 
-def _write_raw(results: list[dict[str, Any]], out: Path, meta: dict[str, Any]) -> None:
+def _write_raw(results: list[dict[str, Any]], out: Path, meta: dict[str, Any],
+               written: list[Path]) -> None:
     """``results.json`` (meta and every run, logs left out) and ``results.csv``."""
     slim = [{k: v for k, v in r.items() if k != "log"} for r in results]
     (out / "results.json").write_text(json.dumps(jsonable({"meta": meta, "runs": slim}),
                                                  indent=1))
+    written.append(out / "results.json")
     keys: list[str] = []
     for r in slim:
         for k in r.get("metrics", {}):
@@ -88,6 +94,7 @@ def _write_raw(results: list[dict[str, Any]], out: Path, meta: dict[str, Any]) -
         writer.writerow([r["file"], r["run"], r["solver"], r["status"], r.get("reason", ""),
                          *(jsonable(m.get(k)) for k in keys)])
     (out / "results.csv").write_text(buf.getvalue())
+    written.append(out / "results.csv")
 
 
 def _header(meta: dict[str, Any], solvers: list[str], runs: int) -> list[str]:
@@ -154,7 +161,8 @@ def _overview(results: list[dict[str, Any]], solvers: list[str]) -> list[str]:
 
 def _file_section(f: str, rs: list[dict[str, Any]], solvers: list[str],
                   plot_dir: Path | None, dpi: int,
-                  cycle_data: dict[str, dict[str, list[float]]]) -> list[str]:
+                  cycle_data: dict[str, dict[str, list[float]]],
+                  written: list[Path]) -> list[str]:
     """One task file's table, notes and plots (``plot_dir`` None: no plots)."""
     first = next((r for r in rs if r.get("scenario")), rs[0])
     stem = Path(f).stem
@@ -191,6 +199,7 @@ def _file_section(f: str, rs: list[dict[str, Any]], solvers: list[str],
         lg0 = next(iter(logs.values()))
         limits = (lg0["lower"], lg0["upper"]) if "lower" in lg0 else None
         names = plot_file(stem, logs, limits, plot_dir, dpi)
+        written.extend(plot_dir / n for n in names)
         lines += [f"![{n}](plots/{n})" for n in names] + [""]
     return lines
 
@@ -216,15 +225,28 @@ def write_report(
     meta: dict[str, Any] | None = None,
     plots: bool = True,
     dpi: int = 80,
+    written: list[Path] | None = None,
 ) -> Path:
-    """Write ``report.md``, ``plots/*.png``, ``results.json`` and ``results.csv`` to ``out``."""
+    """Write ``report.md``, ``plots/*.png``, ``results.json`` and ``results.csv`` to ``out``.
+
+    ``dpi`` must be an integer in :data:`DPI_RANGE`; ``written`` (a list) receives
+    the path of every file written.
+    """
+    lo, hi = DPI_RANGE
+    if isinstance(dpi, bool) or not isinstance(dpi, int) or not lo <= dpi <= hi:
+        raise InputError(f"dpi: expected an integer from {lo} to {hi}, got {dpi!r}")
+    files_written: list[Path] = [] if written is None else written
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"out: cannot create the folder {str(out)!r} "
+                         f"({exc.strerror or exc})") from None
     meta = dict(meta or {})
     meta.setdefault("machine", machine_description())
     files = list(dict.fromkeys(r["file"] for r in results))
     solvers = list(dict.fromkeys(r["solver"] for r in results))
-    _write_raw(results, out, meta)
+    _write_raw(results, out, meta, files_written)
     runs = meta.get("runs", max((r["run"] for r in results), default=0) + 1)
     lines = _header(meta, solvers, runs) + _overview(results, solvers)
     plot_dir: Path | None = None
@@ -237,11 +259,13 @@ def write_report(
     cycle_data: dict[str, dict[str, list[float]]] = {}
     for f in files:
         rs = [r for r in results if r["file"] == f]
-        lines += _file_section(f, rs, solvers, plot_dir, dpi, cycle_data)
+        lines += _file_section(f, rs, solvers, plot_dir, dpi, cycle_data, files_written)
     if plot_dir is not None and cycle_data:
         name = plot_cycles(cycle_data, plot_dir, dpi)
+        files_written.append(plot_dir / name)
         lines += ["## Cycle time distributions (nominal runs)", "", f"![{name}](plots/{name})",
                   ""]
     lines += _DEFINITIONS
     (out / "report.md").write_text("\n".join(lines))
+    files_written.append(out / "report.md")
     return out / "report.md"

@@ -16,22 +16,41 @@ turns them into shapes (padding, unique names, the fixed-base rule):
   collision (or visual) geometry (:func:`~taskqp.geometry.robot_shapes.fit_capsule`);
   links without geometry get a capsule of ``radius`` from their joint's
   origin to the next joint's origin (``fit="joints"`` does this for every link).
+
+Missing geometry is an error: when a URDF robot's collision (or visual)
+GeometryModel could not be read — pinocchio gives none at all when one mesh
+file is missing — :func:`unread_geometry` compares the file's elements with
+what was loaded and :func:`check_geometry_loaded` raises a RobotError naming
+the link and the mesh file. Fitting capsules between joint origins instead
+(5 cm by default, whatever the real links are) is the caller's explicit choice
+(``RobotGeometry(robot, missing="fit")``).
 """
 
 from __future__ import annotations
 
+import logging
+import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Literal
 
 import coal
 import numpy as np
 import pinocchio as pin
 
-from taskqp.errors import InputError
+from taskqp.errors import InputError, RobotError
 from taskqp.geometry.robot_shapes import fit_capsule, resolve_frame, shape_kind, surface_samples
 from taskqp.model.robot import Robot
 
-__all__ = ["GeometryPart", "Part", "SegmentPart", "dh_parts", "fitted_parts", "urdf_parts"]
+log = logging.getLogger("taskqp.geometry.robot_geometry")
+
+__all__ = ["GeometryPart", "Missing", "Part", "SegmentPart", "check_geometry_loaded", "dh_parts",
+           "fitted_parts", "unread_geometry", "urdf_parts"]
+
+#: What to do when a URDF's collision geometry could not be read: "raise" a
+#: RobotError (default) or "fit" capsules between joint origins (with a warning).
+Missing = Literal["raise", "fit"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,3 +206,99 @@ def fitted_parts(robot: Robot, fit: str, radius: float) -> list[Part]:
         parts.append(SegmentPart(f"{name}_fitted", name, jid, np.eye(4), np.zeros(3), far,
                                  radius))
     return parts
+
+
+# ------------------------------------------------------------ missing geometry
+def _package_dirs() -> list[Path]:
+    """The folders the loader resolves mesh paths against: example-robot-data's
+    share folder (catalogue robots) and ``ROS_PACKAGE_PATH``."""
+    roots: list[Path] = []
+    try:
+        from taskqp.model import catalog
+
+        roots.append(catalog.erd_share())
+    except (ImportError, RobotError):  # example-robot-data not installed
+        pass
+    roots += [Path(d) for d in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if d]
+    return roots
+
+
+def _mesh_candidates(filename: str) -> list[Path]:
+    """Where pinocchio looks for the mesh ``filename`` (``package://PKG/REST``:
+    DIR/PKG/REST; a relative path: DIR/PATH; for each DIR of :func:`_package_dirs`)."""
+    if filename.startswith(("package://", "model://")):
+        rest = filename.split("://", 1)[1]
+        return [root / rest for root in _package_dirs()]
+    if filename.startswith("file://"):
+        return [Path(filename[len("file://"):])]
+    path = Path(filename)
+    if path.is_absolute():
+        return [path]
+    return [root / path for root in _package_dirs()]
+
+
+def unread_geometry(robot: Robot, kind: Literal["collision", "visual"] = "collision"
+                    ) -> list[tuple[str, str]]:
+    """``(link, what)`` for the ``<collision>`` (or ``<visual>``) meshes of the
+    robot's URDF that its GeometryModel lacks because that model could not be
+    read (pinocchio loads none of it when one mesh file is missing): ``what``
+    names each mesh file that cannot be found (else each mesh, or the elements,
+    that could not be read). Empty when the model was read, the robot has no
+    URDF (DH tables, robots built in code) or the URDF has no such element."""
+    gm = robot.collision_model if kind == "collision" else robot.visual_model
+    source = Path(robot.source) if robot.source else None
+    if gm is not None or source is None or source.suffix.lower() != ".urdf" \
+            or not source.is_file():
+        return []
+    try:
+        root = ET.parse(source).getroot()
+    except (ET.ParseError, OSError):  # the loader parsed it: nothing we can add
+        return []
+    missing: list[tuple[str, str]] = []
+    unread: list[tuple[str, str]] = []
+    first: str | None = None
+    for link in root.iter("link"):
+        name = link.get("name", "?")
+        for element in link.findall(kind):
+            first = first or name
+            mesh = element.find("geometry/mesh")
+            filename = None if mesh is None else mesh.get("filename")
+            if filename is None:
+                continue
+            if any(c.is_file() for c in _mesh_candidates(filename)):
+                unread.append((name, f"mesh file {filename!r} could not be read"))
+                continue
+            what = f"mesh file {filename!r} is missing"
+            beside = source.parent / filename
+            if not Path(filename).is_absolute() and "://" not in filename and beside.is_file():
+                what += (f" (there is one beside the URDF, {str(beside)!r}, but relative mesh "
+                         "paths are resolved against the package folders, not the URDF's "
+                         "folder: write the path as an absolute one or package://)")
+            missing.append((name, what))
+    if missing or unread:
+        return missing or unread
+    return [] if first is None else [(first, f"its <{kind}> elements could not be read")]
+
+
+def check_geometry_loaded(robot: Robot, kind: Literal["collision", "visual"],
+                          missing: Missing) -> bool:
+    """RobotError when the robot's URDF has ``kind`` geometry that was not read
+    (:func:`unread_geometry`), unless ``missing == "fit"``: then a warning, and
+    True (the caller fits capsules between joint origins). False when nothing is missing."""
+    if missing not in ("raise", "fit"):
+        raise InputError(f"RobotGeometry: missing must be 'raise' or 'fit', got {missing!r}")
+    lost = unread_geometry(robot, kind)
+    if not lost:
+        return False
+    listed = "; ".join(f"link {link!r}: {what}" for link, what in lost[:4])
+    more = f" (and {len(lost) - 4} more)" if len(lost) > 4 else ""
+    text = (f"robot {robot.name!r} (URDF {robot.source!r}): the {kind} geometry could not be "
+            f"loaded — {listed}{more}")
+    if missing == "raise":
+        raise RobotError(f"{text}. Obstacle avoidance would not see the real links: provide "
+                         "the mesh files, or pass missing='fit' (RobotGeometry(robot, "
+                         "missing='fit'), ObstacleAvoidance(..., geometry={'missing': 'fit'})) "
+                         "to use capsules fitted between the joint origins instead")
+    log.warning("%s; missing='fit': capsules between the joint origins stand in for every "
+                "link (they do not enclose the real links)", text)
+    return True

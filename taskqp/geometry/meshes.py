@@ -12,6 +12,7 @@ convex-hull code segfaults there).
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,46 @@ def _convex_hull(cls: str, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return verts, tris
 
 
+def _triangle_indices(label: str, triangles: Any, n: int) -> np.ndarray:
+    """``triangles`` as an int64 (M, 3) array, M >= 1, of indices in 0..n-1, or
+    ObstacleError: an index beyond int64 (2**70, 1e30) is out of range, not an
+    OverflowError or a wrapped value."""
+    out_of_range = ObstacleError(f"{label}: triangles: an index is out of range 0..{n - 1}")
+    try:
+        raw = np.asarray(triangles)
+    except (TypeError, ValueError, OverflowError):
+        raw = None  # as_index_array says why
+    if raw is not None and raw.ndim == 2 and raw.shape[1:] == (3,) and raw.size \
+            and not np.issubdtype(raw.dtype, np.integer):
+        try:  # Python ints beyond int64 arrive as objects, huge floats as floats
+            with np.errstate(over="ignore", invalid="ignore"):
+                as_float = raw.astype(np.float64)
+        except OverflowError:  # an int beyond the float range
+            raise out_of_range from None
+        except (TypeError, ValueError):
+            as_float = None  # not numbers: as_index_array says so
+        if as_float is not None and np.all(np.isfinite(as_float)) and (
+                as_float.min() < 0 or as_float.max() >= n):
+            raise out_of_range
+    T = translated(label, as_index_array, "triangles", triangles, 3)
+    if T.shape[0] == 0:
+        raise ObstacleError(f"{label}: triangles must have shape (M, 3) with M >= 1, "
+                            f"got {T.shape}")
+    if T.min() < 0 or T.max() >= n:
+        raise out_of_range
+    return T
+
+
+def _mesh_path(cls: str, path: Any) -> Path:
+    """``path`` (str or os.PathLike) as a Path, or ObstacleError naming the argument."""
+    if isinstance(path, bytes):
+        path = os.fsdecode(path)
+    if not isinstance(path, str | os.PathLike) or not str(path):
+        raise ObstacleError(f"{cls}.from_file: path must be a mesh file path (str or "
+                            f"os.PathLike), got {path!r}")
+    return Path(path)
+
+
 class ConvexMesh(Obstacle):
     """A solid convex polytope: the convex hull of ``vertices`` (N, 3), m, in
     its local frame (``position``/``quaternion`` place that frame).
@@ -113,8 +154,9 @@ class ConvexMesh(Obstacle):
     def from_file(cls, path: str | Path, *, scale: float = 1.0, position: Any = (0.0, 0.0, 0.0),
                   quaternion: Any = IDENTITY_QUATERNION, name: str | None = None) -> ConvexMesh:
         """The convex hull of the vertices of a ``.stl`` or ``.obj`` file."""
-        V, _ = read_mesh_file(path, scale=scale)
-        return cls(V, position=position, quaternion=quaternion, name=name or Path(path).stem)
+        file = _mesh_path("ConvexMesh", path)
+        V, _ = read_mesh_file(file, scale=scale)
+        return cls(V, position=position, quaternion=quaternion, name=name or file.stem)
 
 
 class Mesh(Obstacle):
@@ -139,12 +181,7 @@ class Mesh(Obstacle):
     ) -> None:
         label = f"Mesh {name!r}" if name else "Mesh"
         V = checked(label, as_array, "vertices", vertices, (None, 3))
-        T = translated(label, as_index_array, "triangles", triangles, 3)
-        if T.shape[0] == 0:
-            raise ObstacleError(f"{label}: triangles must have shape (M, 3) with M >= 1, "
-                                f"got {T.shape}")
-        if T.min() < 0 or T.max() >= V.shape[0]:
-            raise ObstacleError(f"{label}: a triangle index is out of range 0..{V.shape[0] - 1}")
+        T = _triangle_indices(label, triangles, V.shape[0])
         area2 = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
         scale = max(float(np.ptp(V, axis=0).max()), 1e-300)
         good = area2 > 1e-12 * scale * scale
@@ -173,5 +210,6 @@ class Mesh(Obstacle):
                   quaternion: Any = IDENTITY_QUATERNION, name: str | None = None) -> Mesh:
         """Load a ``.stl`` (ASCII or binary) or ``.obj`` triangle mesh; ``scale``
         multiplies the file's coordinates (e.g. 0.001 for millimetres)."""
-        V, T = read_mesh_file(path, scale=scale)
-        return cls(V, T, position=position, quaternion=quaternion, name=name or Path(path).stem)
+        file = _mesh_path("Mesh", path)
+        V, T = read_mesh_file(file, scale=scale)
+        return cls(V, T, position=position, quaternion=quaternion, name=name or file.stem)

@@ -48,6 +48,22 @@ def _inside(cols: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return m
 
 
+#: Largest KD-tree leaf size accepted (points per leaf; scipy's default is 16).
+MAX_LEAFSIZE = 1 << 20
+
+
+def _leafsize(value: Any) -> int:
+    """``leafsize`` as an integer in 1..MAX_LEAFSIZE, or ObstacleError (scipy refuses
+    a leaf size < 1 only when the first distance query builds the tree)."""
+    ok = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+    if isinstance(value, float | np.floating) and math.isfinite(value) and value == int(value):
+        ok = True
+    if not ok or not 1 <= int(value) <= MAX_LEAFSIZE:
+        raise ObstacleError(f"PointCloud: leafsize must be an integer from 1 to {MAX_LEAFSIZE} "
+                            f"(points per KD-tree leaf), got {value!r}")
+    return int(value)
+
+
 class PointCloud(Obstacle):
     """A point cloud obstacle, e.g. one depth-sensor frame: ``points`` (N, 3), m,
     in the cloud's frame (``position``/``quaternion`` place that frame; default
@@ -106,7 +122,7 @@ class PointCloud(Obstacle):
         self.resolution = positive("PointCloud", "resolution", resolution)
         self.method: CloudMethod = method
         self.on_invalid = on_invalid
-        self.leafsize = int(leafsize)
+        self.leafsize = _leafsize(leafsize)
         self.dropped = 0
         self._points = np.zeros((0, 3))
         self.crop_margin = checked("PointCloud", as_float, "crop_margin", crop_margin, minimum=0.0)

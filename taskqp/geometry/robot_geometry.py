@@ -20,6 +20,13 @@ sources (:mod:`taskqp.geometry.geometry_sources`):
 ``source="auto"`` takes ``"dh"`` when the robot has DH capsules, else
 ``"urdf"`` when it has collision elements, else ``"fitted"`` from joints.
 
+Missing geometry is an error: a URDF whose collision elements could not be
+read (a mesh file missing: pinocchio then loads no collision model at all)
+raises a RobotError naming the link and the file, for ``"auto"``, ``"urdf"``
+and ``"fitted"`` (``fit="collision"``/``"visual"``) — instead of silently
+standing 5 cm capsules between the joint origins in for the real links.
+``missing="fit"`` opts in to those capsules, with a warning.
+
 The user can then :meth:`~RobotGeometry.add_capsule` / ``add_sphere`` /
 ``add_box`` / ``add_cylinder`` / :meth:`~RobotGeometry.add` any coal geometry,
 :meth:`~RobotGeometry.remove` a shape, :meth:`~RobotGeometry.override` all
@@ -54,7 +61,14 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import FrameError, InputError
-from taskqp.geometry.geometry_sources import SegmentPart, dh_parts, fitted_parts, urdf_parts
+from taskqp.geometry.geometry_sources import (
+    Missing,
+    SegmentPart,
+    check_geometry_loaded,
+    dh_parts,
+    fitted_parts,
+    urdf_parts,
+)
 from taskqp.geometry.robot_shapes import (
     RobotShape,
     fit_capsule,
@@ -95,6 +109,11 @@ class RobotGeometry:
         Links (or shape or joint names) to leave out from the start.
     include_fixed : bool
         Keep shapes on the fixed base (joint 0) for the clearance.
+    missing : "raise" | "fit"
+        When the URDF's collision (or, for ``fit="visual"``, visual) geometry
+        could not be read (a mesh file missing): ``"raise"`` (default) a
+        RobotError naming the link and the file; ``"fit"`` capsules of
+        ``radius`` between joint origins instead, with a warning.
     """
 
     def __init__(
@@ -108,6 +127,7 @@ class RobotGeometry:
         padding: float = 0.0,
         exclude: Iterable[str] = (),
         include_fixed: bool = False,
+        missing: Missing = "raise",
     ) -> None:
         self.robot = robot
         self.model = robot.model
@@ -124,8 +144,16 @@ class RobotGeometry:
             elif robot.collision_model is not None and robot.collision_model.ngeoms > 0:
                 source = "urdf"
             else:
+                check_geometry_loaded(robot, "collision", missing)
                 source = "fitted"
                 fit = "joints"
+        elif source == "urdf" and check_geometry_loaded(robot, "collision", missing):
+            source, fit = "fitted", "joints"
+        elif source == "fitted" and fit in ("collision", "visual") and check_geometry_loaded(
+                robot, "visual" if fit == "visual" else "collision", missing):
+            fit = "joints"
+        elif missing not in ("raise", "fit"):
+            raise InputError(f"RobotGeometry: missing must be 'raise' or 'fit', got {missing!r}")
         if source == "dh":
             parts = dh_parts(robot)
         elif source == "urdf":

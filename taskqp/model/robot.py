@@ -347,6 +347,8 @@ class Robot:
         ``joint_ids`` (k,) valid integer ids, ``points`` (k, 3) float (for callers
         whose inputs come from taskqp itself, e.g. the distance query)."""
         J = self.data.J  # (6, nv), spatial velocity at the world origin, world axes
+        if J.ndim == 1:  # pinocchio hands a one-joint model's (6, 1) as (6,)
+            J = J.reshape(6, self.nv)
         k = points.shape[0]
         S = (points @ _SKEW).reshape(3 * k, 3)  # S(p_i) stacked (3k, 3), S(p) w = p x w
         out: np.ndarray = (S @ J[3:]).reshape(k, 3, self.nv)  # S(p_i) J_w, one matrix product
