@@ -32,7 +32,8 @@ from taskqp.geometry.obstacles import (
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.limits.base import Limit
 from taskqp.limits.joint_limits import JointLimits
-from taskqp.model.robot import Robot, load_robot
+from taskqp.model.loading import load_robot
+from taskqp.model.robot import Robot
 from taskqp.sim.scenario import PathFollower, Scenario, Waypoints, load_scenario
 from taskqp.sim.simulate import SimulationResult, simulate
 from taskqp.solvers.qp import QPSolver

@@ -173,7 +173,8 @@ def _dof(nq: int | None, nv: int | None, n: str) -> str:
 def robots_main(args: argparse.Namespace) -> int:
     """``taskqp robots``: the catalogue of :mod:`taskqp.model.catalog`."""
     from taskqp.model import catalog
-    from taskqp.model.robot import load_robot, robots_dir
+    from taskqp.model.loading import load_robot
+    from taskqp.model.robot import robots_dir
 
     with StdoutToStderr(args.json):  # what loading prints is not the JSON
         rows = catalog.list_robots(robots_dir(), include_unavailable=args.all)

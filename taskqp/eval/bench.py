@@ -59,7 +59,8 @@ from taskqp.eval.peer_common import PeerController
 from taskqp.eval.plots import save_png
 from taskqp.jsonable import jsonable
 from taskqp.limits.joint_limits import JointLimits
-from taskqp.model.robot import Robot, load_robot
+from taskqp.model.loading import load_robot
+from taskqp.model.robot import Robot
 from taskqp.stack import StackItem
 from taskqp.tasks.base import Task
 from taskqp.tasks.pose import PoseTask

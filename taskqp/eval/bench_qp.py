@@ -52,7 +52,8 @@ import numpy as np
 
 from taskqp.controller import Controller
 from taskqp.limits import JointLimits
-from taskqp.model.robot import Robot, load_robot
+from taskqp.model.loading import load_robot
+from taskqp.model.robot import Robot
 from taskqp.solvers.qp import QPSolver
 from taskqp.stack import StackItem
 from taskqp.tasks import PoseTask, PostureTask, Task

@@ -1,5 +1,6 @@
 """Robot models: the pinocchio-backed Robot, DH tables and drilling patterns."""
 
-from taskqp.model.robot import Robot, load_robot
+from taskqp.model.loading import load_robot
+from taskqp.model.robot import Robot
 
 __all__ = ["Robot", "load_robot"]
