@@ -28,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError, RobotError
-from taskqp.model import dh
+from taskqp.model import dh, dh_file
 from taskqp.validation import as_float, as_name
 
 __all__ = [
@@ -320,7 +320,7 @@ def load_table(robot: Any) -> dh.DHTable:
         return robot
     if isinstance(robot, Robot):
         if robot.source.endswith(".toml"):
-            return dh.load_dh_table(robot.source)
+            return dh_file.load_dh_table(robot.source)
         raise RobotError(
             f"robot {robot.name!r}: structure optimisation needs a DH table robot "
             "(a robots/*.toml file or planar:N); pass the table or its path"
@@ -336,10 +336,10 @@ def load_table(robot: Any) -> dh.DHTable:
         return dh.planar_table(n)
     path = Path(text)
     if path.suffix.lower() == ".toml":
-        return dh.load_dh_table(path)
+        return dh_file.load_dh_table(path)
     shipped = robots_dir() / f"{text}.toml"
     if shipped.is_file():
-        return dh.load_dh_table(shipped)
+        return dh_file.load_dh_table(shipped)
     raise RobotError(
         f"robot {text!r}: not a DH table robot (use a robots/ name such as 'drill_boom', "
         "'planar:N' or a .toml path)"

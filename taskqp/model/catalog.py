@@ -512,7 +512,7 @@ def info(e: Entry) -> RobotInfo:
 
 def builtin_info(robots_folder: Path) -> list[RobotInfo]:
     """The rows of taskqp's own robots (``drill_boom``, ``planar:N``)."""
-    from taskqp.model import dh
+    from taskqp.model import dh, dh_file
 
     rows = []
     for name, description in BUILTIN:
@@ -523,7 +523,7 @@ def builtin_info(robots_folder: Path) -> list[RobotInfo]:
             continue
         path = robots_folder / f"{name}.toml"
         try:
-            table = dh.load_dh_table(path)
+            table = dh_file.load_dh_table(path)
             n: int | None = table.dof
             ee: str | None = table.ee_frame
             status = "ok"

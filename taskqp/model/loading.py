@@ -224,11 +224,11 @@ def load_dh(path_or_table: Any, name: str | None = None, *,
             floating_base: bool = False) -> Robot:
     """A Robot from a DH table file (``robots/*.toml`` format) or a DHTable;
     ``floating_base``: on a free-flyer root joint (its base frame ``"base"``)."""
-    from taskqp.model import dh
+    from taskqp.model import dh, dh_file
 
     table = path_or_table
     if not isinstance(path_or_table, dh.DHTable):
-        table = dh.load_dh_table(path_or_table)
+        table = dh_file.load_dh_table(path_or_table)
     model, capsules = dh.build_model(table)
     if floating_base:
         model = _with_free_flyer(model)

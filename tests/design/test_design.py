@@ -25,7 +25,8 @@ from taskqp.design import structure as design
 from taskqp.design.parameters import describe_parameter, table_with
 from taskqp.errors import InputError, RobotError, TaskqpError
 from taskqp.jsonable import jsonable
-from taskqp.model.dh import build_model, load_dh_table, planar_table
+from taskqp.model.dh import build_model, planar_table
+from taskqp.model.dh_file import load_dh_table
 from taskqp.model.patterns import (
     DrillPattern,
     Hole,

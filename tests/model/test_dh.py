@@ -22,9 +22,9 @@ from taskqp.model.dh import (
     DHTable,
     build_model,
     dh_transform,
-    load_dh_table,
     planar_table,
 )
+from taskqp.model.dh_file import load_dh_table
 
 ROBOTS = Path(__file__).resolve().parents[2] / "robots"
 DRILL_BOOM = ROBOTS / "drill_boom.toml"

@@ -11,7 +11,8 @@ import pytest
 
 import taskqp
 from taskqp.errors import RobotError
-from taskqp.model.dh import DHJoint, DHTable, build_model, load_dh_table
+from taskqp.model.dh import DHJoint, DHTable, build_model
+from taskqp.model.dh_file import load_dh_table
 
 ROBOTS = Path(__file__).resolve().parents[2] / "robots"
 JUMBO = ROBOTS / "jumbo_twin_booms.toml"
