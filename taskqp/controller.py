@@ -11,9 +11,11 @@ tasks it is given (nothing is added behind the user's back). One cycle:
 The command is always finite: a solver that cannot produce one takes its
 documented fallback, reported in ``controller.last_status``. It is also never
 over a joint's velocity limit (``robot.velocity_limit``, rad/s or m/s): the
-output guard scales a command that would be (direction kept; with JointLimits in
-the stack it never has to) and reports ``"ok:saturated"`` with the scale in
-``last_result.info["velocity_guard"]``. Items added to ``ctrl.tasks`` between
+output guard scales a command that would be (direction kept) and reports
+``"ok:saturated"`` with the scale in ``last_result.info["velocity_guard"]``.
+With a JointLimits in the stack that bounds every joint by its full velocity
+limit, both solvers clip q̇ into those bounds themselves and the guard is
+skipped. Items added to ``ctrl.tasks`` between
 cycles are bound at the next cycle.
 
 Threading: a Controller is for one thread. Several controllers may share one
@@ -33,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from taskqp.errors import InputError
+from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot
 from taskqp.solvers.base import Solver
 from taskqp.solvers.qp import QPSolver
@@ -99,10 +102,12 @@ class Controller:
                              f"λ ≈ 1 already all but stops the robot), got {damping!r}")
         self.dt = as_float("dt", dt, minimum=0.0, strict=True)
         self._bound: list[int] = []
+        self._snapshot: list[StackItem] = []
         self._bind_new()
         # the output guard (module docstring): |q̇_i| <= the robot's velocity limit
         v = np.asarray(robot.velocity_limit, dtype=float)
         self._inv_vmax = np.where(np.isfinite(v) & (v > 0), 1.0 / np.where(v > 0, v, 1.0), 0.0)
+        self._ratio = np.empty(robot.nv)  # |q̇| / v_max, reused every cycle
         self.solver: Solver
         if solver == "reference":
             if backend is not None or solver_options:
@@ -130,6 +135,11 @@ class Controller:
             if key not in self._bound:
                 item.bind(self.robot)
         self._bound = ids
+        self._snapshot = list(stack)
+        # the output guard is needed unless a JointLimits bounds every joint by its full
+        # velocity limit: both solvers then clip q̇ into those bounds themselves
+        self._guard = not any(isinstance(item, JointLimits) and item.velocity
+                              and item.velocity_scale <= 1.0 for item in stack)
 
     @property
     def last_status(self) -> str:
@@ -139,8 +149,7 @@ class Controller:
         """The terms of every task at ``q`` (runs the kinematics once)."""
         q = self.robot.check_configuration(q)
         tasks = self.tasks
-        if len(tasks) != len(self._bound) or any(
-                id(a) != b for a, b in zip(tasks, self._bound, strict=True)):
+        if tasks != self._snapshot:  # identity comparison of the items (one C loop)
             self._bind_new()
         out: list[Term] = []
         dt = self.dt
@@ -166,8 +175,11 @@ class Controller:
         # means entries near 1e308, an unbounded command, and takes the safe stop too)
         if not math.isfinite(qdot.sum()):
             result = SolveResult(np.zeros(self.robot.nv), "fallback:safe_stop(non-finite)", {})
-        else:
-            peak = float(_max(np.abs(qdot) * self._inv_vmax, initial=0.0))
+        elif self._guard:
+            ratio = self._ratio
+            np.abs(qdot, out=ratio)
+            np.multiply(ratio, self._inv_vmax, out=ratio)
+            peak = float(_max(ratio))
             if peak > 1.0:  # the output guard: scale under every joint's velocity limit
                 result.qdot = qdot * (1.0 / peak)
                 if peak > 1.0 + _GUARD_TOL:  # more than a QP's tolerance over: report it

@@ -95,6 +95,7 @@ class Task(StackItem):
         self.tolerance = as_optional_float("tolerance", tolerance, minimum=0.0, strict=True)
         self.feedforward: np.ndarray | None = None
         self.last_error: np.ndarray | None = None  # e of the last cycle
+        self._row_gains: tuple[tuple[Group, ...], np.ndarray] | None = None
 
     # ------------------------------------------------------- the two methods
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
@@ -119,14 +120,24 @@ class Task(StackItem):
                 xdot = self.gain * e
                 return xdot if ff is None else xdot + ff
             groups = ((0, e.shape[0], self.gain, self.v_max),)
+        elif all(g[3] is None for g in groups):  # no bound: per-row gains, one array op
+            cached = self._row_gains
+            if cached is None or cached[0] != groups:
+                gains = np.empty(e.shape[0])
+                for start, stop, gain, _ in groups:
+                    gains[start:stop] = gain
+                self._row_gains = cached = (groups, gains)
+            scaled: np.ndarray = cached[1] * e
+            return scaled if ff is None else scaled + ff
         vals = e.tolist()
         ffl = None if ff is None else ff.tolist()
         out: list[float] = []
         for start, stop, k, vmax in groups:
-            v = [k * c for c in vals[start:stop]]
-            if ffl is not None:
-                v = [a + b for a, b in zip(v, ffl[start:stop], strict=True)]
-            out += laws.bound_floats(v, vmax)
+            if ffl is None:
+                v = [k * c for c in vals[start:stop]]
+            else:
+                v = [k * c + f for c, f in zip(vals[start:stop], ffl[start:stop], strict=True)]
+            out += v if vmax is None else laws.bound_floats(v, vmax)
         return np.array(out)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
