@@ -781,3 +781,12 @@ def test_closed_loop_obstacle_rows_keep_clearance(panda: taskqp.Robot) -> None:
     assert statuses == {"ok"}
     assert len(rows.counts) >= 2  # the number of rows near the obstacle varies ...
     assert rebuilds == 1  # ... and the QP is never rebuilt
+
+
+def test_tolerances_that_would_silently_break_the_solve_are_refused() -> None:
+    """Issue 12 item 12: rank_tol > 1 lost strict priority, eps_abs = 1 passed q-dot = 0 as ok."""
+    with pytest.raises(InputError, match="rank_tol"):
+        QPSolver(4, rank_tol=2.0)
+    with pytest.raises(InputError, match="eps_abs"):
+        QPSolver(4, eps_abs=1.0)
+    QPSolver(4, rank_tol=1e-6, eps_abs=1e-5)

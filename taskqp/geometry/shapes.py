@@ -142,6 +142,7 @@ class Sphere(Obstacle):
 
     def __init__(self, center: Any, radius: float, *, name: str | None = None) -> None:
         self.radius = positive("Sphere", "radius", radius)
+        center = checked("Sphere", as_vector, "center", center, 3)  # named as the caller wrote it
         super().__init__(coal.Sphere(self.radius), center, None, bound_center=np.zeros(3),
                          bound_radius=self.radius, name=name)
 
@@ -165,6 +166,7 @@ class Box(Obstacle):
             raise ObstacleError(f"Box: every edge length in size must be > 0 (zero size is "
                                 f"degenerate), got {s.tolist()}")
         self.size = s
+        center = checked("Box", as_vector, "center", center, 3)
         super().__init__(coal.Box(*s.tolist()), center, quaternion, bound_center=np.zeros(3),
                          bound_radius=0.5 * float(np.linalg.norm(s)), name=name)
 

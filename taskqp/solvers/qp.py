@@ -46,6 +46,12 @@ from taskqp.validation import as_float
 
 __all__ = ["BACKENDS", "BIG", "QPSolver"]
 
+#: Largest relative singular-value threshold of the null-space locks (above it, directions a
+#: level really constrains count as free and strict priority is silently lost).
+MAX_RANK_TOL = 1e-2
+#: Largest absolute tolerance handed to a back-end (rad/s or m/s residuals).
+MAX_EPS_ABS = 1e-2
+
 
 def _count(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
@@ -97,10 +103,16 @@ class QPSolver:
         self.nv = _count("nv", nv)
         self.damping = as_float("damping", damping, minimum=0.0)
         self.eps_abs = as_float("eps_abs", eps_abs, minimum=0.0, strict=True)
+        if self.eps_abs > MAX_EPS_ABS:  # q̇ = 0 would pass as optimal ("ok") at eps_abs = 1
+            raise InputError(f"eps_abs: must be <= {MAX_EPS_ABS:g} (rad/s-level residuals), "
+                             f"got {eps_abs!r}")
         self.max_iter = _count("max_iter", max_iter)
         budget = self._budget(time_budget_us)
         self.regularization = as_float("regularization", regularization, minimum=0.0)
         self.rank_tol = as_float("rank_tol", rank_tol, minimum=0.0, strict=True)
+        if self.rank_tol >= MAX_RANK_TOL:  # a larger one counts real directions as null:
+            raise InputError(f"rank_tol: must be < {MAX_RANK_TOL:g} (relative singular value; "
+                             f"the default is 1e-9), got {rank_tol!r}")  # strict priority lost
         self.mu_in = as_float("mu_in", mu_in, minimum=0.0, strict=True)
         d = max(self.damping**2, self.regularization)
         if d <= 0.0:

@@ -130,3 +130,14 @@ def test_obstacle_avoidance_on_a_one_joint_robot(solver: str) -> None:
     qdot = ctrl.step(robot.neutral())
     assert qdot.shape == (1,) and np.all(np.isfinite(qdot))
     assert avoid.points is not None and len(avoid.points) >= 1
+
+
+def test_centres_are_named_as_the_caller_wrote_them() -> None:
+    """Issue 12 item 13: Sphere errors said ``position`` for ``center``."""
+    from taskqp.errors import ObstacleError
+    from taskqp.geometry.shapes import Box, Sphere
+
+    with pytest.raises(ObstacleError, match="center"):
+        Sphere([0, 0, float("nan")], 0.1)
+    with pytest.raises(ObstacleError, match="center"):
+        Box([0, 0], [1, 1, 1])
