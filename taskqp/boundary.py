@@ -46,6 +46,8 @@ from taskqp.errors import InputError, TaskqpError
 EXIT_ERROR = 2
 #: Exit code after Ctrl-C (128 + SIGINT, as shells report it).
 EXIT_INTERRUPTED = 130
+#: Exit code when stdout's reader closed the pipe (128 + SIGPIPE, as shells report it).
+EXIT_BROKEN_PIPE = 141
 
 
 class Terminated(BaseException):
@@ -99,6 +101,10 @@ def guarded(body: Callable[[], int]) -> int:
     except Terminated as exc:
         print("taskqp: terminated (SIGTERM)", file=sys.stderr, flush=True)
         return 128 + exc.signum
+    except BrokenPipeError:  # the reader went away (`taskqp robots | head`): stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit
+        return EXIT_BROKEN_PIPE
 
 
 # ------------------------------------------------------------------ --json

@@ -270,3 +270,17 @@ def test_a_signal_ends_a_run_with_one_line(sig: int, code: int, said: str,
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_a_closed_pipe_ends_quietly() -> None:
+    """`taskqp robots | head -1`: a reader that goes away ends the command quietly (exit 141),
+    not with a BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom taskqp.boundary import guarded\n"
+            "def body():\n    raise BrokenPipeError(32, 'Broken pipe')\n"
+            "sys.exit(guarded(body))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
+    assert b"Traceback" not in out.stderr, out.stderr.decode()[-2000:]
+    assert out.returncode == 141
