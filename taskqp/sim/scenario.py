@@ -118,27 +118,31 @@ class Waypoints:
             "orientation_tolerance", orientation_tolerance, minimum=0, strict=True
         )
         self.hold = as_float("hold", hold, minimum=0.0)
-        self.targets: list[tuple[Any, ...]] = []
-        for i, target in enumerate(targets):
-            try:
-                set_target(*target)
-            except (InputError, TypeError) as exc:  # TypeError: wrong number of values
-                raise InputError(f"targets[{i}]: {exc}") from None
-            self.targets.append(tuple(v if v is None else np.array(v, dtype=float)
-                                      for v in target))
         self.task = task
         self._set_target: Callable[..., None] = set_target
+        self.targets = self._checked(targets)
         self.index = 0
         self.reached_at: list[float] = []
         self._since: float | None = None
         set_target(*self.targets[0])
 
+    def _checked(self, targets: Sequence[Sequence[Any]]) -> list[tuple[Any, ...]]:
+        """``targets`` as tuples of arrays, each checked by the task's own ``set_target``
+        (which leaves the task at the last one: the caller sets the current one)."""
+        out: list[tuple[Any, ...]] = []
+        for i, target in enumerate(targets):
+            try:
+                self._set_target(*target)
+            except (InputError, TypeError) as exc:  # TypeError: wrong number of values
+                raise InputError(f"targets[{i}]: {exc}") from None
+            out.append(tuple(v if v is None else np.array(v, dtype=float) for v in target))
+        return out
+
     def retarget(self, targets: Sequence[Sequence[Any]]) -> None:
         """Replace the targets (same count), keeping the progress; the current one applies."""
         if len(targets) != len(self.targets):
             raise InputError(f"targets: expected {len(self.targets)}, got {len(targets)}")
-        checked = Waypoints(self.task, targets, hold=self.hold)
-        self.targets = checked.targets
+        self.targets = self._checked(targets)
         if self.index < len(self.targets):
             self._set_target(*self.targets[self.index])
 

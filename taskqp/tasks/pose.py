@@ -122,11 +122,16 @@ class PoseTask(Task):
         assert self.frame is not None, "bind() not called"
         p, quat = robot.frame_pose(None, self.frame)
         self.current_position, self.current_quaternion = p, quat
-        x, y, z = p.tolist()
+        return self.error_at(p, quat)
+
+    def error_at(self, p: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        """The error of :meth:`error` at a given frame pose (p (3,) m, quat w, x, y, z)."""
+        x, y, z = np.asarray(p, dtype=np.float64).tolist()
         xd, yd, zd = self.position.tolist()
         e = [xd - x, yd - y, zd - z]
         if self.quaternion is not None:
-            e += laws.quaternion_error_floats(quat.tolist(), self.quaternion.tolist())
+            e += laws.quaternion_error_floats(np.asarray(quat, dtype=np.float64).tolist(),
+                                              self.quaternion.tolist())
         return np.array(e)
 
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
@@ -140,10 +145,7 @@ class PoseTask(Task):
 
     def desired_velocity(self, p: np.ndarray, quat: np.ndarray) -> np.ndarray:
         """ẋ of Eq. 3.11 with the bounds of 3.12/3.13, world frame, at pose (p, quat)."""
-        e = [float(a - b) for a, b in zip(self.position, p, strict=True)]
-        if self.quaternion is not None:
-            e += laws.quaternion_error_floats(list(map(float, quat)), self.quaternion.tolist())
-        return self.velocity(np.array(e))
+        return self.velocity(self.error_at(p, quat))
 
     # ------------------------------------------------------------- reporting
     def measures(self) -> tuple[str, ...]:
