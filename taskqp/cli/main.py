@@ -228,6 +228,16 @@ def run_scenario_cli(factory: Callable[[], Any], argv: Sequence[str]) -> int:
     raise SystemExit(guarded(lambda: _run(lambda: factory, args, file)))
 
 
+def _version() -> str:
+    """The installed distribution's version (the source tree's when not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("taskqp")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = sys.argv[1:] if argv is None else list(argv)
     if args_list[:1] == ["design"]:  # these have their own argument parsers
@@ -243,6 +253,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return bench_main(args_list[1:])
     parser = argparse.ArgumentParser(prog="taskqp", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"taskqp {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("design", add_help=False,
                    help="optimise a DH robot's structure for a drilling pattern (taskqp design -h)")

@@ -284,3 +284,13 @@ def test_a_closed_pipe_ends_quietly() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
     assert b"Traceback" not in out.stderr, out.stderr.decode()[-2000:]
     assert out.returncode == 141
+
+
+def test_version_is_printed() -> None:
+    """``taskqp --version`` and ``python -m taskqp --version`` (shared/API.md)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "taskqp", "--version"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.startswith("taskqp "), out.stderr
