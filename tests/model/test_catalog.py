@@ -4,7 +4,6 @@ clear errors for the ones that cannot load, and ``taskqp robots``."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +34,17 @@ def _check(robot: taskqp.Robot, row: catalog.RobotInfo) -> None:
     assert np.all(np.isfinite(robot.velocity_limit)) and np.all(robot.velocity_limit > 0)
 
 
-def test_listing_is_quick_and_has_the_known_robots() -> None:
-    start = time.perf_counter()
+def test_listing_reads_the_urdf_text_only_and_has_the_known_robots(monkeypatch) -> None:
+    import pinocchio as pin
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("taskqp robots must list from the URDF text, not build models")
+
+    for builder in ("buildModelFromUrdf", "buildModelFromXML", "buildGeomFromUrdf",
+                    "buildModelsFromUrdf"):
+        if hasattr(pin, builder):
+            monkeypatch.setattr(pin, builder, no_model)
     rows = catalog.list_robots(robots_dir())
-    assert time.perf_counter() - start < 2.0  # the URDF text only, no model built
     names = {r.name for r in rows}
     assert {"drill_boom", "planar:N", "panda", "ur5", "ur10", "talos", "solo12"} <= names
     assert len(names) >= 60
