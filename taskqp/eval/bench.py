@@ -476,7 +476,8 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
     distance over the pairs) is measured afterwards on each variant's
     configurations by one taskqp query. ``meshes=True`` adds
     ``roboplan/meshes``: roboplan's barrier on the URDF's STL meshes (≈ 100× its
-    capsule cycle; not in ``taskqp bench``'s default run).
+    capsule cycle, so it runs one round only; ``taskqp bench`` includes it,
+    ``--quick`` does not), the barrier the speed issue measured at 3–5 ms.
     """
     from taskqp.errors import PeerUnavailableError
     from taskqp.eval.peers import PinkController
@@ -502,7 +503,7 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
     perf = time.perf_counter
     for _ in range(repeats):
         for name in names:
-            if name in errors:
+            if name in errors or (name == "roboplan/meshes" and rounds[name]):
                 continue
             try:
                 v = build(name)
@@ -553,7 +554,8 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
         row["min_clearance_mm"] = low * 1e3
         row["statuses"] = b["statuses"]
         rows.append(row)
-    for key, name in (("pink", "pink/daqp"), ("roboplan", "roboplan")):
+    for key, name in (("pink", "pink/daqp"), ("roboplan", "roboplan"),
+                      ("roboplan_meshes", "roboplan/meshes")):
         base = next((r["median_us"] for r in rows if r["solver"] == name and "median_us" in r),
                     None)
         for r in rows:
@@ -653,12 +655,13 @@ def _print_table(report: dict[str, Any]) -> None:
     if selfcol:
         print("\n[selfcol] Panda self-collision (hand folded back past the shoulder), "
               f"{selfcol[0].get('shape_pairs', '?')} capsule pairs, whole loops in turn, "
-              "best round")
+              "best round (roboplan/meshes: one round, on the URDF's STL meshes)")
         for r in selfcol:
             if "median_us" in r:
                 print(f"  {r['solver']:<15}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
                       f"× pink {r.get('ratio_to_pink', float('nan')):<6.3g} "
                       f"× roboplan {r.get('ratio_to_roboplan', float('nan')):<6.3g} "
+                      f"× roboplan/meshes {r.get('ratio_to_roboplan_meshes', float('nan')):<6.3g} "
                       f"min clearance {r['min_clearance_mm']:.1f} mm, "
                       f"final error {r['final_error_mm']:.1f} mm")
             else:
@@ -751,7 +754,7 @@ def _bench(args: argparse.Namespace, parts: list[str]) -> int:
             if "selfcol" in parts:
                 report["selfcol"] = bench_self_collision(
                     60 if quick else 2 * args.scaling_cycles, warm,
-                    repeats=1 if quick else args.repeats)
+                    meshes=not quick, repeats=1 if quick else args.repeats)
                 bar.advance()
         finally:
             if saved is not None:

@@ -149,3 +149,17 @@ def test_self_collision_part_has_a_roboplan_row() -> None:
     assert rows["roboplan"]["shape_pairs"] == 42
     assert rows["taskqp"]["ratio_to_roboplan"] > 0
     assert rows["roboplan"]["min_clearance_mm"] > 10.0  # 20 cycles from the ready pose
+
+
+@needs_roboplan
+def test_self_collision_part_times_roboplan_meshes_once_in_the_same_run() -> None:
+    from taskqp.eval import bench
+
+    rows = {r["solver"]: r for r in bench.bench_self_collision(12, 2, meshes=True, repeats=2)}
+    mesh = rows["roboplan/meshes"]
+    assert len(mesh["rounds_median_us"]) == 1  # the slow barrier runs one round
+    assert len(rows["taskqp"]["rounds_median_us"]) == 2
+    assert mesh["ratio_to_roboplan_meshes"] == 1.0
+    assert rows["taskqp"]["ratio_to_roboplan_meshes"] == pytest.approx(
+        rows["taskqp"]["median_us"] / mesh["median_us"])
+    assert np.isfinite(mesh["min_clearance_mm"])
