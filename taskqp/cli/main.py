@@ -1,6 +1,7 @@
 """Command line: ``taskqp run FILE``, ``taskqp design PATTERN`` (and, below, compare/bench).
 
-``taskqp run FILE [--solver reference|qp] [--dt S] [--duration S] [--json]``.
+``taskqp run FILE [--solver reference|qp] [--dt S] [--duration S] [--json] [--profile]``
+(``--profile``: where each cycle's time goes, :mod:`taskqp.sim.profile`).
 
 ``taskqp robots [--json] [--all] [--check]`` lists the robots loadable by
 name: DOF (nq/nv, fixed base and with ``floating_base=True``), default
@@ -59,6 +60,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dt", type=float, default=None, help="control period (s)")
     p.add_argument("--duration", type=float, default=None, help="simulated time (s)")
     p.add_argument("--json", action="store_true", help="print one JSON object of metrics")
+    p.add_argument("--profile", action="store_true",
+                   help="also print where each cycle's time goes: kinematics, each task, "
+                   "distance queries, the solver (median/p99/mean µs; with --json under "
+                   "\"profile\")")
     p.add_argument("--viz", action="store_true",
                    help="show the run live in meshcat: starts a server, prints its URL, waits "
                    "for a browser (--viz-timeout), runs in real time (--realtime) and keeps "
@@ -156,6 +161,11 @@ def _run(get_factory: Callable[[], Callable[[], Any]], args: argparse.Namespace,
         options["law"] = args.law
     if args.backend is not None:
         options["backend"] = args.backend
+    profile = None
+    if args.profile:
+        from taskqp.sim.profile import CycleProfile
+
+        profile = options["profile"] = CycleProfile()
     viewer = None
     try:
         with StdoutToStderr(args.json):
@@ -189,7 +199,7 @@ def _run(get_factory: Callable[[], Callable[[], Any]], args: argparse.Namespace,
                 result = _simulate(scen, args, file, options, viewer)
             finally:
                 bar.close()
-        _print_result(scen, result, args)
+        _print_result(scen, result, args, profile)
         if viewer is not None:
             viewer.hold_open()  # live: the last frame stays up until Ctrl-C (not --no-hold)
     finally:
@@ -221,15 +231,23 @@ def _tidy_floats(value: Any) -> Any:
     return value
 
 
-def _print_result(scen: Any, result: Any, args: argparse.Namespace) -> None:
-    """The run's metrics on stdout: one JSON object (``--json``) or a table."""
+def _print_result(scen: Any, result: Any, args: argparse.Namespace,
+                  profile: Any = None) -> None:
+    """The run's metrics on stdout: one JSON object (``--json``) or a table; with
+    ``--profile`` the cycle profile too (:mod:`taskqp.sim.profile`)."""
+    report = profile.report() if profile is not None else None
     if args.json:
-        print(json.dumps(_tidy_floats(jsonable(result.metrics))), flush=True)
+        metrics = dict(result.metrics)
+        if report is not None:
+            metrics["profile"] = report
+        print(json.dumps(_tidy_floats(jsonable(metrics))), flush=True)
     else:
         print(f"{scen.name} — {scen.robot.name}, solver={args.solver}")
         if scen.description:
             print(scen.description)
         print(result.summary(), flush=True)
+        if report is not None:
+            print("\n" + profile.table(report), flush=True)
 
 
 def _dof(nq: int | None, nv: int | None, n: str) -> str:

@@ -29,6 +29,7 @@ import numpy as np
 from taskqp.controller import Controller
 from taskqp.errors import InputError, TaskqpError
 from taskqp.model.robot import Robot
+from taskqp.sim.profile import CycleProfile
 from taskqp.sim.simulate import Callback, SimulationResult, Viewer, simulate
 from taskqp.stack import StackItem
 from taskqp.tasks.base import Task
@@ -70,11 +71,15 @@ class Scenario:
         dt: float | None = None,
         duration: float | None = None,
         viewer: Viewer | None = None,
+        profile: CycleProfile | None = None,
         **options: Any,
     ) -> SimulationResult:
-        """Simulate this scenario with the given solver; returns the result."""
+        """Simulate this scenario with the given solver; returns the result.
+        ``profile`` times the parts of every cycle (:mod:`taskqp.sim.profile`)."""
         _RAN[0] = True
         ctrl = self.controller(solver, **options)
+        if profile is not None:
+            profile.attach(ctrl)
         return simulate(
             ctrl,
             self.q0,

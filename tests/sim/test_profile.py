@@ -1,0 +1,152 @@
+"""``CycleProfile`` / ``taskqp run --profile``: per-part accounting of a cycle.
+
+The accounting is checked with an injected clock (each part's time is known
+exactly), not with real timings.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp.cli.main import main
+from taskqp.errors import InputError
+from taskqp.sim import profile as profile_module
+from taskqp.sim.profile import CycleProfile
+from taskqp.stack import StackItem
+from taskqp.terms import Objective
+
+ROOT = Path(__file__).resolve().parents[2]
+PLANAR_LINE = str(ROOT / "tasks" / "planar_line.py")
+
+
+class _Clock:
+    """A fake ``perf_counter_ns``: only :class:`_SlowTask` moves it."""
+
+    def __init__(self) -> None:
+        self.now = 0
+
+    def __call__(self) -> int:
+        return self.now
+
+
+class _SlowTask(StackItem):
+    """Holds joint 0 still; its terms "take" ``ns`` of the fake clock."""
+
+    def __init__(self, clock: _Clock, ns: int) -> None:
+        super().__init__(name="slow")
+        self.clock, self.ns = clock, ns
+
+    def terms(self, robot, q, t, dt):  # type: ignore[no-untyped-def]
+        self.clock.now += self.ns
+        J = np.zeros((1, robot.nv))
+        J[0, 0] = 1.0
+        return [Objective(self.name, J, np.zeros(1), 1.0, self.priority)]
+
+
+def _planar_controller(solver: str, tasks: list) -> tuple[taskqp.Controller, np.ndarray]:
+    robot = taskqp.load_robot("planar:3")
+    q = robot.neutral() + 0.3
+    return taskqp.Controller(robot, tasks, solver=solver, dt=0.01), q
+
+
+def _run(ctrl: taskqp.Controller, q: np.ndarray, n: int) -> None:
+    for k in range(n):
+        q = ctrl.robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+
+
+def test_accounting_with_an_injected_clock(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = _Clock()
+    monkeypatch.setattr(profile_module, "_clock", clock)
+    posture = taskqp.PostureTask(np.zeros(3), gain=1.0, priority=1)
+    ctrl, q = _planar_controller("qp", [_SlowTask(clock, 50_000), posture])
+    prof = CycleProfile(warmup=3).attach(ctrl)
+    _run(ctrl, q, 13)
+    r = prof.report()
+    assert r["cycles"] == 10 and r["warmup"] == 3
+    parts = {p["name"]: p for p in r["parts"]}
+    assert set(parts) == {"cycle", "kinematics", "task slow", "task posture", "solver", "other"}
+    assert parts["task slow"]["median_us"] == parts["cycle"]["median_us"] == 50.0
+    assert parts["task slow"]["share"] == 1.0
+    for name in ("kinematics", "task posture", "solver", "other"):
+        assert parts[name]["mean_us"] == 0.0
+    assert "50.0" in prof.table(r)
+
+
+def test_distance_query_is_a_part_of_its_task() -> None:
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+    p, quat = robot.frame_pose(q, "panda_hand")
+    avoid = taskqp.ObstacleAvoidance([taskqp.Sphere([0.35, 0.2, 0.5], 0.05)], rho0=0.15,
+                                     mu=2e-4, hard=True, rho_s=0.02)
+    ctrl = taskqp.Controller(robot, [taskqp.PoseTask("panda_hand", p + 0.05, quat), avoid],
+                             solver="qp")
+    prof = CycleProfile(warmup=2).attach(ctrl)
+    _run(ctrl, q, 12)
+    r = prof.report()
+    names = [p["name"] for p in r["parts"]]
+    assert "task obstacle_avoidance: distances" in names
+    by = {p["name"]: p for p in r["parts"]}
+    # a task's distances are inside the task's own time; the other parts add up to the cycle
+    assert by["task obstacle_avoidance: distances"]["mean_us"] <= \
+        by["task obstacle_avoidance"]["mean_us"]
+    top = [p for p in r["parts"] if p["name"] != "cycle" and not p["name"].endswith("distances")]
+    assert sum(p["mean_us"] for p in top) == pytest.approx(by["cycle"]["mean_us"], rel=1e-9)
+    paths = r["solver_paths"]
+    assert 0 <= paths["cycles_reaching_backend"] <= r["cycles"]
+    assert "distances" in prof.table(r)
+
+
+def test_solver_paths_count_the_shortcut_answers() -> None:
+    """No inequality rows at all: every QP is answered by the unconstrained shortcut."""
+    ctrl, q = _planar_controller("qp", [taskqp.PostureTask(np.zeros(3), gain=1.0)])
+    prof = CycleProfile(warmup=4).attach(ctrl)
+    _run(ctrl, q, 24)
+    paths = prof.report()["solver_paths"]
+    assert paths == {"unconstrained_shortcut_qps": 20, "active_set_shortcut_qps": 0,
+                     "cycles_reaching_backend": 0}
+
+
+def test_reference_mode_has_no_solver_paths_and_detach_restores() -> None:
+    posture = taskqp.PostureTask(np.zeros(3), gain=1.0)
+    ctrl, q = _planar_controller("reference", [posture, taskqp.JointLimits()])
+    prof = CycleProfile(warmup=0).attach(ctrl)
+    with pytest.raises(InputError, match="already attached"):
+        prof.attach(ctrl)
+    _run(ctrl, q, 5)
+    r = prof.report()
+    assert r["cycles"] == 5 and "solver_paths" not in r
+    prof.detach()
+    assert "step" not in vars(ctrl) and "terms" not in vars(posture)
+    assert "update" not in vars(ctrl.robot) and "solve" not in vars(ctrl.solver)
+    _run(ctrl, q, 3)  # still runs, untimed
+    assert prof.report()["cycles"] == 5
+
+
+def test_bad_arguments_and_too_few_cycles() -> None:
+    with pytest.raises(InputError, match="warmup"):
+        CycleProfile(warmup=-1)
+    with pytest.raises(InputError, match="warmup"):
+        CycleProfile(warmup=True)  # type: ignore[arg-type]
+    ctrl, q = _planar_controller("qp", [taskqp.PostureTask(np.zeros(3))])
+    prof = CycleProfile(warmup=10).attach(ctrl)
+    _run(ctrl, q, 10)
+    with pytest.raises(InputError, match="no cycle past the 10 warm-up"):
+        prof.report()
+    with pytest.raises(InputError, match="expected a taskqp Controller"):
+        CycleProfile().attach(object())  # type: ignore[arg-type]
+
+
+def test_cli_profile_table_and_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", PLANAR_LINE, "--solver", "qp", "--profile", "--duration", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "cycle profile" in out and "task " in out and "QP answers:" in out
+    assert main(["run", PLANAR_LINE, "--profile", "--json", "--duration", "0.5"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    names = [p["name"] for p in data["profile"]["parts"]]
+    assert names[0] == "cycle" and "solver" in names and names[-1] == "other"
+    assert data["profile"]["cycles"] == data["cycles"] - data["profile"]["warmup"]
