@@ -10,7 +10,15 @@ turns them into shapes (padding, unique names, the fixed-base rule):
 * :func:`urdf_parts`: the URDF collision elements (a pinocchio
   GeometryModel). With ``merge=True`` a cylinder whose two flat ends carry
   spheres of its radius — how Franka's ``panda_collision.urdf`` writes
-  capsules — becomes one capsule.
+  capsules — becomes one capsule. Triangle meshes are used as they are
+  (``meshes="exact"``, the default) or, with ``meshes="hull"``, as their
+  convex hulls: a hull encloses its link, so its distance to anything is at
+  most the mesh's (conservative: an obstacle kept off the hull is off the
+  link, but one inside a concavity of the link counts as touching), and coal's
+  GJK on a hull of a few hundred vertices takes ~5 µs where the BVH mesh
+  distance takes 100–200 µs (UR5 links against a box). The hulls are fatter
+  than concave links (the UR5's upper arm between its joint housings), so a
+  scene tuned on the meshes may need its ρ₀ or ρ_s revisited.
 * :func:`dh_parts`: the link capsules of a DH table (``robot.capsules``).
 * :func:`fitted_parts`: one capsule per link enclosing that link's
   collision (or visual) geometry (:func:`~taskqp.geometry.robot_shapes.fit_capsule`);
@@ -39,18 +47,22 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from taskqp.errors import InputError, RobotError
+from taskqp.errors import InputError, ObstacleError, RobotError
+from taskqp.geometry.meshes import convex_hull_geometry
 from taskqp.geometry.robot_shapes import fit_capsule, resolve_frame, shape_kind, surface_samples
 from taskqp.model.robot import Robot
 
 log = logging.getLogger("taskqp.geometry.robot_geometry")
 
-__all__ = ["GeometryPart", "Missing", "Part", "SegmentPart", "check_geometry_loaded", "dh_parts",
-           "fitted_parts", "unread_geometry", "urdf_parts"]
+__all__ = ["GeometryPart", "MeshMode", "Missing", "Part", "SegmentPart", "check_geometry_loaded",
+           "dh_parts", "fitted_parts", "unread_geometry", "urdf_parts"]
 
 #: What to do when a URDF's collision geometry could not be read: "raise" a
 #: RobotError (default) or "fit" capsules between joint origins (with a warning).
 Missing = Literal["raise", "fit"]
+#: How a URDF's triangle-mesh collision elements are used: "exact" (the triangles,
+#: default) or their convex "hull" (conservative, ~30x cheaper distances).
+MeshMode = Literal["hull", "exact"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,10 +131,15 @@ def _end_sphere(objs: list[Any], i: int, end: np.ndarray, r: float, tol: float,
     return None
 
 
-def urdf_parts(robot: Robot, gm: pin.GeometryModel, merge: bool, padding: float) -> list[Part]:
+def urdf_parts(robot: Robot, gm: pin.GeometryModel, merge: bool, padding: float,
+               meshes: MeshMode = "exact") -> list[Part]:
     """The collision elements of ``gm``; ``merge``: cylinder + two end spheres
     as one capsule. ``padding`` (m) grows the spheres and capsules kept as they
-    are (merged capsules are padded as every segment part is)."""
+    are (merged capsules are padded as every segment part is). ``meshes``: a
+    triangle mesh as its convex hull (``"hull"``, module docstring; a flat mesh,
+    which has none, stays a mesh) or as it is (``"exact"``)."""
+    if meshes not in ("hull", "exact"):
+        raise InputError(f"RobotGeometry: meshes must be 'hull' or 'exact', got {meshes!r}")
     model = robot.model
     objs = list(gm.geometryObjects)
     used = [False] * len(objs)
@@ -161,8 +178,21 @@ def urdf_parts(robot: Robot, gm: pin.GeometryModel, merge: bool, padding: float)
             g = coal.Sphere(float(g.radius) + padding)
         elif padding > 0 and isinstance(g, coal.Capsule):
             g = coal.Capsule(float(g.radius) + padding, 2 * float(g.halfLength))
+        elif meshes == "hull" and isinstance(g, coal.BVHModelBase):
+            g = _hull_of(go.name, g)
         parts.append(GeometryPart(go.name, link, int(go.parentJoint), g, M))
     return parts
+
+
+def _hull_of(name: str, mesh: Any) -> Any:
+    """The convex hull of a coal triangle mesh (its vertices are already scaled by the
+    URDF's ``scale``), or the mesh itself when it has no volume (logged)."""
+    V = np.asarray(mesh.vertices(), dtype=float).reshape(-1, 3)
+    try:
+        return convex_hull_geometry(V, f"collision mesh {name!r}")
+    except ObstacleError as exc:
+        log.info("RobotGeometry: %s; the triangle mesh is used as it is", exc)
+        return mesh
 
 
 def fitted_parts(robot: Robot, fit: str, radius: float) -> list[Part]:

@@ -28,7 +28,7 @@ from taskqp.validation import as_array, as_index_array
 
 log = logging.getLogger("taskqp.geometry.obstacles")
 
-__all__ = ["ConvexMesh", "Mesh"]
+__all__ = ["ConvexMesh", "Mesh", "convex_hull_geometry"]
 
 
 def _vertex_vector(V: np.ndarray) -> coal.StdVec_Vec3s:
@@ -81,6 +81,14 @@ def _convex_hull(cls: str, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     flip = np.einsum("ij,ij->i", np.cross(e1, e2), hull.equations[:, :3]) < 0
     tris[flip] = tris[flip][:, [0, 2, 1]]
     return verts, tris
+
+
+def convex_hull_geometry(V: np.ndarray, label: str = "convex hull") -> coal.Convex:
+    """The convex hull of the vertices ``V`` (n, 3) as a coal ``Convex`` (qhull, outward
+    triangles), or ObstacleError naming ``label`` when it has no volume (fewer than 4
+    vertices, coplanar or coincident ones)."""
+    verts, tris = _convex_hull(label, np.asarray(V, dtype=float).reshape(-1, 3))
+    return coal.Convex(_vertex_vector(verts), _triangle_vector(tris))
 
 
 def _triangle_indices(label: str, triangles: Any, n: int) -> np.ndarray:

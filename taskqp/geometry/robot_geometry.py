@@ -62,6 +62,7 @@ import pinocchio as pin
 
 from taskqp.errors import FrameError, InputError
 from taskqp.geometry.geometry_sources import (
+    MeshMode,
     Missing,
     SegmentPart,
     check_geometry_loaded,
@@ -114,6 +115,11 @@ class RobotGeometry:
         could not be read (a mesh file missing): ``"raise"`` (default) a
         RobotError naming the link and the file; ``"fit"`` capsules of
         ``radius`` between joint origins instead, with a warning.
+    meshes : "hull" | "exact"
+        URDF triangle-mesh collision elements: the triangles themselves
+        (default) or their convex hulls (conservative distances, ~30× cheaper;
+        see :mod:`taskqp.geometry.geometry_sources`), e.g.
+        ``ObstacleAvoidance(..., geometry={"meshes": "hull"})``.
     """
 
     def __init__(
@@ -128,6 +134,7 @@ class RobotGeometry:
         exclude: Iterable[str] = (),
         include_fixed: bool = False,
         missing: Missing = "raise",
+        meshes: MeshMode = "exact",
     ) -> None:
         self.robot = robot
         self.model = robot.model
@@ -138,6 +145,8 @@ class RobotGeometry:
         self._built_version = -1
         self._stamp = 0
         rad = as_float("radius", radius, minimum=0.0, strict=True)
+        if meshes not in ("hull", "exact"):
+            raise InputError(f"RobotGeometry: meshes must be 'hull' or 'exact', got {meshes!r}")
         if source == "auto":
             if robot.capsules:
                 source = "dh"
@@ -160,7 +169,8 @@ class RobotGeometry:
             if robot.collision_model is None:
                 raise InputError(f"RobotGeometry: robot {robot.name!r} has no URDF collision "
                                  "elements (source='urdf')")
-            parts = urdf_parts(robot, robot.collision_model, merge_capsules, self.padding)
+            parts = urdf_parts(robot, robot.collision_model, merge_capsules, self.padding,
+                               meshes)
         elif source == "fitted":
             parts = fitted_parts(robot, fit, rad)
         elif source == "none":
