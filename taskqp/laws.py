@@ -268,7 +268,7 @@ def bound_floats(v: list[float], v_max: float | None) -> list[float]:
     """
     if v_max is None or not v:
         return v
-    peak = max(abs(c) for c in v)
+    peak = max(map(abs, v))
     if peak > v_max:
         s = v_max / peak
         return [c * s for c in v]

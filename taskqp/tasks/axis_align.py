@@ -5,7 +5,9 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pinocchio as pin
 
+from taskqp import laws
 from taskqp.errors import InputError
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks._frames import (
@@ -19,12 +21,18 @@ from taskqp.tasks._frames import (
     task_options,
 )
 from taskqp.tasks.base import Group, Task
+from taskqp.terms import Constraint, Objective, Sense, Term
 from taskqp.validation import as_float, as_optional_float, as_vector
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
 
 __all__ = ["AxisAlignTask"]
+
+_FRAME_PLACEMENT = pin.updateFramePlacement  # returns data.oMf[fid] without a copy
+_FRAME_JACOBIAN = pin.getFrameJacobian
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_bound = laws.bound_floats
 
 
 class AxisAlignTask(Task):
@@ -76,6 +84,10 @@ class AxisAlignTask(Task):
         self._omega_d: np.ndarray | None = None  # ω_d of the feed-forward (rad/s)
         self._rows = np.zeros((5, 6))  # J = rows @ [J_v; J_ω]
         self._rows[:3, :3] = np.eye(3)
+        self._fid = -1  # pinocchio frame index (bind)
+        cls = type(self)  # a subclass that changes a step of the contract gets the base terms
+        self._fused = (cls.error is AxisAlignTask.error and cls.jacobian is AxisAlignTask.jacobian
+                       and cls.velocity is Task.velocity and cls.groups is AxisAlignTask.groups)
 
     def set_target(self, position: Any, direction: Any, velocity: Any = None) -> None:
         """New goal: ``position`` (3,) m and a world ``direction`` for the axis (normalised).
@@ -97,6 +109,45 @@ class AxisAlignTask(Task):
 
     def bind(self, robot: Robot) -> None:
         self.frame = bound_frame(robot, self.frame)
+        self._fid = robot.frame_id(self.frame)
+
+    def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        """The base class's term (:meth:`error`, :meth:`jacobian`, ẋ of
+        :meth:`~taskqp.tasks.base.Task.velocity`) in one pass: the frame's placement
+        and the tool triad read once, ẋ in plain floats (the same arithmetic; tests
+        check it against the base class's path). A subclass overriding one of those
+        methods gets the base class's terms."""
+        if not self._fused:
+            return super().terms(robot, q, t, dt)
+        model, data, fid = robot.model, robot.data, self._fid
+        M = _FRAME_PLACEMENT(model, data, fid)
+        tool = self.tool
+        tool.update(M.rotation)
+        e1, e2, self.angle = tool.error(self.direction.tolist())
+        x, y, z = M.translation.tolist()
+        xd, yd, zd = self.position.tolist()
+        ex, ey, ez = xd - x, yd - y, zd - z
+        self.last_error = np.array([ex, ey, ez, e1, e2])
+        kv, kw = self.kv, self.kw
+        ff = self.feedforward
+        if ff is None:
+            v = [kv * ex, kv * ey, kv * ez]
+            w = [kw * e1, kw * e2]
+        else:
+            omega = self._omega_d
+            if omega is not None:  # ω_d on this cycle's basis (as error())
+                ff[3:] = (float(np.dot(tool.b1, omega)), float(np.dot(tool.b2, omega)))
+            f = ff.tolist()
+            v = [kv * ex + f[0], kv * ey + f[1], kv * ez + f[2]]
+            w = [kw * e1 + f[3], kw * e2 + f[4]]
+        xdot = np.array(_bound(v, self.v_max) + _bound(w, self.w_max))
+        rows = self._rows
+        rows[3:, 3:] = (tool.b1, tool.b2)
+        J6 = _FRAME_JACOBIAN(model, data, fid, _LWA)
+        J: np.ndarray = rows @ (J6 if J6.ndim == 2 else J6.reshape(6, 1))  # (6,) when nv == 1
+        if self.hard:
+            return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
+        return [Objective(self.name, J, xdot, self.weight, self.priority)]
 
     # ------------------------------------------------------- the two methods
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:

@@ -229,3 +229,45 @@ def test_5d_holes_leave_the_feed_rotation_to_the_posture() -> None:
     assert res.metrics["reached"], res.metrics
     k = scen.robot.joint_names.index("feed_rotation")
     np.testing.assert_allclose(res.log["q"][:, k], scen.q0[k], atol=1e-6)
+
+
+class _BasePath(taskqp.AxisAlignTask):
+    """The same task through the base class's terms (error, jacobian, velocity)."""
+
+    def error(self, robot, q):  # type: ignore[no-untyped-def]
+        return super().error(robot, q)
+
+
+@pytest.mark.parametrize("hard", [False, True])
+def test_one_pass_terms_equal_the_base_class_path(panda, rng, hard) -> None:
+    """Bounds binding and not, with and without feed-forward (3 and 6 values), several
+    axes: the fused terms give the base class's J and ẋ to the last bit."""
+    for axis in ((0, 0, 1), (1, 2, -0.5)):
+        for v_max, w_max in ((None, None), (0.05, 0.1), (10.0, None)):
+            kw = dict(axis=axis, kv=2.0, kw=1.5, v_max=v_max, w_max=w_max, hard=hard)
+            fused = taskqp.AxisAlignTask("panda_hand", [0.4, 0.1, 0.5], [0, 1, 0], **kw)
+            base = _BasePath("panda_hand", [0.4, 0.1, 0.5], [0, 1, 0], **kw)
+            assert fused._fused and not base._fused
+            fused.bind(panda)
+            base.bind(panda)
+            for k in range(5):
+                q = random_configuration(panda, rng)
+                p = rng.uniform([0.2, -0.3, 0.2], [0.6, 0.3, 0.7])
+                d = rng.normal(size=3)
+                velocity = (None, rng.normal(size=3), rng.normal(size=6))[k % 3]
+                for task in (fused, base):
+                    task.set_target(p, d, velocity)
+                panda.update(q)
+                (a,) = fused.terms(panda, q, 0.0, 0.01)
+                (b,) = base.terms(panda, q, 0.0, 0.01)
+                assert type(a) is type(b) and a.priority == b.priority
+                if hard:
+                    np.testing.assert_array_equal(a.C, b.C)
+                    np.testing.assert_array_equal(a.lower, b.lower)
+                    np.testing.assert_array_equal(a.upper, b.upper)
+                else:
+                    np.testing.assert_array_equal(a.J, b.J)
+                    np.testing.assert_array_equal(a.xdot, b.xdot)
+                np.testing.assert_array_equal(fused.last_error, base.last_error)
+                assert fused.angle == base.angle
+                assert fused.errors() == base.errors()
