@@ -65,13 +65,17 @@ FLOATING_BASE_ANGULAR_VELOCITY = 1.0
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _F64 = np.dtype(np.float64)
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
-# p @ _SKEW is the row-major flattened skew matrix S(p) = [[0, -z, y], [z, 0, -x], [-y, x, 0]]
 #: Shared id arrays whose support masks point_jacobians_unchecked keeps (one per task).
 _MASKS_KEPT = 8
 
-_SKEW = np.zeros((3, 9))
-_SKEW[2, 1] = _SKEW[0, 5] = _SKEW[1, 6] = -1.0
-_SKEW[1, 2] = _SKEW[2, 3] = _SKEW[0, 7] = 1.0
+# p @ _SHIFT + _SHIFT0 is the row-major flattened (3, 6) block [I | −S(p)], S(p) w = p × w,
+# −S(p) = [[0, z, −y], [−z, 0, x], [y, −x, 0]]: the block that maps the spatial velocity
+# at the world origin [v; ω] to the velocity v + ω × p = v − S(p) ω of the point p
+_SHIFT = np.zeros((3, 18))
+_SHIFT[2, 4] = _SHIFT[0, 11] = _SHIFT[1, 15] = 1.0
+_SHIFT[1, 5] = _SHIFT[2, 9] = _SHIFT[0, 16] = -1.0
+_SHIFT0 = np.zeros(18)
+_SHIFT0[[0, 7, 14]] = 1.0
 
 
 _erd_share = catalog.erd_share  # the name this module had for it
@@ -356,21 +360,23 @@ class Robot:
         if J.ndim == 1:  # pinocchio hands a one-joint model's (6, 1) as (6,)
             J = J.reshape(6, self.nv)
         k = points.shape[0]
-        S = (points @ _SKEW).reshape(3 * k, 3)  # S(p_i) stacked (3k, 3), S(p) w = p x w
-        out: np.ndarray = (S @ J[3:]).reshape(k, 3, self.nv)  # S(p_i) J_w, one matrix product
-        np.subtract(J[:3], out, out=out)  # (k, 3, nv)
+        # [I | −S(p_i)] stacked (3k, 6), then one product with J: J_v − S(p_i) J_ω
+        blocks = np.matmul(points, _SHIFT)
+        blocks += _SHIFT0
+        out: np.ndarray = (blocks.reshape(3 * k, 6) @ J).reshape(k, 3, self.nv)
         # a shared read-only id array seen before (each distance query hands the same one
-        # while its pairs stay selected): its mask is kept, a few arrays at a time
+        # while its pairs stay selected): its mask (k, 3, nv) is kept, a few arrays at a time
         kept = self._masks.get(id(joint_ids))
         if kept is not None and kept[0] is joint_ids:
-            mask = kept[1]
+            out *= kept[1]
+        elif joint_ids.flags.writeable:
+            out *= self._support[joint_ids][:, None, :]
         else:
-            mask = self._support[joint_ids][:, None, :]
-            if not joint_ids.flags.writeable:
-                if len(self._masks) >= _MASKS_KEPT:
-                    self._masks.clear()
-                self._masks[id(joint_ids)] = (joint_ids, mask)
-        out *= mask
+            mask = np.repeat(self._support[joint_ids][:, None, :], 3, axis=1)
+            if len(self._masks) >= _MASKS_KEPT:
+                self._masks.clear()
+            self._masks[id(joint_ids)] = (joint_ids, mask)
+            out *= mask
         return out
 
     def point_jacobian(self, q: Any, joint_id: int, point: Any) -> np.ndarray:
