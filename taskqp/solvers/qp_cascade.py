@@ -147,10 +147,11 @@ from collections.abc import Set
 from typing import NamedTuple
 
 import numpy as np
+from scipy.linalg import lapack
 
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
 from taskqp.solvers.qp_plan import Level, Plan
-from taskqp.solvers.qp_shortcut import ActiveSet, guess_active_set, shortcut
+from taskqp.solvers.qp_shortcut import ActiveSet, guess_active_set, lifted_minimiser, shortcut
 from taskqp.terms import SolveResult
 
 __all__ = ["Cascade"]
@@ -164,10 +165,7 @@ _SLACK_REG = 1e-9  # weight of ½‖q̇‖² in the slack step (keeps it strictl
 _NO_LEVELS: frozenset[int] = frozenset()
 _min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
 
-#: One level's QP in its variable z: (H, g, C, lo, up, C changed, A Z, finiteness probe).
-_LevelQP = tuple[
-    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, np.ndarray, np.ndarray
-]
+_gesdd = lapack.dgesdd  # the SVD np.linalg.svd calls, without its Python wrapper
 
 
 def _slack_key(key: Key, lev: Level) -> Key:
@@ -195,6 +193,7 @@ class _Run:
         "Z",
         "crossed",
         "details",
+        "exact",
         "iters",
         "lo",
         "nz",
@@ -220,6 +219,9 @@ class _Run:
         self.rescued: list[str] = []  # levels the exact back-end solved for a failed one
         self.crossed: Set[int] = _NO_LEVELS  # levels with rows lower > upper
         self.stop: str | None = None  # why the cascade ends in a safe stop
+        #: every level so far was solved by a minimiser that meets its rows as given (not
+        #: within a tolerance, not relaxed): a lower level may check its step in q̇
+        self.exact = True
 
     def note(self, reason: str, detail: str) -> None:
         self.reasons.append(reason)
@@ -234,8 +236,8 @@ class Cascade:
     to the slack step.
     """
 
-    __slots__ = ("_cost", "_cost_version", "_exact", "_eye", "active_set_shortcuts", "backend",
-                 "budget", "clock", "d", "dI0", "guesses", "nv", "rank_tol",
+    __slots__ = ("_cost", "_cost_version", "_exact", "active_set_shortcuts", "backend",
+                 "budget", "clock", "d", "guesses", "nv", "rank_tol",
                  "relax_tol", "shortcut", "shortcuts", "sticky")
 
     def __init__(
@@ -261,9 +263,7 @@ class Cascade:
         self._cost_version = -1
         self._exact: Backend | None = None  # the rescue back-end (_exact_qp)
         self.backend = backend
-        self.dI0 = d * np.eye(nv)
         self.sticky: set[int] = set()
-        self._eye: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------- one-level path
     def single(self, plan: Plan, t0: int, qp: QPCall) -> SolveResult:
@@ -278,9 +278,7 @@ class Cascade:
         """
         lo, up, C = plan.l, plan.u, plan.C
         if plan.damp != self.d:  # the damping rows [√d I | 0] below [A | b], once
-            n = self.nv
-            np.fill_diagonal(plan.Jxd[plan.Jx.shape[0]:, :n], math.sqrt(self.d))
-            plan.damp = self.d
+            plan.write_damping(self.d)
         np.matmul(plan.JxT, plan.Jxd, out=plan.M)
         H = plan.AtA  # AᵀA + dI (a view of M)
         key = plan.key0
@@ -342,6 +340,8 @@ class Cascade:
     def run(self, plan: Plan, t0: int, qp: QPCall, failed: int | None = None) -> SolveResult:
         """Every level in turn (module docstring). ``failed``: level 0's QP was just
         tried by :meth:`single` and failed after that many iterations."""
+        if plan.damp != self.d:  # the damping rows [√d I | 0] of every level, once
+            plan.write_damping(self.d)
         r = _Run(plan, self.nv, failed)
         why = self._screen(plan, r)
         if why is not None:
@@ -383,8 +383,8 @@ class Cascade:
         Objectives are checked per level, through H and g.
         """
         lo, up = plan.l, plan.u
-        gap = float((up - lo).min()) if lo.shape[0] else 0.0
-        if math.isnan(gap) or not (plan.c_const or math.isfinite(float(plan.C.sum()))):
+        gap = float(_min(np.subtract(up, lo, out=plan.width))) if lo.shape[0] else 0.0
+        if math.isnan(gap) or not (plan.c_const or math.isfinite(_sum(plan.C, None))):
             return f"nonfinite:{plan.nonfinite_terms()}"
         if gap < 0.0:
             r.crossed = self._uncross(plan, r)
@@ -418,24 +418,54 @@ class Cascade:
         self, k: int, lev: Level, plan: Plan, r: _Run, qp: QPCall, failed: int | None, lock: bool
     ) -> bool:
         """Level k's QP, relaxed if need be; False when the cascade ends here
-        (``r.stop`` set: safe stop; else the level and those below are dropped)."""
-        H, g, Cz, lz, uz, c_changed, AZ, probe = (
-            self._top_qp(lev, plan, r) if r.Z is None else self._lower_qp(lev, plan, r, r.Z)
-        )
-        if not math.isfinite(float(probe.sum())):
-            r.stop = f"nonfinite:{plan.nonfinite_terms()}"
-            return False
-        key = (k, r.nz, lev.m1)
+        (``r.stop`` set: safe stop; else the level and those below are dropped).
+
+        The level's QP in z (module docstring, "One product per level"): ``N = BᵀB``
+        with ``B = [A b; √d I 0] P``, ``P = [Z −q̇*; 0 1]``, gives H, the right-hand
+        side ``−g`` and, in its last row, a probe of NaN/inf anywhere in A or b
+        (0·NaN = NaN). The probe is read before anything but the shortcuts, which
+        decline such data themselves: NaN/inf in A reaches H's diagonal, in b the
+        right-hand side."""
+        Z = r.Z
+        if Z is None:  # the first level solved (Z = I, q̇*_{−1} = 0): the QP in q̇, P = I
+            nz = self.nv
+            N = lev.M
+            np.matmul(lev.AbdT, lev.Abd, out=N)
+            B = None
+            H, rhs = lev.K, lev.c
+        else:
+            nz = r.nz
+            P, PZ, Pq = lev.lift(nz)
+            PZ[...] = Z
+            np.negative(r.qd, out=Pq)
+            B = lev.Abd @ P  # [[A Z, b − A q̇*], [√d Z, −√d q̇*]]
+            N = B.T @ B
+            H, rhs = N[:nz, :nz], N[:nz, nz]
+        key = (k, nz, lev.m1)
         z = None
+        exact = False  # solved by a minimiser checked against the rows as given
+        g = None
         if k not in self.sticky and k not in r.crossed and (k or failed is None):
             if plan.vacated:
                 self.backend.clear_duals((key, _slack_key(key, lev)), plan.vacated)
+            guess = self._guess(key, plan) if self.shortcut else None
+            if Z is not None and r.exact and guess is None and self.shortcut:
+                # the least-squares step in the null space, checked in q̇ (qp_shortcut)
+                q = lifted_minimiser(H, rhs, self.d, r.qd, Z, lev.C, lev.l, lev.u)
+                if q is not None:
+                    self.shortcuts += 1
+                    return self._done(r, q, True, lock, lev, B, nz)
+            if not math.isfinite(_sum(N[nz])):
+                return self._nonfinite(plan, r)
+            Cz, lz, uz, c_changed = self._rows(lev, plan, r)
             if self.shortcut:  # the least-squares step in the null space, if no row binds
-                z, by_guess = shortcut(H, np.negative(g), Cz, lz, uz, self.d,
-                                       self._guess(key, plan))
-                self.shortcuts += z is not None
-                self.active_set_shortcuts += z is not None and by_guess
+                z, by_guess = shortcut(H, rhs, Cz, lz, uz, self.d, guess)
+                if z is not None:
+                    self.shortcuts += 1
+                    self.active_set_shortcuts += by_guess
+                    exact = Z is None and not by_guess  # rows of the first level: as given
             if z is None:
+                H, g = np.array(H), np.negative(rhs)  # the back-end gets contiguous copies
                 z, it = qp(key, H, g, Cz, lz, uz, c_changed, plan.version, None)
                 r.iters += it
                 if z is None:
@@ -443,44 +473,47 @@ class Cascade:
                 else:
                     self._remember(key, plan, Cz, z, lz, uz)
         if z is None:  # infeasible (or failed): lexicographic relaxation of its new rows
+            if g is None:
+                if not math.isfinite(_sum(N[nz])):
+                    return self._nonfinite(plan, r)
+                H, g = np.array(H), np.negative(rhs)
             if r.lo is plan.l:
                 r.lo, r.up = plan.l.copy(), plan.u.copy()
+            c_changed = Z is not None or not plan.c_const
             z = self._settle(k, plan, r, self._relax(lev, plan, r, qp, key, H, g, c_changed))
             if z is None:
                 return False
-        r.qd = z if r.Z is None else r.qd + r.Z @ z
+        return self._done(r, z if Z is None else r.qd + Z @ z, exact, lock, lev, B, nz)
+
+    @staticmethod
+    def _nonfinite(plan: Plan, r: _Run) -> bool:
+        """NaN/inf in the level's objective rows: the cascade ends in a safe stop."""
+        r.stop = f"nonfinite:{plan.nonfinite_terms()}"
+        return False
+
+    def _done(self, r: _Run, qd: Arr, exact: bool, lock: bool, lev: Level, B: Arr | None,
+              nz: int) -> bool:
+        """Book a solved level: ``q̇*``, and its lock for the levels below."""
+        r.qd = qd
+        r.exact = r.exact and exact
         r.solved += 1
         if lock and lev.o1 > lev.o0:  # lock this level for the ones below
-            self._lock(r, AZ)
+            self._lock(r, lev.A if B is None else B[: lev.o1 - lev.o0, :nz])  # A Z
         return True
 
-    def _top_qp(self, lev: Level, plan: Plan, r: _Run) -> _LevelQP:
-        """The first level solved (``Z = I``, ``q̇*_{−1} = 0``): the QP in q̇."""
-        n, m1 = self.nv, lev.m1
-        Ab = plan.Jx[lev.o0 : lev.o1]  # [A | b]
-        M = Ab.T @ Ab  # [[AᵀA, Aᵀb], [bᵀA, bᵀb]]
-        H = M[:n, :n] + self.dI0
-        g = np.negative(M[:n, n])
-        last = M[n]  # NaN/inf anywhere in A or b shows here (0·NaN = NaN)
-        if m1 == plan.l.shape[0]:
-            Cz, lz, uz = plan.C, r.lo, r.up
-        else:
-            Cz, lz, uz = plan.C[:m1], r.lo[:m1], r.up[:m1]
-        return H, g, Cz, lz, uz, not plan.c_const, Ab[:, :n], last
-
-    def _lower_qp(self, lev: Level, plan: Plan, r: _Run, Z: np.ndarray) -> _LevelQP:
-        """A level below the locks: the QP in z, ``q̇ = q̇*_{k−1} + Z z``."""
-        n, m1, qd = self.nv, lev.m1, r.qd
-        Ab = plan.Jx[lev.o0 : lev.o1]
-        A, b = Ab[:, :n], Ab[:, n]
-        AZ = A @ Z
-        H = AZ.T @ AZ + self._dI(Z.shape[1])
-        g = Z.T @ (A.T @ (A @ qd - b) + self.d * qd)
-        full = m1 == plan.l.shape[0]
-        Ck = plan.C if full else plan.C[:m1]
-        cq = Ck @ qd
-        lz = (r.lo if full else r.lo[:m1]) - cq
-        uz = (r.up if full else r.up[:m1]) - cq
+    @staticmethod
+    def _rows(lev: Level, plan: Plan, r: _Run) -> tuple[Arr, Arr, Arr, bool]:
+        """The level's hard rows in its variable z: ``(C Z, l − C q̇*, u − C q̇*, C changed)``
+        (for the first level solved, the rows ``[0, m1)`` as they are)."""
+        Z, m1 = r.Z, lev.m1
+        if Z is None:
+            if r.lo is plan.l:
+                return lev.C, lev.l, lev.u, not plan.c_const
+            return lev.C, r.lo[:m1], r.up[:m1], not plan.c_const
+        Ck = lev.C
+        cq = Ck @ r.qd
+        lz = r.lo[:m1] - cq
+        uz = r.up[:m1] - cq
         # The rows of the levels above hold at qd to the solver's tolerance, not
         # exactly: on another CPU (FMA, BLAS kernel) qd may sit 1e-13 outside an
         # active bound, and an exact active-set back-end (quadprog) then declares
@@ -489,22 +522,29 @@ class Cascade:
         n0 = lev.n0
         np.minimum(lz[:n0], -_INHERIT_MARGIN, out=lz[:n0])
         np.maximum(uz[:n0], _INHERIT_MARGIN, out=uz[:n0])
-        return H, g, Ck @ Z, lz, uz, True, AZ, g
+        return Ck @ Z, lz, uz, True
 
     def _lock(self, r: _Run, AZ: np.ndarray) -> None:
         """``Z ← Z · null(A_k Z)`` (singular values below ``rank_tol · σ_max`` are zero)."""
-        _, S, Vt = np.linalg.svd(AZ, full_matrices=True)
-        rank = int(np.count_nonzero(self.rank_tol * S[0] < S)) if S.size and S[0] > 0 else 0
+        _, S, Vt, info = _gesdd(AZ, compute_uv=1, full_matrices=1)
+        if info:  # pragma: no cover - LAPACK's divide and conquer did not converge
+            _, S, Vt = np.linalg.svd(AZ, full_matrices=True)
+        s = S.tolist()
+        rank = 0
+        if s and s[0] > 0.0:
+            tol = self.rank_tol * s[0]
+            rank = len([v for v in s if tol < v])
         N = Vt[rank:].T
         r.Z = N if r.Z is None else r.Z @ N
         r.nz = r.Z.shape[1]
 
     def _finish(self, plan: Plan, t0: int, r: _Run) -> SolveResult:
         qd = r.qd
-        if not math.isfinite(float(qd.sum())):
+        if not math.isfinite(_sum(qd)):
             return self.safe_stop(plan, t0, "nonfinite solution", r.iters)
-        for bl, bu in plan.boxes:
-            qd = np.minimum(np.maximum(qd, bl), bu)
+        if not r.exact:  # (a minimiser that met every row met the boxes: nothing to clip)
+            for bl, bu in plan.boxes:
+                qd = np.minimum(np.maximum(qd, bl), bu)
         status = "ok" if not r.reasons else "fallback:" + "+".join(dict.fromkeys(r.reasons))
         info = self.info(t0, len(plan.levels), r.solved, r.iters, r.relaxed_rows)
         if r.details:
@@ -642,13 +682,6 @@ class Cascade:
         if self._exact is None:
             self._exact = make_backend("daqp", 1e-9, 1000, 0.0)
         return self._exact.solve
-
-    def _dI(self, n: int) -> np.ndarray:
-        """``d·I`` (n, n), cached."""
-        dI = self._eye.get(n)
-        if dI is None:
-            dI = self._eye[n] = self.d * np.eye(n)
-        return dI
 
     def safe_stop(self, plan: Plan, t0: int, why: str, iters: int) -> SolveResult:
         """``q̇ = 0`` clipped into the joint-limit boxes (``"fallback:safe_stop"``)."""

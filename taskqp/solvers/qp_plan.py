@@ -7,10 +7,11 @@ terms changes.
 
 Layout
 ------
-* ``Jx = [J | x]`` holds the objective rows, level by level, each objective
-  scaled by the square root of its weight (``A = √w J``, ``b = √w ẋ``); ``J``
-  and ``x`` are views of it, so one product ``Jxᵀ Jx`` gives ``AᵀA`` and
-  ``Aᵀb`` at once.
+* ``Jxd`` holds the objective rows ``[A | b]``, level by level, each objective
+  scaled by the square root of its weight (``A = √w J``, ``b = √w ẋ``), and
+  below each level's rows ``nv`` damping rows ``[√d I | 0]``: one product of a
+  level's block with itself gives ``AᵀA + dI``, ``Aᵀb`` and ``bᵀb`` at once
+  (:class:`Level`).
 * ``C``, ``l``, ``u`` hold the constraint rows: joint limits
   (:class:`~taskqp.terms.JointBounds`, which apply at every level) first, then
   the constraints by level. Identity rows (``C is None``) are written as
@@ -44,6 +45,7 @@ values the plan cannot take (a negative weight) raise
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -68,15 +70,48 @@ __all__ = [
 
 
 class Level:
-    """Row ranges of one level of the cascade inside the plan buffers."""
+    """Row ranges of one level of the cascade inside the plan buffers, and the level's
+    views of them (bound by :meth:`Plan.bind_levels`).
 
-    __slots__ = ("m1", "n0", "names", "o0", "o1", "priority")
+    ``Abd = [A b; √d I 0]`` is the level's block of the plan's ``Jxd``: its objective
+    rows ``[o0, o1)`` and, below them, ``nv`` damping rows (written once per damping
+    by :meth:`Plan.write_damping`). ``M`` is the buffer of ``Abdᵀ Abd = [[AᵀA + dI,
+    Aᵀb], [bᵀA, bᵀb]]`` with its views ``K`` (= AᵀA + dI) and ``c`` (= Aᵀb); ``C``,
+    ``l``, ``u`` are the rows ``[0, m1)`` of every hard row the level sees. :meth:`lift`
+    gives the buffer of the map ``P = [Z −q̇*; 0 1]`` of a level below the locks
+    (:mod:`taskqp.solvers.qp_cascade`).
+    """
+
+    __slots__ = ("A", "Abd", "AbdT", "C", "K", "M", "c", "l", "lifts", "m1", "n0", "names",
+                 "o0", "o1", "priority", "u")
 
     def __init__(self, o0: int, o1: int, n0: int, m1: int, priority: int, names: list[str]) -> None:
-        self.o0, self.o1 = o0, o1  # objective rows [o0, o1)
+        self.o0, self.o1 = o0, o1  # objective rows [o0, o1) of Jxd (the damping rows follow)
         self.n0, self.m1 = n0, m1  # new constraint rows [n0, m1); all rows [0, m1)
         self.priority = priority
         self.names = names  # names of the constraints introduced here
+        #: P buffers by the freedom n_z of the level: (P, its Z block, its −q̇* column)
+        self.lifts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def bind(self, plan: Plan) -> None:
+        """Views of the plan's buffers (once, at plan time)."""
+        n = plan.nv
+        self.Abd = plan.Jxd[self.o0 : self.o1 + n]
+        self.AbdT = self.Abd.T
+        self.A = self.Abd[: self.o1 - self.o0, :n]
+        self.M = np.empty((n + 1, n + 1))
+        self.K, self.c = self.M[:n, :n], self.M[:n, n]
+        self.C, self.l, self.u = plan.C[: self.m1], plan.l[: self.m1], plan.u[: self.m1]
+
+    def lift(self, nz: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(P, P[:n, :n_z], P[:n, n_z])`` of shape (n + 1, n_z + 1), last row ``[0 … 0 1]``."""
+        found = self.lifts.get(nz)
+        if found is None:
+            n = self.M.shape[0] - 1
+            P = np.zeros((n + 1, nz + 1))
+            P[n, nz] = 1.0
+            found = self.lifts[nz] = (P, P[:n, :nz], P[:n, nz])
+        return found
 
 
 # ------------------------------------------------------------------ slots
@@ -205,18 +240,17 @@ class Plan:
     ``slots[i]`` is term i's slot. ``boxes`` are the (lower, upper) views of the
     joint-limit rows, which q̇ is finally clipped into; ``c_const`` says that
     ``C`` never changes between cycles (identity rows only), ``c_eye`` that it
-    is exactly one identity block. The remaining
-    buffers are the one-level path's (:meth:`~taskqp.solvers.qp_cascade.Cascade.single`):
-    ``Jxd = [A b; √d I 0]`` (``Jx`` is its top), ``M = Jxdᵀ Jxd`` with its views
-    ``AtA`` (= AᵀA + dI), ``neg_g = Aᵀb`` and ``M_last``, ``H`` and ``width = u − l``.
+    is exactly one identity block. ``Jxd`` stacks each level's block ``[A b; √d I 0]``
+    (:class:`Level`). The remaining buffers are the one-level path's
+    (:meth:`~taskqp.solvers.qp_cascade.Cascade.single`), level 0's: ``JxT = Jxdᵀ``,
+    ``M = Jxdᵀ Jxd`` with its views ``AtA`` (= AᵀA + dI), ``neg_g = Aᵀb`` and
+    ``M_last``; and ``H``, ``width = u − l`` (also the cascade's).
     """
 
     __slots__ = (
         "AtA",
         "C",
         "H",
-        "J",
-        "Jx",
         "JxT",
         "Jxd",
         "M",
@@ -240,10 +274,10 @@ class Plan:
         "vacated",
         "version",
         "width",
-        "x",
     )
 
     def __init__(self, nv: int, mo: int, mc: int, version: int) -> None:
+        # mo: rows of Jxd, every level's objective rows and its nv damping rows
         n = self.nv = nv
         self.version = version
         self.slots: list[Slot] = []
@@ -257,24 +291,37 @@ class Plan:
         self.c_const = True
         self.c_eye = False  # C is exactly one identity block (one JointBounds, nothing else)
         self.row_owner = np.zeros(mc, dtype=int)
-        # [A | b] then n rows [√d I | 0] that the one-level path writes once, so that one
-        # product Jxdᵀ Jxd gives AᵀA + dI, Aᵀb and bᵀb at once
-        self.Jxd = np.zeros((mo + n, n + 1))
-        self.Jx = self.Jxd[:mo]
-        self.J = self.Jx[:, :n]
-        self.x = self.Jx[:, n]
+        # per level [A | b] then n rows [√d I | 0] written once per damping, so that one
+        # product Abdᵀ Abd gives AᵀA + dI, Aᵀb and bᵀb at once (Level)
+        self.Jxd = np.zeros((mo, n + 1))
         self.JxT = self.Jxd.T
         self.damp = -1.0  # the d the damping rows hold (-1: not written)
         self.C = np.zeros((mc, n))
         self.l = np.full(mc, -BIG)
         self.u = np.full(mc, BIG)
-        self.M = np.empty((n + 1, n + 1))  # Jxᵀ Jx = [[AᵀA, Aᵀb], [bᵀA, bᵀb]]
+        self.M = np.empty((n + 1, n + 1))  # level 0's Abdᵀ Abd (bind_levels)
         self.AtA = self.M[:n, :n]
         self.neg_g = self.M[:n, n]  # Aᵀb = −g
         self.M_last = self.M[n]
         self.H = np.empty((n, n))
         self.width = np.empty(mc)  # u − l
         self.key0 = (0, n, mc)
+
+    def bind_levels(self, levels: list[Level]) -> None:
+        """Take the levels and bind their views; level 0's ``M`` is the plan's."""
+        self.levels = levels
+        for lev in levels:
+            lev.bind(self)
+        lev0 = levels[0]
+        self.M = lev0.M
+        self.AtA, self.neg_g, self.M_last = lev0.K, lev0.c, lev0.M[self.nv]
+
+    def write_damping(self, d: float) -> None:
+        """Every level's damping rows ``[√d I | 0]`` (when ``d`` changed)."""
+        n, root = self.nv, math.sqrt(d)
+        for lev in self.levels:
+            np.fill_diagonal(lev.Abd[lev.o1 - lev.o0 :, :n], root)
+        self.damp = d
 
     def fill(self, terms: Sequence[Term]) -> bool:
         """Copy this cycle's term values into the buffers; False when they do not fit.
@@ -421,8 +468,9 @@ class _Layout:
         self.mo += rows
 
 
-def _lay_out(terms: Sequence[Term], groups: _Groups) -> _Layout:
-    """Joint limits first, then level by level (constraint-only levels merged down)."""
+def _lay_out(terms: Sequence[Term], groups: _Groups, nv: int) -> _Layout:
+    """Joint limits first, then level by level (constraint-only levels merged down); in
+    ``Jxd`` each level's objective rows are followed by its ``nv`` damping rows."""
     lay = _Layout()
     for i, rows in groups.limits:
         lay.constraint(i, rows)
@@ -437,10 +485,12 @@ def _lay_out(terms: Sequence[Term], groups: _Groups) -> _Layout:
             for i, rows in groups.objs[p]:
                 lay.objective(i, rows)
             lay.levels.append(Level(o0, lay.mo, pending_from, lay.mc, p, pending_names))
+            lay.mo += nv  # the level's damping rows
             pending_from, pending_names = lay.mc, []
     if pending_names or not lay.levels:
         p = max(groups.cons) if groups.cons else 0
         lay.levels.append(Level(lay.mo, lay.mo, pending_from, lay.mc, p, pending_names))
+        lay.mo += nv
     return lay
 
 
@@ -449,7 +499,7 @@ def _slot(t: Term, place: tuple[int, int] | None, plan: Plan) -> Slot:
         return _SKIP
     start, rows = place
     if isinstance(t, Objective):
-        return ObjectiveSlot(t, start, plan.Jx)
+        return ObjectiveSlot(t, start, plan.Jxd)
     if isinstance(t, JointBounds) or t.C is None:
         slot = IdentitySlot(t, start, plan)
         if slot.joint_limits:
@@ -473,11 +523,11 @@ def build_plan(
     Raises :class:`~taskqp.errors.InputError` for terms of the wrong type or shape.
     """
     groups = _classify(terms, nv, caps)
-    lay = _lay_out(terms, groups)
+    lay = _lay_out(terms, groups, nv)
     plan = Plan(nv, lay.mo, lay.mc, version)
     plan.n_terms = len(terms)
     plan.names = [getattr(t, "name", "?") for t in terms]
-    plan.levels = lay.levels
+    plan.bind_levels(lay.levels)
     plan.row_owner = np.asarray(lay.row_owner, dtype=int)
     plan.slots = [_slot(t, lay.place.get(i), plan) for i, t in enumerate(terms)]
     plan.fills = [slot.fill for slot in plan.slots]

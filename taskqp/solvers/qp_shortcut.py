@@ -15,7 +15,13 @@ be violated does the back-end run (and then from the warm start it kept).
 
 For a level below the locks the same holds in the level's own variable z
 (the null-space coordinates): the shortcut is then the least-squares step in
-the null space of the levels above.
+the null space of the levels above. :func:`lifted_minimiser` checks that step
+in q̇ itself, ``q̇ = q̇* + Z z*`` against the rows as given: when every level
+above met its rows exactly (their own unconstrained minimisers), this is the
+same test without forming the level's rows ``C Z`` and ``l − C q̇*`` (a
+stricter one: the cascade widens the rows of the levels above by 1e-10 to admit
+``z = 0``, see :mod:`taskqp.solvers.qp_cascade`; a step it declines goes to
+:func:`shortcut` over those rows, then to the back-end).
 
 Accuracy: H = (…)ᵀ(…) + d I has every eigenvalue ≥ d and at most tr H, so its
 condition number is at most tr H / d and the Cholesky solve loses at most
@@ -59,7 +65,7 @@ from scipy.linalg import lapack
 from taskqp.laws import MAX_CONDITION, well_conditioned
 
 __all__ = ["ACTIVE_TOL", "MAX_CONDITION", "ActiveSet", "active_set_minimiser",
-           "feasible_minimiser", "guess_active_set", "shortcut"]
+           "feasible_minimiser", "guess_active_set", "lifted_minimiser", "shortcut"]
 
 _posv = lapack.dposv  # Cholesky factor and solve in one LAPACK call
 _potrs = lapack.dpotrs  # solve with a Cholesky factor
@@ -146,6 +152,25 @@ def shortcut(
     if all(map(le, lo.tolist(), cx)) and all(map(le, cx, up.tolist())):
         return x, False
     return None, usable
+
+
+def lifted_minimiser(
+    H: np.ndarray, r: np.ndarray, d: float, q0: np.ndarray, Z: np.ndarray, C: np.ndarray,
+    lo: np.ndarray, up: np.ndarray
+) -> np.ndarray | None:
+    """``q = q0 + Z z*``, z* = H⁻¹ r (the QP in z of a level below the locks), when
+    ``lo ≤ C q ≤ up`` holds (exact comparison), else None (also for the cases of
+    :func:`feasible_minimiser`: ill-conditioned H, NaN/inf)."""
+    found = _minimiser(H, r, d)
+    if found is None:
+        return None
+    q: np.ndarray = q0 + Z @ found[1]
+    if not lo.shape[0]:
+        return q
+    cq = (C @ q).tolist()
+    if all(map(le, lo.tolist(), cq)) and all(map(le, cq, up.tolist())):
+        return q
+    return None
 
 
 def feasible_minimiser(
