@@ -144,6 +144,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Set
+from operator import le
 from typing import NamedTuple
 
 import numpy as np
@@ -383,7 +384,10 @@ class Cascade:
         Objectives are checked per level, through H and g.
         """
         lo, up = plan.l, plan.u
-        gap = float(_min(np.subtract(up, lo, out=plan.width))) if lo.shape[0] else 0.0
+        if all(map(le, lo.tolist(), up.tolist())):  # no NaN, nothing crossed (the common case)
+            gap = 0.0
+        else:
+            gap = float(_min(np.subtract(up, lo, out=plan.width)))
         if math.isnan(gap) or not (plan.c_const or math.isfinite(_sum(plan.C, None))):
             return f"nonfinite:{plan.nonfinite_terms()}"
         if gap < 0.0:
@@ -449,16 +453,22 @@ class Cascade:
             if plan.vacated:
                 self.backend.clear_duals((key, _slack_key(key, lev)), plan.vacated)
             guess = self._guess(key, plan) if self.shortcut else None
-            if Z is not None and r.exact and guess is None and self.shortcut:
-                # the least-squares step in the null space, checked in q̇ (qp_shortcut)
-                q = lifted_minimiser(H, rhs, self.d, r.qd, Z, lev.C, lev.l, lev.u)
+            tried = False  # the unconstrained minimiser was tried over the level's rows
+            if self.shortcut and guess is None and r.exact:
+                # the (least-squares step in the null space as a) minimiser meeting the rows
+                # as given, checked in q̇ (qp_shortcut)
+                if Z is None:
+                    q = shortcut(H, rhs, lev.Cs, lev.l, lev.u, self.d)[0]
+                    tried = True  # (r.exact: the rows are the plan's, unrelaxed)
+                else:
+                    q = lifted_minimiser(H, rhs, self.d, r.qd, Z, lev.Cs, lev.l, lev.u)
                 if q is not None:
                     self.shortcuts += 1
                     return self._done(r, q, True, lock, lev, B, nz)
             if not math.isfinite(_sum(N[nz])):
                 return self._nonfinite(plan, r)
             Cz, lz, uz, c_changed = self._rows(lev, plan, r)
-            if self.shortcut:  # the least-squares step in the null space, if no row binds
+            if self.shortcut and not tried:  # the step in the null space, if no row binds
                 z, by_guess = shortcut(H, rhs, Cz, lz, uz, self.d, guess)
                 if z is not None:
                     self.shortcuts += 1
@@ -498,7 +508,11 @@ class Cascade:
         r.exact = r.exact and exact
         r.solved += 1
         if lock and lev.o1 > lev.o0:  # lock this level for the ones below
-            self._lock(r, lev.A if B is None else B[: lev.o1 - lev.o0, :nz])  # A Z
+            if B is None:
+                self._lock(r, lev.A, 0.0)
+            else:  # A Z, and the scale of A's rows (a lower bound on σ_max(A))
+                A = lev.A
+                self._lock(r, B[: lev.o1 - lev.o0, :nz], math.sqrt(_sum(A * A, None) / A.shape[0]))
         return True
 
     @staticmethod
@@ -524,15 +538,17 @@ class Cascade:
         np.maximum(uz[:n0], _INHERIT_MARGIN, out=uz[:n0])
         return Ck @ Z, lz, uz, True
 
-    def _lock(self, r: _Run, AZ: np.ndarray) -> None:
-        """``Z ← Z · null(A_k Z)`` (singular values below ``rank_tol · σ_max`` are zero)."""
+    def _lock(self, r: _Run, AZ: np.ndarray, scale: float) -> None:
+        """``Z ← Z · null(A_k Z)``: singular values of ``A_k Z`` at or below ``rank_tol ·
+        max(σ_max(A_k Z), scale)`` are zero, ``scale`` = ‖A_k‖_F / √m_k ≤ σ_max(A_k) (0 for
+        the first lock, Z = I; module docstring, "Rank")."""
         _, S, Vt, info = _gesdd(AZ, compute_uv=1, full_matrices=1)
         if info:  # pragma: no cover - LAPACK's divide and conquer did not converge
             _, S, Vt = np.linalg.svd(AZ, full_matrices=True)
         s = S.tolist()
         rank = 0
         if s and s[0] > 0.0:
-            tol = self.rank_tol * s[0]
+            tol = self.rank_tol * max(s[0], scale)
             rank = len([v for v in s if tol < v])
         N = Vt[rank:].T
         r.Z = N if r.Z is None else r.Z @ N
@@ -540,7 +556,7 @@ class Cascade:
 
     def _finish(self, plan: Plan, t0: int, r: _Run) -> SolveResult:
         qd = r.qd
-        if not math.isfinite(_sum(qd)):
+        if not math.isfinite(sum(qd.tolist())):
             return self.safe_stop(plan, t0, "nonfinite solution", r.iters)
         if not r.exact:  # (a minimiser that met every row met the boxes: nothing to clip)
             for bl, bu in plan.boxes:
@@ -637,6 +653,9 @@ class Cascade:
         Cs[n0:, nz:] = -np.eye(m)
         ls = np.concatenate([lo[:n0] - cq_old, lo[n0:m1] - cq_new])
         us = np.concatenate([up[:n0] - cq_old, up[n0:m1] - cq_new])
+        if r.Z is not None:  # below a lock: the rows above admit z = 0 (as in _rows)
+            np.minimum(ls[:n0], -_INHERIT_MARGIN, out=ls[:n0])
+            np.maximum(us[:n0], _INHERIT_MARGIN, out=us[:n0])
         return qp(_slack_key(key, lev), Hs, gs, Cs, ls, us, True, plan.version, None)
 
     def _widen(self, lev: Level, plan: Plan, r: _Run, c: np.ndarray) -> tuple[int, str]:

@@ -82,8 +82,8 @@ class Level:
     (:mod:`taskqp.solvers.qp_cascade`).
     """
 
-    __slots__ = ("A", "Abd", "AbdT", "C", "K", "M", "c", "l", "lifts", "m1", "n0", "names",
-                 "o0", "o1", "priority", "u")
+    __slots__ = ("A", "Abd", "AbdT", "C", "Cs", "K", "M", "c", "l", "lifts", "m1", "n0",
+                 "names", "o0", "o1", "priority", "u")
 
     def __init__(self, o0: int, o1: int, n0: int, m1: int, priority: int, names: list[str]) -> None:
         self.o0, self.o1 = o0, o1  # objective rows [o0, o1) of Jxd (the damping rows follow)
@@ -102,6 +102,11 @@ class Level:
         self.M = np.empty((n + 1, n + 1))
         self.K, self.c = self.M[:n, :n], self.M[:n, n]
         self.C, self.l, self.u = plan.C[: self.m1], plan.l[: self.m1], plan.u[: self.m1]
+        #: C for the shortcuts: None when the rows are exactly one identity block
+        self.Cs: np.ndarray | None = self.C
+        if (self.m1 == n and len(set(plan.row_owner[:n].tolist())) == 1
+                and isinstance(plan.slots[int(plan.row_owner[0])], IdentitySlot)):
+            self.Cs = None
 
     def lift(self, nz: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(P, P[:n, :n_z], P[:n, n_z])`` of shape (n + 1, n_z + 1), last row ``[0 … 0 1]``."""
@@ -527,9 +532,9 @@ def build_plan(
     plan = Plan(nv, lay.mo, lay.mc, version)
     plan.n_terms = len(terms)
     plan.names = [getattr(t, "name", "?") for t in terms]
-    plan.bind_levels(lay.levels)
     plan.row_owner = np.asarray(lay.row_owner, dtype=int)
     plan.slots = [_slot(t, lay.place.get(i), plan) for i, t in enumerate(terms)]
+    plan.bind_levels(lay.levels)
     plan.fills = [slot.fill for slot in plan.slots]
     plan.single = len(lay.levels) == 1 and single_ok
     plan.c_eye = plan.c_const and lay.mc == nv

@@ -142,7 +142,9 @@ def shortcut(
         return x, False
     # rows that bound last cycle usually bind now: their step first (the solution is
     # unique, so whichever check passes gives it), the unconstrained minimiser next
-    usable = guess is not None and guess.slack.shape[0] == lo.shape[0]
+    # (more held rows than variables are linearly dependent: no closed-form step)
+    usable = (guess is not None and guess.slack.shape[0] == lo.shape[0]
+              and guess.rows.shape[0] <= x.shape[0])
     if usable:
         assert guess is not None
         held = _held(c, x, C, lo, up, guess)
@@ -155,19 +157,19 @@ def shortcut(
 
 
 def lifted_minimiser(
-    H: np.ndarray, r: np.ndarray, d: float, q0: np.ndarray, Z: np.ndarray, C: np.ndarray,
-    lo: np.ndarray, up: np.ndarray
+    H: np.ndarray, r: np.ndarray, d: float, q0: np.ndarray, Z: np.ndarray,
+    C: np.ndarray | None, lo: np.ndarray, up: np.ndarray
 ) -> np.ndarray | None:
     """``q = q0 + Z z*``, z* = H⁻¹ r (the QP in z of a level below the locks), when
-    ``lo ≤ C q ≤ up`` holds (exact comparison), else None (also for the cases of
-    :func:`feasible_minimiser`: ill-conditioned H, NaN/inf)."""
+    ``lo ≤ C q ≤ up`` holds (exact comparison; ``C`` None: the identity), else None
+    (also for the cases of :func:`feasible_minimiser`: ill-conditioned H, NaN/inf)."""
     found = _minimiser(H, r, d)
     if found is None:
         return None
     q: np.ndarray = q0 + Z @ found[1]
     if not lo.shape[0]:
         return q
-    cq = (C @ q).tolist()
+    cq = q.tolist() if C is None else (C @ q).tolist()
     if all(map(le, lo.tolist(), cq)) and all(map(le, cq, up.tolist())):
         return q
     return None
@@ -195,9 +197,10 @@ def active_set_minimiser(
     every KKT condition (module docstring, the active-set shortcut), else None.
 
     Arguments as :func:`feasible_minimiser`; None also when H is too ill-conditioned,
-    the held rows are linearly dependent (their Schur complement is not positive
-    definite) or anything is NaN/inf."""
-    found = _minimiser(H, r, d) if guess.slack.shape[0] == lo.shape[0] else None
+    the held rows are linearly dependent (more rows than variables, or their Schur
+    complement is not positive definite) or anything is NaN/inf."""
+    fits = guess.slack.shape[0] == lo.shape[0] and guess.rows.shape[0] <= H.shape[0]
+    found = _minimiser(H, r, d) if fits else None
     return None if found is None else _held(found[0], found[1], C, lo, up, guess)
 
 
