@@ -31,9 +31,9 @@ The locks keep the task velocity each higher level achieved (``A_j q̇*`` is
 unique for a least-squares level, even when q̇* is not). They are not handed
 to the QP as equality rows: they are eliminated. With ``Z_k`` an orthonormal
 basis of the null space of the stacked lock rows ``[A_0; …; A_{k−1}]`` (built
-level by level, ``Z_{k+1} = Z_k · null(A_k Z_k)`` from an SVD, singular
-values below ``rank_tol · σ_max`` counting as zero), every feasible point is
-``q̇ = q̇*_{k−1} + Z_k z`` and level k is the QP in ``z`` (size n − rank) ::
+level by level, ``Z_{k+1} = Z_k · null(A_k Z_k)`` from an SVD, see "Rank"
+below), every feasible point is ``q̇ = q̇*_{k−1} + Z_k z`` and level k is the
+QP in ``z`` (size n − rank) ::
 
     min_z  ½ zᵀ (Z_kᵀ A_kᵀ A_k Z_k + d I) z + zᵀ Z_kᵀ (A_kᵀ (A_k q̇*_{k−1} − b_k) + d q̇*_{k−1})
     s.t.   l − C q̇*_{k−1} ≤ C Z_k z ≤ u − C q̇*_{k−1}       (all hard rows of levels ≤ k)
@@ -45,6 +45,36 @@ makes the locks hold exactly rather than to the solver tolerance. Level 0 has
 ``Z_0 = I``, ``q̇*_{−1} = 0``: with a single level the problem is one QP, and
 with nothing but one objective it is the damped least-squares velocity of
 Eq. 3.5, ``q̇ = (JᵀJ + λ²I)⁻¹Jᵀẋ = Jᵀ(JJᵀ + λ²I)⁻¹ẋ = J̃ẋ``.
+
+Rank
+----
+The SVD is LAPACK's ``dgesdd`` (what ``np.linalg.svd`` calls) on ``A_k Z_k``.
+Its singular values at or below ``rank_tol · max(σ_max(A_k Z_k), ‖A_k‖_F/√m_k)``
+count as zero (m_k rows). For the first lock (``Z = I``) that is
+``rank_tol · σ_max(A_0)``, since ``‖A‖_F/√m ≤ σ_max(A)``. Below it, the floor
+``‖A_k‖_F/√m_k`` (a lower bound on σ_max(A_k)) judges the rank against the
+scale of the level's own rows. A level whose rows lie in the row space of the
+levels above has ``A_k Z_k`` of rounding size (≈ 1e-16 ‖A_k‖); measured against
+its own σ_max it would count as rank ≥ 1 and lock a direction of rounding
+noise, silently taking that freedom from every level below (the tests in
+``tests/solvers/test_qp_cascade_levels.py`` check this against an independent
+solve).
+
+One product per level
+---------------------
+Each level's block of the plan holds ``[A b; √d I 0]`` (``qp_plan.Level``).
+With ``P = [Z −q̇*; 0 1]`` ((n + 1) × (n_z + 1)) and ``B`` that block times
+``P`` (``[[A Z, b − A q̇*], [√d Z, −√d q̇*]]``), one product ``N = BᵀB`` gives
+``H = ZᵀAᵀA Z + d ZᵀZ`` (= the H above), the right-hand side ``−g = (A Z)ᵀ(b −
+A q̇*) − d Zᵀq̇*`` and, in its last row, a probe that is NaN/inf when anything in
+A or b is (0·NaN = NaN); ``B``'s top-left block is ``A Z`` for the SVD. For the
+first level ``P = I`` and ``N`` is the block's product with itself.
+
+A level below the locks first tries its least-squares step ``q̇ = q̇* + Z z*``
+checked in q̇ against the rows as given (``qp_shortcut.lifted_minimiser``),
+while every level above was solved by such a minimiser (``_Run.exact``): the
+rows in z (``C Z``, ``l − C q̇*``, widened as described at ``_rows``) are formed
+only when that check declines.
 
 With λ = 0 and no active inequality, two levels give
 ``q̇ = J₁⁺ẋ₁ + Z(J₂Z)⁺(ẋ₂ − J₂J₁⁺ẋ₁)``, and ``Z(J₂Z)⁺ = (J₂P₁)⁺`` for
