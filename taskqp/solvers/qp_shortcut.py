@@ -51,7 +51,9 @@ held row at its bound (to 1e-9, the rounding of the solve), and the multipliers
 of the right sign — λᵢ ≥ 0 for a row held at its upper bound, λᵢ ≤ 0 at its
 lower bound, either for an equality (lo = up). A strictly convex QP has one
 solution, so any x passing these checks is it. A wrong guess (a row that lets
-go, a new row that binds) fails a check and the back-end solves as before.
+go, a new row that binds) fails a check and the back-end solves as before. A
+guess with more rows than variables is linearly dependent (``C_W Y`` singular)
+and goes to the back-end at once.
 """
 
 from __future__ import annotations
