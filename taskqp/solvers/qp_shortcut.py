@@ -77,6 +77,7 @@ _max = np.maximum.reduce
 ACTIVE_TOL = 1e-6
 #: How far a held row may end from its bound (rounding of the closed-form solve).
 _HELD_TOL = 1e-9
+_FEW_ROWS = 48  # guess_active_set: up to this many rows, a loop over floats
 
 
 class ActiveSet:
@@ -102,16 +103,29 @@ def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np
                      ) -> ActiveSet | None:
     """The rows of ``lo ≤ C x ≤ up`` (``C`` None: the identity) that bind at ``x``, to
     :data:`ACTIVE_TOL`; None when none does."""
-    if not lo.shape[0]:
+    m = lo.shape[0]
+    if not m:
         return None
     cx = x if C is None else C @ x
+    if m <= _FEW_ROWS:  # a few rows: one pass over floats beats a dozen numpy calls
+        rows, upper, free = [], [], []
+        tol = ACTIVE_TOL
+        for i, (c, lw, u) in enumerate(zip(cx.tolist(), lo.tolist(), up.tolist(), strict=True)):
+            high = u - c <= tol
+            if high or c - lw <= tol:
+                rows.append(i)
+                upper.append(high)
+                free.append(u - lw <= 0.0)
+        if not rows:
+            return None
+        return ActiveSet(np.array(rows), np.array(upper), np.array(free), m)
     low = cx - lo <= ACTIVE_TOL
-    high = up - cx <= ACTIVE_TOL
-    hit = low | high
+    high_ = up - cx <= ACTIVE_TOL
+    hit = low | high_
     if not hit.any():
         return None
-    rows = np.flatnonzero(hit)
-    return ActiveSet(rows, high[rows], (up[rows] - lo[rows]) <= 0.0, lo.shape[0])
+    idx = np.flatnonzero(hit)
+    return ActiveSet(idx, high_[idx], (up[idx] - lo[idx]) <= 0.0, m)
 
 
 def _minimiser(H: np.ndarray, r: np.ndarray, d: float

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from taskqp.solvers.qp import QPSolver
-from taskqp.solvers.qp_shortcut import lifted_minimiser
+from taskqp.solvers.qp_shortcut import guess_active_set, lifted_minimiser
 from taskqp.terms import Constraint, JointBounds, Objective, Term
 
 TIGHT = {"eps_abs": 1e-12, "max_iter": 1000}
@@ -251,3 +251,21 @@ def test_lifted_minimiser_is_the_null_space_least_squares_step() -> None:
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-10)
         assert lifted_minimiser(H, r, d, q0, Z, C, cq - 0.1, cq - 1e-3) is None  # a row cut
         assert lifted_minimiser(H, r, d, q0, Z, None, want - 1.0, want + 1.0) is not None
+
+
+@pytest.mark.parametrize("m", [6, 200])  # the loop over floats and the numpy path
+def test_guess_active_set_marks_the_rows_within_tolerance_of_a_bound(m: int) -> None:
+    rng = np.random.default_rng(m)
+    x = rng.standard_normal(3)
+    C = rng.standard_normal((m, 3))
+    cx = C @ x
+    kind = rng.integers(0, 4, m)  # 0 free, 1 at lower, 2 at upper, 3 equality row at cx
+    lo = np.where(kind == 1, cx - 1e-7, cx - 1.0)
+    up = np.where(kind == 2, cx + 1e-7, cx + 1.0)
+    lo[kind == 3] = up[kind == 3] = cx[kind == 3]
+    got = guess_active_set(C, x, lo, up)
+    assert got is not None
+    np.testing.assert_array_equal(got.rows, np.flatnonzero(kind > 0))
+    np.testing.assert_array_equal(got.upper, kind[kind > 0] >= 2)
+    np.testing.assert_array_equal(got.free_sign, kind[kind > 0] == 3)
+    assert guess_active_set(C, x, cx - 1.0, cx + 1.0) is None
