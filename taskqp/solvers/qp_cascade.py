@@ -498,8 +498,9 @@ class Cascade:
             if not math.isfinite(_sum(N[nz])):
                 return self._nonfinite(plan, r)
             Cz, lz, uz, c_changed = self._rows(lev, plan, r)
+            Cs = lev.Cs if Z is None else Cz  # (None: identity rows, for the shortcuts)
             if self.shortcut and not tried:  # the step in the null space, if no row binds
-                z, by_guess = shortcut(H, rhs, Cz, lz, uz, self.d, guess)
+                z, by_guess = shortcut(H, rhs, Cs, lz, uz, self.d, guess)
                 if z is not None:
                     self.shortcuts += 1
                     self.active_set_shortcuts += by_guess
@@ -511,7 +512,7 @@ class Cascade:
                 if z is None:
                     self.guesses.pop(key, None)
                 else:
-                    self._remember(key, plan, Cz, z, lz, uz)
+                    self._remember(key, plan, Cs, z, lz, uz)
         if z is None:  # infeasible (or failed): lexicographic relaxation of its new rows
             if g is None:
                 if not math.isfinite(_sum(N[nz])):

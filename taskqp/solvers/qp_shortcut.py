@@ -87,7 +87,7 @@ class ActiveSet:
     ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound in ``[lo; up]``, and
     ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any)."""
 
-    __slots__ = ("flat", "free_sign", "rows", "sign", "slack", "upper")
+    __slots__ = ("eye_t", "flat", "free_sign", "rows", "sign", "slack", "upper")
 
     def __init__(self, rows: np.ndarray, upper: np.ndarray, free_sign: np.ndarray,
                  m: int) -> None:
@@ -97,6 +97,7 @@ class ActiveSet:
         self.flat = rows + m * upper
         self.slack = np.zeros(m)
         self.slack[rows] = _HELD_TOL
+        self.eye_t: np.ndarray | None = None  # C_Wᵀ of identity rows (C None), made once
 
 
 def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np.ndarray
@@ -224,12 +225,22 @@ def _held(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
           up: np.ndarray, guess: ActiveSet) -> np.ndarray | None:
     """The active-set step from the Cholesky factor ``c`` of H and x* = H⁻¹ r."""
     rows = guess.rows
-    CW = C[rows] if C is not None else np.eye(x0.shape[0])[rows]
-    Y, info = _potrs(c, CW.T)  # H⁻¹ C_Wᵀ (n, k)
-    if info:
-        return None
+    if C is None:  # identity rows: C_W selects (C_W Y = Y[rows], exactly)
+        CWt = guess.eye_t
+        if CWt is None:
+            CWt = guess.eye_t = np.eye(x0.shape[0])[rows].T
+        Y, info = _potrs(c, CWt)  # H⁻¹ C_Wᵀ (n, k)
+        if info:
+            return None
+        S, cx0 = Y[rows], x0[rows]
+    else:
+        CW = C[rows]
+        Y, info = _potrs(c, CW.T)
+        if info:
+            return None
+        S, cx0 = CW @ Y, CW @ x0
     b = np.concatenate((lo, up))[guess.flat]  # the bound each row is held at
-    _, lam, info = _posv(CW @ Y, CW @ x0 - b)  # (C_W Y) λ = C_W x* − b_W
+    _, lam, info = _posv(S, cx0 - b)  # (C_W Y) λ = C_W x* − b_W
     if info:
         return None
     # multipliers of the right sign: >= 0 held at the upper bound, <= 0 at the lower

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from taskqp.solvers.qp import QPSolver
-from taskqp.solvers.qp_shortcut import guess_active_set, lifted_minimiser
+from taskqp.solvers.qp_shortcut import active_set_minimiser, guess_active_set, lifted_minimiser
 from taskqp.terms import Constraint, JointBounds, Objective, Term
 
 TIGHT = {"eps_abs": 1e-12, "max_iter": 1000}
@@ -269,3 +269,29 @@ def test_guess_active_set_marks_the_rows_within_tolerance_of_a_bound(m: int) -> 
     np.testing.assert_array_equal(got.upper, kind[kind > 0] >= 2)
     np.testing.assert_array_equal(got.free_sign, kind[kind > 0] == 3)
     assert guess_active_set(C, x, cx - 1.0, cx + 1.0) is None
+
+
+def test_held_step_on_identity_rows_equals_the_matrix_form() -> None:
+    """The held-row step with C None (identity rows, selected without a product) gives the
+    same x as with C = I, and it is the KKT point (held rows at their bounds)."""
+    rng = np.random.default_rng(10)
+    taken = 0
+    for _ in range(20):
+        n = 6
+        A = rng.standard_normal((n + 2, n))
+        H, r = A.T @ A + 0.01 * np.eye(n), 3.0 * rng.standard_normal(n)
+        x = np.linalg.solve(H, r)
+        lo, up = -np.ones(n), np.ones(n)
+        W = np.flatnonzero(np.abs(x) > 1.0)
+        if not W.size:
+            continue
+        guess = guess_active_set(None, np.clip(x, -1.0, 1.0), lo, up)
+        assert guess is not None
+        a = active_set_minimiser(H, r, None, lo, up, 0.01, guess)
+        b = active_set_minimiser(H, r, np.eye(n), lo, up, 0.01, guess)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_allclose(np.abs(a[W]), 1.0, atol=1e-9)
+            taken += 1
+    assert taken >= 5
