@@ -573,6 +573,13 @@ class Cascade:
         """``Z ← Z · null(A_k Z)``: singular values of ``A_k Z`` at or below ``rank_tol ·
         max(σ_max(A_k Z), scale)`` are zero, ``scale`` = ‖A_k‖_F / √m_k ≤ σ_max(A_k) (0 for
         the first lock, Z = I; module docstring, "Rank")."""
+        if AZ.shape[1] == 1:  # one direction left: its singular value is the column's norm
+            col = AZ[:, 0].tolist()
+            sigma = math.sqrt(math.fsum(v * v for v in col))
+            if sigma > 0.0 and self.rank_tol * max(sigma, scale) < sigma:
+                r.Z = np.zeros((self.nv, 0))  # the level takes it
+                r.nz = 0
+            return  # (else the level cannot move it: Z unchanged)
         _, S, Vt, info = _gesdd(AZ, compute_uv=1, full_matrices=1)
         if info:  # pragma: no cover - LAPACK's divide and conquer did not converge
             _, S, Vt = np.linalg.svd(AZ, full_matrices=True)
