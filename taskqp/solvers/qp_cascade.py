@@ -58,7 +58,8 @@ levels above has ``A_k Z_k`` of rounding size (≈ 1e-16 ‖A_k‖); measured ag
 its own σ_max it would count as rank ≥ 1 and lock a direction of rounding
 noise, silently taking that freedom from every level below (the tests in
 ``tests/solvers/test_qp_cascade_levels.py`` check this against an independent
-solve).
+solve). With one direction left (``n_z = 1``, a 7-DOF arm below a 6-D task)
+the singular value is the column's norm and no SVD runs.
 
 One product per level
 ---------------------

@@ -295,3 +295,24 @@ def test_held_step_on_identity_rows_equals_the_matrix_form() -> None:
             np.testing.assert_allclose(np.abs(a[W]), 1.0, atol=1e-9)
             taken += 1
     assert taken >= 5
+
+
+@pytest.mark.parametrize("dependent", [True, False])
+def test_one_direction_left_is_locked_only_by_a_level_that_moves_it(dependent: bool) -> None:
+    """3 joints, 2 rows at level 0: one direction left. A level-1 row in level 0's row space
+    cannot use it and must leave it to level 2 (the exact rank of a rounding-size column is
+    0); an independent row takes it."""
+    rng = np.random.default_rng(12)
+    J0 = rng.standard_normal((2, 3))
+    J1 = (rng.standard_normal(2) @ J0)[None, :] if dependent else rng.standard_normal((1, 3))
+    terms: list[Term] = [Objective("t0", J0, rng.standard_normal(2)),
+                         Objective("t1", J1, rng.standard_normal(1), 1.0, 1),
+                         Objective("t2", rng.standard_normal((1, 3)), np.ones(1), 1.0, 2)]
+    want = lexicographic(terms, 3, 0.01)
+    for shortcut in (True, False):
+        got = QPSolver(3, 0.1, "quadprog", shortcut=shortcut).solve(terms)
+        assert got.status == "ok"
+        np.testing.assert_allclose(got.qdot, want, rtol=0, atol=1e-9)
+    # level 2 moved q̇ only when level 1 left it the direction
+    two = lexicographic(terms[:2], 3, 0.01)
+    assert (float(np.abs(want - two).max()) > 1e-3) == dependent
