@@ -198,6 +198,7 @@ _NO_LEVELS: frozenset[int] = frozenset()
 _min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
 
 _gesdd = lapack.dgesdd  # the SVD np.linalg.svd calls, without its Python wrapper
+_FEW_ROWS = 48  # up to this many rows, a pass over floats beats numpy's calls (_screen)
 
 
 def _slack_key(key: Key, lev: Level) -> Key:
@@ -415,10 +416,11 @@ class Cascade:
         Objectives are checked per level, through H and g.
         """
         lo, up = plan.l, plan.u
-        if all(map(le, lo.tolist(), up.tolist())):  # no NaN, nothing crossed (the common case)
+        m = lo.shape[0]
+        if m <= _FEW_ROWS and all(map(le, lo.tolist(), up.tolist())):  # no NaN, none crossed
             gap = 0.0
         else:
-            gap = float(_min(np.subtract(up, lo, out=plan.width)))
+            gap = float(_min(np.subtract(up, lo, out=plan.width))) if m else 0.0
         if math.isnan(gap) or not (plan.c_const or math.isfinite(_sum(plan.C, None))):
             return f"nonfinite:{plan.nonfinite_terms()}"
         if gap < 0.0:
