@@ -15,7 +15,13 @@ be violated does the back-end run (and then from the warm start it kept).
 
 For a level below the locks the same holds in the level's own variable z
 (the null-space coordinates): the shortcut is then the least-squares step in
-the null space of the levels above.
+the null space of the levels above. :func:`lifted_minimiser` checks that step
+in q̇ itself, ``q̇ = q̇* + Z z*`` against the rows as given: when every level
+above met its rows exactly (their own unconstrained minimisers), this is the
+same test without forming the level's rows ``C Z`` and ``l − C q̇*`` (a
+stricter one: the cascade widens the rows of the levels above by 1e-10 to admit
+``z = 0``, see :mod:`taskqp.solvers.qp_cascade`; a step it declines goes to
+:func:`shortcut` over those rows, then to the back-end).
 
 Accuracy: H = (…)ᵀ(…) + d I has every eigenvalue ≥ d and at most tr H, so its
 condition number is at most tr H / d and the Cholesky solve loses at most
@@ -45,7 +51,9 @@ held row at its bound (to 1e-9, the rounding of the solve), and the multipliers
 of the right sign — λᵢ ≥ 0 for a row held at its upper bound, λᵢ ≤ 0 at its
 lower bound, either for an equality (lo = up). A strictly convex QP has one
 solution, so any x passing these checks is it. A wrong guess (a row that lets
-go, a new row that binds) fails a check and the back-end solves as before.
+go, a new row that binds) fails a check and the back-end solves as before. A
+guess with more rows than variables is linearly dependent (``C_W Y`` singular)
+and goes to the back-end at once.
 """
 
 from __future__ import annotations
@@ -59,7 +67,7 @@ from scipy.linalg import lapack
 from taskqp.laws import MAX_CONDITION, well_conditioned
 
 __all__ = ["ACTIVE_TOL", "MAX_CONDITION", "ActiveSet", "active_set_minimiser",
-           "feasible_minimiser", "guess_active_set", "shortcut"]
+           "feasible_minimiser", "guess_active_set", "lifted_minimiser", "shortcut"]
 
 _posv = lapack.dposv  # Cholesky factor and solve in one LAPACK call
 _potrs = lapack.dpotrs  # solve with a Cholesky factor
@@ -69,6 +77,7 @@ _max = np.maximum.reduce
 ACTIVE_TOL = 1e-6
 #: How far a held row may end from its bound (rounding of the closed-form solve).
 _HELD_TOL = 1e-9
+_FEW_ROWS = 48  # guess_active_set: up to this many rows, a loop over floats
 
 
 class ActiveSet:
@@ -78,7 +87,7 @@ class ActiveSet:
     ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound in ``[lo; up]``, and
     ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any)."""
 
-    __slots__ = ("flat", "free_sign", "rows", "sign", "slack", "upper")
+    __slots__ = ("eye_t", "flat", "free_sign", "rows", "sign", "slack", "upper")
 
     def __init__(self, rows: np.ndarray, upper: np.ndarray, free_sign: np.ndarray,
                  m: int) -> None:
@@ -88,22 +97,36 @@ class ActiveSet:
         self.flat = rows + m * upper
         self.slack = np.zeros(m)
         self.slack[rows] = _HELD_TOL
+        self.eye_t: np.ndarray | None = None  # C_Wᵀ of identity rows (C None), made once
 
 
 def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np.ndarray
                      ) -> ActiveSet | None:
     """The rows of ``lo ≤ C x ≤ up`` (``C`` None: the identity) that bind at ``x``, to
     :data:`ACTIVE_TOL`; None when none does."""
-    if not lo.shape[0]:
+    m = lo.shape[0]
+    if not m:
         return None
     cx = x if C is None else C @ x
+    if m <= _FEW_ROWS:  # a few rows: one pass over floats beats a dozen numpy calls
+        rows, upper, free = [], [], []
+        tol = ACTIVE_TOL
+        for i, (c, lw, u) in enumerate(zip(cx.tolist(), lo.tolist(), up.tolist(), strict=True)):
+            high = u - c <= tol
+            if high or c - lw <= tol:
+                rows.append(i)
+                upper.append(high)
+                free.append(u - lw <= 0.0)
+        if not rows:
+            return None
+        return ActiveSet(np.array(rows), np.array(upper), np.array(free), m)
     low = cx - lo <= ACTIVE_TOL
-    high = up - cx <= ACTIVE_TOL
-    hit = low | high
+    high_ = up - cx <= ACTIVE_TOL
+    hit = low | high_
     if not hit.any():
         return None
-    rows = np.flatnonzero(hit)
-    return ActiveSet(rows, high[rows], (up[rows] - lo[rows]) <= 0.0, lo.shape[0])
+    idx = np.flatnonzero(hit)
+    return ActiveSet(idx, high_[idx], (up[idx] - lo[idx]) <= 0.0, m)
 
 
 def _minimiser(H: np.ndarray, r: np.ndarray, d: float
@@ -136,7 +159,9 @@ def shortcut(
         return x, False
     # rows that bound last cycle usually bind now: their step first (the solution is
     # unique, so whichever check passes gives it), the unconstrained minimiser next
-    usable = guess is not None and guess.slack.shape[0] == lo.shape[0]
+    # (more held rows than variables are linearly dependent: no closed-form step)
+    usable = (guess is not None and guess.slack.shape[0] == lo.shape[0]
+              and guess.rows.shape[0] <= x.shape[0])
     if usable:
         assert guess is not None
         held = _held(c, x, C, lo, up, guess)
@@ -146,6 +171,25 @@ def shortcut(
     if all(map(le, lo.tolist(), cx)) and all(map(le, cx, up.tolist())):
         return x, False
     return None, usable
+
+
+def lifted_minimiser(
+    H: np.ndarray, r: np.ndarray, d: float, q0: np.ndarray, Z: np.ndarray,
+    C: np.ndarray | None, lo: np.ndarray, up: np.ndarray
+) -> np.ndarray | None:
+    """``q = q0 + Z z*``, z* = H⁻¹ r (the QP in z of a level below the locks), when
+    ``lo ≤ C q ≤ up`` holds (exact comparison; ``C`` None: the identity), else None
+    (also for the cases of :func:`feasible_minimiser`: ill-conditioned H, NaN/inf)."""
+    found = _minimiser(H, r, d)
+    if found is None:
+        return None
+    q: np.ndarray = q0 + Z @ found[1]
+    if not lo.shape[0]:
+        return q
+    cq = q.tolist() if C is None else (C @ q).tolist()
+    if all(map(le, lo.tolist(), cq)) and all(map(le, cq, up.tolist())):
+        return q
+    return None
 
 
 def feasible_minimiser(
@@ -170,9 +214,10 @@ def active_set_minimiser(
     every KKT condition (module docstring, the active-set shortcut), else None.
 
     Arguments as :func:`feasible_minimiser`; None also when H is too ill-conditioned,
-    the held rows are linearly dependent (their Schur complement is not positive
-    definite) or anything is NaN/inf."""
-    found = _minimiser(H, r, d) if guess.slack.shape[0] == lo.shape[0] else None
+    the held rows are linearly dependent (more rows than variables, or their Schur
+    complement is not positive definite) or anything is NaN/inf."""
+    fits = guess.slack.shape[0] == lo.shape[0] and guess.rows.shape[0] <= H.shape[0]
+    found = _minimiser(H, r, d) if fits else None
     return None if found is None else _held(found[0], found[1], C, lo, up, guess)
 
 
@@ -180,12 +225,22 @@ def _held(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
           up: np.ndarray, guess: ActiveSet) -> np.ndarray | None:
     """The active-set step from the Cholesky factor ``c`` of H and x* = H⁻¹ r."""
     rows = guess.rows
-    CW = C[rows] if C is not None else np.eye(x0.shape[0])[rows]
-    Y, info = _potrs(c, CW.T)  # H⁻¹ C_Wᵀ (n, k)
-    if info:
-        return None
+    if C is None:  # identity rows: C_W selects (C_W Y = Y[rows], exactly)
+        CWt = guess.eye_t
+        if CWt is None:
+            CWt = guess.eye_t = np.eye(x0.shape[0])[rows].T
+        Y, info = _potrs(c, CWt)  # H⁻¹ C_Wᵀ (n, k)
+        if info:
+            return None
+        S, cx0 = Y[rows], x0[rows]
+    else:
+        CW = C[rows]
+        Y, info = _potrs(c, CW.T)
+        if info:
+            return None
+        S, cx0 = CW @ Y, CW @ x0
     b = np.concatenate((lo, up))[guess.flat]  # the bound each row is held at
-    _, lam, info = _posv(CW @ Y, CW @ x0 - b)  # (C_W Y) λ = C_W x* − b_W
+    _, lam, info = _posv(S, cx0 - b)  # (C_W Y) λ = C_W x* − b_W
     if info:
         return None
     # multipliers of the right sign: >= 0 held at the upper bound, <= 0 at the lower
