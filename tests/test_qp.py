@@ -320,10 +320,13 @@ def test_objectives_marked_not_qp_are_ignored(rng: np.random.Generator) -> None:
 
 
 # --------------------------------------------------- persistence, warm start
-def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator) -> None:
-    """0..10 active avoidance rows in a 10-row reservation: one QP object, no re-init."""
+@pytest.mark.parametrize("shortcut", [False, True])
+def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator,
+                                                       shortcut: bool) -> None:
+    """0..10 active avoidance rows in a 10-row reservation: one QP object, no re-init
+    (the back-end alone; with the shortcuts, which may answer every QP, the same answers)."""
     n, lam, cap = 7, 0.01, 10
-    s = QPSolver(n, lam, eps_abs=1e-10)
+    s = QPSolver(n, lam, eps_abs=1e-10, shortcut=shortcut)
     J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
     lim = box(n, 1.0)
     counts = [3, 0, 10, 7, 1, 10, 0, 5, 2, 9]
@@ -334,13 +337,14 @@ def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator) 
         avoid = Constraint("avoid", C, lo, np.full(k, np.inf), capacity=cap)
         res = s.solve([Objective("pose", J, xdot), lim, avoid])
         assert res.status == "ok"
-        if qps is None:
-            qps = s.qp_objects
-            rebuilds = s.rebuilds
-        assert s.rebuilds == rebuilds == 1
         assert s.replans == 1
-        assert s.qp_objects.keys() == qps.keys()
-        assert all(s.qp_objects[key] is qps[key] for key in qps)
+        if not shortcut:
+            if qps is None:
+                qps = s.qp_objects
+                rebuilds = s.rebuilds
+            assert s.rebuilds == rebuilds == 1
+            assert s.qp_objects.keys() == qps.keys()
+            assert all(s.qp_objects[key] is qps[key] for key in qps)
         ref = reference_qp(
             J.T @ J + lam**2 * np.eye(n),
             -J.T @ xdot,
@@ -352,8 +356,9 @@ def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator) 
 
 
 def test_outgrowing_capacity_grows_once(rng: np.random.Generator) -> None:
+    """The back-end's QP objects (the shortcuts off: they may answer every QP here)."""
     n = 7
-    s = QPSolver(n)
+    s = QPSolver(n, shortcut=False)
     J, xdot = rng.standard_normal((6, n)), rng.standard_normal(6)
     for k in [2, 12, 3, 12, 8]:
         avoid = Constraint(
@@ -368,9 +373,10 @@ def test_outgrowing_capacity_grows_once(rng: np.random.Generator) -> None:
 
 
 def test_warm_start_across_cycles(rng: np.random.Generator) -> None:
-    """A slowly moving problem: one QP object, warm solves no dearer than cold ones."""
+    """A slowly moving problem: one QP object, warm solves no dearer than cold ones (the
+    back-end's warm start: the shortcuts off)."""
     n, lam = 7, 0.01
-    s = QPSolver(n, lam)
+    s = QPSolver(n, lam, shortcut=False)
     J0, x0 = rng.standard_normal((6, n)), rng.standard_normal(6)
     dJ, dx = rng.standard_normal((6, n)), rng.standard_normal(6)
     lim = box(n, 0.3)
@@ -382,7 +388,7 @@ def test_warm_start_across_cycles(rng: np.random.Generator) -> None:
         assert res.status == "ok"
         warm.append(res.info["iterations"])
         if k % 20 == 0:
-            fresh = QPSolver(n, lam).solve(terms)
+            fresh = QPSolver(n, lam, shortcut=False).solve(terms)
             cold.append(fresh.info["iterations"])
             np.testing.assert_allclose(res.qdot, fresh.qdot, rtol=0, atol=1e-6)
     assert s.rebuilds == 1 and len(s.qp_objects) == 1

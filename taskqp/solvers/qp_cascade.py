@@ -321,12 +321,14 @@ class Cascade:
         # bounds, and crossed bounds (no point meets them); C must be finite for it
         if self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
             # the rows that bound last cycle held, else the unconstrained minimiser
-            z, by_guess = shortcut(H, plan.neg_g, None if plan.c_eye else C, lo, up, self.d,
-                                   self._guess(key, plan))
+            guess = self._guess(key, plan)
+            z, held = shortcut(H, plan.neg_g, None if plan.c_eye else C, lo, up, self.d, guess)
             if z is not None:
                 self.shortcuts += 1
-                if by_guess:
+                if held is not None:
                     self.active_set_shortcuts += 1
+                    if held is not guess:  # a refinement of the guess: the next one
+                        self.guesses[key] = (plan.version, held)
                     for bl, bu in plan.boxes:  # held box rows: at the bound, not 1e-16 past
                         np.maximum(z, bl, out=z)
                         np.minimum(z, bu, out=z)
@@ -490,24 +492,31 @@ class Cascade:
             if self.shortcut and guess is None and r.exact:
                 # the (least-squares step in the null space as a) minimiser meeting the rows
                 # as given, checked in q̇ (qp_shortcut)
+                held = None
                 if Z is None:
-                    q = shortcut(H, rhs, lev.Cs, lev.l, lev.u, self.d)[0]
+                    q, held = shortcut(H, rhs, lev.Cs, lev.l, lev.u, self.d)
                     tried = True  # (r.exact: the rows are the plan's, unrelaxed)
                 else:
                     q = lifted_minimiser(H, rhs, self.d, r.qd, Z, lev.Cs, lev.l, lev.u)
                 if q is not None:
                     self.shortcuts += 1
-                    return self._done(r, q, True, lock, lev, B, nz)
+                    if held is not None:  # rows held (a refinement from W = ∅): to rounding
+                        self.active_set_shortcuts += 1
+                        self.guesses[key] = (plan.version, held)
+                    return self._done(r, q, held is None, lock, lev, B, nz)
             if not math.isfinite(_sum(N[nz])):
                 return self._nonfinite(plan, r)
             Cz, lz, uz, c_changed = self._rows(lev, plan, r)
             Cs = lev.Cs if Z is None else Cz  # (None: identity rows, for the shortcuts)
             if self.shortcut and not tried:  # the step in the null space, if no row binds
-                z, by_guess = shortcut(H, rhs, Cs, lz, uz, self.d, guess)
+                z, held = shortcut(H, rhs, Cs, lz, uz, self.d, guess)
                 if z is not None:
                     self.shortcuts += 1
-                    self.active_set_shortcuts += by_guess
-                    exact = Z is None and not by_guess  # rows of the first level: as given
+                    if held is not None:
+                        self.active_set_shortcuts += 1
+                        if held is not guess:  # a refinement of the guess: the next one
+                            self.guesses[key] = (plan.version, held)
+                    exact = Z is None and held is None  # rows of the first level: as given
             if z is None:
                 H, g = np.array(H), np.negative(rhs)  # the back-end gets contiguous copies
                 z, it = qp(key, H, g, Cz, lz, uz, c_changed, plan.version, None)

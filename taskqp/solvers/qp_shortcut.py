@@ -54,6 +54,16 @@ solution, so any x passing these checks is it. A wrong guess (a row that lets
 go, a new row that binds) fails a check and the back-end solves as before. A
 guess with more rows than variables is linearly dependent (``C_W Y`` singular)
 and goes to the back-end at once.
+
+When neither the guess nor the unconstrained minimiser passes, the guess is
+refined a few times (:data:`REFINE_STEPS`) before the back-end runs: the most
+violated row is added to W (on the side it crosses), or, when every row is met,
+the held row whose multiplier has the wrong sign by most is let go — the steps
+of a primal-dual active-set method, each one closed-form solve on the same
+Cholesky factor. Starting from W = ∅ (no guess) the first step adds the row
+the unconstrained minimiser violates most. A refined W is accepted only by the
+same KKT checks, so an answer is the QP's solution or none; the caller keeps
+the W that passed as the next cycle's guess.
 """
 
 from __future__ import annotations
@@ -66,7 +76,7 @@ from scipy.linalg import lapack
 
 from taskqp.laws import MAX_CONDITION, well_conditioned
 
-__all__ = ["ACTIVE_TOL", "MAX_CONDITION", "ActiveSet", "active_set_minimiser",
+__all__ = ["ACTIVE_TOL", "MAX_CONDITION", "REFINE_STEPS", "ActiveSet", "active_set_minimiser",
            "feasible_minimiser", "guess_active_set", "lifted_minimiser", "shortcut"]
 
 _posv = lapack.dposv  # Cholesky factor and solve in one LAPACK call
@@ -78,6 +88,8 @@ ACTIVE_TOL = 1e-6
 #: How far a held row may end from its bound (rounding of the closed-form solve).
 _HELD_TOL = 1e-9
 _FEW_ROWS = 48  # guess_active_set: up to this many rows, a loop over floats
+#: Refinements of a failed guess before the back-end runs (module docstring).
+REFINE_STEPS = 3
 
 
 class ActiveSet:
@@ -145,32 +157,38 @@ def _minimiser(H: np.ndarray, r: np.ndarray, d: float
 
 def shortcut(
     H: np.ndarray, r: np.ndarray, C: np.ndarray | None, lo: np.ndarray, up: np.ndarray,
-    d: float, guess: ActiveSet | None = None
-) -> tuple[np.ndarray | None, bool]:
-    """Both exact shortcuts on one Cholesky factorisation of H: ``(x, True)`` when the
-    rows of ``guess`` held at their bounds give the solution (module docstring; tried
-    first), ``(x, False)`` when the unconstrained minimiser meets every row, else
-    ``(None, ·)``: the back-end decides. Arguments as :func:`feasible_minimiser`."""
+    d: float, guess: ActiveSet | None = None, refine: int = REFINE_STEPS
+) -> tuple[np.ndarray | None, ActiveSet | None]:
+    """Both exact shortcuts on one Cholesky factorisation of H: ``(x, W)`` when the rows
+    W held at their bounds give the solution — ``guess`` itself (tried first) or, after
+    both shortcuts failed, one of up to ``refine`` refinements of it (module docstring)
+    — ``(x, None)`` when the unconstrained minimiser meets every row, else
+    ``(None, None)``: the back-end decides. Arguments as :func:`feasible_minimiser`."""
     found = _minimiser(H, r, d)
     if found is None:
-        return None, False
+        return None, None
     c, x, xs = found
-    if not lo.shape[0]:
-        return x, False
+    m = lo.shape[0]
+    if not m:
+        return x, None
     # rows that bound last cycle usually bind now: their step first (the solution is
     # unique, so whichever check passes gives it), the unconstrained minimiser next
     # (more held rows than variables are linearly dependent: no closed-form step)
-    usable = (guess is not None and guess.slack.shape[0] == lo.shape[0]
+    usable = (guess is not None and guess.slack.shape[0] == m
               and guess.rows.shape[0] <= x.shape[0])
     if usable:
         assert guess is not None
         held = _held(c, x, C, lo, up, guess)
         if held is not None:
-            return held, True
+            return held, guess
     cx = xs if C is None else (C @ x).tolist()
     if all(map(le, lo.tolist(), cx)) and all(map(le, cx, up.tolist())):
-        return x, False
-    return None, usable
+        return x, None
+    if refine > 0:
+        refined = _refined(c, x, C, lo, up, guess if usable else None, refine)
+        if refined is not None:
+            return refined
+    return None, None
 
 
 def lifted_minimiser(
@@ -203,7 +221,7 @@ def feasible_minimiser(
     Cholesky factorisation fails, or anything is NaN/inf: the back-end (and
     the caller's checks) decide then.
     """
-    return shortcut(H, r, C, lo, up, d)[0]
+    return shortcut(H, r, C, lo, up, d, refine=0)[0]
 
 
 def active_set_minimiser(
@@ -223,7 +241,92 @@ def active_set_minimiser(
 
 def _held(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
           up: np.ndarray, guess: ActiveSet) -> np.ndarray | None:
-    """The active-set step from the Cholesky factor ``c`` of H and x* = H⁻¹ r."""
+    """The active-set step from the Cholesky factor ``c`` of H and x* = H⁻¹ r, when it
+    meets every KKT condition (module docstring), else None."""
+    step = _held_step(c, x0, C, lo, up, guess)
+    if step is None:
+        return None
+    x, lam, cx, b = step
+    # multipliers of the right sign: >= 0 held at the upper bound, <= 0 at the lower
+    if not float(np.minimum.reduce(lam * guess.sign)) >= 0.0:  # also False for NaN
+        return None
+    viol = np.maximum(lo - cx, cx - up)  # > 0 outside the bounds ...
+    viol -= guess.slack  # ... by more than rounding on a held row
+    if not _max(viol) <= 0.0:  # also False for NaN
+        return None
+    return x if _at_bounds(cx, guess.rows, b) else None
+
+
+def _at_bounds(cx: np.ndarray, rows: np.ndarray, b: np.ndarray) -> bool:
+    """Every held row at its bound (complementarity; ``C_W Y`` may be ill-conditioned)."""
+    off = cx[rows] - b
+    return bool(_max(np.abs(off, out=off)) <= _HELD_TOL)
+
+
+def _refined(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
+             up: np.ndarray, start: ActiveSet | None, steps: int
+             ) -> tuple[np.ndarray, ActiveSet] | None:
+    """Up to ``steps`` refinements of ``start`` (None: W = ∅, whose point is x* itself):
+    the most violated row added, else the held row of the most wrong-signed multiplier
+    dropped (module docstring); ``(x, W)`` for the first W whose step meets every KKT
+    condition, None when none does within the steps (or a step cannot be solved)."""
+    m, n = lo.shape[0], x0.shape[0]
+    if start is None:
+        rows: list[int] = []
+        upper: list[bool] = []
+        free: list[bool] = []
+        cx = x0 if C is None else C @ x0
+        lam = sign = None
+        slack = None
+    else:
+        rows, upper, free = start.rows.tolist(), start.upper.tolist(), start.free_sign.tolist()
+        step = _held_step(c, x0, C, lo, up, start)
+        if step is None:
+            return None
+        _, lam, cx, _ = step
+        sign, slack = start.sign, start.slack
+    for _ in range(steps):
+        viol = np.maximum(lo - cx, cx - up)
+        if slack is not None:
+            viol -= slack
+        worst = int(np.argmax(viol))
+        if not math.isfinite(float(viol[worst])):
+            return None
+        if viol[worst] > 0.0:  # a row crossed: hold it on the side it crosses
+            if worst in rows or len(rows) >= n:
+                return None
+            rows.append(worst)
+            upper.append(bool(cx[worst] > up[worst]))
+            free.append(bool(up[worst] - lo[worst] <= 0.0))
+        elif lam is not None and sign is not None and float(np.min(lam * sign)) < 0.0:
+            i = int(np.argmin(lam * sign))  # the row that pulls the wrong way: let it go
+            del rows[i], upper[i], free[i]
+            if not rows:
+                return None  # W = ∅: the unconstrained minimiser, already refused
+        else:
+            return None  # every row met, every sign right, yet not accepted: rounding
+        order = np.argsort(rows)
+        guess = ActiveSet(np.array(rows)[order], np.array(upper)[order],
+                          np.array(free)[order], m)
+        rows, upper, free = guess.rows.tolist(), guess.upper.tolist(), guess.free_sign.tolist()
+        step = _held_step(c, x0, C, lo, up, guess)
+        if step is None:
+            return None
+        x, lam, cx, b = step
+        sign, slack = guess.sign, guess.slack
+        if float(np.minimum.reduce(lam * sign)) >= 0.0:
+            v = np.maximum(lo - cx, cx - up)
+            v -= slack
+            if _max(v) <= 0.0 and _at_bounds(cx, guess.rows, b):
+                return x, guess
+    return None
+
+
+def _held_step(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
+               up: np.ndarray, guess: ActiveSet
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The closed-form step with the rows of ``guess`` held: ``(x, λ, C x, b_W)``, or None
+    when it cannot be solved (a Cholesky factor fails: dependent rows, NaN)."""
     rows = guess.rows
     if C is None:  # identity rows: C_W selects (C_W Y = Y[rows], exactly)
         CWt = guess.eye_t
@@ -243,16 +346,6 @@ def _held(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
     _, lam, info = _posv(S, cx0 - b)  # (C_W Y) λ = C_W x* − b_W
     if info:
         return None
-    # multipliers of the right sign: >= 0 held at the upper bound, <= 0 at the lower
-    if not float(np.minimum.reduce(lam * guess.sign)) >= 0.0:  # also False for NaN
-        return None
     x: np.ndarray = x0 - Y @ lam
     cx = x if C is None else C @ x
-    viol = np.maximum(lo - cx, cx - up)  # > 0 outside the bounds ...
-    viol -= guess.slack  # ... by more than rounding on a held row
-    if not _max(viol) <= 0.0:  # also False for NaN
-        return None
-    off = cx[rows] - b  # a held row at its bound (complementarity; S may be ill-conditioned)
-    if not _max(np.abs(off, out=off)) <= _HELD_TOL:
-        return None
-    return x
+    return x, lam, cx, b

@@ -19,6 +19,7 @@ from taskqp.solvers.qp_shortcut import (
     active_set_minimiser,
     feasible_minimiser,
     guess_active_set,
+    shortcut,
 )
 from taskqp.terms import Constraint, JointBounds, Objective, Term
 
@@ -192,6 +193,48 @@ def test_active_set_minimiser_equals_brute_force_and_declines_wrong_guesses() ->
             assert bad is None or np.allclose(bad, x, rtol=0, atol=1e-9)
             declined += bad is None
     assert taken > 30 and declined > 10  # the wrong guesses were really evaluated
+
+
+def test_refined_guesses_equal_brute_force_and_repair_wrong_guesses() -> None:
+    """shortcut(): from no guess, a guess missing a binding row, one holding a row that
+    lets go, or every side flipped, each answer (guess, unconstrained or refined) is the
+    brute-force KKT solution; the refinement turns most wrong guesses into answers; the
+    W it hands back is the binding set."""
+    rng = np.random.default_rng(31)
+    answered = refined = 0
+    for _ in range(120):
+        n, m = int(rng.integers(2, 8)), int(rng.integers(1, 6))
+        H, r = _spd(rng, n, 1e-2), rng.standard_normal(n)
+        C = rng.standard_normal((m, n))
+        free = np.linalg.solve(H, r)
+        cx = C @ (free + rng.normal(scale=0.5, size=n))
+        lo, up = cx - rng.uniform(0.0, 0.5, m), cx + rng.uniform(0.0, 0.5, m)
+        x = _kkt_by_enumeration(H, r, C, lo, up)
+        right = guess_active_set(C, x, lo, up)
+        guesses: list[ActiveSet | None] = [None]
+        if right is not None:
+            guesses.append(ActiveSet(right.rows, ~right.upper, right.free_sign, m))
+            if right.rows.shape[0] > 1:
+                guesses.append(ActiveSet(right.rows[1:], right.upper[1:],
+                                         right.free_sign[1:], m))
+            others = np.setdiff1d(np.arange(m), right.rows)
+            if others.shape[0]:
+                extra = np.sort(np.r_[right.rows, others[:1]])
+                guesses.append(ActiveSet(extra, np.isin(extra, right.rows[right.upper]),
+                                         np.zeros(extra.shape[0], dtype=bool), m))
+        for guess in guesses:
+            got, held = shortcut(H, r, C, lo, up, 1e-2, guess)
+            plain, _ = shortcut(H, r, C, lo, up, 1e-2, guess, refine=0)
+            if got is None:
+                continue
+            answered += 1
+            np.testing.assert_allclose(got, x, rtol=0, atol=1e-9)
+            if plain is None:  # only the refinement answered
+                refined += 1
+                assert held is not None and held is not guess
+                assert right is not None
+                assert set(held.rows.tolist()) <= set(right.rows.tolist())
+    assert answered > 200 and refined > 150  # the refinement really ran and answered
 
 
 def test_active_set_minimiser_declines_nan_and_dependent_rows() -> None:
