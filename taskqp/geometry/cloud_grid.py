@@ -39,6 +39,7 @@ import numpy as np
 
 __all__ = [
     "BLOCK",
+    "BOUND_BLOCK",
     "DEDUP_MIN",
     "MAX_SIDE",
     "PAD",
@@ -48,6 +49,8 @@ __all__ = [
     "Marks",
     "Shell",
     "bit_pairs",
+    "block_bounds",
+    "block_columns",
     "nearest_on_segments",
     "nearest_pairs",
     "refine",
@@ -69,6 +72,9 @@ GEMM_BLOCK = 1 << 12
 #: More cells than this in the segments' boxes are tested box by box (fewer, larger
 #: array operations) instead of all at once.
 FLAT_CELLS = 1 << 12
+#: Points per bounding box of :func:`block_bounds` (consecutive points of a scan: a
+#: sensor's frame lists its points in scan order, so a block's points lie close together).
+BOUND_BLOCK = 1 << 10
 #: Spare cells on each side of a lattice, so that the next frame of a scanner usually fits.
 PAD = 2
 _SLACK = math.sqrt(3.0) / 2.0 * (1.0 + 1e-9)  # half a cell diagonal, in cells, plus rounding
@@ -122,6 +128,19 @@ class Lattice:
             np.floor(f, out=f)
             np.matmul(f, self.strides, out=kbuf[a:b])
         np.subtract(kbuf, off, out=out, casting="unsafe")  # exact integers, cast in place
+        return out
+
+    def col_keys(self, C: np.ndarray, buf: np.ndarray, kbuf: np.ndarray, out: np.ndarray
+                 ) -> np.ndarray:
+        """:meth:`keys` of points given column by column, ``C`` (3, N) (``buf`` (3, N)
+        and ``kbuf`` (N,) scratch): the same integers, from contiguous rows."""
+        off = self.f0 * float(self.side * self.side + self.side + 1)
+        f = np.multiply(C, self.inv, out=buf)
+        np.floor(f, out=f)
+        for a in range(0, C.shape[1], BLOCK):
+            b = min(a + BLOCK, C.shape[1])
+            np.matmul(self.strides, f[:, a:b], out=kbuf[a:b])
+        np.subtract(kbuf, off, out=out, casting="unsafe")
         return out
 
     def near_segments(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
@@ -298,6 +317,7 @@ class Marks:
         self.margin = 0.0
         self.everything = False  # the boxes were too large to mark: every point counts
         self.slab: tuple[int, float, float] | None = None  # see _slab
+        self.box: tuple[np.ndarray, np.ndarray] | None = None  # see _slab
         self.stamp = 0  # counts markings (callers cache what they derive from one)
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0
@@ -325,6 +345,7 @@ class Marks:
             self.everything = True
             self.keys = self.ukeys = np.zeros(0, dtype=np.intp)
             self.ubits = np.zeros(0, dtype=table.dtype)
+            self.slab = self.box = None
             return
         self.everything = False
         for k, keys in enumerate(per):  # a segment's cells are distinct
@@ -335,22 +356,25 @@ class Marks:
             np.unique(np.concatenate(per))
         self.keys = self.ukeys
         self.ubits = table[self.ukeys]
-        self.slab = self._slab()
+        self.slab, self.box = self._slab()
 
-    def _slab(self) -> tuple[int, float, float] | None:
-        """The axis along which the marked cells span the fewest cells and the range (m,
-        cloud frame) holding them, one cell wider on each side: a point outside it lies
-        in no marked cell. None without marked cells."""
+    def _slab(self) -> tuple[tuple[int, float, float] | None,
+                             tuple[np.ndarray, np.ndarray] | None]:
+        """The box (m, cloud frame; (3,) lower and upper corners) holding the marked cells,
+        one cell wider on each side — a point outside it lies in no marked cell (its key
+        rounds to a cell at most a rounding away) — and the slab of its narrowest axis
+        (axis, lower, upper). None for both without marked cells."""
         if self.ukeys.size == 0:
-            return None
+            return None, None
         lat = self.lattice
         n = lat.side
         idx = (self.ukeys // (n * n), (self.ukeys // n) % n, self.ukeys % n)
-        lo = [int(i.min()) for i in idx]
-        hi = [int(i.max()) for i in idx]
-        ax = int(np.argmin([h - low for low, h in zip(lo, hi, strict=True)]))
+        lo = np.array([int(i.min()) for i in idx], dtype=float)
+        hi = np.array([int(i.max()) for i in idx], dtype=float)
+        ax = int(np.argmin(hi - lo))
         c = lat.cell
-        return ax, (lat.f0 + lo[ax] - 1) * c, (lat.f0 + hi[ax] + 2) * c
+        blo, bhi = (lat.f0 + lo - 1.0) * c, (lat.f0 + hi + 2.0) * c
+        return (ax, float(blo[ax]), float(bhi[ax])), (blo, bhi)
 
     def active(self, bits: np.ndarray) -> np.ndarray:
         """Mask (K,) of the segments a set of point bits can name."""
@@ -358,6 +382,40 @@ class Marks:
             return np.zeros(self.K, dtype=bool)
         any_bits = int(np.bitwise_or.reduce(bits))
         return ((any_bits >> (np.arange(self.K) % self.width)) & 1).astype(bool)
+
+
+def block_bounds(C: np.ndarray, size: int = BOUND_BLOCK,
+                 out: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box of every run of ``size`` consecutive points of ``C`` (3, N), N ≥ 1
+    (the last run may be shorter): lower and upper corners (3, ⌈N/size⌉), m (written
+    into ``out`` when given). NaN coordinates propagate into their block's corners."""
+    n = C.shape[1]
+    full = n // size
+    nb = -(-n // size)
+    lo, hi = out if out is not None else (np.empty((3, nb)), np.empty((3, nb)))
+    if full:
+        V = C[:, :full * size].reshape(3, full, size)
+        np.minimum.reduce(V, axis=2, out=lo[:, :full])
+        np.maximum.reduce(V, axis=2, out=hi[:, :full])
+    if nb > full:
+        T = C[:, full * size:]
+        np.minimum.reduce(T, axis=1, out=lo[:, full])
+        np.maximum.reduce(T, axis=1, out=hi[:, full])
+    return lo, hi
+
+
+def block_columns(C: np.ndarray, blocks: np.ndarray, size: int) -> np.ndarray:
+    """The points (3, k) of the runs ``blocks`` (increasing) of ``size`` consecutive points
+    of ``C`` (3, N) (the runs of :func:`block_bounds`), in order: one slice per stretch
+    of consecutive blocks (a view when there is one)."""
+    if blocks.size == 0:
+        return C[:, :0]
+    brk = np.flatnonzero(np.diff(blocks) != 1)
+    first = blocks[np.r_[0, brk + 1]].tolist()
+    last = blocks[np.r_[brk, blocks.size - 1]].tolist()
+    parts = [C[:, a * size:(b + 1) * size] for a, b in zip(first, last, strict=True)]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
 
 def unique_rows(X: np.ndarray) -> np.ndarray:

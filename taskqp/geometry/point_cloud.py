@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from taskqp.errors import ObstacleError
 from taskqp.geometry.checks import checked, positive, translated
 from taskqp.geometry.cloud_grid import (
+    BOUND_BLOCK,
     DEDUP_MIN,
     REFINE_MIN,
     CellIndex,
@@ -29,6 +30,8 @@ from taskqp.geometry.cloud_grid import (
     Marks,
     Shell,
     bit_pairs,
+    block_bounds,
+    block_columns,
     nearest_on_segments,
     nearest_pairs,
     refine,
@@ -60,9 +63,12 @@ SHELL = 0.1
 #: A query the shell answers marks the cells anew once the segments moved more than this
 #: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells).
 AHEAD = 0.85
-#: A scan first keeps the points in the marked cells' slab along one axis when that keeps
-#: at most this fraction of them; otherwise it tries again after CULL_RETRY scans.
+#: A scan first keeps the points of the blocks (runs of BOUND_BLOCK consecutive points)
+#: whose bounding box meets the marked cells' box, or else the points in their slab along
+#: one axis, when that keeps at most this fraction of them; otherwise it tries again after
+#: CULL_RETRY scans. Clouds of fewer than BLOCKS_MIN blocks get no block boxes.
 CULL_KEEP = 0.5
+BLOCKS_MIN = 8
 CULL_RETRY = 16
 #: Most (point, segment) pairs evaluated one by one; more go through matrix products, and
 #: so do pairs covering more than DENSE_PAIRS of the candidates per segment (a pair costs
@@ -200,7 +206,11 @@ class PointCloud(Obstacle):
         self.leafsize = _leafsize(leafsize)
         self.drop_origin = bool(drop_origin)
         self.dropped = 0
-        self._points = np.zeros((0, 3))
+        # the points column by column (3, N), C-contiguous (contiguous coordinates: ~4x
+        # faster to test than the strided columns of an (N, 3) array), and as (N, 3)
+        self._cols = np.zeros((3, 0))
+        self._points = self._cols.T
+        self._blocks: tuple[np.ndarray, np.ndarray] | None = None  # see block_bounds
         self._spare: np.ndarray | None = None
         self._lo = self._hi = 0.0
         self.crop_margin = checked("PointCloud", as_float, "crop_margin", crop_margin, minimum=0.0)
@@ -221,7 +231,7 @@ class PointCloud(Obstacle):
         self.shell_hits = 0
         self.widened = 0
         self._scans = 0
-        self._buf = np.zeros((0, 3))
+        self._buf = np.zeros((3, 0))
         self._kbuf = np.zeros(0)
         self._ibuf = np.zeros(0, dtype=np.intp)
         self._cull_wait = 0  # scans left before the slab cull is tried again
@@ -242,33 +252,35 @@ class PointCloud(Obstacle):
         self._replaced = False
 
     # ------------------------------------------------------------ points
-    def _copy_in(self, points: Any, arg: str) -> np.ndarray:
-        """``points`` as a private C-contiguous float64 (N, 3) copy: written into the
-        array of the points replaced before the last ones when nothing outside holds
-        it (a scanner's frames then reuse two buffers instead of mapping fresh memory
-        each cycle), else a new array."""
+    def _copy_in(self, points: Any, arg: str
+                 ) -> tuple[np.ndarray, float, float, tuple[np.ndarray, np.ndarray] | None]:
+        """``points`` as a private C-contiguous float64 copy, column by column (3, N),
+        with :meth:`_bounds`: written into the array of the points replaced before the
+        last ones when nothing outside holds it (a scanner's frames then reuse two
+        buffers instead of mapping fresh memory each cycle), else a new array."""
         spare = self._spare
         if isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
                 points.ndim == 2 and points.shape[1] == 3 and spare is not None and \
-                spare.shape == points.shape and _REFCOUNT_EXACT and \
+                spare.shape == points.shape[::-1] and points.shape[0] and _REFCOUNT_EXACT and \
                 sys.getrefcount(spare) <= _SPARE_REFS:
             self._spare = None
-            np.copyto(spare, points, casting="unsafe")
-            return spare
-        return translated(self.name, as_points, arg, points)
+            np.copyto(spare, points.T, casting="unsafe")
+            return spare, *self._bounds(spare)
+        if isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
+                points.ndim == 2 and points.shape[1] == 3:
+            C = np.array(points.T, dtype=np.float64, order="C", copy=True)
+        else:
+            C = np.ascontiguousarray(translated(self.name, as_points, arg, points).T)
+        return (C, *self._bounds(C)) if C.shape[1] else (C, 0.0, 0.0, None)
 
     def _store(self, points: Any, arg: str) -> None:
-        # a private copy: the index refers to this array without copying it
-        P = self._copy_in(points, arg)
+        # a private copy: the index refers to this array without copying it; NaN
+        # propagates through min and max, so one test covers NaN, inf and range
+        C, lo, hi, blocks = self._copy_in(points, arg)
         bad = 0
-        lo = hi = 0.0
-        if P.shape[0]:
-            # whole-array reductions (per-axis ones of an (N, 3) array are several times
-            # slower); NaN propagates, so one test covers NaN, inf and range
-            lo, hi = float(P.min()), float(P.max())
-            if not (lo >= -MAX_EXTENT and hi <= MAX_EXTENT):
-                valid = (np.abs(P) <= MAX_EXTENT).all(axis=1)  # False for NaN
-                bad = int(P.shape[0] - np.count_nonzero(valid))
+        if C.shape[1] and not (lo >= -MAX_EXTENT and hi <= MAX_EXTENT):
+            valid = (np.abs(C) <= MAX_EXTENT).all(axis=0)  # False for NaN
+            bad = int(C.shape[1] - np.count_nonzero(valid))
         if bad:
             if self.on_invalid == "raise":
                 raise ObstacleError(
@@ -276,12 +288,11 @@ class PointCloud(Obstacle):
                     f"(beyond ±{MAX_EXTENT:g} m) coordinates (pass on_invalid='drop' to drop "
                     "them)")
             log.warning("%s: dropped %d point(s) with NaN/inf/out-of-range coordinates of %d",
-                        self.name, bad, P.shape[0])
-            P = np.ascontiguousarray(P[valid])
-            if P.shape[0]:
-                lo, hi = float(P.min()), float(P.max())
+                        self.name, bad, C.shape[1])
+            C = np.ascontiguousarray(C[:, valid])
+            lo, hi, blocks = self._bounds(C) if C.shape[1] else (0.0, 0.0, None)
         self.dropped = bad
-        if P.shape[0] == 0:
+        if C.shape[1] == 0:
             if self.on_invalid == "raise":
                 raise ObstacleError(f"{self.name}: {arg} is empty (0 points); pass "
                                     "on_invalid='drop' to accept empty clouds")
@@ -291,11 +302,13 @@ class PointCloud(Obstacle):
             self._was_empty = True
         else:
             self._was_empty = False
-        if self._points is not P and self._points.shape[0]:
-            self._spare = self._points  # reused by a later set_points if nobody holds it
-        self._points = P
+        if self._cols is not C and self._cols.shape[1]:
+            self._spare = self._cols  # reused by a later set_points if nobody holds it
+        self._cols = C
+        self._points = C.T  # the only view of the columns the cloud keeps
+        self._blocks = blocks
         self._lo, self._hi = lo, hi
-        if P.shape[0]:  # the sphere around the cube [lo, hi]³ encloses every point
+        if C.shape[1]:  # the sphere around the cube [lo, hi]³ encloses every point
             c = np.full(3, 0.5 * (lo + hi))
             r = 0.5 * math.sqrt(3.0) * (hi - lo)
         else:
@@ -313,6 +326,16 @@ class PointCloud(Obstacle):
         self.geometry_version += 1
         self.version += 1
         self.points_version += 1  # counts set_points calls (ObstacleAvoidance's max_age)
+
+    @staticmethod
+    def _bounds(C: np.ndarray) -> tuple[float, float, tuple[np.ndarray, np.ndarray] | None]:
+        """Least and greatest coordinate of the points ``C`` (3, N ≥ 1) (NaN if any is
+        NaN), and the boxes of their blocks (None for fewer than BLOCKS_MIN blocks: the
+        blocks' boxes give the bounds at about the cost of whole-array reductions)."""
+        if C.shape[1] < BLOCKS_MIN * BOUND_BLOCK:
+            return float(C.min()), float(C.max()), None
+        blo, bhi = block_bounds(C, BOUND_BLOCK)
+        return float(blo.min()), float(bhi.max()), (blo, bhi)
 
     def set_points(self, points: Any) -> None:
         """Replace the points (N, 3), m, in the cloud's frame.
@@ -580,31 +603,26 @@ class PointCloud(Obstacle):
     def _scan(self, lat: Lattice, m: Marks) -> tuple[np.ndarray, np.ndarray]:
         """The points in the marked cells and their bits: one pass over all points."""
         t0 = time.perf_counter()
-        P = self._points
-        n = P.shape[0]
-        if self._buf.shape != P.shape:
-            self._buf = np.empty_like(P)
+        C = self._cols
+        n = C.shape[1]
+        if self._buf.shape != C.shape:
+            self._buf = np.empty_like(C)
             self._kbuf = np.empty(n)
             self._ibuf = np.empty(n, dtype=np.intp)
-        if m.slab is not None and self._cull_wait == 0:
-            # one coordinate against the marked cells' range first (a tunnel's walls and
-            # roof), then cell keys for the points left; kept while it leaves few
-            ax, lo, hi = m.slab
-            col = P[:, ax]
-            inside = col >= lo
-            inside &= col <= hi
-            rows = np.flatnonzero(inside)
-            if rows.size <= CULL_KEEP * n:
-                P = P.take(rows, axis=0)
-            else:
+        S = None
+        if self._cull_wait == 0:
+            S = self._cull(m)
+            if S is None:
                 self._cull_wait = CULL_RETRY
-        elif self._cull_wait:
+        else:
             self._cull_wait -= 1
-        k = P.shape[0]
-        keys = lat.keys(P, self._buf[:k], self._kbuf[:k], self._ibuf[:k])
+        if S is None:
+            S = C
+        k = S.shape[1]
+        keys = lat.col_keys(S, self._buf[:, :k], self._kbuf[:k], self._ibuf[:k])
         bits_all = m.table.take(keys)
         hit = np.flatnonzero(bits_all != 0)  # ~4x faster than on the integers
-        X = P.take(hit, axis=0)
+        X = S.take(hit, axis=1).T  # (h, 3), column-major
         bits = bits_all.take(hit)
         keep = self._filter(X)
         if keep is not None:
@@ -613,6 +631,32 @@ class PointCloud(Obstacle):
         self._last_scanned = True
         self.last_crop_ms = (time.perf_counter() - t0) * 1e3
         return X, bits
+
+    def _cull(self, m: Marks) -> np.ndarray | None:
+        """A subset of the points (3, k) holding every point in a marked cell — those of
+        the blocks whose box meets the marked cells' box (a far block's points cannot
+        lie in a marked cell: each of them has a coordinate outside the box), or else
+        those in the marked cells' slab along one axis (a tunnel's walls) — or None when
+        neither keeps at most CULL_KEEP of the points."""
+        box, C = m.box, self._cols
+        n = C.shape[1]
+        if box is None:  # no cell marked: no point can be near
+            return C[:, :0]
+        if self._blocks is not None:
+            blo, bhi = self._blocks
+            lo, hi = box
+            meets = blo <= hi[:, None]
+            meets &= bhi >= lo[:, None]
+            near = np.flatnonzero(meets.all(axis=0))
+            if near.size <= CULL_KEEP * blo.shape[1]:
+                return block_columns(C, near, BOUND_BLOCK)
+        assert m.slab is not None
+        ax, a, b = m.slab
+        col = C[ax]
+        inside = col >= a
+        inside &= col <= b
+        rows = np.flatnonzero(inside)
+        return C.take(rows, axis=1) if rows.size <= CULL_KEEP * n else None
 
     def _filter(self, X: np.ndarray) -> np.ndarray | None:
         """Rows of ``X`` to keep — without zero-range points (``drop_origin``) and, when
@@ -665,7 +709,7 @@ class PointCloud(Obstacle):
             return self._without_origin(P), None
         lo = np.atleast_2d(region[0]) - self.crop_margin
         hi = np.atleast_2d(region[1]) + self.crop_margin
-        cols = np.ascontiguousarray(P.T)
+        cols = self._cols
         idx = np.flatnonzero(_inside(cols, lo.min(axis=0), hi.max(axis=0)))  # union box
         if lo.shape[0] > 1 and idx.size:
             sub = cols.take(idx, axis=1)  # contiguous (3, n)

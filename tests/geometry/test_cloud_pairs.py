@@ -217,13 +217,13 @@ def test_scans_cull_by_the_marked_slab_exactly(boom, rng, monkeypatch) -> None:
     cloud = PointCloud(P)
     qry = DistanceQuery(geom, [cloud], rho0, per="shape")
     keyed: list[int] = []
-    real = Lattice.keys
+    real = Lattice.col_keys
 
-    def spy(self, X, *args):  # type: ignore[no-untyped-def]
-        keyed.append(X.shape[0])
-        return real(self, X, *args)
+    def spy(self, C, *args):  # type: ignore[no-untyped-def]
+        keyed.append(C.shape[1])
+        return real(self, C, *args)
 
-    monkeypatch.setattr(Lattice, "keys", spy)
+    monkeypatch.setattr(Lattice, "col_keys", spy)
     for k in range(12):
         q = np.clip(q + rng.normal(0, 0.01, q.shape), boom.lower, boom.upper)
         boom.update(q)
