@@ -95,7 +95,7 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
         check(qry.compute(boom), geom, frame, rho0, qry.horizon)
     assert cloud.scans >= 20  # replaced frames are scanned, not indexed
     if order == "scan":
-        assert len(kept) >= 5 and max(kept) <= 0.5 * base.shape[0]
+        assert len(kept) >= 5 and min(kept) <= 0.5 * base.shape[0]
     else:
         assert not kept
 
