@@ -50,7 +50,7 @@ __all__ = [
     "Shell",
     "bit_pairs",
     "block_bounds",
-    "block_columns",
+    "block_runs",
     "nearest_on_segments",
     "nearest_pairs",
     "refine",
@@ -405,17 +405,18 @@ def block_bounds(C: np.ndarray, size: int = BOUND_BLOCK,
     return lo, hi
 
 
-def block_columns(C: np.ndarray, blocks: np.ndarray, size: int) -> np.ndarray:
-    """The points (3, k) of the runs ``blocks`` (increasing) of ``size`` consecutive points
-    of ``C`` (3, N) (the runs of :func:`block_bounds`), in order: one slice per stretch
-    of consecutive blocks (a view when there is one)."""
+def block_runs(C: np.ndarray, blocks: np.ndarray, size: int, most: int = 1 << 30
+               ) -> list[np.ndarray]:
+    """The points of the runs ``blocks`` (increasing) of ``size`` consecutive points of
+    ``C`` (3, N) (the runs of :func:`block_bounds`), in order: one view (3, k) per stretch
+    of consecutive blocks, or one array joining them when there are more than ``most``."""
     if blocks.size == 0:
-        return C[:, :0]
+        return [C[:, :0]]
     brk = np.flatnonzero(np.diff(blocks) != 1)
     first = blocks[np.r_[0, brk + 1]].tolist()
     last = blocks[np.r_[brk, blocks.size - 1]].tolist()
     parts = [C[:, a * size:(b + 1) * size] for a, b in zip(first, last, strict=True)]
-    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+    return parts if len(parts) <= most else [np.concatenate(parts, axis=1)]
 
 
 def unique_rows(X: np.ndarray) -> np.ndarray:
@@ -476,56 +477,66 @@ class CellIndex:
         return self.points.take(idx, axis=0), np.repeat(ubits[nz], cnt)
 
 
-def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray
+def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray, squared: bool = True
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For each segment A–B ((K, 3) each) the nearest of the points ``X`` (n ≥ 1, 3):
     its index (K,), its exact distance to the segment (K,), m, the closest point
     on the segment (K, 3), and every squared distance (K, n), m² (rounded: use it to
-    select, not to report).
+    select, not to report; an empty (K, 0) array unless ``squared``).
 
-    All K×n squared distances come from one matrix product per block of
-    :data:`GEMM_BLOCK` points, in a frame centred on the segments: with u = (x − a)·d /
-    L² (the unclamped projection) and t = clip(u, 0, 1), |x − foot|² = |x − a|² −
-    L² t (2u − t); the product gives u and |x − a|² − |x|² at once (x extended by a
-    1). The winner's distance is then recomputed directly.
+    All K×n squared distances, divided by L² (1 for a zero-length segment, a sphere),
+    come from one matrix product per block of :data:`GEMM_BLOCK` points, in a frame
+    centred on the segments: with u = (x − a)·d / L² (the unclamped projection) and
+    t = clip(u, 0, 1), |x − foot|²/L² = |x − a|²/L² − t (2u − t); the product gives u and
+    |x − a|²/L² at once (x extended by a 1 and |x|²). Dividing row k by L_k² keeps each
+    row's order, so its least entry names the nearest point; the winner's distance is then
+    recomputed directly.
     """
-    o = 0.5 * (A.mean(axis=0) + B.mean(axis=0))
+    K = A.shape[0]
+    o = (A.sum(axis=0) + B.sum(axis=0)) * (0.5 / K)
     Ao = A - o
     D = B - A
     L2 = np.einsum("ij,ij->i", D, D)
-    inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
-    K = A.shape[0]
-    M = np.empty((2 * K, 4))
+    seg = L2 > 0
+    inv_l2 = np.where(seg, 1.0 / np.where(seg, L2, 1.0), 0.0)
+    scale = np.where(seg, inv_l2, 1.0)  # of row k's squared distances
+    M = np.empty((2 * K, 5))
     M[:K, :3] = D * inv_l2[:, None]
     M[:K, 3] = -np.einsum("ij,ij->i", Ao, D) * inv_l2
-    M[K:, :3] = -2.0 * Ao
-    M[K:, 3] = np.einsum("ij,ij->i", Ao, Ao)
-    L2c = L2[:, None]
+    M[:K, 4] = 0.0
+    M[K:, :3] = Ao * (-2.0 * scale)[:, None]
+    M[K:, 3] = np.einsum("ij,ij->i", Ao, Ao) * scale
+    M[K:, 4] = scale
     n = X.shape[0]
-    d2 = np.empty((K, n))
-    Xt = np.empty((4, min(n, GEMM_BLOCK)))
+    e = np.empty((K, n))
+    Xt = np.empty((5, min(n, GEMM_BLOCK)))
     Xt[3] = 1.0
     for a in range(0, n, GEMM_BLOCK):
         b = min(a + GEMM_BLOCK, n)
         x = Xt[:, :b - a]
         np.subtract(X[a:b].T, o[:, None], out=x[:3])
-        G = M @ x  # (2K, m): u, then |x - a|^2 - |x|^2
+        np.einsum("ij,ij->j", x[:3], x[:3], out=x[4])
+        G = M @ x  # (2K, m): u, then |x - a|^2 / L^2
         u = G[:K]
-        t = np.clip(u, 0.0, 1.0)
+        t = np.maximum(u, 0.0)
+        np.minimum(t, 1.0, out=t)
         u *= 2.0
         u -= t
-        u *= t
-        u *= L2c  # L^2 t (2u - t)
-        blk = G[K:]
-        blk += np.einsum("ij,ij->j", x[:3], x[:3])
-        np.subtract(blk, u, out=d2[:, a:b])
-    j = np.argmin(d2, axis=1)
+        u *= t  # t (2u - t); 0 for a sphere (u = t = 0)
+        np.subtract(G[K:], u, out=e[:, a:b])
+    j = np.argmin(e, axis=1)
     Xj = X[j]
-    tj = np.einsum("ij,ij->i", Xj - A, D) * inv_l2
+    W = Xj - A
+    tj = np.einsum("ij,ij->i", W, D) * inv_l2
     np.clip(tj, 0.0, 1.0, out=tj)
-    foot = A + tj[:, None] * D
+    foot = D * tj[:, None]
+    foot += A
     W = Xj - foot
+    d2 = e * np.where(seg, L2, 1.0)[:, None] if squared else e[:, :0]
     return j, np.sqrt(np.einsum("ij,ij->i", W, W)), foot, d2
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
 
 def bit_pairs(bits: np.ndarray | None, n: int, K: int, max_pairs: int,
@@ -534,7 +545,10 @@ def bit_pairs(bits: np.ndarray | None, n: int, K: int, max_pairs: int,
     for point i when bit ``k mod W`` of ``bits[i]`` is set (W the bits' width; None:
     every pair) — grouped by segment, points in increasing order; None when there are
     more than ``max_pairs``, or more than ``dense`` times n per segment with a pair
-    (then matrix products over every point and those segments cost less)."""
+    (then matrix products over every point and those segments cost less), or when K·n
+    exceeds 8·``max_pairs`` (the (K, n) mask listing them would be large). With K no more
+    than the bits' width the pairs are counted first from the set bits (a popcount),
+    without the mask."""
     if bits is None:
         if K * n > max_pairs or dense < 1.0:
             return None
@@ -542,6 +556,12 @@ def bit_pairs(bits: np.ndarray | None, n: int, K: int, max_pairs: int,
     if K * n > 8 * max_pairs:  # the (K, n) mask below would be large
         return None
     width = 8 * bits.dtype.itemsize
+    if width >= K and n:  # count the pairs first (set bits), without the (K, n) mask
+        low = bits if width == K else bits & bits.dtype.type((1 << K) - 1)
+        total = int(_POPCOUNT.take(low.view(np.uint8)).sum())
+        named = int(np.bitwise_or.reduce(low)).bit_count()
+        if total > max_pairs or total > dense * n * named:
+            return None
     one = np.ones(1, dtype=bits.dtype)
     M = (bits[None, :] & (one << (np.arange(K) % width).astype(bits.dtype))[:, None]) != 0
     per = np.count_nonzero(M, axis=1)
@@ -609,7 +629,7 @@ def refine(X: np.ndarray, A: np.ndarray, B: np.ndarray, cap: np.ndarray, add: fl
     than it saves).
     """
     stride = max(1, X.shape[0] // 4096)
-    _, U, _, _ = nearest_on_segments(X[::stride], A, B)
+    _, U, _, _ = nearest_on_segments(X[::stride], A, B, squared=False)
     lim = np.minimum(cap, U + add) * (1.0 + 1e-12) + 1e-12
     if np.any(lim > 0.7 * cap):  # some segment needs most of its reach: little to gain
         return X

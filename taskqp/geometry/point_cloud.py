@@ -31,7 +31,7 @@ from taskqp.geometry.cloud_grid import (
     Shell,
     bit_pairs,
     block_bounds,
-    block_columns,
+    block_runs,
     nearest_on_segments,
     nearest_pairs,
     refine,
@@ -69,6 +69,8 @@ AHEAD = 0.85
 #: CULL_RETRY scans. Clouds of fewer than BLOCKS_MIN blocks get no block boxes.
 CULL_KEEP = 0.5
 BLOCKS_MIN = 8
+#: Most stretches of consecutive blocks a scan keys one by one (more are joined first).
+MAX_RUNS = 8
 CULL_RETRY = 16
 #: Most (point, segment) pairs evaluated one by one; more go through matrix products, and
 #: so do pairs covering more than DENSE_PAIRS of the candidates per segment (a pair costs
@@ -455,7 +457,8 @@ class PointCloud(Obstacle):
                             X = refine(X, A[segs], B[segs], cap, 2.0 * m if indexed else 0.0,
                                        self._lattice.cell, MAX_MARKED)
                         if X.shape[0]:
-                            j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs])
+                            j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs],
+                                                                 squared=indexed)
                         else:
                             segs = segs[:0]
                             d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
@@ -609,20 +612,31 @@ class PointCloud(Obstacle):
             self._buf = np.empty_like(C)
             self._kbuf = np.empty(n)
             self._ibuf = np.empty(n, dtype=np.intp)
-        S = None
+        parts = None
         if self._cull_wait == 0:
-            S = self._cull(m)
-            if S is None:
+            parts = self._cull(m)
+            if parts is None:
                 self._cull_wait = CULL_RETRY
         else:
             self._cull_wait -= 1
-        if S is None:
-            S = C
-        k = S.shape[1]
-        keys = lat.col_keys(S, self._buf[:, :k], self._kbuf[:k], self._ibuf[:k])
-        bits_all = m.table.take(keys)
+        if parts is None:
+            parts = [C]
+        k = 0
+        for S in parts:  # keys part by part into one buffer (no copy of the parts)
+            e = k + S.shape[1]
+            lat.col_keys(S, self._buf[:, k:e], self._kbuf[k:e], self._ibuf[k:e])
+            k = e
+        bits_all = m.table.take(self._ibuf[:k])
         hit = np.flatnonzero(bits_all != 0)  # ~4x faster than on the integers
-        X = S.take(hit, axis=1).T  # (h, 3), column-major
+        if len(parts) == 1:
+            X = parts[0].take(hit, axis=1).T  # (h, 3), column-major
+        else:
+            ends = np.cumsum([S.shape[1] for S in parts])
+            cut = np.searchsorted(hit, ends[:-1]).tolist()
+            starts = [0, *ends[:-1].tolist()]
+            X = np.concatenate([S.take(h - a, axis=1) for S, h, a in
+                                zip(parts, np.split(hit, cut), starts, strict=True)],
+                               axis=1).T
         bits = bits_all.take(hit)
         keep = self._filter(X)
         if keep is not None:
@@ -632,16 +646,16 @@ class PointCloud(Obstacle):
         self.last_crop_ms = (time.perf_counter() - t0) * 1e3
         return X, bits
 
-    def _cull(self, m: Marks) -> np.ndarray | None:
-        """A subset of the points (3, k) holding every point in a marked cell — those of
-        the blocks whose box meets the marked cells' box (a far block's points cannot
-        lie in a marked cell: each of them has a coordinate outside the box), or else
-        those in the marked cells' slab along one axis (a tunnel's walls) — or None when
-        neither keeps at most CULL_KEEP of the points."""
+    def _cull(self, m: Marks) -> list[np.ndarray] | None:
+        """Parts ((3, k) each) of the points holding every point in a marked cell — the
+        stretches of blocks whose box meets the marked cells' box (a far block's points
+        cannot lie in a marked cell: each of them has a coordinate outside the box), or
+        else the points in the marked cells' slab along one axis (a tunnel's walls) — or
+        None when neither keeps at most CULL_KEEP of the points."""
         box, C = m.box, self._cols
         n = C.shape[1]
         if box is None:  # no cell marked: no point can be near
-            return C[:, :0]
+            return [C[:, :0]]
         if self._blocks is not None:
             blo, bhi = self._blocks
             lo, hi = box
@@ -649,14 +663,14 @@ class PointCloud(Obstacle):
             meets &= bhi >= lo[:, None]
             near = np.flatnonzero(meets.all(axis=0))
             if near.size <= CULL_KEEP * blo.shape[1]:
-                return block_columns(C, near, BOUND_BLOCK)
+                return block_runs(C, near, BOUND_BLOCK, MAX_RUNS)
         assert m.slab is not None
         ax, a, b = m.slab
         col = C[ax]
         inside = col >= a
         inside &= col <= b
         rows = np.flatnonzero(inside)
-        return C.take(rows, axis=1) if rows.size <= CULL_KEEP * n else None
+        return [C.take(rows, axis=1)] if rows.size <= CULL_KEEP * n else None
 
     def _filter(self, X: np.ndarray) -> np.ndarray | None:
         """Rows of ``X`` to keep — without zero-range points (``drop_origin``) and, when

@@ -13,7 +13,7 @@ from test_cloud_grid import check
 
 import taskqp.geometry.point_cloud as point_cloud
 from taskqp.errors import ObstacleError
-from taskqp.geometry.cloud_grid import BOUND_BLOCK, block_bounds, block_columns
+from taskqp.geometry.cloud_grid import BOUND_BLOCK, block_bounds, block_runs
 from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.point_cloud import PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
@@ -49,7 +49,13 @@ def test_block_bounds_and_columns_match_brute_force(rng, n: int) -> None:
         pick = np.flatnonzero(rng.uniform(size=nb) < 0.5)
         want = np.concatenate([C[:, b * size:(b + 1) * size] for b in pick.tolist()] +
                               [C[:, :0]], axis=1)
-        np.testing.assert_array_equal(block_columns(C, pick, size), want)
+        runs = block_runs(C, pick, size)
+        np.testing.assert_array_equal(np.concatenate(runs, axis=1), want)
+        assert len(runs) == 1 + int(np.count_nonzero(np.diff(pick) != 1)) if pick.size else 1
+        assert all(r.base is not None for r in runs)  # views, not copies
+        joined = block_runs(C, pick, size, most=1)
+        assert len(joined) == 1
+        np.testing.assert_array_equal(joined[0], want)
     C[1, n // 2] = np.nan
     lo, hi = block_bounds(C, 7)
     assert np.isnan(lo[1, n // 2 // 7]) and np.isnan(hi[1, n // 2 // 7])
@@ -77,14 +83,14 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
     cloud = PointCloud(base)
     qry = DistanceQuery(geom, [cloud], rho0, per="shape")
     kept: list[int] = []
-    real = block_columns
+    real = block_runs
 
-    def spy(C, blocks, size):  # type: ignore[no-untyped-def]
-        out = real(C, blocks, size)
-        kept.append(out.shape[1])
+    def spy(C, blocks, size, most):  # type: ignore[no-untyped-def]
+        out = real(C, blocks, size, most)
+        kept.append(sum(r.shape[1] for r in out))
         return out
 
-    monkeypatch.setattr(point_cloud, "block_columns", spy)
+    monkeypatch.setattr(point_cloud, "block_runs", spy)
     for k in range(24):
         boom.update(moving_boom(boom, rng, k))
         geom.update(boom)
