@@ -51,6 +51,7 @@ __all__ = [
     "bit_pairs",
     "block_bounds",
     "block_runs",
+    "max_move2",
     "nearest_on_segments",
     "nearest_pairs",
     "refine",
@@ -289,6 +290,15 @@ class Lattice:
         return [keys[e[k]:e[k + 1]] for k in range(K)]
 
 
+def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
+              ends: np.ndarray | None = None) -> float:
+    """The largest squared displacement (m²) of the ends of segments A–B ((K, 3) each)
+    from ``ends0`` (2K, 3: the A then the B of earlier segments); ``ends``: A and B
+    stacked, if at hand."""
+    d = (np.concatenate((A, B)) if ends is None else ends) - ends0
+    return float(np.einsum("ij,ij->i", d, d).max(initial=0.0))
+
+
 class Marks:
     """The cells near a set of segments, as a table of bits over a lattice: bit
     ``k mod W`` of a cell (W the table's bits per cell) is set when the cell is
@@ -313,6 +323,7 @@ class Marks:
         self.ubits = np.zeros(0, dtype=self.table.dtype)
         self.A = np.zeros((0, 3))
         self.B = np.zeros((0, 3))
+        self.ends = np.zeros((0, 3))  # A and B stacked (2K, 3)
         self.reach = np.zeros(0)
         self.margin = 0.0
         self.everything = False  # the boxes were too large to mark: every point counts
@@ -320,17 +331,13 @@ class Marks:
         self.box: tuple[np.ndarray, np.ndarray] | None = None  # see _slab
         self.stamp = 0  # counts markings (callers cache what they derive from one)
 
-    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0
-              ) -> bool:
+    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
+              ends: np.ndarray | None = None) -> bool:
         """True when the marks still hold for segments A–B and ``reach`` (``extra``: and
-        cover ``extra`` m beyond it)."""
+        cover ``extra`` m beyond it); ``ends``: A and B stacked, if at hand."""
         if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
             return False
-        dA = A - self.A
-        dB = B - self.B
-        move = math.sqrt(max(float(np.einsum("ij,ij->i", dA, dA).max(initial=0.0)),
-                             float(np.einsum("ij,ij->i", dB, dB).max(initial=0.0))))
-        return move + extra <= self.margin
+        return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
     def mark(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
              max_cells: int) -> None:
@@ -339,6 +346,7 @@ class Marks:
         if self.keys.size:
             table[self.keys] = 0
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.ends = np.concatenate((A, B))
         self.stamp += 1
         per = self.lattice.cells_near(A, B, reach + margin, max_cells)
         if per is None:
@@ -655,7 +663,8 @@ class Shell:
     ``reach_k + margin``. So the nearest point among the shell is exact.
     """
 
-    __slots__ = ("A", "B", "X", "counts", "margin", "owner", "owners", "reach", "starts")
+    __slots__ = ("A", "B", "X", "counts", "ends", "margin", "owner", "owners", "reach",
+                 "starts")
 
     def __init__(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
                  X: np.ndarray, seg: np.ndarray, d2: np.ndarray, dist: np.ndarray,
@@ -665,6 +674,7 @@ class Shell:
         (row i: segment ``seg[i]``), or with ``pairs`` = (segments, points), grouped by
         segment, one per pair."""
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.ends = np.concatenate((A, B))
         lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
         lim2 = lim * lim * (1.0 + 1e-9) + 1e-18
         if pairs is None:
@@ -680,14 +690,13 @@ class Shell:
         self.owners, self.starts, self.counts = np.unique(self.owner, return_index=True,
                                                           return_counts=True)
 
-    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray) -> bool:
+    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
+              ends: np.ndarray | None = None) -> bool:
+        """True while segments A–B (``ends``: A and B stacked, if at hand) lie within the
+        margin of where the shell was taken, with the same ``reach``."""
         if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
             return False
-        dA = A - self.A
-        dB = B - self.B
-        move = max(float(np.einsum("ij,ij->i", dA, dA).max(initial=0.0)),
-                   float(np.einsum("ij,ij->i", dB, dB).max(initial=0.0)))
-        return move <= self.margin * self.margin
+        return max_move2(A, B, self.ends, ends) <= self.margin * self.margin
 
     def nearest(self, A: np.ndarray, B: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -696,16 +705,21 @@ class Shell:
             e = np.zeros((0, 3))
             return self.owners, e, np.zeros(0), e
         own = self.owner
-        Ao = A[own]
-        D = (B - A)[own]
-        W = self.X - Ao
+        D = B - A
         L2 = np.einsum("ij,ij->i", D, D)
-        t = np.einsum("ij,ij->i", W, D) / np.where(L2 > 0, L2, 1.0)
-        np.clip(t, 0.0, 1.0, out=t)
-        W -= t[:, None] * D
+        inv = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
+        Do = D.take(own, axis=0)
+        F = A.take(own, axis=0)  # the feet, once t is known
+        W = self.X - F
+        t = np.einsum("ij,ij->i", W, Do)
+        t *= inv.take(own)
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)
+        Do *= t[:, None]
+        F += Do
+        W = self.X - F
         d2 = np.einsum("ij,ij->i", W, W)
         mins = np.minimum.reduceat(d2, self.starts)
         hit = np.flatnonzero(d2 == np.repeat(mins, self.counts))
         first = hit[np.searchsorted(hit, self.starts)]  # the first minimum of each segment
-        foot = Ao[first] + t[first, None] * D[first]
-        return self.owners, self.X[first], np.sqrt(mins), foot
+        return self.owners, self.X[first], np.sqrt(mins), F[first]

@@ -420,10 +420,11 @@ class PointCloud(Obstacle):
         KD-tree instead (:func:`~taskqp.geometry.cloud_kdtree.kd_nearest`).
         """
         sh = self._shell
-        if sh is not None and sh.valid(A, B, reach):
+        ends = np.concatenate((A, B))
+        if sh is not None and sh.valid(A, B, reach, ends):
             segs, X, d, foot = sh.nearest(A, B)
             self.shell_hits += 1
-            self._mark_ahead(A, B, reach)
+            self._mark_ahead(A, B, reach, ends)
         else:
             indexed = self._points.shape[0] != 0 and (
                 self._index is not None or self._scans >= SCANS_BEFORE_INDEX
@@ -478,10 +479,14 @@ class PointCloud(Obstacle):
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
             self._prev_axis[segs] = d
-        ok = np.flatnonzero(d <= reach[segs])
+        within = d <= reach.take(segs)
+        if within.all():
+            return segs, X, d, foot
+        ok = np.flatnonzero(within)
         return segs[ok], X[ok], d[ok], foot[ok]
 
-    def _mark_ahead(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray) -> None:
+    def _mark_ahead(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, ends: np.ndarray
+                    ) -> None:
         """In a query the shell answered: mark the cells anew (and gather their points)
         when the segments have used more than AHEAD of the room the marks leave for taking
         the next shell, so that the query which takes it does not also mark (the two costs
@@ -492,7 +497,7 @@ class PointCloud(Obstacle):
                 A.shape[0] != m.K or self._index is None:
             return
         room = (MARGIN - SHELL) * lat.cell
-        if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room):
+        if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room, ends):
             return
         m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
         if not m.everything:
