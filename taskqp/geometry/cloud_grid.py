@@ -176,7 +176,12 @@ class Lattice:
         inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
         lim = reach + _SLACK * self.cell
         if total > FLAT_CELLS:
-            return self._cells_by_column(A, D, L2, lim, ilo, ihi)
+            # columns along the axis that needs the fewest of them (the boom's links lie
+            # along the tunnel: few columns along x, many vertical ones)
+            cols = [int((ext[:, 1] * ext[:, 2]).sum()), int((ext[:, 0] * ext[:, 2]).sum()),
+                    int((ext[:, 0] * ext[:, 1]).sum())]
+            ax = int(np.argmin(cols)) if cols[2] > min(cols) else 2
+            return self._cells_by_column(A, D, L2, lim, ilo, ihi, ax)
         # few cells: every segment's box at once, one cell per row
         rep = np.repeat(np.arange(A.shape[0]), cnt)
         local = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
@@ -197,7 +202,8 @@ class Lattice:
         return np.split(keys, cuts)
 
     def _cells_by_column(self, A: np.ndarray, D: np.ndarray, L2: np.ndarray, lim: np.ndarray,
-                         ilo: np.ndarray, ihi: np.ndarray) -> list[np.ndarray]:
+                         ilo: np.ndarray, ihi: np.ndarray, axis: int = 2
+                         ) -> list[np.ndarray]:
         """Many cells: for every vertical column of cells in each segment's box, the run of
         cells whose centres lie within ``lim`` of the segment, from the z-interval where the
         column's axis line meets the capsule of radius ``lim`` (all segments' columns in
@@ -210,8 +216,15 @@ class Lattice:
         with d), is ≤ 0 and the projection t = (g + s d_z)/L² lies in [0, 1]. ``lim`` is
         widened by a relative 1e-6 first, which outweighs the rounding of the roots; for
         a segment within 1e-3 rad of vertical (α < 1e-6) the cylinder's whole t-range is
-        taken when its least squared distance there is within ``lim`` (a superset)."""
-        n, f0, c = self.side, self.f0, self.cell
+        taken when its least squared distance there is within ``lim`` (a superset).
+        ``axis``: the columns run along this axis instead (the same test with the
+        coordinates permuted so that it comes last; keys step by its stride)."""
+        if axis != 2:  # the column axis last: (u, v, w) = the other two, then it
+            perm = [a for a in range(3) if a != axis] + [axis]
+            A, D, ilo, ihi = A[:, perm], D[:, perm], ilo[:, perm], ihi[:, perm]
+        step = int(self.strides[axis])  # key step along a column
+        su, sv = (int(self.strides[a]) for a in range(3) if a != axis)
+        f0, c = self.f0, self.cell
         K = A.shape[0]
         ex, ey = ihi[:, 0] - ilo[:, 0] + 1, ihi[:, 1] - ilo[:, 1] + 1
         ncol = ex * ey
@@ -280,10 +293,14 @@ class Lattice:
         cnt = np.maximum(zhi, 0.0).astype(np.int64)  # -inf (empty) -> 0
         run = np.flatnonzero(cnt)
         cnt = cnt.take(run)
-        starts = ((ix.take(run) * n + iy.take(run)) * n + zlo.take(run).astype(np.int64))
+        starts = ix.take(run) * su + iy.take(run) * sv + zlo.take(run).astype(np.int64) * step
         off = np.cumsum(cnt)
         tot = int(off[-1]) if off.size else 0
-        keys = (np.arange(tot) + np.repeat(starts - (off - cnt), cnt)).astype(np.intp)
+        if step == 1:
+            keys = (np.arange(tot) + np.repeat(starts - (off - cnt), cnt)).astype(np.intp)
+        else:
+            keys = ((np.arange(tot) - np.repeat(off - cnt, cnt)) * step +
+                    np.repeat(starts, cnt)).astype(np.intp)
         ends = np.zeros(K + 1, dtype=np.int64)
         ends[1:] = np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum()
         e = ends.tolist()

@@ -7,6 +7,7 @@ segments."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from taskqp.geometry import cloud_grid
 from taskqp.geometry.cloud_grid import Lattice
@@ -40,8 +41,13 @@ def awkward_segments(rng: np.random.Generator, m: int) -> tuple[np.ndarray, np.n
     return A, A + D
 
 
-def test_columns_mark_exactly_the_cells_within_the_limit(rng) -> None:
+@pytest.mark.parametrize("axis", [2, 0, 1])
+def test_columns_mark_exactly_the_cells_within_the_limit(rng, axis: int) -> None:
+    """Columns along z (and along x or y: the awkward segments' axes permuted to match,
+    so that the vertical and near-vertical cases lie along the column axis)."""
     A, B = awkward_segments(rng, 40)
+    perm = {2: [0, 1, 2], 0: [2, 0, 1], 1: [0, 2, 1]}[axis]
+    A, B = A[:, perm], B[:, perm]
     for cell in (0.125, 0.05, 0.31):
         lat = Lattice(-3.0, 3.0, cell)
         for reach in (0.01, 0.2, 0.6):
@@ -53,7 +59,7 @@ def test_columns_mark_exactly_the_cells_within_the_limit(rng) -> None:
             D = B - A
             L2 = np.einsum("ij,ij->i", D, D)
             lim = R + cloud_grid._SLACK * cell
-            per = lat._cells_by_column(A, D, L2, lim, ilo, ihi)
+            per = lat._cells_by_column(A, D, L2, lim, ilo, ihi, axis)
             for k in range(A.shape[0]):
                 keys, d = centre_dist(lat, A[k], B[k], ilo[k], ihi[k])
                 got = set(per[k].tolist())
