@@ -430,18 +430,17 @@ def block_bounds(C: np.ndarray, size: int = BOUND_BLOCK,
     return lo, hi
 
 
-def block_runs(C: np.ndarray, blocks: np.ndarray, size: int, most: int = 1 << 30
-               ) -> list[np.ndarray]:
-    """The points of the runs ``blocks`` (increasing) of ``size`` consecutive points of
-    ``C`` (3, N) (the runs of :func:`block_bounds`), in order: one view (3, k) per stretch
-    of consecutive blocks, or one array joining them when there are more than ``most``."""
-    if blocks.size == 0:
-        return [C[:, :0]]
-    brk = np.flatnonzero(np.diff(blocks) != 1)
-    first = blocks[np.r_[0, brk + 1]].tolist()
-    last = blocks[np.r_[brk, blocks.size - 1]].tolist()
-    parts = [C[:, a * size:(b + 1) * size] for a, b in zip(first, last, strict=True)]
-    return parts if len(parts) <= most else [np.concatenate(parts, axis=1)]
+def block_runs(blocks: np.ndarray, size: int, n: int) -> list[tuple[int, int]]:
+    """The column ranges (start, stop) of the runs ``blocks`` (increasing) of ``size``
+    consecutive points among ``n`` (the runs of :func:`block_bounds`), one per stretch of
+    consecutive blocks, in order."""
+    runs: list[tuple[int, int]] = []
+    for b in blocks.tolist():
+        if runs and runs[-1][1] == b * size:
+            runs[-1] = (runs[-1][0], min((b + 1) * size, n))
+        else:
+            runs.append((b * size, min((b + 1) * size, n)))
+    return runs
 
 
 def unique_rows(X: np.ndarray) -> np.ndarray:

@@ -69,7 +69,7 @@ AHEAD = 0.85
 #: CULL_RETRY scans. Clouds of fewer than BLOCKS_MIN blocks get no block boxes.
 CULL_KEEP = 0.5
 BLOCKS_MIN = 8
-#: Most stretches of consecutive blocks a scan keys one by one (more are joined first).
+#: Most stretches of consecutive blocks a scan keys in place (more are gathered first).
 MAX_RUNS = 8
 CULL_RETRY = 16
 #: Most (point, segment) pairs evaluated one by one; more go through matrix products, and
@@ -426,11 +426,12 @@ class PointCloud(Obstacle):
             self.shell_hits += 1
             self._mark_ahead(A, B, reach, ends)
         else:
+            finite = bool(np.isfinite(reach).all())
             indexed = self._points.shape[0] != 0 and (
                 self._index is not None or self._scans >= SCANS_BEFORE_INDEX
-                or not np.all(np.isfinite(reach)))
+                or not finite)
             tight = reach if indexed else self._tight_reach(reach, cell)
-            if indexed and samples is not None and np.all(np.isfinite(reach)) and \
+            if indexed and samples is not None and finite and \
                     self._near_count(A, B, reach, cell) > KD_MIN:
                 # many points near the segments: the tree's search (exact either way;
                 # the points are counted from the cell index, not gathered)
@@ -439,7 +440,7 @@ class PointCloud(Obstacle):
                 assert self._index is not None
                 return kd_nearest(self._kd(), self._index.points, A, B, samples)
             while True:
-                X, bits = self._candidates(A, B, tight, cell, shell=indexed)
+                X, bits = self._candidates(A, B, tight, cell, indexed, finite)
                 n = X.shape[0]
                 pairs = bit_pairs(bits, n, A.shape[0], MAX_PAIRS, DENSE_PAIRS) if n else None
                 d2: np.ndarray
@@ -546,12 +547,13 @@ class PointCloud(Obstacle):
         return self._marks.active(bits)
 
     def _marked(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                shell: bool) -> tuple[Lattice, Marks, bool] | None:
+                shell: bool, finite: bool | None = None) -> tuple[Lattice, Marks, bool] | None:
         """The lattice and the marks valid for segments A–B and ``reach`` (re-marked when
-        needed; ``shell``: covering the shell margin too), and whether every point is a
+        needed; ``shell``: covering the shell margin too; ``finite``: whether every reach
+        is finite, if known), and whether every point is a
         candidate; None for an empty cloud."""
         K = A.shape[0]
-        everything = not np.all(np.isfinite(reach))
+        everything = not (bool(np.isfinite(reach).all()) if finite is None else finite)
         # every point counts for an infinite reach: any lattice serves
         lat = self._lattice if everything and self._lattice is not None and \
             self._lattice.fits(self._lo, self._hi, self._lattice.requested) else self.lattice(cell)
@@ -582,11 +584,13 @@ class PointCloud(Obstacle):
         return n
 
     def _candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                    shell: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+                    shell: bool = False, finite: bool | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`candidates` with each point's bits (bit ``k mod W`` set: the point
         lies in a cell near segment k, W the marks' bits per cell) instead of the mask;
-        bits None: every point may be near every segment."""
-        got = self._marked(A, B, reach, cell, shell)
+        bits None: every point may be near every segment (``finite``: whether every
+        reach is finite, if known)."""
+        got = self._marked(A, B, reach, cell, shell, finite)
         if got is None:
             return self._points, np.zeros(self._points.shape[0], dtype=np.uint8)
         lat, m, everything = got
@@ -617,31 +621,40 @@ class PointCloud(Obstacle):
             self._buf = np.empty_like(C)
             self._kbuf = np.empty(n)
             self._ibuf = np.empty(n, dtype=np.intp)
-        parts = None
+        got: list[tuple[int, int]] | np.ndarray | None = None
         if self._cull_wait == 0:
-            parts = self._cull(m)
-            if parts is None:
+            got = self._cull(m)
+            if got is None:
                 self._cull_wait = CULL_RETRY
         else:
             self._cull_wait -= 1
-        if parts is None:
-            parts = [C]
+        runs = got if isinstance(got, list) else None
+        parts: list[np.ndarray]
+        if runs is not None:
+            parts = [C[:, a:b] for a, b in runs]
+        else:
+            parts = [C if got is None or isinstance(got, list) else got]
         k = 0
-        for S in parts:  # keys part by part into one buffer (no copy of the parts)
+        for S in parts:  # keys part by part into one buffer (no copy of the runs)
             e = k + S.shape[1]
             lat.col_keys(S, self._buf[:, k:e], self._kbuf[k:e], self._ibuf[k:e])
             k = e
         bits_all = m.table.take(self._ibuf[:k])
         hit = np.flatnonzero(bits_all != 0)  # ~4x faster than on the integers
-        if len(parts) == 1:
+        if runs is None:
             X = parts[0].take(hit, axis=1).T  # (h, 3), column-major
-        else:
-            ends = np.cumsum([S.shape[1] for S in parts])
-            cut = np.searchsorted(hit, ends[:-1]).tolist()
-            starts = [0, *ends[:-1].tolist()]
-            X = np.concatenate([S.take(h - a, axis=1) for S, h, a in
-                                zip(parts, np.split(hit, cut), starts, strict=True)],
-                               axis=1).T
+        else:  # positions in the runs' keys -> columns of C
+            idx = hit.copy()
+            if len(runs) == 1:
+                idx += runs[0][0]
+            else:
+                offs = [0]
+                for a, b in runs:
+                    offs.append(offs[-1] + b - a)
+                cut = [0, *np.searchsorted(hit, offs[1:-1]).tolist(), hit.size]
+                for i, (a, _) in enumerate(runs):
+                    idx[cut[i]:cut[i + 1]] += a - offs[i]
+            X = C.take(idx, axis=1).T
         bits = bits_all.take(hit)
         keep = self._filter(X)
         if keep is not None:
@@ -651,16 +664,16 @@ class PointCloud(Obstacle):
         self.last_crop_ms = (time.perf_counter() - t0) * 1e3
         return X, bits
 
-    def _cull(self, m: Marks) -> list[np.ndarray] | None:
-        """Parts ((3, k) each) of the points holding every point in a marked cell — the
-        stretches of blocks whose box meets the marked cells' box (a far block's points
-        cannot lie in a marked cell: each of them has a coordinate outside the box), or
-        else the points in the marked cells' slab along one axis (a tunnel's walls) — or
-        None when neither keeps at most CULL_KEEP of the points."""
+    def _cull(self, m: Marks) -> list[tuple[int, int]] | np.ndarray | None:
+        """A part of the points holding every point in a marked cell — the column ranges
+        (start, stop) of the stretches of blocks whose box meets the marked cells' box (a
+        far block's points cannot lie in a marked cell: each of them has a coordinate
+        outside the box), or else the points (3, k) in the marked cells' slab along one
+        axis (a tunnel's walls) — or None when neither keeps at most CULL_KEEP of them."""
         box, C = m.box, self._cols
         n = C.shape[1]
         if box is None:  # no cell marked: no point can be near
-            return [C[:, :0]]
+            return []
         if self._blocks is not None:
             blo, bhi = self._blocks
             lo, hi = box
@@ -668,14 +681,17 @@ class PointCloud(Obstacle):
             meets &= bhi >= lo[:, None]
             near = np.flatnonzero(meets.all(axis=0))
             if near.size <= CULL_KEEP * blo.shape[1]:
-                return block_runs(C, near, BOUND_BLOCK, MAX_RUNS)
+                runs = block_runs(near, BOUND_BLOCK, n)
+                if len(runs) <= MAX_RUNS:
+                    return runs
+                return C.take(np.concatenate([np.arange(a, b) for a, b in runs]), axis=1)
         assert m.slab is not None
         ax, a, b = m.slab
         col = C[ax]
         inside = col >= a
         inside &= col <= b
         rows = np.flatnonzero(inside)
-        return [C.take(rows, axis=1)] if rows.size <= CULL_KEEP * n else None
+        return C.take(rows, axis=1) if rows.size <= CULL_KEEP * n else None
 
     def _filter(self, X: np.ndarray) -> np.ndarray | None:
         """Rows of ``X`` to keep — without zero-range points (``drop_origin``) and, when

@@ -5,6 +5,7 @@ block, and with invalid points — every cycle against brute force over all poin
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -49,13 +50,13 @@ def test_block_bounds_and_columns_match_brute_force(rng, n: int) -> None:
         pick = np.flatnonzero(rng.uniform(size=nb) < 0.5)
         want = np.concatenate([C[:, b * size:(b + 1) * size] for b in pick.tolist()] +
                               [C[:, :0]], axis=1)
-        runs = block_runs(C, pick, size)
-        np.testing.assert_array_equal(np.concatenate(runs, axis=1), want)
-        assert len(runs) == 1 + int(np.count_nonzero(np.diff(pick) != 1)) if pick.size else 1
-        assert all(r.base is not None for r in runs)  # views, not copies
-        joined = block_runs(C, pick, size, most=1)
-        assert len(joined) == 1
-        np.testing.assert_array_equal(joined[0], want)
+        runs = block_runs(pick, size, n)
+        np.testing.assert_array_equal(
+            np.concatenate([C[:, a:b] for a, b in runs] + [C[:, :0]], axis=1), want)
+        stretches = 1 + int(np.count_nonzero(np.diff(pick) != 1)) if pick.size else 0
+        assert len(runs) == stretches
+        assert all(a < b <= n for a, b in runs)
+        assert all(b0 < a1 for (_, b0), (a1, _) in itertools.pairwise(runs))
     C[1, n // 2] = np.nan
     lo, hi = block_bounds(C, 7)
     assert np.isnan(lo[1, n // 2 // 7]) and np.isnan(hi[1, n // 2 // 7])
@@ -70,11 +71,14 @@ def moving_boom(boom, rng: np.random.Generator, k: int) -> np.ndarray:
     return np.clip(q0 + span * np.sin(2 * math.pi * k / 40 + phase), boom.lower, boom.upper)
 
 
-@pytest.mark.parametrize("order", ["scan", "shuffled"])
+@pytest.mark.parametrize("order", ["scan", "scan, runs gathered", "shuffled"])
 def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: str) -> None:
     """A new tunnel scan every cycle while the boom moves: in scan order the scans key only
-    the points of the blocks meeting the marked cells; shuffled, no block is far and the
-    scans fall back to the slab or to every point. Exact every cycle either way."""
+    the points of the blocks meeting the marked cells (in place, or gathered first when
+    they make more than MAX_RUNS stretches); shuffled, no block is far and the scans fall
+    back to the slab or to every point. Exact every cycle either way."""
+    if order.endswith("gathered"):
+        monkeypatch.setattr(point_cloud, "MAX_RUNS", 1)
     geom = RobotGeometry(boom)
     rho0 = 0.4
     base = scan_tunnel(rng)
@@ -85,9 +89,9 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
     kept: list[int] = []
     real = block_runs
 
-    def spy(C, blocks, size, most):  # type: ignore[no-untyped-def]
-        out = real(C, blocks, size, most)
-        kept.append(sum(r.shape[1] for r in out))
+    def spy(blocks, size, n):  # type: ignore[no-untyped-def]
+        out = real(blocks, size, n)
+        kept.append(sum(b - a for a, b in out))
         return out
 
     monkeypatch.setattr(point_cloud, "block_runs", spy)
@@ -100,7 +104,7 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
         cloud.set_points(frame)
         check(qry.compute(boom), geom, frame, rho0, qry.horizon)
     assert cloud.scans >= 20  # replaced frames are scanned, not indexed
-    if order == "scan":
+    if order.startswith("scan"):
         assert len(kept) >= 5 and min(kept) <= 0.5 * base.shape[0]
     else:
         assert not kept
