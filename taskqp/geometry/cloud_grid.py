@@ -46,6 +46,7 @@ __all__ = [
     "REFINE_MIN",
     "CellIndex",
     "Lattice",
+    "MarkPlan",
     "Marks",
     "Shell",
     "bit_pairs",
@@ -316,6 +317,28 @@ def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
     return float(np.einsum("ij,ij->i", d, d).max(initial=0.0))
 
 
+class MarkPlan:
+    """The cells near segments A–B within ``reach + margin`` (``per``: one array of keys per
+    segment; None: too many to mark), found for ``marks`` and not yet marked."""
+
+    __slots__ = ("A", "B", "ends", "margin", "marks", "per", "reach")
+
+    def __init__(self, marks: Marks, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
+                 margin: float, per: list[np.ndarray] | None) -> None:
+        self.marks = marks
+        self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.ends = np.concatenate((A, B))
+        self.per = per
+
+    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
+              ends: np.ndarray | None = None) -> bool:
+        """True when marks committed from this plan would hold for segments A–B and
+        ``reach`` (``extra``: and cover ``extra`` m beyond it)."""
+        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+            return False
+        return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
+
+
 class Marks:
     """The cells near a set of segments, as a table of bits over a lattice: bit
     ``k mod W`` of a cell (W the table's bits per cell) is set when the cell is
@@ -359,13 +382,25 @@ class Marks:
     def mark(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
              max_cells: int) -> None:
         """Mark the cells within ``reach + margin`` of segments A–B (clearing the old marks)."""
+        self.commit(self.plan(A, B, reach, margin, max_cells))
+
+    def plan(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
+             max_cells: int) -> MarkPlan:
+        """The cells :meth:`mark` would mark, found now and marked by :meth:`commit` (the
+        costlier half: the cells near the segments)."""
+        return MarkPlan(self, A, B, reach, margin,
+                        self.lattice.cells_near(A, B, reach + margin, max_cells))
+
+    def commit(self, plan: MarkPlan) -> None:
+        """Mark the cells of ``plan`` (clearing the old marks): the marks then hold for
+        the segments the plan was made for, within its margin."""
         table = self.table
         if self.keys.size:
             table[self.keys] = 0
-        self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
-        self.ends = np.concatenate((A, B))
+        self.A, self.B, self.reach, self.margin = plan.A, plan.B, plan.reach, plan.margin
+        self.ends = plan.ends
         self.stamp += 1
-        per = self.lattice.cells_near(A, B, reach + margin, max_cells)
+        per = plan.per
         if per is None:
             self.everything = True
             self.keys = self.ukeys = np.zeros(0, dtype=np.intp)

@@ -27,6 +27,7 @@ from taskqp.geometry.cloud_grid import (
     REFINE_MIN,
     CellIndex,
     Lattice,
+    MarkPlan,
     Marks,
     Shell,
     bit_pairs,
@@ -224,6 +225,7 @@ class PointCloud(Obstacle):
         self._replaced = False
         self._lattice: Lattice | None = None
         self._marks: Marks | None = None
+        self._plan: MarkPlan | None = None  # marks found ahead, committed a query later
         self._index: CellIndex | None = None
         self._gathered: tuple[int, np.ndarray, np.ndarray] | None = None
         self._shell: Shell | None = None
@@ -491,18 +493,25 @@ class PointCloud(Obstacle):
         """In a query the shell answered: mark the cells anew (and gather their points)
         when the segments have used more than AHEAD of the room the marks leave for taking
         the next shell, so that the query which takes it does not also mark (the two costs
-        fall on different cycles). Marks taken at the current segments are exact whenever
-        they are taken; the shell does not depend on them."""
+        fall on different cycles). The cells are found in one such query and marked in the
+        next (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the costs fall on two
+        cycles), when the plan still holds there with room for the next shell. Marks are
+        exact whenever they are taken; the shell does not depend on them."""
         m, lat = self._marks, self._lattice
+        plan, self._plan = self._plan, None
         if m is None or lat is None or m.lattice is not lat or m.everything or \
                 A.shape[0] != m.K or self._index is None:
+            return
+        if plan is not None and plan.marks is m and \
+                plan.valid(A, B, reach, SHELL * lat.cell, ends):
+            m.commit(plan)
+            if not m.everything:
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
             return
         room = (MARGIN - SHELL) * lat.cell
         if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room, ends):
             return
-        m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
-        if not m.everything:
-            self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+        self._plan = m.plan(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
 
     def _kd(self) -> cKDTree:
         """The KD-tree over the cell index's points (built once per index)."""
@@ -565,7 +574,11 @@ class PointCloud(Obstacle):
             self._gathered = None
         extra = SHELL * lat.cell if shell else 0.0
         if not everything and not m.valid(A, B, reach, extra):
-            m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+            plan, self._plan = self._plan, None
+            if plan is not None and plan.marks is m and plan.valid(A, B, reach, extra):
+                m.commit(plan)  # found ahead and still holding
+            else:
+                m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
         return lat, m, everything or m.everything
 
     def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float
