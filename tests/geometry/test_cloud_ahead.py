@@ -13,6 +13,8 @@ import pytest
 from geometry_support import tunnel_cloud
 from test_cloud_grid import check
 
+import taskqp.geometry.point_cloud as point_cloud
+from taskqp.geometry.cloud_grid import Lattice
 from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.point_cloud import PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
@@ -51,3 +53,65 @@ def test_moving_robot_every_cycle_matches_brute_force(which, panda, boom, rng) -
     ahead = sum(1 for (s0, h0), (s1, h1) in itertools.pairwise(stamps)
                 if s1 > s0 and h1 > h0)
     assert cloud.index_info["shell_hits"] > 20 and ahead >= 2
+
+
+def brute_nearest(P: np.ndarray, A: np.ndarray, B: np.ndarray, reach: np.ndarray
+                  ) -> dict[int, float]:
+    """Per segment with a point within reach: the least axis distance over all points."""
+    out = {}
+    for k in range(A.shape[0]):
+        d = B[k] - A[k]
+        t = np.clip((P - A[k]) @ d / (d @ d), 0.0, 1.0)
+        W = P - (A[k] + t[:, None] * d)
+        dk = float(np.sqrt(np.einsum("ij,ij->i", W, W)).min())
+        if dk <= reach[k]:
+            out[k] = dk
+    return out
+
+
+def check_nearest(cloud: PointCloud, P: np.ndarray, A: np.ndarray, B: np.ndarray,
+                  reach: np.ndarray, cell: float) -> None:
+    segs, X, d, _ = cloud.nearest(A, B, reach, cell)
+    want = brute_nearest(P, A, B, reach)
+    assert sorted(segs.tolist()) == sorted(want)
+    for s, x, dist in zip(segs.tolist(), X, d.tolist(), strict=True):
+        assert dist == pytest.approx(want[s], abs=1e-12)
+        assert np.min(np.abs(P - x).max(axis=1)) == 0.0  # a cloud point
+
+
+@pytest.mark.parametrize("jump", [0.0, 0.5])
+def test_marks_planned_ahead_are_committed_only_while_they_hold(rng, monkeypatch,
+                                                                jump: float) -> None:
+    """Marks found ahead (a MarkPlan) in a cycle the shell answers are committed in the
+    next query — by the shell's cycle, or by a query that takes a new shell — only while
+    they hold for the segments there; after a jump of the segments they are dropped and
+    the cells marked anew. Exact every query."""
+    P = wall_cloud(rng, 6000, 0.6)
+    cloud = PointCloud(P)
+    A0 = np.array([[0.0, -0.3, 0.2], [0.0, 0.0, 0.5], [0.1, 0.2, 0.8]])
+    D = np.array([[0.0, 0.4, 0.0], [0.0, 0.0, 0.3], [0.2, 0.0, 0.0]])
+    reach = np.array([0.6, 0.7, 0.65])
+    cell = 0.1
+    found = []
+    real_near = Lattice.cells_near
+
+    def spy(self, *args):  # type: ignore[no-untyped-def]
+        found.append(1)
+        return real_near(self, *args)
+
+    monkeypatch.setattr(Lattice, "cells_near", spy)
+    step = np.array([0.003, 0.0, 0.0])
+    k = 0
+    while cloud._plan is None:  # move slowly until marks are planned ahead
+        check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, cell)
+        k += 1
+        assert k < 400
+    stamp, calls, hits = cloud._marks.stamp, len(found), cloud.shell_hits
+    # a move beyond the shell's margin (a new shell is taken) but within the plan's room
+    # for it, or, with the jump, beyond the plan too
+    move = np.array([jump + 1.1 * point_cloud.SHELL * cloud._lattice.cell, 0.0, 0.0])
+    A1 = A0 + (k - 1) * step + move
+    check_nearest(cloud, P, A1, A1 + D, reach, cell)
+    assert cloud.shell_hits == hits  # the query took a new shell
+    assert cloud._plan is None and cloud._marks.stamp == stamp + 1
+    assert len(found) == calls + (1 if jump else 0)  # the plan's cells, or found anew
