@@ -8,9 +8,12 @@ a KD-tree (or coal octree) build on top of that is O(N log N) and cost ~10–20
 ms for 10⁵ points here. The grid needs one vectorised pass: a point's cell
 key is ``⌊p/c⌋ · (n², n, 1)`` (one floor and one matrix–vector product over
 the (N, 3) array), and a lookup in a table of the cells marked near the robot
-keeps the points that can matter. A cloud queried again with the same points
-gets its points sorted by cell once (:class:`CellIndex`), after which a
-query touches only the marked cells' points.
+keeps the points that can matter. Only the points that can lie in a marked cell
+get a key: a replaced frame's runs of :data:`BOUND_BLOCK` consecutive points are
+bounded by boxes once (:func:`block_bounds`, which also validates them), and a run
+whose box misses the box of the marked cells holds no point in a marked cell. A
+cloud queried again with the same points gets its points sorted by cell once
+(:class:`CellIndex`), after which a query touches only the marked cells' points.
 
 Exactness: a cell is marked for a segment when its centre lies within
 ``R + c·√3/2`` of the segment (``R``: that segment's reach, the shape radius

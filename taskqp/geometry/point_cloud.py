@@ -2,9 +2,11 @@
 spatial index (a voxel grid for exact point distances, or a coal octree).
 
 A point cloud's points may be replaced every cycle
-(:meth:`PointCloud.set_points`): that costs one validation pass, and the next
-distance query scans the new points once for the cells near the robot (see
-:mod:`taskqp.geometry.cloud_grid`); points queried again are indexed.
+(:meth:`PointCloud.set_points`): that costs a copy and one validation pass (the
+bounding boxes of runs of consecutive points), and the next distance query
+scans the new points once for the cells near the robot, skipping the runs whose
+box misses the marked cells (see :mod:`taskqp.geometry.cloud_grid`); points
+queried again are indexed.
 """
 
 from __future__ import annotations
@@ -148,9 +150,13 @@ class PointCloud(Obstacle):
       distances are to cube faces: up to ``resolution·√3`` less than to the
       points themselves.
 
-    Replacing the points every cycle (:meth:`set_points`) costs one
-    validation pass. The next exact query scans the new points once (a cell
-    key per point and a table lookup keep those in the cells near the robot);
+    Replacing the points every cycle (:meth:`set_points`) costs a copy and one
+    validation pass, which also bounds every run of
+    :data:`~taskqp.geometry.cloud_grid.BOUND_BLOCK` consecutive points by a box (a
+    sensor lists its points in scan order, so most runs lie far from the robot). The
+    next exact query scans the new points once: the runs whose box meets the marked
+    cells' box (or, for points in no useful order, those in their slab along one axis)
+    get a cell key per point, and a table lookup keeps those in the cells near the robot;
     after :data:`SCANS_BEFORE_INDEX` queries of the same points they are sorted
     by cell once, and later queries read only the cells near the robot. The
     octree is rebuilt lazily, after a ``set_points`` only from the points
@@ -344,7 +350,8 @@ class PointCloud(Obstacle):
     def set_points(self, points: Any) -> None:
         """Replace the points (N, 3), m, in the cloud's frame.
 
-        Costs a copy and one validation pass (O(N)); the next distance query
+        Costs a copy and one validation pass (O(N); the points are kept column by
+        column, with the boxes of runs of consecutive points); the next distance query
         scans the points once for those near the robot. The copy goes into the
         buffer of the points replaced before the last ones when nothing outside the
         cloud still refers to it (e.g. a view from :attr:`points`), so a scanner's
