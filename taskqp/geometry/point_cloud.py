@@ -274,11 +274,14 @@ class PointCloud(Obstacle):
                 spare.shape == points.shape[::-1] and points.shape[0] and _REFCOUNT_EXACT and \
                 sys.getrefcount(spare) <= _SPARE_REFS:
             self._spare = None
-            np.copyto(spare, points.T, casting="unsafe")
+            # written through the transposed view: read in the points' order (twice as
+            # fast here as reading them column by column)
+            np.copyto(spare.T, points, casting="unsafe")
             return spare, *self._bounds(spare)
         if isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
                 points.ndim == 2 and points.shape[1] == 3:
-            C = np.array(points.T, dtype=np.float64, order="C", copy=True)
+            C = np.empty(points.shape[::-1])
+            C.T[...] = points
         else:
             C = np.ascontiguousarray(translated(self.name, as_points, arg, points).T)
         return (C, *self._bounds(C)) if C.shape[1] else (C, 0.0, 0.0, None)
