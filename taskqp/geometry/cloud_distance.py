@@ -134,8 +134,11 @@ def cloud_segments(geom: RobotGeometry, plan: SamplingPlan, j: int, cloud: Point
         return None, hz
     n = foot - p_obs
     ok = dl > EPS_AXIS
-    n[ok] /= dl[ok, None]
-    n[~ok] = np.nan
+    if ok.all():
+        n /= dl[:, None]
+    else:
+        n[ok] /= dl[ok, None]
+        n[~ok] = np.nan
     if moved:
         n = n @ Rc.T
         p_obs = p_obs @ Rc.T + tc
