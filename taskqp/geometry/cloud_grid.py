@@ -757,7 +757,7 @@ class Shell:
         """(segments with shell points, their nearest points, exact axis distances, feet)."""
         if self.owner.size == 0:
             e = np.zeros((0, 3))
-            return self.owners, e, np.zeros(0), e
+            return self.owners.copy(), e, np.zeros(0), e
         own = self.owner
         D = B - A
         L2 = np.einsum("ij,ij->i", D, D)
@@ -776,4 +776,4 @@ class Shell:
         mins = np.minimum.reduceat(d2, self.starts)
         hit = np.flatnonzero(d2 == np.repeat(mins, self.counts))
         first = hit[np.searchsorted(hit, self.starts)]  # the first minimum of each segment
-        return self.owners, self.X[first], np.sqrt(mins), F[first]
+        return self.owners.copy(), self.X[first], np.sqrt(mins), F[first]
