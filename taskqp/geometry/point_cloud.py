@@ -66,6 +66,10 @@ SHELL = 0.1
 #: A query the shell answers marks the cells anew once the segments moved more than this
 #: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells).
 AHEAD = 0.85
+#: Marks taken ahead are found in one such query and marked in the next (their cost on two
+#: cycles) when the last marks lasted at least this many queries; taken more often, they
+#: are marked at once (two mid-cost cycles that often would raise the median cycle).
+SPLIT_MARKS = 10
 #: A scan first keeps the points of the blocks (runs of BOUND_BLOCK consecutive points)
 #: whose bounding box meets the marked cells' box, or else the points in their slab along
 #: one axis, when that keeps at most this fraction of them; otherwise it tries again after
@@ -232,6 +236,8 @@ class PointCloud(Obstacle):
         self._lattice: Lattice | None = None
         self._marks: Marks | None = None
         self._plan: MarkPlan | None = None  # marks found ahead, committed a query later
+        self._queries = 0  # exact queries answered (nearest calls)
+        self._marked_at = 0  # the query that last took marks
         self._index: CellIndex | None = None
         self._gathered: tuple[int, np.ndarray, np.ndarray] | None = None
         self._shell: Shell | None = None
@@ -431,6 +437,7 @@ class PointCloud(Obstacle):
         segments (and ``samples`` of the segments given) they are searched through a
         KD-tree instead (:func:`~taskqp.geometry.cloud_kdtree.kd_nearest`).
         """
+        self._queries += 1
         sh = self._shell
         ends = np.concatenate((A, B))
         if sh is not None and sh.valid(A, B, reach, ends):
@@ -503,10 +510,11 @@ class PointCloud(Obstacle):
         """In a query the shell answered: mark the cells anew (and gather their points)
         when the segments have used more than AHEAD of the room the marks leave for taking
         the next shell, so that the query which takes it does not also mark (the two costs
-        fall on different cycles). The cells are found in one such query and marked in the
-        next (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the costs fall on two
-        cycles), when the plan still holds there with room for the next shell. Marks are
-        exact whenever they are taken; the shell does not depend on them."""
+        fall on different cycles). When the last marks lasted SPLIT_MARKS queries or more,
+        the cells are found in one such query and marked in the next
+        (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the costs fall on two cycles),
+        when the plan still holds there with room for the next shell. Marks are exact
+        whenever they are taken; the shell does not depend on them."""
         m, lat = self._marks, self._lattice
         plan, self._plan = self._plan, None
         if m is None or lat is None or m.lattice is not lat or m.everything or \
@@ -514,14 +522,23 @@ class PointCloud(Obstacle):
             return
         if plan is not None and plan.marks is m and \
                 plan.valid(A, B, reach, SHELL * lat.cell, ends):
-            m.commit(plan)
-            if not m.everything:
-                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+            self._commit(m, plan)
             return
         room = (MARGIN - SHELL) * lat.cell
         if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room, ends):
             return
-        self._plan = m.plan(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+        plan = m.plan(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+        if self._queries - self._marked_at >= SPLIT_MARKS:
+            self._plan = plan  # marks last long: their cost on two cycles
+        else:  # marks taken often: one costlier cycle rather than two
+            self._commit(m, plan)
+
+    def _commit(self, m: Marks, plan: MarkPlan) -> None:
+        """Mark the cells of ``plan`` and gather their indexed points."""
+        m.commit(plan)
+        self._marked_at = self._queries
+        if not m.everything and self._index is not None:
+            self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
 
     def _kd(self) -> cKDTree:
         """The KD-tree over the cell index's points (built once per index)."""
@@ -589,6 +606,7 @@ class PointCloud(Obstacle):
                 m.commit(plan)  # found ahead and still holding
             else:
                 m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+            self._marked_at = self._queries
         return lat, m, everything or m.everything
 
     def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float

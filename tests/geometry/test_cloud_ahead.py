@@ -100,7 +100,7 @@ def test_marks_planned_ahead_are_committed_only_while_they_hold(rng, monkeypatch
         return real_near(self, *args)
 
     monkeypatch.setattr(Lattice, "cells_near", spy)
-    step = np.array([0.003, 0.0, 0.0])
+    step = np.array([0.001, 0.0, 0.0])  # slow: marks last long enough to be split
     k = 0
     while cloud._plan is None:  # move slowly until marks are planned ahead
         check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, cell)
