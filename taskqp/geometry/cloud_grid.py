@@ -8,9 +8,12 @@ a KD-tree (or coal octree) build on top of that is O(N log N) and cost ~10–20
 ms for 10⁵ points here. The grid needs one vectorised pass: a point's cell
 key is ``⌊p/c⌋ · (n², n, 1)`` (one floor and one matrix–vector product over
 the (N, 3) array), and a lookup in a table of the cells marked near the robot
-keeps the points that can matter. A cloud queried again with the same points
-gets its points sorted by cell once (:class:`CellIndex`), after which a
-query touches only the marked cells' points.
+keeps the points that can matter. Only the points that can lie in a marked cell
+get a key: a replaced frame's runs of :data:`BOUND_BLOCK` consecutive points are
+bounded by boxes once (:func:`block_bounds`, which also validates them), and a run
+whose box misses the box of the marked cells holds no point in a marked cell. A
+cloud queried again with the same points gets its points sorted by cell once
+(:class:`CellIndex`), after which a query touches only the marked cells' points.
 
 Exactness: a cell is marked for a segment when its centre lies within
 ``R + c·√3/2`` of the segment (``R``: that segment's reach, the shape radius
@@ -39,15 +42,20 @@ import numpy as np
 
 __all__ = [
     "BLOCK",
+    "BOUND_BLOCK",
     "DEDUP_MIN",
     "MAX_SIDE",
     "PAD",
     "REFINE_MIN",
     "CellIndex",
     "Lattice",
+    "MarkPlan",
     "Marks",
     "Shell",
     "bit_pairs",
+    "block_bounds",
+    "block_runs",
+    "max_move2",
     "nearest_on_segments",
     "nearest_pairs",
     "refine",
@@ -69,6 +77,9 @@ GEMM_BLOCK = 1 << 12
 #: More cells than this in the segments' boxes are tested box by box (fewer, larger
 #: array operations) instead of all at once.
 FLAT_CELLS = 1 << 12
+#: Points per bounding box of :func:`block_bounds` (consecutive points of a scan: a
+#: sensor's frame lists its points in scan order, so a block's points lie close together).
+BOUND_BLOCK = 1 << 10
 #: Spare cells on each side of a lattice, so that the next frame of a scanner usually fits.
 PAD = 2
 _SLACK = math.sqrt(3.0) / 2.0 * (1.0 + 1e-9)  # half a cell diagonal, in cells, plus rounding
@@ -124,6 +135,19 @@ class Lattice:
         np.subtract(kbuf, off, out=out, casting="unsafe")  # exact integers, cast in place
         return out
 
+    def col_keys(self, C: np.ndarray, buf: np.ndarray, kbuf: np.ndarray, out: np.ndarray
+                 ) -> np.ndarray:
+        """:meth:`keys` of points given column by column, ``C`` (3, N) (``buf`` (3, N)
+        and ``kbuf`` (N,) scratch): the same integers, from contiguous rows."""
+        off = self.f0 * float(self.side * self.side + self.side + 1)
+        f = np.multiply(C, self.inv, out=buf)
+        np.floor(f, out=f)
+        for a in range(0, C.shape[1], BLOCK):
+            b = min(a + BLOCK, C.shape[1])
+            np.matmul(self.strides, f[:, a:b], out=kbuf[a:b])
+        np.subtract(kbuf, off, out=out, casting="unsafe")
+        return out
+
     def near_segments(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
                       max_cells: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Keys of the cells whose centre lies within ``reach + c·√3/2`` of segment
@@ -156,7 +180,12 @@ class Lattice:
         inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
         lim = reach + _SLACK * self.cell
         if total > FLAT_CELLS:
-            return self._cells_by_column(A, D, L2, lim, ilo, ihi)
+            # columns along the axis that needs the fewest of them (the boom's links lie
+            # along the tunnel: few columns along x, many vertical ones)
+            cols = [int((ext[:, 1] * ext[:, 2]).sum()), int((ext[:, 0] * ext[:, 2]).sum()),
+                    int((ext[:, 0] * ext[:, 1]).sum())]
+            ax = int(np.argmin(cols)) if cols[2] > min(cols) else 2
+            return self._cells_by_column(A, D, L2, lim, ilo, ihi, ax)
         # few cells: every segment's box at once, one cell per row
         rep = np.repeat(np.arange(A.shape[0]), cnt)
         local = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
@@ -177,7 +206,8 @@ class Lattice:
         return np.split(keys, cuts)
 
     def _cells_by_column(self, A: np.ndarray, D: np.ndarray, L2: np.ndarray, lim: np.ndarray,
-                         ilo: np.ndarray, ihi: np.ndarray) -> list[np.ndarray]:
+                         ilo: np.ndarray, ihi: np.ndarray, axis: int = 2
+                         ) -> list[np.ndarray]:
         """Many cells: for every vertical column of cells in each segment's box, the run of
         cells whose centres lie within ``lim`` of the segment, from the z-interval where the
         column's axis line meets the capsule of radius ``lim`` (all segments' columns in
@@ -190,8 +220,15 @@ class Lattice:
         with d), is ≤ 0 and the projection t = (g + s d_z)/L² lies in [0, 1]. ``lim`` is
         widened by a relative 1e-6 first, which outweighs the rounding of the roots; for
         a segment within 1e-3 rad of vertical (α < 1e-6) the cylinder's whole t-range is
-        taken when its least squared distance there is within ``lim`` (a superset)."""
-        n, f0, c = self.side, self.f0, self.cell
+        taken when its least squared distance there is within ``lim`` (a superset).
+        ``axis``: the columns run along this axis instead (the same test with the
+        coordinates permuted so that it comes last; keys step by its stride)."""
+        if axis != 2:  # the column axis last: (u, v, w) = the other two, then it
+            perm = [a for a in range(3) if a != axis] + [axis]
+            A, D, ilo, ihi = A[:, perm], D[:, perm], ilo[:, perm], ihi[:, perm]
+        step = int(self.strides[axis])  # key step along a column
+        su, sv = (int(self.strides[a]) for a in range(3) if a != axis)
+        f0, c = self.f0, self.cell
         K = A.shape[0]
         ex, ey = ihi[:, 0] - ilo[:, 0] + 1, ihi[:, 1] - ilo[:, 1] + 1
         ncol = ex * ey
@@ -260,14 +297,49 @@ class Lattice:
         cnt = np.maximum(zhi, 0.0).astype(np.int64)  # -inf (empty) -> 0
         run = np.flatnonzero(cnt)
         cnt = cnt.take(run)
-        starts = ((ix.take(run) * n + iy.take(run)) * n + zlo.take(run).astype(np.int64))
+        starts = ix.take(run) * su + iy.take(run) * sv + zlo.take(run).astype(np.int64) * step
         off = np.cumsum(cnt)
         tot = int(off[-1]) if off.size else 0
-        keys = (np.arange(tot) + np.repeat(starts - (off - cnt), cnt)).astype(np.intp)
+        if step == 1:
+            keys = (np.arange(tot) + np.repeat(starts - (off - cnt), cnt)).astype(np.intp)
+        else:
+            keys = ((np.arange(tot) - np.repeat(off - cnt, cnt)) * step +
+                    np.repeat(starts, cnt)).astype(np.intp)
         ends = np.zeros(K + 1, dtype=np.int64)
         ends[1:] = np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum()
         e = ends.tolist()
         return [keys[e[k]:e[k + 1]] for k in range(K)]
+
+
+def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
+              ends: np.ndarray | None = None) -> float:
+    """The largest squared displacement (m²) of the ends of segments A–B ((K, 3) each)
+    from ``ends0`` (2K, 3: the A then the B of earlier segments); ``ends``: A and B
+    stacked, if at hand."""
+    d = (np.concatenate((A, B)) if ends is None else ends) - ends0
+    return float(np.einsum("ij,ij->i", d, d).max(initial=0.0))
+
+
+class MarkPlan:
+    """The cells near segments A–B within ``reach + margin`` (``per``: one array of keys per
+    segment; None: too many to mark), found for ``marks`` and not yet marked."""
+
+    __slots__ = ("A", "B", "ends", "margin", "marks", "per", "reach")
+
+    def __init__(self, marks: Marks, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
+                 margin: float, per: list[np.ndarray] | None) -> None:
+        self.marks = marks
+        self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.ends = np.concatenate((A, B))
+        self.per = per
+
+    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
+              ends: np.ndarray | None = None) -> bool:
+        """True when marks committed from this plan would hold for segments A–B and
+        ``reach`` (``extra``: and cover ``extra`` m beyond it)."""
+        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+            return False
+        return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
 
 class Marks:
@@ -294,37 +366,49 @@ class Marks:
         self.ubits = np.zeros(0, dtype=self.table.dtype)
         self.A = np.zeros((0, 3))
         self.B = np.zeros((0, 3))
+        self.ends = np.zeros((0, 3))  # A and B stacked (2K, 3)
         self.reach = np.zeros(0)
         self.margin = 0.0
         self.everything = False  # the boxes were too large to mark: every point counts
         self.slab: tuple[int, float, float] | None = None  # see _slab
+        self.box: tuple[np.ndarray, np.ndarray] | None = None  # see _slab
         self.stamp = 0  # counts markings (callers cache what they derive from one)
 
-    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0
-              ) -> bool:
+    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
+              ends: np.ndarray | None = None) -> bool:
         """True when the marks still hold for segments A–B and ``reach`` (``extra``: and
-        cover ``extra`` m beyond it)."""
+        cover ``extra`` m beyond it); ``ends``: A and B stacked, if at hand."""
         if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
             return False
-        dA = A - self.A
-        dB = B - self.B
-        move = math.sqrt(max(float(np.einsum("ij,ij->i", dA, dA).max(initial=0.0)),
-                             float(np.einsum("ij,ij->i", dB, dB).max(initial=0.0))))
-        return move + extra <= self.margin
+        return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
     def mark(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
              max_cells: int) -> None:
         """Mark the cells within ``reach + margin`` of segments A–B (clearing the old marks)."""
+        self.commit(self.plan(A, B, reach, margin, max_cells))
+
+    def plan(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
+             max_cells: int) -> MarkPlan:
+        """The cells :meth:`mark` would mark, found now and marked by :meth:`commit` (the
+        costlier half: the cells near the segments)."""
+        return MarkPlan(self, A, B, reach, margin,
+                        self.lattice.cells_near(A, B, reach + margin, max_cells))
+
+    def commit(self, plan: MarkPlan) -> None:
+        """Mark the cells of ``plan`` (clearing the old marks): the marks then hold for
+        the segments the plan was made for, within its margin."""
         table = self.table
         if self.keys.size:
             table[self.keys] = 0
-        self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.A, self.B, self.reach, self.margin = plan.A, plan.B, plan.reach, plan.margin
+        self.ends = plan.ends
         self.stamp += 1
-        per = self.lattice.cells_near(A, B, reach + margin, max_cells)
+        per = plan.per
         if per is None:
             self.everything = True
             self.keys = self.ukeys = np.zeros(0, dtype=np.intp)
             self.ubits = np.zeros(0, dtype=table.dtype)
+            self.slab = self.box = None
             return
         self.everything = False
         for k, keys in enumerate(per):  # a segment's cells are distinct
@@ -335,22 +419,25 @@ class Marks:
             np.unique(np.concatenate(per))
         self.keys = self.ukeys
         self.ubits = table[self.ukeys]
-        self.slab = self._slab()
+        self.slab, self.box = self._slab()
 
-    def _slab(self) -> tuple[int, float, float] | None:
-        """The axis along which the marked cells span the fewest cells and the range (m,
-        cloud frame) holding them, one cell wider on each side: a point outside it lies
-        in no marked cell. None without marked cells."""
+    def _slab(self) -> tuple[tuple[int, float, float] | None,
+                             tuple[np.ndarray, np.ndarray] | None]:
+        """The box (m, cloud frame; (3,) lower and upper corners) holding the marked cells,
+        one cell wider on each side — a point outside it lies in no marked cell (its key
+        rounds to a cell at most a rounding away) — and the slab of its narrowest axis
+        (axis, lower, upper). None for both without marked cells."""
         if self.ukeys.size == 0:
-            return None
+            return None, None
         lat = self.lattice
         n = lat.side
         idx = (self.ukeys // (n * n), (self.ukeys // n) % n, self.ukeys % n)
-        lo = [int(i.min()) for i in idx]
-        hi = [int(i.max()) for i in idx]
-        ax = int(np.argmin([h - low for low, h in zip(lo, hi, strict=True)]))
+        lo = np.array([int(i.min()) for i in idx], dtype=float)
+        hi = np.array([int(i.max()) for i in idx], dtype=float)
+        ax = int(np.argmin(hi - lo))
         c = lat.cell
-        return ax, (lat.f0 + lo[ax] - 1) * c, (lat.f0 + hi[ax] + 2) * c
+        blo, bhi = (lat.f0 + lo - 1.0) * c, (lat.f0 + hi + 2.0) * c
+        return (ax, float(blo[ax]), float(bhi[ax])), (blo, bhi)
 
     def active(self, bits: np.ndarray) -> np.ndarray:
         """Mask (K,) of the segments a set of point bits can name."""
@@ -358,6 +445,40 @@ class Marks:
             return np.zeros(self.K, dtype=bool)
         any_bits = int(np.bitwise_or.reduce(bits))
         return ((any_bits >> (np.arange(self.K) % self.width)) & 1).astype(bool)
+
+
+def block_bounds(C: np.ndarray, size: int = BOUND_BLOCK,
+                 out: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box of every run of ``size`` consecutive points of ``C`` (3, N), N ≥ 1
+    (the last run may be shorter): lower and upper corners (3, ⌈N/size⌉), m (written
+    into ``out`` when given). NaN coordinates propagate into their block's corners."""
+    n = C.shape[1]
+    full = n // size
+    nb = -(-n // size)
+    lo, hi = out if out is not None else (np.empty((3, nb)), np.empty((3, nb)))
+    if full:
+        V = C[:, :full * size].reshape(3, full, size)
+        np.minimum.reduce(V, axis=2, out=lo[:, :full])
+        np.maximum.reduce(V, axis=2, out=hi[:, :full])
+    if nb > full:
+        T = C[:, full * size:]
+        np.minimum.reduce(T, axis=1, out=lo[:, full])
+        np.maximum.reduce(T, axis=1, out=hi[:, full])
+    return lo, hi
+
+
+def block_runs(blocks: np.ndarray, size: int, n: int) -> list[tuple[int, int]]:
+    """The column ranges (start, stop) of the runs ``blocks`` (increasing) of ``size``
+    consecutive points among ``n`` (the runs of :func:`block_bounds`), one per stretch of
+    consecutive blocks, in order."""
+    runs: list[tuple[int, int]] = []
+    for b in blocks.tolist():
+        if runs and runs[-1][1] == b * size:
+            runs[-1] = (runs[-1][0], min((b + 1) * size, n))
+        else:
+            runs.append((b * size, min((b + 1) * size, n)))
+    return runs
 
 
 def unique_rows(X: np.ndarray) -> np.ndarray:
@@ -418,56 +539,66 @@ class CellIndex:
         return self.points.take(idx, axis=0), np.repeat(ubits[nz], cnt)
 
 
-def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray
+def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray, squared: bool = True
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For each segment A–B ((K, 3) each) the nearest of the points ``X`` (n ≥ 1, 3):
     its index (K,), its exact distance to the segment (K,), m, the closest point
     on the segment (K, 3), and every squared distance (K, n), m² (rounded: use it to
-    select, not to report).
+    select, not to report; an empty (K, 0) array unless ``squared``).
 
-    All K×n squared distances come from one matrix product per block of
-    :data:`GEMM_BLOCK` points, in a frame centred on the segments: with u = (x − a)·d /
-    L² (the unclamped projection) and t = clip(u, 0, 1), |x − foot|² = |x − a|² −
-    L² t (2u − t); the product gives u and |x − a|² − |x|² at once (x extended by a
-    1). The winner's distance is then recomputed directly.
+    All K×n squared distances, divided by L² (1 for a zero-length segment, a sphere),
+    come from one matrix product per block of :data:`GEMM_BLOCK` points, in a frame
+    centred on the segments: with u = (x − a)·d / L² (the unclamped projection) and
+    t = clip(u, 0, 1), |x − foot|²/L² = |x − a|²/L² − t (2u − t); the product gives u and
+    |x − a|²/L² at once (x extended by a 1 and |x|²). Dividing row k by L_k² keeps each
+    row's order, so its least entry names the nearest point; the winner's distance is then
+    recomputed directly.
     """
-    o = 0.5 * (A.mean(axis=0) + B.mean(axis=0))
+    K = A.shape[0]
+    o = (A.sum(axis=0) + B.sum(axis=0)) * (0.5 / K)
     Ao = A - o
     D = B - A
     L2 = np.einsum("ij,ij->i", D, D)
-    inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
-    K = A.shape[0]
-    M = np.empty((2 * K, 4))
+    seg = L2 > 0
+    inv_l2 = np.where(seg, 1.0 / np.where(seg, L2, 1.0), 0.0)
+    scale = np.where(seg, inv_l2, 1.0)  # of row k's squared distances
+    M = np.empty((2 * K, 5))
     M[:K, :3] = D * inv_l2[:, None]
     M[:K, 3] = -np.einsum("ij,ij->i", Ao, D) * inv_l2
-    M[K:, :3] = -2.0 * Ao
-    M[K:, 3] = np.einsum("ij,ij->i", Ao, Ao)
-    L2c = L2[:, None]
+    M[:K, 4] = 0.0
+    M[K:, :3] = Ao * (-2.0 * scale)[:, None]
+    M[K:, 3] = np.einsum("ij,ij->i", Ao, Ao) * scale
+    M[K:, 4] = scale
     n = X.shape[0]
-    d2 = np.empty((K, n))
-    Xt = np.empty((4, min(n, GEMM_BLOCK)))
+    e = np.empty((K, n))
+    Xt = np.empty((5, min(n, GEMM_BLOCK)))
     Xt[3] = 1.0
     for a in range(0, n, GEMM_BLOCK):
         b = min(a + GEMM_BLOCK, n)
         x = Xt[:, :b - a]
         np.subtract(X[a:b].T, o[:, None], out=x[:3])
-        G = M @ x  # (2K, m): u, then |x - a|^2 - |x|^2
+        np.einsum("ij,ij->j", x[:3], x[:3], out=x[4])
+        G = M @ x  # (2K, m): u, then |x - a|^2 / L^2
         u = G[:K]
-        t = np.clip(u, 0.0, 1.0)
+        t = np.maximum(u, 0.0)
+        np.minimum(t, 1.0, out=t)
         u *= 2.0
         u -= t
-        u *= t
-        u *= L2c  # L^2 t (2u - t)
-        blk = G[K:]
-        blk += np.einsum("ij,ij->j", x[:3], x[:3])
-        np.subtract(blk, u, out=d2[:, a:b])
-    j = np.argmin(d2, axis=1)
+        u *= t  # t (2u - t); 0 for a sphere (u = t = 0)
+        np.subtract(G[K:], u, out=e[:, a:b])
+    j = np.argmin(e, axis=1)
     Xj = X[j]
-    tj = np.einsum("ij,ij->i", Xj - A, D) * inv_l2
+    W = Xj - A
+    tj = np.einsum("ij,ij->i", W, D) * inv_l2
     np.clip(tj, 0.0, 1.0, out=tj)
-    foot = A + tj[:, None] * D
+    foot = D * tj[:, None]
+    foot += A
     W = Xj - foot
+    d2 = e * np.where(seg, L2, 1.0)[:, None] if squared else e[:, :0]
     return j, np.sqrt(np.einsum("ij,ij->i", W, W)), foot, d2
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
 
 def bit_pairs(bits: np.ndarray | None, n: int, K: int, max_pairs: int,
@@ -476,7 +607,10 @@ def bit_pairs(bits: np.ndarray | None, n: int, K: int, max_pairs: int,
     for point i when bit ``k mod W`` of ``bits[i]`` is set (W the bits' width; None:
     every pair) — grouped by segment, points in increasing order; None when there are
     more than ``max_pairs``, or more than ``dense`` times n per segment with a pair
-    (then matrix products over every point and those segments cost less)."""
+    (then matrix products over every point and those segments cost less), or when K·n
+    exceeds 8·``max_pairs`` (the (K, n) mask listing them would be large). With K no more
+    than the bits' width the pairs are counted first from the set bits (a popcount),
+    without the mask."""
     if bits is None:
         if K * n > max_pairs or dense < 1.0:
             return None
@@ -484,6 +618,12 @@ def bit_pairs(bits: np.ndarray | None, n: int, K: int, max_pairs: int,
     if K * n > 8 * max_pairs:  # the (K, n) mask below would be large
         return None
     width = 8 * bits.dtype.itemsize
+    if width >= K and n:  # count the pairs first (set bits), without the (K, n) mask
+        low = bits if width == K else bits & bits.dtype.type((1 << K) - 1)
+        total = int(_POPCOUNT.take(low.view(np.uint8)).sum())
+        named = int(np.bitwise_or.reduce(low)).bit_count()
+        if total > max_pairs or total > dense * n * named:
+            return None
     one = np.ones(1, dtype=bits.dtype)
     M = (bits[None, :] & (one << (np.arange(K) % width).astype(bits.dtype))[:, None]) != 0
     per = np.count_nonzero(M, axis=1)
@@ -551,7 +691,7 @@ def refine(X: np.ndarray, A: np.ndarray, B: np.ndarray, cap: np.ndarray, add: fl
     than it saves).
     """
     stride = max(1, X.shape[0] // 4096)
-    _, U, _, _ = nearest_on_segments(X[::stride], A, B)
+    _, U, _, _ = nearest_on_segments(X[::stride], A, B, squared=False)
     lim = np.minimum(cap, U + add) * (1.0 + 1e-12) + 1e-12
     if np.any(lim > 0.7 * cap):  # some segment needs most of its reach: little to gain
         return X
@@ -577,7 +717,8 @@ class Shell:
     ``reach_k + margin``. So the nearest point among the shell is exact.
     """
 
-    __slots__ = ("A", "B", "X", "counts", "margin", "owner", "owners", "reach", "starts")
+    __slots__ = ("A", "B", "X", "counts", "ends", "margin", "owner", "owners", "reach",
+                 "starts")
 
     def __init__(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
                  X: np.ndarray, seg: np.ndarray, d2: np.ndarray, dist: np.ndarray,
@@ -587,6 +728,7 @@ class Shell:
         (row i: segment ``seg[i]``), or with ``pairs`` = (segments, points), grouped by
         segment, one per pair."""
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.ends = np.concatenate((A, B))
         lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
         lim2 = lim * lim * (1.0 + 1e-9) + 1e-18
         if pairs is None:
@@ -602,32 +744,36 @@ class Shell:
         self.owners, self.starts, self.counts = np.unique(self.owner, return_index=True,
                                                           return_counts=True)
 
-    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray) -> bool:
+    def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
+              ends: np.ndarray | None = None) -> bool:
+        """True while segments A–B (``ends``: A and B stacked, if at hand) lie within the
+        margin of where the shell was taken, with the same ``reach``."""
         if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
             return False
-        dA = A - self.A
-        dB = B - self.B
-        move = max(float(np.einsum("ij,ij->i", dA, dA).max(initial=0.0)),
-                   float(np.einsum("ij,ij->i", dB, dB).max(initial=0.0)))
-        return move <= self.margin * self.margin
+        return max_move2(A, B, self.ends, ends) <= self.margin * self.margin
 
     def nearest(self, A: np.ndarray, B: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(segments with shell points, their nearest points, exact axis distances, feet)."""
         if self.owner.size == 0:
             e = np.zeros((0, 3))
-            return self.owners, e, np.zeros(0), e
+            return self.owners.copy(), e, np.zeros(0), e
         own = self.owner
-        Ao = A[own]
-        D = (B - A)[own]
-        W = self.X - Ao
+        D = B - A
         L2 = np.einsum("ij,ij->i", D, D)
-        t = np.einsum("ij,ij->i", W, D) / np.where(L2 > 0, L2, 1.0)
-        np.clip(t, 0.0, 1.0, out=t)
-        W -= t[:, None] * D
+        inv = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
+        Do = D.take(own, axis=0)
+        F = A.take(own, axis=0)  # the feet, once t is known
+        W = self.X - F
+        t = np.einsum("ij,ij->i", W, Do)
+        t *= inv.take(own)
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)
+        Do *= t[:, None]
+        F += Do
+        W = self.X - F
         d2 = np.einsum("ij,ij->i", W, W)
         mins = np.minimum.reduceat(d2, self.starts)
         hit = np.flatnonzero(d2 == np.repeat(mins, self.counts))
         first = hit[np.searchsorted(hit, self.starts)]  # the first minimum of each segment
-        foot = Ao[first] + t[first, None] * D[first]
-        return self.owners, self.X[first], np.sqrt(mins), foot
+        return self.owners.copy(), self.X[first], np.sqrt(mins), F[first]

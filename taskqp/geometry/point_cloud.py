@@ -2,9 +2,11 @@
 spatial index (a voxel grid for exact point distances, or a coal octree).
 
 A point cloud's points may be replaced every cycle
-(:meth:`PointCloud.set_points`): that costs one validation pass, and the next
-distance query scans the new points once for the cells near the robot (see
-:mod:`taskqp.geometry.cloud_grid`); points queried again are indexed.
+(:meth:`PointCloud.set_points`): that costs a copy and one validation pass (the
+bounding boxes of runs of consecutive points), and the next distance query
+scans the new points once for the cells near the robot, skipping the runs whose
+box misses the marked cells (see :mod:`taskqp.geometry.cloud_grid`); points
+queried again are indexed.
 """
 
 from __future__ import annotations
@@ -22,13 +24,17 @@ from scipy.spatial import cKDTree
 from taskqp.errors import ObstacleError
 from taskqp.geometry.checks import checked, positive, translated
 from taskqp.geometry.cloud_grid import (
+    BOUND_BLOCK,
     DEDUP_MIN,
     REFINE_MIN,
     CellIndex,
     Lattice,
+    MarkPlan,
     Marks,
     Shell,
     bit_pairs,
+    block_bounds,
+    block_runs,
     nearest_on_segments,
     nearest_pairs,
     refine,
@@ -60,9 +66,18 @@ SHELL = 0.1
 #: A query the shell answers marks the cells anew once the segments moved more than this
 #: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells).
 AHEAD = 0.85
-#: A scan first keeps the points in the marked cells' slab along one axis when that keeps
-#: at most this fraction of them; otherwise it tries again after CULL_RETRY scans.
+#: Marks taken ahead are found in one such query and marked in the next (their cost on two
+#: cycles) when the last marks lasted at least this many queries; taken more often, they
+#: are marked at once (two mid-cost cycles that often would raise the median cycle).
+SPLIT_MARKS = 10
+#: A scan first keeps the points of the blocks (runs of BOUND_BLOCK consecutive points)
+#: whose bounding box meets the marked cells' box, or else the points in their slab along
+#: one axis, when that keeps at most this fraction of them; otherwise it tries again after
+#: CULL_RETRY scans. Clouds of fewer than BLOCKS_MIN blocks get no block boxes.
 CULL_KEEP = 0.5
+BLOCKS_MIN = 8
+#: Most stretches of consecutive blocks a scan keys in place (more are gathered first).
+MAX_RUNS = 8
 CULL_RETRY = 16
 #: Most (point, segment) pairs evaluated one by one; more go through matrix products, and
 #: so do pairs covering more than DENSE_PAIRS of the candidates per segment (a pair costs
@@ -139,9 +154,13 @@ class PointCloud(Obstacle):
       distances are to cube faces: up to ``resolution·√3`` less than to the
       points themselves.
 
-    Replacing the points every cycle (:meth:`set_points`) costs one
-    validation pass. The next exact query scans the new points once (a cell
-    key per point and a table lookup keep those in the cells near the robot);
+    Replacing the points every cycle (:meth:`set_points`) costs a copy and one
+    validation pass, which also bounds every run of
+    :data:`~taskqp.geometry.cloud_grid.BOUND_BLOCK` consecutive points by a box (a
+    sensor lists its points in scan order, so most runs lie far from the robot). The
+    next exact query scans the new points once: the runs whose box meets the marked
+    cells' box (or, for points in no useful order, those in their slab along one axis)
+    get a cell key per point, and a table lookup keeps those in the cells near the robot;
     after :data:`SCANS_BEFORE_INDEX` queries of the same points they are sorted
     by cell once, and later queries read only the cells near the robot. The
     octree is rebuilt lazily, after a ``set_points`` only from the points
@@ -200,7 +219,11 @@ class PointCloud(Obstacle):
         self.leafsize = _leafsize(leafsize)
         self.drop_origin = bool(drop_origin)
         self.dropped = 0
-        self._points = np.zeros((0, 3))
+        # the points column by column (3, N), C-contiguous (contiguous coordinates: ~4x
+        # faster to test than the strided columns of an (N, 3) array), and as (N, 3)
+        self._cols = np.zeros((3, 0))
+        self._points = self._cols.T
+        self._blocks: tuple[np.ndarray, np.ndarray] | None = None  # see block_bounds
         self._spare: np.ndarray | None = None
         self._lo = self._hi = 0.0
         self.crop_margin = checked("PointCloud", as_float, "crop_margin", crop_margin, minimum=0.0)
@@ -212,6 +235,9 @@ class PointCloud(Obstacle):
         self._replaced = False
         self._lattice: Lattice | None = None
         self._marks: Marks | None = None
+        self._plan: MarkPlan | None = None  # marks found ahead, committed a query later
+        self._queries = 0  # exact queries answered (nearest calls)
+        self._marked_at = 0  # the query that last took marks
         self._index: CellIndex | None = None
         self._gathered: tuple[int, np.ndarray, np.ndarray] | None = None
         self._shell: Shell | None = None
@@ -221,7 +247,7 @@ class PointCloud(Obstacle):
         self.shell_hits = 0
         self.widened = 0
         self._scans = 0
-        self._buf = np.zeros((0, 3))
+        self._buf = np.zeros((3, 0))
         self._kbuf = np.zeros(0)
         self._ibuf = np.zeros(0, dtype=np.intp)
         self._cull_wait = 0  # scans left before the slab cull is tried again
@@ -242,33 +268,38 @@ class PointCloud(Obstacle):
         self._replaced = False
 
     # ------------------------------------------------------------ points
-    def _copy_in(self, points: Any, arg: str) -> np.ndarray:
-        """``points`` as a private C-contiguous float64 (N, 3) copy: written into the
-        array of the points replaced before the last ones when nothing outside holds
-        it (a scanner's frames then reuse two buffers instead of mapping fresh memory
-        each cycle), else a new array."""
+    def _copy_in(self, points: Any, arg: str
+                 ) -> tuple[np.ndarray, float, float, tuple[np.ndarray, np.ndarray] | None]:
+        """``points`` as a private C-contiguous float64 copy, column by column (3, N),
+        with :meth:`_bounds`: written into the array of the points replaced before the
+        last ones when nothing outside holds it (a scanner's frames then reuse two
+        buffers instead of mapping fresh memory each cycle), else a new array."""
         spare = self._spare
         if isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
                 points.ndim == 2 and points.shape[1] == 3 and spare is not None and \
-                spare.shape == points.shape and _REFCOUNT_EXACT and \
+                spare.shape == points.shape[::-1] and points.shape[0] and _REFCOUNT_EXACT and \
                 sys.getrefcount(spare) <= _SPARE_REFS:
             self._spare = None
-            np.copyto(spare, points, casting="unsafe")
-            return spare
-        return translated(self.name, as_points, arg, points)
+            # written through the transposed view: read in the points' order (twice as
+            # fast here as reading them column by column)
+            np.copyto(spare.T, points, casting="unsafe")
+            return spare, *self._bounds(spare)
+        if isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
+                points.ndim == 2 and points.shape[1] == 3:
+            C = np.empty(points.shape[::-1])
+            C.T[...] = points
+        else:
+            C = np.ascontiguousarray(translated(self.name, as_points, arg, points).T)
+        return (C, *self._bounds(C)) if C.shape[1] else (C, 0.0, 0.0, None)
 
     def _store(self, points: Any, arg: str) -> None:
-        # a private copy: the index refers to this array without copying it
-        P = self._copy_in(points, arg)
+        # a private copy: the index refers to this array without copying it; NaN
+        # propagates through min and max, so one test covers NaN, inf and range
+        C, lo, hi, blocks = self._copy_in(points, arg)
         bad = 0
-        lo = hi = 0.0
-        if P.shape[0]:
-            # whole-array reductions (per-axis ones of an (N, 3) array are several times
-            # slower); NaN propagates, so one test covers NaN, inf and range
-            lo, hi = float(P.min()), float(P.max())
-            if not (lo >= -MAX_EXTENT and hi <= MAX_EXTENT):
-                valid = (np.abs(P) <= MAX_EXTENT).all(axis=1)  # False for NaN
-                bad = int(P.shape[0] - np.count_nonzero(valid))
+        if C.shape[1] and not (lo >= -MAX_EXTENT and hi <= MAX_EXTENT):
+            valid = (np.abs(C) <= MAX_EXTENT).all(axis=0)  # False for NaN
+            bad = int(C.shape[1] - np.count_nonzero(valid))
         if bad:
             if self.on_invalid == "raise":
                 raise ObstacleError(
@@ -276,12 +307,11 @@ class PointCloud(Obstacle):
                     f"(beyond ±{MAX_EXTENT:g} m) coordinates (pass on_invalid='drop' to drop "
                     "them)")
             log.warning("%s: dropped %d point(s) with NaN/inf/out-of-range coordinates of %d",
-                        self.name, bad, P.shape[0])
-            P = np.ascontiguousarray(P[valid])
-            if P.shape[0]:
-                lo, hi = float(P.min()), float(P.max())
+                        self.name, bad, C.shape[1])
+            C = np.ascontiguousarray(C[:, valid])
+            lo, hi, blocks = self._bounds(C) if C.shape[1] else (0.0, 0.0, None)
         self.dropped = bad
-        if P.shape[0] == 0:
+        if C.shape[1] == 0:
             if self.on_invalid == "raise":
                 raise ObstacleError(f"{self.name}: {arg} is empty (0 points); pass "
                                     "on_invalid='drop' to accept empty clouds")
@@ -291,11 +321,13 @@ class PointCloud(Obstacle):
             self._was_empty = True
         else:
             self._was_empty = False
-        if self._points is not P and self._points.shape[0]:
-            self._spare = self._points  # reused by a later set_points if nobody holds it
-        self._points = P
+        if self._cols is not C and self._cols.shape[1]:
+            self._spare = self._cols  # reused by a later set_points if nobody holds it
+        self._cols = C
+        self._points = C.T  # the only view of the columns the cloud keeps
+        self._blocks = blocks
         self._lo, self._hi = lo, hi
-        if P.shape[0]:  # the sphere around the cube [lo, hi]³ encloses every point
+        if C.shape[1]:  # the sphere around the cube [lo, hi]³ encloses every point
             c = np.full(3, 0.5 * (lo + hi))
             r = 0.5 * math.sqrt(3.0) * (hi - lo)
         else:
@@ -314,10 +346,21 @@ class PointCloud(Obstacle):
         self.version += 1
         self.points_version += 1  # counts set_points calls (ObstacleAvoidance's max_age)
 
+    @staticmethod
+    def _bounds(C: np.ndarray) -> tuple[float, float, tuple[np.ndarray, np.ndarray] | None]:
+        """Least and greatest coordinate of the points ``C`` (3, N ≥ 1) (NaN if any is
+        NaN), and the boxes of their blocks (None for fewer than BLOCKS_MIN blocks: the
+        blocks' boxes give the bounds at about the cost of whole-array reductions)."""
+        if C.shape[1] < BLOCKS_MIN * BOUND_BLOCK:
+            return float(C.min()), float(C.max()), None
+        blo, bhi = block_bounds(C, BOUND_BLOCK)
+        return float(blo.min()), float(bhi.max()), (blo, bhi)
+
     def set_points(self, points: Any) -> None:
         """Replace the points (N, 3), m, in the cloud's frame.
 
-        Costs a copy and one validation pass (O(N)); the next distance query
+        Costs a copy and one validation pass (O(N); the points are kept column by
+        column, with the boxes of runs of consecutive points); the next distance query
         scans the points once for those near the robot. The copy goes into the
         buffer of the points replaced before the last ones when nothing outside the
         cloud still refers to it (e.g. a view from :attr:`points`), so a scanner's
@@ -394,17 +437,20 @@ class PointCloud(Obstacle):
         segments (and ``samples`` of the segments given) they are searched through a
         KD-tree instead (:func:`~taskqp.geometry.cloud_kdtree.kd_nearest`).
         """
+        self._queries += 1
         sh = self._shell
-        if sh is not None and sh.valid(A, B, reach):
+        ends = np.concatenate((A, B))
+        if sh is not None and sh.valid(A, B, reach, ends):
             segs, X, d, foot = sh.nearest(A, B)
             self.shell_hits += 1
-            self._mark_ahead(A, B, reach)
+            self._mark_ahead(A, B, reach, ends)
         else:
+            finite = bool(np.isfinite(reach).all())
             indexed = self._points.shape[0] != 0 and (
                 self._index is not None or self._scans >= SCANS_BEFORE_INDEX
-                or not np.all(np.isfinite(reach)))
+                or not finite)
             tight = reach if indexed else self._tight_reach(reach, cell)
-            if indexed and samples is not None and np.all(np.isfinite(reach)) and \
+            if indexed and samples is not None and finite and \
                     self._near_count(A, B, reach, cell) > KD_MIN:
                 # many points near the segments: the tree's search (exact either way;
                 # the points are counted from the cell index, not gathered)
@@ -413,7 +459,7 @@ class PointCloud(Obstacle):
                 assert self._index is not None
                 return kd_nearest(self._kd(), self._index.points, A, B, samples)
             while True:
-                X, bits = self._candidates(A, B, tight, cell, shell=indexed)
+                X, bits = self._candidates(A, B, tight, cell, indexed, finite)
                 n = X.shape[0]
                 pairs = bit_pairs(bits, n, A.shape[0], MAX_PAIRS, DENSE_PAIRS) if n else None
                 d2: np.ndarray
@@ -432,7 +478,8 @@ class PointCloud(Obstacle):
                             X = refine(X, A[segs], B[segs], cap, 2.0 * m if indexed else 0.0,
                                        self._lattice.cell, MAX_MARKED)
                         if X.shape[0]:
-                            j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs])
+                            j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs],
+                                                                 squared=indexed)
                         else:
                             segs = segs[:0]
                             d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
@@ -452,24 +499,45 @@ class PointCloud(Obstacle):
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
             self._prev_axis[segs] = d
-        ok = np.flatnonzero(d <= reach[segs])
+        within = d <= reach.take(segs)
+        if within.all():
+            return segs, X, d, foot
+        ok = np.flatnonzero(within)
         return segs[ok], X[ok], d[ok], foot[ok]
 
-    def _mark_ahead(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray) -> None:
+    def _mark_ahead(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, ends: np.ndarray
+                    ) -> None:
         """In a query the shell answered: mark the cells anew (and gather their points)
         when the segments have used more than AHEAD of the room the marks leave for taking
         the next shell, so that the query which takes it does not also mark (the two costs
-        fall on different cycles). Marks taken at the current segments are exact whenever
-        they are taken; the shell does not depend on them."""
+        fall on different cycles). When the last marks lasted SPLIT_MARKS queries or more,
+        the cells are found in one such query and marked in the next
+        (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the costs fall on two cycles),
+        when the plan still holds there with room for the next shell. Marks are exact
+        whenever they are taken; the shell does not depend on them."""
         m, lat = self._marks, self._lattice
+        plan, self._plan = self._plan, None
         if m is None or lat is None or m.lattice is not lat or m.everything or \
                 A.shape[0] != m.K or self._index is None:
             return
-        room = (MARGIN - SHELL) * lat.cell
-        if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room):
+        if plan is not None and plan.marks is m and \
+                plan.valid(A, B, reach, SHELL * lat.cell, ends):
+            self._commit(m, plan)
             return
-        m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
-        if not m.everything:
+        room = (MARGIN - SHELL) * lat.cell
+        if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room, ends):
+            return
+        plan = m.plan(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+        if self._queries - self._marked_at >= SPLIT_MARKS:
+            self._plan = plan  # marks last long: their cost on two cycles
+        else:  # marks taken often: one costlier cycle rather than two
+            self._commit(m, plan)
+
+    def _commit(self, m: Marks, plan: MarkPlan) -> None:
+        """Mark the cells of ``plan`` and gather their indexed points."""
+        m.commit(plan)
+        self._marked_at = self._queries
+        if not m.everything and self._index is not None:
             self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
 
     def _kd(self) -> cKDTree:
@@ -515,12 +583,13 @@ class PointCloud(Obstacle):
         return self._marks.active(bits)
 
     def _marked(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                shell: bool) -> tuple[Lattice, Marks, bool] | None:
+                shell: bool, finite: bool | None = None) -> tuple[Lattice, Marks, bool] | None:
         """The lattice and the marks valid for segments A–B and ``reach`` (re-marked when
-        needed; ``shell``: covering the shell margin too), and whether every point is a
+        needed; ``shell``: covering the shell margin too; ``finite``: whether every reach
+        is finite, if known), and whether every point is a
         candidate; None for an empty cloud."""
         K = A.shape[0]
-        everything = not np.all(np.isfinite(reach))
+        everything = not (bool(np.isfinite(reach).all()) if finite is None else finite)
         # every point counts for an infinite reach: any lattice serves
         lat = self._lattice if everything and self._lattice is not None and \
             self._lattice.fits(self._lo, self._hi, self._lattice.requested) else self.lattice(cell)
@@ -532,7 +601,12 @@ class PointCloud(Obstacle):
             self._gathered = None
         extra = SHELL * lat.cell if shell else 0.0
         if not everything and not m.valid(A, B, reach, extra):
-            m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+            plan, self._plan = self._plan, None
+            if plan is not None and plan.marks is m and plan.valid(A, B, reach, extra):
+                m.commit(plan)  # found ahead and still holding
+            else:
+                m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
+            self._marked_at = self._queries
         return lat, m, everything or m.everything
 
     def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float
@@ -551,11 +625,13 @@ class PointCloud(Obstacle):
         return n
 
     def _candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                    shell: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+                    shell: bool = False, finite: bool | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`candidates` with each point's bits (bit ``k mod W`` set: the point
         lies in a cell near segment k, W the marks' bits per cell) instead of the mask;
-        bits None: every point may be near every segment."""
-        got = self._marked(A, B, reach, cell, shell)
+        bits None: every point may be near every segment (``finite``: whether every
+        reach is finite, if known)."""
+        got = self._marked(A, B, reach, cell, shell, finite)
         if got is None:
             return self._points, np.zeros(self._points.shape[0], dtype=np.uint8)
         lat, m, everything = got
@@ -580,31 +656,46 @@ class PointCloud(Obstacle):
     def _scan(self, lat: Lattice, m: Marks) -> tuple[np.ndarray, np.ndarray]:
         """The points in the marked cells and their bits: one pass over all points."""
         t0 = time.perf_counter()
-        P = self._points
-        n = P.shape[0]
-        if self._buf.shape != P.shape:
-            self._buf = np.empty_like(P)
+        C = self._cols
+        n = C.shape[1]
+        if self._buf.shape != C.shape:
+            self._buf = np.empty_like(C)
             self._kbuf = np.empty(n)
             self._ibuf = np.empty(n, dtype=np.intp)
-        if m.slab is not None and self._cull_wait == 0:
-            # one coordinate against the marked cells' range first (a tunnel's walls and
-            # roof), then cell keys for the points left; kept while it leaves few
-            ax, lo, hi = m.slab
-            col = P[:, ax]
-            inside = col >= lo
-            inside &= col <= hi
-            rows = np.flatnonzero(inside)
-            if rows.size <= CULL_KEEP * n:
-                P = P.take(rows, axis=0)
-            else:
+        got: list[tuple[int, int]] | np.ndarray | None = None
+        if self._cull_wait == 0:
+            got = self._cull(m)
+            if got is None:
                 self._cull_wait = CULL_RETRY
-        elif self._cull_wait:
+        else:
             self._cull_wait -= 1
-        k = P.shape[0]
-        keys = lat.keys(P, self._buf[:k], self._kbuf[:k], self._ibuf[:k])
-        bits_all = m.table.take(keys)
+        runs = got if isinstance(got, list) else None
+        parts: list[np.ndarray]
+        if runs is not None:
+            parts = [C[:, a:b] for a, b in runs]
+        else:
+            parts = [C if got is None or isinstance(got, list) else got]
+        k = 0
+        for S in parts:  # keys part by part into one buffer (no copy of the runs)
+            e = k + S.shape[1]
+            lat.col_keys(S, self._buf[:, k:e], self._kbuf[k:e], self._ibuf[k:e])
+            k = e
+        bits_all = m.table.take(self._ibuf[:k])
         hit = np.flatnonzero(bits_all != 0)  # ~4x faster than on the integers
-        X = P.take(hit, axis=0)
+        if runs is None:
+            X = parts[0].take(hit, axis=1).T  # (h, 3), column-major
+        else:  # positions in the runs' keys -> columns of C
+            idx = hit.copy()
+            if len(runs) == 1:
+                idx += runs[0][0]
+            else:
+                offs = [0]
+                for a, b in runs:
+                    offs.append(offs[-1] + b - a)
+                cut = [0, *np.searchsorted(hit, offs[1:-1]).tolist(), hit.size]
+                for i, (a, _) in enumerate(runs):
+                    idx[cut[i]:cut[i + 1]] += a - offs[i]
+            X = C.take(idx, axis=1).T
         bits = bits_all.take(hit)
         keep = self._filter(X)
         if keep is not None:
@@ -613,6 +704,35 @@ class PointCloud(Obstacle):
         self._last_scanned = True
         self.last_crop_ms = (time.perf_counter() - t0) * 1e3
         return X, bits
+
+    def _cull(self, m: Marks) -> list[tuple[int, int]] | np.ndarray | None:
+        """A part of the points holding every point in a marked cell — the column ranges
+        (start, stop) of the stretches of blocks whose box meets the marked cells' box (a
+        far block's points cannot lie in a marked cell: each of them has a coordinate
+        outside the box), or else the points (3, k) in the marked cells' slab along one
+        axis (a tunnel's walls) — or None when neither keeps at most CULL_KEEP of them."""
+        box, C = m.box, self._cols
+        n = C.shape[1]
+        if box is None:  # no cell marked: no point can be near
+            return []
+        if self._blocks is not None:
+            blo, bhi = self._blocks
+            lo, hi = box
+            meets = blo <= hi[:, None]
+            meets &= bhi >= lo[:, None]
+            near = np.flatnonzero(meets.all(axis=0))
+            if near.size <= CULL_KEEP * blo.shape[1]:
+                runs = block_runs(near, BOUND_BLOCK, n)
+                if len(runs) <= MAX_RUNS:
+                    return runs
+                return C.take(np.concatenate([np.arange(a, b) for a, b in runs]), axis=1)
+        assert m.slab is not None
+        ax, a, b = m.slab
+        col = C[ax]
+        inside = col >= a
+        inside &= col <= b
+        rows = np.flatnonzero(inside)
+        return C.take(rows, axis=1) if rows.size <= CULL_KEEP * n else None
 
     def _filter(self, X: np.ndarray) -> np.ndarray | None:
         """Rows of ``X`` to keep — without zero-range points (``drop_origin``) and, when
@@ -665,7 +785,7 @@ class PointCloud(Obstacle):
             return self._without_origin(P), None
         lo = np.atleast_2d(region[0]) - self.crop_margin
         hi = np.atleast_2d(region[1]) + self.crop_margin
-        cols = np.ascontiguousarray(P.T)
+        cols = self._cols
         idx = np.flatnonzero(_inside(cols, lo.min(axis=0), hi.max(axis=0)))  # union box
         if lo.shape[0] > 1 and idx.size:
             sub = cols.take(idx, axis=1)  # contiguous (3, n)
