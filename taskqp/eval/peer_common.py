@@ -41,7 +41,7 @@ from taskqp.sim.scenario import Scenario
 from taskqp.stack import StackItem, as_stack, merged_errors
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.avoidance_points import AvoidancePointsTask
-from taskqp.tasks.base import Task
+from taskqp.tasks.base import Task, follows_contract
 from taskqp.tasks.joint_coupling import JointCouplingTask
 from taskqp.tasks.joint_velocity import JointVelocityTask
 from taskqp.tasks.pose import PoseTask
@@ -125,11 +125,12 @@ def flatten_weights(tasks: Sequence[StackItem], priority_weight: float = 1e-4
 
 def _poses_through_contract(task: Task) -> bool:
     """Whether the task's terms are the base class's, from its own error and Jacobian
-    (PoseTask's and PostureTask's one-pass ``terms`` compute the same, and defer to the
-    base class's for a subclass that overrides a step)."""
+    (the one-pass ``terms`` marked :func:`~taskqp.tasks.base.contract_terms` — PoseTask's,
+    PostureTask's, AxisAlignTask's — compute the same, and defer to the base class's
+    for a subclass that overrides a step)."""
     cls = type(task)
     return (cls.error is not Task.error and cls.jacobian is not Task.jacobian
-            and cls.terms in (Task.terms, PoseTask.terms, PostureTask.terms))
+            and follows_contract(cls.terms))
 
 
 def _one_geometry(tasks: Sequence[AvoidancePointsTask], what: str) -> RobotGeometry:

@@ -20,7 +20,7 @@ from taskqp.tasks._frames import (
     pose_groups,
     task_options,
 )
-from taskqp.tasks.base import Group, Task
+from taskqp.tasks.base import Group, Task, contract_terms
 from taskqp.terms import Constraint, Objective, Sense, Term
 from taskqp.validation import as_float, as_optional_float, as_vector
 
@@ -111,6 +111,7 @@ class AxisAlignTask(Task):
         self.frame = bound_frame(robot, self.frame)
         self._fid = robot.frame_id(self.frame)
 
+    @contract_terms
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         """The base class's term (:meth:`error`, :meth:`jacobian`, ẋ of
         :meth:`~taskqp.tasks.base.Task.velocity`) in one pass: the frame's placement

@@ -31,7 +31,8 @@ relative within a priority level).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -43,7 +44,23 @@ from taskqp.validation import as_float, as_optional_float
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
 
-__all__ = ["Task"]
+__all__ = ["Task", "contract_terms", "follows_contract"]
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def contract_terms(fn: _F) -> _F:
+    """Mark a subclass's ``terms`` as computing exactly the base class's term from the
+    task's own ``error``, ``jacobian`` and ``velocity`` (a one-pass version, falling back
+    to the base class's for a subclass that overrides a step), so that code posing a
+    task through that contract — the peers' adapters — still may."""
+    fn.__taskqp_contract__ = True  # type: ignore[attr-defined]
+    return fn
+
+
+def follows_contract(terms: Callable[..., Any]) -> bool:
+    """Whether a class's ``terms`` is :meth:`Task.terms` or marked :func:`contract_terms`."""
+    return terms is Task.terms or bool(getattr(terms, "__taskqp_contract__", False))
 
 #: One row group of a task's velocity: rows [start, stop), gain (1/s), bound (task units/s).
 Group = tuple[int, int, float, float | None]

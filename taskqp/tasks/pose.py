@@ -12,7 +12,7 @@ from taskqp import laws
 from taskqp.errors import InputError
 from taskqp.spatial import pose_parts, quaternion_angle
 from taskqp.stack import Marker, MarkerKind
-from taskqp.tasks.base import Group, Task
+from taskqp.tasks.base import Group, Task, contract_terms
 from taskqp.terms import Constraint, Objective, Sense, Term
 from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
 
@@ -152,6 +152,7 @@ class PoseTask(Task):
             self.frame = robot.ee_frame
         self._fid = robot.frame_id(self.frame)  # raises FrameError for an unknown frame
 
+    @contract_terms
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         """The base class's term (error, Jacobian, Eqs 3.8–3.13) in one pass over plain floats.
 

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from taskqp.errors import InputError
-from taskqp.tasks.base import Task
+from taskqp.tasks.base import Task, contract_terms
 from taskqp.terms import Objective, Term
 from taskqp.validation import as_vector
 
@@ -64,6 +64,7 @@ class PostureTask(Task):
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         return self._eye
 
+    @contract_terms
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         """The base class's term for J = I, ẋ = gain e (+ ẋ_ff), without the general
         path's group logic (a subclass overriding a step gets the base class's terms)."""

@@ -116,3 +116,29 @@ def test_a_hard_coupling_is_an_equality_in_the_peers(panda, cls) -> None:
     qdot = ctrl.step(Q0)
     rate = qdot[1] - 0.5 * qdot[3]
     assert rate == pytest.approx(2.0 * (0.55 - (Q0[1] - 0.5 * Q0[3])), abs=1e-6)
+
+
+@pytest.mark.parametrize("cls", PEERS)
+def test_one_pass_tasks_are_posed_through_their_contract(panda, cls) -> None:
+    """AxisAlignTask's one-pass terms (marked contract_terms) still reach the peers
+    through its error and Jacobian: their first cycle is taskqp's weighted least squares;
+    a task with terms of its own (not marked) is refused, naming it."""
+    p, _ = panda.frame_pose(Q0, "panda_hand")
+
+    def axis() -> taskqp.AxisAlignTask:
+        return taskqp.AxisAlignTask("panda_hand", p + np.array([0.05, -0.03, 0.02]),
+                                    [0.2, 0.1, -1.0], kv=2.0, kw=2.0)
+
+    want = taskqp.Controller(panda, [axis()], damping=0.01).step(Q0)
+    ctrl = cls(panda, [axis()], dt=0.01, damping=0.01)
+    got = ctrl.step(Q0)
+    assert ctrl.last_status == "ok"
+    assert np.linalg.norm(got - want) <= 2e-3 * np.linalg.norm(want)
+
+    class OwnTerms(taskqp.AxisAlignTask):
+        def terms(self, robot, q, t, dt):  # type: ignore[no-untyped-def]
+            return super().terms(robot, q, t, dt)
+
+    own = OwnTerms("panda_hand", p, [0.0, 0.0, -1.0])
+    with pytest.raises(taskqp.TaskqpError, match="no counterpart"):
+        cls(panda, [own], dt=0.01, damping=0.01).step(Q0)
