@@ -626,12 +626,12 @@ def _print_table(report: dict[str, Any]) -> None:
         print("\n[panda] " + panda.get("problem", ""))
         for r in panda.get("results", []):
             if "median_us" in r:
-                print(f"  {r['name']:<15}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
+                print(f"  {r['name']:<17}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
                       f"× taskqp {r.get('ratio_to_taskqp', float('nan')):5.2f}  "
                       f"× pink {r.get('ratio_to_pink', float('nan')):5.2f}  "
                       f"× roboplan {r.get('ratio_to_roboplan', float('nan')):5.2f}")
             else:
-                print(f"  {r['name']:<15}{r.get('error', '')}")
+                print(f"  {r['name']:<17}{r.get('error', '')}")
     for part, key in (("dof", "dof"), ("points", "points"), ("cloud", "points")):
         rows = report.get(part)
         if not rows:
@@ -658,14 +658,14 @@ def _print_table(report: dict[str, Any]) -> None:
               "best round (roboplan/meshes: one round, on the URDF's STL meshes)")
         for r in selfcol:
             if "median_us" in r:
-                print(f"  {r['solver']:<15}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
+                print(f"  {r['solver']:<17}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
                       f"× pink {r.get('ratio_to_pink', float('nan')):<6.3g} "
                       f"× roboplan {r.get('ratio_to_roboplan', float('nan')):<6.3g} "
                       f"× roboplan/meshes {r.get('ratio_to_roboplan_meshes', float('nan')):<6.3g} "
                       f"min clearance {r['min_clearance_mm']:.1f} mm, "
                       f"final error {r['final_error_mm']:.1f} mm")
             else:
-                print(f"  {r['solver']:<15}{r.get('error', '')}")
+                print(f"  {r['solver']:<17}{r.get('error', '')}")
 
 
 #: What ``taskqp bench --out`` writes.

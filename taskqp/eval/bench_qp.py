@@ -12,6 +12,9 @@ solve, integrate ``q ← q ⊕ q̇ dt``. Measured for
 
 * ``taskqp`` — ``Controller(robot, tasks, solver="qp")`` with the persistent,
   warm-started proxsuite cascade (one level here);
+* ``taskqp/reference`` — the same tasks with ``solver="reference"``: Eq. 3.18
+  (damped least squares, the posture in the null space), the limits by
+  uniform scaling;
 * ``taskqp+avoid`` (``--real-avoidance``) — the same with
   ``taskqp.ObstacleAvoidance(hard=True)``: coal distances between the links
   and the sphere, one point per link (10), the velocity damper as hard rows;
@@ -154,7 +157,8 @@ class PointObstacleRows(Task):
 
 
 def bench_taskqp(
-    robot: Robot, cycles: int, dt: float, obstacles: bool, real: bool = False
+    robot: Robot, cycles: int, dt: float, obstacles: bool, real: bool = False,
+    solver: str = "qp",
 ) -> dict[str, Any]:
     q = robot.neutral()
     p0, quat0 = robot.frame_pose(q, "panda_hand")
@@ -186,7 +190,7 @@ def bench_taskqp(
             rho_s=0.05, xi=0.5, capacity=10,
         )
         tasks.append(avoid)
-    ctrl = Controller(robot, tasks, solver="qp", damping=0.01, dt=dt)
+    ctrl = Controller(robot, tasks, solver=solver, damping=0.01, dt=dt)
     integrate = robot.integrate
     times = np.empty(cycles)
     solve = np.empty(cycles)
@@ -201,7 +205,7 @@ def bench_taskqp(
         times[k] = time.perf_counter_ns() - t0
         err[k] = float(np.linalg.norm(pose.current_position - pose.position))
         info = ctrl.last_result.info if ctrl.last_result is not None else None
-        solve[k] = 1e3 * float(info["solve_us"]) if info else np.nan
+        solve[k] = 1e3 * float(info["solve_us"]) if info and "solve_us" in info else np.nan
         st = ctrl.last_status
         statuses[st] = statuses.get(st, 0) + 1
     out: dict[str, Any] = {
@@ -360,7 +364,7 @@ def summarise(name: str, res: dict[str, Any], warmup: int) -> dict[str, Any]:
         "p99_us": float(np.percentile(us, 99)),
         "mean_tracking_error_mm": float(np.mean(res["err"][warmup:]) * 1e3),
     }
-    if "solve" in res:
+    if "solve" in res and np.isfinite(res["solve"][warmup:]).all():  # the QP's own time
         row["solve_median_us"] = float(np.median(res["solve"][warmup:]) * 1e-3)
     for key in ("statuses", "rebuilds", "min_clearance", "active_points"):
         if key in res:
@@ -455,6 +459,9 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[tuple[str, Callable[[], dict[str, Any]]]] = []
     if "taskqp" in which:
         runs.append(("taskqp", lambda: bench_taskqp(robot, args.cycles, args.dt, False)))
+        runs.append(("taskqp/reference",
+                     lambda: bench_taskqp(robot, args.cycles, args.dt, False,
+                                          solver="reference")))
         runs.append(("taskqp+10obs", lambda: bench_taskqp(robot, args.cycles, args.dt, True)))
         if args.real_avoidance:
             runs.append(
@@ -492,11 +499,11 @@ def main(argv: list[str] | None = None) -> int:
         f"dt={args.dt} s, pinned to CPU {core}"
         + (f"; best of {args.repeats} interleaved rounds" if args.repeats > 1 else "")
     )
-    print(f"{'run':<15}{'median µs':>11}{'p99 µs':>10}{'× taskqp':>10}{'× pink':>8}"
+    print(f"{'run':<17}{'median µs':>11}{'p99 µs':>10}{'× taskqp':>10}{'× pink':>8}"
           f"{'× roboplan':>11}{'track err mm':>14}  notes")
     for r in rows:
         if "error" in r:
-            print(f"{r['name']:<15}  {r['error']}")
+            print(f"{r['name']:<17}  {r['error']}")
             continue
         notes = []
         if "solve_median_us" in r:
@@ -508,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         if r.get("active_points") is not None:
             notes.append(f"{r['active_points']:.0f} avoidance points")
         print(
-            f"{r['name']:<15}{r['median_us']:>11.1f}{r['p99_us']:>10.1f}"
+            f"{r['name']:<17}{r['median_us']:>11.1f}{r['p99_us']:>10.1f}"
             f"{r.get('ratio_to_taskqp', float('nan')):>10.2f}"
             f"{r.get('ratio_to_pink', float('nan')):>8.2f}"
             f"{r.get('ratio_to_roboplan', float('nan')):>11.2f}"

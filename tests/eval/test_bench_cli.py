@@ -55,3 +55,18 @@ def test_quiet_runtime_freezes_the_collector_and_restores_it() -> None:
             assert all(p["num_threads"] == 1 for p in threadpool_info()
                        if p["user_api"] == "blas")
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_qp_benchmark_has_a_reference_mode_row(capsys: pytest.CaptureFixture[str]) -> None:
+    """The Panda part times the reference law on the same tasks (the speed issue's
+    reference-mode goal is a ratio of this row); it tracks the target as the QP does and
+    carries no QP solve time."""
+    from taskqp.eval import bench_qp
+
+    assert bench_qp.main(["--only", "taskqp", "--cycles", "40", "--warmup", "10",
+                          "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)["results"]}
+    ref, qp = rows["taskqp/reference"], rows["taskqp"]
+    assert ref["ratio_to_taskqp"] > 0 and "solve_median_us" not in ref
+    assert "solve_median_us" in qp
+    assert abs(ref["mean_tracking_error_mm"] - qp["mean_tracking_error_mm"]) < 5.0
