@@ -235,7 +235,12 @@ def _print_result(scen: Any, result: Any, args: argparse.Namespace,
                   profile: Any = None) -> None:
     """The run's metrics on stdout: one JSON object (``--json``) or a table; with
     ``--profile`` the cycle profile too (:mod:`taskqp.sim.profile`)."""
-    report = profile.report() if profile is not None else None
+    report = None
+    if profile is not None:
+        try:
+            report = profile.report()
+        except InputError as exc:  # a run shorter than the profile's warm-up
+            print(f"taskqp: --profile: {exc}", file=sys.stderr, flush=True)
     if args.json:
         metrics = dict(result.metrics)
         if report is not None:

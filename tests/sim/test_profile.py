@@ -150,3 +150,12 @@ def test_cli_profile_table_and_json(capsys: pytest.CaptureFixture[str]) -> None:
     names = [p["name"] for p in data["profile"]["parts"]]
     assert names[0] == "cycle" and "solver" in names and names[-1] == "other"
     assert data["profile"]["cycles"] == data["cycles"] - data["profile"]["warmup"]
+
+
+def test_cli_profile_of_a_run_shorter_than_the_warmup_says_so(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", PLANAR_LINE, "--profile", "--json", "--duration", "0.05"]) == 0
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)  # the metrics still come, without a profile
+    assert "profile" not in data and data["cycles"] == 5
+    assert "--profile: CycleProfile: no cycle past the 10 warm-up" in captured.err
