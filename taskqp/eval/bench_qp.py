@@ -441,7 +441,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"taskqp: error: --core {core}: not a CPU this process may run on (usable: "
               f"{', '.join(map(str, cores))})", file=sys.stderr)
         return 2
-    os.sched_setaffinity(0, {core})
+    os.sched_setaffinity(0, {core})  # the caller's affinity comes back on the way out
+    try:
+        return _pinned(args)
+    finally:
+        os.sched_setaffinity(0, set(cores))
+
+
+def _pinned(args: argparse.Namespace) -> int:
+    """The body of :func:`main` on the pinned core."""
+    core = sorted(os.sched_getaffinity(0))[0]
     robot = load_robot("panda")
     which = {s.strip() for s in args.only.split(",")}
 

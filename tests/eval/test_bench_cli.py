@@ -60,11 +60,17 @@ def test_quiet_runtime_freezes_the_collector_and_restores_it() -> None:
 def test_qp_benchmark_has_a_reference_mode_row(capsys: pytest.CaptureFixture[str]) -> None:
     """The Panda part times the reference law on the same tasks (the speed issue's
     reference-mode goal is a ratio of this row); it tracks the target as the QP does and
-    carries no QP solve time."""
+    carries no QP solve time; the caller's CPU affinity is restored."""
+    import os
+
     from taskqp.eval import bench_qp
 
+    before = os.sched_getaffinity(0)
     assert bench_qp.main(["--only", "taskqp", "--cycles", "40", "--warmup", "10",
                           "--json"]) == 0
+    # it pins itself to one core while it runs, and gives the caller its cores back (a
+    # process left on one core caps every later worker pool to one process)
+    assert os.sched_getaffinity(0) == before
     rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)["results"]}
     ref, qp = rows["taskqp/reference"], rows["taskqp"]
     assert ref["ratio_to_taskqp"] > 0 and "solve_median_us" not in ref
