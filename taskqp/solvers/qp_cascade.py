@@ -324,11 +324,8 @@ class Cascade:
             guess = self._guess(key, plan)
             z, held = shortcut(H, plan.neg_g, None if plan.c_eye else C, lo, up, self.d, guess)
             if z is not None:
-                self.shortcuts += 1
+                self._count(key, plan, guess, held)
                 if held is not None:
-                    self.active_set_shortcuts += 1
-                    if held is not guess:  # a refinement of the guess: the next one
-                        self.guesses[key] = (plan.version, held)
                     for bl, bu in plan.boxes:  # held box rows: at the bound, not 1e-16 past
                         np.maximum(z, bl, out=z)
                         np.minimum(z, bu, out=z)
@@ -355,6 +352,16 @@ class Cascade:
             np.minimum(z, bu, out=z)
         self._remember(key, plan, None if plan.c_eye else C, z, lo, up)
         return SolveResult(z, "ok", self.info(t0, 1, 1, iters, 0))
+
+    def _count(self, key: Key, plan: Plan, guess: ActiveSet | None,
+               held: ActiveSet | None) -> None:
+        """Book a QP answered by a shortcut: ``held`` the rows held at their bounds (None:
+        the unconstrained minimiser); a refinement of ``guess`` is the next cycle's guess."""
+        self.shortcuts += 1
+        if held is not None:
+            self.active_set_shortcuts += 1
+            if held is not guess:
+                self.guesses[key] = (plan.version, held)
 
     def _guess(self, key: Key, plan: Plan) -> ActiveSet | None:
         """The rows that bound at this QP's last back-end solution, if it was this plan's."""
@@ -499,10 +506,7 @@ class Cascade:
                 else:
                     q = lifted_minimiser(H, rhs, self.d, r.qd, Z, lev.Cs, lev.l, lev.u)
                 if q is not None:
-                    self.shortcuts += 1
-                    if held is not None:  # rows held (a refinement from W = ∅): to rounding
-                        self.active_set_shortcuts += 1
-                        self.guesses[key] = (plan.version, held)
+                    self._count(key, plan, None, held)  # held: a refinement from W = ∅
                     return self._done(r, q, held is None, lock, lev, B, nz)
             if not math.isfinite(_sum(N[nz])):
                 return self._nonfinite(plan, r)
@@ -511,11 +515,7 @@ class Cascade:
             if self.shortcut and not tried:  # the step in the null space, if no row binds
                 z, held = shortcut(H, rhs, Cs, lz, uz, self.d, guess)
                 if z is not None:
-                    self.shortcuts += 1
-                    if held is not None:
-                        self.active_set_shortcuts += 1
-                        if held is not guess:  # a refinement of the guess: the next one
-                            self.guesses[key] = (plan.version, held)
+                    self._count(key, plan, guess, held)
                     exact = Z is None and held is None  # rows of the first level: as given
             if z is None:
                 H, g = np.array(H), np.negative(rhs)  # the back-end gets contiguous copies

@@ -247,19 +247,23 @@ def _held(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
     if step is None:
         return None
     x, lam, cx, b = step
+    return x if _meets_kkt(lam, cx, b, lo, up, guess) else None
+
+
+def _meets_kkt(lam: np.ndarray, cx: np.ndarray, b: np.ndarray, lo: np.ndarray,
+               up: np.ndarray, guess: ActiveSet) -> bool:
+    """The KKT conditions of a held step (module docstring): multipliers of the right
+    sign, every row within its bounds (held rows to rounding), every held row at its
+    bound. False for NaN anywhere."""
     # multipliers of the right sign: >= 0 held at the upper bound, <= 0 at the lower
-    if not float(np.minimum.reduce(lam * guess.sign)) >= 0.0:  # also False for NaN
-        return None
+    if not float(np.minimum.reduce(lam * guess.sign)) >= 0.0:
+        return False
     viol = np.maximum(lo - cx, cx - up)  # > 0 outside the bounds ...
     viol -= guess.slack  # ... by more than rounding on a held row
-    if not _max(viol) <= 0.0:  # also False for NaN
-        return None
-    return x if _at_bounds(cx, guess.rows, b) else None
-
-
-def _at_bounds(cx: np.ndarray, rows: np.ndarray, b: np.ndarray) -> bool:
-    """Every held row at its bound (complementarity; ``C_W Y`` may be ill-conditioned)."""
-    off = cx[rows] - b
+    if not _max(viol) <= 0.0:
+        return False
+    # complementarity: every held row at its bound (C_W Y may be ill-conditioned)
+    off = cx[guess.rows] - b
     return bool(_max(np.abs(off, out=off)) <= _HELD_TOL)
 
 
@@ -313,12 +317,9 @@ def _refined(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray
         if step is None:
             return None
         x, lam, cx, b = step
+        if _meets_kkt(lam, cx, b, lo, up, guess):
+            return x, guess
         sign, slack = guess.sign, guess.slack
-        if float(np.minimum.reduce(lam * sign)) >= 0.0:
-            v = np.maximum(lo - cx, cx - up)
-            v -= slack
-            if _max(v) <= 0.0 and _at_bounds(cx, guess.rows, b):
-                return x, guess
     return None
 
 
