@@ -153,20 +153,42 @@ def _kkt_by_enumeration(H: np.ndarray, r: np.ndarray, C: np.ndarray, lo: np.ndar
     raise AssertionError("no KKT point: the QP is infeasible")
 
 
+def _slab_qp(rng: np.random.Generator, max_rows: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                        ActiveSet | None]:
+    """A random QP with 1..max_rows − 1 slab rows around a point near the unconstrained
+    minimiser (so never empty), some of them cutting the minimiser off: (H, r, C, lo, up,
+    its brute-force solution x, the rows binding at x or None)."""
+    n, m = int(rng.integers(2, 8)), int(rng.integers(1, max_rows))
+    H, r = _spd(rng, n, 1e-2), rng.standard_normal(n)
+    C = rng.standard_normal((m, n))
+    free = np.linalg.solve(H, r)
+    cx = C @ (free + rng.normal(scale=0.5, size=n))
+    lo, up = cx - rng.uniform(0.0, 0.5, m), cx + rng.uniform(0.0, 0.5, m)
+    x = _kkt_by_enumeration(H, r, C, lo, up)
+    return H, r, C, lo, up, x, guess_active_set(C, x, lo, up)
+
+
+def _wrong_guesses(right: ActiveSet, m: int) -> dict[str, ActiveSet]:
+    """Wrong guesses near the binding rows ``right``: every row held at its other side,
+    one binding row let go (when there are two or more), one inactive row held too (when
+    there is one: its multiplier comes out of the wrong sign, or zero on its bound)."""
+    out = {"flipped": ActiveSet(right.rows, ~right.upper, right.free_sign, m)}
+    if right.rows.shape[0] > 1:
+        out["fewer"] = ActiveSet(right.rows[1:], right.upper[1:], right.free_sign[1:], m)
+    others = np.setdiff1d(np.arange(m), right.rows)
+    if others.shape[0]:
+        extra = np.sort(np.r_[right.rows, others[:1]])
+        out["more"] = ActiveSet(extra, np.isin(extra, right.rows[right.upper]),
+                                np.zeros(extra.shape[0], dtype=bool), m)
+    return out
+
+
 def test_active_set_minimiser_equals_brute_force_and_declines_wrong_guesses() -> None:
     rng = np.random.default_rng(21)
     taken = declined = 0
     for _ in range(80):
-        n, m = int(rng.integers(2, 8)), int(rng.integers(1, 5))
-        H, r = _spd(rng, n, 1e-2), rng.standard_normal(n)
-        C = rng.standard_normal((m, n))
-        free = np.linalg.solve(H, r)
-        # slabs around a point near the unconstrained minimiser (so never empty), some of
-        # them cutting the minimiser off
-        cx = C @ (free + rng.normal(scale=0.5, size=n))
-        lo, up = cx - rng.uniform(0.0, 0.5, m), cx + rng.uniform(0.0, 0.5, m)
-        x = _kkt_by_enumeration(H, r, C, lo, up)
-        right = guess_active_set(C, x, lo, up)
+        H, r, C, lo, up, x, right = _slab_qp(rng, 5)
         if right is None:  # nothing binds: the plain shortcut's case
             assert feasible_minimiser(H, r, C, lo, up, 1e-2) is not None
             continue
@@ -174,24 +196,12 @@ def test_active_set_minimiser_equals_brute_force_and_declines_wrong_guesses() ->
         assert got is not None
         np.testing.assert_allclose(got, x, rtol=0, atol=1e-9)
         taken += 1
-        # a wrong guess: every row held at its other side, or one binding row let go
-        wrong = ActiveSet(right.rows, ~right.upper, right.free_sign, m)
-        bad = active_set_minimiser(H, r, C, lo, up, 1e-2, wrong)
-        assert bad is None or np.allclose(bad, x, rtol=0, atol=1e-9)
-        if right.rows.shape[0] > 1:
-            fewer = ActiveSet(right.rows[1:], right.upper[1:], right.free_sign[1:], m)
-            bad = active_set_minimiser(H, r, C, lo, up, 1e-2, fewer)
+        # a wrong guess never gives a wrong x
+        for name, wrong in _wrong_guesses(right, C.shape[0]).items():
+            bad = active_set_minimiser(H, r, C, lo, up, 1e-2, wrong)
             assert bad is None or np.allclose(bad, x, rtol=0, atol=1e-9)
-        # an inactive row held too: its multiplier comes out of the wrong sign (or zero,
-        # when it happens to sit on its bound), never a wrong x
-        free_rows = np.setdiff1d(np.arange(m), right.rows)
-        if free_rows.shape[0]:
-            extra = np.sort(np.r_[right.rows, free_rows[:1]])
-            more = ActiveSet(extra, np.isin(extra, right.rows[right.upper]),
-                             np.zeros(extra.shape[0], dtype=bool), m)
-            bad = active_set_minimiser(H, r, C, lo, up, 1e-2, more)
-            assert bad is None or np.allclose(bad, x, rtol=0, atol=1e-9)
-            declined += bad is None
+            if name == "more":
+                declined += bad is None
     assert taken > 30 and declined > 10  # the wrong guesses were really evaluated
 
 
@@ -203,25 +213,10 @@ def test_refined_guesses_equal_brute_force_and_repair_wrong_guesses() -> None:
     rng = np.random.default_rng(31)
     answered = refined = 0
     for _ in range(120):
-        n, m = int(rng.integers(2, 8)), int(rng.integers(1, 6))
-        H, r = _spd(rng, n, 1e-2), rng.standard_normal(n)
-        C = rng.standard_normal((m, n))
-        free = np.linalg.solve(H, r)
-        cx = C @ (free + rng.normal(scale=0.5, size=n))
-        lo, up = cx - rng.uniform(0.0, 0.5, m), cx + rng.uniform(0.0, 0.5, m)
-        x = _kkt_by_enumeration(H, r, C, lo, up)
-        right = guess_active_set(C, x, lo, up)
+        H, r, C, lo, up, x, right = _slab_qp(rng, 6)
         guesses: list[ActiveSet | None] = [None]
         if right is not None:
-            guesses.append(ActiveSet(right.rows, ~right.upper, right.free_sign, m))
-            if right.rows.shape[0] > 1:
-                guesses.append(ActiveSet(right.rows[1:], right.upper[1:],
-                                         right.free_sign[1:], m))
-            others = np.setdiff1d(np.arange(m), right.rows)
-            if others.shape[0]:
-                extra = np.sort(np.r_[right.rows, others[:1]])
-                guesses.append(ActiveSet(extra, np.isin(extra, right.rows[right.upper]),
-                                         np.zeros(extra.shape[0], dtype=bool), m))
+            guesses += _wrong_guesses(right, C.shape[0]).values()
         for guess in guesses:
             got, held = shortcut(H, r, C, lo, up, 1e-2, guess)
             plain, _ = shortcut(H, r, C, lo, up, 1e-2, guess, refine=0)
