@@ -186,13 +186,24 @@ class Controller:
 
     def step(self, q: Any, t: float = 0.0) -> np.ndarray:
         """Joint velocity (nv,) for configuration ``q`` at time ``t`` (s)."""
-        if t.__class__ is not float and (
-                isinstance(t, bool) or not isinstance(t, numbers.Real)):
+        if t.__class__ is not float:
+            if isinstance(t, bool) or not isinstance(t, numbers.Real):
+                raise InputError(f"t: expected a finite time in seconds, got {t!r}")
+            t = float(t)
+        if not t - t == 0.0:  # NaN or ±inf
             raise InputError(f"t: expected a finite time in seconds, got {t!r}")
-        t = float(t)
-        if not math.isfinite(t):
-            raise InputError(f"t: expected a finite time in seconds, got {t!r}")
-        terms = self.terms(q, t)
+        # the body of terms(), inline (one call less on the hot path)
+        robot = self.robot
+        q = robot.check_configuration(q)
+        tasks = self.tasks
+        if tasks != self._snapshot:  # identity comparison of the items (one C loop)
+            self._bind_new()
+        terms: list[Term] = []
+        dt = self.dt
+        with robot.lock:  # kinematics and tasks share robot.data (threading: module docstring)
+            robot.update(q)
+            for task in tasks:
+                terms += task.terms(robot, q, t, dt)
         result = self.solver.solve(terms)
         qdot = result.qdot
         # solvers guarantee a finite command; belt and braces (a sum overflowing to inf

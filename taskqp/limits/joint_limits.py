@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from taskqp.errors import InputError
@@ -10,7 +12,8 @@ from taskqp.model.robot import Robot
 from taskqp.terms import JointBounds, Term
 from taskqp.validation import as_float
 
-_minimum, _maximum = np.minimum, np.maximum
+#: the ufunc behind np.clip: one call for both sides (np.clip adds Python-level dispatch)
+_clip: Any = (getattr(np, "_core", None) or np.core).umath.clip
 
 
 class JointLimits(Limit):
@@ -90,14 +93,12 @@ class JointLimits(Limit):
         if self._all:  # every joint has one coordinate: both rows in one pass
             bounds = self._limits - q
             bounds *= self.gain / dt
-            _minimum(bounds, self._vmax2, out=bounds)
-            _maximum(bounds, self._vmin2, out=bounds)
+            _clip(bounds, self._vmin2, self._vmax2, out=bounds)
             return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority)]
         vi = self._vi
         bounds = self._limits - q[self._qi]
         bounds *= self.gain / dt
-        _minimum(bounds, self._vmax2, out=bounds)
-        _maximum(bounds, self._vmin2, out=bounds)
+        _clip(bounds, self._vmin2, self._vmax2, out=bounds)
         lower, upper = vmin.copy(), vmax.copy()
         lower[vi], upper[vi] = bounds[0], bounds[1]
         return [JointBounds(self.name, lower, upper, vmax, self.priority)]

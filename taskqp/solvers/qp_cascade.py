@@ -196,6 +196,7 @@ _INHERIT_MARGIN = 1e-10
 _SLACK_REG = 1e-9  # weight of ½‖q̇‖² in the slack step (keeps it strictly convex)
 _NO_LEVELS: frozenset[int] = frozenset()
 _min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
+_dot = np.dot  # a Gram product AᵀA into a kept buffer: BLAS without matmul's gufunc dispatch
 
 _gesdd = lapack.dgesdd  # the SVD np.linalg.svd calls, without its Python wrapper
 _FEW_ROWS = 48  # up to this many rows, a pass over floats beats numpy's calls (_screen)
@@ -312,7 +313,7 @@ class Cascade:
         lo, up, C = plan.l, plan.u, plan.C
         if plan.damp != self.d:  # the damping rows [√d I | 0] below [A | b], once
             plan.write_damping(self.d)
-        np.matmul(plan.JxT, plan.Jxd, out=plan.M)
+        _dot(plan.JxT, plan.Jxd, out=plan.M)
         H = plan.AtA  # AᵀA + dI (a view of M)
         key = plan.key0
         if plan.vacated:
@@ -476,7 +477,7 @@ class Cascade:
         if Z is None:  # the first level solved (Z = I, q̇*_{−1} = 0): the QP in q̇, P = I
             nz = self.nv
             N = lev.M
-            np.matmul(lev.AbdT, lev.Abd, out=N)
+            _dot(lev.AbdT, lev.Abd, out=N)
             B = None
             H, rhs = lev.K, lev.c
         else:

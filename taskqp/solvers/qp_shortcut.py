@@ -69,7 +69,7 @@ the W that passed as the next cycle's guess.
 from __future__ import annotations
 
 import math
-from operator import le
+from operator import le, mul
 
 import numpy as np
 from scipy.linalg import lapack
@@ -99,7 +99,8 @@ class ActiveSet:
     ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound in ``[lo; up]``, and
     ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any)."""
 
-    __slots__ = ("eye_t", "flat", "free_sign", "rows", "sign", "slack", "upper")
+    __slots__ = ("eye_t", "flat", "free_sign", "row_list", "rows", "sign", "sign_list", "slack",
+                 "upper", "zeros")
 
     def __init__(self, rows: np.ndarray, upper: np.ndarray, free_sign: np.ndarray,
                  m: int) -> None:
@@ -109,6 +110,10 @@ class ActiveSet:
         self.flat = rows + m * upper
         self.slack = np.zeros(m)
         self.slack[rows] = _HELD_TOL
+        # the same as floats, for the checks over a few rows (_meets_kkt_floats)
+        self.row_list: list[int] = rows.tolist()
+        self.sign_list: list[float] = self.sign.tolist()
+        self.zeros = [0.0] * len(self.row_list)
         self.eye_t: np.ndarray | None = None  # C_Wᵀ of identity rows (C None), made once
 
 
@@ -255,6 +260,8 @@ def _meets_kkt(lam: np.ndarray, cx: np.ndarray, b: np.ndarray, lo: np.ndarray,
     """The KKT conditions of a held step (module docstring): multipliers of the right
     sign, every row within its bounds (held rows to rounding), every held row at its
     bound. False for NaN anywhere."""
+    if cx.shape[0] <= _FEW_ROWS:  # a few rows: one pass over floats beats a dozen numpy calls
+        return _meets_kkt_floats(lam, cx, b, lo, up, guess)
     # multipliers of the right sign: >= 0 held at the upper bound, <= 0 at the lower
     if not float(np.minimum.reduce(lam * guess.sign)) >= 0.0:
         return False
@@ -265,6 +272,23 @@ def _meets_kkt(lam: np.ndarray, cx: np.ndarray, b: np.ndarray, lo: np.ndarray,
     # complementarity: every held row at its bound (C_W Y may be ill-conditioned)
     off = cx[guess.rows] - b
     return bool(_max(np.abs(off, out=off)) <= _HELD_TOL)
+
+
+def _meets_kkt_floats(lam: np.ndarray, cx: np.ndarray, b: np.ndarray, lo: np.ndarray,
+                      up: np.ndarray, guess: ActiveSet) -> bool:
+    """:func:`_meets_kkt` over floats. Each held row must lie within rounding of its bound
+    and is then compared at the bound itself, so the one exact pass over every row also
+    asks its bounds not to cross (lo ≤ up: a held row within rounding of crossed bounds
+    is declined here, and the back-end decides). Every comparison is written so that NaN
+    fails it."""
+    if not all(map(le, guess.zeros, map(mul, lam.tolist(), guess.sign_list))):
+        return False
+    c = cx.tolist()
+    for i, bound in zip(guess.row_list, b.tolist(), strict=True):
+        if not abs(c[i] - bound) <= _HELD_TOL:
+            return False
+        c[i] = bound
+    return all(map(le, lo.tolist(), c)) and all(map(le, c, up.tolist()))
 
 
 def _refined(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,

@@ -54,6 +54,7 @@ class PoseTask(Task):
     """
 
     has_goal = True
+    _error: np.ndarray | list[float] | None = None  # e of the last cycle (see last_error)
 
     def __init__(
         self,
@@ -88,6 +89,21 @@ class PoseTask(Task):
                        and cls.groups is PoseTask.groups)
         #: the frame's pose of the last cycle, (x, y, z, w, qx, qy, qz) floats (m; unit quaternion)
         self._pose: tuple[float, ...] = (math.nan,) * 7
+
+    @property
+    def last_error(self) -> np.ndarray | None:
+        """e of the last cycle (None before the first): the one pass keeps it as floats and
+        makes the array when it is read (most cycles nobody reads it)."""
+        e = self._error
+        if isinstance(e, list):
+            arr = np.array(e)
+            self._error = arr
+            return arr
+        return e
+
+    @last_error.setter
+    def last_error(self, value: np.ndarray | None) -> None:
+        self._error = value
 
     @property
     def current_position(self) -> np.ndarray:
@@ -192,7 +208,7 @@ class PoseTask(Task):
             else:
                 w = [kw * eo[0] + ff[3], kw * eo[1] + ff[4], kw * eo[2] + ff[5]]
             v += w if self.w_max is None else _bound(w, self.w_max)
-        self.last_error = np.array(e)
+        self._error = e  # last_error makes it an array when read
         xdot = np.array(v)
         if self.hard:
             return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]

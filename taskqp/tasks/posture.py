@@ -70,11 +70,12 @@ class PostureTask(Task):
         path's group logic (a subclass overriding a step gets the base class's terms)."""
         if not self._plain or self.v_max is not None or self.hard:
             return super().terms(robot, q, t, dt)
-        e = self.error(robot, q)
+        e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
         self.last_error = e
-        xdot = e * self.gain if self.gain != 1.0 else e.copy()
+        # ẋ may be e itself: nothing writes into a term's arrays or into last_error
+        xdot = e * self.gain if self.gain != 1.0 else e
         if self.feedforward is not None:
-            xdot += self.feedforward
+            xdot = xdot + self.feedforward
         return [Objective(self.name, self._eye, xdot, self.weight, self.priority)]
 
     def measures(self) -> tuple[str, ...]:
