@@ -38,10 +38,12 @@ silently dropped row.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 from taskqp import laws
 from taskqp.errors import InputError, SolverError
@@ -52,6 +54,11 @@ from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveR
 Law = Literal["eq318", "task_priority"]
 
 _max = np.maximum.reduce
+_mul = operator.mul
+_F64 = np.dtype(np.float64)
+# the members the per-cycle checks compare with (an Enum member read from its class costs
+# ~0.1 µs in Python 3.11, a module global a tenth of that)
+_TASK, _QP, _EQUALITY = Role.TASK, Use.QP, Sense.EQUALITY
 
 
 def _blocks(term: Objective) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -124,16 +131,36 @@ class ReferenceSolver:
         self.damping = float(damping)
         self.law: Law = law
         self.damping_law = damping_law
-        self._buf = np.zeros((0, self.nv + 1))  # [J_G | ẋ_G] then the damping rows
-        self._buf_lam = math.nan  # λ the damping rows hold
+        self._allocate(0)  # the buffer [J_G | ẋ_G] then the damping rows, λ they hold
         self._eye = np.eye(self.nv)
         self._redundancy = RedundancyWatch()  # warns once when J_G leaves no null space
         self._vel: np.ndarray | None = None  # the last bounds' |q̇| limits, and 1/them
         self._inv_vel = np.zeros(0)
+        self._inv_list: list[float] | None = None  # 1/v as floats when all finite (nv of them)
+        self._shape = (self.nv,)
         self._layout: _Layout | None = None  # where the last cycle's terms went
         self._ratio = np.empty(self.nv)  # |q̇| / v_max, reused by saturate
         self._z_zero = False  # the damping rows' right-hand side holds 0 (no secondary)
-        self._M = np.empty((self.nv + 1, self.nv + 1))  # BᵀB of _eq318_damped
+        # BᵀB[:, :nv] of _eq318_damped: rows [0, nv) G = JᵀJ + λ²I, row nv (Jᵀẋ + λ²z)ᵀ
+        self._P = np.empty((self.nv + 1, self.nv))
+        self._G, self._G_F, self._g = self._P[: self.nv], self._P[: self.nv].T, self._P[self.nv]
+        self._G_diag = self._G.diagonal()  # a view: tr G for the conditioning test
+        #: the layout's roles and goal rows when it is the common case (:meth:`_solve_fast`)
+        self._fast: tuple[list[tuple[int, Any]], int] | None = None
+        self._fast_order: list[int] | None = None
+        #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
+        self._kept: list[tuple[np.ndarray, float, np.ndarray] | None] = []
+
+    def _allocate(self, rows: int) -> None:
+        """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
+        C-contiguous, so the product of :meth:`_normal_solve` is one BLAS call on it and
+        lands in a layout LAPACK takes without a copy)."""
+        n = self.nv
+        Bt = np.zeros((n + 1, rows))
+        self._buf = Bt.T
+        self._prod = (Bt, Bt[:n].T)  # Bᵀ and B[:, :nv]
+        self._buf_lam = math.nan  # the damping rows are not written yet
+        self._z_zero = False
 
     def split(
         self, terms: Sequence[Term]
@@ -158,13 +185,14 @@ class ReferenceSolver:
         out = lay.fill(terms) if lay is not None else None
         if out is None:  # the first cycle, or another structure: classify and lay out
             n = self.nv
-            self._layout = None
+            self._layout = self._fast = None
             lay = _Layout.build(terms, n)  # raises SolverError for a term it cannot honour
             if self._buf.shape[0] != lay.m + n:
-                self._buf = np.zeros((lay.m + n, n + 1))
-                self._buf_lam = math.nan  # the damping rows are not written yet
+                self._allocate(lay.m + n)
             lay.bind(self._buf)
             self._layout = lay
+            if lay.common and n > 0:
+                self._fast, self._fast_order = (lay.roles, lay.m), lay.lower_order
             out = lay.fill(terms)
             if out is None:  # pragma: no cover - a layout that does not fit its own terms
                 raise SolverError("internal error: the terms do not fit the layout built "
@@ -176,6 +204,11 @@ class ReferenceSolver:
         """Nothing to forget: the closed form keeps no state between cycles."""
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
+        fast = self._fast
+        if fast is not None and self.damping_law is None and self.law == "eq318":
+            result = self._solve_fast(terms, fast[0], fast[1])
+            if result is not None:
+                return result
         buf, m, secondary, limits = self._split(terms)
         n = self.nv
         Jx = buf[:m]
@@ -202,15 +235,20 @@ class ReferenceSolver:
             info["damping"] = lam
             if note is not None:
                 info["damping_law"] = note
+        return self._finish(qdot, limits, info)
+
+    def _finish(self, qdot: np.ndarray, limits: JointBounds | None,
+                info: dict[str, float | int | str]) -> SolveResult:
+        """The cycle's result from the law's q̇ (this cycle's own array): the safe stop for a
+        non-finite q̇, then the joint bounds (:func:`saturate`, the scale in ``info``)."""
         status = "ok"
         if not math.isfinite(sum(qdot.tolist())):
-            qdot = np.zeros(n)
+            qdot = np.zeros(self.nv)
             status = "fallback:safe_stop(non-finite law output)"
         if limits is not None:
             velocity = limits.velocity
             if velocity is not None and velocity is not self._vel:  # 1/v once per array
-                with np.errstate(divide="ignore"):
-                    self._vel, self._inv_vel = velocity, 1.0 / velocity
+                self._set_velocity(velocity)
             # q̇ is this cycle's own array (the law's solve): clipped in place
             qdot, scale = saturate(qdot, limits.lower, limits.upper, velocity,
                                    self._inv_vel if velocity is not None else None,
@@ -220,6 +258,95 @@ class ReferenceSolver:
                 status = "ok:saturated"
         return SolveResult(qdot, status, info)
 
+    def _set_velocity(self, velocity: np.ndarray) -> None:
+        """Keep 1/v of the bounds' |q̇| limits (once per array), and as floats when there are
+        nv of them, all finite (the peak of :meth:`_solve_fast`)."""
+        with np.errstate(divide="ignore"):
+            self._vel, self._inv_vel = velocity, 1.0 / velocity
+        inv = self._inv_vel
+        listed = inv.tolist() if inv.shape == self._shape and inv.dtype is _F64 else None
+        self._inv_list = listed if listed is not None and math.isfinite(sum(listed)) else None
+
+    def _solve_fast(self, terms: Sequence[Term], roles: list[tuple[int, Any]],
+                    m: int) -> SolveResult | None:
+        """The common cycle — goal objectives (and hard equalities) at the top level, lower
+        levels, at most one :class:`~taskqp.terms.JointBounds`, terms marked ``Use.QP``; no
+        avoidance block; ``law="eq318"`` with a fixed λ > 0 — in fewer steps than the
+        general path and with the same arithmetic (:func:`_secondary_sum`,
+        :meth:`_normal_solve`, :func:`saturate`'s operations), so the same q̇, status and
+        info. None when the terms do not fit the last layout (the general path then lays
+        them out again)."""
+        lam = self.damping
+        if not lam * lam > 0.0 or len(terms) != len(roles):
+            return None
+        limits: JointBounds | None = None
+        lower: list[tuple[np.ndarray, np.ndarray]] = []
+        for t, (code, a) in zip(terms, roles, strict=True):  # the checks of _Layout.fill
+            if code == _GOAL:
+                if t.__class__ is not Objective or t.role is not _TASK or not a.fill(t):
+                    return None
+            elif code == _BOUNDS:
+                if t.__class__ is not JointBounds:
+                    return None
+                limits = t
+            elif code == _LOWER:
+                priority, shape = a
+                if (t.__class__ is not Objective or t.use is _QP or t.role is not _TASK
+                        or t.priority != priority or t.J.shape != shape
+                        or t.xdot.shape[0] != shape[0]):
+                    return None
+                if shape[0]:
+                    lower.append((t.J, t.xdot))
+            elif code == _SKIP:
+                if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]
+                    return None
+            elif code == _LOWER_EQ:
+                priority, shape = a
+                if (t.__class__ is not Constraint or t.use is _QP
+                        or t.sense is not _EQUALITY or t.priority != priority
+                        or t.C is None or t.C.shape != shape or t.lower.shape[0] != shape[0]):
+                    return None
+                if shape[0]:
+                    lower.append((t.C, t.lower))
+            elif not a.fill(t):  # _GOAL_EQ
+                return None
+        if lower:
+            order = self._fast_order
+            if order is not None:
+                lower = [lower[i] for i in order]
+            # (no avoidance objective: the redundancy watch has nothing to warn about)
+            z = _secondary_sum(lower, lam * lam, self.nv, self._kept)
+        else:
+            z = None
+        info: dict[str, float | int | str] = {"secondary": len(lower)}
+        buf = self._buf
+        self._damping_rows(buf, m, z, lam)
+        x = self._normal_solve(lam * lam)
+        if x is None:  # ill-conditioned: the general law (its m × m form)
+            return self._finish(self._eq318_damped(buf, m, lower, lam), limits, info)
+        q = x.tolist()
+        if limits is None or not math.isfinite(sum(q)) or limits.velocity is None:
+            return self._finish(x.copy(), limits, info)
+        if limits.velocity is not self._vel:
+            self._set_velocity(limits.velocity)
+        inv = self._inv_list
+        if inv is None:
+            return self._finish(x.copy(), limits, info)
+        # saturate(): the scale from |q̇|/v on the floats, the clip in numpy (same operations)
+        peak = max(map(_mul, map(abs, q), inv))
+        if peak > 1.0:
+            scale = 1.0 / peak
+            out = x * scale
+            np.maximum(out, limits.lower, out=out)
+        else:
+            scale = 1.0
+            out = np.maximum(x, limits.lower)
+            if out.shape != self._shape or out.dtype is not _F64:  # bounds saturate refuses
+                return self._finish(x.copy(), limits, info)
+        np.minimum(out, limits.upper, out=out)
+        info["scale"] = scale
+        return SolveResult(out, "ok:saturated" if scale < 1.0 else "ok", info)
+
     def _eq318_damped(
         self, buf: np.ndarray, m: int, secondary: list[tuple[np.ndarray, np.ndarray]], lam: float
     ) -> np.ndarray:
@@ -228,16 +355,34 @@ class ReferenceSolver:
         Evaluated in the n × n form: with G = JᵀJ + λ²I, J̃ = Jᵀ(JJᵀ + λ²I)⁻¹ =
         G⁻¹Jᵀ (push-through identity) and I − J̃J = G⁻¹(G − JᵀJ) = λ²G⁻¹, so
         ``q̇ = G⁻¹ (Jᵀẋ + λ² z)``: one Cholesky solve of the n × n system. G and
-        the right-hand side come from one product BᵀB of the buffer
+        the right-hand side come from one product Bᵀ B[:, :n] of the buffer
         B = [J ẋ; λI λz] ((m + n) × (n + 1)): its leading block is JᵀJ + λ²I and
-        its last column Jᵀẋ + λ²z. G's eigenvalues lie in [λ², tr G], so the
-        solve loses at most tr G/λ² of precision; beyond :data:`taskqp.laws.MAX_CONDITION`
-        (tiny λ) the m × m form J̃ = Jᵀ(JJᵀ + λ²I)⁻¹ is used instead. The
-        secondary blocks' pseudo-inverses are batched by block size.
+        its last row (Jᵀẋ + λ²z)ᵀ (:meth:`_normal_solve`). G's eigenvalues lie in
+        [λ², tr G], so the solve loses at most tr G/λ² of precision; beyond
+        :data:`taskqp.laws.MAX_CONDITION` (tiny λ) the m × m form J̃ = Jᵀ(JJᵀ + λ²I)⁻¹ is
+        used instead. The secondary blocks' pseudo-inverses are batched by block size, a
+        constant block's kept between cycles (:func:`_secondary_sum`).
         """
         n = self.nv
         lam2 = lam * lam
-        z = _secondary_sum(secondary, lam2, n)
+        z = _secondary_sum(secondary, lam2, n, self._kept)
+        self._damping_rows(buf, m, z, lam)
+        solved = self._normal_solve(lam2)
+        if solved is not None:
+            return solved.copy()
+        # tiny damping: the m × m form
+        J, x = buf[:m, :n], buf[:m, n]
+        A = J @ J.T
+        A.flat[:: m + 1] += lam2
+        Jp: np.ndarray = laws.spd_solve(A, J).T
+        qdot: np.ndarray = Jp @ x
+        if z is not None:
+            qdot += z - Jp @ (J @ z)  # (I − J̃ J) z without forming the projector
+        return qdot
+
+    def _damping_rows(self, buf: np.ndarray, m: int, z: np.ndarray | None, lam: float) -> None:
+        """Rows [m, m + n) of the buffer: [λI | λz] (z None: 0), written when they change."""
+        n = self.nv
         if lam != self._buf_lam:
             np.multiply(self._eye, lam, out=buf[m:, :n])
             self._buf_lam = lam
@@ -249,19 +394,24 @@ class ReferenceSolver:
         else:
             np.multiply(z, lam, out=buf[m:, n])
             self._z_zero = False
-        M = np.matmul(buf.T, buf, out=self._M)  # [[JᵀJ + λ²I, Jᵀẋ + λ²z], [·, ·]]
-        G = M[:n, :n]
-        if laws.well_conditioned(G, lam2):
-            return laws.spd_solve(G, M[:n, n])
-        # tiny damping: the m × m form
-        J, x = buf[:m, :n], buf[:m, n]
-        A = J @ J.T
-        A.flat[:: m + 1] += lam2
-        Jp: np.ndarray = laws.spd_solve(A, J).T
-        qdot: np.ndarray = Jp @ x
-        if z is not None:
-            qdot += z - Jp @ (J @ z)  # (I − J̃ J) z without forming the projector
-        return qdot
+
+    def _normal_solve(self, lam2: float) -> np.ndarray | None:
+        """``q̇ = G⁻¹ (Jᵀẋ + λ² z)`` from the buffer B = [J ẋ; λI λz] (:meth:`_eq318_damped`),
+        or None when G is not well conditioned (:func:`taskqp.laws.well_conditioned`). One
+        product ``Bᵀ B[:, :n]`` gives G (rows [0, n)) and the right-hand side (row n),
+        solved in place by one Cholesky call (LAPACK dposv); a G that is not numerically
+        positive definite goes to :func:`taskqp.laws.spd_solve` (its LU fallback). The
+        answer may be the solver's scratch row, overwritten by the next cycle."""
+        Bt, J = self._prod
+        P = np.dot(Bt, J, out=self._P)
+        if not sum(self._G_diag.tolist()) <= laws.MAX_CONDITION * lam2:  # laws.well_conditioned
+            return None
+        x: np.ndarray
+        _, x, info = _dposv(self._G_F, self._g, 0, 1, 1)  # lower=0, overwrite a and b
+        if info == 0:
+            return x
+        np.dot(Bt, J, out=P)  # the factorisation overwrote G
+        return laws.spd_solve(self._G, self._g)
 
     def _variable_damping(self, J: np.ndarray) -> tuple[float, str | None]:
         """λ of the cycle from ``damping_law`` (class docstring); (λ, note or None)."""
@@ -276,22 +426,46 @@ class ReferenceSolver:
 
 
 def _secondary_sum(
-    secondary: list[tuple[np.ndarray, np.ndarray]], lam2: float, n: int
+    secondary: list[tuple[np.ndarray, np.ndarray]], lam2: float, n: int,
+    kept: list[tuple[np.ndarray, float, np.ndarray] | None] | None = None,
 ) -> np.ndarray | None:
     """z = Σ_i J̃_i ẋ_i (Eq. 3.18's secondary sum, J̃ of Eq. 3.6), equal-size blocks batched;
-    None when there are none."""
+    None when there are none.
+
+    ``kept`` (the solver's, one entry per position of ``secondary``): J̃_i of a constant J_i
+    (read only and owning its data, as the posture task's identity), kept between cycles
+    while J_i and λ² stay the same, so such a term costs one product a cycle."""
     if not secondary:
         return None
-    z = np.zeros(n)
+    z: np.ndarray | None = None
+    if kept is not None:
+        if len(kept) != len(secondary):
+            kept[:] = [None] * len(secondary)
+        rest = []
+        for i, pair in enumerate(secondary):
+            Jo = pair[0]
+            if Jo.base is not None or Jo.flags.writeable:  # not objective_slot.is_constant
+                rest.append(pair)
+                continue
+            entry = kept[i]
+            if entry is None or entry[0] is not Jo or entry[1] != lam2:
+                entry = kept[i] = (Jo, lam2, _damped_pinv(Jo, lam2))
+            v = np.dot(entry[2], pair[1])
+            z = v if z is None else np.add(z, v, out=z)
+        if not rest:
+            return z
+        secondary = rest
+    if z is None:
+        z = np.zeros(n)
     by_size: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
     for pair in secondary:
         by_size.setdefault(pair[0].shape[0], []).append(pair)
     for b, pairs in by_size.items():
         if len(pairs) == 1 or b > 8:
             for Jo, xo in pairs:
-                Ao = Jo @ Jo.T
-                Ao.flat[:: b + 1] += lam2
-                z += Jo.T @ laws.spd_solve(Ao, xo)
+                Ao = np.dot(Jo, Jo.T)
+                Ao.reshape(-1)[:: b + 1] += lam2
+                z += np.dot(Jo.T, laws.spd_solve(Ao, xo))
             continue
         Js = np.stack([p[0] for p in pairs])  # (k, b, n)
         xs = np.stack([p[1] for p in pairs])  # (k, b)
@@ -300,6 +474,13 @@ def _secondary_sum(
         y = np.linalg.solve(As, xs[:, :, None])[:, :, 0]
         z += np.einsum("kbn,kb->n", Js, y)
     return z
+
+
+def _damped_pinv(J: np.ndarray, lam2: float) -> np.ndarray:
+    """J̃ = Jᵀ (J Jᵀ + λ² I)⁻¹ (Eq. 3.6) for λ² > 0, C-contiguous (n, b)."""
+    A = np.dot(J, J.T)
+    A.reshape(-1)[:: J.shape[0] + 1] += lam2
+    return np.ascontiguousarray(laws.spd_solve(A, J).T)
 
 
 _GOAL, _GOAL_EQ, _SKIP, _AVOID, _LOWER, _LOWER_EQ, _BOUNDS = range(7)
@@ -319,7 +500,7 @@ class _EqualitySlot:
         self.J, self.x = buf[start : start + m, :n], buf[start : start + m, n]
 
     def fill(self, t: Term) -> bool:
-        if (t.__class__ is not Constraint or t.use is Use.QP or t.sense is not Sense.EQUALITY
+        if (t.__class__ is not Constraint or t.use is _QP or t.sense is not _EQUALITY
                 or t.priority != self.priority or t.C is None or t.C.shape != self.C_shape
                 or t.lower.shape != self.x_shape):
             return False
@@ -334,7 +515,7 @@ class _Layout:
     bounds. :meth:`fill` checks that a new cycle's terms have the same structure and fills
     the buffer through it, or answers None (the caller builds a new layout)."""
 
-    __slots__ = ("_terms", "lower_order", "m", "n_terms", "roles")
+    __slots__ = ("_terms", "common", "lower_order", "m", "n_terms", "roles")
 
     def __init__(self, roles: list[tuple[int, Any]], m: int, lower_order: list[int] | None,
                  terms: Sequence[Term] | None = None) -> None:
@@ -343,6 +524,9 @@ class _Layout:
         self.m = m
         self.lower_order = lower_order  # sorting of the lower-level objectives, None: as is
         self._terms = terms  # until bind() makes the goal slots
+        #: no avoidance block and at most one JointBounds (ReferenceSolver._solve_fast)
+        self.common = (all(code != _AVOID for code, _ in roles)
+                       and sum(code == _BOUNDS for code, _ in roles) <= 1)
 
     @classmethod
     def build(cls, terms: Sequence[Term], nv: int) -> _Layout:
@@ -426,7 +610,7 @@ class _Layout:
         limits: JointBounds | None = None
         for t, (code, a) in zip(terms, self.roles, strict=True):
             if code == _GOAL:
-                if t.__class__ is not Objective or t.role is not Role.TASK \
+                if t.__class__ is not Objective or t.role is not _TASK \
                         or not a.fill(t):
                     return None
             elif code == _BOUNDS:
@@ -435,15 +619,15 @@ class _Layout:
                 limits = t if limits is None else _intersect(limits, t)
             elif code == _SKIP:
                 # (a JointBounds has no use: the class test comes first)
-                if t.__class__ is not a or t.use is not Use.QP:  # type: ignore[union-attr]
+                if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]
                     return None
             elif code == _AVOID:
-                if t.__class__ is not Objective or t.use is Use.QP or t.role is Role.TASK:
+                if t.__class__ is not Objective or t.use is _QP or t.role is _TASK:
                     return None
                 secondary.extend(_blocks(t))
             elif code == _LOWER:
                 priority, shape = a
-                if (t.__class__ is not Objective or t.use is Use.QP or t.role is not Role.TASK
+                if (t.__class__ is not Objective or t.use is _QP or t.role is not _TASK
                         or t.priority != priority or t.J.shape != shape
                         or t.xdot.shape[0] != shape[0]):
                     return None
@@ -451,8 +635,8 @@ class _Layout:
                     lower.append((t.J, t.xdot))
             elif code == _LOWER_EQ:  # a hard equality below the goal: J = C, ẋ = lower
                 priority, shape = a
-                if (t.__class__ is not Constraint or t.use is Use.QP
-                        or t.sense is not Sense.EQUALITY or t.priority != priority
+                if (t.__class__ is not Constraint or t.use is _QP
+                        or t.sense is not _EQUALITY or t.priority != priority
                         or t.C is None or t.C.shape != shape or t.lower.shape[0] != shape[0]):
                     return None
                 if shape[0]:

@@ -1,0 +1,262 @@
+"""The reference solver's short path for the common cycle (goal objectives, lower levels,
+one JointBounds, no avoidance block; ReferenceSolver._solve_fast) gives the q̇, status and
+info of the general path, cycle after cycle — saturated and clipped cycles, safe stops,
+structure changes in both directions, λ changed between cycles, constant lower-level
+Jacobians replaced — and both give Eq. 3.18 followed by the joint bounds, as derived here
+with explicit pseudo-inverses and projector."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from taskqp.solvers.reference import ReferenceSolver
+from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
+
+N = 7
+
+
+def _constant(J: np.ndarray) -> np.ndarray:
+    J = np.array(J, dtype=float)
+    J.flags.writeable = False
+    return J
+
+
+def _stack(rng: np.random.Generator, kind: int, speed: float) -> list[Term]:
+    """One cycle's terms; ``kind`` picks the structure, ``speed`` scales ẋ (large: the
+    bounds scale and clip)."""
+    pose = Objective("pose", rng.normal(size=(6, N)), speed * rng.normal(size=6),
+                     float(rng.choice([1.0, 2.5])), 0)
+    eye = _constant(np.eye(N))
+    lo = -rng.uniform(0.05, 2.0, N)
+    hi = rng.uniform(0.05, 2.0, N)
+    lo[rng.integers(N)] = 0.2  # a joint pushed back inside its range: lower > 0
+    velocity = rng.uniform(0.5, 3.0, N)
+    velocity[rng.integers(N)] = np.inf
+    bounds = JointBounds("limits", lo, hi, velocity, 0)
+    terms: list[Term] = [pose, Objective("posture", eye, speed * rng.normal(size=N), 1e-4, 0),
+                         bounds]
+    if kind == 1:  # the posture one level down (constant J̃) after a lower level (level 2)
+        terms[1] = Objective("posture", eye, speed * rng.normal(size=N), 1e-4, 1)
+        terms.insert(1, Objective("low", rng.normal(size=(2, N)), rng.normal(size=2), 1.0, 2))
+    elif kind in (2, 7, 8):  # a hard equality in the goal, a term for the QP alone, no
+        # velocity limit; 7: the equality of another shape, 8: the QP's term another class
+        rows = 2 if kind == 7 else 1
+        terms.insert(1, Constraint("hold", rng.normal(size=(rows, N)), np.ones(rows),
+                                   np.ones(rows), 0, Sense.EQUALITY))
+        terms.insert(2, Objective("qp only", rng.normal(size=(2, N)), np.ones(2), use=Use.QP)
+                     if kind == 8 else Constraint("qp only", rng.normal(size=(2, N)),
+                                                  -np.ones(2), np.ones(2), 0, use=Use.QP))
+        # (bounds on both sides of 0: the scale from the bounds is defined)
+        terms[-1] = JointBounds("limits", -rng.uniform(0.05, 2.0, N), hi, None, 0)
+    elif kind in (3, 9):  # no bounds; a lower-level hard equality (9: two levels down)
+        terms[-1] = Constraint("low eq", rng.normal(size=(2, N)), np.zeros(2), np.zeros(2),
+                               1 if kind == 3 else 2, Sense.EQUALITY)
+    elif kind == 4:  # avoidance blocks: the general path
+        k = int(rng.integers(1, 4))
+        terms.insert(2, Objective("avoid", rng.normal(size=(3 * k, N)), rng.normal(size=3 * k),
+                                  1.0, 0, Role.AVOIDANCE, 3, Use.REFERENCE))
+    elif kind == 5:  # a joint with a zero velocity limit (1/v = inf)
+        velocity[0] = 0.0
+    elif kind == 6:  # a constant lower-level J of another value (not the identity)
+        terms[1] = Objective("posture", _constant(2.0 * np.eye(N)), rng.normal(size=N), 1.0, 1)
+    return terms
+
+
+def _by_hand(terms: list[Term], lam: float) -> np.ndarray:
+    """Eq. 3.18 with explicit J̃ = Jᵀ(JJᵀ + λ²I)⁻¹ and P = I − J̃J, then the bounds: the
+    largest s ≤ 1 with |s q̇| ≤ v (without v: s q̇ within the bounds), and the clip into
+    [lower, upper]."""
+    def pinv(J: np.ndarray) -> np.ndarray:
+        return np.asarray(J.T @ np.linalg.inv(J @ J.T + lam**2 * np.eye(J.shape[0])))
+
+    top, rows, xs, avoid, lower = 0, [], [], [], []
+    for t in terms:
+        if isinstance(t, Objective) and t.use is not Use.QP:
+            if t.role is Role.AVOIDANCE:
+                avoid += [(t.J[i:i + 3], t.xdot[i:i + 3]) for i in range(0, t.rows, 3)]
+            elif t.priority == top:
+                rows.append(np.sqrt(t.weight) * t.J)
+                xs.append(np.sqrt(t.weight) * t.xdot)
+            else:
+                lower.append((t.priority, t.J, t.xdot))
+        elif isinstance(t, Constraint) and t.use is not Use.QP:
+            assert t.C is not None
+            if t.priority == top:
+                rows.append(t.C)
+                xs.append(t.lower)
+            else:
+                lower.append((t.priority, t.C, t.lower))
+    J, x = np.vstack(rows), np.concatenate(xs)
+    Jp = pinv(J)
+    secondary = avoid + [(Jl, xl) for _, Jl, xl in sorted(lower, key=lambda e: e[0])]
+    z = sum((pinv(Jo) @ xo for Jo, xo in secondary), np.zeros(N))
+    q = Jp @ x + (np.eye(N) - Jp @ J) @ z
+    for t in terms:
+        if isinstance(t, JointBounds):
+            if t.velocity is not None:
+                moving = np.abs(q) > 0
+                s = min(1.0, float(np.min(t.velocity[moving] / np.abs(q[moving]))))
+            else:  # the largest s ≤ 1 keeping s q̇ within the bounds on the sides of 0
+                up, down = q > 0, q < 0
+                s = min([1.0, *(np.maximum(t.upper[up], 0.0) / q[up]),
+                         *(np.minimum(t.lower[down], 0.0) / q[down])])
+            q = s * q
+            q = np.minimum(np.maximum(q, t.lower), t.upper)
+    return q
+
+
+def _pair(lam: float) -> tuple[ReferenceSolver, ReferenceSolver, list[int]]:
+    """A solver, the same with its short path switched off, and the count of cycles the
+    first one answered by its short path."""
+    fast, general = ReferenceSolver(N, lam), ReferenceSolver(N, lam)
+    general._solve_fast = lambda *args: None  # type: ignore[method-assign]
+    taken = [0]
+    short = fast._solve_fast
+
+    def counted(*args: Any) -> SolveResult | None:
+        out = short(*args)
+        taken[0] += out is not None
+        return out
+
+    fast._solve_fast = counted  # type: ignore[method-assign]
+    return fast, general, taken
+
+
+def _same(a: SolveResult, b: SolveResult) -> None:
+    assert a.status == b.status
+    assert a.info == b.info
+    np.testing.assert_allclose(a.qdot, b.qdot, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_short_path_gives_the_general_answer_and_eq_318(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    fast, general, taken = _pair(0.05)
+    kinds = [0, 0, 0, 1, 1, 1, 0, 4, 0, 0, 2, 2, 7, 7, 2, 8, 8, 2, 3, 3, 9, 9, 3, 4, 1, 1,
+             5, 5, 0, 6, 6, 0, 6, 1, 1, 0]
+    statuses = set()
+    for cycle, kind in enumerate(kinds):
+        if cycle == 28:  # λ changed by the caller between cycles (damping rows rewritten)
+            fast.damping = general.damping = 0.02
+        speed = float(rng.choice([0.1, 1.0, 30.0]))
+        terms = _stack(rng, kind, speed)
+        a, b = fast.solve(terms), general.solve(terms)
+        _same(a, b)
+        statuses.add(a.status)
+        np.testing.assert_allclose(a.qdot, _by_hand(terms, fast.damping), rtol=1e-9, atol=1e-9)
+        assert np.isfinite(a.qdot).all()
+    assert {"ok", "ok:saturated"} <= statuses
+    assert taken[0] >= 15  # the short path answered the repeated structures
+
+
+def test_saturated_and_clipped_cycles_agree_joint_by_joint() -> None:
+    rng = np.random.default_rng(5)
+    fast, general, taken = _pair(0.01)
+    clipped = scaled = 0
+    for cycle in range(60):  # runs of 10 cycles of one structure
+        terms = _stack(rng, cycle // 10 % 2, float(rng.choice([0.3, 3.0, 50.0])))
+        a, b = fast.solve(terms), general.solve(terms)
+        _same(a, b)
+        bounds = terms[-1]
+        assert isinstance(bounds, JointBounds)
+        clipped += int(np.any((a.qdot == bounds.lower) | (a.qdot == bounds.upper)))
+        assert a.info is not None
+        scaled += a.info["scale"] < 1.0
+    assert clipped > 5 and scaled > 5
+    assert taken[0] >= 50
+
+
+def test_safe_stops_and_tiny_damping_agree() -> None:
+    rng = np.random.default_rng(9)
+    # λ = 1e-7: tr G/λ² beyond the bound, the m × m form (a 6-row goal: JJᵀ is regular)
+    for lam, kind in ((0.05, 0), (1e-7, 1)):
+        fast, general, _ = _pair(lam)
+        for cycle in range(8):
+            terms = _stack(rng, kind, 1.0)
+            pose = terms[0]
+            assert isinstance(pose, Objective)
+            if cycle in (3, 4):  # a NaN goal velocity: the safe stop (then the bounds' clip)
+                pose.xdot[2] = np.nan
+            if cycle == 5:  # a negative weight: NaN rows, the safe stop
+                terms[0] = Objective("pose", pose.J, pose.xdot, -1.0, 0)
+            a, b = fast.solve(terms), general.solve(terms)
+            _same(a, b)
+            if cycle in (3, 4, 5):
+                assert a.status.startswith("fallback:safe_stop")
+                bounds = terms[-1]
+                assert isinstance(bounds, JointBounds)
+                np.testing.assert_array_equal(a.qdot, np.clip(0.0, bounds.lower, bounds.upper))
+            else:
+                np.testing.assert_allclose(a.qdot, _by_hand(terms, lam), rtol=1e-7, atol=1e-7)
+
+
+def test_the_answer_is_the_callers_own_array() -> None:
+    rng = np.random.default_rng(4)
+    solver = ReferenceSolver(N, 0.05)
+    for kind in (0, 3):  # with bounds (the clip makes a new array) and without
+        first = solver.solve(_stack(rng, kind, 1.0))
+        kept = first.qdot.copy()
+        for _ in range(3):
+            solver.solve(_stack(rng, kind, 1.0))
+        np.testing.assert_array_equal(first.qdot, kept)
+
+
+def test_a_failed_cholesky_falls_back_on_the_product_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    """dposv overwrites G in place; when it fails (G not numerically positive definite) the
+    product is formed again for the general solve's LU fallback."""
+    import taskqp.solvers.reference as reference
+
+    rng = np.random.default_rng(3)
+    stacks = [_stack(rng, kind, 1.0) for kind in (0, 0, 1, 1)]
+    want = [r.qdot for r in map(ReferenceSolver(N, 0.05).solve, stacks)]
+
+    def failing(a: np.ndarray, b: np.ndarray, *args: int) -> tuple[Any, np.ndarray, int]:
+        a[...] = np.nan  # what is left of G after a failed factorisation
+        b[...] = np.nan
+        return a, b, 1
+
+    monkeypatch.setattr(reference, "_dposv", failing)
+    solver = ReferenceSolver(N, 0.05)
+    for terms, q in zip(stacks, want, strict=True):
+        np.testing.assert_allclose(solver.solve(terms).qdot, q, rtol=1e-12, atol=1e-12)
+
+
+def test_a_kept_constant_pseudo_inverse_follows_its_jacobian_and_the_damping() -> None:
+    """J̃ of a constant lower-level J is kept between cycles: the same J object and λ reuse
+    it; another J object (other values) or another λ does not."""
+    rng = np.random.default_rng(11)
+    solver = ReferenceSolver(N, 0.05)
+    first, second = _constant(np.eye(N)), _constant(np.diag(rng.uniform(0.5, 2.0, N)))
+    pose = Objective("pose", rng.normal(size=(6, N)), rng.normal(size=6))
+    for cycle in range(12):
+        if cycle == 4:
+            solver.damping = 0.2
+        posture = Objective("posture", second if 6 <= cycle < 9 else first,
+                            rng.normal(size=N), 1.0, 1)
+        terms: list[Term] = [pose, posture]
+        got = solver.solve(terms)
+        np.testing.assert_allclose(got.qdot, _by_hand(terms, solver.damping), rtol=1e-9,
+                                   atol=1e-9)
+        fresh = ReferenceSolver(N, solver.damping).solve(terms)
+        _same(got, fresh)
+
+
+@pytest.mark.parametrize("lower", [np.full((1, N), -1.0), np.full(N, -1.0, np.float32)])
+def test_bounds_of_another_shape_or_type_meet_the_general_path(lower: np.ndarray) -> None:
+    """Bounds the short path does not take as they are (a (1, nv) row, float32) give what
+    the general path gives: the same answer, or the same error."""
+    rng = np.random.default_rng(12)
+    fast, general, _ = _pair(0.05)
+    for _ in range(3):
+        pose = Objective("pose", rng.normal(size=(6, N)), rng.normal(size=6))
+        terms: list[Term] = [pose, JointBounds("limits", lower, -lower, np.full(N, 0.5), 0)]
+        try:
+            want = general.solve(terms)
+        except ValueError as exc:
+            with pytest.raises(type(exc)):
+                fast.solve(terms)
+            continue
+        _same(fast.solve(terms), want)
