@@ -61,11 +61,35 @@ _F64 = np.dtype(np.float64)
 _TASK, _QP, _EQUALITY = Role.TASK, Use.QP, Sense.EQUALITY
 
 
-def _blocks(term: Objective) -> list[tuple[np.ndarray, np.ndarray]]:
-    if term.rows == 0:
+#: secondary rows (J (k·b, n), ẋ (k·b,), b): k consecutive blocks of b rows, each one
+#: term of Eq. 3.18's sum (an avoidance point; a lower-level objective is one block)
+Group = tuple[np.ndarray, np.ndarray, int]
+
+
+def _groups(term: Objective) -> list[Group]:
+    """An avoidance objective's blocks of ``term.block`` rows as groups (a last, shorter
+    block on its own)."""
+    rows = term.rows
+    if rows == 0:
         return []
-    b = term.block if term.block > 0 else term.rows
-    return [(term.J[i : i + b], term.xdot[i : i + b]) for i in range(0, term.rows, b)]
+    b = term.block if term.block > 0 else rows
+    full = rows - rows % b
+    out: list[Group] = []
+    if full:
+        out.append((term.J[:full], term.xdot[:full], b))
+    if full < rows:
+        out.append((term.J[full:rows], term.xdot[full:], rows - full))
+    return out
+
+
+def _pairs(groups: list[Group]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (J_i, ẋ_i) of each block of ``groups``."""
+    return [(J, x) if b == J.shape[0] else (J[i : i + b], x[i : i + b])
+            for J, x, b in groups for i in range(0, J.shape[0], b)]
+
+
+def _count(groups: list[Group]) -> int:
+    return sum([J.shape[0] // b for J, _, b in groups])
 
 
 def saturate(
@@ -167,16 +191,16 @@ class ReferenceSolver:
     ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]], JointBounds | None]:
         """(J_G, ẋ_G, secondary (J_i, ẋ_i) pairs, joint bounds); raises SolverError for a
         term this closed-form law cannot honour."""
-        buf, m, secondary, limits = self._split(terms)
+        buf, m, groups, limits = self._split(terms)
         n = self.nv
-        return buf[:m, :n].copy(), buf[:m, n].copy(), secondary, limits
+        return buf[:m, :n].copy(), buf[:m, n].copy(), _pairs(groups), limits
 
     def _split(
         self, terms: Sequence[Term]
-    ) -> tuple[np.ndarray, int, list[tuple[np.ndarray, np.ndarray]], JointBounds | None]:
+    ) -> tuple[np.ndarray, int, list[Group], JointBounds | None]:
         """:meth:`split` with the goal rows stacked into the solver's buffer: rows [0, m) are
         ``[J_G | ẋ_G]``, rows [m, m + nv) are left for the damping (:func:`_eq318_damped`).
-        Returns (buffer, m, secondary, bounds); the buffer is reused by the next cycle.
+        Returns (buffer, m, secondary groups, bounds); the buffer is reused by the next cycle.
 
         A cycle whose terms have the structure of the last one (classes, uses, roles,
         priorities, goal shapes) is filled through the last cycle's layout (:class:`_Layout`);
@@ -209,10 +233,10 @@ class ReferenceSolver:
             result = self._solve_fast(terms, fast[0], fast[1])
             if result is not None:
                 return result
-        buf, m, secondary, limits = self._split(terms)
+        buf, m, groups, limits = self._split(terms)
         n = self.nv
         Jx = buf[:m]
-        if m >= n and secondary:
+        if m >= n and groups:
             self._redundancy.check(Jx[:, :n], terms)
         lam = self.damping
         note = None
@@ -220,17 +244,17 @@ class ReferenceSolver:
             lam, note = self._variable_damping(Jx[:, :n])
         if self.law == "eq318":
             if lam * lam > 0.0:
-                qdot = self._eq318_damped(buf, m, secondary, lam)
+                qdot = self._eq318_damped(buf, m, groups, lam)
             else:
-                qdot = laws.null_space_law(Jx[:, :n], Jx[:, n], secondary, lam)
+                qdot = laws.null_space_law(Jx[:, :n], Jx[:, n], _pairs(groups), lam)
         else:
-            if secondary:
-                J_S = np.vstack([J for J, _ in secondary])
-                x_S = np.concatenate([x for _, x in secondary])
+            if groups:
+                J_S = np.vstack([J for J, _, _ in groups])
+                x_S = np.concatenate([x for _, x, _ in groups])
             else:
                 J_S, x_S = np.zeros((0, n)), np.zeros(0)
             qdot = laws.task_priority_law(Jx[:, :n], Jx[:, n], J_S, x_S, lam)
-        info: dict[str, float | int | str] = {"secondary": len(secondary)}
+        info: dict[str, float | int | str] = {"secondary": _count(groups)}
         if self.damping_law is not None:
             info["damping"] = lam
             if note is not None:
@@ -269,10 +293,10 @@ class ReferenceSolver:
 
     def _solve_fast(self, terms: Sequence[Term], roles: list[tuple[int, Any]],
                     m: int) -> SolveResult | None:
-        """The common cycle — goal objectives (and hard equalities) at the top level, lower
-        levels, at most one :class:`~taskqp.terms.JointBounds`, terms marked ``Use.QP``; no
-        avoidance block; ``law="eq318"`` with a fixed λ > 0 — in fewer steps than the
-        general path and with the same arithmetic (:func:`_secondary_sum`,
+        """A cycle of ``law="eq318"`` with a fixed λ > 0 and at most one
+        :class:`~taskqp.terms.JointBounds` (goal objectives and hard equalities at the top
+        level, avoidance blocks, lower levels, terms marked ``Use.QP``) in fewer steps than
+        the general path and with the same arithmetic (:func:`_secondary_sum`,
         :meth:`_normal_solve`, :func:`saturate`'s operations), so the same q̇, status and
         info. None when the terms do not fit the last layout (the general path then lays
         them out again)."""
@@ -280,7 +304,8 @@ class ReferenceSolver:
         if not lam * lam > 0.0 or len(terms) != len(roles):
             return None
         limits: JointBounds | None = None
-        lower: list[tuple[np.ndarray, np.ndarray]] = []
+        groups: list[Group] = []
+        lower: list[Group] = []
         for t, (code, a) in zip(terms, roles, strict=True):  # the checks of _Layout.fill
             if code == _GOAL:
                 if t.__class__ is not Objective or t.role is not _TASK or not a.fill(t):
@@ -289,6 +314,10 @@ class ReferenceSolver:
                 if t.__class__ is not JointBounds:
                     return None
                 limits = t
+            elif code == _AVOID:
+                if t.__class__ is not Objective or t.use is _QP or t.role is _TASK:
+                    return None
+                groups += _groups(t)
             elif code == _LOWER:
                 priority, shape = a
                 if (t.__class__ is not Objective or t.use is _QP or t.role is not _TASK
@@ -296,7 +325,7 @@ class ReferenceSolver:
                         or t.xdot.shape[0] != shape[0]):
                     return None
                 if shape[0]:
-                    lower.append((t.J, t.xdot))
+                    lower.append((t.J, t.xdot, shape[0]))
             elif code == _SKIP:
                 if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]
                     return None
@@ -307,23 +336,25 @@ class ReferenceSolver:
                         or t.C is None or t.C.shape != shape or t.lower.shape[0] != shape[0]):
                     return None
                 if shape[0]:
-                    lower.append((t.C, t.lower))
+                    lower.append((t.C, t.lower, shape[0]))
             elif not a.fill(t):  # _GOAL_EQ
                 return None
         if lower:
             order = self._fast_order
-            if order is not None:
-                lower = [lower[i] for i in order]
-            # (no avoidance objective: the redundancy watch has nothing to warn about)
-            z = _secondary_sum(lower, lam * lam, self.nv, self._kept)
+            groups += lower if order is None else [lower[i] for i in order]
+        buf, n = self._buf, self.nv
+        if groups:
+            if m >= n:
+                self._redundancy.check(buf[:m, :n], terms)
+            z = _secondary_sum(groups, lam * lam, n, self._kept)
+            info: dict[str, float | int | str] = {"secondary": _count(groups)}
         else:
             z = None
-        info: dict[str, float | int | str] = {"secondary": len(lower)}
-        buf = self._buf
+            info = {"secondary": 0}
         self._damping_rows(buf, m, z, lam)
         x = self._normal_solve(lam * lam)
         if x is None:  # ill-conditioned: the general law (its m × m form)
-            return self._finish(self._eq318_damped(buf, m, lower, lam), limits, info)
+            return self._finish(self._eq318_damped(buf, m, groups, lam), limits, info)
         q = x.tolist()
         if limits is None or not math.isfinite(sum(q)) or limits.velocity is None:
             return self._finish(x.copy(), limits, info)
@@ -348,7 +379,7 @@ class ReferenceSolver:
         return SolveResult(out, "ok:saturated" if scale < 1.0 else "ok", info)
 
     def _eq318_damped(
-        self, buf: np.ndarray, m: int, secondary: list[tuple[np.ndarray, np.ndarray]], lam: float
+        self, buf: np.ndarray, m: int, groups: list[Group], lam: float
     ) -> np.ndarray:
         """Eq. 3.18 for λ > 0: q̇ = J̃ ẋ + (I − J̃ J) z, z = Σ_i J̃_i ẋ_i.
 
@@ -365,7 +396,7 @@ class ReferenceSolver:
         """
         n = self.nv
         lam2 = lam * lam
-        z = _secondary_sum(secondary, lam2, n, self._kept)
+        z = _secondary_sum(groups, lam2, n, self._kept)
         self._damping_rows(buf, m, z, lam)
         solved = self._normal_solve(lam2)
         if solved is not None:
@@ -426,54 +457,63 @@ class ReferenceSolver:
 
 
 def _secondary_sum(
-    secondary: list[tuple[np.ndarray, np.ndarray]], lam2: float, n: int,
+    groups: list[Group], lam2: float, n: int,
     kept: list[tuple[np.ndarray, float, np.ndarray] | None] | None = None,
 ) -> np.ndarray | None:
-    """z = Σ_i J̃_i ẋ_i (Eq. 3.18's secondary sum, J̃ of Eq. 3.6), equal-size blocks batched;
-    None when there are none.
+    """z = Σ_i J̃_i ẋ_i (Eq. 3.18's secondary sum over every block of ``groups``, J̃ of
+    Eq. 3.6), blocks of equal size (≤ 8 rows) batched; None when there are none.
 
-    ``kept`` (the solver's, one entry per position of ``secondary``): J̃_i of a constant J_i
+    ``kept`` (the solver's, one entry per group): J̃ of a one-block group with a constant J
     (read only and owning its data, as the posture task's identity), kept between cycles
-    while J_i and λ² stay the same, so such a term costs one product a cycle."""
-    if not secondary:
+    while J and λ² stay the same, so such a term costs one product a cycle."""
+    if not groups:
         return None
     z: np.ndarray | None = None
     if kept is not None:
-        if len(kept) != len(secondary):
-            kept[:] = [None] * len(secondary)
+        if len(kept) != len(groups):
+            kept[:] = [None] * len(groups)
         rest = []
-        for i, pair in enumerate(secondary):
-            Jo = pair[0]
-            if Jo.base is not None or Jo.flags.writeable:  # not objective_slot.is_constant
-                rest.append(pair)
+        for i, group in enumerate(groups):
+            Jo = group[0]
+            # not one block, or not objective_slot.is_constant
+            if group[2] != Jo.shape[0] or Jo.base is not None or Jo.flags.writeable:
+                rest.append(group)
                 continue
             entry = kept[i]
             if entry is None or entry[0] is not Jo or entry[1] != lam2:
                 entry = kept[i] = (Jo, lam2, _damped_pinv(Jo, lam2))
-            v = np.dot(entry[2], pair[1])
+            v = np.dot(entry[2], group[1])
             z = v if z is None else np.add(z, v, out=z)
         if not rest:
             return z
-        secondary = rest
+        groups = rest
     if z is None:
         z = np.zeros(n)
-    by_size: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for pair in secondary:
-        by_size.setdefault(pair[0].shape[0], []).append(pair)
-    for b, pairs in by_size.items():
-        if len(pairs) == 1 or b > 8:
-            for Jo, xo in pairs:
+    by_size: dict[int, list[Group]] = {}
+    for group in groups:
+        by_size.setdefault(group[2], []).append(group)
+    for b, same in by_size.items():
+        if b > 8 or (len(same) == 1 and same[0][0].shape[0] == b):  # one by one
+            for Jo, xo in _pairs(same):
                 Ao = np.dot(Jo, Jo.T)
                 Ao.reshape(-1)[:: b + 1] += lam2
                 z += np.dot(Jo.T, laws.spd_solve(Ao, xo))
             continue
-        Js = np.stack([p[0] for p in pairs])  # (k, b, n)
-        xs = np.stack([p[1] for p in pairs])  # (k, b)
-        As = Js @ Js.transpose(0, 2, 1)
-        As += lam2 * np.eye(b)
-        y = np.linalg.solve(As, xs[:, :, None])[:, :, 0]
-        z += np.einsum("kbn,kb->n", Js, y)
+        if len(same) == 1:
+            J, x = same[0][0], same[0][1]
+        else:
+            J = np.concatenate([g[0] for g in same])
+            x = np.concatenate([g[1] for g in same])
+        k = J.shape[0] // b
+        Js = J.reshape(k, b, n)
+        As = np.matmul(Js, Js.transpose(0, 2, 1))
+        As += lam2 * _EYES[b]
+        y = np.linalg.solve(As, x.reshape(k, b, 1))
+        z += np.dot(y.reshape(-1), J)  # Σ_k J_kᵀ y_k
     return z
+
+
+_EYES = {b: np.eye(b) for b in range(1, 9)}  # the identities of the batched blocks
 
 
 def _damped_pinv(J: np.ndarray, lam2: float) -> np.ndarray:
@@ -524,9 +564,8 @@ class _Layout:
         self.m = m
         self.lower_order = lower_order  # sorting of the lower-level objectives, None: as is
         self._terms = terms  # until bind() makes the goal slots
-        #: no avoidance block and at most one JointBounds (ReferenceSolver._solve_fast)
-        self.common = (all(code != _AVOID for code, _ in roles)
-                       and sum(code == _BOUNDS for code, _ in roles) <= 1)
+        #: at most one JointBounds (ReferenceSolver._solve_fast)
+        self.common = sum(code == _BOUNDS for code, _ in roles) <= 1
 
     @classmethod
     def build(cls, terms: Sequence[Term], nv: int) -> _Layout:
@@ -598,15 +637,14 @@ class _Layout:
                 assert isinstance(t, Constraint)
                 self.roles[i] = (code, _EqualitySlot(t, start, buf))
 
-    def fill(self, terms: Sequence[Term]
-             ) -> tuple[list[tuple[np.ndarray, np.ndarray]], JointBounds | None] | None:
-        """(secondary pairs, joint bounds) with the goal rows written, or None when the
+    def fill(self, terms: Sequence[Term]) -> tuple[list[Group], JointBounds | None] | None:
+        """(secondary groups, joint bounds) with the goal rows written, or None when the
         terms do not fit (the buffer may then be partly written: the caller lays it out
         again)."""
         if len(terms) != self.n_terms:
             return None
-        secondary: list[tuple[np.ndarray, np.ndarray]] = []
-        lower: list[tuple[np.ndarray, np.ndarray]] = []
+        secondary: list[Group] = []
+        lower: list[Group] = []
         limits: JointBounds | None = None
         for t, (code, a) in zip(terms, self.roles, strict=True):
             if code == _GOAL:
@@ -624,7 +662,7 @@ class _Layout:
             elif code == _AVOID:
                 if t.__class__ is not Objective or t.use is _QP or t.role is _TASK:
                     return None
-                secondary.extend(_blocks(t))
+                secondary += _groups(t)
             elif code == _LOWER:
                 priority, shape = a
                 if (t.__class__ is not Objective or t.use is _QP or t.role is not _TASK
@@ -632,7 +670,7 @@ class _Layout:
                         or t.xdot.shape[0] != shape[0]):
                     return None
                 if shape[0]:
-                    lower.append((t.J, t.xdot))
+                    lower.append((t.J, t.xdot, shape[0]))
             elif code == _LOWER_EQ:  # a hard equality below the goal: J = C, ẋ = lower
                 priority, shape = a
                 if (t.__class__ is not Constraint or t.use is _QP
@@ -640,7 +678,7 @@ class _Layout:
                         or t.C is None or t.C.shape != shape or t.lower.shape[0] != shape[0]):
                     return None
                 if shape[0]:
-                    lower.append((t.C, t.lower))
+                    lower.append((t.C, t.lower, shape[0]))
             elif not a.fill(t):  # _GOAL_EQ
                 return None
         if lower:

@@ -76,7 +76,8 @@ def _by_hand(terms: list[Term], lam: float) -> np.ndarray:
     for t in terms:
         if isinstance(t, Objective) and t.use is not Use.QP:
             if t.role is Role.AVOIDANCE:
-                avoid += [(t.J[i:i + 3], t.xdot[i:i + 3]) for i in range(0, t.rows, 3)]
+                b = t.block or t.rows
+                avoid += [(t.J[i:i + b], t.xdot[i:i + b]) for i in range(0, t.rows, b)]
             elif t.priority == top:
                 rows.append(np.sqrt(t.weight) * t.J)
                 xs.append(np.sqrt(t.weight) * t.xdot)
@@ -260,3 +261,37 @@ def test_bounds_of_another_shape_or_type_meet_the_general_path(lower: np.ndarray
                 fast.solve(terms)
             continue
         _same(fast.solve(terms), want)
+
+
+def _avoidance(rng: np.random.Generator, rows: int, block: int) -> Objective:
+    return Objective(f"avoid{rows}/{block}", rng.normal(size=(rows, N)), rng.normal(size=rows),
+                     1.0, 0, Role.AVOIDANCE, block, Use.REFERENCE)
+
+
+@pytest.mark.parametrize("blocks", [
+    [(9, 3)],  # one term, three points: one batch
+    [(3, 3)],  # one point alone: its own solve
+    [(7, 3)],  # two points and a last, shorter block
+    [(6, 3), (3, 3), (4, 1)],  # two terms batched together, and points along a line
+    [(20, 10)],  # blocks beyond the batched size
+    [(5, 0)],  # not split: one block
+])
+def test_avoidance_blocks_with_lower_levels_agree_with_eq_318(
+        blocks: list[tuple[int, int]]) -> None:
+    """Avoidance blocks (batched by size with a 3-row lower level) and a constant posture
+    one level down: the short path, the general path and Eq. 3.18 by hand agree."""
+    rng = np.random.default_rng(13)
+    fast, general, taken = _pair(0.05)
+    posture = _constant(np.eye(N))
+    for _ in range(5):
+        pose = Objective("pose", rng.normal(size=(4, N)), rng.normal(size=4), 1.0, 0)
+        terms: list[Term] = [pose, *(_avoidance(rng, r, b) for r, b in blocks),
+                             Objective("low", rng.normal(size=(3, N)), rng.normal(size=3), 1.0, 1),
+                             Objective("posture", posture, rng.normal(size=N), 1.0, 2)]
+        a, b = fast.solve(terms), general.solve(terms)
+        _same(a, b)
+        np.testing.assert_allclose(a.qdot, _by_hand(terms, 0.05), rtol=1e-9, atol=1e-9)
+        points = sum(-(-rows // (block or rows)) for rows, block in blocks)
+        assert a.info == {"secondary": points + 2}
+        assert len(fast.split(terms)[2]) == points + 2
+    assert taken[0] == 4
