@@ -33,6 +33,12 @@ avoidance task's damper: its ``Use.REFERENCE`` repulsion objective stands in
 for it here). An inequality constraint meant for this solver is something a
 closed form cannot honour: :class:`~taskqp.errors.SolverError`, never a
 silently dropped row.
+
+A cycle whose terms have the structure of the last one is filled through the last
+cycle's layout; under Eq. 3.18 with a fixed λ > 0 and at most one JointBounds (the
+common case) a short path does that with the same arithmetic as the general one
+(one product and one in-place Cholesky call for the n × n system, the bound scale on
+floats, a constant lower-level J̃ kept between cycles), so the same q̇, status and info.
 """
 
 from __future__ import annotations
@@ -347,22 +353,23 @@ class ReferenceSolver:
             if m >= n:
                 self._redundancy.check(buf[:m, :n], terms)
             z = _secondary_sum(groups, lam * lam, n, self._kept)
-            info: dict[str, float | int | str] = {"secondary": _count(groups)}
+            count = _count(groups)
         else:
-            z = None
-            info = {"secondary": 0}
-        self._damping_rows(buf, m, z, lam)
+            z, count = None, 0
+        if z is not None or lam != self._buf_lam or not self._z_zero:
+            self._damping_rows(buf, m, z, lam)
         x = self._normal_solve(lam * lam)
         if x is None:  # ill-conditioned: the general law (its m × m form)
-            return self._finish(self._eq318_damped(buf, m, groups, lam), limits, info)
+            return self._finish(self._eq318_damped(buf, m, groups, lam), limits,
+                                {"secondary": count})
         q = x.tolist()
         if limits is None or not math.isfinite(sum(q)) or limits.velocity is None:
-            return self._finish(x.copy(), limits, info)
+            return self._finish(x.copy(), limits, {"secondary": count})
         if limits.velocity is not self._vel:
             self._set_velocity(limits.velocity)
         inv = self._inv_list
         if inv is None:
-            return self._finish(x.copy(), limits, info)
+            return self._finish(x.copy(), limits, {"secondary": count})
         # saturate(): the scale from |q̇|/v on the floats, the clip in numpy (same operations)
         peak = max(map(_mul, map(abs, q), inv))
         if peak > 1.0:
@@ -373,10 +380,10 @@ class ReferenceSolver:
             scale = 1.0
             out = np.maximum(x, limits.lower)
             if out.shape != self._shape or out.dtype is not _F64:  # bounds saturate refuses
-                return self._finish(x.copy(), limits, info)
+                return self._finish(x.copy(), limits, {"secondary": count})
         np.minimum(out, limits.upper, out=out)
-        info["scale"] = scale
-        return SolveResult(out, "ok:saturated" if scale < 1.0 else "ok", info)
+        return SolveResult(out, "ok:saturated" if scale < 1.0 else "ok",
+                           {"secondary": count, "scale": scale})
 
     def _eq318_damped(
         self, buf: np.ndarray, m: int, groups: list[Group], lam: float
