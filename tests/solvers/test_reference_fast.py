@@ -1,7 +1,7 @@
-"""The reference solver's short path for the common cycle (goal objectives, lower levels,
-one JointBounds, no avoidance block; ReferenceSolver._solve_fast) gives the q̇, status and
-info of the general path, cycle after cycle — saturated and clipped cycles, safe stops,
-structure changes in both directions, λ changed between cycles, constant lower-level
+"""The reference solver's short path (Eq. 3.18, a fixed λ > 0, at most one JointBounds:
+goal objectives, avoidance blocks, lower levels; ReferenceSolver._solve_fast) gives the q̇,
+status and info of the general path, cycle after cycle — saturated and clipped cycles, safe
+stops, structure changes in both directions, λ changed between cycles, constant lower-level
 Jacobians replaced — and both give Eq. 3.18 followed by the joint bounds, as derived here
 with explicit pseudo-inverses and projector."""
 
@@ -54,7 +54,7 @@ def _stack(rng: np.random.Generator, kind: int, speed: float) -> list[Term]:
     elif kind in (3, 9):  # no bounds; a lower-level hard equality (9: two levels down)
         terms[-1] = Constraint("low eq", rng.normal(size=(2, N)), np.zeros(2), np.zeros(2),
                                1 if kind == 3 else 2, Sense.EQUALITY)
-    elif kind == 4:  # avoidance blocks: the general path
+    elif kind == 4:  # avoidance blocks (a goal of 13 rows: the redundancy watch warns)
         k = int(rng.integers(1, 4))
         terms.insert(2, Objective("avoid", rng.normal(size=(3 * k, N)), rng.normal(size=3 * k),
                                   1.0, 0, Role.AVOIDANCE, 3, Use.REFERENCE))
