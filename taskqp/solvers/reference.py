@@ -59,7 +59,7 @@ from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveR
 
 Law = Literal["eq318", "task_priority"]
 
-_max = np.maximum.reduce
+_fmax = np.fmax.reduce  # the largest entry, NaN skipped
 _mul = operator.mul
 _F64 = np.dtype(np.float64)
 # the members the per-cycle checks compare with (an Enum member read from its class costs
@@ -123,9 +123,13 @@ def saturate(
                 ratio = np.abs(qdot)
                 np.divide(ratio, velocity, out=ratio)
             else:
-                ratio = np.where(qdot > 0, qdot / np.maximum(upper, 0.0),
-                                 np.where(qdot < 0, qdot / np.minimum(lower, 0.0), 0.0))
-    peak = float(_max(ratio)) if ratio.shape[0] else 0.0  # NaN (0/0): not > 1, no scaling
+                # |q̇| over the room towards the bound it moves to (a bound at or past 0:
+                # no room, an infinite ratio: every joint stops), the same on both sides
+                speed = np.abs(qdot)
+                ratio = np.where(qdot > 0, speed / np.abs(np.maximum(upper, 0.0)),
+                                 np.where(qdot < 0, speed / np.abs(np.minimum(lower, 0.0)), 0.0))
+    # NaN ratios (0/0: a joint at rest with a zero limit) are skipped, not the whole scale
+    peak = float(_fmax(ratio)) if ratio.shape[0] else 0.0
     scale = 1.0 / peak if peak > 1.0 else 1.0
     if in_place:
         out = qdot

@@ -295,3 +295,30 @@ def test_avoidance_blocks_with_lower_levels_agree_with_eq_318(
         assert a.info == {"secondary": points + 2}
         assert len(fast.split(terms)[2]) == points + 2
     assert taken[0] == 4
+
+
+def test_saturate_zero_limit_at_rest_still_scales_the_others() -> None:
+    """A joint with a zero velocity limit at rest (0/0) must not switch the scale off."""
+    from taskqp.solvers.reference import saturate
+
+    qdot = np.array([0.0, 5.0])
+    out, scale = saturate(qdot, np.full(2, -10.0), np.full(2, 10.0), np.array([0.0, 1.0]))
+    np.testing.assert_allclose(out, [0.0, 1.0])
+    assert scale == pytest.approx(0.2)
+
+
+def test_saturate_without_velocity_is_symmetric() -> None:
+    """Without velocity limits a joint moving towards a bound at or past 0 stops every
+    joint, on the lower side as on the upper."""
+    from taskqp.solvers.reference import saturate
+
+    for qdot, lower, upper in (([1.0, 2.0], [-5.0, -5.0], [0.0, 5.0]),
+                               ([-1.0, 2.0], [0.0, -5.0], [5.0, 5.0]),
+                               ([-1.0, 2.0], [0.5, -5.0], [5.0, 5.0])):
+        out, scale = saturate(np.array(qdot), np.array(lower), np.array(upper))
+        assert scale == 0.0
+        np.testing.assert_allclose(out, np.clip(0.0, lower, upper))
+    # room on both sides: the tighter one sets the scale
+    out, scale = saturate(np.array([-2.0, 1.0]), np.array([-1.0, -5.0]), np.array([5.0, 4.0]))
+    assert scale == pytest.approx(0.5)
+    np.testing.assert_allclose(out, [-1.0, 0.5])
