@@ -321,7 +321,7 @@ class ReferenceSolver:
                 if t.__class__ is not Objective or t.role is not _TASK or not a.fill(t):
                     return None
             elif code == _BOUNDS:
-                if t.__class__ is not JointBounds:
+                if t.__class__ is not JointBounds or not _fits_bounds(t, a):
                     return None
                 limits = t
             elif code == _AVOID:
@@ -589,6 +589,8 @@ class _Layout:
         goal_priorities: list[int] = []
         for t in terms:
             if t.__class__ is JointBounds:
+                assert isinstance(t, JointBounds)
+                _check_bounds(t, nv)
                 kinds.append(_BOUNDS)
             elif t.__class__ is Objective or t.__class__ is Constraint:
                 assert isinstance(t, Objective | Constraint)
@@ -629,6 +631,8 @@ class _Layout:
                 roles.append((_LOWER if kind == _GOAL else _LOWER_EQ, (t.priority, J.shape)))
                 if J.shape[0]:
                     lower_priorities.append(t.priority)
+            elif kind == _BOUNDS:
+                roles.append((kind, (nv,)))  # the shape of lower, upper, velocity
             else:
                 roles.append((kind, None))
         order = sorted(range(len(lower_priorities)), key=lower_priorities.__getitem__)
@@ -663,7 +667,7 @@ class _Layout:
                         or not a.fill(t):
                     return None
             elif code == _BOUNDS:
-                if t.__class__ is not JointBounds:
+                if t.__class__ is not JointBounds or not _fits_bounds(t, a):
                     return None
                 limits = t if limits is None else _intersect(limits, t)
             elif code == _SKIP:
@@ -696,6 +700,28 @@ class _Layout:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]
         return secondary, limits
+
+
+def _check_bounds(t: JointBounds, nv: int) -> None:
+    """InputError naming the field of a :class:`~taskqp.terms.JointBounds` that is not a
+    real (nv,) array (``velocity`` may be None)."""
+    for field in ("lower", "upper", "velocity"):
+        value = getattr(t, field)
+        if value is None and field == "velocity":
+            continue
+        if (not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf"
+                or value.shape != (nv,)):
+            got = value.shape if isinstance(value, np.ndarray) else type(value).__name__
+            raise InputError(f"{t.name}: {field}: expected a real array of shape ({nv},), "
+                             f"got {got}")
+
+
+def _fits_bounds(t: JointBounds, shape: tuple[int]) -> bool:
+    """Whether a cycle's joint bounds have the shape the layout was built with (else the
+    layout is built again, which checks them: :func:`_check_bounds`)."""
+    v = t.velocity
+    return (getattr(t.lower, "shape", None) == shape and getattr(t.upper, "shape", None) == shape
+            and (v is None or getattr(v, "shape", None) == shape))
 
 
 def _intersect(a: JointBounds, b: JointBounds) -> JointBounds:

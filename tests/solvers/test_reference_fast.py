@@ -322,3 +322,26 @@ def test_saturate_without_velocity_is_symmetric() -> None:
     out, scale = saturate(np.array([-2.0, 1.0]), np.array([-1.0, -5.0]), np.array([5.0, 4.0]))
     assert scale == pytest.approx(0.5)
     np.testing.assert_allclose(out, [-1.0, 0.5])
+
+
+@pytest.mark.parametrize("bad", [
+    {"lower": -np.ones((1, 7)), "upper": np.ones((1, 7))},
+    {"lower": [0.0] * 7},
+    {"velocity": np.ones(3)},
+    {"upper": np.ones(6)},
+])
+def test_malformed_joint_bounds_name_the_field(bad: dict[str, Any]) -> None:
+    """Joint bounds of the wrong shape or type, on the first cycle or after good ones,
+    give an InputError naming the term and the field (not a numpy error)."""
+    from taskqp.errors import InputError
+
+    goal = Objective("goal", np.eye(7)[:3], np.ones(3))
+    fields: dict[str, Any] = {"lower": -np.ones(7), "upper": np.ones(7), "velocity": None}
+    fields.update(bad)
+    field = next(iter(bad))
+    for warm in (False, True):
+        solver = ReferenceSolver(7)
+        if warm:
+            solver.solve([goal, JointBounds("jb", -np.ones(7), np.ones(7), np.full(7, 2.0))])
+        with pytest.raises(InputError, match=f"jb: {field}"):
+            solver.solve([goal, JointBounds("jb", **fields)])
