@@ -208,103 +208,114 @@ class Lattice:
     def _cells_by_column(self, A: np.ndarray, D: np.ndarray, L2: np.ndarray, lim: np.ndarray,
                          ilo: np.ndarray, ihi: np.ndarray, axis: int = 2
                          ) -> list[np.ndarray]:
-        """Many cells: for every vertical column of cells in each segment's box, the run of
-        cells whose centres lie within ``lim`` of the segment, from the z-interval where the
-        column's axis line meets the capsule of radius ``lim`` (all segments' columns in
-        one vectorised pass; a superset of the cells within ``lim``, never fewer).
+        """Many cells: for every column of cells along ``axis`` in each segment's box, a run
+        of cells holding every cell whose centre lies within ``lim`` of the segment (all
+        segments' columns in one vectorised pass; a superset, never fewer).
 
-        The capsule is convex, so on a vertical line x = (x, y, a_z + s) it is one interval
-        in s: the union of the two end spheres' intervals and the cylinder's, where the
-        squared distance to the axis line, α s² + β s + γ (α = (d_x² + d_y²)/L², β = −2 g d_z/L²,
-        γ = h − g²/L² − lim², h and g the squared horizontal offset from a and its dot product
-        with d), is ≤ 0 and the projection t = (g + s d_z)/L² lies in [0, 1]. ``lim`` is
-        widened by a relative 1e-6 first, which outweighs the rounding of the roots; for
-        a segment within 1e-3 rad of vertical (α < 1e-6) the cylinder's whole t-range is
-        taken when its least squared distance there is within ``lim`` (a superset).
-        ``axis``: the columns run along this axis instead (the same test with the
-        coordinates permuted so that it comes last; keys step by its stride)."""
+        With the column axis written last (coordinates (u, v, w)), a column's centre line
+        is p(s) = (u, v, a_w + s) and |p(s) − (a + t d)|² = h(t) + (s − t d_w)², h(t) the
+        squared offset across the axis, a quadratic in t with least value h* over [0, 1]
+        at t* and h(t) ≥ h* + δ (t − t*)² there (δ = d_u² + d_v²; the unconstrained
+        minimiser beyond an end only adds to it). A point within ``lim`` = r therefore
+        needs h(t) ≤ r², so t ∈ T = [t* − Δ, t* + Δ] ∩ [0, 1] with Δ = √((r² − h*)/δ), and
+        |s − t d_w| ≤ ρ = √(r² − h*): s lies in [min_T t d_w − ρ, max_T t d_w + ρ] (empty
+        when h* > r²). This is exact for a segment across the column axis (d_w = 0) or
+        along it (δ = 0, T = [0, 1]), and otherwise wider by at most a few cells; every
+        centre of the run lies within 2 r of the segment (on T, h ≤ 3 r²). ``lim`` is
+        widened by a relative 1e-6 first, which outweighs the rounding."""
         if axis != 2:  # the column axis last: (u, v, w) = the other two, then it
             perm = [a for a in range(3) if a != axis] + [axis]
             A, D, ilo, ihi = A[:, perm], D[:, perm], ilo[:, perm], ihi[:, perm]
         step = int(self.strides[axis])  # key step along a column
         su, sv = (int(self.strides[a]) for a in range(3) if a != axis)
-        f0, c = self.f0, self.cell
+        f0, c, inv_c = self.f0, self.cell, self.inv
         K = A.shape[0]
-        ex, ey = ihi[:, 0] - ilo[:, 0] + 1, ihi[:, 1] - ilo[:, 1] + 1
-        ncol = ex * ey
+        ey = ihi[:, 1] - ilo[:, 1] + 1
+        ncol = (ihi[:, 0] - ilo[:, 0] + 1) * ey
+        # per segment, one row each, taken per column at once below
+        du, dv = D[:, 0], D[:, 1]
+        dd = du * du + dv * dv
+        inv_dd = np.divide(1.0, dd, out=np.zeros(K), where=dd > 0)
+        isd = np.sqrt(np.divide(1.0, dd, out=np.full(K, np.inf), where=dd > 0))
+        r = lim * (1.0 + 1e-6) + 1e-9 * c
+        half = (f0 + 0.5) * c
+        dw = D[:, 2]
+        # the least and greatest of x d_w ± √(ρ² − δ x²) over x lie at ∓/± ρ k (k below)
+        k = np.divide(dw, np.sqrt(dd * (dd + dw * dw)), out=np.copysign(np.full(K, 1e300), dw),
+                      where=dd > 0)
+        per = np.stack((ilo[:, 0] * c + (half - A[:, 0]), ilo[:, 1] * c + (half - A[:, 1]), du,
+                        dv, inv_dd, isd, r * r, dw, A[:, 2] * inv_c - (f0 + 0.5),
+                        ilo[:, 2], ihi[:, 2], ilo[:, 0] * su + ilo[:, 1] * sv, ey, dd, k))
         rep = np.repeat(np.arange(K), ncol)
         local = np.arange(rep.size) - np.repeat(np.cumsum(ncol) - ncol, ncol)
-        ix = local // ey[rep] + ilo[rep, 0]
-        iy = local % ey[rep] + ilo[rep, 1]
-        half = (f0 + 0.5) * c
-        L2r = L2.take(rep)
-        wx = ix * c + (half - A[:, 0]).take(rep)  # column axis relative to the segment start, m
-        wy = iy * c + (half - A[:, 1]).take(rep)
-        dx, dy, dz = D[:, 0].take(rep), D[:, 1].take(rep), D[:, 2].take(rep)
-        r = (lim * (1.0 + 1e-6) + 1e-9 * c).take(rep)
-        r2 = r * r
-        lo = np.full(rep.size, np.inf)  # s-interval (relative to a_z), m
-        hi = np.full(rep.size, -np.inf)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # end spheres
-            h = wx * wx + wy * wy
-            e = np.sqrt(r2 - h)  # NaN outside
-            ok = h <= r2
-            lo[ok], hi[ok] = -e[ok], e[ok]
-            bx, by = wx - dx, wy - dy
-            hb = bx * bx + by * by
-            e = np.sqrt(r2 - hb)
-            ok = hb <= r2
-            np.minimum(lo, np.where(ok, dz - e, np.inf), out=lo)
-            np.maximum(hi, np.where(ok, dz + e, -np.inf), out=hi)
-            # the cylinder, where the projection lies within the segment
-            g = wx * dx + wy * dy
-            inv = np.where(L2r > 0, 1.0 / np.where(L2r > 0, L2r, 1.0), 0.0)
-            t0 = np.where(dz > 0, -g / dz, (L2r - g) / dz)  # s where t = 0 / t = 1, ordered
-            t1 = np.where(dz > 0, (L2r - g) / dz, -g / dz)
-            flat = dz == 0
-            inside = (g >= 0) & (g <= L2r)
-            t0 = np.where(flat, np.where(inside, -np.inf, np.inf), t0)
-            t1 = np.where(flat, np.where(inside, np.inf, -np.inf), t1)
-            alpha = (dx * dx + dy * dy) * inv
-            beta = -2.0 * g * dz * inv
-            gamma = h - g * g * inv - r2
-            steep = alpha < 1e-6
-            # general: the roots of the quadratic (stable form)
-            disc = beta * beta - 4.0 * alpha * gamma
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            q = -0.5 * (beta + np.copysign(sq, beta))
-            ra, rb = q / alpha, gamma / q
-            r_lo, r_hi = np.minimum(ra, rb), np.maximum(ra, rb)
-            q0 = q == 0  # beta = 0 and disc = 0: one double root at 0
-            r_lo, r_hi = np.where(q0, 0.0, r_lo), np.where(q0, 0.0, r_hi)
-            # near vertical: the least squared distance over the t-range
-            sstar = np.clip(np.where(alpha > 0, -beta / (2.0 * np.where(alpha > 0, alpha, 1.0)),
-                                     0.0), t0, t1)
-            fmin = (alpha * sstar + beta) * sstar + gamma
-            c_lo = np.where(steep, t0, np.maximum(r_lo, t0))
-            c_hi = np.where(steep, t1, np.minimum(r_hi, t1))
-            hit = np.where(steep, fmin <= 0, disc >= 0) & (c_lo <= c_hi) & (L2r > 0)
-        np.minimum(lo, np.where(hit, c_lo, np.inf), out=lo)
-        np.maximum(hi, np.where(hit, c_hi, -np.inf), out=hi)
-        # cells whose centre z = (f0 + iz + 1/2) c lies in [a_z + lo, a_z + hi], in the box
-        # (lo, hi are never NaN; ±inf for an empty interval or an unbounded one, clipped)
-        base = (A[:, 2] * self.inv - f0 - 0.5).take(rep)
-        zlo = np.maximum(np.ceil(base + lo * self.inv), ilo[:, 2].take(rep))
-        zhi = np.minimum(np.floor(base + hi * self.inv), ihi[:, 2].take(rep))
+        S = per.take(rep, axis=1)  # (15, columns)
+        ju = local // S[12]  # float floor division of exact integers
+        jv = local - ju * S[12]
+        eu = ju * c
+        eu += S[0]  # the column's offset from a, across the axis, m
+        ev = jv * c
+        ev += S[1]
+        t = eu * S[2]
+        t += ev * S[3]
+        t *= S[4]
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)  # t*
+        eu -= t * S[2]
+        ev -= t * S[3]
+        eu *= eu
+        ev *= ev
+        q = S[6] - eu
+        q -= ev  # ρ² = r² − h*
+        miss = q < 0.0
+        np.maximum(q, 0.0, out=q)
+        rho = np.sqrt(q)
+        with np.errstate(invalid="ignore"):
+            dl = rho * S[5]  # Δ (inf along the axis; NaN for 0·inf: the whole range)
+        xa = np.fmax(-t, -dl)  # x = t − t* over T
+        xb = np.fmin(1.0 - t, dl)
+        x0 = rho * S[14]
+        xh = np.fmin(np.fmax(x0, xa), xb)
+        np.negative(x0, out=x0)
+        xl = np.fmin(np.fmax(x0, xa), xb)
+        base = t * S[7]
+        hi = xh * S[7]
+        hi += base
+        xh *= xh
+        xh *= S[13]
+        np.subtract(q, xh, out=xh)
+        np.maximum(xh, 0.0, out=xh)
+        hi += np.sqrt(xh)
+        lo = xl * S[7]
+        lo += base
+        xl *= xl
+        xl *= S[13]
+        np.subtract(q, xl, out=xl)
+        np.maximum(xl, 0.0, out=xl)
+        lo -= np.sqrt(xl)
+        lo[miss] = np.inf
+        # cells whose centre w = (f0 + iw + 1/2) c lies in [a_w + lo, a_w + hi], in the box
+        lo *= inv_c
+        lo += S[8]
+        hi *= inv_c
+        hi += S[8]
+        zlo = np.ceil(lo, out=lo)
+        np.maximum(zlo, S[9], out=zlo)
+        zhi = np.floor(hi, out=hi)
+        np.minimum(zhi, S[10], out=zhi)
         zhi -= zlo
         zhi += 1.0
-        cnt = np.maximum(zhi, 0.0).astype(np.int64)  # -inf (empty) -> 0
+        np.maximum(zhi, 0.0, out=zhi)  # -inf (empty) -> 0
+        cnt = zhi.astype(np.int64)
         run = np.flatnonzero(cnt)
         cnt = cnt.take(run)
-        starts = ix.take(run) * su + iy.take(run) * sv + zlo.take(run).astype(np.int64) * step
+        starts = (ju.take(run) * su + jv.take(run) * sv + zlo.take(run) * step +
+                  S[11].take(run)).astype(np.int64)  # exact integers (< 2⁵³)
         off = np.cumsum(cnt)
         tot = int(off[-1]) if off.size else 0
-        if step == 1:
-            keys = (np.arange(tot) + np.repeat(starts - (off - cnt), cnt)).astype(np.intp)
-        else:
-            keys = ((np.arange(tot) - np.repeat(off - cnt, cnt)) * step +
-                    np.repeat(starts, cnt)).astype(np.intp)
+        starts -= (off - cnt) * step
+        keys = np.repeat(starts, cnt)
+        keys += np.arange(0, tot * step, step, dtype=np.int64)
+        keys = keys.astype(np.intp, copy=False)
         ends = np.zeros(K + 1, dtype=np.int64)
         ends[1:] = np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum()
         e = ends.tolist()
@@ -715,10 +726,14 @@ class Shell:
     ``margin`` its nearest point is within ``d_k + margin`` of it, hence was
     within ``d_k + 2·margin`` before; a point within ``reach_k`` now was within
     ``reach_k + margin``. So the nearest point among the shell is exact.
+
+    The points are kept as one row per segment with shell points (``X`` (g, w, 3), w the
+    most points of a segment), a shorter row padded with copies of its own first point:
+    a copy is the same point, so neither the nearest distance nor the first nearest
+    point of a row changes, and a query is a few whole-array operations.
     """
 
-    __slots__ = ("A", "B", "X", "counts", "ends", "margin", "owner", "owners", "reach",
-                 "starts")
+    __slots__ = ("A", "B", "X", "ends", "margin", "owners", "reach", "reach_key")
 
     def __init__(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
                  X: np.ndarray, seg: np.ndarray, d2: np.ndarray, dist: np.ndarray,
@@ -728,52 +743,59 @@ class Shell:
         (row i: segment ``seg[i]``), or with ``pairs`` = (segments, points), grouped by
         segment, one per pair."""
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.reach_key = self.reach.tobytes()
         self.ends = np.concatenate((A, B))
         lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
         lim2 = lim * lim * (1.0 + 1e-9) + 1e-18
         if pairs is None:
             rows, cols = np.nonzero(d2 <= lim2[:, None])
-            self.owner = seg[rows]  # grouped by segment (row-major)
+            owner = seg[rows]  # grouped by segment (row-major)
         else:
             cap = np.full(A.shape[0], -1.0)  # no pair of another segment
             cap[seg] = lim2
             ps, pp = pairs
             keep = np.flatnonzero(d2 <= cap[ps])
-            self.owner, cols = ps[keep], pp[keep]
-        self.X = X.take(cols, axis=0)
-        self.owners, self.starts, self.counts = np.unique(self.owner, return_index=True,
-                                                          return_counts=True)
+            owner, cols = ps[keep], pp[keep]
+        self.owners, starts, counts = np.unique(owner, return_index=True, return_counts=True)
+        g = self.owners.size
+        w = int(counts.max()) if g else 0
+        # row i: the points of segment owners[i], padded with its first point
+        pos = np.minimum(np.arange(w)[None, :], counts[:, None] - 1) + starts[:, None]
+        self.X = X.take(cols.take(pos), axis=0) if g else np.zeros((0, 0, 3))
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
               ends: np.ndarray | None = None) -> bool:
         """True while segments A–B (``ends``: A and B stacked, if at hand) lie within the
         margin of where the shell was taken, with the same ``reach``."""
-        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+        if A.shape != self.A.shape or reach.shape != self.reach.shape or \
+                reach.tobytes() != self.reach_key:
             return False
         return max_move2(A, B, self.ends, ends) <= self.margin * self.margin
 
     def nearest(self, A: np.ndarray, B: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(segments with shell points, their nearest points, exact axis distances, feet)."""
-        if self.owner.size == 0:
+        g = self.owners.size
+        if g == 0:
             e = np.zeros((0, 3))
             return self.owners.copy(), e, np.zeros(0), e
-        own = self.owner
-        D = B - A
-        L2 = np.einsum("ij,ij->i", D, D)
-        inv = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
-        Do = D.take(own, axis=0)
-        F = A.take(own, axis=0)  # the feet, once t is known
-        W = self.X - F
-        t = np.einsum("ij,ij->i", W, Do)
-        t *= inv.take(own)
+        X = self.X  # (g, w, 3)
+        Ao = A.take(self.owners, axis=0)
+        Do = B.take(self.owners, axis=0)
+        Do -= Ao
+        L2 = np.einsum("ij,ij->i", Do, Do)
+        inv = np.divide(1.0, L2, out=np.zeros(g), where=L2 > 0)
+        W = X - Ao[:, None, :]
+        t = np.einsum("gwi,gi->gw", W, Do)
+        t *= inv[:, None]
         np.maximum(t, 0.0, out=t)
         np.minimum(t, 1.0, out=t)
-        Do *= t[:, None]
-        F += Do
-        W = self.X - F
-        d2 = np.einsum("ij,ij->i", W, W)
-        mins = np.minimum.reduceat(d2, self.starts)
-        hit = np.flatnonzero(d2 == np.repeat(mins, self.counts))
-        first = hit[np.searchsorted(hit, self.starts)]  # the first minimum of each segment
-        return self.owners.copy(), self.X[first], np.sqrt(mins), F[first]
+        F = t[:, :, None] * Do[:, None, :]
+        W -= F  # the point minus its foot
+        d2 = np.einsum("gwi,gwi->gw", W, W)
+        j = d2.argmin(axis=1)  # the first nearest point of each row
+        j += np.arange(0, g * X.shape[1], X.shape[1])
+        F = F.reshape(-1, 3).take(j, axis=0)
+        F += Ao
+        return (self.owners.copy(), X.reshape(-1, 3).take(j, axis=0),
+                np.sqrt(d2.take(j)), F)

@@ -1,8 +1,8 @@
 """Column-wise cell marking (``Lattice.cells_near`` for many cells, one z-run of cells per
 vertical column of a segment's box) against brute force over every cell of the box: the
-cells whose centres lie within the limit are all marked, and nothing beyond a hair more
-than the limit is, for vertical, near-vertical, horizontal, zero-length and random
-segments."""
+cells whose centres lie within the limit are all marked, nothing beyond twice the limit
+is (the runs' bound), and few beyond a hair more than the limit are, for vertical,
+near-vertical, horizontal, zero-length and random segments."""
 
 from __future__ import annotations
 
@@ -48,6 +48,7 @@ def test_columns_mark_exactly_the_cells_within_the_limit(rng, axis: int) -> None
     A, B = awkward_segments(rng, 40)
     perm = {2: [0, 1, 2], 0: [2, 0, 1], 1: [0, 2, 1]}[axis]
     A, B = A[:, perm], B[:, perm]
+    n_need = n_got = n_tight = 0
     for cell in (0.125, 0.05, 0.31):
         lat = Lattice(-3.0, 3.0, cell)
         for reach in (0.01, 0.2, 0.6):
@@ -65,8 +66,15 @@ def test_columns_mark_exactly_the_cells_within_the_limit(rng, axis: int) -> None
                 got = set(per[k].tolist())
                 assert len(got) == per[k].size  # distinct
                 need = set(keys[d <= lim[k]].tolist())
-                allowed = set(keys[d <= lim[k] * (1 + 1e-5) + 1e-8 * cell].tolist())
+                tight = set(keys[d <= lim[k] * (1 + 1e-5) + 1e-8 * cell].tolist())
+                allowed = set(keys[d <= 2.0 * lim[k] * (1 + 1e-5) + 1e-8 * cell].tolist())
                 assert need <= got <= allowed, (k, cell, reach)
+                n_need += len(need)
+                n_got += len(got)
+                n_tight += len(got & tight)
+    # exact along and across the column axis; a few percent more cells otherwise (the
+    # ends of oblique segments beyond the column's nearest approach)
+    assert n_got <= 1.08 * n_need and n_tight >= n_need
 
 
 def test_cells_near_goes_by_columns_for_many_cells(rng, monkeypatch) -> None:
@@ -80,4 +88,4 @@ def test_cells_near_goes_by_columns_for_many_cells(rng, monkeypatch) -> None:
     assert by_col is not None and flat is not None
     for a, b in zip(by_col, flat, strict=True):
         assert set(a.tolist()) >= set(b.tolist())
-        assert a.size <= b.size + 2  # at most a centre within rounding of the limit
+        assert a.size <= 1.2 * b.size + 2  # a few cells more at the ends of oblique ones

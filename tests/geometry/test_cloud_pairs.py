@@ -66,8 +66,9 @@ def test_nearest_pairs_match_brute_force(rng) -> None:
 
 @pytest.mark.parametrize("cell", [0.05, 0.3])
 def test_cells_near_the_same_whole_or_box_by_box(rng, monkeypatch, cell: float) -> None:
-    """Both ways of testing the cells near the segments give the same distinct cells, and
-    marks taken either way hold every point within reach."""
+    """The column-wise test of the cells near the segments gives every cell of the one-shot
+    test (and a few more at the ends of oblique segments), distinct, and marks taken
+    that way hold every point within reach."""
     P = rng.uniform(-2, 3, (4000, 3))
     A, B = rng.uniform(-1, 2, (5, 3)), rng.uniform(-1, 2, (5, 3))
     B[0] = A[0]
@@ -79,7 +80,8 @@ def test_cells_near_the_same_whole_or_box_by_box(rng, monkeypatch, cell: float) 
     boxes = lat.cells_near(A, B, reach, 1 << 24)
     assert whole is not None and boxes is not None
     for a, b in zip(whole, boxes, strict=True):
-        assert np.array_equal(np.sort(a), np.sort(b)) and np.unique(a).size == a.size
+        assert np.unique(b).size == b.size and set(a.tolist()) <= set(b.tolist())
+        assert b.size <= 1.2 * a.size + 2
     m = Marks(lat, 5)
     m.mark(A, B, reach, 0.0, 1 << 24)
     assert np.array_equal(m.ukeys, np.unique(np.concatenate(boxes)))
