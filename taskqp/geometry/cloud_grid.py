@@ -59,6 +59,7 @@ __all__ = [
     "nearest_on_segments",
     "nearest_pairs",
     "refine",
+    "same_reach",
     "unique_rows",
 ]
 
@@ -322,6 +323,13 @@ class Lattice:
         return [keys[e[k]:e[k + 1]] for k in range(K)]
 
 
+def same_reach(reach: np.ndarray, kept: np.ndarray, key: bytes) -> bool:
+    """Whether ``reach`` holds the values of ``kept`` (whose bytes are ``key``): compared
+    by bytes (a few times cheaper than ``np.array_equal`` on a handful of values; -0.0
+    and 0.0, or two NaNs of different bits, merely count as different)."""
+    return reach.shape == kept.shape and reach.dtype == kept.dtype and reach.tobytes() == key
+
+
 def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
               ends: np.ndarray | None = None) -> float:
     """The largest squared displacement (m²) of the ends of segments A–B ((K, 3) each)
@@ -335,12 +343,13 @@ class MarkPlan:
     """The cells near segments A–B within ``reach + margin`` (``per``: one array of keys per
     segment; None: too many to mark), found for ``marks`` and not yet marked."""
 
-    __slots__ = ("A", "B", "ends", "margin", "marks", "per", "reach")
+    __slots__ = ("A", "B", "ends", "margin", "marks", "per", "reach", "reach_key")
 
     def __init__(self, marks: Marks, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
                  margin: float, per: list[np.ndarray] | None) -> None:
         self.marks = marks
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.reach_key = self.reach.tobytes()
         self.ends = np.concatenate((A, B))
         self.per = per
 
@@ -348,7 +357,7 @@ class MarkPlan:
               ends: np.ndarray | None = None) -> bool:
         """True when marks committed from this plan would hold for segments A–B and
         ``reach`` (``extra``: and cover ``extra`` m beyond it)."""
-        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
         return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
@@ -379,6 +388,7 @@ class Marks:
         self.B = np.zeros((0, 3))
         self.ends = np.zeros((0, 3))  # A and B stacked (2K, 3)
         self.reach = np.zeros(0)
+        self.reach_key = self.reach.tobytes()
         self.margin = 0.0
         self.everything = False  # the boxes were too large to mark: every point counts
         self.slab: tuple[int, float, float] | None = None  # see _slab
@@ -389,7 +399,7 @@ class Marks:
               ends: np.ndarray | None = None) -> bool:
         """True when the marks still hold for segments A–B and ``reach`` (``extra``: and
         cover ``extra`` m beyond it); ``ends``: A and B stacked, if at hand."""
-        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
         return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
@@ -412,6 +422,7 @@ class Marks:
         if self.keys.size:
             table[self.keys] = 0
         self.A, self.B, self.reach, self.margin = plan.A, plan.B, plan.reach, plan.margin
+        self.reach_key = plan.reach_key
         self.ends = plan.ends
         self.stamp += 1
         per = plan.per
@@ -563,31 +574,38 @@ def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray, squared: bo
     t = clip(u, 0, 1), |x − foot|²/L² = |x − a|²/L² − t (2u − t); the product gives u and
     |x − a|²/L² at once (x extended by a 1 and |x|²). Dividing row k by L_k² keeps each
     row's order, so its least entry names the nearest point; the winner's distance is then
-    recomputed directly.
+    recomputed directly. The product's rows and the winners' distances are a few numbers
+    per segment, formed in plain floats (a numpy call costs more than they do).
     """
     K = A.shape[0]
-    o = (A.sum(axis=0) + B.sum(axis=0)) * (0.5 / K)
-    Ao = A - o
-    D = B - A
-    L2 = np.einsum("ij,ij->i", D, D)
-    seg = L2 > 0
-    inv_l2 = np.where(seg, 1.0 / np.where(seg, L2, 1.0), 0.0)
-    scale = np.where(seg, inv_l2, 1.0)  # of row k's squared distances
-    M = np.empty((2 * K, 5))
-    M[:K, :3] = D * inv_l2[:, None]
-    M[:K, 3] = -np.einsum("ij,ij->i", Ao, D) * inv_l2
-    M[:K, 4] = 0.0
-    M[K:, :3] = Ao * (-2.0 * scale)[:, None]
-    M[K:, 3] = np.einsum("ij,ij->i", Ao, Ao) * scale
-    M[K:, 4] = scale
+    a_l, b_l = A.tolist(), B.tolist()
+    sx = sy = sz = 0.0
+    for x0, x1, x2 in a_l + b_l:
+        sx += x0
+        sy += x1
+        sz += x2
+    o = (sx * (0.5 / K), sy * (0.5 / K), sz * (0.5 / K))
+    rows_u, rows_q, segs = [], [], []
+    for (ax, ay, az), (bx, by, bz) in zip(a_l, b_l, strict=True):
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        L2 = dx * dx + dy * dy + dz * dz
+        px, py, pz = ax - o[0], ay - o[1], az - o[2]
+        inv = 1.0 / L2 if L2 > 0 else 0.0
+        sc = inv if L2 > 0 else 1.0  # of row k's squared distances
+        rows_u.append((dx * inv, dy * inv, dz * inv, -(px * dx + py * dy + pz * dz) * inv, 0.0))
+        rows_q.append((-2.0 * sc * px, -2.0 * sc * py, -2.0 * sc * pz,
+                       (px * px + py * py + pz * pz) * sc, sc))
+        segs.append((ax, ay, az, dx, dy, dz, inv, L2 if L2 > 0 else 1.0))
+    M = np.array(rows_u + rows_q)
     n = X.shape[0]
     e = np.empty((K, n))
     Xt = np.empty((5, min(n, GEMM_BLOCK)))
     Xt[3] = 1.0
+    oc = np.array(o)[:, None]
     for a in range(0, n, GEMM_BLOCK):
         b = min(a + GEMM_BLOCK, n)
         x = Xt[:, :b - a]
-        np.subtract(X[a:b].T, o[:, None], out=x[:3])
+        np.subtract(X[a:b].T, oc, out=x[:3])
         np.einsum("ij,ij->j", x[:3], x[:3], out=x[4])
         G = M @ x  # (2K, m): u, then |x - a|^2 / L^2
         u = G[:K]
@@ -598,15 +616,18 @@ def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray, squared: bo
         u *= t  # t (2u - t); 0 for a sphere (u = t = 0)
         np.subtract(G[K:], u, out=e[:, a:b])
     j = np.argmin(e, axis=1)
-    Xj = X[j]
-    W = Xj - A
-    tj = np.einsum("ij,ij->i", W, D) * inv_l2
-    np.clip(tj, 0.0, 1.0, out=tj)
-    foot = D * tj[:, None]
-    foot += A
-    W = Xj - foot
-    d2 = e * np.where(seg, L2, 1.0)[:, None] if squared else e[:, :0]
-    return j, np.sqrt(np.einsum("ij,ij->i", W, W)), foot, d2
+    dist, feet = [], []
+    for (x0, x1, x2), (ax, ay, az, dx, dy, dz, inv, _) in zip(X.take(j, axis=0).tolist(), segs,
+                                                              strict=True):
+        t = ((x0 - ax) * dx + (x1 - ay) * dy + (x2 - az) * dz) * inv
+        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+        fx, fy, fz = ax + t * dx, ay + t * dy, az + t * dz
+        dist.append(math.sqrt((x0 - fx) ** 2 + (x1 - fy) ** 2 + (x2 - fz) ** 2))
+        feet.append((fx, fy, fz))
+    if squared:
+        e *= np.array([sg[7] for sg in segs])[:, None]
+    d2 = e if squared else e[:, :0]
+    return j, np.array(dist), np.array(feet).reshape(K, 3), d2
 
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
@@ -756,8 +777,14 @@ class Shell:
             ps, pp = pairs
             keep = np.flatnonzero(d2 <= cap[ps])
             owner, cols = ps[keep], pp[keep]
-        self.owners, starts, counts = np.unique(owner, return_index=True, return_counts=True)
+        # owner is grouped by segment, in increasing order
+        first = np.empty(owner.size, dtype=bool)
+        first[:1] = True
+        np.not_equal(owner[1:], owner[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        self.owners = owner.take(starts)
         g = self.owners.size
+        counts = np.diff(starts, append=owner.size)
         w = int(counts.max()) if g else 0
         # row i: the points of segment owners[i], padded with its first point
         pos = np.minimum(np.arange(w)[None, :], counts[:, None] - 1) + starts[:, None]
@@ -767,8 +794,7 @@ class Shell:
               ends: np.ndarray | None = None) -> bool:
         """True while segments A–B (``ends``: A and B stacked, if at hand) lie within the
         margin of where the shell was taken, with the same ``reach``."""
-        if A.shape != self.A.shape or reach.shape != self.reach.shape or \
-                reach.tobytes() != self.reach_key:
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
         return max_move2(A, B, self.ends, ends) <= self.margin * self.margin
 

@@ -451,7 +451,7 @@ class PointCloud(Obstacle):
                 or not finite)
             tight = reach if indexed else self._tight_reach(reach, cell)
             if indexed and samples is not None and finite and \
-                    self._near_count(A, B, reach, cell) > KD_MIN:
+                    self._near_count(A, B, reach, cell, ends) > KD_MIN:
                 # many points near the segments: the tree's search (exact either way;
                 # the points are counted from the cell index, not gathered)
                 self._shell = None
@@ -459,7 +459,7 @@ class PointCloud(Obstacle):
                 assert self._index is not None
                 return kd_nearest(self._kd(), self._index.points, A, B, samples)
             while True:
-                X, bits = self._candidates(A, B, tight, cell, indexed, finite)
+                X, bits = self._candidates(A, B, tight, cell, indexed, finite, ends)
                 n = X.shape[0]
                 pairs = bit_pairs(bits, n, A.shape[0], MAX_PAIRS, DENSE_PAIRS) if n else None
                 d2: np.ndarray
@@ -583,11 +583,12 @@ class PointCloud(Obstacle):
         return self._marks.active(bits)
 
     def _marked(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                shell: bool, finite: bool | None = None) -> tuple[Lattice, Marks, bool] | None:
+                shell: bool, finite: bool | None = None, ends: np.ndarray | None = None
+                ) -> tuple[Lattice, Marks, bool] | None:
         """The lattice and the marks valid for segments A–B and ``reach`` (re-marked when
         needed; ``shell``: covering the shell margin too; ``finite``: whether every reach
-        is finite, if known), and whether every point is a
-        candidate; None for an empty cloud."""
+        is finite, if known; ``ends``: A and B stacked, if at hand), and whether every
+        point is a candidate; None for an empty cloud."""
         K = A.shape[0]
         everything = not (bool(np.isfinite(reach).all()) if finite is None else finite)
         # every point counts for an infinite reach: any lattice serves
@@ -600,38 +601,44 @@ class PointCloud(Obstacle):
             m = self._marks = Marks(lat, K)
             self._gathered = None
         extra = SHELL * lat.cell if shell else 0.0
-        if not everything and not m.valid(A, B, reach, extra):
+        if not everything and not m.valid(A, B, reach, extra, ends):
             plan, self._plan = self._plan, None
-            if plan is not None and plan.marks is m and plan.valid(A, B, reach, extra):
+            if plan is not None and plan.marks is m and plan.valid(A, B, reach, extra, ends):
                 m.commit(plan)  # found ahead and still holding
             else:
                 m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
             self._marked_at = self._queries
         return lat, m, everything or m.everything
 
-    def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float
-                    ) -> int:
+    def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
+                    ends: np.ndarray | None = None) -> int:
         """How many indexed points lie in the cells marked near segments A–B (every
         indexed point when the marks cover everything); builds the index if needed."""
-        got = self._marked(A, B, reach, cell, True)
+        got = self._marked(A, B, reach, cell, True, True, ends)
         if got is None:
             return 0
         lat, m, everything = got
         if self._index is None:
             self._build_index(lat)
         assert self._index is not None
-        n = self._index.points.shape[0] if everything else self._index.count(m.ukeys)
+        g = self._gathered
+        if everything:
+            n = self._index.points.shape[0]
+        elif g is not None and g[0] == m.stamp:  # these marks' points, gathered ahead
+            n = g[1].shape[0]
+        else:
+            n = self._index.count(m.ukeys)
         self.last_candidates = n
         return n
 
     def _candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                    shell: bool = False, finite: bool | None = None
-                    ) -> tuple[np.ndarray, np.ndarray | None]:
+                    shell: bool = False, finite: bool | None = None,
+                    ends: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`candidates` with each point's bits (bit ``k mod W`` set: the point
         lies in a cell near segment k, W the marks' bits per cell) instead of the mask;
         bits None: every point may be near every segment (``finite``: whether every
-        reach is finite, if known)."""
-        got = self._marked(A, B, reach, cell, shell, finite)
+        reach is finite, if known; ``ends``: A and B stacked, if at hand)."""
+        got = self._marked(A, B, reach, cell, shell, finite, ends)
         if got is None:
             return self._points, np.zeros(self._points.shape[0], dtype=np.uint8)
         lat, m, everything = got
