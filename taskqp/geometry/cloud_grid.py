@@ -167,27 +167,38 @@ class Lattice:
                    max_cells: int) -> list[np.ndarray] | None:
         """:meth:`near_segments` as one array of distinct keys per segment."""
         n, inv, f0 = self.side, self.inv, self.f0
-        lo_p = np.minimum(A, B) - reach[:, None]
-        hi_p = np.maximum(A, B) + reach[:, None]
-        ilo = np.clip(np.floor(lo_p * inv) - f0, 0, n - 1).astype(np.int64)
-        ihi = np.clip(np.floor(hi_p * inv) - f0, 0, n - 1).astype(np.int64)
-        ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
-        cnt = ext[:, 0] * ext[:, 1] * ext[:, 2]
-        total = int(cnt.sum())
+        a_l, b_l, r_l = A.tolist(), B.tolist(), reach.tolist()
+        # each segment's box of cells, in plain numbers (a handful per segment)
+        ilo_l, ihi_l = [], []
+        total = 0
+        faces = [0, 0, 0]  # columns along x, y, z
+        for a, b, r in zip(a_l, b_l, r_l, strict=True):
+            lo = [_cell_of((a[i] if a[i] < b[i] else b[i]) - r, inv, f0, n, 0) for i in range(3)]
+            hi = [_cell_of((a[i] if a[i] > b[i] else b[i]) + r, inv, f0, n, n - 1)
+                  for i in range(3)]
+            ex, ey, ez = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1, hi[2] - lo[2] + 1
+            total += ex * ey * ez
+            faces[0] += ey * ez
+            faces[1] += ex * ez
+            faces[2] += ex * ey
+            ilo_l.append(lo)
+            ihi_l.append(hi)
         if total > max_cells:
             return None
-        D = B - A
-        L2 = np.einsum("ij,ij->i", D, D)
-        inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
-        lim = reach + _SLACK * self.cell
+        lim_l = [r + _SLACK * self.cell for r in r_l]
         if total > FLAT_CELLS:
             # columns along the axis that needs the fewest of them (the boom's links lie
             # along the tunnel: few columns along x, many vertical ones)
-            cols = [int((ext[:, 1] * ext[:, 2]).sum()), int((ext[:, 0] * ext[:, 2]).sum()),
-                    int((ext[:, 0] * ext[:, 1]).sum())]
-            ax = int(np.argmin(cols)) if cols[2] > min(cols) else 2
-            return self._cells_by_column(A, D, L2, lim, ilo, ihi, ax)
+            ax = faces.index(min(faces)) if faces[2] > min(faces) else 2
+            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax)
         # few cells: every segment's box at once, one cell per row
+        ilo, ihi = np.array(ilo_l, dtype=np.int64), np.array(ihi_l, dtype=np.int64)
+        ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
+        cnt = ext[:, 0] * ext[:, 1] * ext[:, 2]
+        D = B - A
+        L2 = np.einsum("ij,ij->i", D, D)
+        inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
+        lim = np.array(lim_l)
         rep = np.repeat(np.arange(A.shape[0]), cnt)
         local = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
         ez, eyz = ext[rep, 2], ext[rep, 1] * ext[rep, 2]
@@ -209,118 +220,135 @@ class Lattice:
     def _cells_by_column(self, A: np.ndarray, D: np.ndarray, L2: np.ndarray, lim: np.ndarray,
                          ilo: np.ndarray, ihi: np.ndarray, axis: int = 2
                          ) -> list[np.ndarray]:
-        """Many cells: for every column of cells along ``axis`` in each segment's box, a run
-        of cells holding every cell whose centre lies within ``lim`` of the segment (all
-        segments' columns in one vectorised pass; a superset, never fewer).
+        """:meth:`_columns` of segments A–(A + D) ((K, 3) arrays; ``L2`` unused, the squared
+        lengths), with ``lim`` (K,) and the boxes of cells ``ilo``..``ihi`` ((K, 3))."""
+        return self._columns(A.tolist(), (A + D).tolist(), lim.tolist(), ilo.tolist(),
+                             ihi.tolist(), axis)
+
+    def _columns(self, a_l: list[list[float]], b_l: list[list[float]], lim_l: list[float],
+                 ilo_l: list[list[int]], ihi_l: list[list[int]], axis: int = 2
+                 ) -> list[np.ndarray]:
+        """Many cells: for every column of cells along ``axis`` in each segment's box
+        (``ilo_l``..``ihi_l``, cell coordinates), a run of cells holding every cell whose
+        centre lies within ``lim`` of the segment a–b (all segments' columns in one
+        vectorised pass; a superset, never fewer).
 
         With the column axis written last (coordinates (u, v, w)), a column's centre line
         is p(s) = (u, v, a_w + s) and |p(s) − (a + t d)|² = h(t) + (s − t d_w)², h(t) the
         squared offset across the axis, a quadratic in t with least value h* over [0, 1]
         at t* and h(t) ≥ h* + δ (t − t*)² there (δ = d_u² + d_v²; the unconstrained
         minimiser beyond an end only adds to it). A point within ``lim`` = r therefore
-        needs h(t) ≤ r², so t ∈ T = [t* − Δ, t* + Δ] ∩ [0, 1] with Δ = √((r² − h*)/δ), and
-        |s − t d_w| ≤ ρ = √(r² − h*): s lies in [min_T t d_w − ρ, max_T t d_w + ρ] (empty
-        when h* > r²). This is exact for a segment across the column axis (d_w = 0) or
-        along it (δ = 0, T = [0, 1]), and otherwise wider by at most a few cells; every
-        centre of the run lies within 2 r of the segment (on T, h ≤ 3 r²). ``lim`` is
-        widened by a relative 1e-6 first, which outweighs the rounding."""
-        if axis != 2:  # the column axis last: (u, v, w) = the other two, then it
-            perm = [a for a in range(3) if a != axis] + [axis]
-            A, D, ilo, ihi = A[:, perm], D[:, perm], ilo[:, perm], ihi[:, perm]
+        needs h(t) ≤ r², so x = t − t* lies in X = [−Δ, Δ] ∩ [−t*, 1 − t*] with
+        Δ = √((r² − h*)/δ), and s − t* d_w lies between the least and the greatest of
+        x d_w ∓ √(ρ² − δ x²) over X (ρ² = r² − h*; empty when h* > r²): at x = ∓ρ k,
+        k = d_w / √(δ (δ + d_w²)), or at an end of X. This is exact when t* is interior
+        (the cylinder) or at an end whose sphere alone matters, and otherwise a little
+        wider; every centre of the run lies within 2 r of the segment. ``lim`` is widened
+        by a relative 1e-6 first, which outweighs the rounding. The per-segment numbers
+        are formed in plain floats, then every column's at once."""
+        perm = [a for a in range(3) if a != axis] + [axis]  # the column axis last
+        pu, pv, pw = perm
         step = int(self.strides[axis])  # key step along a column
-        su, sv = (int(self.strides[a]) for a in range(3) if a != axis)
+        su, sv = int(self.strides[pu]), int(self.strides[pv])
         f0, c, inv_c = self.f0, self.cell, self.inv
-        K = A.shape[0]
-        ey = ihi[:, 1] - ilo[:, 1] + 1
-        ncol = (ihi[:, 0] - ilo[:, 0] + 1) * ey
-        # per segment, one row each, taken per column at once below
-        du, dv = D[:, 0], D[:, 1]
-        dd = du * du + dv * dv
-        inv_dd = np.divide(1.0, dd, out=np.zeros(K), where=dd > 0)
-        isd = np.sqrt(np.divide(1.0, dd, out=np.full(K, np.inf), where=dd > 0))
-        r = lim * (1.0 + 1e-6) + 1e-9 * c
         half = (f0 + 0.5) * c
-        dw = D[:, 2]
-        # the least and greatest of x d_w ± √(ρ² − δ x²) over x lie at ∓/± ρ k (k below)
-        k = np.divide(dw, np.sqrt(dd * (dd + dw * dw)), out=np.copysign(np.full(K, 1e300), dw),
-                      where=dd > 0)
-        per = np.stack((ilo[:, 0] * c + (half - A[:, 0]), ilo[:, 1] * c + (half - A[:, 1]), du,
-                        dv, inv_dd, isd, r * r, dw, A[:, 2] * inv_c - (f0 + 0.5),
-                        ilo[:, 2], ihi[:, 2], ilo[:, 0] * su + ilo[:, 1] * sv, ey, dd, k))
+        K = len(a_l)
+        rows, ncol, first = [], [], []
+        cols = 0
+        for a, b, lim, lo, hi in zip(a_l, b_l, lim_l, ilo_l, ihi_l, strict=True):
+            du, dv, dw = b[pu] - a[pu], b[pv] - a[pv], b[pw] - a[pw]
+            dd = du * du + dv * dv
+            if dd > 0:
+                inv_dd, isd = 1.0 / dd, 1.0 / math.sqrt(dd)
+                k = dw / math.sqrt(dd * (dd + dw * dw))
+            else:
+                inv_dd, isd, k = 0.0, math.inf, math.copysign(1e300, dw)
+            r = lim * (1.0 + 1e-6) + 1e-9 * c
+            ey = hi[pv] - lo[pv] + 1
+            rows.append((lo[pu] * c + (half - a[pu]), lo[pv] * c + (half - a[pv]), du, dv,
+                         inv_dd, isd, r * r, dw, a[pw] * inv_c - (f0 + 0.5), lo[pw], hi[pw],
+                         lo[pu] * su + lo[pv] * sv, ey, dd, k))
+            m = (hi[pu] - lo[pu] + 1) * ey
+            ncol.append(m)
+            first.append(cols)
+            cols += m
         rep = np.repeat(np.arange(K), ncol)
-        local = np.arange(rep.size) - np.repeat(np.cumsum(ncol) - ncol, ncol)
-        S = per.take(rep, axis=1)  # (15, columns)
-        ju = local // S[12]  # float floor division of exact integers
-        jv = local - ju * S[12]
-        eu = ju * c
-        eu += S[0]  # the column's offset from a, across the axis, m
-        ev = jv * c
-        ev += S[1]
-        t = eu * S[2]
-        t += ev * S[3]
+        local = np.arange(cols, dtype=float) - np.repeat(np.array(first, dtype=float), ncol)
+        S = np.array(rows).T.take(rep, axis=1)  # (15, columns)
+        J = np.empty((2, cols))
+        np.floor_divide(local, S[12], out=J[0])  # exact integers
+        np.multiply(J[0], S[12], out=J[1])
+        np.subtract(local, J[1], out=J[1])
+        E = J * c
+        E += S[0:2]  # the column's offset from a, across the axis, m
+        t = np.einsum("in,in->n", E, S[2:4])
         t *= S[4]
         np.maximum(t, 0.0, out=t)
         np.minimum(t, 1.0, out=t)  # t*
-        eu -= t * S[2]
-        ev -= t * S[3]
-        eu *= eu
-        ev *= ev
-        q = S[6] - eu
-        q -= ev  # ρ² = r² − h*
+        E -= t * S[2:4]
+        q = S[6] - np.einsum("in,in->n", E, E)  # ρ² = r² − h*
         miss = q < 0.0
         np.maximum(q, 0.0, out=q)
         rho = np.sqrt(q)
         with np.errstate(invalid="ignore"):
             dl = rho * S[5]  # Δ (inf along the axis; NaN for 0·inf: the whole range)
-        xa = np.fmax(-t, -dl)  # x = t − t* over T
+        xa = np.fmax(-t, -dl)  # X = [xa, xb]
         xb = np.fmin(1.0 - t, dl)
-        x0 = rho * S[14]
-        xh = np.fmin(np.fmax(x0, xa), xb)
-        np.negative(x0, out=x0)
-        xl = np.fmin(np.fmax(x0, xa), xb)
-        base = t * S[7]
-        hi = xh * S[7]
-        hi += base
-        xh *= xh
-        xh *= S[13]
-        np.subtract(q, xh, out=xh)
-        np.maximum(xh, 0.0, out=xh)
-        hi += np.sqrt(xh)
-        lo = xl * S[7]
-        lo += base
-        xl *= xl
-        xl *= S[13]
-        np.subtract(q, xl, out=xl)
-        np.maximum(xl, 0.0, out=xl)
-        lo -= np.sqrt(xl)
-        lo[miss] = np.inf
+        XH = np.empty((2, cols))
+        np.multiply(rho, S[14], out=XH[0])
+        np.negative(XH[0], out=XH[1])
+        np.fmax(XH, xa, out=XH)
+        np.fmin(XH, xb, out=XH)  # the greatest's x, the least's x
+        Z = XH * S[7]
+        Z += t * S[7]
+        XH *= XH
+        XH *= S[13]
+        np.subtract(q, XH, out=XH)
+        np.maximum(XH, 0.0, out=XH)
+        np.sqrt(XH, out=XH)
+        Z[0] += XH[0]  # s − (a_w offset): greatest
+        Z[1] -= XH[1]  # least
+        Z[1][miss] = np.inf
         # cells whose centre w = (f0 + iw + 1/2) c lies in [a_w + lo, a_w + hi], in the box
-        lo *= inv_c
-        lo += S[8]
-        hi *= inv_c
-        hi += S[8]
-        zlo = np.ceil(lo, out=lo)
-        np.maximum(zlo, S[9], out=zlo)
-        zhi = np.floor(hi, out=hi)
+        Z *= inv_c
+        Z += S[8]
+        zhi, zlo = Z
+        np.floor(zhi, out=zhi)
         np.minimum(zhi, S[10], out=zhi)
+        np.ceil(zlo, out=zlo)
+        np.maximum(zlo, S[9], out=zlo)
         zhi -= zlo
         zhi += 1.0
         np.maximum(zhi, 0.0, out=zhi)  # -inf (empty) -> 0
         cnt = zhi.astype(np.int64)
         run = np.flatnonzero(cnt)
         cnt = cnt.take(run)
-        starts = (ju.take(run) * su + jv.take(run) * sv + zlo.take(run) * step +
-                  S[11].take(run)).astype(np.int64)  # exact integers (< 2⁵³)
+        kf = J[0] * su
+        kf += J[1] * sv
+        kf += S[11]
+        zlo *= step
+        kf += zlo
+        starts = kf.take(run).astype(np.int64)  # exact integers (< 2⁵³)
         off = np.cumsum(cnt)
         tot = int(off[-1]) if off.size else 0
         starts -= (off - cnt) * step
         keys = np.repeat(starts, cnt)
         keys += np.arange(0, tot * step, step, dtype=np.int64)
         keys = keys.astype(np.intp, copy=False)
-        ends = np.zeros(K + 1, dtype=np.int64)
-        ends[1:] = np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum()
-        e = ends.tolist()
-        return [keys[e[k]:e[k + 1]] for k in range(K)]
+        e = [0, *np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum().tolist()]
+        return [keys[int(e[k]):int(e[k + 1])] for k in range(K)]
+
+
+def _cell_of(x: float, inv: float, f0: int, n: int, nan: int) -> int:
+    """The lattice cell coordinate of ``x`` (m) along one axis, clamped to 0..n−1
+    (``nan`` for NaN)."""
+    v = x * inv
+    if v != v:
+        return nan
+    if math.isinf(v):
+        return 0 if v < 0 else n - 1
+    i = math.floor(v) - f0
+    return 0 if i < 0 else n - 1 if i > n - 1 else i
 
 
 def same_reach(reach: np.ndarray, kept: np.ndarray, key: bytes) -> bool:
