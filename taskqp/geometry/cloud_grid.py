@@ -164,8 +164,11 @@ class Lattice:
         return keys, owner
 
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
-                   max_cells: int) -> list[np.ndarray] | None:
-        """:meth:`near_segments` as one array of distinct keys per segment."""
+                   max_cells: int, boxes: list[tuple[list[int], list[int]]] | None = None
+                   ) -> list[np.ndarray] | None:
+        """:meth:`near_segments` as one array of distinct keys per segment; ``boxes``: a
+        list to receive each segment's box of cells (lowest and highest cell coordinates,
+        holding every cell of the segment)."""
         n, inv, f0 = self.side, self.inv, self.f0
         a_l, b_l, r_l = A.tolist(), B.tolist(), reach.tolist()
         # each segment's box of cells, in plain numbers (a handful per segment)
@@ -185,6 +188,8 @@ class Lattice:
             ihi_l.append(hi)
         if total > max_cells:
             return None
+        if boxes is not None:
+            boxes.extend(zip(ilo_l, ihi_l, strict=True))
         lim_l = [r + _SLACK * self.cell for r in r_l]
         if total > FLAT_CELLS:
             # columns along the axis that needs the fewest of them (the boom's links lie
@@ -371,11 +376,15 @@ class MarkPlan:
     """The cells near segments A–B within ``reach + margin`` (``per``: one array of keys per
     segment; None: too many to mark), found for ``marks`` and not yet marked."""
 
-    __slots__ = ("A", "B", "ends", "margin", "marks", "per", "reach", "reach_key")
+    __slots__ = ("A", "B", "boxes", "ends", "margin", "marks", "per", "reach", "reach_key")
 
     def __init__(self, marks: Marks, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
-                 margin: float, per: list[np.ndarray] | None) -> None:
+                 margin: float, per: list[np.ndarray] | None,
+                 boxes: list[tuple[list[int], list[int]]] | None = None) -> None:
+        """``boxes``: each segment's box of cells, as :meth:`Lattice.cells_near` gives
+        them (None: not known)."""
         self.marks = marks
+        self.boxes = boxes
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
         self.reach_key = self.reach.tobytes()
         self.ends = np.concatenate((A, B))
@@ -421,6 +430,9 @@ class Marks:
         self.everything = False  # the boxes were too large to mark: every point counts
         self.slab: tuple[int, float, float] | None = None  # see _slab
         self.box: tuple[np.ndarray, np.ndarray] | None = None  # see _slab
+        #: boxes (m; lower and upper corners (3, k)) of the segments with marked cells,
+        #: each holding its segment's cells one cell wider (see _seg_boxes), or None
+        self.seg_boxes: tuple[np.ndarray, np.ndarray] | None = None
         self.stamp = 0  # counts markings (callers cache what they derive from one)
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
@@ -440,8 +452,9 @@ class Marks:
              max_cells: int) -> MarkPlan:
         """The cells :meth:`mark` would mark, found now and marked by :meth:`commit` (the
         costlier half: the cells near the segments)."""
-        return MarkPlan(self, A, B, reach, margin,
-                        self.lattice.cells_near(A, B, reach + margin, max_cells))
+        boxes: list[tuple[list[int], list[int]]] = []
+        per = self.lattice.cells_near(A, B, reach + margin, max_cells, boxes)
+        return MarkPlan(self, A, B, reach, margin, per, boxes)
 
     def commit(self, plan: MarkPlan) -> None:
         """Mark the cells of ``plan`` (clearing the old marks): the marks then hold for
@@ -458,7 +471,7 @@ class Marks:
             self.everything = True
             self.keys = self.ukeys = np.zeros(0, dtype=np.intp)
             self.ubits = np.zeros(0, dtype=table.dtype)
-            self.slab = self.box = None
+            self.slab = self.box = self.seg_boxes = None
             return
         self.everything = False
         for k, keys in enumerate(per):  # a segment's cells are distinct
@@ -470,6 +483,7 @@ class Marks:
         self.keys = self.ukeys
         self.ubits = table[self.ukeys]
         self.slab, self.box = self._slab()
+        self.seg_boxes = self._seg_boxes(per, plan.boxes)
 
     def _slab(self) -> tuple[tuple[int, float, float] | None,
                              tuple[np.ndarray, np.ndarray] | None]:
@@ -488,6 +502,21 @@ class Marks:
         c = lat.cell
         blo, bhi = (lat.f0 + lo - 1.0) * c, (lat.f0 + hi + 2.0) * c
         return (ax, float(blo[ax]), float(bhi[ax])), (blo, bhi)
+
+    def _seg_boxes(self, per: list[np.ndarray], boxes: list[tuple[list[int], list[int]]] | None
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The boxes (m) of the cell boxes ``boxes`` of the segments with marked cells in
+        ``per``, one cell wider on each side (as :meth:`_slab`'s box); None when the boxes
+        are not known or no cell is marked."""
+        if boxes is None or len(boxes) != len(per):
+            return None
+        got = [(lo, hi) for (lo, hi), k in zip(boxes, per, strict=True) if k.size]
+        if not got:
+            return None
+        lat = self.lattice
+        lo = (np.array([g[0] for g in got], dtype=float).T + (lat.f0 - 1.0)) * lat.cell
+        hi = (np.array([g[1] for g in got], dtype=float).T + (lat.f0 + 2.0)) * lat.cell
+        return lo, hi
 
     def active(self, bits: np.ndarray) -> np.ndarray:
         """Mask (K,) of the segments a set of point bits can name."""

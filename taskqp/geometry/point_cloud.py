@@ -714,10 +714,11 @@ class PointCloud(Obstacle):
 
     def _cull(self, m: Marks) -> list[tuple[int, int]] | np.ndarray | None:
         """A part of the points holding every point in a marked cell — the column ranges
-        (start, stop) of the stretches of blocks whose box meets the marked cells' box (a
-        far block's points cannot lie in a marked cell: each of them has a coordinate
-        outside the box), or else the points (3, k) in the marked cells' slab along one
-        axis (a tunnel's walls) — or None when neither keeps at most CULL_KEEP of them."""
+        (start, stop) of the stretches of blocks whose box meets the marked cells' box and
+        the box of some segment's cells (a far block's points cannot lie in a marked cell:
+        each of them has a coordinate outside the box), or else the points (3, k) in the
+        marked cells' slab along one axis (a tunnel's walls) — or None when neither keeps
+        at most CULL_KEEP of them."""
         box, C = m.box, self._cols
         n = C.shape[1]
         if box is None:  # no cell marked: no point can be near
@@ -727,6 +728,12 @@ class PointCloud(Obstacle):
             lo, hi = box
             meets = blo <= hi[:, None]
             meets &= bhi >= lo[:, None]
+            sb = m.seg_boxes
+            if sb is not None:  # and some segment's own box (k, blocks)
+                slo, shi = sb
+                each = blo[:, None, :] <= shi[:, :, None]
+                each &= bhi[:, None, :] >= slo[:, :, None]
+                meets &= each.all(axis=0).any(axis=0)
             near = np.flatnonzero(meets.all(axis=0))
             if near.size <= CULL_KEEP * blo.shape[1]:
                 runs = block_runs(near, BOUND_BLOCK, n)

@@ -1,7 +1,8 @@
 """Block boxes of a replaced cloud (runs of consecutive points, a sensor's scan order):
 their bounds against brute force, and scans that keep only the blocks meeting the marked
-cells — in scan order, shuffled (no block is far), with a lone near point in a far
-block, and with invalid points — every cycle against brute force over all points."""
+cells and some segment's own box of cells — in scan order, shuffled (no block is far),
+with a lone near point in a far block, between two far segments, and with invalid points —
+every cycle against brute force over all points."""
 
 from __future__ import annotations
 
@@ -164,3 +165,62 @@ def test_invalid_points_in_a_large_frame(boom, rng, on_invalid: str) -> None:
             good = np.delete(bad, rows, axis=0)
             np.testing.assert_array_equal(cloud.points, good)
             check(qry.compute(boom), geom, good, rho0, qry.horizon)
+
+
+def test_segment_boxes_hold_their_segments_cells(rng) -> None:
+    """Each segment's box (Marks.seg_boxes) holds every point of every cell marked for it:
+    brute force over points drawn inside the marked cells, for segments far apart, a
+    sphere, and a segment with no cell (outside the lattice)."""
+    from taskqp.geometry.cloud_grid import Lattice, Marks
+    lat = Lattice(-1.0, 12.0, 0.25)
+    A = np.array([[0.0, 0.0, 0.0], [10.0, 1.0, 2.0], [5.0, 5.0, 5.0], [40.0, 40.0, 40.0]])
+    B = A + np.array([[1.0, 0.5, 0.0], [0.0, 0.0, 1.5], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    reach = np.array([0.6, 0.9, 0.4, 0.3])
+    m = Marks(lat, 4)
+    m.mark(A, B, reach, 0.05, 1 << 22)
+    assert m.seg_boxes is not None
+    slo, shi = m.seg_boxes
+    n = lat.side
+    with_cells = [k for k in range(4) if np.any(m.table & m.bit[k])]
+    assert with_cells == [0, 1, 2] and slo.shape == (3, 3)
+    for col, k in enumerate(with_cells):
+        keys = np.flatnonzero(m.table & m.bit[k])
+        idx = np.stack((keys // (n * n), (keys // n) % n, keys % n), axis=1)
+        P = (idx + lat.f0 + rng.uniform(0.0, 1.0, idx.shape)) * lat.cell  # inside the cells
+        lo, hi = slo[:, col], shi[:, col]
+        assert np.all((lo <= P) & (hi >= P))
+
+
+def test_blocks_between_far_segments_are_not_keyed(rng, monkeypatch) -> None:
+    """Two segments 10 m apart: the blocks of points between them meet the box of all the
+    marked cells but no segment's own box, so a scan keys only the blocks near each
+    segment; the nearest points are exact (brute force)."""
+    near0 = rng.uniform(-0.5, 0.5, (BOUND_BLOCK, 3)) + np.array([0.5, 0.0, 1.0])
+    mid = rng.uniform(-0.5, 0.5, (8 * BOUND_BLOCK, 3)) + np.array([5.0, 0.0, 0.5])
+    near1 = rng.uniform(-0.5, 0.5, (BOUND_BLOCK, 3)) + np.array([10.0, 0.0, 1.0])
+    P = np.vstack([near0, mid, near1])
+    cloud = PointCloud(P)
+    A = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    B = A + np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    reach = np.array([0.8, 0.8])
+    kept: list[int] = []
+    real = block_runs
+
+    def spy(blocks, size, n):  # type: ignore[no-untyped-def]
+        out = real(blocks, size, n)
+        kept.append(sum(b - a for a, b in out))
+        return out
+
+    monkeypatch.setattr(point_cloud, "block_runs", spy)
+    for _ in range(3):
+        frame = P + rng.normal(scale=0.01, size=P.shape)
+        cloud.set_points(frame)
+        segs, X, d, _ = cloud.nearest(A, B, reach, 0.2)
+        for s, x, dist in zip(segs.tolist(), X, d.tolist(), strict=True):
+            D = B[s] - A[s]
+            t = np.clip((frame - A[s]) @ D / (D @ D), 0.0, 1.0)
+            best = np.sqrt(((frame - (A[s] + t[:, None] * D)) ** 2).sum(axis=1)).min()
+            assert dist == pytest.approx(best, abs=1e-12)
+            assert np.min(np.abs(frame - x).max(axis=1)) == 0.0
+        assert sorted(segs.tolist()) == [0, 1]
+    assert kept and max(kept) <= 2 * BOUND_BLOCK  # the middle blocks were never keyed
