@@ -622,10 +622,11 @@ class PointCloud(Obstacle):
             self._build_index(lat)
         assert self._index is not None
         g = self._gathered
+        n: int
         if everything:
             n = self._index.points.shape[0]
         elif g is not None and g[0] == m.stamp:  # these marks' points, gathered ahead
-            n = g[1].shape[0]
+            n = int(g[1].shape[0])
         else:
             n = self._index.count(m.ukeys)
         self.last_candidates = n
