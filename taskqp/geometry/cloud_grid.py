@@ -37,6 +37,7 @@ dropped when the cloud asks for it (``drop_origin``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -428,11 +429,9 @@ class Marks:
         self.reach_key = self.reach.tobytes()
         self.margin = 0.0
         self.everything = False  # the boxes were too large to mark: every point counts
-        self.slab: tuple[int, float, float] | None = None  # see _slab
-        self.box: tuple[np.ndarray, np.ndarray] | None = None  # see _slab
-        #: boxes (m; lower and upper corners (3, k)) of the segments with marked cells,
-        #: each holding its segment's cells one cell wider (see _seg_boxes), or None
-        self.seg_boxes: tuple[np.ndarray, np.ndarray] | None = None
+        # the boxes of the marked cells (slab, box, seg_boxes), found when first asked for
+        self._boxes: tuple[Any, Any, Any] | None = (None, None, None)
+        self._plan: MarkPlan | None = None
         self.stamp = 0  # counts markings (callers cache what they derive from one)
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
@@ -471,7 +470,7 @@ class Marks:
             self.everything = True
             self.keys = self.ukeys = np.zeros(0, dtype=np.intp)
             self.ubits = np.zeros(0, dtype=table.dtype)
-            self.slab = self.box = self.seg_boxes = None
+            self._boxes = (None, None, None)
             return
         self.everything = False
         for k, keys in enumerate(per):  # a segment's cells are distinct
@@ -482,8 +481,8 @@ class Marks:
             np.unique(np.concatenate(per))
         self.keys = self.ukeys
         self.ubits = table[self.ukeys]
-        self.slab, self.box = self._slab()
-        self.seg_boxes = self._seg_boxes(per, plan.boxes)
+        self._boxes = None  # found from the plan's cells when asked for (a scan's cull)
+        self._plan = plan
 
     def _slab(self) -> tuple[tuple[int, float, float] | None,
                              tuple[np.ndarray, np.ndarray] | None]:
@@ -502,6 +501,36 @@ class Marks:
         c = lat.cell
         blo, bhi = (lat.f0 + lo - 1.0) * c, (lat.f0 + hi + 2.0) * c
         return (ax, float(blo[ax]), float(bhi[ax])), (blo, bhi)
+
+    def _found_boxes(self) -> tuple[Any, Any, Any]:
+        if self._boxes is None:
+            plan = self._plan
+            assert plan is not None and plan.per is not None
+            self._boxes = (*self._slab(), self._seg_boxes(plan.per, plan.boxes))
+            self._plan = None
+        return self._boxes
+
+    @property
+    def slab(self) -> tuple[int, float, float] | None:
+        """The slab of the marked cells' box along its narrowest axis (axis, lower, upper),
+        m (see :meth:`_slab`); None without marked cells."""
+        got: tuple[int, float, float] | None = self._found_boxes()[0]
+        return got
+
+    @property
+    def box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box (m; (3,) lower and upper corners) holding the marked cells, one cell
+        wider on each side (see :meth:`_slab`); None without marked cells."""
+        got: tuple[np.ndarray, np.ndarray] | None = self._found_boxes()[1]
+        return got
+
+    @property
+    def seg_boxes(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The boxes (m; lower and upper corners (3, k)) of the segments with marked
+        cells, each holding its segment's cells one cell wider on each side; None when not
+        known or no cell is marked."""
+        got: tuple[np.ndarray, np.ndarray] | None = self._found_boxes()[2]
+        return got
 
     def _seg_boxes(self, per: list[np.ndarray], boxes: list[tuple[list[int], list[int]]] | None
                    ) -> tuple[np.ndarray, np.ndarray] | None:
