@@ -855,25 +855,30 @@ class Shell:
         lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
         lim2 = lim * lim * (1.0 + 1e-9) + 1e-18
         if pairs is None:
-            rows, cols = np.nonzero(d2 <= lim2[:, None])
-            owner = seg[rows]  # grouped by segment (row-major)
+            n = d2.shape[1]
+            flat = np.flatnonzero(d2 <= lim2[:, None])  # row-major: grouped by segment
+            rows = flat // n
+            cols = flat - rows * n
+            owner = seg.take(rows)
         else:
             cap = np.full(A.shape[0], -1.0)  # no pair of another segment
             cap[seg] = lim2
             ps, pp = pairs
             keep = np.flatnonzero(d2 <= cap[ps])
             owner, cols = ps[keep], pp[keep]
-        # owner is grouped by segment, in increasing order
+        # owner is grouped by segment, in increasing order: a few groups, in plain numbers
         first = np.empty(owner.size, dtype=bool)
         first[:1] = True
         np.not_equal(owner[1:], owner[:-1], out=first[1:])
         starts = np.flatnonzero(first)
         self.owners = owner.take(starts)
         g = self.owners.size
-        counts = np.diff(starts, append=owner.size)
-        w = int(counts.max()) if g else 0
+        st = starts.tolist()
+        counts = [b - a for a, b in zip(st, [*st[1:], owner.size], strict=True)]
+        w = max(counts, default=0)
         # row i: the points of segment owners[i], padded with its first point
-        pos = np.minimum(np.arange(w)[None, :], counts[:, None] - 1) + starts[:, None]
+        pos = np.minimum(np.arange(w), np.array(counts)[:, None] - 1)
+        pos += starts[:, None]
         self.X = X.take(cols.take(pos), axis=0) if g else np.zeros((0, 0, 3))
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
