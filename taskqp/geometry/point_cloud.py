@@ -483,6 +483,8 @@ class PointCloud(Obstacle):
                         else:
                             segs = segs[:0]
                             d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
+                if tight is reach:  # not tightened: exact as it is
+                    break
                 # a tightened reach is exact only where a point lies within it
                 found = np.zeros(A.shape[0], dtype=bool)
                 found[segs[d <= tight[segs]]] = True
