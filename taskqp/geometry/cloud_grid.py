@@ -576,13 +576,15 @@ def block_bounds(C: np.ndarray, size: int = BOUND_BLOCK,
     return lo, hi
 
 
-def block_runs(blocks: np.ndarray, size: int, n: int) -> list[tuple[int, int]]:
+def block_runs(blocks: np.ndarray, size: int, n: int, gap: int = 0) -> list[tuple[int, int]]:
     """The column ranges (start, stop) of the runs ``blocks`` (increasing) of ``size``
     consecutive points among ``n`` (the runs of :func:`block_bounds`), one per stretch of
-    consecutive blocks, in order."""
+    consecutive blocks, in order; stretches at most ``gap`` blocks apart are one range
+    (the blocks between them included: fewer, longer ranges)."""
     runs: list[tuple[int, int]] = []
+    span = gap * size
     for b in blocks.tolist():
-        if runs and runs[-1][1] == b * size:
+        if runs and runs[-1][1] >= b * size - span:
             runs[-1] = (runs[-1][0], min((b + 1) * size, n))
         else:
             runs.append((b * size, min((b + 1) * size, n)))

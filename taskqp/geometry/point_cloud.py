@@ -76,8 +76,11 @@ SPLIT_MARKS = 10
 #: CULL_RETRY scans. Clouds of fewer than BLOCKS_MIN blocks get no block boxes.
 CULL_KEEP = 0.5
 BLOCKS_MIN = 8
-#: Most stretches of consecutive blocks a scan keys in place (more are gathered first).
+#: Most stretches of consecutive blocks a scan keys in place (more are gathered first);
+#: stretches at most RUN_GAP blocks apart are keyed as one, with the blocks between (a
+#: part's few numpy calls cost about what keying that many points does).
 MAX_RUNS = 8
+RUN_GAP = 2
 CULL_RETRY = 16
 #: Most (point, segment) pairs evaluated one by one; more go through matrix products, and
 #: so do pairs covering more than DENSE_PAIRS of the candidates per segment (a pair costs
@@ -739,7 +742,7 @@ class PointCloud(Obstacle):
                 meets &= each.all(axis=0).any(axis=0)
             near = np.flatnonzero(meets.all(axis=0))
             if near.size <= CULL_KEEP * blo.shape[1]:
-                runs = block_runs(near, BOUND_BLOCK, n)
+                runs = block_runs(near, BOUND_BLOCK, n, RUN_GAP)
                 if len(runs) <= MAX_RUNS:
                     return runs
                 return C.take(np.concatenate([np.arange(a, b) for a, b in runs]), axis=1)

@@ -58,6 +58,15 @@ def test_block_bounds_and_columns_match_brute_force(rng, n: int) -> None:
         assert len(runs) == stretches
         assert all(a < b <= n for a, b in runs)
         assert all(b0 < a1 for (_, b0), (a1, _) in itertools.pairwise(runs))
+        for gap in (1, 2, 5):  # stretches at most gap blocks apart merged, blocks between kept
+            merged = block_runs(pick, size, n, gap)
+            cover = np.zeros(nb, dtype=bool)
+            for a, b in merged:
+                cover[a // size:-(-b // size)] = True
+            assert np.all(cover[pick]) and all(a < b <= n for a, b in merged)
+            assert all(a1 - b0 > gap * size for (_, b0), (a1, _) in itertools.pairwise(merged))
+            assert all(a // size in pick.tolist() and -(-b // size) - 1 in pick.tolist()
+                       for a, b in merged)
     C[1, n // 2] = np.nan
     lo, hi = block_bounds(C, 7)
     assert np.isnan(lo[1, n // 2 // 7]) and np.isnan(hi[1, n // 2 // 7])
@@ -90,8 +99,8 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
     kept: list[int] = []
     real = block_runs
 
-    def spy(blocks, size, n):  # type: ignore[no-untyped-def]
-        out = real(blocks, size, n)
+    def spy(blocks, size, n, gap=0):  # type: ignore[no-untyped-def]
+        out = real(blocks, size, n, gap)
         kept.append(sum(b - a for a, b in out))
         return out
 
@@ -206,8 +215,8 @@ def test_blocks_between_far_segments_are_not_keyed(rng, monkeypatch) -> None:
     kept: list[int] = []
     real = block_runs
 
-    def spy(blocks, size, n):  # type: ignore[no-untyped-def]
-        out = real(blocks, size, n)
+    def spy(blocks, size, n, gap=0):  # type: ignore[no-untyped-def]
+        out = real(blocks, size, n, gap)
         kept.append(sum(b - a for a, b in out))
         return out
 
