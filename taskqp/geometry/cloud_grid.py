@@ -37,7 +37,7 @@ dropped when the cloud asks for it (``drop_origin``).
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -49,6 +49,7 @@ __all__ = [
     "PAD",
     "REFINE_MIN",
     "CellIndex",
+    "ColumnRuns",
     "Lattice",
     "MarkPlan",
     "Marks",
@@ -164,12 +165,23 @@ class Lattice:
         owner = np.repeat(np.arange(len(per)), [k.size for k in per])
         return keys, owner
 
-    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
-                   max_cells: int, boxes: list[tuple[list[int], list[int]]] | None = None
-                   ) -> list[np.ndarray] | None:
+    @overload
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
+                   boxes: list[tuple[list[int], list[int]]] | None = None,
+                   lazy: Literal[False] = False) -> list[np.ndarray] | None: ...
+
+    @overload
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
+                   boxes: list[tuple[list[int], list[int]]] | None = None, *,
+                   lazy: bool) -> list[np.ndarray] | ColumnRuns | None: ...
+
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
+                   boxes: list[tuple[list[int], list[int]]] | None = None, lazy: bool = False
+                   ) -> list[np.ndarray] | ColumnRuns | None:
         """:meth:`near_segments` as one array of distinct keys per segment; ``boxes``: a
         list to receive each segment's box of cells (lowest and highest cell coordinates,
-        holding every cell of the segment)."""
+        holding every cell of the segment); ``lazy``: cells found column by column come as
+        :class:`ColumnRuns`, their keys not yet listed."""
         n, inv, f0 = self.side, self.inv, self.f0
         a_l, b_l, r_l = A.tolist(), B.tolist(), reach.tolist()
         # each segment's box of cells, in plain numbers (a handful per segment)
@@ -196,7 +208,7 @@ class Lattice:
             # columns along the axis that needs the fewest of them (the boom's links lie
             # along the tunnel: few columns along x, many vertical ones)
             ax = faces.index(min(faces)) if faces[2] > min(faces) else 2
-            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax)
+            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax, lazy)
         # few cells: every segment's box at once, one cell per row
         ilo, ihi = np.array(ilo_l, dtype=np.int64), np.array(ihi_l, dtype=np.int64)
         ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
@@ -228,12 +240,14 @@ class Lattice:
                          ) -> list[np.ndarray]:
         """:meth:`_columns` of segments A–(A + D) ((K, 3) arrays; ``L2`` unused, the squared
         lengths), with ``lim`` (K,) and the boxes of cells ``ilo``..``ihi`` ((K, 3))."""
-        return self._columns(A.tolist(), (A + D).tolist(), lim.tolist(), ilo.tolist(),
-                             ihi.tolist(), axis)
+        got = self._columns(A.tolist(), (A + D).tolist(), lim.tolist(), ilo.tolist(),
+                            ihi.tolist(), axis)
+        assert isinstance(got, list)
+        return got
 
     def _columns(self, a_l: list[list[float]], b_l: list[list[float]], lim_l: list[float],
-                 ilo_l: list[list[int]], ihi_l: list[list[int]], axis: int = 2
-                 ) -> list[np.ndarray]:
+                 ilo_l: list[list[int]], ihi_l: list[list[int]], axis: int = 2,
+                 lazy: bool = False) -> list[np.ndarray] | ColumnRuns:
         """Many cells: for every column of cells along ``axis`` in each segment's box
         (``ilo_l``..``ihi_l``, cell coordinates), a run of cells holding every cell whose
         centre lies within ``lim`` of the segment a–b (all segments' columns in one
@@ -251,7 +265,8 @@ class Lattice:
         (the cylinder) or at an end whose sphere alone matters, and otherwise a little
         wider; every centre of the run lies within 2 r of the segment. ``lim`` is widened
         by a relative 1e-6 first, which outweighs the rounding. The per-segment numbers
-        are formed in plain floats, then every column's at once."""
+        are formed in plain floats, then every column's at once. ``lazy``: the runs as
+        :class:`ColumnRuns`, their keys listed later."""
         perm = [a for a in range(3) if a != axis] + [axis]  # the column axis last
         pu, pv, pw = perm
         step = int(self.strides[axis])  # key step along a column
@@ -326,14 +341,34 @@ class Lattice:
         zhi -= zlo
         zhi += 1.0
         np.maximum(zhi, 0.0, out=zhi)  # -inf (empty) -> 0
-        cnt = zhi.astype(np.int64)
-        run = np.flatnonzero(cnt)
-        cnt = cnt.take(run)
+        runs = ColumnRuns(zhi.astype(np.int64), J, zlo, S[11], rep, (su, sv, step), K)
+        return runs if lazy else runs.keys()
+
+
+class ColumnRuns:
+    """The runs of cells found column by column (:meth:`Lattice.cells_near` with
+    ``lazy``), before their keys are listed: each column's count of cells ``cnt``, its
+    position across the axis ``J`` (2, columns), its first cell along the axis ``zlo``, its
+    base key ``base``, its segment ``rep``; :meth:`keys` lists the cells (the part a
+    marking defers to the cycle that marks them)."""
+
+    __slots__ = ("J", "K", "base", "cnt", "rep", "strides", "zlo")
+
+    def __init__(self, cnt: np.ndarray, J: np.ndarray, zlo: np.ndarray, base: np.ndarray,
+                 rep: np.ndarray, strides: tuple[int, int, int], K: int) -> None:
+        self.cnt, self.J, self.zlo, self.base, self.rep = cnt, J, zlo, base, rep
+        self.strides, self.K = strides, K
+
+    def keys(self) -> list[np.ndarray]:
+        """One array of distinct keys per segment."""
+        su, sv, step = self.strides
+        K, J = self.K, self.J
+        run = np.flatnonzero(self.cnt)
+        cnt = self.cnt.take(run)
         kf = J[0] * su
         kf += J[1] * sv
-        kf += S[11]
-        zlo *= step
-        kf += zlo
+        kf += self.base
+        kf += self.zlo * step
         starts = kf.take(run).astype(np.int64)  # exact integers (< 2⁵³)
         off = np.cumsum(cnt)
         tot = int(off[-1]) if off.size else 0
@@ -341,7 +376,7 @@ class Lattice:
         keys = np.repeat(starts, cnt)
         keys += np.arange(0, tot * step, step, dtype=np.int64)
         keys = keys.astype(np.intp, copy=False)
-        e = [0, *np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum().tolist()]
+        e = [0, *np.bincount(self.rep.take(run), weights=cnt, minlength=K).cumsum().tolist()]
         return [keys[int(e[k]):int(e[k + 1])] for k in range(K)]
 
 
@@ -375,12 +410,13 @@ def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
 
 class MarkPlan:
     """The cells near segments A–B within ``reach + margin`` (``per``: one array of keys per
-    segment; None: too many to mark), found for ``marks`` and not yet marked."""
+    segment, or the :class:`ColumnRuns` they come from; None: too many to mark), found for
+    ``marks`` and not yet marked."""
 
     __slots__ = ("A", "B", "boxes", "ends", "margin", "marks", "per", "reach", "reach_key")
 
     def __init__(self, marks: Marks, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
-                 margin: float, per: list[np.ndarray] | None,
+                 margin: float, per: list[np.ndarray] | ColumnRuns | None,
                  boxes: list[tuple[list[int], list[int]]] | None = None) -> None:
         """``boxes``: each segment's box of cells, as :meth:`Lattice.cells_near` gives
         them (None: not known)."""
@@ -452,7 +488,7 @@ class Marks:
         """The cells :meth:`mark` would mark, found now and marked by :meth:`commit` (the
         costlier half: the cells near the segments)."""
         boxes: list[tuple[list[int], list[int]]] = []
-        per = self.lattice.cells_near(A, B, reach + margin, max_cells, boxes)
+        per = self.lattice.cells_near(A, B, reach + margin, max_cells, boxes, lazy=True)
         return MarkPlan(self, A, B, reach, margin, per, boxes)
 
     def commit(self, plan: MarkPlan) -> None:
@@ -465,6 +501,8 @@ class Marks:
         self.reach_key = plan.reach_key
         self.ends = plan.ends
         self.stamp += 1
+        if isinstance(plan.per, ColumnRuns):  # the keys of runs found column by column
+            plan.per = plan.per.keys()
         per = plan.per
         if per is None:
             self.everything = True
@@ -505,7 +543,7 @@ class Marks:
     def _found_boxes(self) -> tuple[Any, Any, Any]:
         if self._boxes is None:
             plan = self._plan
-            assert plan is not None and plan.per is not None
+            assert plan is not None and isinstance(plan.per, list)  # listed by commit
             self._boxes = (*self._slab(), self._seg_boxes(plan.per, plan.boxes))
             self._plan = None
         return self._boxes

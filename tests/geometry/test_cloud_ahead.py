@@ -95,9 +95,9 @@ def test_marks_planned_ahead_are_committed_only_while_they_hold(rng, monkeypatch
     found = []
     real_near = Lattice.cells_near
 
-    def spy(self, *args):  # type: ignore[no-untyped-def]
+    def spy(self, *args, **kwargs):  # type: ignore[no-untyped-def]
         found.append(1)
-        return real_near(self, *args)
+        return real_near(self, *args, **kwargs)
 
     monkeypatch.setattr(Lattice, "cells_near", spy)
     step = np.array([0.001, 0.0, 0.0])  # slow: marks last long enough to be split

@@ -89,3 +89,17 @@ def test_cells_near_goes_by_columns_for_many_cells(rng, monkeypatch) -> None:
     for a, b in zip(by_col, flat, strict=True):
         assert set(a.tolist()) >= set(b.tolist())
         assert a.size <= 1.2 * b.size + 2  # a few cells more at the ends of oblique ones
+
+
+def test_lazy_column_runs_list_the_same_cells(rng) -> None:
+    """Cells found column by column with ``lazy`` (a marking lists their keys a cycle
+    later) are the cells found at once."""
+    from taskqp.geometry.cloud_grid import ColumnRuns
+    A, B = awkward_segments(rng, 10)
+    lat = Lattice(-3.0, 3.0, 0.05)
+    R = rng.uniform(0.1, 0.4, A.shape[0])
+    runs = lat.cells_near(A, B, R, 1 << 22, lazy=True)
+    at_once = lat.cells_near(A, B, R, 1 << 22)
+    assert isinstance(runs, ColumnRuns) and at_once is not None
+    for a, b in zip(runs.keys(), at_once, strict=True):
+        np.testing.assert_array_equal(a, b)
