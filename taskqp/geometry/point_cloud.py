@@ -66,9 +66,10 @@ SHELL = 0.1
 #: A query the shell answers marks the cells anew once the segments moved more than this
 #: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells).
 AHEAD = 0.85
-#: Marks taken ahead are found in one such query and marked in the next (their cost on two
-#: cycles) when the last marks lasted at least this many queries; taken more often, they
-#: are marked at once (two mid-cost cycles that often would raise the median cycle).
+#: Marks taken ahead are found in one such query, marked in the next and their points
+#: gathered in the one after (their cost on three cycles) when the last marks lasted at
+#: least this many queries; taken more often, they are marked at once (three mid-cost
+#: cycles that often would raise the median cycle).
 SPLIT_MARKS = 10
 #: A scan first keeps the points of the blocks (runs of BOUND_BLOCK consecutive points)
 #: whose bounding box meets the marked cells' box, or else the points in their slab along
@@ -239,6 +240,7 @@ class PointCloud(Obstacle):
         self._lattice: Lattice | None = None
         self._marks: Marks | None = None
         self._plan: MarkPlan | None = None  # marks found ahead, committed a query later
+        self._gather_next = False  # marks committed ahead: their points gathered a query later
         self._queries = 0  # exact queries answered (nearest calls)
         self._marked_at = 0  # the query that last took marks
         self._index: CellIndex | None = None
@@ -516,33 +518,42 @@ class PointCloud(Obstacle):
         when the segments have used more than AHEAD of the room the marks leave for taking
         the next shell, so that the query which takes it does not also mark (the two costs
         fall on different cycles). When the last marks lasted SPLIT_MARKS queries or more,
-        the cells are found in one such query and marked in the next
-        (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the costs fall on two cycles),
-        when the plan still holds there with room for the next shell. Marks are exact
-        whenever they are taken; the shell does not depend on them."""
+        the cells are found in one such query, marked in the next and their points
+        gathered in the one after (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the
+        costs fall on three cycles), when the plan still holds there with room for the
+        next shell. Marks are exact whenever they are taken; the shell does not depend on
+        them, and a query that takes a shell gathers the points itself if they are not."""
         m, lat = self._marks, self._lattice
+        if self._gather_next:  # the marks committed by the last query: their points now
+            self._gather_next = False
+            g = self._gathered
+            if m is not None and not m.everything and self._index is not None and \
+                    (g is None or g[0] != m.stamp):
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+            return
         plan, self._plan = self._plan, None
         if m is None or lat is None or m.lattice is not lat or m.everything or \
                 A.shape[0] != m.K or self._index is None:
             return
         if plan is not None and plan.marks is m and \
                 plan.valid(A, B, reach, SHELL * lat.cell, ends):
-            self._commit(m, plan)
+            self._commit(m, plan, gather=False)
+            self._gather_next = True
             return
         room = (MARGIN - SHELL) * lat.cell
         if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room, ends):
             return
         plan = m.plan(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
         if self._queries - self._marked_at >= SPLIT_MARKS:
-            self._plan = plan  # marks last long: their cost on two cycles
-        else:  # marks taken often: one costlier cycle rather than two
+            self._plan = plan  # marks last long: their cost on three cycles
+        else:  # marks taken often: one costlier cycle rather than three
             self._commit(m, plan)
 
-    def _commit(self, m: Marks, plan: MarkPlan) -> None:
-        """Mark the cells of ``plan`` and gather their indexed points."""
+    def _commit(self, m: Marks, plan: MarkPlan, gather: bool = True) -> None:
+        """Mark the cells of ``plan`` and (``gather``) gather their indexed points."""
         m.commit(plan)
         self._marked_at = self._queries
-        if not m.everything and self._index is not None:
+        if gather and not m.everything and self._index is not None:
             self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
 
     def _kd(self) -> cKDTree:

@@ -115,3 +115,29 @@ def test_marks_planned_ahead_are_committed_only_while_they_hold(rng, monkeypatch
     assert cloud.shell_hits == hits  # the query took a new shell
     assert cloud._plan is None and cloud._marks.stamp == stamp + 1
     assert len(found) == calls + (1 if jump else 0)  # the plan's cells, or found anew
+
+
+def test_marks_found_ahead_are_marked_then_gathered_on_later_cycles(rng) -> None:
+    """Along a slow motion the three costs of new marks fall on three shell-answered
+    queries: the cells found (a plan), marked (the marks' stamp moves, their points not yet
+    gathered), then gathered; exact every query."""
+    P = wall_cloud(rng, 6000, 0.6)
+    cloud = PointCloud(P)
+    A0 = np.array([[0.0, -0.3, 0.2], [0.0, 0.0, 0.5], [0.1, 0.2, 0.8]])
+    D = np.array([[0.0, 0.4, 0.0], [0.0, 0.0, 0.3], [0.2, 0.0, 0.0]])
+    reach = np.array([0.6, 0.7, 0.65])
+    step = np.array([0.001, 0.0, 0.0])
+    k = 0
+    while cloud._plan is None:
+        check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)
+        k += 1
+        assert k < 400
+    stamp, hits = cloud._marks.stamp, cloud.shell_hits
+    check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)  # marks
+    g = cloud._gathered
+    assert cloud.shell_hits == hits + 1 and cloud._marks.stamp == stamp + 1
+    assert cloud._gather_next and (g is None or g[0] != cloud._marks.stamp)
+    check_nearest(cloud, P, A0 + (k + 1) * step, A0 + D + (k + 1) * step, reach, 0.1)
+    g = cloud._gathered
+    assert cloud.shell_hits == hits + 2 and not cloud._gather_next
+    assert g is not None and g[0] == cloud._marks.stamp
