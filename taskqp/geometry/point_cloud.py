@@ -35,9 +35,11 @@ from taskqp.geometry.cloud_grid import (
     bit_pairs,
     block_bounds,
     block_runs,
+    max_move2,
     nearest_on_segments,
     nearest_pairs,
     refine,
+    same_reach,
     unique_rows,
 )
 from taskqp.geometry.cloud_kdtree import KD_MIN, AxisSamples, kd_nearest
@@ -245,6 +247,10 @@ class PointCloud(Obstacle):
         self._marked_at = 0  # the query that last took marks
         self._index: CellIndex | None = None
         self._gathered: tuple[int, np.ndarray, np.ndarray] | None = None
+        # the points gathered for the marks a commit ahead replaced, kept until the new
+        # marks' points are gathered: (their ends, margin, reach, reach bytes, X, bits)
+        self._held: tuple[np.ndarray, float, np.ndarray, bytes, np.ndarray, np.ndarray] | \
+            None = None
         self._shell: Shell | None = None
         self._tree: cKDTree | None = None
         self._tree_of: CellIndex | None = None
@@ -340,6 +346,7 @@ class PointCloud(Obstacle):
         self._bound_center, self._bound_radius = c, r
         self._index = None  # the lattice and its marks stay while new points fit in it
         self._gathered = None
+        self._held = None
         self._shell = None
         self._scans = 0
         self._octree = None
@@ -426,6 +433,7 @@ class PointCloud(Obstacle):
             self._index = None
             self._marks = None
             self._gathered = None
+            self._held = None
         return lat
 
     def nearest(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
@@ -530,6 +538,7 @@ class PointCloud(Obstacle):
             if m is not None and not m.everything and self._index is not None and \
                     (g is None or g[0] != m.stamp):
                 self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+            self._held = None
             return
         plan, self._plan = self._plan, None
         if m is None or lat is None or m.lattice is not lat or m.everything or \
@@ -537,6 +546,10 @@ class PointCloud(Obstacle):
             return
         if plan is not None and plan.marks is m and \
                 plan.valid(A, B, reach, SHELL * lat.cell, ends):
+            g = self._gathered
+            # the old marks' points serve a shell taken before the new ones' are gathered
+            self._held = (m.ends, m.margin, m.reach, m.reach_key, g[1], g[2]) \
+                if g is not None and g[0] == m.stamp else None
             self._commit(m, plan, gather=False)
             self._gather_next = True
             return
@@ -616,6 +629,7 @@ class PointCloud(Obstacle):
         if m is None or m.lattice is not lat or m.K != K:
             m = self._marks = Marks(lat, K)
             self._gathered = None
+            self._held = None
         extra = SHELL * lat.cell if shell else 0.0
         if not everything and not m.valid(A, B, reach, extra, ends):
             plan, self._plan = self._plan, None
@@ -629,7 +643,12 @@ class PointCloud(Obstacle):
     def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
                     ends: np.ndarray | None = None) -> int:
         """How many indexed points lie in the cells marked near segments A–B (every
-        indexed point when the marks cover everything); builds the index if needed."""
+        indexed point when the marks cover everything; the points held for a shell, see
+        :meth:`_held_for`, when they serve); builds the index if needed."""
+        held = self._held_for(A, B, reach, ends)
+        if held is not None:
+            self.last_candidates = int(held[0].shape[0])
+            return self.last_candidates
         got = self._marked(A, B, reach, cell, True, True, ends)
         if got is None:
             return 0
@@ -648,6 +667,24 @@ class PointCloud(Obstacle):
         self.last_candidates = n
         return n
 
+    def _held_for(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
+                  ends: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """For a shell: the points and bits gathered for the marks the last commit ahead
+        replaced (kept until the new marks' points are gathered), when those marks still
+        hold for segments A–B and ``reach`` with the shell's margin to spare (a point within
+        that of a segment moved less than their margin less it lay in a cell they marked for
+        it); else None."""
+        held, lat = self._held, self._lattice
+        if held is None or lat is None or self._index is None:
+            return None
+        extra = SHELL * lat.cell
+        h_ends, margin, h_reach, key, X, bits = held
+        if 2 * A.shape[0] != h_ends.shape[0] or not same_reach(reach, h_reach, key):
+            return None
+        if math.sqrt(max_move2(A, B, h_ends, ends)) + extra > margin:
+            return None
+        return X, bits
+
     def _candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
                     shell: bool = False, finite: bool | None = None,
                     ends: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -655,6 +692,11 @@ class PointCloud(Obstacle):
         lies in a cell near segment k, W the marks' bits per cell) instead of the mask;
         bits None: every point may be near every segment (``finite``: whether every
         reach is finite, if known; ``ends``: A and B stacked, if at hand)."""
+        if shell and finite:
+            held = self._held_for(A, B, reach, ends)
+            if held is not None:
+                self.last_candidates = held[0].shape[0]
+                return held
         got = self._marked(A, B, reach, cell, shell, finite, ends)
         if got is None:
             return self._points, np.zeros(self._points.shape[0], dtype=np.uint8)
@@ -669,6 +711,7 @@ class PointCloud(Obstacle):
                 return self._index.points, None
             if self._gathered is None or self._gathered[0] != m.stamp:
                 self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+                self._held = None
             X, bits = self._gathered[1], self._gathered[2]
             self.last_candidates = X.shape[0]
             return X, bits
@@ -803,6 +846,7 @@ class PointCloud(Obstacle):
                 P = P[~at0]
         self._index = CellIndex(P, lat)
         self._gathered = None
+        self._held = None
         self.duplicates_removed = self._index.removed
         self._note_build(t0, P.shape[0])
 

@@ -141,3 +141,38 @@ def test_marks_found_ahead_are_marked_then_gathered_on_later_cycles(rng) -> None
     g = cloud._gathered
     assert cloud.shell_hits == hits + 2 and not cloud._gather_next
     assert g is not None and g[0] == cloud._marks.stamp
+
+
+@pytest.mark.parametrize("jump", [0.0, 0.5])
+def test_a_shell_taken_right_after_marks_ahead_uses_the_old_marks_points(rng, jump) -> None:
+    """Marks committed ahead, their points not yet gathered, and the next query needs a new
+    shell: it takes it from the points gathered for the marks just replaced while those
+    still hold (no gathering in that cycle), or, after a jump beyond them, gathers the
+    new marks' points (or marks anew). Exact either way."""
+    P = wall_cloud(rng, 6000, 0.6)
+    cloud = PointCloud(P)
+    A0 = np.array([[0.0, -0.3, 0.2], [0.0, 0.0, 0.5], [0.1, 0.2, 0.8]])
+    D = np.array([[0.0, 0.4, 0.0], [0.0, 0.0, 0.3], [0.2, 0.0, 0.0]])
+    reach = np.array([0.6, 0.7, 0.65])
+    step = np.array([0.001, 0.0, 0.0])
+    k = 0
+    while cloud._plan is None:
+        check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)
+        k += 1
+        assert k < 400
+    check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)  # marks ahead
+    assert cloud._gather_next and cloud._held is not None
+    stamp, hits = cloud._marks.stamp, cloud.shell_hits
+    # from where the old marks were taken: back by 0.12 cells (beyond the shell, taken
+    # later along the motion, but within the old marks' room for a shell), or a jump
+    old = cloud._held[0][:3]
+    c = cloud._lattice.cell
+    A1 = old + np.array([jump if jump else -0.12 * c, 0.0, 0.0])
+    check_nearest(cloud, P, A1, A1 + D, reach, 0.1)
+    assert cloud.shell_hits == hits  # a new shell was taken
+    g = cloud._gathered
+    if jump:
+        assert g is not None and g[0] == cloud._marks.stamp  # gathered (or marked anew)
+    else:
+        assert cloud._marks.stamp == stamp and (g is None or g[0] != stamp)  # held points
+    check_nearest(cloud, P, A1 + step, A1 + D + step, reach, 0.1)
