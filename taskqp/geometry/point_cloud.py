@@ -61,13 +61,15 @@ SCANS_BEFORE_INDEX = 8
 MAX_MARKED = 1 << 20
 #: Cells are marked for the reach plus this many cells, and the marks are kept while the
 #: robot's segments move less than that.
-MARGIN = 0.25
+MARGIN = 0.3
 #: A cloud that stays put answers from a shell of points while the segments move less than
 #: this many cells (see :class:`~taskqp.geometry.cloud_grid.Shell`); less than MARGIN.
 SHELL = 0.1
 #: A query the shell answers marks the cells anew once the segments moved more than this
-#: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells).
-AHEAD = 0.85
+#: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells); the rest
+#: lets the old marks serve a shell taken before the new marks' points are gathered (a
+#: quarter of 0.2 cells: three cycles of the drill boom's motion in its benchmark).
+AHEAD = 0.75
 #: Marks taken ahead are found in one such query, marked in the next and their points
 #: gathered in the one after (their cost on three cycles) when the last marks lasted at
 #: least this many queries; taken more often, they are marked at once (three mid-cost
