@@ -245,6 +245,8 @@ class PointCloud(Obstacle):
         self._marks: Marks | None = None
         self._plan: MarkPlan | None = None  # marks found ahead, committed a query later
         self._gather_next = False  # marks committed ahead: their points gathered a query later
+        # the pairs and segments last found for a set of candidate bits (see _pairs_of)
+        self._pairs_seen: tuple[np.ndarray, int, Any, np.ndarray] | None = None
         self._queries = 0  # exact queries answered (nearest calls)
         self._marked_at = 0  # the query that last took marks
         self._index: CellIndex | None = None
@@ -476,12 +478,11 @@ class PointCloud(Obstacle):
             while True:
                 X, bits = self._candidates(A, B, tight, cell, indexed, finite, ends)
                 n = X.shape[0]
-                pairs = bit_pairs(bits, n, A.shape[0], MAX_PAIRS, DENSE_PAIRS) if n else None
+                pairs, segs = self._pairs_of(bits, n, A.shape[0])
                 d2: np.ndarray
                 if pairs is not None:  # one distance per point and segment near it
                     segs, j, d, foot, d2 = nearest_pairs(X, A, B, *pairs)
                 else:
-                    segs = np.flatnonzero(self._active(bits, A.shape[0]))
                     if n == 0 or segs.size == 0:
                         segs = segs[:0]
                         d, foot, X, d2 = np.zeros(0), np.zeros((0, 3)), X[:0], np.zeros((0, 0))
@@ -521,6 +522,21 @@ class PointCloud(Obstacle):
             return segs, X, d, foot
         ok = np.flatnonzero(within)
         return segs[ok], X[ok], d[ok], foot[ok]
+
+    def _pairs_of(self, bits: np.ndarray | None, n: int, K: int
+                  ) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray]:
+        """The (segment, point) pairs the candidates' ``bits`` name (:func:`~taskqp.geometry.
+        cloud_grid.bit_pairs`; None: evaluate densely) and the segments they name, kept for
+        the same candidates (the gathered points of a cloud that stays put serve several
+        shells)."""
+        got = self._pairs_seen
+        if bits is not None and got is not None and got[0] is bits and got[1] == K:
+            return got[2], got[3]
+        pairs = bit_pairs(bits, n, K, MAX_PAIRS, DENSE_PAIRS) if n else None
+        segs = pairs[0][:0] if pairs is not None else np.flatnonzero(self._active(bits, K))
+        if bits is not None and self._index is not None:
+            self._pairs_seen = (bits, K, pairs, segs)
+        return pairs, segs
 
     def _mark_ahead(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, ends: np.ndarray
                     ) -> None:
