@@ -462,7 +462,8 @@ class PointCloud(Obstacle):
             self.shell_hits += 1
             self._mark_ahead(A, B, reach, ends)
         else:
-            finite = bool(np.isfinite(reach).all())
+            reach_l = reach.tolist()
+            finite = all(math.isfinite(r) for r in reach_l)
             indexed = self._points.shape[0] != 0 and (
                 self._index is not None or self._scans >= SCANS_BEFORE_INDEX
                 or not finite)
@@ -501,13 +502,17 @@ class PointCloud(Obstacle):
                             d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
                 if tight is reach:  # not tightened: exact as it is
                     break
-                # a tightened reach is exact only where a point lies within it
-                found = np.zeros(A.shape[0], dtype=bool)
-                found[segs[d <= tight[segs]]] = True
-                short = (tight < reach) & ~found
-                if not short.any():
+                # a tightened reach is exact only where a point lies within it (a few
+                # numbers per segment: plain floats)
+                tight_l = tight.tolist()
+                found = [False] * A.shape[0]
+                for k, dk in zip(segs.tolist(), d.tolist(), strict=True):
+                    found[k] = dk <= tight_l[k]
+                short = [t < r and not f for t, r, f in zip(tight_l, reach_l, found, strict=True)]
+                if not any(short):
                     break
-                tight = np.where(short, reach, tight)
+                tight = np.array([r if sh else t for t, r, sh in zip(tight_l, reach_l, short,
+                                                                     strict=True)])
                 self.widened += 1
             if indexed:
                 assert self._lattice is not None
@@ -517,10 +522,11 @@ class PointCloud(Obstacle):
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
             self._prev_axis[segs] = d
-        within = d <= reach.take(segs)
-        if within.all():
+        reach_l = reach.tolist()
+        ok = [i for i, (k, dk) in enumerate(zip(segs.tolist(), d.tolist(), strict=True))
+              if dk <= reach_l[k]]
+        if len(ok) == segs.size:
             return segs, X, d, foot
-        ok = np.flatnonzero(within)
         return segs[ok], X[ok], d[ok], foot[ok]
 
     def _pairs_of(self, bits: np.ndarray | None, n: int, K: int
@@ -606,9 +612,9 @@ class PointCloud(Obstacle):
         prev = self._prev_axis
         if prev.shape != reach.shape:
             return reach
-        # whole cells (inf where no point was within reach)
-        cut: np.ndarray = np.minimum(reach, np.ceil(prev / cell + TIGHT) * cell)
-        return cut
+        # whole cells (inf where no point was within reach), a few numbers: plain floats
+        return np.array([r if not math.isfinite(p) else min(r, math.ceil(p / cell + TIGHT) * cell)
+                         for r, p in zip(reach.tolist(), prev.tolist(), strict=True)])
 
     def candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
                    shell: bool = False) -> tuple[np.ndarray, np.ndarray]:
