@@ -279,11 +279,12 @@ class Lattice:
         for a, b, lim, lo, hi in zip(a_l, b_l, lim_l, ilo_l, ihi_l, strict=True):
             du, dv, dw = b[pu] - a[pu], b[pv] - a[pv], b[pw] - a[pw]
             dd = du * du + dv * dv
+            den = math.sqrt(dd * (dd + dw * dw))  # 0 also when it underflows
             if dd > 0:
                 inv_dd, isd = 1.0 / dd, 1.0 / math.sqrt(dd)
-                k = dw / math.sqrt(dd * (dd + dw * dw))
             else:
-                inv_dd, isd, k = 0.0, math.inf, math.copysign(1e300, dw)
+                inv_dd, isd = 0.0, math.inf
+            k = dw / den if den > 0 else math.copysign(1e300, dw)
             r = lim * (1.0 + 1e-6) + 1e-9 * c
             ey = hi[pv] - lo[pv] + 1
             rows.append((lo[pu] * c + (half - a[pu]), lo[pv] * c + (half - a[pv]), du, dv,

@@ -103,3 +103,25 @@ def test_lazy_column_runs_list_the_same_cells(rng) -> None:
     assert isinstance(runs, ColumnRuns) and at_once is not None
     for a, b in zip(runs.keys(), at_once, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_columns_of_segments_off_axis_by_underflowing_amounts() -> None:
+    """Segments whose offsets across the column axis underflow when squared or multiplied
+    (1e-200 m, 1e-170 m, 1e-100 m) mark every cell within the limit, like exactly
+    axis-parallel ones."""
+    lat = Lattice(-3.0, 3.0, 0.05)
+    A = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [-1.0, 0.5, -1.0], [0.3, -0.2, 0.1]])
+    D = np.array([[1e-200, 0.0, 1e-200], [2.0, 1e-170, 0.0], [1e-200, 1e-200, 0.9],
+                  [1e-100, 1e-100, 1e-100]])
+    B = A + D
+    lim = np.array([0.5, 0.4, 0.3, 0.35]) + cloud_grid._SLACK * lat.cell
+    n = lat.side
+    lo_p, hi_p = np.minimum(A, B) - lim[:, None], np.maximum(A, B) + lim[:, None]
+    ilo = np.clip(np.floor(lo_p * lat.inv) - lat.f0, 0, n - 1).astype(np.int64)
+    ihi = np.clip(np.floor(hi_p * lat.inv) - lat.f0, 0, n - 1).astype(np.int64)
+    L2 = np.einsum("ij,ij->i", D, D)
+    for axis in (0, 1, 2):
+        per = lat._cells_by_column(A, D, L2, lim, ilo, ihi, axis)
+        for k in range(A.shape[0]):
+            keys, d = centre_dist(lat, A[k], B[k], ilo[k], ihi[k])
+            assert set(keys[d <= lim[k]].tolist()) <= set(per[k].tolist())
