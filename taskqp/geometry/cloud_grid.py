@@ -37,6 +37,7 @@ dropped when the cloud asks for it (``drop_origin``).
 from __future__ import annotations
 
 import math
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -48,6 +49,7 @@ __all__ = [
     "PAD",
     "REFINE_MIN",
     "CellIndex",
+    "ColumnRuns",
     "Lattice",
     "MarkPlan",
     "Marks",
@@ -59,6 +61,7 @@ __all__ = [
     "nearest_on_segments",
     "nearest_pairs",
     "refine",
+    "same_reach",
     "unique_rows",
 ]
 
@@ -162,31 +165,58 @@ class Lattice:
         owner = np.repeat(np.arange(len(per)), [k.size for k in per])
         return keys, owner
 
-    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
-                   max_cells: int) -> list[np.ndarray] | None:
-        """:meth:`near_segments` as one array of distinct keys per segment."""
+    @overload
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
+                   boxes: list[tuple[list[int], list[int]]] | None = None,
+                   lazy: Literal[False] = False) -> list[np.ndarray] | None: ...
+
+    @overload
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
+                   boxes: list[tuple[list[int], list[int]]] | None = None, *,
+                   lazy: bool) -> list[np.ndarray] | ColumnRuns | None: ...
+
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
+                   boxes: list[tuple[list[int], list[int]]] | None = None, lazy: bool = False
+                   ) -> list[np.ndarray] | ColumnRuns | None:
+        """:meth:`near_segments` as one array of distinct keys per segment; ``boxes``: a
+        list to receive each segment's box of cells (lowest and highest cell coordinates,
+        holding every cell of the segment); ``lazy``: cells found column by column come as
+        :class:`ColumnRuns`, their keys not yet listed."""
         n, inv, f0 = self.side, self.inv, self.f0
-        lo_p = np.minimum(A, B) - reach[:, None]
-        hi_p = np.maximum(A, B) + reach[:, None]
-        ilo = np.clip(np.floor(lo_p * inv) - f0, 0, n - 1).astype(np.int64)
-        ihi = np.clip(np.floor(hi_p * inv) - f0, 0, n - 1).astype(np.int64)
-        ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
-        cnt = ext[:, 0] * ext[:, 1] * ext[:, 2]
-        total = int(cnt.sum())
+        a_l, b_l, r_l = A.tolist(), B.tolist(), reach.tolist()
+        # each segment's box of cells, in plain numbers (a handful per segment)
+        ilo_l, ihi_l = [], []
+        total = 0
+        faces = [0, 0, 0]  # columns along x, y, z
+        for a, b, r in zip(a_l, b_l, r_l, strict=True):
+            lo = [_cell_of((a[i] if a[i] < b[i] else b[i]) - r, inv, f0, n, 0) for i in range(3)]
+            hi = [_cell_of((a[i] if a[i] > b[i] else b[i]) + r, inv, f0, n, n - 1)
+                  for i in range(3)]
+            ex, ey, ez = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1, hi[2] - lo[2] + 1
+            total += ex * ey * ez
+            faces[0] += ey * ez
+            faces[1] += ex * ez
+            faces[2] += ex * ey
+            ilo_l.append(lo)
+            ihi_l.append(hi)
         if total > max_cells:
             return None
-        D = B - A
-        L2 = np.einsum("ij,ij->i", D, D)
-        inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
-        lim = reach + _SLACK * self.cell
+        if boxes is not None:
+            boxes.extend(zip(ilo_l, ihi_l, strict=True))
+        lim_l = [r + _SLACK * self.cell for r in r_l]
         if total > FLAT_CELLS:
             # columns along the axis that needs the fewest of them (the boom's links lie
             # along the tunnel: few columns along x, many vertical ones)
-            cols = [int((ext[:, 1] * ext[:, 2]).sum()), int((ext[:, 0] * ext[:, 2]).sum()),
-                    int((ext[:, 0] * ext[:, 1]).sum())]
-            ax = int(np.argmin(cols)) if cols[2] > min(cols) else 2
-            return self._cells_by_column(A, D, L2, lim, ilo, ihi, ax)
+            ax = faces.index(min(faces)) if faces[2] > min(faces) else 2
+            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax, lazy)
         # few cells: every segment's box at once, one cell per row
+        ilo, ihi = np.array(ilo_l, dtype=np.int64), np.array(ihi_l, dtype=np.int64)
+        ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
+        cnt = ext[:, 0] * ext[:, 1] * ext[:, 2]
+        D = B - A
+        L2 = np.einsum("ij,ij->i", D, D)
+        inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
+        lim = np.array(lim_l)
         rep = np.repeat(np.arange(A.shape[0]), cnt)
         local = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
         ez, eyz = ext[rep, 2], ext[rep, 1] * ext[rep, 2]
@@ -208,107 +238,166 @@ class Lattice:
     def _cells_by_column(self, A: np.ndarray, D: np.ndarray, L2: np.ndarray, lim: np.ndarray,
                          ilo: np.ndarray, ihi: np.ndarray, axis: int = 2
                          ) -> list[np.ndarray]:
-        """Many cells: for every vertical column of cells in each segment's box, the run of
-        cells whose centres lie within ``lim`` of the segment, from the z-interval where the
-        column's axis line meets the capsule of radius ``lim`` (all segments' columns in
-        one vectorised pass; a superset of the cells within ``lim``, never fewer).
+        """:meth:`_columns` of segments A–(A + D) ((K, 3) arrays; ``L2`` unused, the squared
+        lengths), with ``lim`` (K,) and the boxes of cells ``ilo``..``ihi`` ((K, 3))."""
+        got = self._columns(A.tolist(), (A + D).tolist(), lim.tolist(), ilo.tolist(),
+                            ihi.tolist(), axis)
+        assert isinstance(got, list)
+        return got
 
-        The capsule is convex, so on a vertical line x = (x, y, a_z + s) it is one interval
-        in s: the union of the two end spheres' intervals and the cylinder's, where the
-        squared distance to the axis line, α s² + β s + γ (α = (d_x² + d_y²)/L², β = −2 g d_z/L²,
-        γ = h − g²/L² − lim², h and g the squared horizontal offset from a and its dot product
-        with d), is ≤ 0 and the projection t = (g + s d_z)/L² lies in [0, 1]. ``lim`` is
-        widened by a relative 1e-6 first, which outweighs the rounding of the roots; for
-        a segment within 1e-3 rad of vertical (α < 1e-6) the cylinder's whole t-range is
-        taken when its least squared distance there is within ``lim`` (a superset).
-        ``axis``: the columns run along this axis instead (the same test with the
-        coordinates permuted so that it comes last; keys step by its stride)."""
-        if axis != 2:  # the column axis last: (u, v, w) = the other two, then it
-            perm = [a for a in range(3) if a != axis] + [axis]
-            A, D, ilo, ihi = A[:, perm], D[:, perm], ilo[:, perm], ihi[:, perm]
+    def _columns(self, a_l: list[list[float]], b_l: list[list[float]], lim_l: list[float],
+                 ilo_l: list[list[int]], ihi_l: list[list[int]], axis: int = 2,
+                 lazy: bool = False) -> list[np.ndarray] | ColumnRuns:
+        """Many cells: for every column of cells along ``axis`` in each segment's box
+        (``ilo_l``..``ihi_l``, cell coordinates), a run of cells holding every cell whose
+        centre lies within ``lim`` of the segment a–b (all segments' columns in one
+        vectorised pass; a superset, never fewer).
+
+        With the column axis written last (coordinates (u, v, w)), a column's centre line
+        is p(s) = (u, v, a_w + s) and |p(s) − (a + t d)|² = h(t) + (s − t d_w)², h(t) the
+        squared offset across the axis, a quadratic in t with least value h* over [0, 1]
+        at t* and h(t) ≥ h* + δ (t − t*)² there (δ = d_u² + d_v²; the unconstrained
+        minimiser beyond an end only adds to it). A point within ``lim`` = r therefore
+        needs h(t) ≤ r², so x = t − t* lies in X = [−Δ, Δ] ∩ [−t*, 1 − t*] with
+        Δ = √((r² − h*)/δ), and s − t* d_w lies between the least and the greatest of
+        x d_w ∓ √(ρ² − δ x²) over X (ρ² = r² − h*; empty when h* > r²): at x = ∓ρ k,
+        k = d_w / √(δ (δ + d_w²)), or at an end of X. This is exact when t* is interior
+        (the cylinder) or at an end whose sphere alone matters, and otherwise a little
+        wider; every centre of the run lies within 2 r of the segment. ``lim`` is widened
+        by a relative 1e-6 first, which outweighs the rounding. The per-segment numbers
+        are formed in plain floats, then every column's at once. ``lazy``: the runs as
+        :class:`ColumnRuns`, their keys listed later."""
+        perm = [a for a in range(3) if a != axis] + [axis]  # the column axis last
+        pu, pv, pw = perm
         step = int(self.strides[axis])  # key step along a column
-        su, sv = (int(self.strides[a]) for a in range(3) if a != axis)
-        f0, c = self.f0, self.cell
-        K = A.shape[0]
-        ex, ey = ihi[:, 0] - ilo[:, 0] + 1, ihi[:, 1] - ilo[:, 1] + 1
-        ncol = ex * ey
-        rep = np.repeat(np.arange(K), ncol)
-        local = np.arange(rep.size) - np.repeat(np.cumsum(ncol) - ncol, ncol)
-        ix = local // ey[rep] + ilo[rep, 0]
-        iy = local % ey[rep] + ilo[rep, 1]
+        su, sv = int(self.strides[pu]), int(self.strides[pv])
+        f0, c, inv_c = self.f0, self.cell, self.inv
         half = (f0 + 0.5) * c
-        L2r = L2.take(rep)
-        wx = ix * c + (half - A[:, 0]).take(rep)  # column axis relative to the segment start, m
-        wy = iy * c + (half - A[:, 1]).take(rep)
-        dx, dy, dz = D[:, 0].take(rep), D[:, 1].take(rep), D[:, 2].take(rep)
-        r = (lim * (1.0 + 1e-6) + 1e-9 * c).take(rep)
-        r2 = r * r
-        lo = np.full(rep.size, np.inf)  # s-interval (relative to a_z), m
-        hi = np.full(rep.size, -np.inf)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # end spheres
-            h = wx * wx + wy * wy
-            e = np.sqrt(r2 - h)  # NaN outside
-            ok = h <= r2
-            lo[ok], hi[ok] = -e[ok], e[ok]
-            bx, by = wx - dx, wy - dy
-            hb = bx * bx + by * by
-            e = np.sqrt(r2 - hb)
-            ok = hb <= r2
-            np.minimum(lo, np.where(ok, dz - e, np.inf), out=lo)
-            np.maximum(hi, np.where(ok, dz + e, -np.inf), out=hi)
-            # the cylinder, where the projection lies within the segment
-            g = wx * dx + wy * dy
-            inv = np.where(L2r > 0, 1.0 / np.where(L2r > 0, L2r, 1.0), 0.0)
-            t0 = np.where(dz > 0, -g / dz, (L2r - g) / dz)  # s where t = 0 / t = 1, ordered
-            t1 = np.where(dz > 0, (L2r - g) / dz, -g / dz)
-            flat = dz == 0
-            inside = (g >= 0) & (g <= L2r)
-            t0 = np.where(flat, np.where(inside, -np.inf, np.inf), t0)
-            t1 = np.where(flat, np.where(inside, np.inf, -np.inf), t1)
-            alpha = (dx * dx + dy * dy) * inv
-            beta = -2.0 * g * dz * inv
-            gamma = h - g * g * inv - r2
-            steep = alpha < 1e-6
-            # general: the roots of the quadratic (stable form)
-            disc = beta * beta - 4.0 * alpha * gamma
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            q = -0.5 * (beta + np.copysign(sq, beta))
-            ra, rb = q / alpha, gamma / q
-            r_lo, r_hi = np.minimum(ra, rb), np.maximum(ra, rb)
-            q0 = q == 0  # beta = 0 and disc = 0: one double root at 0
-            r_lo, r_hi = np.where(q0, 0.0, r_lo), np.where(q0, 0.0, r_hi)
-            # near vertical: the least squared distance over the t-range
-            sstar = np.clip(np.where(alpha > 0, -beta / (2.0 * np.where(alpha > 0, alpha, 1.0)),
-                                     0.0), t0, t1)
-            fmin = (alpha * sstar + beta) * sstar + gamma
-            c_lo = np.where(steep, t0, np.maximum(r_lo, t0))
-            c_hi = np.where(steep, t1, np.minimum(r_hi, t1))
-            hit = np.where(steep, fmin <= 0, disc >= 0) & (c_lo <= c_hi) & (L2r > 0)
-        np.minimum(lo, np.where(hit, c_lo, np.inf), out=lo)
-        np.maximum(hi, np.where(hit, c_hi, -np.inf), out=hi)
-        # cells whose centre z = (f0 + iz + 1/2) c lies in [a_z + lo, a_z + hi], in the box
-        # (lo, hi are never NaN; ±inf for an empty interval or an unbounded one, clipped)
-        base = (A[:, 2] * self.inv - f0 - 0.5).take(rep)
-        zlo = np.maximum(np.ceil(base + lo * self.inv), ilo[:, 2].take(rep))
-        zhi = np.minimum(np.floor(base + hi * self.inv), ihi[:, 2].take(rep))
+        K = len(a_l)
+        rows, ncol, first = [], [], []
+        cols = 0
+        for a, b, lim, lo, hi in zip(a_l, b_l, lim_l, ilo_l, ihi_l, strict=True):
+            du, dv, dw = b[pu] - a[pu], b[pv] - a[pv], b[pw] - a[pw]
+            dd = du * du + dv * dv
+            den = math.sqrt(dd * (dd + dw * dw))  # 0 also when it underflows
+            if dd > 0:
+                inv_dd, isd = 1.0 / dd, 1.0 / math.sqrt(dd)
+            else:
+                inv_dd, isd = 0.0, math.inf
+            k = dw / den if den > 0 else math.copysign(1e300, dw)
+            r = lim * (1.0 + 1e-6) + 1e-9 * c
+            ey = hi[pv] - lo[pv] + 1
+            rows.append((lo[pu] * c + (half - a[pu]), lo[pv] * c + (half - a[pv]), du, dv,
+                         inv_dd, isd, r * r, dw, a[pw] * inv_c - (f0 + 0.5), lo[pw], hi[pw],
+                         lo[pu] * su + lo[pv] * sv, ey, dd, k))
+            m = (hi[pu] - lo[pu] + 1) * ey
+            ncol.append(m)
+            first.append(cols)
+            cols += m
+        rep = np.repeat(np.arange(K), ncol)
+        local = np.arange(cols, dtype=float) - np.repeat(np.array(first, dtype=float), ncol)
+        S = np.array(rows).T.take(rep, axis=1)  # (15, columns)
+        J = np.empty((2, cols))
+        np.floor_divide(local, S[12], out=J[0])  # exact integers
+        np.multiply(J[0], S[12], out=J[1])
+        np.subtract(local, J[1], out=J[1])
+        E = J * c
+        E += S[0:2]  # the column's offset from a, across the axis, m
+        t = np.einsum("in,in->n", E, S[2:4])
+        t *= S[4]
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)  # t*
+        E -= t * S[2:4]
+        q = S[6] - np.einsum("in,in->n", E, E)  # ρ² = r² − h*
+        miss = q < 0.0
+        np.maximum(q, 0.0, out=q)
+        rho = np.sqrt(q)
+        with np.errstate(invalid="ignore"):
+            dl = rho * S[5]  # Δ (inf along the axis; NaN for 0·inf: the whole range)
+        xa = np.fmax(-t, -dl)  # X = [xa, xb]
+        xb = np.fmin(1.0 - t, dl)
+        XH = np.empty((2, cols))
+        np.multiply(rho, S[14], out=XH[0])
+        np.negative(XH[0], out=XH[1])
+        np.fmax(XH, xa, out=XH)
+        np.fmin(XH, xb, out=XH)  # the greatest's x, the least's x
+        Z = XH * S[7]
+        Z += t * S[7]
+        XH *= XH
+        XH *= S[13]
+        np.subtract(q, XH, out=XH)
+        np.maximum(XH, 0.0, out=XH)
+        np.sqrt(XH, out=XH)
+        Z[0] += XH[0]  # s − (a_w offset): greatest
+        Z[1] -= XH[1]  # least
+        Z[1][miss] = np.inf
+        # cells whose centre w = (f0 + iw + 1/2) c lies in [a_w + lo, a_w + hi], in the box
+        Z *= inv_c
+        Z += S[8]
+        zhi, zlo = Z
+        np.floor(zhi, out=zhi)
+        np.minimum(zhi, S[10], out=zhi)
+        np.ceil(zlo, out=zlo)
+        np.maximum(zlo, S[9], out=zlo)
         zhi -= zlo
         zhi += 1.0
-        cnt = np.maximum(zhi, 0.0).astype(np.int64)  # -inf (empty) -> 0
-        run = np.flatnonzero(cnt)
-        cnt = cnt.take(run)
-        starts = ix.take(run) * su + iy.take(run) * sv + zlo.take(run).astype(np.int64) * step
+        np.maximum(zhi, 0.0, out=zhi)  # -inf (empty) -> 0
+        runs = ColumnRuns(zhi.astype(np.int64), J, zlo, S[11], rep, (su, sv, step), K)
+        return runs if lazy else runs.keys()
+
+
+class ColumnRuns:
+    """The runs of cells found column by column (:meth:`Lattice.cells_near` with
+    ``lazy``), before their keys are listed: each column's count of cells ``cnt``, its
+    position across the axis ``J`` (2, columns), its first cell along the axis ``zlo``, its
+    base key ``base``, its segment ``rep``; :meth:`keys` lists the cells (the part a
+    marking defers to the cycle that marks them)."""
+
+    __slots__ = ("J", "K", "base", "cnt", "rep", "strides", "zlo")
+
+    def __init__(self, cnt: np.ndarray, J: np.ndarray, zlo: np.ndarray, base: np.ndarray,
+                 rep: np.ndarray, strides: tuple[int, int, int], K: int) -> None:
+        self.cnt, self.J, self.zlo, self.base, self.rep = cnt, J, zlo, base, rep
+        self.strides, self.K = strides, K
+
+    def keys(self) -> list[np.ndarray]:
+        """One array of distinct keys per segment."""
+        su, sv, step = self.strides
+        K, J = self.K, self.J
+        run = np.flatnonzero(self.cnt)
+        cnt = self.cnt.take(run)
+        kf = J[0] * su
+        kf += J[1] * sv
+        kf += self.base
+        kf += self.zlo * step
+        starts = kf.take(run).astype(np.int64)  # exact integers (< 2⁵³)
         off = np.cumsum(cnt)
         tot = int(off[-1]) if off.size else 0
-        if step == 1:
-            keys = (np.arange(tot) + np.repeat(starts - (off - cnt), cnt)).astype(np.intp)
-        else:
-            keys = ((np.arange(tot) - np.repeat(off - cnt, cnt)) * step +
-                    np.repeat(starts, cnt)).astype(np.intp)
-        ends = np.zeros(K + 1, dtype=np.int64)
-        ends[1:] = np.bincount(rep.take(run), weights=cnt, minlength=K).cumsum()
-        e = ends.tolist()
-        return [keys[e[k]:e[k + 1]] for k in range(K)]
+        starts -= (off - cnt) * step
+        keys = np.repeat(starts, cnt)
+        keys += np.arange(0, tot * step, step, dtype=np.int64)
+        keys = keys.astype(np.intp, copy=False)
+        e = [0, *np.bincount(self.rep.take(run), weights=cnt, minlength=K).cumsum().tolist()]
+        return [keys[int(e[k]):int(e[k + 1])] for k in range(K)]
+
+
+def _cell_of(x: float, inv: float, f0: int, n: int, nan: int) -> int:
+    """The lattice cell coordinate of ``x`` (m) along one axis, clamped to 0..n−1
+    (``nan`` for NaN)."""
+    v = x * inv
+    if v != v:
+        return nan
+    if math.isinf(v):
+        return 0 if v < 0 else n - 1
+    i = math.floor(v) - f0
+    return 0 if i < 0 else n - 1 if i > n - 1 else i
+
+
+def same_reach(reach: np.ndarray, kept: np.ndarray, key: bytes) -> bool:
+    """Whether ``reach`` holds the values of ``kept`` (whose bytes are ``key``): compared
+    by bytes (a few times cheaper than ``np.array_equal`` on a handful of values; -0.0
+    and 0.0, or two NaNs of different bits, merely count as different)."""
+    return reach.shape == kept.shape and reach.dtype == kept.dtype and reach.tobytes() == key
 
 
 def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
@@ -322,14 +411,20 @@ def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
 
 class MarkPlan:
     """The cells near segments A–B within ``reach + margin`` (``per``: one array of keys per
-    segment; None: too many to mark), found for ``marks`` and not yet marked."""
+    segment, or the :class:`ColumnRuns` they come from; None: too many to mark), found for
+    ``marks`` and not yet marked."""
 
-    __slots__ = ("A", "B", "ends", "margin", "marks", "per", "reach")
+    __slots__ = ("A", "B", "boxes", "ends", "margin", "marks", "per", "reach", "reach_key")
 
     def __init__(self, marks: Marks, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
-                 margin: float, per: list[np.ndarray] | None) -> None:
+                 margin: float, per: list[np.ndarray] | ColumnRuns | None,
+                 boxes: list[tuple[list[int], list[int]]] | None = None) -> None:
+        """``boxes``: each segment's box of cells, as :meth:`Lattice.cells_near` gives
+        them (None: not known)."""
         self.marks = marks
+        self.boxes = boxes
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.reach_key = self.reach.tobytes()
         self.ends = np.concatenate((A, B))
         self.per = per
 
@@ -337,7 +432,7 @@ class MarkPlan:
               ends: np.ndarray | None = None) -> bool:
         """True when marks committed from this plan would hold for segments A–B and
         ``reach`` (``extra``: and cover ``extra`` m beyond it)."""
-        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
         return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
@@ -368,17 +463,19 @@ class Marks:
         self.B = np.zeros((0, 3))
         self.ends = np.zeros((0, 3))  # A and B stacked (2K, 3)
         self.reach = np.zeros(0)
+        self.reach_key = self.reach.tobytes()
         self.margin = 0.0
         self.everything = False  # the boxes were too large to mark: every point counts
-        self.slab: tuple[int, float, float] | None = None  # see _slab
-        self.box: tuple[np.ndarray, np.ndarray] | None = None  # see _slab
+        # the boxes of the marked cells (slab, box, seg_boxes), found when first asked for
+        self._boxes: tuple[Any, Any, Any] | None = (None, None, None)
+        self._plan: MarkPlan | None = None
         self.stamp = 0  # counts markings (callers cache what they derive from one)
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, extra: float = 0.0,
               ends: np.ndarray | None = None) -> bool:
         """True when the marks still hold for segments A–B and ``reach`` (``extra``: and
         cover ``extra`` m beyond it); ``ends``: A and B stacked, if at hand."""
-        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
         return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
 
@@ -391,8 +488,9 @@ class Marks:
              max_cells: int) -> MarkPlan:
         """The cells :meth:`mark` would mark, found now and marked by :meth:`commit` (the
         costlier half: the cells near the segments)."""
-        return MarkPlan(self, A, B, reach, margin,
-                        self.lattice.cells_near(A, B, reach + margin, max_cells))
+        boxes: list[tuple[list[int], list[int]]] = []
+        per = self.lattice.cells_near(A, B, reach + margin, max_cells, boxes, lazy=True)
+        return MarkPlan(self, A, B, reach, margin, per, boxes)
 
     def commit(self, plan: MarkPlan) -> None:
         """Mark the cells of ``plan`` (clearing the old marks): the marks then hold for
@@ -401,14 +499,17 @@ class Marks:
         if self.keys.size:
             table[self.keys] = 0
         self.A, self.B, self.reach, self.margin = plan.A, plan.B, plan.reach, plan.margin
+        self.reach_key = plan.reach_key
         self.ends = plan.ends
         self.stamp += 1
+        if isinstance(plan.per, ColumnRuns):  # the keys of runs found column by column
+            plan.per = plan.per.keys()
         per = plan.per
         if per is None:
             self.everything = True
             self.keys = self.ukeys = np.zeros(0, dtype=np.intp)
             self.ubits = np.zeros(0, dtype=table.dtype)
-            self.slab = self.box = None
+            self._boxes = (None, None, None)
             return
         self.everything = False
         for k, keys in enumerate(per):  # a segment's cells are distinct
@@ -419,7 +520,8 @@ class Marks:
             np.unique(np.concatenate(per))
         self.keys = self.ukeys
         self.ubits = table[self.ukeys]
-        self.slab, self.box = self._slab()
+        self._boxes = None  # found from the plan's cells when asked for (a scan's cull)
+        self._plan = plan
 
     def _slab(self) -> tuple[tuple[int, float, float] | None,
                              tuple[np.ndarray, np.ndarray] | None]:
@@ -438,6 +540,51 @@ class Marks:
         c = lat.cell
         blo, bhi = (lat.f0 + lo - 1.0) * c, (lat.f0 + hi + 2.0) * c
         return (ax, float(blo[ax]), float(bhi[ax])), (blo, bhi)
+
+    def _found_boxes(self) -> tuple[Any, Any, Any]:
+        if self._boxes is None:
+            plan = self._plan
+            assert plan is not None and isinstance(plan.per, list)  # listed by commit
+            self._boxes = (*self._slab(), self._seg_boxes(plan.per, plan.boxes))
+            self._plan = None
+        return self._boxes
+
+    @property
+    def slab(self) -> tuple[int, float, float] | None:
+        """The slab of the marked cells' box along its narrowest axis (axis, lower, upper),
+        m (see :meth:`_slab`); None without marked cells."""
+        got: tuple[int, float, float] | None = self._found_boxes()[0]
+        return got
+
+    @property
+    def box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box (m; (3,) lower and upper corners) holding the marked cells, one cell
+        wider on each side (see :meth:`_slab`); None without marked cells."""
+        got: tuple[np.ndarray, np.ndarray] | None = self._found_boxes()[1]
+        return got
+
+    @property
+    def seg_boxes(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The boxes (m; lower and upper corners (3, k)) of the segments with marked
+        cells, each holding its segment's cells one cell wider on each side; None when not
+        known or no cell is marked."""
+        got: tuple[np.ndarray, np.ndarray] | None = self._found_boxes()[2]
+        return got
+
+    def _seg_boxes(self, per: list[np.ndarray], boxes: list[tuple[list[int], list[int]]] | None
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The boxes (m) of the cell boxes ``boxes`` of the segments with marked cells in
+        ``per``, one cell wider on each side (as :meth:`_slab`'s box); None when the boxes
+        are not known or no cell is marked."""
+        if boxes is None or len(boxes) != len(per):
+            return None
+        got = [(lo, hi) for (lo, hi), k in zip(boxes, per, strict=True) if k.size]
+        if not got:
+            return None
+        lat = self.lattice
+        lo = (np.array([g[0] for g in got], dtype=float).T + (lat.f0 - 1.0)) * lat.cell
+        hi = (np.array([g[1] for g in got], dtype=float).T + (lat.f0 + 2.0)) * lat.cell
+        return lo, hi
 
     def active(self, bits: np.ndarray) -> np.ndarray:
         """Mask (K,) of the segments a set of point bits can name."""
@@ -468,13 +615,15 @@ def block_bounds(C: np.ndarray, size: int = BOUND_BLOCK,
     return lo, hi
 
 
-def block_runs(blocks: np.ndarray, size: int, n: int) -> list[tuple[int, int]]:
+def block_runs(blocks: np.ndarray, size: int, n: int, gap: int = 0) -> list[tuple[int, int]]:
     """The column ranges (start, stop) of the runs ``blocks`` (increasing) of ``size``
     consecutive points among ``n`` (the runs of :func:`block_bounds`), one per stretch of
-    consecutive blocks, in order."""
+    consecutive blocks, in order; stretches at most ``gap`` blocks apart are one range
+    (the blocks between them included: fewer, longer ranges)."""
     runs: list[tuple[int, int]] = []
+    span = gap * size
     for b in blocks.tolist():
-        if runs and runs[-1][1] == b * size:
+        if runs and runs[-1][1] >= b * size - span:
             runs[-1] = (runs[-1][0], min((b + 1) * size, n))
         else:
             runs.append((b * size, min((b + 1) * size, n)))
@@ -552,31 +701,38 @@ def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray, squared: bo
     t = clip(u, 0, 1), |x − foot|²/L² = |x − a|²/L² − t (2u − t); the product gives u and
     |x − a|²/L² at once (x extended by a 1 and |x|²). Dividing row k by L_k² keeps each
     row's order, so its least entry names the nearest point; the winner's distance is then
-    recomputed directly.
+    recomputed directly. The product's rows and the winners' distances are a few numbers
+    per segment, formed in plain floats (a numpy call costs more than they do).
     """
     K = A.shape[0]
-    o = (A.sum(axis=0) + B.sum(axis=0)) * (0.5 / K)
-    Ao = A - o
-    D = B - A
-    L2 = np.einsum("ij,ij->i", D, D)
-    seg = L2 > 0
-    inv_l2 = np.where(seg, 1.0 / np.where(seg, L2, 1.0), 0.0)
-    scale = np.where(seg, inv_l2, 1.0)  # of row k's squared distances
-    M = np.empty((2 * K, 5))
-    M[:K, :3] = D * inv_l2[:, None]
-    M[:K, 3] = -np.einsum("ij,ij->i", Ao, D) * inv_l2
-    M[:K, 4] = 0.0
-    M[K:, :3] = Ao * (-2.0 * scale)[:, None]
-    M[K:, 3] = np.einsum("ij,ij->i", Ao, Ao) * scale
-    M[K:, 4] = scale
+    a_l, b_l = A.tolist(), B.tolist()
+    sx = sy = sz = 0.0
+    for x0, x1, x2 in a_l + b_l:
+        sx += x0
+        sy += x1
+        sz += x2
+    o = (sx * (0.5 / K), sy * (0.5 / K), sz * (0.5 / K))
+    rows_u, rows_q, segs = [], [], []
+    for (ax, ay, az), (bx, by, bz) in zip(a_l, b_l, strict=True):
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        L2 = dx * dx + dy * dy + dz * dz
+        px, py, pz = ax - o[0], ay - o[1], az - o[2]
+        inv = 1.0 / L2 if L2 > 0 else 0.0
+        sc = inv if L2 > 0 else 1.0  # of row k's squared distances
+        rows_u.append((dx * inv, dy * inv, dz * inv, -(px * dx + py * dy + pz * dz) * inv, 0.0))
+        rows_q.append((-2.0 * sc * px, -2.0 * sc * py, -2.0 * sc * pz,
+                       (px * px + py * py + pz * pz) * sc, sc))
+        segs.append((ax, ay, az, dx, dy, dz, inv, L2 if L2 > 0 else 1.0))
+    M = np.array(rows_u + rows_q)
     n = X.shape[0]
     e = np.empty((K, n))
     Xt = np.empty((5, min(n, GEMM_BLOCK)))
     Xt[3] = 1.0
+    oc = np.array(o)[:, None]
     for a in range(0, n, GEMM_BLOCK):
         b = min(a + GEMM_BLOCK, n)
         x = Xt[:, :b - a]
-        np.subtract(X[a:b].T, o[:, None], out=x[:3])
+        np.subtract(X[a:b].T, oc, out=x[:3])
         np.einsum("ij,ij->j", x[:3], x[:3], out=x[4])
         G = M @ x  # (2K, m): u, then |x - a|^2 / L^2
         u = G[:K]
@@ -587,15 +743,18 @@ def nearest_on_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray, squared: bo
         u *= t  # t (2u - t); 0 for a sphere (u = t = 0)
         np.subtract(G[K:], u, out=e[:, a:b])
     j = np.argmin(e, axis=1)
-    Xj = X[j]
-    W = Xj - A
-    tj = np.einsum("ij,ij->i", W, D) * inv_l2
-    np.clip(tj, 0.0, 1.0, out=tj)
-    foot = D * tj[:, None]
-    foot += A
-    W = Xj - foot
-    d2 = e * np.where(seg, L2, 1.0)[:, None] if squared else e[:, :0]
-    return j, np.sqrt(np.einsum("ij,ij->i", W, W)), foot, d2
+    dist, feet = [], []
+    for (x0, x1, x2), (ax, ay, az, dx, dy, dz, inv, _) in zip(X.take(j, axis=0).tolist(), segs,
+                                                              strict=True):
+        t = ((x0 - ax) * dx + (x1 - ay) * dy + (x2 - az) * dz) * inv
+        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+        fx, fy, fz = ax + t * dx, ay + t * dy, az + t * dz
+        dist.append(math.sqrt((x0 - fx) ** 2 + (x1 - fy) ** 2 + (x2 - fz) ** 2))
+        feet.append((fx, fy, fz))
+    if squared:
+        e *= np.array([sg[7] for sg in segs])[:, None]
+    d2 = e if squared else e[:, :0]
+    return j, np.array(dist), np.array(feet).reshape(K, 3), d2
 
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
@@ -715,10 +874,14 @@ class Shell:
     ``margin`` its nearest point is within ``d_k + margin`` of it, hence was
     within ``d_k + 2·margin`` before; a point within ``reach_k`` now was within
     ``reach_k + margin``. So the nearest point among the shell is exact.
+
+    The points are kept as one row per segment with shell points (``X`` (g, w, 3), w the
+    most points of a segment), a shorter row padded with copies of its own first point:
+    a copy is the same point, so neither the nearest distance nor the first nearest
+    point of a row changes, and a query is a few whole-array operations.
     """
 
-    __slots__ = ("A", "B", "X", "counts", "ends", "margin", "owner", "owners", "reach",
-                 "starts")
+    __slots__ = ("A", "B", "X", "ends", "margin", "owners", "reach", "reach_key")
 
     def __init__(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
                  X: np.ndarray, seg: np.ndarray, d2: np.ndarray, dist: np.ndarray,
@@ -728,52 +891,69 @@ class Shell:
         (row i: segment ``seg[i]``), or with ``pairs`` = (segments, points), grouped by
         segment, one per pair."""
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.reach_key = self.reach.tobytes()
         self.ends = np.concatenate((A, B))
         lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
         lim2 = lim * lim * (1.0 + 1e-9) + 1e-18
         if pairs is None:
-            rows, cols = np.nonzero(d2 <= lim2[:, None])
-            self.owner = seg[rows]  # grouped by segment (row-major)
+            n = d2.shape[1]
+            flat = np.flatnonzero(d2 <= lim2[:, None])  # row-major: grouped by segment
+            rows = flat // n
+            cols = flat - rows * n
+            owner = seg.take(rows)
         else:
             cap = np.full(A.shape[0], -1.0)  # no pair of another segment
             cap[seg] = lim2
             ps, pp = pairs
             keep = np.flatnonzero(d2 <= cap[ps])
-            self.owner, cols = ps[keep], pp[keep]
-        self.X = X.take(cols, axis=0)
-        self.owners, self.starts, self.counts = np.unique(self.owner, return_index=True,
-                                                          return_counts=True)
+            owner, cols = ps[keep], pp[keep]
+        # owner is grouped by segment, in increasing order: a few groups, in plain numbers
+        first = np.empty(owner.size, dtype=bool)
+        first[:1] = True
+        np.not_equal(owner[1:], owner[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        self.owners = owner.take(starts)
+        g = self.owners.size
+        st = starts.tolist()
+        counts = [b - a for a, b in zip(st, [*st[1:], owner.size], strict=True)]
+        w = max(counts, default=0)
+        # row i: the points of segment owners[i], padded with its first point
+        pos = np.minimum(np.arange(w), np.array(counts)[:, None] - 1)
+        pos += starts[:, None]
+        self.X = X.take(cols.take(pos), axis=0) if g else np.zeros((0, 0, 3))
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
               ends: np.ndarray | None = None) -> bool:
         """True while segments A–B (``ends``: A and B stacked, if at hand) lie within the
         margin of where the shell was taken, with the same ``reach``."""
-        if A.shape != self.A.shape or not np.array_equal(reach, self.reach):
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
         return max_move2(A, B, self.ends, ends) <= self.margin * self.margin
 
     def nearest(self, A: np.ndarray, B: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(segments with shell points, their nearest points, exact axis distances, feet)."""
-        if self.owner.size == 0:
+        g = self.owners.size
+        if g == 0:
             e = np.zeros((0, 3))
             return self.owners.copy(), e, np.zeros(0), e
-        own = self.owner
-        D = B - A
-        L2 = np.einsum("ij,ij->i", D, D)
-        inv = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
-        Do = D.take(own, axis=0)
-        F = A.take(own, axis=0)  # the feet, once t is known
-        W = self.X - F
-        t = np.einsum("ij,ij->i", W, Do)
-        t *= inv.take(own)
+        X = self.X  # (g, w, 3)
+        Ao = A.take(self.owners, axis=0)
+        Do = B.take(self.owners, axis=0)
+        Do -= Ao
+        L2 = np.einsum("ij,ij->i", Do, Do)
+        inv = np.divide(1.0, L2, out=np.zeros(g), where=L2 > 0)
+        W = X - Ao[:, None, :]
+        t = np.einsum("gwi,gi->gw", W, Do)
+        t *= inv[:, None]
         np.maximum(t, 0.0, out=t)
         np.minimum(t, 1.0, out=t)
-        Do *= t[:, None]
-        F += Do
-        W = self.X - F
-        d2 = np.einsum("ij,ij->i", W, W)
-        mins = np.minimum.reduceat(d2, self.starts)
-        hit = np.flatnonzero(d2 == np.repeat(mins, self.counts))
-        first = hit[np.searchsorted(hit, self.starts)]  # the first minimum of each segment
-        return self.owners.copy(), self.X[first], np.sqrt(mins), F[first]
+        F = t[:, :, None] * Do[:, None, :]
+        W -= F  # the point minus its foot
+        d2 = np.einsum("gwi,gwi->gw", W, W)
+        j = d2.argmin(axis=1)  # the first nearest point of each row
+        j += np.arange(0, g * X.shape[1], X.shape[1])
+        F = F.reshape(-1, 3).take(j, axis=0)
+        F += Ao
+        return (self.owners.copy(), X.reshape(-1, 3).take(j, axis=0),
+                np.sqrt(d2.take(j)), F)

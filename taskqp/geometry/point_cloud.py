@@ -35,9 +35,11 @@ from taskqp.geometry.cloud_grid import (
     bit_pairs,
     block_bounds,
     block_runs,
+    max_move2,
     nearest_on_segments,
     nearest_pairs,
     refine,
+    same_reach,
     unique_rows,
 )
 from taskqp.geometry.cloud_kdtree import KD_MIN, AxisSamples, kd_nearest
@@ -59,16 +61,19 @@ SCANS_BEFORE_INDEX = 8
 MAX_MARKED = 1 << 20
 #: Cells are marked for the reach plus this many cells, and the marks are kept while the
 #: robot's segments move less than that.
-MARGIN = 0.25
+MARGIN = 0.3
 #: A cloud that stays put answers from a shell of points while the segments move less than
 #: this many cells (see :class:`~taskqp.geometry.cloud_grid.Shell`); less than MARGIN.
 SHELL = 0.1
 #: A query the shell answers marks the cells anew once the segments moved more than this
-#: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells).
-AHEAD = 0.85
-#: Marks taken ahead are found in one such query and marked in the next (their cost on two
-#: cycles) when the last marks lasted at least this many queries; taken more often, they
-#: are marked at once (two mid-cost cycles that often would raise the median cycle).
+#: fraction of the room the marks leave for the next shell (MARGIN - SHELL cells); the rest
+#: lets the old marks serve a shell taken before the new marks' points are gathered (a
+#: quarter of 0.2 cells: three cycles of the drill boom's motion in its benchmark).
+AHEAD = 0.75
+#: Marks taken ahead are found in one such query, marked in the next and their points
+#: gathered in the one after (their cost on three cycles) when the last marks lasted at
+#: least this many queries; taken more often, they are marked at once (three mid-cost
+#: cycles that often would raise the median cycle).
 SPLIT_MARKS = 10
 #: A scan first keeps the points of the blocks (runs of BOUND_BLOCK consecutive points)
 #: whose bounding box meets the marked cells' box, or else the points in their slab along
@@ -76,8 +81,11 @@ SPLIT_MARKS = 10
 #: CULL_RETRY scans. Clouds of fewer than BLOCKS_MIN blocks get no block boxes.
 CULL_KEEP = 0.5
 BLOCKS_MIN = 8
-#: Most stretches of consecutive blocks a scan keys in place (more are gathered first).
+#: Most stretches of consecutive blocks a scan keys in place (more are gathered first);
+#: stretches at most RUN_GAP blocks apart are keyed as one, with the blocks between (a
+#: part's few numpy calls cost about what keying that many points does).
 MAX_RUNS = 8
+RUN_GAP = 2
 CULL_RETRY = 16
 #: Most (point, segment) pairs evaluated one by one; more go through matrix products, and
 #: so do pairs covering more than DENSE_PAIRS of the candidates per segment (a pair costs
@@ -236,10 +244,17 @@ class PointCloud(Obstacle):
         self._lattice: Lattice | None = None
         self._marks: Marks | None = None
         self._plan: MarkPlan | None = None  # marks found ahead, committed a query later
+        self._gather_next = False  # marks committed ahead: their points gathered a query later
+        # the pairs and segments last found for a set of candidate bits (see _pairs_of)
+        self._pairs_seen: tuple[np.ndarray, int, Any, np.ndarray] | None = None
         self._queries = 0  # exact queries answered (nearest calls)
         self._marked_at = 0  # the query that last took marks
         self._index: CellIndex | None = None
         self._gathered: tuple[int, np.ndarray, np.ndarray] | None = None
+        # the points gathered for the marks a commit ahead replaced, kept until the new
+        # marks' points are gathered: (their ends, margin, reach, reach bytes, X, bits)
+        self._held: tuple[np.ndarray, float, np.ndarray, bytes, np.ndarray, np.ndarray] | \
+            None = None
         self._shell: Shell | None = None
         self._tree: cKDTree | None = None
         self._tree_of: CellIndex | None = None
@@ -335,6 +350,7 @@ class PointCloud(Obstacle):
         self._bound_center, self._bound_radius = c, r
         self._index = None  # the lattice and its marks stay while new points fit in it
         self._gathered = None
+        self._held = None
         self._shell = None
         self._scans = 0
         self._octree = None
@@ -421,6 +437,7 @@ class PointCloud(Obstacle):
             self._index = None
             self._marks = None
             self._gathered = None
+            self._held = None
         return lat
 
     def nearest(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
@@ -445,13 +462,14 @@ class PointCloud(Obstacle):
             self.shell_hits += 1
             self._mark_ahead(A, B, reach, ends)
         else:
-            finite = bool(np.isfinite(reach).all())
+            reach_l = reach.tolist()
+            finite = all(math.isfinite(r) for r in reach_l)
             indexed = self._points.shape[0] != 0 and (
                 self._index is not None or self._scans >= SCANS_BEFORE_INDEX
                 or not finite)
             tight = reach if indexed else self._tight_reach(reach, cell)
             if indexed and samples is not None and finite and \
-                    self._near_count(A, B, reach, cell) > KD_MIN:
+                    self._near_count(A, B, reach, cell, ends) > KD_MIN:
                 # many points near the segments: the tree's search (exact either way;
                 # the points are counted from the cell index, not gathered)
                 self._shell = None
@@ -459,14 +477,13 @@ class PointCloud(Obstacle):
                 assert self._index is not None
                 return kd_nearest(self._kd(), self._index.points, A, B, samples)
             while True:
-                X, bits = self._candidates(A, B, tight, cell, indexed, finite)
+                X, bits = self._candidates(A, B, tight, cell, indexed, finite, ends)
                 n = X.shape[0]
-                pairs = bit_pairs(bits, n, A.shape[0], MAX_PAIRS, DENSE_PAIRS) if n else None
+                pairs, segs = self._pairs_of(bits, n, A.shape[0])
                 d2: np.ndarray
                 if pairs is not None:  # one distance per point and segment near it
                     segs, j, d, foot, d2 = nearest_pairs(X, A, B, *pairs)
                 else:
-                    segs = np.flatnonzero(self._active(bits, A.shape[0]))
                     if n == 0 or segs.size == 0:
                         segs = segs[:0]
                         d, foot, X, d2 = np.zeros(0), np.zeros((0, 3)), X[:0], np.zeros((0, 0))
@@ -483,13 +500,19 @@ class PointCloud(Obstacle):
                         else:
                             segs = segs[:0]
                             d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
-                # a tightened reach is exact only where a point lies within it
-                found = np.zeros(A.shape[0], dtype=bool)
-                found[segs[d <= tight[segs]]] = True
-                short = (tight < reach) & ~found
-                if not short.any():
+                if tight is reach:  # not tightened: exact as it is
                     break
-                tight = np.where(short, reach, tight)
+                # a tightened reach is exact only where a point lies within it (a few
+                # numbers per segment: plain floats)
+                tight_l = tight.tolist()
+                found = [False] * A.shape[0]
+                for k, dk in zip(segs.tolist(), d.tolist(), strict=True):
+                    found[k] = dk <= tight_l[k]
+                short = [t < r and not f for t, r, f in zip(tight_l, reach_l, found, strict=True)]
+                if not any(short):
+                    break
+                tight = np.array([r if sh else t for t, r, sh in zip(tight_l, reach_l, short,
+                                                                     strict=True)])
                 self.widened += 1
             if indexed:
                 assert self._lattice is not None
@@ -499,11 +522,27 @@ class PointCloud(Obstacle):
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
             self._prev_axis[segs] = d
-        within = d <= reach.take(segs)
-        if within.all():
+        reach_l = reach.tolist()
+        ok = [i for i, (k, dk) in enumerate(zip(segs.tolist(), d.tolist(), strict=True))
+              if dk <= reach_l[k]]
+        if len(ok) == segs.size:
             return segs, X, d, foot
-        ok = np.flatnonzero(within)
         return segs[ok], X[ok], d[ok], foot[ok]
+
+    def _pairs_of(self, bits: np.ndarray | None, n: int, K: int
+                  ) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray]:
+        """The (segment, point) pairs the candidates' ``bits`` name (:func:`~taskqp.geometry.
+        cloud_grid.bit_pairs`; None: evaluate densely) and the segments they name, kept for
+        the same candidates (the gathered points of a cloud that stays put serve several
+        shells)."""
+        got = self._pairs_seen
+        if bits is not None and got is not None and got[0] is bits and got[1] == K:
+            return got[2], got[3]
+        pairs = bit_pairs(bits, n, K, MAX_PAIRS, DENSE_PAIRS) if n else None
+        segs = pairs[0][:0] if pairs is not None else np.flatnonzero(self._active(bits, K))
+        if bits is not None and self._index is not None:
+            self._pairs_seen = (bits, K, pairs, segs)
+        return pairs, segs
 
     def _mark_ahead(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, ends: np.ndarray
                     ) -> None:
@@ -511,33 +550,47 @@ class PointCloud(Obstacle):
         when the segments have used more than AHEAD of the room the marks leave for taking
         the next shell, so that the query which takes it does not also mark (the two costs
         fall on different cycles). When the last marks lasted SPLIT_MARKS queries or more,
-        the cells are found in one such query and marked in the next
-        (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the costs fall on two cycles),
-        when the plan still holds there with room for the next shell. Marks are exact
-        whenever they are taken; the shell does not depend on them."""
+        the cells are found in one such query, marked in the next and their points
+        gathered in the one after (:class:`~taskqp.geometry.cloud_grid.MarkPlan`; the
+        costs fall on three cycles), when the plan still holds there with room for the
+        next shell. Marks are exact whenever they are taken; the shell does not depend on
+        them, and a query that takes a shell gathers the points itself if they are not."""
         m, lat = self._marks, self._lattice
+        if self._gather_next:  # the marks committed by the last query: their points now
+            self._gather_next = False
+            g = self._gathered
+            if m is not None and not m.everything and self._index is not None and \
+                    (g is None or g[0] != m.stamp):
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+            self._held = None
+            return
         plan, self._plan = self._plan, None
         if m is None or lat is None or m.lattice is not lat or m.everything or \
                 A.shape[0] != m.K or self._index is None:
             return
         if plan is not None and plan.marks is m and \
                 plan.valid(A, B, reach, SHELL * lat.cell, ends):
-            self._commit(m, plan)
+            g = self._gathered
+            # the old marks' points serve a shell taken before the new ones' are gathered
+            self._held = (m.ends, m.margin, m.reach, m.reach_key, g[1], g[2]) \
+                if g is not None and g[0] == m.stamp else None
+            self._commit(m, plan, gather=False)
+            self._gather_next = True
             return
         room = (MARGIN - SHELL) * lat.cell
         if m.valid(A, B, reach, SHELL * lat.cell + (1.0 - AHEAD) * room, ends):
             return
         plan = m.plan(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
         if self._queries - self._marked_at >= SPLIT_MARKS:
-            self._plan = plan  # marks last long: their cost on two cycles
-        else:  # marks taken often: one costlier cycle rather than two
+            self._plan = plan  # marks last long: their cost on three cycles
+        else:  # marks taken often: one costlier cycle rather than three
             self._commit(m, plan)
 
-    def _commit(self, m: Marks, plan: MarkPlan) -> None:
-        """Mark the cells of ``plan`` and gather their indexed points."""
+    def _commit(self, m: Marks, plan: MarkPlan, gather: bool = True) -> None:
+        """Mark the cells of ``plan`` and (``gather``) gather their indexed points."""
         m.commit(plan)
         self._marked_at = self._queries
-        if not m.everything and self._index is not None:
+        if gather and not m.everything and self._index is not None:
             self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
 
     def _kd(self) -> cKDTree:
@@ -559,9 +612,9 @@ class PointCloud(Obstacle):
         prev = self._prev_axis
         if prev.shape != reach.shape:
             return reach
-        # whole cells (inf where no point was within reach)
-        cut: np.ndarray = np.minimum(reach, np.ceil(prev / cell + TIGHT) * cell)
-        return cut
+        # whole cells (inf where no point was within reach), a few numbers: plain floats
+        return np.array([r if not math.isfinite(p) else min(r, math.ceil(p / cell + TIGHT) * cell)
+                         for r, p in zip(reach.tolist(), prev.tolist(), strict=True)])
 
     def candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
                    shell: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -583,11 +636,12 @@ class PointCloud(Obstacle):
         return self._marks.active(bits)
 
     def _marked(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                shell: bool, finite: bool | None = None) -> tuple[Lattice, Marks, bool] | None:
+                shell: bool, finite: bool | None = None, ends: np.ndarray | None = None
+                ) -> tuple[Lattice, Marks, bool] | None:
         """The lattice and the marks valid for segments A–B and ``reach`` (re-marked when
         needed; ``shell``: covering the shell margin too; ``finite``: whether every reach
-        is finite, if known), and whether every point is a
-        candidate; None for an empty cloud."""
+        is finite, if known; ``ends``: A and B stacked, if at hand), and whether every
+        point is a candidate; None for an empty cloud."""
         K = A.shape[0]
         everything = not (bool(np.isfinite(reach).all()) if finite is None else finite)
         # every point counts for an infinite reach: any lattice serves
@@ -599,39 +653,75 @@ class PointCloud(Obstacle):
         if m is None or m.lattice is not lat or m.K != K:
             m = self._marks = Marks(lat, K)
             self._gathered = None
+            self._held = None
         extra = SHELL * lat.cell if shell else 0.0
-        if not everything and not m.valid(A, B, reach, extra):
+        if not everything and not m.valid(A, B, reach, extra, ends):
             plan, self._plan = self._plan, None
-            if plan is not None and plan.marks is m and plan.valid(A, B, reach, extra):
+            if plan is not None and plan.marks is m and plan.valid(A, B, reach, extra, ends):
                 m.commit(plan)  # found ahead and still holding
             else:
                 m.mark(A, B, reach, MARGIN * lat.cell, MAX_MARKED)
             self._marked_at = self._queries
         return lat, m, everything or m.everything
 
-    def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float
-                    ) -> int:
+    def _near_count(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
+                    ends: np.ndarray | None = None) -> int:
         """How many indexed points lie in the cells marked near segments A–B (every
-        indexed point when the marks cover everything); builds the index if needed."""
-        got = self._marked(A, B, reach, cell, True)
+        indexed point when the marks cover everything; the points held for a shell, see
+        :meth:`_held_for`, when they serve); builds the index if needed."""
+        held = self._held_for(A, B, reach, ends)
+        if held is not None:
+            self.last_candidates = int(held[0].shape[0])
+            return self.last_candidates
+        got = self._marked(A, B, reach, cell, True, True, ends)
         if got is None:
             return 0
         lat, m, everything = got
         if self._index is None:
             self._build_index(lat)
         assert self._index is not None
-        n = self._index.points.shape[0] if everything else self._index.count(m.ukeys)
+        g = self._gathered
+        n: int
+        if everything:
+            n = self._index.points.shape[0]
+        elif g is not None and g[0] == m.stamp:  # these marks' points, gathered ahead
+            n = int(g[1].shape[0])
+        else:
+            n = self._index.count(m.ukeys)
         self.last_candidates = n
         return n
 
+    def _held_for(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
+                  ends: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """For a shell: the points and bits gathered for the marks the last commit ahead
+        replaced (kept until the new marks' points are gathered), when those marks still
+        hold for segments A–B and ``reach`` with the shell's margin to spare (a point within
+        that of a segment moved less than their margin less it lay in a cell they marked for
+        it); else None."""
+        held, lat = self._held, self._lattice
+        if held is None or lat is None or self._index is None:
+            return None
+        extra = SHELL * lat.cell
+        h_ends, margin, h_reach, key, X, bits = held
+        if 2 * A.shape[0] != h_ends.shape[0] or not same_reach(reach, h_reach, key):
+            return None
+        if math.sqrt(max_move2(A, B, h_ends, ends)) + extra > margin:
+            return None
+        return X, bits
+
     def _candidates(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, cell: float,
-                    shell: bool = False, finite: bool | None = None
-                    ) -> tuple[np.ndarray, np.ndarray | None]:
+                    shell: bool = False, finite: bool | None = None,
+                    ends: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`candidates` with each point's bits (bit ``k mod W`` set: the point
         lies in a cell near segment k, W the marks' bits per cell) instead of the mask;
         bits None: every point may be near every segment (``finite``: whether every
-        reach is finite, if known)."""
-        got = self._marked(A, B, reach, cell, shell, finite)
+        reach is finite, if known; ``ends``: A and B stacked, if at hand)."""
+        if shell and finite:
+            held = self._held_for(A, B, reach, ends)
+            if held is not None:
+                self.last_candidates = held[0].shape[0]
+                return held
+        got = self._marked(A, B, reach, cell, shell, finite, ends)
         if got is None:
             return self._points, np.zeros(self._points.shape[0], dtype=np.uint8)
         lat, m, everything = got
@@ -645,6 +735,7 @@ class PointCloud(Obstacle):
                 return self._index.points, None
             if self._gathered is None or self._gathered[0] != m.stamp:
                 self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+                self._held = None
             X, bits = self._gathered[1], self._gathered[2]
             self.last_candidates = X.shape[0]
             return X, bits
@@ -707,10 +798,11 @@ class PointCloud(Obstacle):
 
     def _cull(self, m: Marks) -> list[tuple[int, int]] | np.ndarray | None:
         """A part of the points holding every point in a marked cell — the column ranges
-        (start, stop) of the stretches of blocks whose box meets the marked cells' box (a
-        far block's points cannot lie in a marked cell: each of them has a coordinate
-        outside the box), or else the points (3, k) in the marked cells' slab along one
-        axis (a tunnel's walls) — or None when neither keeps at most CULL_KEEP of them."""
+        (start, stop) of the stretches of blocks whose box meets the marked cells' box and
+        the box of some segment's cells (a far block's points cannot lie in a marked cell:
+        each of them has a coordinate outside the box), or else the points (3, k) in the
+        marked cells' slab along one axis (a tunnel's walls) — or None when neither keeps
+        at most CULL_KEEP of them."""
         box, C = m.box, self._cols
         n = C.shape[1]
         if box is None:  # no cell marked: no point can be near
@@ -720,9 +812,15 @@ class PointCloud(Obstacle):
             lo, hi = box
             meets = blo <= hi[:, None]
             meets &= bhi >= lo[:, None]
+            sb = m.seg_boxes
+            if sb is not None:  # and some segment's own box (k, blocks)
+                slo, shi = sb
+                each = blo[:, None, :] <= shi[:, :, None]
+                each &= bhi[:, None, :] >= slo[:, :, None]
+                meets &= each.all(axis=0).any(axis=0)
             near = np.flatnonzero(meets.all(axis=0))
             if near.size <= CULL_KEEP * blo.shape[1]:
-                runs = block_runs(near, BOUND_BLOCK, n)
+                runs = block_runs(near, BOUND_BLOCK, n, RUN_GAP)
                 if len(runs) <= MAX_RUNS:
                     return runs
                 return C.take(np.concatenate([np.arange(a, b) for a, b in runs]), axis=1)
@@ -772,6 +870,7 @@ class PointCloud(Obstacle):
                 P = P[~at0]
         self._index = CellIndex(P, lat)
         self._gathered = None
+        self._held = None
         self.duplicates_removed = self._index.removed
         self._note_build(t0, P.shape[0])
 
