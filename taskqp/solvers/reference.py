@@ -181,7 +181,6 @@ class ReferenceSolver:
         self._G_diag = self._G.diagonal()  # a view: tr G for the conditioning test
         #: the layout's roles and goal rows when it is the common case (:meth:`_solve_fast`)
         self._fast: tuple[list[tuple[int, Any]], int] | None = None
-        self._fast_order: list[int] | None = None
         #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
         self._kept: list[tuple[np.ndarray, float, np.ndarray] | None] = []
 
@@ -226,7 +225,7 @@ class ReferenceSolver:
             lay.bind(self._buf)
             self._layout = lay
             if lay.common and n > 0:
-                self._fast, self._fast_order = (lay.roles, lay.m), lay.lower_order
+                self._fast = (lay.roles, lay.m)
             out = lay.fill(terms)
             if out is None:  # pragma: no cover - a layout that does not fit its own terms
                 raise SolverError("internal error: the terms do not fit the layout built "
@@ -313,45 +312,11 @@ class ReferenceSolver:
         lam = self.damping
         if not lam * lam > 0.0 or len(terms) != len(roles):
             return None
-        limits: JointBounds | None = None
-        groups: list[Group] = []
-        lower: list[Group] = []
-        for t, (code, a) in zip(terms, roles, strict=True):  # the checks of _Layout.fill
-            if code == _GOAL:
-                if t.__class__ is not Objective or t.role is not _TASK or not a.fill(t):
-                    return None
-            elif code == _BOUNDS:
-                if t.__class__ is not JointBounds or not _fits_bounds(t, a):
-                    return None
-                limits = t
-            elif code == _AVOID:
-                if t.__class__ is not Objective or t.use is _QP or t.role is _TASK:
-                    return None
-                groups += _groups(t)
-            elif code == _LOWER:
-                priority, shape = a
-                if (t.__class__ is not Objective or t.use is _QP or t.role is not _TASK
-                        or t.priority != priority or t.J.shape != shape
-                        or t.xdot.shape[0] != shape[0]):
-                    return None
-                if shape[0]:
-                    lower.append((t.J, t.xdot, shape[0]))
-            elif code == _SKIP:
-                if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]
-                    return None
-            elif code == _LOWER_EQ:
-                priority, shape = a
-                if (t.__class__ is not Constraint or t.use is _QP
-                        or t.sense is not _EQUALITY or t.priority != priority
-                        or t.C is None or t.C.shape != shape or t.lower.shape[0] != shape[0]):
-                    return None
-                if shape[0]:
-                    lower.append((t.C, t.lower, shape[0]))
-            elif not a.fill(t):  # _GOAL_EQ
-                return None
-        if lower:
-            order = self._fast_order
-            groups += lower if order is None else [lower[i] for i in order]
+        lay = self._layout
+        out = lay.fill(terms) if lay is not None else None
+        if out is None:
+            return None
+        groups, limits = out
         buf, n = self._buf, self.nv
         if groups:
             if m >= n:

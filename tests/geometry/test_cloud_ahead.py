@@ -117,10 +117,10 @@ def test_marks_planned_ahead_are_committed_only_while_they_hold(rng, monkeypatch
     assert len(found) == calls + (1 if jump else 0)  # the plan's cells, or found anew
 
 
-def test_marks_found_ahead_are_marked_then_gathered_on_later_cycles(rng) -> None:
-    """Along a slow motion the three costs of new marks fall on three shell-answered
-    queries: the cells found (a plan), marked (the marks' stamp moves, their points not yet
-    gathered), then gathered; exact every query."""
+def _slow_walk_until_planned(rng):
+    """Three segments moving 1 mm a query along a wall cloud, until new marks are planned
+    ahead (every query checked exact): the cloud, its points, the segments (A0, D), their
+    reach, the step and the number of queries taken."""
     P = wall_cloud(rng, 6000, 0.6)
     cloud = PointCloud(P)
     A0 = np.array([[0.0, -0.3, 0.2], [0.0, 0.0, 0.5], [0.1, 0.2, 0.8]])
@@ -132,6 +132,14 @@ def test_marks_found_ahead_are_marked_then_gathered_on_later_cycles(rng) -> None
         check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)
         k += 1
         assert k < 400
+    return cloud, P, A0, D, reach, step, k
+
+
+def test_marks_found_ahead_are_marked_then_gathered_on_later_cycles(rng) -> None:
+    """Along a slow motion the three costs of new marks fall on three shell-answered
+    queries: the cells found (a plan), marked (the marks' stamp moves, their points not yet
+    gathered), then gathered; exact every query."""
+    cloud, P, A0, D, reach, step, k = _slow_walk_until_planned(rng)
     stamp, hits = cloud._marks.stamp, cloud.shell_hits
     check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)  # marks
     g = cloud._gathered
@@ -149,17 +157,7 @@ def test_a_shell_taken_right_after_marks_ahead_uses_the_old_marks_points(rng, ju
     shell: it takes it from the points gathered for the marks just replaced while those
     still hold (no gathering in that cycle), or, after a jump beyond them, gathers the
     new marks' points (or marks anew). Exact either way."""
-    P = wall_cloud(rng, 6000, 0.6)
-    cloud = PointCloud(P)
-    A0 = np.array([[0.0, -0.3, 0.2], [0.0, 0.0, 0.5], [0.1, 0.2, 0.8]])
-    D = np.array([[0.0, 0.4, 0.0], [0.0, 0.0, 0.3], [0.2, 0.0, 0.0]])
-    reach = np.array([0.6, 0.7, 0.65])
-    step = np.array([0.001, 0.0, 0.0])
-    k = 0
-    while cloud._plan is None:
-        check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)
-        k += 1
-        assert k < 400
+    cloud, P, A0, D, reach, step, k = _slow_walk_until_planned(rng)
     check_nearest(cloud, P, A0 + k * step, A0 + D + k * step, reach, 0.1)  # marks ahead
     assert cloud._gather_next and cloud._held is not None
     stamp, hits = cloud._marks.stamp, cloud.shell_hits

@@ -37,6 +37,21 @@ def scan_tunnel(rng: np.random.Generator, spacing: float = 0.1) -> np.ndarray:
     return P + rng.normal(scale=0.01, size=P.shape)
 
 
+def _count_keyed_blocks(monkeypatch) -> list[int]:  # type: ignore[no-untyped-def]
+    """Spy on ``block_runs``: the list it returns gets, per call, the number of blocks
+    whose points a replaced scan keyed."""
+    kept: list[int] = []
+    real = block_runs
+
+    def spy(blocks, size, n, gap=0):  # type: ignore[no-untyped-def]
+        out = real(blocks, size, n, gap)
+        kept.append(sum(b - a for a, b in out))
+        return out
+
+    monkeypatch.setattr(point_cloud, "block_runs", spy)
+    return kept
+
+
 @pytest.mark.parametrize("n", [1, 5, 1023, 1024, 1025, 5000])
 def test_block_bounds_and_columns_match_brute_force(rng, n: int) -> None:
     C = rng.normal(size=(3, n))
@@ -96,15 +111,7 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
     perm = rng.permutation(base.shape[0]) if order == "shuffled" else None
     cloud = PointCloud(base)
     qry = DistanceQuery(geom, [cloud], rho0, per="shape")
-    kept: list[int] = []
-    real = block_runs
-
-    def spy(blocks, size, n, gap=0):  # type: ignore[no-untyped-def]
-        out = real(blocks, size, n, gap)
-        kept.append(sum(b - a for a, b in out))
-        return out
-
-    monkeypatch.setattr(point_cloud, "block_runs", spy)
+    kept = _count_keyed_blocks(monkeypatch)
     for k in range(24):
         boom.update(moving_boom(boom, rng, k))
         geom.update(boom)
@@ -212,15 +219,7 @@ def test_blocks_between_far_segments_are_not_keyed(rng, monkeypatch) -> None:
     A = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     B = A + np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
     reach = np.array([0.8, 0.8])
-    kept: list[int] = []
-    real = block_runs
-
-    def spy(blocks, size, n, gap=0):  # type: ignore[no-untyped-def]
-        out = real(blocks, size, n, gap)
-        kept.append(sum(b - a for a, b in out))
-        return out
-
-    monkeypatch.setattr(point_cloud, "block_runs", spy)
+    kept = _count_keyed_blocks(monkeypatch)
     for _ in range(3):
         frame = P + rng.normal(scale=0.01, size=P.shape)
         cloud.set_points(frame)
