@@ -351,7 +351,8 @@ def _held_step(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarr
                up: np.ndarray, guess: ActiveSet
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """The closed-form step with the rows of ``guess`` held: ``(x, λ, C x, b_W)``, or None
-    when it cannot be solved (a Cholesky factor fails: dependent rows, NaN)."""
+    when it cannot be solved (a Cholesky factor fails: dependent rows, NaN; or λ is not
+    finite, as for a row held at an infinite bound)."""
     rows = guess.rows
     if C is None:  # identity rows: C_W selects (C_W Y = Y[rows], exactly)
         CWt = guess.eye_t
@@ -369,7 +370,7 @@ def _held_step(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarr
         S, cx0 = CW @ Y, CW @ x0
     b = np.concatenate((lo, up))[guess.flat]  # the bound each row is held at
     _, lam, info = _posv(S, cx0 - b)  # (C_W Y) λ = C_W x* − b_W
-    if info:
+    if info or not math.isfinite(sum(lam.tolist())):  # (an infinite bound held: no step)
         return None
     x: np.ndarray = x0 - Y @ lam
     cx = x if C is None else C @ x
