@@ -915,7 +915,7 @@ class Shell:
         self.owners = owner.take(starts)
         g = self.owners.size
         st = starts.tolist()
-        counts = [b - a for a, b in zip(st, [*st[1:], owner.size], strict=True)]
+        counts = [b - a for a, b in zip(st, [*st[1:], owner.size][: len(st)], strict=True)]
         w = max(counts, default=0)
         # row i: the points of segment owners[i], padded with its first point
         pos = np.minimum(np.arange(w), np.array(counts)[:, None] - 1)

@@ -174,3 +174,38 @@ def test_a_shell_taken_right_after_marks_ahead_uses_the_old_marks_points(rng, ju
     else:
         assert cloud._marks.stamp == stamp and (g is None or g[0] != stamp)  # held points
     check_nearest(cloud, P, A1 + step, A1 + D + step, reach, 0.1)
+
+
+
+def test_a_sparse_cloud_replaced_near_the_arm_runs(panda) -> None:
+    """A sparse cloud beside the Panda, replaced every cycle once the arm moves (regression:
+    a shell built with no point within its limits raised a ValueError in the cycle)."""
+    import taskqp
+
+    rng = np.random.default_rng(0)
+    cloud = taskqp.PointCloud(rng.uniform([0.6, -0.2, 0.0], [0.7, 0.2, 0.4], (300, 3)))
+    q = panda.neutral()
+    hand = taskqp.PoseTask("panda_hand", [0.4, 0.0, 0.5], [0.0, 1.0, 0.0, 0.0], kv=2.0, kw=2.0)
+    avoid = taskqp.ObstacleAvoidance([cloud], rho0=0.1, mu=0.001)
+    ctrl = taskqp.Controller(panda, [hand, avoid, taskqp.PostureTask(q, priority=1)])
+    for k in range(50):
+        if k > 20:
+            cloud.set_points(np.asarray(cloud.points) + 0.001)
+        qdot = ctrl.step(q, 0.01 * k)
+        assert np.isfinite(qdot).all()
+        q = panda.integrate(q, qdot, 0.01)
+
+
+def test_a_shell_with_no_point_within_its_limits(rng) -> None:
+    """A few points out of reach (a sparse cloud, replaced every query, as a depth frame):
+    the shell taken then holds no point at all and every query answers exactly none."""
+    P = rng.normal(scale=0.02, size=(40, 3)) + np.array([1.0, 0.0, 0.5])
+    cloud = PointCloud(P)
+    A = np.array([[0.0, 0.0, 0.5], [0.0, 0.2, 0.5]])
+    B = A + np.array([0.2, 0.0, 0.0])
+    reach = np.array([0.3, 0.3])
+    for k in range(30):
+        P = P + 0.001
+        cloud.set_points(P)
+        step = np.array([0.002 * k, 0.0, 0.0])
+        check_nearest(cloud, P, A + step, B + step, reach, 0.1)
