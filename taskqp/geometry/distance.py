@@ -409,10 +409,24 @@ class DistanceQuery:
             return None
         hz, rho0 = self.horizon, self.rho0
         dmin = min(dist, default=math.inf)
-        if pp.single_keys and max(dist, default=0.0) <= hz:  # no group, nothing culled
+        dmax = max(dist, default=0.0)
+        if pp.single_keys and dmax <= hz:  # no group, nothing culled
             clearance, exact = dmin, True
-            picks = sorted([(dk, key, p) for (p, key), dk in zip(pp.active_keys, dist,
-                                                                 strict=True) if dk <= rho0])
+            if pp.keys_rise:
+                # sorted by (distance, key) = by distance, ties in pair order (keys rise
+                # along it): one stable sort of the row numbers
+                order = sorted(range(len(dist)), key=dist.__getitem__)
+                if dmax > rho0:
+                    order = [r for r in order if dist[r] <= rho0]
+                ids = pp.active_ids
+                chosen = order if pp.all_active else [ids[r] for r in order]
+                d_sel = [dist[r] for r in order] if order and dist[order[0]] <= EPS_WITNESS \
+                    else None
+            else:
+                picks = sorted([(dk, key, p) for (p, key), dk in zip(pp.active_keys, dist,
+                                                                     strict=True) if dk <= rho0])
+                chosen = [e[2] for e in picks]
+                d_sel = [e[0] for e in picks]
         else:
             best: dict[int, tuple[float, int, int]] = {}
             get = best.get
@@ -433,22 +447,26 @@ class DistanceQuery:
             else:
                 clearance, exact = min(dmin, lb), dmin <= lb
             picks = sorted(best.values())  # by distance, then group
+            chosen = [e[2] for e in picks]
+            d_sel = [e[0] for e in picks]
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
-        if not picks:
+        if not chosen:
             out = AvoidancePoints.empty(clearance, exact=exact)
             out.penetrating, out.pairs_checked, out.empty_obstacles = n_neg, len(dist), st.n_empty
             return out
-        d0 = picks[0][0]
-        if d0 <= EPS_WITNESS and min(abs(e[0]) for e in picks) <= EPS_WITNESS:
+        # closest first: only a closest row within EPS_WITNESS can start a touching contact
+        if d_sel is not None and d_sel[0] <= EPS_WITNESS \
+                and min(abs(x) for x in d_sel) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback
-        rows = pp.pair_rows([e[2] for e in picks])
-        w = pp.table.view[rows.idx]  # (k, 10) copy: d, coal's normal, p_robot, p_obstacle
+        rows = pp.pair_rows(chosen)
+        w = pp.table.view.take(rows.idx, axis=0)  # (k, 10) copy: d, coal's normal, p_r, p_o
         pr, po = w[:, 4:7], w[:, 7:10]
         # (p_r - p_o) / rho: coal's witness points of two primitives are |rho|
         # apart to rounding (tests), so this is coal_normals' unit vector
         n = pr - po
         n /= w[:, :1]
-        if not math.isfinite(float(np.add.reduce(n, None))):
+        flat = n.reshape(-1)
+        if not math.isfinite(flat.dot(flat)):  # a NaN or an inf (or a huge value) somewhere
             return None
         if st.any_plane:  # a plane's collision line is its free direction
             is_plane, free = st.is_plane, st.free_direction

@@ -21,6 +21,7 @@ side a and coal's normal points from a to b.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
@@ -247,12 +248,16 @@ class PinocchioPairs:
         self.active = np.zeros((gm.ngeoms, gm.ngeoms), dtype=bool)
         self._near: np.ndarray | None = None  # the mask of the last run and its pair ids
         self._pids: list[int] = []
-        self._all = False  # every pair active
+        self.all_active = False  #: every pair active
         #: per pair computed (pair, culled on its distance?, group key, a, b), in pair order
         self.active_rows: list[tuple[int, bool, int, int, int]] = []
         #: (pair, group key) of each, and whether every one is alone in its group
         self.active_keys: list[tuple[int, int]] = []
         self.single_keys = True
+        #: the pairs computed, in pair order, and whether their group keys rise along it
+        #: (then a stable sort by distance orders them as a sort by (distance, key))
+        self.active_ids: list[int] = []
+        self.keys_rise = True
         self._last_rows = PairRows([], self.sides)  # of the last rows() call
 
     def _place(self) -> None:
@@ -269,13 +274,15 @@ class PinocchioPairs:
             self.active[self._first, self._second] = near.ravel()
             gd.setActiveCollisionPairs(gm, self.active)
             self._near, self._pids = near, pids
-            self._all = len(pids) == len(self.pair_key)
+            self.all_active = len(pids) == len(self.pair_key)
             # per active pair: (pair, culled on its distance?, group key, a, b)
             self.active_rows = [(p, self.pair_cheap[p], self.pair_key[p], *self.pair_sides[p])
                                 for p in pids]
             self.active_keys = [(p, self.pair_key[p]) for p in pids]
             keys = [k for _, k in self.active_keys]
             self.single_keys = min(keys, default=0) >= 0 and len(set(keys)) == len(keys)
+            self.active_ids = pids
+            self.keys_rise = all(a < b for a, b in itertools.pairwise(keys))
         pids = self._pids
         if not pids:
             return []
@@ -286,7 +293,7 @@ class PinocchioPairs:
         if not tab.ok and not tab.failed:
             tab.verify(pids)  # the first computation: check the table against coal
         if tab.ok:
-            dist: list[float] = tab.d.tolist() if self._all else tab.d[pids].tolist()
+            dist: list[float] = tab.d.tolist() if self.all_active else tab.d[pids].tolist()
             return dist
         res = self.results
         return [res[p].min_distance for p in pids]
@@ -331,7 +338,7 @@ class PinocchioPairs:
         data (reused while the same pairs come in the same order)."""
         rows = self.pair_rows(pairs)
         tab = self.table
-        w = tab.view[rows.idx] if tab.ok else read_results(self.results, pairs)
+        w = tab.view.take(rows.idx, axis=0) if tab.ok else read_results(self.results, pairs)
         return w, rows
 
     def pair_rows(self, pairs: list[int]) -> PairRows:

@@ -328,13 +328,16 @@ class ObstacleAvoidance(AvoidancePointsTask):
         J3 = None
         if len(ap):
             J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
-        closing = partial(self._motion.approach, ap) if self.obstacle_velocity else None
+        # the obstacles' closing speeds (approach() is None while nothing moves)
+        closing = partial(self._motion.approach, ap) \
+            if self.obstacle_velocity and self._motion.moving else None
         groups = keys = None
-        if self.hard and len(ap):
+        if self.hard and J3 is not None:
             keys, groups = self._pair_keys(ap)
         out = self.point_terms(J3, ap.distances, ap.normals, closing, groups=groups, keys=keys,
                                robot=robot, q=q, t=t, dt=dt)
-        self.log_overlap(ap.penetrating, ap.clearance, t, partial(self._deepest, ap))
+        if ap.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
+            self.log_overlap(ap.penetrating, ap.clearance, t, partial(self._deepest, ap))
         self._errors = None  # errors() builds the dict on demand
         return out
 

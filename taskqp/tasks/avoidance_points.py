@@ -137,7 +137,7 @@ from taskqp.terms import Constraint, Objective, Role, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["MARGIN_CAP", "MIN_DAMPER_BAND", "AvoidancePointsTask", "FloorMargin", "Form",
-           "Overflow", "first_per_group", "floor_lower", "freeze_rows"]
+           "Overflow", "first_per_group", "floor_lower", "floor_lower_list", "freeze_rows"]
 
 log = logging.getLogger("taskqp.tasks.avoidance_points")
 
@@ -165,14 +165,28 @@ def floor_lower(distances: np.ndarray, rho0: float, rho_s: float, xi: float, dt:
     ``distances`` ρᵢ (k,) m; ``rho0``, ``rho_s`` m; ``xi`` m/s; ``dt`` s (> 0);
     ``closing`` cᵢ (k,) m/s or None (0); ``margin`` mᵢ (k,) m or None (0).
     A new array (the inputs are not changed)."""
-    rate = min(xi / (rho0 - rho_s), 1.0 / dt)  # γ/dt, 1/s
-    lower: np.ndarray = distances - rho_s
-    lower *= -rate
-    if closing is not None:
-        lower += closing
-    if margin is not None:
-        lower += margin * (1.0 / dt)
-    return lower
+    return np.array(floor_lower_list(
+        distances.tolist(), rho0, rho_s, xi, dt, None if closing is None else closing.tolist(),
+        None if margin is None else margin.tolist()), dtype=float)
+
+
+def floor_lower_list(distances: list[float], rho0: float, rho_s: float, xi: float, dt: float,
+                     closing: list[float] | None = None, margin: list[float] | None = None
+                     ) -> list[float]:
+    """:func:`floor_lower` on plain floats (the per-cycle path: a few dozen rows at most,
+    where each numpy call costs more than the row's arithmetic). The same operations in
+    the same order, so the same values bit for bit."""
+    rate = -min(xi / (rho0 - rho_s), 1.0 / dt)  # −γ/dt, 1/s
+    if closing is None and margin is None:
+        return [(x - rho_s) * rate for x in distances]
+    if margin is None:
+        assert closing is not None
+        return [(x - rho_s) * rate + c for x, c in zip(distances, closing, strict=True)]
+    inv = 1.0 / dt
+    if closing is None:
+        return [(x - rho_s) * rate + m * inv for x, m in zip(distances, margin, strict=True)]
+    return [(x - rho_s) * rate + c + m * inv
+            for x, c, m in zip(distances, closing, margin, strict=True)]
 
 
 def freeze_rows(*arrays: np.ndarray | None) -> None:
@@ -214,7 +228,7 @@ class FloorMargin:
         self._pred = np.zeros(0)  # ρᵢ of each key's row, m
         self._C = np.zeros((0, 0))  # nᵢᵀ J_i of each key's row, (size, nv)
         self._tick = 0
-        self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # keys, ρ, C
+        self._last: tuple[np.ndarray, list[float], np.ndarray] | None = None  # keys, ρ, C
         self.reset()
 
     def reset(self) -> None:
@@ -251,6 +265,15 @@ class FloorMargin:
         """mᵢ (k,) m for the rows ``keys`` (k,) at distances ``distances`` (k,) m with this
         cycle's closing speeds ``closing`` (k,) m/s (None: 0), or None when no row has a
         margin."""
+        m = self.margin_list(robot, q, t, keys, distances.tolist(),
+                             None if closing is None else closing.tolist(), cap)
+        return None if m is None else np.array(m, dtype=float)
+
+    def margin_list(self, robot: Robot, q: np.ndarray, t: float, keys: np.ndarray,
+                    distances: list[float], closing: list[float] | None, cap: float
+                    ) -> list[float] | None:
+        """:meth:`margins` on plain floats: ``distances`` and ``closing`` (m/s, None: 0)
+        as lists of the k rows, the margins as a list (or None). Eq. (4) row by row."""
         self.last_max = 0.0
         q_prev = self._q
         if q_prev is None or not keys.shape[0]:
@@ -259,7 +282,7 @@ class FloorMargin:
         if not (0.0 < step <= 1.5 * self._dt) or q_prev.shape != q.shape:
             return None  # a gap in the clock (a new run, a skipped cycle): no estimate
         last = self._last
-        kept: np.ndarray | None = None
+        kept: list[bool] | None = None
         # the same rows as last cycle, in order: the very same read-only array
         if last is not None and last[0] is keys and not keys.flags.writeable:
             _, pred, C = last
@@ -267,37 +290,55 @@ class FloorMargin:
             self._flush()
             if int(_max(keys)) >= self._stamp.shape[0]:
                 return None  # a key never kept (a new obstacle list): no estimate yet
-            kept = self._stamp[keys] == self._tick
-            if not kept.any():
+            kept_a = self._stamp[keys] == self._tick
+            if not kept_a.any():
                 return None
-            C, pred = self._C[keys], self._pred[keys]
+            kept = kept_a.tolist()
+            C, pred = self._C[keys], self._pred[keys].tolist()
         # the step that really happened (q ⊖ q_prev; a plain difference when nq = nv)
         dq = q - q_prev if q.shape[0] == C.shape[1] else pin.difference(robot.model, q_prev, q)
-        short = C @ dq  # Eq. (1) without its remainder ...
-        short += pred
-        if closing is not None:  # the obstacle's step, as the velocity estimate sees it now
-            short -= self._dt * closing
-        short -= distances  # ... minus what was found: −rᵢ of the pair over the last step
-        if kept is not None:
-            short *= kept
-        np.maximum(short, 0.0, out=short)
-        np.minimum(short, cap, out=short)
-        top = float(_max(short))
+        short = C.dot(dq).tolist()  # Eq. (1) without its remainder ...
+        step_dt = self._dt
+        top = 0.0
+        out: list[float] = []
+        for i, x in enumerate(short):
+            x += pred[i]
+            if closing is not None:  # the obstacle's step, as the velocity estimate sees it
+                x -= step_dt * closing[i]
+            x -= distances[i]  # ... minus what was found: −rᵢ of the pair over the last step
+            if kept is not None:
+                x *= kept[i]
+            # clipped to [0, cap]; a NaN stays NaN (and then no row has a margin)
+            if x > 0.0:
+                if x > cap:
+                    x = cap
+                if x > top:
+                    top = x
+            elif x <= 0.0:
+                x = 0.0
+            else:
+                top = math.nan
+            out.append(x)
         self.last_max = top
-        return short if top > 0.0 else None
+        return out if top > 0.0 else None
 
     def keep(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
              distances: np.ndarray, C: np.ndarray) -> None:
         """Store this cycle's rows (``keys`` (kc,), ρᵢ (kc,) m, nᵢᵀ J_i (kc, nv)) for the
         next cycle's margins. ``C`` is held, not copied (the caller's own new array, which
         the solvers copy and never change); ``distances`` is copied."""
+        self.keep_list(q, t, dt, keys, distances.tolist(), C)
+
+    def keep_list(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
+                  distances: list[float], C: np.ndarray) -> None:
+        """:meth:`keep` with the distances as a list (held, not copied: the caller's own)."""
         if self._last is not None and self._last[0] is not keys:
             self._flush()  # the tables must hold every key's latest row
         self._tick += 1
         # a read-only keys array is held as it is (the same-rows test is by identity);
         # a writeable one is copied (its owner may change it before the flush)
         held = keys if not keys.flags.writeable else keys.copy()
-        self._last = (held, distances.copy(), C)
+        self._last = (held, distances, C)
         if self._q is None or self._q.shape != q.shape:
             self._q = q.copy()
         else:
@@ -393,8 +434,8 @@ class AvoidancePointsTask(Task):
         self._warned_capacity = False
         self.capacity_growths = 0  #: times ``overflow="grow"`` raised the capacity
         self._margin = FloorMargin()
-        #: (groups, first_per_group(groups)) of the last cycle
-        self._first_of: tuple[np.ndarray, np.ndarray | None] | None = None
+        #: (groups, first_per_group(groups), the same as a list) of the last cycle
+        self._first_of: tuple[np.ndarray, np.ndarray | None, list[int] | None] | None = None
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -443,23 +484,28 @@ class AvoidancePointsTask(Task):
         ``t`` and ``dt`` (s): the floor's margin of Eq. (4); None: no margin."""
         k = int(distances.shape[0])
         nv = self._nv
+        dl: list[float] = []
         if k and J3 is not None:
-            Jo, do, no = J3, distances, normals
+            dl = distances.tolist()
+            Jo, do, no = J3, dl, normals
             if groups is not None:
                 last = self._first_of  # the same read-only groups array: the same rows
                 if last is not None and last[0] is groups and not groups.flags.writeable:
-                    first = last[1]
+                    first, first_l = last[1], last[2]
                 else:
                     first = first_per_group(groups)
-                    self._first_of = (groups, first)
+                    first_l = None if first is None else first.tolist()
+                    self._first_of = (groups, first, first_l)
                 if first is not None:
-                    Jo, do, no = J3[first], distances[first], normals[first]
-            ko = int(do.shape[0])
+                    assert first_l is not None
+                    Jo, no = J3.take(first, axis=0), normals.take(first, axis=0)
+                    do = [dl[i] for i in first_l]
+            ko = len(do)
             # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
             # construction and the distances are finite): a few rows, plain floats
             rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
             speeds = []
-            for x in do.tolist():
+            for x in do:
                 r = x if x > rmin else rmin
                 v = 1.0 / r - inv0
                 speeds.append(mu * v / (r * r) if v > 0.0 else 0.0)
@@ -489,27 +535,27 @@ class AvoidancePointsTask(Task):
                 # n_i^T J_i: the collision-line rows of the floor
                 if kc == k:
                     C = np.matmul(normals[:, None, :], J3).reshape(kc, -1)
-                    d = distances
+                    d = dl
                 else:
                     C = np.matmul(normals[:kc, None, :], J3[:kc]).reshape(kc, -1)
-                    d = distances[:kc]
-                approach = closing(kc) if closing is not None else None
+                    d = dl[:kc]
+                approach_a = closing(kc) if closing is not None else None
+                approach = None if approach_a is None else approach_a.tolist()
                 margin = None
                 band = self.rho0 - self.rho_s
                 # Eq. (4) where it can matter: some pair in the inner half of the band
-                floor = keys is not None and robot is not None and q is not None \
-                    and float(d[0]) < self.rho_s + 0.5 * band
-                if floor:
-                    assert keys is not None and robot is not None and q is not None
+                if keys is not None and robot is not None and q is not None \
+                        and d[0] < self.rho_s + 0.5 * band:
                     # the caller's array itself when whole (the margin's same-rows test is
                     # by identity)
                     kk = keys if kc == keys.shape[0] else keys[:kc]
-                    margin = self._margin.margins(robot, q, t, kk, d, approach,
-                                                  MARGIN_CAP * band)
-                    self._margin.keep(q, t, dt, kk, d, C)
+                    margin = self._margin.margin_list(robot, q, t, kk, d, approach,
+                                                      MARGIN_CAP * band)
+                    self._margin.keep_list(q, t, dt, kk, d, C)
                 else:
                     self._margin.reset()
-                lower = floor_lower(d, self.rho0, self.rho_s, self.xi, dt, approach, margin)
+                lower = np.array(floor_lower_list(d, self.rho0, self.rho_s, self.xi, dt,
+                                                  approach, margin))
                 upper = self._no_upper[:kc]
                 if upper.shape[0] < kc:  # capacity raised after bind
                     upper = np.full(kc, np.inf)
