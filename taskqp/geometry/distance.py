@@ -148,7 +148,9 @@ from taskqp.geometry.coal_loop import CoalLoop
 from taskqp.geometry.narrow_phase import (
     EPS_WITNESS,
     PRIMITIVES,
+    ROWS_KEPT,
     Batch,
+    PairRows,
     coal_normals,
     pinocchio_supports,
 )
@@ -224,6 +226,8 @@ class DistanceQuery:
         self._links: list[str] = []
         self._prim: list[bool] = []
         self._named: tuple[list[int], list[str], list[str]] = ([], [], [])
+        #: (rows, their shape names, their link names) by id of the one-pass rows
+        self._names_of: dict[int, tuple[PairRows, list[str], list[str]]] = {}
         self._empty = True  # no shape or no obstacle
         self.obstacles: list[Obstacle] = []
         self.set_obstacles(obstacles)
@@ -309,6 +313,7 @@ class DistanceQuery:
             self._links = [s.link for s in geom.shapes_view]
             self._prim = [s.kind in PRIMITIVES for s in geom.shapes_view]
             self._named = ([], [], [])  # (shape rows, their names, their links) of the last cycle
+            self._names_of.clear()
             shape = (len(geom), len(self.obstacles))
             if self._prev.shape != shape:
                 self._prev = PreviousNormals(*shape)
@@ -474,11 +479,14 @@ class DistanceQuery:
                 if is_plane[j]:
                     n[r] = free[j]
         self._prev.write_rows(rows, rows.cols[3], n)
-        sh_l = rows.a_list
-        if sh_l is not self._named[0]:
-            names, links = self._names, self._links
-            self._named = (sh_l, [names[i] for i in sh_l], [links[i] for i in sh_l])
-        _, geometry_names, link_names = self._named
+        named = self._names_of.get(id(rows))
+        if named is None or named[0] is not rows:  # the names of rows not seen before
+            sh_l, names, links = rows.a_list, self._names, self._links
+            if len(self._names_of) >= ROWS_KEPT:
+                self._names_of.clear()
+            named = self._names_of[id(rows)] = (rows, [names[i] for i in sh_l],
+                                                [links[i] for i in sh_l])
+        _, geometry_names, link_names = named
         return AvoidancePoints(rows.cols[2], pr, po, w[:, 0], n, rows.cols[0], rows.cols[1],
                                list(geometry_names), list(link_names), clearance, exact, n_neg,
                                0, len(dist), st.n_empty)

@@ -35,6 +35,7 @@ from taskqp.geometry.result_table import ResultTable, read_results
 __all__ = [
     "EPS_WITNESS",
     "PRIMITIVES",
+    "ROWS_KEPT",
     "Batch",
     "CoalBatch",
     "Entry",
@@ -48,6 +49,8 @@ __all__ = [
 ]
 
 EPS_WITNESS = 1e-7  # m: below this |ρ| the witness difference has no usable direction
+#: orders of selected pairs whose index data a pair set keeps (:meth:`PinocchioPairs.pair_rows`)
+ROWS_KEPT = 32
 #: coal primitives: a pair of two is cheaper to compute in C++ than to bound in numpy
 PRIMITIVES = frozenset(("sphere", "capsule", "box", "cylinder"))
 
@@ -259,6 +262,7 @@ class PinocchioPairs:
         self.active_ids: list[int] = []
         self.keys_rise = True
         self._last_rows = PairRows([], self.sides)  # of the last rows() call
+        self._rows_kept: dict[tuple[int, ...], PairRows] = {}  # by pairs, in order
 
     def _place(self) -> None:
         """Rewrite the placements of objects on joint 0 that moved (subclasses)."""
@@ -342,10 +346,21 @@ class PinocchioPairs:
         return w, rows
 
     def pair_rows(self, pairs: list[int]) -> PairRows:
-        """The index data of ``pairs`` (the last call's when they are the same)."""
+        """The index data of ``pairs``: the last call's when they are the same, else the
+        one built when these pairs last came in this order (the rows change order as the
+        robot moves and often come back to an order seen a few cycles before; the same
+        :class:`PairRows` then hands on the same read-only arrays, whose derived data the
+        tasks and the robot keep by identity). At most :data:`ROWS_KEPT` are kept."""
         rows = self._last_rows
         if pairs != rows.pairs:
-            rows = self._last_rows = PairRows(pairs, self.sides)
+            key = tuple(pairs)
+            kept = self._rows_kept
+            got = kept.get(key)
+            if got is None:
+                if len(kept) >= ROWS_KEPT:
+                    kept.clear()
+                got = kept[key] = PairRows(pairs, self.sides)
+            rows = self._last_rows = got
         return rows
 
     def witness(self, pairs: list[int], touching: bool

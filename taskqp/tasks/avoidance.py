@@ -91,6 +91,7 @@ from taskqp.model.robot import Robot
 from taskqp.tasks.avoidance_points import (
     MIN_DAMPER_BAND,
     AvoidancePointsTask,
+    ByArray,
     Form,
     Overflow,
     freeze_rows,
@@ -208,9 +209,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
         self._errors: dict[str, float] | None = {"clearance": math.inf, "active_points": 0.0}
         self._motion = _ObstacleMotion()
-        #: (geometry_indices, obstacle_indices, n_o, keys, groups) of the last cycle
-        self._keys_of: tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray | None] | None \
-            = None
+        #: (obstacle_indices, n_o, keys, groups) by geometry_indices array
+        self._keys_of = ByArray()
 
     # ---------------------------------------------------------- direct pairs
     @classmethod
@@ -296,6 +296,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         """Replace the obstacle list between cycles."""
         self._obstacles = list(obstacles)
         self._margin.reset()  # pair keys count obstacles: a new list starts afresh
+        self._keys_of.clear()
         if self.query is not None:
             self.query.set_obstacles(self._obstacles)
 
@@ -309,6 +310,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self.query = DistanceQuery(geometry, self._obstacles, self.rho0,
                                    horizon=self.horizon, per="shape" if self.hard else self.per)
         self._margin.reset()
+        self._keys_of.clear()
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
             raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "
                              f"{robot.name!r} has nv = {robot.nv}")
@@ -343,21 +345,22 @@ class ObstacleAvoidance(AvoidancePointsTask):
 
     def _pair_keys(self, ap: AvoidancePoints) -> tuple[np.ndarray, np.ndarray | None]:
         """(keys, groups) of the rows: one key per shape–obstacle pair, and with
-        ``per="link"`` one group per link–obstacle pair. The same arrays as last cycle
-        while the query hands the same index arrays (the same pairs selected)."""
+        ``per="link"`` one group per link–obstacle pair. The same arrays as before
+        while the query hands the same read-only index arrays (the same pairs selected
+        in the same order)."""
         gi, oi = ap.geometry_indices, ap.obstacle_indices
         n_o = max(len(self._obstacles), 1)
-        last = self._keys_of
-        if last is not None and last[0] is gi and last[1] is oi and last[2] == n_o:
-            return last[3], last[4]
+        got = self._keys_of.get(gi)
+        if got is not None and got[0] is oi and got[1] == n_o:
+            return got[2], got[3]
         keys = gi * n_o + oi
         groups = None
         if self.per == "link":
             assert self.geometry is not None
             groups = self.geometry.link_index[gi] * n_o + oi
-        if not gi.flags.writeable and not oi.flags.writeable:  # shared, read-only: cache
+        if not gi.flags.writeable and not oi.flags.writeable:  # shared, read-only: keep
             freeze_rows(keys, groups)
-            self._keys_of = (gi, oi, n_o, keys, groups)
+            self._keys_of.put(gi, (oi, n_o, keys, groups))
         return keys, groups
 
     def _deepest(self, ap: AvoidancePoints) -> str:

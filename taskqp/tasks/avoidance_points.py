@@ -136,7 +136,7 @@ from taskqp.tasks.base import Task
 from taskqp.terms import Constraint, Objective, Role, Term, Use
 from taskqp.validation import as_float
 
-__all__ = ["MARGIN_CAP", "MIN_DAMPER_BAND", "AvoidancePointsTask", "FloorMargin", "Form",
+__all__ = ["MARGIN_CAP", "MIN_DAMPER_BAND", "AvoidancePointsTask", "ByArray", "FloorMargin", "Form",
            "Overflow", "first_per_group", "floor_lower", "floor_lower_list", "freeze_rows"]
 
 log = logging.getLogger("taskqp.tasks.avoidance_points")
@@ -196,6 +196,36 @@ def freeze_rows(*arrays: np.ndarray | None) -> None:
     for a in arrays:
         if a is not None:
             a.flags.writeable = False
+
+
+class ByArray:
+    """What a task derived from a read-only per-row array (pair keys, groups), kept by
+    the array's identity: the distance queries hand on the same read-only arrays while
+    the same pairs come in the same order, and again when an order seen a few cycles
+    before comes back. At most ``size`` entries (all dropped when full); each holds its
+    array, so an id is never reused while its entry lives. Writeable arrays are not
+    kept (their owner may change them)."""
+
+    __slots__ = ("_kept", "_size")
+
+    def __init__(self, size: int = 32) -> None:
+        self._kept: dict[int, tuple[np.ndarray, Any]] = {}
+        self._size = size
+
+    def get(self, a: np.ndarray) -> Any:
+        """The value kept for ``a`` (this very array), else None."""
+        got = self._kept.get(id(a))
+        return got[1] if got is not None and got[0] is a else None
+
+    def put(self, a: np.ndarray, value: Any) -> None:
+        if a.flags.writeable:
+            return
+        if len(self._kept) >= self._size:
+            self._kept.clear()
+        self._kept[id(a)] = (a, value)
+
+    def clear(self) -> None:
+        self._kept.clear()
 
 
 def first_per_group(groups: np.ndarray) -> np.ndarray | None:
@@ -434,8 +464,8 @@ class AvoidancePointsTask(Task):
         self._warned_capacity = False
         self.capacity_growths = 0  #: times ``overflow="grow"`` raised the capacity
         self._margin = FloorMargin()
-        #: (groups, first_per_group(groups), the same as a list) of the last cycle
-        self._first_of: tuple[np.ndarray, np.ndarray | None, list[int] | None] | None = None
+        #: (first_per_group(groups), the same as a list) by groups array
+        self._first_of = ByArray()
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -489,13 +519,13 @@ class AvoidancePointsTask(Task):
             dl = distances.tolist()
             Jo, do, no = J3, dl, normals
             if groups is not None:
-                last = self._first_of  # the same read-only groups array: the same rows
-                if last is not None and last[0] is groups and not groups.flags.writeable:
-                    first, first_l = last[1], last[2]
+                got = self._first_of.get(groups)  # this read-only groups array: these rows
+                if got is not None:
+                    first, first_l = got
                 else:
                     first = first_per_group(groups)
                     first_l = None if first is None else first.tolist()
-                    self._first_of = (groups, first, first_l)
+                    self._first_of.put(groups, (first, first_l))
                 if first is not None:
                     assert first_l is not None
                     Jo, no = J3.take(first, axis=0), normals.take(first, axis=0)
