@@ -240,6 +240,18 @@ def first_per_group(groups: np.ndarray) -> np.ndarray | None:
     return np.array(first, dtype=np.int64)
 
 
+def _permutation(old: np.ndarray, new: np.ndarray) -> list[int] | None:
+    """``perm`` with ``new[i] == old[perm[i]]`` for every i when ``new`` holds the keys of
+    ``old`` (distinct keys) in another order, else None."""
+    if old.shape != new.shape:
+        return None
+    at = {key: i for i, key in enumerate(old.tolist())}
+    perm = [at.get(key, -1) for key in new.tolist()]
+    if -1 in perm or len(at) != len(perm) or len(set(perm)) != len(perm):
+        return None
+    return perm
+
+
 class FloorMargin:
     """The margin mᵢ of Eq. (4) (module docstring): the one-step linearisation remainder
     each row's pair showed over the last step, from the rows kept at the previous cycle.
@@ -259,6 +271,8 @@ class FloorMargin:
         self._C = np.zeros((0, 0))  # nᵢᵀ J_i of each key's row, (size, nv)
         self._tick = 0
         self._last: tuple[np.ndarray, list[float], np.ndarray] | None = None  # keys, ρ, C
+        #: keys found to be the last cycle's pairs reordered (by the margins of this cycle)
+        self._regrouped: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -267,6 +281,7 @@ class FloorMargin:
         self._t = math.nan
         self._dt = math.nan
         self._last = None
+        self._regrouped = None
         self.last_max = 0.0  #: largest margin of the last cycle (m)
 
     def _tables(self, size: int, nv: int) -> None:
@@ -313,9 +328,16 @@ class FloorMargin:
             return None  # a gap in the clock (a new run, a skipped cycle): no estimate
         last = self._last
         kept: list[bool] | None = None
+        self._regrouped = None
         # the same rows as last cycle, in order: the very same read-only array
         if last is not None and last[0] is keys and not keys.flags.writeable:
             _, pred, C = last
+        elif last is not None and (perm := _permutation(last[0], keys)) is not None:
+            # last cycle's pairs in another order: its rows, reordered (what the
+            # tables would give after a flush, without the flush)
+            C = last[2].take(perm, axis=0)
+            pred = [last[1][i] for i in perm]
+            self._regrouped = keys
         else:
             self._flush()
             if int(_max(keys)) >= self._stamp.shape[0]:
@@ -362,8 +384,10 @@ class FloorMargin:
     def keep_list(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
                   distances: list[float], C: np.ndarray) -> None:
         """:meth:`keep` with the distances as a list (held, not copied: the caller's own)."""
-        if self._last is not None and self._last[0] is not keys:
+        if self._last is not None and self._last[0] is not keys \
+                and self._regrouped is not keys:  # (the same pairs reordered: all replaced)
             self._flush()  # the tables must hold every key's latest row
+        self._regrouped = None
         self._tick += 1
         # a read-only keys array is held as it is (the same-rows test is by identity);
         # a writeable one is copied (its owner may change it before the flush)

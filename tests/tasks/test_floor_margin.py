@@ -78,3 +78,57 @@ def test_a_row_new_this_cycle_gets_no_margin_and_a_gap_resets() -> None:
     fm.keep(q + 0.01, 0.01, 0.01, keys, np.array([0.05, 0.05]), C)
     # a gap in the clock (three periods): no margin at all
     assert fm.margins(robot, q, 0.04, keys, np.array([0.0, 0.0]), None, 1.0) is None
+
+
+def test_reordered_rows_take_last_cycles_rows_without_the_tables() -> None:
+    """The last cycle's pairs in another order (rows swapping places as the robot moves):
+    the margins are the table path's and the hand-computed ones, and the tables are never
+    needed; a set that changes goes through the tables, with the same margins."""
+    robot = load_robot("panda")
+    rng = np.random.default_rng(8)
+    base = np.array([3, 0, 7, 5])
+    orders = [rng.permutation(4) for _ in range(6)]
+    arrays = []
+    for o in orders:  # read-only arrays handed on again, as the distance query does
+        a = base[o]
+        a.flags.writeable = False
+        arrays.append(a)
+    swapped, changing = FloorMargin(), FloorMargin()
+    dt, cap = 0.01, 1.0
+    prev: dict[int, tuple[float, np.ndarray]] | None = None
+    q_prev = None
+    for k, (q, d, C, closing) in enumerate(_cycles(rng, 40)):
+        t = k * dt
+        j = int(rng.integers(len(arrays)))
+        keys = arrays[j]
+        m_swapped = swapped.margins(robot, q, t, keys, d, closing, cap)
+        # the same rows plus, every other cycle, a pair seen for the first time
+        extra = k % 2 == 1
+        keys_c = np.append(keys, 1) if extra else keys.copy()
+        d_c = np.append(d, 0.05) if extra else d
+        cl_c = None if closing is None else (np.append(closing, 0.0) if extra else closing)
+        C_c = np.vstack([C, np.ones(NV)]) if extra else C
+        m_changing = changing.margins(robot, q, t, keys_c, d_c, cl_c, cap)
+        if prev is None:
+            assert m_swapped is None and m_changing is None
+        else:
+            assert q_prev is not None
+            by_hand = np.array([prev[int(x)][0] + prev[int(x)][1] @ (q - q_prev) - d[i]
+                                for i, x in enumerate(keys)])
+            if closing is not None:
+                by_hand -= dt * closing
+            by_hand = np.clip(by_hand, 0.0, cap)
+            if by_hand.max() > 0.0:
+                assert m_swapped is not None and m_changing is not None
+                np.testing.assert_allclose(m_swapped, by_hand, rtol=0, atol=1e-15)
+                np.testing.assert_array_equal(m_changing[:4], m_swapped)
+                if extra:
+                    assert m_changing[4] == 0.0  # a pair new this cycle: no estimate
+            else:
+                assert m_swapped is None
+        swapped.keep(q, t, dt, keys, d, C)
+        changing.keep(q, t, dt, keys_c, d_c, C_c)
+        prev = {int(x): (float(d[i]), C[i].copy()) for i, x in enumerate(keys)}
+        q_prev = q.copy()
+    assert swapped._stamp.shape[0] == 0  # reordered rows never needed the tables
+    assert changing._stamp.shape[0] > 0
