@@ -117,14 +117,21 @@ point cloud: nothing for the broad phase) and pinocchio's results are read
 through the result table, :meth:`DistanceQuery._one_pass` does the cycle
 without the general path's batches and selection objects: one Python loop
 over the distances (none at all when every pair is its own group and none
-is beyond the horizon), one gather of the selected rows, normals
-``(p_r − p_o)/ρ`` (coal's witness points of two primitives are |ρ| apart to
-rounding: tested). Its result is the general path's (tests compare the two
-on random scenes); at a touching contact or a non-finite value it hands the
-same distances to the general path. For the Panda against one sphere
-(12 shape pairs, ``python -m taskqp.eval.bench_qp --real-avoidance``'s scene)
-a cycle of :meth:`DistanceQuery.compute` costs ~25 µs alone, ~40 µs inside
-the controller loop (colder caches), of which pinocchio and coal ~1.5 µs.
+is beyond the horizon: then one stable sort of the row numbers by distance,
+which orders ties as the general path's sort by (distance, group key) when
+the keys rise along the pairs, as they do per shape), one gather of the
+selected rows, normals ``(p_r − p_o)/ρ`` (coal's witness points of two
+primitives are |ρ| apart to rounding: tested). Its result is the general
+path's (tests compare the two on random scenes and on tied pairs); at a
+touching contact or a non-finite value it hands the same distances to the
+general path. The index data of the selected rows (:class:`PairRows`) are
+kept per order of pairs (a few dozen): when the rows come back to an order
+seen a few cycles before — neighbours swapping places as the robot moves —
+the same read-only arrays are handed on, and what the tasks derived from
+them is reused. For the Panda against one sphere (12 shape pairs,
+``python -m taskqp.eval.bench_qp --real-avoidance``'s scene) a cycle of
+:meth:`DistanceQuery.compute` costs ~20 µs alone, ~30 µs inside the
+controller loop (colder caches), of which pinocchio and coal ~4 µs.
 """
 
 from __future__ import annotations

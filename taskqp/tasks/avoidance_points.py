@@ -112,6 +112,19 @@ constraint is never dropped unless asked: ``overflow="drop"`` (opt-in, for a
 QP of fixed size) keeps the closest ``capacity`` rows and counts the rest in
 ``dropped_constraints`` — those pairs are then *not* held at ρ_s.
 
+Per cycle
+---------
+A cycle has a few dozen rows at most. Eq. 3.17's speeds, the margins of
+Eq. (4) and the bounds of Eq. (3) are formed on plain floats (a numpy call
+on arrays this small costs more than the rows' arithmetic), with the same
+operations in the same order as the array form (:func:`floor_lower`): the
+same values bit for bit. numpy does the products (nᵢᵀ J_i, C Δq). What a
+task derives from the queries' read-only index arrays — pair keys, groups,
+the first row of each group — is kept by array identity (:class:`ByArray`),
+so rows that return to an order seen a few cycles before cost what steady
+rows do, and the margin of rows that only changed order reads the last
+cycle's rows reordered (no table lookup).
+
 Also shared: the parameter checks (same messages for both tasks), the robot
 geometry a task is given (a RobotGeometry, options for one, or None), and the
 log of overlap episodes (one warning when an overlap starts — naming the time,
