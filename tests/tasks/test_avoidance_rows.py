@@ -7,6 +7,7 @@ at the capacity, with and without closing speeds, both forms."""
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -34,10 +35,8 @@ class _Rows(AvoidancePointsTask):
 
 
 def _task(form: str, capacity: int, overflow: str = "grow") -> _Rows:
-    import logging
-
-    task = _Rows(RHO0, MU, form=form, hard=True, rho_s=RHO_S, xi=XI, rho_min=1e-3,  # type: ignore[arg-type]
-                 capacity=capacity, overflow=overflow, geometry=None, priority=0,  # type: ignore[arg-type]
+    task = _Rows(RHO0, MU, form=form, hard=True, rho_s=RHO_S, xi=XI, rho_min=1e-3,
+                 capacity=capacity, overflow=overflow, geometry=None, priority=0,
                  weight=1.0, name="rows", logger=logging.getLogger("test"), subject="test")
     task._nv = NV
     task._empty_J = np.zeros((0, NV))
