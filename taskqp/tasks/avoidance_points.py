@@ -554,35 +554,42 @@ class AvoidancePointsTask(Task):
         dl: list[float] = []
         if k and J3 is not None:
             dl = distances.tolist()
-            Jo, do, no = J3, dl, normals
+            first: np.ndarray | None = None
+            rows: list[int] | range = range(k)
             if groups is not None:
                 got = self._first_of.get(groups)  # this read-only groups array: these rows
-                if got is not None:
-                    first, first_l = got
-                else:
-                    first = first_per_group(groups)
-                    first_l = None if first is None else first.tolist()
-                    self._first_of.put(groups, (first, first_l))
-                if first is not None:
-                    assert first_l is not None
-                    Jo, no = J3.take(first, axis=0), normals.take(first, axis=0)
-                    do = [dl[i] for i in first_l]
-            ko = len(do)
+                if got is None:
+                    f = first_per_group(groups)
+                    got = (f, None if f is None else f.tolist())
+                    self._first_of.put(groups, got)
+                if got[0] is not None:
+                    first, rows = got
+            ko = len(rows)
             # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
-            # construction and the distances are finite): a few rows, plain floats
+            # construction and the distances are finite) and ẋ_i = speed·n_i: a few
+            # rows, plain floats (the same products as the arrays' ``speed[:, None] * n``)
             rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
             speeds = []
-            for x in do:
+            point = self.form == "point"
+            nl = normals.tolist() if point else []
+            xs: list[float] = []
+            for i in rows:
+                x = dl[i]
                 r = x if x > rmin else rmin
                 v = 1.0 / r - inv0
-                speeds.append(mu * v / (r * r) if v > 0.0 else 0.0)
-            speed = np.array(speeds)
-            if self.form == "point":
+                sp = mu * v / (r * r) if v > 0.0 else 0.0
+                speeds.append(sp)
+                if point:
+                    a, b, c = nl[i]
+                    xs += (sp * a, sp * b, sp * c)
+            Jo = J3 if first is None else J3.take(first, axis=0)
+            if point:
                 J = Jo.reshape(3 * ko, nv)
-                xdot = (speed[:, None] * no).reshape(-1)
+                xdot = np.array(xs)
             else:
+                no = normals if first is None else normals.take(first, axis=0)
                 J = np.einsum("ki,kin->kn", no, Jo)
-                xdot = speed
+                xdot = np.array(speeds)
             vmax = max(speeds)
         else:
             J3 = None
