@@ -362,18 +362,18 @@ class FloorMargin:
             C, pred = self._C[keys], self._pred[keys].tolist()
         # the step that really happened (q ⊖ q_prev; a plain difference when nq = nv)
         dq = q - q_prev if q.shape[0] == C.shape[1] else pin.difference(robot.model, q_prev, q)
-        short = C.dot(dq).tolist()  # Eq. (1) without its remainder ...
-        step_dt = self._dt
+        short = C.dot(dq).tolist()  # Eq. (1) without its remainder, plus ρᵢ(k−1) ...
+        if closing is None:  # ... minus what was found: −rᵢ of the pair over the last step
+            rem = [x + p - d for x, p, d in zip(short, pred, distances, strict=True)]
+        else:  # (less the obstacle's step, as the velocity estimate sees it now)
+            h = self._dt
+            rem = [x + p - h * c - d
+                   for x, p, c, d in zip(short, pred, closing, distances, strict=True)]
+        if kept is not None:
+            rem = [x * w for x, w in zip(rem, kept, strict=True)]
         top = 0.0
         out: list[float] = []
-        for i, x in enumerate(short):
-            x += pred[i]
-            if closing is not None:  # the obstacle's step, as the velocity estimate sees it
-                x -= step_dt * closing[i]
-            x -= distances[i]  # ... minus what was found: −rᵢ of the pair over the last step
-            if kept is not None:
-                x *= kept[i]
-            # clipped to [0, cap]; a NaN stays NaN (and then no row has a margin)
+        for x in rem:  # clipped to [0, cap]; a NaN stays NaN (and then no row has a margin)
             if x > 0.0:
                 if x > cap:
                     x = cap
