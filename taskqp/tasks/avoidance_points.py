@@ -585,11 +585,11 @@ class AvoidancePointsTask(Task):
             Jo = J3 if first is None else J3.take(first, axis=0)
             if point:
                 J = Jo.reshape(3 * ko, nv)
-                xdot = np.array(xs)
+                xdot = np.fromiter(xs, float, 3 * ko)
             else:
                 no = normals if first is None else normals.take(first, axis=0)
                 J = np.einsum("ki,kin->kn", no, Jo)
-                xdot = np.array(speeds)
+                xdot = np.fromiter(speeds, float, ko)
             vmax = max(speeds)
         else:
             J3 = None
@@ -628,8 +628,8 @@ class AvoidancePointsTask(Task):
                     self._margin.keep_list(q, t, dt, kk, d, C)
                 else:
                     self._margin.reset()
-                lower = np.array(floor_lower_list(d, self.rho0, self.rho_s, self.xi, dt,
-                                                  approach, margin))
+                lower = np.fromiter(floor_lower_list(d, self.rho0, self.rho_s, self.xi, dt,
+                                                     approach, margin), float, kc)
                 upper = self._no_upper[:kc]
                 if upper.shape[0] < kc:  # capacity raised after bind
                     upper = np.full(kc, np.inf)
