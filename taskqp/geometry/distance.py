@@ -117,14 +117,21 @@ point cloud: nothing for the broad phase) and pinocchio's results are read
 through the result table, :meth:`DistanceQuery._one_pass` does the cycle
 without the general path's batches and selection objects: one Python loop
 over the distances (none at all when every pair is its own group and none
-is beyond the horizon), one gather of the selected rows, normals
-``(p_r − p_o)/ρ`` (coal's witness points of two primitives are |ρ| apart to
-rounding: tested). Its result is the general path's (tests compare the two
-on random scenes); at a touching contact or a non-finite value it hands the
-same distances to the general path. For the Panda against one sphere
-(12 shape pairs, ``python -m taskqp.eval.bench_qp --real-avoidance``'s scene)
-a cycle of :meth:`DistanceQuery.compute` costs ~25 µs alone, ~40 µs inside
-the controller loop (colder caches), of which pinocchio and coal ~1.5 µs.
+is beyond the horizon: then one stable sort of the row numbers by distance,
+which orders ties as the general path's sort by (distance, group key) when
+the keys rise along the pairs, as they do per shape), one gather of the
+selected rows, normals ``(p_r − p_o)/ρ`` (coal's witness points of two
+primitives are |ρ| apart to rounding: tested). Its result is the general
+path's (tests compare the two on random scenes and on tied pairs); at a
+touching contact or a non-finite value it hands the same distances to the
+general path. The index data of the selected rows (:class:`PairRows`) are
+kept per order of pairs (a few dozen): when the rows come back to an order
+seen a few cycles before — neighbours swapping places as the robot moves —
+the same read-only arrays are handed on, and what the tasks derived from
+them is reused. For the Panda against one sphere (12 shape pairs,
+``python -m taskqp.eval.bench_qp --real-avoidance``'s scene) a cycle of
+:meth:`DistanceQuery.compute` costs ~20 µs alone, ~30 µs inside the
+controller loop (colder caches), of which pinocchio and coal ~4 µs.
 """
 
 from __future__ import annotations
@@ -148,7 +155,9 @@ from taskqp.geometry.coal_loop import CoalLoop
 from taskqp.geometry.narrow_phase import (
     EPS_WITNESS,
     PRIMITIVES,
+    ROWS_KEPT,
     Batch,
+    PairRows,
     coal_normals,
     pinocchio_supports,
 )
@@ -224,6 +233,8 @@ class DistanceQuery:
         self._links: list[str] = []
         self._prim: list[bool] = []
         self._named: tuple[list[int], list[str], list[str]] = ([], [], [])
+        #: (rows, their shape names, their link names) by id of the one-pass rows
+        self._names_of: dict[int, tuple[PairRows, list[str], list[str]]] = {}
         self._empty = True  # no shape or no obstacle
         self.obstacles: list[Obstacle] = []
         self.set_obstacles(obstacles)
@@ -309,6 +320,7 @@ class DistanceQuery:
             self._links = [s.link for s in geom.shapes_view]
             self._prim = [s.kind in PRIMITIVES for s in geom.shapes_view]
             self._named = ([], [], [])  # (shape rows, their names, their links) of the last cycle
+            self._names_of.clear()
             shape = (len(geom), len(self.obstacles))
             if self._prev.shape != shape:
                 self._prev = PreviousNormals(*shape)
@@ -409,10 +421,24 @@ class DistanceQuery:
             return None
         hz, rho0 = self.horizon, self.rho0
         dmin = min(dist, default=math.inf)
-        if pp.single_keys and max(dist, default=0.0) <= hz:  # no group, nothing culled
+        dmax = max(dist, default=0.0)
+        if pp.single_keys and dmax <= hz:  # no group, nothing culled
             clearance, exact = dmin, True
-            picks = sorted([(dk, key, p) for (p, key), dk in zip(pp.active_keys, dist,
-                                                                 strict=True) if dk <= rho0])
+            if pp.keys_rise:
+                # sorted by (distance, key) = by distance, ties in pair order (keys rise
+                # along it): one stable sort of the row numbers
+                order = sorted(range(len(dist)), key=dist.__getitem__)
+                if dmax > rho0:
+                    order = [r for r in order if dist[r] <= rho0]
+                ids = pp.active_ids
+                chosen = order if pp.all_active else [ids[r] for r in order]
+                d_sel = [dist[r] for r in order] if order and dist[order[0]] <= EPS_WITNESS \
+                    else None
+            else:
+                picks = sorted([(dk, key, p) for (p, key), dk in zip(pp.active_keys, dist,
+                                                                     strict=True) if dk <= rho0])
+                chosen = [e[2] for e in picks]
+                d_sel = [e[0] for e in picks]
         else:
             best: dict[int, tuple[float, int, int]] = {}
             get = best.get
@@ -433,22 +459,26 @@ class DistanceQuery:
             else:
                 clearance, exact = min(dmin, lb), dmin <= lb
             picks = sorted(best.values())  # by distance, then group
+            chosen = [e[2] for e in picks]
+            d_sel = [e[0] for e in picks]
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
-        if not picks:
+        if not chosen:
             out = AvoidancePoints.empty(clearance, exact=exact)
             out.penetrating, out.pairs_checked, out.empty_obstacles = n_neg, len(dist), st.n_empty
             return out
-        d0 = picks[0][0]
-        if d0 <= EPS_WITNESS and min(abs(e[0]) for e in picks) <= EPS_WITNESS:
+        # closest first: only a closest row within EPS_WITNESS can start a touching contact
+        if d_sel is not None and d_sel[0] <= EPS_WITNESS \
+                and min(abs(x) for x in d_sel) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback
-        rows = pp.pair_rows([e[2] for e in picks])
-        w = pp.table.view[rows.idx]  # (k, 10) copy: d, coal's normal, p_robot, p_obstacle
+        rows = pp.pair_rows(chosen)
+        w = pp.table.view.take(rows.idx, axis=0)  # (k, 10) copy: d, coal's normal, p_r, p_o
         pr, po = w[:, 4:7], w[:, 7:10]
         # (p_r - p_o) / rho: coal's witness points of two primitives are |rho|
         # apart to rounding (tests), so this is coal_normals' unit vector
         n = pr - po
         n /= w[:, :1]
-        if not math.isfinite(float(np.add.reduce(n, None))):
+        flat = n.reshape(-1)
+        if not math.isfinite(flat.dot(flat)):  # a NaN or an inf (or a huge value) somewhere
             return None
         if st.any_plane:  # a plane's collision line is its free direction
             is_plane, free = st.is_plane, st.free_direction
@@ -456,11 +486,14 @@ class DistanceQuery:
                 if is_plane[j]:
                     n[r] = free[j]
         self._prev.write_rows(rows, rows.cols[3], n)
-        sh_l = rows.a_list
-        if sh_l is not self._named[0]:
-            names, links = self._names, self._links
-            self._named = (sh_l, [names[i] for i in sh_l], [links[i] for i in sh_l])
-        _, geometry_names, link_names = self._named
+        named = self._names_of.get(id(rows))
+        if named is None or named[0] is not rows:  # the names of rows not seen before
+            sh_l, names, links = rows.a_list, self._names, self._links
+            if len(self._names_of) >= ROWS_KEPT:
+                self._names_of.clear()
+            named = self._names_of[id(rows)] = (rows, [names[i] for i in sh_l],
+                                                [links[i] for i in sh_l])
+        _, geometry_names, link_names = named
         return AvoidancePoints(rows.cols[2], pr, po, w[:, 0], n, rows.cols[0], rows.cols[1],
                                list(geometry_names), list(link_names), clearance, exact, n_neg,
                                0, len(dist), st.n_empty)

@@ -21,6 +21,7 @@ side a and coal's normal points from a to b.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
@@ -34,6 +35,7 @@ from taskqp.geometry.result_table import ResultTable, read_results
 __all__ = [
     "EPS_WITNESS",
     "PRIMITIVES",
+    "ROWS_KEPT",
     "Batch",
     "CoalBatch",
     "Entry",
@@ -47,6 +49,8 @@ __all__ = [
 ]
 
 EPS_WITNESS = 1e-7  # m: below this |ρ| the witness difference has no usable direction
+#: orders of selected pairs whose index data a pair set keeps (:meth:`PinocchioPairs.pair_rows`)
+ROWS_KEPT = 32
 #: coal primitives: a pair of two is cheaper to compute in C++ than to bound in numpy
 PRIMITIVES = frozenset(("sphere", "capsule", "box", "cylinder"))
 
@@ -247,13 +251,18 @@ class PinocchioPairs:
         self.active = np.zeros((gm.ngeoms, gm.ngeoms), dtype=bool)
         self._near: np.ndarray | None = None  # the mask of the last run and its pair ids
         self._pids: list[int] = []
-        self._all = False  # every pair active
+        self.all_active = False  #: every pair active
         #: per pair computed (pair, culled on its distance?, group key, a, b), in pair order
         self.active_rows: list[tuple[int, bool, int, int, int]] = []
         #: (pair, group key) of each, and whether every one is alone in its group
         self.active_keys: list[tuple[int, int]] = []
         self.single_keys = True
+        #: the pairs computed, in pair order, and whether their group keys rise along it
+        #: (then a stable sort by distance orders them as a sort by (distance, key))
+        self.active_ids: list[int] = []
+        self.keys_rise = True
         self._last_rows = PairRows([], self.sides)  # of the last rows() call
+        self._rows_kept: dict[tuple[int, ...], PairRows] = {}  # by pairs, in order
 
     def _place(self) -> None:
         """Rewrite the placements of objects on joint 0 that moved (subclasses)."""
@@ -269,13 +278,15 @@ class PinocchioPairs:
             self.active[self._first, self._second] = near.ravel()
             gd.setActiveCollisionPairs(gm, self.active)
             self._near, self._pids = near, pids
-            self._all = len(pids) == len(self.pair_key)
+            self.all_active = len(pids) == len(self.pair_key)
             # per active pair: (pair, culled on its distance?, group key, a, b)
             self.active_rows = [(p, self.pair_cheap[p], self.pair_key[p], *self.pair_sides[p])
                                 for p in pids]
             self.active_keys = [(p, self.pair_key[p]) for p in pids]
             keys = [k for _, k in self.active_keys]
             self.single_keys = min(keys, default=0) >= 0 and len(set(keys)) == len(keys)
+            self.active_ids = pids
+            self.keys_rise = all(a < b for a, b in itertools.pairwise(keys))
         pids = self._pids
         if not pids:
             return []
@@ -286,7 +297,7 @@ class PinocchioPairs:
         if not tab.ok and not tab.failed:
             tab.verify(pids)  # the first computation: check the table against coal
         if tab.ok:
-            dist: list[float] = tab.d.tolist() if self._all else tab.d[pids].tolist()
+            dist: list[float] = tab.d.tolist() if self.all_active else tab.d[pids].tolist()
             return dist
         res = self.results
         return [res[p].min_distance for p in pids]
@@ -331,14 +342,25 @@ class PinocchioPairs:
         data (reused while the same pairs come in the same order)."""
         rows = self.pair_rows(pairs)
         tab = self.table
-        w = tab.view[rows.idx] if tab.ok else read_results(self.results, pairs)
+        w = tab.view.take(rows.idx, axis=0) if tab.ok else read_results(self.results, pairs)
         return w, rows
 
     def pair_rows(self, pairs: list[int]) -> PairRows:
-        """The index data of ``pairs`` (the last call's when they are the same)."""
+        """The index data of ``pairs``: the last call's when they are the same, else the
+        one built when these pairs last came in this order (the rows change order as the
+        robot moves and often come back to an order seen a few cycles before; the same
+        :class:`PairRows` then hands on the same read-only arrays, whose derived data the
+        tasks and the robot keep by identity). At most :data:`ROWS_KEPT` are kept."""
         rows = self._last_rows
         if pairs != rows.pairs:
-            rows = self._last_rows = PairRows(pairs, self.sides)
+            key = tuple(pairs)
+            kept = self._rows_kept
+            got = kept.get(key)
+            if got is None:
+                if len(kept) >= ROWS_KEPT:
+                    kept.clear()
+                got = kept[key] = PairRows(pairs, self.sides)
+            rows = self._last_rows = got
         return rows
 
     def witness(self, pairs: list[int], touching: bool
