@@ -65,8 +65,10 @@ FLOATING_BASE_ANGULAR_VELOCITY = 1.0
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _F64 = np.dtype(np.float64)
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
-#: Shared id arrays whose support masks point_jacobians_unchecked keeps (one per task).
-_MASKS_KEPT = 8
+#: Shared id arrays whose support masks point_jacobians_unchecked keeps: a distance query
+#: keeps its row data for up to 32 orders of its pairs (distance.ROWS_KEPT), and so many
+#: come back while an arm moves by obstacles (each mask is a few kB).
+_MASKS_KEPT = 32
 
 # p @ _SHIFT + _SHIFT0 is the row-major flattened (3, 6) block [I | −S(p)], S(p) w = p × w,
 # −S(p) = [[0, z, −y], [−z, 0, x], [y, −x, 0]]: the block that maps the spatial velocity
