@@ -49,6 +49,9 @@ log = logging.getLogger("taskqp.sweep")
 KILL_GRACE = 5.0
 #: Seconds between two looks at the scheduler while nothing finishes.
 POLL = 0.05
+#: How long a task whose finished result was lost with its worker may take to be computed
+#: again (s) before it counts as lost.
+LOST_GRACE = 60.0
 
 _ADDRESS = re.compile(r"^(tcp|tls|ws|wss|inproc)://\S+$")
 
@@ -173,6 +176,7 @@ class DaskBackend:
         where: dict[str, str] = {}
         limit = None if timeout is None else timeout + KILL_GRACE
         reported: dict[str, int] = {}
+        relost: dict[str, float] = {}  # keys whose finished result was lost, since when
         try:
             while pending:
                 finished = [k for k, f in pending.items() if f.status != "pending"]
@@ -191,9 +195,15 @@ class DaskBackend:
                 values = dict(zip([f.key for f in done], self.client.gather(done),
                                   strict=True)) if done else {}  # one round trip for all
                 for k in finished:
-                    f = pending.pop(k)
-                    yield self._outcome(f, index[k], suspicious.get(k, 0), where.get(k),
-                                        values.get(k))
+                    f = pending[k]
+                    value = values.get(k)
+                    # a result lost with its worker after it finished: Dask runs the task
+                    # again; it is reported lost only if it does not come back in time
+                    if (value is None and f.status in ("pending", "lost")
+                            and now - relost.setdefault(k, now) < LOST_GRACE):
+                        continue
+                    del pending[k]
+                    yield self._outcome(f, index[k], suspicious.get(k, 0), where.get(k), value)
                     f.release()
                 if limit is not None:
                     for k, t in list(since.items()):
@@ -204,7 +214,7 @@ class DaskBackend:
                                           timeout_reason(float(timeout or 0.0))
                                           + "; its worker was stopped",
                                           retries=reported.get(k, 0), worker=processing[k])
-                if not finished:
+                if not finished or all(k in pending for k in finished):  # none came in
                     time.sleep(POLL)
         finally:
             for f in pending.values():
@@ -213,7 +223,7 @@ class DaskBackend:
 
     def _outcome(self, f: Any, i: int, retries: int, worker: str | None,
                  result: Any = None) -> Outcome:
-        if f.status == "finished":
+        if result is not None or f.status == "finished":  # (a gathered result stands)
             status, value, reason, messages = f.result() if result is None else result
             return Outcome(i, status, value, reason, retries=retries, worker=worker,
                            messages=messages)
