@@ -53,7 +53,7 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from taskqp import laws
 from taskqp.errors import InputError, SolverError
-from taskqp.solvers.objective_slot import ObjectiveSlot
+from taskqp.solvers.objective_slot import ObjectiveSlot, is_constant
 from taskqp.solvers.redundancy import RedundancyWatch
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
 
@@ -178,9 +178,6 @@ class ReferenceSolver:
         # BᵀB[:, :nv] of _eq318_damped: rows [0, nv) G = JᵀJ + λ²I, row nv (Jᵀẋ + λ²z)ᵀ
         self._P = np.empty((self.nv + 1, self.nv))
         self._G, self._G_F, self._g = self._P[: self.nv], self._P[: self.nv].T, self._P[self.nv]
-        self._G_diag = self._G.diagonal()  # a view: tr G for the conditioning test
-        #: the layout's roles and goal rows when it is the common case (:meth:`_solve_fast`)
-        self._fast: tuple[list[tuple[int, Any]], int] | None = None
         #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
         self._kept: list[tuple[np.ndarray, float, np.ndarray] | None] = []
 
@@ -218,14 +215,12 @@ class ReferenceSolver:
         out = lay.fill(terms) if lay is not None else None
         if out is None:  # the first cycle, or another structure: classify and lay out
             n = self.nv
-            self._layout = self._fast = None
+            self._layout = None
             lay = _Layout.build(terms, n)  # raises SolverError for a term it cannot honour
             if self._buf.shape[0] != lay.m + n:
                 self._allocate(lay.m + n)
             lay.bind(self._buf)
             self._layout = lay
-            if lay.common and n > 0:
-                self._fast = (lay.roles, lay.m)
             out = lay.fill(terms)
             if out is None:  # pragma: no cover - a layout that does not fit its own terms
                 raise SolverError("internal error: the terms do not fit the layout built "
@@ -237,9 +232,10 @@ class ReferenceSolver:
         """Nothing to forget: the closed form keeps no state between cycles."""
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
-        fast = self._fast
-        if fast is not None and self.damping_law is None and self.law == "eq318":
-            result = self._solve_fast(terms, fast[0], fast[1])
+        lay = self._layout  # the short path needs a layout of the common case (_Layout.common)
+        if (lay is not None and lay.common and self.nv > 0 and self.damping_law is None
+                and self.law == "eq318"):
+            result = self._solve_fast(terms, lay)
             if result is not None:
                 return result
         buf, m, groups, limits = self._split(terms)
@@ -300,8 +296,7 @@ class ReferenceSolver:
         listed = inv.tolist() if inv.shape == self._shape and inv.dtype is _F64 else None
         self._inv_list = listed if listed is not None and math.isfinite(sum(listed)) else None
 
-    def _solve_fast(self, terms: Sequence[Term], roles: list[tuple[int, Any]],
-                    m: int) -> SolveResult | None:
+    def _solve_fast(self, terms: Sequence[Term], lay: _Layout) -> SolveResult | None:
         """A cycle of ``law="eq318"`` with a fixed λ > 0 and at most one
         :class:`~taskqp.terms.JointBounds` (goal objectives and hard equalities at the top
         level, avoidance blocks, lower levels, terms marked ``Use.QP``) in fewer steps than
@@ -310,14 +305,13 @@ class ReferenceSolver:
         info. None when the terms do not fit the last layout (the general path then lays
         them out again)."""
         lam = self.damping
-        if not lam * lam > 0.0 or len(terms) != len(roles):
+        if not lam * lam > 0.0:
             return None
-        lay = self._layout
-        out = lay.fill(terms) if lay is not None else None
+        out = lay.fill(terms)
         if out is None:
             return None
         groups, limits = out
-        buf, n = self._buf, self.nv
+        buf, n, m = self._buf, self.nv, lay.m
         if groups:
             if m >= n:
                 self._redundancy.check(buf[:m, :n], terms)
@@ -411,7 +405,7 @@ class ReferenceSolver:
         answer may be the solver's scratch row, overwritten by the next cycle."""
         Bt, J = self._prod
         P = np.dot(Bt, J, out=self._P)
-        if not sum(self._G_diag.tolist()) <= laws.MAX_CONDITION * lam2:  # laws.well_conditioned
+        if not laws.well_conditioned(self._G, lam2):
             return None
         x: np.ndarray
         _, x, info = _dposv(self._G_F, self._g, 0, 1, 1)  # lower=0, overwrite a and b
@@ -451,8 +445,7 @@ def _secondary_sum(
         rest = []
         for i, group in enumerate(groups):
             Jo = group[0]
-            # not one block, or not objective_slot.is_constant
-            if group[2] != Jo.shape[0] or Jo.base is not None or Jo.flags.writeable:
+            if group[2] != Jo.shape[0] or not is_constant(Jo):  # not one constant block
                 rest.append(group)
                 continue
             entry = kept[i]
