@@ -809,7 +809,8 @@ def nearest_pairs(X: np.ndarray, A: np.ndarray, B: np.ndarray, seg: np.ndarray,
     if seg.size == 0:
         return seg, pt, np.zeros(0), np.zeros((0, 3)), np.zeros(0)
     D = B - A
-    L2 = np.einsum("ij,ij->i", D, D)
+    L2 = D[:, 0] * D[:, 0] + D[:, 1] * D[:, 1]  # this order (cloud_kernels repeats it)
+    L2 += D[:, 2] * D[:, 2]
     inv_l2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
     W = np.ascontiguousarray(X.T).take(pt, axis=1)  # (3, m)
     W -= np.ascontiguousarray(A.T).take(seg, axis=1)

@@ -43,6 +43,7 @@ from taskqp.geometry.cloud_grid import (
     unique_rows,
 )
 from taskqp.geometry.cloud_kdtree import KD_MIN, AxisSamples, kd_nearest
+from taskqp.geometry.cloud_kernels import Kernels, kernels
 from taskqp.geometry.shapes import IDENTITY_QUATERNION, Obstacle
 from taskqp.validation import MAX_EXTENT, as_float, as_points
 
@@ -227,6 +228,8 @@ class PointCloud(Obstacle):
         self.leafsize = _leafsize(leafsize)
         self.drop_origin = bool(drop_origin)
         self.dropped = 0
+        # the compiled passes (numba), chosen once per process, or None: the numpy path
+        self._kern: Kernels | None = kernels()
         # the points column by column (3, N), C-contiguous (contiguous coordinates: ~4x
         # faster to test than the strided columns of an (N, 3) array), and as (N, 3)
         self._cols = np.zeros((3, 0))
@@ -265,6 +268,7 @@ class PointCloud(Obstacle):
         self._buf = np.zeros((3, 0))
         self._kbuf = np.zeros(0)
         self._ibuf = np.zeros(0, dtype=np.intp)
+        self._obuf = np.zeros(0, dtype=np.uint8)  # the scan kernel's bits
         self._cull_wait = 0  # scans left before the slab cull is tried again
         self.builds = 0
         self.scans = 0
@@ -290,10 +294,23 @@ class PointCloud(Obstacle):
         last ones when nothing outside holds it (a scanner's frames then reuse two
         buffers instead of mapping fresh memory each cycle), else a new array."""
         spare = self._spare
-        if isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
-                points.ndim == 2 and points.shape[1] == 3 and spare is not None and \
-                spare.shape == points.shape[::-1] and points.shape[0] and _REFCOUNT_EXACT and \
-                sys.getrefcount(spare) <= _SPARE_REFS:
+        reuse = isinstance(points, np.ndarray) and points.dtype.kind in "fiu" and \
+            points.ndim == 2 and points.shape[1] == 3 and spare is not None and \
+            spare.shape == points.shape[::-1] and points.shape[0] and _REFCOUNT_EXACT and \
+            sys.getrefcount(spare) <= _SPARE_REFS
+        kern = self._kern
+        if kern is not None and isinstance(points, np.ndarray) and points.dtype == np.float64 \
+                and points.ndim == 2 and points.shape[1] == 3 and points.shape[0]:
+            # one pass: the copy, the blocks' boxes and the validation (cloud_kernels)
+            if reuse:
+                self._spare = None
+            C, blo, bhi, lo, hi, bad = kern.store_columns(points, BOUND_BLOCK, MAX_EXTENT,
+                                                          spare if reuse else None)
+            if bad:  # _store finds and handles the invalid points (the numpy path's way)
+                return C, math.nan, math.nan, None
+            return C, lo, hi, (blo, bhi) if C.shape[1] >= BLOCKS_MIN * BOUND_BLOCK else None
+        if reuse:
+            assert spare is not None
             self._spare = None
             # written through the transposed view: read in the points' order (twice as
             # fast here as reading them column by column)
@@ -468,6 +485,7 @@ class PointCloud(Obstacle):
                 self._index is not None or self._scans >= SCANS_BEFORE_INDEX
                 or not finite)
             tight = reach if indexed else self._tight_reach(reach, cell)
+            kern = self._kern
             if indexed and samples is not None and finite and \
                     self._near_count(A, B, reach, cell, ends) > KD_MIN:
                 # many points near the segments: the tree's search (exact either way;
@@ -479,27 +497,33 @@ class PointCloud(Obstacle):
             while True:
                 X, bits = self._candidates(A, B, tight, cell, indexed, finite, ends)
                 n = X.shape[0]
-                pairs, segs = self._pairs_of(bits, n, A.shape[0])
                 d2: np.ndarray
-                if pairs is not None:  # one distance per point and segment near it
-                    segs, j, d, foot, d2 = nearest_pairs(X, A, B, *pairs)
+                pairs: tuple[np.ndarray, np.ndarray] | None = None
+                if kern is not None and not indexed and bits is not None:
+                    # one compiled pass over the (point, segment) pairs the bits name
+                    segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
+                    d2 = np.zeros(0)  # kept for a shell only (indexed points)
                 else:
-                    if n == 0 or segs.size == 0:
-                        segs = segs[:0]
-                        d, foot, X, d2 = np.zeros(0), np.zeros((0, 3)), X[:0], np.zeros((0, 0))
+                    pairs, segs = self._pairs_of(bits, n, A.shape[0])
+                    if pairs is not None:  # one distance per point and segment near it
+                        segs, j, d, foot, d2 = nearest_pairs(X, A, B, *pairs)
                     else:
-                        if n > REFINE_MIN:  # a dense wall within reach: thin it first
-                            assert self._lattice is not None
-                            m = SHELL * self._lattice.cell
-                            cap = reach[segs] + m if indexed else tight[segs]
-                            X = refine(X, A[segs], B[segs], cap, 2.0 * m if indexed else 0.0,
-                                       self._lattice.cell, MAX_MARKED)
-                        if X.shape[0]:
-                            j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs],
-                                                                 squared=indexed)
-                        else:
+                        if n == 0 or segs.size == 0:
                             segs = segs[:0]
-                            d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
+                            d, foot, X, d2 = np.zeros(0), np.zeros((0, 3)), X[:0], np.zeros((0, 0))
+                        else:
+                            if n > REFINE_MIN:  # a dense wall within reach: thin it first
+                                assert self._lattice is not None
+                                m = SHELL * self._lattice.cell
+                                cap = reach[segs] + m if indexed else tight[segs]
+                                X = refine(X, A[segs], B[segs], cap, 2.0 * m if indexed else 0.0,
+                                           self._lattice.cell, MAX_MARKED)
+                            if X.shape[0]:
+                                j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs],
+                                                                     squared=indexed)
+                            else:
+                                segs = segs[:0]
+                                d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
                 if tight is reach:  # not tightened: exact as it is
                     break
                 # a tightened reach is exact only where a point lies within it (a few
@@ -753,6 +777,16 @@ class PointCloud(Obstacle):
             self._buf = np.empty_like(C)
             self._kbuf = np.empty(n)
             self._ibuf = np.empty(n, dtype=np.intp)
+        kern = self._kern
+        if kern is not None:  # one compiled pass (cloud_kernels.scan_marked)
+            if self._obuf.shape[0] != n or self._obuf.dtype != m.table.dtype:
+                self._obuf = np.empty(n, dtype=m.table.dtype)
+            h = kern.scan_marked(C, self._blocks, m.box, m.seg_boxes, BOUND_BLOCK, lat.inv,
+                                 lat.f0, lat.side, m.table, self._ibuf, self._obuf)
+            if h >= 0:
+                X = C.take(self._ibuf[:h], axis=1).T  # (h, 3), column-major
+                bits = self._obuf[:h].copy()
+                return self._scanned(X, bits, t0)
         got: list[tuple[int, int]] | np.ndarray | None = None
         if self._cull_wait == 0:
             got = self._cull(m)
@@ -788,6 +822,12 @@ class PointCloud(Obstacle):
                     idx[cut[i]:cut[i + 1]] += a - offs[i]
             X = C.take(idx, axis=1).T
         bits = bits_all.take(hit)
+        return self._scanned(X, bits, t0)
+
+    def _scanned(self, X: np.ndarray, bits: np.ndarray, t0: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """The end of :meth:`_scan`: the points ``X`` found and their ``bits`` less the
+        rows :meth:`_filter` drops, the counters updated (``t0``: when the scan began)."""
         keep = self._filter(X)
         if keep is not None:
             X, bits = X.take(keep, axis=0), bits.take(keep)

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from cloud_paths import numpy_path
 from test_cloud_grid import check
 
 import taskqp.geometry.point_cloud as point_cloud
@@ -102,6 +103,7 @@ def test_replaced_frames_cull_by_blocks_exactly(boom, rng, monkeypatch, order: s
     the points of the blocks meeting the marked cells (in place, or gathered first when
     they make more than MAX_RUNS stretches); shuffled, no block is far and the scans fall
     back to the slab or to every point. Exact every cycle either way."""
+    numpy_path(monkeypatch)  # the test inspects the numpy path's parts
     if order.endswith("gathered"):
         monkeypatch.setattr(point_cloud, "MAX_RUNS", 1)
     geom = RobotGeometry(boom)
@@ -211,6 +213,7 @@ def test_blocks_between_far_segments_are_not_keyed(rng, monkeypatch) -> None:
     """Two segments 10 m apart: the blocks of points between them meet the box of all the
     marked cells but no segment's own box, so a scan keys only the blocks near each
     segment; the nearest points are exact (brute force)."""
+    numpy_path(monkeypatch)  # the test inspects the numpy path's parts
     near0 = rng.uniform(-0.5, 0.5, (BOUND_BLOCK, 3)) + np.array([0.5, 0.0, 1.0])
     mid = rng.uniform(-0.5, 0.5, (8 * BOUND_BLOCK, 3)) + np.array([5.0, 0.0, 0.5])
     near1 = rng.uniform(-0.5, 0.5, (BOUND_BLOCK, 3)) + np.array([10.0, 0.0, 1.0])

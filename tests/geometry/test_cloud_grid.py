@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from cloud_paths import numpy_path
 from conftest import random_configuration
 from geometry_support import one_shape, seg_dist, tunnel_cloud
 
@@ -249,6 +250,7 @@ def test_dense_wall_that_stays_put_goes_through_the_kd_tree(rng) -> None:
 def test_many_scanned_candidates_are_thinned_exactly(rng, monkeypatch) -> None:
     """A replaced cloud with more than REFINE_MIN points within reach, its nearest points
     far inside the reach: the candidates are thinned on a finer lattice, still exact."""
+    numpy_path(monkeypatch)  # the test inspects the numpy path's parts
     import taskqp.geometry.cloud_grid as cg
 
     robot = taskqp.load_robot("planar:1")

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from cloud_paths import numpy_path
 from geometry_support import seg_dist
 from test_cloud_grid import awkward_cloud, check
 
@@ -184,6 +185,7 @@ def test_replaced_points_never_overwrite_an_array_someone_holds(rng) -> None:
 def test_no_buffer_is_reused_where_reference_counts_are_not_exact(rng, monkeypatch) -> None:
     """On interpreters whose reference counts may under-count (Python 3.14's borrowed
     stack references, free-threaded builds) every frame gets a new array."""
+    numpy_path(monkeypatch)  # the test inspects the numpy path's parts
     frames = [rng.uniform(-1, 1, (300, 3)) for _ in range(3)]
     reused = []
     real_copyto = np.copyto
@@ -209,6 +211,7 @@ def test_scans_cull_by_the_marked_slab_exactly(boom, rng, monkeypatch) -> None:
     axis: the scan computes cell keys only for the points inside the slab (one
     coordinate test first) and stays exact; a frame whose points all lie in the slab
     skips the test for a while, still exact."""
+    numpy_path(monkeypatch)  # the test inspects the numpy path's parts
     from geometry_support import tunnel_cloud
 
     geom = RobotGeometry(boom)

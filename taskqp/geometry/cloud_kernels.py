@@ -1,0 +1,384 @@
+"""Compiled passes over a point cloud replaced every cycle (numba, optional), and
+their numpy twins.
+
+A scanner's frame (N, 3) is read once per cycle anyway; numpy needs several
+passes and calls for what one loop does (a transposed copy, two block reductions,
+the validation, then the keys, the table lookup and the gathers of the scan).
+With numba installed (``pip install 'taskqp[fast]'``) three kernels do it:
+
+* :func:`store_columns`: one pass over the user's (N, 3) array that writes the
+  column copy (3, N), the box of every run of ``size`` consecutive points and the
+  count of invalid points (NaN, inf or beyond ``±ext`` m);
+* :func:`scan_marked`: the points whose cell is marked, in increasing order, with
+  their cells' bits — keys only for the runs whose box meets the marked cells' box
+  and some segment's box (the cull of :meth:`~taskqp.geometry.point_cloud.
+  PointCloud._cull`, exact: a run outside either box holds no point of a marked cell);
+* :func:`nearest_bits`: the nearest point of each segment among the points its bits
+  name (the pairs of :func:`~taskqp.geometry.cloud_grid.bit_pairs`), one distance
+  per (point, segment) pair with the operations of
+  :func:`~taskqp.geometry.cloud_grid.nearest_pairs` in the same order, so the
+  distances, feet and chosen points are bit-equal to it.
+
+The choice is made once per process, at the first :func:`kernels` call (the first
+:class:`~taskqp.geometry.point_cloud.PointCloud`), never at ``import taskqp`` and
+never inside a control cycle: numba importable and the environment variable
+``TASKQP_NUMBA`` not ``"0"``. The kernels are compiled for fixed signatures when
+chosen (``cache=True``: loaded from numba's cache after the first time), so a call
+with other argument types raises instead of compiling. Without numba every caller
+uses the numpy path, which is complete on its own; the ``*_numpy`` twins here
+define what each kernel computes and the tests compare both on the same inputs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Kernels", "kernels", "nearest_bits_numpy", "scan_marked_numpy",
+           "store_columns_numpy"]
+
+log = logging.getLogger("taskqp.geometry.obstacles")
+
+#: Points per chunk of :func:`nearest_bits` (its scratch stays in the first-level cache).
+CHUNK = 256
+#: Bits-per-cell widths of the marks' tables (:class:`~taskqp.geometry.cloud_grid.Marks`).
+_WIDTHS = ("uint8", "uint16", "uint32", "uint64")
+
+
+# ------------------------------------------------------------------ numpy twins
+def store_columns_numpy(P: np.ndarray, size: int, ext: float
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, int]:
+    """What :func:`store_columns` computes, in numpy: the points ``P`` (N ≥ 1, 3) as a
+    C-contiguous copy (3, N), the lower and upper corners (3, ⌈N/size⌉) of every run of
+    ``size`` consecutive points, the least and greatest coordinate, and how many points
+    have a coordinate that is NaN, infinite or beyond ±``ext`` (m). (Corners and bounds
+    are meaningful when that count is 0.)"""
+    n = P.shape[0]
+    C = np.empty((3, n))
+    C.T[...] = P
+    nb = -(-n // size)
+    full = n // size
+    lo, hi = np.empty((3, nb)), np.empty((3, nb))
+    if full:
+        V = C[:, :full * size].reshape(3, full, size)
+        np.minimum.reduce(V, axis=2, out=lo[:, :full])
+        np.maximum.reduce(V, axis=2, out=hi[:, :full])
+    if nb > full:
+        np.minimum.reduce(C[:, full * size:], axis=1, out=lo[:, full])
+        np.maximum.reduce(C[:, full * size:], axis=1, out=hi[:, full])
+    bad = int(n - np.count_nonzero((np.abs(C) <= ext).all(axis=0)))
+    return C, lo, hi, float(lo.min()), float(hi.max()), bad
+
+
+def scan_marked_numpy(C: np.ndarray, inv: float, f0: int, side: int, table: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`scan_marked` computes, in numpy, without any cull: the columns of
+    ``C`` (3, N) whose lattice cell (``inv`` = 1/cell, 1/m; origin cell ``f0``;
+    ``side`` cells a side) has nonzero bits in ``table``, in increasing order, and
+    those bits."""
+    f = np.floor(C * inv)
+    keys = (f[0] * float(side * side) + f[1] * float(side) + f[2]
+            - f0 * float(side * side + side + 1)).astype(np.intp)
+    bits = table.take(keys)
+    idx = np.flatnonzero(bits)
+    return idx, bits.take(idx)
+
+
+def nearest_bits_numpy(X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What :func:`nearest_bits` computes, in numpy: for each segment A–B ((K, 3) each)
+    named by some point's ``bits`` (segment k for bit ``k mod W``, W the bits' width),
+    its nearest point among those points (``X`` (n, 3)), the first in order at a tie:
+    the segments (m,) in increasing order, the points' rows of ``X`` (m,), their exact
+    distances (m,), m, and the closest points on the segments (m, 3) — the pairs of
+    :func:`~taskqp.geometry.cloud_grid.bit_pairs` (no size limit) through
+    :func:`~taskqp.geometry.cloud_grid.nearest_pairs`."""
+    from taskqp.geometry.cloud_grid import bit_pairs, nearest_pairs
+
+    K = A.shape[0]
+    n = X.shape[0]
+    pairs = bit_pairs(bits, n, K, max(K * n, 1)) if n else None
+    if pairs is None:
+        e = np.zeros(0, dtype=np.intp)
+        return e, e.copy(), np.zeros(0), np.zeros((0, 3))
+    segs, j, d, foot, _ = nearest_pairs(X, A, B, *pairs)
+    return segs, j, d, foot
+
+
+# ------------------------------------------------------------------ kernels (plain Python)
+# Compiled by numba in Kernels.__init__; as plain Python they are far too slow to use.
+def _store(P: Any, C: Any, lo: Any, hi: Any, size: int) -> Any:
+    n = P.shape[0]
+    nb = lo.shape[1]
+    nan = False
+    glo = math.inf
+    ghi = -math.inf
+    for b in range(nb):
+        a = b * size
+        e = min(a + size, n)
+        l0 = l1 = l2 = math.inf
+        h0 = h1 = h2 = -math.inf
+        for i in range(a, e):
+            x = P[i, 0]
+            y = P[i, 1]
+            z = P[i, 2]
+            C[0, i] = x
+            C[1, i] = y
+            C[2, i] = z
+            l0 = min(l0, x)  # a NaN x is skipped here (caught below)
+            h0 = max(h0, x)
+            l1 = min(l1, y)
+            h1 = max(h1, y)
+            l2 = min(l2, z)
+            h2 = max(h2, z)
+            s = x + y + z  # NaN when a coordinate is NaN (or +inf and -inf meet)
+            nan |= s != s
+        lo[0, b] = l0
+        lo[1, b] = l1
+        lo[2, b] = l2
+        hi[0, b] = h0
+        hi[1, b] = h1
+        hi[2, b] = h2
+        glo = min(glo, l0, l1, l2)
+        ghi = max(ghi, h0, h1, h2)
+    return glo, ghi, nan
+
+
+def _scan(C: Any, blo: Any, bhi: Any, box_lo: Any, box_hi: Any, slo: Any, shi: Any,
+          size: int, inv: float, off: float, side: int, table: Any, idx: Any, out: Any,
+          kb: Any) -> int:
+    n = C.shape[1]
+    cells = table.shape[0]
+    n2 = float(side * side)
+    n1 = float(side)
+    culled = blo.shape[1] > 0
+    nb = blo.shape[1] if culled else (n + size - 1) // size
+    ns = slo.shape[1]
+    h = 0
+    for b in range(nb):
+        if culled:
+            meets = True
+            for ax in range(3):
+                if not (blo[ax, b] <= box_hi[ax] and bhi[ax, b] >= box_lo[ax]):
+                    meets = False
+            if meets and ns > 0:
+                some = False
+                for s in range(ns):
+                    inside = True
+                    for ax in range(3):
+                        if not (blo[ax, b] <= shi[ax, s] and bhi[ax, b] >= slo[ax, s]):
+                            inside = False
+                    if inside:
+                        some = True
+                        break
+                meets = some
+            if not meets:
+                continue
+        a = b * size
+        e = min(a + size, n)
+        # the run's keys first (a loop without branches), then their bits
+        for i in range(a, e):
+            kb[i - a] = np.floor(C[0, i] * inv) * n2 + np.floor(C[1, i] * inv) * n1 + \
+                np.floor(C[2, i] * inv) - off
+        for j in range(e - a):
+            kf = kb[j]
+            if not (kf >= 0.0 and kf < cells):  # outside the lattice (or NaN)
+                return -1
+            v = table[int(kf)]
+            if v != 0:
+                idx[h] = a + j
+                out[h] = v
+                h += 1
+    return h
+
+
+def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, d2b: Any, tb: Any, segs: Any,
+             win: Any, dist: Any, foot: Any) -> int:
+    # X (3, n) by columns; d2b, tb scratch of CHUNK: points are taken a chunk at a time,
+    # each segment in turn: every pair of the chunk (masked by the bits: inf) into d2b in
+    # one branch-free loop, then the first least of them. The arithmetic is
+    # cloud_grid.nearest_pairs', in its order.
+    K = A.shape[0]
+    n = X.shape[1]
+    ch = d2b.shape[0]
+    best = np.full(K, math.inf)
+    at_k = np.full(K, -1)
+    t_k = np.zeros(K)
+    D = np.empty((K, 3))
+    inv_l2 = np.empty(K)
+    for k in range(K):
+        for ax in range(3):
+            D[k, ax] = B[k, ax] - A[k, ax]
+        L2 = D[k, 0] * D[k, 0] + D[k, 1] * D[k, 1]
+        L2 += D[k, 2] * D[k, 2]
+        inv_l2[k] = 1.0 / L2 if L2 > 0 else 0.0
+    for c0 in range(0, n, ch):
+        c1 = min(c0 + ch, n)
+        any_bits = bits[c0] & 0
+        for i in range(c0, c1):
+            any_bits |= bits[i]
+        for k in range(K):
+            bk = bit[k]
+            if any_bits & bk == 0:
+                continue
+            a0 = A[k, 0]
+            a1 = A[k, 1]
+            a2 = A[k, 2]
+            e0 = D[k, 0]
+            e1 = D[k, 1]
+            e2 = D[k, 2]
+            il = inv_l2[k]
+            for i in range(c0, c1):
+                w0 = X[0, i] - a0
+                w1 = X[1, i] - a1
+                w2 = X[2, i] - a2
+                t = w0 * e0
+                t += w1 * e1
+                t += w2 * e2
+                t *= il
+                t = min(max(t, 0.0), 1.0)
+                w0 -= e0 * t
+                w1 -= e1 * t
+                w2 -= e2 * t
+                d2 = w0 * w0 + w1 * w1
+                d2 += w2 * w2
+                d2b[i - c0] = d2 if bits[i] & bk != 0 else math.inf
+                tb[i - c0] = t
+            cur = best[k]
+            at = -1
+            for i in range(c1 - c0):
+                if d2b[i] < cur:  # strict: the first least (finite: X is validated)
+                    cur = d2b[i]
+                    at = i
+            if at >= 0:
+                best[k] = cur
+                at_k[k] = c0 + at
+                t_k[k] = tb[at]
+    m = 0
+    for k in range(K):
+        if at_k[k] >= 0:
+            segs[m] = k
+            win[m] = at_k[k]
+            dist[m] = math.sqrt(best[k])
+            t = t_k[k]
+            for ax in range(3):
+                foot[m, ax] = A[k, ax] + t * D[k, ax]
+            m += 1
+    return m
+
+
+class Kernels:
+    """The compiled kernels (numba), compiled or loaded from numba's cache for fixed
+    signatures when made; ``setup_s`` the seconds that took."""
+
+    def __init__(self) -> None:
+        import numba
+
+        nt: Any = numba.types
+
+        t0 = time.perf_counter()
+        f8, i8 = nt.float64, nt.int64
+        opts: dict[str, Any] = {"cache": True, "nogil": True, "boundscheck": False}
+        a2 = nt.Array(f8, 2, "A")
+        c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
+        store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)
+        self._store = numba.njit([store_sig], **opts)(_store)
+        scan_sigs, near_sigs = [], []
+        for w in _WIDTHS:
+            u = getattr(nt, w)
+            u1 = nt.Array(u, 1, "C")
+            scan_sigs.append(i8(c2, c2, c2, c1, c1, c2, c2, i8, f8, f8, i8, u1,
+                                nt.Array(nt.intp, 1, "C"), u1, c1))
+            ic = nt.Array(nt.intp, 1, "C")
+            near_sigs.append(i8(c2, u1, c2, c2, u1, c1, c1, ic, ic, c1, c2))
+        self._scan = numba.njit(scan_sigs, **opts)(_scan)
+        self._nearest = numba.njit(near_sigs, **opts)(_nearest)
+        self.setup_s = time.perf_counter() - t0
+        self._no_boxes = np.zeros((3, 0))
+        self._d2b, self._tb = np.empty(CHUNK), np.empty(CHUNK)  # _nearest's scratch
+        self._kb = np.empty(1024)  # _scan's keys of one run
+        self._bits: dict[tuple[str, int], np.ndarray] = {}  # nearest_bits' bit per segment
+
+    def store_columns(self, P: np.ndarray, size: int, ext: float, C: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, int]:
+        """:func:`store_columns_numpy` in one pass over ``P`` (float64 (N ≥ 1, 3), any
+        strides; the copy is written into ``C`` (3, N) when given), and a second one
+        (numpy) to count the invalid points only when the first found some: a NaN
+        coordinate, or a box beyond ±``ext``."""
+        n = P.shape[0]
+        if C is None:
+            C = np.empty((3, n))
+        nb = -(-n // size)
+        lo, hi = np.empty((3, nb)), np.empty((3, nb))
+        glo, ghi, nan = self._store(P, C, lo, hi, size)
+        bad = 0
+        if nan or not (glo >= -ext and ghi <= ext):  # some point is invalid: count them
+            bad = int(n - np.count_nonzero((np.abs(C) <= ext).all(axis=0)))
+        return C, lo, hi, glo, ghi, bad
+
+    def scan_marked(self, C: np.ndarray, blocks: tuple[np.ndarray, np.ndarray] | None,
+                    box: tuple[np.ndarray, np.ndarray] | None,
+                    seg_boxes: tuple[np.ndarray, np.ndarray] | None, size: int, inv: float,
+                    f0: int, side: int, table: np.ndarray, idx: np.ndarray, out: np.ndarray
+                    ) -> int:
+        """:func:`scan_marked_numpy` into ``idx`` (intp) and ``out`` (the table's dtype),
+        N each: the count h of points found (``idx[:h]``, ``out[:h]``), or -1 when a key
+        falls outside the lattice (the caller then takes the numpy path, which raises).
+        With ``blocks`` (the runs' corners of :func:`store_columns`, runs of ``size``)
+        only the runs meeting ``box`` (the marked cells' box; None: no cell is marked)
+        and one of ``seg_boxes`` (None: not known) get keys."""
+        if box is None:
+            return 0
+        nob = self._no_boxes
+        blo, bhi = blocks if blocks is not None else (nob, nob)
+        slo, shi = seg_boxes if seg_boxes is not None else (nob, nob)
+        off = f0 * float(side * side + side + 1)
+        h: int = self._scan(C, blo, bhi, box[0], box[1], np.ascontiguousarray(slo),
+                            np.ascontiguousarray(shi), size, inv, off, side, table, idx, out,
+                            self._kb if self._kb.shape[0] >= size else np.empty(size))
+        return h
+
+    def nearest_bits(self, X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`nearest_bits_numpy` in one pass over the points (bit-equal to it)."""
+        K = A.shape[0]
+        key = (bits.dtype.str, K)
+        bit = self._bits.get(key)
+        if bit is None:  # segment k's bit in the points' bits: k mod their width
+            width = 8 * bits.dtype.itemsize
+            bit = self._bits[key] = np.ones(1, dtype=bits.dtype) << \
+                (np.arange(K) % width).astype(bits.dtype)
+        segs, win = np.empty(K, dtype=np.intp), np.empty(K, dtype=np.intp)
+        dist, foot = np.empty(K), np.empty((K, 3))
+        m = self._nearest(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
+                          np.ascontiguousarray(A), np.ascontiguousarray(B), bit, self._d2b,
+                          self._tb, segs, win, dist, foot)
+        return segs[:m], win[:m], dist[:m], foot[:m]
+
+
+_CHOICE: dict[str, Kernels | None] = {}
+
+
+def kernels() -> Kernels | None:
+    """The compiled kernels, or None for the numpy path: decided at the first call of
+    the process (numba importable and ``TASKQP_NUMBA`` not ``"0"``), when they are also
+    compiled or loaded from numba's cache."""
+    if "k" in _CHOICE:
+        return _CHOICE["k"]
+    k: Kernels | None = None
+    if os.environ.get("TASKQP_NUMBA", "1").strip() != "0":
+        try:
+            k = Kernels()
+        except ImportError:
+            k = None
+        except Exception as exc:  # a broken numba install: the numpy path serves
+            log.warning("numba kernels unavailable (%s: %s); using the numpy path",
+                        type(exc).__name__, exc)
+            k = None
+    _CHOICE["k"] = k
+    return k
