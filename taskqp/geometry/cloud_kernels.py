@@ -150,9 +150,9 @@ def _store(P: Any, C: Any, lo: Any, hi: Any, size: int) -> Any:
 
 
 def _scan(C: Any, blo: Any, bhi: Any, box_lo: Any, box_hi: Any, slo: Any, shi: Any,
-          size: int, inv: float, off: float, side: int, table: Any, idx: Any, out: Any,
-          kb: Any) -> int:
+          size: int, inv: float, off: float, side: int, table: Any, idx: Any, out: Any) -> int:
     n = C.shape[1]
+    kb = np.empty(size)  # a run's keys (scratch of this call: callers may run in threads)
     cells = table.shape[0]
     n2 = float(side * side)
     n1 = float(side)
@@ -197,15 +197,17 @@ def _scan(C: Any, blo: Any, bhi: Any, box_lo: Any, box_hi: Any, slo: Any, shi: A
     return h
 
 
-def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, d2b: Any, tb: Any, segs: Any,
-             win: Any, dist: Any, foot: Any) -> int:
+def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, win: Any, dist: Any,
+             foot: Any) -> int:
     # X (3, n) by columns; d2b, tb scratch of CHUNK: points are taken a chunk at a time,
     # each segment in turn: every pair of the chunk (masked by the bits: inf) into d2b in
     # one branch-free loop, then the first least of them. The arithmetic is
     # cloud_grid.nearest_pairs', in its order.
     K = A.shape[0]
     n = X.shape[1]
-    ch = d2b.shape[0]
+    ch = CHUNK
+    d2b = np.empty(ch)  # scratch of this call (callers may run in threads: nogil)
+    tb = np.empty(ch)
     best = np.full(K, math.inf)
     at_k = np.full(K, -1)
     t_k = np.zeros(K)
@@ -293,15 +295,13 @@ class Kernels:
             u = getattr(nt, w)
             u1 = nt.Array(u, 1, "C")
             scan_sigs.append(i8(c2, c2, c2, c1, c1, c2, c2, i8, f8, f8, i8, u1,
-                                nt.Array(nt.intp, 1, "C"), u1, c1))
+                                nt.Array(nt.intp, 1, "C"), u1))
             ic = nt.Array(nt.intp, 1, "C")
-            near_sigs.append(i8(c2, u1, c2, c2, u1, c1, c1, ic, ic, c1, c2))
+            near_sigs.append(i8(c2, u1, c2, c2, u1, ic, ic, c1, c2))
         self._scan = numba.njit(scan_sigs, **opts)(_scan)
         self._nearest = numba.njit(near_sigs, **opts)(_nearest)
         self.setup_s = time.perf_counter() - t0
         self._no_boxes = np.zeros((3, 0))
-        self._d2b, self._tb = np.empty(CHUNK), np.empty(CHUNK)  # _nearest's scratch
-        self._kb = np.empty(1024)  # _scan's keys of one run
         self._bits: dict[tuple[str, int], np.ndarray] = {}  # nearest_bits' bit per segment
 
     def store_columns(self, P: np.ndarray, size: int, ext: float, C: np.ndarray | None = None
@@ -339,8 +339,7 @@ class Kernels:
         slo, shi = seg_boxes if seg_boxes is not None else (nob, nob)
         off = f0 * float(side * side + side + 1)
         h: int = self._scan(C, blo, bhi, box[0], box[1], np.ascontiguousarray(slo),
-                            np.ascontiguousarray(shi), size, inv, off, side, table, idx, out,
-                            self._kb if self._kb.shape[0] >= size else np.empty(size))
+                            np.ascontiguousarray(shi), size, inv, off, side, table, idx, out)
         return h
 
     def nearest_bits(self, X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray
@@ -356,8 +355,8 @@ class Kernels:
         segs, win = np.empty(K, dtype=np.intp), np.empty(K, dtype=np.intp)
         dist, foot = np.empty(K), np.empty((K, 3))
         m = self._nearest(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
-                          np.ascontiguousarray(A), np.ascontiguousarray(B), bit, self._d2b,
-                          self._tb, segs, win, dist, foot)
+                          np.ascontiguousarray(A), np.ascontiguousarray(B), bit, segs, win,
+                          dist, foot)
         return segs[:m], win[:m], dist[:m], foot[:m]
 
 
