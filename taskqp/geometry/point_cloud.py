@@ -6,7 +6,10 @@ A point cloud's points may be replaced every cycle
 bounding boxes of runs of consecutive points), and the next distance query
 scans the new points once for the cells near the robot, skipping the runs whose
 box misses the marked cells (see :mod:`taskqp.geometry.cloud_grid`); points
-queried again are indexed.
+queried again are indexed. With numba installed (``taskqp[fast]``) the copy, the
+validation and the boxes are one compiled pass, and so are the scan and the nearest
+point of each segment (:mod:`taskqp.geometry.cloud_kernels`; same results, the
+distances within rounding of the numpy path's).
 """
 
 from __future__ import annotations
