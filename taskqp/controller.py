@@ -140,9 +140,14 @@ class Controller:
         """Bind the stack's items not bound yet (``ctrl.tasks`` may change between cycles)."""
         stack = as_stack(self.tasks)
         ids = [id(item) for item in stack]
+        from taskqp.terms import Use  # (a local import: the one method that needs it)
+
+        # which solver reads the terms (StackItem.serve): the items may skip the rest
+        use = Use.QP if self.solver_name == "qp" else Use.REFERENCE
         for item, key in zip(stack, ids, strict=True):
             if key not in self._bound:
                 item.bind(self.robot)
+            item.serve(use)
         self._bound = ids
         self._snapshot = list(stack)
         # the output guard is needed unless a JointLimits bounds every joint by its full

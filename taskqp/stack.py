@@ -22,7 +22,7 @@ from taskqp.validation import as_priority
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
-    from taskqp.terms import Term
+    from taskqp.terms import Term, Use
 
 __all__ = ["Marker", "MarkerKind", "StackItem", "as_stack", "merged_errors"]
 
@@ -55,6 +55,14 @@ class StackItem:
 
     def bind(self, robot: Robot) -> None:
         """Resolve names against ``robot`` once, before the first cycle."""
+
+    def serve(self, use: Use) -> None:
+        """Hear which solver will read this item's terms: ``Use.QP`` (the QP solver) or
+        ``Use.REFERENCE`` (the closed form). The controller calls it for every item of its
+        stack when it binds the stack. An item may then leave out the terms that solver
+        would skip (a hard avoidance task served by the QP alone builds no repulsion
+        objective); an item told both (held by controllers of both kinds), or never told
+        (called outside a controller), builds every term. Default: ignored."""
 
     def reset(self) -> None:
         """Forget what earlier cycles left behind (a previous command, an obstacle's last

@@ -44,8 +44,9 @@ QP solver, ``hard=True``               the safety floor, the velocity damper in
                                        distance at the *next* cycle stays >= ρ_s (mᵢ
                                        the measured second-order remainder; Eqs (1)–(4)
                                        of :mod:`taskqp.tasks.avoidance_points`). The
-                                       objective is still emitted (``Use.REFERENCE``)
-                                       for the reference law.
+                                       objective is emitted (``Use.REFERENCE``) for the
+                                       reference law, except in a controller whose QP
+                                       alone reads the task (``StackItem.serve``).
 =====================================  ===================================================
 
 (Which law the reference solver uses is chosen on the solver / Controller,
@@ -327,17 +328,20 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self._watch_ages(t)
         ap = self.query.compute(robot)
         self.points = ap
-        J3 = None
+        J3 = lines = None
         if len(ap):
-            J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
+            if self.floor_only:  # the QP's damper alone: its rows n_i^T J_Oi, no J_Oi
+                lines = self.line_rows(robot, ap.joint_ids, ap.robot_points, ap.normals)
+            else:
+                J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
         # the obstacles' closing speeds (approach() is None while nothing moves)
         closing = partial(self._motion.approach, ap) \
             if self.obstacle_velocity and self._motion.moving else None
         groups = keys = None
-        if self.hard and J3 is not None:
+        if self.hard and len(ap):
             keys, groups = self._pair_keys(ap)
         out = self.point_terms(J3, ap.distances, ap.normals, closing, groups=groups, keys=keys,
-                               robot=robot, q=q, t=t, dt=dt)
+                               robot=robot, q=q, t=t, dt=dt, lines=lines)
         if ap.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
             self.log_overlap(ap.penetrating, ap.clearance, t, partial(self._deepest, ap))
         self._errors = None  # errors() builds the dict on demand

@@ -23,7 +23,10 @@ same for both::
   :class:`~taskqp.terms.Objective` of :attr:`~taskqp.terms.Role.AVOIDANCE`;
 * ``hard=True``: the safety floor for the QP (:attr:`~taskqp.terms.Use.QP`, see
   below), and the objective kept for the closed-form law only
-  (:attr:`~taskqp.terms.Use.REFERENCE`).
+  (:attr:`~taskqp.terms.Use.REFERENCE`). A controller tells its items which solver
+  reads them (:meth:`AvoidancePointsTask.serve`): served by the QP alone, the task
+  builds the floor alone (no objective, no (k, 3, nv) point Jacobians: the rows
+  nᵢᵀ J_i come from :meth:`AvoidancePointsTask.line_rows`), and logs the same values.
 
 The safety floor (``hard=True``)
 --------------------------------
@@ -169,6 +172,35 @@ _max = np.maximum.reduce
 Closing = Callable[[int], np.ndarray | None]
 
 
+def _shift_tables() -> tuple[np.ndarray, np.ndarray]:
+    """``(A, b)`` with ``p @ A + b`` the (3, 6) block ``[I | −S(p)]`` flattened row-major
+    (S(p) w = p × w): entry (r, 3 + c) of −S(p) is −ε_{r j c} p_j."""
+    A = np.zeros((3, 18))
+    for r in range(3):
+        for c in range(3):
+            for j in range(3):
+                eps = (r - j) * (j - c) * (c - r) / 2  # Levi-Civita symbol ε_{rjc}
+                A[j, 6 * r + 3 + c] -= eps
+    b = np.zeros(18)
+    b[[0, 7, 14]] = 1.0
+    return A, b
+
+
+_SHIFT, _SHIFT0 = _shift_tables()
+
+
+def support_mask(model: pin.Model) -> np.ndarray:
+    """(njoints, nv) float mask: 1.0 where velocity k moves the body of joint j (k among
+    the velocities of j and of its ancestors), else 0.0."""
+    mask = np.zeros((model.njoints, model.nv))
+    for jid in range(1, model.njoints):
+        for anc in model.supports[jid]:
+            if anc > 0:
+                joint = model.joints[anc]
+                mask[jid, joint.idx_v:joint.idx_v + joint.nv] = 1.0
+    return mask
+
+
 def floor_lower(distances: np.ndarray, rho0: float, rho_s: float, xi: float, dt: float,
                 closing: np.ndarray | None = None, margin: np.ndarray | None = None
                 ) -> np.ndarray:
@@ -200,6 +232,12 @@ def floor_lower_list(distances: list[float], rho0: float, rho_s: float, xi: floa
         return [(x - rho_s) * rate + m * inv for x, m in zip(distances, margin, strict=True)]
     return [(x - rho_s) * rate + c + m * inv
             for x, c, m in zip(distances, closing, margin, strict=True)]
+
+
+def _use(task: AvoidancePointsTask) -> Use:
+    """The objective's ``use``: a hard task's is the closed form's alone (the QP takes
+    the floor instead)."""
+    return Use.REFERENCE if task.hard else Use.BOTH
 
 
 def freeze_rows(*arrays: np.ndarray | None) -> None:
@@ -503,6 +541,11 @@ class AvoidancePointsTask(Task):
         self._margin = FloorMargin()
         #: (first_per_group(groups), the same as a list) by groups array
         self._first_of = ByArray()
+        #: which solver reads the terms (:meth:`serve`); None: not told, every term is built
+        self._serves: Use | None = None
+        self._support = np.zeros((0, 0))  # (njoints, nv): 1.0 where velocity k moves joint j
+        #: support rows (k, nv) of a read-only joint-id array (:meth:`line_rows`)
+        self._mask_of = ByArray()
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -520,6 +563,8 @@ class AvoidancePointsTask(Task):
         else:
             self.geometry = RobotGeometry(robot)
         self._empty_J = np.zeros((0, robot.nv))
+        self._support = support_mask(robot.model)
+        self._mask_of.clear()
         self._reserve_upper()
         self._damper_name = f"{self.name}.damper"
         self._empty_x = np.zeros(0)
@@ -528,6 +573,46 @@ class AvoidancePointsTask(Task):
     def _reserve_upper(self) -> None:
         self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
         self._no_upper.flags.writeable = False
+
+    def serve(self, use: Use) -> None:
+        """Which solver reads this task's terms (:meth:`StackItem.serve
+        <taskqp.stack.StackItem.serve>`, called by the controller). A hard task served by
+        the QP alone (:attr:`floor_only`) builds no repulsion objective: it is
+        ``Use.REFERENCE``, and the QP has no rows for it. Told both solvers (one task in
+        controllers of both kinds), it builds every term from then on."""
+        got = self._serves
+        self._serves = use if got is None or got is use else Use.BOTH
+
+    @property
+    def floor_only(self) -> bool:
+        """True when the task emits the safety floor alone: ``hard`` and served by the QP
+        solver alone (:meth:`serve`). :meth:`errors` reports the same values either way."""
+        return self.hard and self._serves is Use.QP
+
+    def line_rows(self, robot: Robot, joint_ids: np.ndarray, points: np.ndarray,
+                  normals: np.ndarray) -> np.ndarray:
+        """The collision-line rows nᵢᵀ J_Oi (k, nv) of points ``points`` (k, 3) (world, m)
+        fixed on the bodies of pinocchio joints ``joint_ids`` (k,), unit ``normals`` (k, 3),
+        at the cycle's kinematics — without the (k, 3, nv) point Jacobians: with ``data.J``
+        the joints' spatial Jacobian at the world origin (rows [linear; angular]), a point's
+        velocity is v + ω × p, so nᵀ J_p = [nᵀ, (p × n)ᵀ] J over the columns that move the
+        body. The row vectors [nᵀ, (p × n)ᵀ] = nᵀ [I | −S(p)] are one (k, 1, 3) @ (k, 3, 6)
+        product. Equal to ``nᵢᵀ robot.point_jacobians(...)[i]`` to rounding (the sums run in
+        another order)."""
+        J = robot.data.J
+        if J.ndim == 1:  # pinocchio hands a one-joint model's (6, 1) as (6,)
+            J = J.reshape(6, robot.nv)
+        k = points.shape[0]
+        blocks = np.matmul(points, _SHIFT)  # (k, 18): [I | −S(pᵢ)] row-major, less I
+        blocks += _SHIFT0
+        w = np.matmul(normals[:, None, :], blocks.reshape(k, 3, 6))  # (k, 1, 6)
+        C: np.ndarray = w.reshape(k, 6) @ J
+        mask = self._mask_of.get(joint_ids)
+        if mask is None:
+            mask = self._support[joint_ids]
+            self._mask_of.put(joint_ids, mask)
+        C *= mask
+        return C
 
     def capacity_bound(self) -> int:
         """The most avoidance points the task can have in one cycle (``overflow="grow"``
@@ -538,8 +623,8 @@ class AvoidancePointsTask(Task):
     def point_terms(self, J3: np.ndarray | None, distances: np.ndarray, normals: np.ndarray,
                     closing: Closing | None = None, *, groups: np.ndarray | None = None,
                     keys: np.ndarray | None = None, robot: Robot | None = None,
-                    q: np.ndarray | None = None, t: float = 0.0, dt: float = 0.01
-                    ) -> list[Term]:
+                    q: np.ndarray | None = None, t: float = 0.0, dt: float = 0.01,
+                    lines: np.ndarray | None = None) -> list[Term]:
         """The objective (and with ``hard`` the safety floor) of k avoidance points:
         ``J3`` (k, 3, nv) relative point Jacobians (None when k = 0), ``distances``
         (k,) m closest first, ``normals`` (k, 3) unit; ``closing`` the obstacles'
@@ -548,11 +633,19 @@ class AvoidancePointsTask(Task):
         ``groups`` (k,) int: the objective takes the first (closest) row of each group
         (one point per link when the rows are per shape), None: every row. ``keys``
         (k,) int, one per pair, with ``robot``, ``q`` (the cycle's configuration),
-        ``t`` and ``dt`` (s): the floor's margin of Eq. (4); None: no margin."""
+        ``t`` and ``dt`` (s): the floor's margin of Eq. (4); None: no margin.
+
+        ``lines`` (k, nv): the rows nᵢᵀ J_i already formed (:meth:`line_rows`), for a task
+        that is :attr:`floor_only` (then ``J3`` may be None). A floor-only task emits the
+        damper alone; the logged ``active_points`` and ``max_repulsive_speed`` are those the
+        objective would have had (the largest speed of Eq. 3.17 is the closest row's: the
+        speed falls with ρ, in floating point too)."""
         k = int(distances.shape[0])
-        nv = self._nv
         dl: list[float] = []
-        if k and J3 is not None:
+        floor_only = self.hard and self._serves is Use.QP
+        if not floor_only:
+            lines = None
+        if k and (J3 is not None or lines is not None):
             dl = distances.tolist()
             first: np.ndarray | None = None
             rows: list[int] | range = range(k)
@@ -565,39 +658,22 @@ class AvoidancePointsTask(Task):
                 if got[0] is not None:
                     first, rows = got
             ko = len(rows)
-            # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
-            # construction and the distances are finite) and ẋ_i = speed·n_i: a few
-            # rows, plain floats (the same products as the arrays' ``speed[:, None] * n``)
-            rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
-            speeds = []
-            point = self.form == "point"
-            nl = normals.tolist() if point else []
-            xs: list[float] = []
-            for i in rows:
-                x = dl[i]
-                r = x if x > rmin else rmin
-                v = 1.0 / r - inv0
-                sp = mu * v / (r * r) if v > 0.0 else 0.0
-                speeds.append(sp)
-                if point:
-                    a, b, c = nl[i]
-                    xs += (sp * a, sp * b, sp * c)
-            Jo = J3 if first is None else J3.take(first, axis=0)
-            if point:
-                J = Jo.reshape(3 * ko, nv)
-                xdot = np.fromiter(xs, float, 3 * ko)
+            if floor_only:  # no objective: its largest speed only, that of the closest row
+                x = min(dl) if first is None else min(map(dl.__getitem__, rows))
+                r = x if x > self.rho_min else self.rho_min
+                v = 1.0 / r - 1.0 / self.rho0
+                vmax = self.mu * v / (r * r) if v > 0.0 else 0.0
+                out: list[Term] = []
             else:
-                no = normals if first is None else normals.take(first, axis=0)
-                J = np.einsum("ki,kin->kn", no, Jo)
-                xdot = np.fromiter(speeds, float, ko)
-            vmax = max(speeds)
+                J, xdot, vmax = self._objective_rows(J3, dl, normals, first, rows, ko)
+                out = [Objective(self.name, J, xdot, self.weight, self.priority,
+                                 Role.AVOIDANCE, 3 if self.form == "point" else 1, _use(self))]
         else:
-            J3 = None
-            J, xdot, vmax, ko = self._empty_J, self._empty_x, 0.0, 0
-        block = 3 if self.form == "point" else 1
-        use = Use.REFERENCE if self.hard else Use.BOTH  # hard: the QP takes the floor instead
-        out: list[Term] = [Objective(self.name, J, xdot, self.weight, self.priority,
-                                     Role.AVOIDANCE, block, use)]
+            J3 = lines = None
+            vmax, ko = 0.0, 0
+            out = [] if floor_only else [
+                Objective(self.name, self._empty_J, self._empty_x, self.weight, self.priority,
+                          Role.AVOIDANCE, 3 if self.form == "point" else 1, _use(self))]
         dropped = 0
         if self.hard:
             if k > self.capacity and self.overflow == "grow":
@@ -605,14 +681,14 @@ class AvoidancePointsTask(Task):
             kc = min(k, self.capacity)
             dropped = k - kc
             if kc:
-                assert J3 is not None
                 # n_i^T J_i: the collision-line rows of the floor
-                if kc == k:
-                    C = np.matmul(normals[:, None, :], J3).reshape(kc, -1)
-                    d = dl
+                if lines is not None:
+                    C = lines if kc == k else lines[:kc]
                 else:
-                    C = np.matmul(normals[:kc, None, :], J3[:kc]).reshape(kc, -1)
-                    d = dl[:kc]
+                    assert J3 is not None
+                    C = np.matmul(normals[:kc, None, :], J3[:kc] if kc < k else J3
+                                  ).reshape(kc, -1)
+                d = dl if kc == k else dl[:kc]
                 approach_a = closing(kc) if closing is not None else None
                 approach = None if approach_a is None else approach_a.tolist()
                 margin = None
@@ -645,6 +721,41 @@ class AvoidancePointsTask(Task):
             self._warned_capacity = True
         self._cycle = (ko, dropped, vmax)
         return out
+
+    def _objective_rows(self, J3: np.ndarray | None, dl: list[float], normals: np.ndarray,
+                        first: np.ndarray | None, rows: list[int] | range, ko: int
+                        ) -> tuple[np.ndarray, np.ndarray, float]:
+        """(J, ẋ, the largest speed) of the repulsion objective over the rows ``rows``
+        (``first`` the same as an array, None: every row) of ``J3`` (k, 3, nv) at
+        distances ``dl`` (k,) m with ``normals`` (k, 3)."""
+        assert J3 is not None
+        nv = self._nv
+        # Eq. 3.17 as laws.repulsive_speed (the parameters were checked at
+        # construction and the distances are finite) and ẋ_i = speed·n_i: a few
+        # rows, plain floats (the same products as the arrays' ``speed[:, None] * n``)
+        rmin, inv0, mu = self.rho_min, 1.0 / self.rho0, self.mu
+        speeds = []
+        point = self.form == "point"
+        nl = normals.tolist() if point else []
+        xs: list[float] = []
+        for i in rows:
+            x = dl[i]
+            r = x if x > rmin else rmin
+            v = 1.0 / r - inv0
+            sp = mu * v / (r * r) if v > 0.0 else 0.0
+            speeds.append(sp)
+            if point:
+                a, b, c = nl[i]
+                xs += (sp * a, sp * b, sp * c)
+        Jo = J3 if first is None else J3.take(first, axis=0)
+        if point:
+            J = Jo.reshape(3 * ko, nv)
+            xdot = np.fromiter(xs, float, 3 * ko)
+        else:
+            no = normals if first is None else normals.take(first, axis=0)
+            J = np.einsum("ki,kin->kn", no, Jo)
+            xdot = np.fromiter(speeds, float, ko)
+        return J, xdot, max(speeds)
 
     def _grow(self, k: int) -> None:
         """Raise the capacity to the task's bound (at least ``k``): the QP replans once."""
