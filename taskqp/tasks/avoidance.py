@@ -78,6 +78,7 @@ import logging
 import math
 from collections.abc import Sequence
 from functools import partial
+from operator import attrgetter
 from typing import Any, Literal
 
 import numpy as np
@@ -450,6 +451,9 @@ class _CloudAges:
         self.stale, self.oldest = stale, oldest
 
 
+_version = attrgetter("version")  # an obstacle's pose-and-shape version
+
+
 class _ObstacleMotion:
     """Velocities of the obstacles, by finite differences of their poses between cycles."""
 
@@ -460,14 +464,30 @@ class _ObstacleMotion:
         self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
         self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
         self.moving = False
+        #: (versions of the obstacles of ``_order``, the time of that call) while every
+        #: obstacle of the list sat still at the last calls: their entries' times lag
+        self._still: tuple[tuple[int, ...], float] | None = None
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
         """Record the poses at time ``t`` (s) and update the velocity estimates.
 
         An obstacle whose pose version did not change since the last call is at
         rest: its rows are zero (and only rewritten when the list changed or
-        something moved in the previous cycle)."""
+        something moved in the previous cycle). While the same list sits still
+        cycle after cycle, only the time of the call is kept (the entries' times
+        are brought up to it when something changes)."""
         order = tuple(map(id, obstacles))
+        versions = tuple(map(_version, obstacles))
+        still = self._still
+        if still is not None:
+            if not self.moving and order == self._order and versions == still[0]:
+                self._still = (versions, t)  # all at rest, as at the last call
+                return
+            last = self._last
+            for key in self._order:  # what the calls skipped above: the times seen
+                _, p_seen, R_seen, v_seen = last[key]
+                last[key] = (still[1], p_seen, R_seen, v_seen)
+            self._still = None
         relist = order != self._order
         if relist:
             self._order = order
@@ -494,6 +514,8 @@ class _ObstacleMotion:
             last[key] = (t, p.copy(), R.copy(), obs.version)
             self.origin[i] = p
         self.moving = moving
+        if not moving:  # all at rest: the next calls may skip while nothing changes
+            self._still = (versions, t)
 
     def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray | None:
         """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in

@@ -546,6 +546,10 @@ class AvoidancePointsTask(Task):
         self._support = np.zeros((0, 0))  # (njoints, nv): 1.0 where velocity k moves joint j
         #: support rows (k, nv) of a read-only joint-id array (:meth:`line_rows`)
         self._mask_of = ByArray()
+        #: (perm, the same as an array, sorted keys) of a read-only key array (the
+        #: floor's rows in key order, :meth:`_key_order`)
+        self._order_of = ByArray()
+        self._keys_named: dict[tuple[int, ...], np.ndarray] = {}  # sorted keys, one array
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -693,12 +697,26 @@ class AvoidancePointsTask(Task):
                 approach = None if approach_a is None else approach_a.tolist()
                 margin = None
                 band = self.rho0 - self.rho_s
-                # Eq. (4) where it can matter: some pair in the inner half of the band
-                if keys is not None and robot is not None and q is not None \
-                        and d[0] < self.rho_s + 0.5 * band:
-                    # the caller's array itself when whole (the margin's same-rows test is
-                    # by identity)
+                inner = d[0] < self.rho_s + 0.5 * band  # (d closest first)
+                kk = None
+                if keys is not None:
+                    # the rows in the order of their pair keys, the same from cycle to
+                    # cycle while the same pairs are chosen (a row index means a pair)
                     kk = keys if kc == keys.shape[0] else keys[:kc]
+                    got = self._order_of._kept.get(id(kk))  # (ByArray.get, inline)
+                    order: tuple[list[int] | None, np.ndarray | None, np.ndarray] = (
+                        got[1] if got is not None and got[0] is kk else self._key_order(kk))
+                    perm, taken, kk = order
+                    if perm is not None:
+                        assert taken is not None
+                        C = C.take(taken, axis=0)
+                        d = [d[i] for i in perm]
+                        if approach is not None:
+                            approach = [approach[i] for i in perm]
+                # Eq. (4) where it can matter: some pair in the inner half of the band
+                if kk is not None and robot is not None and q is not None and inner:
+                    # kk: one read-only array per set of pairs (the margin's same-rows
+                    # test is by identity)
                     margin = self._margin.margin_list(robot, q, t, kk, d, approach,
                                                       MARGIN_CAP * band)
                     self._margin.keep_list(q, t, dt, kk, d, C)
@@ -721,6 +739,31 @@ class AvoidancePointsTask(Task):
             self._warned_capacity = True
         self._cycle = (ko, dropped, vmax)
         return out
+
+    def _key_order(self, keys: np.ndarray
+                   ) -> tuple[list[int] | None, np.ndarray | None, np.ndarray]:
+        """``(perm, perm as an array, sorted keys)`` of the rows ``keys`` (kc,):
+        ``keys[perm]`` rises (None: it already does), and the sorted keys as one read-only
+        array per set of pairs (the same array whenever the same pairs come, in whatever
+        order). Kept by the identity of a read-only ``keys``."""
+        kl = keys.tolist()
+        perm: list[int] | None = sorted(range(len(kl)), key=kl.__getitem__)
+        assert perm is not None
+        if all(i == r for r, i in enumerate(perm)):
+            perm = None
+            named = tuple(kl)
+        else:
+            named = tuple(kl[i] for i in perm)
+        canon = self._keys_named.get(named)
+        if canon is None:
+            canon = np.array(named, dtype=np.int64)
+            canon.flags.writeable = False
+            if len(self._keys_named) >= 64:
+                self._keys_named.clear()
+            self._keys_named[named] = canon
+        order = (perm, None if perm is None else np.array(perm, dtype=np.intp), canon)
+        self._order_of.put(keys, order)
+        return order
 
     def _objective_rows(self, J3: np.ndarray | None, dl: list[float], normals: np.ndarray,
                         first: np.ndarray | None, rows: list[int] | range, ko: int

@@ -93,10 +93,12 @@ def test_hard_constraint_is_a_velocity_damper(hand_setup, caplog) -> None:
     assert task.capacity == con.capacity == len(task.geometry) >= k  # shapes x 1 obstacle
     assert task.capacity_growths == 1 and caplog.text.count("capacity raised") == 1
     J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
+    by_key = np.argsort(ap.geometry_indices * 1 + ap.obstacle_indices)  # the rows' order
     np.testing.assert_allclose(
-        con.C, np.einsum("ki,kin->kn", ap.normals, J3), rtol=1e-12, atol=1e-15
+        con.C, np.einsum("ki,kin->kn", ap.normals, J3)[by_key], rtol=1e-12, atol=1e-15
     )
-    np.testing.assert_allclose(con.lower, -0.4 * (ap.distances - 0.02) / (RHO0 - 0.02))
+    np.testing.assert_allclose(con.lower,
+                               (-0.4 * (ap.distances - 0.02) / (RHO0 - 0.02))[by_key])
     assert np.all(np.isinf(con.upper))
     err = task.errors()
     assert err["dropped_constraints"] == 0 and err["floor_margin"] == 0.0
@@ -121,8 +123,10 @@ def test_overflow_drop_is_an_opt_in(hand_setup, caplog) -> None:
     ap = task.points
     assert con.rows == 3 and task.capacity == 3
     assert task.errors()["dropped_constraints"] == len(ap) - 3 > 0
-    np.testing.assert_allclose(con.lower, -0.5 * (ap.distances[:3] - 0.2 * RHO0)
-                               / (0.8 * RHO0))
+    # the closest three, in the order of their pair keys
+    by_key = np.argsort(ap.geometry_indices[:3] * 1 + ap.obstacle_indices[:3])
+    np.testing.assert_allclose(con.lower, (-0.5 * (ap.distances[:3] - 0.2 * RHO0)
+                                           / (0.8 * RHO0))[by_key])
     assert caplog.text.count("left out of the hard constraint") == 1
     with pytest.raises(InputError, match="overflow"):
         ObstacleAvoidance([], RHO0, MU, overflow="skip")

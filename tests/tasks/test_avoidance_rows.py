@@ -47,9 +47,10 @@ def _task(form: str, capacity: int, overflow: str = "grow") -> _Rows:
 
 
 def _reference(form: str, J3: np.ndarray, d: np.ndarray, n: np.ndarray, groups: np.ndarray,
-               closing: np.ndarray | None, margin: np.ndarray | None, dt: float, kc: int
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(J, ẋ, C, lower) written out: the first row of each group for the objective."""
+               closing: np.ndarray | None, margin: np.ndarray | None, dt: float, kc: int,
+               keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(J, ẋ, C, lower) written out: the first row of each group for the objective; the
+    floor's rows (the closest ``kc``) in the order of their pair keys ``keys``."""
     _, first = np.unique(groups, return_index=True)
     first = np.sort(first)
     speed = laws.repulsive_speed(d[first], RHO0, MU, 1e-3)
@@ -66,7 +67,8 @@ def _reference(form: str, J3: np.ndarray, d: np.ndarray, n: np.ndarray, groups: 
         lower = lower + closing
     if margin is not None:
         lower = lower + margin / dt
-    return J, xdot, C, lower
+    by_key = np.argsort(keys[:kc])  # the floor's rows go in the order of their pair keys
+    return J, xdot, C[by_key], lower[by_key]
 
 
 @pytest.mark.parametrize("form", ["point", "line"])
@@ -120,7 +122,7 @@ def test_point_terms_equal_the_written_out_rows(form: str, capacity: int) -> Non
         obj, con = out
         assert isinstance(obj, Objective) and isinstance(con, Constraint)
         J, xdot, C, lower = _reference(form, J3, d, n, groups, None if closing is None
-                                       else closing[:kc], margin, dt, kc)
+                                       else closing[:kc], margin, dt, kc, keys)
         np.testing.assert_allclose(obj.J, J, rtol=0, atol=1e-13)
         np.testing.assert_allclose(obj.xdot, xdot, rtol=1e-13, atol=0)
         assert con.C is not None
@@ -128,7 +130,8 @@ def test_point_terms_equal_the_written_out_rows(form: str, capacity: int) -> Non
         np.testing.assert_allclose(con.lower, lower, rtol=0, atol=1e-11)
         assert np.all(np.isinf(con.upper)) and con.upper.shape == (kc,)
         assert task._cycle[1] == k - kc  # dropped rows
-        kept = {int(keys[i]): (float(d[i]), C[i].copy()) for i in range(kc)}
+        kept = {int(key): (float(rho), row.copy()) for key, rho, row in
+                zip(np.sort(keys[:kc]), d[:kc][np.argsort(keys[:kc])], C, strict=True)}
         q_prev = q.copy()
     assert margins_seen > 20  # the margin path was exercised, not skipped
 

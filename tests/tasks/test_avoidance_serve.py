@@ -134,7 +134,7 @@ def test_qp_controller_serves_the_floor_alone_with_the_same_logged_values() -> N
                              capacity=12)
     twin.bind(robot)
     assert avoid.floor_only and not twin.floor_only
-    margins = 0
+    margins = swaps = 0
     for k in range(300):
         t = 0.01 * k
         pose.set_target(bench_qp.target(p0, t))
@@ -147,6 +147,13 @@ def test_qp_controller_serves_the_floor_alone_with_the_same_logged_values() -> N
         con = theirs[1]
         assert isinstance(con, Constraint) and con.C is not None
         np.testing.assert_allclose(mine[0].C, con.C, rtol=0, atol=1e-13)
+        # the rows go by pair key (shape · n_obstacles + obstacle), whatever their distances
+        ap = avoid.points
+        by_key = np.argsort(ap.geometry_indices * 1 + ap.obstacle_indices)
+        J3 = robot.point_jacobians(None, ap.joint_ids, ap.robot_points)
+        np.testing.assert_allclose(mine[0].C, np.einsum("ki,kin->kn", ap.normals, J3)[by_key],
+                                   rtol=0, atol=1e-13)
+        swaps += not np.array_equal(by_key, np.arange(len(ap)))
         np.testing.assert_allclose(mine[0].lower, con.lower, rtol=0, atol=1e-10)
         e, f = avoid.errors(), twin.errors()
         assert e.keys() == f.keys()
@@ -158,6 +165,7 @@ def test_qp_controller_serves_the_floor_alone_with_the_same_logged_values() -> N
                 assert e[key] == f[key], key
         q = robot.integrate(q, qdot, 0.01)
     assert margins > 50  # the margin path ran
+    assert swaps > 50  # (closest-first order is not key order)
 
 
 def test_reference_controller_and_a_task_in_both_kinds_build_every_term() -> None:

@@ -101,8 +101,11 @@ def test_line_form_and_damper_rows(panda) -> None:
     assert isinstance(con, Constraint) and con.use is Use.QP and con.priority == 1
     assert con.rows == k and len(set(zip(pts.shapes_a.tolist(), pts.shapes_b.tolist(),
                                          strict=True))) == k
-    np.testing.assert_allclose(con.C, rows, atol=1e-14)
-    np.testing.assert_allclose(con.lower, -0.4 * (pts.distances - 0.02) / (RHO0 - 0.02))
+    n_s = len(task.query.geometry)
+    by_key = np.argsort(pts.shapes_a * n_s + pts.shapes_b)  # the floor's rows: by pair key
+    np.testing.assert_allclose(con.C, rows[by_key], atol=1e-14)
+    np.testing.assert_allclose(con.lower,
+                               (-0.4 * (pts.distances - 0.02) / (RHO0 - 0.02))[by_key])
     assert np.all(np.isinf(con.upper))
     seen: set[tuple[str, str]] = set()
     first = []
