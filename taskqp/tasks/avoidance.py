@@ -98,7 +98,7 @@ from taskqp.tasks.avoidance_points import (
     Overflow,
     freeze_rows,
 )
-from taskqp.terms import Objective, Role, Term
+from taskqp.terms import Objective, Role, Term, Use
 from taskqp.validation import as_optional_float
 
 log = logging.getLogger("taskqp.tasks.avoidance")
@@ -330,8 +330,10 @@ class ObstacleAvoidance(AvoidancePointsTask):
         ap = self.query.compute(robot)
         self.points = ap
         J3 = lines = None
-        if len(ap):
-            if self.floor_only:  # the QP's damper alone: its rows n_i^T J_Oi, no J_Oi
+        k = ap.distances.shape[0]
+        if k:
+            if self.hard and self._serves is Use.QP:  # floor_only: the QP's damper alone,
+                # its rows n_i^T J_Oi (no J_Oi)
                 lines = self.line_rows(robot, ap.joint_ids, ap.robot_points, ap.normals)
             else:
                 J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
@@ -339,7 +341,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         closing = partial(self._motion.approach, ap) \
             if self.obstacle_velocity and self._motion.moving else None
         groups = keys = None
-        if self.hard and len(ap):
+        if self.hard and k:
             keys, groups = self._pair_keys(ap)
         out = self.point_terms(J3, ap.distances, ap.normals, closing, groups=groups, keys=keys,
                                robot=robot, q=q, t=t, dt=dt, lines=lines)
