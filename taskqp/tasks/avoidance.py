@@ -44,8 +44,9 @@ QP solver, ``hard=True``               the safety floor, the velocity damper in
                                        distance at the *next* cycle stays >= ρ_s (mᵢ
                                        the measured second-order remainder; Eqs (1)–(4)
                                        of :mod:`taskqp.tasks.avoidance_points`). The
-                                       objective is still emitted (``Use.REFERENCE``)
-                                       for the reference law.
+                                       objective is emitted (``Use.REFERENCE``) for the
+                                       reference law, except in a controller whose QP
+                                       alone reads the task (``StackItem.serve``).
 =====================================  ===================================================
 
 (Which law the reference solver uses is chosen on the solver / Controller,
@@ -77,6 +78,7 @@ import logging
 import math
 from collections.abc import Sequence
 from functools import partial
+from operator import attrgetter
 from typing import Any, Literal
 
 import numpy as np
@@ -96,7 +98,7 @@ from taskqp.tasks.avoidance_points import (
     Overflow,
     freeze_rows,
 )
-from taskqp.terms import Objective, Role, Term
+from taskqp.terms import Objective, Role, Term, Use
 from taskqp.validation import as_optional_float
 
 log = logging.getLogger("taskqp.tasks.avoidance")
@@ -327,17 +329,22 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self._watch_ages(t)
         ap = self.query.compute(robot)
         self.points = ap
-        J3 = None
-        if len(ap):
-            J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
+        J3 = lines = None
+        k = ap.distances.shape[0]
+        if k:
+            if self.hard and self._serves is Use.QP:  # floor_only: the QP's damper alone,
+                # its rows n_i^T J_Oi (no J_Oi)
+                lines = self.line_rows(robot, ap.joint_ids, ap.robot_points, ap.normals)
+            else:
+                J3 = robot.point_jacobians_unchecked(ap.joint_ids, ap.robot_points)  # (k, 3, nv)
         # the obstacles' closing speeds (approach() is None while nothing moves)
         closing = partial(self._motion.approach, ap) \
             if self.obstacle_velocity and self._motion.moving else None
         groups = keys = None
-        if self.hard and J3 is not None:
+        if self.hard and k:
             keys, groups = self._pair_keys(ap)
         out = self.point_terms(J3, ap.distances, ap.normals, closing, groups=groups, keys=keys,
-                               robot=robot, q=q, t=t, dt=dt)
+                               robot=robot, q=q, t=t, dt=dt, lines=lines)
         if ap.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
             self.log_overlap(ap.penetrating, ap.clearance, t, partial(self._deepest, ap))
         self._errors = None  # errors() builds the dict on demand
@@ -446,6 +453,9 @@ class _CloudAges:
         self.stale, self.oldest = stale, oldest
 
 
+_version = attrgetter("version")  # an obstacle's pose-and-shape version
+
+
 class _ObstacleMotion:
     """Velocities of the obstacles, by finite differences of their poses between cycles."""
 
@@ -456,14 +466,30 @@ class _ObstacleMotion:
         self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
         self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
         self.moving = False
+        #: (versions of the obstacles of ``_order``, the time of that call) while every
+        #: obstacle of the list sat still at the last calls: their entries' times lag
+        self._still: tuple[tuple[int, ...], float] | None = None
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
         """Record the poses at time ``t`` (s) and update the velocity estimates.
 
         An obstacle whose pose version did not change since the last call is at
         rest: its rows are zero (and only rewritten when the list changed or
-        something moved in the previous cycle)."""
+        something moved in the previous cycle). While the same list sits still
+        cycle after cycle, only the time of the call is kept (the entries' times
+        are brought up to it when something changes)."""
         order = tuple(map(id, obstacles))
+        versions = tuple(map(_version, obstacles))
+        still = self._still
+        if still is not None:
+            if not self.moving and order == self._order and versions == still[0]:
+                self._still = (versions, t)  # all at rest, as at the last call
+                return
+            last = self._last
+            for key in self._order:  # what the calls skipped above: the times seen
+                _, p_seen, R_seen, v_seen = last[key]
+                last[key] = (still[1], p_seen, R_seen, v_seen)
+            self._still = None
         relist = order != self._order
         if relist:
             self._order = order
@@ -490,6 +516,8 @@ class _ObstacleMotion:
             last[key] = (t, p.copy(), R.copy(), obs.version)
             self.origin[i] = p
         self.moving = moving
+        if not moving:  # all at rest: the next calls may skip while nothing changes
+            self._still = (versions, t)
 
     def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray | None:
         """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in
