@@ -168,20 +168,22 @@ class Lattice:
     @overload
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
                    boxes: list[tuple[list[int], list[int]]] | None = None,
-                   lazy: Literal[False] = False) -> list[np.ndarray] | None: ...
+                   lazy: Literal[False] = False, kern: Any = None) -> list[np.ndarray] | None: ...
 
     @overload
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
                    boxes: list[tuple[list[int], list[int]]] | None = None, *,
-                   lazy: bool) -> list[np.ndarray] | ColumnRuns | None: ...
+                   lazy: bool, kern: Any = None) -> list[np.ndarray] | ColumnRuns | None: ...
 
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
-                   boxes: list[tuple[list[int], list[int]]] | None = None, lazy: bool = False
-                   ) -> list[np.ndarray] | ColumnRuns | None:
+                   boxes: list[tuple[list[int], list[int]]] | None = None, lazy: bool = False,
+                   kern: Any = None) -> list[np.ndarray] | ColumnRuns | None:
         """:meth:`near_segments` as one array of distinct keys per segment; ``boxes``: a
         list to receive each segment's box of cells (lowest and highest cell coordinates,
         holding every cell of the segment); ``lazy``: cells found column by column come as
-        :class:`ColumnRuns`, their keys not yet listed."""
+        :class:`ColumnRuns`, their keys not yet listed; ``kern``: the compiled kernels
+        (:class:`~taskqp.geometry.cloud_kernels.Kernels`, or None), which find and list
+        the cells of columns at once (the same keys)."""
         n, inv, f0 = self.side, self.inv, self.f0
         a_l, b_l, r_l = A.tolist(), B.tolist(), reach.tolist()
         # each segment's box of cells, in plain numbers (a handful per segment)
@@ -208,7 +210,7 @@ class Lattice:
             # columns along the axis that needs the fewest of them (the boom's links lie
             # along the tunnel: few columns along x, many vertical ones)
             ax = faces.index(min(faces)) if faces[2] > min(faces) else 2
-            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax, lazy)
+            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax, lazy, kern)
         # few cells: every segment's box at once, one cell per row
         ilo, ihi = np.array(ilo_l, dtype=np.int64), np.array(ihi_l, dtype=np.int64)
         ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
@@ -247,7 +249,7 @@ class Lattice:
 
     def _columns(self, a_l: list[list[float]], b_l: list[list[float]], lim_l: list[float],
                  ilo_l: list[list[int]], ihi_l: list[list[int]], axis: int = 2,
-                 lazy: bool = False) -> list[np.ndarray] | ColumnRuns:
+                 lazy: bool = False, kern: Any = None) -> list[np.ndarray] | ColumnRuns:
         """Many cells: for every column of cells along ``axis`` in each segment's box
         (``ilo_l``..``ihi_l``, cell coordinates), a run of cells holding every cell whose
         centre lies within ``lim`` of the segment a–b (all segments' columns in one
@@ -266,7 +268,10 @@ class Lattice:
         wider; every centre of the run lies within 2 r of the segment. ``lim`` is widened
         by a relative 1e-6 first, which outweighs the rounding. The per-segment numbers
         are formed in plain floats, then every column's at once. ``lazy``: the runs as
-        :class:`ColumnRuns`, their keys listed later."""
+        :class:`ColumnRuns`, their keys listed later. ``kern``: the compiled kernels, or
+        None: with them the columns' runs and keys come from one compiled pass over the
+        per-segment numbers (:meth:`~taskqp.geometry.cloud_kernels.Kernels.column_keys`,
+        the same arithmetic in the same order: the same keys)."""
         perm = [a for a in range(3) if a != axis] + [axis]  # the column axis last
         pu, pv, pw = perm
         step = int(self.strides[axis])  # key step along a column
@@ -294,6 +299,10 @@ class Lattice:
             ncol.append(m)
             first.append(cols)
             cols += m
+        if kern is not None:
+            keys: list[np.ndarray] = kern.column_keys(np.array(rows), np.array(ncol), c,
+                                                       inv_c, su, sv, step)
+            return keys
         rep = np.repeat(np.arange(K), ncol)
         local = np.arange(cols, dtype=float) - np.repeat(np.array(first, dtype=float), ncol)
         S = np.array(rows).T.take(rep, axis=1)  # (15, columns)
@@ -303,12 +312,16 @@ class Lattice:
         np.subtract(local, J[1], out=J[1])
         E = J * c
         E += S[0:2]  # the column's offset from a, across the axis, m
-        t = np.einsum("in,in->n", E, S[2:4])
+        # products and sums one by one, in the order cloud_kernels' twin repeats
+        t = E[0] * S[2]
+        t += E[1] * S[3]
         t *= S[4]
         np.maximum(t, 0.0, out=t)
         np.minimum(t, 1.0, out=t)  # t*
         E -= t * S[2:4]
-        q = S[6] - np.einsum("in,in->n", E, E)  # ρ² = r² − h*
+        h = E[0] * E[0]
+        h += E[1] * E[1]
+        q = S[6] - h  # ρ² = r² − h*
         miss = q < 0.0
         np.maximum(q, 0.0, out=q)
         rho = np.sqrt(q)
@@ -449,9 +462,12 @@ class Marks:
     margin`` of the segment as marked.
     """
 
-    def __init__(self, lattice: Lattice, K: int) -> None:
+    def __init__(self, lattice: Lattice, K: int, kern: Any = None) -> None:
+        """``kern``: the compiled kernels (:class:`~taskqp.geometry.cloud_kernels.Kernels`)
+        that find and mark the cells (the same marks), or None for the numpy path."""
         self.lattice = lattice
         self.K = K
+        self.kern = kern
         self.width = 8 if K <= 8 else 16 if K <= 16 else 32 if K <= 32 else 64
         self.table = np.zeros(lattice.cells, dtype=f"uint{self.width}")
         self.bit = (np.ones(1, dtype=self.table.dtype)
@@ -489,15 +505,18 @@ class Marks:
         """The cells :meth:`mark` would mark, found now and marked by :meth:`commit` (the
         costlier half: the cells near the segments)."""
         boxes: list[tuple[list[int], list[int]]] = []
-        per = self.lattice.cells_near(A, B, reach + margin, max_cells, boxes, lazy=True)
+        per = self.lattice.cells_near(A, B, reach + margin, max_cells, boxes, lazy=True,
+                                      kern=self.kern)
         return MarkPlan(self, A, B, reach, margin, per, boxes)
 
     def commit(self, plan: MarkPlan) -> None:
         """Mark the cells of ``plan`` (clearing the old marks): the marks then hold for
         the segments the plan was made for, within its margin."""
         table = self.table
-        if self.keys.size:
-            table[self.keys] = 0
+        if self.kern is None or plan.per is None or isinstance(plan.per, ColumnRuns):
+            if self.keys.size:
+                table[self.keys] = 0
+            self.keys = self.keys[:0]
         self.A, self.B, self.reach, self.margin = plan.A, plan.B, plan.reach, plan.margin
         self.reach_key = plan.reach_key
         self.ends = plan.ends
@@ -512,14 +531,17 @@ class Marks:
             self._boxes = (None, None, None)
             return
         self.everything = False
-        for k, keys in enumerate(per):  # a segment's cells are distinct
-            table[keys] |= self.bit[k]
-        total = sum(k.size for k in per)
-        # the marked cells, distinct and sorted: a pass over a small table beats a sort
-        self.ukeys = np.flatnonzero(table != 0) if table.size <= 64 * total + 4096 else \
-            np.unique(np.concatenate(per))
+        if self.kern is not None:  # the same table work, compiled (Kernels.mark)
+            self.ukeys, self.ubits = self.kern.mark(table, self.keys, per, self.bit)
+        else:
+            for k, keys in enumerate(per):  # a segment's cells are distinct
+                table[keys] |= self.bit[k]
+            total = sum(k.size for k in per)
+            # the marked cells, distinct and sorted: a pass over a small table beats a sort
+            self.ukeys = np.flatnonzero(table != 0) if table.size <= 64 * total + 4096 else \
+                np.unique(np.concatenate(per))
+            self.ubits = table[self.ukeys]
         self.keys = self.ukeys
-        self.ubits = table[self.ukeys]
         self._boxes = None  # found from the plan's cells when asked for (a scan's cull)
         self._plan = plan
 
@@ -891,11 +913,8 @@ class Shell:
         (k,) their nearest axis distances, ``d2`` the squared distances: a (k, n) matrix
         (row i: segment ``seg[i]``), or with ``pairs`` = (segments, points), grouped by
         segment, one per pair."""
-        self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
-        self.reach_key = self.reach.tobytes()
-        self.ends = np.concatenate((A, B))
-        lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
-        lim2 = lim * lim * (1.0 + 1e-9) + 1e-18
+        self._keep(A, B, reach, margin)
+        lim2 = self.limits(reach, margin, seg, dist)
         if pairs is None:
             n = d2.shape[1]
             flat = np.flatnonzero(d2 <= lim2[:, None])  # row-major: grouped by segment
@@ -922,6 +941,34 @@ class Shell:
         pos = np.minimum(np.arange(w), np.array(counts)[:, None] - 1)
         pos += starts[:, None]
         self.X = X.take(cols.take(pos), axis=0) if g else np.zeros((0, 0, 3))
+
+    def _keep(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float) -> None:
+        self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.reach_key = self.reach.tobytes()
+        self.ends = np.concatenate((A, B))
+
+    @staticmethod
+    def limits(reach: np.ndarray, margin: float, seg: np.ndarray, dist: np.ndarray
+               ) -> np.ndarray:
+        """The squared distances (m²) within which the shell keeps the points of segments
+        ``seg`` (nearest axis distances ``dist``): ``min(d_k + 2·margin, reach_k + margin)``,
+        squared and widened by a relative 1e-9 (and 1e-18 m²) for the rounding of the
+        squared distances compared with them."""
+        lim = np.minimum(dist + 2.0 * margin, reach[seg] + margin)
+        out: np.ndarray = lim * lim * (1.0 + 1e-9) + 1e-18
+        return out
+
+    @classmethod
+    def of_rows(cls, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
+                owners: np.ndarray, X: np.ndarray) -> Shell:
+        """The shell whose rows ``X`` (g, w, 3) — segment ``owners[i]``'s points in row i,
+        padded with its first point — were found already (the compiled kernels'
+        :meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_rows`, for segments A–B,
+        ``reach``, ``margin``, m)."""
+        sh = cls.__new__(cls)
+        sh._keep(A, B, reach, margin)
+        sh.owners, sh.X = owners, X
+        return sh
 
     def valid(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray,
               ends: np.ndarray | None = None) -> bool:

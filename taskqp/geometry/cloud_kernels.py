@@ -19,6 +19,19 @@ With numba installed (``pip install 'taskqp[fast]'``) three kernels do it:
   :func:`~taskqp.geometry.cloud_grid.nearest_pairs` in the same order, so the
   distances, feet and chosen points are bit-equal to it.
 
+A cloud that stays put renews its marks and its shell every few cycles (see
+:mod:`taskqp.geometry.point_cloud`); numpy spends those cycles on call overheads over
+small arrays, which made them the cycle time's spikes. Three more kernels do that work:
+
+* :meth:`Kernels.column_keys`: the runs of cells of every column near the segments and
+  their keys (:meth:`~taskqp.geometry.cloud_grid.Lattice._columns`' arithmetic, in its
+  order: the same keys);
+* :meth:`Kernels.mark`: the table work of :meth:`~taskqp.geometry.cloud_grid.Marks.commit`
+  (old cells cleared, new bits set, the marked cells listed distinct and in order);
+* :meth:`Kernels.shell_rows`: the rows of a :class:`~taskqp.geometry.cloud_grid.Shell`
+  from the (point, segment) pairs the bits name (the shell taken from
+  :func:`~taskqp.geometry.cloud_grid.nearest_pairs`' squared distances, bit for bit).
+
 The choice is made once per process, at the first :func:`kernels` call (the first
 :class:`~taskqp.geometry.point_cloud.PointCloud`), never at ``import taskqp`` and
 never inside a control cycle: numba importable and the environment variable
@@ -46,6 +59,8 @@ log = logging.getLogger("taskqp.geometry.obstacles")
 
 #: Points per chunk of :func:`nearest_bits` (its scratch stays in the first-level cache).
 CHUNK = 256
+#: Bits per pass of :func:`_mark`'s radix sort of the marked cells.
+RADIX = 11
 #: Bits-per-cell widths of the marks' tables (:class:`~taskqp.geometry.cloud_grid.Marks`).
 _WIDTHS = ("uint8", "uint16", "uint32", "uint64")
 
@@ -274,6 +289,247 @@ def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, win: Any, d
     return m
 
 
+def _col_runs(R: Any, ncol: Any, c: float, inv_c: float, su: int, sv: int, step: int,
+              cnt: Any, start: Any, per: Any) -> int:
+    # The arithmetic of cloud_grid.Lattice._columns column by column, in its order: for
+    # each segment's columns (rows R (K, 15) of per-segment numbers) the count of cells of
+    # the column's run (cnt) and the key of its first cell (start); per[k] the cells of
+    # segment k; returns the total.
+    K = R.shape[0]
+    col = 0
+    total = 0
+    fsu, fsv, fstep = float(su), float(sv), float(step)
+    for k in range(K):
+        s0, s1, s2, s3, s4 = R[k, 0], R[k, 1], R[k, 2], R[k, 3], R[k, 4]
+        s5, s6, s7, s8, s9 = R[k, 5], R[k, 6], R[k, 7], R[k, 8], R[k, 9]
+        s10, s11, s13, s14 = R[k, 10], R[k, 11], R[k, 13], R[k, 14]
+        ey = int(R[k, 12])
+        tot = 0
+        for li in range(ncol[k]):
+            j0i = li // ey
+            j0 = float(j0i)
+            j1 = float(li - j0i * ey)
+            e0 = j0 * c
+            e0 += s0
+            e1 = j1 * c
+            e1 += s1
+            t = e0 * s2
+            t += e1 * s3
+            t *= s4
+            if t < 0.0:  # np.maximum / np.minimum (a NaN stays)
+                t = 0.0
+            if t > 1.0:
+                t = 1.0
+            e0 -= t * s2
+            e1 -= t * s3
+            h = e0 * e0
+            h += e1 * e1
+            q = s6 - h
+            miss = q < 0.0
+            if q < 0.0:
+                q = 0.0
+            rho = math.sqrt(q)
+            dl = rho * s5
+            # np.fmax / np.fmin (a NaN ignored): only dl can be NaN (0·inf) here
+            xa = -t
+            xb = 1.0 - t
+            if dl == dl:
+                if -dl > xa:
+                    xa = -dl
+                if dl < xb:
+                    xb = dl
+            x0 = rho * s14
+            x1 = -x0
+            if xa > x0:
+                x0 = xa
+            if xb < x0:
+                x0 = xb
+            if xa > x1:
+                x1 = xa
+            if xb < x1:
+                x1 = xb
+            z0 = x0 * s7
+            z0 += t * s7
+            z1 = x1 * s7
+            z1 += t * s7
+            x0 *= x0
+            x0 *= s13
+            x0 = q - x0
+            if x0 < 0.0:
+                x0 = 0.0
+            x1 *= x1
+            x1 *= s13
+            x1 = q - x1
+            if x1 < 0.0:
+                x1 = 0.0
+            z0 += math.sqrt(x0)
+            z1 -= math.sqrt(x1)
+            if miss:
+                z1 = math.inf
+            z0 *= inv_c
+            z1 *= inv_c
+            z0 += s8
+            z1 += s8
+            zhi = np.floor(z0)
+            if zhi > s10:
+                zhi = s10
+            zlo = np.ceil(z1)
+            if zlo < s9:
+                zlo = s9
+            d = zhi - zlo
+            d += 1.0
+            m = int(d) if d > 0.0 else 0
+            cnt[col] = m
+            if m > 0:
+                kf = j0 * fsu
+                kf += j1 * fsv
+                kf += s11
+                kf += zlo * fstep
+                start[col] = int(kf)
+            else:
+                start[col] = 0
+            tot += m
+            col += 1
+        per[k] = tot
+        total += tot
+    return total
+
+
+def _shell_rows(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, lim2: Any) -> Any:
+    # cloud_grid.Shell's rows from the (point, segment) pairs the bits name: row r holds
+    # the points of segment segs[r] (in order) whose squared distance (the arithmetic of
+    # cloud_grid.nearest_pairs, in its order) is at most lim2[r], padded with its first;
+    # two passes (count, then fill). Returns the rows (g, w, 3) and which of segs own one.
+    g = segs.shape[0]
+    n = X.shape[1]
+    cnt = np.zeros(g, dtype=np.int64)
+    for sweep in range(2):
+        if sweep == 1:
+            w = 0
+            for r in range(g):
+                if cnt[r] > w:
+                    w = cnt[r]
+            g2 = 0
+            for r in range(g):
+                if cnt[r] > 0:
+                    g2 += 1
+            out = np.empty((g2, w, 3))
+            own = np.empty(g2, dtype=np.int64)
+        row = 0
+        for r in range(g):
+            k = segs[r]
+            bk = bit[k]
+            a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
+            e0, e1, e2 = B[k, 0] - a0, B[k, 1] - a1, B[k, 2] - a2
+            L2 = e0 * e0 + e1 * e1
+            L2 += e2 * e2
+            il = 1.0 / L2 if L2 > 0 else 0.0
+            cap = lim2[r]
+            h = 0
+            for i in range(n):
+                if bits[i] & bk == 0:
+                    continue
+                w0 = X[0, i] - a0
+                w1 = X[1, i] - a1
+                w2 = X[2, i] - a2
+                t = w0 * e0
+                t += w1 * e1
+                t += w2 * e2
+                t *= il
+                t = min(max(t, 0.0), 1.0)
+                w0 -= e0 * t
+                w1 -= e1 * t
+                w2 -= e2 * t
+                d2 = w0 * w0 + w1 * w1
+                d2 += w2 * w2
+                if d2 <= cap:
+                    if sweep == 1:
+                        out[row, h, 0] = X[0, i]
+                        out[row, h, 1] = X[1, i]
+                        out[row, h, 2] = X[2, i]
+                    h += 1
+            if sweep == 0:
+                cnt[r] = h
+            elif h > 0:
+                for j in range(h, out.shape[1]):
+                    for ax in range(3):
+                        out[row, j, ax] = out[row, 0, ax]
+                own[row] = k
+                row += 1
+    return out, own
+
+
+def _list_runs(cnt: Any, start: Any, step: int, keys: Any) -> None:
+    # the keys of every run: start, start + step, ... (cnt of them), runs in order
+    h = 0
+    for r in range(cnt.shape[0]):
+        a = start[r]
+        for j in range(cnt[r]):
+            keys[h] = a + j * step
+            h += 1
+
+
+def _mark(table: Any, old: Any, keys: Any, ends: Any, bit: Any, fresh: Any, ukeys: Any,
+          ubits: Any) -> int:
+    # cloud_grid.Marks.commit's table work: clear the old marked cells, set segment k's
+    # bit in its cells keys[ends[k]:ends[k + 1]], and list the marked cells distinct and
+    # in increasing order (a pass over the table between the least and the greatest of
+    # them when that is short, else a sort of the cells first marked) with their bits
+    for i in range(old.shape[0]):
+        table[old[i]] = 0
+    nd = 0
+    lo = table.shape[0]
+    hi = -1
+    for k in range(ends.shape[0] - 1):
+        b = bit[k]
+        for i in range(ends[k], ends[k + 1]):
+            key = keys[i]
+            if table[key] == 0:
+                fresh[nd] = key
+                nd += 1
+                if key < lo:
+                    lo = key
+                if key > hi:
+                    hi = key
+            table[key] |= b
+    if nd == 0:
+        return 0
+    if hi - lo + 1 <= 8 * nd:  # a short stretch of the table: read it in order
+        h = 0
+        for key in range(lo, hi + 1):
+            if table[key] != 0:
+                ukeys[h] = key
+                ubits[h] = table[key]
+                h += 1
+        return nd
+    # else sort the cells first marked: least significant digits first, RADIX bits a
+    # pass (a counting sort per digit, stable), from fresh into ukeys and back
+    span = hi - lo
+    src, dst = fresh, ukeys
+    count = np.empty(1 << RADIX, dtype=np.int64)
+    shift = 0
+    while (span >> shift) > 0 or shift == 0:
+        count[:] = 0
+        for i in range(nd):
+            count[((src[i] - lo) >> shift) & ((1 << RADIX) - 1)] += 1
+        acc = 0
+        for d in range(1 << RADIX):
+            c = count[d]
+            count[d] = acc
+            acc += c
+        for i in range(nd):
+            d = ((src[i] - lo) >> shift) & ((1 << RADIX) - 1)
+            dst[count[d]] = src[i]
+            count[d] += 1
+        src, dst = dst, src
+        shift += RADIX
+    for h in range(nd):
+        key = src[h]
+        ukeys[h] = key  # (src may be ukeys itself: the same value)
+        ubits[h] = table[key]
+    return nd
+
+
 class Kernels:
     """The compiled kernels (numba), compiled or loaded from numba's cache for fixed
     signatures when made; ``setup_s`` the seconds that took."""
@@ -290,7 +546,7 @@ class Kernels:
         c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
         store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)
         self._store = numba.njit([store_sig], **opts)(_store)
-        scan_sigs, near_sigs = [], []
+        scan_sigs, near_sigs, mark_sigs, shell_sigs = [], [], [], []
         for w in _WIDTHS:
             u = getattr(nt, w)
             u1 = nt.Array(u, 1, "C")
@@ -298,8 +554,18 @@ class Kernels:
                                 nt.Array(nt.intp, 1, "C"), u1))
             ic = nt.Array(nt.intp, 1, "C")
             near_sigs.append(i8(c2, u1, c2, c2, u1, ic, ic, c1, c2))
+            mark_sigs.append(i8(u1, ic, ic, nt.Array(i8, 1, "C"), u1, ic, ic, u1))
+            shell_sigs.append(nt.Tuple((nt.Array(f8, 3, "C"), nt.Array(i8, 1, "C")))(
+                c2, u1, c2, c2, u1, ic, c1))
         self._scan = numba.njit(scan_sigs, **opts)(_scan)
         self._nearest = numba.njit(near_sigs, **opts)(_nearest)
+        self._mark = numba.njit(mark_sigs, **opts)(_mark)
+        self._shell_rows = numba.njit(shell_sigs, **opts)(_shell_rows)
+        i1 = nt.Array(i8, 1, "C")
+        self._col_runs = numba.njit([i8(c2, i1, f8, f8, i8, i8, i8, i1, i1, i1)],
+                                    **opts)(_col_runs)
+        self._list_runs = numba.njit([nt.void(i1, i1, i8, nt.Array(nt.intp, 1, "C"))],
+                                     **opts)(_list_runs)
         self.setup_s = time.perf_counter() - t0
         self._no_boxes = np.zeros((3, 0))
         self._bits: dict[tuple[str, int], np.ndarray] = {}  # nearest_bits' bit per segment
@@ -358,6 +624,71 @@ class Kernels:
                           np.ascontiguousarray(A), np.ascontiguousarray(B), bit, segs, win,
                           dist, foot)
         return segs[:m], win[:m], dist[:m], foot[:m]
+
+
+    def column_keys(self, R: np.ndarray, ncol: np.ndarray, c: float, inv_c: float, su: int,
+                    sv: int, step: int) -> list[np.ndarray]:
+        """The keys of the cells :meth:`~taskqp.geometry.cloud_grid.Lattice._columns` finds
+        (its numpy path is the twin: the same keys, per segment in the same order), from
+        its per-segment numbers ``R`` (K, 15) and counts of columns ``ncol`` (K,): the
+        cell ``c`` (m) and its inverse, the key strides across the column (``su``, ``sv``)
+        and along it (``step``)."""
+        K = R.shape[0]
+        cols = int(ncol.sum())
+        cnt, start = np.empty(cols, dtype=np.int64), np.empty(cols, dtype=np.int64)
+        per = np.empty(K, dtype=np.int64)
+        total = self._col_runs(np.ascontiguousarray(R, dtype=np.float64),
+                               np.ascontiguousarray(ncol, dtype=np.int64), c, inv_c, su, sv,
+                               step, cnt, start, per)
+        keys = np.empty(total, dtype=np.intp)
+        self._list_runs(cnt, start, step, keys)
+        e = [0, *np.cumsum(per).tolist()]
+        return [keys[e[k]:e[k + 1]] for k in range(K)]
+
+    def shell_rows(self, X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray,
+                   segs: np.ndarray, lim2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of a :class:`~taskqp.geometry.cloud_grid.Shell` taken from the points
+        ``X`` (n, 3) and their ``bits`` for segments A–B ((K, 3) each): for each segment
+        of ``segs`` (increasing), the points its bits name within squared distance
+        ``lim2`` (m², one per segment of ``segs``) of it, in order, padded with its first
+        — the rows (g, w, 3) and their segments (g,), those of ``segs`` with a point.
+        Bit-equal to the shell :class:`~taskqp.geometry.cloud_grid.Shell` takes from the
+        pairs of :func:`~taskqp.geometry.cloud_grid.bit_pairs` and their squared distances
+        from :func:`~taskqp.geometry.cloud_grid.nearest_pairs` (its twin)."""
+        bit = self._bit(bits.dtype, A.shape[0])
+        rows, own = self._shell_rows(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
+                                     np.ascontiguousarray(A), np.ascontiguousarray(B), bit,
+                                     np.ascontiguousarray(segs, dtype=np.intp),
+                                     np.ascontiguousarray(lim2, dtype=np.float64))
+        return own.astype(np.intp, copy=False), rows
+
+    def _bit(self, dtype: np.dtype[Any], K: int) -> np.ndarray:
+        """Segment k's bit in points' bits of ``dtype``: bit k mod their width."""
+        key = (dtype.str, K)
+        bit = self._bits.get(key)
+        if bit is None:
+            width = 8 * dtype.itemsize
+            bit = self._bits[key] = np.ones(1, dtype=dtype) << \
+                (np.arange(K) % width).astype(dtype)
+        return bit
+
+    def mark(self, table: np.ndarray, old: np.ndarray, per: list[np.ndarray], bit: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`~taskqp.geometry.cloud_grid.Marks.commit`'s table work (its numpy path is
+        the twin): clear the cells ``old`` of ``table``, set bit ``bit[k]`` in the cells
+        ``per[k]`` (distinct within a segment), and return the marked cells, distinct and
+        in increasing order, with their bits."""
+        sizes = [k.size for k in per]
+        total = sum(sizes)
+        keys = np.concatenate(per) if per else np.zeros(0, dtype=np.intp)
+        ends = np.zeros(len(per) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=ends[1:])
+        fresh = np.empty(total, dtype=np.intp)
+        ukeys = np.empty(total, dtype=np.intp)
+        ubits = np.empty(total, dtype=table.dtype)
+        h = self._mark(table, old, keys.astype(np.intp, copy=False), ends, bit, fresh, ukeys,
+                       ubits)
+        return ukeys[:h], ubits[:h]
 
 
 _CHOICE: dict[str, Kernels | None] = {}

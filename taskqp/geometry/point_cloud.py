@@ -502,10 +502,14 @@ class PointCloud(Obstacle):
                 n = X.shape[0]
                 d2: np.ndarray
                 pairs: tuple[np.ndarray, np.ndarray] | None = None
-                if kern is not None and not indexed and bits is not None:
-                    # one compiled pass over the (point, segment) pairs the bits name
+                compiled = kern is not None and bits is not None and \
+                    (not indexed or n <= REFINE_MIN)
+                if compiled:
+                    assert kern is not None and bits is not None
+                    # one compiled pass over the (point, segment) pairs the bits name (a
+                    # shell's rows come from a second one, below)
                     segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
-                    d2 = np.zeros(0)  # kept for a shell only (indexed points)
+                    d2 = np.zeros(0)
                 else:
                     pairs, segs = self._pairs_of(bits, n, A.shape[0])
                     if pairs is not None:  # one distance per point and segment near it
@@ -543,8 +547,14 @@ class PointCloud(Obstacle):
                 self.widened += 1
             if indexed:
                 assert self._lattice is not None
-                self._shell = Shell(A, B, reach, SHELL * self._lattice.cell, X, segs, d2, d,
-                                    pairs)
+                margin = SHELL * self._lattice.cell
+                if compiled:  # the shell's rows from the pairs, compiled (Kernels.shell_rows)
+                    assert kern is not None and bits is not None
+                    lim2 = Shell.limits(reach, margin, segs, d)
+                    self._shell = Shell.of_rows(A, B, reach, margin,
+                                                *kern.shell_rows(X, bits, A, B, segs, lim2))
+                else:
+                    self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs)
             if segs.size:
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
@@ -678,7 +688,7 @@ class PointCloud(Obstacle):
             return None
         m = self._marks
         if m is None or m.lattice is not lat or m.K != K:
-            m = self._marks = Marks(lat, K)
+            m = self._marks = Marks(lat, K, self._kern)
             self._gathered = None
             self._held = None
         extra = SHELL * lat.cell if shell else 0.0

@@ -1,0 +1,208 @@
+"""The compiled kernels a cloud that stays put uses when its marks and shell are renewed
+(:meth:`~taskqp.geometry.cloud_kernels.Kernels.column_keys`,
+:meth:`~taskqp.geometry.cloud_kernels.Kernels.mark`,
+:meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_rows`) against their numpy twins,
+bit for bit, and a static cloud on both paths against each other and brute force. Without
+numba the kernel tests skip."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from cloud_paths import compiled, numpy_path
+from geometry_support import tunnel_cloud
+from test_cloud_blocks import moving_boom
+from test_cloud_grid import check
+
+from taskqp.geometry import cloud_grid
+from taskqp.geometry.cloud_grid import Lattice, Marks, Shell, bit_pairs, nearest_pairs
+from taskqp.geometry.cloud_kernels import nearest_bits_numpy
+from taskqp.geometry.distance import AvoidancePoints, DistanceQuery
+from taskqp.geometry.point_cloud import PointCloud
+from taskqp.geometry.robot_geometry import RobotGeometry
+
+
+def _boxes(lat: Lattice, A: np.ndarray, B: np.ndarray, lim: np.ndarray
+           ) -> tuple[list[list[int]], list[list[int]]]:
+    """Each segment's box of cells, as Lattice.cells_near finds it."""
+    n, inv, f0 = lat.side, lat.inv, lat.f0
+    lo = [[cloud_grid._cell_of(min(a[i], b[i]) - r, inv, f0, n, 0) for i in range(3)]
+          for a, b, r in zip(A.tolist(), B.tolist(), lim.tolist(), strict=True)]
+    hi = [[cloud_grid._cell_of(max(a[i], b[i]) + r, inv, f0, n, n - 1) for i in range(3)]
+          for a, b, r in zip(A.tolist(), B.tolist(), lim.tolist(), strict=True)]
+    return lo, hi
+
+
+def _segments(rng: np.random.Generator, K: int, trial: int) -> tuple[np.ndarray, np.ndarray]:
+    A = rng.uniform(-1.0, 2.0, (K, 3))
+    B = A + rng.normal(0.0, 0.5, (K, 3))
+    if trial % 4 == 1:  # along an axis by underflowing amounts across it
+        ax = trial % 3
+        B = A.copy()
+        B[:, ax] += rng.uniform(0.2, 1.0, K)
+        B[:, (ax + 1) % 3] += rng.normal(0.0, 1e-160, K)
+    if trial % 4 == 2:
+        B[0] = A[0]  # a sphere
+    if trial % 4 == 3:
+        B[:, 2] = A[:, 2]  # level segments: columns along z see them end-on
+    return A, B
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_column_keys_equal_the_numpy_columns(rng, axis: int) -> None:
+    """The compiled columns (the runs of every column and their keys, per segment, in
+    order) equal Lattice._columns' numpy path: random segments, spheres, segments along an
+    axis off it by underflowing amounts, level ones, several cell sizes and reaches (zero
+    included)."""
+    k = compiled()
+    for trial in range(60):
+        lat = Lattice(-2.0, 3.0, float(rng.uniform(0.03, 0.3)))
+        K = int(rng.integers(1, 12))
+        A, B = _segments(rng, K, trial)
+        lim = rng.uniform(0.0, 0.7, K)
+        lim[0] = 0.0 if trial % 5 == 0 else lim[0]
+        lo, hi = _boxes(lat, A, B, lim)
+        want = lat._columns(A.tolist(), B.tolist(), lim.tolist(), lo, hi, axis)
+        got = lat._columns(A.tolist(), B.tolist(), lim.tolist(), lo, hi, axis, kern=k)
+        assert isinstance(want, list) and len(got) == len(want) == K
+        for g, w in zip(got, want, strict=True):
+            assert g.dtype == np.intp
+            np.testing.assert_array_equal(g, w)
+        assert sum(w.size for w in want) > 0 or trial % 5 == 0
+
+
+@pytest.mark.parametrize("K", [1, 5, 12, 20, 40])
+def test_mark_equals_the_numpy_commit(rng, K: int) -> None:
+    """Marks renewed along a motion (the table, the marked cells, distinct and increasing,
+    and their bits) are the same on both paths, for every table width (K up to 8, 16,
+    32, 64), for few cells (one-shot) and many (columns), with the marked cells in one
+    short stretch of the table (read in order) or spread (sorted), and after a jump."""
+    k = compiled()
+    lat = Lattice(-2.0, 3.0, 0.05)
+    ref, fast = Marks(lat, K), Marks(lat, K, k)
+    A, B = _segments(rng, K, 0)
+    B = A + 0.3 * (B - A)
+    R = rng.uniform(0.0, 0.3, K)
+    for step in range(12):
+        if step == 6:  # a jump: the old cells cleared, new ones far away
+            A, B = A + 0.8, B + 0.8
+        if step == 9:  # two clusters far apart: the cells span most of the table
+            A[: K // 2 + 1] -= 1.5
+            B[: K // 2 + 1] -= 1.5
+        A = A + rng.normal(0.0, 0.02, A.shape)
+        B = B + rng.normal(0.0, 0.02, B.shape)
+        reach = R if step % 3 else R * 0.2  # few cells now and then
+        ref.mark(A, B, reach, 0.3 * lat.cell, 1 << 22)
+        fast.mark(A, B, reach, 0.3 * lat.cell, 1 << 22)
+        assert not ref.everything and not fast.everything
+        np.testing.assert_array_equal(fast.ukeys, ref.ukeys)
+        np.testing.assert_array_equal(fast.ubits, ref.ubits)
+        np.testing.assert_array_equal(fast.table, ref.table)
+        assert np.all(np.diff(fast.ukeys) > 0) and fast.ukeys.dtype == np.intp
+    ref.mark(A, B, R, 0.3 * lat.cell, 10)  # too many cells: everything, old cells cleared
+    fast.mark(A, B, R, 0.3 * lat.cell, 10)
+    assert ref.everything and fast.everything
+    np.testing.assert_array_equal(fast.table, ref.table)
+    assert not fast.table.any()
+
+
+def test_mark_sorts_or_reads_the_table_the_same() -> None:
+    """The kernel's two ways to list the marked cells — the table read between the least
+    and the greatest, or the cells sorted — give the same, increasing list: cells in one
+    corner only (read), and in two far corners (sorted)."""
+    k = compiled()
+    cases = [(Lattice(0.0, 1.0, 0.1), [(0.3, 0.3, 0.3)], 0.3, False),  # a small lattice
+             (Lattice(0.0, 6.0, 0.05), [(0.2, 0.2, 0.2), (5.8, 5.8, 5.8)], 0.2, True)]
+    for lat, ends, r, spread in cases:
+        A = np.array(ends)
+        B = A + 0.2
+        ref, fast = Marks(lat, A.shape[0]), Marks(lat, A.shape[0], k)
+        reach = np.full(A.shape[0], r)
+        ref.mark(A, B, reach, 0.0, 1 << 22)
+        fast.mark(A, B, reach, 0.0, 1 << 22)
+        span = int(fast.ukeys[-1] - fast.ukeys[0]) + 1
+        assert (span > 8 * fast.ukeys.size) == spread
+        np.testing.assert_array_equal(fast.ukeys, ref.ukeys)
+        np.testing.assert_array_equal(fast.ubits, ref.ubits)
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "uint16", "uint64"])
+@pytest.mark.parametrize("K", [1, 6, 11])
+def test_shell_rows_equal_the_shell_from_pairs(rng, dtype: str, K: int) -> None:
+    """The shell's rows from the compiled pass equal those Shell takes from the pairs of
+    bit_pairs and the squared distances of nearest_pairs (the twin), bit for bit: the
+    same segments own rows, the same points in the same order, the same padding; a
+    segment whose nearest point lies beyond its reach plus the margin owns none."""
+    k = compiled()
+    width = 8 * np.dtype(dtype).itemsize
+    A = rng.uniform(-1, 1, (K, 3))
+    B = A + rng.uniform(-0.5, 0.5, (K, 3))
+    B[::3] = A[::3]  # spheres
+    for n in (0, 1, 7, 300, 2500):
+        X = rng.uniform(-2, 2, (n, 3))
+        if n > 10:
+            X[n // 2:n // 2 + 5] = X[3]  # copies
+        bits = rng.integers(0, 1 << min(width, 62), n, dtype=np.uint64).astype(dtype)
+        bits[::5] = 0
+        reach = rng.uniform(0.0, 1.0, K)
+        reach[0] = 0.0  # its nearest point lies beyond: no row
+        margin = 0.02
+        segs, _, dist, _ = nearest_bits_numpy(X, bits, A, B)
+        pairs = bit_pairs(bits, n, K, max(K * n, 1)) if n else None
+        if pairs is None:
+            pairs = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
+        s2, _, d_pairs, _, d2 = nearest_pairs(X, A, B, *pairs)
+        np.testing.assert_array_equal(s2, segs)
+        np.testing.assert_array_equal(d_pairs, dist)
+        want = Shell(A, B, reach, margin, X, segs, d2, d_pairs, pairs)
+        lim2 = Shell.limits(reach, margin, segs, dist)
+        got = Shell.of_rows(A, B, reach, margin, *k.shell_rows(X, bits, A, B, segs, lim2))
+        np.testing.assert_array_equal(got.owners, want.owners)
+        assert got.X.shape == want.X.shape
+        np.testing.assert_array_equal(got.X, want.X)
+        if n > 10 and K > 1:
+            assert 0 < got.owners.size < K
+        for Ah in (A, A + 0.01):  # and they answer alike
+            for g, w in zip(got.nearest(Ah, B), want.nearest(Ah, B), strict=True):
+                np.testing.assert_array_equal(g, w)
+
+
+def _static(boom, P: np.ndarray, kern: bool, monkeypatch, cycles: int
+            ) -> tuple[list[AvoidancePoints], PointCloud]:
+    with monkeypatch.context() as mp:
+        if not kern:
+            numpy_path(mp)
+        geom = RobotGeometry(boom)
+        cloud = PointCloud(P)
+        assert (cloud._kern is not None) == kern
+        qry = DistanceQuery(geom, [cloud], 0.4, per="shape")
+        out = []
+        q0 = boom.neutral()
+        for i in range(cycles):
+            # a slow motion (the shell answers most cycles, the marks are renewed ahead)
+            # with a jump now and then (a stale shell and marks: taken anew at once)
+            q = moving_boom(boom, np.random.default_rng(0), 0.02 * i)  # type: ignore[arg-type]
+            boom.update(q if i % 45 != 44 else q0)
+            geom.update(boom)
+            ap = qry.compute(boom)
+            check(ap, geom, P, 0.4, qry.horizon)
+            out.append(ap)
+        return out, cloud
+
+
+def test_static_cloud_on_both_paths(boom, rng, monkeypatch) -> None:
+    """A tunnel that stays put while the boom moves: every cycle exact against brute force
+    on both paths, and the two alike (the same shapes; distances and points within
+    rounding: the compiled shell is taken from pairs, the numpy one densely)."""
+    compiled()
+    P = tunnel_cloud(rng, 20000)
+    a, ca = _static(boom, P, True, monkeypatch, 90)
+    b, cb = _static(boom, P, False, monkeypatch, 90)
+    assert ca.shell_hits > 30 and cb.shell_hits > 30
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.geometry_indices, y.geometry_indices)
+        np.testing.assert_allclose(x.distances, y.distances, rtol=0, atol=1e-12)
+        assert x.clearance == pytest.approx(y.clearance, abs=1e-12) or \
+            (math.isinf(x.clearance) and math.isinf(y.clearance))
