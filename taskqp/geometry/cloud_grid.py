@@ -168,7 +168,8 @@ class Lattice:
     @overload
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
                    boxes: list[tuple[list[int], list[int]]] | None = None,
-                   lazy: Literal[False] = False, kern: Any = None) -> list[np.ndarray] | None: ...
+                   lazy: Literal[False] = False, kern: Any = None
+                   ) -> list[np.ndarray] | None: ...
 
     @overload
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, max_cells: int,
@@ -182,9 +183,20 @@ class Lattice:
         list to receive each segment's box of cells (lowest and highest cell coordinates,
         holding every cell of the segment); ``lazy``: cells found column by column come as
         :class:`ColumnRuns`, their keys not yet listed; ``kern``: the compiled kernels
-        (:class:`~taskqp.geometry.cloud_kernels.Kernels`, or None), which find and list
-        the cells of columns at once (the same keys)."""
+        (:class:`~taskqp.geometry.cloud_kernels.Kernels`, or None), which find the boxes
+        and, for cells found column by column, list them at once (the same keys)."""
         n, inv, f0 = self.side, self.inv, self.f0
+        if kern is not None:
+            st, keys, ends, bx = kern.cells_near(A, B, reach, inv, f0, n, self.cell, _SLACK,
+                                                 max_cells, FLAT_CELLS)
+            if st == -1:
+                return None
+            if st == 0:  # found column by column
+                if boxes is not None:
+                    boxes.extend((row[:3], row[3:]) for row in bx.tolist())
+                e = ends.tolist()
+                return [keys[e[k]:e[k + 1]] for k in range(A.shape[0])]
+            # few cells: the one-shot test below
         a_l, b_l, r_l = A.tolist(), B.tolist(), reach.tolist()
         # each segment's box of cells, in plain numbers (a handful per segment)
         ilo_l, ihi_l = [], []
@@ -210,7 +222,7 @@ class Lattice:
             # columns along the axis that needs the fewest of them (the boom's links lie
             # along the tunnel: few columns along x, many vertical ones)
             ax = faces.index(min(faces)) if faces[2] > min(faces) else 2
-            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax, lazy, kern)
+            return self._columns(a_l, b_l, lim_l, ilo_l, ihi_l, ax, lazy)
         # few cells: every segment's box at once, one cell per row
         ilo, ihi = np.array(ilo_l, dtype=np.int64), np.array(ihi_l, dtype=np.int64)
         ext = ihi - ilo + 1  # (K, 3) cells per axis of each segment's box
@@ -249,7 +261,7 @@ class Lattice:
 
     def _columns(self, a_l: list[list[float]], b_l: list[list[float]], lim_l: list[float],
                  ilo_l: list[list[int]], ihi_l: list[list[int]], axis: int = 2,
-                 lazy: bool = False, kern: Any = None) -> list[np.ndarray] | ColumnRuns:
+                 lazy: bool = False) -> list[np.ndarray] | ColumnRuns:
         """Many cells: for every column of cells along ``axis`` in each segment's box
         (``ilo_l``..``ihi_l``, cell coordinates), a run of cells holding every cell whose
         centre lies within ``lim`` of the segment a–b (all segments' columns in one
@@ -268,10 +280,9 @@ class Lattice:
         wider; every centre of the run lies within 2 r of the segment. ``lim`` is widened
         by a relative 1e-6 first, which outweighs the rounding. The per-segment numbers
         are formed in plain floats, then every column's at once. ``lazy``: the runs as
-        :class:`ColumnRuns`, their keys listed later. ``kern``: the compiled kernels, or
-        None: with them the columns' runs and keys come from one compiled pass over the
-        per-segment numbers (:meth:`~taskqp.geometry.cloud_kernels.Kernels.column_keys`,
-        the same arithmetic in the same order: the same keys)."""
+        :class:`ColumnRuns`, their keys listed later. (The twin of
+        :meth:`~taskqp.geometry.cloud_kernels.Kernels.cells_near`, which repeats this
+        arithmetic in this order.)"""
         perm = [a for a in range(3) if a != axis] + [axis]  # the column axis last
         pu, pv, pw = perm
         step = int(self.strides[axis])  # key step along a column
@@ -299,10 +310,6 @@ class Lattice:
             ncol.append(m)
             first.append(cols)
             cols += m
-        if kern is not None:
-            keys: list[np.ndarray] = kern.column_keys(np.array(rows), np.array(ncol), c,
-                                                       inv_c, su, sv, step)
-            return keys
         rep = np.repeat(np.arange(K), ncol)
         local = np.arange(cols, dtype=float) - np.repeat(np.array(first, dtype=float), ncol)
         S = np.array(rows).T.take(rep, axis=1)  # (15, columns)
@@ -696,9 +703,15 @@ class CellIndex:
         """How many points lie in the cells ``ukeys`` (distinct)."""
         return int((self.starts.take(ukeys + 1) - self.starts.take(ukeys)).sum())
 
-    def gather(self, ukeys: np.ndarray, ubits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def gather(self, ukeys: np.ndarray, ubits: np.ndarray, kern: Any = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """The points (n, 3) in the cells ``ukeys`` (distinct) and each point's bits
-        (its cell's entry of ``ubits``)."""
+        (its cell's entry of ``ubits``); ``kern``: the compiled kernels, which gather the
+        same in one pass (:meth:`~taskqp.geometry.cloud_kernels.Kernels.gather`), or None."""
+        if kern is not None:
+            got: tuple[np.ndarray, np.ndarray] = kern.gather(self.points, self.starts, ukeys,
+                                                             ubits)
+            return got
         a = self.starts.take(ukeys)
         cnt = self.starts.take(ukeys + 1) - a
         nz = np.flatnonzero(cnt)
@@ -963,7 +976,7 @@ class Shell:
                 owners: np.ndarray, X: np.ndarray) -> Shell:
         """The shell whose rows ``X`` (g, w, 3) — segment ``owners[i]``'s points in row i,
         padded with its first point — were found already (the compiled kernels'
-        :meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_rows`, for segments A–B,
+        :meth:`~taskqp.geometry.cloud_kernels.Kernels.nearest_shell`, for segments A–B,
         ``reach``, ``margin``, m)."""
         sh = cls.__new__(cls)
         sh._keep(A, B, reach, margin)

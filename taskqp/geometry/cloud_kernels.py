@@ -21,16 +21,20 @@ With numba installed (``pip install 'taskqp[fast]'``) three kernels do it:
 
 A cloud that stays put renews its marks and its shell every few cycles (see
 :mod:`taskqp.geometry.point_cloud`); numpy spends those cycles on call overheads over
-small arrays, which made them the cycle time's spikes. Three more kernels do that work:
+small arrays, which made them the cycle time's spikes. Four more kernels do that work:
 
-* :meth:`Kernels.column_keys`: the runs of cells of every column near the segments and
-  their keys (:meth:`~taskqp.geometry.cloud_grid.Lattice._columns`' arithmetic, in its
-  order: the same keys);
+* :meth:`Kernels.cells_near`: the boxes of cells of the segments and, column by column,
+  the runs of cells near them and their keys (the arithmetic of
+  :meth:`~taskqp.geometry.cloud_grid.Lattice.cells_near` and
+  :meth:`~taskqp.geometry.cloud_grid.Lattice._columns`, in their order: the same keys);
 * :meth:`Kernels.mark`: the table work of :meth:`~taskqp.geometry.cloud_grid.Marks.commit`
   (old cells cleared, new bits set, the marked cells listed distinct and in order);
-* :meth:`Kernels.shell_rows`: the rows of a :class:`~taskqp.geometry.cloud_grid.Shell`
-  from the (point, segment) pairs the bits name (the shell taken from
-  :func:`~taskqp.geometry.cloud_grid.nearest_pairs`' squared distances, bit for bit).
+* :meth:`Kernels.nearest_shell`: :meth:`Kernels.nearest_bits` and the rows of a
+  :class:`~taskqp.geometry.cloud_grid.Shell` from the same (point, segment) pairs (the
+  shell taken from :func:`~taskqp.geometry.cloud_grid.nearest_pairs`' squared distances,
+  bit for bit);
+* :meth:`Kernels.gather`: the points of the marked cells from the cell index
+  (:meth:`~taskqp.geometry.cloud_grid.CellIndex.gather`).
 
 The choice is made once per process, at the first :func:`kernels` call (the first
 :class:`~taskqp.geometry.point_cloud.PointCloud`), never at ``import taskqp`` and
@@ -289,26 +293,99 @@ def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, win: Any, d
     return m
 
 
-def _col_runs(R: Any, ncol: Any, c: float, inv_c: float, su: int, sv: int, step: int,
-              cnt: Any, start: Any, per: Any) -> int:
-    # The arithmetic of cloud_grid.Lattice._columns column by column, in its order: for
-    # each segment's columns (rows R (K, 15) of per-segment numbers) the count of cells of
-    # the column's run (cnt) and the key of its first cell (start); per[k] the cells of
-    # segment k; returns the total.
-    K = R.shape[0]
-    col = 0
+def _cells_cols(A: Any, B: Any, R: Any, inv_c: float, f0: int, n: int, c: float,
+                slack: float, max_cells: int, flat: int, boxes: Any) -> Any:
+    # cloud_grid.Lattice.cells_near's boxes (into boxes (K, 6): lowest then highest cell
+    # coordinates) and, for more than `flat` cells, Lattice._columns: the runs of cells
+    # of every column along the axis needing the fewest and their keys, per segment in
+    # order (the arithmetic of both, in their order). Returns (status, keys, ends): status
+    # -1 for more than max_cells cells, -2 for at most `flat` (the caller's one-shot
+    # path), else 0 with segment k's keys keys[ends[k]:ends[k + 1]].
+    K = A.shape[0]
     total = 0
-    fsu, fsv, fstep = float(su), float(sv), float(step)
+    f_0 = 0
+    f_1 = 0
+    f_2 = 0
     for k in range(K):
-        s0, s1, s2, s3, s4 = R[k, 0], R[k, 1], R[k, 2], R[k, 3], R[k, 4]
-        s5, s6, s7, s8, s9 = R[k, 5], R[k, 6], R[k, 7], R[k, 8], R[k, 9]
-        s10, s11, s13, s14 = R[k, 10], R[k, 11], R[k, 13], R[k, 14]
-        ey = int(R[k, 12])
+        r = R[k]
+        for i in range(6):  # cloud_grid._cell_of of the box's lowest, then highest ends
+            a, b = A[k, i % 3], B[k, i % 3]
+            x = (a if a < b else b) - r if i < 3 else (a if a > b else b) + r
+            v = x * inv_c
+            if v != v:
+                boxes[k, i] = 0 if i < 3 else n - 1
+            elif v == math.inf:
+                boxes[k, i] = n - 1
+            elif v == -math.inf:
+                boxes[k, i] = 0
+            else:
+                fl = np.floor(v) - f0
+                boxes[k, i] = 0 if fl < 0 else n - 1 if fl > n - 1 else int(fl)
+        ex = boxes[k, 3] - boxes[k, 0] + 1
+        ey = boxes[k, 4] - boxes[k, 1] + 1
+        ez = boxes[k, 5] - boxes[k, 2] + 1
+        total += ex * ey * ez
+        f_0 += ey * ez
+        f_1 += ex * ez
+        f_2 += ex * ey
+    empty = np.zeros(0, dtype=np.intp)
+    ends = np.zeros(K + 1, dtype=np.int64)
+    if total > max_cells:
+        return -1, empty, ends
+    if total <= flat:
+        return -2, empty, ends
+    fmin = min(f_0, f_1, f_2)
+    axis = 2
+    if f_2 > fmin:
+        axis = 0 if f_0 == fmin else 1
+    pu = 1 if axis == 0 else 0
+    pv = 1 if axis == 2 else 2
+    pw = axis
+    strides = (n * n, n, 1)
+    step = strides[pw]
+    su = strides[pu]
+    sv = strides[pv]
+    fsu, fsv, fstep = float(su), float(sv), float(step)
+    half = (f0 + 0.5) * c
+    cols = 0
+    for k in range(K):
+        cols += (boxes[k, 3 + pu] - boxes[k, pu] + 1) * (boxes[k, 3 + pv] - boxes[k, pv] + 1)
+    cnt = np.empty(cols, dtype=np.int64)
+    start = np.empty(cols, dtype=np.int64)
+    col = 0
+    for k in range(K):
+        # the per-segment numbers of Lattice._columns (its rows), in plain floats
+        du = B[k, pu] - A[k, pu]
+        dv = B[k, pv] - A[k, pv]
+        dw = B[k, pw] - A[k, pw]
+        dd = du * du + dv * dv
+        den = math.sqrt(dd * (dd + dw * dw))
+        if dd > 0:
+            inv_dd = 1.0 / dd
+            isd = 1.0 / math.sqrt(dd)
+        else:
+            inv_dd = 0.0
+            isd = math.inf
+        kk = dw / den if den > 0 else math.copysign(1e300, dw)
+        lim = R[k] + slack * c
+        r = lim * (1.0 + 1e-6) + 1e-9 * c
+        lo_u, lo_v, lo_w = boxes[k, pu], boxes[k, pv], boxes[k, pw]
+        eyi = boxes[k, 3 + pv] - lo_v + 1
+        s0 = float(lo_u) * c + (half - A[k, pu])
+        s1 = float(lo_v) * c + (half - A[k, pv])
+        s2, s3, s4, s5, s6 = du, dv, inv_dd, isd, r * r
+        s7 = dw
+        s8 = A[k, pw] * inv_c - (f0 + 0.5)
+        s9 = float(lo_w)
+        s10 = float(boxes[k, 3 + pw])
+        s11 = float(lo_u * su + lo_v * sv)
+        s13, s14 = dd, kk
+        m = (boxes[k, 3 + pu] - lo_u + 1) * eyi
         tot = 0
-        for li in range(ncol[k]):
-            j0i = li // ey
+        for li in range(m):
+            j0i = li // eyi
             j0 = float(j0i)
-            j1 = float(li - j0i * ey)
+            j1 = float(li - j0i * eyi)
             e0 = j0 * c
             e0 += s0
             e1 = j1 * c
@@ -390,83 +467,151 @@ def _col_runs(R: Any, ncol: Any, c: float, inv_c: float, su: int, sv: int, step:
                 start[col] = 0
             tot += m
             col += 1
-        per[k] = tot
-        total += tot
-    return total
-
-
-def _shell_rows(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, lim2: Any) -> Any:
-    # cloud_grid.Shell's rows from the (point, segment) pairs the bits name: row r holds
-    # the points of segment segs[r] (in order) whose squared distance (the arithmetic of
-    # cloud_grid.nearest_pairs, in its order) is at most lim2[r], padded with its first;
-    # two passes (count, then fill). Returns the rows (g, w, 3) and which of segs own one.
-    g = segs.shape[0]
-    n = X.shape[1]
-    cnt = np.zeros(g, dtype=np.int64)
-    for sweep in range(2):
-        if sweep == 1:
-            w = 0
-            for r in range(g):
-                if cnt[r] > w:
-                    w = cnt[r]
-            g2 = 0
-            for r in range(g):
-                if cnt[r] > 0:
-                    g2 += 1
-            out = np.empty((g2, w, 3))
-            own = np.empty(g2, dtype=np.int64)
-        row = 0
-        for r in range(g):
-            k = segs[r]
-            bk = bit[k]
-            a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
-            e0, e1, e2 = B[k, 0] - a0, B[k, 1] - a1, B[k, 2] - a2
-            L2 = e0 * e0 + e1 * e1
-            L2 += e2 * e2
-            il = 1.0 / L2 if L2 > 0 else 0.0
-            cap = lim2[r]
-            h = 0
-            for i in range(n):
-                if bits[i] & bk == 0:
-                    continue
-                w0 = X[0, i] - a0
-                w1 = X[1, i] - a1
-                w2 = X[2, i] - a2
-                t = w0 * e0
-                t += w1 * e1
-                t += w2 * e2
-                t *= il
-                t = min(max(t, 0.0), 1.0)
-                w0 -= e0 * t
-                w1 -= e1 * t
-                w2 -= e2 * t
-                d2 = w0 * w0 + w1 * w1
-                d2 += w2 * w2
-                if d2 <= cap:
-                    if sweep == 1:
-                        out[row, h, 0] = X[0, i]
-                        out[row, h, 1] = X[1, i]
-                        out[row, h, 2] = X[2, i]
-                    h += 1
-            if sweep == 0:
-                cnt[r] = h
-            elif h > 0:
-                for j in range(h, out.shape[1]):
-                    for ax in range(3):
-                        out[row, j, ax] = out[row, 0, ax]
-                own[row] = k
-                row += 1
-    return out, own
-
-
-def _list_runs(cnt: Any, start: Any, step: int, keys: Any) -> None:
-    # the keys of every run: start, start + step, ... (cnt of them), runs in order
+        ends[k + 1] = ends[k] + tot
+    keys = np.empty(ends[K], dtype=np.intp)
     h = 0
-    for r in range(cnt.shape[0]):
-        a = start[r]
-        for j in range(cnt[r]):
-            keys[h] = a + j * step
+    for q in range(cols):  # every run's keys: start, start + step, ... (cnt of them)
+        a0 = start[q]
+        for j in range(cnt[q]):
+            keys[h] = a0 + j * step
             h += 1
+    return 0, keys, ends
+
+
+def _near_shell(X: Any, bits: Any, A: Any, B: Any, bit: Any, reach: Any, margin: float
+                ) -> Any:
+    # _nearest's results and a cloud_grid.Shell's rows at once, for the points X (3, n)
+    # of a cloud that stays put: each segment k named by some point's bits in turn, every
+    # pair's squared distance (the arithmetic of cloud_grid.nearest_pairs, in its order)
+    # into a row of d2 (inf for a point it does not name), its first least (the nearest
+    # point), then the points within the shell's limit (Shell.limits' arithmetic), in
+    # order, padded with the first. Returns the segments with a nearest point, its index,
+    # distance and foot, the segments owning rows and the rows (g, w, 3).
+    K = A.shape[0]
+    n = X.shape[1]
+    any_bits = bits[0] & 0 if n else bit[0] & 0
+    for i in range(n):
+        any_bits |= bits[i]
+    named = np.empty(K, dtype=np.int64)
+    g = 0
+    for k in range(K):
+        if any_bits & bit[k] != 0:
+            named[g] = k
+            g += 1
+    d2 = np.empty((g, n))
+    segs = np.empty(g, dtype=np.intp)
+    win = np.empty(g, dtype=np.intp)
+    dist = np.empty(g)
+    foot = np.empty((g, 3))
+    cnt = np.zeros(g, dtype=np.int64)
+    lim2 = np.empty(g)
+    m = 0
+    for r in range(g):
+        k = named[r]
+        bk = bit[k]
+        a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
+        e0, e1, e2 = B[k, 0] - a0, B[k, 1] - a1, B[k, 2] - a2
+        L2 = e0 * e0 + e1 * e1
+        L2 += e2 * e2
+        il = 1.0 / L2 if L2 > 0 else 0.0
+        row = d2[r]
+        for i in range(n):  # without branches
+            w0 = X[0, i] - a0
+            w1 = X[1, i] - a1
+            w2 = X[2, i] - a2
+            t = w0 * e0
+            t += w1 * e1
+            t += w2 * e2
+            t *= il
+            t = min(max(t, 0.0), 1.0)
+            w0 -= e0 * t
+            w1 -= e1 * t
+            w2 -= e2 * t
+            v = w0 * w0 + w1 * w1
+            v += w2 * w2
+            row[i] = v if bits[i] & bk != 0 else math.inf
+        best = math.inf
+        at = -1
+        for i in range(n):
+            if row[i] < best:  # strict: the first least (finite: X is validated)
+                best = row[i]
+                at = i
+        if at < 0:
+            continue
+        w0 = X[0, at] - a0
+        w1 = X[1, at] - a1
+        w2 = X[2, at] - a2
+        t = w0 * e0
+        t += w1 * e1
+        t += w2 * e2
+        t *= il
+        t = min(max(t, 0.0), 1.0)
+        segs[m] = k
+        win[m] = at
+        dk = math.sqrt(best)
+        dist[m] = dk
+        foot[m, 0] = a0 + t * e0
+        foot[m, 1] = a1 + t * e1
+        foot[m, 2] = a2 + t * e2
+        lim = min(dk + 2.0 * margin, reach[k] + margin)
+        cap = lim * lim * (1.0 + 1e-9) + 1e-18
+        lim2[m] = cap
+        h = 0
+        for i in range(n):
+            if row[i] <= cap:
+                h += 1
+        cnt[m] = h
+        if m != r:  # rows kept in step with the found segments
+            d2[m, :] = row
+        m += 1
+    w = 0
+    g2 = 0
+    for r in range(m):
+        if cnt[r] > w:
+            w = cnt[r]
+        if cnt[r] > 0:
+            g2 += 1
+    out = np.empty((g2, w, 3))
+    own = np.empty(g2, dtype=np.intp)
+    q = 0
+    for r in range(m):
+        if cnt[r] == 0:
+            continue
+        row = d2[r]
+        cap = lim2[r]
+        h = 0
+        for i in range(n):
+            if row[i] <= cap:
+                out[q, h, 0] = X[0, i]
+                out[q, h, 1] = X[1, i]
+                out[q, h, 2] = X[2, i]
+                h += 1
+        for j in range(h, w):
+            for ax in range(3):
+                out[q, j, ax] = out[q, 0, ax]
+        own[q] = segs[r]
+        q += 1
+    return segs[:m], win[:m], dist[:m], foot[:m], own, out
+
+
+def _gather(P: Any, starts: Any, ukeys: Any, ubits: Any) -> Any:
+    # cloud_grid.CellIndex.gather: the points (rows of P) of the cells ukeys, cell by cell
+    # in that order, and each point's bits (its cell's entry of ubits)
+    total = 0
+    for c in range(ukeys.shape[0]):
+        total += starts[ukeys[c] + 1] - starts[ukeys[c]]
+    X = np.empty((total, 3))
+    out = np.empty(total, dtype=ubits.dtype)
+    h = 0
+    for c in range(ukeys.shape[0]):
+        b = ubits[c]
+        for i in range(starts[ukeys[c]], starts[ukeys[c] + 1]):
+            X[h, 0] = P[i, 0]
+            X[h, 1] = P[i, 1]
+            X[h, 2] = P[i, 2]
+            out[h] = b
+            h += 1
+    return X, out
 
 
 def _mark(table: Any, old: Any, keys: Any, ends: Any, bit: Any, fresh: Any, ukeys: Any,
@@ -546,7 +691,7 @@ class Kernels:
         c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
         store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)
         self._store = numba.njit([store_sig], **opts)(_store)
-        scan_sigs, near_sigs, mark_sigs, shell_sigs = [], [], [], []
+        scan_sigs, near_sigs, mark_sigs, shell_sigs, gather_sigs = [], [], [], [], []
         for w in _WIDTHS:
             u = getattr(nt, w)
             u1 = nt.Array(u, 1, "C")
@@ -555,17 +700,18 @@ class Kernels:
             ic = nt.Array(nt.intp, 1, "C")
             near_sigs.append(i8(c2, u1, c2, c2, u1, ic, ic, c1, c2))
             mark_sigs.append(i8(u1, ic, ic, nt.Array(i8, 1, "C"), u1, ic, ic, u1))
-            shell_sigs.append(nt.Tuple((nt.Array(f8, 3, "C"), nt.Array(i8, 1, "C")))(
-                c2, u1, c2, c2, u1, ic, c1))
+            shell_sigs.append(nt.Tuple((ic, ic, c1, c2, ic, nt.Array(f8, 3, "C")))(
+                c2, u1, c2, c2, u1, c1, f8))
+            gather_sigs.append(nt.Tuple((c2, u1))(c2, nt.Array(i8, 1, "C"), ic, u1))
         self._scan = numba.njit(scan_sigs, **opts)(_scan)
         self._nearest = numba.njit(near_sigs, **opts)(_nearest)
         self._mark = numba.njit(mark_sigs, **opts)(_mark)
-        self._shell_rows = numba.njit(shell_sigs, **opts)(_shell_rows)
+        self._near_shell = numba.njit(shell_sigs, **opts)(_near_shell)
+        self._gather = numba.njit(gather_sigs, **opts)(_gather)
         i1 = nt.Array(i8, 1, "C")
-        self._col_runs = numba.njit([i8(c2, i1, f8, f8, i8, i8, i8, i1, i1, i1)],
-                                    **opts)(_col_runs)
-        self._list_runs = numba.njit([nt.void(i1, i1, i8, nt.Array(nt.intp, 1, "C"))],
-                                     **opts)(_list_runs)
+        self._cells_cols = numba.njit(
+            [nt.Tuple((i8, nt.Array(nt.intp, 1, "C"), i1))(
+                c2, c2, c1, f8, i8, i8, f8, f8, i8, i8, nt.Array(i8, 2, "C"))], **opts)(_cells_cols)
         self.setup_s = time.perf_counter() - t0
         self._no_boxes = np.zeros((3, 0))
         self._bits: dict[tuple[str, int], np.ndarray] = {}  # nearest_bits' bit per segment
@@ -626,41 +772,52 @@ class Kernels:
         return segs[:m], win[:m], dist[:m], foot[:m]
 
 
-    def column_keys(self, R: np.ndarray, ncol: np.ndarray, c: float, inv_c: float, su: int,
-                    sv: int, step: int) -> list[np.ndarray]:
-        """The keys of the cells :meth:`~taskqp.geometry.cloud_grid.Lattice._columns` finds
-        (its numpy path is the twin: the same keys, per segment in the same order), from
-        its per-segment numbers ``R`` (K, 15) and counts of columns ``ncol`` (K,): the
-        cell ``c`` (m) and its inverse, the key strides across the column (``su``, ``sv``)
-        and along it (``step``)."""
-        K = R.shape[0]
-        cols = int(ncol.sum())
-        cnt, start = np.empty(cols, dtype=np.int64), np.empty(cols, dtype=np.int64)
-        per = np.empty(K, dtype=np.int64)
-        total = self._col_runs(np.ascontiguousarray(R, dtype=np.float64),
-                               np.ascontiguousarray(ncol, dtype=np.int64), c, inv_c, su, sv,
-                               step, cnt, start, per)
-        keys = np.empty(total, dtype=np.intp)
-        self._list_runs(cnt, start, step, keys)
-        e = [0, *np.cumsum(per).tolist()]
-        return [keys[e[k]:e[k + 1]] for k in range(K)]
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, inv: float,
+                   f0: int, side: int, cell: float, slack: float, max_cells: int, flat: int
+                   ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`~taskqp.geometry.cloud_grid.Lattice.cells_near` for segments A–B ((K, 3)
+        each) and ``reach`` (K,), m, on the lattice of cells ``cell`` (m; ``inv`` its
+        inverse, origin cell ``f0``, ``side`` cells a side), ``slack`` the cells' half
+        diagonal in cells: its numpy path is the twin (the same boxes and keys, per segment
+        in the same order). Returns a status (-1: more than ``max_cells`` cells; -2: at
+        most ``flat``, left to the numpy path's one-shot test; else 0), the keys of every
+        segment's cells one after the other, where each segment's start (K + 1,), and the
+        boxes of cells (K, 6): lowest, then highest cell coordinates."""
+        K = A.shape[0]
+        boxes = np.empty((K, 6), dtype=np.int64)
+        st, keys, ends = self._cells_cols(np.ascontiguousarray(A), np.ascontiguousarray(B),
+                                          np.ascontiguousarray(reach, dtype=np.float64),
+                                          inv, f0, side, cell, slack, max_cells, flat, boxes)
+        return int(st), keys, ends, boxes
 
-    def shell_rows(self, X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray,
-                   segs: np.ndarray, lim2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The rows of a :class:`~taskqp.geometry.cloud_grid.Shell` taken from the points
-        ``X`` (n, 3) and their ``bits`` for segments A–B ((K, 3) each): for each segment
-        of ``segs`` (increasing), the points its bits name within squared distance
-        ``lim2`` (m², one per segment of ``segs``) of it, in order, padded with its first
-        — the rows (g, w, 3) and their segments (g,), those of ``segs`` with a point.
-        Bit-equal to the shell :class:`~taskqp.geometry.cloud_grid.Shell` takes from the
-        pairs of :func:`~taskqp.geometry.cloud_grid.bit_pairs` and their squared distances
-        from :func:`~taskqp.geometry.cloud_grid.nearest_pairs` (its twin)."""
+    def nearest_shell(self, X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray,
+                      reach: np.ndarray, margin: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                 np.ndarray]:
+        """:meth:`nearest_bits` (bit-equal) and the rows of the
+        :class:`~taskqp.geometry.cloud_grid.Shell` taken from the same pairs, for segments
+        A–B ((K, 3) each), ``reach`` (K,) and ``margin`` (m): the segments with a point,
+        the points' rows of ``X`` (n, 3), their distances, m, and feet, then the segments
+        owning the shell's rows (g,) (those of the first with a point within
+        ``Shell.limits``) and the rows (g, w, 3) — for each segment in increasing order,
+        its points within that limit of it, in order, padded with its first. Its twin: the shell
+        :class:`~taskqp.geometry.cloud_grid.Shell` takes from the pairs of
+        :func:`~taskqp.geometry.cloud_grid.bit_pairs` and the squared distances of
+        :func:`~taskqp.geometry.cloud_grid.nearest_pairs`, bit for bit."""
         bit = self._bit(bits.dtype, A.shape[0])
-        rows, own = self._shell_rows(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
-                                     np.ascontiguousarray(A), np.ascontiguousarray(B), bit,
-                                     np.ascontiguousarray(segs, dtype=np.intp),
-                                     np.ascontiguousarray(lim2, dtype=np.float64))
-        return own.astype(np.intp, copy=False), rows
+        got: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] = \
+            self._near_shell(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
+                             np.ascontiguousarray(A), np.ascontiguousarray(B), bit,
+                             np.ascontiguousarray(reach, dtype=np.float64), float(margin))
+        return got
+
+    def gather(self, P: np.ndarray, starts: np.ndarray, ukeys: np.ndarray, ubits: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`~taskqp.geometry.cloud_grid.CellIndex.gather` (its numpy path is the
+        twin: the same points and bits in the same order), from the index's points ``P``
+        (N, 3) and cell starts ``starts``, for the cells ``ukeys`` with bits ``ubits``."""
+        got: tuple[np.ndarray, np.ndarray] = self._gather(P, starts, ukeys, ubits)
+        return got
 
     def _bit(self, dtype: np.dtype[Any], K: int) -> np.ndarray:
         """Segment k's bit in points' bits of ``dtype``: bit k mod their width."""

@@ -506,10 +506,15 @@ class PointCloud(Obstacle):
                     (not indexed or n <= REFINE_MIN)
                 if compiled:
                     assert kern is not None and bits is not None
-                    # one compiled pass over the (point, segment) pairs the bits name (a
-                    # shell's rows come from a second one, below)
-                    segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
+                    # one compiled pass over the (point, segment) pairs the bits name, which
+                    # for indexed points also takes the shell's rows from them
                     d2 = np.zeros(0)
+                    if indexed:
+                        assert self._lattice is not None
+                        segs, j, d, foot, *rows = kern.nearest_shell(
+                            X, bits, A, B, reach, SHELL * self._lattice.cell)
+                    else:
+                        segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
                 else:
                     pairs, segs = self._pairs_of(bits, n, A.shape[0])
                     if pairs is not None:  # one distance per point and segment near it
@@ -548,11 +553,8 @@ class PointCloud(Obstacle):
             if indexed:
                 assert self._lattice is not None
                 margin = SHELL * self._lattice.cell
-                if compiled:  # the shell's rows from the pairs, compiled (Kernels.shell_rows)
-                    assert kern is not None and bits is not None
-                    lim2 = Shell.limits(reach, margin, segs, d)
-                    self._shell = Shell.of_rows(A, B, reach, margin,
-                                                *kern.shell_rows(X, bits, A, B, segs, lim2))
+                if compiled:  # its rows found with the nearest points (Kernels.nearest_shell)
+                    self._shell = Shell.of_rows(A, B, reach, margin, *rows)
                 else:
                     self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs)
             if segs.size:
@@ -598,7 +600,7 @@ class PointCloud(Obstacle):
             g = self._gathered
             if m is not None and not m.everything and self._index is not None and \
                     (g is None or g[0] != m.stamp):
-                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits, self._kern))
             self._held = None
             return
         plan, self._plan = self._plan, None
@@ -628,7 +630,7 @@ class PointCloud(Obstacle):
         m.commit(plan)
         self._marked_at = self._queries
         if gather and not m.everything and self._index is not None:
-            self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+            self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits, self._kern))
 
     def _kd(self) -> cKDTree:
         """The KD-tree over the cell index's points (built once per index)."""
@@ -771,7 +773,7 @@ class PointCloud(Obstacle):
                 self.last_candidates = self._index.points.shape[0]
                 return self._index.points, None
             if self._gathered is None or self._gathered[0] != m.stamp:
-                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits, self._kern))
                 self._held = None
             X, bits = self._gathered[1], self._gathered[2]
             self.last_candidates = X.shape[0]

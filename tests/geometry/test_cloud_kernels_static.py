@@ -1,7 +1,8 @@
 """The compiled kernels a cloud that stays put uses when its marks and shell are renewed
-(:meth:`~taskqp.geometry.cloud_kernels.Kernels.column_keys`,
+(:meth:`~taskqp.geometry.cloud_kernels.Kernels.cells_near`,
 :meth:`~taskqp.geometry.cloud_kernels.Kernels.mark`,
-:meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_rows`) against their numpy twins,
+:meth:`~taskqp.geometry.cloud_kernels.Kernels.nearest_shell`,
+:meth:`~taskqp.geometry.cloud_kernels.Kernels.gather`) against their numpy twins,
 bit for bit, and a static cloud on both paths against each other and brute force. Without
 numba the kernel tests skip."""
 
@@ -17,22 +18,18 @@ from test_cloud_blocks import moving_boom
 from test_cloud_grid import check
 
 from taskqp.geometry import cloud_grid
-from taskqp.geometry.cloud_grid import Lattice, Marks, Shell, bit_pairs, nearest_pairs
+from taskqp.geometry.cloud_grid import (
+    CellIndex,
+    Lattice,
+    Marks,
+    Shell,
+    bit_pairs,
+    nearest_pairs,
+)
 from taskqp.geometry.cloud_kernels import nearest_bits_numpy
 from taskqp.geometry.distance import AvoidancePoints, DistanceQuery
 from taskqp.geometry.point_cloud import PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
-
-
-def _boxes(lat: Lattice, A: np.ndarray, B: np.ndarray, lim: np.ndarray
-           ) -> tuple[list[list[int]], list[list[int]]]:
-    """Each segment's box of cells, as Lattice.cells_near finds it."""
-    n, inv, f0 = lat.side, lat.inv, lat.f0
-    lo = [[cloud_grid._cell_of(min(a[i], b[i]) - r, inv, f0, n, 0) for i in range(3)]
-          for a, b, r in zip(A.tolist(), B.tolist(), lim.tolist(), strict=True)]
-    hi = [[cloud_grid._cell_of(max(a[i], b[i]) + r, inv, f0, n, n - 1) for i in range(3)]
-          for a, b, r in zip(A.tolist(), B.tolist(), lim.tolist(), strict=True)]
-    return lo, hi
 
 
 def _segments(rng: np.random.Generator, K: int, trial: int) -> tuple[np.ndarray, np.ndarray]:
@@ -50,27 +47,45 @@ def _segments(rng: np.random.Generator, K: int, trial: int) -> tuple[np.ndarray,
     return A, B
 
 
-@pytest.mark.parametrize("axis", [0, 1, 2])
-def test_column_keys_equal_the_numpy_columns(rng, axis: int) -> None:
-    """The compiled columns (the runs of every column and their keys, per segment, in
-    order) equal Lattice._columns' numpy path: random segments, spheres, segments along an
-    axis off it by underflowing amounts, level ones, several cell sizes and reaches (zero
-    included)."""
+def test_cells_near_equals_the_numpy_path(rng) -> None:
+    """The compiled boxes and column runs (every segment's keys, in order, and its box of
+    cells) equal Lattice.cells_near's numpy path: random segments, spheres, segments along
+    an axis off it by underflowing amounts, level ones, several cell sizes and reaches
+    (zero included), columns along each axis, few cells (left to the one-shot test), too
+    many (None), segments partly outside the lattice."""
     k = compiled()
-    for trial in range(60):
+    axes = set()
+    for trial in range(120):
         lat = Lattice(-2.0, 3.0, float(rng.uniform(0.03, 0.3)))
         K = int(rng.integers(1, 12))
         A, B = _segments(rng, K, trial)
-        lim = rng.uniform(0.0, 0.7, K)
-        lim[0] = 0.0 if trial % 5 == 0 else lim[0]
-        lo, hi = _boxes(lat, A, B, lim)
-        want = lat._columns(A.tolist(), B.tolist(), lim.tolist(), lo, hi, axis)
-        got = lat._columns(A.tolist(), B.tolist(), lim.tolist(), lo, hi, axis, kern=k)
-        assert isinstance(want, list) and len(got) == len(want) == K
-        for g, w in zip(got, want, strict=True):
-            assert g.dtype == np.intp
-            np.testing.assert_array_equal(g, w)
-        assert sum(w.size for w in want) > 0 or trial % 5 == 0
+        reach = rng.uniform(0.0, 0.7, K)
+        if trial % 5 == 0:
+            reach[0] = 0.0
+        if trial % 11 == 0:
+            A[0] += 4.0  # partly outside: clamped boxes
+        for max_cells in (1 << 22, 2000):
+            bw: list = []  # type: ignore[type-arg]
+            bg: list = []  # type: ignore[type-arg]
+            want = lat.cells_near(A, B, reach, max_cells, bw)
+            got = lat.cells_near(A, B, reach, max_cells, bg, kern=k)
+            assert (got is None) == (want is None)
+            if want is None:
+                continue
+            assert bg == bw and len(got) == len(want) == K
+            for g, w in zip(got, want, strict=True):
+                assert g.dtype == np.intp
+                np.testing.assert_array_equal(g, w)
+        n, inv, f0 = lat.side, lat.inv, lat.f0
+        st, _, _, bx = k.cells_near(A, B, reach, inv, f0, n, lat.cell, cloud_grid._SLACK,
+                                    1 << 22, cloud_grid.FLAT_CELLS)
+        if st == 0:
+            f = [(bx[:, 4] - bx[:, 1] + 1) * (bx[:, 5] - bx[:, 2] + 1),
+                 (bx[:, 3] - bx[:, 0] + 1) * (bx[:, 5] - bx[:, 2] + 1),
+                 (bx[:, 3] - bx[:, 0] + 1) * (bx[:, 4] - bx[:, 1] + 1)]
+            faces = [int(x.sum()) for x in f]
+            axes.add(faces.index(min(faces)) if faces[2] > min(faces) else 2)
+    assert axes == {0, 1, 2}
 
 
 @pytest.mark.parametrize("K", [1, 5, 12, 20, 40])
@@ -130,11 +145,12 @@ def test_mark_sorts_or_reads_the_table_the_same() -> None:
 
 @pytest.mark.parametrize("dtype", ["uint8", "uint16", "uint64"])
 @pytest.mark.parametrize("K", [1, 6, 11])
-def test_shell_rows_equal_the_shell_from_pairs(rng, dtype: str, K: int) -> None:
-    """The shell's rows from the compiled pass equal those Shell takes from the pairs of
-    bit_pairs and the squared distances of nearest_pairs (the twin), bit for bit: the
-    same segments own rows, the same points in the same order, the same padding; a
-    segment whose nearest point lies beyond its reach plus the margin owns none."""
+def test_nearest_shell_equals_its_twins(rng, dtype: str, K: int) -> None:
+    """The nearest points and the shell's rows from the one compiled pass equal
+    nearest_bits' (the numpy twin) and the rows Shell takes from the pairs of bit_pairs
+    with the squared distances of nearest_pairs, bit for bit: the same segments own rows,
+    the same points in the same order, the same padding; a segment whose nearest point
+    lies beyond its reach plus the margin owns none."""
     k = compiled()
     width = 8 * np.dtype(dtype).itemsize
     A = rng.uniform(-1, 1, (K, 3))
@@ -143,22 +159,22 @@ def test_shell_rows_equal_the_shell_from_pairs(rng, dtype: str, K: int) -> None:
     for n in (0, 1, 7, 300, 2500):
         X = rng.uniform(-2, 2, (n, 3))
         if n > 10:
-            X[n // 2:n // 2 + 5] = X[3]  # copies
+            X[n // 2:n // 2 + 5] = X[3]  # copies: the first in order wins
         bits = rng.integers(0, 1 << min(width, 62), n, dtype=np.uint64).astype(dtype)
         bits[::5] = 0
         reach = rng.uniform(0.0, 1.0, K)
         reach[0] = 0.0  # its nearest point lies beyond: no row
         margin = 0.02
-        segs, _, dist, _ = nearest_bits_numpy(X, bits, A, B)
+        want_near = nearest_bits_numpy(X, bits, A, B)
         pairs = bit_pairs(bits, n, K, max(K * n, 1)) if n else None
         if pairs is None:
             pairs = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
-        s2, _, d_pairs, _, d2 = nearest_pairs(X, A, B, *pairs)
-        np.testing.assert_array_equal(s2, segs)
-        np.testing.assert_array_equal(d_pairs, dist)
+        segs, _, d_pairs, _, d2 = nearest_pairs(X, A, B, *pairs)
         want = Shell(A, B, reach, margin, X, segs, d2, d_pairs, pairs)
-        lim2 = Shell.limits(reach, margin, segs, dist)
-        got = Shell.of_rows(A, B, reach, margin, *k.shell_rows(X, bits, A, B, segs, lim2))
+        got_all = k.nearest_shell(X, bits, A, B, reach, margin)
+        for g, w in zip(got_all[:4], want_near, strict=True):
+            np.testing.assert_array_equal(g, w)
+        got = Shell.of_rows(A, B, reach, margin, *got_all[4:])
         np.testing.assert_array_equal(got.owners, want.owners)
         assert got.X.shape == want.X.shape
         np.testing.assert_array_equal(got.X, want.X)
@@ -167,6 +183,27 @@ def test_shell_rows_equal_the_shell_from_pairs(rng, dtype: str, K: int) -> None:
         for Ah in (A, A + 0.01):  # and they answer alike
             for g, w in zip(got.nearest(Ah, B), want.nearest(Ah, B), strict=True):
                 np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("K", [3, 12, 40])
+def test_gather_equals_the_numpy_gather(rng, K: int) -> None:
+    """The points of the marked cells and their bits, gathered from a cell index: the
+    same on both paths, in the same order (cells without points, none marked, all)."""
+    k = compiled()
+    P = tunnel_cloud(rng, 5000)
+    lat = Lattice(float(P.min()), float(P.max()), 0.1)
+    idx = CellIndex(P, lat)
+    m = Marks(lat, K)
+    A = rng.uniform(-1.0, 5.0, (K, 3))
+    m.mark(A, A + rng.normal(0, 0.5, (K, 3)), np.full(K, 0.5), 0.03, 1 << 22)
+    every = np.arange(lat.cells)
+    for ukeys, ubits in ((m.ukeys, m.ubits), (m.ukeys[:0], m.ubits[:0]),
+                         (every, rng.integers(1, 255, every.size).astype(m.ubits.dtype))):
+        got, want = idx.gather(ukeys, ubits, k), idx.gather(ukeys, ubits)
+        assert got[0].shape == want[0].shape and got[1].dtype == want[1].dtype
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+    assert m.ukeys.size and idx.gather(m.ukeys, m.ubits, k)[0].shape[0] > 0
 
 
 def _static(boom, P: np.ndarray, kern: bool, monkeypatch, cycles: int
