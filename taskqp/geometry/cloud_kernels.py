@@ -19,6 +19,23 @@ With numba installed (``pip install 'taskqp[fast]'``) three kernels do it:
   :func:`~taskqp.geometry.cloud_grid.nearest_pairs` in the same order, so the
   distances, feet and chosen points are bit-equal to it.
 
+A cloud that stays put renews its marks and its shell every few cycles (see
+:mod:`taskqp.geometry.point_cloud`); numpy spends those cycles on call overheads over
+small arrays, which made them the cycle time's spikes. Four more kernels do that work:
+
+* :meth:`Kernels.cells_near`: the boxes of cells of the segments and, column by column,
+  the runs of cells near them and their keys (the arithmetic of
+  :meth:`~taskqp.geometry.cloud_grid.Lattice.cells_near` and
+  :meth:`~taskqp.geometry.cloud_grid.Lattice._columns`, in their order: the same keys);
+* :meth:`Kernels.mark`: the table work of :meth:`~taskqp.geometry.cloud_grid.Marks.commit`
+  (old cells cleared, new bits set, the marked cells listed distinct and in order);
+* :meth:`Kernels.nearest_shell`: :meth:`Kernels.nearest_bits` and the rows of a
+  :class:`~taskqp.geometry.cloud_grid.Shell` from the same (point, segment) pairs (the
+  shell taken from :func:`~taskqp.geometry.cloud_grid.nearest_pairs`' squared distances,
+  bit for bit);
+* :meth:`Kernels.gather`: the points of the marked cells from the cell index
+  (:meth:`~taskqp.geometry.cloud_grid.CellIndex.gather`).
+
 The choice is made once per process, at the first :func:`kernels` call (the first
 :class:`~taskqp.geometry.point_cloud.PointCloud`), never at ``import taskqp`` and
 never inside a control cycle: numba importable and the environment variable
@@ -46,6 +63,8 @@ log = logging.getLogger("taskqp.geometry.obstacles")
 
 #: Points per chunk of :func:`nearest_bits` (its scratch stays in the first-level cache).
 CHUNK = 256
+#: Bits per pass of :func:`_mark`'s radix sort of the marked cells.
+RADIX = 11
 #: Bits-per-cell widths of the marks' tables (:class:`~taskqp.geometry.cloud_grid.Marks`).
 _WIDTHS = ("uint8", "uint16", "uint32", "uint64")
 
@@ -274,6 +293,388 @@ def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, win: Any, d
     return m
 
 
+def _cells_cols(A: Any, B: Any, R: Any, inv_c: float, f0: int, n: int, c: float,
+                slack: float, max_cells: int, flat: int, boxes: Any) -> Any:
+    # cloud_grid.Lattice.cells_near's boxes (into boxes (K, 6): lowest then highest cell
+    # coordinates) and, for more than `flat` cells, Lattice._columns: the runs of cells
+    # of every column along the axis needing the fewest and their keys, per segment in
+    # order (the arithmetic of both, in their order). Returns (status, keys, ends): status
+    # -1 for more than max_cells cells, -2 for at most `flat` (the caller's one-shot
+    # path), else 0 with segment k's keys keys[ends[k]:ends[k + 1]].
+    K = A.shape[0]
+    total = 0
+    f_0 = 0
+    f_1 = 0
+    f_2 = 0
+    for k in range(K):
+        r = R[k]
+        for i in range(6):  # cloud_grid._cell_of of the box's lowest, then highest ends
+            a, b = A[k, i % 3], B[k, i % 3]
+            x = (a if a < b else b) - r if i < 3 else (a if a > b else b) + r
+            v = x * inv_c
+            if v != v:
+                boxes[k, i] = 0 if i < 3 else n - 1
+            elif v == math.inf:
+                boxes[k, i] = n - 1
+            elif v == -math.inf:
+                boxes[k, i] = 0
+            else:
+                fl = np.floor(v) - f0
+                boxes[k, i] = 0 if fl < 0 else n - 1 if fl > n - 1 else int(fl)
+        ex = boxes[k, 3] - boxes[k, 0] + 1
+        ey = boxes[k, 4] - boxes[k, 1] + 1
+        ez = boxes[k, 5] - boxes[k, 2] + 1
+        total += ex * ey * ez
+        f_0 += ey * ez
+        f_1 += ex * ez
+        f_2 += ex * ey
+    empty = np.zeros(0, dtype=np.intp)
+    ends = np.zeros(K + 1, dtype=np.int64)
+    if total > max_cells:
+        return -1, empty, ends
+    if total <= flat:
+        return -2, empty, ends
+    fmin = min(f_0, f_1, f_2)
+    axis = 2
+    if f_2 > fmin:
+        axis = 0 if f_0 == fmin else 1
+    pu = 1 if axis == 0 else 0
+    pv = 1 if axis == 2 else 2
+    pw = axis
+    strides = (n * n, n, 1)
+    step = strides[pw]
+    su = strides[pu]
+    sv = strides[pv]
+    fsu, fsv, fstep = float(su), float(sv), float(step)
+    half = (f0 + 0.5) * c
+    cols = 0
+    for k in range(K):
+        cols += (boxes[k, 3 + pu] - boxes[k, pu] + 1) * (boxes[k, 3 + pv] - boxes[k, pv] + 1)
+    cnt = np.empty(cols, dtype=np.int64)
+    start = np.empty(cols, dtype=np.int64)
+    col = 0
+    for k in range(K):
+        # the per-segment numbers of Lattice._columns (its rows), in plain floats
+        du = B[k, pu] - A[k, pu]
+        dv = B[k, pv] - A[k, pv]
+        dw = B[k, pw] - A[k, pw]
+        dd = du * du + dv * dv
+        den = math.sqrt(dd * (dd + dw * dw))
+        if dd > 0:
+            inv_dd = 1.0 / dd
+            isd = 1.0 / math.sqrt(dd)
+        else:
+            inv_dd = 0.0
+            isd = math.inf
+        kk = dw / den if den > 0 else math.copysign(1e300, dw)
+        lim = R[k] + slack * c
+        r = lim * (1.0 + 1e-6) + 1e-9 * c
+        lo_u, lo_v, lo_w = boxes[k, pu], boxes[k, pv], boxes[k, pw]
+        eyi = boxes[k, 3 + pv] - lo_v + 1
+        s0 = float(lo_u) * c + (half - A[k, pu])
+        s1 = float(lo_v) * c + (half - A[k, pv])
+        s2, s3, s4, s5, s6 = du, dv, inv_dd, isd, r * r
+        s7 = dw
+        s8 = A[k, pw] * inv_c - (f0 + 0.5)
+        s9 = float(lo_w)
+        s10 = float(boxes[k, 3 + pw])
+        s11 = float(lo_u * su + lo_v * sv)
+        s13, s14 = dd, kk
+        m = (boxes[k, 3 + pu] - lo_u + 1) * eyi
+        tot = 0
+        for li in range(m):
+            j0i = li // eyi
+            j0 = float(j0i)
+            j1 = float(li - j0i * eyi)
+            e0 = j0 * c
+            e0 += s0
+            e1 = j1 * c
+            e1 += s1
+            t = e0 * s2
+            t += e1 * s3
+            t *= s4
+            if t < 0.0:  # np.maximum / np.minimum (a NaN stays)
+                t = 0.0
+            if t > 1.0:
+                t = 1.0
+            e0 -= t * s2
+            e1 -= t * s3
+            h = e0 * e0
+            h += e1 * e1
+            q = s6 - h
+            miss = q < 0.0
+            if q < 0.0:
+                q = 0.0
+            rho = math.sqrt(q)
+            dl = rho * s5
+            # np.fmax / np.fmin (a NaN ignored): only dl can be NaN (0·inf) here
+            xa = -t
+            xb = 1.0 - t
+            if dl == dl:
+                if -dl > xa:
+                    xa = -dl
+                if dl < xb:
+                    xb = dl
+            x0 = rho * s14
+            x1 = -x0
+            if xa > x0:
+                x0 = xa
+            if xb < x0:
+                x0 = xb
+            if xa > x1:
+                x1 = xa
+            if xb < x1:
+                x1 = xb
+            z0 = x0 * s7
+            z0 += t * s7
+            z1 = x1 * s7
+            z1 += t * s7
+            x0 *= x0
+            x0 *= s13
+            x0 = q - x0
+            if x0 < 0.0:
+                x0 = 0.0
+            x1 *= x1
+            x1 *= s13
+            x1 = q - x1
+            if x1 < 0.0:
+                x1 = 0.0
+            z0 += math.sqrt(x0)
+            z1 -= math.sqrt(x1)
+            if miss:
+                z1 = math.inf
+            z0 *= inv_c
+            z1 *= inv_c
+            z0 += s8
+            z1 += s8
+            zhi = np.floor(z0)
+            if zhi > s10:
+                zhi = s10
+            zlo = np.ceil(z1)
+            if zlo < s9:
+                zlo = s9
+            d = zhi - zlo
+            d += 1.0
+            m = int(d) if d > 0.0 else 0
+            cnt[col] = m
+            if m > 0:
+                kf = j0 * fsu
+                kf += j1 * fsv
+                kf += s11
+                kf += zlo * fstep
+                start[col] = int(kf)
+            else:
+                start[col] = 0
+            tot += m
+            col += 1
+        ends[k + 1] = ends[k] + tot
+    keys = np.empty(ends[K], dtype=np.intp)
+    h = 0
+    for q in range(cols):  # every run's keys: start, start + step, ... (cnt of them)
+        a0 = start[q]
+        for j in range(cnt[q]):
+            keys[h] = a0 + j * step
+            h += 1
+    return 0, keys, ends
+
+
+def _near_shell(X: Any, bits: Any, A: Any, B: Any, bit: Any, reach: Any, margin: float
+                ) -> Any:
+    # _nearest's results and a cloud_grid.Shell's rows at once, for the points X (3, n)
+    # of a cloud that stays put: each segment k named by some point's bits in turn, every
+    # pair's squared distance (the arithmetic of cloud_grid.nearest_pairs, in its order)
+    # into a row of d2 (inf for a point it does not name), its first least (the nearest
+    # point), then the points within the shell's limit (Shell.limits' arithmetic), in
+    # order, padded with the first. Returns the segments with a nearest point, its index,
+    # distance and foot, the segments owning rows and the rows (g, w, 3).
+    K = A.shape[0]
+    n = X.shape[1]
+    any_bits = bits[0] & 0 if n else bit[0] & 0
+    for i in range(n):
+        any_bits |= bits[i]
+    named = np.empty(K, dtype=np.int64)
+    g = 0
+    for k in range(K):
+        if any_bits & bit[k] != 0:
+            named[g] = k
+            g += 1
+    d2 = np.empty((g, n))
+    segs = np.empty(g, dtype=np.intp)
+    win = np.empty(g, dtype=np.intp)
+    dist = np.empty(g)
+    foot = np.empty((g, 3))
+    cnt = np.zeros(g, dtype=np.int64)
+    lim2 = np.empty(g)
+    m = 0
+    for r in range(g):
+        k = named[r]
+        bk = bit[k]
+        a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
+        e0, e1, e2 = B[k, 0] - a0, B[k, 1] - a1, B[k, 2] - a2
+        L2 = e0 * e0 + e1 * e1
+        L2 += e2 * e2
+        il = 1.0 / L2 if L2 > 0 else 0.0
+        row = d2[r]
+        for i in range(n):  # without branches
+            w0 = X[0, i] - a0
+            w1 = X[1, i] - a1
+            w2 = X[2, i] - a2
+            t = w0 * e0
+            t += w1 * e1
+            t += w2 * e2
+            t *= il
+            t = min(max(t, 0.0), 1.0)
+            w0 -= e0 * t
+            w1 -= e1 * t
+            w2 -= e2 * t
+            v = w0 * w0 + w1 * w1
+            v += w2 * w2
+            row[i] = v if bits[i] & bk != 0 else math.inf
+        best = math.inf
+        at = -1
+        for i in range(n):
+            if row[i] < best:  # strict: the first least (finite: X is validated)
+                best = row[i]
+                at = i
+        if at < 0:
+            continue
+        w0 = X[0, at] - a0
+        w1 = X[1, at] - a1
+        w2 = X[2, at] - a2
+        t = w0 * e0
+        t += w1 * e1
+        t += w2 * e2
+        t *= il
+        t = min(max(t, 0.0), 1.0)
+        segs[m] = k
+        win[m] = at
+        dk = math.sqrt(best)
+        dist[m] = dk
+        foot[m, 0] = a0 + t * e0
+        foot[m, 1] = a1 + t * e1
+        foot[m, 2] = a2 + t * e2
+        lim = min(dk + 2.0 * margin, reach[k] + margin)
+        cap = lim * lim * (1.0 + 1e-9) + 1e-18
+        lim2[m] = cap
+        h = 0
+        for i in range(n):
+            if row[i] <= cap:
+                h += 1
+        cnt[m] = h
+        if m != r:  # rows kept in step with the found segments
+            d2[m, :] = row
+        m += 1
+    w = 0
+    g2 = 0
+    for r in range(m):
+        if cnt[r] > w:
+            w = cnt[r]
+        if cnt[r] > 0:
+            g2 += 1
+    out = np.empty((g2, w, 3))
+    own = np.empty(g2, dtype=np.intp)
+    q = 0
+    for r in range(m):
+        if cnt[r] == 0:
+            continue
+        row = d2[r]
+        cap = lim2[r]
+        h = 0
+        for i in range(n):
+            if row[i] <= cap:
+                out[q, h, 0] = X[0, i]
+                out[q, h, 1] = X[1, i]
+                out[q, h, 2] = X[2, i]
+                h += 1
+        for j in range(h, w):
+            for ax in range(3):
+                out[q, j, ax] = out[q, 0, ax]
+        own[q] = segs[r]
+        q += 1
+    return segs[:m], win[:m], dist[:m], foot[:m], own, out
+
+
+def _gather(P: Any, starts: Any, ukeys: Any, ubits: Any) -> Any:
+    # cloud_grid.CellIndex.gather: the points (rows of P) of the cells ukeys, cell by cell
+    # in that order, and each point's bits (its cell's entry of ubits)
+    total = 0
+    for c in range(ukeys.shape[0]):
+        total += starts[ukeys[c] + 1] - starts[ukeys[c]]
+    X = np.empty((total, 3))
+    out = np.empty(total, dtype=ubits.dtype)
+    h = 0
+    for c in range(ukeys.shape[0]):
+        b = ubits[c]
+        for i in range(starts[ukeys[c]], starts[ukeys[c] + 1]):
+            X[h, 0] = P[i, 0]
+            X[h, 1] = P[i, 1]
+            X[h, 2] = P[i, 2]
+            out[h] = b
+            h += 1
+    return X, out
+
+
+def _mark(table: Any, old: Any, keys: Any, ends: Any, bit: Any, fresh: Any, ukeys: Any,
+          ubits: Any) -> int:
+    # cloud_grid.Marks.commit's table work: clear the old marked cells, set segment k's
+    # bit in its cells keys[ends[k]:ends[k + 1]], and list the marked cells distinct and
+    # in increasing order (a pass over the table between the least and the greatest of
+    # them when that is short, else a sort of the cells first marked) with their bits
+    for i in range(old.shape[0]):
+        table[old[i]] = 0
+    nd = 0
+    lo = table.shape[0]
+    hi = -1
+    for k in range(ends.shape[0] - 1):
+        b = bit[k]
+        for i in range(ends[k], ends[k + 1]):
+            key = keys[i]
+            if table[key] == 0:
+                fresh[nd] = key
+                nd += 1
+                if key < lo:
+                    lo = key
+                if key > hi:
+                    hi = key
+            table[key] |= b
+    if nd == 0:
+        return 0
+    if hi - lo + 1 <= 8 * nd:  # a short stretch of the table: read it in order
+        h = 0
+        for key in range(lo, hi + 1):
+            if table[key] != 0:
+                ukeys[h] = key
+                ubits[h] = table[key]
+                h += 1
+        return nd
+    # else sort the cells first marked: least significant digits first, RADIX bits a
+    # pass (a counting sort per digit, stable), from fresh into ukeys and back
+    span = hi - lo
+    src, dst = fresh, ukeys
+    count = np.empty(1 << RADIX, dtype=np.int64)
+    shift = 0
+    while (span >> shift) > 0 or shift == 0:
+        count[:] = 0
+        for i in range(nd):
+            count[((src[i] - lo) >> shift) & ((1 << RADIX) - 1)] += 1
+        acc = 0
+        for d in range(1 << RADIX):
+            c = count[d]
+            count[d] = acc
+            acc += c
+        for i in range(nd):
+            d = ((src[i] - lo) >> shift) & ((1 << RADIX) - 1)
+            dst[count[d]] = src[i]
+            count[d] += 1
+        src, dst = dst, src
+        shift += RADIX
+    for h in range(nd):
+        key = src[h]
+        ukeys[h] = key  # (src may be ukeys itself: the same value)
+        ubits[h] = table[key]
+    return nd
+
+
 class Kernels:
     """The compiled kernels (numba), compiled or loaded from numba's cache for fixed
     signatures when made; ``setup_s`` the seconds that took."""
@@ -290,7 +691,7 @@ class Kernels:
         c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
         store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)
         self._store = numba.njit([store_sig], **opts)(_store)
-        scan_sigs, near_sigs = [], []
+        scan_sigs, near_sigs, mark_sigs, shell_sigs, gather_sigs = [], [], [], [], []
         for w in _WIDTHS:
             u = getattr(nt, w)
             u1 = nt.Array(u, 1, "C")
@@ -298,8 +699,19 @@ class Kernels:
                                 nt.Array(nt.intp, 1, "C"), u1))
             ic = nt.Array(nt.intp, 1, "C")
             near_sigs.append(i8(c2, u1, c2, c2, u1, ic, ic, c1, c2))
+            mark_sigs.append(i8(u1, ic, ic, nt.Array(i8, 1, "C"), u1, ic, ic, u1))
+            shell_sigs.append(nt.Tuple((ic, ic, c1, c2, ic, nt.Array(f8, 3, "C")))(
+                c2, u1, c2, c2, u1, c1, f8))
+            gather_sigs.append(nt.Tuple((c2, u1))(c2, nt.Array(i8, 1, "C"), ic, u1))
         self._scan = numba.njit(scan_sigs, **opts)(_scan)
         self._nearest = numba.njit(near_sigs, **opts)(_nearest)
+        self._mark = numba.njit(mark_sigs, **opts)(_mark)
+        self._near_shell = numba.njit(shell_sigs, **opts)(_near_shell)
+        self._gather = numba.njit(gather_sigs, **opts)(_gather)
+        i1 = nt.Array(i8, 1, "C")
+        self._cells_cols = numba.njit(
+            [nt.Tuple((i8, nt.Array(nt.intp, 1, "C"), i1))(
+                c2, c2, c1, f8, i8, i8, f8, f8, i8, i8, nt.Array(i8, 2, "C"))], **opts)(_cells_cols)
         self.setup_s = time.perf_counter() - t0
         self._no_boxes = np.zeros((3, 0))
         self._bits: dict[tuple[str, int], np.ndarray] = {}  # nearest_bits' bit per segment
@@ -358,6 +770,82 @@ class Kernels:
                           np.ascontiguousarray(A), np.ascontiguousarray(B), bit, segs, win,
                           dist, foot)
         return segs[:m], win[:m], dist[:m], foot[:m]
+
+
+    def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, inv: float,
+                   f0: int, side: int, cell: float, slack: float, max_cells: int, flat: int
+                   ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`~taskqp.geometry.cloud_grid.Lattice.cells_near` for segments A–B ((K, 3)
+        each) and ``reach`` (K,), m, on the lattice of cells ``cell`` (m; ``inv`` its
+        inverse, origin cell ``f0``, ``side`` cells a side), ``slack`` the cells' half
+        diagonal in cells: its numpy path is the twin (the same boxes and keys, per segment
+        in the same order). Returns a status (-1: more than ``max_cells`` cells; -2: at
+        most ``flat``, left to the numpy path's one-shot test; else 0), the keys of every
+        segment's cells one after the other, where each segment's start (K + 1,), and the
+        boxes of cells (K, 6): lowest, then highest cell coordinates."""
+        K = A.shape[0]
+        boxes = np.empty((K, 6), dtype=np.int64)
+        st, keys, ends = self._cells_cols(np.ascontiguousarray(A), np.ascontiguousarray(B),
+                                          np.ascontiguousarray(reach, dtype=np.float64),
+                                          inv, f0, side, cell, slack, max_cells, flat, boxes)
+        return int(st), keys, ends, boxes
+
+    def nearest_shell(self, X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.ndarray,
+                      reach: np.ndarray, margin: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                 np.ndarray]:
+        """:meth:`nearest_bits` (bit-equal) and the rows of the
+        :class:`~taskqp.geometry.cloud_grid.Shell` taken from the same pairs, for segments
+        A–B ((K, 3) each), ``reach`` (K,) and ``margin`` (m): the segments with a point,
+        the points' rows of ``X`` (n, 3), their distances, m, and feet, then the segments
+        owning the shell's rows (g,) (those of the first with a point within
+        ``Shell.limits``) and the rows (g, w, 3) — for each segment in increasing order,
+        its points within that limit of it, in order, padded with its first. Its twin: the shell
+        :class:`~taskqp.geometry.cloud_grid.Shell` takes from the pairs of
+        :func:`~taskqp.geometry.cloud_grid.bit_pairs` and the squared distances of
+        :func:`~taskqp.geometry.cloud_grid.nearest_pairs`, bit for bit."""
+        bit = self._bit(bits.dtype, A.shape[0])
+        got: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] = \
+            self._near_shell(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
+                             np.ascontiguousarray(A), np.ascontiguousarray(B), bit,
+                             np.ascontiguousarray(reach, dtype=np.float64), float(margin))
+        return got
+
+    def gather(self, P: np.ndarray, starts: np.ndarray, ukeys: np.ndarray, ubits: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`~taskqp.geometry.cloud_grid.CellIndex.gather` (its numpy path is the
+        twin: the same points and bits in the same order), from the index's points ``P``
+        (N, 3) and cell starts ``starts``, for the cells ``ukeys`` with bits ``ubits``."""
+        got: tuple[np.ndarray, np.ndarray] = self._gather(P, starts, ukeys, ubits)
+        return got
+
+    def _bit(self, dtype: np.dtype[Any], K: int) -> np.ndarray:
+        """Segment k's bit in points' bits of ``dtype``: bit k mod their width."""
+        key = (dtype.str, K)
+        bit = self._bits.get(key)
+        if bit is None:
+            width = 8 * dtype.itemsize
+            bit = self._bits[key] = np.ones(1, dtype=dtype) << \
+                (np.arange(K) % width).astype(dtype)
+        return bit
+
+    def mark(self, table: np.ndarray, old: np.ndarray, per: list[np.ndarray], bit: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`~taskqp.geometry.cloud_grid.Marks.commit`'s table work (its numpy path is
+        the twin): clear the cells ``old`` of ``table``, set bit ``bit[k]`` in the cells
+        ``per[k]`` (distinct within a segment), and return the marked cells, distinct and
+        in increasing order, with their bits."""
+        sizes = [k.size for k in per]
+        total = sum(sizes)
+        keys = np.concatenate(per) if per else np.zeros(0, dtype=np.intp)
+        ends = np.zeros(len(per) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=ends[1:])
+        fresh = np.empty(total, dtype=np.intp)
+        ukeys = np.empty(total, dtype=np.intp)
+        ubits = np.empty(total, dtype=table.dtype)
+        h = self._mark(table, old, keys.astype(np.intp, copy=False), ends, bit, fresh, ukeys,
+                       ubits)
+        return ukeys[:h], ubits[:h]
 
 
 _CHOICE: dict[str, Kernels | None] = {}

@@ -502,10 +502,19 @@ class PointCloud(Obstacle):
                 n = X.shape[0]
                 d2: np.ndarray
                 pairs: tuple[np.ndarray, np.ndarray] | None = None
-                if kern is not None and not indexed and bits is not None:
-                    # one compiled pass over the (point, segment) pairs the bits name
-                    segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
-                    d2 = np.zeros(0)  # kept for a shell only (indexed points)
+                compiled = kern is not None and bits is not None and \
+                    (not indexed or n <= REFINE_MIN)
+                if compiled:
+                    assert kern is not None and bits is not None
+                    # one compiled pass over the (point, segment) pairs the bits name, which
+                    # for indexed points also takes the shell's rows from them
+                    d2 = np.zeros(0)
+                    if indexed:
+                        assert self._lattice is not None
+                        segs, j, d, foot, *rows = kern.nearest_shell(
+                            X, bits, A, B, reach, SHELL * self._lattice.cell)
+                    else:
+                        segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
                 else:
                     pairs, segs = self._pairs_of(bits, n, A.shape[0])
                     if pairs is not None:  # one distance per point and segment near it
@@ -543,8 +552,11 @@ class PointCloud(Obstacle):
                 self.widened += 1
             if indexed:
                 assert self._lattice is not None
-                self._shell = Shell(A, B, reach, SHELL * self._lattice.cell, X, segs, d2, d,
-                                    pairs)
+                margin = SHELL * self._lattice.cell
+                if compiled:  # its rows found with the nearest points (Kernels.nearest_shell)
+                    self._shell = Shell.of_rows(A, B, reach, margin, *rows)
+                else:
+                    self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs)
             if segs.size:
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
@@ -588,7 +600,7 @@ class PointCloud(Obstacle):
             g = self._gathered
             if m is not None and not m.everything and self._index is not None and \
                     (g is None or g[0] != m.stamp):
-                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits, self._kern))
             self._held = None
             return
         plan, self._plan = self._plan, None
@@ -618,7 +630,7 @@ class PointCloud(Obstacle):
         m.commit(plan)
         self._marked_at = self._queries
         if gather and not m.everything and self._index is not None:
-            self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+            self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits, self._kern))
 
     def _kd(self) -> cKDTree:
         """The KD-tree over the cell index's points (built once per index)."""
@@ -678,7 +690,7 @@ class PointCloud(Obstacle):
             return None
         m = self._marks
         if m is None or m.lattice is not lat or m.K != K:
-            m = self._marks = Marks(lat, K)
+            m = self._marks = Marks(lat, K, self._kern)
             self._gathered = None
             self._held = None
         extra = SHELL * lat.cell if shell else 0.0
@@ -761,7 +773,7 @@ class PointCloud(Obstacle):
                 self.last_candidates = self._index.points.shape[0]
                 return self._index.points, None
             if self._gathered is None or self._gathered[0] != m.stamp:
-                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits))
+                self._gathered = (m.stamp, *self._index.gather(m.ukeys, m.ubits, self._kern))
                 self._held = None
             X, bits = self._gathered[1], self._gathered[2]
             self.last_candidates = X.shape[0]
