@@ -7,43 +7,22 @@ at the capacity, with and without closing speeds, both forms."""
 
 from __future__ import annotations
 
-import logging
 import math
 
 import numpy as np
 import pytest
+from bare_rows import MU, NV, RHO0, RHO_S, XI, bare_task
 
 from taskqp import laws
 from taskqp.model.loading import load_robot
 from taskqp.tasks.avoidance_points import (
     MARGIN_CAP,
-    AvoidancePointsTask,
     ByArray,
     FloorMargin,
     floor_lower,
     floor_lower_list,
 )
 from taskqp.terms import Constraint, Objective
-
-NV = 7
-RHO0, RHO_S, XI, MU = 0.3, 0.05, 0.5, 1e-4
-
-
-class _Rows(AvoidancePointsTask):
-    def capacity_bound(self) -> int:
-        return 64
-
-
-def _task(form: str, capacity: int, overflow: str = "grow") -> _Rows:
-    task = _Rows(RHO0, MU, form=form, hard=True, rho_s=RHO_S, xi=XI, rho_min=1e-3,
-                 capacity=capacity, overflow=overflow, geometry=None, priority=0,
-                 weight=1.0, name="rows", logger=logging.getLogger("test"), subject="test")
-    task._nv = NV
-    task._empty_J = np.zeros((0, NV))
-    task._empty_x = np.zeros(0)
-    task._reserve_upper()
-    task._damper_name = "rows.damper"
-    return task
 
 
 def _reference(form: str, J3: np.ndarray, d: np.ndarray, n: np.ndarray, groups: np.ndarray,
@@ -76,7 +55,7 @@ def _reference(form: str, J3: np.ndarray, d: np.ndarray, n: np.ndarray, groups: 
 def test_point_terms_equal_the_written_out_rows(form: str, capacity: int) -> None:
     robot = load_robot("panda")
     rng = np.random.default_rng(11 + capacity)
-    task = _task(form, capacity, overflow="drop" if capacity < 8 else "grow")
+    task = bare_task(form, capacity, overflow="drop" if capacity < 8 else "grow")
     dt = 0.01
     q = rng.normal(size=NV)
     kept: dict[int, tuple[float, np.ndarray]] = {}  # key -> (ρ, C row) of the last cycle

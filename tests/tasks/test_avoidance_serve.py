@@ -5,10 +5,9 @@ and no repulsion objective, with the same logged values; its collision-line rows
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import pytest
+from bare_rows import NV, bare_task
 
 from taskqp.controller import Controller
 from taskqp.eval import bench_qp
@@ -16,28 +15,8 @@ from taskqp.geometry.obstacles import Sphere
 from taskqp.limits import JointLimits
 from taskqp.tasks import PoseTask, PostureTask
 from taskqp.tasks.avoidance import ObstacleAvoidance
-from taskqp.tasks.avoidance_points import AvoidancePointsTask, support_mask
+from taskqp.tasks.avoidance_points import support_mask
 from taskqp.terms import Constraint, Objective, Use
-
-NV = 7
-RHO0, RHO_S, XI, MU = 0.3, 0.05, 0.5, 1e-4
-
-
-class _Rows(AvoidancePointsTask):
-    def capacity_bound(self) -> int:
-        return 64
-
-
-def _task(form: str, capacity: int, overflow: str) -> _Rows:
-    task = _Rows(RHO0, MU, form=form, hard=True, rho_s=RHO_S, xi=XI, rho_min=1e-3,
-                 capacity=capacity, overflow=overflow, geometry=None, priority=0,
-                 weight=1.0, name="rows", logger=logging.getLogger("test"), subject="test")
-    task._nv = NV
-    task._empty_J = np.zeros((0, NV))
-    task._empty_x = np.zeros(0)
-    task._reserve_upper()
-    task._damper_name = "rows.damper"
-    return task
 
 
 @pytest.mark.parametrize("form", ["point", "line"])
@@ -49,7 +28,7 @@ def test_floor_only_rows_and_logged_values_are_the_full_paths_bit_for_bit(
     ρ floored at rho_min, 0 beyond ρ₀) are the objective's, bit for bit."""
     rng = np.random.default_rng(3 + capacity)
     overflow = "drop" if capacity < 8 else "grow"
-    full, only = _task(form, capacity, overflow), _task(form, capacity, overflow)
+    full, only = bare_task(form, capacity, overflow), bare_task(form, capacity, overflow)
     only.serve(Use.QP)
     assert only.floor_only and not full.floor_only
     q = rng.normal(size=NV)
@@ -91,7 +70,7 @@ def test_line_rows_are_the_point_jacobians_collision_line_rows(panda, boom) -> N
     and joints (the read-only id arrays' kept masks included)."""
     rng = np.random.default_rng(8)
     for robot in (panda, boom):
-        task = _task("point", 16, "grow")
+        task = bare_task("point", 16, "grow")
         task._support = support_mask(robot.model)
         task._nv = robot.nv
         ids_ro = rng.integers(0, robot.model.njoints, size=6)
