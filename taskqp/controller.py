@@ -41,7 +41,7 @@ from taskqp.solvers.base import Solver
 from taskqp.solvers.qp import QPSolver
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.stack import StackItem, as_stack, merged_errors
-from taskqp.terms import SolveResult, Term
+from taskqp.terms import SolveResult, Term, Use
 from taskqp.validation import as_float
 
 SOLVERS = ("reference", "qp")
@@ -140,8 +140,6 @@ class Controller:
         """Bind the stack's items not bound yet (``ctrl.tasks`` may change between cycles)."""
         stack = as_stack(self.tasks)
         ids = [id(item) for item in stack]
-        from taskqp.terms import Use  # (a local import: the one method that needs it)
-
         # which solver reads the terms (StackItem.serve): the items may skip the rest
         use = Use.QP if self.solver_name == "qp" else Use.REFERENCE
         for item, key in zip(stack, ids, strict=True):
