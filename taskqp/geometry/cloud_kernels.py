@@ -131,6 +131,32 @@ def nearest_bits_numpy(X: np.ndarray, bits: np.ndarray, A: np.ndarray, B: np.nda
 
 # ------------------------------------------------------------------ kernels (plain Python)
 # Compiled by numba in Kernels.__init__; as plain Python they are far too slow to use.
+def _inv_length2(e0: float, e1: float, e2: float) -> float:
+    # 1/|e|² of a segment's direction e (0 for a segment of zero length), summed in the
+    # order of cloud_grid.nearest_pairs
+    L2 = e0 * e0 + e1 * e1
+    L2 += e2 * e2
+    return 1.0 / L2 if L2 > 0 else 0.0
+
+
+def _to_segment(w0: float, w1: float, w2: float, e0: float, e1: float, e2: float,
+                il: float) -> tuple[float, float]:
+    # (squared distance, t) from a point at w = x − a to the segment a + t e, t in [0, 1]
+    # (il = 1/|e|²): cloud_grid.nearest_pairs' operations in its order, so the kernels'
+    # distances and feet are bit-equal to it. Inlined into the kernels (Kernels.__init__).
+    t = w0 * e0
+    t += w1 * e1
+    t += w2 * e2
+    t *= il
+    t = min(max(t, 0.0), 1.0)
+    w0 -= e0 * t
+    w1 -= e1 * t
+    w2 -= e2 * t
+    d2 = w0 * w0 + w1 * w1
+    d2 += w2 * w2
+    return d2, t
+
+
 def _store(P: Any, C: Any, lo: Any, hi: Any, size: int) -> Any:
     n = P.shape[0]
     nb = lo.shape[1]
@@ -235,9 +261,7 @@ def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, win: Any, d
     for k in range(K):
         for ax in range(3):
             D[k, ax] = B[k, ax] - A[k, ax]
-        L2 = D[k, 0] * D[k, 0] + D[k, 1] * D[k, 1]
-        L2 += D[k, 2] * D[k, 2]
-        inv_l2[k] = 1.0 / L2 if L2 > 0 else 0.0
+        inv_l2[k] = _inv_length2(D[k, 0], D[k, 1], D[k, 2])
     for c0 in range(0, n, ch):
         c1 = min(c0 + ch, n)
         any_bits = bits[c0] & 0
@@ -255,19 +279,7 @@ def _nearest(X: Any, bits: Any, A: Any, B: Any, bit: Any, segs: Any, win: Any, d
             e2 = D[k, 2]
             il = inv_l2[k]
             for i in range(c0, c1):
-                w0 = X[0, i] - a0
-                w1 = X[1, i] - a1
-                w2 = X[2, i] - a2
-                t = w0 * e0
-                t += w1 * e1
-                t += w2 * e2
-                t *= il
-                t = min(max(t, 0.0), 1.0)
-                w0 -= e0 * t
-                w1 -= e1 * t
-                w2 -= e2 * t
-                d2 = w0 * w0 + w1 * w1
-                d2 += w2 * w2
+                d2, t = _to_segment(X[0, i] - a0, X[1, i] - a1, X[2, i] - a2, e0, e1, e2, il)
                 d2b[i - c0] = d2 if bits[i] & bk != 0 else math.inf
                 tb[i - c0] = t
             cur = best[k]
@@ -511,24 +523,10 @@ def _near_shell(X: Any, bits: Any, A: Any, B: Any, bit: Any, reach: Any, margin:
         bk = bit[k]
         a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
         e0, e1, e2 = B[k, 0] - a0, B[k, 1] - a1, B[k, 2] - a2
-        L2 = e0 * e0 + e1 * e1
-        L2 += e2 * e2
-        il = 1.0 / L2 if L2 > 0 else 0.0
+        il = _inv_length2(e0, e1, e2)
         row = d2[r]
         for i in range(n):  # without branches
-            w0 = X[0, i] - a0
-            w1 = X[1, i] - a1
-            w2 = X[2, i] - a2
-            t = w0 * e0
-            t += w1 * e1
-            t += w2 * e2
-            t *= il
-            t = min(max(t, 0.0), 1.0)
-            w0 -= e0 * t
-            w1 -= e1 * t
-            w2 -= e2 * t
-            v = w0 * w0 + w1 * w1
-            v += w2 * w2
+            v, _ = _to_segment(X[0, i] - a0, X[1, i] - a1, X[2, i] - a2, e0, e1, e2, il)
             row[i] = v if bits[i] & bk != 0 else math.inf
         best = math.inf
         at = -1
@@ -538,14 +536,7 @@ def _near_shell(X: Any, bits: Any, A: Any, B: Any, bit: Any, reach: Any, margin:
                 at = i
         if at < 0:
             continue
-        w0 = X[0, at] - a0
-        w1 = X[1, at] - a1
-        w2 = X[2, at] - a2
-        t = w0 * e0
-        t += w1 * e1
-        t += w2 * e2
-        t *= il
-        t = min(max(t, 0.0), 1.0)
+        _, t = _to_segment(X[0, at] - a0, X[1, at] - a1, X[2, at] - a2, e0, e1, e2, il)
         segs[m] = k
         win[m] = at
         dk = math.sqrt(best)
@@ -681,12 +672,19 @@ class Kernels:
 
     def __init__(self) -> None:
         import numba
+        from numba.extending import is_jitted
 
         nt: Any = numba.types
 
         t0 = time.perf_counter()
         f8, i8 = nt.float64, nt.int64
         opts: dict[str, Any] = {"cache": True, "nogil": True, "boundscheck": False}
+        # the helpers the kernels call, made jitted functions (inlined into each kernel)
+        # under their module names before the kernels that name them are compiled
+        for name in ("_inv_length2", "_to_segment"):
+            fn = globals()[name]
+            if not is_jitted(fn):
+                globals()[name] = numba.njit(inline="always", **opts)(fn)
         a2 = nt.Array(f8, 2, "A")
         c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
         store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)
