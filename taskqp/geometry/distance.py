@@ -333,16 +333,11 @@ class DistanceQuery:
         hz = self.horizon
         st = self._state
         st.sync(obstacles)
-        lay = self._layout
-        if lay is None or lay.pose_stamp != st.pose_stamp or self._layout_key != (geom.version,
-                                                                                  st.stamp):
-            lay = self._current_layout()
+        lay = self._current_layout()
         dist: list[float] | None = None  # the pinocchio pairs' distances, once computed
         if not lay.bound_any and st.all_solid and lay.always_any:
             # every pair two primitives (the common case): one pass when it can
-            pp0 = self._pairs
-            if pp0 is None or pp0.stamp != (geom.version, st.pose_stamp):
-                pp0 = self._pinocchio_pairs()  # (else nothing moved or changed since)
+            pp0 = self._pinocchio_pairs()
             if pp0 is not None:
                 dist = pp0.compute(robot.model, robot.data, lay.always)
                 out = self._one_pass(pp0, dist, st) if pp0.table.ok else None

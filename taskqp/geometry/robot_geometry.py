@@ -418,8 +418,7 @@ class RobotGeometry:
         segment ends ``A``, ``B`` (n, 3) (capsules/spheres; m), bounding sphere
         centres ``centers`` (n, 3) and rotations ``R`` (n, 3, 3). Read them
         before the robot moves to another configuration."""
-        if self._built_version != self.version:  # ensure_built(), inline
-            self._build()
+        self.ensure_built()
         self._pending = (robot or self.robot).data
         self._stamp += 1
 
