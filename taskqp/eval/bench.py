@@ -88,9 +88,16 @@ POINTS = (1, 2, 5, 10, 20, 50, 100)
 CLOUDS = (1_000, 10_000, 100_000, 1_000_000)
 
 
-def _stats(us: np.ndarray) -> dict[str, float]:
-    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
-            "mean_us": float(np.mean(us))}
+def _stats(us: np.ndarray, cpu_us: np.ndarray | None = None) -> dict[str, float]:
+    """Median, p99 and mean of wall times ``us`` (µs); with ``cpu_us``, the same cycles'
+    thread CPU time (µs: the host's preemption of the process left out) as ``cpu_median_us``
+    and ``cpu_p99_us``."""
+    out = {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
+           "mean_us": float(np.mean(us))}
+    if cpu_us is not None:
+        out["cpu_median_us"] = float(np.median(cpu_us))
+        out["cpu_p99_us"] = float(np.percentile(cpu_us, 99))
+    return out
 
 
 def _loop(ctrl: Controller | PeerController, q0: np.ndarray, cycles: int, warmup: int,
@@ -99,22 +106,27 @@ def _loop(ctrl: Controller | PeerController, q0: np.ndarray, cycles: int, warmup
     robot = ctrl.robot
     q = q0.copy()
     times = np.empty(cycles)
+    cpu = np.empty(cycles)  # thread CPU time (µs) of the same calls
     statuses: dict[str, int] = {}
-    perf = time.perf_counter
+    perf, thread = time.perf_counter, time.thread_time
     with quiet_runtime():
         for k in range(cycles):
             t = k * dt
             if before is not None:
                 before(k, t)
+            c0 = thread()
             t0 = perf()
             qdot = ctrl.step(q, t)
             el = (perf() - t0) * 1e6
+            cpu[k] = (thread() - c0) * 1e6
             own = ctrl.last_cycle_us if isinstance(ctrl, PeerController) else None
             times[k] = own or el
             st = ctrl.last_status
             statuses[st] = statuses.get(st, 0) + 1
             q = robot.integrate(q, qdot, dt)
-    out: dict[str, Any] = _stats(times[warmup:])
+    # a peer's own cycle time leaves its adapter out; its CPU time would not: not reported
+    own_time = isinstance(ctrl, PeerController) and bool(ctrl.last_cycle_us)
+    out: dict[str, Any] = _stats(times[warmup:], None if own_time else cpu[warmup:])
     out["statuses"] = statuses
     return out
 
@@ -324,23 +336,26 @@ def bench_cloud_boom(cycles: int = 200, warmup: int = 30, dt: float = 0.02
             q = q0.copy()
             total = np.empty(cycles + warmup)
             share = np.empty(cycles + warmup)
+            cpu = np.empty(cycles + warmup)  # thread CPU time (µs) of the same calls
             statuses: dict[str, int] = {}
-            perf = time.perf_counter
+            perf, thread = time.perf_counter, time.thread_time
             with quiet_runtime():  # as every other timed loop (_loop)
                 for k in range(cycles + warmup):
                     t = k * dt
                     w = 2 * np.pi * 0.2
                     pose.set_target(p0 + 0.15 * np.array([0.0, np.sin(w * t), np.cos(w * t) - 1.0]))
+                    c0 = thread()
                     t0 = perf()
                     if replaced:
                         cloud.set_points(frames[k % len(frames)])
                     t1 = perf()
                     qdot = ctrl.step(q, t)
                     t2 = perf()
+                    cpu[k] = (thread() - c0) * 1e6
                     total[k], share[k] = (t2 - t0) * 1e6, (t1 - t0) * 1e6
                     statuses[ctrl.last_status] = statuses.get(ctrl.last_status, 0) + 1
                     q = robot.integrate(q, qdot, dt)
-            row.update(_stats(total[warmup:]))
+            row.update(_stats(total[warmup:], cpu[warmup:]))
             row["set_points_us"] = float(np.median(share[warmup:]))
             row["statuses"] = statuses
             row["index"] = cloud.index_info.get("index")
@@ -500,7 +515,7 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
     errors: dict[str, str] = {}
     best: dict[str, dict[str, Any]] = {}
     rounds: dict[str, list[float]] = {name: [] for name in names}
-    perf = time.perf_counter
+    perf, thread = time.perf_counter, time.thread_time
     for _ in range(repeats):
         for name in names:
             if name in errors or (name == "roboplan/meshes" and rounds[name]):
@@ -512,10 +527,12 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
                 continue
             q = q0.copy()
             times = np.empty(cycles)
+            cpu = np.empty(cycles)  # thread CPU time (µs); NaN where a peer times itself
             Q = np.empty((cycles, q0.size))
             statuses: dict[str, int] = {}
             with quiet_runtime():
                 for k in range(cycles):
+                    c0 = thread()
                     t0 = perf()
                     if isinstance(v, RoboplanIK):
                         qdot = v.step(q)
@@ -523,8 +540,9 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
                     else:
                         qdot = v.step(q, k * dt)
                         el, st = (perf() - t0) * 1e6, v.last_status
-                        if isinstance(v, PeerController) and v.last_cycle_us:
-                            el = v.last_cycle_us
+                    cpu[k] = (thread() - c0) * 1e6
+                    if isinstance(v, PeerController) and v.last_cycle_us:
+                        el, cpu[k] = v.last_cycle_us, np.nan
                     times[k] = el
                     statuses[st] = statuses.get(st, 0) + 1
                     q = probe_robot.integrate(q, qdot, dt)
@@ -532,7 +550,8 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
             med = float(np.median(times[warmup:]))
             rounds[name].append(med)
             if name not in best or med < best[name]["median_us"]:
-                best[name] = {"times": times, "Q": Q, "statuses": statuses, "median_us": med}
+                best[name] = {"times": times, "cpu": cpu, "Q": Q, "statuses": statuses,
+                              "median_us": med}
     goal = np.array(SELF_GOAL)
     rows: list[dict[str, Any]] = []
     pairs = len(probe.query.pairs) if probe.query is not None else 0
@@ -542,7 +561,8 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
             continue
         b = best[name]
         row: dict[str, Any] = {"solver": name, "shape_pairs": pairs}
-        row.update(_stats(b["times"][warmup:]))
+        cpu_us = b["cpu"][warmup:]
+        row.update(_stats(b["times"][warmup:], cpu_us if np.isfinite(cpu_us).all() else None))
         row["rounds_median_us"] = rounds[name]
         low = np.inf
         for k, q in enumerate(b["Q"]):
@@ -617,6 +637,30 @@ def plot_bench(report: dict[str, Any], path: str | Path, dpi: int = 90) -> Path:
 
 
 # -------------------------------------------------------------------- CLI
+def _cpu_ratio(r: dict[str, Any]) -> str:
+    """`` cpu p99/med X.XX`` of a row timed in thread CPU time too, else empty."""
+    if "cpu_p99_us" not in r or not r.get("cpu_median_us"):
+        return ""
+    return f"  cpu p99/med {r['cpu_p99_us'] / r['cpu_median_us']:4.2f}"
+
+
+def _print_p99(report: dict[str, Any]) -> None:
+    """The issue's p99 goal (p99 <= 2x median) for the headline rows: wall and CPU time."""
+    rows = [(r["name"], r) for r in (report.get("panda") or {}).get("results", [])]
+    rows += [(f"cloud {r['solver']} {r['points']}", r) for r in report.get("cloud") or []
+             if str(r.get("solver", "")).startswith("boom")]
+    rows += [(f"selfcol {r['solver']}", r) for r in report.get("selfcol") or []]
+    rows = [(n, r) for n, r in rows if "median_us" in r and r["median_us"] > 0]
+    if not rows:
+        return
+    print("\n[p99 / median] wall clock, and the thread's CPU time (the host's preemption of "
+          "the process left out)")
+    for name, r in rows:
+        cpu = (f"{r['cpu_p99_us'] / r['cpu_median_us']:6.2f}" if r.get("cpu_median_us")
+               else f"{'-':>6}")
+        print(f"  {name:<28} wall {r['p99_us'] / r['median_us']:6.2f}   cpu {cpu}")
+
+
 def _print_table(report: dict[str, Any]) -> None:
     mach = report["machine"]
     print(f"taskqp bench — {mach['cpu']}, {mach['cores']} cores, pinned to core "
@@ -629,7 +673,8 @@ def _print_table(report: dict[str, Any]) -> None:
                 print(f"  {r['name']:<17}{r['median_us']:9.1f} ({r['p99_us']:7.1f})  "
                       f"× taskqp {r.get('ratio_to_taskqp', float('nan')):5.2f}  "
                       f"× pink {r.get('ratio_to_pink', float('nan')):5.2f}  "
-                      f"× roboplan {r.get('ratio_to_roboplan', float('nan')):5.2f}")
+                      f"× roboplan {r.get('ratio_to_roboplan', float('nan')):5.2f}"
+                      f"{_cpu_ratio(r)}")
             else:
                 print(f"  {r['name']:<17}{r.get('error', '')}")
     for part, key in (("dof", "dof"), ("points", "points"), ("cloud", "points")):
@@ -666,6 +711,7 @@ def _print_table(report: dict[str, Any]) -> None:
                       f"final error {r['final_error_mm']:.1f} mm")
             else:
                 print(f"  {r['solver']:<17}{r.get('error', '')}")
+    _print_p99(report)
 
 
 #: What ``taskqp bench --out`` writes.

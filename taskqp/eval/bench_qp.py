@@ -76,6 +76,9 @@ from taskqp.terms import Constraint, Term
 KV = 10.0  # 1/s, position and orientation gains of the pose task
 POSTURE_WEIGHT = 1e-4  # taskqp weight; pink/mink cost = sqrt(weight) (their cost multiplies e)
 RADIUS, FREQ = 0.10, 0.5  # target circle (m, Hz)
+#: the thread's CPU time (ns), read around every timed cycle beside perf_counter_ns (outside
+#: its window): a p99 the host's preemption of the process does not enter
+_cpu_ns = time.thread_time_ns
 _LEVI_CIVITA = np.zeros((3, 3, 3))
 _LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
 _LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
@@ -193,16 +196,19 @@ def bench_taskqp(
     ctrl = Controller(robot, tasks, solver=solver, damping=0.01, dt=dt)
     integrate = robot.integrate
     times = np.empty(cycles)
+    cpu = np.empty(cycles)  # the thread's CPU time (ns): host preemption left out
     solve = np.empty(cycles)
     err = np.empty(cycles)
     statuses: dict[str, int] = {}
     for k in range(cycles):
         t = k * dt
+        c0 = _cpu_ns()
         t0 = time.perf_counter_ns()
         pose.set_target(target(p0, t))
         qdot = ctrl.step(q, t)
         q = integrate(q, qdot, dt)
         times[k] = time.perf_counter_ns() - t0
+        cpu[k] = _cpu_ns() - c0
         err[k] = float(np.linalg.norm(pose.current_position - pose.position))
         info = ctrl.last_result.info if ctrl.last_result is not None else None
         solve[k] = 1e3 * float(info["solve_us"]) if info and "solve_us" in info else np.nan
@@ -210,6 +216,7 @@ def bench_taskqp(
         statuses[st] = statuses.get(st, 0) + 1
     out: dict[str, Any] = {
         "times": times,
+        "cpu": cpu,
         "solve": solve,
         "err": err,
         "statuses": statuses,
@@ -242,9 +249,11 @@ def bench_pink(robot: Robot, cycles: int, dt: float, solver: str) -> dict[str, A
     limits = [ConfigurationLimit(model), VelocityLimit(model)]
     fid = model.getFrameId("panda_hand")
     times = np.empty(cycles)
+    cpu = np.empty(cycles)  # the thread's CPU time (ns): host preemption left out
     err = np.empty(cycles)
     for k in range(cycles):
         t = k * dt
+        c0 = _cpu_ns()
         t0 = time.perf_counter_ns()
         goal = target(p0, t)
         frame.set_target(pin.SE3(rot, goal))
@@ -253,8 +262,9 @@ def bench_pink(robot: Robot, cycles: int, dt: float, solver: str) -> dict[str, A
         )
         conf.integrate_inplace(v, dt)
         times[k] = time.perf_counter_ns() - t0
+        cpu[k] = _cpu_ns() - c0
         err[k] = float(np.linalg.norm(conf.data.oMf[fid].translation - goal))
-    return {"times": times, "err": err}
+    return {"times": times, "cpu": cpu, "err": err}
 
 
 # ------------------------------------------------------------------ mink
@@ -301,21 +311,24 @@ def bench_mink(robot: Robot, cycles: int, dt: float, solver: str) -> dict[str, A
     limits = [mink.ConfigurationLimit(model), mink.VelocityLimit(model, velocities)]
     rot = mink.SO3(np.asarray(quat0, dtype=float))
     times = np.empty(cycles)
+    cpu = np.empty(cycles)  # the thread's CPU time (ns): host preemption left out
     err = np.empty(cycles)
     for k in range(cycles):
         t = k * dt
+        c0 = _cpu_ns()
         t0 = time.perf_counter_ns()
         goal = target(p0, t)
         frame.set_target(mink.SE3.from_rotation_and_translation(rot, goal))
         v = mink.solve_ik(conf, tasks, dt, solver=solver, damping=1e-4, limits=limits)
         conf.integrate_inplace(v, dt)
         times[k] = time.perf_counter_ns() - t0
+        cpu[k] = _cpu_ns() - c0
         err[k] = float(
             np.linalg.norm(
                 conf.get_transform_frame_to_world("panda_hand", "body").translation() - goal
             )
         )
-    return {"times": times, "err": err}
+    return {"times": times, "cpu": cpu, "err": err}
 
 
 # -------------------------------------------------------------- roboplan
@@ -329,16 +342,19 @@ def bench_roboplan(robot: Robot, cycles: int, dt: float) -> dict[str, Any]:
                     regularization=1e-4)
     step, set_target, integrate = ik.step, ik.set_target, robot.integrate
     times = np.empty(cycles)
+    cpu = np.empty(cycles)  # the thread's CPU time (ns): host preemption left out
     err = np.empty(cycles)
     for k in range(cycles):
         t = k * dt
+        c0 = _cpu_ns()
         t0 = time.perf_counter_ns()
         goal = target(p0, t)
         set_target(goal)
         q = integrate(q, step(q), dt)
         times[k] = time.perf_counter_ns() - t0
+        cpu[k] = _cpu_ns() - c0
         err[k] = float(np.linalg.norm(ik.frame_position(q) - goal))
-    return {"times": times, "err": err}
+    return {"times": times, "cpu": cpu, "err": err}
 
 
 def add_ratios(rows: list[dict[str, Any]], bases: dict[str, str]) -> None:
@@ -364,6 +380,10 @@ def summarise(name: str, res: dict[str, Any], warmup: int) -> dict[str, Any]:
         "p99_us": float(np.percentile(us, 99)),
         "mean_tracking_error_mm": float(np.mean(res["err"][warmup:]) * 1e3),
     }
+    if "cpu" in res:  # the same cycles in the thread's CPU time: the p99 without preemption
+        cpu = res["cpu"][warmup:] * 1e-3
+        row["cpu_median_us"] = float(np.median(cpu))
+        row["cpu_p99_us"] = float(np.percentile(cpu, 99))
     if "solve" in res and np.isfinite(res["solve"][warmup:]).all():  # the QP's own time
         row["solve_median_us"] = float(np.median(res["solve"][warmup:]) * 1e-3)
     for key in ("statuses", "rebuilds", "min_clearance", "active_points"):
@@ -508,8 +528,8 @@ def _pinned(args: argparse.Namespace) -> int:
         f"dt={args.dt} s, pinned to CPU {core}"
         + (f"; best of {args.repeats} interleaved rounds" if args.repeats > 1 else "")
     )
-    print(f"{'run':<17}{'median µs':>11}{'p99 µs':>10}{'× taskqp':>10}{'× pink':>8}"
-          f"{'× roboplan':>11}{'track err mm':>14}  notes")
+    print(f"{'run':<17}{'median µs':>11}{'p99 µs':>10}{'cpu p99/med':>12}{'× taskqp':>10}"
+          f"{'× pink':>8}{'× roboplan':>11}{'track err mm':>14}  notes")
     for r in rows:
         if "error" in r:
             print(f"{r['name']:<17}  {r['error']}")
@@ -525,6 +545,7 @@ def _pinned(args: argparse.Namespace) -> int:
             notes.append(f"{r['active_points']:.0f} avoidance points")
         print(
             f"{r['name']:<17}{r['median_us']:>11.1f}{r['p99_us']:>10.1f}"
+            f"{r.get('cpu_p99_us', math.nan) / r.get('cpu_median_us', math.nan):>12.2f}"
             f"{r.get('ratio_to_taskqp', float('nan')):>10.2f}"
             f"{r.get('ratio_to_pink', float('nan')):>8.2f}"
             f"{r.get('ratio_to_roboplan', float('nan')):>11.2f}"

@@ -76,3 +76,26 @@ def test_qp_benchmark_has_a_reference_mode_row(capsys: pytest.CaptureFixture[str
     assert ref["ratio_to_taskqp"] > 0 and "solve_median_us" not in ref
     assert "solve_median_us" in qp
     assert abs(ref["mean_tracking_error_mm"] - qp["mean_tracking_error_mm"]) < 5.0
+
+
+def test_rows_carry_the_threads_cpu_time_and_the_p99_table(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Every timed row also carries the same cycles in thread CPU time (the p99 goal's
+    measure without the host's preemption), and the table prints both p99/median ratios."""
+    from taskqp.eval import bench_qp
+    from taskqp.eval.bench import _print_table
+
+    assert bench_qp.main(["--only", "taskqp", "--cycles", "40", "--warmup", "10",
+                          "--json"]) == 0
+    panda = json.loads(capsys.readouterr().out)
+    for r in panda["results"]:
+        assert 0.0 < r["cpu_median_us"] <= r["cpu_p99_us"] < math.inf
+    _print_table({"machine": {"cpu": "test cpu", "cores": 2}, "core": 0, "panda": panda})
+    out = capsys.readouterr().out
+    assert "[p99 / median]" in out and "cpu p99/med" in out
+    line = next(ln for ln in out.splitlines() if ln.strip().startswith("taskqp/reference ")
+                and "wall" in ln)
+    wall, cpu = (float(x) for x in line.split("wall")[1].split("cpu"))
+    r = next(r for r in panda["results"] if r["name"] == "taskqp/reference")
+    assert wall == pytest.approx(r["p99_us"] / r["median_us"], abs=0.01)
+    assert cpu == pytest.approx(r["cpu_p99_us"] / r["cpu_median_us"], abs=0.01)
