@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,11 @@ class JointBounds:
 Term = Objective | Constraint | JointBounds
 
 
-@dataclass(slots=True)
+#: What :class:`SolveResult` builds its ``info`` from on first read: a callable and its
+#: arguments, ``(make, arg, ...)`` with ``make(arg, ...)`` → the dict.
+InfoSource = tuple[Any, ...]
+
+
 class SolveResult:
     """What a solver returns each cycle.
 
@@ -139,8 +144,44 @@ class SolveResult:
     fallback was taken (relaxed level, safe stop, ...); ``info`` carries solver
     details for the cycle log (iterations, levels, scaling). ``qdot`` is
     always finite.
+
+    A solver may hand ``info_src`` (:data:`InfoSource`) instead of ``info``: the
+    dict is then made on the first read of ``info`` (most cycles nobody reads it)
+    and is an ordinary dict from then on (kept, writable; assigning ``info``
+    replaces it). Equality and ``repr`` are those of a dataclass of
+    ``(qdot, status, info)``.
     """
 
-    qdot: np.ndarray
-    status: str = "ok"
-    info: dict[str, float | int | str] | None = None
+    __slots__ = ("_info", "_info_src", "qdot", "status")
+
+    def __init__(self, qdot: np.ndarray, status: str = "ok",
+                 info: dict[str, float | int | str] | None = None,
+                 info_src: InfoSource | None = None) -> None:
+        self.qdot = qdot
+        self.status = status
+        self._info = info
+        self._info_src = info_src
+
+    @property
+    def info(self) -> dict[str, float | int | str] | None:
+        src = self._info_src
+        if src is not None:
+            self._info_src = None
+            self._info = src[0](*src[1:])
+        return self._info
+
+    @info.setter
+    def info(self, value: dict[str, float | int | str] | None) -> None:
+        self._info_src = None
+        self._info = value
+
+    def __eq__(self, other: object) -> bool:
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        assert isinstance(other, SolveResult)
+        return (self.qdot, self.status, self.info) == (other.qdot, other.status, other.info)
+
+    __hash__ = None  # type: ignore[assignment]  # (mutable, as the dataclass was)
+
+    def __repr__(self) -> str:
+        return f"SolveResult(qdot={self.qdot!r}, status={self.status!r}, info={self.info!r})"

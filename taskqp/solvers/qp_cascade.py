@@ -182,8 +182,15 @@ import numpy as np
 from scipy.linalg import lapack
 
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
-from taskqp.solvers.qp_plan import Level, Plan
-from taskqp.solvers.qp_shortcut import ActiveSet, guess_active_set, lifted_minimiser, shortcut
+from taskqp.solvers.qp_plan import IdentitySlot, Level, Plan
+from taskqp.solvers.qp_shortcut import (
+    ActiveSet,
+    factored_shortcut,
+    guess_active_set,
+    kept_minimiser,
+    lifted_minimiser,
+    shortcut,
+)
 from taskqp.terms import SolveResult
 
 __all__ = ["Cascade"]
@@ -218,6 +225,23 @@ class _Slack(NamedTuple):
     msg: str
     iters: int
     nrel: int  # rows relaxed
+
+
+class _Kept:
+    """What the one-level path keeps for one plan: ``Hf`` (n, n) Fortran-ordered, the
+    buffer ``dposv`` factors H in (qp_shortcut.kept_minimiser); ``diag`` a view of H's
+    diagonal in the plan's ``M``; ``box_rows`` the rows of the joint-limit boxes."""
+
+    __slots__ = ("Hf", "box_rows", "diag", "plan")
+
+    def __init__(self, plan: Plan) -> None:
+        n = plan.nv
+        self.plan = plan
+        self.Hf = np.empty((n, n), order="F")
+        self.diag = plan.AtA.diagonal()
+        self.box_rows = frozenset(
+            i for slot in plan.slots if isinstance(slot, IdentitySlot) and slot.joint_limits
+            for i in range(slot.start, slot.stop))
 
 
 class _Run:
@@ -270,7 +294,7 @@ class Cascade:
     to the slack step.
     """
 
-    __slots__ = ("_cost", "_cost_version", "_exact", "active_set_shortcuts", "backend",
+    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "active_set_shortcuts", "backend",
                  "budget", "clock", "d", "guesses", "nv", "rank_tol",
                  "relax_tol", "shortcut", "shortcuts", "sticky")
 
@@ -296,6 +320,7 @@ class Cascade:
         self._cost: list[float] = []  # predicted ns of each level of the current plan
         self._cost_version = -1
         self._exact: Backend | None = None  # the rescue back-end (_exact_qp)
+        self._kept: _Kept | None = None  # the one-level path's buffers of the last plan
         self.backend = backend
         self.sticky: set[int] = set()
 
@@ -314,25 +339,34 @@ class Cascade:
         if plan.damp != self.d:  # the damping rows [√d I | 0] below [A | b], once
             plan.write_damping(self.d)
         _dot(plan.JxT, plan.Jxd, out=plan.M)
-        H = plan.AtA  # AᵀA + dI (a view of M)
         key = plan.key0
         if plan.vacated:
             self.backend.clear_duals((key, _slack_key(key, plan.levels[0])), plan.vacated)
         # the exact shortcut first (qp_shortcut): it declines NaN/inf in H, g and the
         # bounds, and crossed bounds (no point meets them); C must be finite for it
         if self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
-            # the rows that bound last cycle held, else the unconstrained minimiser
-            guess = self._guess(key, plan)
-            z, held = shortcut(H, plan.neg_g, None if plan.c_eye else C, lo, up, self.d, guess)
-            if z is not None:
-                self._count(key, plan, guess, held)
-                if held is not None:
-                    for bl, bu in plan.boxes:  # held box rows: at the bound, not 1e-16 past
-                        np.maximum(z, bl, out=z)
-                        np.minimum(z, bu, out=z)
-                else:  # no row binds (no box clip needed either)
-                    self.guesses.pop(key, None)
-                return SolveResult(z, "ok", self.info(t0, 1, 1, 0, 0))
+            kept = self._kept if self._kept is not None and self._kept.plan is plan else \
+                self._keep(plan)
+            found = kept_minimiser(plan.AtA, kept.diag, plan.neg_g, self.d, kept.Hf)
+            if found is not None:
+                # the rows that bound last cycle held, else the unconstrained minimiser
+                g_kept = self.guesses.get(key)
+                guess = g_kept[1] if g_kept is not None and g_kept[0] == plan.version else None
+                z, held = factored_shortcut(found[0], found[1], found[2],
+                                            None if plan.c_eye else C, lo, up, guess)
+                if z is not None:
+                    self._count(key, plan, guess, held)
+                    if held is None:  # no row binds (no box clip needed either)
+                        if g_kept is not None:
+                            del self.guesses[key]
+                    elif not kept.box_rows.isdisjoint(held.row_list):
+                        # held box rows: at the bound, not 1e-16 past (every other row
+                        # met its bounds exactly: the clip leaves it as it is)
+                        for bl, bu in plan.boxes:
+                            np.maximum(z, bl, out=z)
+                            np.minimum(z, bu, out=z)
+                    return SolveResult(z, "ok", None, (
+                        _info, self.backend, 1, 1, 0, 0, t0, self.clock(), self.backend.rebuilds))
         if lo.shape[0]:
             width = plan.width
             np.subtract(up, lo, out=width)
@@ -352,7 +386,13 @@ class Cascade:
             np.maximum(z, bl, out=z)
             np.minimum(z, bu, out=z)
         self._remember(key, plan, None if plan.c_eye else C, z, lo, up)
-        return SolveResult(z, "ok", self.info(t0, 1, 1, iters, 0))
+        return SolveResult(z, "ok", None, (_info, self.backend, 1, 1, iters, 0, t0, self.clock(),
+                                             self.backend.rebuilds))
+
+    def _keep(self, plan: Plan) -> _Kept:
+        """The one-level path's kept buffers for ``plan`` (made once per plan)."""
+        kept = self._kept = _Kept(plan)
+        return kept
 
     def _count(self, key: Key, plan: Plan, guess: ActiveSet | None,
                held: ActiveSet | None) -> None:
@@ -768,12 +808,20 @@ class Cascade:
         self, t0: int, levels: int, solved: int, iters: int, relaxed_rows: int
     ) -> dict[str, float | int | str]:
         """The cycle's ``SolveResult.info`` (``solve_us`` measured from ``t0``, ns)."""
-        return {
-            "backend": self.backend.name,
-            "levels": levels,
-            "levels_solved": solved,
-            "iterations": iters,
-            "rebuilds": self.backend.rebuilds,
-            "relaxed_rows": relaxed_rows,
-            "solve_us": (self.clock() - t0) * 1e-3,
-        }
+        return _info(self.backend, levels, solved, iters, relaxed_rows, t0, self.clock())
+
+
+def _info(backend: Backend, levels: int, solved: int, iters: int, relaxed_rows: int, t0: int,
+          t1: int, rebuilds: int | None = None) -> dict[str, float | int | str]:
+    """``SolveResult.info`` of a cycle solved from ``t0`` to ``t1`` (ns); ``rebuilds`` the
+    back-end's count then (None: now). The one-level path hands these arguments to
+    :class:`~taskqp.terms.SolveResult`, which makes the dict when it is read."""
+    return {
+        "backend": backend.name,
+        "levels": levels,
+        "levels_solved": solved,
+        "iterations": iters,
+        "rebuilds": backend.rebuilds if rebuilds is None else rebuilds,
+        "relaxed_rows": relaxed_rows,
+        "solve_us": (t1 - t0) * 1e-3,
+    }

@@ -77,7 +77,8 @@ from scipy.linalg import lapack
 from taskqp.laws import MAX_CONDITION, well_conditioned
 
 __all__ = ["ACTIVE_TOL", "MAX_CONDITION", "REFINE_STEPS", "ActiveSet", "active_set_minimiser",
-           "feasible_minimiser", "guess_active_set", "lifted_minimiser", "shortcut"]
+           "factored_shortcut", "feasible_minimiser", "guess_active_set", "kept_minimiser",
+           "lifted_minimiser", "shortcut"]
 
 _posv = lapack.dposv  # Cholesky factor and solve in one LAPACK call
 _potrs = lapack.dpotrs  # solve with a Cholesky factor
@@ -172,7 +173,33 @@ def shortcut(
     found = _minimiser(H, r, d)
     if found is None:
         return None, None
-    c, x, xs = found
+    return factored_shortcut(found[0], found[1], found[2], C, lo, up, guess, refine)
+
+
+def kept_minimiser(
+    H: np.ndarray, diag: np.ndarray, r: np.ndarray, d: float, Hf: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[float]] | None:
+    """:func:`_minimiser` with kept buffers, bit for bit the same: ``diag`` a view of H's
+    diagonal, ``Hf`` an (n, n) Fortran-ordered buffer that H is copied into and ``dposv``
+    overwrites with the factor (returned; valid until the next call). ``r`` is copied
+    once (x is a new array). The f2py wrapper then converts nothing: ~5k instructions
+    less than ``dposv(H, r)`` on strided views, and no ``H.diagonal()`` per call."""
+    trace: float = sum(diag.tolist())  # tr H ≤ MAX_CONDITION · d (laws.well_conditioned)
+    if not trace <= MAX_CONDITION * d:  # also for NaN
+        return None
+    Hf[...] = H
+    c, x, info = _posv(Hf, r.copy(), 0, 1, 1)  # (a, b, lower, overwrite_a, overwrite_b)
+    xs = x.tolist()
+    if info or not math.isfinite(sum(xs)):
+        return None
+    return c, x, xs
+
+
+def factored_shortcut(
+    c: np.ndarray, x: np.ndarray, xs: list[float], C: np.ndarray | None, lo: np.ndarray,
+    up: np.ndarray, guess: ActiveSet | None = None, refine: int = REFINE_STEPS
+) -> tuple[np.ndarray | None, ActiveSet | None]:
+    """:func:`shortcut` from the minimiser's ``(c, x, xs)`` (:func:`_minimiser`)."""
     m = lo.shape[0]
     if not m:
         return x, None
@@ -364,12 +391,15 @@ def _held_step(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarr
         S, cx0 = Y[rows], x0[rows]
     else:
         CW = C[rows]
-        Y, info = _potrs(c, CW.T)
+        # a second copy of C_W, whose transpose is in the Fortran order potrs takes: it is
+        # overwritten by Y (f2py converts nothing; bit for bit potrs(c, CW.T))
+        Y, info = _potrs(c, C[rows].T, 0, 1)
         if info:
             return None
         S, cx0 = CW @ Y, CW @ x0
     b = np.concatenate((lo, up))[guess.flat]  # the bound each row is held at
-    _, lam, info = _posv(S, cx0 - b)  # (C_W Y) λ = C_W x* − b_W
+    # (C_W Y) λ = C_W x* − b_W; both arrays are this call's own (overwrite: no copies)
+    _, lam, info = _posv(S, cx0 - b, 0, 1, 1)
     if info or not math.isfinite(sum(lam.tolist())):  # (an infinite bound held: no step)
         return None
     x: np.ndarray = x0 - Y @ lam
