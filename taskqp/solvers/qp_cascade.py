@@ -203,7 +203,6 @@ _INHERIT_MARGIN = 1e-10
 _SLACK_REG = 1e-9  # weight of ½‖q̇‖² in the slack step (keeps it strictly convex)
 _NO_LEVELS: frozenset[int] = frozenset()
 _min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
-_dot = np.dot  # a Gram product AᵀA into a kept buffer: BLAS without matmul's gufunc dispatch
 
 _gesdd = lapack.dgesdd  # the SVD np.linalg.svd calls, without its Python wrapper
 _FEW_ROWS = 48  # up to this many rows, a pass over floats beats numpy's calls (_screen)
@@ -338,7 +337,9 @@ class Cascade:
         lo, up, C = plan.l, plan.u, plan.C
         if plan.damp != self.d:  # the damping rows [√d I | 0] below [A | b], once
             plan.write_damping(self.d)
-        _dot(plan.JxT, plan.Jxd, out=plan.M)
+        # the Gram product into the kept buffer: ndarray.dot is np.dot's C function without
+        # its Python dispatcher (np.dot: ~1.6k instructions more) nor matmul's gufunc dispatch
+        plan.JxT.dot(plan.Jxd, plan.M)
         key = plan.key0
         if plan.vacated:
             self.backend.clear_duals((key, _slack_key(key, plan.levels[0])), plan.vacated)
@@ -517,7 +518,7 @@ class Cascade:
         if Z is None:  # the first level solved (Z = I, q̇*_{−1} = 0): the QP in q̇, P = I
             nz = self.nv
             N = lev.M
-            _dot(lev.AbdT, lev.Abd, out=N)
+            lev.AbdT.dot(lev.Abd, N)  # (as in single)
             B = None
             H, rhs = lev.K, lev.c
         else:
