@@ -168,6 +168,15 @@ one product ``[A | b]ᵀ[A | b]``; anything off the plain path (NaN/inf, crossed
 bounds, a failed solve, a relaxed level) is handed to :meth:`Cascade.run`,
 which does not repeat a solve that just failed. Per cycle the numpy work is a
 few stacked products per level; no Python loop runs over joints.
+
+What the one-level path keeps per plan (``_Kept``), each bit for bit the general
+code's result (``tests/solvers/test_qp_fastpath.py``): the Cholesky solve runs on a
+Fortran-ordered copy of H that ``dposv`` overwrites (the f2py wrapper then converts
+nothing), the condition test reads H's diagonal through a kept view, a held-rows
+answer is clipped into the joint-limit boxes only when a box row is held (every
+other row met its bounds exactly, so the clip would leave q̇ as it is), and the
+cycle's ``info`` dict is made only when someone reads it
+(:class:`~taskqp.terms.SolveResult` keeps the cycle's values until then).
 """
 
 from __future__ import annotations
