@@ -185,3 +185,7 @@ class SolveResult:
 
     def __repr__(self) -> str:
         return f"SolveResult(qdot={self.qdot!r}, status={self.status!r}, info={self.info!r})"
+
+    def __reduce__(self) -> tuple[type[SolveResult], tuple[Any, ...]]:
+        """Pickled and copied with ``info`` made (its source holds the solver's back-end)."""
+        return (SolveResult, (self.qdot, self.status, self.info))

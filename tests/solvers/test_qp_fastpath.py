@@ -13,6 +13,9 @@ terms.SolveResult) against the general code they stand in for, bit for bit.
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 from scipy.linalg import lapack
 
@@ -242,6 +245,11 @@ def test_lazy_info_is_made_on_first_read_from_the_cycle_values() -> None:
     assert same == SolveResult(q, "ok", None, (make, 1, 2))
     assert same != SolveResult(q, "fallback:safe_stop", {"a": 1, "b": 2})
     assert "status='ok'" in repr(res) and "'guard': 0.5" in repr(res)
+    # copies and pickles carry the dict, not its source (which holds the solver's back-end)
+    unread = SolveResult(q, "ok", None, (make, 5, 6))
+    for copied in (copy.deepcopy(unread), pickle.loads(pickle.dumps(unread)), copy.copy(unread)):
+        assert copied._info_src is None and copied.info == {"a": 5, "b": 6}
+        assert np.array_equal(copied.qdot, q) and copied.status == "ok"
 
 
 def test_one_level_info_keeps_the_values_of_its_cycle() -> None:
