@@ -170,9 +170,9 @@ which does not repeat a solve that just failed. Per cycle the numpy work is a
 few stacked products per level; no Python loop runs over joints.
 
 What the one-level path keeps per plan (``_Kept``), each bit for bit the general
-code's result (``tests/solvers/test_qp_fastpath.py``): the Cholesky solve runs on a
-Fortran-ordered copy of H that ``dposv`` overwrites (the f2py wrapper then converts
-nothing), the condition test reads H's diagonal through a kept view, a held-rows
+code's result (``tests/solvers/test_qp_fastpath.py``): the condition test reads H's
+diagonal through a kept view, the held step's LAPACK calls overwrite arrays of their
+own (the f2py wrappers then copy nothing), a held-rows
 answer is clipped into the joint-limit boxes only when a box row is held (every
 other row met its bounds exactly, so the clip would leave q̇ as it is), and the
 cycle's ``info`` dict is made only when someone reads it
@@ -236,16 +236,14 @@ class _Slack(NamedTuple):
 
 
 class _Kept:
-    """What the one-level path keeps for one plan: ``Hf`` (n, n) Fortran-ordered, the
-    buffer ``dposv`` factors H in (qp_shortcut.kept_minimiser); ``diag`` a view of H's
-    diagonal in the plan's ``M``; ``box_rows`` the rows of the joint-limit boxes."""
+    """What the one-level path keeps for one plan: ``diag`` a view of H's diagonal in the
+    plan's ``M`` (qp_shortcut.kept_minimiser); ``box_rows`` the rows of the joint-limit
+    boxes."""
 
-    __slots__ = ("Hf", "box_rows", "diag", "plan")
+    __slots__ = ("box_rows", "diag", "plan")
 
     def __init__(self, plan: Plan) -> None:
-        n = plan.nv
         self.plan = plan
-        self.Hf = np.empty((n, n), order="F")
         self.diag = plan.AtA.diagonal()
         self.box_rows = frozenset(
             i for slot in plan.slots if isinstance(slot, IdentitySlot) and slot.joint_limits
@@ -357,7 +355,7 @@ class Cascade:
         if self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
             kept = self._kept if self._kept is not None and self._kept.plan is plan else \
                 self._keep(plan)
-            found = kept_minimiser(plan.AtA, kept.diag, plan.neg_g, self.d, kept.Hf)
+            found = kept_minimiser(plan.AtA, kept.diag, plan.neg_g, self.d)
             if found is not None:
                 # the rows that bound last cycle held, else the unconstrained minimiser
                 g_kept = self.guesses.get(key)

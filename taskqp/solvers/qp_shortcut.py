@@ -177,18 +177,16 @@ def shortcut(
 
 
 def kept_minimiser(
-    H: np.ndarray, diag: np.ndarray, r: np.ndarray, d: float, Hf: np.ndarray
+    H: np.ndarray, diag: np.ndarray, r: np.ndarray, d: float
 ) -> tuple[np.ndarray, np.ndarray, list[float]] | None:
-    """:func:`_minimiser` with kept buffers, bit for bit the same: ``diag`` a view of H's
-    diagonal, ``Hf`` an (n, n) Fortran-ordered buffer that H is copied into and ``dposv``
-    overwrites with the factor (returned; valid until the next call). ``r`` is copied
-    once (x is a new array). The f2py wrapper then converts nothing: ~5k instructions
-    less than ``dposv(H, r)`` on strided views, and no ``H.diagonal()`` per call."""
+    """:func:`_minimiser` with ``diag`` a kept view of H's diagonal (no ``H.diagonal()``
+    per call): bit for bit the same. (``dposv`` copies the strided views H and r into
+    Fortran order itself; copying them into kept Fortran buffers first, for it to
+    overwrite, costs as much as its own copies.)"""
     trace: float = sum(diag.tolist())  # tr H ≤ MAX_CONDITION · d (laws.well_conditioned)
     if not trace <= MAX_CONDITION * d:  # also for NaN
         return None
-    Hf[...] = H
-    c, x, info = _posv(Hf, r.copy(), 0, 1, 1)  # (a, b, lower, overwrite_a, overwrite_b)
+    c, x, info = _posv(H, r)
     xs = x.tolist()
     if info or not math.isfinite(sum(xs)):
         return None

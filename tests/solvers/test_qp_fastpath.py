@@ -1,8 +1,8 @@
 """The one-level path's kept buffers and lazy info (qp_shortcut.kept_minimiser, qp_cascade.single,
 terms.SolveResult) against the general code they stand in for, bit for bit.
 
-* ``kept_minimiser`` (dposv on a kept Fortran buffer, the trace from a kept diagonal view)
-  against ``_minimiser`` (dposv on the strided views), on Gram buffers laid out as the plan's;
+* ``kept_minimiser`` (the trace from a kept diagonal view) against ``_minimiser``, on Gram
+  buffers laid out as the plan's;
 * the held step (``potrs``/``posv`` told to overwrite arrays of their own) against the same
   formulas with the wrappers' default copies;
 * ``Cascade.single`` (box clip only when a box row is held, the info dict made when read)
@@ -51,27 +51,24 @@ def test_kept_minimiser_is_bit_identical_to_the_minimiser() -> None:
         M, H, r = _gram(rng, n, m, d)
         before = M.copy()
         ref = qp_shortcut._minimiser(H, r, d)
-        Hf = np.empty((n, n), order="F")
-        got = kept_minimiser(H, H.diagonal(), r, d, Hf)
+        got = kept_minimiser(H, H.diagonal(), r, d)
         assert ref is not None and got is not None
         assert np.array_equal(got[1], ref[1]) and got[2] == ref[2]
         up = np.triu_indices(n)  # the factor dposv writes (its lower part is left as given)
         assert np.array_equal(got[0][up], ref[0][up])
         assert np.array_equal(M, before)  # H and r untouched
-        assert got[1].base is None or not np.shares_memory(got[1], M)  # x is its own
-        assert not np.shares_memory(got[1], Hf)
+        assert not np.shares_memory(got[1], M)  # x is its own
 
 
 def test_kept_minimiser_declines_what_the_minimiser_declines() -> None:
     rng = np.random.default_rng(42)
     n, d = 6, 1e-3
     M, H, r = _gram(rng, n, 4, d)
-    Hf = np.empty((n, n), order="F")
-    assert kept_minimiser(H, H.diagonal(), r, d, Hf) is not None
+    assert kept_minimiser(H, H.diagonal(), r, d) is not None
     # tr H beyond MAX_CONDITION · d
     small = float(np.trace(H)) / MAX_CONDITION / 2
     assert qp_shortcut._minimiser(H, r, small) is None
-    assert kept_minimiser(H, H.diagonal(), r, small, Hf) is None
+    assert kept_minimiser(H, H.diagonal(), r, small) is None
     # NaN in H (the trace), NaN in r (x), not positive definite (dposv's info)
     for bad in ("H", "r", "indefinite"):
         M2 = M.copy()
@@ -83,7 +80,7 @@ def test_kept_minimiser_declines_what_the_minimiser_declines() -> None:
         else:
             H2[3, 3] = -5.0 - float(np.trace(H))  # the trace stays small, H is not PD
         assert qp_shortcut._minimiser(H2, r2, d) is None, bad
-        assert kept_minimiser(H2, H2.diagonal(), r2, d, Hf) is None, bad
+        assert kept_minimiser(H2, H2.diagonal(), r2, d) is None, bad
 
 
 def _held_step_copies(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
