@@ -43,12 +43,13 @@ floats, a constant lower-level J̃ kept between cycles), so the same q̇, status
 
 from __future__ import annotations
 
+import importlib
 import math
-import operator
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
+from numpy.linalg._umath_linalg import solve as _solve_stacked
 from scipy.linalg.lapack import dposv as _dposv
 
 from taskqp import laws
@@ -60,7 +61,21 @@ from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveR
 Law = Literal["eq318", "task_priority"]
 
 _fmax = np.fmax.reduce  # the largest entry, NaN skipped
-_mul = operator.mul
+
+
+def _clip_ufunc() -> np.ufunc:
+    """numpy's clip ufunc: min(max(x, lower), upper) in one call (``np.clip`` reaches it
+    through two Python wrappers that cost more than the clip)."""
+    for name in ("numpy._core.umath", "numpy.core.umath"):  # numpy ≥ 2, numpy 1.x
+        try:
+            clip: np.ufunc = importlib.import_module(name).clip
+        except (ImportError, AttributeError):  # pragma: no cover - the other numpy
+            continue
+        return clip
+    raise ImportError("numpy's clip ufunc not found")  # pragma: no cover
+
+
+_clip = _clip_ufunc()
 _F64 = np.dtype(np.float64)
 # the members the per-cycle checks compare with (an Enum member read from its class costs
 # ~0.1 µs in Python 3.11, a module global a tenth of that)
@@ -137,8 +152,7 @@ def saturate(
             out *= scale
     else:
         out = qdot * scale if scale != 1.0 else qdot.copy()
-    np.maximum(out, lower, out=out)
-    np.minimum(out, upper, out=out)
+    _clip(out, lower, upper, out=out)  # max(·, lower) then min(·, upper), in one pass
     return out, scale
 
 
@@ -178,6 +192,7 @@ class ReferenceSolver:
         # BᵀB[:, :nv] of _eq318_damped: rows [0, nv) G = JᵀJ + λ²I, row nv (Jᵀẋ + λ²z)ᵀ
         self._P = np.empty((self.nv + 1, self.nv))
         self._G, self._G_F, self._g = self._P[: self.nv], self._P[: self.nv].T, self._P[self.nv]
+        self._G_diag = self._P.reshape(-1)[: self.nv * self.nv : self.nv + 1]  # G's diagonal
         #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
         self._kept: list[tuple[np.ndarray, float, np.ndarray] | None] = []
 
@@ -241,7 +256,7 @@ class ReferenceSolver:
         buf, m, groups, limits = self._split(terms)
         n = self.nv
         Jx = buf[:m]
-        if m >= n and groups:
+        if m >= n and groups and not self._redundancy.warned:
             self._redundancy.check(Jx[:, :n], terms)
         lam = self.damping
         note = None
@@ -313,7 +328,7 @@ class ReferenceSolver:
         groups, limits = out
         buf, n, m = self._buf, self.nv, lay.m
         if groups:
-            if m >= n:
+            if m >= n and not self._redundancy.warned:  # (it warns once)
                 self._redundancy.check(buf[:m, :n], terms)
             z = _secondary_sum(groups, lam * lam, n, self._kept)
             count = _count(groups)
@@ -333,20 +348,18 @@ class ReferenceSolver:
         inv = self._inv_list
         if inv is None:
             return self._finish(x.copy(), limits, {"secondary": count})
-        # saturate(): the scale from |q̇|/v on the floats, the clip in numpy (same operations)
-        peak = max(map(_mul, map(abs, q), inv))
+        # saturate(): the scale from |q̇|/v on the floats (|a| b as (−a) b for a < 0: the same
+        # product), the clip in numpy (the same operation)
+        peak = max([a * b if a >= 0.0 else -a * b for a, b in zip(q, inv, strict=True)])
         if peak > 1.0:
             scale = 1.0 / peak
             out = x * scale
-            np.maximum(out, limits.lower, out=out)
-        else:
-            scale = 1.0
-            out = np.maximum(x, limits.lower)
-            if out.shape != self._shape or out.dtype is not _F64:  # bounds saturate refuses
-                return self._finish(x.copy(), limits, {"secondary": count})
-        np.minimum(out, limits.upper, out=out)
-        return SolveResult(out, "ok:saturated" if scale < 1.0 else "ok",
-                           {"secondary": count, "scale": scale})
+            _clip(out, limits.lower, limits.upper, out=out)
+            return SolveResult(out, "ok:saturated", {"secondary": count, "scale": scale})
+        out = _clip(x, limits.lower, limits.upper)
+        if out.shape != self._shape or out.dtype is not _F64:  # bounds saturate refuses
+            return self._finish(x.copy(), limits, {"secondary": count})
+        return SolveResult(out, "ok", {"secondary": count, "scale": 1.0})
 
     def _eq318_damped(
         self, buf: np.ndarray, m: int, groups: list[Group], lam: float
@@ -405,7 +418,8 @@ class ReferenceSolver:
         answer may be the solver's scratch row, overwritten by the next cycle."""
         Bt, J = self._prod
         P = np.dot(Bt, J, out=self._P)
-        if not laws.well_conditioned(self._G, lam2):
+        # laws.well_conditioned(G, λ²) on the kept view of G's diagonal: tr G ≤ MAX_CONDITION λ²
+        if not sum(self._G_diag.tolist()) <= laws.MAX_CONDITION * lam2:
             return None
         x: np.ndarray
         _, x, info = _dposv(self._G_F, self._g, 0, 1, 1)  # lower=0, overwrite a and b
@@ -451,13 +465,10 @@ def _secondary_sum(
             entry = kept[i]
             if entry is None or entry[0] is not Jo or entry[1] != lam2:
                 entry = kept[i] = (Jo, lam2, _damped_pinv(Jo, lam2))
-            v = np.dot(entry[2], group[1])
-            z = v if z is None else np.add(z, v, out=z)
+            z = _accumulate(z, np.dot(entry[2], group[1]))
         if not rest:
             return z
         groups = rest
-    if z is None:
-        z = np.zeros(n)
     by_size: dict[int, list[Group]] = {}
     for group in groups:
         by_size.setdefault(group[2], []).append(group)
@@ -466,7 +477,7 @@ def _secondary_sum(
             for Jo, xo in _pairs(same):
                 Ao = np.dot(Jo, Jo.T)
                 Ao.reshape(-1)[:: b + 1] += lam2
-                z += np.dot(Jo.T, laws.spd_solve(Ao, xo))
+                z = _accumulate(z, np.dot(Jo.T, laws.spd_solve(Ao, xo)))
             continue
         if len(same) == 1:
             J, x = same[0][0], same[0][1]
@@ -476,13 +487,40 @@ def _secondary_sum(
         k = J.shape[0] // b
         Js = J.reshape(k, b, n)
         As = np.matmul(Js, Js.transpose(0, 2, 1))
-        As += lam2 * _EYES[b]
-        y = np.linalg.solve(As, x.reshape(k, b, 1))
-        z += np.dot(y.reshape(-1), J)  # Σ_k J_kᵀ y_k
+        As += _scaled_eye(b, lam2)
+        xs = x.reshape(k, b, 1)
+        # Every block is SPD with eigenvalues in [λ², tr]; when Σ tr = ‖J‖²_F ≤ MAX_CONDITION λ²
+        # no pivot of the LU solve can vanish, so np.linalg.solve's singular-matrix error cannot
+        # arise and its gufunc is called straight (the wrapper costs more than the k solves;
+        # same gufunc, same answer). Otherwise (tiny λ, NaN, inf) np.linalg.solve, as before.
+        if np.vdot(J, J) <= laws.MAX_CONDITION * lam2:
+            y = _solve_stacked(As, xs, signature="dd->d")
+        else:
+            y = np.linalg.solve(As, xs)
+        z = _accumulate(z, np.dot(y.reshape(-1), J))  # Σ_k J_kᵀ y_k
     return z
 
 
-_EYES = {b: np.eye(b) for b in range(1, 9)}  # the identities of the batched blocks
+def _accumulate(z: np.ndarray | None, v: np.ndarray) -> np.ndarray:
+    """z + v in z's place (z None: v itself, as float64)."""
+    if z is None:
+        return v if v.dtype is _F64 else v.astype(_F64)
+    out: np.ndarray = np.add(z, v, out=z)
+    return out
+
+
+#: λ²I of the batched block sizes (≤ 8), the last λ² of each size (read-only)
+_EYES: dict[int, tuple[float, np.ndarray]] = {}
+
+
+def _scaled_eye(b: int, lam2: float) -> np.ndarray:
+    """λ² I of size b, kept while λ² stays the same."""
+    entry = _EYES.get(b)
+    if entry is None or entry[0] != lam2:
+        E = lam2 * np.eye(b)
+        E.flags.writeable = False
+        _EYES[b] = entry = (lam2, E)
+    return entry[1]
 
 
 def _damped_pinv(J: np.ndarray, lam2: float) -> np.ndarray:

@@ -345,3 +345,83 @@ def test_malformed_joint_bounds_name_the_field(bad: dict[str, Any]) -> None:
             solver.solve([goal, JointBounds("jb", -np.ones(7), np.ones(7), np.full(7, 2.0))])
         with pytest.raises(InputError, match=f"jb: {field}"):
             solver.solve([goal, JointBounds("jb", **fields)])
+
+
+def test_batched_blocks_call_the_stacked_solve_straight_only_when_well_conditioned(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The avoidance blocks' batched solve calls np.linalg.solve's gufunc straight when
+    ‖J‖²_F ≤ MAX_CONDITION λ² (no pivot can vanish) — the same answer bit for bit as
+    np.linalg.solve, λ changed between cycles included — and np.linalg.solve itself for a
+    tiny λ or non-finite rows (NaN, inf: the safe stop, as before)."""
+    import taskqp.solvers.reference as reference
+
+    calls = [0]
+    stacked = reference._solve_stacked
+
+    def counted(*args: Any, **kwargs: Any) -> np.ndarray:
+        calls[0] += 1
+        return stacked(*args, **kwargs)
+
+    monkeypatch.setattr(reference, "_solve_stacked", counted)
+    rng = np.random.default_rng(21)
+    for lam, straight in ((0.05, True), (0.02, True), (1e-7, False)):
+        solver = ReferenceSolver(N, lam)
+        for _ in range(3):
+            J, x = rng.normal(size=(12, N)), rng.normal(size=12)
+            before = calls[0]
+            z = reference._secondary_sum([(J, x, 3)], lam * lam, N)
+            assert calls[0] - before == int(straight)
+            As = np.matmul(J.reshape(4, 3, N), J.reshape(4, 3, N).transpose(0, 2, 1))
+            As += lam * lam * np.eye(3)
+            y = np.linalg.solve(As, x.reshape(4, 3, 1))
+            want = np.zeros(N)
+            want += np.dot(y.reshape(-1), J)
+            assert z is not None
+            np.testing.assert_array_equal(z, want)
+            terms: list[Term] = [Objective("pose", rng.normal(size=(4, N)), rng.normal(size=4)),
+                                 _avoidance(rng, 9, 3)]
+            if lam > 1e-6:  # (the m × m form of a tiny λ is checked above)
+                np.testing.assert_allclose(solver.solve(terms).qdot, _by_hand(terms, lam),
+                                           rtol=1e-9, atol=1e-9)
+    for bad in (np.nan, np.inf):
+        fast, general, _ = _pair(0.05)
+        for cycle in range(3):
+            avoid = _avoidance(rng, 9, 3)
+            if cycle == 1:
+                avoid.J[4, 2] = bad
+            terms = [Objective("pose", rng.normal(size=(4, N)), rng.normal(size=4)), avoid,
+                     JointBounds("limits", -np.ones(N), np.ones(N), np.full(N, 2.0))]
+            before = calls[0]
+            a, b = fast.solve(terms), general.solve(terms)
+            _same(a, b)
+            if cycle == 1:
+                assert calls[0] == before  # np.linalg.solve took the non-finite rows
+                assert a.status.startswith("fallback:safe_stop")
+                np.testing.assert_array_equal(a.qdot, np.zeros(N))
+            else:
+                assert calls[0] == before + 2
+                assert not a.status.startswith("fallback")
+
+
+def test_the_clip_is_max_then_min() -> None:
+    """saturate's one-call clip gives np.minimum(np.maximum(q̇, lower), upper): ties, signed
+    zeros, infinite and NaN bounds included."""
+    from taskqp.solvers.reference import saturate
+
+    rng = np.random.default_rng(17)
+    for _ in range(50):
+        q = rng.choice([-2.0, -1.0, -0.0, 0.0, 0.5, 1.0, 3.0], size=N) * rng.uniform(0.5, 1.5)
+        lo = rng.choice([-np.inf, -1.0, -0.0, 0.0, 0.5, np.nan], size=N)
+        hi = rng.choice([np.inf, 1.0, 0.0, -0.0, 0.5, np.nan], size=N)
+        lo[:2], hi[:2] = q[:2], q[:2]  # ties with both bounds
+        out, scale = saturate(q.copy(), lo, hi, np.full(N, np.inf), np.zeros(N))
+        assert scale == 1.0
+        np.testing.assert_array_equal(out, np.minimum(np.maximum(q, lo), hi))
+
+
+def test_the_kept_diagonal_view_is_the_diagonal_of_g() -> None:
+    """The trace test of the n × n solve reads G's diagonal through a kept view."""
+    solver = ReferenceSolver(N)
+    solver._P[...] = np.arange(solver._P.size, dtype=float).reshape(solver._P.shape)
+    np.testing.assert_array_equal(solver._G_diag, np.diagonal(solver._G))
+    assert np.shares_memory(solver._G_diag, solver._P)
