@@ -95,6 +95,9 @@ def _groups(term: Objective) -> list[Group]:
         return []
     b = term.block if term.block > 0 else rows
     full = rows - rows % b
+    J = term.J
+    if full == rows and J.shape[0] == rows:  # whole blocks (the common case): no views
+        return [(J, term.xdot, b)]
     out: list[Group] = []
     if full:
         out.append((term.J[:full], term.xdot[:full], b))
@@ -194,7 +197,7 @@ class ReferenceSolver:
         self._G, self._G_F, self._g = self._P[: self.nv], self._P[: self.nv].T, self._P[self.nv]
         self._G_diag = self._P.reshape(-1)[: self.nv * self.nv : self.nv + 1]  # G's diagonal
         #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
-        self._kept: list[tuple[np.ndarray, float, np.ndarray] | None] = []
+        self._kept: list[_Kept | None] = []
 
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
@@ -348,18 +351,22 @@ class ReferenceSolver:
         inv = self._inv_list
         if inv is None:
             return self._finish(x.copy(), limits, {"secondary": count})
-        # saturate(): the scale from |q̇|/v on the floats (|a| b as (−a) b for a < 0: the same
-        # product), the clip in numpy (the same operation)
-        peak = max([a * b if a >= 0.0 else -a * b for a, b in zip(q, inv, strict=True)])
+        # saturate(): the scale from |q̇|/v on the floats (|a| as −a for a < 0, exact; a loop,
+        # not max() over a comprehension: fewer calls), the clip in numpy (the same operation)
+        peak = 0.0  # (only a peak > 1 scales)
+        for i, a in enumerate(q):
+            r = (a if a >= 0.0 else -a) * inv[i]
+            if r > peak:
+                peak = r
         if peak > 1.0:
             scale = 1.0 / peak
-            out = x * scale
-            _clip(out, limits.lower, limits.upper, out=out)
-            return SolveResult(out, "ok:saturated", {"secondary": count, "scale": scale})
-        out = _clip(x, limits.lower, limits.upper)
-        if out.shape != self._shape or out.dtype is not _F64:  # bounds saturate refuses
+            qd: np.ndarray = x * scale
+            _clip(qd, limits.lower, limits.upper, out=qd)
+            return SolveResult(qd, "ok:saturated", {"secondary": count, "scale": scale})
+        qd = _clip(x, limits.lower, limits.upper)
+        if qd.shape != self._shape or qd.dtype is not _F64:  # bounds saturate refuses
             return self._finish(x.copy(), limits, {"secondary": count})
-        return SolveResult(out, "ok", {"secondary": count, "scale": 1.0})
+        return SolveResult(qd, "ok", {"secondary": count, "scale": 1.0})
 
     def _eq318_damped(
         self, buf: np.ndarray, m: int, groups: list[Group], lam: float
@@ -442,14 +449,17 @@ class ReferenceSolver:
 
 def _secondary_sum(
     groups: list[Group], lam2: float, n: int,
-    kept: list[tuple[np.ndarray, float, np.ndarray] | None] | None = None,
+    kept: list[_Kept | None] | None = None,
 ) -> np.ndarray | None:
     """z = Σ_i J̃_i ẋ_i (Eq. 3.18's secondary sum over every block of ``groups``, J̃ of
     Eq. 3.6), blocks of equal size (≤ 8 rows) batched; None when there are none.
 
     ``kept`` (the solver's, one entry per group): J̃ of a one-block group with a constant J
     (read only and owning its data, as the posture task's identity), kept between cycles
-    while J and λ² stay the same, so such a term costs one product a cycle."""
+    while J and λ² stay the same (:func:`_kept_pinv`), so such a term costs one product a
+    cycle: J̃ ẋ, or d ∘ ẋ when J̃ is diagonal (a posture's J = I: J̃ = I/(1 + λ²) as its
+    Cholesky solve rounds it, d its diagonal; the off-diagonal terms of J̃ ẋ are exact zeros,
+    so the same z for a finite ẋ, a non-finite one giving the safe stop either way)."""
     if not groups:
         return None
     z: np.ndarray | None = None
@@ -464,8 +474,9 @@ def _secondary_sum(
                 continue
             entry = kept[i]
             if entry is None or entry[0] is not Jo or entry[1] != lam2:
-                entry = kept[i] = (Jo, lam2, _damped_pinv(Jo, lam2))
-            z = _accumulate(z, np.dot(entry[2], group[1]))
+                entry = kept[i] = _kept_pinv(Jo, lam2)
+            d = entry[3]
+            z = _accumulate(z, np.dot(entry[2], group[1]) if d is None else d * group[1])
         if not rest:
             return z
         groups = rest
@@ -521,6 +532,20 @@ def _scaled_eye(b: int, lam2: float) -> np.ndarray:
         E.flags.writeable = False
         _EYES[b] = entry = (lam2, E)
     return entry[1]
+
+
+#: a kept J̃ (:func:`_secondary_sum`): (J, λ², J̃, J̃'s diagonal when J̃ is diagonal, else None)
+_Kept = tuple[np.ndarray, float, np.ndarray, np.ndarray | None]
+
+
+def _kept_pinv(J: np.ndarray, lam2: float) -> _Kept:
+    """J̃ of a constant J (Eq. 3.6) to keep, with its diagonal when every other entry is
+    exactly 0 (then J̃ ẋ = d ∘ ẋ for a finite ẋ)."""
+    P = _damped_pinv(J, lam2)
+    d = np.diagonal(P).copy() if P.shape[0] == P.shape[1] else None
+    if d is not None and np.count_nonzero(P) != np.count_nonzero(d):
+        d = None
+    return J, lam2, P, d
 
 
 def _damped_pinv(J: np.ndarray, lam2: float) -> np.ndarray:
@@ -657,7 +682,9 @@ class _Layout:
         secondary: list[Group] = []
         lower: list[Group] = []
         limits: JointBounds | None = None
-        for t, (code, a) in zip(terms, self.roles, strict=True):
+        roles = self.roles  # (as many as terms; indexed: zip's strict= keyword costs a call)
+        for i, t in enumerate(terms):
+            code, a = roles[i]
             if code == _GOAL:
                 if t.__class__ is not Objective or t.role is not _TASK \
                         or not a.fill(t):
@@ -716,8 +743,11 @@ def _fits_bounds(t: JointBounds, shape: tuple[int]) -> bool:
     """Whether a cycle's joint bounds have the shape the layout was built with (else the
     layout is built again, which checks them: :func:`_check_bounds`)."""
     v = t.velocity
-    return (getattr(t.lower, "shape", None) == shape and getattr(t.upper, "shape", None) == shape
-            and (v is None or getattr(v, "shape", None) == shape))
+    try:  # (a try costs nothing until it catches)
+        return (t.lower.shape == shape and t.upper.shape == shape
+                and (v is None or v.shape == shape))
+    except AttributeError:  # not arrays
+        return False
 
 
 def _intersect(a: JointBounds, b: JointBounds) -> JointBounds:

@@ -425,3 +425,39 @@ def test_the_kept_diagonal_view_is_the_diagonal_of_g() -> None:
     solver._P[...] = np.arange(solver._P.size, dtype=float).reshape(solver._P.shape)
     np.testing.assert_array_equal(solver._G_diag, np.diagonal(solver._G))
     assert np.shares_memory(solver._G_diag, solver._P)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")  # the inf ẋ (as before)
+def test_a_diagonal_kept_pseudo_inverse_is_applied_as_its_diagonal() -> None:
+    """A constant lower-level J whose J̃ is diagonal (the posture's identity, a diagonal
+    scaling) is applied as d ∘ ẋ: the z of J̃ ẋ bit for bit; a J̃ with any other non-zero
+    entry keeps the product; a non-finite ẋ gives the safe stop either way."""
+    import taskqp.solvers.reference as reference
+
+    rng = np.random.default_rng(23)
+    lam2 = 0.05**2
+    dense = rng.normal(size=(N, N))
+    for J, diagonal in ((np.eye(N), True), (np.diag(rng.uniform(0.5, 2.0, N)), True),
+                        (dense, False), (np.eye(N)[:5], False)):
+        Jc = _constant(J)
+        entry = reference._kept_pinv(Jc, lam2)
+        assert (entry[3] is not None) == diagonal
+        for _ in range(5):
+            x = rng.normal(size=J.shape[0]) * rng.choice([1e-3, 1.0, 1e3])
+            kept: list[Any] = []
+            z = reference._secondary_sum([(Jc, x, J.shape[0])], lam2, N, kept)
+            assert kept[0][3] is entry[3] or diagonal
+            np.testing.assert_array_equal(z, np.dot(reference._damped_pinv(Jc, lam2), x))
+    fast, general, _ = _pair(0.05)
+    eye = _constant(np.eye(N))
+    for cycle in range(4):
+        xp = rng.normal(size=N)
+        if cycle == 2:
+            xp[3] = np.inf
+        terms: list[Term] = [Objective("pose", rng.normal(size=(6, N)), rng.normal(size=6)),
+                             Objective("posture", eye, xp, 1.0, 1)]
+        a, b = fast.solve(terms), general.solve(terms)
+        _same(a, b)
+        assert a.status.startswith("fallback:safe_stop") == (cycle == 2)
+        if cycle != 2:
+            np.testing.assert_allclose(a.qdot, _by_hand(terms, 0.05), rtol=1e-9, atol=1e-9)
