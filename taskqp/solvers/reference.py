@@ -38,7 +38,9 @@ A cycle whose terms have the structure of the last one is filled through the las
 cycle's layout; under Eq. 3.18 with a fixed λ > 0 and at most one JointBounds (the
 common case) a short path does that with the same arithmetic as the general one
 (one product and one in-place Cholesky call for the n × n system, the bound scale on
-floats, a constant lower-level J̃ kept between cycles), so the same q̇, status and info.
+floats and one clip, a constant lower-level J̃ kept between cycles and applied as its
+diagonal when it is one, the avoidance blocks' small solves batched in one gufunc call), so
+the same q̇, status and info.
 """
 
 from __future__ import annotations
@@ -113,7 +115,11 @@ def _pairs(groups: list[Group]) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _count(groups: list[Group]) -> int:
-    return sum([J.shape[0] // b for J, _, b in groups])
+    """The number of blocks in ``groups`` (a loop: a comprehension makes a function)."""
+    count = 0
+    for J, _, b in groups:
+        count += J.shape[0] // b
+    return count
 
 
 def saturate(
