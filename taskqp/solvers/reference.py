@@ -38,17 +38,20 @@ A cycle whose terms have the structure of the last one is filled through the las
 cycle's layout; under Eq. 3.18 with a fixed λ > 0 and at most one JointBounds (the
 common case) a short path does that with the same arithmetic as the general one
 (one product and one in-place Cholesky call for the n × n system, the bound scale on
-floats, a constant lower-level J̃ kept between cycles), so the same q̇, status and info.
+floats and one clip, a constant lower-level J̃ kept between cycles and applied as its
+diagonal when it is one, the avoidance blocks' small solves batched in one gufunc call), so
+the same q̇, status and info.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
-import operator
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
+from numpy.linalg._umath_linalg import solve as _solve_stacked
 from scipy.linalg.lapack import dposv as _dposv
 
 from taskqp import laws
@@ -60,7 +63,21 @@ from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveR
 Law = Literal["eq318", "task_priority"]
 
 _fmax = np.fmax.reduce  # the largest entry, NaN skipped
-_mul = operator.mul
+
+
+def _clip_ufunc() -> np.ufunc:
+    """numpy's clip ufunc: min(max(x, lower), upper) in one call (``np.clip`` reaches it
+    through two Python wrappers that cost more than the clip)."""
+    for name in ("numpy._core.umath", "numpy.core.umath"):  # numpy ≥ 2, numpy 1.x
+        try:
+            clip: np.ufunc = importlib.import_module(name).clip
+        except (ImportError, AttributeError):  # pragma: no cover - the other numpy
+            continue
+        return clip
+    raise ImportError("numpy's clip ufunc not found")  # pragma: no cover
+
+
+_clip = _clip_ufunc()
 _F64 = np.dtype(np.float64)
 # the members the per-cycle checks compare with (an Enum member read from its class costs
 # ~0.1 µs in Python 3.11, a module global a tenth of that)
@@ -80,6 +97,9 @@ def _groups(term: Objective) -> list[Group]:
         return []
     b = term.block if term.block > 0 else rows
     full = rows - rows % b
+    J = term.J
+    if full == rows and J.shape[0] == rows:  # whole blocks (the common case): no views
+        return [(J, term.xdot, b)]
     out: list[Group] = []
     if full:
         out.append((term.J[:full], term.xdot[:full], b))
@@ -95,7 +115,11 @@ def _pairs(groups: list[Group]) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _count(groups: list[Group]) -> int:
-    return sum([J.shape[0] // b for J, _, b in groups])
+    """The number of blocks in ``groups`` (a loop: a comprehension makes a function)."""
+    count = 0
+    for J, _, b in groups:
+        count += J.shape[0] // b
+    return count
 
 
 def saturate(
@@ -137,8 +161,7 @@ def saturate(
             out *= scale
     else:
         out = qdot * scale if scale != 1.0 else qdot.copy()
-    np.maximum(out, lower, out=out)
-    np.minimum(out, upper, out=out)
+    _clip(out, lower, upper, out=out)  # max(·, lower) then min(·, upper), in one pass
     return out, scale
 
 
@@ -178,8 +201,9 @@ class ReferenceSolver:
         # BᵀB[:, :nv] of _eq318_damped: rows [0, nv) G = JᵀJ + λ²I, row nv (Jᵀẋ + λ²z)ᵀ
         self._P = np.empty((self.nv + 1, self.nv))
         self._G, self._G_F, self._g = self._P[: self.nv], self._P[: self.nv].T, self._P[self.nv]
+        self._G_diag = self._P.reshape(-1)[: self.nv * self.nv : self.nv + 1]  # G's diagonal
         #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
-        self._kept: list[tuple[np.ndarray, float, np.ndarray] | None] = []
+        self._kept: list[_Kept | None] = []
 
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
@@ -241,7 +265,7 @@ class ReferenceSolver:
         buf, m, groups, limits = self._split(terms)
         n = self.nv
         Jx = buf[:m]
-        if m >= n and groups:
+        if m >= n and groups and not self._redundancy.warned:
             self._redundancy.check(Jx[:, :n], terms)
         lam = self.damping
         note = None
@@ -313,7 +337,7 @@ class ReferenceSolver:
         groups, limits = out
         buf, n, m = self._buf, self.nv, lay.m
         if groups:
-            if m >= n:
+            if m >= n and not self._redundancy.warned:  # (it warns once)
                 self._redundancy.check(buf[:m, :n], terms)
             z = _secondary_sum(groups, lam * lam, n, self._kept)
             count = _count(groups)
@@ -333,20 +357,22 @@ class ReferenceSolver:
         inv = self._inv_list
         if inv is None:
             return self._finish(x.copy(), limits, {"secondary": count})
-        # saturate(): the scale from |q̇|/v on the floats, the clip in numpy (same operations)
-        peak = max(map(_mul, map(abs, q), inv))
+        # saturate(): the scale from |q̇|/v on the floats (|a| as −a for a < 0, exact; a loop,
+        # not max() over a comprehension: fewer calls), the clip in numpy (the same operation)
+        peak = 0.0  # (only a peak > 1 scales)
+        for i, a in enumerate(q):
+            r = (a if a >= 0.0 else -a) * inv[i]
+            if r > peak:
+                peak = r
         if peak > 1.0:
             scale = 1.0 / peak
-            out = x * scale
-            np.maximum(out, limits.lower, out=out)
-        else:
-            scale = 1.0
-            out = np.maximum(x, limits.lower)
-            if out.shape != self._shape or out.dtype is not _F64:  # bounds saturate refuses
-                return self._finish(x.copy(), limits, {"secondary": count})
-        np.minimum(out, limits.upper, out=out)
-        return SolveResult(out, "ok:saturated" if scale < 1.0 else "ok",
-                           {"secondary": count, "scale": scale})
+            qd: np.ndarray = x * scale
+            _clip(qd, limits.lower, limits.upper, out=qd)
+            return SolveResult(qd, "ok:saturated", {"secondary": count, "scale": scale})
+        qd = _clip(x, limits.lower, limits.upper)
+        if qd.shape != self._shape or qd.dtype is not _F64:  # bounds saturate refuses
+            return self._finish(x.copy(), limits, {"secondary": count})
+        return SolveResult(qd, "ok", {"secondary": count, "scale": 1.0})
 
     def _eq318_damped(
         self, buf: np.ndarray, m: int, groups: list[Group], lam: float
@@ -405,7 +431,8 @@ class ReferenceSolver:
         answer may be the solver's scratch row, overwritten by the next cycle."""
         Bt, J = self._prod
         P = np.dot(Bt, J, out=self._P)
-        if not laws.well_conditioned(self._G, lam2):
+        # laws.well_conditioned(G, λ²) on the kept view of G's diagonal: tr G ≤ MAX_CONDITION λ²
+        if not sum(self._G_diag.tolist()) <= laws.MAX_CONDITION * lam2:
             return None
         x: np.ndarray
         _, x, info = _dposv(self._G_F, self._g, 0, 1, 1)  # lower=0, overwrite a and b
@@ -428,14 +455,17 @@ class ReferenceSolver:
 
 def _secondary_sum(
     groups: list[Group], lam2: float, n: int,
-    kept: list[tuple[np.ndarray, float, np.ndarray] | None] | None = None,
+    kept: list[_Kept | None] | None = None,
 ) -> np.ndarray | None:
     """z = Σ_i J̃_i ẋ_i (Eq. 3.18's secondary sum over every block of ``groups``, J̃ of
     Eq. 3.6), blocks of equal size (≤ 8 rows) batched; None when there are none.
 
     ``kept`` (the solver's, one entry per group): J̃ of a one-block group with a constant J
     (read only and owning its data, as the posture task's identity), kept between cycles
-    while J and λ² stay the same, so such a term costs one product a cycle."""
+    while J and λ² stay the same (:func:`_kept_pinv`), so such a term costs one product a
+    cycle: J̃ ẋ, or d ∘ ẋ when J̃ is diagonal (a posture's J = I: J̃ = I/(1 + λ²) as its
+    Cholesky solve rounds it, d its diagonal; the off-diagonal terms of J̃ ẋ are exact zeros,
+    so the same z for a finite ẋ, a non-finite one giving the safe stop either way)."""
     if not groups:
         return None
     z: np.ndarray | None = None
@@ -450,14 +480,12 @@ def _secondary_sum(
                 continue
             entry = kept[i]
             if entry is None or entry[0] is not Jo or entry[1] != lam2:
-                entry = kept[i] = (Jo, lam2, _damped_pinv(Jo, lam2))
-            v = np.dot(entry[2], group[1])
-            z = v if z is None else np.add(z, v, out=z)
+                entry = kept[i] = _kept_pinv(Jo, lam2)
+            d = entry[3]
+            z = _accumulate(z, np.dot(entry[2], group[1]) if d is None else d * group[1])
         if not rest:
             return z
         groups = rest
-    if z is None:
-        z = np.zeros(n)
     by_size: dict[int, list[Group]] = {}
     for group in groups:
         by_size.setdefault(group[2], []).append(group)
@@ -466,7 +494,7 @@ def _secondary_sum(
             for Jo, xo in _pairs(same):
                 Ao = np.dot(Jo, Jo.T)
                 Ao.reshape(-1)[:: b + 1] += lam2
-                z += np.dot(Jo.T, laws.spd_solve(Ao, xo))
+                z = _accumulate(z, np.dot(Jo.T, laws.spd_solve(Ao, xo)))
             continue
         if len(same) == 1:
             J, x = same[0][0], same[0][1]
@@ -476,13 +504,54 @@ def _secondary_sum(
         k = J.shape[0] // b
         Js = J.reshape(k, b, n)
         As = np.matmul(Js, Js.transpose(0, 2, 1))
-        As += lam2 * _EYES[b]
-        y = np.linalg.solve(As, x.reshape(k, b, 1))
-        z += np.dot(y.reshape(-1), J)  # Σ_k J_kᵀ y_k
+        As += _scaled_eye(b, lam2)
+        xs = x.reshape(k, b, 1)
+        # Every block is SPD with eigenvalues in [λ², tr]; when Σ tr = ‖J‖²_F ≤ MAX_CONDITION λ²
+        # no pivot of the LU solve can vanish, so np.linalg.solve's singular-matrix error cannot
+        # arise and its gufunc is called straight (the wrapper costs more than the k solves;
+        # same gufunc, same answer). Otherwise (tiny λ, NaN, inf) np.linalg.solve, as before.
+        if np.vdot(J, J) <= laws.MAX_CONDITION * lam2:
+            y = _solve_stacked(As, xs, signature="dd->d")
+        else:
+            y = np.linalg.solve(As, xs)
+        z = _accumulate(z, np.dot(y.reshape(-1), J))  # Σ_k J_kᵀ y_k
     return z
 
 
-_EYES = {b: np.eye(b) for b in range(1, 9)}  # the identities of the batched blocks
+def _accumulate(z: np.ndarray | None, v: np.ndarray) -> np.ndarray:
+    """z + v in z's place (z None: v itself, as float64)."""
+    if z is None:
+        return v if v.dtype is _F64 else v.astype(_F64)
+    out: np.ndarray = np.add(z, v, out=z)
+    return out
+
+
+#: λ²I of the batched block sizes (≤ 8), the last λ² of each size (read-only)
+_EYES: dict[int, tuple[float, np.ndarray]] = {}
+
+
+def _scaled_eye(b: int, lam2: float) -> np.ndarray:
+    """λ² I of size b, kept while λ² stays the same."""
+    entry = _EYES.get(b)
+    if entry is None or entry[0] != lam2:
+        E = lam2 * np.eye(b)
+        E.flags.writeable = False
+        _EYES[b] = entry = (lam2, E)
+    return entry[1]
+
+
+#: a kept J̃ (:func:`_secondary_sum`): (J, λ², J̃, J̃'s diagonal when J̃ is diagonal, else None)
+_Kept = tuple[np.ndarray, float, np.ndarray, np.ndarray | None]
+
+
+def _kept_pinv(J: np.ndarray, lam2: float) -> _Kept:
+    """J̃ of a constant J (Eq. 3.6) to keep, with its diagonal when every other entry is
+    exactly 0 (then J̃ ẋ = d ∘ ẋ for a finite ẋ)."""
+    P = _damped_pinv(J, lam2)
+    d = np.diagonal(P).copy() if P.shape[0] == P.shape[1] else None
+    if d is not None and np.count_nonzero(P) != np.count_nonzero(d):
+        d = None
+    return J, lam2, P, d
 
 
 def _damped_pinv(J: np.ndarray, lam2: float) -> np.ndarray:
@@ -619,7 +688,9 @@ class _Layout:
         secondary: list[Group] = []
         lower: list[Group] = []
         limits: JointBounds | None = None
-        for t, (code, a) in zip(terms, self.roles, strict=True):
+        roles = self.roles  # (as many as terms; indexed: zip's strict= keyword costs a call)
+        for i, t in enumerate(terms):
+            code, a = roles[i]
             if code == _GOAL:
                 if t.__class__ is not Objective or t.role is not _TASK \
                         or not a.fill(t):
@@ -678,8 +749,11 @@ def _fits_bounds(t: JointBounds, shape: tuple[int]) -> bool:
     """Whether a cycle's joint bounds have the shape the layout was built with (else the
     layout is built again, which checks them: :func:`_check_bounds`)."""
     v = t.velocity
-    return (getattr(t.lower, "shape", None) == shape and getattr(t.upper, "shape", None) == shape
-            and (v is None or getattr(v, "shape", None) == shape))
+    try:  # (a try costs nothing until it catches)
+        return (t.lower.shape == shape and t.upper.shape == shape
+                and (v is None or v.shape == shape))
+    except AttributeError:  # not arrays
+        return False
 
 
 def _intersect(a: JointBounds, b: JointBounds) -> JointBounds:
