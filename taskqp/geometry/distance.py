@@ -180,7 +180,63 @@ from taskqp.validation import as_float
 
 log = logging.getLogger("taskqp.geometry.distance")
 
-__all__ = ["AvoidancePoints", "DistanceQuery", "avoidance_points", "segment_points_distance"]
+__all__ = ["AvoidancePoints", "DistanceQuery", "PairOrder", "avoidance_points",
+           "segment_points_distance"]
+
+
+class PairOrder:
+    """The rows of one cycle in pair order (:meth:`DistanceQuery.compute_in_pair_order`):
+    every shape–obstacle pair within ρ₀, shape-major, so their keys ``shape · n_o +
+    obstacle`` rise. ``w`` (k, 10): coal's results of the rows (ρ, coal's normal, the
+    robot point, the obstacle point; m); ``normals`` (k, 3) unit, obstacle → robot;
+    ``distances`` the ρᵢ as floats (m) and ``closest`` their minimum; ``clearance``,
+    ``penetrating``, ``pairs_checked``, ``empty_obstacles`` as in
+    :class:`AvoidancePoints`. The index arrays are read-only and the same objects while
+    the same pairs are within ρ₀."""
+
+    __slots__ = ("clearance", "closest", "distances", "empty_obstacles", "normals", "pairs",
+                 "pairs_checked", "penetrating", "rows", "w")
+
+    def __init__(self, pairs: ObstaclePairs, rows: PairRows, w: np.ndarray, normals: np.ndarray,
+                 distances: list[float], closest: float, clearance: float, penetrating: int,
+                 pairs_checked: int, empty_obstacles: int) -> None:
+        self.pairs, self.rows, self.w, self.normals = pairs, rows, w, normals
+        self.distances, self.closest, self.clearance = distances, closest, clearance
+        self.penetrating, self.pairs_checked = penetrating, pairs_checked
+        self.empty_obstacles = empty_obstacles
+
+    def __len__(self) -> int:
+        return len(self.distances)
+
+    @property
+    def robot_points(self) -> np.ndarray:
+        """(k, 3) m, world."""
+        return self.w[:, 4:7]
+
+    @property
+    def obstacle_points(self) -> np.ndarray:
+        """(k, 3) m, world."""
+        return self.w[:, 7:10]
+
+    @property
+    def joint_ids(self) -> np.ndarray:
+        """(k,) the pinocchio joints carrying the robot points."""
+        return self.rows.cols[2]
+
+    @property
+    def geometry_indices(self) -> np.ndarray:
+        """(k,) indices into the RobotGeometry's shapes."""
+        return self.rows.cols[0]
+
+    @property
+    def obstacle_indices(self) -> np.ndarray:
+        """(k,) indices into the query's obstacle list."""
+        return self.rows.cols[1]
+
+    @property
+    def keys(self) -> np.ndarray:
+        """(k,) the pair keys ``shape · n_o + obstacle``, rising."""
+        return self.rows.cols[3]
 
 
 class DistanceQuery:
@@ -238,6 +294,8 @@ class DistanceQuery:
         self._empty = True  # no shape or no obstacle
         self.obstacles: list[Obstacle] = []
         self.set_obstacles(obstacles)
+        self._last: AvoidancePoints | None = None
+        self._lazy: PairOrder | None = None  # a pair-order cycle whose last is not built
         self.last = AvoidancePoints.empty()
         self._prev = PreviousNormals(0, 0)  # last normal per (shape, obstacle)
 
@@ -302,10 +360,71 @@ class DistanceQuery:
         return lay
 
     # ------------------------------------------------------------ per cycle
+    @property
+    def last(self) -> AvoidancePoints:
+        """The avoidance points of the last cycle (closest first). After
+        :meth:`compute_in_pair_order` they are built on first access."""
+        got = self._last
+        if got is None:
+            lazy = self._lazy
+            assert lazy is not None
+            got = self._last = self._sorted_points(lazy)
+            self._lazy = None
+        return got
+
+    @last.setter
+    def last(self, value: AvoidancePoints) -> None:
+        self._last, self._lazy = value, None
+
     def compute(self, robot: Robot | None = None) -> AvoidancePoints:
         """All avoidance points of this cycle (``robot.update(q)`` must have run)."""
+        self._run(robot or self.geometry.robot, False)
+        return self.last
+
+    def compute_in_pair_order(self, robot: Robot | None = None) -> PairOrder | None:
+        """The cycle of :meth:`compute` for a reader that takes the rows in pair order
+        (shape-major, then obstacle: the rising order of the pair keys ``shape · n_o +
+        obstacle``) and has no use for them closest first — the safety floor served by
+        the QP alone. It applies where :meth:`_one_pass` does (every pair two
+        primitives, pinocchio's result table in use), with ``per="shape"``, no plane,
+        some pair within the horizon and no touching contact: the rows within ρ₀ in pair
+        order, no sort, and the same index data (:class:`PairRows`) every cycle while
+        the same pairs are within ρ₀. :attr:`last` — closest first, what
+        :meth:`compute` gives — is then built on first access. None when it does not
+        apply: :meth:`compute` has run instead (read :attr:`last`)."""
+        return self._run(robot or self.geometry.robot, self.per == "shape")
+
+    def _run(self, robot: Robot, in_pair_order: bool) -> PairOrder | None:
+        """One cycle: the rows in pair order when asked and possible, else :attr:`last`."""
+        if not self._prepare(robot):
+            self.last = AvoidancePoints.empty()
+            return None
+        lay = self._current_layout()
+        st = self._state
+        dist: list[float] | None = None  # the pinocchio pairs' distances, once computed
+        if not lay.bound_any and st.all_solid and lay.always_any:
+            # every pair two primitives (the common case): one pass when it can
+            pp0 = self._pinocchio_pairs()
+            if pp0 is not None:
+                dist = pp0.compute(robot.model, robot.data, lay.always)
+                if pp0.table.ok:
+                    if in_pair_order and not st.any_plane:
+                        rows = self._pair_order(pp0, dist, st)
+                        if rows is not None:
+                            self._last, self._lazy = None, rows
+                            return rows
+                    out = self._one_pass(pp0, dist, st)
+                    if out is not None:
+                        self.last = out
+                        return None
+        self.last = self._general(robot, lay, dist)
+        return None
+
+    def _prepare(self, robot: Robot) -> bool:
+        """The start of a cycle: the shapes' poses marked, the tables re-read when the
+        geometry changed, the obstacles synced. False when there is no shape or no
+        obstacle (nothing to compute)."""
         geom = self.geometry
-        robot = robot or geom.robot
         geom.update(robot)
         if self._cache_geometry_version != geom.version:
             self._coal.clear()
@@ -325,25 +444,20 @@ class DistanceQuery:
             if self._prev.shape != shape:
                 self._prev = PreviousNormals(*shape)
             self._empty = 0 in shape
+        if self._empty:
+            return False
+        self._state.sync(self.obstacles)
+        return True
+
+    def _general(self, robot: Robot, lay: ObstacleLayout, dist: list[float] | None
+                 ) -> AvoidancePoints:
+        """The general path of :meth:`compute` (``dist``: the pinocchio pairs' distances
+        when they were computed this cycle already)."""
+        geom = self.geometry
         obstacles = self.obstacles
         n_o = len(obstacles)
-        if self._empty:
-            self.last = AvoidancePoints.empty()
-            return self.last
         hz = self.horizon
         st = self._state
-        st.sync(obstacles)
-        lay = self._current_layout()
-        dist: list[float] | None = None  # the pinocchio pairs' distances, once computed
-        if not lay.bound_any and st.all_solid and lay.always_any:
-            # every pair two primitives (the common case): one pass when it can
-            pp0 = self._pinocchio_pairs()
-            if pp0 is not None:
-                dist = pp0.compute(robot.model, robot.data, lay.always)
-                out = self._one_pass(pp0, dist, st) if pp0.table.ok else None
-                if out is not None:
-                    self.last = out
-                    return out
         # ---- broad phase of the bounded pairs, all at once: lower bounds lbs (n_s, n_o)
         lbs: np.ndarray | None = None
         far: np.ndarray | None = None
@@ -406,8 +520,7 @@ class DistanceQuery:
             if ii.size:
                 batches.append(self._coal.run(ii, jj, obstacles, octree_geoms, self._prim,
                                               st.primitive, self._gkey, self.rho0, hz))
-        self.last = self._assemble(batches, lbs, far, lb_min, st.n_empty)
-        return self.last
+        return self._assemble(batches, lbs, far, lb_min, st.n_empty)
 
     def _one_pass(self, pp: ObstaclePairs, dist: list[float], st: ObstacleState
                   ) -> AvoidancePoints | None:
@@ -486,6 +599,68 @@ class DistanceQuery:
                 if is_plane[j]:
                     n[r] = free[j]
         self._prev.write_rows(rows, rows.cols[3], n)
+        geometry_names, link_names = self._row_names(rows)
+        return AvoidancePoints(rows.cols[2], pr, po, w[:, 0], n, rows.cols[0], rows.cols[1],
+                               list(geometry_names), list(link_names), clearance, exact, n_neg,
+                               0, len(dist), st.n_empty)
+
+    def _pair_order(self, pp: ObstaclePairs, dist: list[float], st: ObstacleState
+                    ) -> PairOrder | None:
+        """:meth:`_one_pass` in pair order (see :meth:`compute_in_pair_order`): the same
+        rows, distances and normals, not sorted. With ``per="shape"`` every pair off the
+        fixed base is its own group and the keys rise along the pairs. None when a row
+        needs more (a non-finite value, a touching contact, no row within ρ₀)."""
+        total = sum(dist)
+        if total != total or total in (math.inf, -math.inf):  # a NaN or an inf somewhere
+            return None
+        rho0 = self.rho0
+        dmin = min(dist)
+        if dmin > self.horizon:  # every pair culled: no row, the clearance a bound
+            return None
+        # pairs beyond the horizon (culled on their exact distance) are beyond rho0: no
+        # row, and the clearance is dmin, exact, as the general path finds
+        dmax = max(dist)
+        if pp.single_keys and dmax <= rho0:  # every pair a row (the steady state)
+            chosen, d_sel, closest = pp.active_ids, dist, dmin
+        else:  # the pairs within rho0 (not those of the fixed base, key < 0)
+            ids = pp.active_ids
+            sel = [r for r, ((_, key), dk) in enumerate(zip(pp.active_keys, dist, strict=True))
+                   if key >= 0 and dk <= rho0]
+            if not sel:
+                return None
+            chosen, d_sel = [ids[r] for r in sel], [dist[r] for r in sel]
+            closest = min(d_sel)
+        if closest <= EPS_WITNESS and min(map(abs, d_sel)) <= EPS_WITNESS:
+            return None  # touching: coal's normal or a fallback
+        rows = pp.pair_rows(chosen)
+        w = pp.table.view.take(rows.idx, axis=0)  # (k, 10) copy: d, coal's normal, p_r, p_o
+        pr, po = w[:, 4:7], w[:, 7:10]
+        n = pr - po  # (p_r - p_o) / rho, as in _one_pass
+        n /= w[:, :1]
+        flat = n.reshape(-1)
+        if not math.isfinite(flat.dot(flat)):  # a NaN or an inf (or a huge value) somewhere
+            return None
+        self._prev.write_rows(rows, rows.cols[3], n)
+        n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
+        return PairOrder(pp, rows, w, n, d_sel, closest, dmin, n_neg, len(dist), st.n_empty)
+
+    def _sorted_points(self, got: PairOrder) -> AvoidancePoints:
+        """The :class:`AvoidancePoints` of a pair-order cycle, closest first: what
+        :meth:`_one_pass` gives for the same distances (ties in pair order, as its sort
+        by (distance, key) orders them: the keys rise along the pairs)."""
+        d = got.distances
+        order = sorted(range(len(d)), key=d.__getitem__)
+        chosen = got.rows.pairs
+        rows = got.pairs.pair_rows([chosen[i] for i in order])
+        w, n = got.w.take(order, axis=0), got.normals.take(order, axis=0)
+        geometry_names, link_names = self._row_names(rows)
+        return AvoidancePoints(rows.cols[2], w[:, 4:7], w[:, 7:10], w[:, 0], n, rows.cols[0],
+                               rows.cols[1], list(geometry_names), list(link_names),
+                               got.clearance, True, got.penetrating, 0, got.pairs_checked,
+                               got.empty_obstacles)
+
+    def _row_names(self, rows: PairRows) -> tuple[list[str], list[str]]:
+        """The shape and link names of ``rows`` (kept per rows object)."""
         named = self._names_of.get(id(rows))
         if named is None or named[0] is not rows:  # the names of rows not seen before
             sh_l, names, links = rows.a_list, self._names, self._links
@@ -493,10 +668,7 @@ class DistanceQuery:
                 self._names_of.clear()
             named = self._names_of[id(rows)] = (rows, [names[i] for i in sh_l],
                                                 [links[i] for i in sh_l])
-        _, geometry_names, link_names = named
-        return AvoidancePoints(rows.cols[2], pr, po, w[:, 0], n, rows.cols[0], rows.cols[1],
-                               list(geometry_names), list(link_names), clearance, exact, n_neg,
-                               0, len(dist), st.n_empty)
+        return named[1], named[2]
 
     def _plane_normals(self, d: list[float], obs: list[int], pr: np.ndarray, po: np.ndarray,
                        nc: np.ndarray | None) -> tuple[np.ndarray, int]:

@@ -86,7 +86,7 @@ import pinocchio as pin
 
 from taskqp import laws
 from taskqp.errors import InputError
-from taskqp.geometry.distance import AvoidancePoints, DistanceQuery
+from taskqp.geometry.distance import AvoidancePoints, DistanceQuery, PairOrder
 from taskqp.geometry.obstacles import Obstacle, PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
@@ -207,12 +207,18 @@ class ObstacleAvoidance(AvoidancePointsTask):
                 raise InputError(f"obstacles[{i}]: expected a taskqp obstacle (Sphere, Box, "
                                  f"Capsule, Plane, PointCloud, ...), got {type(o).__name__}")
         self.query: DistanceQuery | None = None
-        self.points: AvoidancePoints = AvoidancePoints.empty()
+        #: the last cycle's points; None: the query's ``last`` (a floor-only cycle in pair
+        #: order builds them on first access)
+        self._points: AvoidancePoints | None = AvoidancePoints.empty()
+        #: (clearance, penetrating, fallback normals, empty obstacles) of the last cycle
+        self._summary: tuple[float, int, int, int] = (math.inf, 0, 0, 0)
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
         self._errors: dict[str, float] | None = {"clearance": math.inf, "active_points": 0.0}
         self._motion = _ObstacleMotion()
         #: (obstacle_indices, n_o, keys, groups) by geometry_indices array
         self._keys_of = ByArray()
+        #: the number of link–obstacle groups of a read-only pair-key array (per="link")
+        self._groups_of = ByArray()
 
     # ---------------------------------------------------------- direct pairs
     @classmethod
@@ -327,8 +333,15 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self._motion.observe(self._obstacles, t)
         if self.max_age is not None:
             self._watch_ages(t)
-        ap = self.query.compute(robot)
-        self.points = ap
+        if self.hard and self._serves is Use.QP:  # floor_only: the rows in key order
+            rows = self.query.compute_in_pair_order(robot)
+            if rows is not None and len(rows) <= self.capacity:
+                return self._floor_terms(rows, robot, q, t, dt)
+            ap = self.query.last
+        else:
+            ap = self.query.compute(robot)
+        self._points = ap
+        self._summary = (ap.clearance, ap.penetrating, ap.fallback_normals, ap.empty_obstacles)
         J3 = lines = None
         k = ap.distances.shape[0]
         if k:
@@ -349,6 +362,50 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self.log_overlap(ap.penetrating, ap.clearance, t, partial(self._deepest, ap))
         self._errors = None  # errors() builds the dict on demand
         return out
+
+    def _floor_terms(self, rows: PairOrder, robot: Robot, q: np.ndarray, t: float, dt: float
+                     ) -> list[Term]:
+        """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its rows in
+        pair order (:meth:`DistanceQuery.compute_in_pair_order`): the keys
+        ``shape · n_o + obstacle`` rise along them, so they are the damper's rows in
+        key order as they come — no sort, no permutation (:meth:`floor_in_key_order`)."""
+        self._points = None  # the query's last, built when read
+        self._summary = (rows.clearance, rows.penetrating, 0, rows.empty_obstacles)
+        C = self.line_rows(robot, rows.joint_ids, rows.robot_points, rows.normals)
+        closing = None
+        if self.obstacle_velocity and self._motion.moving:
+            c = self._motion.approach(rows, len(rows))
+            closing = None if c is None else c.tolist()
+        keys = rows.keys
+        groups = len(rows)  # the objective's points: one per link–obstacle pair
+        if self.per == "link":
+            got = self._groups_of.get(keys)
+            if got is None:
+                assert self.geometry is not None
+                n_o = max(len(self._obstacles), 1)
+                got = len(set((self.geometry.link_index[rows.geometry_indices] * n_o
+                               + rows.obstacle_indices).tolist()))
+                self._groups_of.put(keys, got)
+            groups = got
+        out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, groups, closing,
+                                      robot, q, t, dt)
+        if rows.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
+            self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
+        self._errors = None
+        return out
+
+    @property
+    def points(self) -> AvoidancePoints:
+        """The avoidance points of the last cycle (closest first; every shape–obstacle
+        pair within ρ₀ with ``hard``, else one per link–obstacle pair with ``per="link"``)."""
+        got = self._points
+        if got is None:
+            assert self.query is not None
+            return self.query.last
+        return got
+
+    def _deepest_now(self) -> str:
+        return self._deepest(self.points)
 
     def _pair_keys(self, ap: AvoidancePoints) -> tuple[np.ndarray, np.ndarray | None]:
         """(keys, groups) of the rows: one key per shape–obstacle pair, and with
@@ -401,9 +458,9 @@ class ObstacleAvoidance(AvoidancePointsTask):
         (m/s), ``floor_margin`` (m), ``empty_obstacles`` and, with ``hard``,
         ``capacity`` (floor rows reserved) of the last cycle."""
         if self._errors is None:
-            ap = self.points
-            self._errors = self.cycle_errors(ap.clearance, ap.penetrating, ap.fallback_normals)
-            self._errors["empty_obstacles"] = float(ap.empty_obstacles)
+            clearance, penetrating, fallbacks, empty = self._summary
+            self._errors = self.cycle_errors(clearance, penetrating, fallbacks)
+            self._errors["empty_obstacles"] = float(empty)
             if self.hard:
                 self._errors["capacity"] = float(self.capacity)  # floor rows reserved
             if self.max_age is not None:
@@ -519,7 +576,7 @@ class _ObstacleMotion:
         if not moving:  # all at rest: the next calls may skip while nothing changes
             self._still = (versions, t)
 
-    def approach(self, ap: AvoidancePoints, k: int) -> np.ndarray | None:
+    def approach(self, ap: AvoidancePoints | PairOrder, k: int) -> np.ndarray | None:
         """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in
         (None when nothing moves)."""
         if not self.moving:

@@ -740,6 +740,34 @@ class AvoidancePointsTask(Task):
         self._cycle = (ko, dropped, vmax)
         return out
 
+    def floor_in_key_order(self, C: np.ndarray, distances: list[float], closest: float,
+                           keys: np.ndarray, points: int, closing: list[float] | None,
+                           robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        """The safety floor alone (:attr:`floor_only`) of k rows already in the order of
+        their pair keys: what :meth:`point_terms` gives for them (its rows sorted by key),
+        without the sort. ``C`` (k, nv) the rows nᵢᵀ J_i (:meth:`line_rows`), ``distances``
+        ρᵢ (k,) m and ``closest`` their minimum, ``keys`` (k,) rising, read-only (the
+        margin's same-rows test is by identity), ``points`` the objective's point count
+        (logged as ``active_points``), ``closing`` cᵢ (k,) m/s or None; k <= ``capacity``.
+        Eq. 3.17's largest speed is the closest row's (logged), Eqs. (3)/(4) the bounds."""
+        k = len(distances)
+        r = closest if closest > self.rho_min else self.rho_min
+        v = 1.0 / r - 1.0 / self.rho0
+        vmax = self.mu * v / (r * r) if v > 0.0 else 0.0
+        band = self.rho0 - self.rho_s
+        margin = None
+        if closest < self.rho_s + 0.5 * band:  # Eq. (4) where it can matter
+            margin = self._margin.margin_list(robot, q, t, keys, distances, closing,
+                                              MARGIN_CAP * band)
+            self._margin.keep_list(q, t, dt, keys, distances, C)
+        else:
+            self._margin.reset()
+        lower = np.fromiter(floor_lower_list(distances, self.rho0, self.rho_s, self.xi, dt,
+                                             closing, margin), float, k)
+        self._cycle = (points, 0, vmax)
+        return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
+                           capacity=self.capacity, use=Use.QP)]
+
     def _key_order(self, keys: np.ndarray
                    ) -> tuple[list[int] | None, np.ndarray | None, np.ndarray]:
         """``(perm, perm as an array, sorted keys)`` of the rows ``keys`` (kc,):

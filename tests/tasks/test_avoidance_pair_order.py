@@ -1,0 +1,179 @@
+"""The floor-only cycle in pair order (DistanceQuery.compute_in_pair_order and
+ObstacleAvoidance._floor_terms): the rows within ρ₀ as the pairs come (shape-major, so
+their keys rise), no sort. Checked against the general path — the same query's
+``compute`` and the base class's ``point_terms`` — on moving obstacles, changing pair
+sets, ties, shapes on the fixed base, contacts and planes; and the lazily built
+``last``/``points`` (closest first) against ``compute``'s."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import random_configuration
+
+from taskqp.geometry.distance import DistanceQuery
+from taskqp.geometry.obstacles import Box, Capsule, Plane, Sphere
+from taskqp.geometry.robot_geometry import RobotGeometry
+from taskqp.tasks.avoidance import ObstacleAvoidance
+from taskqp.terms import Constraint, Use
+
+FIELDS = ("joint_ids", "robot_points", "obstacle_points", "distances", "normals",
+          "geometry_indices", "obstacle_indices")
+
+
+def _same_points(a, b) -> None:
+    assert len(a) == len(b)
+    for f in FIELDS:
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    assert a.geometry_names == b.geometry_names and a.links == b.links
+    for f in ("clearance", "clearance_exact", "penetrating", "fallback_normals", "pairs_checked",
+              "empty_obstacles"):
+        assert getattr(a, f) == getattr(b, f), f
+
+
+def _obstacles(c: np.ndarray, twins: bool) -> list:
+    s = c + np.array([0.15, 0.0, 0.0])
+    out = [Sphere(s, 0.05), Box(c + np.array([0.0, 0.2, 0.0]), [0.1, 0.1, 0.1]),
+           Capsule(c + np.array([0.0, -0.2, 0.0]), c + np.array([0.0, -0.2, 0.2]), 0.03)]
+    if twins:  # every robot shape exactly as far from both: tied rows
+        out.insert(1, Sphere(s, 0.05))
+    return out
+
+
+@pytest.mark.parametrize("base_shape", [False, True])
+@pytest.mark.parametrize("twins", [False, True])
+def test_pair_order_rows_are_computes_rows_by_key_and_last_is_computes(
+        panda, rng, twins: bool, base_shape: bool) -> None:
+    geom = RobotGeometry(panda)
+    if base_shape:  # a shape on the fixed base: clearance only (key < 0), never a row
+        geom.add_sphere("panda_link0", [0.0, 0.0, 0.05], 0.08)
+    panda.update(random_configuration(panda, rng))
+    geom.update(panda)
+    c = geom.centers[len(geom) // 2].copy()
+    fast = DistanceQuery(geom, _obstacles(c, twins), 0.4, per="shape")
+    slow = DistanceQuery(geom, _obstacles(c, twins), 0.4, per="shape")
+    n_o = len(fast.obstacles)
+    taken = partial = ties = 0
+    for _ in range(40):
+        panda.update(random_configuration(panda, rng))
+        rows = fast.compute_in_pair_order(panda)
+        want = slow.compute(panda)
+        if rows is None:  # compute() ran instead: its result
+            _same_points(fast.last, want)
+            continue
+        taken += 1
+        keys = want.geometry_indices * n_o + want.obstacle_indices
+        by_key = np.argsort(keys, kind="stable")
+        assert np.array_equal(rows.keys, keys[by_key]) and np.all(np.diff(rows.keys) > 0)
+        assert not rows.keys.flags.writeable
+        assert np.array_equal(rows.w[:, 0], want.distances[by_key])
+        assert rows.distances == want.distances[by_key].tolist()
+        assert rows.closest == want.distances.min() and rows.clearance == want.clearance
+        for got, f in ((rows.joint_ids, "joint_ids"), (rows.robot_points, "robot_points"),
+                       (rows.obstacle_points, "obstacle_points"), (rows.normals, "normals"),
+                       (rows.geometry_indices, "geometry_indices"),
+                       (rows.obstacle_indices, "obstacle_indices")):
+            assert np.array_equal(got, getattr(want, f)[by_key]), f
+        partial += len(rows) < len(geom) * n_o
+        ties += int(np.sum(np.diff(want.distances) == 0.0))
+        _same_points(fast.last, want)  # built on first access
+        assert fast.last is fast.last  # once
+    assert taken >= 30 and partial >= 10
+    if twins:
+        assert ties > 0
+
+
+def test_pair_order_hands_over_to_compute_at_planes_contacts_and_empty_cycles(link) -> None:
+    geom = RobotGeometry(link)
+    geom.update(link)
+    c = geom.centers[0]
+    r = geom.bound_radius[0]
+    plane = DistanceQuery(geom, [Plane([0, 0, 1], float(c[2]) - r - 0.05)], 0.2, per="shape")
+    assert plane.compute_in_pair_order(link) is None and len(plane.last) == 1
+    far = DistanceQuery(geom, [Sphere(c + np.array([0.0, 0.0, 5.0]), 0.1)], 0.2, per="shape")
+    assert far.compute_in_pair_order(link) is None and len(far.last) == 0
+    assert far.last.clearance > 0.2
+    # a sphere touching the link's shape: coal's normal or a fallback, the general path
+    got = DistanceQuery(geom, [Sphere(c + np.array([0.0, 0.0, 0.3]), 0.1)], 0.5, per="shape")
+    d = got.compute(link).distances[0]
+    touch = DistanceQuery(geom, [Sphere(c + np.array([0.0, 0.0, 0.3 - d]), 0.1)], 0.5,
+                          per="shape")
+    assert touch.compute_in_pair_order(link) is None
+    assert abs(touch.last.distances[0]) < 1e-9
+    # per="link": never in pair order
+    per_link = DistanceQuery(geom, [Sphere(c + np.array([0.0, 0.0, 0.3]), 0.1)], 0.5)
+    assert per_link.compute_in_pair_order(link) is None and len(per_link.last) == 1
+
+
+def _general(task: ObstacleAvoidance) -> None:
+    """Make ``task``'s query take the general path (compute) every cycle."""
+    query = task.query
+    assert query is not None
+
+    def general(robot=None):
+        query.compute(robot)
+
+    query.compute_in_pair_order = general  # type: ignore[method-assign]
+
+
+@pytest.mark.parametrize("per", ["link", "shape"])
+def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) -> None:
+    """Two floor-only tasks on moving obstacles, one in pair order, one through compute and
+    point_terms: the same damper (rows, bounds) and logged values, bit for bit, and the same
+    points; while pairs enter and leave ρ₀, rows swap their closest-first order, margins run
+    and the capacity is raised once."""
+    rng = np.random.default_rng(11)
+    q = panda.neutral()
+    panda.update(q)
+    geom = RobotGeometry(panda)
+    geom.update(panda)
+    c = geom.centers[len(geom) - 3].copy()
+
+    def make() -> ObstacleAvoidance:
+        obstacles = [Sphere(c + np.array([0.12, 0.0, 0.0]), 0.05),
+                     Box(c + np.array([0.0, 0.2, 0.0]), [0.1, 0.1, 0.1])]
+        task = ObstacleAvoidance(obstacles, 0.25, 1e-4, hard=True, rho_s=0.03, xi=0.5,
+                                 capacity=4, per=per)
+        task.serve(Use.QP)
+        task.bind(panda)
+        return task
+
+    fast, slow = make(), make()
+    _general(slow)
+    taken = {"n": 0}
+    inner = fast._floor_terms
+
+    def counted(*a):
+        taken["n"] += 1
+        return inner(*a)
+
+    fast._floor_terms = counted  # type: ignore[method-assign]
+    sizes, margins, swaps = set(), 0, 0
+    dq = rng.normal(scale=0.01, size=panda.nv)
+    for k in range(300):
+        t = 0.01 * k
+        for task in (fast, slow):  # the same motion for both task's obstacles
+            for j, o in enumerate(task._obstacles):
+                o.set_pose(c + 0.1 * np.array([np.sin(1.1 * t + j), np.cos(0.9 * t) - 0.5,
+                                               0.3 * np.sin(2.3 * t + 2 * j)]))
+        if k % 40 == 0:
+            dq = rng.normal(scale=0.01, size=panda.nv)
+        q = q + dq
+        panda.update(q)
+        a, b = fast.terms(panda, q, t, 0.01), slow.terms(panda, q, t, 0.01)
+        assert len(a) == len(b) == 1
+        ca, cb = a[0], b[0]
+        assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
+        assert ca.C is not None and cb.C is not None
+        assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+        assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+        assert fast.errors() == slow.errors()
+        _same_points(fast.points, slow.points)
+        sizes.add(ca.C.shape[0])
+        margins += fast.errors()["floor_margin"] > 0.0
+        d = slow.points.distances
+        swaps += len(d) > 1 and not np.array_equal(np.argsort(
+            slow.points.geometry_indices * 2 + slow.points.obstacle_indices), np.arange(len(d)))
+    assert taken["n"] > 200  # the pair-order path ran
+    assert len(sizes) >= 3 and margins > 20 and swaps > 20
+    assert fast.capacity_growths == slow.capacity_growths == 1
