@@ -128,7 +128,18 @@ general path. The index data of the selected rows (:class:`PairRows`) are
 kept per order of pairs (a few dozen): when the rows come back to an order
 seen a few cycles before — neighbours swapping places as the robot moves —
 the same read-only arrays are handed on, and what the tasks derived from
-them is reused. For the Panda against one sphere (12 shape pairs,
+them is reused.
+
+*Pair order.* A reader that wants the rows in the order of their pair keys
+and not closest first — the safety floor of a hard task served by the QP
+alone — calls :meth:`DistanceQuery.compute_in_pair_order`: the one pass
+without its sort, the rows within ρ₀ as the pairs come (shape-major, so
+with ``per="shape"`` the keys ``shape · n_o + obstacle`` rise), the same
+read-only index arrays every cycle while the same pairs are within ρ₀
+(whatever their distances do), and ``last`` (closest first, the same as
+:meth:`~DistanceQuery.compute` gives) built only when read.
+
+For the Panda against one sphere (12 shape pairs,
 ``python -m taskqp.eval.bench_qp --real-avoidance``'s scene) a cycle of
 :meth:`DistanceQuery.compute` costs ~20 µs alone, ~30 µs inside the
 controller loop (colder caches), of which pinocchio and coal ~4 µs.

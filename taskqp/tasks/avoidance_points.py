@@ -126,7 +126,11 @@ task derives from the queries' read-only index arrays — pair keys, groups,
 the first row of each group — is kept by array identity (:class:`ByArray`),
 so rows that return to an order seen a few cycles before cost what steady
 rows do, and the margin of rows that only changed order reads the last
-cycle's rows reordered (no table lookup).
+cycle's rows reordered (no table lookup). A floor-only obstacle task takes
+its rows from the query in pair order, already in key order
+(:meth:`AvoidancePointsTask.floor_in_key_order`): no sort and no
+permutation, and the same key array every cycle while the same pairs are
+within ρ₀.
 
 Also shared: the parameter checks (same messages for both tasks), the robot
 geometry a task is given (a RobotGeometry, options for one, or None), and the
