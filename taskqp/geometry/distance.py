@@ -389,8 +389,9 @@ class DistanceQuery:
 
     def compute(self, robot: Robot | None = None) -> AvoidancePoints:
         """All avoidance points of this cycle (``robot.update(q)`` must have run)."""
-        self._run(robot or self.geometry.robot, False)
-        return self.last
+        out = self._run(robot or self.geometry.robot, False)
+        assert isinstance(out, AvoidancePoints)
+        return out
 
     def compute_in_pair_order(self, robot: Robot | None = None) -> PairOrder | None:
         """The cycle of :meth:`compute` for a reader that takes the rows in pair order
@@ -403,15 +404,23 @@ class DistanceQuery:
         the same pairs are within ρ₀. :attr:`last` — closest first, what
         :meth:`compute` gives — is then built on first access. None when it does not
         apply: :meth:`compute` has run instead (read :attr:`last`)."""
-        return self._run(robot or self.geometry.robot, self.per == "shape")
+        out = self._run(robot or self.geometry.robot, self.per == "shape")
+        return out if isinstance(out, PairOrder) else None
 
-    def _run(self, robot: Robot, in_pair_order: bool) -> PairOrder | None:
-        """One cycle: the rows in pair order when asked and possible, else :attr:`last`."""
-        if not self._prepare(robot):
-            self.last = AvoidancePoints.empty()
-            return None
-        lay = self._current_layout()
+    def _run(self, robot: Robot, in_pair_order: bool) -> AvoidancePoints | PairOrder:
+        """One cycle: the rows in pair order when asked and possible, else the avoidance
+        points (kept as :attr:`last` either way)."""
+        geom = self.geometry
+        geom.update(robot)
+        if self._cache_geometry_version != geom.version:
+            self._reread(geom)
+        if self._empty:  # no shape or no obstacle
+            out: AvoidancePoints = AvoidancePoints.empty()
+            self._last, self._lazy = out, None
+            return out
         st = self._state
+        st.sync(self.obstacles)
+        lay = self._current_layout()
         dist: list[float] | None = None  # the pinocchio pairs' distances, once computed
         if not lay.bound_any and st.all_solid and lay.always_any:
             # every pair two primitives (the common case): one pass when it can
@@ -424,41 +433,33 @@ class DistanceQuery:
                         if rows is not None:
                             self._last, self._lazy = None, rows
                             return rows
-                    out = self._one_pass(pp0, dist, st)
-                    if out is not None:
-                        self.last = out
-                        return None
-        self.last = self._general(robot, lay, dist)
-        return None
+                    one = self._one_pass(pp0, dist, st)
+                    if one is not None:
+                        self._last, self._lazy = one, None
+                        return one
+        out = self._general(robot, lay, dist)
+        self._last, self._lazy = out, None
+        return out
 
-    def _prepare(self, robot: Robot) -> bool:
-        """The start of a cycle: the shapes' poses marked, the tables re-read when the
-        geometry changed, the obstacles synced. False when there is no shape or no
-        obstacle (nothing to compute)."""
-        geom = self.geometry
-        geom.update(robot)
-        if self._cache_geometry_version != geom.version:
-            self._coal.clear()
-            self._plan = None
-            self._cache_geometry_version = geom.version
-            self._jid = geom.joint_ids
-            # group of each shape (its link or itself), -1 on the fixed base
-            groups = geom.link_index.tolist() if self.per == "link" else range(len(geom))
-            self._gkey = [g if jid > 0 else -1
-                          for g, jid in zip(groups, self._jid.tolist(), strict=True)]
-            self._names = [s.name for s in geom.shapes_view]
-            self._links = [s.link for s in geom.shapes_view]
-            self._prim = [s.kind in PRIMITIVES for s in geom.shapes_view]
-            self._named = ([], [], [])  # (shape rows, their names, their links) of the last cycle
-            self._names_of.clear()
-            shape = (len(geom), len(self.obstacles))
-            if self._prev.shape != shape:
-                self._prev = PreviousNormals(*shape)
-            self._empty = 0 in shape
-        if self._empty:
-            return False
-        self._state.sync(self.obstacles)
-        return True
+    def _reread(self, geom: RobotGeometry) -> None:
+        """The per-shape tables, after the geometry changed."""
+        self._coal.clear()
+        self._plan = None
+        self._cache_geometry_version = geom.version
+        self._jid = geom.joint_ids
+        # group of each shape (its link or itself), -1 on the fixed base
+        groups = geom.link_index.tolist() if self.per == "link" else range(len(geom))
+        self._gkey = [g if jid > 0 else -1
+                      for g, jid in zip(groups, self._jid.tolist(), strict=True)]
+        self._names = [s.name for s in geom.shapes_view]
+        self._links = [s.link for s in geom.shapes_view]
+        self._prim = [s.kind in PRIMITIVES for s in geom.shapes_view]
+        self._named = ([], [], [])  # (shape rows, their names, their links) of the last cycle
+        self._names_of.clear()
+        shape = (len(geom), len(self.obstacles))
+        if self._prev.shape != shape:
+            self._prev = PreviousNormals(*shape)
+        self._empty = 0 in shape
 
     def _general(self, robot: Robot, lay: ObstacleLayout, dist: list[float] | None
                  ) -> AvoidancePoints:
