@@ -142,7 +142,7 @@ class HandAvoid:
         """(C (k, nv), lower (k,) m/s) of the damper at ``q`` (``robot.update(q)`` done)."""
         pin.updateGeometryPlacements(self.model, self.data, self.gm, self.gd)
         pin.computeDistances(self.gm, self.gd)
-        W = self.table.view.copy()  # (k, 10): ρ, coal's normal, p_robot, p_sphere
+        W = self.table.view  # (k, 10): ρ, coal's normal, p_robot, p_sphere (read in place)
         d = W[:, 0].tolist()
         if max(d) > RHO0 or min(d) < 1e-6:
             raise RuntimeError("the hand rows cover every pair within rho0, none touching")
