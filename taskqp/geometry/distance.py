@@ -304,9 +304,9 @@ class DistanceQuery:
         self._names_of: dict[int, tuple[PairRows, list[str], list[str]]] = {}
         self._empty = True  # no shape or no obstacle
         self.obstacles: list[Obstacle] = []
-        self.set_obstacles(obstacles)
         self._last: AvoidancePoints | None = None
         self._lazy: PairOrder | None = None  # a pair-order cycle whose last is not built
+        self.set_obstacles(obstacles)
         self.last = AvoidancePoints.empty()
         self._prev = PreviousNormals(0, 0)  # last normal per (shape, obstacle)
 
@@ -320,6 +320,7 @@ class DistanceQuery:
             if not isinstance(o, Obstacle):
                 raise InputError(f"obstacles[{i}]: expected a taskqp obstacle (Sphere, Box, ...), "
                                  f"got {type(o).__name__}")
+        self._materialise()
         self.obstacles = obs
         self._coal.clear()
         self._state = ObstacleState(obs)
@@ -387,6 +388,13 @@ class DistanceQuery:
     def last(self, value: AvoidancePoints) -> None:
         self._last, self._lazy = value, None
 
+    def _materialise(self) -> None:
+        """Build :attr:`last` now if a pair-order cycle left it unbuilt (before the tables
+        it reads — shape names, obstacle list — change)."""
+        if self._lazy is not None:
+            self._last = self._sorted_points(self._lazy)
+            self._lazy = None
+
     def compute(self, robot: Robot | None = None) -> AvoidancePoints:
         """All avoidance points of this cycle (``robot.update(q)`` must have run)."""
         out = self._run(robot or self.geometry.robot, False)
@@ -443,6 +451,7 @@ class DistanceQuery:
 
     def _reread(self, geom: RobotGeometry) -> None:
         """The per-shape tables, after the geometry changed."""
+        self._materialise()
         self._coal.clear()
         self._plan = None
         self._cache_geometry_version = geom.version

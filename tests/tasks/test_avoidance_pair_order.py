@@ -177,3 +177,28 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) 
     assert taken["n"] > 200  # the pair-order path ran
     assert len(sizes) >= 3 and margins > 20 and swaps > 20
     assert fast.capacity_growths == slow.capacity_growths == 1
+
+
+def test_last_of_a_pair_order_cycle_survives_a_new_obstacle_list(panda, rng) -> None:
+    """``last`` is built when read; a new obstacle list (or shape tables re-read) before the
+    read builds it first, from the cycle it belongs to."""
+    geom = RobotGeometry(panda)
+    panda.update(random_configuration(panda, rng))
+    geom.update(panda)
+    c = geom.centers[len(geom) // 2].copy()
+    fast = DistanceQuery(geom, _obstacles(c, False), 0.4, per="shape")
+    slow = DistanceQuery(geom, _obstacles(c, False), 0.4, per="shape")
+    done = 0
+    for _ in range(10):
+        panda.update(random_configuration(panda, rng))
+        if fast.compute_in_pair_order(panda) is None:
+            continue
+        want = slow.compute(panda)
+        assert fast._lazy is not None
+        fast.set_obstacles(_obstacles(c + 0.5, True))
+        assert fast._lazy is None
+        _same_points(fast.last, want)
+        for query in (fast, slow):  # (new coal pairs for both: the same warm starts)
+            query.set_obstacles(_obstacles(c, False))
+        done += 1
+    assert done >= 5
