@@ -210,8 +210,9 @@ class ObstacleAvoidance(AvoidancePointsTask):
         #: the last cycle's points; None: the query's ``last`` (a floor-only cycle in pair
         #: order builds them on first access)
         self._points: AvoidancePoints | None = AvoidancePoints.empty()
-        #: (clearance, penetrating, fallback normals, empty obstacles) of the last cycle
-        self._summary: tuple[float, int, int, int] = (math.inf, 0, 0, 0)
+        #: (clearance, penetrating, fallback normals, empty obstacles) of a floor-only cycle
+        #: in pair order; None: those of ``points``
+        self._summary: tuple[float, int, int, int] | None = None
         self._pairs: tuple[np.ndarray, np.ndarray, int, float] | None = None
         self._errors: dict[str, float] | None = {"clearance": math.inf, "active_points": 0.0}
         self._motion = _ObstacleMotion()
@@ -340,8 +341,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
             ap = self.query.last
         else:
             ap = self.query.compute(robot)
-        self._points = ap
-        self._summary = (ap.clearance, ap.penetrating, ap.fallback_normals, ap.empty_obstacles)
+        self._points, self._summary = ap, None
         J3 = lines = None
         k = ap.distances.shape[0]
         if k:
@@ -458,7 +458,12 @@ class ObstacleAvoidance(AvoidancePointsTask):
         (m/s), ``floor_margin`` (m), ``empty_obstacles`` and, with ``hard``,
         ``capacity`` (floor rows reserved) of the last cycle."""
         if self._errors is None:
-            clearance, penetrating, fallbacks, empty = self._summary
+            summary = self._summary
+            if summary is None:  # (a pair-order cycle's points are built only when read)
+                ap = self.points
+                summary = (ap.clearance, ap.penetrating, ap.fallback_normals,
+                           ap.empty_obstacles)
+            clearance, penetrating, fallbacks, empty = summary
             self._errors = self.cycle_errors(clearance, penetrating, fallbacks)
             self._errors["empty_obstacles"] = float(empty)
             if self.hard:

@@ -202,3 +202,21 @@ def test_last_of_a_pair_order_cycle_survives_a_new_obstacle_list(panda, rng) -> 
             query.set_obstacles(_obstacles(c, False))
         done += 1
     assert done >= 5
+
+
+def test_errors_of_a_pair_order_cycle_do_not_build_the_points(panda) -> None:
+    q = panda.neutral()
+    panda.update(q)
+    geom = RobotGeometry(panda)
+    geom.update(panda)
+    task = ObstacleAvoidance([Sphere(geom.centers[-3] + np.array([0.15, 0.0, 0.0]), 0.05)],
+                             0.6, 1e-4, hard=True, rho_s=0.05, capacity=16)
+    task.serve(Use.QP)
+    task.bind(panda)
+    task.terms(panda, q, 0.0, 0.01)
+    assert task.query is not None and task.query._lazy is not None  # the pair-order cycle
+    e = task.errors()
+    assert task.query._lazy is not None  # errors() read the cycle's summary alone
+    assert e["clearance"] == task.points.clearance  # one point per link (per="link"):
+    assert e["active_points"] == len(set(task.points.links)) < len(task.points)
+    assert e["penetrating"] == 0.0 and e["empty_obstacles"] == 0.0
