@@ -32,7 +32,12 @@ Usage: ``python comparisons/python_floor_avoid.py [--cycles 200] [--repeats 10]`
 
 Instruction counts (callgrind; load-independent): ``--icount PART N`` runs N cycles of
 one part (``none``: the kinematics alone, ``taskqp``, ``hand``) after 50 warm-up cycles;
-the part's count per cycle is (count at N = 600 − count at N = 100) / 500, less ``none``'s.
+the part's count per cycle is (count at N = 400 − count at N = 100) / 300, less ``none``'s.
+Measured so (``PYTHONHASHSEED=0``, BLAS on one thread): the hand rows ~142k instructions a
+cycle, taskqp's ``terms`` ~230k (281k before its floor-only cycle in pair order); of the
+hand rows, pinocchio and coal ~11k, the rows nᵢᵀJ (the seven numpy calls of taskqp's
+``line_rows``) ~60k: at ~5–9k instructions per numpy call on these (12, ·) arrays the
+number of calls sets the floor (per-row float arithmetic in Python was slower still).
 """
 
 from __future__ import annotations
