@@ -51,7 +51,6 @@ from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
-from numpy.linalg._umath_linalg import solve as _solve_stacked
 from scipy.linalg.lapack import dposv as _dposv
 
 from taskqp import laws
@@ -78,6 +77,18 @@ def _clip_ufunc() -> np.ufunc:
 
 
 _clip = _clip_ufunc()
+
+
+def _stacked_solve() -> Any:
+    """The gufunc behind ``np.linalg.solve`` (numpy-private), or None where a numpy keeps it
+    elsewhere (then the public wrapper serves)."""
+    try:
+        return importlib.import_module("numpy.linalg._umath_linalg").solve
+    except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+        return None
+
+
+_solve_stacked = _stacked_solve()
 _F64 = np.dtype(np.float64)
 # the members the per-cycle checks compare with (an Enum member read from its class costs
 # ~0.1 µs in Python 3.11, a module global a tenth of that)
@@ -510,7 +521,7 @@ def _secondary_sum(
         # no pivot of the LU solve can vanish, so np.linalg.solve's singular-matrix error cannot
         # arise and its gufunc is called straight (the wrapper costs more than the k solves;
         # same gufunc, same answer). Otherwise (tiny λ, NaN, inf) np.linalg.solve, as before.
-        if np.vdot(J, J) <= laws.MAX_CONDITION * lam2:
+        if _solve_stacked is not None and np.vdot(J, J) <= laws.MAX_CONDITION * lam2:
             y = _solve_stacked(As, xs, signature="dd->d")
         else:
             y = np.linalg.solve(As, xs)
