@@ -18,6 +18,12 @@ limit, both solvers clip q̇ into those bounds themselves and the guard is
 skipped. Items added to ``ctrl.tasks`` between
 cycles are bound at the next cycle.
 
+``ctrl.last_terms`` are the terms of the last cycle, valid until the next ``step``
+(or ``terms``): in QP mode the pose, posture and joint-limit tasks write their rows
+straight into the QP plan (:class:`~taskqp.terms.Feed`) and hand over the same term
+objects every cycle, their arrays views of the plan's rows, overwritten by the next
+cycle. Copy what you keep.
+
 Threading: a Controller is for one thread. Several controllers may share one
 Robot in several threads: each holds ``robot.lock`` while it evaluates a cycle's
 kinematics and tasks (the robot's pinocchio ``data`` is one buffer); other code
@@ -133,6 +139,7 @@ class Controller:
                                  f"{', '.join(sorted(known))}")
             self.solver = QPSolver(robot.nv, self.damping, backend or "proxsuite",
                                    **solver_options)
+        #: the terms of the last cycle: valid until the next step (module docstring)
         self.last_terms: list[Term] = []
         self.last_result: SolveResult | None = None
 

@@ -21,6 +21,9 @@ objective in its place (``Use.REFERENCE``). A solver that meets a term it is
 meant to honour but cannot (the closed-form law and an inequality) raises
 :class:`~taskqp.errors.SolverError`; it never ignores one silently.
 
+A term may carry a :class:`Feed`: the way a task writes its rows straight into the
+buffer of the solver that reads them, instead of handing over arrays the solver copies.
+
 All velocities are in the units of the task space: m/s for linear rows, rad/s
 for angular rows, and the joint's own unit (rad/s or m/s) for joint rows.
 """
@@ -29,10 +32,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 import numpy as np
 
-__all__ = ["Constraint", "JointBounds", "Objective", "Role", "Sense", "SolveResult", "Term", "Use"]
+__all__ = ["Constraint", "Feed", "JointBounds", "Objective", "Role", "Sense", "SolveResult", "Term",
+           "Use"]
 
 
 class Role(Enum):
@@ -57,6 +62,38 @@ class Sense(Enum):
     EQUALITY = "equality"  #: C q̇ = lower (= upper): a hard task
 
 
+class Feed:
+    """A term producer's channel to write the term's rows straight into a solver's buffer.
+
+    The protocol, three steps a cycle:
+
+    1. A solver slot that copied a term's values (:class:`~taskqp.solvers.objective_slot.
+       ObjectiveSlot`, the QP plan's joint-limit rows) sets :attr:`offer`: a tuple whose
+       first item is the id of the thread it runs in (``threading.get_ident()``) and whose
+       other items are the views of its buffer the rows go to (documented by the slot:
+       for an objective ``(thread, A, b, held)``, ``A = √w J`` (m, nv), ``b = √w ẋ`` (m,),
+       ``held`` the ``(J, w)`` whose ``√w J`` the rows already hold, or None; for joint
+       bounds ``(thread, LU, lower, upper)``, ``LU`` (2, nv) the rows ``[lower; upper]``).
+    2. The producer, in its next ``terms`` call in that same thread, may write the rows
+       into the offered views itself (for the weight of the term it returns) and set
+       :attr:`written` to the offer it wrote into; otherwise it sets :attr:`written` to
+       None. The term's own arrays hold its values either way (they may be views of the
+       buffer: valid until the producer's next cycle).
+    3. The slot, filling from the term, finds ``written is`` its own offer and copies
+       nothing; otherwise it copies as usual and offers again.
+
+    A slot only ever reads what was written into its own buffer in this cycle, in its own
+    thread; a task held by two solvers is fed by copies (each slot finds the other's
+    offer written, or none).
+    """
+
+    __slots__ = ("offer", "written")
+
+    def __init__(self) -> None:
+        self.offer: tuple[Any, ...] | None = None
+        self.written: tuple[Any, ...] | None = None
+
+
 @dataclass(slots=True)
 class Objective:
     """A least-squares term ``weight · ‖J q̇ − ẋ‖²``.
@@ -76,6 +113,7 @@ class Objective:
     role: Role = Role.TASK
     block: int = 0  # rows per avoidance point; 0 = not split
     use: Use = Use.BOTH
+    feed: Feed | None = None  # the producer writes its rows into the solver's buffer (Feed)
 
     @property
     def rows(self) -> int:
@@ -121,6 +159,7 @@ class JointBounds:
     upper: np.ndarray  # (nv,)
     velocity: np.ndarray | None = None  # (nv,)
     priority: int = 0
+    feed: Feed | None = None  # the producer writes its bounds into the solver's rows (Feed)
 
     @property
     def rows(self) -> int:

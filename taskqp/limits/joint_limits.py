@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from threading import get_ident
 from typing import Any
 
 import numpy as np
@@ -9,7 +10,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
-from taskqp.terms import JointBounds, Term
+from taskqp.terms import Feed, JointBounds, Term
 from taskqp.validation import as_float
 
 #: the ufunc behind np.clip: one call for both sides (np.clip adds Python-level dispatch)
@@ -33,6 +34,10 @@ class JointLimits(Limit):
     applies the bounds after Eq. 3.18 by scaling q̇ uniformly (direction kept)
     until every joint is within them, clipping only where even zero velocity
     is outside (a joint beyond its limit). The scaling is reported in the log.
+
+    Its term carries a :class:`~taskqp.terms.Feed`: offered the QP plan's rows, the
+    bounds are computed straight into them (the same operations), and the term — the same
+    object every such cycle — holds views of them (valid until the next cycle).
     """
 
     def __init__(
@@ -58,6 +63,8 @@ class JointLimits(Limit):
         self._vmin = np.empty(0)
         self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
         self._vmax2 = self._vmin2 = np.empty((2, 0))
+        self._feed = Feed()
+        self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
 
     def bind(self, robot: Robot) -> None:
         vmax = robot.velocity_limit * self.velocity_scale
@@ -88,17 +95,33 @@ class JointLimits(Limit):
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         vmax, vmin = self._vmax, self._vmin
+        feed = self._feed
+        feed.written = None  # until the rows are written below
         if not self.position:
-            return [JointBounds(self.name, vmin, vmax, vmax, self.priority)]
+            return [JointBounds(self.name, vmin, vmax, vmax, self.priority, feed)]
         if self._all:  # every joint has one coordinate: both rows in one pass
+            offer = feed.offer
+            if offer is not None and offer[0] == get_ident() and offer[1].shape == \
+                    self._limits.shape:  # the solver's rows [lower; upper] (Feed)
+                bounds = offer[1]
+                np.subtract(self._limits, q, out=bounds)
+                bounds *= self.gain / dt
+                _clip(bounds, self._vmin2, self._vmax2, out=bounds)
+                term = self._fed
+                if term is None or term.lower is not offer[2]:
+                    term = self._fed = JointBounds(self.name, offer[2], offer[3], vmax,
+                                                   self.priority, feed)
+                term.name, term.velocity, term.priority = self.name, vmax, self.priority
+                feed.written = offer
+                return [term]
             bounds = self._limits - q
             bounds *= self.gain / dt
             _clip(bounds, self._vmin2, self._vmax2, out=bounds)
-            return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority)]
+            return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority, feed)]
         vi = self._vi
         bounds = self._limits - q[self._qi]
         bounds *= self.gain / dt
         _clip(bounds, self._vmin2, self._vmax2, out=bounds)
         lower, upper = vmin.copy(), vmax.copy()
         lower[vi], upper[vi] = bounds[0], bounds[1]
-        return [JointBounds(self.name, lower, upper, vmax, self.priority)]
+        return [JointBounds(self.name, lower, upper, vmax, self.priority, feed)]

@@ -9,11 +9,19 @@ when a cycle's term no longer fits (another class, priority, shape, or the
 ``Use`` this solver ignores): the caller then lays its buffer out again. A
 constant Jacobian (read only and owning its data, as the posture task's
 identity) is copied once.
+
+Built with ``feed=True`` (the QP plan's slots), a slot offers its rows to a term that
+carries a :class:`~taskqp.terms.Feed`: after it copied the term's values it sets
+``feed.offer = (thread, A, b, held)`` — ``A`` (m, nv) and ``b`` (m,) its views of
+``[√w J | √w ẋ]``, ``held`` the ``(J, w)`` whose ``√w J`` its rows hold (a constant J) or
+None — and a later term whose producer wrote its rows there (``feed.written`` is that
+offer) is taken as it is, with nothing copied.
 """
 
 from __future__ import annotations
 
 import math
+from threading import get_ident
 from typing import Any
 
 import numpy as np
@@ -22,6 +30,9 @@ from taskqp.terms import Objective, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["ObjectiveSlot", "is_constant", "sqrt_weight"]
+
+
+_NO_OFFER: tuple[Any, ...] = (None, None, None, None)  # a slot's offer before its first
 
 
 def sqrt_weight(name: str, w: Any) -> float:
@@ -51,11 +62,12 @@ class ObjectiveSlot:
     (the rows become NaN, so the solver's non-finite check stops safely).
     """
 
-    __slots__ = ("J", "J_shape", "constant", "copied", "ignored", "kind", "priority", "start",
-                 "stop", "weight_root", "x", "x_shape")
+    __slots__ = ("J", "J_shape", "constant", "copied", "feeds", "ignored", "kind", "offer",
+                 "priority", "start", "stop", "weight_root", "x", "x_shape")
 
     def __init__(self, t: Objective, start: int, Jx: np.ndarray, *,
-                 ignored: Use = Use.REFERENCE, negative_weight: str = "raise") -> None:
+                 ignored: Use = Use.REFERENCE, negative_weight: str = "raise",
+                 feed: bool = False) -> None:
         m, n = t.J.shape
         self.kind = type(t)
         self.priority = t.priority
@@ -68,11 +80,18 @@ class ObjectiveSlot:
         #: nothing can change it in place), so an unchanged J is not copied again
         self.copied: tuple[np.ndarray, float] | None = None
         self.constant = is_constant(t.J)  # the task hands over a constant J (else: copy always)
+        self.feeds = feed  # offer the rows to a term's Feed (module docstring)
+        #: the offer a term's producer last saw (never a feed's ``written`` before one is made)
+        self.offer: tuple[Any, ...] = _NO_OFFER
 
     def fill(self, t: Term) -> bool:
-        """Copy ``√w J``, ``√w ẋ``; False when ``t`` does not fit the slot."""
+        """Copy ``√w J``, ``√w ẋ`` (nothing when the term's producer wrote them into this
+        slot's offer, module docstring); False when ``t`` does not fit the slot."""
         if type(t) is not self.kind or t.priority != self.priority or t.use is self.ignored:
             return False
+        feed = t.feed
+        if feed is not None and feed.written is self.offer:
+            return True
         Jt, xt = t.J, t.xdot
         if Jt.shape != self.J_shape or xt.shape != self.x_shape:
             return False
@@ -92,6 +111,12 @@ class ObjectiveSlot:
                 if self.constant:
                     self.copied = (Jt, w) if is_constant(Jt) else None
             np.multiply(xt, sw, out=self.x)
+        if feed is not None and self.feeds:
+            offer = self.offer
+            tid = get_ident()
+            if offer[0] != tid or offer[3] is not self.copied:
+                offer = self.offer = (tid, self.J, self.x, self.copied)
+            feed.offer = offer
         return True
 
     def finite(self) -> bool:

@@ -14,8 +14,12 @@ Layout
   (:class:`Level`).
 * ``C``, ``l``, ``u`` hold the constraint rows: joint limits
   (:class:`~taskqp.terms.JointBounds`, which apply at every level) first, then
-  the constraints by level. Identity rows (``C is None``) are written as
-  ``I`` once, at plan time.
+  the constraints by level (``l`` and ``u`` are the two rows of one (2, m)
+  buffer ``lu``, so a joint-limit term's bounds are one (2, nv) block). Identity
+  rows (``C is None``) are written as ``I`` once, at plan time.
+* Objective and joint-limit slots offer their rows to a term that carries a
+  :class:`~taskqp.terms.Feed`, so its task writes them there itself and the
+  fill copies nothing (:class:`ObjectiveSlot`, :class:`IdentitySlot`).
 * A level with hard constraints but no objective is merged into the next
   level that has an objective (its constraints join that level's new rows);
   trailing constraint-only levels form a last level whose objective is the
@@ -47,6 +51,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from threading import get_ident
 from typing import Any
 
 import numpy as np
@@ -194,31 +199,49 @@ class RowsSlot(_RowsBase):
 class IdentitySlot(_RowsBase):
     """Identity rows ``lower ≤ q̇ ≤ upper``: :class:`~taskqp.terms.JointBounds` (binding
     every level, and clipped to) or a :class:`~taskqp.terms.Constraint` with ``C is None``
-    (at its level)."""
+    (at its level).
 
-    __slots__ = ("kind", "shape")
+    A JointBounds slot offers its rows to the term's :class:`~taskqp.terms.Feed` as
+    ``(thread, LU, lower, upper)``: ``LU`` (2, nv) the block ``[lower; upper]`` of the
+    plan's ``lu``, ``lower`` and ``upper`` its rows."""
+
+    __slots__ = ("LU", "kind", "offer", "shape")
 
     def __init__(self, t: Constraint | JointBounds, start: int, plan: Plan) -> None:
         super().__init__(t.priority, start, plan.nv, plan)
         self.kind = type(t)
         self.shape = (plan.nv,)
         self.C[...] = np.eye(plan.nv)
+        self.LU = plan.lu[:, start : start + plan.nv]
+        self.offer: tuple[Any, ...] = _NO_OFFER
 
     @property
     def joint_limits(self) -> bool:
         return issubclass(self.kind, JointBounds)
 
     def fill(self, t: Term) -> bool:
-        """Copy ``lower``, ``upper``; False when ``t`` does not fit."""
+        """Copy ``lower``, ``upper`` (nothing when the term's producer wrote them into this
+        slot's offer); False when ``t`` does not fit."""
         if type(t) is not self.kind or t.priority != self.priority:
             return False
-        if isinstance(t, Constraint) and (t.C is not None or t.use is _REFERENCE):
-            return False
+        if isinstance(t, Constraint):
+            if t.C is not None or t.use is _REFERENCE:
+                return False
+            feed = None
+        else:
+            feed = t.feed
+            if feed is not None and feed.written is self.offer:
+                return True
         lt, ut = t.lower, t.upper
         if lt.shape != self.shape or ut.shape != self.shape:
             return False
         self.lower[...] = lt
         self.upper[...] = ut
+        if feed is not None:
+            tid = get_ident()
+            if self.offer[0] != tid:
+                self.offer = (tid, self.LU, self.lower, self.upper)
+            feed.offer = self.offer
         return True
 
 
@@ -236,6 +259,7 @@ class SkipSlot:
 
 Slot = ObjectiveSlot | RowsSlot | IdentitySlot | SkipSlot
 _SKIP = SkipSlot()
+_NO_OFFER: tuple[Any, ...] = (None, None, None, None)  # a slot's offer before its first
 
 
 # ------------------------------------------------------------------- plan
@@ -268,6 +292,7 @@ class Plan:
         "key0",
         "l",
         "levels",
+        "lu",
         "n_terms",
         "names",
         "neg_g",
@@ -302,8 +327,10 @@ class Plan:
         self.JxT = self.Jxd.T
         self.damp = -1.0  # the d the damping rows hold (-1: not written)
         self.C = np.zeros((mc, n))
-        self.l = np.full(mc, -BIG)
-        self.u = np.full(mc, BIG)
+        self.lu = np.empty((2, mc))  # rows l and u (a joint-limit term's block: IdentitySlot)
+        self.lu[0] = -BIG
+        self.lu[1] = BIG
+        self.l, self.u = self.lu[0], self.lu[1]
         self.M = np.empty((n + 1, n + 1))  # level 0's Abdᵀ Abd (bind_levels)
         self.AtA = self.M[:n, :n]
         self.neg_g = self.M[:n, n]  # Aᵀb = −g
@@ -504,7 +531,7 @@ def _slot(t: Term, place: tuple[int, int] | None, plan: Plan) -> Slot:
         return _SKIP
     start, rows = place
     if isinstance(t, Objective):
-        return ObjectiveSlot(t, start, plan.Jxd)
+        return ObjectiveSlot(t, start, plan.Jxd, feed=True)
     if isinstance(t, JointBounds) or t.C is None:
         slot = IdentitySlot(t, start, plan)
         if slot.joint_limits:

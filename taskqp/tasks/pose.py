@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from threading import get_ident
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -13,7 +14,7 @@ from taskqp.errors import InputError
 from taskqp.spatial import pose_parts, quaternion_angle
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.base import Group, Task, contract_terms
-from taskqp.terms import Constraint, Objective, Sense, Term
+from taskqp.terms import Constraint, Feed, Objective, Sense, Term
 from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
 
 if TYPE_CHECKING:
@@ -89,6 +90,8 @@ class PoseTask(Task):
                        and cls.groups is PoseTask.groups)
         #: the frame's pose of the last cycle, (x, y, z, w, qx, qy, qz) floats (m; unit quaternion)
         self._pose: tuple[float, ...] = (math.nan,) * 7
+        self._feed = Feed()  # the solver's rows, when it offers them (terms)
+        self._fed: Objective | None = None  # the term of the fed cycles
 
     @property
     def last_error(self) -> np.ndarray | None:
@@ -176,9 +179,15 @@ class PoseTask(Task):
         :meth:`~taskqp.tasks.base.Task.velocity` (tests check it against them),
         with the frame's pose read once and no small-array temporaries. A
         subclass overriding one of those methods gets the base class's terms.
+
+        With weight 1 and the QP plan's rows offered (:class:`~taskqp.terms.Feed`), J and ẋ
+        are written straight into them: the term (the same object every such cycle) then
+        holds pinocchio's J and a view of the rows for ẋ, valid until the next cycle.
         """
         if not self._fused:
             return super().terms(robot, q, t, dt)
+        feed = self._feed
+        feed.written = None  # until the rows are written below
         data = robot.data
         x, y, z, qx, qy, qz, qw = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, self._fid)).tolist()
         if qw < 0.0:
@@ -209,10 +218,25 @@ class PoseTask(Task):
                 w = [kw * eo[0] + ff[3], kw * eo[1] + ff[4], kw * eo[2] + ff[5]]
             v += w if self.w_max is None else _bound(w, self.w_max)
         self._error = e  # last_error makes it an array when read
-        xdot = np.array(v)
         if self.hard:
+            xdot = np.array(v)
             return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
-        return [Objective(self.name, J, xdot, self.weight, self.priority)]
+        weight = self.weight
+        offer = feed.offer
+        if (offer is not None and weight.__class__ is float and weight == 1.0
+                and offer[0] == get_ident()
+                and offer[1].shape == J.shape):  # the rows [√w J | √w ẋ] of the solver
+            offer[1][...] = J
+            b = offer[2]
+            b[...] = v
+            term = self._fed
+            if term is None:
+                term = self._fed = Objective(self.name, J, b, weight, self.priority, feed=feed)
+            term.name, term.J, term.xdot, term.weight, term.priority = (
+                self.name, J, b, weight, self.priority)
+            feed.written = offer
+            return [term]
+        return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
 
     # ------------------------------------------------------- the two methods
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+from threading import get_ident
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from taskqp.errors import InputError
 from taskqp.tasks.base import Task, contract_terms
-from taskqp.terms import Objective, Term
+from taskqp.terms import Feed, Objective, Term
 from taskqp.validation import as_vector
 
 if TYPE_CHECKING:
@@ -42,6 +44,9 @@ class PostureTask(Task):
         cls = type(self)
         self._plain = (cls.error is PostureTask.error and cls.jacobian is PostureTask.jacobian
                        and cls.velocity is Task.velocity and cls.groups is Task.groups)
+        self._feed = Feed()  # the solver's rows, when it offers them (terms)
+        self._fed: Objective | None = None  # the term of the fed cycles
+        self._root = (math.nan, np.empty(0))  # (w, √w in every row) of the fed rows
 
     def bind(self, robot: Robot) -> None:
         if self.target_q.shape != (robot.nq,):
@@ -67,16 +72,38 @@ class PostureTask(Task):
     @contract_terms
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         """The base class's term for J = I, ẋ = gain e (+ ẋ_ff), without the general
-        path's group logic (a subclass overriding a step gets the base class's terms)."""
+        path's group logic (a subclass overriding a step gets the base class's terms).
+
+        Offered the QP plan's rows (:class:`~taskqp.terms.Feed`) while they hold √w I for
+        this J and weight, √w ẋ is written straight into them (the product the plan's fill
+        makes) and the term is the same object every such cycle."""
         if not self._plain or self.v_max is not None or self.hard:
             return super().terms(robot, q, t, dt)
+        feed = self._feed
+        feed.written = None  # until the rows are written below
         e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
         self.last_error = e
         # ẋ may be e itself: nothing writes into a term's arrays or into last_error
         xdot = e * self.gain if self.gain != 1.0 else e
         if self.feedforward is not None:
             xdot = xdot + self.feedforward
-        return [Objective(self.name, self._eye, xdot, self.weight, self.priority)]
+        w, eye = self.weight, self._eye
+        offer = feed.offer
+        if offer is not None and offer[3] is not None and offer[3][0] is eye \
+                and offer[3][1] == w and w.__class__ is float and w > 0.0 \
+                and offer[0] == get_ident():  # rows [√w I | √w ẋ] of the solver (Feed)
+            root = self._root
+            if root[0] != w or root[1].shape != xdot.shape:
+                root = self._root = (w, np.full(xdot.shape, math.sqrt(w)))
+            np.multiply(xdot, root[1], out=offer[2])
+            term = self._fed
+            if term is None:
+                term = self._fed = Objective(self.name, eye, xdot, w, self.priority, feed=feed)
+            term.name, term.J, term.xdot, term.weight, term.priority = (
+                self.name, eye, xdot, w, self.priority)
+            feed.written = offer
+            return [term]
+        return [Objective(self.name, eye, xdot, w, self.priority, feed=feed)]
 
     def measures(self) -> tuple[str, ...]:
         return ("posture_error",)

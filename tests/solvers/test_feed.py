@@ -1,0 +1,250 @@
+"""Tasks writing their rows straight into the QP plan (taskqp.terms.Feed) against copies.
+
+The fed path (the pose, posture and joint-limit tasks write into the rows the plan's
+slots offer, the fill copies nothing) is checked bit for bit against the same cycles with
+every term's feed removed (the plan then copies every value: the general path), and the
+tests check that the fed path was really taken, so none can pass without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp.errors import InputError
+from taskqp.stack import StackItem
+from taskqp.tasks.base import Task
+from taskqp.terms import JointBounds, Term
+
+
+class Unfed(StackItem):
+    """The same item, its terms without their feed: the plan copies every value."""
+
+    def __init__(self, item: StackItem) -> None:
+        super().__init__(priority=item.priority, name=item.name)
+        self.item = item
+
+    def bind(self, robot: taskqp.Robot) -> None:
+        self.item.bind(robot)
+
+    def serve(self, use: Any) -> None:
+        self.item.serve(use)
+
+    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        out = self.item.terms(robot, q, t, dt)
+        # copies: the item's own arrays may be views of the other controller's rows
+        return [dataclasses.replace(term, feed=None) for term in out]
+
+
+def _stack(robot: taskqp.Robot, q0: np.ndarray, **pose_kw: Any) -> list[StackItem]:
+    p0, quat0 = robot.frame_pose(q0, "panda_hand")
+    return [taskqp.PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0, **pose_kw),
+            taskqp.PostureTask(q0.copy(), gain=1.0, weight=1e-4),
+            taskqp.JointLimits()]
+
+
+def _target(p0: np.ndarray, k: int) -> np.ndarray:
+    a = 0.05 * k
+    return p0 + np.array([0.0, 0.25 * np.sin(a), 0.25 * (np.cos(a) - 1.0)])
+
+
+def _feeds(stack: list[StackItem]) -> list[Any]:
+    return [item._feed for item in stack]  # type: ignore[attr-defined]
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
+
+
+def _run_pair(panda: taskqp.Robot, cycles: int, change: Any = None, **pose_kw: Any
+              ) -> tuple[list[np.ndarray], list[np.ndarray], int]:
+    """q̇ of the fed stack and of the same stack unfed, each in its own closed loop (the
+    loops stay equal as long as the q̇ do); the number of cycles every item was fed."""
+    q0 = panda.neutral()
+    fed_stack, plain_stack = _stack(panda, q0, **pose_kw), _stack(panda, q0, **pose_kw)
+    fed = taskqp.Controller(panda, fed_stack, solver="qp", damping=0.01, dt=0.01)
+    plain = taskqp.Controller(panda, [Unfed(i) for i in plain_stack], solver="qp",
+                              damping=0.01, dt=0.01)
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    qa, qb = q0.copy(), q0.copy()
+    out_a, out_b, all_fed = [], [], 0
+    for k in range(cycles):
+        if change is not None:
+            change(k, fed_stack)
+            change(k, plain_stack)
+        for stack in (fed_stack, plain_stack):
+            stack[0].set_target(_target(p0, k))  # type: ignore[attr-defined]
+        a = fed.step(qa, 0.01 * k).copy()
+        all_fed += all(f.written is not None for f in _feeds(fed_stack))
+        b = plain.step(qb, 0.01 * k).copy()
+        assert all(f.written is None for f in _feeds(plain_stack)) or k == 0
+        out_a.append(a)
+        out_b.append(b)
+        qa, qb = panda.integrate(qa, a, 0.01), panda.integrate(qb, b, 0.01)
+    return out_a, out_b, all_fed
+
+
+def test_fed_cycles_are_bit_identical_to_copied_ones(panda: taskqp.Robot) -> None:
+    a, b, fed = _run_pair(panda, 300)
+    assert fed >= 297  # every item fed from the third cycle (offers follow the first fills)
+    np.testing.assert_array_equal(_bits(np.array(a)), _bits(np.array(b)))
+    # the loop drove joints onto their limits: the bounds were live, not just wide
+    assert np.abs(np.array(a)).max() > 0.1
+
+
+def test_changes_between_cycles_fall_back_and_feed_again(panda: taskqp.Robot) -> None:
+    """A posture weight change (its rows hold √w I for the old weight), a pose weight other
+    than 1 (never fed), a priority change (a new plan): copied that cycle, same q̇."""
+
+    def change(k: int, stack: list[Any]) -> None:
+        if k == 20:
+            stack[1].weight = 4e-4
+        if k == 40:
+            stack[0].weight = 2.0
+        if k == 60:
+            stack[0].weight = 1.0
+        if k == 80:
+            stack[1].priority = 1
+        if k == 100:
+            stack[2].name = "limits_renamed"
+
+    a, b, fed = _run_pair(panda, 130, change)
+    np.testing.assert_array_equal(_bits(np.array(a)), _bits(np.array(b)))
+    assert 60 < fed < 128
+
+
+def test_position_only_pose_is_fed(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    a = [taskqp.PoseTask("panda_hand", p0, kv=5.0), taskqp.JointLimits()]
+    b = [taskqp.PoseTask("panda_hand", p0, kv=5.0), taskqp.JointLimits()]
+    ca = taskqp.Controller(panda, a, solver="qp")
+    cb = taskqp.Controller(panda, [Unfed(i) for i in b], solver="qp")
+    for k in range(30):
+        a[0].set_target(_target(p0, k))
+        b[0].set_target(_target(p0, k))
+        qa, qb = ca.step(q0), cb.step(q0)
+        np.testing.assert_array_equal(_bits(qa), _bits(qb))
+    assert a[0]._feed.written is not None
+
+
+def test_last_terms_hold_this_cycles_values(panda: taskqp.Robot) -> None:
+    """Fed terms (views of the plan's rows) hold J, ẋ and the bounds of the last cycle
+    after the solve: as the general path (Task.terms) computes them."""
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp", damping=0.01, dt=0.01)
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    rng = np.random.default_rng(5)
+    for k in range(6):
+        q = q0 + rng.normal(scale=0.3, size=7)
+        stack[0].set_target(_target(p0, k))  # type: ignore[attr-defined]
+        ctrl.step(q, 0.01 * k)
+        pose_t, post_t, lim_t = ctrl.last_terms
+        assert k < 2 or all(f.written is not None for f in _feeds(stack))
+        for task, term in ((stack[0], pose_t), (stack[1], post_t)):
+            assert isinstance(task, Task)
+            (general,) = Task.terms(task, panda, q, 0.0, 0.01)
+            np.testing.assert_array_equal(term.J, general.J)  # type: ignore[union-attr]
+            np.testing.assert_array_equal(term.xdot, general.xdot)  # type: ignore[union-attr]
+        assert isinstance(lim_t, JointBounds)
+        want = np.clip((stack[2]._limits - q) / 0.01, -panda.velocity_limit,  # type: ignore
+                       panda.velocity_limit)
+        np.testing.assert_allclose(lim_t.lower, want[0], rtol=1e-14, atol=0)
+        np.testing.assert_allclose(lim_t.upper, want[1], rtol=1e-14, atol=0)
+        # and the plan's rows are what the terms say (weight 1: A = J, b = ẋ)
+        plan = ctrl.solver.plan  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(plan.Jxd[:6, :7], pose_t.J)  # type: ignore[union-attr]
+        np.testing.assert_array_equal(plan.Jxd[:6, 7], pose_t.xdot)  # type: ignore[union-attr]
+
+
+def test_a_task_shared_by_two_controllers_is_fed_by_copies(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    shared = _stack(panda, q0)
+    one = taskqp.Controller(panda, shared, solver="qp")
+    two = taskqp.Controller(panda, shared, solver="qp")
+    # each compared with a controller of its own stack (the same warm starts)
+    alone = [taskqp.Controller(panda, _stack(panda, q0), solver="qp") for _ in range(2)]
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    rng = np.random.default_rng(2)
+    # near the start, no bound binding: every QP answered exactly (proxsuite's iterations
+    # on binding rows need not repeat bit for bit between two objects)
+    for k in range(20):
+        q1, q2 = q0 + rng.normal(scale=0.02, size=7), q0 + rng.normal(scale=0.02, size=7)
+        for stack in (shared, alone[0].tasks, alone[1].tasks):
+            stack[0].set_target(p0 + 0.001 * k)  # type: ignore[attr-defined]
+        got1, got2 = one.step(q1).copy(), two.step(q2).copy()
+        np.testing.assert_array_equal(got1, alone[0].step(q1))
+        np.testing.assert_array_equal(got2, alone[1].step(q2))
+        assert one.solver.shortcuts == k + 1  # type: ignore[attr-defined]
+
+
+def test_an_offer_from_another_thread_is_not_written(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    assert all(f.written is not None for f in _feeds(stack))
+    # the same stack stepped by a controller in another thread: its own plan's slots
+    # offer in that thread, and this thread's offers are never written from there
+    other = taskqp.Controller(panda, stack, solver="qp")
+    seen: list[bool] = []
+
+    def run() -> None:
+        for _ in range(3):
+            other.step(q0)
+            seen.append(all(f.written is not None for f in _feeds(stack)))
+
+    for f in _feeds(stack):  # pretend this thread's slots offered last
+        f.offer = (threading.get_ident(), *f.offer[1:])
+    worker = threading.Thread(target=run)
+    worker.start()
+    worker.join()
+    assert seen == [False, True, True]  # the first cycle there copied, then fed its own
+    for f in _feeds(stack):
+        assert f.offer[0] == worker.ident
+
+
+def test_a_subclass_changing_a_step_is_not_fed(panda: taskqp.Robot) -> None:
+    class Shifted(taskqp.PostureTask):
+        def error(self, robot: taskqp.Robot, q: np.ndarray) -> np.ndarray:
+            return super().error(robot, q) + 0.01
+
+    q0 = panda.neutral()
+    task = Shifted(q0.copy(), weight=1e-2)
+    ctrl = taskqp.Controller(panda, [task, taskqp.JointLimits()], solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    (term, _) = ctrl.last_terms
+    np.testing.assert_array_equal(term.xdot, np.full(7, 0.01))  # type: ignore[union-attr]
+    assert task._feed.written is None
+
+
+def test_a_bad_weight_after_fed_cycles_is_still_refused(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    for i, bad in ((1, -1.0), (0, -1.0)):
+        keep = stack[i].weight  # type: ignore[attr-defined]
+        stack[i].weight = bad  # type: ignore[attr-defined]
+        with pytest.raises(InputError, match="weight"):
+            ctrl.step(q0)
+        stack[i].weight = keep  # type: ignore[attr-defined]
+    ctrl.step(q0)
+
+
+def test_reference_mode_is_never_fed(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="reference")
+    for _ in range(3):
+        ctrl.step(q0)
+    assert all(f.offer is None and f.written is None for f in _feeds(stack))
