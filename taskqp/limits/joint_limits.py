@@ -64,6 +64,7 @@ class JointLimits(Limit):
         self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
         self._vmax2 = self._vmin2 = np.empty((2, 0))
         self._feed = Feed()
+        self._scale = (np.nan, np.empty((2, 0)))  # (gain/dt, it in every entry) of the fed rows
         self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
 
     def bind(self, robot: Robot) -> None:
@@ -92,6 +93,7 @@ class JointLimits(Limit):
         # the velocity bounds broadcast to both rows once (a broadcasting ufunc costs ~2x)
         self._vmax2 = np.vstack([self._vmax[self._vi]] * 2)
         self._vmin2 = -self._vmax2
+        self._scale = (np.nan, np.empty((2, 0)))  # made again for these rows (terms)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         vmax, vmin = self._vmax, self._vmin
@@ -99,14 +101,18 @@ class JointLimits(Limit):
         feed.written = None  # until the rows are written below
         if not self.position:
             return [JointBounds(self.name, vmin, vmax, vmax, self.priority, feed)]
+        k = self.gain / dt
+        scale = self._scale  # gain/dt in every entry (an array product is cheaper)
+        if scale[0] != k:
+            scale = self._scale = (k, np.full(self._limits.shape, k))
         if self._all:  # every joint has one coordinate: both rows in one pass
             offer = feed.offer
             if offer is not None and offer[0] == get_ident() and offer[1].shape == \
                     self._limits.shape:  # the solver's rows [lower; upper] (Feed)
                 bounds = offer[1]
-                np.subtract(self._limits, q, out=bounds)
-                bounds *= self.gain / dt
-                _clip(bounds, self._vmin2, self._vmax2, out=bounds)
+                np.subtract(self._limits, q, bounds)
+                bounds *= scale[1]
+                _clip(bounds, self._vmin2, self._vmax2, bounds)
                 term = self._fed
                 if term is None or term.lower is not offer[2]:
                     term = self._fed = JointBounds(self.name, offer[2], offer[3], vmax,
@@ -115,13 +121,13 @@ class JointLimits(Limit):
                 feed.written = offer
                 return [term]
             bounds = self._limits - q
-            bounds *= self.gain / dt
-            _clip(bounds, self._vmin2, self._vmax2, out=bounds)
+            bounds *= scale[1]
+            _clip(bounds, self._vmin2, self._vmax2, bounds)
             return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority, feed)]
         vi = self._vi
         bounds = self._limits - q[self._qi]
-        bounds *= self.gain / dt
-        _clip(bounds, self._vmin2, self._vmax2, out=bounds)
+        bounds *= scale[1]
+        _clip(bounds, self._vmin2, self._vmax2, bounds)
         lower, upper = vmin.copy(), vmax.copy()
         lower[vi], upper[vi] = bounds[0], bounds[1]
         return [JointBounds(self.name, lower, upper, vmax, self.priority, feed)]

@@ -22,8 +22,11 @@ velocity limits :data:`FLOATING_BASE_LINEAR_VELOCITY` (m/s) and
 :data:`FLOATING_BASE_ANGULAR_VELOCITY` (rad/s).
 
 Kinematics are computed once per control cycle: :meth:`Robot.update` runs
-forward kinematics, all joint Jacobians and the frame placements for a
-configuration and every query for that same ``q`` reuses them. Jacobians are
+forward kinematics and all joint Jacobians for a configuration, and every query
+for that same ``q`` reuses them. The frame placements (``data.oMf``) follow on
+demand: reading :attr:`Robot.data` brings them all up to date first (once per
+configuration), a frame task asks pinocchio for its own frame alone through
+:attr:`Robot.kinematics`. Jacobians are
 world-aligned (pinocchio ``LOCAL_WORLD_ALIGNED``): rows ``[linear; angular]``,
 linear velocity of the frame origin in m/s (or per m/s of a prismatic joint),
 angular velocity in rad/s, both in world axes.
@@ -125,7 +128,10 @@ class Robot:
         visual_loader: Callable[[], pin.GeometryModel | None] | None = None,
     ) -> None:
         self.model = model
-        self.data = model.createData()
+        #: pinocchio data: joint placements and Jacobians current after update(), frame
+        #: placements only those asked for since (the data property brings them all up)
+        self.kinematics = model.createData()
+        self._frames_stale = False  # data.oMf lags the configuration of the last update
         self.name = name
         self.source = source
         self.srdf = srdf
@@ -172,6 +178,8 @@ class Robot:
                     j0 = model.joints[anc].idx_v
                     self._support[jid, j0 : j0 + model.joints[anc].nv] = 1.0
         self._q_shape = (self.nq,)
+        self._v_shape = (self.nv,)
+        self._steps = (math.nan, np.empty(0))  # (dt, dt in nv entries) of integrate
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
 
@@ -206,6 +214,21 @@ class Robot:
             which = placed[int(np.flatnonzero(bad)[0])][0]
             raise RobotError(f"{name}: the placement of {which!r} is NaN, inf or beyond "
                              f"±{MAX_EXTENT:g} m")
+
+    @property
+    def data(self) -> Any:
+        """The pinocchio data of the last :meth:`update`: joint and frame placements
+        (``oMi``, ``oMf``) and joint Jacobians (``J``) for its configuration."""
+        data = self.kinematics
+        if self._frames_stale:
+            pin.updateFramePlacements(self.model, data)
+            self._frames_stale = False
+        return data
+
+    @data.setter
+    def data(self, value: Any) -> None:
+        self.kinematics = value
+        self._frames_stale = False
 
     # ------------------------------------------------------------------ set-up
     def frame_id(self, frame: str) -> int:
@@ -280,7 +303,8 @@ class Robot:
 
     # -------------------------------------------------------------- kinematics
     def update(self, q: np.ndarray) -> None:
-        """FK, all joint Jacobians and frame placements for ``q`` (once per cycle).
+        """FK and all joint Jacobians for ``q`` (once per cycle); the frame placements
+        follow when :attr:`data` is read (module docstring).
 
         Skipped when ``q`` is the configuration of the previous call. ``q``
         must already be a validated (nq,) float array.
@@ -288,8 +312,8 @@ class Robot:
         key = q.tobytes()
         if key == self._q_key:
             return
-        pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
+        pin.computeJointJacobians(self.model, self.kinematics, q)
+        self._frames_stale = True
         self._q_key = key
 
     def _ensure(self, q: Any) -> None:
@@ -303,7 +327,8 @@ class Robot:
         """World placement of ``frame`` at ``q`` (q=None: the cached cycle)."""
         fid = self.frame_id(frame)
         self._ensure(q)
-        return self.data.oMf[fid]
+        # this frame alone (a reference to data.oMf[fid], not a copy)
+        return pin.updateFramePlacement(self.model, self.kinematics, fid)
 
     def frame_pose(self, q: Any, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """``(position (3,) m, quaternion (4,) scalar-first)`` of ``frame`` in the world."""
@@ -317,13 +342,13 @@ class Robot:
         """(6, nv) world-aligned Jacobian of ``frame``: rows [linear; angular]."""
         fid = self.frame_id(frame)
         self._ensure(q)
-        J: np.ndarray = pin.getFrameJacobian(self.model, self.data, fid, _LWA)
+        J: np.ndarray = pin.getFrameJacobian(self.model, self.kinematics, fid, _LWA)
         return J if J.ndim == 2 else J.reshape(6, self.nv)  # pinocchio gives (6,) when nv == 1
 
     def joint_placements(self, q: Any = None) -> Any:
         """World placements of all joints (pinocchio ``data.oMi``, index = joint id)."""
         self._ensure(q)
-        return self.data.oMi
+        return self.kinematics.oMi
 
     def point_jacobians(self, q: Any, joint_ids: Any, points: Any) -> np.ndarray:
         """(k, 3, nv) linear Jacobians of points rigidly attached to bodies.
@@ -358,7 +383,7 @@ class Robot:
         """:meth:`point_jacobians` at the cached cycle without the argument checks:
         ``joint_ids`` (k,) valid integer ids, ``points`` (k, 3) float (for callers
         whose inputs come from taskqp itself, e.g. the distance query)."""
-        J = self.data.J  # (6, nv), spatial velocity at the world origin, world axes
+        J = self.kinematics.J  # (6, nv), spatial velocity at the world origin, world axes
         if J.ndim == 1:  # pinocchio hands a one-joint model's (6, 1) as (6,)
             J = J.reshape(6, self.nv)
         k = points.shape[0]
@@ -388,7 +413,15 @@ class Robot:
 
     def integrate(self, q: np.ndarray, qdot: np.ndarray, dt: float) -> np.ndarray:
         """q ⊕ q̇·dt on the configuration manifold (revolute and prismatic alike)."""
-        q_next: np.ndarray = pin.integrate(self.model, q, qdot * dt)
+        if (qdot.__class__ is np.ndarray and qdot.dtype is _F64 and qdot.shape == self._v_shape
+                and dt.__class__ is float):
+            steps = self._steps  # dt in every entry: q̇·dt as an array product (cheaper)
+            if steps[0] != dt:
+                steps = self._steps = (dt, np.full(self.nv, dt))
+            v = qdot * steps[1]
+        else:
+            v = qdot * dt
+        q_next: np.ndarray = pin.integrate(self.model, q, v)
         return q_next
 
     def difference(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:

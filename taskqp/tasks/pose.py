@@ -188,7 +188,7 @@ class PoseTask(Task):
             return super().terms(robot, q, t, dt)
         feed = self._feed
         feed.written = None  # until the rows are written below
-        data = robot.data
+        data = robot.kinematics  # this frame's placement alone is asked for
         x, y, z, qx, qy, qz, qw = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, self._fid)).tolist()
         if qw < 0.0:
             qx, qy, qz, qw = -qx, -qy, -qz, -qw

@@ -56,6 +56,7 @@ class PostureTask(Task):
             )
         self._eye = np.eye(robot.nv)
         self._eye.flags.writeable = False  # a constant J (the QP plan copies it once)
+        self._root = (math.nan, np.empty(0))  # made again for these rows (terms)
 
     def set_target(self, target_q: Any) -> None:
         self.target_q = as_vector("target_q", target_q, self.target_q.shape[0])
@@ -93,8 +94,8 @@ class PostureTask(Task):
                 and offer[3][1] == w and w.__class__ is float and w > 0.0 \
                 and offer[0] == get_ident():  # rows [√w I | √w ẋ] of the solver (Feed)
             root = self._root
-            if root[0] != w or root[1].shape != xdot.shape:
-                root = self._root = (w, np.full(xdot.shape, math.sqrt(w)))
+            if root[0] != w:
+                root = self._root = (w, np.full(self._eye.shape[0], math.sqrt(w)))
             np.multiply(xdot, root[1], out=offer[2])
             term = self._fed
             if term is None:

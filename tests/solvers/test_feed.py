@@ -248,3 +248,21 @@ def test_reference_mode_is_never_fed(panda: taskqp.Robot) -> None:
     for _ in range(3):
         ctrl.step(q0)
     assert all(f.offer is None and f.written is None for f in _feeds(stack))
+
+
+def test_joint_limits_fed_after_a_rebind_to_another_robot(panda: taskqp.Robot) -> None:
+    limits = taskqp.JointLimits()
+    small = taskqp.load_robot("planar:3")
+    for robot in (panda, small, panda):
+        q0 = robot.neutral()
+        posture = taskqp.PostureTask(q0 + 0.3, weight=1e-2)
+        ctrl = taskqp.Controller(robot, [posture, limits], solver="qp", dt=0.02)
+        for _ in range(3):
+            ctrl.step(q0)
+        assert limits._feed.written is not None
+        term = ctrl.last_terms[1]
+        assert isinstance(term, JointBounds)
+        want = np.clip((limits._limits - q0) / 0.02, -robot.velocity_limit,
+                       robot.velocity_limit)
+        np.testing.assert_allclose(term.lower, want[0], rtol=1e-14, atol=0)
+        np.testing.assert_allclose(term.upper, want[1], rtol=1e-14, atol=0)
