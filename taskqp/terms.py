@@ -32,12 +32,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any
 
 import numpy as np
 
-__all__ = ["Constraint", "Feed", "JointBounds", "Objective", "Role", "Sense", "SolveResult", "Term",
-           "Use"]
+__all__ = ["Constraint", "Feed", "JointBounds", "Objective", "Offer", "Role", "Sense",
+           "SolveResult", "Term", "Use"]
 
 
 class Role(Enum):
@@ -62,27 +61,42 @@ class Sense(Enum):
     EQUALITY = "equality"  #: C q̇ = lower (= upper): a hard task
 
 
+class Offer:
+    """Rows of a solver's buffer offered to a term's producer (:class:`Feed`).
+
+    ``thread``: the id of the thread the solver runs in (``threading.get_ident()``);
+    ``priority``: the priority of the rows; ``rows``: the views the values go to — for an
+    objective ``(A, b)``, ``A = √w J`` (m, nv) and ``b = √w ẋ`` (m,); for joint bounds
+    ``(LU, lower, upper)``, ``LU`` (2, nv) the block ``[lower; upper]`` and its two rows;
+    ``held``: the ``(J, w)`` whose ``√w J`` the objective rows already hold (a constant J),
+    or None. Compared by identity only.
+    """
+
+    __slots__ = ("held", "priority", "rows", "thread")
+
+    def __init__(self, thread: int, priority: int, rows: tuple[np.ndarray, ...],
+                 held: tuple[np.ndarray, float] | None = None) -> None:
+        self.thread, self.priority, self.rows, self.held = thread, priority, rows, held
+
+
 class Feed:
     """A term producer's channel to write the term's rows straight into a solver's buffer.
 
     The protocol, three steps a cycle:
 
     1. A solver slot that copied a term's values (:class:`~taskqp.solvers.objective_slot.
-       ObjectiveSlot`, the QP plan's joint-limit rows) sets :attr:`offer`: a tuple whose
-       first item is the id of the thread it runs in (``threading.get_ident()``) and whose
-       other items are the views of its buffer the rows go to (documented by the slot:
-       for an objective ``(thread, A, b, held)``, ``A = √w J`` (m, nv), ``b = √w ẋ`` (m,),
-       ``held`` the ``(J, w)`` whose ``√w J`` the rows already hold, or None; for joint
-       bounds ``(thread, LU, lower, upper)``, ``LU`` (2, nv) the rows ``[lower; upper]``).
-    2. The producer, in its next ``terms`` call in that same thread, may write the rows
-       into the offered views itself (for the weight of the term it returns) and set
-       :attr:`written` to the offer it wrote into; otherwise it sets :attr:`written` to
-       None. The term's own arrays hold its values either way (they may be views of the
-       buffer: valid until the producer's next cycle).
+       ObjectiveSlot`, the QP plan's joint-limit rows) sets :attr:`offer` to an
+       :class:`Offer` of its rows.
+    2. The producer, in its next ``terms`` call, in the offer's thread, may write its rows
+       into the offered views itself — only for a term of the class and use of the one
+       the offer was made to, at the offer's priority, and for the weight of the term it
+       returns — and set :attr:`written` to that offer; otherwise it sets :attr:`written`
+       to None. The term's own arrays hold its values either way (they may be views of
+       the buffer: valid until the producer's next cycle).
     3. The slot, filling from the term, finds ``written is`` its own offer and copies
-       nothing; otherwise it copies as usual and offers again.
+       nothing; otherwise it copies and checks as usual and offers again.
 
-    A slot only ever reads what was written into its own buffer in this cycle, in its own
+    A slot only ever takes as written what was written into its own buffer, in its own
     thread; a task held by two solvers is fed by copies (each slot finds the other's
     offer written, or none).
     """
@@ -90,8 +104,8 @@ class Feed:
     __slots__ = ("offer", "written")
 
     def __init__(self) -> None:
-        self.offer: tuple[Any, ...] | None = None
-        self.written: tuple[Any, ...] | None = None
+        self.offer: Offer | None = None
+        self.written: Offer | None = None
 
 
 @dataclass(slots=True)

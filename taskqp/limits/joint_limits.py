@@ -107,15 +107,16 @@ class JointLimits(Limit):
             scale = self._scale = (k, np.full(self._limits.shape, k))
         if self._all:  # every joint has one coordinate: both rows in one pass
             offer = feed.offer
-            if offer is not None and offer[0] == get_ident() and offer[1].shape == \
-                    self._limits.shape:  # the solver's rows [lower; upper] (Feed)
-                bounds = offer[1]
+            if (offer is not None and offer.priority == self.priority
+                    and offer.thread == get_ident()
+                    and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
+                bounds, lower, upper = offer.rows
                 np.subtract(self._limits, q, bounds)
                 bounds *= scale[1]
                 _clip(bounds, self._vmin2, self._vmax2, bounds)
                 term = self._fed
-                if term is None or term.lower is not offer[2]:
-                    term = self._fed = JointBounds(self.name, offer[2], offer[3], vmax,
+                if term is None or term.lower is not lower:
+                    term = self._fed = JointBounds(self.name, lower, upper, vmax,
                                                    self.priority, feed)
                 term.name, term.velocity, term.priority = self.name, vmax, self.priority
                 feed.written = offer

@@ -178,8 +178,6 @@ class Robot:
                     j0 = model.joints[anc].idx_v
                     self._support[jid, j0 : j0 + model.joints[anc].nv] = 1.0
         self._q_shape = (self.nq,)
-        self._v_shape = (self.nv,)
-        self._steps = (math.nan, np.empty(0))  # (dt, dt in nv entries) of integrate
         self._neutral = None if neutral is None else self.check_configuration(neutral, "neutral")
         self._q_key = b""  # bytes of the configuration the cache holds ("" = none)
 
@@ -413,15 +411,7 @@ class Robot:
 
     def integrate(self, q: np.ndarray, qdot: np.ndarray, dt: float) -> np.ndarray:
         """q ⊕ q̇·dt on the configuration manifold (revolute and prismatic alike)."""
-        if (qdot.__class__ is np.ndarray and qdot.dtype is _F64 and qdot.shape == self._v_shape
-                and dt.__class__ is float):
-            steps = self._steps  # dt in every entry: q̇·dt as an array product (cheaper)
-            if steps[0] != dt:
-                steps = self._steps = (dt, np.full(self.nv, dt))
-            v = qdot * steps[1]
-        else:
-            v = qdot * dt
-        q_next: np.ndarray = pin.integrate(self.model, q, v)
+        q_next: np.ndarray = pin.integrate(self.model, q, qdot * dt)
         return q_next
 
     def difference(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:

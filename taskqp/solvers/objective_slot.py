@@ -12,10 +12,10 @@ identity) is copied once.
 
 Built with ``feed=True`` (the QP plan's slots), a slot offers its rows to a term that
 carries a :class:`~taskqp.terms.Feed`: after it copied the term's values it sets
-``feed.offer = (thread, A, b, held)`` — ``A`` (m, nv) and ``b`` (m,) its views of
-``[√w J | √w ẋ]``, ``held`` the ``(J, w)`` whose ``√w J`` its rows hold (a constant J) or
-None — and a later term whose producer wrote its rows there (``feed.written`` is that
-offer) is taken as it is, with nothing copied.
+``feed.offer`` to an :class:`~taskqp.terms.Offer` of its views ``(A, b)`` of
+``[√w J | √w ẋ]`` (``held``: the ``(J, w)`` whose ``√w J`` its rows hold, a constant J),
+and a later term whose producer wrote its rows there (``feed.written`` is that offer) is
+taken as it is, with nothing copied.
 """
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.terms import Objective, Term, Use
+from taskqp.terms import Objective, Offer, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["ObjectiveSlot", "is_constant", "sqrt_weight"]
 
 
-_NO_OFFER: tuple[Any, ...] = (None, None, None, None)  # a slot's offer before its first
+_NO_OFFER = Offer(0, -1, ())  # a slot's offer before its first (never a feed's)
 
 
 def sqrt_weight(name: str, w: Any) -> float:
@@ -62,8 +62,8 @@ class ObjectiveSlot:
     (the rows become NaN, so the solver's non-finite check stops safely).
     """
 
-    __slots__ = ("J", "J_shape", "constant", "copied", "feeds", "ignored", "kind", "offer",
-                 "priority", "start", "stop", "weight_root", "x", "x_shape")
+    __slots__ = ("J", "J_shape", "constant", "copied", "expect", "feeds", "ignored", "index",
+                 "kind", "offer", "priority", "start", "stop", "weight_root", "x", "x_shape")
 
     def __init__(self, t: Objective, start: int, Jx: np.ndarray, *,
                  ignored: Use = Use.REFERENCE, negative_weight: str = "raise",
@@ -82,7 +82,10 @@ class ObjectiveSlot:
         self.constant = is_constant(t.J)  # the task hands over a constant J (else: copy always)
         self.feeds = feed  # offer the rows to a term's Feed (module docstring)
         #: the offer a term's producer last saw (never a feed's ``written`` before one is made)
-        self.offer: tuple[Any, ...] = _NO_OFFER
+        self.offer = _NO_OFFER
+        #: a list the slot keeps its offer in, at ``index`` (the QP plan's, Plan.fill)
+        self.expect: list[Offer] | None = None
+        self.index = -1
 
     def fill(self, t: Term) -> bool:
         """Copy ``√w J``, ``√w ẋ`` (nothing when the term's producer wrote them into this
@@ -114,8 +117,10 @@ class ObjectiveSlot:
         if feed is not None and self.feeds:
             offer = self.offer
             tid = get_ident()
-            if offer[0] != tid or offer[3] is not self.copied:
-                offer = self.offer = (tid, self.J, self.x, self.copied)
+            if offer.thread != tid or offer.held is not self.copied:
+                offer = self.offer = Offer(tid, self.priority, (self.J, self.x), self.copied)
+                if self.expect is not None:
+                    self.expect[self.index] = offer
             feed.offer = offer
         return True
 

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from itertools import repeat
 from threading import get_ident
 from typing import Any
 
@@ -59,7 +60,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.solvers.objective_slot import ObjectiveSlot
 from taskqp.solvers.qp_backends import BIG
-from taskqp.terms import Constraint, JointBounds, Objective, Term, Use
+from taskqp.terms import Constraint, JointBounds, Objective, Offer, Term, Use
 from taskqp.validation import as_float
 
 __all__ = [
@@ -201,11 +202,11 @@ class IdentitySlot(_RowsBase):
     every level, and clipped to) or a :class:`~taskqp.terms.Constraint` with ``C is None``
     (at its level).
 
-    A JointBounds slot offers its rows to the term's :class:`~taskqp.terms.Feed` as
-    ``(thread, LU, lower, upper)``: ``LU`` (2, nv) the block ``[lower; upper]`` of the
-    plan's ``lu``, ``lower`` and ``upper`` its rows."""
+    A JointBounds slot offers its rows to the term's :class:`~taskqp.terms.Feed`: an
+    :class:`~taskqp.terms.Offer` of ``(LU, lower, upper)``, ``LU`` (2, nv) the block
+    ``[lower; upper]`` of the plan's ``lu``."""
 
-    __slots__ = ("LU", "kind", "offer", "shape")
+    __slots__ = ("LU", "expect", "index", "kind", "offer", "shape")
 
     def __init__(self, t: Constraint | JointBounds, start: int, plan: Plan) -> None:
         super().__init__(t.priority, start, plan.nv, plan)
@@ -213,7 +214,9 @@ class IdentitySlot(_RowsBase):
         self.shape = (plan.nv,)
         self.C[...] = np.eye(plan.nv)
         self.LU = plan.lu[:, start : start + plan.nv]
-        self.offer: tuple[Any, ...] = _NO_OFFER
+        self.offer = _NO_OFFER
+        self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
+        self.index = -1
 
     @property
     def joint_limits(self) -> bool:
@@ -239,8 +242,10 @@ class IdentitySlot(_RowsBase):
         self.upper[...] = ut
         if feed is not None:
             tid = get_ident()
-            if self.offer[0] != tid:
-                self.offer = (tid, self.LU, self.lower, self.upper)
+            if self.offer.thread != tid:
+                self.offer = Offer(tid, self.priority, (self.LU, self.lower, self.upper))
+                if self.expect is not None:
+                    self.expect[self.index] = self.offer
             feed.offer = self.offer
         return True
 
@@ -259,7 +264,9 @@ class SkipSlot:
 
 Slot = ObjectiveSlot | RowsSlot | IdentitySlot | SkipSlot
 _SKIP = SkipSlot()
-_NO_OFFER: tuple[Any, ...] = (None, None, None, None)  # a slot's offer before its first
+_NO_OFFER = Offer(0, -1, ())  # a slot's offer before its first (never a feed's)
+# C-level loops of Plan.fill's first test: each term's feed, then what it says was written
+_FEED, _WRITTEN, _NONE = repeat("feed"), repeat("written"), repeat(None)
 
 
 # ------------------------------------------------------------------- plan
@@ -288,6 +295,9 @@ class Plan:
         "c_const",
         "c_eye",
         "damp",
+        "expect",
+        "fed",
+        "feeds",
         "fills",
         "key0",
         "l",
@@ -312,6 +322,10 @@ class Plan:
         self.version = version
         self.slots: list[Slot] = []
         self.fills: list[Callable[[Term], bool]] = []  # the slots' fill methods, bound once
+        #: every slot feeds (Feed): then ``expect`` holds each slot's offer (fill's first test)
+        self.feeds = False
+        self.fed = False  # some slot feeds (fill's test of moved terms)
+        self.expect: list[Offer] = []
         self.levels: list[Level] = []
         self.names: list[str] = []
         self.n_terms = 0
@@ -360,13 +374,36 @@ class Plan:
 
         Objective rows are written scaled by √weight (``A = √w J``, ``b = √w ẋ``).
         After False the buffers are partly written: build a new plan.
+
+        When every slot feeds and every term's producer wrote its rows into its slot's
+        offer (:class:`~taskqp.terms.Feed`: the same class, use and priority, the rows
+        written for the term's weight), one comparison of the offers answers True: there
+        is nothing to copy or check. A term written into another term's slot answers
+        False (:meth:`_unaliased`).
         """
         if terms.__class__ is not list and not isinstance(terms, Sequence):
             return False  # build_plan says what is wrong
+        if self.fed:
+            written = list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
+            if self.feeds and written == self.expect:  # identities (Offer has no __eq__)
+                return True
+            if not self._unaliased(written):
+                return False
         if len(terms) != self.n_terms:
             return False
         for t, fill in zip(terms, self.fills, strict=False):  # noqa: SIM110 - lengths checked
             if not fill(t):
+                return False
+        return True
+
+    def _unaliased(self, written: list[Any]) -> bool:
+        """False when a term's rows were written into the offer of another term's slot of
+        this plan (the terms moved): its arrays are views of rows this fill would write
+        over before they are read. A new plan (its own buffers) then copies them intact."""
+        expect = self.expect
+        n = len(expect)
+        for i, w in enumerate(written):
+            if w is not None and (i >= n or w is not expect[i]) and w in expect:
                 return False
         return True
 
@@ -563,6 +600,15 @@ def build_plan(
     plan.slots = [_slot(t, lay.place.get(i), plan) for i, t in enumerate(terms)]
     plan.bind_levels(lay.levels)
     plan.fills = [slot.fill for slot in plan.slots]
+    plan.expect = [_NO_OFFER] * len(plan.slots)
+    plan.feeds = bool(plan.slots)
+    for i, slot in enumerate(plan.slots):
+        if (isinstance(slot, ObjectiveSlot) and slot.feeds) or (
+                isinstance(slot, IdentitySlot) and slot.joint_limits):
+            slot.expect, slot.index = plan.expect, i
+            plan.fed = True
+        else:
+            plan.feeds = False
     plan.single = len(lay.levels) == 1 and single_ok
     plan.c_eye = plan.c_const and lay.mc == nv
     return plan

@@ -224,10 +224,11 @@ class PoseTask(Task):
         weight = self.weight
         offer = feed.offer
         if (offer is not None and weight.__class__ is float and weight == 1.0
-                and offer[0] == get_ident()
-                and offer[1].shape == J.shape):  # the rows [√w J | √w ẋ] of the solver
-            offer[1][...] = J
-            b = offer[2]
+                and offer.priority == self.priority and offer.thread == get_ident()):
+            A, b = offer.rows  # the rows [√w J | √w ẋ] of the solver (Feed)
+            if A.shape != J.shape:
+                return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
+            A[...] = J
             b[...] = v
             term = self._fed
             if term is None:

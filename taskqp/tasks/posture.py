@@ -90,13 +90,14 @@ class PostureTask(Task):
             xdot = xdot + self.feedforward
         w, eye = self.weight, self._eye
         offer = feed.offer
-        if offer is not None and offer[3] is not None and offer[3][0] is eye \
-                and offer[3][1] == w and w.__class__ is float and w > 0.0 \
-                and offer[0] == get_ident():  # rows [√w I | √w ẋ] of the solver (Feed)
+        held = None if offer is None else offer.held
+        if offer is not None and held is not None and held[0] is eye and held[1] == w \
+                and w.__class__ is float and w > 0.0 and offer.priority == self.priority \
+                and offer.thread == get_ident():  # rows [√w I | √w ẋ] of the solver (Feed)
             root = self._root
             if root[0] != w:
                 root = self._root = (w, np.full(self._eye.shape[0], math.sqrt(w)))
-            np.multiply(xdot, root[1], out=offer[2])
+            np.multiply(xdot, root[1], out=offer.rows[1])
             term = self._fed
             if term is None:
                 term = self._fed = Objective(self.name, eye, xdot, w, self.priority, feed=feed)

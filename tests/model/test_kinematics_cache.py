@@ -1,4 +1,4 @@
-"""Robot.update's frame placements on demand, and integrate's array product, against
+"""Robot.update's frame placements on demand, and integrate, against
 pinocchio's own full computations (bit for bit)."""
 
 from __future__ import annotations

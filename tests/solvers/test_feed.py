@@ -19,7 +19,7 @@ import taskqp
 from taskqp.errors import InputError
 from taskqp.stack import StackItem
 from taskqp.tasks.base import Task
-from taskqp.terms import JointBounds, Term
+from taskqp.terms import JointBounds, Offer, Term
 
 
 class Unfed(StackItem):
@@ -202,13 +202,13 @@ def test_an_offer_from_another_thread_is_not_written(panda: taskqp.Robot) -> Non
             seen.append(all(f.written is not None for f in _feeds(stack)))
 
     for f in _feeds(stack):  # pretend this thread's slots offered last
-        f.offer = (threading.get_ident(), *f.offer[1:])
+        f.offer = Offer(threading.get_ident(), f.offer.priority, f.offer.rows, f.offer.held)
     worker = threading.Thread(target=run)
     worker.start()
     worker.join()
     assert seen == [False, True, True]  # the first cycle there copied, then fed its own
     for f in _feeds(stack):
-        assert f.offer[0] == worker.ident
+        assert f.offer.thread == worker.ident
 
 
 def test_a_subclass_changing_a_step_is_not_fed(panda: taskqp.Robot) -> None:
@@ -266,3 +266,62 @@ def test_joint_limits_fed_after_a_rebind_to_another_robot(panda: taskqp.Robot) -
                        robot.velocity_limit)
         np.testing.assert_allclose(term.lower, want[0], rtol=1e-14, atol=0)
         np.testing.assert_allclose(term.upper, want[1], rtol=1e-14, atol=0)
+
+
+def test_a_fully_fed_plan_copies_and_checks_nothing(panda: taskqp.Robot) -> None:
+    """Plan.fill's first test: every producer wrote into its slot's offer. The slots' own
+    fills are then never called (replaced here by ones that fail the test)."""
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    plan = ctrl.solver.plan  # type: ignore[attr-defined]
+    assert plan.feeds
+    calls: list[int] = []
+
+    def spy(fill: Any) -> Any:
+        def wrapped(t: Term) -> bool:
+            calls.append(1)
+            return bool(fill(t))
+        return wrapped
+
+    plan.fills = [spy(f) for f in plan.fills]
+    want = ctrl.step(q0 + 0.01).copy()
+    assert calls == [] and ctrl.solver.plan is plan  # type: ignore[attr-defined]
+    stack[1].weight = 2e-4  # type: ignore[attr-defined]  # its rows hold √w I of the old w
+    got = ctrl.step(q0 + 0.01)
+    assert len(calls) == 3
+    assert not np.array_equal(got, want)  # the new weight was taken
+
+
+def test_fed_tasks_that_swap_places_are_not_mixed_up(panda: taskqp.Robot) -> None:
+    """Two fed pose tasks of the same shape swap places in the stack: each term's ẋ is a
+    view of the rows of the other's slot, so the plan is laid out again (its own
+    buffers) instead of copying one over the other."""
+
+    def stack() -> list[StackItem]:
+        q0 = panda.neutral()
+        a = taskqp.PoseTask("panda_hand", *panda.frame_pose(q0, "panda_hand"), kv=4.0)
+        b = taskqp.PoseTask("panda_link5", *panda.frame_pose(q0, "panda_link5"), kv=2.0)
+        return [a, b, taskqp.JointLimits()]
+
+    fed_stack, plain_stack = stack(), stack()
+    fed = taskqp.Controller(panda, list(fed_stack), solver="qp", damping=0.05)
+    plain = taskqp.Controller(panda, [Unfed(i) for i in plain_stack], solver="qp",
+                              damping=0.05)
+    q = panda.neutral()
+    for k in range(12):
+        if k == 6:  # swap the two pose tasks
+            fed.tasks[:2] = fed.tasks[1::-1]
+            plain.tasks[:2] = plain.tasks[1::-1]
+        for s in (fed_stack, plain_stack):
+            s[0].set_target(panda.frame_pose(panda.neutral(), "panda_hand")[0]  # type: ignore
+                            + 0.01 * k)
+            s[1].set_target(panda.frame_pose(panda.neutral(), "panda_link5")[0]  # type: ignore
+                            - 0.01 * k)
+        a, b = fed.step(q).copy(), plain.step(q)
+        np.testing.assert_array_equal(_bits(a), _bits(b))
+        assert k == 0 or all(f.written is not None for f in _feeds(fed_stack))
+        q = panda.integrate(q, a, 0.01)
+    assert fed.solver.replans == 2  # type: ignore[attr-defined]
