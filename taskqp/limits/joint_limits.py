@@ -66,6 +66,8 @@ class JointLimits(Limit):
         self._feed = Feed()
         self._scale = (np.nan, np.empty((2, 0)))  # (gain/dt, it in every entry) of the fed rows
         self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
+        # a subclass with its own terms (which may change the term after this one) is not fed
+        self._feeds = type(self).terms is JointLimits.terms
 
     def bind(self, robot: Robot) -> None:
         vmax = robot.velocity_limit * self.velocity_scale
@@ -107,7 +109,7 @@ class JointLimits(Limit):
             scale = self._scale = (k, np.full(self._limits.shape, k))
         if self._all:  # every joint has one coordinate: both rows in one pass
             offer = feed.offer
-            if (offer is not None and offer.priority == self.priority
+            if (offer is not None and self._feeds and offer.priority == self.priority
                     and offer.thread == get_ident()
                     and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
                 bounds, lower, upper = offer.rows

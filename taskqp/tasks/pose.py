@@ -92,6 +92,8 @@ class PoseTask(Task):
         self._pose: tuple[float, ...] = (math.nan,) * 7
         self._feed = Feed()  # the solver's rows, when it offers them (terms)
         self._fed: Objective | None = None  # the term of the fed cycles
+        # a subclass with its own terms (which may change the term after this one) is not fed
+        self._feeds = self._fused and cls.terms is PoseTask.terms
 
     @property
     def last_error(self) -> np.ndarray | None:
@@ -223,7 +225,7 @@ class PoseTask(Task):
             return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
         weight = self.weight
         offer = feed.offer
-        if (offer is not None and weight.__class__ is float and weight == 1.0
+        if (offer is not None and weight.__class__ is float and weight == 1.0 and self._feeds
                 and offer.priority == self.priority and offer.thread == get_ident()):
             A, b = offer.rows  # the rows [√w J | √w ẋ] of the solver (Feed)
             if A.shape != J.shape:

@@ -47,6 +47,8 @@ class PostureTask(Task):
         self._feed = Feed()  # the solver's rows, when it offers them (terms)
         self._fed: Objective | None = None  # the term of the fed cycles
         self._root = (math.nan, np.empty(0))  # (w, √w in every row) of the fed rows
+        # a subclass with its own terms (which may change the term after this one) is not fed
+        self._feeds = cls.terms is PostureTask.terms
 
     def bind(self, robot: Robot) -> None:
         if self.target_q.shape != (robot.nq,):
@@ -92,7 +94,8 @@ class PostureTask(Task):
         offer = feed.offer
         held = None if offer is None else offer.held
         if offer is not None and held is not None and held[0] is eye and held[1] == w \
-                and w.__class__ is float and w > 0.0 and offer.priority == self.priority \
+                and w.__class__ is float and w > 0.0 and self._feeds \
+                and offer.priority == self.priority \
                 and offer.thread == get_ident():  # rows [√w I | √w ẋ] of the solver (Feed)
             root = self._root
             if root[0] != w:

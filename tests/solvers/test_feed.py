@@ -325,3 +325,33 @@ def test_fed_tasks_that_swap_places_are_not_mixed_up(panda: taskqp.Robot) -> Non
         assert k == 0 or all(f.written is not None for f in _feeds(fed_stack))
         q = panda.integrate(q, a, 0.01)
     assert fed.solver.replans == 2  # type: ignore[attr-defined]
+
+
+def test_a_subclass_with_its_own_terms_is_not_fed(panda: taskqp.Robot) -> None:
+    """A subclass that changes the term its base returns: never fed (the rows would hold
+    the base's values), so its change is taken."""
+
+    class Doubled(taskqp.PostureTask):
+        def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float
+                  ) -> list[Term]:
+            (term,) = super().terms(robot, q, t, dt)
+            term.xdot = 2.0 * term.xdot  # type: ignore[union-attr]
+            return [term]
+
+    class Wide(taskqp.JointLimits):
+        def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float
+                  ) -> list[Term]:
+            (term,) = super().terms(robot, q, t, dt)
+            term.upper = np.minimum(term.upper, 0.1)  # binds: posture asks 0.6 rad/s
+            return [term]
+
+    q0 = panda.neutral()
+    mine = [Doubled(q0 + 0.3, weight=1e-2), Wide()]
+    ctrl = taskqp.Controller(panda, mine, solver="qp")
+    plain = taskqp.Controller(panda, [Unfed(Doubled(q0 + 0.3, weight=1e-2)), Unfed(Wide())],
+                              solver="qp")
+    for _ in range(4):  # (binding rows: to the back-end's tolerance)
+        np.testing.assert_allclose(ctrl.step(q0), plain.step(q0), rtol=0, atol=1e-9)
+    assert ctrl.last_result.qdot.max() <= 0.1 + 1e-9  # type: ignore[union-attr]
+    assert all(item._feed.written is None for item in mine)
+    np.testing.assert_allclose(ctrl.last_terms[0].xdot, np.full(7, 0.6), rtol=1e-14)  # type: ignore
