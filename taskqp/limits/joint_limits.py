@@ -10,7 +10,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
-from taskqp.terms import Feed, JointBounds, Term
+from taskqp.terms import Feed, JointBounds, Term, Use, fed_by
 from taskqp.validation import as_float
 
 #: the ufunc behind np.clip: one call for both sides (np.clip adds Python-level dispatch)
@@ -63,7 +63,8 @@ class JointLimits(Limit):
         self._vmin = np.empty(0)
         self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
         self._vmax2 = self._vmin2 = np.empty((2, 0))
-        self._feed = Feed()
+        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
+        self._serves: Use | None = None  # which solver reads the terms (serve)
         self._scale = (np.nan, np.empty((2, 0)))  # (gain/dt, it in every entry) of the fed rows
         self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
         # a subclass with its own terms (which may change the term after this one) is not fed
@@ -97,10 +98,16 @@ class JointLimits(Limit):
         self._vmin2 = -self._vmax2
         self._scale = (np.nan, np.empty((2, 0)))  # made again for these rows (terms)
 
+    def serve(self, use: Use) -> None:
+        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
+        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
+        self._serves, self._feed = fed_by(self._serves, use, self._feed)
+
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         vmax, vmin = self._vmax, self._vmin
         feed = self._feed
-        feed.written = None  # until the rows are written below
+        if feed is not None:
+            feed.written = None  # until the rows are written below
         if not self.position:
             return [JointBounds(self.name, vmin, vmax, vmax, self.priority, feed)]
         k = self.gain / dt
@@ -108,7 +115,7 @@ class JointLimits(Limit):
         if scale[0] != k:
             scale = self._scale = (k, np.full(self._limits.shape, k))
         if self._all:  # every joint has one coordinate: both rows in one pass
-            offer = feed.offer
+            offer = None if feed is None else feed.offer
             if (offer is not None and self._feeds and offer.priority == self.priority
                     and offer.thread == get_ident()
                     and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
@@ -121,7 +128,7 @@ class JointLimits(Limit):
                     term = self._fed = JointBounds(self.name, lower, upper, vmax,
                                                    self.priority, feed)
                 term.name, term.velocity, term.priority = self.name, vmax, self.priority
-                feed.written = offer
+                feed.written = offer  # type: ignore[union-attr]  # (an offer: a feed)
                 return [term]
             bounds = self._limits - q
             bounds *= scale[1]

@@ -14,7 +14,7 @@ from taskqp.errors import InputError
 from taskqp.spatial import pose_parts, quaternion_angle
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.base import Group, Task, contract_terms
-from taskqp.terms import Constraint, Feed, Objective, Sense, Term
+from taskqp.terms import Constraint, Feed, Objective, Sense, Term, Use, fed_by
 from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
 
 if TYPE_CHECKING:
@@ -90,7 +90,8 @@ class PoseTask(Task):
                        and cls.groups is PoseTask.groups)
         #: the frame's pose of the last cycle, (x, y, z, w, qx, qy, qz) floats (m; unit quaternion)
         self._pose: tuple[float, ...] = (math.nan,) * 7
-        self._feed = Feed()  # the solver's rows, when it offers them (terms)
+        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
+        self._serves: Use | None = None  # which solver reads the terms (serve)
         self._fed: Objective | None = None  # the term of the fed cycles
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = self._fused and cls.terms is PoseTask.terms
@@ -189,7 +190,8 @@ class PoseTask(Task):
         if not self._fused:
             return super().terms(robot, q, t, dt)
         feed = self._feed
-        feed.written = None  # until the rows are written below
+        if feed is not None:
+            feed.written = None  # until the rows are written below
         data = robot.kinematics  # this frame's placement alone is asked for
         x, y, z, qx, qy, qz, qw = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, self._fid)).tolist()
         if qw < 0.0:
@@ -224,6 +226,8 @@ class PoseTask(Task):
             xdot = np.array(v)
             return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
         weight = self.weight
+        if feed is None:  # the closed form alone reads the term
+            return [Objective(self.name, J, np.array(v), weight, self.priority)]
         offer = feed.offer
         if (offer is not None and weight.__class__ is float and weight == 1.0 and self._feeds
                 and offer.priority == self.priority and offer.thread == get_ident()):
@@ -240,6 +244,11 @@ class PoseTask(Task):
             feed.written = offer
             return [term]
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
+
+    def serve(self, use: Use) -> None:
+        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
+        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
+        self._serves, self._feed = fed_by(self._serves, use, self._feed)
 
     # ------------------------------------------------------- the two methods
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ import numpy as np
 
 from taskqp.errors import InputError
 from taskqp.tasks.base import Task, contract_terms
-from taskqp.terms import Feed, Objective, Term
+from taskqp.terms import Feed, Objective, Term, Use, fed_by
 from taskqp.validation import as_vector
 
 if TYPE_CHECKING:
@@ -44,7 +44,8 @@ class PostureTask(Task):
         cls = type(self)
         self._plain = (cls.error is PostureTask.error and cls.jacobian is PostureTask.jacobian
                        and cls.velocity is Task.velocity and cls.groups is Task.groups)
-        self._feed = Feed()  # the solver's rows, when it offers them (terms)
+        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
+        self._serves: Use | None = None  # which solver reads the terms (serve)
         self._fed: Objective | None = None  # the term of the fed cycles
         self._root = (math.nan, np.empty(0))  # (w, √w in every row) of the fed rows
         # a subclass with its own terms (which may change the term after this one) is not fed
@@ -59,6 +60,11 @@ class PostureTask(Task):
         self._eye = np.eye(robot.nv)
         self._eye.flags.writeable = False  # a constant J (the QP plan copies it once)
         self._root = (math.nan, np.empty(0))  # made again for these rows (terms)
+
+    def serve(self, use: Use) -> None:
+        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
+        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
+        self._serves, self._feed = fed_by(self._serves, use, self._feed)
 
     def set_target(self, target_q: Any) -> None:
         self.target_q = as_vector("target_q", target_q, self.target_q.shape[0])
@@ -83,7 +89,8 @@ class PostureTask(Task):
         if not self._plain or self.v_max is not None or self.hard:
             return super().terms(robot, q, t, dt)
         feed = self._feed
-        feed.written = None  # until the rows are written below
+        if feed is not None:
+            feed.written = None  # until the rows are written below
         e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
         self.last_error = e
         # ẋ may be e itself: nothing writes into a term's arrays or into last_error
@@ -91,6 +98,8 @@ class PostureTask(Task):
         if self.feedforward is not None:
             xdot = xdot + self.feedforward
         w, eye = self.weight, self._eye
+        if feed is None:  # the closed form alone reads the term
+            return [Objective(self.name, eye, xdot, w, self.priority)]
         offer = feed.offer
         held = None if offer is None else offer.held
         if offer is not None and held is not None and held[0] is eye and held[1] == w \

@@ -247,7 +247,24 @@ def test_reference_mode_is_never_fed(panda: taskqp.Robot) -> None:
     ctrl = taskqp.Controller(panda, stack, solver="reference")
     for _ in range(3):
         ctrl.step(q0)
-    assert all(f.offer is None and f.written is None for f in _feeds(stack))
+    assert _feeds(stack) == [None] * 3  # served the closed form alone: no feed at all
+    assert all(getattr(t, "feed", None) is None for t in ctrl.last_terms)
+
+
+def test_a_task_told_both_solvers_is_fed_by_its_qp(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    shared = _stack(panda, q0)
+    ref = taskqp.Controller(panda, shared, solver="reference")
+    qp = taskqp.Controller(panda, shared, solver="qp")
+    alone = [taskqp.Controller(panda, _stack(panda, q0), solver=s) for s in ("reference", "qp")]
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    for k in range(8):
+        q = q0 + 0.002 * k
+        for stack in (shared, alone[0].tasks, alone[1].tasks):
+            stack[0].set_target(p0 + 0.001 * k)  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(ref.step(q), alone[0].step(q))
+        np.testing.assert_array_equal(qp.step(q), alone[1].step(q))
+        assert k < 2 or all(f.written is not None for f in _feeds(shared))
 
 
 def test_joint_limits_fed_after_a_rebind_to_another_robot(panda: taskqp.Robot) -> None:
