@@ -210,10 +210,14 @@ class Controller:
             self._bind_new()
         terms: list[Term] = []
         dt = self.dt
-        with robot.lock:  # kinematics and tasks share robot.data (threading: module docstring)
+        lock = robot.lock  # kinematics and tasks share robot.data (threading: module docstring)
+        lock.acquire()  # (acquire/release: half the cost of a with block)
+        try:
             robot.update(q)
             for task in tasks:
                 terms += task.terms(robot, q, t, dt)
+        finally:
+            lock.release()
         result = self.solver.solve(terms)
         qdot = result.qdot
         # solvers guarantee a finite command; belt and braces (a sum overflowing to inf
