@@ -384,10 +384,11 @@ class Plan:
         if terms.__class__ is not list and not isinstance(terms, Sequence):
             return False  # build_plan says what is wrong
         if self.fed:
-            written = list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
-            if self.feeds and written == self.expect:  # identities (Offer has no __eq__)
+            # (every term of a feeding plan has a feed in steady state: getattr finds them)
+            if self.feeds and list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN,
+                                       _NONE)) == self.expect:  # identities (no Offer.__eq__)
                 return True
-            if not self._unaliased(written):
+            if not self._unaliased(terms):
                 return False
         if len(terms) != self.n_terms:
             return False
@@ -396,15 +397,19 @@ class Plan:
                 return False
         return True
 
-    def _unaliased(self, written: list[Any]) -> bool:
+    def _unaliased(self, terms: Sequence[Term]) -> bool:
         """False when a term's rows were written into the offer of another term's slot of
         this plan (the terms moved): its arrays are views of rows this fill would write
         over before they are read. A new plan (its own buffers) then copies them intact."""
         expect = self.expect
         n = len(expect)
-        for i, w in enumerate(written):
-            if w is not None and (i >= n or w is not expect[i]) and w in expect:
-                return False
+        for i, t in enumerate(terms):
+            if t.__class__ is Objective or t.__class__ is JointBounds:
+                feed = t.feed
+                if feed is not None:
+                    w = feed.written
+                    if w is not None and (i >= n or w is not expect[i]) and w in expect:
+                        return False
         return True
 
     def nonfinite_terms(self) -> str:
