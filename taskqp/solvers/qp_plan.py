@@ -204,9 +204,9 @@ class IdentitySlot(_RowsBase):
 
     A JointBounds slot offers its rows to the term's :class:`~taskqp.terms.Feed`: an
     :class:`~taskqp.terms.Offer` of ``(LU, lower, upper)``, ``LU`` (2, nv) the block
-    ``[lower; upper]`` of the plan's ``lu``."""
+    ``[lower; upper]`` of the plan's ``lu`` (when it is contiguous: the plan's only rows)."""
 
-    __slots__ = ("LU", "expect", "index", "kind", "offer", "shape")
+    __slots__ = ("LU", "expect", "feeds", "index", "kind", "offer", "shape")
 
     def __init__(self, t: Constraint | JointBounds, start: int, plan: Plan) -> None:
         super().__init__(t.priority, start, plan.nv, plan)
@@ -214,6 +214,9 @@ class IdentitySlot(_RowsBase):
         self.shape = (plan.nv,)
         self.C[...] = np.eye(plan.nv)
         self.LU = plan.lu[:, start : start + plan.nv]
+        # offered only as one contiguous block (the joint limits the plan's only rows): the
+        # strided block of a longer plan costs its producer more than the copies it saves
+        self.feeds = issubclass(self.kind, JointBounds) and bool(self.LU.flags.c_contiguous)
         self.offer = _NO_OFFER
         self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
         self.index = -1
@@ -232,7 +235,7 @@ class IdentitySlot(_RowsBase):
                 return False
             feed = None
         else:
-            feed = t.feed
+            feed = t.feed if self.feeds else None
             if feed is not None and feed.written is self.offer:
                 return True
         lt, ut = t.lower, t.upper
@@ -608,8 +611,7 @@ def build_plan(
     plan.expect = [_NO_OFFER] * len(plan.slots)
     plan.feeds = bool(plan.slots)
     for i, slot in enumerate(plan.slots):
-        if (isinstance(slot, ObjectiveSlot) and slot.feeds) or (
-                isinstance(slot, IdentitySlot) and slot.joint_limits):
+        if isinstance(slot, ObjectiveSlot | IdentitySlot) and slot.feeds:
             slot.expect, slot.index = plan.expect, i
             plan.fed = True
         else:

@@ -372,3 +372,23 @@ def test_a_subclass_with_its_own_terms_is_not_fed(panda: taskqp.Robot) -> None:
     assert ctrl.last_result.qdot.max() <= 0.1 + 1e-9  # type: ignore[union-attr]
     assert all(item._feed.written is None for item in mine)
     np.testing.assert_allclose(ctrl.last_terms[0].xdot, np.full(7, 0.6), rtol=1e-14)  # type: ignore
+
+
+def test_joint_limits_beside_other_rows_are_copied(panda: taskqp.Robot) -> None:
+    """With more constraint rows than the joint limits the plan's block [lower; upper] is
+    strided: not offered (the copies are cheaper), the same q̇ as unfed."""
+    from taskqp.terms import Constraint
+
+    class Row(StackItem):
+        def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float
+                  ) -> list[Term]:
+            return [Constraint("row", np.ones((1, 7)), np.array([-0.5]), np.array([0.5]))]
+
+    q0 = panda.neutral()
+    a, b = _stack(panda, q0), _stack(panda, q0)
+    ca = taskqp.Controller(panda, [*a, Row()], solver="qp")
+    cb = taskqp.Controller(panda, [*(Unfed(i) for i in b), Row()], solver="qp")
+    for k in range(5):
+        q = q0 + 0.01 * k
+        np.testing.assert_array_equal(ca.step(q), cb.step(q))
+    assert a[0]._feed.written is not None and a[2]._feed.written is None  # type: ignore
