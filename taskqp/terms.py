@@ -21,6 +21,9 @@ objective in its place (``Use.REFERENCE``). A solver that meets a term it is
 meant to honour but cannot (the closed-form law and an inequality) raises
 :class:`~taskqp.errors.SolverError`; it never ignores one silently.
 
+A term may carry a :class:`Feed`: the way a task writes its rows straight into the
+buffer of the solver that reads them, instead of handing over arrays the solver copies.
+
 All velocities are in the units of the task space: m/s for linear rows, rad/s
 for angular rows, and the joint's own unit (rad/s or m/s) for joint rows.
 """
@@ -33,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Constraint", "JointBounds", "Objective", "Role", "Sense", "SolveResult", "Term", "Use"]
+__all__ = ["Constraint", "Feed", "JointBounds", "Objective", "Offer", "Role", "Sense",
+           "SolveResult", "Term", "Use", "fed_by"]
 
 
 class Role(Enum):
@@ -58,6 +62,61 @@ class Sense(Enum):
     EQUALITY = "equality"  #: C q̇ = lower (= upper): a hard task
 
 
+class Offer:
+    """Rows of a solver's buffer offered to a term's producer (:class:`Feed`).
+
+    ``thread``: the id of the thread the solver runs in (``threading.get_ident()``);
+    ``priority``: the priority of the rows; ``rows``: the views the values go to — for an
+    objective ``(A, b)``, ``A = √w J`` (m, nv) and ``b = √w ẋ`` (m,); for joint bounds
+    ``(LU, lower, upper)``, ``LU`` (2, nv) the block ``[lower; upper]`` and its two rows;
+    ``held``: the ``(J, w)`` whose ``√w J`` the objective rows already hold (a constant J),
+    or None. Compared by identity only.
+    """
+
+    __slots__ = ("held", "priority", "rows", "thread")
+
+    def __init__(self, thread: int, priority: int, rows: tuple[np.ndarray, ...],
+                 held: tuple[np.ndarray, float] | None = None) -> None:
+        self.thread, self.priority, self.rows, self.held = thread, priority, rows, held
+
+
+class Feed:
+    """A term producer's channel to write the term's rows straight into a solver's buffer.
+
+    The protocol, three steps a cycle:
+
+    1. A solver slot that copied a term's values (:class:`~taskqp.solvers.objective_slot.
+       ObjectiveSlot`, the QP plan's joint-limit rows) sets :attr:`offer` to an
+       :class:`Offer` of its rows.
+    2. The producer, in its next ``terms`` call, in the offer's thread, may write its rows
+       into the offered views itself — only for a term of the class and use of the one
+       the offer was made to, at the offer's priority, and for the weight of the term it
+       returns — and set :attr:`written` to that offer; otherwise it sets :attr:`written`
+       to None. The term's own arrays hold its values either way (they may be views of
+       the buffer: valid until the producer's next cycle).
+    3. The slot, filling from the term, finds ``written is`` its own offer and copies
+       nothing; otherwise it copies and checks as usual and offers again.
+
+    A slot only ever takes as written what was written into its own buffer, in its own
+    thread; a task held by two solvers is fed by copies (each slot finds the other's
+    offer written, or none).
+    """
+
+    __slots__ = ("offer", "written")
+
+    def __init__(self) -> None:
+        self.offer: Offer | None = None
+        self.written: Offer | None = None
+
+
+def fed_by(seen: Use | None, use: Use, feed: Feed | None) -> tuple[Use, Feed | None]:
+    """What an item told ``use`` (``StackItem.serve``) after ``seen`` serves (``use``, or
+    BOTH when told both), and its :class:`Feed`: None while only the closed form reads
+    its terms (no QP plan offers rows), else ``feed`` or a new one."""
+    served = use if seen is None or seen is use else Use.BOTH
+    return served, None if served is Use.REFERENCE else (feed or Feed())
+
+
 @dataclass(slots=True)
 class Objective:
     """A least-squares term ``weight · ‖J q̇ − ẋ‖²``.
@@ -77,6 +136,7 @@ class Objective:
     role: Role = Role.TASK
     block: int = 0  # rows per avoidance point; 0 = not split
     use: Use = Use.BOTH
+    feed: Feed | None = None  # the producer writes its rows into the solver's buffer (Feed)
 
     @property
     def rows(self) -> int:
@@ -122,6 +182,7 @@ class JointBounds:
     upper: np.ndarray  # (nv,)
     velocity: np.ndarray | None = None  # (nv,)
     priority: int = 0
+    feed: Feed | None = None  # the producer writes its bounds into the solver's rows (Feed)
 
     @property
     def rows(self) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from threading import get_ident
 from typing import Any
 
 import numpy as np
@@ -9,7 +10,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
-from taskqp.terms import JointBounds, Term
+from taskqp.terms import Feed, JointBounds, Term, Use, fed_by
 from taskqp.validation import as_float
 
 #: the ufunc behind np.clip: one call for both sides (np.clip adds Python-level dispatch)
@@ -33,6 +34,10 @@ class JointLimits(Limit):
     applies the bounds after Eq. 3.18 by scaling q̇ uniformly (direction kept)
     until every joint is within them, clipping only where even zero velocity
     is outside (a joint beyond its limit). The scaling is reported in the log.
+
+    Its term carries a :class:`~taskqp.terms.Feed`: offered the QP plan's rows, the
+    bounds are computed straight into them (the same operations), and the term — the same
+    object every such cycle — holds views of them (valid until the next cycle).
     """
 
     def __init__(
@@ -58,6 +63,12 @@ class JointLimits(Limit):
         self._vmin = np.empty(0)
         self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
         self._vmax2 = self._vmin2 = np.empty((2, 0))
+        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
+        self._serves: Use | None = None  # which solver reads the terms (serve)
+        self._scale = (np.nan, np.empty((2, 0)))  # (gain/dt, it in every entry) of the fed rows
+        self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
+        # a subclass with its own terms (which may change the term after this one) is not fed
+        self._feeds = type(self).terms is JointLimits.terms
 
     def bind(self, robot: Robot) -> None:
         vmax = robot.velocity_limit * self.velocity_scale
@@ -85,20 +96,48 @@ class JointLimits(Limit):
         # the velocity bounds broadcast to both rows once (a broadcasting ufunc costs ~2x)
         self._vmax2 = np.vstack([self._vmax[self._vi]] * 2)
         self._vmin2 = -self._vmax2
+        self._scale = (np.nan, np.empty((2, 0)))  # made again for these rows (terms)
+
+    def serve(self, use: Use) -> None:
+        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
+        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
+        self._serves, self._feed = fed_by(self._serves, use, self._feed)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         vmax, vmin = self._vmax, self._vmin
+        feed = self._feed
+        if feed is not None:
+            feed.written = None  # until the rows are written below
         if not self.position:
-            return [JointBounds(self.name, vmin, vmax, vmax, self.priority)]
+            return [JointBounds(self.name, vmin, vmax, vmax, self.priority, feed)]
+        k = self.gain / dt
+        scale = self._scale  # gain/dt in every entry (an array product is cheaper)
+        if scale[0] != k:
+            scale = self._scale = (k, np.full(self._limits.shape, k))
         if self._all:  # every joint has one coordinate: both rows in one pass
+            offer = None if feed is None else feed.offer
+            if (offer is not None and self._feeds and offer.priority == self.priority
+                    and offer.thread == get_ident()
+                    and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
+                bounds, lower, upper = offer.rows
+                np.subtract(self._limits, q, bounds)
+                bounds *= scale[1]
+                _clip(bounds, self._vmin2, self._vmax2, bounds)
+                term = self._fed
+                if term is None or term.lower is not lower:
+                    term = self._fed = JointBounds(self.name, lower, upper, vmax,
+                                                   self.priority, feed)
+                term.name, term.velocity, term.priority = self.name, vmax, self.priority
+                feed.written = offer  # type: ignore[union-attr]  # (an offer: a feed)
+                return [term]
             bounds = self._limits - q
-            bounds *= self.gain / dt
-            _clip(bounds, self._vmin2, self._vmax2, out=bounds)
-            return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority)]
+            bounds *= scale[1]
+            _clip(bounds, self._vmin2, self._vmax2, bounds)
+            return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority, feed)]
         vi = self._vi
         bounds = self._limits - q[self._qi]
-        bounds *= self.gain / dt
-        _clip(bounds, self._vmin2, self._vmax2, out=bounds)
+        bounds *= scale[1]
+        _clip(bounds, self._vmin2, self._vmax2, bounds)
         lower, upper = vmin.copy(), vmax.copy()
         lower[vi], upper[vi] = bounds[0], bounds[1]
-        return [JointBounds(self.name, lower, upper, vmax, self.priority)]
+        return [JointBounds(self.name, lower, upper, vmax, self.priority, feed)]

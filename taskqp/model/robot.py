@@ -22,8 +22,11 @@ velocity limits :data:`FLOATING_BASE_LINEAR_VELOCITY` (m/s) and
 :data:`FLOATING_BASE_ANGULAR_VELOCITY` (rad/s).
 
 Kinematics are computed once per control cycle: :meth:`Robot.update` runs
-forward kinematics, all joint Jacobians and the frame placements for a
-configuration and every query for that same ``q`` reuses them. Jacobians are
+forward kinematics and all joint Jacobians for a configuration, and every query
+for that same ``q`` reuses them. The frame placements (``data.oMf``) follow on
+demand: reading :attr:`Robot.data` brings them all up to date first (once per
+configuration), a frame task asks pinocchio for its own frame alone through
+:attr:`Robot.kinematics`. Jacobians are
 world-aligned (pinocchio ``LOCAL_WORLD_ALIGNED``): rows ``[linear; angular]``,
 linear velocity of the frame origin in m/s (or per m/s of a prismatic joint),
 angular velocity in rad/s, both in world axes.
@@ -125,7 +128,10 @@ class Robot:
         visual_loader: Callable[[], pin.GeometryModel | None] | None = None,
     ) -> None:
         self.model = model
-        self.data = model.createData()
+        #: pinocchio data: joint placements and Jacobians current after update(), frame
+        #: placements only those asked for since (the data property brings them all up)
+        self.kinematics = model.createData()
+        self._frames_stale = False  # data.oMf lags the configuration of the last update
         self.name = name
         self.source = source
         self.srdf = srdf
@@ -207,6 +213,21 @@ class Robot:
             raise RobotError(f"{name}: the placement of {which!r} is NaN, inf or beyond "
                              f"±{MAX_EXTENT:g} m")
 
+    @property
+    def data(self) -> Any:
+        """The pinocchio data of the last :meth:`update`: joint and frame placements
+        (``oMi``, ``oMf``) and joint Jacobians (``J``) for its configuration."""
+        data = self.kinematics
+        if self._frames_stale:
+            pin.updateFramePlacements(self.model, data)
+            self._frames_stale = False
+        return data
+
+    @data.setter
+    def data(self, value: Any) -> None:
+        self.kinematics = value
+        self._frames_stale = False
+
     # ------------------------------------------------------------------ set-up
     def frame_id(self, frame: str) -> int:
         """The pinocchio frame index of ``frame``; FrameError if unknown."""
@@ -280,7 +301,8 @@ class Robot:
 
     # -------------------------------------------------------------- kinematics
     def update(self, q: np.ndarray) -> None:
-        """FK, all joint Jacobians and frame placements for ``q`` (once per cycle).
+        """FK and all joint Jacobians for ``q`` (once per cycle); the frame placements
+        follow when :attr:`data` is read (module docstring).
 
         Skipped when ``q`` is the configuration of the previous call. ``q``
         must already be a validated (nq,) float array.
@@ -288,8 +310,8 @@ class Robot:
         key = q.tobytes()
         if key == self._q_key:
             return
-        pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
+        pin.computeJointJacobians(self.model, self.kinematics, q)
+        self._frames_stale = True
         self._q_key = key
 
     def _ensure(self, q: Any) -> None:
@@ -303,7 +325,8 @@ class Robot:
         """World placement of ``frame`` at ``q`` (q=None: the cached cycle)."""
         fid = self.frame_id(frame)
         self._ensure(q)
-        return self.data.oMf[fid]
+        # this frame alone (a reference to data.oMf[fid], not a copy)
+        return pin.updateFramePlacement(self.model, self.kinematics, fid)
 
     def frame_pose(self, q: Any, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """``(position (3,) m, quaternion (4,) scalar-first)`` of ``frame`` in the world."""
@@ -317,13 +340,13 @@ class Robot:
         """(6, nv) world-aligned Jacobian of ``frame``: rows [linear; angular]."""
         fid = self.frame_id(frame)
         self._ensure(q)
-        J: np.ndarray = pin.getFrameJacobian(self.model, self.data, fid, _LWA)
+        J: np.ndarray = pin.getFrameJacobian(self.model, self.kinematics, fid, _LWA)
         return J if J.ndim == 2 else J.reshape(6, self.nv)  # pinocchio gives (6,) when nv == 1
 
     def joint_placements(self, q: Any = None) -> Any:
         """World placements of all joints (pinocchio ``data.oMi``, index = joint id)."""
         self._ensure(q)
-        return self.data.oMi
+        return self.kinematics.oMi
 
     def point_jacobians(self, q: Any, joint_ids: Any, points: Any) -> np.ndarray:
         """(k, 3, nv) linear Jacobians of points rigidly attached to bodies.
@@ -358,7 +381,7 @@ class Robot:
         """:meth:`point_jacobians` at the cached cycle without the argument checks:
         ``joint_ids`` (k,) valid integer ids, ``points`` (k, 3) float (for callers
         whose inputs come from taskqp itself, e.g. the distance query)."""
-        J = self.data.J  # (6, nv), spatial velocity at the world origin, world axes
+        J = self.kinematics.J  # (6, nv), spatial velocity at the world origin, world axes
         if J.ndim == 1:  # pinocchio hands a one-joint model's (6, 1) as (6,)
             J = J.reshape(6, self.nv)
         k = points.shape[0]

@@ -14,8 +14,12 @@ Layout
   (:class:`Level`).
 * ``C``, ``l``, ``u`` hold the constraint rows: joint limits
   (:class:`~taskqp.terms.JointBounds`, which apply at every level) first, then
-  the constraints by level. Identity rows (``C is None``) are written as
-  ``I`` once, at plan time.
+  the constraints by level (``l`` and ``u`` are the two rows of one (2, m)
+  buffer ``lu``, so a joint-limit term's bounds are one (2, nv) block). Identity
+  rows (``C is None``) are written as ``I`` once, at plan time.
+* Objective and joint-limit slots offer their rows to a term that carries a
+  :class:`~taskqp.terms.Feed`, so its task writes them there itself and the
+  fill copies nothing (:class:`ObjectiveSlot`, :class:`IdentitySlot`).
 * A level with hard constraints but no objective is merged into the next
   level that has an objective (its constraints join that level's new rows);
   trailing constraint-only levels form a last level whose objective is the
@@ -47,6 +51,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from itertools import repeat
+from threading import get_ident
 from typing import Any
 
 import numpy as np
@@ -54,7 +60,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.solvers.objective_slot import ObjectiveSlot
 from taskqp.solvers.qp_backends import BIG
-from taskqp.terms import Constraint, JointBounds, Objective, Term, Use
+from taskqp.terms import Constraint, JointBounds, Objective, Offer, Term, Use
 from taskqp.validation import as_float
 
 __all__ = [
@@ -194,31 +200,56 @@ class RowsSlot(_RowsBase):
 class IdentitySlot(_RowsBase):
     """Identity rows ``lower ≤ q̇ ≤ upper``: :class:`~taskqp.terms.JointBounds` (binding
     every level, and clipped to) or a :class:`~taskqp.terms.Constraint` with ``C is None``
-    (at its level)."""
+    (at its level).
 
-    __slots__ = ("kind", "shape")
+    A JointBounds slot offers its rows to the term's :class:`~taskqp.terms.Feed`: an
+    :class:`~taskqp.terms.Offer` of ``(LU, lower, upper)``, ``LU`` (2, nv) the block
+    ``[lower; upper]`` of the plan's ``lu`` (when it is contiguous: the plan's only rows)."""
+
+    __slots__ = ("LU", "expect", "feeds", "index", "kind", "offer", "shape")
 
     def __init__(self, t: Constraint | JointBounds, start: int, plan: Plan) -> None:
         super().__init__(t.priority, start, plan.nv, plan)
         self.kind = type(t)
         self.shape = (plan.nv,)
         self.C[...] = np.eye(plan.nv)
+        self.LU = plan.lu[:, start : start + plan.nv]
+        # offered only as one contiguous block (the joint limits the plan's only rows): the
+        # strided block of a longer plan costs its producer more than the copies it saves
+        self.feeds = issubclass(self.kind, JointBounds) and bool(self.LU.flags.c_contiguous)
+        self.offer = _NO_OFFER
+        self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
+        self.index = -1
 
     @property
     def joint_limits(self) -> bool:
         return issubclass(self.kind, JointBounds)
 
     def fill(self, t: Term) -> bool:
-        """Copy ``lower``, ``upper``; False when ``t`` does not fit."""
+        """Copy ``lower``, ``upper`` (nothing when the term's producer wrote them into this
+        slot's offer); False when ``t`` does not fit."""
         if type(t) is not self.kind or t.priority != self.priority:
             return False
-        if isinstance(t, Constraint) and (t.C is not None or t.use is _REFERENCE):
-            return False
+        if isinstance(t, Constraint):
+            if t.C is not None or t.use is _REFERENCE:
+                return False
+            feed = None
+        else:
+            feed = t.feed if self.feeds else None
+            if feed is not None and feed.written is self.offer:
+                return True
         lt, ut = t.lower, t.upper
         if lt.shape != self.shape or ut.shape != self.shape:
             return False
         self.lower[...] = lt
         self.upper[...] = ut
+        if feed is not None:
+            tid = get_ident()
+            if self.offer.thread != tid:
+                self.offer = Offer(tid, self.priority, (self.LU, self.lower, self.upper))
+                if self.expect is not None:
+                    self.expect[self.index] = self.offer
+            feed.offer = self.offer
         return True
 
 
@@ -236,6 +267,9 @@ class SkipSlot:
 
 Slot = ObjectiveSlot | RowsSlot | IdentitySlot | SkipSlot
 _SKIP = SkipSlot()
+_NO_OFFER = Offer(0, -1, ())  # a slot's offer before its first (never a feed's)
+# C-level loops of Plan.fill's first test: each term's feed, then what it says was written
+_FEED, _WRITTEN, _NONE = repeat("feed"), repeat("written"), repeat(None)
 
 
 # ------------------------------------------------------------------- plan
@@ -264,10 +298,14 @@ class Plan:
         "c_const",
         "c_eye",
         "damp",
+        "expect",
+        "fed",
+        "feeds",
         "fills",
         "key0",
         "l",
         "levels",
+        "lu",
         "n_terms",
         "names",
         "neg_g",
@@ -287,6 +325,10 @@ class Plan:
         self.version = version
         self.slots: list[Slot] = []
         self.fills: list[Callable[[Term], bool]] = []  # the slots' fill methods, bound once
+        #: every slot feeds (Feed): then ``expect`` holds each slot's offer (fill's first test)
+        self.feeds = False
+        self.fed = False  # some slot feeds (fill's test of moved terms)
+        self.expect: list[Offer] = []
         self.levels: list[Level] = []
         self.names: list[str] = []
         self.n_terms = 0
@@ -302,8 +344,10 @@ class Plan:
         self.JxT = self.Jxd.T
         self.damp = -1.0  # the d the damping rows hold (-1: not written)
         self.C = np.zeros((mc, n))
-        self.l = np.full(mc, -BIG)
-        self.u = np.full(mc, BIG)
+        self.lu = np.empty((2, mc))  # rows l and u (a joint-limit term's block: IdentitySlot)
+        self.lu[0] = -BIG
+        self.lu[1] = BIG
+        self.l, self.u = self.lu[0], self.lu[1]
         self.M = np.empty((n + 1, n + 1))  # level 0's Abdᵀ Abd (bind_levels)
         self.AtA = self.M[:n, :n]
         self.neg_g = self.M[:n, n]  # Aᵀb = −g
@@ -333,14 +377,42 @@ class Plan:
 
         Objective rows are written scaled by √weight (``A = √w J``, ``b = √w ẋ``).
         After False the buffers are partly written: build a new plan.
+
+        When every slot feeds and every term's producer wrote its rows into its slot's
+        offer (:class:`~taskqp.terms.Feed`: the same class, use and priority, the rows
+        written for the term's weight), one comparison of the offers answers True: there
+        is nothing to copy or check. A term written into another term's slot answers
+        False (:meth:`_unaliased`).
         """
         if terms.__class__ is not list and not isinstance(terms, Sequence):
             return False  # build_plan says what is wrong
+        if self.fed:
+            # (every term of a feeding plan has a feed in steady state: getattr finds them)
+            if self.feeds and list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN,
+                                       _NONE)) == self.expect:  # identities (no Offer.__eq__)
+                return True
+            if not self._unaliased(terms):
+                return False
         if len(terms) != self.n_terms:
             return False
         for t, fill in zip(terms, self.fills, strict=False):  # noqa: SIM110 - lengths checked
             if not fill(t):
                 return False
+        return True
+
+    def _unaliased(self, terms: Sequence[Term]) -> bool:
+        """False when a term's rows were written into the offer of another term's slot of
+        this plan (the terms moved): its arrays are views of rows this fill would write
+        over before they are read. A new plan (its own buffers) then copies them intact."""
+        expect = self.expect
+        n = len(expect)
+        for i, t in enumerate(terms):
+            if t.__class__ is Objective or t.__class__ is JointBounds:
+                feed = t.feed
+                if feed is not None:
+                    w = feed.written
+                    if w is not None and (i >= n or w is not expect[i]) and w in expect:
+                        return False
         return True
 
     def nonfinite_terms(self) -> str:
@@ -504,7 +576,7 @@ def _slot(t: Term, place: tuple[int, int] | None, plan: Plan) -> Slot:
         return _SKIP
     start, rows = place
     if isinstance(t, Objective):
-        return ObjectiveSlot(t, start, plan.Jxd)
+        return ObjectiveSlot(t, start, plan.Jxd, feed=True)
     if isinstance(t, JointBounds) or t.C is None:
         slot = IdentitySlot(t, start, plan)
         if slot.joint_limits:
@@ -536,6 +608,14 @@ def build_plan(
     plan.slots = [_slot(t, lay.place.get(i), plan) for i, t in enumerate(terms)]
     plan.bind_levels(lay.levels)
     plan.fills = [slot.fill for slot in plan.slots]
+    plan.expect = [_NO_OFFER] * len(plan.slots)
+    plan.feeds = bool(plan.slots)
+    for i, slot in enumerate(plan.slots):
+        if isinstance(slot, ObjectiveSlot | IdentitySlot) and slot.feeds:
+            slot.expect, slot.index = plan.expect, i
+            plan.fed = True
+        else:
+            plan.feeds = False
     plan.single = len(lay.levels) == 1 and single_ok
     plan.c_eye = plan.c_const and lay.mc == nv
     return plan

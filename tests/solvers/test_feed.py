@@ -1,0 +1,394 @@
+"""Tasks writing their rows straight into the QP plan (taskqp.terms.Feed) against copies.
+
+The fed path (the pose, posture and joint-limit tasks write into the rows the plan's
+slots offer, the fill copies nothing) is checked bit for bit against the same cycles with
+every term's feed removed (the plan then copies every value: the general path), and the
+tests check that the fed path was really taken, so none can pass without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp.errors import InputError
+from taskqp.stack import StackItem
+from taskqp.tasks.base import Task
+from taskqp.terms import JointBounds, Offer, Term
+
+
+class Unfed(StackItem):
+    """The same item, its terms without their feed: the plan copies every value."""
+
+    def __init__(self, item: StackItem) -> None:
+        super().__init__(priority=item.priority, name=item.name)
+        self.item = item
+
+    def bind(self, robot: taskqp.Robot) -> None:
+        self.item.bind(robot)
+
+    def serve(self, use: Any) -> None:
+        self.item.serve(use)
+
+    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        out = self.item.terms(robot, q, t, dt)
+        # copies: the item's own arrays may be views of the other controller's rows
+        return [dataclasses.replace(term, feed=None) for term in out]
+
+
+def _stack(robot: taskqp.Robot, q0: np.ndarray, **pose_kw: Any) -> list[StackItem]:
+    p0, quat0 = robot.frame_pose(q0, "panda_hand")
+    return [taskqp.PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0, **pose_kw),
+            taskqp.PostureTask(q0.copy(), gain=1.0, weight=1e-4),
+            taskqp.JointLimits()]
+
+
+def _target(p0: np.ndarray, k: int) -> np.ndarray:
+    a = 0.05 * k
+    return p0 + np.array([0.0, 0.25 * np.sin(a), 0.25 * (np.cos(a) - 1.0)])
+
+
+def _feeds(stack: list[StackItem]) -> list[Any]:
+    return [item._feed for item in stack]  # type: ignore[attr-defined]
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
+
+
+def _run_pair(panda: taskqp.Robot, cycles: int, change: Any = None, **pose_kw: Any
+              ) -> tuple[list[np.ndarray], list[np.ndarray], int]:
+    """q̇ of the fed stack and of the same stack unfed, each in its own closed loop (the
+    loops stay equal as long as the q̇ do); the number of cycles every item was fed."""
+    q0 = panda.neutral()
+    fed_stack, plain_stack = _stack(panda, q0, **pose_kw), _stack(panda, q0, **pose_kw)
+    fed = taskqp.Controller(panda, fed_stack, solver="qp", damping=0.01, dt=0.01)
+    plain = taskqp.Controller(panda, [Unfed(i) for i in plain_stack], solver="qp",
+                              damping=0.01, dt=0.01)
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    qa, qb = q0.copy(), q0.copy()
+    out_a, out_b, all_fed = [], [], 0
+    for k in range(cycles):
+        if change is not None:
+            change(k, fed_stack)
+            change(k, plain_stack)
+        for stack in (fed_stack, plain_stack):
+            stack[0].set_target(_target(p0, k))  # type: ignore[attr-defined]
+        a = fed.step(qa, 0.01 * k).copy()
+        all_fed += all(f.written is not None for f in _feeds(fed_stack))
+        b = plain.step(qb, 0.01 * k).copy()
+        assert all(f.written is None for f in _feeds(plain_stack)) or k == 0
+        out_a.append(a)
+        out_b.append(b)
+        qa, qb = panda.integrate(qa, a, 0.01), panda.integrate(qb, b, 0.01)
+    return out_a, out_b, all_fed
+
+
+def test_fed_cycles_are_bit_identical_to_copied_ones(panda: taskqp.Robot) -> None:
+    a, b, fed = _run_pair(panda, 300)
+    assert fed >= 297  # every item fed from the third cycle (offers follow the first fills)
+    np.testing.assert_array_equal(_bits(np.array(a)), _bits(np.array(b)))
+    # the loop drove joints onto their limits: the bounds were live, not just wide
+    assert np.abs(np.array(a)).max() > 0.1
+
+
+def test_changes_between_cycles_fall_back_and_feed_again(panda: taskqp.Robot) -> None:
+    """A posture weight change (its rows hold √w I for the old weight), a pose weight other
+    than 1 (never fed), a priority change (a new plan): copied that cycle, same q̇."""
+
+    def change(k: int, stack: list[Any]) -> None:
+        if k == 20:
+            stack[1].weight = 4e-4
+        if k == 40:
+            stack[0].weight = 2.0
+        if k == 60:
+            stack[0].weight = 1.0
+        if k == 80:
+            stack[1].priority = 1
+        if k == 100:
+            stack[2].name = "limits_renamed"
+
+    a, b, fed = _run_pair(panda, 130, change)
+    np.testing.assert_array_equal(_bits(np.array(a)), _bits(np.array(b)))
+    assert 60 < fed < 128
+
+
+def test_position_only_pose_is_fed(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    a = [taskqp.PoseTask("panda_hand", p0, kv=5.0), taskqp.JointLimits()]
+    b = [taskqp.PoseTask("panda_hand", p0, kv=5.0), taskqp.JointLimits()]
+    ca = taskqp.Controller(panda, a, solver="qp")
+    cb = taskqp.Controller(panda, [Unfed(i) for i in b], solver="qp")
+    for k in range(30):
+        a[0].set_target(_target(p0, k))
+        b[0].set_target(_target(p0, k))
+        qa, qb = ca.step(q0), cb.step(q0)
+        np.testing.assert_array_equal(_bits(qa), _bits(qb))
+    assert a[0]._feed.written is not None
+
+
+def test_last_terms_hold_this_cycles_values(panda: taskqp.Robot) -> None:
+    """Fed terms (views of the plan's rows) hold J, ẋ and the bounds of the last cycle
+    after the solve: as the general path (Task.terms) computes them."""
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp", damping=0.01, dt=0.01)
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    rng = np.random.default_rng(5)
+    for k in range(6):
+        q = q0 + rng.normal(scale=0.3, size=7)
+        stack[0].set_target(_target(p0, k))  # type: ignore[attr-defined]
+        ctrl.step(q, 0.01 * k)
+        pose_t, post_t, lim_t = ctrl.last_terms
+        assert k < 2 or all(f.written is not None for f in _feeds(stack))
+        for task, term in ((stack[0], pose_t), (stack[1], post_t)):
+            assert isinstance(task, Task)
+            (general,) = Task.terms(task, panda, q, 0.0, 0.01)
+            np.testing.assert_array_equal(term.J, general.J)  # type: ignore[union-attr]
+            np.testing.assert_array_equal(term.xdot, general.xdot)  # type: ignore[union-attr]
+        assert isinstance(lim_t, JointBounds)
+        want = np.clip((stack[2]._limits - q) / 0.01, -panda.velocity_limit,  # type: ignore
+                       panda.velocity_limit)
+        np.testing.assert_allclose(lim_t.lower, want[0], rtol=1e-14, atol=0)
+        np.testing.assert_allclose(lim_t.upper, want[1], rtol=1e-14, atol=0)
+        # and the plan's rows are what the terms say (weight 1: A = J, b = ẋ)
+        plan = ctrl.solver.plan  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(plan.Jxd[:6, :7], pose_t.J)  # type: ignore[union-attr]
+        np.testing.assert_array_equal(plan.Jxd[:6, 7], pose_t.xdot)  # type: ignore[union-attr]
+
+
+def test_a_task_shared_by_two_controllers_is_fed_by_copies(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    shared = _stack(panda, q0)
+    one = taskqp.Controller(panda, shared, solver="qp")
+    two = taskqp.Controller(panda, shared, solver="qp")
+    # each compared with a controller of its own stack (the same warm starts)
+    alone = [taskqp.Controller(panda, _stack(panda, q0), solver="qp") for _ in range(2)]
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    rng = np.random.default_rng(2)
+    # near the start, no bound binding: every QP answered exactly (proxsuite's iterations
+    # on binding rows need not repeat bit for bit between two objects)
+    for k in range(20):
+        q1, q2 = q0 + rng.normal(scale=0.02, size=7), q0 + rng.normal(scale=0.02, size=7)
+        for stack in (shared, alone[0].tasks, alone[1].tasks):
+            stack[0].set_target(p0 + 0.001 * k)  # type: ignore[attr-defined]
+        got1, got2 = one.step(q1).copy(), two.step(q2).copy()
+        np.testing.assert_array_equal(got1, alone[0].step(q1))
+        np.testing.assert_array_equal(got2, alone[1].step(q2))
+        assert one.solver.shortcuts == k + 1  # type: ignore[attr-defined]
+
+
+def test_an_offer_from_another_thread_is_not_written(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    assert all(f.written is not None for f in _feeds(stack))
+    # the same stack stepped by a controller in another thread: its own plan's slots
+    # offer in that thread, and this thread's offers are never written from there
+    other = taskqp.Controller(panda, stack, solver="qp")
+    seen: list[bool] = []
+
+    def run() -> None:
+        for _ in range(3):
+            other.step(q0)
+            seen.append(all(f.written is not None for f in _feeds(stack)))
+
+    for f in _feeds(stack):  # pretend this thread's slots offered last
+        f.offer = Offer(threading.get_ident(), f.offer.priority, f.offer.rows, f.offer.held)
+    worker = threading.Thread(target=run)
+    worker.start()
+    worker.join()
+    assert seen == [False, True, True]  # the first cycle there copied, then fed its own
+    for f in _feeds(stack):
+        assert f.offer.thread == worker.ident
+
+
+def test_a_subclass_changing_a_step_is_not_fed(panda: taskqp.Robot) -> None:
+    class Shifted(taskqp.PostureTask):
+        def error(self, robot: taskqp.Robot, q: np.ndarray) -> np.ndarray:
+            return super().error(robot, q) + 0.01
+
+    q0 = panda.neutral()
+    task = Shifted(q0.copy(), weight=1e-2)
+    ctrl = taskqp.Controller(panda, [task, taskqp.JointLimits()], solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    (term, _) = ctrl.last_terms
+    np.testing.assert_array_equal(term.xdot, np.full(7, 0.01))  # type: ignore[union-attr]
+    assert task._feed.written is None
+
+
+def test_a_bad_weight_after_fed_cycles_is_still_refused(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    for i, bad in ((1, -1.0), (0, -1.0)):
+        keep = stack[i].weight  # type: ignore[attr-defined]
+        stack[i].weight = bad  # type: ignore[attr-defined]
+        with pytest.raises(InputError, match="weight"):
+            ctrl.step(q0)
+        stack[i].weight = keep  # type: ignore[attr-defined]
+    ctrl.step(q0)
+
+
+def test_reference_mode_is_never_fed(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="reference")
+    for _ in range(3):
+        ctrl.step(q0)
+    assert _feeds(stack) == [None] * 3  # served the closed form alone: no feed at all
+    assert all(getattr(t, "feed", None) is None for t in ctrl.last_terms)
+
+
+def test_a_task_told_both_solvers_is_fed_by_its_qp(panda: taskqp.Robot) -> None:
+    q0 = panda.neutral()
+    shared = _stack(panda, q0)
+    ref = taskqp.Controller(panda, shared, solver="reference")
+    qp = taskqp.Controller(panda, shared, solver="qp")
+    alone = [taskqp.Controller(panda, _stack(panda, q0), solver=s) for s in ("reference", "qp")]
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    for k in range(8):
+        q = q0 + 0.002 * k
+        for stack in (shared, alone[0].tasks, alone[1].tasks):
+            stack[0].set_target(p0 + 0.001 * k)  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(ref.step(q), alone[0].step(q))
+        np.testing.assert_array_equal(qp.step(q), alone[1].step(q))
+        assert k < 2 or all(f.written is not None for f in _feeds(shared))
+
+
+def test_joint_limits_fed_after_a_rebind_to_another_robot(panda: taskqp.Robot) -> None:
+    limits = taskqp.JointLimits()
+    small = taskqp.load_robot("planar:3")
+    for robot in (panda, small, panda):
+        q0 = robot.neutral()
+        posture = taskqp.PostureTask(q0 + 0.3, weight=1e-2)
+        ctrl = taskqp.Controller(robot, [posture, limits], solver="qp", dt=0.02)
+        for _ in range(3):
+            ctrl.step(q0)
+        assert limits._feed.written is not None
+        term = ctrl.last_terms[1]
+        assert isinstance(term, JointBounds)
+        want = np.clip((limits._limits - q0) / 0.02, -robot.velocity_limit,
+                       robot.velocity_limit)
+        np.testing.assert_allclose(term.lower, want[0], rtol=1e-14, atol=0)
+        np.testing.assert_allclose(term.upper, want[1], rtol=1e-14, atol=0)
+
+
+def test_a_fully_fed_plan_copies_and_checks_nothing(panda: taskqp.Robot) -> None:
+    """Plan.fill's first test: every producer wrote into its slot's offer. The slots' own
+    fills are then never called (replaced here by ones that fail the test)."""
+    q0 = panda.neutral()
+    stack = _stack(panda, q0)
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for _ in range(3):
+        ctrl.step(q0)
+    plan = ctrl.solver.plan  # type: ignore[attr-defined]
+    assert plan.feeds
+    calls: list[int] = []
+
+    def spy(fill: Any) -> Any:
+        def wrapped(t: Term) -> bool:
+            calls.append(1)
+            return bool(fill(t))
+        return wrapped
+
+    plan.fills = [spy(f) for f in plan.fills]
+    want = ctrl.step(q0 + 0.01).copy()
+    assert calls == [] and ctrl.solver.plan is plan  # type: ignore[attr-defined]
+    stack[1].weight = 2e-4  # type: ignore[attr-defined]  # its rows hold √w I of the old w
+    got = ctrl.step(q0 + 0.01)
+    assert len(calls) == 3
+    assert not np.array_equal(got, want)  # the new weight was taken
+
+
+def test_fed_tasks_that_swap_places_are_not_mixed_up(panda: taskqp.Robot) -> None:
+    """Two fed pose tasks of the same shape swap places in the stack: each term's ẋ is a
+    view of the rows of the other's slot, so the plan is laid out again (its own
+    buffers) instead of copying one over the other."""
+
+    def stack() -> list[StackItem]:
+        q0 = panda.neutral()
+        a = taskqp.PoseTask("panda_hand", *panda.frame_pose(q0, "panda_hand"), kv=4.0)
+        b = taskqp.PoseTask("panda_link5", *panda.frame_pose(q0, "panda_link5"), kv=2.0)
+        return [a, b, taskqp.JointLimits()]
+
+    fed_stack, plain_stack = stack(), stack()
+    fed = taskqp.Controller(panda, list(fed_stack), solver="qp", damping=0.05)
+    plain = taskqp.Controller(panda, [Unfed(i) for i in plain_stack], solver="qp",
+                              damping=0.05)
+    q = panda.neutral()
+    for k in range(12):
+        if k == 6:  # swap the two pose tasks
+            fed.tasks[:2] = fed.tasks[1::-1]
+            plain.tasks[:2] = plain.tasks[1::-1]
+        for s in (fed_stack, plain_stack):
+            s[0].set_target(panda.frame_pose(panda.neutral(), "panda_hand")[0]  # type: ignore
+                            + 0.01 * k)
+            s[1].set_target(panda.frame_pose(panda.neutral(), "panda_link5")[0]  # type: ignore
+                            - 0.01 * k)
+        a, b = fed.step(q).copy(), plain.step(q)
+        np.testing.assert_array_equal(_bits(a), _bits(b))
+        assert k == 0 or all(f.written is not None for f in _feeds(fed_stack))
+        q = panda.integrate(q, a, 0.01)
+    assert fed.solver.replans == 2  # type: ignore[attr-defined]
+
+
+def test_a_subclass_with_its_own_terms_is_not_fed(panda: taskqp.Robot) -> None:
+    """A subclass that changes the term its base returns: never fed (the rows would hold
+    the base's values), so its change is taken."""
+
+    class Doubled(taskqp.PostureTask):
+        def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float
+                  ) -> list[Term]:
+            (term,) = super().terms(robot, q, t, dt)
+            term.xdot = 2.0 * term.xdot  # type: ignore[union-attr]
+            return [term]
+
+    class Wide(taskqp.JointLimits):
+        def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float
+                  ) -> list[Term]:
+            (term,) = super().terms(robot, q, t, dt)
+            term.upper = np.minimum(term.upper, 0.1)  # binds: posture asks 0.6 rad/s
+            return [term]
+
+    q0 = panda.neutral()
+    mine = [Doubled(q0 + 0.3, weight=1e-2), Wide()]
+    ctrl = taskqp.Controller(panda, mine, solver="qp")
+    plain = taskqp.Controller(panda, [Unfed(Doubled(q0 + 0.3, weight=1e-2)), Unfed(Wide())],
+                              solver="qp")
+    for _ in range(4):  # (binding rows: to the back-end's tolerance)
+        np.testing.assert_allclose(ctrl.step(q0), plain.step(q0), rtol=0, atol=1e-9)
+    assert ctrl.last_result.qdot.max() <= 0.1 + 1e-9  # type: ignore[union-attr]
+    assert all(item._feed.written is None for item in mine)
+    np.testing.assert_allclose(ctrl.last_terms[0].xdot, np.full(7, 0.6), rtol=1e-14)  # type: ignore
+
+
+def test_joint_limits_beside_other_rows_are_copied(panda: taskqp.Robot) -> None:
+    """With more constraint rows than the joint limits the plan's block [lower; upper] is
+    strided: not offered (the copies are cheaper), the same q̇ as unfed."""
+    from taskqp.terms import Constraint
+
+    class Row(StackItem):
+        def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float
+                  ) -> list[Term]:
+            return [Constraint("row", np.ones((1, 7)), np.array([-0.5]), np.array([0.5]))]
+
+    q0 = panda.neutral()
+    a, b = _stack(panda, q0), _stack(panda, q0)
+    ca = taskqp.Controller(panda, [*a, Row()], solver="qp")
+    cb = taskqp.Controller(panda, [*(Unfed(i) for i in b), Row()], solver="qp")
+    for k in range(5):
+        q = q0 + 0.01 * k
+        np.testing.assert_array_equal(ca.step(q), cb.step(q))
+    assert a[0]._feed.written is not None and a[2]._feed.written is None  # type: ignore
