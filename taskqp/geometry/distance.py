@@ -434,7 +434,7 @@ class DistanceQuery:
             # every pair two primitives (the common case): one pass when it can
             pp0 = self._pinocchio_pairs()
             if pp0 is not None:
-                dist = pp0.compute(robot.model, robot.data, lay.always)
+                dist = pp0.compute(robot.model, robot.kinematics, lay.always)
                 if pp0.table.ok:
                     if in_pair_order and not st.any_plane:
                         rows = self._pair_order(pp0, dist, st)
@@ -528,7 +528,7 @@ class DistanceQuery:
             live = lay.always_any if sub is lay.always else sub.any()
             pp = self._pinocchio_pairs() if live else None
             if pp is not None:
-                pb = pp.run(robot.model, robot.data, sub, self.rho0, hz, dist)
+                pb = pp.run(robot.model, robot.kinematics, sub, self.rho0, hz, dist)
                 if pb is not None:
                     batches.append(pb)
                 if rest:

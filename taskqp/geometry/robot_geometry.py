@@ -412,14 +412,14 @@ class RobotGeometry:
 
     def update(self, robot: Robot | None = None) -> None:
         """Mark the world poses of every shape for this cycle (``robot.update(q)``
-        must have run). They are read from ``robot.data.oMi`` on first access,
+        must have run). They are read from ``robot.kinematics.oMi`` on first access,
         so a cycle that needs none of them (primitive pairs only, whose narrow
         phase pinocchio places itself) costs nothing: translations ``t`` (n, 3),
         segment ends ``A``, ``B`` (n, 3) (capsules/spheres; m), bounding sphere
         centres ``centers`` (n, 3) and rotations ``R`` (n, 3, 3). Read them
         before the robot moves to another configuration."""
         self.ensure_built()
-        self._pending = (robot or self.robot).data
+        self._pending = (robot or self.robot).kinematics  # oMi alone (no frames)
         self._stamp += 1
 
     def _read_placements(self) -> None:

@@ -190,7 +190,7 @@ class SelfDistanceQuery:
         far: np.ndarray | None = None
         dist: list[float] | None = None  # the pairs' distances, once computed
         if not ps.bounded.size:  # every pair two primitives: one pass when it can
-            dist = pp.compute(robot.model, robot.data, self._always)
+            dist = pp.compute(robot.model, robot.kinematics, self._always)
             out = self._one_pass(pp, dist) if pp.table.ok else None
             if out is not None:
                 self.last = out
@@ -205,7 +205,7 @@ class SelfDistanceQuery:
             near[ps.bounded] = keep
         else:
             near = self._always
-        pb = pp.run(robot.model, robot.data, near, self.rho0, hz, dist)
+        pb = pp.run(robot.model, robot.kinematics, near, self.rho0, hz, dist)
         sel = select([] if pb is None else [pb], lbs, far, math.inf, hz, coal_normals,
                      self._fallback)
         if sel.a_list is None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from threading import get_ident
-from typing import Any
 
 import numpy as np
 
@@ -11,10 +10,8 @@ from taskqp.errors import InputError
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
 from taskqp.terms import Feed, JointBounds, Term, Use, fed_by
+from taskqp.ufuncs import clip as _clip
 from taskqp.validation import as_float
-
-#: the ufunc behind np.clip: one call for both sides (np.clip adds Python-level dispatch)
-_clip: Any = (getattr(np, "_core", None) or np.core).umath.clip
 
 
 class JointLimits(Limit):

@@ -58,25 +58,11 @@ from taskqp.errors import InputError, SolverError
 from taskqp.solvers.objective_slot import ObjectiveSlot, is_constant
 from taskqp.solvers.redundancy import RedundancyWatch
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
+from taskqp.ufuncs import clip as _clip
 
 Law = Literal["eq318", "task_priority"]
 
 _fmax = np.fmax.reduce  # the largest entry, NaN skipped
-
-
-def _clip_ufunc() -> np.ufunc:
-    """numpy's clip ufunc: min(max(x, lower), upper) in one call (``np.clip`` reaches it
-    through two Python wrappers that cost more than the clip)."""
-    for name in ("numpy._core.umath", "numpy.core.umath"):  # numpy ≥ 2, numpy 1.x
-        try:
-            clip: np.ufunc = importlib.import_module(name).clip
-        except (ImportError, AttributeError):  # pragma: no cover - the other numpy
-            continue
-        return clip
-    raise ImportError("numpy's clip ufunc not found")  # pragma: no cover
-
-
-_clip = _clip_ufunc()
 
 
 def _stacked_solve() -> Any:

@@ -607,7 +607,7 @@ class AvoidancePointsTask(Task):
         body. The row vectors [nᵀ, (p × n)ᵀ] = nᵀ [I | −S(p)] are one (k, 1, 3) @ (k, 3, 6)
         product. Equal to ``nᵢᵀ robot.point_jacobians(...)[i]`` to rounding (the sums run in
         another order)."""
-        J = robot.data.J
+        J = robot.kinematics.J  # joint Jacobians only (no frame placements needed)
         if J.ndim == 1:  # pinocchio hands a one-joint model's (6, 1) as (6,)
             J = J.reshape(6, robot.nv)
         k = points.shape[0]

@@ -65,3 +65,36 @@ def test_floating_base_integrates_on_se3() -> None:
     qdot = np.linspace(-1.0, 1.0, robot.nv)
     want = pin.integrate(robot.model, q, qdot * 0.05)
     np.testing.assert_array_equal(robot.integrate(q, qdot, 0.05), want)
+
+
+def test_an_avoidance_cycle_needs_no_frame_placements(panda: taskqp.Robot) -> None:
+    """The distance query, the robot's shapes and the damper rows read joint placements and
+    Jacobians only (``robot.kinematics``): a QP cycle with ObstacleAvoidance leaves the
+    all-frames update undone, and its q̇ is the one computed with every frame brought up to
+    date before each cycle."""
+    from taskqp.geometry.obstacles import Sphere
+
+    def run(force_frames: bool) -> tuple[np.ndarray, list[bool]]:
+        robot = taskqp.load_robot("panda")
+        q = robot.neutral()
+        p0, quat0 = robot.frame_pose(q, "panda_hand")
+        pose = taskqp.PoseTask("panda_hand", p0 + np.array([0.0, 0.2, -0.1]), quat0, kv=5.0)
+        avoid = taskqp.ObstacleAvoidance([Sphere(p0 + np.array([0.0, 0.25, -0.1]), 0.08)],
+                                         0.6, 1e-4, hard=True, rho_s=0.05, xi=0.5)
+        ctrl = taskqp.Controller(robot, [pose, avoid, taskqp.JointLimits()], solver="qp")
+        stale, out = [], []
+        for k in range(60):
+            if force_frames:
+                robot.update(q)
+                robot.data  # noqa: B018 - reading it brings every frame up to date
+            qd = ctrl.step(q, 0.01 * k)
+            stale.append(robot._frames_stale)
+            out.append(qd.copy())
+            q = robot.integrate(q, qd, 0.01)
+        assert avoid.errors()["active_points"] > 0  # the avoidance rows were in play
+        return np.array(out), stale
+
+    lazy, stale = run(False)
+    forced, _ = run(True)
+    assert all(stale[1:])  # no part of the cycle asked for every frame
+    np.testing.assert_array_equal(lazy, forced)
