@@ -699,7 +699,6 @@ class AvoidancePointsTask(Task):
                 d = dl if kc == k else dl[:kc]
                 approach_a = closing(kc) if closing is not None else None
                 approach = None if approach_a is None else approach_a.tolist()
-                margin = None
                 band = self.rho0 - self.rho_s
                 inner = d[0] < self.rho_s + 0.5 * band  # (d closest first)
                 kk = None
@@ -717,17 +716,12 @@ class AvoidancePointsTask(Task):
                         d = [d[i] for i in perm]
                         if approach is not None:
                             approach = [approach[i] for i in perm]
-                # Eq. (4) where it can matter: some pair in the inner half of the band
-                if kk is not None and robot is not None and q is not None and inner:
-                    # kk: one read-only array per set of pairs (the margin's same-rows
-                    # test is by identity)
-                    margin = self._margin.margin_list(robot, q, t, kk, d, approach,
-                                                      MARGIN_CAP * band)
-                    self._margin.keep_list(q, t, dt, kk, d, C)
-                else:
-                    self._margin.reset()
-                lower = np.fromiter(floor_lower_list(d, self.rho0, self.rho_s, self.xi, dt,
-                                                     approach, margin), float, kc)
+                # Eq. (4) where it can matter: some pair in the inner half of the band (kk:
+                # one read-only array per set of pairs; the margin's same-rows test is by
+                # identity)
+                lower = self._floor_lower(
+                    kk is not None and robot is not None and q is not None and inner,
+                    robot, q, t, dt, kk, d, approach, C)
                 upper = self._no_upper[:kc]
                 if upper.shape[0] < kc:  # capacity raised after bind
                     upper = np.full(kc, np.inf)
@@ -744,6 +738,23 @@ class AvoidancePointsTask(Task):
         self._cycle = (ko, dropped, vmax)
         return out
 
+    def _floor_lower(self, inner: bool, robot: Any, q: Any, t: float, dt: float,
+                     keys: Any, distances: list[float], closing: list[float] | None,
+                     C: np.ndarray) -> np.ndarray:
+        """The damper's lower bounds (m/s) of Eq. (3) for rows ``C`` at ``distances`` ρᵢ
+        (m), with Eq. (4)'s margin when ``inner`` (some pair in the inner half of the
+        band: the margin is measured, and this cycle's rows kept for the next), else
+        without (the margin's memory cleared)."""
+        margin = None
+        if inner:
+            margin = self._margin.margin_list(robot, q, t, keys, distances, closing,
+                                              MARGIN_CAP * (self.rho0 - self.rho_s))
+            self._margin.keep_list(q, t, dt, keys, distances, C)
+        else:
+            self._margin.reset()
+        return np.fromiter(floor_lower_list(distances, self.rho0, self.rho_s, self.xi, dt,
+                                            closing, margin), float, len(distances))
+
     def floor_in_key_order(self, C: np.ndarray, distances: list[float], closest: float,
                            keys: np.ndarray, points: int, closing: list[float] | None,
                            robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
@@ -758,16 +769,9 @@ class AvoidancePointsTask(Task):
         r = closest if closest > self.rho_min else self.rho_min
         v = 1.0 / r - 1.0 / self.rho0
         vmax = self.mu * v / (r * r) if v > 0.0 else 0.0
-        band = self.rho0 - self.rho_s
-        margin = None
-        if closest < self.rho_s + 0.5 * band:  # Eq. (4) where it can matter
-            margin = self._margin.margin_list(robot, q, t, keys, distances, closing,
-                                              MARGIN_CAP * band)
-            self._margin.keep_list(q, t, dt, keys, distances, C)
-        else:
-            self._margin.reset()
-        lower = np.fromiter(floor_lower_list(distances, self.rho0, self.rho_s, self.xi, dt,
-                                             closing, margin), float, k)
+        # Eq. (4) where it can matter
+        lower = self._floor_lower(closest < self.rho_s + 0.5 * (self.rho0 - self.rho_s),
+                                  robot, q, t, dt, keys, distances, closing, C)
         self._cycle = (points, 0, vmax)
         return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
                            capacity=self.capacity, use=Use.QP)]

@@ -38,7 +38,7 @@ import numpy as np
 
 from taskqp import laws
 from taskqp.stack import StackItem
-from taskqp.terms import Constraint, Objective, Sense, Term
+from taskqp.terms import Constraint, Feed, Objective, Offer, Sense, Term
 from taskqp.validation import as_float, as_optional_float
 
 if TYPE_CHECKING:
@@ -90,6 +90,8 @@ class Task(StackItem):
     has_goal = False
     #: the robot frame the task moves, if it is a frame task (viewers trace its path)
     frame: str | None = None
+    #: the term of the cycles fed straight into a solver's rows (:meth:`_fed_objective`)
+    _fed: Objective | None = None
 
     def __init__(
         self,
@@ -124,6 +126,20 @@ class Task(StackItem):
         raise NotImplementedError(f"{type(self).__name__}.jacobian")
 
     # ----------------------------------------------------------- base class
+    def _fed_objective(self, J: np.ndarray, xdot: np.ndarray, weight: float, feed: Feed,
+                       offer: Offer) -> list[Term]:
+        """The term of a cycle whose rows the task wrote into ``offer`` itself
+        (:class:`~taskqp.terms.Feed`, step 2): one Objective kept across cycles and set to
+        this cycle's ``J``, ``xdot`` and ``weight``, and the feed told it was written."""
+        term = self._fed
+        if term is None:
+            term = self._fed = Objective(self.name, J, xdot, weight, self.priority, feed=feed)
+        else:
+            term.name, term.J, term.xdot, term.weight, term.priority = (
+                self.name, J, xdot, weight, self.priority)
+        feed.written = offer
+        return [term]
+
     def groups(self) -> tuple[Group, ...] | None:
         """Row groups with their own gain and bound; None: one group (``gain``, ``v_max``)."""
         return None

@@ -92,7 +92,6 @@ class PoseTask(Task):
         self._pose: tuple[float, ...] = (math.nan,) * 7
         self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
         self._serves: Use | None = None  # which solver reads the terms (serve)
-        self._fed: Objective | None = None  # the term of the fed cycles
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = self._fused and cls.terms is PoseTask.terms
 
@@ -236,13 +235,7 @@ class PoseTask(Task):
                 return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
             A[...] = J
             b[...] = v
-            term = self._fed
-            if term is None:
-                term = self._fed = Objective(self.name, J, b, weight, self.priority, feed=feed)
-            term.name, term.J, term.xdot, term.weight, term.priority = (
-                self.name, J, b, weight, self.priority)
-            feed.written = offer
-            return [term]
+            return self._fed_objective(J, b, weight, feed, offer)
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
 
     def serve(self, use: Use) -> None:

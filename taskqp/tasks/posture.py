@@ -46,7 +46,6 @@ class PostureTask(Task):
                        and cls.velocity is Task.velocity and cls.groups is Task.groups)
         self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
         self._serves: Use | None = None  # which solver reads the terms (serve)
-        self._fed: Objective | None = None  # the term of the fed cycles
         self._root = (math.nan, np.empty(0))  # (w, √w in every row) of the fed rows
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = cls.terms is PostureTask.terms
@@ -110,13 +109,7 @@ class PostureTask(Task):
             if root[0] != w:
                 root = self._root = (w, np.full(self._eye.shape[0], math.sqrt(w)))
             np.multiply(xdot, root[1], out=offer.rows[1])
-            term = self._fed
-            if term is None:
-                term = self._fed = Objective(self.name, eye, xdot, w, self.priority, feed=feed)
-            term.name, term.J, term.xdot, term.weight, term.priority = (
-                self.name, eye, xdot, w, self.priority)
-            feed.written = offer
-            return [term]
+            return self._fed_objective(eye, xdot, w, feed, offer)
         return [Objective(self.name, eye, xdot, w, self.priority, feed=feed)]
 
     def measures(self) -> tuple[str, ...]:
