@@ -155,6 +155,10 @@ class CycleProfile:
                 name = f"task {task.name}: distances"
                 part = self._by_name.get(name) or self._part(name)
                 self._set(query, "compute", part)
+                # the QP-only damper's cycle asks for its rows in pair order (the one pass
+                # without compute(), so the two never nest)
+                if hasattr(query, "compute_in_pair_order"):
+                    self._set(query, "compute_in_pair_order", part)
         n = len(self._step.times)  # this cycle's index
         if n == self.warmup - 1:  # the solver's counters before the first counted cycle
             self._start = self._solver_counts()

@@ -91,8 +91,10 @@ def test_distance_query_is_a_part_of_its_task() -> None:
     names = [p["name"] for p in r["parts"]]
     assert "task obstacle_avoidance: distances" in names
     by = {p["name"]: p for p in r["parts"]}
-    # a task's distances are inside the task's own time; the other parts add up to the cycle
-    assert by["task obstacle_avoidance: distances"]["mean_us"] <= \
+    # a task's distances are inside the task's own time (timed on either of the query's
+    # paths: compute, or compute_in_pair_order for the QP-only damper); the other parts add
+    # up to the cycle
+    assert 0.0 < by["task obstacle_avoidance: distances"]["mean_us"] <= \
         by["task obstacle_avoidance"]["mean_us"]
     top = [p for p in r["parts"] if p["name"] != "cycle" and not p["name"].endswith("distances")]
     assert sum(p["mean_us"] for p in top) == pytest.approx(by["cycle"]["mean_us"], rel=1e-9)
