@@ -76,11 +76,13 @@ MAX_CONDITION = 1e8
 
 
 # ------------------------------------------------------ Eqs 3.3, 3.5-3.7
-def well_conditioned(H: np.ndarray, d: float) -> bool:
+def well_conditioned(H: np.ndarray, d: float, diagonal: np.ndarray | None = None) -> bool:
     """Whether ``H`` (symmetric, every eigenvalue ≥ ``d`` > 0, as AᵀA + dI) satisfies
     tr H ≤ :data:`MAX_CONDITION` · d: its condition number is then at most that bound and a
-    Cholesky solve loses at most that factor of the machine precision. False for NaN."""
-    trace: float = sum(H.diagonal().tolist())
+    Cholesky solve loses at most that factor of the machine precision. False for NaN.
+    ``diagonal``: a view of H's diagonal a caller keeps (the same test, without taking
+    the view each call)."""
+    trace: float = sum((H.diagonal() if diagonal is None else diagonal).tolist())
     return trace <= MAX_CONDITION * d
 
 

@@ -152,13 +152,7 @@ def _minimiser(H: np.ndarray, r: np.ndarray, d: float
     """(upper Cholesky factor of H, x* = H⁻¹ r, x* as floats) from one ``dposv``, or None
     when H is too ill-conditioned (module docstring), not positive definite, or x* is
     not finite."""
-    if not well_conditioned(H, d):  # also False for NaN
-        return None
-    c, x, info = _posv(H, r)  # the factor comes back for the held step
-    xs = x.tolist()
-    if info or not math.isfinite(sum(xs)):
-        return None
-    return c, x, xs
+    return kept_minimiser(H, H.diagonal(), r, d)
 
 
 def shortcut(
@@ -180,13 +174,12 @@ def kept_minimiser(
     H: np.ndarray, diag: np.ndarray, r: np.ndarray, d: float
 ) -> tuple[np.ndarray, np.ndarray, list[float]] | None:
     """:func:`_minimiser` with ``diag`` a kept view of H's diagonal (no ``H.diagonal()``
-    per call): bit for bit the same. (``dposv`` copies the strided views H and r into
-    Fortran order itself; copying them into kept Fortran buffers first, for it to
-    overwrite, costs as much as its own copies.)"""
-    trace: float = sum(diag.tolist())  # tr H ≤ MAX_CONDITION · d (laws.well_conditioned)
-    if not trace <= MAX_CONDITION * d:  # also for NaN
+    per call). (``dposv`` copies the strided views H and r into Fortran order itself;
+    copying them into kept Fortran buffers first, for it to overwrite, costs as much as
+    its own copies.)"""
+    if not well_conditioned(H, d, diag):  # also False for NaN
         return None
-    c, x, info = _posv(H, r)
+    c, x, info = _posv(H, r)  # the factor comes back for the held step
     xs = x.tolist()
     if info or not math.isfinite(sum(xs)):
         return None

@@ -428,8 +428,7 @@ class ReferenceSolver:
         answer may be the solver's scratch row, overwritten by the next cycle."""
         Bt, J = self._prod
         P = np.dot(Bt, J, out=self._P)
-        # laws.well_conditioned(G, λ²) on the kept view of G's diagonal: tr G ≤ MAX_CONDITION λ²
-        if not sum(self._G_diag.tolist()) <= laws.MAX_CONDITION * lam2:
+        if not laws.well_conditioned(self._G, lam2, self._G_diag):  # (a kept diagonal view)
             return None
         x: np.ndarray
         _, x, info = _dposv(self._G_F, self._g, 0, 1, 1)  # lower=0, overwrite a and b
