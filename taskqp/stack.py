@@ -18,11 +18,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from taskqp.errors import InputError
+from taskqp.terms import Feed, Use
 from taskqp.validation import as_priority
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
-    from taskqp.terms import Term, Use
+    from taskqp.terms import Term
 
 __all__ = ["Marker", "MarkerKind", "StackItem", "as_stack", "merged_errors"]
 
@@ -49,6 +50,13 @@ class Marker:
 class StackItem:
     """Base of everything a controller's stack holds (see the module docstring)."""
 
+    #: which solver reads the terms, as :meth:`serve` heard it (None: never told)
+    _serves: Use | None = None
+    #: an item whose terms may be written straight into a solver's rows sets this True
+    #: and ``_feed = Feed()`` in its constructor (:class:`~taskqp.terms.Feed`)
+    _feeding = False
+    _feed: Feed | None = None
+
     def __init__(self, *, priority: int = 0, name: str | None = None) -> None:
         self.priority = as_priority(priority)
         self.name = name or type(self).__name__
@@ -62,7 +70,14 @@ class StackItem:
         stack when it binds the stack. An item may then leave out the terms that solver
         would skip (a hard avoidance task served by the QP alone builds no repulsion
         objective); an item told both (held by controllers of both kinds), or never told
-        (called outside a controller), builds every term. Default: ignored."""
+        (called outside a controller), builds every term. Recorded in ``_serves`` (the
+        use told, or ``Use.BOTH`` once told both); a feeding item's terms carry a
+        :class:`~taskqp.terms.Feed` unless the closed form alone reads them (no QP plan
+        offers rows then)."""
+        got = self._serves
+        served = self._serves = use if got is None or got is use else Use.BOTH
+        if self._feeding:
+            self._feed = None if served is Use.REFERENCE else (self._feed or Feed())
 
     def reset(self) -> None:
         """Forget what earlier cycles left behind (a previous command, an obstacle's last

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Constraint", "Feed", "JointBounds", "Objective", "Offer", "Role", "Sense",
-           "SolveResult", "Term", "Use", "fed_by"]
+           "SolveResult", "Term", "Use"]
 
 
 class Role(Enum):
@@ -107,14 +107,6 @@ class Feed:
     def __init__(self) -> None:
         self.offer: Offer | None = None
         self.written: Offer | None = None
-
-
-def fed_by(seen: Use | None, use: Use, feed: Feed | None) -> tuple[Use, Feed | None]:
-    """What an item told ``use`` (``StackItem.serve``) after ``seen`` serves (``use``, or
-    BOTH when told both), and its :class:`Feed`: None while only the closed form reads
-    its terms (no QP plan offers rows), else ``feed`` or a new one."""
-    served = use if seen is None or seen is use else Use.BOTH
-    return served, None if served is Use.REFERENCE else (feed or Feed())
 
 
 @dataclass(slots=True)

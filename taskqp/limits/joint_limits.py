@@ -9,7 +9,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
-from taskqp.terms import Feed, JointBounds, Term, Use, fed_by
+from taskqp.terms import Feed, JointBounds, Term
 from taskqp.ufuncs import clip as _clip
 from taskqp.validation import as_float
 
@@ -37,6 +37,8 @@ class JointLimits(Limit):
     object every such cycle — holds views of them (valid until the next cycle).
     """
 
+    _feeding = True  # its terms carry a Feed (StackItem.serve)
+
     def __init__(
         self,
         *,
@@ -60,8 +62,7 @@ class JointLimits(Limit):
         self._vmin = np.empty(0)
         self._limits = np.empty((2, 0))  # rows: q_min + margin, q_max − margin
         self._vmax2 = self._vmin2 = np.empty((2, 0))
-        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
-        self._serves: Use | None = None  # which solver reads the terms (serve)
+        self._feed = Feed()  # the solver's rows, when it offers them (terms; StackItem.serve)
         self._scale = (np.nan, np.empty((2, 0)))  # (gain/dt, it in every entry) of the fed rows
         self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
         # a subclass with its own terms (which may change the term after this one) is not fed
@@ -94,11 +95,6 @@ class JointLimits(Limit):
         self._vmax2 = np.vstack([self._vmax[self._vi]] * 2)
         self._vmin2 = -self._vmax2
         self._scale = (np.nan, np.empty((2, 0)))  # made again for these rows (terms)
-
-    def serve(self, use: Use) -> None:
-        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
-        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
-        self._serves, self._feed = fed_by(self._serves, use, self._feed)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         vmax, vmin = self._vmax, self._vmin

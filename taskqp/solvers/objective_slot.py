@@ -29,10 +29,11 @@ import numpy as np
 from taskqp.terms import Objective, Offer, Term, Use
 from taskqp.validation import as_float
 
-__all__ = ["ObjectiveSlot", "is_constant", "sqrt_weight"]
+__all__ = ["NO_OFFER", "ObjectiveSlot", "is_constant", "sqrt_weight"]
 
 
-_NO_OFFER = Offer(0, -1, ())  # a slot's offer before its first (never a feed's)
+#: a slot's offer before its first (never a feed's ``written``); the QP plan's slots share it
+NO_OFFER = Offer(0, -1, ())
 
 
 def sqrt_weight(name: str, w: Any) -> float:
@@ -82,7 +83,7 @@ class ObjectiveSlot:
         self.constant = is_constant(t.J)  # the task hands over a constant J (else: copy always)
         self.feeds = feed  # offer the rows to a term's Feed (module docstring)
         #: the offer a term's producer last saw (never a feed's ``written`` before one is made)
-        self.offer = _NO_OFFER
+        self.offer = NO_OFFER
         #: a list the slot keeps its offer in, at ``index`` (the QP plan's, Plan.fill)
         self.expect: list[Offer] | None = None
         self.index = -1

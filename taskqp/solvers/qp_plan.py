@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from taskqp.errors import InputError
-from taskqp.solvers.objective_slot import ObjectiveSlot
+from taskqp.solvers.objective_slot import NO_OFFER, ObjectiveSlot
 from taskqp.solvers.qp_backends import BIG
 from taskqp.terms import Constraint, JointBounds, Objective, Offer, Term, Use
 from taskqp.validation import as_float
@@ -217,7 +217,7 @@ class IdentitySlot(_RowsBase):
         # offered only as one contiguous block (the joint limits the plan's only rows): the
         # strided block of a longer plan costs its producer more than the copies it saves
         self.feeds = issubclass(self.kind, JointBounds) and bool(self.LU.flags.c_contiguous)
-        self.offer = _NO_OFFER
+        self.offer = NO_OFFER
         self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
         self.index = -1
 
@@ -267,7 +267,6 @@ class SkipSlot:
 
 Slot = ObjectiveSlot | RowsSlot | IdentitySlot | SkipSlot
 _SKIP = SkipSlot()
-_NO_OFFER = Offer(0, -1, ())  # a slot's offer before its first (never a feed's)
 # C-level loops of Plan.fill's first test: each term's feed, then what it says was written
 _FEED, _WRITTEN, _NONE = repeat("feed"), repeat("written"), repeat(None)
 
@@ -608,7 +607,7 @@ def build_plan(
     plan.slots = [_slot(t, lay.place.get(i), plan) for i, t in enumerate(terms)]
     plan.bind_levels(lay.levels)
     plan.fills = [slot.fill for slot in plan.slots]
-    plan.expect = [_NO_OFFER] * len(plan.slots)
+    plan.expect = [NO_OFFER] * len(plan.slots)
     plan.feeds = bool(plan.slots)
     for i, slot in enumerate(plan.slots):
         if isinstance(slot, ObjectiveSlot | IdentitySlot) and slot.feeds:

@@ -14,7 +14,7 @@ from taskqp.errors import InputError
 from taskqp.spatial import pose_parts, quaternion_angle
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.base import Group, Task, contract_terms
-from taskqp.terms import Constraint, Feed, Objective, Sense, Term, Use, fed_by
+from taskqp.terms import Constraint, Feed, Objective, Sense, Term
 from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
 
 if TYPE_CHECKING:
@@ -55,6 +55,7 @@ class PoseTask(Task):
     """
 
     has_goal = True
+    _feeding = True  # its terms carry a Feed (StackItem.serve)
     _error: np.ndarray | list[float] | None = None  # e of the last cycle (see last_error)
 
     def __init__(
@@ -90,8 +91,7 @@ class PoseTask(Task):
                        and cls.groups is PoseTask.groups)
         #: the frame's pose of the last cycle, (x, y, z, w, qx, qy, qz) floats (m; unit quaternion)
         self._pose: tuple[float, ...] = (math.nan,) * 7
-        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
-        self._serves: Use | None = None  # which solver reads the terms (serve)
+        self._feed = Feed()  # the solver's rows, when it offers them (terms; StackItem.serve)
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = self._fused and cls.terms is PoseTask.terms
 
@@ -237,11 +237,6 @@ class PoseTask(Task):
             b[...] = v
             return self._fed_objective(J, b, weight, feed, offer)
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
-
-    def serve(self, use: Use) -> None:
-        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
-        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
-        self._serves, self._feed = fed_by(self._serves, use, self._feed)
 
     # ------------------------------------------------------- the two methods
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:

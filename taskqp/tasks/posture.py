@@ -10,7 +10,7 @@ import numpy as np
 
 from taskqp.errors import InputError
 from taskqp.tasks.base import Task, contract_terms
-from taskqp.terms import Feed, Objective, Term, Use, fed_by
+from taskqp.terms import Feed, Objective, Term
 from taskqp.validation import as_vector
 
 if TYPE_CHECKING:
@@ -25,6 +25,8 @@ class PostureTask(Task):
     Used at a low priority (or a small weight) to resolve redundancy; not a
     goal of the run unless built with ``goal=True``.
     """
+
+    _feeding = True  # its terms carry a Feed (StackItem.serve)
 
     def __init__(
         self,
@@ -44,8 +46,7 @@ class PostureTask(Task):
         cls = type(self)
         self._plain = (cls.error is PostureTask.error and cls.jacobian is PostureTask.jacobian
                        and cls.velocity is Task.velocity and cls.groups is Task.groups)
-        self._feed: Feed | None = Feed()  # the solver's rows, when it offers them (terms)
-        self._serves: Use | None = None  # which solver reads the terms (serve)
+        self._feed = Feed()  # the solver's rows, when it offers them (terms; StackItem.serve)
         self._root = (math.nan, np.empty(0))  # (w, √w in every row) of the fed rows
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = cls.terms is PostureTask.terms
@@ -59,11 +60,6 @@ class PostureTask(Task):
         self._eye = np.eye(robot.nv)
         self._eye.flags.writeable = False  # a constant J (the QP plan copies it once)
         self._root = (math.nan, np.empty(0))  # made again for these rows (terms)
-
-    def serve(self, use: Use) -> None:
-        """Which solver reads the terms (:meth:`StackItem.serve <taskqp.stack.StackItem.serve>`):
-        read by the closed form alone, the terms carry no :class:`~taskqp.terms.Feed`."""
-        self._serves, self._feed = fed_by(self._serves, use, self._feed)
 
     def set_target(self, target_q: Any) -> None:
         self.target_q = as_vector("target_q", target_q, self.target_q.shape[0])
