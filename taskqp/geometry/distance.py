@@ -604,16 +604,11 @@ class DistanceQuery:
         if d_sel is not None and d_sel[0] <= EPS_WITNESS \
                 and min(abs(x) for x in d_sel) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback
-        rows = pp.pair_rows(chosen)
-        w = pp.table.view.take(rows.idx, axis=0)  # (k, 10) copy: d, coal's normal, p_r, p_o
-        pr, po = w[:, 4:7], w[:, 7:10]
-        # (p_r - p_o) / rho: coal's witness points of two primitives are |rho|
-        # apart to rounding (tests), so this is coal_normals' unit vector
-        n = pr - po
-        n /= w[:, :1]
-        flat = n.reshape(-1)
-        if not math.isfinite(flat.dot(flat)):  # a NaN or an inf (or a huge value) somewhere
+        got = self._chosen_rows(pp, chosen)
+        if got is None:
             return None
+        rows, w, n = got
+        pr, po = w[:, 4:7], w[:, 7:10]
         if st.any_plane:  # a plane's collision line is its free direction
             is_plane, free = st.is_plane, st.free_direction
             for r, j in enumerate(rows.b_list):
@@ -624,6 +619,23 @@ class DistanceQuery:
         return AvoidancePoints(rows.cols[2], pr, po, w[:, 0], n, rows.cols[0], rows.cols[1],
                                list(geometry_names), list(link_names), clearance, exact, n_neg,
                                0, len(dist), st.n_empty)
+
+    @staticmethod
+    def _chosen_rows(pp: ObstaclePairs, chosen: list[int]
+                     ) -> tuple[PairRows, np.ndarray, np.ndarray] | None:
+        """The rows of the pairs ``chosen`` (in that order): their index data, a (k, 10)
+        copy of pinocchio's results (ρ, coal's normal, p_r, p_o; m) and the unit normals
+        (p_r − p_o) / ρ — coal's witness points of two primitives are |ρ| apart to
+        rounding (tests), so this is coal_normals' unit vector. None when a normal is
+        NaN, inf or huge."""
+        rows = pp.pair_rows(chosen)
+        w = pp.table.view.take(rows.idx, axis=0)
+        n = w[:, 4:7] - w[:, 7:10]
+        n /= w[:, :1]
+        flat = n.reshape(-1)
+        if not math.isfinite(flat.dot(flat)):
+            return None
+        return rows, w, n
 
     def _pair_order(self, pp: ObstaclePairs, dist: list[float], st: ObstacleState
                     ) -> PairOrder | None:
@@ -653,14 +665,10 @@ class DistanceQuery:
             closest = min(d_sel)
         if closest <= EPS_WITNESS and min(map(abs, d_sel)) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback
-        rows = pp.pair_rows(chosen)
-        w = pp.table.view.take(rows.idx, axis=0)  # (k, 10) copy: d, coal's normal, p_r, p_o
-        pr, po = w[:, 4:7], w[:, 7:10]
-        n = pr - po  # (p_r - p_o) / rho, as in _one_pass
-        n /= w[:, :1]
-        flat = n.reshape(-1)
-        if not math.isfinite(flat.dot(flat)):  # a NaN or an inf (or a huge value) somewhere
+        got = self._chosen_rows(pp, chosen)
+        if got is None:
             return None
+        rows, w, n = got
         self._prev.write_rows(rows, rows.cols[3], n)
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
         return PairOrder(pp, rows, w, n, d_sel, closest, dmin, n_neg, len(dist), st.n_empty)

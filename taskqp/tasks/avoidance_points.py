@@ -545,8 +545,6 @@ class AvoidancePointsTask(Task):
         self._margin = FloorMargin()
         #: (first_per_group(groups), the same as a list) by groups array
         self._first_of = ByArray()
-        #: which solver reads the terms (:meth:`serve`); None: not told, every term is built
-        self._serves: Use | None = None
         self._support = np.zeros((0, 0))  # (njoints, nv): 1.0 where velocity k moves joint j
         #: support rows (k, nv) of a read-only joint-id array (:meth:`line_rows`)
         self._mask_of = ByArray()
@@ -582,19 +580,13 @@ class AvoidancePointsTask(Task):
         self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
         self._no_upper.flags.writeable = False
 
-    def serve(self, use: Use) -> None:
-        """Which solver reads this task's terms (:meth:`StackItem.serve
-        <taskqp.stack.StackItem.serve>`, called by the controller). A hard task served by
-        the QP alone (:attr:`floor_only`) builds no repulsion objective: it is
-        ``Use.REFERENCE``, and the QP has no rows for it. Told both solvers (one task in
-        controllers of both kinds), it builds every term from then on."""
-        got = self._serves
-        self._serves = use if got is None or got is use else Use.BOTH
-
     @property
     def floor_only(self) -> bool:
         """True when the task emits the safety floor alone: ``hard`` and served by the QP
-        solver alone (:meth:`serve`). :meth:`errors` reports the same values either way."""
+        solver alone (:meth:`~taskqp.stack.StackItem.serve`, called by the controller). It
+        then builds no repulsion objective, which is ``Use.REFERENCE`` and has no QP rows;
+        told both solvers (one task in controllers of both kinds), it builds every term
+        from then on. :meth:`errors` reports the same values either way."""
         return self.hard and self._serves is Use.QP
 
     def line_rows(self, robot: Robot, joint_ids: np.ndarray, points: np.ndarray,
@@ -667,10 +659,7 @@ class AvoidancePointsTask(Task):
                     first, rows = got
             ko = len(rows)
             if floor_only:  # no objective: its largest speed only, that of the closest row
-                x = min(dl) if first is None else min(map(dl.__getitem__, rows))
-                r = x if x > self.rho_min else self.rho_min
-                v = 1.0 / r - 1.0 / self.rho0
-                vmax = self.mu * v / (r * r) if v > 0.0 else 0.0
+                vmax = self._speed(min(dl) if first is None else min(map(dl.__getitem__, rows)))
                 out: list[Term] = []
             else:
                 J, xdot, vmax = self._objective_rows(J3, dl, normals, first, rows, ko)
@@ -738,6 +727,14 @@ class AvoidancePointsTask(Task):
         self._cycle = (ko, dropped, vmax)
         return out
 
+    def _speed(self, rho: float) -> float:
+        """Eq. 3.17's repulsion speed (m/s) at distance ``rho`` (m), on floats:
+        :func:`taskqp.laws.repulsive_speed` for parameters checked at construction (the
+        largest speed a floor-only cycle logs, that of its closest row)."""
+        r = rho if rho > self.rho_min else self.rho_min
+        v = 1.0 / r - 1.0 / self.rho0
+        return self.mu * v / (r * r) if v > 0.0 else 0.0
+
     def _floor_lower(self, inner: bool, robot: Any, q: Any, t: float, dt: float,
                      keys: Any, distances: list[float], closing: list[float] | None,
                      C: np.ndarray) -> np.ndarray:
@@ -766,9 +763,7 @@ class AvoidancePointsTask(Task):
         (logged as ``active_points``), ``closing`` cᵢ (k,) m/s or None; k <= ``capacity``.
         Eq. 3.17's largest speed is the closest row's (logged), Eqs. (3)/(4) the bounds."""
         k = len(distances)
-        r = closest if closest > self.rho_min else self.rho_min
-        v = 1.0 / r - 1.0 / self.rho0
-        vmax = self.mu * v / (r * r) if v > 0.0 else 0.0
+        vmax = self._speed(closest)
         # Eq. (4) where it can matter
         lower = self._floor_lower(closest < self.rho_s + 0.5 * (self.rho0 - self.rho_s),
                                   robot, q, t, dt, keys, distances, closing, C)
