@@ -358,15 +358,13 @@ class Cascade:
             found = kept_minimiser(plan.AtA, kept.diag, plan.neg_g, self.d)
             if found is not None:
                 # the rows that bound last cycle held, else the unconstrained minimiser
-                g_kept = self.guesses.get(key)
-                guess = g_kept[1] if g_kept is not None and g_kept[0] == plan.version else None
+                guess = self._guess(key, plan)
                 z, held = factored_shortcut(found[0], found[1], found[2],
                                             None if plan.c_eye else C, lo, up, guess)
                 if z is not None:
                     self._count(key, plan, guess, held)
                     if held is None:  # no row binds (no box clip needed either)
-                        if g_kept is not None:
-                            del self.guesses[key]
+                        self.guesses.pop(key, None)
                     elif not kept.box_rows.isdisjoint(held.row_list):
                         # held box rows: at the bound, not 1e-16 past (every other row
                         # met its bounds exactly: the clip leaves it as it is)
