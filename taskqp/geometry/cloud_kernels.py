@@ -48,18 +48,17 @@ define what each kernel computes and the tests compare both on the same inputs.
 
 from __future__ import annotations
 
-import logging
 import math
-import os
 import time
 from typing import Any
 
 import numpy as np
 
+from taskqp.compiled import OPTIONS, build
+
 __all__ = ["Kernels", "kernels", "nearest_bits_numpy", "scan_marked_numpy",
            "store_columns_numpy"]
 
-log = logging.getLogger("taskqp.geometry.obstacles")
 
 #: Points per chunk of :func:`nearest_bits` (its scratch stays in the first-level cache).
 CHUNK = 256
@@ -678,7 +677,7 @@ class Kernels:
 
         t0 = time.perf_counter()
         f8, i8 = nt.float64, nt.int64
-        opts: dict[str, Any] = {"cache": True, "nogil": True, "boundscheck": False}
+        opts = OPTIONS
         # the helpers the kernels call, made jitted functions (inlined into each kernel)
         # under their module names before the kernels that name them are compiled
         for name in ("_inv_length2", "_to_segment"):
@@ -846,24 +845,8 @@ class Kernels:
         return ukeys[:h], ubits[:h]
 
 
-_CHOICE: dict[str, Kernels | None] = {}
-
-
 def kernels() -> Kernels | None:
     """The compiled kernels, or None for the numpy path: decided at the first call of
-    the process (numba importable and ``TASKQP_NUMBA`` not ``"0"``), when they are also
-    compiled or loaded from numba's cache."""
-    if "k" in _CHOICE:
-        return _CHOICE["k"]
-    k: Kernels | None = None
-    if os.environ.get("TASKQP_NUMBA", "1").strip() != "0":
-        try:
-            k = Kernels()
-        except ImportError:
-            k = None
-        except Exception as exc:  # a broken numba install: the numpy path serves
-            log.warning("numba kernels unavailable (%s: %s); using the numpy path",
-                        type(exc).__name__, exc)
-            k = None
-    _CHOICE["k"] = k
-    return k
+    the process (:func:`taskqp.compiled.numba_module`), when they are also compiled or
+    loaded from numba's cache."""
+    return build("point clouds", lambda _numba: Kernels())
