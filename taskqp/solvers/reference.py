@@ -57,6 +57,7 @@ from taskqp import laws
 from taskqp.errors import InputError, SolverError
 from taskqp.solvers.objective_slot import ObjectiveSlot, is_constant
 from taskqp.solvers.redundancy import RedundancyWatch
+from taskqp.solvers.reference_kernels import DONE, LAW, MAX_BLOCK, SATURATED, Kernels, kernels
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
 from taskqp.ufuncs import clip as _clip
 
@@ -201,6 +202,10 @@ class ReferenceSolver:
         self._G_diag = self._P.reshape(-1)[: self.nv * self.nv : self.nv + 1]  # G's diagonal
         #: J̃ of the constant secondary Jacobians, by position (:func:`_secondary_sum`)
         self._kept: list[_Kept | None] = []
+        #: the compiled short path (:mod:`taskqp.solvers.reference_kernels`), None: numpy's
+        self._kernels: Kernels | None = kernels()
+        self._none = np.zeros(0)  # the kernel's "none" (no bounds, no z0, no velocity)
+        self._no_rows = np.zeros((0, self.nv))  # and no secondary blocks
 
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
@@ -333,9 +338,13 @@ class ReferenceSolver:
             return None
         groups, limits = out
         buf, n, m = self._buf, self.nv, lay.m
+        if groups and m >= n and not self._redundancy.warned:  # (it warns once)
+            self._redundancy.check(buf[:m, :n], terms)
+        if self._kernels is not None:
+            result = self._solve_compiled(self._kernels, m, groups, limits, lam)
+            if result is not None:
+                return result
         if groups:
-            if m >= n and not self._redundancy.warned:  # (it warns once)
-                self._redundancy.check(buf[:m, :n], terms)
             z = _secondary_sum(groups, lam * lam, n, self._kept)
             count = _count(groups)
         else:
@@ -370,6 +379,50 @@ class ReferenceSolver:
         if qd.shape != self._shape or qd.dtype is not _F64:  # bounds saturate refuses
             return self._finish(x.copy(), limits, {"secondary": count})
         return SolveResult(qd, "ok", {"secondary": count, "scale": 1.0})
+
+    def _solve_compiled(self, kern: Kernels, m: int, groups: list[Group],
+                        limits: JointBounds | None, lam: float) -> SolveResult | None:
+        """The rest of :meth:`_solve_fast` (the goal rows written) in one call of the compiled
+        kernel (:meth:`~taskqp.solvers.reference_kernels.Kernels.eq318`): the same law,
+        decisions, status and info to rounding; None when the kernel leaves the cycle to the
+        numpy path (its conditioning tests, arrays it does not take). One secondary group of
+        blocks of at most ``MAX_BLOCK`` rows is solved in the kernel, several are summed by
+        :func:`_secondary_sum` first."""
+        n, none = self.nv, self._none
+        S, sx, b, z0 = self._no_rows, none, 1, none
+        if groups:
+            if len(groups) == 1 and groups[0][2] <= MAX_BLOCK:
+                S, sx, b = groups[0]
+                if S.shape[1] != n or sx.shape[0] != S.shape[0]:
+                    return None
+            else:
+                z = _secondary_sum(groups, lam * lam, n, self._kept)
+                if z is not None:
+                    z0 = z
+        if limits is None:
+            lower = upper = inv = none
+        else:
+            velocity = limits.velocity
+            if velocity is not None and velocity is not self._vel:
+                self._set_velocity(velocity)
+            lower, upper = limits.lower, limits.upper
+            inv = none if velocity is None else self._inv_vel
+        qd = np.empty(n)
+        try:
+            code, scale = kern.eq318(self._prod[0], m, lam, S, sx, b, z0, lower, upper, inv, qd)
+        except TypeError:  # arrays of a dtype the kernel does not take: the numpy path
+            return None
+        info: dict[str, float | int | str] = {"secondary": _count(groups)}
+        if code == DONE:
+            if limits is not None:
+                info["scale"] = 1.0
+            return SolveResult(qd, "ok", info)
+        if code == SATURATED:
+            info["scale"] = scale
+            return SolveResult(qd, "ok:saturated", info)
+        if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
+            return self._finish(qd, limits, info)
+        return None
 
     def _eq318_damped(
         self, buf: np.ndarray, m: int, groups: list[Group], lam: float

@@ -3,7 +3,9 @@ goal objectives, avoidance blocks, lower levels; ReferenceSolver._solve_fast) gi
 status and info of the general path, cycle after cycle — saturated and clipped cycles, safe
 stops, structure changes in both directions, λ changed between cycles, constant lower-level
 Jacobians replaced — and both give Eq. 3.18 followed by the joint bounds, as derived here
-with explicit pseudo-inverses and projector."""
+with explicit pseudo-inverses and projector. Every test runs with the short path in numpy
+(the same arithmetic as the general path: bit-equal info) and compiled
+(:mod:`taskqp.solvers.reference_kernels`, skipped without numba: to rounding)."""
 
 from __future__ import annotations
 
@@ -16,6 +18,22 @@ from taskqp.solvers.reference import ReferenceSolver
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
 
 N = 7
+_EXACT = [True]  # the short path of this run is numpy's (else the compiled kernel)
+
+
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Solvers built in the test take the numpy short path, or the compiled one."""
+    import taskqp.solvers.reference as reference
+
+    if request.param == "numpy":
+        monkeypatch.setattr(reference, "kernels", lambda: None)
+    else:
+        pytest.importorskip("numba")
+        if reference.kernels() is None:
+            pytest.skip("the compiled kernels are switched off (TASKQP_NUMBA=0)")
+    _EXACT[0] = request.param == "numpy"
+    return str(request.param)
 
 
 def _constant(J: np.ndarray) -> np.ndarray:
@@ -126,10 +144,35 @@ def _pair(lam: float) -> tuple[ReferenceSolver, ReferenceSolver, list[int]]:
     return fast, general, taken
 
 
-def _same(a: SolveResult, b: SolveResult) -> None:
+def _kappa(solver: ReferenceSolver) -> float:
+    """tr G/λ² of the solver's last goal rows (G = J_GᵀJ_G + λ²I): the bound of G's condition
+    number that laws.well_conditioned tests, so q̇'s rounding is within κ·eps of it."""
+    lay = solver._layout
+    assert lay is not None
+    lam2 = solver.damping ** 2
+    J = solver._buf[: lay.m, : solver.nv]
+    return float(np.vdot(J, J) + solver.nv * lam2) / lam2
+
+
+def _same(a: SolveResult, b: SolveResult, solver: ReferenceSolver) -> None:
+    """The same status and info, and q̇: bit for bit (numpy's short path, the general path's
+    arithmetic), or within rounding (the kernel: its sums run in another order than BLAS's,
+    so the two answers may differ by a few κ·eps relative, κ = :func:`_kappa`; at most
+    0.25 κ·eps over 400 random stacks)."""
     assert a.status == b.status
-    assert a.info == b.info
-    np.testing.assert_allclose(a.qdot, b.qdot, rtol=1e-12, atol=1e-12)
+    assert a.info is not None and b.info is not None
+    if _EXACT[0]:
+        assert a.info == b.info
+        np.testing.assert_allclose(a.qdot, b.qdot, rtol=1e-12, atol=1e-12)
+        return
+    kappa = _kappa(solver) if np.isfinite(solver._buf).all() else 1.0
+    rtol = 1e-12 + 4 * kappa * np.finfo(float).eps
+    assert a.info.keys() == b.info.keys()
+    for key, value in a.info.items():
+        assert value == (pytest.approx(b.info[key], rel=rtol, abs=0.0)
+                         if isinstance(value, float) else b.info[key])
+    scale = float(np.abs(b.qdot).max(initial=0.0))
+    np.testing.assert_allclose(a.qdot, b.qdot, rtol=0.0, atol=1e-12 + rtol * scale)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -145,7 +188,7 @@ def test_the_short_path_gives_the_general_answer_and_eq_318(seed: int) -> None:
         speed = float(rng.choice([0.1, 1.0, 30.0]))
         terms = _stack(rng, kind, speed)
         a, b = fast.solve(terms), general.solve(terms)
-        _same(a, b)
+        _same(a, b, fast)
         statuses.add(a.status)
         np.testing.assert_allclose(a.qdot, _by_hand(terms, fast.damping), rtol=1e-9, atol=1e-9)
         assert np.isfinite(a.qdot).all()
@@ -160,7 +203,7 @@ def test_saturated_and_clipped_cycles_agree_joint_by_joint() -> None:
     for cycle in range(60):  # runs of 10 cycles of one structure
         terms = _stack(rng, cycle // 10 % 2, float(rng.choice([0.3, 3.0, 50.0])))
         a, b = fast.solve(terms), general.solve(terms)
-        _same(a, b)
+        _same(a, b, fast)
         bounds = terms[-1]
         assert isinstance(bounds, JointBounds)
         clipped += int(np.any((a.qdot == bounds.lower) | (a.qdot == bounds.upper)))
@@ -184,7 +227,7 @@ def test_safe_stops_and_tiny_damping_agree() -> None:
             if cycle == 5:  # a negative weight: NaN rows, the safe stop
                 terms[0] = Objective("pose", pose.J, pose.xdot, -1.0, 0)
             a, b = fast.solve(terms), general.solve(terms)
-            _same(a, b)
+            _same(a, b, fast)
             if cycle in (3, 4, 5):
                 assert a.status.startswith("fallback:safe_stop")
                 bounds = terms[-1]
@@ -242,7 +285,7 @@ def test_a_kept_constant_pseudo_inverse_follows_its_jacobian_and_the_damping() -
         np.testing.assert_allclose(got.qdot, _by_hand(terms, solver.damping), rtol=1e-9,
                                    atol=1e-9)
         fresh = ReferenceSolver(N, solver.damping).solve(terms)
-        _same(got, fresh)
+        _same(got, fresh, solver)
 
 
 @pytest.mark.parametrize("lower", [np.full((1, N), -1.0), np.full(N, -1.0, np.float32)])
@@ -260,7 +303,7 @@ def test_bounds_of_another_shape_or_type_meet_the_general_path(lower: np.ndarray
             with pytest.raises(type(exc)):
                 fast.solve(terms)
             continue
-        _same(fast.solve(terms), want)
+        _same(fast.solve(terms), want, fast)
 
 
 def _avoidance(rng: np.random.Generator, rows: int, block: int) -> Objective:
@@ -289,7 +332,7 @@ def test_avoidance_blocks_with_lower_levels_agree_with_eq_318(
                              Objective("low", rng.normal(size=(3, N)), rng.normal(size=3), 1.0, 1),
                              Objective("posture", posture, rng.normal(size=N), 1.0, 2)]
         a, b = fast.solve(terms), general.solve(terms)
-        _same(a, b)
+        _same(a, b, fast)
         np.testing.assert_allclose(a.qdot, _by_hand(terms, 0.05), rtol=1e-9, atol=1e-9)
         points = sum(-(-rows // (block or rows)) for rows, block in blocks)
         assert a.info == {"secondary": points + 2}
@@ -348,13 +391,15 @@ def test_malformed_joint_bounds_name_the_field(bad: dict[str, Any]) -> None:
 
 
 def test_batched_blocks_call_the_stacked_solve_straight_only_when_well_conditioned(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch: pytest.MonkeyPatch, path: str) -> None:
     """The avoidance blocks' batched solve calls np.linalg.solve's gufunc straight when
     ‖J‖²_F ≤ MAX_CONDITION λ² (no pivot can vanish) — the same answer bit for bit as
     np.linalg.solve, λ changed between cycles included — and np.linalg.solve itself for a
     tiny λ or non-finite rows (NaN, inf: the safe stop, as before)."""
     import taskqp.solvers.reference as reference
 
+    if path == "compiled":
+        pytest.skip("the numpy path's batched solve (the kernel solves the blocks itself)")
     calls = [0]
     stacked = reference._solve_stacked
 
@@ -393,7 +438,7 @@ def test_batched_blocks_call_the_stacked_solve_straight_only_when_well_condition
                      JointBounds("limits", -np.ones(N), np.ones(N), np.full(N, 2.0))]
             before = calls[0]
             a, b = fast.solve(terms), general.solve(terms)
-            _same(a, b)
+            _same(a, b, fast)
             if cycle == 1:
                 assert calls[0] == before  # np.linalg.solve took the non-finite rows
                 assert a.status.startswith("fallback:safe_stop")
@@ -457,7 +502,7 @@ def test_a_diagonal_kept_pseudo_inverse_is_applied_as_its_diagonal() -> None:
         terms: list[Term] = [Objective("pose", rng.normal(size=(6, N)), rng.normal(size=6)),
                              Objective("posture", eye, xp, 1.0, 1)]
         a, b = fast.solve(terms), general.solve(terms)
-        _same(a, b)
+        _same(a, b, fast)
         assert a.status.startswith("fallback:safe_stop") == (cycle == 2)
         if cycle != 2:
             np.testing.assert_allclose(a.qdot, _by_hand(terms, 0.05), rtol=1e-9, atol=1e-9)

@@ -15,6 +15,16 @@ from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, Term, 
 N = 7
 
 
+@pytest.fixture(autouse=True)
+def _numpy_short_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The layout's solves on numpy's short path (the same arithmetic as a fresh solver's
+    general path, so exact agreement); the compiled one is test_reference_fast's and
+    test_reference_kernels' subject."""
+    import taskqp.solvers.reference as reference
+
+    monkeypatch.setattr(reference, "kernels", lambda: None)
+
+
 def _cycle(rng: np.random.Generator, variant: int) -> list[Term]:
     """One cycle's terms; ``variant`` changes their structure (0 is the plain stack)."""
     pose = Objective("pose", rng.normal(size=(6, N)), rng.normal(size=6), 1.0, 0)

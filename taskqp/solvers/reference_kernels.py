@@ -1,0 +1,192 @@
+"""Compiled cycle of the reference solver's short path (numba, optional), and its numpy twin.
+
+:meth:`~taskqp.solvers.reference.ReferenceSolver._solve_fast` (Eq. 3.18 with a fixed
+λ > 0 and at most one JointBounds) makes about ten numpy and LAPACK calls on a handful of
+joints, each costing more than its arithmetic: the product of the stacked buffer, the
+conditioning test, the ``dposv`` call, the avoidance blocks' batched solves, the bound
+scale and the clip. With numba installed (``pip install 'taskqp[fast]'``) one kernel,
+:meth:`Kernels.eq318`, does all of it from the goal rows, the secondary blocks and the
+bounds:
+
+* z = Σ_k S_kᵀ (S_k S_kᵀ + λ² I)⁻¹ ẋ_k over the blocks S_k of ``b`` rows (Eq. 3.18's
+  secondary sum, J̃ of Eq. 3.6; :func:`taskqp.solvers.reference._secondary_sum`), plus a
+  given part ``z0``;
+* q̇ = G⁻¹ (J_Gᵀ ẋ_G + λ² z), G = J_Gᵀ J_G + λ² I (the n × n form of
+  :meth:`~taskqp.solvers.reference.ReferenceSolver._eq318_damped`), by a Cholesky
+  factorisation written out here;
+* the bounds of :func:`taskqp.solvers.reference.saturate` with the velocity limits: the
+  scale from |q̇|·(1/v) (NaN ratios skipped), then the clip with numpy's rules (a NaN
+  anywhere propagates).
+
+The kernel takes only the cases where the numpy path's decisions are clear and gives the
+rest back (a code, :data:`NUMPY`): Σ‖S‖² beyond :data:`taskqp.laws.MAX_CONDITION` λ²
+(numpy's gate of its batched solve), G not well conditioned
+(:func:`taskqp.laws.well_conditioned`, NaN included), a pivot that is not positive. Then
+the numpy path runs from the same buffer, so its status and info are the ones given.
+The arithmetic differs from BLAS/LAPACK's order, so q̇ agrees to rounding (the tests
+compare with the numpy path at rtol 1e-12), not bit for bit.
+
+The kernels are made when a :class:`~taskqp.solvers.reference.ReferenceSolver` is built
+(:func:`kernels`, :func:`taskqp.compiled.build`), never at ``import taskqp`` nor inside a
+cycle; without numba (or ``TASKQP_NUMBA=0``) the numpy path serves alone.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from taskqp.compiled import OPTIONS, build
+from taskqp.laws import MAX_CONDITION
+
+__all__ = ["DONE", "LAW", "MAX_BLOCK", "NUMPY", "SATURATED", "Kernels", "kernels"]
+
+#: :meth:`Kernels.eq318`'s codes: q̇ finished (status "ok"), finished and saturated
+#: ("ok:saturated"), only the law's q̇ written (the caller applies the bounds: a non-finite
+#: q̇, or bounds without velocity limits), nothing (the numpy path decides)
+DONE, SATURATED, LAW, NUMPY = 0, 1, 2, -1
+
+#: the largest block size the kernel solves (b × b Cholesky on the stack of the kernel)
+MAX_BLOCK = 16
+
+
+def _cholesky_solve(A: np.ndarray, y: np.ndarray, k: int) -> bool:
+    """Solve A x = y in place for SPD A (k × k, only its lower triangle read and overwritten
+    by L, A = L Lᵀ); y becomes x. False when a pivot is not positive (or NaN)."""
+    for j in range(k):
+        s = A[j, j]
+        for p in range(j):
+            s -= A[j, p] * A[j, p]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        A[j, j] = d
+        for i in range(j + 1, k):
+            t = A[i, j]
+            for p in range(j):
+                t -= A[i, p] * A[j, p]
+            A[i, j] = t / d
+    for i in range(k):  # L w = y
+        t = y[i]
+        for p in range(i):
+            t -= A[i, p] * y[p]
+        y[i] = t / A[i, i]
+    for i in range(k - 1, -1, -1):  # Lᵀ x = w
+        t = y[i]
+        for p in range(i + 1, k):
+            t -= A[p, i] * y[p]
+        y[i] = t / A[i, i]
+    return True
+
+
+def _eq318(Bt: np.ndarray, m: int, lam: float, S: np.ndarray, sx: np.ndarray, b: int,
+           z0: np.ndarray, lower: np.ndarray, upper: np.ndarray, inv: np.ndarray,
+           out: np.ndarray) -> tuple[int, float]:
+    """Eq. 3.18 for λ > 0 and the bounds (module docstring) into ``out`` (n,).
+
+    ``Bt`` (n + 1, ≥ m): columns [0, m) are the goal rows [J_G | ẋ_G] transposed (the
+    reference solver's buffer); ``S`` (R, n), ``sx`` (R,): R/b secondary blocks of ``b``
+    rows (R = 0: none); ``z0`` (n,) or (0,): a secondary part summed outside; ``lower``,
+    ``upper`` (n,) or (0,): the bounds (none), ``inv`` (n,) 1/v or (0,): no velocity
+    limits. Returns (code, scale): :data:`DONE`, :data:`SATURATED` (scale < 1),
+    :data:`LAW` or :data:`NUMPY` (scale 1)."""
+    n = Bt.shape[0] - 1
+    lam2 = lam * lam
+    z = np.zeros(n)
+    R = S.shape[0]
+    if R:
+        ss = 0.0
+        for r in range(R):
+            for j in range(n):
+                ss += S[r, j] * S[r, j]
+        if not ss <= MAX_CONDITION * lam2:  # numpy's gate (NaN, inf, tiny λ): its path
+            return NUMPY, 1.0
+        A = np.empty((b, b))
+        y = np.empty(b)
+        for r0 in range(0, R, b):
+            for i in range(b):
+                for k in range(i + 1):
+                    t = 0.0
+                    for j in range(n):
+                        t += S[r0 + i, j] * S[r0 + k, j]
+                    A[i, k] = t
+                A[i, i] += lam2
+                y[i] = sx[r0 + i]
+            if not _cholesky_solve(A, y, b):
+                return NUMPY, 1.0
+            for i in range(b):
+                yi = y[i]
+                for j in range(n):
+                    z[j] += S[r0 + i, j] * yi
+    if z0.shape[0]:
+        for j in range(n):
+            z[j] += z0[j]
+    G = np.empty((n, n))
+    trace = 0.0
+    for j in range(n):
+        for k in range(j + 1):
+            t = 0.0
+            for i in range(m):
+                t += Bt[j, i] * Bt[k, i]
+            G[j, k] = t
+        G[j, j] += lam2
+        trace += G[j, j]
+        t = 0.0
+        for i in range(m):
+            t += Bt[j, i] * Bt[n, i]
+        out[j] = t + lam2 * z[j]
+    if not trace <= MAX_CONDITION * lam2:  # laws.well_conditioned (False for NaN)
+        return NUMPY, 1.0
+    if not _cholesky_solve(G, out, n):
+        return NUMPY, 1.0
+    if lower.shape[0] == 0:
+        s = 0.0
+        for j in range(n):
+            s += out[j]
+        return (DONE if math.isfinite(s) else LAW), 1.0
+    s = 0.0
+    for j in range(n):
+        s += out[j]
+    if not math.isfinite(s) or inv.shape[0] == 0:
+        return LAW, 1.0
+    peak = 0.0  # saturate(): the largest |q̇|·(1/v), NaN (0·inf) skipped
+    for j in range(n):
+        a = out[j]
+        r = (a if a >= 0.0 else -a) * inv[j]
+        if r > peak:
+            peak = r
+    scale = 1.0 / peak if peak > 1.0 else 1.0
+    for j in range(n):
+        a = out[j] * scale if scale != 1.0 else out[j]
+        lo, hi = lower[j], upper[j]
+        a = a if (a != a or a > lo) else lo  # numpy's clip: max then min, NaN propagates
+        a = a if (a != a or a < hi) else hi
+        out[j] = a
+    return (SATURATED if scale < 1.0 else DONE), scale
+
+
+class Kernels:
+    """The compiled kernel (numba), compiled or loaded from numba's cache for a fixed
+    signature when made."""
+
+    def __init__(self, numba: Any) -> None:
+        from numba.extending import is_jitted
+
+        nt: Any = numba.types
+        f8, i8 = nt.float64, nt.int64
+        a1, a2 = nt.Array(f8, 1, "A"), nt.Array(f8, 2, "A")
+        c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
+        # the helper the kernel calls, made a jitted function (inlined) under its module
+        # name before the kernel that names it is compiled
+        if not is_jitted(_cholesky_solve):
+            globals()["_cholesky_solve"] = numba.njit(
+                nt.boolean(c2, c1, i8), inline="always", **OPTIONS)(_cholesky_solve)
+        self.eq318: Any = numba.njit(
+            [nt.Tuple((i8, f8))(c2, i8, f8, a2, a1, i8, c1, a1, a1, a1, c1)], **OPTIONS)(_eq318)
+
+
+def kernels() -> Kernels | None:
+    """The compiled kernels, or None for the numpy path (:func:`taskqp.compiled.build`)."""
+    return build("reference solver", Kernels)
