@@ -125,5 +125,28 @@ class ObjectiveSlot:
             feed.offer = offer
         return True
 
+    def accept(self, t: Term) -> tuple[np.ndarray, np.ndarray, float, int, bool] | None:
+        """:meth:`fill`'s checks and bookkeeping without its copies, for a caller that makes
+        them itself (the reference solver's compiled kernel): ``(J, ẋ, √w, start, copy_J)``,
+        the rows ``[start, stop)`` to be set to ``[√w J | √w ẋ]`` (``J`` only when
+        ``copy_J``: the slot already holds an unchanged constant one), the same values
+        :meth:`fill` writes (``w = 1``: √w = 1.0, an exact product); None when ``t`` does
+        not fit. A slot that offers its rows (``feed=True``) is filled by :meth:`fill`."""
+        if type(t) is not self.kind or t.priority != self.priority or t.use is self.ignored:
+            return None
+        Jt, xt = t.J, t.xdot
+        if Jt.shape != self.J_shape or xt.shape != self.x_shape or self.feeds:
+            return None
+        w = t.weight
+        copied = self.copied
+        copy_J = copied is None or copied[0] is not Jt or copied[1] != w
+        if w == 1.0:
+            sw = 1.0
+        else:
+            sw = math.sqrt(w) if w.__class__ is float and w > 0.0 else self.weight_root(t.name, w)
+        if copy_J and self.constant:
+            self.copied = (Jt, w) if is_constant(Jt) else None
+        return Jt, xt, sw, self.start, copy_J
+
     def finite(self) -> bool:
         return bool(np.isfinite(self.J).all() and np.isfinite(self.x).all())

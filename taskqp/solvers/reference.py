@@ -57,7 +57,15 @@ from taskqp import laws
 from taskqp.errors import InputError, SolverError
 from taskqp.solvers.objective_slot import ObjectiveSlot, is_constant
 from taskqp.solvers.redundancy import RedundancyWatch
-from taskqp.solvers.reference_kernels import DONE, LAW, MAX_BLOCK, SATURATED, Kernels, kernels
+from taskqp.solvers.reference_kernels import (
+    DONE,
+    LAW,
+    MAX_BLOCK,
+    MAX_SLOTS,
+    SATURATED,
+    Kernels,
+    kernels,
+)
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
 from taskqp.ufuncs import clip as _clip
 
@@ -333,17 +341,20 @@ class ReferenceSolver:
         lam = self.damping
         if not lam * lam > 0.0:
             return None
-        out = lay.fill(terms)
+        kern = self._kernels
+        # with the kernel, the goal rows are written by it (sources: what to write)
+        sources: list[Any] | None = [] if kern is not None and lay.slots is not None else None
+        out = lay.fill(terms, sources)
         if out is None:
             return None
         groups, limits = out
         buf, n, m = self._buf, self.nv, lay.m
-        if groups and m >= n and not self._redundancy.warned:  # (it warns once)
-            self._redundancy.check(buf[:m, :n], terms)
-        if self._kernels is not None:
-            result = self._solve_compiled(self._kernels, m, groups, limits, lam)
+        if kern is not None:
+            result = self._solve_compiled(kern, lay, terms, sources, groups, limits, lam)
             if result is not None:
                 return result
+        if groups and m >= n and not self._redundancy.warned:  # (it warns once)
+            self._redundancy.check(buf[:m, :n], terms)
         if groups:
             z = _secondary_sum(groups, lam * lam, n, self._kept)
             count = _count(groups)
@@ -380,21 +391,24 @@ class ReferenceSolver:
             return self._finish(x.copy(), limits, {"secondary": count})
         return SolveResult(qd, "ok", {"secondary": count, "scale": 1.0})
 
-    def _solve_compiled(self, kern: Kernels, m: int, groups: list[Group],
+    def _solve_compiled(self, kern: Kernels, lay: _Layout, terms: Sequence[Term],
+                        sources: list[Any] | None, groups: list[Group],
                         limits: JointBounds | None, lam: float) -> SolveResult | None:
-        """The rest of :meth:`_solve_fast` (the goal rows written) in one call of the compiled
-        kernel (:meth:`~taskqp.solvers.reference_kernels.Kernels.eq318`): the same law,
-        decisions, status and info to rounding; None when the kernel leaves the cycle to the
-        numpy path (its conditioning tests, arrays it does not take). One secondary group of
-        blocks of at most ``MAX_BLOCK`` rows is solved in the kernel, several are summed by
-        :func:`_secondary_sum` first."""
+        """The rest of :meth:`_solve_fast` in one call of a compiled kernel
+        (:mod:`taskqp.solvers.reference_kernels`): the goal rows written from ``sources``
+        (the slots' ``accept`` answers; None: :meth:`_Layout.fill` wrote them), the
+        secondary sum, the law and the bounds, with the same decisions, status and info and
+        q̇ to rounding. None when the kernel leaves the cycle to the numpy path (its
+        conditioning tests, arrays it does not take), the goal rows written either way.
+        One secondary group of blocks of at most ``MAX_BLOCK`` rows is solved in the
+        kernel, several are summed by :func:`_secondary_sum` first."""
         n, none = self.nv, self._none
         S, sx, b, z0 = self._no_rows, none, 1, none
         if groups:
             if len(groups) == 1 and groups[0][2] <= MAX_BLOCK:
                 S, sx, b = groups[0]
                 if S.shape[1] != n or sx.shape[0] != S.shape[0]:
-                    return None
+                    return self._unfilled(lay, terms, sources)
             else:
                 z = _secondary_sum(groups, lam * lam, n, self._kept)
                 if z is not None:
@@ -408,10 +422,22 @@ class ReferenceSolver:
             lower, upper = limits.lower, limits.upper
             inv = none if velocity is None else self._inv_vel
         qd = np.empty(n)
+        m = lay.m
         try:
-            code, scale = kern.eq318(self._prod[0], m, lam, S, sx, b, z0, lower, upper, inv, qd)
+            if sources is None:
+                code, scale = kern.eq318(self._prod[0], m, lam, S, sx, b, z0, lower, upper,
+                                         inv, qd)
+            elif len(sources) == 1:
+                code, scale = kern.filled[1](self._prod[0], m, lam, *sources[0], S, sx, b, z0,
+                                             lower, upper, inv, qd)
+            else:
+                code, scale = kern.filled[len(sources)](
+                    self._prod[0], m, lam, *[a for got in sources for a in got], S, sx, b, z0,
+                    lower, upper, inv, qd)
         except TypeError:  # arrays of a dtype the kernel does not take: the numpy path
-            return None
+            return self._unfilled(lay, terms, sources)
+        if groups and m >= n and not self._redundancy.warned:  # (it warns once)
+            self._redundancy.check(self._buf[:m, :n], terms)
         info: dict[str, float | int | str] = {"secondary": _count(groups)}
         if code == DONE:
             if limits is not None:
@@ -423,6 +449,19 @@ class ReferenceSolver:
         if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
             return self._finish(qd, limits, info)
         return None
+
+    @staticmethod
+    def _unfilled(lay: _Layout, terms: Sequence[Term], sources: list[Any] | None) -> None:
+        """The goal rows the kernel was to write (``sources``), written by numpy (the slots'
+        kept constant Jacobians forgotten first: the kernel copied none)."""
+        if sources is None:
+            return
+        assert lay.slots is not None
+        for slot in lay.slots:
+            if isinstance(slot, ObjectiveSlot):
+                slot.copied = None
+        if lay.fill(terms) is None:  # pragma: no cover - the terms fitted a moment ago
+            raise SolverError("internal error: the terms no longer fit the layout")
 
     def _eq318_damped(
         self, buf: np.ndarray, m: int, groups: list[Group], lam: float
@@ -617,12 +656,12 @@ class _EqualitySlot:
     """A hard equality (``Constraint``, ``C q̇ = lower``) taken as a goal of weight 1: its
     rows ``[start, stop)`` of the buffer."""
 
-    __slots__ = ("C_shape", "J", "priority", "x", "x_shape")
+    __slots__ = ("C_shape", "J", "priority", "start", "x", "x_shape")
 
     def __init__(self, t: Constraint, start: int, buf: np.ndarray) -> None:
         assert t.C is not None
         m, n = t.C.shape
-        self.priority = t.priority
+        self.priority, self.start = t.priority, start
         self.C_shape, self.x_shape = (m, n), (m,)
         self.J, self.x = buf[start : start + m, :n], buf[start : start + m, n]
 
@@ -635,6 +674,15 @@ class _EqualitySlot:
         self.x[...] = t.lower
         return True
 
+    def accept(self, t: Term) -> tuple[np.ndarray, np.ndarray, float, int, bool] | None:
+        """:meth:`fill`'s checks without its copies (ObjectiveSlot.accept): ``(C, lower, 1.0,
+        start, True)``, or None when ``t`` does not fit."""
+        if (t.__class__ is not Constraint or t.use is _QP or t.sense is not _EQUALITY
+                or t.priority != self.priority or t.C is None or t.C.shape != self.C_shape
+                or t.lower.shape != self.x_shape):
+            return None
+        return t.C, t.lower, 1.0, self.start, True
+
 
 class _Layout:
     """Where each term of a cycle went (:meth:`ReferenceSolver._split`): a goal's rows of
@@ -642,7 +690,7 @@ class _Layout:
     bounds. :meth:`fill` checks that a new cycle's terms have the same structure and fills
     the buffer through it, or answers None (the caller builds a new layout)."""
 
-    __slots__ = ("_terms", "common", "lower_order", "m", "n_terms", "roles")
+    __slots__ = ("_terms", "common", "lower_order", "m", "n_terms", "roles", "slots")
 
     def __init__(self, roles: list[tuple[int, Any]], m: int, lower_order: list[int] | None,
                  terms: Sequence[Term] | None = None) -> None:
@@ -653,6 +701,9 @@ class _Layout:
         self._terms = terms  # until bind() makes the goal slots
         #: at most one JointBounds (ReferenceSolver._solve_fast)
         self.common = sum(code == _BOUNDS for code, _ in roles) <= 1
+        #: the goal slots (bind), when a compiled kernel can write their rows itself: at
+        #: most MAX_SLOTS of them, each nv wide (ReferenceSolver._solve_compiled)
+        self.slots: list[ObjectiveSlot | _EqualitySlot] | None = None
 
     @classmethod
     def build(cls, terms: Sequence[Term], nv: int) -> _Layout:
@@ -727,11 +778,17 @@ class _Layout:
             elif code == _GOAL_EQ:
                 assert isinstance(t, Constraint)
                 self.roles[i] = (code, _EqualitySlot(t, start, buf))
+        slots = [a for code, a in self.roles if code in (_GOAL, _GOAL_EQ)]
+        if len(slots) <= MAX_SLOTS and all(a.J.shape[1] == buf.shape[1] - 1 for a in slots):
+            self.slots = slots
 
-    def fill(self, terms: Sequence[Term]) -> tuple[list[Group], JointBounds | None] | None:
+    def fill(self, terms: Sequence[Term], sources: list[Any] | None = None
+             ) -> tuple[list[Group], JointBounds | None] | None:
         """(secondary groups, joint bounds) with the goal rows written, or None when the
         terms do not fit (the buffer may then be partly written: the caller lays it out
-        again)."""
+        again). ``sources`` (a list, :attr:`slots` set): the goal rows are not written but
+        each slot's ``accept`` answer is appended to it, in slot order (the compiled kernel
+        writes them)."""
         if len(terms) != self.n_terms:
             return None
         secondary: list[Group] = []
@@ -741,9 +798,16 @@ class _Layout:
         for i, t in enumerate(terms):
             code, a = roles[i]
             if code == _GOAL:
-                if t.__class__ is not Objective or t.role is not _TASK \
-                        or not a.fill(t):
+                if t.__class__ is not Objective or t.role is not _TASK:
                     return None
+                if sources is None:
+                    if not a.fill(t):
+                        return None
+                else:
+                    got = a.accept(t)
+                    if got is None:
+                        return None
+                    sources.append(got)
             elif code == _BOUNDS:
                 if t.__class__ is not JointBounds or not _fits_bounds(t, a):
                     return None
@@ -772,8 +836,14 @@ class _Layout:
                     return None
                 if shape[0]:
                     lower.append((t.C, t.lower, shape[0]))
-            elif not a.fill(t):  # _GOAL_EQ
-                return None
+            elif sources is None:  # _GOAL_EQ
+                if not a.fill(t):
+                    return None
+            else:
+                got = a.accept(t)
+                if got is None:
+                    return None
+                sources.append(got)
         if lower:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]

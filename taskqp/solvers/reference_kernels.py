@@ -41,7 +41,7 @@ import numpy as np
 from taskqp.compiled import OPTIONS, build
 from taskqp.laws import MAX_CONDITION
 
-__all__ = ["DONE", "LAW", "MAX_BLOCK", "NUMPY", "SATURATED", "Kernels", "kernels"]
+__all__ = ["DONE", "LAW", "MAX_BLOCK", "MAX_SLOTS", "NUMPY", "SATURATED", "Kernels", "kernels"]
 
 #: :meth:`Kernels.eq318`'s codes: q̇ finished (status "ok"), finished and saturated
 #: ("ok:saturated"), only the law's q̇ written (the caller applies the bounds: a non-finite
@@ -50,6 +50,8 @@ DONE, SATURATED, LAW, NUMPY = 0, 1, 2, -1
 
 #: the largest block size the kernel solves (b × b Cholesky on the stack of the kernel)
 MAX_BLOCK = 16
+#: the most goal slots whose rows a kernel of :attr:`Kernels.filled` writes itself
+MAX_SLOTS = 3
 
 
 def _cholesky_solve(A: np.ndarray, y: np.ndarray, k: int) -> bool:
@@ -167,6 +169,54 @@ def _eq318(Bt: np.ndarray, m: int, lam: float, S: np.ndarray, sx: np.ndarray, b:
     return (SATURATED if scale < 1.0 else DONE), scale
 
 
+def _copy_rows(Bt: np.ndarray, J: np.ndarray, x: np.ndarray, sw: float, start: int,
+               copy_J: bool) -> None:
+    """Columns [start, start + m) of ``Bt`` set to [√w J | √w ẋ]ᵀ (J only when ``copy_J``):
+    the copy of :meth:`~taskqp.solvers.objective_slot.ObjectiveSlot.fill`, the same
+    products (√w = 1.0 for w = 1: exact)."""
+    n = Bt.shape[0] - 1
+    m = x.shape[0]
+    if copy_J:
+        for i in range(m):
+            for j in range(n):
+                Bt[j, start + i] = J[i, j] * sw
+    for i in range(m):
+        Bt[n, start + i] = x[i] * sw
+
+
+def _eq318_1(Bt: np.ndarray, m: int, lam: float,
+             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: bool,
+             S: np.ndarray, sx: np.ndarray, b: int, z0: np.ndarray, lower: np.ndarray,
+             upper: np.ndarray, inv: np.ndarray, out: np.ndarray) -> tuple[int, float]:
+    """:func:`_eq318` after writing the goal rows of one slot (:func:`_copy_rows`)."""
+    _copy_rows(Bt, J0, x0, s0, a0, c0)
+    return _eq318(Bt, m, lam, S, sx, b, z0, lower, upper, inv, out)
+
+
+def _eq318_2(Bt: np.ndarray, m: int, lam: float,
+             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: bool,
+             J1: np.ndarray, x1: np.ndarray, s1: float, a1: int, c1: bool,
+             S: np.ndarray, sx: np.ndarray, b: int, z0: np.ndarray, lower: np.ndarray,
+             upper: np.ndarray, inv: np.ndarray, out: np.ndarray) -> tuple[int, float]:
+    """:func:`_eq318` after writing the goal rows of two slots (:func:`_copy_rows`)."""
+    _copy_rows(Bt, J0, x0, s0, a0, c0)
+    _copy_rows(Bt, J1, x1, s1, a1, c1)
+    return _eq318(Bt, m, lam, S, sx, b, z0, lower, upper, inv, out)
+
+
+def _eq318_3(Bt: np.ndarray, m: int, lam: float,
+             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: bool,
+             J1: np.ndarray, x1: np.ndarray, s1: float, a1: int, c1: bool,
+             J2: np.ndarray, x2: np.ndarray, s2: float, a2: int, c2: bool,
+             S: np.ndarray, sx: np.ndarray, b: int, z0: np.ndarray, lower: np.ndarray,
+             upper: np.ndarray, inv: np.ndarray, out: np.ndarray) -> tuple[int, float]:
+    """:func:`_eq318` after writing the goal rows of three slots (:func:`_copy_rows`)."""
+    _copy_rows(Bt, J0, x0, s0, a0, c0)
+    _copy_rows(Bt, J1, x1, s1, a1, c1)
+    _copy_rows(Bt, J2, x2, s2, a2, c2)
+    return _eq318(Bt, m, lam, S, sx, b, z0, lower, upper, inv, out)
+
+
 class Kernels:
     """The compiled kernel (numba), compiled or loaded from numba's cache for a fixed
     signature when made."""
@@ -176,15 +226,27 @@ class Kernels:
 
         nt: Any = numba.types
         f8, i8 = nt.float64, nt.int64
-        a1, a2 = nt.Array(f8, 1, "A"), nt.Array(f8, 2, "A")
+        # the inputs read only (a term's arrays may be read-only: a constant J), any layout
+        a1, a2 = nt.Array(f8, 1, "A", readonly=True), nt.Array(f8, 2, "A", readonly=True)
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
-        # the helper the kernel calls, made a jitted function (inlined) under its module
-        # name before the kernel that names it is compiled
+        # the helpers the kernels call, made jitted functions under their module names
+        # before the kernels that name them are compiled
         if not is_jitted(_cholesky_solve):
             globals()["_cholesky_solve"] = numba.njit(
                 nt.boolean(c2, c1, i8), inline="always", **OPTIONS)(_cholesky_solve)
-        self.eq318: Any = numba.njit(
-            [nt.Tuple((i8, f8))(c2, i8, f8, a2, a1, i8, c1, a1, a1, a1, c1)], **OPTIONS)(_eq318)
+        if not is_jitted(_copy_rows):
+            globals()["_copy_rows"] = numba.njit(
+                nt.none(c2, a2, a1, f8, i8, nt.boolean), inline="always", **OPTIONS)(_copy_rows)
+        tail = (a2, a1, i8, a1, a1, a1, a1, c1)  # S, sx, b, z0, lower, upper, inv, out
+        if not is_jitted(_eq318):
+            globals()["_eq318"] = numba.njit(
+                [nt.Tuple((i8, f8))(c2, i8, f8, *tail)], **OPTIONS)(_eq318)
+        slot = (a2, a1, f8, i8, nt.boolean)  # J, ẋ, √w, start, copy_J (_copy_rows)
+        #: the kernel after 0, 1, 2 or 3 goal slots' copies (:meth:`eq318` for 0)
+        self.filled: tuple[Any, ...] = (globals()["_eq318"], *(
+            numba.njit([nt.Tuple((i8, f8))(c2, i8, f8, *(slot * k), *tail)], **OPTIONS)(fn)
+            for k, fn in ((1, _eq318_1), (2, _eq318_2), (3, _eq318_3))))
+        self.eq318: Any = self.filled[0]
 
 
 def kernels() -> Kernels | None:

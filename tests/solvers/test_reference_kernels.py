@@ -111,17 +111,21 @@ def test_the_kernel_gives_the_numpy_answer_on_random_stacks(n: int, lam: float) 
 
 
 def _counted(solver: ReferenceSolver) -> list[int]:
-    """Count the codes the solver's kernel returns (a wrapper around it)."""
+    """Count the codes the solver's kernels return (wrappers around them)."""
     codes: list[int] = []
     kernels = solver._kernels
     assert kernels is not None
-    inner = kernels.eq318
 
-    class Wrapped:
-        def eq318(self, *args: Any) -> tuple[int, float]:
+    def wrap(inner: Any) -> Any:
+        def counted(*args: Any) -> tuple[int, float]:
             code, scale = inner(*args)
             codes.append(code)
             return code, scale
+        return counted
+
+    class Wrapped:
+        eq318 = wrap(kernels.eq318)
+        filled = tuple(wrap(k) for k in kernels.filled)
 
     solver._kernels = Wrapped()  # type: ignore[assignment]
     return codes
