@@ -427,6 +427,9 @@ class ReferenceSolver:
             if sources is None:
                 code, scale = kern.eq318(self._prod[0], m, lam, S, sx, b, z0, lower, upper,
                                          inv, qd)
+            elif len(sources) == 2:  # (the common goal: a pose and a posture)
+                code, scale = kern.filled[2](self._prod[0], m, lam, *sources[0], *sources[1],
+                                             S, sx, b, z0, lower, upper, inv, qd)
             elif len(sources) == 1:
                 code, scale = kern.filled[1](self._prod[0], m, lam, *sources[0], S, sx, b, z0,
                                              lower, upper, inv, qd)
@@ -438,7 +441,7 @@ class ReferenceSolver:
             return self._unfilled(lay, terms, sources)
         if groups and m >= n and not self._redundancy.warned:  # (it warns once)
             self._redundancy.check(self._buf[:m, :n], terms)
-        info: dict[str, float | int | str] = {"secondary": _count(groups)}
+        info: dict[str, float | int | str] = {"secondary": _count(groups) if groups else 0}
         if code == DONE:
             if limits is not None:
                 info["scale"] = 1.0

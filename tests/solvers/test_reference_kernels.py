@@ -107,6 +107,9 @@ def test_the_kernel_gives_the_numpy_answer_on_random_stacks(n: int, lam: float) 
             a, b = compiled.solve(terms), plain.solve(terms)
             _agree(a, b, plain)
             statuses.add(a.status)
+            m = plain._layout.m if plain._layout is not None else 0
+            # the goal rows the kernel wrote (ObjectiveSlot.accept): fill's, bit for bit
+            np.testing.assert_array_equal(compiled._buf[:m], plain._buf[:m])
     assert {"ok", "ok:saturated"} <= statuses
 
 
@@ -209,6 +212,30 @@ def test_arrays_the_kernel_does_not_take_go_to_numpy(lower: np.ndarray) -> None:
         a, b = compiled.solve(terms), plain.solve(terms)
         assert a.status == b.status and a.info == b.info
         np.testing.assert_array_equal(a.qdot, b.qdot)
+
+
+def test_a_kernel_that_refuses_its_arrays_leaves_the_goal_rows_to_numpy() -> None:
+    """Bounds the kernel does not take (float32) in the cycle a new constant J arrives: the
+    rows are written by numpy's fill (the slot's kept J forgotten first, else the old J
+    would stay in the rows), the answer numpy's bit for bit; later cycles the kernel's."""
+    rng = np.random.default_rng(4)
+    n = 7
+    compiled, plain = _pair(n, 0.05)
+    first, second = _constant(np.eye(n)), _constant(np.diag(rng.uniform(0.5, 2.0, n)))
+    for cycle in range(6):
+        lower = np.full(n, -1.0, np.float32 if cycle == 2 else np.float64)
+        terms: list[Term] = [Objective("goal", rng.normal(size=(4, n)), rng.normal(size=4)),
+                             Objective("posture", first if cycle < 2 else second,
+                                       rng.normal(size=n), 0.2, 0),
+                             JointBounds("limits", lower, -lower, np.full(n, 0.5), 0)]
+        a, b = compiled.solve(terms), plain.solve(terms)
+        m = 4 + n
+        np.testing.assert_array_equal(compiled._buf[:m], plain._buf[:m])
+        if cycle == 2:
+            assert a.status == b.status and a.info == b.info
+            np.testing.assert_array_equal(a.qdot, b.qdot)
+        else:
+            _agree(a, b, plain)
 
 
 def test_the_kernel_clips_as_numpy_signed_zeros_ties_and_nan_included(kern: rk.Kernels) -> None:
