@@ -125,28 +125,34 @@ class ObjectiveSlot:
             feed.offer = offer
         return True
 
-    def accept(self, t: Term) -> tuple[np.ndarray, np.ndarray, float, int, bool] | None:
-        """:meth:`fill`'s checks and bookkeeping without its copies, for a caller that makes
-        them itself (the reference solver's compiled kernel): ``(J, ẋ, √w, start, copy_J)``,
-        the rows ``[start, stop)`` to be set to ``[√w J | √w ẋ]`` (``J`` only when
-        ``copy_J``: the slot already holds an unchanged constant one), the same values
-        :meth:`fill` writes (``w = 1``: √w = 1.0, an exact product); None when ``t`` does
-        not fit. A slot that offers its rows (``feed=True``) is filled by :meth:`fill`."""
+    def accept(self, t: Term) -> tuple[np.ndarray, np.ndarray, float, int, int] | None:
+        """:meth:`fill` for a caller that writes the rows itself (the reference solver's
+        compiled kernel): its checks and bookkeeping, and ``(J, ẋ, √w, start, copy_J)``, the
+        rows ``[start, stop)`` to be set to ``[√w J | √w ẋ]`` (``J`` only when ``copy_J`` is
+        1), the values :meth:`fill` writes (``w = 1``: √w = 1.0, an exact product). A
+        constant J (read-only) is copied here when it changes, as :meth:`fill` copies it
+        (then ``J`` is the slot's own view, copy_J 0). None when ``t`` does not fit; a slot
+        that offers its rows (``feed=True``) is filled by :meth:`fill`."""
         if type(t) is not self.kind or t.priority != self.priority or t.use is self.ignored:
             return None
         Jt, xt = t.J, t.xdot
         if Jt.shape != self.J_shape or xt.shape != self.x_shape or self.feeds:
             return None
         w = t.weight
-        copied = self.copied
-        copy_J = copied is None or copied[0] is not Jt or copied[1] != w
         if w == 1.0:
             sw = 1.0
         else:
             sw = math.sqrt(w) if w.__class__ is float and w > 0.0 else self.weight_root(t.name, w)
-        if copy_J and self.constant:
+        if not self.constant:
+            return Jt, xt, sw, self.start, 1
+        copied = self.copied
+        if copied is None or copied[0] is not Jt or copied[1] != w:
+            if w == 1.0:
+                self.J[...] = Jt
+            else:
+                np.multiply(Jt, sw, out=self.J)
             self.copied = (Jt, w) if is_constant(Jt) else None
-        return Jt, xt, sw, self.start, copy_J
+        return self.J, xt, sw, self.start, 0
 
     def finite(self) -> bool:
         return bool(np.isfinite(self.J).all() and np.isfinite(self.x).all())

@@ -455,15 +455,9 @@ class ReferenceSolver:
 
     @staticmethod
     def _unfilled(lay: _Layout, terms: Sequence[Term], sources: list[Any] | None) -> None:
-        """The goal rows the kernel was to write (``sources``), written by numpy (the slots'
-        kept constant Jacobians forgotten first: the kernel copied none)."""
-        if sources is None:
-            return
-        assert lay.slots is not None
-        for slot in lay.slots:
-            if isinstance(slot, ObjectiveSlot):
-                slot.copied = None
-        if lay.fill(terms) is None:  # pragma: no cover - the terms fitted a moment ago
+        """The goal rows the kernel was to write (``sources``), written by numpy's fill (the
+        slots' ``accept`` left them as fill finds them: a changed constant J copied)."""
+        if sources is not None and lay.fill(terms) is None:  # pragma: no cover
             raise SolverError("internal error: the terms no longer fit the layout")
 
     def _eq318_damped(
@@ -677,14 +671,14 @@ class _EqualitySlot:
         self.x[...] = t.lower
         return True
 
-    def accept(self, t: Term) -> tuple[np.ndarray, np.ndarray, float, int, bool] | None:
+    def accept(self, t: Term) -> tuple[np.ndarray, np.ndarray, float, int, int] | None:
         """:meth:`fill`'s checks without its copies (ObjectiveSlot.accept): ``(C, lower, 1.0,
-        start, True)``, or None when ``t`` does not fit."""
+        start, 1)``, or None when ``t`` does not fit."""
         if (t.__class__ is not Constraint or t.use is _QP or t.sense is not _EQUALITY
                 or t.priority != self.priority or t.C is None or t.C.shape != self.C_shape
                 or t.lower.shape != self.x_shape):
             return None
-        return t.C, t.lower, 1.0, self.start, True
+        return t.C, t.lower, 1.0, self.start, 1
 
 
 class _Layout:

@@ -170,7 +170,7 @@ def _eq318(Bt: np.ndarray, m: int, lam: float, S: np.ndarray, sx: np.ndarray, b:
 
 
 def _copy_rows(Bt: np.ndarray, J: np.ndarray, x: np.ndarray, sw: float, start: int,
-               copy_J: bool) -> None:
+               copy_J: int) -> None:
     """Columns [start, start + m) of ``Bt`` set to [√w J | √w ẋ]ᵀ (J only when ``copy_J``):
     the copy of :meth:`~taskqp.solvers.objective_slot.ObjectiveSlot.fill`, the same
     products (√w = 1.0 for w = 1: exact)."""
@@ -185,7 +185,7 @@ def _copy_rows(Bt: np.ndarray, J: np.ndarray, x: np.ndarray, sw: float, start: i
 
 
 def _eq318_1(Bt: np.ndarray, m: int, lam: float,
-             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: bool,
+             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: int,
              S: np.ndarray, sx: np.ndarray, b: int, z0: np.ndarray, lower: np.ndarray,
              upper: np.ndarray, inv: np.ndarray, out: np.ndarray) -> tuple[int, float]:
     """:func:`_eq318` after writing the goal rows of one slot (:func:`_copy_rows`)."""
@@ -194,8 +194,8 @@ def _eq318_1(Bt: np.ndarray, m: int, lam: float,
 
 
 def _eq318_2(Bt: np.ndarray, m: int, lam: float,
-             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: bool,
-             J1: np.ndarray, x1: np.ndarray, s1: float, a1: int, c1: bool,
+             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: int,
+             J1: np.ndarray, x1: np.ndarray, s1: float, a1: int, c1: int,
              S: np.ndarray, sx: np.ndarray, b: int, z0: np.ndarray, lower: np.ndarray,
              upper: np.ndarray, inv: np.ndarray, out: np.ndarray) -> tuple[int, float]:
     """:func:`_eq318` after writing the goal rows of two slots (:func:`_copy_rows`)."""
@@ -205,9 +205,9 @@ def _eq318_2(Bt: np.ndarray, m: int, lam: float,
 
 
 def _eq318_3(Bt: np.ndarray, m: int, lam: float,
-             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: bool,
-             J1: np.ndarray, x1: np.ndarray, s1: float, a1: int, c1: bool,
-             J2: np.ndarray, x2: np.ndarray, s2: float, a2: int, c2: bool,
+             J0: np.ndarray, x0: np.ndarray, s0: float, a0: int, c0: int,
+             J1: np.ndarray, x1: np.ndarray, s1: float, a1: int, c1: int,
+             J2: np.ndarray, x2: np.ndarray, s2: float, a2: int, c2: int,
              S: np.ndarray, sx: np.ndarray, b: int, z0: np.ndarray, lower: np.ndarray,
              upper: np.ndarray, inv: np.ndarray, out: np.ndarray) -> tuple[int, float]:
     """:func:`_eq318` after writing the goal rows of three slots (:func:`_copy_rows`)."""
@@ -226,8 +226,10 @@ class Kernels:
 
         nt: Any = numba.types
         f8, i8 = nt.float64, nt.int64
-        # the inputs read only (a term's arrays may be read-only: a constant J), any layout
-        a1, a2 = nt.Array(f8, 1, "A", readonly=True), nt.Array(f8, 2, "A", readonly=True)
+        # a term's arrays: any layout, writable (a read-only one, rare, costs twice as much
+        # to pass: the numpy path takes it; a constant J is copied by its slot, not here);
+        # the solver's own: C-contiguous. Flags as int64 (a bool costs more to pass).
+        a1, a2 = nt.Array(f8, 1, "A"), nt.Array(f8, 2, "A")
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         # the helpers the kernels call, made jitted functions under their module names
         # before the kernels that name them are compiled
@@ -236,12 +238,12 @@ class Kernels:
                 nt.boolean(c2, c1, i8), inline="always", **OPTIONS)(_cholesky_solve)
         if not is_jitted(_copy_rows):
             globals()["_copy_rows"] = numba.njit(
-                nt.none(c2, a2, a1, f8, i8, nt.boolean), inline="always", **OPTIONS)(_copy_rows)
-        tail = (a2, a1, i8, a1, a1, a1, a1, c1)  # S, sx, b, z0, lower, upper, inv, out
+                nt.none(c2, a2, a1, f8, i8, i8), inline="always", **OPTIONS)(_copy_rows)
+        tail = (a2, a1, i8, c1, a1, a1, c1, c1)  # S, sx, b, z0, lower, upper, inv, out
         if not is_jitted(_eq318):
             globals()["_eq318"] = numba.njit(
                 [nt.Tuple((i8, f8))(c2, i8, f8, *tail)], **OPTIONS)(_eq318)
-        slot = (a2, a1, f8, i8, nt.boolean)  # J, ẋ, √w, start, copy_J (_copy_rows)
+        slot = (a2, a1, f8, i8, i8)  # J, ẋ, √w, start, copy_J (_copy_rows)
         #: the kernel after 0, 1, 2 or 3 goal slots' copies (:meth:`eq318` for 0)
         self.filled: tuple[Any, ...] = (globals()["_eq318"], *(
             numba.njit([nt.Tuple((i8, f8))(c2, i8, f8, *(slot * k), *tail)], **OPTIONS)(fn)

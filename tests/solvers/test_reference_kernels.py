@@ -216,8 +216,8 @@ def test_arrays_the_kernel_does_not_take_go_to_numpy(lower: np.ndarray) -> None:
 
 def test_a_kernel_that_refuses_its_arrays_leaves_the_goal_rows_to_numpy() -> None:
     """Bounds the kernel does not take (float32) in the cycle a new constant J arrives: the
-    rows are written by numpy's fill (the slot's kept J forgotten first, else the old J
-    would stay in the rows), the answer numpy's bit for bit; later cycles the kernel's."""
+    rows are written by numpy's fill (the new J with them), the answer numpy's bit for bit;
+    later cycles the kernel's."""
     rng = np.random.default_rng(4)
     n = 7
     compiled, plain = _pair(n, 0.05)
