@@ -267,12 +267,21 @@ class ReferenceSolver:
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
         lay = self._layout  # the short path needs a layout of the common case (_Layout.common)
-        if (lay is not None and lay.common and self.nv > 0 and self.damping_law is None
-                and self.law == "eq318"):
+        short = self.nv > 0 and self.damping_law is None and self.law == "eq318"
+        if lay is not None and lay.common and short:
             result = self._solve_fast(terms, lay)
             if result is not None:
                 return result
         buf, m, groups, limits = self._split(terms)
+        new = self._layout
+        if short and self._kernels is not None and new is not lay and new is not None \
+                and new.common:
+            # a new layout's first cycle on the compiled path too, so that every cycle of a
+            # layout has the same arithmetic (the kernel's sums differ from BLAS's in the
+            # last bits); None: the rows are written again, the same, for the general path
+            result = self._solve_fast(terms, new)
+            if result is not None:
+                return result
         n = self.nv
         Jx = buf[:m]
         if m >= n and groups and not self._redundancy.warned:

@@ -337,7 +337,7 @@ def test_avoidance_blocks_with_lower_levels_agree_with_eq_318(
         points = sum(-(-rows // (block or rows)) for rows, block in blocks)
         assert a.info == {"secondary": points + 2}
         assert len(fast.split(terms)[2]) == points + 2
-    assert taken[0] == 4
+    assert taken[0] == (4 if _EXACT[0] else 5)  # (compiled: a new layout's cycle too)
 
 
 def test_saturate_zero_limit_at_rest_still_scales_the_others() -> None:

@@ -102,7 +102,7 @@ def test_the_kernel_gives_the_numpy_answer_on_random_stacks(n: int, lam: float) 
     statuses: set[str] = set()
     for case in range(48):
         compiled, plain = _pair(n, lam)
-        for _ in range(3):  # the first cycle lays out (general path), then the short path
+        for _ in range(3):  # a new layout, then cycles through it
             terms = _stack(rng, n, case)
             a, b = compiled.solve(terms), plain.solve(terms)
             _agree(a, b, plain)
@@ -170,12 +170,11 @@ def test_what_the_kernel_leaves_to_numpy_is_numpys_answer(bad: str) -> None:
                              JointBounds("limits", -np.ones(n), np.ones(n), np.full(n, 2.0))]
         before = len(codes)
         a, b = compiled.solve(terms), plain.solve(terms)
-        assert len(codes) == before + (cycle > 0)  # the first cycle lays out (general path)
+        assert len(codes) == before + 1  # (a new layout's first cycle too)
         if cycle < 2 and bad != "tiny_damping":
             _agree(a, b, plain)
             continue
-        if cycle > 0:
-            assert codes[-1] == (rk.LAW if bad == "nan_goal_x" else rk.NUMPY)
+        assert codes[-1] == (rk.LAW if bad == "nan_goal_x" else rk.NUMPY)
         assert a.status == b.status and a.info == b.info
         if bad in ("tiny_damping", "big_avoid"):
             assert not a.status.startswith("fallback")
