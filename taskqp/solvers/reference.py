@@ -40,7 +40,10 @@ common case) a short path does that with the same arithmetic as the general one
 (one product and one in-place Cholesky call for the n × n system, the bound scale on
 floats and one clip, a constant lower-level J̃ kept between cycles and applied as its
 diagonal when it is one, the avoidance blocks' small solves batched in one gufunc call), so
-the same q̇, status and info.
+the same q̇, status and info. With numba (the ``fast`` extra) that short path is one compiled
+call (:mod:`taskqp.solvers.reference_kernels`: the goal rows of up to three slots, the
+secondary blocks, the n × n solve and the bounds), the same decisions and the q̇ to
+rounding; what it does not decide goes to the numpy path, which defines it.
 """
 
 from __future__ import annotations

@@ -8,6 +8,10 @@ scale and the clip. With numba installed (``pip install 'taskqp[fast]'``) one ke
 :meth:`Kernels.eq318`, does all of it from the goal rows, the secondary blocks and the
 bounds:
 
+* the goal rows [√w J | √w ẋ] of up to :data:`MAX_SLOTS` slots written into the solver's
+  buffer (:attr:`Kernels.filled`, the products of
+  :meth:`~taskqp.solvers.objective_slot.ObjectiveSlot.fill`, bit for bit; the slots'
+  ``accept`` makes fill's checks);
 * z = Σ_k S_kᵀ (S_k S_kᵀ + λ² I)⁻¹ ẋ_k over the blocks S_k of ``b`` rows (Eq. 3.18's
   secondary sum, J̃ of Eq. 3.6; :func:`taskqp.solvers.reference._secondary_sum`), plus a
   given part ``z0``;
