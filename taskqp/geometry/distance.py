@@ -163,6 +163,8 @@ from taskqp.geometry.cloud_distance import (
     segment_points_distance,
 )
 from taskqp.geometry.coal_loop import CoalLoop
+from taskqp.geometry.damper_kernels import DamperKernels, gather_rows_numpy
+from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.narrow_phase import (
     EPS_WITNESS,
     PRIMITIVES,
@@ -309,6 +311,8 @@ class DistanceQuery:
         self.set_obstacles(obstacles)
         self.last = AvoidancePoints.empty()
         self._prev = PreviousNormals(0, 0)  # last normal per (shape, obstacle)
+        #: the compiled row kernels (None: numpy), chosen once here, never in a cycle
+        self._kernels: DamperKernels | None = damper_kernels()
 
     # ------------------------------------------------------------- set-up
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
@@ -620,20 +624,24 @@ class DistanceQuery:
                                list(geometry_names), list(link_names), clearance, exact, n_neg,
                                0, len(dist), st.n_empty)
 
-    @staticmethod
-    def _chosen_rows(pp: ObstaclePairs, chosen: list[int]
+    def _chosen_rows(self, pp: ObstaclePairs, chosen: list[int]
                      ) -> tuple[PairRows, np.ndarray, np.ndarray] | None:
         """The rows of the pairs ``chosen`` (in that order): their index data, a (k, 10)
         copy of pinocchio's results (ρ, coal's normal, p_r, p_o; m) and the unit normals
         (p_r − p_o) / ρ — coal's witness points of two primitives are |ρ| apart to
         rounding (tests), so this is coal_normals' unit vector. None when a normal is
-        NaN, inf or huge."""
+        NaN, inf or huge. With the compiled kernels one call
+        (:func:`~taskqp.geometry.damper_kernels.gather_rows`, the same values bit for
+        bit), else :func:`~taskqp.geometry.damper_kernels.gather_rows_numpy`."""
         rows = pp.pair_rows(chosen)
-        w = pp.table.view.take(rows.idx, axis=0)
-        n = w[:, 4:7] - w[:, 7:10]
-        n /= w[:, :1]
-        flat = n.reshape(-1)
-        if not math.isfinite(flat.dot(flat)):
+        kern = self._kernels
+        if kern is None:
+            w, n, s = gather_rows_numpy(pp.table.view, rows.idx)
+        else:
+            k = len(chosen)
+            w, n = np.empty((k, 10)), np.empty((k, 3))
+            s = kern.gather_rows(pp.table.view, rows.idx, w, n)
+        if not math.isfinite(s):
             return None
         return rows, w, n
 

@@ -86,6 +86,8 @@ import pinocchio as pin
 
 from taskqp import laws
 from taskqp.errors import InputError
+from taskqp.geometry.damper_kernels import DamperKernels
+from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.distance import AvoidancePoints, DistanceQuery, PairOrder
 from taskqp.geometry.obstacles import Obstacle, PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
@@ -220,6 +222,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._keys_of = ByArray()
         #: the number of link–obstacle groups of a read-only pair-key array (per="link")
         self._groups_of = ByArray()
+        #: the compiled damper rows (None: numpy), chosen once here, never in a cycle
+        self._kernels: DamperKernels | None = damper_kernels()
 
     # ---------------------------------------------------------- direct pairs
     @classmethod
@@ -371,11 +375,9 @@ class ObstacleAvoidance(AvoidancePointsTask):
         key order as they come — no sort, no permutation (:meth:`floor_in_key_order`)."""
         self._points = None  # the query's last, built when read
         self._summary = (rows.clearance, rows.penetrating, 0, rows.empty_obstacles)
-        C = self.line_rows(robot, rows.joint_ids, rows.robot_points, rows.normals)
-        closing = None
+        c = None
         if self.obstacle_velocity and self._motion.moving:
             c = self._motion.approach(rows, len(rows))
-            closing = None if c is None else c.tolist()
         keys = rows.keys
         groups = len(rows)  # the objective's points: one per link–obstacle pair
         if self.per == "link":
@@ -387,8 +389,14 @@ class ObstacleAvoidance(AvoidancePointsTask):
                                + rows.obstacle_indices).tolist()))
                 self._groups_of.put(keys, got)
             groups = got
-        out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, groups, closing,
-                                      robot, q, t, dt)
+        kern = self._kernels
+        if kern is not None:  # rows and bounds in one compiled call
+            out = self.floor_compiled(kern, rows.w, rows.normals, rows.joint_ids, rows.distances,
+                                      rows.closest, keys, groups, c, robot, q, t, dt)
+        else:
+            C = self.line_rows(robot, rows.joint_ids, rows.robot_points, rows.normals)
+            out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, groups,
+                                          None if c is None else c.tolist(), robot, q, t, dt)
         if rows.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
             self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
         self._errors = None

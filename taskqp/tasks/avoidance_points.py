@@ -150,6 +150,7 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError
+from taskqp.geometry.damper_kernels import DamperKernels
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
@@ -429,6 +430,23 @@ class FloorMargin:
         self.last_max = top
         return out if top > 0.0 else None
 
+    def same_rows(self, q: np.ndarray, t: float, keys: np.ndarray
+                  ) -> tuple[np.ndarray, list[float], np.ndarray, float] | None:
+        """``(q_prev, ρ(k−1), C_prev, h)`` when :meth:`margin_list` would take the last
+        cycle's rows as they are — ``keys`` the very read-only array kept last cycle, a
+        step ``0 < t − t_prev <= 1.5 h`` of the clock (h the last cycle's dt, s) and nq =
+        nv — else None (then :meth:`margin_list` serves). Clears what a
+        :meth:`margin_list` call clears, for the caller that forms Eq. (4) itself and
+        sets :attr:`last_max`."""
+        q_prev, last = self._q, self._last
+        if q_prev is None or last is None or last[0] is not keys or keys.flags.writeable:
+            return None
+        if not (0.0 < t - self._t <= 1.5 * self._dt) or q_prev.shape != q.shape \
+                or q.shape[0] != last[2].shape[1]:
+            return None
+        self._regrouped = None
+        return q_prev, last[1], last[2], self._dt
+
     def keep(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
              distances: np.ndarray, C: np.ndarray) -> None:
         """Store this cycle's rows (``keys`` (kc,), ρᵢ (kc,) m, nᵢᵀ J_i (kc, nv)) for the
@@ -552,6 +570,9 @@ class AvoidancePointsTask(Task):
         #: floor's rows in key order, :meth:`_key_order`)
         self._order_of = ByArray()
         self._keys_named: dict[tuple[int, ...], np.ndarray] = {}  # sorted keys, one array
+        #: (the distances list FloorMargin kept, the (k, 10) rows they came from) of the last
+        #: compiled floor cycle (:meth:`floor_compiled`: ρ(k−1) read from the rows)
+        self._w_kept: tuple[list[float], np.ndarray] | None = None
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -768,6 +789,57 @@ class AvoidancePointsTask(Task):
         lower = self._floor_lower(closest < self.rho_s + 0.5 * (self.rho0 - self.rho_s),
                                   robot, q, t, dt, keys, distances, closing, C)
         self._cycle = (points, 0, vmax)
+        return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
+                           capacity=self.capacity, use=Use.QP)]
+
+    def floor_compiled(self, kern: DamperKernels, w: np.ndarray, normals: np.ndarray,
+                       joint_ids: np.ndarray, distances: list[float], closest: float,
+                       keys: np.ndarray, points: int, closing: np.ndarray | None,
+                       robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        """:meth:`floor_in_key_order` of the rows :meth:`line_rows` makes, both in one
+        call of the compiled :func:`~taskqp.geometry.damper_kernels.damper_rows`: ``w``
+        (k, 10) the rows' distance results (ρ, coal's normal, robot point, obstacle point;
+        m), ``normals`` (k, 3) unit, ``joint_ids`` (k,) the joints carrying the robot
+        points; the rest as :meth:`floor_in_key_order` (``closing`` as an array). The
+        margin of Eq. (4) is formed in the kernel when the last cycle's rows are these
+        pairs in this order (:meth:`FloorMargin.same_rows`), else by
+        :meth:`FloorMargin.margin_list` on the kernel's rows. Equal to the numpy path to
+        rounding (the sums run in another order), with the same decisions."""
+        k = len(distances)
+        J = robot.kinematics.J
+        if J.ndim == 1:
+            J = J.reshape(6, robot.nv)
+        mask = self._mask_of.get(joint_ids)
+        if mask is None:
+            mask = self._support[joint_ids]
+            self._mask_of.put(joint_ids, mask)
+        rho_s, band = self.rho_s, self.rho0 - self.rho_s
+        inner = closest < rho_s + 0.5 * band
+        margin = self._margin
+        same = margin.same_rows(q, t, keys) if inner else None
+        w_prev = self._w_kept
+        C = np.empty((k, self._nv))
+        lower = np.empty(k)
+        use_c = closing is not None
+        cl = closing if closing is not None else lower
+        rate = -min(self.xi / band, 1.0 / dt)
+        if same is not None and w_prev is not None and w_prev[0] is same[1]:
+            q_prev, _, C_prev, h = same
+            top = kern.damper_rows(w, normals, J, mask, q, q_prev, w_prev[1], C_prev, cl, rate,
+                                   rho_s, 1.0 / dt, MARGIN_CAP * band, h, use_c, True, C,
+                                   lower)
+            margin.last_max = top
+            margin.keep_list(q, t, dt, keys, distances, C)
+        else:
+            kern.damper_rows(w, normals, J, mask, q, q, w, C, cl, rate, rho_s, 1.0 / dt, 0.0,
+                             0.0, use_c, False, C, lower)
+            if inner:  # a new set of pairs or a step of the clock: FloorMargin decides
+                lower = self._floor_lower(True, robot, q, t, dt, keys, distances,
+                                          None if closing is None else closing.tolist(), C)
+            else:
+                margin.reset()
+        self._w_kept = (distances, w) if inner else None
+        self._cycle = (points, 0, self._speed(closest))
         return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
                            capacity=self.capacity, use=Use.QP)]
 

@@ -116,12 +116,17 @@ def _general(task: ObstacleAvoidance) -> None:
     query.compute_in_pair_order = general  # type: ignore[method-assign]
 
 
+@pytest.mark.parametrize("path", ["numpy", "compiled"])
 @pytest.mark.parametrize("per", ["link", "shape"])
-def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) -> None:
+def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, path: str
+                                                               ) -> None:
     """Two floor-only tasks on moving obstacles, one in pair order, one through compute and
-    point_terms: the same damper (rows, bounds) and logged values, bit for bit, and the same
-    points; while pairs enter and leave ρ₀, rows swap their closest-first order, margins run
-    and the capacity is raised once."""
+    point_terms: the same damper (rows, bounds) and logged values, bit for bit on the numpy
+    path (to rounding with the compiled damper rows: the sums run in another order), and
+    the same points; while pairs enter and leave ρ₀, rows swap their closest-first order,
+    margins run and the capacity is raised once."""
+    if path == "compiled":
+        pytest.importorskip("numba")
     rng = np.random.default_rng(11)
     q = panda.neutral()
     panda.update(q)
@@ -139,6 +144,10 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) 
         return task
 
     fast, slow = make(), make()
+    if path == "numpy":
+        fast._kernels = None  # the numpy twin (the query's gather is bit-equal either way)
+    else:
+        assert fast._kernels is not None
     _general(slow)
     taken = {"n": 0}
     inner = fast._floor_terms
@@ -165,9 +174,18 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) 
         ca, cb = a[0], b[0]
         assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
         assert ca.C is not None and cb.C is not None
-        assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+        if path == "numpy":
+            assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+            assert fast.errors() == slow.errors()
+        else:  # rows of unit normals times J (~1 m): rounding of the sums, ~1e-16 m
+            np.testing.assert_allclose(ca.C, cb.C, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(ca.lower, cb.lower, rtol=1e-12, atol=1e-12)
+            ea, eb = fast.errors(), slow.errors()
+            assert ea.keys() == eb.keys()
+            assert {k: v for k, v in ea.items() if k != "floor_margin"} == \
+                {k: v for k, v in eb.items() if k != "floor_margin"}
+            assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
         assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
-        assert fast.errors() == slow.errors()
         _same_points(fast.points, slow.points)
         sizes.add(ca.C.shape[0])
         margins += fast.errors()["floor_margin"] > 0.0

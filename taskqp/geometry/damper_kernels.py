@@ -1,0 +1,159 @@
+"""Compiled rows of the obstacle damper (numba, optional), and their numpy twins.
+
+A hard :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` served by the QP alone turns,
+each cycle, pinocchio's distance results of its k shape–obstacle pairs (the (k, 10)
+rows of :class:`~taskqp.geometry.result_table.ResultTable`: ρ, coal's normal, the
+robot point, the obstacle point) into the damper's rows and bounds. numpy spends that
+on call overheads over (k, ·) arrays of a dozen rows; two kernels do it in two calls:
+
+* :func:`gather_rows`: the rows of the chosen pairs copied out of the result table and
+  the unit normals ``(p_r − p_o)/ρ`` — what
+  :meth:`~taskqp.geometry.distance.DistanceQuery._chosen_rows` does with ``take`` and
+  two array operations (the same operations: bit-equal), with the sum of the squared
+  normal components for its finiteness test;
+* :func:`damper_rows`: the rows nᵢᵀ J_Oi = [nᵢᵀ, (pᵢ × nᵢ)ᵀ] J over the columns that
+  move the body (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.line_rows`)
+  and the bounds of the discrete-time damper, Eq. (3) of
+  :mod:`taskqp.tasks.avoidance_points`, ``−(γ/dt)(ρᵢ − ρ_s) + cᵢ + mᵢ/dt``, with, when
+  asked, the measured margin of its Eq. (4) from the last cycle's rows of the same
+  pairs (:meth:`~taskqp.tasks.avoidance_points.FloorMargin.margin_list` and
+  :func:`~taskqp.tasks.avoidance_points.floor_lower_list`). The sums of the products
+  run in another order than numpy's (BLAS): equal to rtol 1e-12, not bit for bit.
+
+:func:`kernels` makes them once per process (:func:`taskqp.compiled.build`), or gives
+None: then the numpy code named above is the path, and the definition.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from taskqp.compiled import OPTIONS, build
+
+__all__ = ["DamperKernels", "gather_rows_numpy", "kernels"]
+
+
+# ------------------------------------------------------------------ numpy twins
+def gather_rows_numpy(view: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(w, n, s)``: the rows ``idx`` (k,) of the result table ``view`` (P, 10) as a
+    (k, 10) copy, the normals ``n = (p_r − p_o)/ρ`` (k, 3) and ``s = Σ n²`` (inf or NaN
+    when a normal is not finite or huge) — :meth:`DistanceQuery._chosen_rows`' numpy."""
+    w = view.take(idx, axis=0)
+    n = w[:, 4:7] - w[:, 7:10]
+    n /= w[:, :1]
+    flat = n.reshape(-1)
+    return w, n, float(flat.dot(flat))
+
+
+# ------------------------------------------------------------------ kernels
+def _gather_rows(view: Any, idx: Any, w: Any, n: Any) -> float:
+    """:func:`gather_rows_numpy` into ``w`` (k, 10) and ``n`` (k, 3): the copy, then
+    ``n = p_r − p_o`` and ``n /= ρ`` (the same two float operations per entry); returns
+    Σ n² summed in row order."""
+    s = 0.0
+    for r in range(idx.shape[0]):
+        p = idx[r]
+        for c in range(10):
+            w[r, c] = view[p, c]
+        rho = w[r, 0]
+        for c in range(3):
+            x = (w[r, 4 + c] - w[r, 7 + c]) / rho
+            n[r, c] = x
+            s += x * x
+    return s
+
+
+def _damper_rows(w: Any, n: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev: Any,
+                 C_prev: Any, closing: Any, rate: float, rho_s: float, inv_dt: float,
+                 cap: float, h: float, use_c: bool, use_m: bool, C: Any, lower: Any) -> float:
+    """The damper's rows ``C`` (k, nv) and bounds ``lower`` (k,) m/s (see the module
+    docstring), from the table rows ``w`` (k, 10), the unit normals ``n`` (k, 3), the
+    joints' spatial Jacobian ``J`` (6, nv) (pinocchio's ``data.J``) and the support rows
+    ``mask`` (k, nv) (1.0 where the velocity moves the row's body): ``rate`` = −γ/dt
+    (1/s), ``rho_s`` (m), ``inv_dt`` = 1/dt (1/s), the margin cap m_max ``cap`` (m),
+    ``h`` the last cycle's dt (s); ``use_c``: the closing speeds ``closing`` (k,) m/s
+    count; ``use_m``: the margin is measured.
+
+    With the margin (Eq. (4)): Δq = ``q − q_prev`` (nq = nv), the last rows ``C_prev``
+    (k, nv) and distances ``w_prev[:, 0]`` of the same pairs in the same order,
+    ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − h cᵢ − ρᵢ`` clipped to [0, m_max]; a NaN remainder
+    leaves every row without a margin (as :meth:`FloorMargin.margin_list`). Returns the
+    largest margin (m; NaN after a NaN remainder, 0 without the margin)."""
+    k = w.shape[0]
+    nv = J.shape[1]
+    for r in range(k):  # nᵀ[I | −S(p)] = [nᵀ, (p × n)ᵀ], then times J, masked
+        n0, n1, n2 = n[r, 0], n[r, 1], n[r, 2]
+        p0, p1, p2 = w[r, 4], w[r, 5], w[r, 6]
+        a0 = p1 * n2 - p2 * n1
+        a1 = p2 * n0 - p0 * n2
+        a2 = p0 * n1 - p1 * n0
+        for j in range(nv):
+            if mask[r, j] != 0.0:
+                C[r, j] = (n0 * J[0, j] + n1 * J[1, j] + n2 * J[2, j]
+                           + a0 * J[3, j] + a1 * J[4, j] + a2 * J[5, j]) * mask[r, j]
+            else:
+                C[r, j] = 0.0
+    top = 0.0
+    if use_m:  # Eq. (4): the remainders first (a NaN anywhere: no margin at all)
+        for r in range(k):
+            s = 0.0
+            for j in range(nv):
+                s += C_prev[r, j] * (q[j] - q_prev[j])
+            x = s + w_prev[r, 0]
+            if use_c:
+                x -= h * closing[r]
+            x -= w[r, 0]
+            if x > 0.0:
+                if x > cap:
+                    x = cap
+                if x > top:
+                    top = x
+            elif x <= 0.0:
+                x = 0.0
+            else:
+                top = math.nan
+            lower[r] = x
+        if not top > 0.0:
+            use_m = False
+    for r in range(k):  # Eq. (3)
+        b = (w[r, 0] - rho_s) * rate
+        if use_c:
+            b += closing[r]
+        if use_m:
+            b += lower[r] * inv_dt
+        lower[r] = b
+    return top
+
+
+class DamperKernels:
+    """The compiled kernels (numba), compiled or loaded from numba's cache for fixed
+    signatures when made."""
+
+    def __init__(self, numba: Any) -> None:
+        nt: Any = numba.types
+        f8 = nt.float64
+        a2 = nt.Array(f8, 2, "A")
+        c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
+        i1 = nt.Array(nt.intp, 1, "C")
+        ro_i1 = nt.Array(nt.intp, 1, "C", readonly=True)
+        ro_a2 = nt.Array(f8, 2, "A", readonly=True)
+        # IEEE division as numpy's (ρ = 0 gives inf/NaN normals, refused by the caller)
+        opts = {**OPTIONS, "error_model": "numpy"}
+        # (a writeable table converts to the read-only type: one signature per index kind)
+        self.gather_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2), f8(ro_a2, i1, c2, c2)],
+                                      **opts)(_gather_rows)
+        f_j = nt.Array(f8, 2, "F")
+        b1 = nt.boolean
+        sigs = [f8(c2, c2, jt, c2, c1, c1, c2, c2, c1, f8, f8, f8, f8, f8, b1, b1, c2, c1)
+                for jt in (f_j, c2, a2)]
+        self.damper_rows = numba.njit(sigs, **opts)(_damper_rows)
+
+
+def kernels() -> DamperKernels | None:
+    """The damper kernels, or None for the numpy path (decided once per process by
+    :func:`taskqp.compiled.build`; called when a distance query or an avoidance task is
+    built, never inside a cycle)."""
+    return build("obstacle damper rows", DamperKernels)
