@@ -38,6 +38,13 @@ cycle, taskqp's ``terms`` ~230k (281k before its floor-only cycle in pair order)
 hand rows, pinocchio and coal ~11k, the rows nᵢᵀJ (the seven numpy calls of taskqp's
 ``line_rows``) ~60k: at ~5–9k instructions per numpy call on these (12, ·) arrays the
 number of calls sets the floor (per-row float arithmetic in Python was slower still).
+That floor is above what the goal of issue 15 leaves for this part, so taskqp builds the
+rows and bounds with two numba kernels (:mod:`taskqp.geometry.damper_kernels`, the numpy
+path their twin): ``terms`` then costs ~119k instructions a cycle (~237k with
+``TASKQP_NUMBA=0``; ``none`` ~6k subtracted), of which the call of the damper kernel
+alone ~18k (the dispatch: typing and unboxing its 18 arguments); the rest is the cycle's
+Python around them (the query's checks and selection, the margin's bookkeeping, the
+terms). The check above then holds to rounding (the kernels' sums run in another order).
 """
 
 from __future__ import annotations
