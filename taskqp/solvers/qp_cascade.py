@@ -191,8 +191,19 @@ import numpy as np
 from scipy.linalg import lapack
 
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
+from taskqp.solvers.qp_kernels import (
+    ROUTE_FREE,
+    ROUTE_GUESS,
+    ROUTE_NONE,
+    ROUTE_REFINED,
+    QPKernels,
+    codes_of,
+    kernels,
+    work_sizes,
+)
 from taskqp.solvers.qp_plan import IdentitySlot, Level, Plan
 from taskqp.solvers.qp_shortcut import (
+    REFINE_STEPS,
     ActiveSet,
     factored_shortcut,
     guess_active_set,
@@ -240,14 +251,20 @@ class _Kept:
     plan's ``M`` (qp_shortcut.kept_minimiser); ``box_rows`` the rows of the joint-limit
     boxes."""
 
-    __slots__ = ("box_rows", "diag", "plan")
+    __slots__ = ("box_rows", "boxes", "diag", "iwork", "m", "no_codes", "plan", "work")
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
         self.diag = plan.AtA.diagonal()
-        self.box_rows = frozenset(
-            i for slot in plan.slots if isinstance(slot, IdentitySlot) and slot.joint_limits
-            for i in range(slot.start, slot.stop))
+        starts = [slot.start for slot in plan.slots
+                  if isinstance(slot, IdentitySlot) and slot.joint_limits]
+        self.box_rows = frozenset(i for s in starts for i in range(s, s + plan.nv))
+        # the compiled kernel's (qp_kernels.single_shortcut): the boxes' first rows, work
+        self.m = plan.l.shape[0]
+        self.boxes = np.array(starts, dtype=np.int64)
+        nw, ni = work_sizes(plan.nv, self.m)
+        self.work, self.iwork = np.empty(nw), np.empty(ni, dtype=np.int64)
+        self.no_codes = np.empty(0, dtype=np.int64)
 
 
 class _Run:
@@ -300,7 +317,8 @@ class Cascade:
     to the slack step.
     """
 
-    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "active_set_shortcuts", "backend",
+    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "_kern", "active_set_shortcuts",
+                 "backend",
                  "budget", "clock", "d", "guesses", "nv", "rank_tol",
                  "relax_tol", "shortcut", "shortcuts", "sticky")
 
@@ -329,6 +347,8 @@ class Cascade:
         self._kept: _Kept | None = None  # the one-level path's buffers of the last plan
         self.backend = backend
         self.sticky: set[int] = set()
+        #: the compiled one-level kernel (qp_kernels; None: the numpy path, which defines it)
+        self._kern: QPKernels | None = kernels()
 
     # ------------------------------------------------------- one-level path
     def single(self, plan: Plan, t0: int, qp: QPCall) -> SolveResult:
@@ -344,15 +364,22 @@ class Cascade:
         lo, up, C = plan.l, plan.u, plan.C
         if plan.damp != self.d:  # the damping rows [√d I | 0] below [A | b], once
             plan.write_damping(self.d)
-        # the Gram product into the kept buffer: ndarray.dot is np.dot's C function without
-        # its Python dispatcher (np.dot: ~1.6k instructions more) nor matmul's gufunc dispatch
-        plan.JxT.dot(plan.Jxd, plan.M)
         key = plan.key0
         if plan.vacated:
             self.backend.clear_duals((key, _slack_key(key, plan.levels[0])), plan.vacated)
+        kern = self._kern if self.shortcut else None
+        if kern is not None:  # the Gram product and the shortcuts in one compiled call
+            done = self._single_compiled(kern, plan, t0)
+            if done is not None:
+                return done
+        else:
+            # the Gram product into the kept buffer: ndarray.dot is np.dot's C function
+            # without its Python dispatcher (np.dot: ~1.6k instructions more) nor matmul's
+            # gufunc dispatch
+            plan.JxT.dot(plan.Jxd, plan.M)
         # the exact shortcut first (qp_shortcut): it declines NaN/inf in H, g and the
         # bounds, and crossed bounds (no point meets them); C must be finite for it
-        if self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
+        if kern is None and self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
             kept = self._kept if self._kept is not None and self._kept.plan is plan else \
                 self._keep(plan)
             found = kept_minimiser(plan.AtA, kept.diag, plan.neg_g, self.d)
@@ -394,6 +421,39 @@ class Cascade:
         self._remember(key, plan, None if plan.c_eye else C, z, lo, up)
         return SolveResult(z, "ok", None, (_info, self.backend, 1, 1, iters, 0, t0, self.clock(),
                                              self.backend.rebuilds))
+
+    def _single_compiled(self, kern: QPKernels, plan: Plan, t0: int) -> SolveResult | None:
+        """:meth:`single`'s Gram product and its shortcuts in one call of
+        the compiled kernel (:func:`~taskqp.solvers.qp_kernels.single_shortcut`, the same
+        routes); the answer, or None for the back-end (``plan.M`` written either way)."""
+        kept = self._kept if self._kept is not None and self._kept.plan is plan else \
+            self._keep(plan)
+        key = plan.key0
+        guess = self._guess(key, plan)
+        codes = kept.no_codes
+        if guess is not None and guess.slack.shape[0] == kept.m:
+            own = guess.codes
+            if own is None:
+                own = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
+            codes = own
+        z = np.empty(self.nv)
+        route, k = kern.single_shortcut(
+            plan.Jxd, plan.M, plan.C, plan.lu, self.d, not plan.c_const, codes,
+            REFINE_STEPS, kept.boxes, kept.work, kept.iwork, z)
+        if route < ROUTE_FREE or route == ROUTE_NONE:
+            return None
+        held = None
+        if route == ROUTE_GUESS:
+            held = guess
+        elif route == ROUTE_REFINED:
+            w = kept.iwork[:k].copy()
+            held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, kept.m)
+            held.codes = w
+        self._count(key, plan, guess, held)
+        if held is None:
+            self.guesses.pop(key, None)
+        return SolveResult(z, "ok", None, (
+            _info, self.backend, 1, 1, 0, 0, t0, self.clock(), self.backend.rebuilds))
 
     def _keep(self, plan: Plan) -> _Kept:
         """The one-level path's kept buffers for ``plan`` (made once per plan)."""

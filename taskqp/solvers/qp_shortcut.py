@@ -100,8 +100,8 @@ class ActiveSet:
     ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound in ``[lo; up]``, and
     ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any)."""
 
-    __slots__ = ("eye_t", "flat", "free_sign", "row_list", "rows", "sign", "sign_list", "slack",
-                 "upper", "zeros")
+    __slots__ = ("codes", "eye_t", "flat", "free_sign", "row_list", "rows", "sign", "sign_list",
+                 "slack", "upper", "zeros")
 
     def __init__(self, rows: np.ndarray, upper: np.ndarray, free_sign: np.ndarray,
                  m: int) -> None:
@@ -116,6 +116,8 @@ class ActiveSet:
         self.sign_list: list[float] = self.sign.tolist()
         self.zeros = [0.0] * len(self.row_list)
         self.eye_t: np.ndarray | None = None  # C_Wᵀ of identity rows (C None), made once
+        #: the compiled kernel's form of W (qp_kernels.codes_of), made by its first reader
+        self.codes: np.ndarray | None = None
 
 
 def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np.ndarray
