@@ -20,6 +20,8 @@ The parts, each documented in its own module:
   Cholesky solve instead of an iterative one), and on the one-level path the
   rows that bound last cycle, held at their bounds, give the solution in
   closed form when the KKT conditions confirm it;
+* :mod:`taskqp.solvers.qp_kernels` — the optional compiled kernel (numba) of the
+  one-level path's Gram product and shortcuts, whose numpy twin is the code above;
 * :mod:`taskqp.solvers.qp_backends` — the back-ends: persistent proxsuite
   QPs with warm start and the settings chosen for control, or a qpsolvers
   back-end by name.

@@ -177,6 +177,14 @@ answer is clipped into the joint-limit boxes only when a box row is held (every
 other row met its bounds exactly, so the clip would leave q̇ as it is), and the
 cycle's ``info`` dict is made only when someone reads it
 (:class:`~taskqp.terms.SolveResult` keeps the cycle's values until then).
+
+With numba (the ``fast`` extra) the Gram product and the shortcuts of the one-level
+path run in one compiled call (:mod:`taskqp.solvers.qp_kernels`, on the plan's float
+arena and an int arena kept beside it): the same routes, held rows and acceptance
+tests, q̇ equal to rounding; a refined W stays in the int arena as the next cycle's
+guess. Without numba, or with ``TASKQP_NUMBA=0``, the numpy code above serves and
+defines it (``tests/solvers/test_qp_kernels.py`` compares the two; ``Cascade._kern =
+None`` forces the numpy path).
 """
 
 from __future__ import annotations
@@ -197,9 +205,12 @@ from taskqp.solvers.qp_kernels import (
     ROUTE_NONE,
     ROUTE_REFINED,
     QPKernels,
+    arena_views,
     codes_of,
+    held_codes,
+    int_arena,
     kernels,
-    work_sizes,
+    load_guess,
 )
 from taskqp.solvers.qp_plan import IdentitySlot, Level, Plan
 from taskqp.solvers.qp_shortcut import (
@@ -251,7 +262,7 @@ class _Kept:
     plan's ``M`` (qp_shortcut.kept_minimiser); ``box_rows`` the rows of the joint-limit
     boxes."""
 
-    __slots__ = ("box_rows", "boxes", "diag", "iwork", "m", "no_codes", "plan", "work")
+    __slots__ = ("box_rows", "diag", "iw", "loaded", "m", "plan", "x")
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
@@ -259,12 +270,13 @@ class _Kept:
         starts = [slot.start for slot in plan.slots
                   if isinstance(slot, IdentitySlot) and slot.joint_limits]
         self.box_rows = frozenset(i for s in starts for i in range(s, s + plan.nv))
-        # the compiled kernel's (qp_kernels.single_shortcut): the boxes' first rows, work
-        self.m = plan.l.shape[0]
-        self.boxes = np.array(starts, dtype=np.int64)
-        nw, ni = work_sizes(plan.nv, self.m)
-        self.work, self.iwork = np.empty(nw), np.empty(ni, dtype=np.int64)
-        self.no_codes = np.empty(0, dtype=np.int64)
+        # the compiled kernel's (qp_kernels.single_shortcut): its int arena, the guess whose
+        # codes it holds (``loaded``), the answer's view in the plan's arena
+        self.m = m = plan.l.shape[0]
+        mo = plan.Jxd.shape[0]
+        self.iw = int_arena(plan.nv, mo, m, not plan.c_const, REFINE_STEPS, starts)
+        self.loaded: ActiveSet | None = None
+        self.x = arena_views(plan.arena, plan.nv, mo, m)[4]
 
 
 class _Run:
@@ -430,25 +442,26 @@ class Cascade:
             self._keep(plan)
         key = plan.key0
         guess = self._guess(key, plan)
-        codes = kept.no_codes
-        if guess is not None and guess.slack.shape[0] == kept.m:
-            own = guess.codes
-            if own is None:
-                own = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
-            codes = own
-        z = np.empty(self.nv)
-        route, k = kern.single_shortcut(
-            plan.Jxd, plan.M, plan.C, plan.lu, self.d, not plan.c_const, codes,
-            REFINE_STEPS, kept.boxes, kept.work, kept.iwork, z)
+        if guess is not kept.loaded:  # (a refined W the kernel put there itself)
+            codes = None
+            if guess is not None and guess.slack.shape[0] == kept.m:
+                codes = guess.codes
+                if codes is None:
+                    codes = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
+            load_guess(kept.iw, codes)
+            kept.loaded = guess
+        route, k = kern.single_shortcut(plan.arena, kept.iw)
         if route < ROUTE_FREE or route == ROUTE_NONE:
             return None
+        z = kept.x.copy()
         held = None
         if route == ROUTE_GUESS:
             held = guess
         elif route == ROUTE_REFINED:
-            w = kept.iwork[:k].copy()
+            w = held_codes(kept.iw, k)
             held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, kept.m)
             held.codes = w
+        kept.loaded = held  # (the kernel cleared its guess after the free minimiser)
         self._count(key, plan, guess, held)
         if held is None:
             self.guesses.pop(key, None)

@@ -19,6 +19,16 @@ The Cholesky factorisations are written out (lower, ``H = L Lᵀ``; a pivot that
 less than a LAPACK call's argument checks. The float sums run in another order than
 BLAS's, so results agree with the numpy path to rounding (not bit for bit).
 
+Arena
+-----
+A numba call pays for each argument it types (~0.3 µs each on the bench machine), so
+the kernel takes two arrays: the plan's float arena ``f`` — ``d``, then ``Jxd``, ``M``,
+``C``, ``lu``, the answer ``x`` and the kernel's work space, the plan's buffers being
+views of it (:class:`~taskqp.solvers.qp_plan.Plan`, :func:`arena_views`) — and an int
+arena ``iw`` (:func:`int_arena`: the sizes n, mo, m, whether C may hold NaN/inf, the
+refinements, the held guess's size, the joint-limit boxes' first rows, the guess's
+codes and room for a refined W's), kept by the cascade beside the plan.
+
 A held row set W is passed as codes ``4·row + 2·upper + free`` (``upper``: held at the
 upper bound, else the lower; ``free``: an equality, lo = up, whose multiplier may have
 either sign), the form of :class:`~taskqp.solvers.qp_shortcut.ActiveSet` the kernel reads.
@@ -35,7 +45,8 @@ from taskqp.compiled import OPTIONS, build
 from taskqp.laws import MAX_CONDITION
 
 __all__ = ["ROUTE_DECLINED", "ROUTE_FREE", "ROUTE_GUESS", "ROUTE_NONE", "ROUTE_REFINED",
-           "ROUTE_SKIP", "QPKernels", "codes_of", "kernels", "work_sizes"]
+           "ROUTE_SKIP", "QPKernels", "arena_size", "arena_views", "codes_of", "held_codes",
+           "int_arena", "kernels", "load_guess"]
 
 #: C holds NaN/inf: the shortcuts are not tried (``Cascade.single``'s finiteness test)
 ROUTE_SKIP = -2
@@ -60,10 +71,55 @@ def codes_of(rows: np.ndarray, upper: np.ndarray, free: np.ndarray) -> np.ndarra
         np.asarray(free, dtype=np.int64)
 
 
-def work_sizes(n: int, m: int) -> tuple[int, int]:
-    """Sizes of the float and int work arrays of :func:`single_shortcut` (n variables,
-    m rows)."""
-    return 3 * n * n + 4 * n + 4 * m, n
+def _work_size(n: int, m: int) -> int:
+    """Floats of the kernel's work space (n variables, m rows)."""
+    return 3 * n * n + 4 * n + 4 * m
+
+
+def arena_size(n: int, mo: int, m: int) -> int:
+    """Floats of the arena :func:`single_shortcut` reads (module docstring, "Arena")."""
+    return 1 + mo * (n + 1) + (n + 1) * (n + 1) + m * n + 2 * m + n + _work_size(n, m)
+
+
+def arena_views(f: np.ndarray, n: int, mo: int, m: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arena's blocks ``Jxd`` (mo, n + 1), ``M`` (n + 1, n + 1), ``C`` (m, n), ``lu``
+    (2, m) and ``x`` (n,) (views; ``f[0]`` holds d)."""
+    o = 1
+    Jxd = f[o:o + mo * (n + 1)].reshape(mo, n + 1)
+    o += mo * (n + 1)
+    M = f[o:o + (n + 1) * (n + 1)].reshape(n + 1, n + 1)
+    o += (n + 1) * (n + 1)
+    C = f[o:o + m * n].reshape(m, n)
+    o += m * n
+    lu = f[o:o + 2 * m].reshape(2, m)
+    o += 2 * m
+    return Jxd, M, C, lu, f[o:o + n]
+
+
+_HEAD = 7  # the int arena's header: n, mo, m, check_c, refine, k of the guess, boxes
+
+
+def int_arena(n: int, mo: int, m: int, check_c: bool, refine: int, boxes: list[int]
+              ) -> np.ndarray:
+    """The int arena of :func:`single_shortcut`: its header, the boxes' first rows, the
+    guess's codes (n) and the refined W's (n) (module docstring, "Arena")."""
+    iw = np.zeros(_HEAD + len(boxes) + 2 * n, dtype=np.int64)
+    iw[:_HEAD] = (n, mo, m, int(check_c), refine, 0, len(boxes))
+    iw[_HEAD:_HEAD + len(boxes)] = boxes
+    return iw
+
+
+def load_guess(iw: np.ndarray, codes: np.ndarray | None) -> None:
+    """Put a guess's codes (None or empty: no guess) into the int arena."""
+    k = 0 if codes is None else codes.shape[0]
+    n, nb = int(iw[0]), int(iw[6])
+    if k > n:  # more held rows than variables: no closed-form step (not usable)
+        k = 0
+    if k:
+        assert codes is not None
+        iw[_HEAD + nb:_HEAD + nb + k] = codes
+    iw[5] = k
 
 
 # ------------------------------------------------------------- helpers
@@ -260,8 +316,8 @@ def _refine(L: Any, S: Any, Yt: Any, x0: Any, C: Any, lo: Any, up: Any, w: Any, 
 
 
 # -------------------------------------------------------------- kernel
-def single_shortcut(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: Any,
-                    refine: int, boxes: Any, work: Any, iwork: Any, x: Any) -> tuple[int, int]:
+def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: Any,
+            refine: int, boxes: Any, work: Any, iwork: Any, x: Any) -> tuple[int, int]:
     """The one-level path's shortcuts (module docstring): ``M = Abdᵀ Abd`` (always written:
     the back-end reads it), then the route (``ROUTE_*``) and the size k of the held set.
 
@@ -269,8 +325,8 @@ def single_shortcut(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, 
     their bounds; ``check_c``: C may hold NaN/inf (then :data:`ROUTE_SKIP`); ``guess`` the
     codes of last cycle's W (empty: none; ignored when it has more rows than variables);
     ``boxes`` the first rows of the joint-limit boxes (n rows each), which ``x`` is clipped
-    into when a held row is one of theirs; ``work``, ``iwork`` of :func:`work_sizes`; the
-    answer in ``x`` (n,), a refined W's codes in ``iwork[:k]``."""
+    into when a held row is one of theirs; ``work`` the work space, ``iwork`` (n,) room
+    for a refined W; the answer in ``x`` (n,), a refined W's codes in ``iwork[:k]``."""
     n = x.shape[0]
     rows_b, cols = Abd.shape
     for i in range(cols):  # the Gram product, both triangles
@@ -372,8 +428,45 @@ def _clip_held(xs: Any, codes: Any, k: int, boxes: Any, lo: Any, up: Any, x: Any
                 x[i] = min(max(x[i], lo[s + i]), up[s + i])
 
 
+def held_codes(iw: np.ndarray, k: int) -> np.ndarray:
+    """A copy of the k codes of the guess in the int arena (a refined W after
+    :data:`ROUTE_REFINED`)."""
+    g = _HEAD + int(iw[6])
+    return iw[g:g + k].copy()
+
+
+def single_shortcut(f: Any, iw: Any) -> tuple[int, int]:
+    """The one-level path's shortcuts on the arenas (module docstring, "Arena"): the route
+    (``ROUTE_*``) and the size k of the held set; ``M`` and ``x`` written into ``f``. A
+    refined W replaces the guess in ``iw`` (it is the next cycle's); after the unconstrained
+    minimiser the guess is cleared (the caller forgets it too)."""
+    n, mo, m = iw[0], iw[1], iw[2]
+    kg, nb = iw[5], iw[6]
+    o = 1
+    Abd = f[o:o + mo * (n + 1)].reshape((mo, n + 1))
+    o += mo * (n + 1)
+    M = f[o:o + (n + 1) * (n + 1)].reshape((n + 1, n + 1))
+    o += (n + 1) * (n + 1)
+    C = f[o:o + m * n].reshape((m, n))
+    o += m * n
+    lu = f[o:o + 2 * m].reshape((2, m))
+    o += 2 * m
+    x = f[o:o + n]
+    work = f[o + n:]
+    g = _HEAD + nb
+    boxes, guess, w = iw[_HEAD:g], iw[g:g + kg], iw[g + n:g + 2 * n]
+    route, k = _single(Abd, M, C, lu, f[0], iw[3] != 0, guess, iw[4], boxes, work, w, x)
+    if route == 2:
+        for i in range(k):
+            iw[g + i] = w[i]
+        iw[5] = k
+    elif route == 0:
+        iw[5] = 0
+    return route, k
+
+
 _HELPERS = ("_cholesky", "_solve", "_product", "_held_step", "_meets_kkt", "_refine",
-            "_clip_held")
+            "_clip_held", "_single")
 
 
 class QPKernels:
@@ -390,9 +483,8 @@ class QPKernels:
             fn = globals()[name]
             if not is_jitted(fn):
                 globals()[name] = numba.njit(inline="always", **OPTIONS)(fn)
-        f8, i8 = nt.float64, nt.int64
-        c2, c1, i1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C"), nt.Array(i8, 1, "C")
-        sig = nt.Tuple((i8, i8))(c2, c2, c2, c2, f8, nt.boolean, i1, i8, i1, c1, i1, c1)
+        c1, i1 = nt.Array(nt.float64, 1, "C"), nt.Array(nt.int64, 1, "C")
+        sig = nt.Tuple((nt.int64, nt.int64))(c1, i1)
         self.single_shortcut = numba.njit([sig], **OPTIONS)(single_shortcut)
 
 

@@ -60,6 +60,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.solvers.objective_slot import NO_OFFER, ObjectiveSlot
 from taskqp.solvers.qp_backends import BIG
+from taskqp.solvers.qp_kernels import arena_size, arena_views
 from taskqp.terms import Constraint, JointBounds, Objective, Offer, Term, Use
 from taskqp.validation import as_float
 
@@ -105,7 +106,8 @@ class Level:
         self.Abd = plan.Jxd[self.o0 : self.o1 + n]
         self.AbdT = self.Abd.T
         self.A = self.Abd[: self.o1 - self.o0, :n]
-        self.M = np.empty((n + 1, n + 1))
+        # (the first level's M is the plan's, in its arena: the compiled kernel writes it)
+        self.M = plan.M if self.o0 == 0 else np.empty((n + 1, n + 1))
         self.K, self.c = self.M[:n, :n], self.M[:n, n]
         self.C, self.l, self.u = plan.C[: self.m1], plan.l[: self.m1], plan.u[: self.m1]
         #: C for the shortcuts: None when the rows are exactly one identity block
@@ -282,7 +284,9 @@ class Plan:
     (:class:`Level`). The remaining buffers are the one-level path's
     (:meth:`~taskqp.solvers.qp_cascade.Cascade.single`), level 0's: ``JxT = Jxdᵀ``,
     ``M = Jxdᵀ Jxd`` with its views ``AtA`` (= AᵀA + dI), ``neg_g = Aᵀb`` and
-    ``M_last``; and ``H``, ``width = u − l`` (also the cascade's).
+    ``M_last``; and ``H``, ``width = u − l`` (also the cascade's). ``Jxd``, ``M``, ``C``
+    and ``lu`` are views of one float array ``arena`` (d in its first float, then the
+    compiled kernel's answer and work space: :mod:`taskqp.solvers.qp_kernels`).
     """
 
     __slots__ = (
@@ -293,6 +297,7 @@ class Plan:
         "Jxd",
         "M",
         "M_last",
+        "arena",
         "boxes",
         "c_const",
         "c_eye",
@@ -339,15 +344,17 @@ class Plan:
         self.row_owner = np.zeros(mc, dtype=int)
         # per level [A | b] then n rows [√d I | 0] written once per damping, so that one
         # product Abdᵀ Abd gives AᵀA + dI, Aᵀb and bᵀb at once (Level)
-        self.Jxd = np.zeros((mo, n + 1))
+        # Jxd, M, C and lu are views of one float arena (qp_kernels: the compiled kernel
+        # takes it as one argument), with d in its first float
+        self.arena = np.zeros(arena_size(n, mo, mc))
+        self.Jxd, M, self.C, self.lu, _ = arena_views(self.arena, n, mo, mc)
         self.JxT = self.Jxd.T
         self.damp = -1.0  # the d the damping rows hold (-1: not written)
-        self.C = np.zeros((mc, n))
-        self.lu = np.empty((2, mc))  # rows l and u (a joint-limit term's block: IdentitySlot)
+        # rows l and u (a joint-limit term's block: IdentitySlot)
         self.lu[0] = -BIG
         self.lu[1] = BIG
         self.l, self.u = self.lu[0], self.lu[1]
-        self.M = np.empty((n + 1, n + 1))  # level 0's Abdᵀ Abd (bind_levels)
+        self.M = M  # level 0's Abdᵀ Abd (bind_levels)
         self.AtA = self.M[:n, :n]
         self.neg_g = self.M[:n, n]  # Aᵀb = −g
         self.M_last = self.M[n]
@@ -369,7 +376,7 @@ class Plan:
         n, root = self.nv, math.sqrt(d)
         for lev in self.levels:
             np.fill_diagonal(lev.Abd[lev.o1 - lev.o0 :, :n], root)
-        self.damp = d
+        self.damp = self.arena[0] = d
 
     def fill(self, terms: Sequence[Term]) -> bool:
         """Copy this cycle's term values into the buffers; False when they do not fit.

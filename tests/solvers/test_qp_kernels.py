@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
@@ -31,10 +32,12 @@ from taskqp.terms import Constraint, JointBounds, Objective, Term
 pytest.importorskip("numba")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", autouse=True)
 def kern() -> qp_kernels.QPKernels:
+    if os.environ.get("TASKQP_NUMBA", "1").strip() == "0":
+        pytest.skip("compiled kernels switched off (TASKQP_NUMBA=0)")
     made = qp_kernels.kernels()
-    assert made is not None
+    assert made is not None  # numba is here: the kernel must build
     return made
 
 
@@ -64,18 +67,25 @@ def _numpy_route(Jxd: np.ndarray, C: np.ndarray, lu: np.ndarray, d: float, c_eye
 def _kernel_route(kern: qp_kernels.QPKernels, Jxd: np.ndarray, C: np.ndarray, lu: np.ndarray,
                   d: float, guess: ActiveSet | None, boxes: list[int], n: int
                   ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """The kernel's (route, q̇, held codes, M)."""
-    m = lu.shape[1]
-    nw, ni = qp_kernels.work_sizes(n, m)
-    work, iwork = np.full(nw, np.nan), np.full(ni, -7, dtype=np.int64)
-    codes = np.empty(0, dtype=np.int64)
+    """The kernel's (route, q̇, held codes, M), from arenas laid out as a plan's (the work
+    space NaN: the kernel must write what it reads)."""
+    mo, m = Jxd.shape[0], lu.shape[1]
+    f = np.full(qp_kernels.arena_size(n, mo, m), np.nan)
+    views = qp_kernels.arena_views(f, n, mo, m)
+    f[0] = d
+    views[0][...], views[2][...], views[3][...] = Jxd, C, lu
+    iw = qp_kernels.int_arena(n, mo, m, True, 3, boxes)
+    codes = None
     if guess is not None and guess.slack.shape[0] == m:
         codes = qp_kernels.codes_of(guess.rows, guess.upper, guess.free_sign)
-    x, M = np.full(n, np.nan), np.full((n + 1, n + 1), np.nan)
-    route, k = kern.single_shortcut(Jxd, M, C, lu, d, True, codes, 3,
-                                    np.array(boxes, dtype=np.int64), work, iwork, x)
-    held = codes if route == qp_kernels.ROUTE_GUESS else iwork[:k].copy()
-    return route, x, held, M
+    qp_kernels.load_guess(iw, codes)
+    route, k = kern.single_shortcut(f, iw)
+    held = qp_kernels.held_codes(iw, k)
+    if route == qp_kernels.ROUTE_FREE:
+        assert iw[5] == 0  # the guess forgotten
+    if route in (qp_kernels.ROUTE_GUESS, qp_kernels.ROUTE_REFINED):
+        assert iw[5] == k  # the held set is the next guess
+    return route, views[4].copy(), held, views[1].copy()
 
 
 def _case(rng: np.random.Generator, kind: str) -> dict[str, Any]:
