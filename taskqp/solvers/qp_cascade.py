@@ -177,6 +177,14 @@ answer is clipped into the joint-limit boxes only when a box row is held (every
 other row met its bounds exactly, so the clip would leave q̇ as it is), and the
 cycle's ``info`` dict is made only when someone reads it
 (:class:`~taskqp.terms.SolveResult` keeps the cycle's values until then).
+
+With numba (the ``fast`` extra) the Gram product and the shortcuts of the one-level
+path run in one compiled call (:mod:`taskqp.solvers.qp_kernels`, on the plan's float
+arena and an int arena kept beside it): the same routes, held rows and acceptance
+tests, q̇ equal to rounding; a refined W stays in the int arena as the next cycle's
+guess. Without numba, or with ``TASKQP_NUMBA=0``, the numpy code above serves and
+defines it (``tests/solvers/test_qp_kernels.py`` compares the two; ``Cascade._kern =
+None`` forces the numpy path).
 """
 
 from __future__ import annotations
@@ -191,8 +199,22 @@ import numpy as np
 from scipy.linalg import lapack
 
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
+from taskqp.solvers.qp_kernels import (
+    ROUTE_FREE,
+    ROUTE_GUESS,
+    ROUTE_NONE,
+    ROUTE_REFINED,
+    QPKernels,
+    arena_views,
+    codes_of,
+    held_codes,
+    int_arena,
+    kernels,
+    load_guess,
+)
 from taskqp.solvers.qp_plan import IdentitySlot, Level, Plan
 from taskqp.solvers.qp_shortcut import (
+    REFINE_STEPS,
     ActiveSet,
     factored_shortcut,
     guess_active_set,
@@ -240,14 +262,21 @@ class _Kept:
     plan's ``M`` (qp_shortcut.kept_minimiser); ``box_rows`` the rows of the joint-limit
     boxes."""
 
-    __slots__ = ("box_rows", "diag", "plan")
+    __slots__ = ("box_rows", "diag", "iw", "loaded", "m", "plan", "x")
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
         self.diag = plan.AtA.diagonal()
-        self.box_rows = frozenset(
-            i for slot in plan.slots if isinstance(slot, IdentitySlot) and slot.joint_limits
-            for i in range(slot.start, slot.stop))
+        starts = [slot.start for slot in plan.slots
+                  if isinstance(slot, IdentitySlot) and slot.joint_limits]
+        self.box_rows = frozenset(i for s in starts for i in range(s, s + plan.nv))
+        # the compiled kernel's (qp_kernels.single_shortcut): its int arena, the guess whose
+        # codes it holds (``loaded``), the answer's view in the plan's arena
+        self.m = m = plan.l.shape[0]
+        mo = plan.Jxd.shape[0]
+        self.iw = int_arena(plan.nv, mo, m, not plan.c_const, REFINE_STEPS, starts)
+        self.loaded: ActiveSet | None = None
+        self.x = arena_views(plan.arena, plan.nv, mo, m)[4]
 
 
 class _Run:
@@ -300,7 +329,8 @@ class Cascade:
     to the slack step.
     """
 
-    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "active_set_shortcuts", "backend",
+    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "_kern", "active_set_shortcuts",
+                 "backend",
                  "budget", "clock", "d", "guesses", "nv", "rank_tol",
                  "relax_tol", "shortcut", "shortcuts", "sticky")
 
@@ -329,6 +359,8 @@ class Cascade:
         self._kept: _Kept | None = None  # the one-level path's buffers of the last plan
         self.backend = backend
         self.sticky: set[int] = set()
+        #: the compiled one-level kernel (qp_kernels; None: the numpy path, which defines it)
+        self._kern: QPKernels | None = kernels()
 
     # ------------------------------------------------------- one-level path
     def single(self, plan: Plan, t0: int, qp: QPCall) -> SolveResult:
@@ -344,15 +376,22 @@ class Cascade:
         lo, up, C = plan.l, plan.u, plan.C
         if plan.damp != self.d:  # the damping rows [√d I | 0] below [A | b], once
             plan.write_damping(self.d)
-        # the Gram product into the kept buffer: ndarray.dot is np.dot's C function without
-        # its Python dispatcher (np.dot: ~1.6k instructions more) nor matmul's gufunc dispatch
-        plan.JxT.dot(plan.Jxd, plan.M)
         key = plan.key0
         if plan.vacated:
             self.backend.clear_duals((key, _slack_key(key, plan.levels[0])), plan.vacated)
+        kern = self._kern if self.shortcut else None
+        if kern is not None:  # the Gram product and the shortcuts in one compiled call
+            done = self._single_compiled(kern, plan, t0)
+            if done is not None:
+                return done
+        else:
+            # the Gram product into the kept buffer: ndarray.dot is np.dot's C function
+            # without its Python dispatcher (np.dot: ~1.6k instructions more) nor matmul's
+            # gufunc dispatch
+            plan.JxT.dot(plan.Jxd, plan.M)
         # the exact shortcut first (qp_shortcut): it declines NaN/inf in H, g and the
         # bounds, and crossed bounds (no point meets them); C must be finite for it
-        if self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
+        if kern is None and self.shortcut and (plan.c_const or math.isfinite(_sum(C, None))):
             kept = self._kept if self._kept is not None and self._kept.plan is plan else \
                 self._keep(plan)
             found = kept_minimiser(plan.AtA, kept.diag, plan.neg_g, self.d)
@@ -394,6 +433,40 @@ class Cascade:
         self._remember(key, plan, None if plan.c_eye else C, z, lo, up)
         return SolveResult(z, "ok", None, (_info, self.backend, 1, 1, iters, 0, t0, self.clock(),
                                              self.backend.rebuilds))
+
+    def _single_compiled(self, kern: QPKernels, plan: Plan, t0: int) -> SolveResult | None:
+        """:meth:`single`'s Gram product and its shortcuts in one call of
+        the compiled kernel (:func:`~taskqp.solvers.qp_kernels.single_shortcut`, the same
+        routes); the answer, or None for the back-end (``plan.M`` written either way)."""
+        kept = self._kept if self._kept is not None and self._kept.plan is plan else \
+            self._keep(plan)
+        key = plan.key0
+        guess = self._guess(key, plan)
+        if guess is not kept.loaded:  # (a refined W the kernel put there itself)
+            codes = None
+            if guess is not None and guess.slack.shape[0] == kept.m:
+                codes = guess.codes
+                if codes is None:
+                    codes = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
+            load_guess(kept.iw, codes)
+            kept.loaded = guess
+        route, k = kern.single_shortcut(plan.arena, kept.iw)
+        if route < ROUTE_FREE or route == ROUTE_NONE:
+            return None
+        z = kept.x.copy()
+        held = None
+        if route == ROUTE_GUESS:
+            held = guess
+        elif route == ROUTE_REFINED:
+            w = held_codes(kept.iw, k)
+            held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, kept.m)
+            held.codes = w
+        kept.loaded = held  # (the kernel cleared its guess after the free minimiser)
+        self._count(key, plan, guess, held)
+        if held is None:
+            self.guesses.pop(key, None)
+        return SolveResult(z, "ok", None, (
+            _info, self.backend, 1, 1, 0, 0, t0, self.clock(), self.backend.rebuilds))
 
     def _keep(self, plan: Plan) -> _Kept:
         """The one-level path's kept buffers for ``plan`` (made once per plan)."""
