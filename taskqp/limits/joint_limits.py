@@ -7,11 +7,13 @@ from threading import get_ident
 import numpy as np
 
 from taskqp.errors import InputError
+from taskqp.limits import _kernels
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
 from taskqp.terms import Feed, JointBounds, Term
-from taskqp.ufuncs import clip as _clip
 from taskqp.validation import as_float
+
+_bounds_numpy = _kernels.bounds_numpy
 
 
 class JointLimits(Limit):
@@ -35,6 +37,10 @@ class JointLimits(Limit):
     Its term carries a :class:`~taskqp.terms.Feed`: offered the QP plan's rows, the
     bounds are computed straight into them (the same operations), and the term — the same
     object every such cycle — holds views of them (valid until the next cycle).
+
+    The bounds of the one-coordinate joints are one compiled loop when numba is there
+    (:mod:`taskqp.limits._kernels`, made when the limit is built), bit-equal to the numpy
+    arithmetic that defines them.
     """
 
     _feeding = True  # its terms carry a Feed (StackItem.serve)
@@ -67,6 +73,9 @@ class JointLimits(Limit):
         self._fed: JointBounds | None = None  # the term of the fed cycles (its rows: the offer)
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = type(self).terms is JointLimits.terms
+        #: the compiled bounds (None: the numpy path; tests set it to force one path)
+        self._kernels = _kernels.kernels()
+        self._packed = np.empty((4, 0))  # the kernel's constants (bind)
 
     def bind(self, robot: Robot) -> None:
         vmax = robot.velocity_limit * self.velocity_scale
@@ -94,6 +103,7 @@ class JointLimits(Limit):
         # the velocity bounds broadcast to both rows once (a broadcasting ufunc costs ~2x)
         self._vmax2 = np.vstack([self._vmax[self._vi]] * 2)
         self._vmin2 = -self._vmax2
+        self._packed = _kernels.pack(self._limits, self._vmin2[0], self._vmax2[0])
         self._scale = (np.nan, np.empty((2, 0)))  # made again for these rows (terms)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
@@ -104,18 +114,21 @@ class JointLimits(Limit):
         if not self.position:
             return [JointBounds(self.name, vmin, vmax, vmax, self.priority, feed)]
         k = self.gain / dt
-        scale = self._scale  # gain/dt in every entry (an array product is cheaper)
-        if scale[0] != k:
-            scale = self._scale = (k, np.full(self._limits.shape, k))
+        kern = self._kernels
+        if kern is None:
+            scale = self._scale  # gain/dt in every entry (an array product is cheaper)
+            if scale[0] != k:
+                scale = self._scale = (k, np.full(self._limits.shape, k))
         if self._all:  # every joint has one coordinate: both rows in one pass
             offer = None if feed is None else feed.offer
             if (offer is not None and self._feeds and offer.priority == self.priority
                     and offer.thread == get_ident()
                     and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
                 bounds, lower, upper = offer.rows
-                np.subtract(self._limits, q, bounds)
-                bounds *= scale[1]
-                _clip(bounds, self._vmin2, self._vmax2, bounds)
+                if kern is None:
+                    _bounds_numpy(self._limits, self._vmin2, self._vmax2, scale[1], q, bounds)
+                else:
+                    kern.bounds(self._packed, q, k, bounds)
                 term = self._fed
                 if term is None or term.lower is not lower:
                     term = self._fed = JointBounds(self.name, lower, upper, vmax,
@@ -123,14 +136,18 @@ class JointLimits(Limit):
                 term.name, term.velocity, term.priority = self.name, vmax, self.priority
                 feed.written = offer  # type: ignore[union-attr]  # (an offer: a feed)
                 return [term]
-            bounds = self._limits - q
-            bounds *= scale[1]
-            _clip(bounds, self._vmin2, self._vmax2, bounds)
+            bounds = np.empty(self._limits.shape)
+            if kern is None:
+                _bounds_numpy(self._limits, self._vmin2, self._vmax2, scale[1], q, bounds)
+            else:
+                kern.bounds(self._packed, q, k, bounds)
             return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority, feed)]
         vi = self._vi
-        bounds = self._limits - q[self._qi]
-        bounds *= scale[1]
-        _clip(bounds, self._vmin2, self._vmax2, bounds)
+        bounds = np.empty(self._limits.shape)
+        if kern is None:
+            _bounds_numpy(self._limits, self._vmin2, self._vmax2, scale[1], q[self._qi], bounds)
+        else:
+            kern.bounds(self._packed, q[self._qi], k, bounds)
         lower, upper = vmin.copy(), vmax.copy()
         lower[vi], upper[vi] = bounds[0], bounds[1]
         return [JointBounds(self.name, lower, upper, vmax, self.priority, feed)]
