@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from threading import get_ident
 from typing import TYPE_CHECKING, Any
@@ -13,6 +14,7 @@ from taskqp import laws
 from taskqp.errors import InputError
 from taskqp.spatial import pose_parts, quaternion_angle
 from taskqp.stack import Marker, MarkerKind
+from taskqp.tasks import _pose_kernels
 from taskqp.tasks.base import Group, Task, contract_terms
 from taskqp.terms import Constraint, Feed, Objective, Sense, Term
 from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
@@ -21,6 +23,8 @@ if TYPE_CHECKING:
     from taskqp.model.robot import Robot
 
 __all__ = ["PoseTask"]
+
+log = logging.getLogger(__name__)
 
 _F64 = np.dtype(np.float64)
 _XYZQUAT = pin.SE3ToXYZQUAT  # (x, y, z, qx, qy, qz, qw)
@@ -56,7 +60,7 @@ class PoseTask(Task):
 
     has_goal = True
     _feeding = True  # its terms carry a Feed (StackItem.serve)
-    _error: np.ndarray | list[float] | None = None  # e of the last cycle (see last_error)
+    _error: np.ndarray | list[float] | tuple[np.ndarray] | None = None  # e (see last_error)
 
     def __init__(
         self,
@@ -89,11 +93,18 @@ class PoseTask(Task):
         self._fused = (cls.error is PoseTask.error and cls.error_at is PoseTask.error_at
                        and cls.jacobian is PoseTask.jacobian and cls.velocity is Task.velocity
                        and cls.groups is PoseTask.groups)
-        #: the frame's pose of the last cycle, (x, y, z, w, qx, qy, qz) floats (m; unit quaternion)
-        self._pose: tuple[float, ...] = (math.nan,) * 7
+        #: the frame's pose of the last cycle, (x, y, z, w, qx, qy, qz) floats (m; unit
+        #: quaternion), or an array ending with them (the compiled pass's output)
+        self._pose: tuple[float, ...] | np.ndarray = (math.nan,) * 7
         self._feed = Feed()  # the solver's rows, when it offers them (terms; StackItem.serve)
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = self._fused and cls.terms is PoseTask.terms
+        #: the compiled pass of a 6-D task (None: the float pass; tests set it to force one)
+        self._kernels = _pose_kernels.kernels()
+        self._nv = 0  # the robot's nv (bind): the compiled pass takes a (6, nv > 1) J
+        # the kernel's constants and what they were made from (quaternion, feed-forward, gains)
+        self._par: tuple[Any, ...] = (None, None, None, np.empty(0))
+        self._noA = np.empty((0, 0))  # no rows to write (the unfed term)
 
     @property
     def last_error(self) -> np.ndarray | None:
@@ -102,6 +113,10 @@ class PoseTask(Task):
         e = self._error
         if isinstance(e, list):
             arr = np.array(e)
+            self._error = arr
+            return arr
+        if isinstance(e, tuple):  # the compiled pass's output (13,): e is its first 6
+            arr = e[0][:6]
             self._error = arr
             return arr
         return e
@@ -113,12 +128,12 @@ class PoseTask(Task):
     @property
     def current_position(self) -> np.ndarray:
         """The frame's position (3,) m at the last cycle (NaN before the first)."""
-        return np.array(self._pose[:3])
+        return np.array(self._pose[-7:-4])  # (the compiled pass keeps the pose after e)
 
     @property
     def current_quaternion(self) -> np.ndarray:
         """The frame's orientation (w, x, y, z) at the last cycle (NaN before the first)."""
-        return np.array(self._pose[3:])
+        return np.array(self._pose[-4:])
 
     def _make_groups(self) -> tuple[Group, ...]:
         linear: Group = (0, 3, self.kv, self.v_max)
@@ -172,6 +187,7 @@ class PoseTask(Task):
         if self.frame is None:
             self.frame = robot.ee_frame
         self._fid = robot.frame_id(self.frame)  # raises FrameError for an unknown frame
+        self._nv = robot.nv
 
     @contract_terms
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
@@ -192,6 +208,11 @@ class PoseTask(Task):
         if feed is not None:
             feed.written = None  # until the rows are written below
         data = robot.kinematics  # this frame's placement alone is asked for
+        if (self._kernels is not None and self._nv > 1 and self.quaternion is not None
+                and not self.hard):
+            got = self._compiled(robot, data, feed)
+            if got is not None:
+                return got
         x, y, z, qx, qy, qz, qw = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, self._fid)).tolist()
         if qw < 0.0:
             qx, qy, qz, qw = -qx, -qy, -qz, -qw
@@ -237,6 +258,54 @@ class PoseTask(Task):
             b[...] = v
             return self._fed_objective(J, b, weight, feed, offer)
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
+
+    def _compiled(self, robot: Robot, data: Any, feed: Feed | None) -> list[Term] | None:
+        """The 6-D soft task's term by the compiled pass (:mod:`taskqp.tasks._pose_kernels`,
+        the same floats as the pass of :meth:`terms`); None when the arrays do not fit
+        its signatures (the float pass then serves)."""
+        kern = self._kernels
+        assert kern is not None
+        quat, ff = self.quaternion, self.feedforward
+        gains = (self.kv, self.kw, self.v_max, self.w_max)
+        held = self._par
+        if held[0] is not quat or held[1] is not ff or held[2] != gains:
+            assert quat is not None
+            held = self._par = (quat, ff, gains, _pose_kernels.pack(quat, *gains, ff))
+        fid = self._fid
+        xq = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, fid))
+        J = _FRAME_JACOBIAN(robot.model, data, fid, _LWA)
+        out = np.empty(13)
+        weight = self.weight
+        offer = None if feed is None else feed.offer
+        if (offer is not None and weight.__class__ is float and weight == 1.0 and self._feeds
+                and offer.priority == self.priority and offer.thread == get_ident()):
+            A, b = offer.rows  # the rows [√w J | √w ẋ] of the solver (Feed)
+            if A.shape == J.shape:
+                try:
+                    kern.pass_(xq, self.position, held[3], J, A, b, out)
+                except TypeError as exc:  # no signature for these arrays
+                    self._no_kernels(exc)
+                    return None
+                self._error = (out,)  # last_error makes e when read
+                self._pose = out  # (read from its end)
+                assert feed is not None
+                return self._fed_objective(J, b, weight, feed, offer)
+        xdot = np.empty(6)
+        try:
+            kern.pass_(xq, self.position, held[3], J, self._noA, xdot, out)
+        except TypeError as exc:
+            self._no_kernels(exc)
+            return None
+        self._error = (out,)
+        self._pose = out
+        return [Objective(self.name, J, xdot, weight, self.priority, feed=feed)]
+
+    def _no_kernels(self, exc: TypeError) -> None:
+        """The float pass from now on (arrays the compiled pass has no signature for: a
+        mismatch costs far more than the pass), logged once."""
+        log.warning("%s: the compiled pose pass does not take these arrays (%s); using the "
+                    "float pass", self.name, exc)
+        self._kernels = None
 
     # ------------------------------------------------------- the two methods
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:

@@ -1,0 +1,156 @@
+"""The compiled pass of a 6-D :class:`~taskqp.tasks.pose.PoseTask` (numba, optional).
+
+:meth:`PoseTask.terms <taskqp.tasks.pose.PoseTask.terms>`' float pass is the definition:
+from the frame's pose ``(x, y, z, qx, qy, qz, qw)`` (pinocchio ``SE3ToXYZQUAT``, the
+quaternion taken with ``qw ≥ 0``), e = [p_d − p; e_O] with e_O of Eq. 3.9
+(:func:`taskqp.laws.quaternion_error_floats`), ẋ = [bound(kv e_p + ṗ_ff, v_max);
+bound(kw e_O + ω_ff, w_max)] (Eqs 3.8/3.10, bounds 3.12/3.13 as
+:func:`taskqp.laws.bound_floats`), J and ẋ written into the QP plan's rows. Over six
+values Python's float work and the two row copies cost more than the arithmetic;
+:func:`_pass` is the same float operations in the same order (no fastmath: no
+contraction), so its e and ẋ are bit-equal to the float pass's.
+
+Constants ``par`` (15,): ``q_d`` (w, x, y, z), kv, kw (1/s), v_max (m/s), w_max (rad/s)
+(−1: no bound), a feed-forward flag (1.0 or 0.0) and the feed-forward [ṗ_ff; ω_ff]
+(6, m/s and rad/s). ``out`` (13,): e (6) then the frame's pose (x, y, z, w, qx, qy, qz).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from taskqp.compiled import OPTIONS, build
+
+__all__ = ["Kernels", "kernels", "pack"]
+
+
+def pack(quaternion: np.ndarray, kv: float, kw: float, v_max: float | None,
+         w_max: float | None, feedforward: np.ndarray | None) -> np.ndarray:
+    """The kernel's constants ``par`` (15,) (module docstring)."""
+    par = np.zeros(15)
+    par[0:4] = quaternion
+    par[4], par[5] = kv, kw
+    par[6] = -1.0 if v_max is None else v_max
+    par[7] = -1.0 if w_max is None else w_max
+    if feedforward is not None:
+        par[8] = 1.0
+        par[9:15] = feedforward
+    return par
+
+
+def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
+          out: Any) -> None:  # pragma: no cover - compiled
+    """e, ẋ (into ``b``), the pose (into ``out``) and, when ``A`` has rows, ``A = J``."""
+    x = xq[0]
+    y = xq[1]
+    z = xq[2]
+    qx = xq[3]
+    qy = xq[4]
+    qz = xq[5]
+    qw = xq[6]
+    if qw < 0.0:
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    out[6] = x
+    out[7] = y
+    out[8] = z
+    out[9] = qw
+    out[10] = qx
+    out[11] = qy
+    out[12] = qz
+    e0 = pd[0] - x
+    e1 = pd[1] - y
+    e2 = pd[2] - z
+    kv = par[4]
+    ff = par[8] != 0.0
+    if ff:
+        v0 = kv * e0 + par[9]
+        v1 = kv * e1 + par[10]
+        v2 = kv * e2 + par[11]
+    else:
+        v0 = kv * e0
+        v1 = kv * e1
+        v2 = kv * e2
+    vmax = par[6]
+    if vmax >= 0.0:  # bound_floats: the first largest |v| (Python's max), NaN never bounds
+        peak = abs(v0)
+        if abs(v1) > peak:
+            peak = abs(v1)
+        if abs(v2) > peak:
+            peak = abs(v2)
+        if peak > vmax:
+            s = vmax / peak
+            v0 = v0 * s
+            v1 = v1 * s
+            v2 = v2 * s
+    # Eq. 3.9 (quaternion_error_floats): the goal flipped to the short way
+    wd = par[0]
+    xd = par[1]
+    yd = par[2]
+    zd = par[3]
+    if qw * wd + qx * xd + qy * yd + qz * zd < 0.0:
+        wd, xd, yd, zd = -wd, -xd, -yd, -zd
+    o0 = qw * xd - wd * qx - (yd * qz - zd * qy)
+    o1 = qw * yd - wd * qy - (zd * qx - xd * qz)
+    o2 = qw * zd - wd * qz - (xd * qy - yd * qx)
+    kw = par[5]
+    if ff:
+        w0 = kw * o0 + par[12]
+        w1 = kw * o1 + par[13]
+        w2 = kw * o2 + par[14]
+    else:
+        w0 = kw * o0
+        w1 = kw * o1
+        w2 = kw * o2
+    wmax = par[7]
+    if wmax >= 0.0:
+        peak = abs(w0)
+        if abs(w1) > peak:
+            peak = abs(w1)
+        if abs(w2) > peak:
+            peak = abs(w2)
+        if peak > wmax:
+            s = wmax / peak
+            w0 = w0 * s
+            w1 = w1 * s
+            w2 = w2 * s
+    out[0] = e0
+    out[1] = e1
+    out[2] = e2
+    out[3] = o0
+    out[4] = o1
+    out[5] = o2
+    b[0] = v0
+    b[1] = v1
+    b[2] = v2
+    b[3] = w0
+    b[4] = w1
+    b[5] = w2
+    if A.shape[0] != 0:
+        for i in range(6):
+            for j in range(J.shape[1]):
+                A[i, j] = J[i, j]
+
+
+class Kernels:
+    """``pass_(xq, pd, par, J, A, b, out)`` (:func:`_pass`): ``xq``, ``par``, ``out``
+    C-contiguous, ``J`` pinocchio's (6, nv) Jacobian (row- or column-major), ``pd``
+    contiguous or not, and either the QP plan's rows (``A``, ``b`` strided views) or no
+    rows (``A`` (0, 0), ``b`` a fresh array): a signature each, every call an exact match."""
+
+    def __init__(self, numba: Any) -> None:
+        nt = numba.types
+        f8 = nt.float64
+        c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
+        rows = ((nt.Array(f8, 2, "A"), nt.Array(f8, 1, "A")), (c2, c1))
+        sigs = [nt.void(c1, pd, c1, j2, a2, b1, c1)
+                for pd in (c1, nt.Array(f8, 1, "A"))
+                for j2 in (c2, nt.Array(f8, 2, "F"))
+                for a2, b1 in rows]
+        self.pass_ = numba.njit(sigs, **OPTIONS)(_pass)
+
+
+def kernels() -> Kernels | None:
+    """The compiled pass, or None for the float pass (:func:`taskqp.compiled.build`)."""
+    return build("pose task", Kernels)
