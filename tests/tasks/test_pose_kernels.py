@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import itertools
+from threading import get_ident
 
 import numpy as np
 import pytest
 
 import taskqp
 from taskqp.eval import bench_qp
+from taskqp.terms import Offer
 
 
 def _pair(**kw: object) -> tuple[taskqp.PoseTask, taskqp.PoseTask]:
@@ -24,7 +26,8 @@ def _bits(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a).tobytes()
 
 
-@pytest.mark.parametrize(("bounded", "ff", "flip"), list(itertools.product([False, True], repeat=3)))
+@pytest.mark.parametrize(("bounded", "ff", "flip"),
+                         list(itertools.product([False, True], repeat=3)))
 def test_compiled_pass_bit_equal_to_the_float_pass(panda: taskqp.Robot, bounded: bool, ff: bool,
                                                    flip: bool) -> None:
     """Random configurations and goals, the goal quaternion given with either sign, bounds
@@ -53,8 +56,7 @@ def test_compiled_pass_bit_equal_to_the_float_pass(panda: taskqp.Robot, bounded:
             for task in (fast, slow):
                 if fed:  # the plan's rows: strided views of an [A | b] buffer
                     buf = np.zeros((6, panda.nv + 1))
-                    from threading import get_ident
-                    task._feed.offer = taskqp.terms.Offer(get_ident(), 0, (buf[:, :-1], buf[:, -1]))
+                    task._feed.offer = Offer(get_ident(), 0, (buf[:, :-1], buf[:, -1]))
                 (term,) = task.terms(panda, q, 0.0, 0.01)
                 assert (task._feed.written is not None) is fed
                 outs.append((term, buf.copy() if fed else None, task.last_error.copy(),
