@@ -11,6 +11,7 @@ from taskqp.limits import _kernels
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
 from taskqp.terms import Feed, JointBounds, Term
+from taskqp.ufuncs import clip as _clip
 from taskqp.validation import as_float
 
 _bounds_numpy = _kernels.bounds_numpy
@@ -125,8 +126,10 @@ class JointLimits(Limit):
                     and offer.thread == get_ident()
                     and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
                 bounds, lower, upper = offer.rows
-                if kern is None:
-                    _bounds_numpy(self._limits, self._vmin2, self._vmax2, scale[1], q, bounds)
+                if kern is None:  # _kernels.bounds_numpy, inline (the numpy path's cycle)
+                    np.subtract(self._limits, q, bounds)
+                    bounds *= scale[1]
+                    _clip(bounds, self._vmin2, self._vmax2, bounds)
                 else:
                     kern.bounds(self._packed, q, k, bounds)
                 term = self._fed
