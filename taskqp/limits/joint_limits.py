@@ -139,10 +139,12 @@ class JointLimits(Limit):
                 term.name, term.velocity, term.priority = self.name, vmax, self.priority
                 feed.written = offer  # type: ignore[union-attr]  # (an offer: a feed)
                 return [term]
-            bounds = np.empty(self._limits.shape)
-            if kern is None:
-                _bounds_numpy(self._limits, self._vmin2, self._vmax2, scale[1], q, bounds)
+            if kern is None:  # _kernels.bounds_numpy, inline (the numpy path's cycle)
+                bounds = self._limits - q
+                bounds *= scale[1]
+                _clip(bounds, self._vmin2, self._vmax2, bounds)
             else:
+                bounds = np.empty(self._limits.shape)
                 kern.bounds(self._packed, q, k, bounds)
             return [JointBounds(self.name, bounds[0], bounds[1], vmax, self.priority, feed)]
         vi = self._vi
