@@ -7,14 +7,14 @@ from threading import get_ident
 import numpy as np
 
 from taskqp.errors import InputError
-from taskqp.limits import _kernels
+from taskqp.limits import joint_limit_kernels
 from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
 from taskqp.terms import Feed, JointBounds, Term
 from taskqp.ufuncs import clip as _clip
 from taskqp.validation import as_float
 
-_bounds_numpy = _kernels.bounds_numpy
+_bounds_numpy = joint_limit_kernels.bounds_numpy
 
 
 class JointLimits(Limit):
@@ -40,7 +40,7 @@ class JointLimits(Limit):
     object every such cycle — holds views of them (valid until the next cycle).
 
     The bounds of the one-coordinate joints are one compiled loop when numba is there
-    (:mod:`taskqp.limits._kernels`, made when the limit is built), bit-equal to the numpy
+    (:mod:`taskqp.limits.joint_limit_kernels`, made when the limit is built), bit-equal to the numpy
     arithmetic that defines them.
     """
 
@@ -75,7 +75,7 @@ class JointLimits(Limit):
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = type(self).terms is JointLimits.terms
         #: the compiled bounds (None: the numpy path; tests set it to force one path)
-        self._kernels = _kernels.kernels()
+        self._kernels = joint_limit_kernels.kernels()
         self._packed = np.empty((4, 0))  # the kernel's constants (bind)
 
     def bind(self, robot: Robot) -> None:
@@ -104,7 +104,7 @@ class JointLimits(Limit):
         # the velocity bounds broadcast to both rows once (a broadcasting ufunc costs ~2x)
         self._vmax2 = np.vstack([self._vmax[self._vi]] * 2)
         self._vmin2 = -self._vmax2
-        self._packed = _kernels.pack(self._limits, self._vmin2[0], self._vmax2[0])
+        self._packed = joint_limit_kernels.pack(self._limits, self._vmin2[0], self._vmax2[0])
         self._scale = (np.nan, np.empty((2, 0)))  # made again for these rows (terms)
 
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
@@ -126,7 +126,7 @@ class JointLimits(Limit):
                     and offer.thread == get_ident()
                     and offer.rows[0].shape == self._limits.shape):  # [lower; upper] (Feed)
                 bounds, lower, upper = offer.rows
-                if kern is None:  # _kernels.bounds_numpy, inline (the numpy path's cycle)
+                if kern is None:  # joint_limit_kernels.bounds_numpy inline (the numpy cycle)
                     np.subtract(self._limits, q, bounds)
                     bounds *= scale[1]
                     _clip(bounds, self._vmin2, self._vmax2, bounds)
@@ -139,7 +139,7 @@ class JointLimits(Limit):
                 term.name, term.velocity, term.priority = self.name, vmax, self.priority
                 feed.written = offer  # type: ignore[union-attr]  # (an offer: a feed)
                 return [term]
-            if kern is None:  # _kernels.bounds_numpy, inline (the numpy path's cycle)
+            if kern is None:  # joint_limit_kernels.bounds_numpy inline (the numpy cycle)
                 bounds = self._limits - q
                 bounds *= scale[1]
                 _clip(bounds, self._vmin2, self._vmax2, bounds)

@@ -14,7 +14,7 @@ from taskqp import laws
 from taskqp.errors import InputError
 from taskqp.spatial import pose_parts, quaternion_angle
 from taskqp.stack import Marker, MarkerKind
-from taskqp.tasks import _pose_kernels
+from taskqp.tasks import pose_kernels
 from taskqp.tasks.base import Group, Task, contract_terms
 from taskqp.terms import Constraint, Feed, Objective, Sense, Term
 from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
@@ -100,7 +100,7 @@ class PoseTask(Task):
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = self._fused and cls.terms is PoseTask.terms
         #: the compiled pass of a 6-D task (None: the float pass; tests set it to force one)
-        self._kernels = _pose_kernels.kernels()
+        self._kernels = pose_kernels.kernels()
         self._nv = 0  # the robot's nv (bind): the compiled pass takes a (6, nv > 1) J
         # the kernel's constants and what they were made from (quaternion, feed-forward, gains)
         self._par: tuple[Any, ...] = (None, None, None, np.empty(0))
@@ -260,7 +260,7 @@ class PoseTask(Task):
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
 
     def _compiled(self, robot: Robot, data: Any, feed: Feed | None) -> list[Term] | None:
-        """The 6-D soft task's term by the compiled pass (:mod:`taskqp.tasks._pose_kernels`,
+        """The 6-D soft task's term by the compiled pass (:mod:`taskqp.tasks.pose_kernels`,
         the same floats as the pass of :meth:`terms`); None when the arrays do not fit
         its signatures (the float pass then serves)."""
         kern = self._kernels
@@ -270,7 +270,7 @@ class PoseTask(Task):
         held = self._par
         if held[0] is not quat or held[1] is not ff or held[2] != gains:
             assert quat is not None
-            held = self._par = (quat, ff, gains, _pose_kernels.pack(quat, *gains, ff))
+            held = self._par = (quat, ff, gains, pose_kernels.pack(quat, *gains, ff))
         fid = self._fid
         xq = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, fid))
         J = _FRAME_JACOBIAN(robot.model, data, fid, _LWA)

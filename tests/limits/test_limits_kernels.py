@@ -1,4 +1,4 @@
-"""The compiled joint-limit bounds (taskqp.limits._kernels) against their numpy twin."""
+"""The compiled joint-limit bounds (taskqp.limits.joint_limit_kernels) against their numpy twin."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 import taskqp
 from taskqp.eval import bench_qp
-from taskqp.limits import _kernels
+from taskqp.limits import joint_limit_kernels as kernels_mod
 
 
 def _pair(robot: taskqp.Robot, **kw: float) -> tuple[taskqp.JointLimits, taskqp.JointLimits]:
@@ -41,16 +41,16 @@ def test_kernel_bounds_bit_equal_to_numpy_on_random_and_degenerate_q(panda) -> N
 
 def test_kernel_keeps_nan_as_the_clip_ufunc_does() -> None:
     pytest.importorskip("numba")
-    kern = _kernels.kernels()
+    kern = kernels_mod.kernels()
     if kern is None:
         pytest.skip("numba kernels unavailable (TASKQP_NUMBA=0)")
     limits = np.array([[-1.0, -np.inf, np.nan], [1.0, np.inf, 2.0]])
     vmax2 = np.array([[2.0, np.inf, 1.0]] * 2)
     q = np.array([0.5, 0.0, 1.0])
     want = np.empty((2, 3))
-    _kernels.bounds_numpy(limits, -vmax2, vmax2, np.full((2, 3), 10.0), q, want)
+    kernels_mod.bounds_numpy(limits, -vmax2, vmax2, np.full((2, 3), 10.0), q, want)
     got = np.empty((2, 3))
-    kern.bounds(_kernels.pack(limits, -vmax2[0], vmax2[0]), q, 10.0, got)
+    kern.bounds(kernels_mod.pack(limits, -vmax2[0], vmax2[0]), q, 10.0, got)
     assert got.tobytes() == want.tobytes()
 
 

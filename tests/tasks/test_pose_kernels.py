@@ -1,4 +1,4 @@
-"""The compiled pass of a 6-D PoseTask (taskqp.tasks._pose_kernels) against the float pass."""
+"""The compiled pass of a 6-D PoseTask (taskqp.tasks.pose_kernels) against the float pass."""
 
 from __future__ import annotations
 
