@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import settings
@@ -53,3 +55,31 @@ def random_configuration(robot: taskqp.Robot, rng: np.random.Generator) -> np.nd
     lo = np.where(np.isfinite(robot.lower), robot.lower, -np.pi)
     hi = np.where(np.isfinite(robot.upper), robot.upper, np.pi)
     return lo + (hi - lo) * rng.uniform(0.05, 0.95, robot.nq)
+
+
+@pytest.fixture
+def kernel_searches(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The compiled kernels searched again for arguments that no signature of theirs names
+    exactly (tests/test_kernel_signatures.py says why); always empty on the numpy path."""
+    from taskqp import compiled
+
+    seen: list[str] = []
+    if compiled.numba_module() is None:
+        return seen
+    import numba
+    from numba.core import dispatcher
+
+    once: set[str] = set()
+    search = dispatcher.Dispatcher._search_new_conversions
+
+    def record(self: Any, *args: Any, **kws: Any) -> Any:
+        types = tuple(numba.typeof(a) for a in args)
+        if types not in self.signatures:
+            call = f"{self.py_func.__module__}.{self.py_func.__name__}{types}"
+            if call in once:
+                seen.append(call)
+            once.add(call)
+        return search(self, *args, **kws)
+
+    monkeypatch.setattr(dispatcher.Dispatcher, "_search_new_conversions", record)
+    return seen

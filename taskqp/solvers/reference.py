@@ -217,6 +217,8 @@ class ReferenceSolver:
         self._kernels: Kernels | None = kernels()
         self._none = np.zeros(0)  # the kernel's "none" (no bounds, no z0, no velocity)
         self._no_rows = np.zeros((0, self.nv))  # and no secondary blocks
+        #: a read-only constant S and its writable copy (:meth:`_writable_rows`)
+        self._ro_rows: tuple[np.ndarray, np.ndarray] | None = None
 
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
@@ -421,6 +423,8 @@ class ReferenceSolver:
                 S, sx, b = groups[0]
                 if S.shape[1] != n or sx.shape[0] != S.shape[0]:
                     return self._unfilled(lay, terms, sources)
+                if not S.flags.writeable:
+                    S = self._writable_rows(S)
             else:
                 z = _secondary_sum(groups, lam * lam, n, self._kept)
                 if z is not None:
@@ -464,6 +468,18 @@ class ReferenceSolver:
         if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
             return self._finish(qd, limits, info)
         return None
+
+    def _writable_rows(self, S: np.ndarray) -> np.ndarray:
+        """A writable copy of read-only secondary rows ``S`` (a lower level's constant J,
+        e.g. a posture's identity) for the kernel, whose signatures take writable arrays
+        (a read-only one would send every call through numba's search for a signature,
+        ~0.2 ms); kept while ``S`` is constant (:func:`is_constant`) and the same array."""
+        kept = self._ro_rows
+        if kept is not None and kept[0] is S:
+            return kept[1]
+        copy = np.array(S, order="C")
+        self._ro_rows = (S, copy) if is_constant(S) else None
+        return copy
 
     @staticmethod
     def _unfilled(lay: _Layout, terms: Sequence[Term], sources: list[Any] | None) -> None:

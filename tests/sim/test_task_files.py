@@ -24,9 +24,11 @@ def factory(request: pytest.FixtureRequest):
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
-def test_task_reaches_goal_and_keeps_promises(factory, solver: str) -> None:
+def test_task_reaches_goal_and_keeps_promises(factory, solver: str,
+                                              kernel_searches: list[str]) -> None:
     scen = factory()
     res = scen.run(solver)
+    assert kernel_searches == []  # no compiled kernel searched for its signature each cycle
     m = res.metrics
     assert m["reached"], m
     assert m["joint_limit_violations"] == 0, m

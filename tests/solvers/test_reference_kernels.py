@@ -355,3 +355,28 @@ def test_the_bench_loops_agree_on_both_paths(kind: str) -> None:
     a, b = _bench(kind, True, 300), _bench(kind, False, 300)
     np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-9)
     assert np.abs(b).max() > 0.05  # the loop moves
+
+
+def test_read_only_lower_level_rows_reach_the_kernel_and_follow_their_buffer() -> None:
+    """A lower level's read-only J (a posture's identity, or a read-only view of rows
+    its task rewrites) is passed as a writable copy: kept while it is a constant array,
+    copied again each cycle when it is a view whose buffer may change."""
+    n = 5
+    rng = np.random.default_rng(3)
+    compiled, plain = _pair(n, 0.05)
+    codes = _counted(compiled)
+    store = rng.normal(size=(3, n))
+    view = store[:, :]
+    view.flags.writeable = False
+    for cycle in range(6):
+        goal = Objective("goal", rng.normal(size=(2, n)), rng.normal(size=2), 1.0, 0)
+        lower_J = _constant(np.eye(n)) if cycle < 3 else view
+        if cycle >= 3:
+            store[...] = rng.normal(size=(3, n))  # the view's buffer rewritten in place
+        lower = Objective("lower", lower_J, rng.normal(size=lower_J.shape[0]), 1.0, 1)
+        terms: list[Term] = [goal, lower]
+        before = len(codes)
+        a, b = compiled.solve(terms), plain.solve(terms)
+        assert len(codes) == before + 1  # the kernel answered
+        assert a.status == b.status
+        np.testing.assert_allclose(a.qdot, b.qdot, rtol=1e-11, atol=1e-13)
