@@ -43,6 +43,8 @@ import numpy as np
 
 from taskqp.compiled import OPTIONS, build
 from taskqp.laws import MAX_CONDITION
+from taskqp.solvers.dense_kernels import cho_solve as _solve
+from taskqp.solvers.dense_kernels import cholesky as _cholesky
 
 __all__ = ["ROUTE_DECLINED", "ROUTE_FREE", "ROUTE_GUESS", "ROUTE_NONE", "ROUTE_REFINED",
            "ROUTE_SKIP", "QPKernels", "arena_size", "arena_views", "codes_of", "held_codes",
@@ -123,39 +125,6 @@ def load_guess(iw: np.ndarray, codes: np.ndarray | None) -> None:
 
 
 # ------------------------------------------------------------- helpers
-def _cholesky(A: Any, L: Any, n: int) -> bool:
-    """``L`` (lower) with ``A = L Lᵀ`` from A's lower triangle (``L`` may be ``A``: in
-    place); False when a pivot is not > 0 or is NaN (LAPACK ``dpotrf``'s info > 0)."""
-    for j in range(n):
-        s = A[j, j]
-        for t in range(j):
-            s -= L[j, t] * L[j, t]
-        if not s > 0.0:
-            return False
-        ljj = math.sqrt(s)
-        L[j, j] = ljj
-        for i in range(j + 1, n):
-            s = A[i, j]
-            for t in range(j):
-                s -= L[i, t] * L[j, t]
-            L[i, j] = s / ljj
-    return True
-
-
-def _solve(L: Any, n: int, y: Any) -> None:
-    """``y ← (L Lᵀ)⁻¹ y`` (two triangular solves; LAPACK ``dpotrs``)."""
-    for i in range(n):
-        s = y[i]
-        for t in range(i):
-            s -= L[i, t] * y[t]
-        y[i] = s / L[i, i]
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for t in range(i + 1, n):
-            s -= L[t, i] * y[t]
-        y[i] = s / L[i, i]
-
-
 def _product(C: Any, x: Any, out: Any) -> None:
     """``out = C x``."""
     m, n = C.shape

@@ -44,6 +44,8 @@ import numpy as np
 
 from taskqp.compiled import OPTIONS, build
 from taskqp.laws import MAX_CONDITION
+from taskqp.solvers.dense_kernels import cho_solve as _solve
+from taskqp.solvers.dense_kernels import cholesky as _cholesky
 
 __all__ = ["DONE", "LAW", "MAX_BLOCK", "MAX_SLOTS", "NUMPY", "SATURATED", "Kernels", "kernels"]
 
@@ -61,29 +63,9 @@ MAX_SLOTS = 3
 def _cholesky_solve(A: np.ndarray, y: np.ndarray, k: int) -> bool:
     """Solve A x = y in place for SPD A (k × k, only its lower triangle read and overwritten
     by L, A = L Lᵀ); y becomes x. False when a pivot is not positive (or NaN)."""
-    for j in range(k):
-        s = A[j, j]
-        for p in range(j):
-            s -= A[j, p] * A[j, p]
-        if not s > 0.0:
-            return False
-        d = math.sqrt(s)
-        A[j, j] = d
-        for i in range(j + 1, k):
-            t = A[i, j]
-            for p in range(j):
-                t -= A[i, p] * A[j, p]
-            A[i, j] = t / d
-    for i in range(k):  # L w = y
-        t = y[i]
-        for p in range(i):
-            t -= A[i, p] * y[p]
-        y[i] = t / A[i, i]
-    for i in range(k - 1, -1, -1):  # Lᵀ x = w
-        t = y[i]
-        for p in range(i + 1, k):
-            t -= A[p, i] * y[p]
-        y[i] = t / A[i, i]
+    if not _cholesky(A, A, k):
+        return False
+    _solve(A, k, y)
     return True
 
 
@@ -237,6 +219,9 @@ class Kernels:
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         # the helpers the kernels call, made jitted functions under their module names
         # before the kernels that name them are compiled
+        for name in ("_cholesky", "_solve"):  # (dense_kernels' loops, inlined)
+            if not is_jitted(globals()[name]):
+                globals()[name] = numba.njit(inline="always", **OPTIONS)(globals()[name])
         if not is_jitted(_cholesky_solve):
             globals()["_cholesky_solve"] = numba.njit(
                 nt.boolean(c2, c1, i8), inline="always", **OPTIONS)(_cholesky_solve)
