@@ -55,7 +55,7 @@ def test_kernel_keeps_nan_as_the_clip_ufunc_does() -> None:
 
 
 def test_kernel_bounds_on_a_robot_with_a_continuous_joint(tmp_path) -> None:
-    from tests.limits.test_joint_limits import URDF
+    from test_joint_limits import URDF
 
     path = tmp_path / "wheel_arm.urdf"
     path.write_text(URDF)
