@@ -822,8 +822,8 @@ class _Layout:
         roles = self.roles  # (as many as terms; indexed: zip's strict= keyword costs a call)
         for i, t in enumerate(terms):
             code, a = roles[i]
-            if code == _GOAL:
-                if t.__class__ is not Objective or t.role is not _TASK:
+            if code in (_GOAL, _GOAL_EQ):  # a goal slot (_EqualitySlot: a hard equality)
+                if code == _GOAL and (t.__class__ is not Objective or t.role is not _TASK):
                     return None
                 if sources is None:
                     if not a.fill(t):
@@ -861,14 +861,6 @@ class _Layout:
                     return None
                 if shape[0]:
                     lower.append((t.C, t.lower, shape[0]))
-            elif sources is None:  # _GOAL_EQ
-                if not a.fill(t):
-                    return None
-            else:
-                got = a.accept(t)
-                if got is None:
-                    return None
-                sources.append(got)
         if lower:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]
