@@ -40,6 +40,23 @@ def pack(quaternion: np.ndarray, kv: float, kw: float, v_max: float | None,
     return par
 
 
+def _bound3(a: float, b: float, c: float, top: float
+            ) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """Eqs 3.12/3.13 on three floats as :func:`taskqp.laws.bound_floats` does them: scaled
+    by top / peak when the first largest |·| (Python's max) exceeds ``top``; ``top`` < 0:
+    no bound; a NaN never bounds."""
+    if top >= 0.0:
+        peak = abs(a)
+        if abs(b) > peak:
+            peak = abs(b)
+        if abs(c) > peak:
+            peak = abs(c)
+        if peak > top:
+            s = top / peak
+            return a * s, b * s, c * s
+    return a, b, c
+
+
 def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
           out: Any) -> None:  # pragma: no cover - compiled
     """e, ẋ (into ``b``), the pose (into ``out``) and, when ``A`` has rows, ``A = J``."""
@@ -72,18 +89,7 @@ def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
         v0 = kv * e0
         v1 = kv * e1
         v2 = kv * e2
-    vmax = par[6]
-    if vmax >= 0.0:  # bound_floats: the first largest |v| (Python's max), NaN never bounds
-        peak = abs(v0)
-        if abs(v1) > peak:
-            peak = abs(v1)
-        if abs(v2) > peak:
-            peak = abs(v2)
-        if peak > vmax:
-            s = vmax / peak
-            v0 = v0 * s
-            v1 = v1 * s
-            v2 = v2 * s
+    v0, v1, v2 = _bound3(v0, v1, v2, par[6])
     # Eq. 3.9 (quaternion_error_floats): the goal flipped to the short way
     wd = par[0]
     xd = par[1]
@@ -103,18 +109,7 @@ def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
         w0 = kw * o0
         w1 = kw * o1
         w2 = kw * o2
-    wmax = par[7]
-    if wmax >= 0.0:
-        peak = abs(w0)
-        if abs(w1) > peak:
-            peak = abs(w1)
-        if abs(w2) > peak:
-            peak = abs(w2)
-        if peak > wmax:
-            s = wmax / peak
-            w0 = w0 * s
-            w1 = w1 * s
-            w2 = w2 * s
+    w0, w1, w2 = _bound3(w0, w1, w2, par[7])
     out[0] = e0
     out[1] = e1
     out[2] = e2
@@ -140,8 +135,12 @@ class Kernels:
     rows (``A`` (0, 0), ``b`` a fresh array): a signature each, every call an exact match."""
 
     def __init__(self, numba: Any) -> None:
+        from numba.extending import is_jitted
+
         nt = numba.types
         f8 = nt.float64
+        if not is_jitted(_bound3):  # the helper _pass calls, jitted under its module name
+            globals()["_bound3"] = numba.njit(inline="always", **OPTIONS)(_bound3)
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         rows = ((nt.Array(f8, 2, "A"), nt.Array(f8, 1, "A")), (c2, c1))
         sigs = [nt.void(c1, pd, c1, j2, a2, b1, c1)
