@@ -677,6 +677,10 @@ def _print_table(report: dict[str, Any]) -> None:
                       f"{_cpu_ratio(r)}")
             else:
                 print(f"  {r['name']:<17}{r.get('error', '')}")
+        st = panda.get("set_target")
+        if st:
+            print(f"  PoseTask.set_target alone {st['median_us']:.2f} µs a call "
+                  f"(p99 {st['p99_us']:.2f}; batches of {st['batch']})")
     for part, key in (("dof", "dof"), ("points", "points"), ("cloud", "points")):
         rows = report.get(part)
         if not rows:

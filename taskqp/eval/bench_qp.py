@@ -229,6 +229,38 @@ def bench_taskqp(
     return out
 
 
+#: calls of ``PoseTask.set_target`` per timed batch (:func:`time_set_target`)
+SET_TARGET_BATCH = 50
+
+
+def time_set_target(robot: Robot, cycles: int, dt: float) -> dict[str, Any]:
+    """``PoseTask.set_target`` alone (the issue's goal: <= 2 µs), with the loop's targets.
+
+    The pose task of :func:`bench_taskqp`, bound to ``robot``, is given the moving targets of
+    ``cycles`` cycles (made beforehand: the target's own arithmetic is not timed), in batches
+    of :data:`SET_TARGET_BATCH` calls each timed as a whole (a clock read per call would cost
+    a tenth of the call); the median and p99 over the batches of the time per call (µs)."""
+    q = robot.neutral()
+    p0, quat0 = robot.frame_pose(q, "panda_hand")
+    pose = PoseTask("panda_hand", p0, quat0, kv=KV, kw=KV)
+    pose.bind(robot)
+    batches = max(cycles // SET_TARGET_BATCH, 1)
+    goals = [target(p0, k * dt) for k in range(batches * SET_TARGET_BATCH)]
+    per_call = np.empty(batches)
+    set_target, clock = pose.set_target, time.perf_counter_ns
+    with quiet_runtime():
+        for b in range(batches):
+            chunk = goals[b * SET_TARGET_BATCH : (b + 1) * SET_TARGET_BATCH]
+            t0 = clock()
+            for goal in chunk:
+                set_target(goal)
+            per_call[b] = (clock() - t0) * 1e-3 / SET_TARGET_BATCH
+    if not np.array_equal(pose.position, goals[-1]):  # (the calls did what is timed)
+        raise RuntimeError("set_target did not take the last target")
+    return {"median_us": float(np.median(per_call)), "p99_us": float(np.percentile(per_call, 99)),
+            "calls": batches * SET_TARGET_BATCH, "batch": SET_TARGET_BATCH}
+
+
 # ------------------------------------------------------------------ pink
 def bench_pink(robot: Robot, cycles: int, dt: float, solver: str) -> dict[str, Any]:
     import pink
@@ -520,6 +552,8 @@ def _pinned(args: argparse.Namespace) -> int:
         "python": sys.version.split()[0],
         "results": rows,
     }
+    if "taskqp" in which:
+        report["set_target"] = time_set_target(robot, args.cycles, args.dt)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -551,6 +585,10 @@ def _pinned(args: argparse.Namespace) -> int:
             f"{r.get('ratio_to_roboplan', float('nan')):>11.2f}"
             f"{r['mean_tracking_error_mm']:>14.2f}  {'; '.join(notes)}"
         )
+    if "set_target" in report:
+        st = report["set_target"]
+        print(f"PoseTask.set_target alone: {st['median_us']:.2f} µs a call (median of "
+              f"batches of {st['batch']}; p99 {st['p99_us']:.2f})")
     return 0
 
 

@@ -99,3 +99,21 @@ def test_rows_carry_the_threads_cpu_time_and_the_p99_table(
     r = next(r for r in panda["results"] if r["name"] == "taskqp/reference")
     assert wall == pytest.approx(r["p99_us"] / r["median_us"], abs=0.01)
     assert cpu == pytest.approx(r["cpu_p99_us"] / r["cpu_median_us"], abs=0.01)
+
+
+def test_set_target_is_timed_alone(capsys: pytest.CaptureFixture[str]) -> None:
+    """The issue's ``set_target`` goal has its own measurement in the Panda part: the pose
+    task given the loop's moving targets in timed batches, the last target taken; the
+    table prints it."""
+    from taskqp.eval import bench_qp
+    from taskqp.eval.bench import _print_table
+
+    assert bench_qp.main(["--only", "taskqp", "--cycles", "120", "--warmup", "10",
+                          "--json"]) == 0
+    panda = json.loads(capsys.readouterr().out)
+    st = panda["set_target"]
+    assert st["batch"] == bench_qp.SET_TARGET_BATCH
+    assert st["calls"] == 120 // st["batch"] * st["batch"] > 0
+    assert 0.0 < st["median_us"] <= st["p99_us"] < math.inf
+    _print_table({"machine": {"cpu": "test cpu", "cores": 2}, "core": 0, "panda": panda})
+    assert "PoseTask.set_target alone" in capsys.readouterr().out
