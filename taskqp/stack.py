@@ -72,12 +72,13 @@ class StackItem:
         objective); an item told both (held by controllers of both kinds), or never told
         (called outside a controller), builds every term. Recorded in ``_serves`` (the
         use told, or ``Use.BOTH`` once told both); a feeding item's terms carry a
-        :class:`~taskqp.terms.Feed` unless the closed form alone reads them (no QP plan
-        offers rows then)."""
+        :class:`~taskqp.terms.Feed` whichever solver reads them (the QP plan's slots and
+        the reference solver's goal slots offer their rows alike; an item held by both is
+        fed by copies, each slot finding the other's offer written)."""
         got = self._serves
-        served = self._serves = use if got is None or got is use else Use.BOTH
-        if self._feeding:
-            self._feed = None if served is Use.REFERENCE else (self._feed or Feed())
+        self._serves = use if got is None or got is use else Use.BOTH
+        if self._feeding and self._feed is None:
+            self._feed = Feed()
 
     def reset(self) -> None:
         """Forget what earlier cycles left behind (a previous command, an obstacle's last

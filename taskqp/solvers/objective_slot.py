@@ -10,8 +10,9 @@ when a cycle's term no longer fits (another class, priority, shape, or the
 constant Jacobian (read only and owning its data, as the posture task's
 identity) is copied once.
 
-Built with ``feed=True`` (the QP plan's slots), a slot offers its rows to a term that
-carries a :class:`~taskqp.terms.Feed`: after it copied the term's values it sets
+Built with ``feed=True`` (the QP plan's slots, the reference solver's goal slots), a
+slot offers its rows to a term that carries a :class:`~taskqp.terms.Feed`: after it
+copied the term's values it sets
 ``feed.offer`` to an :class:`~taskqp.terms.Offer` of its views ``(A, b)`` of
 ``[√w J | √w ẋ]`` (``held``: the ``(J, w)`` whose ``√w J`` its rows hold, a constant J),
 and a later term whose producer wrote its rows there (``feed.written`` is that offer) is
@@ -131,12 +132,14 @@ class ObjectiveSlot:
         rows ``[start, stop)`` to be set to ``[√w J | √w ẋ]`` (``J`` only when ``copy_J`` is
         1), the values :meth:`fill` writes (``w = 1``: √w = 1.0, an exact product). A
         constant J (read-only) is copied here when it changes, as :meth:`fill` copies it
-        (then ``J`` is the slot's own view, copy_J 0). None when ``t`` does not fit; a slot
-        that offers its rows (``feed=True``) is filled by :meth:`fill`."""
+        (then ``J`` is the slot's own view, copy_J 0). None when ``t`` does not fit, and for
+        a term with a :class:`~taskqp.terms.Feed` when the slot offers its rows
+        (``feed=True``): :meth:`fill` takes that one (it offers)."""
         if type(t) is not self.kind or t.priority != self.priority or t.use is self.ignored:
             return None
         Jt, xt = t.J, t.xdot
-        if Jt.shape != self.J_shape or xt.shape != self.x_shape or self.feeds:
+        if (Jt.shape != self.J_shape or xt.shape != self.x_shape
+                or (self.feeds and t.feed is not None)):
             return None
         w = t.weight
         if w == 1.0:

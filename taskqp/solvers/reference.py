@@ -51,6 +51,7 @@ from __future__ import annotations
 import importlib
 import math
 from collections.abc import Callable, Sequence
+from itertools import repeat
 from typing import Any, Literal
 
 import numpy as np
@@ -69,7 +70,17 @@ from taskqp.solvers.reference_kernels import (
     Kernels,
     kernels,
 )
-from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
+from taskqp.terms import (
+    Constraint,
+    JointBounds,
+    Objective,
+    Offer,
+    Role,
+    Sense,
+    SolveResult,
+    Term,
+    Use,
+)
 from taskqp.ufuncs import clip as _clip
 
 Law = Literal["eq318", "task_priority"]
@@ -91,6 +102,8 @@ _F64 = np.dtype(np.float64)
 # the members the per-cycle checks compare with (an Enum member read from its class costs
 # ~0.1 µs in Python 3.11, a module global a tenth of that)
 _TASK, _QP, _EQUALITY = Role.TASK, Use.QP, Sense.EQUALITY
+# C-level loops of _Layout.fill's first test: each term's feed, then what it says was written
+_FEED, _WRITTEN, _NONE = repeat("feed"), repeat("written"), repeat(None)
 
 
 #: secondary rows (J (k·b, n), ẋ (k·b,), b): k consecutive blocks of b rows, each one
@@ -254,9 +267,12 @@ class ReferenceSolver:
         out = lay.fill(terms) if lay is not None else None
         if out is None:  # the first cycle, or another structure: classify and lay out
             n = self.nv
+            fed = lay is not None and lay.expect is not None
             self._layout = None
             lay = _Layout.build(terms, n)  # raises SolverError for a term it cannot honour
-            if self._buf.shape[0] != lay.m + n:
+            # a fed layout's terms may hold views of its rows (their producers wrote there,
+            # Feed): a new buffer, so that filling it cannot overwrite what it copies
+            if fed or self._buf.shape[0] != lay.m + n:
                 self._allocate(lay.m + n)
             lay.bind(self._buf)
             self._layout = lay
@@ -440,7 +456,7 @@ class ReferenceSolver:
         qd = np.empty(n)
         m = lay.m
         try:
-            if sources is None:
+            if not sources:  # (None: the fill wrote the rows; []: their producers did)
                 code, scale = kern.eq318(self._prod[0], m, lam, S, sx, b, z0, lower, upper,
                                          inv, qd)
             elif len(sources) == 2:  # (the common goal: a pose and a posture)
@@ -713,9 +729,15 @@ class _Layout:
     """Where each term of a cycle went (:meth:`ReferenceSolver._split`): a goal's rows of
     the buffer, skipped (``Use.QP``), avoidance blocks, a lower-level objective, or joint
     bounds. :meth:`fill` checks that a new cycle's terms have the same structure and fills
-    the buffer through it, or answers None (the caller builds a new layout)."""
+    the buffer through it, or answers None (the caller builds a new layout).
 
-    __slots__ = ("_terms", "common", "lower_order", "m", "n_terms", "roles", "slots")
+    The goal objectives' slots offer their rows to the terms' producers
+    (:class:`~taskqp.terms.Feed`, as the QP plan's slots do): when every goal objective's
+    producer wrote its rows into its slot's offer, one comparison of the offers
+    (:attr:`expect`) stands for the goal slots' checks and copies."""
+
+    __slots__ = ("_terms", "common", "expect", "lower_order", "m", "n_terms", "roles",
+                 "slots", "tail")
 
     def __init__(self, roles: list[tuple[int, Any]], m: int, lower_order: list[int] | None,
                  terms: Sequence[Term] | None = None) -> None:
@@ -729,6 +751,12 @@ class _Layout:
         #: the goal slots (bind), when a compiled kernel can write their rows itself: at
         #: most MAX_SLOTS of them, each nv wide (ReferenceSolver._solve_compiled)
         self.slots: list[ObjectiveSlot | _EqualitySlot] | None = None
+        #: per term, its goal slot's offer (None for the other terms), when every goal is an
+        #: objective (bind; the slots keep it up to date): fill's first test
+        self.expect: list[Offer | None] | None = None
+        #: after that test, the one term left to check: the index of the JointBounds, -1
+        #: none (every term a goal objective); None: the test does not stand for the rest
+        self.tail: int | None = None
 
     @classmethod
     def build(cls, terms: Sequence[Term], nv: int) -> _Layout:
@@ -799,23 +827,55 @@ class _Layout:
             if code == _GOAL:
                 assert isinstance(t, Objective)
                 self.roles[i] = (code, ObjectiveSlot(t, start, buf, ignored=Use.QP,
-                                                     negative_weight="nan"))
+                                                     negative_weight="nan", feed=True))
             elif code == _GOAL_EQ:
                 assert isinstance(t, Constraint)
                 self.roles[i] = (code, _EqualitySlot(t, start, buf))
         slots = [a for code, a in self.roles if code in (_GOAL, _GOAL_EQ)]
         if len(slots) <= MAX_SLOTS and all(a.J.shape[1] == buf.shape[1] - 1 for a in slots):
             self.slots = slots
+        codes = [code for code, _ in self.roles]
+        if slots and _GOAL_EQ not in codes:
+            expect: list[Offer | None] = [None] * self.n_terms
+            for i, (code, a) in enumerate(self.roles):
+                if code == _GOAL:
+                    expect[i] = a.offer
+                    a.expect, a.index = expect, i
+            self.expect = expect
+            others = [i for i, code in enumerate(codes) if code != _GOAL]
+            if not others:
+                self.tail = -1
+            elif len(others) == 1 and codes[others[0]] == _BOUNDS:
+                self.tail = others[0]
 
     def fill(self, terms: Sequence[Term], sources: list[Any] | None = None
              ) -> tuple[list[Group], JointBounds | None] | None:
         """(secondary groups, joint bounds) with the goal rows written, or None when the
         terms do not fit (the buffer may then be partly written: the caller lays it out
-        again). ``sources`` (a list, :attr:`slots` set): the goal rows are not written but
-        each slot's ``accept`` answer is appended to it, in slot order (the compiled kernel
-        writes them)."""
+        again). ``sources`` (a list, :attr:`slots` set): the goal rows of a term without a
+        feed are not written but the slot's ``accept`` answer is appended to it, in slot
+        order (the compiled kernel writes them); a fed term's slot fills (and offers).
+
+        First test (:attr:`expect`): every goal objective's producer wrote its rows into
+        its slot's offer (and no other term says it wrote anywhere): nothing to copy or
+        check but the joint bounds. A term written into the offer of another term's slot
+        (the terms moved) answers None: its arrays are views of rows this fill would write
+        over before they are read (the caller's new layout has a new buffer)."""
         if len(terms) != self.n_terms:
             return None
+        expect = self.expect
+        if expect is not None:
+            tail = self.tail
+            if tail is not None and list(map(getattr, map(getattr, terms, _FEED, _NONE),
+                                             _WRITTEN, _NONE)) == expect:  # identities
+                if tail < 0:
+                    return [], None
+                t = terms[tail]
+                if t.__class__ is JointBounds and _fits_bounds(t, self.roles[tail][1]):
+                    return [], t
+                return None
+            if not _unaliased(terms, expect):
+                return None
         secondary: list[Group] = []
         lower: list[Group] = []
         limits: JointBounds | None = None
@@ -825,7 +885,7 @@ class _Layout:
             if code in (_GOAL, _GOAL_EQ):  # a goal slot (_EqualitySlot: a hard equality)
                 if code == _GOAL and (t.__class__ is not Objective or t.role is not _TASK):
                     return None
-                if sources is None:
+                if sources is None or (code == _GOAL and t.feed is not None):  # type: ignore[union-attr]
                     if not a.fill(t):
                         return None
                 else:
@@ -865,6 +925,19 @@ class _Layout:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]
         return secondary, limits
+
+
+def _unaliased(terms: Sequence[Term], expect: list[Offer | None]) -> bool:
+    """False when a term's rows were written into the offer of another term's goal slot of
+    the layout whose offers ``expect`` holds (:meth:`_Layout.fill`)."""
+    n = len(expect)
+    for i, t in enumerate(terms):
+        feed = getattr(t, "feed", None)
+        if feed is not None:
+            w = feed.written
+            if w is not None and (i >= n or w is not expect[i]) and w in expect:
+                return False
+    return True
 
 
 def _check_bounds(t: JointBounds, nv: int) -> None:
