@@ -52,6 +52,7 @@ import importlib
 import math
 from collections.abc import Callable, Sequence
 from itertools import repeat
+from threading import get_ident
 from typing import Any, Literal
 
 import numpy as np
@@ -63,11 +64,13 @@ from taskqp.solvers.objective_slot import ObjectiveSlot, is_constant
 from taskqp.solvers.redundancy import RedundancyWatch
 from taskqp.solvers.reference_kernels import (
     DONE,
+    HEAD,
     LAW,
     MAX_BLOCK,
     MAX_SLOTS,
     SATURATED,
     Kernels,
+    arena_size,
     kernels,
 )
 from taskqp.terms import (
@@ -236,9 +239,19 @@ class ReferenceSolver:
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
         C-contiguous, so the product of :meth:`_normal_solve` is one BLAS call on it and
-        lands in a layout LAPACK takes without a copy)."""
+        lands in a layout LAPACK takes without a copy), at the end of one float arena
+        (:data:`~taskqp.solvers.reference_kernels.HEAD`: λ, m, flags, then the joint
+        bounds' rows ``[lower; upper]`` offered to their producer, 1/v, then Bᵀ) that the
+        compiled kernel takes as one argument (:meth:`_solve_compiled`)."""
         n = self.nv
-        Bt = np.zeros((n + 1, rows))
+        W = self._arena = np.zeros(arena_size(n, rows))
+        W[1] = max(rows - n, 0)  # m
+        self._LU = W[HEAD : HEAD + 2 * n].reshape(2, n)
+        self._arena_inv = W[HEAD + 2 * n : HEAD + 3 * n]
+        #: what the arena's header and 1/v hold: λ, flags, the velocity limits
+        self._arena_lam, self._arena_flags = math.nan, -1
+        self._arena_vel: np.ndarray | None = None
+        Bt = W[HEAD + 3 * n :].reshape(n + 1, rows)
         self._buf = Bt.T
         self._prod = (Bt, Bt[:n].T)  # Bᵀ and B[:, :nv]
         self._buf_lam = math.nan  # the damping rows are not written yet
@@ -274,7 +287,7 @@ class ReferenceSolver:
             # Feed): a new buffer, so that filling it cannot overwrite what it copies
             if fed or self._buf.shape[0] != lay.m + n:
                 self._allocate(lay.m + n)
-            lay.bind(self._buf)
+            lay.bind(self._buf, self._LU)
             self._layout = lay
             out = lay.fill(terms)
             if out is None:  # pragma: no cover - a layout that does not fit its own terms
@@ -426,13 +439,28 @@ class ReferenceSolver:
                         limits: JointBounds | None, lam: float) -> SolveResult | None:
         """The rest of :meth:`_solve_fast` in one call of a compiled kernel
         (:mod:`taskqp.solvers.reference_kernels`): the goal rows written from ``sources``
-        (the slots' ``accept`` answers; None: :meth:`_Layout.fill` wrote them), the
-        secondary sum, the law and the bounds, with the same decisions, status and info and
-        q̇ to rounding. None when the kernel leaves the cycle to the numpy path (its
-        conditioning tests, arrays it does not take), the goal rows written either way.
-        One secondary group of blocks of at most ``MAX_BLOCK`` rows is solved in the
-        kernel, several are summed by :func:`_secondary_sum` first."""
+        (the slots' ``accept`` answers; None or empty: :meth:`_Layout.fill` or the terms'
+        producers wrote them), the secondary sum, the law and the bounds, with the same
+        decisions, status and info and q̇ to rounding. None when the kernel leaves the
+        cycle to the numpy path (its conditioning tests, arrays it does not take), the goal
+        rows written either way. One secondary group of blocks of at most ``MAX_BLOCK``
+        rows is solved in the kernel, several are summed by :func:`_secondary_sum` first.
+        With no secondary block and the goal rows in the buffer, the bounds none or written
+        by their producer into the arena's rows (:attr:`_Layout.bounds_offer`), the kernel
+        reads everything from the arena (:meth:`_arena_flags_for`)."""
         n, none = self.nv, self._none
+        qd = np.empty(n)
+        feed = None if limits is None else limits.feed
+        if not groups and not sources and (
+                limits is None or (feed is not None and feed.written is lay.bounds_offer)):
+            W = self._arena
+            if lam != self._arena_lam:
+                W[0] = self._arena_lam = lam
+            flags = 0 if limits is None else self._arena_flags_for(limits.velocity)
+            if flags != self._arena_flags:
+                W[2] = self._arena_flags = flags
+            code, scale = kern.arena(W, qd)
+            return self._compiled_result(code, scale, qd, limits, 0)
         S, sx, b, z0 = self._no_rows, none, 1, none
         if groups:
             if len(groups) == 1 and groups[0][2] <= MAX_BLOCK:
@@ -453,7 +481,6 @@ class ReferenceSolver:
                 self._set_velocity(velocity)
             lower, upper = limits.lower, limits.upper
             inv = none if velocity is None else self._inv_vel
-        qd = np.empty(n)
         m = lay.m
         try:
             if not sources:  # (None: the fill wrote the rows; []: their producers did)
@@ -473,18 +500,34 @@ class ReferenceSolver:
             return self._unfilled(lay, terms, sources)
         if groups and m >= n and not self._redundancy.warned:  # (it warns once)
             self._redundancy.check(self._buf[:m, :n], terms)
-        info: dict[str, float | int | str] = {"secondary": _count(groups) if groups else 0}
-        if code == DONE:
-            if limits is not None:
-                info["scale"] = 1.0
-            return SolveResult(qd, "ok", info)
-        if code == SATURATED:
-            info["scale"] = scale
-            return SolveResult(qd, "ok:saturated", info)
-        if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
-            return self._finish(qd, limits, info)
-        return None
+        return self._compiled_result(code, scale, qd, limits, _count(groups) if groups else 0)
 
+    def _arena_flags_for(self, velocity: np.ndarray | None) -> int:
+        """The arena's flags for joint bounds with velocity limits ``velocity`` (1: bounds,
+        3: with velocity limits, their 1/v copied into the arena once per array)."""
+        if velocity is None:
+            return 1
+        if velocity is not self._arena_vel:
+            if velocity is not self._vel:
+                self._set_velocity(velocity)
+            self._arena_inv[...] = self._inv_vel
+            self._arena_vel = velocity
+        return 3
+
+    def _compiled_result(self, code: int, scale: float, qd: np.ndarray,
+                         limits: JointBounds | None, count: int) -> SolveResult | None:
+        """The result of a kernel's ``code`` (:data:`DONE`, :data:`SATURATED`, :data:`LAW`:
+        the numpy path's bounds, or None: the numpy path's cycle); the info made when it is
+        read (:class:`~taskqp.terms.SolveResult`'s ``info_src``)."""
+        if code == DONE:
+            if limits is None:
+                return SolveResult(qd, "ok", info_src=(_info, count))
+            return SolveResult(qd, "ok", info_src=(_info_scaled, count, 1.0))
+        if code == SATURATED:
+            return SolveResult(qd, "ok:saturated", info_src=(_info_scaled, count, scale))
+        if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
+            return self._finish(qd, limits, {"secondary": count})
+        return None
     def _writable_rows(self, S: np.ndarray) -> np.ndarray:
         """A writable copy of read-only secondary rows ``S`` (a lower level's constant J,
         e.g. a posture's identity) for the kernel, whose signatures take writable arrays
@@ -647,6 +690,16 @@ def _secondary_sum(
     return z
 
 
+def _info(count: int) -> dict[str, float | int | str]:
+    """A cycle's info: the number of secondary blocks."""
+    return {"secondary": count}
+
+
+def _info_scaled(count: int, scale: float) -> dict[str, float | int | str]:
+    """A cycle's info with joint bounds: the blocks and the scale of :func:`saturate`."""
+    return {"secondary": count, "scale": scale}
+
+
 def _accumulate(z: np.ndarray | None, v: np.ndarray) -> np.ndarray:
     """z + v in z's place (z None: v itself, as float64)."""
     if z is None:
@@ -736,8 +789,8 @@ class _Layout:
     producer wrote its rows into its slot's offer, one comparison of the offers
     (:attr:`expect`) stands for the goal slots' checks and copies."""
 
-    __slots__ = ("_terms", "common", "expect", "lower_order", "m", "n_terms", "roles",
-                 "slots", "tail")
+    __slots__ = ("_terms", "bounds_offer", "common", "expect", "lower_order", "m", "n_terms",
+                 "roles", "slots", "tail")
 
     def __init__(self, roles: list[tuple[int, Any]], m: int, lower_order: list[int] | None,
                  terms: Sequence[Term] | None = None) -> None:
@@ -757,6 +810,9 @@ class _Layout:
         #: after that test, the one term left to check: the index of the JointBounds, -1
         #: none (every term a goal objective); None: the test does not stand for the rest
         self.tail: int | None = None
+        #: the offer of the solver arena's rows [lower; upper] to that JointBounds' producer
+        #: (bind, :attr:`tail` ≥ 0), in :attr:`expect` too
+        self.bounds_offer: Offer | None = None
 
     @classmethod
     def build(cls, terms: Sequence[Term], nv: int) -> _Layout:
@@ -818,8 +874,9 @@ class _Layout:
         order = sorted(range(len(lower_priorities)), key=lower_priorities.__getitem__)
         return cls(roles, m, None if order == list(range(len(order))) else order, terms)
 
-    def bind(self, buf: np.ndarray) -> None:
-        """The goal slots over rows [0, m) of ``buf`` ([J_G | ẋ_G], damping rows below)."""
+    def bind(self, buf: np.ndarray, LU: np.ndarray) -> None:
+        """The goal slots over rows [0, m) of ``buf`` ([J_G | ẋ_G], damping rows below);
+        ``LU`` (2, nv): the solver's rows for the joint bounds (:attr:`bounds_offer`)."""
         terms, self._terms = self._terms, None
         assert terms is not None, "bind() once, after build()"
         for i, (code, start) in enumerate(self.roles):
@@ -846,7 +903,9 @@ class _Layout:
             if not others:
                 self.tail = -1
             elif len(others) == 1 and codes[others[0]] == _BOUNDS:
-                self.tail = others[0]
+                self.tail = i = others[0]
+                self.bounds_offer = expect[i] = Offer(get_ident(), terms[i].priority,
+                                                      (LU, LU[0], LU[1]))
 
     def fill(self, terms: Sequence[Term], sources: list[Any] | None = None
              ) -> tuple[list[Group], JointBounds | None] | None:
@@ -897,6 +956,8 @@ class _Layout:
                 if t.__class__ is not JointBounds or not _fits_bounds(t, a):
                     return None
                 limits = t if limits is None else _intersect(limits, t)
+                if self.bounds_offer is not None and t.feed is not None:
+                    self._offer_bounds(t, i)
             elif code == _SKIP:
                 # (a JointBounds has no use: the class test comes first)
                 if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]
@@ -925,6 +986,18 @@ class _Layout:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]
         return secondary, limits
+
+
+    def _offer_bounds(self, t: JointBounds, i: int) -> None:
+        """Offer the arena's rows [lower; upper] to the feed of ``t`` (term ``i``), made
+        again for another thread or priority (the producer writes only into an offer of
+        its own thread and priority, :class:`~taskqp.terms.Feed`)."""
+        offer = self.bounds_offer
+        assert offer is not None and t.feed is not None and self.expect is not None
+        if offer.thread != get_ident() or offer.priority != t.priority:
+            offer = self.bounds_offer = self.expect[i] = Offer(get_ident(), t.priority,
+                                                               offer.rows)
+        t.feed.offer = offer
 
 
 def _unaliased(terms: Sequence[Term], expect: list[Offer | None]) -> bool:

@@ -6,7 +6,8 @@ joints, each costing more than its arithmetic: the product of the stacked buffer
 conditioning test, the ``dposv`` call, the avoidance blocks' batched solves, the bound
 scale and the clip. With numba installed (``pip install 'taskqp[fast]'``) one kernel,
 :meth:`Kernels.eq318`, does all of it from the goal rows, the secondary blocks and the
-bounds:
+bounds (:meth:`Kernels.arena` the same from one float arena, when there is no secondary
+block: the fewer arguments, the cheaper the call):
 
 * the goal rows [√w J | √w ẋ] of up to :data:`MAX_SLOTS` slots written into the solver's
   buffer (:attr:`Kernels.filled`, the products of
@@ -47,7 +48,8 @@ from taskqp.laws import MAX_CONDITION
 from taskqp.solvers.dense_kernels import cho_solve as _solve
 from taskqp.solvers.dense_kernels import cholesky as _cholesky
 
-__all__ = ["DONE", "LAW", "MAX_BLOCK", "MAX_SLOTS", "NUMPY", "SATURATED", "Kernels", "kernels"]
+__all__ = ["DONE", "HEAD", "LAW", "MAX_BLOCK", "MAX_SLOTS", "NUMPY", "SATURATED", "Kernels",
+           "arena_size", "kernels"]
 
 #: :meth:`Kernels.eq318`'s codes: q̇ finished (status "ok"), finished and saturated
 #: ("ok:saturated"), only the law's q̇ written (the caller applies the bounds: a non-finite
@@ -58,6 +60,16 @@ DONE, SATURATED, LAW, NUMPY = 0, 1, 2, -1
 MAX_BLOCK = 16
 #: the most goal slots whose rows a kernel of :attr:`Kernels.filled` writes itself
 MAX_SLOTS = 3
+
+#: the header of the reference solver's float arena (:meth:`Kernels.arena`): λ, m (the goal
+#: rows), the flags (1: joint bounds, 2: their velocity limits too) and a spare float; then
+#: the bounds' lower and upper (n each), 1/v (n) and the buffer Bᵀ ((n + 1) × (m + n))
+HEAD = 4
+
+
+def arena_size(n: int, rows: int) -> int:
+    """Floats of the arena of ``n`` joints and a buffer of ``rows`` rows (:data:`HEAD`)."""
+    return HEAD + 3 * n + (n + 1) * rows
 
 
 def _cholesky_solve(A: np.ndarray, y: np.ndarray, k: int) -> bool:
@@ -155,6 +167,24 @@ def _eq318(Bt: np.ndarray, m: int, lam: float, S: np.ndarray, sx: np.ndarray, b:
     return (SATURATED if scale < 1.0 else DONE), scale
 
 
+def _eq318_arena(W: np.ndarray, out: np.ndarray) -> tuple[int, float]:
+    """:func:`_eq318` with no secondary block and every input but ``out`` (n,) read from
+    the solver's float arena ``W`` (:data:`HEAD`): two arguments to pass instead of
+    eleven. The goal rows are the buffer's (their producers or the fill wrote them)."""
+    n = out.shape[0]
+    lam = W[0]
+    m = int(W[1])
+    flags = int(W[2])
+    rows = m + n
+    start = HEAD + 3 * n
+    Bt = W[start : start + (n + 1) * rows].reshape((n + 1, rows))
+    none = W[0:0]
+    lower = W[HEAD : HEAD + n] if flags & 1 else none
+    upper = W[HEAD + n : HEAD + 2 * n] if flags & 1 else none
+    inv = W[HEAD + 2 * n : HEAD + 3 * n] if flags & 2 else none
+    return _eq318(Bt, m, lam, none.reshape((0, n)), none, 1, none, lower, upper, inv, out)
+
+
 def _copy_rows(Bt: np.ndarray, J: np.ndarray, x: np.ndarray, sw: float, start: int,
                copy_J: int) -> None:
     """Columns [start, start + m) of ``Bt`` set to [√w J | √w ẋ]ᵀ (J only when ``copy_J``):
@@ -238,6 +268,8 @@ class Kernels:
             numba.njit([nt.Tuple((i8, f8))(c2, i8, f8, *(slot * k), *tail)], **OPTIONS)(fn)
             for k, fn in ((1, _eq318_1), (2, _eq318_2), (3, _eq318_3))))
         self.eq318: Any = self.filled[0]
+        #: :func:`_eq318_arena`: the law and the bounds from the solver's arena
+        self.arena: Any = numba.njit([nt.Tuple((i8, f8))(c1, c1)], **OPTIONS)(_eq318_arena)
 
 
 def kernels() -> Kernels | None:

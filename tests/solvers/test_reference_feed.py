@@ -227,13 +227,12 @@ def test_a_task_held_by_a_qp_and_a_reference_controller(panda: taskqp.Robot) -> 
         got = {id(c): c.step(q) for c in order}
         np.testing.assert_array_equal(_bits(got[id(ref)]), _bits(got[id(alone[0])]))
         np.testing.assert_array_equal(_bits(got[id(qp)]), _bits(got[id(alone[1])]))
-    # the lone reference controller's goal is fed by its own slots
+    # the lone reference controller's goal and bounds are fed into its own rows
     solver = alone[0].solver
     assert isinstance(solver, ReferenceSolver) and solver._layout is not None
     expect = solver._layout.expect
-    assert expect is not None
-    assert [t.feed.written if isinstance(t, Objective) else None  # type: ignore[union-attr]
-            for t in alone[0].last_terms] == expect
+    assert expect is not None and solver._layout.bounds_offer is expect[2]
+    assert [t.feed.written for t in alone[0].last_terms] == expect  # type: ignore[union-attr]
 
 
 def test_reference_mode_feeds_its_items(panda: taskqp.Robot) -> None:
@@ -260,3 +259,106 @@ def test_accept_leaves_a_fed_term_to_fill_and_takes_an_unfed_one() -> None:
     assert offer is not None and offer.rows[0].base is buf.base
     np.testing.assert_array_equal(buf[:, :n], 2.0 * J)
     np.testing.assert_array_equal(buf[:, n], 2.0 * x)
+
+
+# ------------------------------------------------------------ the arena kernel
+EPS = float(np.finfo(float).eps)
+
+
+def _fed_bounds(t: JointBounds) -> JointBounds:
+    """``t`` as a joint-limit producer hands it when offered the solver's rows (Feed, step
+    2): its values written into the offered [lower; upper], the term's arrays those rows."""
+    feed = t.feed
+    assert feed is not None
+    offer = feed.offer
+    if offer is None:
+        return t
+    LU, lower, upper = offer.rows
+    LU[0], LU[1] = t.lower, t.upper
+    feed.written = offer
+    return dataclasses.replace(t, lower=lower, upper=upper)
+
+
+def _random_cycle(rng: np.random.Generator, n: int, m: int, case: int, feeds: list[Feed]
+                  ) -> list[Term]:
+    """Goal objectives (one or two, no secondary term) and joint bounds of kind ``case``
+    (none, with velocity limits, without, a zero and an infinite velocity limit), the
+    degenerate ones among them (NaN ẋ, a huge J: the numpy path decides)."""
+    J = rng.normal(size=(m, n))
+    x = rng.normal(size=m) * rng.choice([0.1, 1.0, 30.0])
+    bad = case // 4
+    if bad == 1:
+        x[0] = np.nan
+    elif bad == 2:
+        J *= 1e6  # tr G beyond MAX_CONDITION λ²: the numpy path
+    terms: list[Term] = [Objective("goal", J, x, float(rng.choice([1.0, 0.3])), 0,
+                                   feed=feeds[0])]
+    if case % 2:
+        terms.append(Objective("posture", np.eye(n), rng.normal(size=n), 1e-3, 0,
+                               feed=feeds[1]))
+    kind = case % 4
+    if kind:
+        lo, hi = -rng.uniform(0.05, 2.0, n), rng.uniform(0.05, 2.0, n)
+        lo[0] = 0.1
+        v = None if kind == 2 else rng.uniform(0.2, 3.0, n)
+        if v is not None and kind == 3:
+            v[1], v[2] = 0.0, np.inf
+        terms.append(_fed_bounds(JointBounds("limits", lo, hi, v, 0, feeds[2])))
+    return terms
+
+
+class _Counted:
+    """A solver's kernels, the arena kernel's calls counted in ``counter[0]``."""
+
+    def __init__(self, kern: Any, counter: list[int]) -> None:
+        self.eq318, self.filled, self._kern, self._counter = (kern.eq318, kern.filled, kern,
+                                                              counter)
+
+    def arena(self, *args: Any) -> Any:
+        self._counter[0] += 1
+        return self._kern.arena(*args)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("n", [3, 7])
+def test_the_arena_kernel_gives_the_numpy_answer(n: int) -> None:
+    """The kernel reading everything from the solver's arena (no secondary term, the bounds
+    written into the arena by their producer) against the numpy path on copies of the same
+    terms: q̇ to rounding, the same status and info; and it was the arena kernel."""
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(n)
+    counter = [0]
+    statuses: set[str] = set()
+    for case in range(12):
+        compiled = ReferenceSolver(n, 0.05)
+        kern = compiled._kernels
+        if kern is None:
+            pytest.skip("the compiled kernels are off")
+
+        compiled._kernels = _Counted(kern, counter)  # type: ignore[assignment]
+        feeds = [Feed(), Feed(), Feed()]
+        m = int(rng.integers(1, n + 3))
+        for cycle in range(4):  # a new layout (the offers made), then cycles fed through it
+            terms = _random_cycle(rng, n, m, case, feeds)
+            plain = ReferenceSolver(n, 0.05)
+            plain._kernels = None
+            b = plain.solve([_copy(t) for t in terms])
+            a = compiled.solve(terms)
+            J = plain._buf[: plain._layout.m, :n] if plain._layout else np.zeros((0, n))
+            kappa = float(np.vdot(J, J)) / 0.05**2 + n if np.isfinite(J).all() else 1.0
+            assert a.status == b.status
+            assert a.info is not None and b.info is not None
+            assert a.info.keys() == b.info.keys()
+            assert a.info["secondary"] == b.info["secondary"] == 0
+            if "scale" in b.info:
+                assert a.info["scale"] == pytest.approx(b.info["scale"],
+                                                        rel=1e-12 + 4 * kappa * EPS)
+            statuses.add(a.status)
+            scale = float(np.nanmax(np.abs(b.qdot), initial=0.0))
+            np.testing.assert_allclose(a.qdot, b.qdot, rtol=0,
+                                       atol=1e-12 + (1e-12 + 4 * kappa * EPS) * scale)
+            for t in terms:
+                if isinstance(t, JointBounds):
+                    assert t.feed is not None and (cycle == 0) is (t.feed.written is None)
+    assert counter[0] >= 12 * 2  # the arena kernel answered (after each layout's first cycles)
+    assert {"ok", "ok:saturated", "fallback:safe_stop(non-finite law output)"} <= statuses
