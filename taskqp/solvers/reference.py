@@ -301,6 +301,10 @@ class ReferenceSolver:
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
         lay = self._layout  # the short path needs a layout of the common case (_Layout.common)
+        if lay is not None and self._arena_flags == 3:  # (the arena answered the last cycle)
+            result = self._solve_fed(terms, lay)
+            if result is not None:
+                return result
         short = self.nv > 0 and self.damping_law is None and self.law == "eq318"
         if lay is not None and lay.common and short:
             result = self._solve_fast(terms, lay)
@@ -501,6 +505,31 @@ class ReferenceSolver:
         if groups and m >= n and not self._redundancy.warned:  # (it warns once)
             self._redundancy.check(self._buf[:m, :n], terms)
         return self._compiled_result(code, scale, qd, limits, _count(groups) if groups else 0)
+
+    def _solve_fed(self, terms: Sequence[Term], lay: _Layout) -> SolveResult | None:
+        """:meth:`_solve_fast`'s cycle through the arena kernel in fewer steps, when every
+        term was written into its offer (the goal rows and the joint bounds, with the
+        velocity limits whose 1/v the arena holds, under the λ it holds): the same kernel
+        call on the same arena, so the same answer; None for anything else (and for a
+        kernel answer other than :data:`DONE` or :data:`SATURATED`), which the short path
+        then takes from the start."""
+        tail, kern = lay.tail, self._kernels
+        if (tail is None or tail < 0 or kern is None or self.damping != self._arena_lam
+                or self.damping_law is not None or self.law != "eq318"
+                or len(terms) != lay.n_terms
+                or list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
+                != lay.expect):
+            return None
+        t = terms[tail]
+        if t.__class__ is not JointBounds or t.velocity is not self._arena_vel:
+            return None
+        qd = np.empty(self.nv)
+        code, scale = kern.arena(self._arena, qd)
+        if code == DONE:
+            return SolveResult(qd, "ok", info_src=(_info_scaled, 0, 1.0))
+        if code == SATURATED:
+            return SolveResult(qd, "ok:saturated", info_src=(_info_scaled, 0, scale))
+        return None
 
     def _arena_flags_for(self, velocity: np.ndarray | None) -> int:
         """The arena's flags for joint bounds with velocity limits ``velocity`` (1: bounds,

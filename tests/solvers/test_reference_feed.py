@@ -362,3 +362,42 @@ def test_the_arena_kernel_gives_the_numpy_answer(n: int) -> None:
                     assert t.feed is not None and (cycle == 0) is (t.feed.written is None)
     assert counter[0] >= 12 * 2  # the arena kernel answered (after each layout's first cycles)
     assert {"ok", "ok:saturated", "fallback:safe_stop(non-finite law output)"} <= statuses
+
+
+def test_the_fed_cycle_is_the_short_paths_answer(panda: taskqp.Robot) -> None:
+    """ReferenceSolver._solve_fed (every term written into its offer, the arena's λ and 1/v
+    current) against the same closed loop with it switched off (the short path's arena
+    call): bit for bit, while the damping and the velocity limits change under it."""
+    pytest.importorskip("numba")
+    fed, other, stack = _controllers(panda, compiled=True)
+    other_stack = [item.item for item in other.tasks]  # type: ignore[attr-defined]
+    other = taskqp.Controller(panda, other_stack, solver="reference", damping=0.01, dt=0.01)
+    solver, plain = fed.solver, other.solver
+    assert isinstance(solver, ReferenceSolver) and isinstance(plain, ReferenceSolver)
+    plain._solve_fed = lambda terms, lay: None  # type: ignore[method-assign]
+    taken = [0]
+    inner = solver._solve_fed
+
+    def counted(terms: Any, lay: Any) -> Any:
+        got = inner(terms, lay)
+        taken[0] += got is not None
+        return got
+
+    solver._solve_fed = counted  # type: ignore[method-assign]
+    q0 = panda.neutral()
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    qa, qb = q0.copy(), q0.copy()
+    for k in range(120):
+        for s in (stack, other_stack):
+            s[0].set_target(_target(p0, k))  # type: ignore[attr-defined]
+            if k == 40:
+                s[2]._vmax = s[2]._vmax * 0.5  # type: ignore[attr-defined]  # new limits
+        if k == 80:
+            solver.damping = plain.damping = 0.05
+        a, b = fed.step(qa), other.step(qb)
+        np.testing.assert_array_equal(_bits(a), _bits(b))
+        assert fed.last_result is not None and other.last_result is not None
+        assert fed.last_result.status == other.last_result.status
+        assert fed.last_result.info == other.last_result.info
+        qa, qb = panda.integrate(qa, a, 0.01), panda.integrate(qb, b, 0.01)
+    assert taken[0] >= 110  # all but the first cycles and those after a change
