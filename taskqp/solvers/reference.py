@@ -44,6 +44,14 @@ the same q̇, status and info. With numba (the ``fast`` extra) that short path i
 call (:mod:`taskqp.solvers.reference_kernels`: the goal rows of up to three slots, the
 secondary blocks, the n × n solve and the bounds), the same decisions and the q̇ to
 rounding; what it does not decide goes to the numpy path, which defines it.
+
+The goal objectives' rows and the joint bounds are offered to the terms' producers
+(:class:`~taskqp.terms.Feed`, as the QP plan offers its rows): the pose, posture and joint
+limit tasks write them straight into the solver's buffer and float arena, so that a cycle
+whose producers all did is checked by one identity comparison and solved by one kernel
+call on the arena (nothing copied; the same arithmetic as the copies: q̇ bit-identical on
+the numpy path). Terms that moved between slots, or a task that two solvers hold, are
+copied as before.
 """
 
 from __future__ import annotations
@@ -516,19 +524,18 @@ class ReferenceSolver:
         tail, kern = lay.tail, self._kernels
         if (tail is None or tail < 0 or kern is None or self.damping != self._arena_lam
                 or self.damping_law is not None or self.law != "eq318"
-                or len(terms) != lay.n_terms
                 or list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
-                != lay.expect):
+                != lay.expect):  # (as many terms as the layout's, or the lists differ)
             return None
         t = terms[tail]
         if t.__class__ is not JointBounds or t.velocity is not self._arena_vel:
             return None
         qd = np.empty(self.nv)
         code, scale = kern.arena(self._arena, qd)
-        if code == DONE:
-            return SolveResult(qd, "ok", info_src=(_info_scaled, 0, 1.0))
+        if code == DONE:  # (info_src positional: fewer steps than a keyword)
+            return SolveResult(qd, "ok", None, (_info_scaled, 0, 1.0))
         if code == SATURATED:
-            return SolveResult(qd, "ok:saturated", info_src=(_info_scaled, 0, scale))
+            return SolveResult(qd, "ok:saturated", None, (_info_scaled, 0, scale))
         return None
 
     def _arena_flags_for(self, velocity: np.ndarray | None) -> int:

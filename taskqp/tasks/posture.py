@@ -104,7 +104,7 @@ class PostureTask(Task):
             root = self._root
             if root[0] != w:
                 root = self._root = (w, np.full(self._eye.shape[0], math.sqrt(w)))
-            np.multiply(xdot, root[1], out=offer.rows[1])
+            np.multiply(xdot, root[1], offer.rows[1])  # (out positional: fewer steps)
             return self._fed_objective(eye, xdot, w, feed, offer)
         return [Objective(self.name, eye, xdot, w, self.priority, feed=feed)]
 
