@@ -401,3 +401,25 @@ def test_the_fed_cycle_is_the_short_paths_answer(panda: taskqp.Robot) -> None:
         assert fed.last_result.info == other.last_result.info
         qa, qb = panda.integrate(qa, a, 0.01), panda.integrate(qb, b, 0.01)
     assert taken[0] >= 110  # all but the first cycles and those after a change
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1.0001])
+def test_set_targets_per_cycle_path_refuses_what_the_general_path_refuses(bad: float) -> None:
+    """PoseTask.set_target's float test (the per-cycle path of a clean (3,) array): NaN,
+    ±inf and a coordinate beyond MAX_EXTENT fail it and the general path raises; the
+    extent itself passes; the task keeps a copy, and the feed-forward is cleared."""
+    from taskqp.validation import MAX_EXTENT
+
+    task = taskqp.PoseTask("panda_hand", np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+    for i in range(3):
+        p = np.array([0.1, -0.2, 0.3])
+        p[i] = bad * MAX_EXTENT if np.isfinite(bad) else bad
+        with pytest.raises(taskqp.InputError, match="position"):
+            task.set_target(p)
+        np.testing.assert_array_equal(task.position, np.zeros(3))  # unchanged (atomic)
+    task.set_target(np.zeros(3), velocity=np.ones(6))
+    edge = np.array([MAX_EXTENT, -MAX_EXTENT, 0.5])
+    task.set_target(edge)
+    assert task.feedforward is None
+    edge[2] = 9.0
+    np.testing.assert_array_equal(task.position, [MAX_EXTENT, -MAX_EXTENT, 0.5])
