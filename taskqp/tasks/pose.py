@@ -166,8 +166,7 @@ class PoseTask(Task):
                 and position.dtype is _F64 and position.shape == (3,)):
             # the per-cycle path (a clean position array): the same checks in plain floats
             x, y, z = position.tolist()
-            big = MAX_EXTENT
-            if -big <= x <= big and -big <= y <= big and -big <= z <= big:  # (NaN: False)
+            if abs(x) <= MAX_EXTENT and abs(y) <= MAX_EXTENT and abs(z) <= MAX_EXTENT:  # NaN: no
                 self.position = position.copy()
                 self.feedforward = None
                 return
