@@ -44,6 +44,14 @@ the same q̇, status and info. With numba (the ``fast`` extra) that short path i
 call (:mod:`taskqp.solvers.reference_kernels`: the goal rows of up to three slots, the
 secondary blocks, the n × n solve and the bounds), the same decisions and the q̇ to
 rounding; what it does not decide goes to the numpy path, which defines it.
+
+The goal objectives' rows and the joint bounds are offered to the terms' producers
+(:class:`~taskqp.terms.Feed`, as the QP plan offers its rows): the pose, posture and joint
+limit tasks write them straight into the solver's buffer and float arena, so that a cycle
+whose producers all did is checked by one identity comparison and solved by one kernel
+call on the arena (nothing copied; the same arithmetic as the copies: q̇ bit-identical on
+the numpy path). Terms that moved between slots, or a task that two solvers hold, are
+copied as before.
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ from __future__ import annotations
 import importlib
 import math
 from collections.abc import Callable, Sequence
+from itertools import repeat
+from threading import get_ident
 from typing import Any, Literal
 
 import numpy as np
@@ -62,14 +72,26 @@ from taskqp.solvers.objective_slot import ObjectiveSlot, is_constant
 from taskqp.solvers.redundancy import RedundancyWatch
 from taskqp.solvers.reference_kernels import (
     DONE,
+    HEAD,
     LAW,
     MAX_BLOCK,
     MAX_SLOTS,
     SATURATED,
     Kernels,
+    arena_size,
     kernels,
 )
-from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
+from taskqp.terms import (
+    Constraint,
+    JointBounds,
+    Objective,
+    Offer,
+    Role,
+    Sense,
+    SolveResult,
+    Term,
+    Use,
+)
 from taskqp.ufuncs import clip as _clip
 
 Law = Literal["eq318", "task_priority"]
@@ -91,6 +113,8 @@ _F64 = np.dtype(np.float64)
 # the members the per-cycle checks compare with (an Enum member read from its class costs
 # ~0.1 µs in Python 3.11, a module global a tenth of that)
 _TASK, _QP, _EQUALITY = Role.TASK, Use.QP, Sense.EQUALITY
+# C-level loops of _Layout.fill's first test: each term's feed, then what it says was written
+_FEED, _WRITTEN, _NONE = repeat("feed"), repeat("written"), repeat(None)
 
 
 #: secondary rows (J (k·b, n), ẋ (k·b,), b): k consecutive blocks of b rows, each one
@@ -223,9 +247,19 @@ class ReferenceSolver:
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
         C-contiguous, so the product of :meth:`_normal_solve` is one BLAS call on it and
-        lands in a layout LAPACK takes without a copy)."""
+        lands in a layout LAPACK takes without a copy), at the end of one float arena
+        (:data:`~taskqp.solvers.reference_kernels.HEAD`: λ, m, flags, then the joint
+        bounds' rows ``[lower; upper]`` offered to their producer, 1/v, then Bᵀ) that the
+        compiled kernel takes as one argument (:meth:`_solve_compiled`)."""
         n = self.nv
-        Bt = np.zeros((n + 1, rows))
+        W = self._arena = np.zeros(arena_size(n, rows))
+        W[1] = max(rows - n, 0)  # m
+        self._LU = W[HEAD : HEAD + 2 * n].reshape(2, n)
+        self._arena_inv = W[HEAD + 2 * n : HEAD + 3 * n]
+        #: what the arena's header and 1/v hold: λ, flags, the velocity limits
+        self._arena_lam, self._arena_flags = math.nan, -1
+        self._arena_vel: np.ndarray | None = None
+        Bt = W[HEAD + 3 * n :].reshape(n + 1, rows)
         self._buf = Bt.T
         self._prod = (Bt, Bt[:n].T)  # Bᵀ and B[:, :nv]
         self._buf_lam = math.nan  # the damping rows are not written yet
@@ -254,11 +288,14 @@ class ReferenceSolver:
         out = lay.fill(terms) if lay is not None else None
         if out is None:  # the first cycle, or another structure: classify and lay out
             n = self.nv
+            fed = lay is not None and lay.expect is not None
             self._layout = None
             lay = _Layout.build(terms, n)  # raises SolverError for a term it cannot honour
-            if self._buf.shape[0] != lay.m + n:
+            # a fed layout's terms may hold views of its rows (their producers wrote there,
+            # Feed): a new buffer, so that filling it cannot overwrite what it copies
+            if fed or self._buf.shape[0] != lay.m + n:
                 self._allocate(lay.m + n)
-            lay.bind(self._buf)
+            lay.bind(self._buf, self._LU)
             self._layout = lay
             out = lay.fill(terms)
             if out is None:  # pragma: no cover - a layout that does not fit its own terms
@@ -272,6 +309,10 @@ class ReferenceSolver:
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
         lay = self._layout  # the short path needs a layout of the common case (_Layout.common)
+        if lay is not None and self._arena_flags == 3:  # (the arena answered the last cycle)
+            result = self._solve_fed(terms, lay)
+            if result is not None:
+                return result
         short = self.nv > 0 and self.damping_law is None and self.law == "eq318"
         if lay is not None and lay.common and short:
             result = self._solve_fast(terms, lay)
@@ -410,13 +451,28 @@ class ReferenceSolver:
                         limits: JointBounds | None, lam: float) -> SolveResult | None:
         """The rest of :meth:`_solve_fast` in one call of a compiled kernel
         (:mod:`taskqp.solvers.reference_kernels`): the goal rows written from ``sources``
-        (the slots' ``accept`` answers; None: :meth:`_Layout.fill` wrote them), the
-        secondary sum, the law and the bounds, with the same decisions, status and info and
-        q̇ to rounding. None when the kernel leaves the cycle to the numpy path (its
-        conditioning tests, arrays it does not take), the goal rows written either way.
-        One secondary group of blocks of at most ``MAX_BLOCK`` rows is solved in the
-        kernel, several are summed by :func:`_secondary_sum` first."""
+        (the slots' ``accept`` answers; None or empty: :meth:`_Layout.fill` or the terms'
+        producers wrote them), the secondary sum, the law and the bounds, with the same
+        decisions, status and info and q̇ to rounding. None when the kernel leaves the
+        cycle to the numpy path (its conditioning tests, arrays it does not take), the goal
+        rows written either way. One secondary group of blocks of at most ``MAX_BLOCK``
+        rows is solved in the kernel, several are summed by :func:`_secondary_sum` first.
+        With no secondary block and the goal rows in the buffer, the bounds none or written
+        by their producer into the arena's rows (:attr:`_Layout.bounds_offer`), the kernel
+        reads everything from the arena (:meth:`_arena_flags_for`)."""
         n, none = self.nv, self._none
+        qd = np.empty(n)
+        feed = None if limits is None else limits.feed
+        if not groups and not sources and (
+                limits is None or (feed is not None and feed.written is lay.bounds_offer)):
+            W = self._arena
+            if lam != self._arena_lam:
+                W[0] = self._arena_lam = lam
+            flags = 0 if limits is None else self._arena_flags_for(limits.velocity)
+            if flags != self._arena_flags:
+                W[2] = self._arena_flags = flags
+            code, scale = kern.arena(W, qd)
+            return self._compiled_result(code, scale, qd, limits, 0)
         S, sx, b, z0 = self._no_rows, none, 1, none
         if groups:
             if len(groups) == 1 and groups[0][2] <= MAX_BLOCK:
@@ -437,10 +493,9 @@ class ReferenceSolver:
                 self._set_velocity(velocity)
             lower, upper = limits.lower, limits.upper
             inv = none if velocity is None else self._inv_vel
-        qd = np.empty(n)
         m = lay.m
         try:
-            if sources is None:
+            if not sources:  # (None: the fill wrote the rows; []: their producers did)
                 code, scale = kern.eq318(self._prod[0], m, lam, S, sx, b, z0, lower, upper,
                                          inv, qd)
             elif len(sources) == 2:  # (the common goal: a pose and a posture)
@@ -457,18 +512,58 @@ class ReferenceSolver:
             return self._unfilled(lay, terms, sources)
         if groups and m >= n and not self._redundancy.warned:  # (it warns once)
             self._redundancy.check(self._buf[:m, :n], terms)
-        info: dict[str, float | int | str] = {"secondary": _count(groups) if groups else 0}
-        if code == DONE:
-            if limits is not None:
-                info["scale"] = 1.0
-            return SolveResult(qd, "ok", info)
+        return self._compiled_result(code, scale, qd, limits, _count(groups) if groups else 0)
+
+    def _solve_fed(self, terms: Sequence[Term], lay: _Layout) -> SolveResult | None:
+        """:meth:`_solve_fast`'s cycle through the arena kernel in fewer steps, when every
+        term was written into its offer (the goal rows and the joint bounds, with the
+        velocity limits whose 1/v the arena holds, under the λ it holds): the same kernel
+        call on the same arena, so the same answer; None for anything else (and for a
+        kernel answer other than :data:`DONE` or :data:`SATURATED`), which the short path
+        then takes from the start."""
+        tail, kern = lay.tail, self._kernels
+        if (tail is None or tail < 0 or kern is None or self.damping != self._arena_lam
+                or self.damping_law is not None or self.law != "eq318"
+                or list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
+                != lay.expect):  # (as many terms as the layout's, or the lists differ)
+            return None
+        t = terms[tail]
+        if t.__class__ is not JointBounds or t.velocity is not self._arena_vel:
+            return None
+        qd = np.empty(self.nv)
+        code, scale = kern.arena(self._arena, qd)
+        if code == DONE:  # (info_src positional: fewer steps than a keyword)
+            return SolveResult(qd, "ok", None, (_info_scaled, 0, 1.0))
         if code == SATURATED:
-            info["scale"] = scale
-            return SolveResult(qd, "ok:saturated", info)
-        if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
-            return self._finish(qd, limits, info)
+            return SolveResult(qd, "ok:saturated", None, (_info_scaled, 0, scale))
         return None
 
+    def _arena_flags_for(self, velocity: np.ndarray | None) -> int:
+        """The arena's flags for joint bounds with velocity limits ``velocity`` (1: bounds,
+        3: with velocity limits, their 1/v copied into the arena once per array)."""
+        if velocity is None:
+            return 1
+        if velocity is not self._arena_vel:
+            if velocity is not self._vel:
+                self._set_velocity(velocity)
+            self._arena_inv[...] = self._inv_vel
+            self._arena_vel = velocity
+        return 3
+
+    def _compiled_result(self, code: int, scale: float, qd: np.ndarray,
+                         limits: JointBounds | None, count: int) -> SolveResult | None:
+        """The result of a kernel's ``code`` (:data:`DONE`, :data:`SATURATED`, :data:`LAW`:
+        the numpy path's bounds, or None: the numpy path's cycle); the info made when it is
+        read (:class:`~taskqp.terms.SolveResult`'s ``info_src``)."""
+        if code == DONE:
+            if limits is None:
+                return SolveResult(qd, "ok", info_src=(_info, count))
+            return SolveResult(qd, "ok", info_src=(_info_scaled, count, 1.0))
+        if code == SATURATED:
+            return SolveResult(qd, "ok:saturated", info_src=(_info_scaled, count, scale))
+        if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
+            return self._finish(qd, limits, {"secondary": count})
+        return None
     def _writable_rows(self, S: np.ndarray) -> np.ndarray:
         """A writable copy of read-only secondary rows ``S`` (a lower level's constant J,
         e.g. a posture's identity) for the kernel, whose signatures take writable arrays
@@ -631,6 +726,16 @@ def _secondary_sum(
     return z
 
 
+def _info(count: int) -> dict[str, float | int | str]:
+    """A cycle's info: the number of secondary blocks."""
+    return {"secondary": count}
+
+
+def _info_scaled(count: int, scale: float) -> dict[str, float | int | str]:
+    """A cycle's info with joint bounds: the blocks and the scale of :func:`saturate`."""
+    return {"secondary": count, "scale": scale}
+
+
 def _accumulate(z: np.ndarray | None, v: np.ndarray) -> np.ndarray:
     """z + v in z's place (z None: v itself, as float64)."""
     if z is None:
@@ -713,9 +818,15 @@ class _Layout:
     """Where each term of a cycle went (:meth:`ReferenceSolver._split`): a goal's rows of
     the buffer, skipped (``Use.QP``), avoidance blocks, a lower-level objective, or joint
     bounds. :meth:`fill` checks that a new cycle's terms have the same structure and fills
-    the buffer through it, or answers None (the caller builds a new layout)."""
+    the buffer through it, or answers None (the caller builds a new layout).
 
-    __slots__ = ("_terms", "common", "lower_order", "m", "n_terms", "roles", "slots")
+    The goal objectives' slots offer their rows to the terms' producers
+    (:class:`~taskqp.terms.Feed`, as the QP plan's slots do): when every goal objective's
+    producer wrote its rows into its slot's offer, one comparison of the offers
+    (:attr:`expect`) stands for the goal slots' checks and copies."""
+
+    __slots__ = ("_terms", "bounds_offer", "common", "expect", "lower_order", "m", "n_terms",
+                 "roles", "slots", "tail")
 
     def __init__(self, roles: list[tuple[int, Any]], m: int, lower_order: list[int] | None,
                  terms: Sequence[Term] | None = None) -> None:
@@ -729,6 +840,15 @@ class _Layout:
         #: the goal slots (bind), when a compiled kernel can write their rows itself: at
         #: most MAX_SLOTS of them, each nv wide (ReferenceSolver._solve_compiled)
         self.slots: list[ObjectiveSlot | _EqualitySlot] | None = None
+        #: per term, its goal slot's offer (None for the other terms), when every goal is an
+        #: objective (bind; the slots keep it up to date): fill's first test
+        self.expect: list[Offer | None] | None = None
+        #: after that test, the one term left to check: the index of the JointBounds, -1
+        #: none (every term a goal objective); None: the test does not stand for the rest
+        self.tail: int | None = None
+        #: the offer of the solver arena's rows [lower; upper] to that JointBounds' producer
+        #: (bind, :attr:`tail` ≥ 0), in :attr:`expect` too
+        self.bounds_offer: Offer | None = None
 
     @classmethod
     def build(cls, terms: Sequence[Term], nv: int) -> _Layout:
@@ -790,8 +910,9 @@ class _Layout:
         order = sorted(range(len(lower_priorities)), key=lower_priorities.__getitem__)
         return cls(roles, m, None if order == list(range(len(order))) else order, terms)
 
-    def bind(self, buf: np.ndarray) -> None:
-        """The goal slots over rows [0, m) of ``buf`` ([J_G | ẋ_G], damping rows below)."""
+    def bind(self, buf: np.ndarray, LU: np.ndarray) -> None:
+        """The goal slots over rows [0, m) of ``buf`` ([J_G | ẋ_G], damping rows below);
+        ``LU`` (2, nv): the solver's rows for the joint bounds (:attr:`bounds_offer`)."""
         terms, self._terms = self._terms, None
         assert terms is not None, "bind() once, after build()"
         for i, (code, start) in enumerate(self.roles):
@@ -799,23 +920,57 @@ class _Layout:
             if code == _GOAL:
                 assert isinstance(t, Objective)
                 self.roles[i] = (code, ObjectiveSlot(t, start, buf, ignored=Use.QP,
-                                                     negative_weight="nan"))
+                                                     negative_weight="nan", feed=True))
             elif code == _GOAL_EQ:
                 assert isinstance(t, Constraint)
                 self.roles[i] = (code, _EqualitySlot(t, start, buf))
         slots = [a for code, a in self.roles if code in (_GOAL, _GOAL_EQ)]
         if len(slots) <= MAX_SLOTS and all(a.J.shape[1] == buf.shape[1] - 1 for a in slots):
             self.slots = slots
+        codes = [code for code, _ in self.roles]
+        if slots and _GOAL_EQ not in codes:
+            expect: list[Offer | None] = [None] * self.n_terms
+            for i, (code, a) in enumerate(self.roles):
+                if code == _GOAL:
+                    expect[i] = a.offer
+                    a.expect, a.index = expect, i
+            self.expect = expect
+            others = [i for i, code in enumerate(codes) if code != _GOAL]
+            if not others:
+                self.tail = -1
+            elif len(others) == 1 and codes[others[0]] == _BOUNDS:
+                self.tail = i = others[0]
+                self.bounds_offer = expect[i] = Offer(get_ident(), terms[i].priority,
+                                                      (LU, LU[0], LU[1]))
 
     def fill(self, terms: Sequence[Term], sources: list[Any] | None = None
              ) -> tuple[list[Group], JointBounds | None] | None:
         """(secondary groups, joint bounds) with the goal rows written, or None when the
         terms do not fit (the buffer may then be partly written: the caller lays it out
-        again). ``sources`` (a list, :attr:`slots` set): the goal rows are not written but
-        each slot's ``accept`` answer is appended to it, in slot order (the compiled kernel
-        writes them)."""
+        again). ``sources`` (a list, :attr:`slots` set): the goal rows of a term without a
+        feed are not written but the slot's ``accept`` answer is appended to it, in slot
+        order (the compiled kernel writes them); a fed term's slot fills (and offers).
+
+        First test (:attr:`expect`): every goal objective's producer wrote its rows into
+        its slot's offer (and no other term says it wrote anywhere): nothing to copy or
+        check but the joint bounds. A term written into the offer of another term's slot
+        (the terms moved) answers None: its arrays are views of rows this fill would write
+        over before they are read (the caller's new layout has a new buffer)."""
         if len(terms) != self.n_terms:
             return None
+        expect = self.expect
+        if expect is not None:
+            tail = self.tail
+            if tail is not None and list(map(getattr, map(getattr, terms, _FEED, _NONE),
+                                             _WRITTEN, _NONE)) == expect:  # identities
+                if tail < 0:
+                    return [], None
+                t = terms[tail]
+                if t.__class__ is JointBounds and _fits_bounds(t, self.roles[tail][1]):
+                    return [], t
+                return None
+            if not _unaliased(terms, expect):
+                return None
         secondary: list[Group] = []
         lower: list[Group] = []
         limits: JointBounds | None = None
@@ -825,7 +980,7 @@ class _Layout:
             if code in (_GOAL, _GOAL_EQ):  # a goal slot (_EqualitySlot: a hard equality)
                 if code == _GOAL and (t.__class__ is not Objective or t.role is not _TASK):
                     return None
-                if sources is None:
+                if sources is None or (code == _GOAL and t.feed is not None):  # type: ignore[union-attr]
                     if not a.fill(t):
                         return None
                 else:
@@ -837,6 +992,8 @@ class _Layout:
                 if t.__class__ is not JointBounds or not _fits_bounds(t, a):
                     return None
                 limits = t if limits is None else _intersect(limits, t)
+                if self.bounds_offer is not None and t.feed is not None:
+                    self._offer_bounds(t, i)
             elif code == _SKIP:
                 # (a JointBounds has no use: the class test comes first)
                 if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]
@@ -865,6 +1022,31 @@ class _Layout:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]
         return secondary, limits
+
+
+    def _offer_bounds(self, t: JointBounds, i: int) -> None:
+        """Offer the arena's rows [lower; upper] to the feed of ``t`` (term ``i``), made
+        again for another thread or priority (the producer writes only into an offer of
+        its own thread and priority, :class:`~taskqp.terms.Feed`)."""
+        offer = self.bounds_offer
+        assert offer is not None and t.feed is not None and self.expect is not None
+        if offer.thread != get_ident() or offer.priority != t.priority:
+            offer = self.bounds_offer = self.expect[i] = Offer(get_ident(), t.priority,
+                                                               offer.rows)
+        t.feed.offer = offer
+
+
+def _unaliased(terms: Sequence[Term], expect: list[Offer | None]) -> bool:
+    """False when a term's rows were written into the offer of another term's goal slot of
+    the layout whose offers ``expect`` holds (:meth:`_Layout.fill`)."""
+    n = len(expect)
+    for i, t in enumerate(terms):
+        feed = getattr(t, "feed", None)
+        if feed is not None:
+            w = feed.written
+            if w is not None and (i >= n or w is not expect[i]) and w in expect:
+                return False
+    return True
 
 
 def _check_bounds(t: JointBounds, nv: int) -> None:
