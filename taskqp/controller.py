@@ -19,10 +19,10 @@ skipped. Items added to ``ctrl.tasks`` between
 cycles are bound at the next cycle.
 
 ``ctrl.last_terms`` are the terms of the last cycle, valid until the next ``step``
-(or ``terms``): in QP mode the pose, posture and joint-limit tasks write their rows
-straight into the QP plan (:class:`~taskqp.terms.Feed`) and hand over the same term
-objects every cycle, their arrays views of the plan's rows, overwritten by the next
-cycle. Copy what you keep.
+(or ``terms``): the pose, posture and joint-limit tasks write their rows straight into
+the solver's buffers (:class:`~taskqp.terms.Feed`: the QP plan's rows, or the reference
+solver's goal rows and bounds) and hand over the same term objects every cycle, their
+arrays views of those rows, overwritten by the next cycle. Copy what you keep.
 
 Threading: a Controller is for one thread. Several controllers may share one
 Robot in several threads: each holds ``robot.lock`` while it evaluates a cycle's

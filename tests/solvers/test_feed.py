@@ -241,16 +241,6 @@ def test_a_bad_weight_after_fed_cycles_is_still_refused(panda: taskqp.Robot) -> 
     ctrl.step(q0)
 
 
-def test_reference_mode_is_never_fed(panda: taskqp.Robot) -> None:
-    q0 = panda.neutral()
-    stack = _stack(panda, q0)
-    ctrl = taskqp.Controller(panda, stack, solver="reference")
-    for _ in range(3):
-        ctrl.step(q0)
-    assert _feeds(stack) == [None] * 3  # served the closed form alone: no feed at all
-    assert all(getattr(t, "feed", None) is None for t in ctrl.last_terms)
-
-
 def test_a_task_told_both_solvers_is_fed_by_its_qp(panda: taskqp.Robot) -> None:
     q0 = panda.neutral()
     shared = _stack(panda, q0)
