@@ -200,17 +200,23 @@ from scipy.linalg import lapack
 
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
 from taskqp.solvers.qp_kernels import (
+    INHERIT_MARGIN,
     ROUTE_FREE,
     ROUTE_GUESS,
     ROUTE_NONE,
     ROUTE_REFINED,
     QPKernels,
     arena_views,
+    cascade_codes,
+    cascade_float_size,
+    cascade_int_arena,
+    cascade_levels,
     codes_of,
     held_codes,
     int_arena,
     kernels,
     load_guess,
+    load_level_guess,
 )
 from taskqp.solvers.qp_plan import IdentitySlot, Level, Plan
 from taskqp.solvers.qp_shortcut import (
@@ -230,7 +236,8 @@ __all__ = ["Cascade"]
 # this margin (rad/s or m/s; far below every back-end's tolerance): at a degenerate vertex
 # (more active rows than free variables) an exact active-set solver such as quadprog
 # otherwise declares the level infeasible, or not, by the last bits of the data.
-_INHERIT_MARGIN = 1e-10
+# (1e-10, defined beside the compiled kernel that repeats _rows.)
+_INHERIT_MARGIN = INHERIT_MARGIN
 _SLACK_REG = 1e-9  # weight of ½‖q̇‖² in the slack step (keeps it strictly convex)
 _NO_LEVELS: frozenset[int] = frozenset()
 _min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
@@ -277,6 +284,29 @@ class _Kept:
         self.iw = int_arena(plan.nv, mo, m, not plan.c_const, REFINE_STEPS, starts)
         self.loaded: ActiveSet | None = None
         self.x = arena_views(plan.arena, plan.nv, mo, m)[4]
+
+
+class _KeptLevels:
+    """What the compiled cascade (:meth:`Cascade._run_compiled`) keeps for one plan: the
+    kernel's int arena ``iw`` and float arena ``g`` (qp_kernels.cascade_shortcut), the
+    per-level block ``lev`` of ``iw``, the guess each level's codes hold (``loaded``) and
+    the answer's view ``q``."""
+
+    __slots__ = ("g", "iw", "lev", "loaded", "plan", "q")
+
+    def __init__(self, plan: Plan, rank_tol: float) -> None:
+        self.plan = plan
+        n, last = plan.nv, len(plan.levels) - 1
+        mo, m = plan.Jxd.shape[0], plan.l.shape[0]
+        starts = [slot.start for slot in plan.slots
+                  if isinstance(slot, IdentitySlot) and slot.joint_limits]
+        self.iw = cascade_int_arena(n, mo, m, not plan.c_const, REFINE_STEPS, starts, [
+            (lev.o0, lev.o1, lev.n0, lev.m1, k < last) for k, lev in enumerate(plan.levels)])
+        self.lev = cascade_levels(self.iw)
+        self.loaded: list[ActiveSet | None] = [None] * len(plan.levels)
+        self.g = np.zeros(cascade_float_size(n, mo, m))
+        self.g[0] = rank_tol
+        self.q = self.g[1:1 + n]
 
 
 class _Run:
@@ -329,7 +359,8 @@ class Cascade:
     to the slack step.
     """
 
-    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "_kern", "active_set_shortcuts",
+    __slots__ = ("_cost", "_cost_version", "_exact", "_kept", "_kept_levels", "_kern",
+                 "active_set_shortcuts",
                  "backend",
                  "budget", "clock", "d", "guesses", "nv", "rank_tol",
                  "relax_tol", "shortcut", "shortcuts", "sticky")
@@ -357,6 +388,7 @@ class Cascade:
         self._cost_version = -1
         self._exact: Backend | None = None  # the rescue back-end (_exact_qp)
         self._kept: _Kept | None = None  # the one-level path's buffers of the last plan
+        self._kept_levels: _KeptLevels | None = None  # the compiled cascade's, likewise
         self.backend = backend
         self.sticky: set[int] = set()
         #: the compiled one-level kernel (qp_kernels; None: the numpy path, which defines it)
@@ -504,6 +536,12 @@ class Cascade:
         tried by :meth:`single` and failed after that many iterations."""
         if plan.damp != self.d:  # the damping rows [√d I | 0] of every level, once
             plan.write_damping(self.d)
+        kern = self._kern
+        if (kern is not None and failed is None and self.shortcut and not self.sticky
+                and self.budget is None):
+            done = self._run_compiled(kern, plan, t0)
+            if done is not None:
+                return done
         r = _Run(plan, self.nv, failed)
         why = self._screen(plan, r)
         if why is not None:
@@ -531,6 +569,56 @@ class Cascade:
                     return self.safe_stop(plan, t0, r.stop, r.iters)
                 break  # this level and all below dropped
         return self._finish(plan, t0, r)
+
+    def _run_compiled(self, kern: QPKernels, plan: Plan, t0: int) -> SolveResult | None:
+        """:meth:`run` in one call of the compiled cascade
+        (:func:`~taskqp.solvers.qp_kernels.cascade_shortcut`) when every level is answered
+        by a shortcut, with the same routes, guesses and books; None for the numpy path
+        (anything else: a level the shortcuts decline, NaN/inf, crossed bounds, a rank
+        decision at its threshold, a freedom unlike the one the guesses were loaded for)."""
+        kept = self._kept_levels
+        if kept is None or kept.plan is not plan:
+            kept = self._kept_levels = _KeptLevels(plan, self.rank_tol)
+        lev, iw, loaded = kept.lev, kept.iw, kept.loaded
+        nzs = lev[:, 5].tolist()
+        levels = plan.levels
+        keys: list[Key] = []
+        guesses: list[ActiveSet | None] = []
+        for k, level in enumerate(levels):
+            key = (k, nzs[k], level.m1)
+            guess = self._guess(key, plan)
+            if guess is not loaded[k]:
+                codes = None
+                if guess is not None:
+                    codes = guess.codes
+                    if codes is None:
+                        codes = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
+                load_level_guess(iw, k, codes)
+                loaded[k] = guess
+            keys.append(key)
+            guesses.append(guess)
+        status = kern.cascade_shortcut(plan.arena, kept.g, iw)
+        if status:
+            # the freedom each level reached is the key of its next guess
+            lev[:, 5] = np.where(lev[:, 9] >= 0, lev[:, 9], lev[:, 5])
+            return None
+        if plan.vacated:
+            for key, level in zip(keys, levels, strict=True):
+                self.backend.clear_duals((key, _slack_key(key, level)), plan.vacated)
+        for k, (route, size) in enumerate(lev[:, 7:9].tolist()):
+            guess = guesses[k]
+            held = None
+            if route == ROUTE_GUESS:
+                held = guess
+            elif route == ROUTE_REFINED:
+                w = cascade_codes(iw, k)[:size].copy()
+                held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, levels[k].m1)
+                held.codes = w
+                loaded[k] = held
+            self._count(keys[k], plan, guess, held)
+        nl = len(levels)
+        return SolveResult(kept.q.copy(), "ok", None, (
+            _info, self.backend, nl, nl, 0, 0, t0, self.clock(), self.backend.rebuilds))
 
     def _level_costs(self, plan: Plan) -> list[float]:
         """The predicted cost (ns) of each level of ``plan`` (module docstring, item 3)."""

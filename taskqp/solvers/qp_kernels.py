@@ -339,9 +339,29 @@ def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: A
         total += x0[i]
     if not math.isfinite(total):
         return -1, 0
-    if m == 0:
+    route, k = _factored(L, S, Yt, x0, C, lo, up, guess, refine, lam, b, xs, cx, cx0, slack,
+                         scratch, iwork)
+    if route == 0:
         for i in range(n):
             x[i] = x0[i]
+    elif route == 1:
+        _clip_held(xs, guess, k, boxes, lo, up, x)
+    elif route == 2:
+        _clip_held(xs, iwork, k, boxes, lo, up, x)
+    return route, k
+
+
+def _factored(L: Any, S: Any, Yt: Any, x0: Any, C: Any, lo: Any, up: Any, guess: Any,
+              refine: int, lam: Any, b: Any, xs: Any, cx: Any, cx0: Any, slack: Any,
+              scratch: Any, iwork: Any) -> tuple[int, int]:
+    """``qp_shortcut.factored_shortcut`` on the factor ``L`` of H and ``x0`` = x* (n,) over
+    the rows ``lo ≤ C x ≤ up`` (m): the route and the size k of the held set — the guess
+    ``guess`` (its codes; usable when 0 < k ≤ n) held, its answer in ``xs``
+    (:data:`ROUTE_GUESS`); x* meeting every row (:data:`ROUTE_FREE`: the answer is ``x0``);
+    a refinement, its codes in ``iwork[:k]`` and its answer in ``xs``
+    (:data:`ROUTE_REFINED`); else :data:`ROUTE_NONE`."""
+    n, m = x0.shape[0], lo.shape[0]
+    if m == 0:
         return 0, 0
     kg = guess.shape[0]
     usable = 0 < kg <= n
@@ -349,7 +369,6 @@ def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: A
     if usable:  # last cycle's rows held (qp_shortcut.factored_shortcut's order)
         stepped = _held_step(L, S, Yt, x0, C, lo, up, guess, kg, lam, b, xs, cx)
         if stepped and _meets_kkt(guess, kg, lam, cx, b, lo, up, scratch):
-            _clip_held(xs, guess, kg, boxes, lo, up, x)
             return 1, kg
     _product(C, x0, cx0)
     feasible = True
@@ -358,8 +377,6 @@ def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: A
             feasible = False
             break
     if feasible:
-        for i in range(n):
-            x[i] = x0[i]
         return 0, 0
     if refine <= 0 or (usable and not stepped):
         return 3, 0
@@ -375,7 +392,6 @@ def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: A
                 refine)
     if k < 0:
         return 3, 0
-    _clip_held(xs, iwork, k, boxes, lo, up, x)
     return 2, k
 
 
@@ -434,8 +450,361 @@ def single_shortcut(f: Any, iw: Any) -> tuple[int, int]:
     return route, k
 
 
+# ------------------------------------------------------ the cascade's kernel
+#: the cascade's kernel answered every level (:func:`cascade_shortcut`)
+CASCADE_DONE = 0
+#: NaN bounds, crossed bounds or NaN/inf in C (``Cascade._screen`` decides)
+CASCADE_SCREEN = 1
+#: a level had no shortcut answer (ill-conditioned, NaN/inf, no route passed)
+CASCADE_LEVEL = 2
+#: a level's freedom n_z differs from the one its guess was loaded for (the key)
+CASCADE_KEY = 3
+#: a singular value within :data:`RANK_TIE` of the rank threshold
+CASCADE_TIE = 4
+#: the locks used up every direction with levels left (``Cascade._check_only``)
+CASCADE_NO_FREEDOM = 5
+#: q̇ not finite (``Cascade._finish``)
+CASCADE_NONFINITE = 6
+#: a level below the locks answered by its least-squares step checked in q̇
+#: (``qp_shortcut.lifted_minimiser``)
+ROUTE_LIFTED = 4
+
+#: A singular value this close to the rank threshold, relative to ``max(σ_max, ‖A‖_F/√m)``,
+#: is a tie the kernel leaves to the numpy path: its sums run in another order, so its
+#: ``A Z`` and singular values differ from numpy's by rounding (≲ 1e-14 of that scale for
+#: the row counts of a robot's levels), far below this and far below the threshold itself
+#: (rank_tol of the scale, 1e-9 by default; with rank_tol = 0 every rounding-size value
+#: is a tie: the numpy path decides).
+RANK_TIE = 1e-12
+#: Rows of the levels above, seen from a lower level, admit its answer with this margin
+#: (``qp_cascade._INHERIT_MARGIN``, the same value).
+INHERIT_MARGIN = 1e-10
+
+_CHEAD = 7  # the cascade's int arena header: n, mo, m, check_c, refine, levels, boxes
+_LEVEL = 10  # ints per level (cascade_int_arena)
+
+
+def cascade_int_arena(n: int, mo: int, m: int, check_c: bool, refine: int, boxes: list[int],
+                      levels: list[tuple[int, int, int, int, bool]]) -> np.ndarray:
+    """The int arena of :func:`cascade_shortcut`: the header, the boxes' first rows, per
+    level ``(o0, o1, n0, m1, lock, n_z of its key, k of its guess, route, k, n_z)`` and
+    per level room for a guess's codes (n) and a refined W's (n)."""
+    nl, nb = len(levels), len(boxes)
+    iw = np.zeros(_CHEAD + nb + nl * (_LEVEL + 2 * n), dtype=np.int64)
+    iw[:_CHEAD] = (n, mo, m, int(check_c), refine, nl, nb)
+    iw[_CHEAD:_CHEAD + nb] = boxes
+    lev = iw[_CHEAD + nb:_CHEAD + nb + nl * _LEVEL].reshape(nl, _LEVEL)
+    for k, (o0, o1, n0, m1, lock) in enumerate(levels):
+        lev[k, :6] = (o0, o1, n0, m1, int(lock), n)
+    lev[1:, 5] = -1  # (below level 0 the freedom is not known before the first cycle)
+    lev[:, 9] = -1
+    return iw
+
+
+def cascade_levels(iw: np.ndarray) -> np.ndarray:
+    """The per-level block ``(levels, 10)`` of the int arena (a view)."""
+    nl, nb = int(iw[5]), int(iw[6])
+    return iw[_CHEAD + nb:_CHEAD + nb + nl * _LEVEL].reshape(nl, _LEVEL)
+
+
+def cascade_codes(iw: np.ndarray, k: int) -> np.ndarray:
+    """Level k's guess codes region (n,) of the int arena (a view)."""
+    n, nl, nb = int(iw[0]), int(iw[5]), int(iw[6])
+    g = _CHEAD + nb + nl * _LEVEL + k * 2 * n
+    return iw[g:g + n]
+
+
+def load_level_guess(iw: np.ndarray, k: int, codes: np.ndarray | None) -> None:
+    """Put level k's guess codes into the int arena: None is no guess (k = 0); more rows
+    than variables a guess that cannot be held (k = −1: the rows route, not the lifted
+    step, as ``Cascade._solve_level`` with a guess)."""
+    lev = cascade_levels(iw)
+    if codes is None:
+        lev[k, 6] = 0
+    elif codes.shape[0] > int(iw[0]) or codes.shape[0] == 0:
+        lev[k, 6] = -1
+    else:
+        cascade_codes(iw, k)[:codes.shape[0]] = codes
+        lev[k, 6] = codes.shape[0]
+
+
+def cascade_float_size(n: int, mo: int, m: int) -> int:
+    """Floats of the cascade kernel's own arena: rank_tol, q̇ (n), then its work space."""
+    return 1 + n + 2 * n * n + 2 * n + mo * (n + 1) + (n + 1) * (n + 1) + 3 * n * n + \
+        4 * n + m * n + 6 * m
+
+
+def _cascade(Jxd: Any, C: Any, lu: Any, d: float, rank_tol: float, check_c: bool,
+             refine: int, boxes: Any, lev: Any, codes: Any, work: Any, q: Any) -> int:
+    """``Cascade.run`` when every level is answered by a shortcut (module docstring of
+    :mod:`taskqp.solvers.qp_cascade`): ``CASCADE_DONE`` and q̇ in ``q``, else the first
+    reason (``CASCADE_*``) to leave the cycle to the numpy path.
+
+    Per level k (``lev[k]``: objective rows ``[o0, o1)`` of ``Jxd`` with the damping rows
+    below, hard rows ``[0, m1)``, new from n0): ``B = [A b; √d I 0] P``, ``P = [Z −q̇*;
+    0 1]`` and ``N = BᵀB`` (H, −g and the NaN probe, "One product per level"), the
+    condition test and the Cholesky solve z* = H⁻¹(−g) (``qp_shortcut.kept_minimiser``),
+    then — below a lock, with no guess, every level above exact — ``q̇* + Z z*`` checked in
+    q̇ (``lifted_minimiser``), else :func:`_factored` over ``C Z``, ``l − C q̇*``, ``u − C
+    q̇*`` (the rows of the levels above widened by :data:`INHERIT_MARGIN`, ``_rows``);
+    then the lock ``Z ← Z · null(A Z)`` by ``dgesdd`` with the rank threshold
+    ``rank_tol · max(σ_max, ‖A‖_F/√m)`` (``Cascade._lock``). Finally q̇ is clipped into the
+    joint-limit boxes unless every level was exact (``Cascade._finish``). ``codes[k]`` holds
+    level k's guess (``lev[k, 6]`` of them) and, on return, a refined W
+    (``lev[k, 7] = ROUTE_REFINED``) — copied over the guess only when every level passed."""
+    n = q.shape[0]
+    lo_all, up_all = lu[0], lu[1]
+    m = lo_all.shape[0]
+    nl = lev.shape[0]
+    for k in range(nl):
+        lev[k, 9] = -1  # (the freedom of the levels reached, written as they are)
+    for i in range(m):  # Cascade._screen: no NaN bound, none crossed
+        if not lo_all[i] <= up_all[i]:
+            return 1
+    if check_c:
+        total = 0.0
+        for i in range(m):
+            for t in range(n):
+                total += C[i, t]
+        if not math.isfinite(total):
+            return 1
+    nn = n * n
+    Zb, Nb = work[:nn], work[nn:2 * nn]  # Z (n, n_z) and the next Z
+    o = 2 * nn
+    qd, qn = work[o:o + n], work[o + n:o + 2 * n]
+    o += 2 * n
+    mo = Jxd.shape[0]
+    Bb = work[o:o + mo * (n + 1)]
+    o += mo * (n + 1)
+    Gb = work[o:o + (n + 1) * (n + 1)]
+    o += (n + 1) * (n + 1)
+    Lb, Sb, Yb = work[o:o + nn], work[o + nn:o + 2 * nn], work[o + 2 * nn:o + 3 * nn]
+    o += 3 * nn
+    x0b, lam, b, xsb = work[o:o + n], work[o + n:o + 2 * n], work[o + 2 * n:o + 3 * n], \
+        work[o + 3 * n:o + 4 * n]
+    o += 4 * n
+    Czb = work[o:o + m * n]
+    o += m * n
+    lzb, uzb, cxb, cx0b, slackb, scratchb = work[o:o + m], work[o + m:o + 2 * m], \
+        work[o + 2 * m:o + 3 * m], work[o + 3 * m:o + 4 * m], work[o + 4 * m:o + 5 * m], \
+        work[o + 5 * m:o + 6 * m]
+    for i in range(n):
+        qd[i] = 0.0
+    has_z = False  # Z = I until the first lock
+    nz = n
+    exact = True
+    for k in range(nl):
+        o0, o1, n0, m1 = lev[k, 0], lev[k, 1], lev[k, 2], lev[k, 3]
+        lev[k, 9] = nz
+        if nz != lev[k, 5]:
+            return 3
+        if nz == 0:
+            return 5
+        kg = lev[k, 6]
+        mk = o1 - o0
+        rows = mk + n
+        Abd = Jxd[o0:o1 + n]
+        B = Bb[:rows * (nz + 1)].reshape((rows, nz + 1))
+        Z = Zb[:n * nz].reshape((n, nz))
+        if has_z:  # B = Abd P = [[A Z, b − A q̇*], [√d Z, −√d q̇*]]
+            for t in range(rows):
+                for j in range(nz):
+                    s = 0.0
+                    for u in range(n):
+                        s += Abd[t, u] * Z[u, j]
+                    B[t, j] = s
+                s = Abd[t, n]
+                for u in range(n):
+                    s -= Abd[t, u] * qd[u]
+                B[t, nz] = s
+        else:
+            for t in range(rows):
+                for j in range(n + 1):
+                    B[t, j] = Abd[t, j]
+        N = Gb[:(nz + 1) * (nz + 1)].reshape((nz + 1, nz + 1))
+        for i in range(nz + 1):  # N = BᵀB, both triangles
+            for j in range(i, nz + 1):
+                s = 0.0
+                for t in range(rows):
+                    s += B[t, i] * B[t, j]
+                N[i, j] = s
+                N[j, i] = s
+        probe = 0.0
+        trace = 0.0
+        for i in range(nz + 1):
+            probe += N[nz, i]
+        for i in range(nz):
+            trace += N[i, i]
+        if not math.isfinite(probe) or not trace <= MAX_CONDITION * d:
+            return 2
+        L = Lb[:nz * nz].reshape((nz, nz))
+        if not _cholesky(N, L, nz):
+            return 2
+        x0 = x0b[:nz]
+        for i in range(nz):
+            x0[i] = N[i, nz]
+        _solve(L, nz, x0)
+        total = 0.0
+        for i in range(nz):
+            total += x0[i]
+        if not math.isfinite(total):
+            return 2
+        route = -1
+        held = 0
+        if kg == 0 and exact and has_z:  # the step in q̇, checked against the rows as given
+            for i in range(n):
+                s = qd[i]
+                for j in range(nz):
+                    s += Z[i, j] * x0[j]
+                qn[i] = s
+            meets = True
+            for t in range(m1):
+                s = 0.0
+                for u in range(n):
+                    s += C[t, u] * qn[u]
+                if not (lo_all[t] <= s and s <= up_all[t]):
+                    meets = False
+                    break
+            if meets:
+                route = 4
+        if route < 0:
+            lo, up = lzb[:m1], uzb[:m1]
+            Cz = Czb[:m1 * nz].reshape((m1, nz))
+            if has_z:  # Cascade._rows: C Z, l − C q̇*, u − C q̇*, the rows above widened
+                for t in range(m1):
+                    s = 0.0
+                    for u in range(n):
+                        s += C[t, u] * qd[u]
+                    lo[t] = lo_all[t] - s
+                    up[t] = up_all[t] - s
+                    for j in range(nz):
+                        s = 0.0
+                        for u in range(n):
+                            s += C[t, u] * Z[u, j]
+                        Cz[t, j] = s
+                for t in range(n0):
+                    lo[t] = min(lo[t], -INHERIT_MARGIN)
+                    up[t] = max(up[t], INHERIT_MARGIN)
+            else:
+                for t in range(m1):
+                    lo[t] = lo_all[t]
+                    up[t] = up_all[t]
+                    for j in range(n):
+                        Cz[t, j] = C[t, j]
+            guess = codes[k, :kg] if kg > 0 else codes[k, :0]
+            S = Sb[:nz * nz].reshape((nz, nz))
+            Yt = Yb[:nz * nz].reshape((nz, nz))
+            xs = xsb[:nz]
+            route, held = _factored(L, S, Yt, x0, Cz, lo, up, guess, refine, lam, b, xs,
+                                    cxb[:m1], cx0b[:m1], slackb[:m1], scratchb[:m1],
+                                    codes[k, n:])
+            if route != 0 and route != 1 and route != 2:
+                return 2
+            z = x0 if route == 0 else xs
+            if has_z:
+                for i in range(n):
+                    s = qd[i]
+                    for j in range(nz):
+                        s += Z[i, j] * z[j]
+                    qn[i] = s
+            else:
+                for i in range(n):
+                    qn[i] = z[i]
+            exact = exact and not has_z and route == 0
+        lev[k, 7] = route
+        lev[k, 8] = held
+        for i in range(n):
+            qd[i] = qn[i]
+        if lev[k, 4] != 0 and mk > 0:  # lock this level for the ones below (Cascade._lock)
+            scale = 0.0
+            if has_z:
+                s = 0.0
+                for t in range(mk):
+                    for u in range(n):
+                        s += Abd[t, u] * Abd[t, u]
+                scale = math.sqrt(s / mk)
+            if nz == 1:  # one direction left: its singular value is the column's norm
+                s = 0.0
+                for t in range(mk):
+                    s += B[t, 0] * B[t, 0]
+                sigma = math.sqrt(s)
+                if sigma > 0.0:
+                    tol = rank_tol * max(sigma, scale)
+                    if abs(sigma - tol) <= RANK_TIE * max(sigma, scale):
+                        return 4
+                    if tol < sigma:
+                        nz = 0
+                continue
+            AZ = np.empty((mk, nz))
+            for t in range(mk):
+                for j in range(nz):
+                    AZ[t, j] = B[t, j]
+            _, sv, vt = np.linalg.svd(AZ, full_matrices=True)
+            rank = 0
+            if sv.shape[0] and sv[0] > 0.0:
+                top = max(sv[0], scale)
+                tol = rank_tol * top
+                for v in sv:
+                    if abs(v - tol) <= RANK_TIE * top:
+                        return 4
+                    if tol < v:
+                        rank += 1
+            nz1 = nz - rank
+            Zn = Nb[:n * nz1].reshape((n, nz1))
+            for i in range(n):  # Z · Vt[rank:]ᵀ (Z = I before the first lock)
+                for j in range(nz1):
+                    if has_z:
+                        s = 0.0
+                        for u in range(nz):
+                            s += Z[i, u] * vt[rank + j, u]
+                        Zn[i, j] = s
+                    else:
+                        Zn[i, j] = vt[rank + j, i]
+            for i in range(n * nz1):
+                Zb[i] = Nb[i]
+            nz = nz1
+            has_z = True
+    total = 0.0
+    for i in range(n):
+        total += qd[i]
+    if not math.isfinite(total):
+        return 6
+    for i in range(n):
+        q[i] = qd[i]
+    if not exact:  # Cascade._finish: into every joint-limit box
+        for s0 in boxes:
+            for i in range(n):
+                q[i] = min(max(q[i], lo_all[s0 + i]), up_all[s0 + i])
+    for k in range(nl):  # a refined W is the level's next guess
+        if lev[k, 7] == 2:
+            for i in range(lev[k, 8]):
+                codes[k, i] = codes[k, n + i]
+            lev[k, 6] = lev[k, 8]
+    return 0
+
+
+def cascade_shortcut(f: Any, g: Any, iw: Any) -> int:
+    """:func:`_cascade` on the plan's float arena ``f`` (``d``, ``Jxd``, ``M``, ``C``,
+    ``lu``: :func:`arena_views`), the kernel's own float arena ``g`` (rank_tol, q̇, work:
+    :func:`cascade_float_size`) and its int arena ``iw`` (:func:`cascade_int_arena`)."""
+    n, mo, m = iw[0], iw[1], iw[2]
+    nl, nb = iw[5], iw[6]
+    o = 1
+    Jxd = f[o:o + mo * (n + 1)].reshape((mo, n + 1))
+    o += mo * (n + 1) + (n + 1) * (n + 1)
+    C = f[o:o + m * n].reshape((m, n))
+    o += m * n
+    lu = f[o:o + 2 * m].reshape((2, m))
+    b = _CHEAD + nb
+    lev = iw[b:b + nl * _LEVEL].reshape((nl, _LEVEL))
+    b += nl * _LEVEL
+    codes = iw[b:b + nl * 2 * n].reshape((nl, 2 * n))
+    return _cascade(Jxd, C, lu, f[0], g[0], iw[3] != 0, iw[4], iw[_CHEAD:_CHEAD + nb], lev,
+                    codes, g[1 + n:], g[1:1 + n])
+
+
 _HELPERS = ("_cholesky", "_solve", "_product", "_held_step", "_meets_kkt", "_refine",
-            "_clip_held", "_single")
+            "_clip_held", "_factored", "_single", "_cascade")
 
 
 class QPKernels:
@@ -455,6 +824,7 @@ class QPKernels:
         c1, i1 = nt.Array(nt.float64, 1, "C"), nt.Array(nt.int64, 1, "C")
         sig = nt.Tuple((nt.int64, nt.int64))(c1, i1)
         self.single_shortcut = numba.njit([sig], **OPTIONS)(single_shortcut)
+        self.cascade_shortcut = numba.njit([nt.int64(c1, c1, i1)], **OPTIONS)(cascade_shortcut)
 
 
 def kernels() -> QPKernels | None:

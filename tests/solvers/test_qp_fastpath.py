@@ -187,6 +187,7 @@ def test_single_equals_run_bit_for_bit() -> None:
     J, row = rng.standard_normal((6, n)), rng.standard_normal((2, n))
     fast, general = QPSolver(n, 0.05), QPSolver(n, 0.05)
     fast._cascade._kern = None  # the numpy path (the compiled kernel: test_qp_kernels.py)
+    general._cascade._kern = None  # (and the general pass's: test_qp_cascade_kernels.py)
     kinds = {"free": 0, "held_rows": 0, "held_box": 0, "backend": 0}
     for k in range(400):
         terms = _one_level_terms(k, J, row, n)
