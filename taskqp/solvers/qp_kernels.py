@@ -534,6 +534,77 @@ def cascade_float_size(n: int, mo: int, m: int) -> int:
         4 * n + m * n + 6 * m
 
 
+def _full_rank(W: Any, rank_tol: float, scale: float, G: Any) -> bool:
+    """Whether every singular value of ``A Z`` (m × n_z, m ≤ n_z; ``W`` (n_z, m) holds its
+    transpose) is certainly above the rank threshold of ``Cascade._lock``, ``rank_tol ·
+    max(σ_max, scale)``, and far from it, for this ``A Z`` and for numpy's, which differs by
+    rounding: then dgesdd's rank is m and the null space is the orthogonal complement of
+    the rows (:func:`_complement`), without the SVD.
+
+    With T = max(‖A Z‖_F, scale) ≥ max(σ_max, scale) and c = max((2 rank_tol T)², 1e-10 T²),
+    the Cholesky factorisation of ``G = (A Z)(A Z)ᵀ − c I`` (in ``G``, m × m) succeeds only
+    when λ_min((A Z)(A Z)ᵀ) > c − ε, the rounding ε of the product and the factorisation
+    being ≲ 1e-14 T² ≪ c: so σ_min > 1.99 rank_tol T (at least 1e-5 T), clear of the
+    threshold by far more than :data:`RANK_TIE` and than the rounding of either ``A Z``."""
+    nz, m = W.shape
+    s = 0.0
+    for i in range(nz):
+        for j in range(m):
+            s += W[i, j] * W[i, j]
+    top = max(math.sqrt(s), scale)
+    if not (top > 0.0 and math.isfinite(top)):
+        return False
+    c = max(4.0 * rank_tol * rank_tol, 1e-10) * top * top
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for t in range(nz):
+                s += W[t, i] * W[t, j]
+            G[i, j] = s - c if i == j else s
+    return _cholesky(G, G, m)
+
+
+def _complement(W: Any, beta: Any, Q: Any) -> bool:
+    """``Q`` (n_z, n_z − m): an orthonormal basis of the orthogonal complement of the
+    columns of ``W`` (n_z, m, rank m; overwritten by its Householder vectors, ``beta``
+    (≥ m) their factors): the last n_z − m columns of Q in W = QR, ``H_0 ⋯ H_{m−1}`` applied
+    to ``[0; I]``. False when a column is zero (rank < m)."""
+    nz, m = W.shape
+    for j in range(m):
+        s = 0.0
+        for i in range(j, nz):
+            s += W[i, j] * W[i, j]
+        norm = math.sqrt(s)
+        alpha = -norm if W[j, j] >= 0.0 else norm  # (the sign that does not cancel)
+        W[j, j] -= alpha  # v = x − α e_j
+        vv = 0.0
+        for i in range(j, nz):
+            vv += W[i, j] * W[i, j]
+        if not vv > 0.0:
+            return False
+        beta[j] = 2.0 / vv
+        for c in range(j + 1, m):  # H_j = I − β v vᵀ on the columns to its right
+            s = 0.0
+            for i in range(j, nz):
+                s += W[i, j] * W[i, c]
+            f = beta[j] * s
+            for i in range(j, nz):
+                W[i, c] -= f * W[i, j]
+    nq = nz - m
+    for i in range(nz):
+        for c in range(nq):
+            Q[i, c] = 1.0 if i == m + c else 0.0
+    for j in range(m - 1, -1, -1):
+        for c in range(nq):
+            s = 0.0
+            for i in range(j, nz):
+                s += W[i, j] * Q[i, c]
+            f = beta[j] * s
+            for i in range(j, nz):
+                Q[i, c] -= f * W[i, j]
+    return True
+
+
 def _cascade(Jxd: Any, C: Any, lu: Any, d: float, rank_tol: float, check_c: bool,
              refine: int, boxes: Any, lev: Any, codes: Any, work: Any, q: Any) -> int:
     """``Cascade.run`` when every level is answered by a shortcut (module docstring of
@@ -547,10 +618,14 @@ def _cascade(Jxd: Any, C: Any, lu: Any, d: float, rank_tol: float, check_c: bool
     then — below a lock, with no guess, every level above exact — ``q̇* + Z z*`` checked in
     q̇ (``lifted_minimiser``), else :func:`_factored` over ``C Z``, ``l − C q̇*``, ``u − C
     q̇*`` (the rows of the levels above widened by :data:`INHERIT_MARGIN`, ``_rows``);
-    then the lock ``Z ← Z · null(A Z)`` by ``dgesdd`` with the rank threshold
-    ``rank_tol · max(σ_max, ‖A‖_F/√m)`` (``Cascade._lock``). Finally q̇ is clipped into the
-    joint-limit boxes unless every level was exact (``Cascade._finish``). ``codes[k]`` holds
-    level k's guess (``lev[k, 6]`` of them) and, on return, a refined W
+    then the lock ``Z ← Z · null(A Z)`` with the rank threshold ``rank_tol · max(σ_max,
+    ‖A‖_F/√m)`` (``Cascade._lock``): the column's norm for one direction left; for a full
+    row rank :func:`_full_rank` certifies, the Householder complement (:func:`_complement`:
+    the same null space, another orthonormal basis of it, which the levels below do not
+    depend on beyond rounding); else ``dgesdd`` (``np.linalg.svd``) as numpy's path.
+    Finally q̇ is clipped into the joint-limit boxes unless every level was exact
+    (``Cascade._finish``). ``codes[k]`` holds level k's guess (``lev[k, 6]`` of them) and,
+    on return, a refined W
     (``lev[k, 7] = ROUTE_REFINED``) — copied over the guess only when every level passed."""
     n = q.shape[0]
     lo_all, up_all = lu[0], lu[1]
@@ -735,6 +810,32 @@ def _cascade(Jxd: Any, C: Any, lu: Any, d: float, rank_tol: float, check_c: bool
                     if tol < sigma:
                         nz = 0
                 continue
+            if mk <= nz:  # full row rank, certified: null(A Z) by Householder, no SVD
+                W = Yb[:nz * mk].reshape((nz, mk))
+                for t in range(mk):
+                    for j in range(nz):
+                        W[j, t] = B[t, j]
+                G = Sb[:mk * mk].reshape((mk, mk))
+                if _full_rank(W, rank_tol, scale, G):
+                    nz1 = nz - mk
+                    Q = Bb[:nz * nz1].reshape((nz, nz1))  # (B is read no more)
+                    if _complement(W, x0b, Q):
+                        Zn = Nb[:n * nz1].reshape((n, nz1))
+                        for i in range(n):  # Z · Q (Z = I before the first lock)
+                            for j in range(nz1):
+                                if has_z:
+                                    s = 0.0
+                                    for u in range(nz):
+                                        s += Z[i, u] * Q[u, j]
+                                    Zn[i, j] = s
+                                else:
+                                    Zn[i, j] = Q[i, j]
+                        for i in range(n * nz1):
+                            Zb[i] = Nb[i]
+                        nz = nz1
+                        has_z = True
+                        continue
+                    return 4  # (not reached: a certified full rank has no zero column)
             AZ = np.empty((mk, nz))
             for t in range(mk):
                 for j in range(nz):
@@ -804,7 +905,7 @@ def cascade_shortcut(f: Any, g: Any, iw: Any) -> int:
 
 
 _HELPERS = ("_cholesky", "_solve", "_product", "_held_step", "_meets_kkt", "_refine",
-            "_clip_held", "_factored", "_single", "_cascade")
+            "_clip_held", "_factored", "_single", "_full_rank", "_complement", "_cascade")
 
 
 class QPKernels:
