@@ -185,6 +185,22 @@ tests, q̇ equal to rounding; a refined W stays in the int arena as the next cyc
 guess. Without numba, or with ``TASKQP_NUMBA=0``, the numpy code above serves and
 defines it (``tests/solvers/test_qp_kernels.py`` compares the two; ``Cascade._kern =
 None`` forces the numpy path).
+
+The multi-level path has its kernel too (:func:`~taskqp.solvers.qp_kernels.cascade_shortcut`,
+:meth:`Cascade._run_compiled`): when no level is sticky, no time budget is set and the
+cycle was not handed over by a failed one-level solve, :meth:`Cascade.run` first tries the
+whole cascade in one call — per level the product ``N = BᵀB``, the Cholesky solve, the
+lifted step or the shortcuts over the rows in z, and the lock ``Z ← Z · null(A Z)`` with the
+rank rule above (the column's norm for one direction; a Householder complement when a
+Cholesky factor certifies every singular value far above the threshold, else ``dgesdd``),
+then the box clip of :meth:`_finish`. Each level's guess is loaded for the key ``(k, n_z,
+rows)`` the level had last cycle. The kernel answers only when every level takes a
+shortcut; anything else — NaN/inf, crossed bounds, a level the shortcuts decline, a
+singular value within ``qp_kernels.RANK_TIE`` of the threshold, no freedom left with levels
+to go, another ``n_z`` than its guess was loaded for — returns a reason and the numpy pass
+below runs the cycle from the start, as it did before (``tests/solvers/
+test_qp_cascade_kernels.py``). The statuses, info, counters and guesses are the numpy
+path's; q̇ agrees to rounding.
 """
 
 from __future__ import annotations

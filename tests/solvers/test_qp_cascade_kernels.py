@@ -232,3 +232,31 @@ def test_fallbacks_are_the_numpy_paths(kern: qp_kernels.QPKernels) -> None:
     assert statuses[3] == "fallback:safe_stop"
     assert statuses[7].startswith("fallback:") and "relaxed" in statuses[7]
     assert statuses[12] == "ok" and counting.status[-1] == qp_kernels.CASCADE_DONE
+
+
+@pytest.mark.parametrize(("m", "nz"), [(1, 2), (3, 4), (3, 7), (6, 7), (4, 4)])
+def test_householder_complement_is_the_svds_null_space(kern: qp_kernels.QPKernels, m: int,
+                                                       nz: int) -> None:
+    """``_full_rank`` certifies a well-conditioned A Z and ``_complement`` gives an
+    orthonormal basis of its null space (the span of dgesdd's last right singular
+    vectors); a rank-deficient A Z, or one whose smallest singular value is near the
+    threshold, is not certified (the SVD decides)."""
+    rng = np.random.default_rng(95 + 7 * m + nz)
+    AZ = rng.standard_normal((m, nz))
+    W = AZ.T.copy()  # (overwritten by the Householder vectors)
+    G = np.empty((m, m))
+    assert qp_kernels._full_rank(W, 1e-9, 0.0, G)
+    Q, beta = np.full((nz, nz - m), np.nan), np.empty(m)
+    assert qp_kernels._complement(W, beta, Q)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(nz - m), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(AZ @ Q, 0.0, rtol=0, atol=1e-14)
+    _, _, Vt = np.linalg.svd(AZ, full_matrices=True)
+    N = Vt[m:].T  # the same space: the projectors agree
+    np.testing.assert_allclose(Q @ Q.T, N @ N.T, rtol=0, atol=1e-13)
+    if m >= 2:  # a dependent row, or one 1e-7 of the scale from dependence
+        for eps in (0.0, 1e-7):
+            low = AZ.copy()
+            low[-1] = low[0] + eps * rng.standard_normal(nz)
+            assert not qp_kernels._full_rank(np.ascontiguousarray(low.T), 1e-9, 0.0, G)
+    # the floor ‖A‖_F/√m: a row of A Z far below A's scale is not certified either
+    assert not qp_kernels._full_rank(np.ascontiguousarray(AZ.T), 1e-9, 1e6, G)
