@@ -216,6 +216,7 @@ from scipy.linalg import lapack
 
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
 from taskqp.solvers.qp_kernels import (
+    CASCADE_KEY,
     INHERIT_MARGIN,
     ROUTE_FREE,
     ROUTE_GUESS,
@@ -308,7 +309,7 @@ class _KeptLevels:
     per-level block ``lev`` of ``iw``, the guess each level's codes hold (``loaded``) and
     the answer's view ``q``."""
 
-    __slots__ = ("g", "iw", "lev", "loaded", "plan", "q")
+    __slots__ = ("g", "iw", "keys", "lev", "loaded", "plan", "q")
 
     def __init__(self, plan: Plan, rank_tol: float) -> None:
         self.plan = plan
@@ -323,6 +324,13 @@ class _KeptLevels:
         self.g = np.zeros(cascade_float_size(n, mo, m))
         self.g[0] = rank_tol
         self.q = self.g[1:1 + n]
+        self.keys: list[Key] = []
+        self.rekey()
+
+    def rekey(self) -> None:
+        """Each level's key ``(k, n_z, rows)`` for the freedom its guess is loaded for."""
+        self.keys = [(k, nz, lev.m1) for k, (nz, lev) in
+                     enumerate(zip(self.lev[:, 5].tolist(), self.plan.levels, strict=True))]
 
 
 class _Run:
@@ -595,13 +603,10 @@ class Cascade:
         kept = self._kept_levels
         if kept is None or kept.plan is not plan:
             kept = self._kept_levels = _KeptLevels(plan, self.rank_tol)
-        lev, iw, loaded = kept.lev, kept.iw, kept.loaded
-        nzs = lev[:, 5].tolist()
+        lev, iw, loaded, keys = kept.lev, kept.iw, kept.loaded, kept.keys
         levels = plan.levels
-        keys: list[Key] = []
         guesses: list[ActiveSet | None] = []
-        for k, level in enumerate(levels):
-            key = (k, nzs[k], level.m1)
+        for k, key in enumerate(keys):
             guess = self._guess(key, plan)
             if guess is not loaded[k]:
                 codes = None
@@ -611,12 +616,12 @@ class Cascade:
                         codes = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
                 load_level_guess(iw, k, codes)
                 loaded[k] = guess
-            keys.append(key)
             guesses.append(guess)
         status = kern.cascade_shortcut(plan.arena, kept.g, iw)
         if status:
-            # the freedom each level reached is the key of its next guess
-            lev[:, 5] = np.where(lev[:, 9] >= 0, lev[:, 9], lev[:, 5])
+            if status == CASCADE_KEY:  # the freedom each level reached: its next key
+                lev[:, 5] = np.where(lev[:, 9] >= 0, lev[:, 9], lev[:, 5])
+                kept.rekey()
             return None
         if plan.vacated:
             for key, level in zip(keys, levels, strict=True):
