@@ -9,6 +9,8 @@
   ``test_qp_cascade_levels.py``), and the locks hold;
 * a singular value at the rank threshold (one column left, and the SVD) is a tie the kernel
   leaves to the numpy path; just above it, the kernel locks it as numpy does;
+* where the kernel answers, q̇ is the exact active-set back-end's with the shortcuts off
+  (quadprog) to 1e-9, rows inactive, held or refined;
 * NaN in a lower level, crossed bounds, an infeasible level (relaxed, then sticky): the
   kernel declines (or is not asked) and the statuses and info are the numpy path's.
 """
@@ -260,3 +262,28 @@ def test_householder_complement_is_the_svds_null_space(kern: qp_kernels.QPKernel
             assert not qp_kernels._full_rank(np.ascontiguousarray(low.T), 1e-9, 0.0, G)
     # the floor ‖A‖_F/√m: a row of A Z far below A's scale is not certified either
     assert not qp_kernels._full_rank(np.ascontiguousarray(AZ.T), 1e-9, 1e6, G)
+
+
+@pytest.mark.parametrize("three", [False, True])
+def test_cascade_kernel_equals_the_full_exact_solve(kern: qp_kernels.QPKernels,
+                                                    three: bool) -> None:
+    """Where the kernel answers (rows inactive, held or refined), its q̇ is the exact
+    active-set back-end's with the shortcuts off (quadprog, every level solved) to 1e-9."""
+    rng = np.random.default_rng(96 + three)
+    n = 7
+    mats = [rng.standard_normal((3 if three else 6, n)), rng.standard_normal((2, n)),
+            rng.standard_normal((2, n)), rng.standard_normal((1, n))]
+    fast, _, counting = _pair(kern, n, damping=0.05)
+    exact = QPSolver(n, 0.05, backend="quadprog", shortcut=False)
+    held = compared = 0
+    for k in range(300):
+        terms = _levels_terms(k, mats, n, three)
+        before = (len(counting.status), fast.active_set_shortcuts)
+        a, b = fast.solve(terms), exact.solve(terms)
+        assert a.status == b.status == "ok", (k, a.info, b.info)
+        if counting.status[before[0]:] == [qp_kernels.CASCADE_DONE]:
+            np.testing.assert_allclose(a.qdot, b.qdot, rtol=0, atol=1e-9)
+            compared += 1
+            held += fast.active_set_shortcuts > before[1]
+    assert exact.shortcuts == 0
+    assert compared >= 150 and held >= 20, (compared, held)
