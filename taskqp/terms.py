@@ -69,6 +69,9 @@ class Offer:
     ``priority``: the priority of the rows; ``rows``: the views the values go to — for an
     objective ``(A, b)``, ``A = √w J`` (m, nv) and ``b = √w ẋ`` (m,); for joint bounds
     ``(LU, lower, upper)``, ``LU`` (2, nv) the block ``[lower; upper]`` and its two rows;
+    for a padded constraint ``(C, lower, upper)``, the m rows the slot filled last (``C``
+    (m, nv)): the producer writes ``C`` and ``lower`` there only for a term of m rows
+    whose ``upper`` is the one the slot holds (the padding rows stay the slot's);
     ``held``: the ``(J, w)`` whose ``√w J`` the objective rows already hold (a constant J),
     or None. Compared by identity only.
     """
@@ -86,8 +89,8 @@ class Feed:
     The protocol, three steps a cycle:
 
     1. A solver slot that copied a term's values (:class:`~taskqp.solvers.objective_slot.
-       ObjectiveSlot`, the QP plan's joint-limit rows) sets :attr:`offer` to an
-       :class:`Offer` of its rows.
+       ObjectiveSlot`, the QP plan's joint-limit rows and padded constraint rows) sets
+       :attr:`offer` to an :class:`Offer` of its rows.
     2. The producer, in its next ``terms`` call, in the offer's thread, may write its rows
        into the offered views itself — only for a term of the class and use of the one
        the offer was made to, at the offer's priority, and for the weight of the term it
@@ -143,7 +146,9 @@ class Constraint:
     ``C is None`` means the identity (a box on q̇ itself). ``capacity`` is the
     number of rows the QP reserves (a term whose row count varies between
     cycles, like obstacle avoidance points, pads to it so the QP is not
-    rebuilt when the count changes).
+    rebuilt when the count changes). ``feed``: the producer may write ``C`` and ``lower``
+    straight into the solver's rows (:class:`Feed`; the QP plan offers a padded
+    constraint's rows).
     """
 
     name: str
@@ -154,6 +159,7 @@ class Constraint:
     sense: Sense = Sense.INEQUALITY
     capacity: int = 0
     use: Use = Use.BOTH
+    feed: Feed | None = None  # the producer writes its rows into the solver's buffer (Feed)
 
     @property
     def rows(self) -> int:

@@ -12,8 +12,10 @@ on call overheads over (k, ·) arrays of a dozen rows; two kernels do it in two 
   two array operations (the same operations: bit-equal), with the sum of the squared
   normal components for its finiteness test;
 * :func:`damper_rows`: the rows nᵢᵀ J_Oi = [nᵢᵀ, (pᵢ × nᵢ)ᵀ] J over the columns that
-  move the body (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.line_rows`)
-  and the bounds of the discrete-time damper, Eq. (3) of
+  move the body (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.line_rows`;
+  the normals formed again from the rows, as the gather forms them; the rows written
+  to the task's array and, when the QP plan offers them, to the plan's rows too:
+  :class:`~taskqp.terms.Feed`) and the bounds of the discrete-time damper, Eq. (3) of
   :mod:`taskqp.tasks.avoidance_points`, ``−(γ/dt)(ρᵢ − ρ_s) + cᵢ + mᵢ/dt``, with, when
   asked, the measured margin of its Eq. (4) from the last cycle's rows of the same
   pairs (:meth:`~taskqp.tasks.avoidance_points.FloorMargin.margin_list` and
@@ -66,16 +68,19 @@ def _gather_rows(view: Any, idx: Any, w: Any, n: Any) -> float:
     return s
 
 
-def _damper_rows(w: Any, n: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev: Any,
-                 C_prev: Any, closing: Any, rate: float, rho_s: float, inv_dt: float,
-                 cap: float, h: float, use_c: bool, use_m: bool, C: Any, lower: Any) -> float:
+def _damper_rows(w: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev: Any, C_prev: Any,
+                 closing: Any, par: Any, h: float, use_c: bool, use_m: bool, C: Any, Cp: Any,
+                 lower: Any) -> float:
     """The damper's rows ``C`` (k, nv) and bounds ``lower`` (k,) m/s (see the module
-    docstring), from the table rows ``w`` (k, 10), the unit normals ``n`` (k, 3), the
-    joints' spatial Jacobian ``J`` (6, nv) (pinocchio's ``data.J``) and the support rows
-    ``mask`` (k, nv) (1.0 where the velocity moves the row's body): ``rate`` = −γ/dt
-    (1/s), ``rho_s`` (m), ``inv_dt`` = 1/dt (1/s), the margin cap m_max ``cap`` (m),
-    ``h`` the last cycle's dt (s); ``use_c``: the closing speeds ``closing`` (k,) m/s
-    count; ``use_m``: the margin is measured.
+    docstring), from the table rows ``w`` (k, 10) — the unit normals
+    ``nᵢ = (p_r − p_o)/ρ`` formed from them as :func:`_gather_rows` does (the same two
+    float operations: the same values) —, the joints' spatial Jacobian ``J`` (6, nv)
+    (pinocchio's ``data.J``) and the support rows ``mask`` (k, nv) (1.0 where the
+    velocity moves the row's body). ``par`` (4,): ``rate`` = −γ/dt (1/s), ``rho_s`` (m),
+    ``inv_dt`` = 1/dt (1/s) and the margin cap m_max (m); ``h`` the last cycle's dt (s);
+    ``use_c``: the closing speeds ``closing`` (k,) m/s count; ``use_m``: the margin is
+    measured. The rows also go to ``Cp`` (k, nv) (the solver's rows, :class:`~taskqp.
+    terms.Feed`; or ``C`` itself).
 
     With the margin (Eq. (4)): Δq = ``q − q_prev`` (nq = nv), the last rows ``C_prev``
     (k, nv) and distances ``w_prev[:, 0]`` of the same pairs in the same order,
@@ -84,18 +89,24 @@ def _damper_rows(w: Any, n: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev:
     largest margin (m; NaN after a NaN remainder, 0 without the margin)."""
     k = w.shape[0]
     nv = J.shape[1]
+    rate, rho_s, inv_dt, cap = par[0], par[1], par[2], par[3]
     for r in range(k):  # nᵀ[I | −S(p)] = [nᵀ, (p × n)ᵀ], then times J, masked
-        n0, n1, n2 = n[r, 0], n[r, 1], n[r, 2]
+        rho = w[r, 0]
+        n0 = (w[r, 4] - w[r, 7]) / rho
+        n1 = (w[r, 5] - w[r, 8]) / rho
+        n2 = (w[r, 6] - w[r, 9]) / rho
         p0, p1, p2 = w[r, 4], w[r, 5], w[r, 6]
         a0 = p1 * n2 - p2 * n1
         a1 = p2 * n0 - p0 * n2
         a2 = p0 * n1 - p1 * n0
         for j in range(nv):
             if mask[r, j] != 0.0:
-                C[r, j] = (n0 * J[0, j] + n1 * J[1, j] + n2 * J[2, j]
-                           + a0 * J[3, j] + a1 * J[4, j] + a2 * J[5, j]) * mask[r, j]
+                x = (n0 * J[0, j] + n1 * J[1, j] + n2 * J[2, j]
+                     + a0 * J[3, j] + a1 * J[4, j] + a2 * J[5, j]) * mask[r, j]
             else:
-                C[r, j] = 0.0
+                x = 0.0
+            C[r, j] = x
+            Cp[r, j] = x
     top = 0.0
     if use_m:  # Eq. (4): the remainders first (a NaN anywhere: no margin at all)
         for r in range(k):
@@ -147,7 +158,7 @@ class DamperKernels:
                                       **opts)(_gather_rows)
         f_j = nt.Array(f8, 2, "F")
         b1 = nt.boolean
-        sigs = [f8(c2, c2, jt, c2, c1, c1, c2, c2, c1, f8, f8, f8, f8, f8, b1, b1, c2, c1)
+        sigs = [f8(c2, jt, c2, c1, c1, c2, c2, c1, c1, f8, b1, b1, c2, c2, c1)
                 for jt in (f_j, c2, a2)]
         self.damper_rows = numba.njit(sigs, **opts)(_damper_rows)
 

@@ -17,9 +17,9 @@ Layout
   the constraints by level (``l`` and ``u`` are the two rows of one (2, m)
   buffer ``lu``, so a joint-limit term's bounds are one (2, nv) block). Identity
   rows (``C is None``) are written as ``I`` once, at plan time.
-* Objective and joint-limit slots offer their rows to a term that carries a
-  :class:`~taskqp.terms.Feed`, so its task writes them there itself and the
-  fill copies nothing (:class:`ObjectiveSlot`, :class:`IdentitySlot`).
+* Objective, joint-limit and padded-constraint slots offer their rows to a term that
+  carries a :class:`~taskqp.terms.Feed`, so its task writes them there itself and the
+  fill copies nothing (:class:`ObjectiveSlot`, :class:`IdentitySlot`, :class:`RowsSlot`).
 * A level with hard constraints but no objective is merged into the next
   level that has an objective (its constraints join that level's new rows);
   trailing constraint-only levels form a last level whose objective is the
@@ -53,7 +53,7 @@ import math
 from collections.abc import Callable, Sequence
 from itertools import repeat
 from threading import get_ident
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -152,9 +152,16 @@ class _RowsBase:
 
 
 class RowsSlot(_RowsBase):
-    """A :class:`~taskqp.terms.Constraint` with a matrix ``C``, padded to its capacity."""
+    """A :class:`~taskqp.terms.Constraint` with a matrix ``C``, padded to its capacity.
 
-    __slots__ = ("capacity", "kind", "last", "nv", "vacated")
+    It offers its rows to the term's :class:`~taskqp.terms.Feed`: an
+    :class:`~taskqp.terms.Offer` of ``(C, lower, upper)``, the m rows it filled last (a
+    new offer whenever m changes; the padding below them stays the slot's). A producer
+    that wrote ``C`` and ``lower`` of a term of those m rows there (its ``upper`` as the
+    slot holds it) sets ``written`` to the offer, and the fill copies nothing."""
+
+    __slots__ = ("capacity", "expect", "feeds", "index", "kind", "last", "nv", "offer",
+                 "vacated")
 
     def __init__(self, t: Constraint, start: int, capacity: int, plan: Plan) -> None:
         super().__init__(t.priority, start, capacity, plan)
@@ -163,9 +170,14 @@ class RowsSlot(_RowsBase):
         self.nv = plan.nv
         self.last = -1  # rows filled last cycle
         self.vacated = plan.vacated  # the plan's list of rows turned into padding
+        self.feeds = True
+        self.offer = NO_OFFER
+        self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
+        self.index = -1
 
     def fill(self, t: Term) -> bool:
-        """Copy ``C``, ``lower``, ``upper`` and pad; False when ``t`` does not fit."""
+        """Copy ``C``, ``lower``, ``upper`` and pad (nothing when the term's producer wrote
+        its rows into this slot's offer); False when ``t`` does not fit."""
         if type(t) is not self.kind or t.priority != self.priority or t.use is _REFERENCE:
             return False
         Ct, lt, ut = t.C, t.lower, t.upper
@@ -175,6 +187,9 @@ class RowsSlot(_RowsBase):
         if len(shape) != 1 or ut.shape != shape:
             return False
         m = shape[0]
+        feed = t.feed
+        if feed is not None and feed.written is self.offer and m == self.last:
+            return True  # (the producer checked C's shape against the offer's rows)
         if m > self.capacity or Ct.shape != (m, self.nv):
             return False
         if m == self.capacity:
@@ -188,6 +203,18 @@ class RowsSlot(_RowsBase):
             if m != self.last:
                 self._pad(m)
         self.last = m
+        offer = self.offer
+        if feed is not None:  # offered: the m rows just filled (their padding is the slot's)
+            tid = get_ident()
+            if offer.thread != tid or offer.rows[1].shape[0] != m:
+                offer = Offer(tid, self.priority, (self.C[:m], self.lower[:m], self.upper[:m]))
+            feed.offer = offer
+        elif offer is not NO_OFFER:  # (rows filled without a feed: no offer stands)
+            offer = NO_OFFER
+        if offer is not self.offer:
+            self.offer = offer
+            if self.expect is not None:
+                self.expect[self.index] = offer
         return True
 
     def _pad(self, m: int) -> None:
@@ -314,6 +341,7 @@ class Plan:
         "names",
         "neg_g",
         "nv",
+        "rest",
         "row_owner",
         "single",
         "slots",
@@ -329,10 +357,12 @@ class Plan:
         self.version = version
         self.slots: list[Slot] = []
         self.fills: list[Callable[[Term], bool]] = []  # the slots' fill methods, bound once
-        #: every slot feeds (Feed): then ``expect`` holds each slot's offer (fill's first test)
-        self.feeds = False
-        self.fed = False  # some slot feeds (fill's test of moved terms)
-        self.expect: list[Offer] = []
+        self.feeds = False  #: every slot feeds (Feed)
+        #: some slot feeds: then ``expect`` holds each feeding slot's offer and None for
+        #: the others (fill's first test), ``rest`` the (index, fill) of the others
+        self.fed = False
+        self.expect: list[Offer | None] = []
+        self.rest: list[tuple[int, Callable[[Term], bool]]] = []
         self.levels: list[Level] = []
         self.names: list[str] = []
         self.n_terms = 0
@@ -384,18 +414,23 @@ class Plan:
         Objective rows are written scaled by √weight (``A = √w J``, ``b = √w ẋ``).
         After False the buffers are partly written: build a new plan.
 
-        When every slot feeds and every term's producer wrote its rows into its slot's
-        offer (:class:`~taskqp.terms.Feed`: the same class, use and priority, the rows
-        written for the term's weight), one comparison of the offers answers True: there
-        is nothing to copy or check. A term written into another term's slot answers
-        False (:meth:`_unaliased`).
+        When every term of a feeding slot had its rows written into its slot's offer by
+        its producer (:class:`~taskqp.terms.Feed`: the same class, use and priority, the
+        rows written for the term's weight) and no other term wrote anywhere, one
+        comparison of the offers answers for the fed slots: there is nothing to copy or
+        check there, and only the slots that do not feed (:attr:`rest`) fill. A term
+        written into another term's slot answers False (:meth:`_unaliased`).
         """
         if terms.__class__ is not list and not isinstance(terms, Sequence):
             return False  # build_plan says what is wrong
         if self.fed:
-            # (every term of a feeding plan has a feed in steady state: getattr finds them)
-            if self.feeds and list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN,
-                                       _NONE)) == self.expect:  # identities (no Offer.__eq__)
+            # (every term of a feeding slot has a feed in steady state: getattr finds them;
+            # a slot that does not feed expects None, what its term says it wrote)
+            if list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN,
+                        _NONE)) == self.expect:  # identities (no Offer.__eq__)
+                for i, fill in self.rest:  # noqa: SIM110 - the slots that do not feed copy
+                    if not fill(terms[i]):
+                        return False
                 return True
             if not self._unaliased(terms):
                 return False
@@ -413,7 +448,8 @@ class Plan:
         expect = self.expect
         n = len(expect)
         for i, t in enumerate(terms):
-            if t.__class__ is Objective or t.__class__ is JointBounds:
+            if t.__class__ is Objective or t.__class__ is JointBounds \
+                    or t.__class__ is Constraint:
                 feed = t.feed
                 if feed is not None:
                     w = feed.written
@@ -616,12 +652,16 @@ def build_plan(
     plan.fills = [slot.fill for slot in plan.slots]
     plan.expect = [NO_OFFER] * len(plan.slots)
     plan.feeds = bool(plan.slots)
+    # (the slots write only their own entry, an Offer: the list is theirs as list[Offer])
+    offers = cast(list[Offer], plan.expect)
     for i, slot in enumerate(plan.slots):
-        if isinstance(slot, ObjectiveSlot | IdentitySlot) and slot.feeds:
-            slot.expect, slot.index = plan.expect, i
+        if isinstance(slot, ObjectiveSlot | IdentitySlot | RowsSlot) and slot.feeds:
+            slot.expect, slot.index = offers, i
             plan.fed = True
         else:
             plan.feeds = False
+            plan.expect[i] = None
+            plan.rest.append((i, plan.fills[i]))
     plan.single = len(lay.levels) == 1 and single_ok
     plan.c_eye = plan.c_const and lay.mc == nv
     return plan

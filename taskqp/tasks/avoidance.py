@@ -100,7 +100,7 @@ from taskqp.tasks.avoidance_points import (
     Overflow,
     freeze_rows,
 )
-from taskqp.terms import Objective, Role, Term, Use
+from taskqp.terms import Feed, Objective, Role, Term, Use
 from taskqp.validation import as_optional_float
 
 log = logging.getLogger("taskqp.tasks.avoidance")
@@ -164,6 +164,10 @@ class ObstacleAvoidance(AvoidancePointsTask):
         pair (:mod:`taskqp.tasks.avoidance_points`).
     """
 
+    #: a floor-only cycle's damper rows may be written straight into the QP plan's rows
+    #: (:class:`~taskqp.terms.Feed`, :meth:`floor_compiled`)
+    _feeding = True
+
     def __init__(
         self,
         obstacles: Obstacle | Sequence[Obstacle],
@@ -191,6 +195,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
                          priority=priority, weight=weight, name=name or "obstacle_avoidance",
                          logger=log, subject="robot and obstacle")
         self.obstacle_velocity = bool(obstacle_velocity)
+        self._feed = Feed()  # the QP plan's damper rows, when it offers them (floor_compiled)
         self.max_age = as_optional_float("max_age", max_age, minimum=0.0, strict=True)
         self._ages = _CloudAges()
         if per not in ("link", "shape"):
@@ -391,7 +396,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
             groups = got
         kern = self._kernels
         if kern is not None:  # rows and bounds in one compiled call
-            out = self.floor_compiled(kern, rows.w, rows.normals, rows.joint_ids, rows.distances,
+            out = self.floor_compiled(kern, rows.w, rows.joint_ids, rows.distances,
                                       rows.closest, keys, groups, c, robot, q, t, dt)
         else:
             C = self.line_rows(robot, rows.joint_ids, rows.robot_points, rows.normals)

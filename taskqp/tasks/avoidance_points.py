@@ -144,6 +144,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
+from threading import get_ident
 from typing import Any, Literal
 
 import numpy as np
@@ -154,7 +155,7 @@ from taskqp.geometry.damper_kernels import DamperKernels
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Objective, Role, Term, Use
+from taskqp.terms import Constraint, Objective, Offer, Role, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["MARGIN_CAP", "MIN_DAMPER_BAND", "AvoidancePointsTask", "ByArray", "FloorMargin", "Form",
@@ -573,6 +574,11 @@ class AvoidancePointsTask(Task):
         #: (the distances list FloorMargin kept, the (k, 10) rows they came from) of the last
         #: compiled floor cycle (:meth:`floor_compiled`: ρ(k−1) read from the rows)
         self._w_kept: tuple[list[float], np.ndarray] | None = None
+        #: the last plan offer found to fit the compiled floor's rows (:meth:`floor_compiled`)
+        self._offer_ok: Offer | None = None
+        #: the compiled floor's constants for (dt, ξ, ρ₀, ρ_s) ``_par_key``
+        self._par = np.zeros(4)
+        self._par_key: tuple[float, float, float, float] | None = None
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -792,47 +798,75 @@ class AvoidancePointsTask(Task):
         return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
                            capacity=self.capacity, use=Use.QP)]
 
-    def floor_compiled(self, kern: DamperKernels, w: np.ndarray, normals: np.ndarray,
-                       joint_ids: np.ndarray, distances: list[float], closest: float,
-                       keys: np.ndarray, points: int, closing: np.ndarray | None,
-                       robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+    def floor_compiled(self, kern: DamperKernels, w: np.ndarray, joint_ids: np.ndarray,
+                       distances: list[float], closest: float, keys: np.ndarray, points: int,
+                       closing: np.ndarray | None, robot: Robot, q: np.ndarray, t: float,
+                       dt: float) -> list[Term]:
         """:meth:`floor_in_key_order` of the rows :meth:`line_rows` makes, both in one
         call of the compiled :func:`~taskqp.geometry.damper_kernels.damper_rows`: ``w``
         (k, 10) the rows' distance results (ρ, coal's normal, robot point, obstacle point;
-        m), ``normals`` (k, 3) unit, ``joint_ids`` (k,) the joints carrying the robot
-        points; the rest as :meth:`floor_in_key_order` (``closing`` as an array). The
-        margin of Eq. (4) is formed in the kernel when the last cycle's rows are these
+        m; the unit normals ``(p_r − p_o)/ρ`` are formed again from them, as the query
+        forms them: rows without a plane), ``joint_ids`` (k,) the joints carrying the
+        robot points; the rest as :meth:`floor_in_key_order` (``closing`` as an array).
+        The margin of Eq. (4) is formed in the kernel when the last cycle's rows are these
         pairs in this order (:meth:`FloorMargin.same_rows`), else by
         :meth:`FloorMargin.margin_list` on the kernel's rows. Equal to the numpy path to
-        rounding (the sums run in another order), with the same decisions."""
+        rounding (the sums run in another order), with the same decisions.
+
+        When the QP plan offers the k rows it filled from this task last cycle
+        (:class:`~taskqp.terms.Feed`), the kernel writes the rows and their bounds into
+        them too and the plan copies nothing (not when :class:`FloorMargin` forms the
+        bounds: then the plan copies them)."""
         k = len(distances)
+        nv = self._nv
         J = robot.kinematics.J
         if J.ndim == 1:
-            J = J.reshape(6, robot.nv)
+            J = J.reshape(6, nv)
         mask = self._mask_of.get(joint_ids)
         if mask is None:
             mask = self._support[joint_ids]
             self._mask_of.put(joint_ids, mask)
-        rho_s, band = self.rho_s, self.rho0 - self.rho_s
+        rho_s, rho0 = self.rho_s, self.rho0
+        band = rho0 - rho_s
         inner = closest < rho_s + 0.5 * band
         margin = self._margin
         same = margin.same_rows(q, t, keys) if inner else None
         w_prev = self._w_kept
-        C = np.empty((k, self._nv))
-        lower = np.empty(k)
+        in_kernel = same is not None and w_prev is not None and w_prev[0] is same[1]
+        feed = self._feed
+        offer = None if feed is None else feed.offer
+        fed = False
+        if offer is not None and (in_kernel or not inner):
+            if offer is not self._offer_ok:  # a new offer: its rows fit the kernel's?
+                rows = offer.rows
+                ok = (len(rows) == 3 and rows[0].ndim == 2 and rows[0].shape[1] == nv
+                      and rows[0].flags.c_contiguous and rows[1].flags.c_contiguous
+                      and rows[0].dtype == np.float64 and rows[1].dtype == np.float64)
+                self._offer_ok = offer if ok else None
+            fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
+                   and offer.priority == self.priority and offer.thread == get_ident())
+        C = np.empty((k, nv))
+        if fed:
+            assert offer is not None
+            Cp, lower, upper = offer.rows
+        else:
+            Cp, lower, upper = C, np.empty(k), self._no_upper[:k]
         use_c = closing is not None
         cl = closing if closing is not None else lower
-        rate = -min(self.xi / band, 1.0 / dt)
-        if same is not None and w_prev is not None and w_prev[0] is same[1]:
+        key = (dt, self.xi, rho0, rho_s)
+        if key != self._par_key:  # −γ/dt (1/s), ρ_s (m), 1/dt (1/s), m_max (m)
+            self._par = np.array([-min(self.xi / band, 1.0 / dt), rho_s, 1.0 / dt,
+                                  MARGIN_CAP * band])
+            self._par_key = key
+        if in_kernel:
+            assert same is not None and w_prev is not None
             q_prev, _, C_prev, h = same
-            top = kern.damper_rows(w, normals, J, mask, q, q_prev, w_prev[1], C_prev, cl, rate,
-                                   rho_s, 1.0 / dt, MARGIN_CAP * band, h, use_c, True, C,
-                                   lower)
-            margin.last_max = top
+            margin.last_max = kern.damper_rows(w, J, mask, q, q_prev, w_prev[1], C_prev, cl,
+                                               self._par, h, use_c, True, C, Cp, lower)
             margin.keep_list(q, t, dt, keys, distances, C)
         else:
-            kern.damper_rows(w, normals, J, mask, q, q, w, C, cl, rate, rho_s, 1.0 / dt, 0.0,
-                             0.0, use_c, False, C, lower)
+            kern.damper_rows(w, J, mask, q, q, w, C, cl, self._par, 0.0, use_c, False, C, Cp,
+                             lower)
             if inner:  # a new set of pairs or a step of the clock: FloorMargin decides
                 lower = self._floor_lower(True, robot, q, t, dt, keys, distances,
                                           None if closing is None else closing.tolist(), C)
@@ -840,8 +874,10 @@ class AvoidancePointsTask(Task):
                 margin.reset()
         self._w_kept = (distances, w) if inner else None
         self._cycle = (points, 0, self._speed(closest))
-        return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
-                           capacity=self.capacity, use=Use.QP)]
+        if feed is not None:
+            feed.written = offer if fed else None
+        return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
+                           capacity=self.capacity, use=Use.QP, feed=feed)]
 
     def _key_order(self, keys: np.ndarray
                    ) -> tuple[list[int] | None, np.ndarray | None, np.ndarray]:

@@ -392,3 +392,91 @@ def test_joint_limits_beside_other_rows_are_copied(panda: taskqp.Robot) -> None:
         q = q0 + 0.01 * k
         np.testing.assert_array_equal(ca.step(q), cb.step(q))
     assert a[0]._feed.written is not None and a[2]._feed.written is None  # type: ignore
+
+
+class PaddedRows(StackItem):
+    """A padded constraint (capacity 5) of 1–5 rows that change every cycle, written into
+    the plan's offered rows when they are its m rows (the protocol of
+    :class:`~taskqp.solvers.qp_plan.RowsSlot`), else handed over as its own arrays."""
+
+    def __init__(self) -> None:
+        super().__init__(name="padded")
+        self._feed = taskqp.terms.Feed()
+        self.k = 0
+        self.written = 0
+
+    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        from taskqp.terms import Constraint
+
+        self.k += 1
+        m = 1 + (self.k // 3) % 5  # 3 cycles of each size, then the next
+        rng = np.random.default_rng(self.k)
+        C = rng.normal(size=(m, robot.nv))
+        lower = rng.uniform(-0.2, 0.05, m)  # some rows bind
+        feed = self._feed
+        feed.written = None
+        offer = feed.offer
+        if offer is not None and offer.thread == threading.get_ident() \
+                and offer.rows[1].shape[0] == m:
+            Cp, lp, up = offer.rows
+            Cp[...] = C
+            lp[...] = lower
+            feed.written = offer
+            self.written += 1
+            return [Constraint("padded", Cp, lp, up, capacity=5, feed=feed)]
+        return [Constraint("padded", C, lower, np.full(m, np.inf), capacity=5, feed=feed)]
+
+
+def test_padded_rows_fed_as_their_row_count_changes(panda: taskqp.Robot) -> None:
+    """A constraint whose row count changes every few cycles, written into the plan's rows
+    while the count stays (the slot offers the m rows it filled; a new count is copied and
+    padded, then offered again): the plan's rows and bounds bit for bit those of the same
+    rows copied, at the same configurations. (q̇ to 1e-9 only: the random rows make some
+    QPs ill-conditioned, and the back-end's answer to them varies in its last digits
+    from run to run, with the same buffers.)"""
+    q0 = panda.neutral()
+    a, b = [*_stack(panda, q0), PaddedRows()], [*_stack(panda, q0), PaddedRows()]
+    ca = taskqp.Controller(panda, a, solver="qp", damping=0.01, dt=0.01)
+    cb = taskqp.Controller(panda, [*(Unfed(i) for i in b)], solver="qp", damping=0.01,
+                           dt=0.01)
+    p0 = panda.frame_pose(q0, "panda_hand")[0]
+    q = q0.copy()
+    for k in range(60):
+        for stack in (a, b):
+            stack[0].set_target(_target(p0, k))  # type: ignore[attr-defined]
+        x, y = ca.step(q, 0.01 * k).copy(), cb.step(q, 0.01 * k).copy()
+        pa, pb = ca.solver.plan, cb.solver.plan  # type: ignore[attr-defined]
+        assert np.array_equal(_bits(pa.C), _bits(pb.C))
+        assert np.array_equal(_bits(pa.lu), _bits(pb.lu))
+        assert np.array_equal(_bits(pa.Jxd), _bits(pb.Jxd))
+        np.testing.assert_allclose(x, y, rtol=0.0, atol=1e-9)
+        q = panda.integrate(q, x, 0.01)
+    assert a[3].written >= 30 and b[3].written == 0  # type: ignore[attr-defined]
+
+
+def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -> None:
+    """Plan.fill's first test with a slot that does not feed (the joint limits beside other
+    rows): the fed slots' fills are not called, the other one fills (and copies) as usual."""
+    q0 = panda.neutral()
+    stack = [*_stack(panda, q0), PaddedRows()]
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for k in range(3):
+        ctrl.step(q0 + 0.001 * k)
+    plan = ctrl.solver.plan  # type: ignore[attr-defined]
+    assert not plan.feeds and plan.fed and [i for i, _ in plan.rest] == [2]
+    fills: list[int] = []
+    rest: list[int] = []
+
+    def spy(fill: Any, calls: list[int]) -> Any:
+        def wrapped(t: Term) -> bool:
+            calls.append(1)
+            return bool(fill(t))
+        return wrapped
+
+    plan.fills = [spy(f, fills) for f in plan.fills]
+    plan.rest = [(i, spy(f, rest)) for i, f in plan.rest]
+    ctrl.step(q0 + 0.01)  # (the padded rows keep their count on this cycle: fed)
+    assert stack[3]._feed.written is not None  # type: ignore[attr-defined]
+    assert fills == [] and rest == [1] and ctrl.solver.plan is plan  # type: ignore[attr-defined]
+    lower = stack[2].terms(panda, q0 + 0.01, 0.0, 0.01)[0].lower  # the limits were copied
+    np.testing.assert_array_equal(plan.l[: panda.nv], lower)

@@ -6,6 +6,7 @@ capacity growth, margins) and in the bench's closed loop. Without numba they ski
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -23,10 +24,11 @@ from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.obstacles import Box, Capsule, Sphere
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.limits import JointLimits
+from taskqp.stack import StackItem
 from taskqp.tasks import PoseTask, PostureTask
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.avoidance_points import MARGIN_CAP, FloorMargin, floor_lower_list
-from taskqp.terms import Constraint, Use
+from taskqp.terms import Constraint, Term, Use
 
 
 def _kernels() -> DamperKernels:
@@ -108,9 +110,11 @@ def test_damper_rows_are_line_rows_and_the_floor_of_eqs_3_4(panda, rng, case: st
         keys = np.arange(k, dtype=np.int64) * 3
         keys.flags.writeable = False
         w = rng.normal(size=(k, 10))
-        w[:, 0] = rng.uniform(0.05, 0.3, k)
         n = rng.normal(size=(k, 3))
         n /= np.linalg.norm(n, axis=1)[:, None]
+        w[:, 0] = rng.uniform(0.05, 0.3, k)
+        w[:, 4:7] = w[:, 7:10] + w[:, :1] * n  # witness points ρ apart along n
+        n = (w[:, 4:7] - w[:, 7:10]) / w[:, :1]  # the normals as the query forms them
         w_prev = w.copy()
         w_prev[:, 0] += rng.normal(scale=1e-3 if case != "capped" else 0.5, size=k)
         if case == "capped":
@@ -128,10 +132,12 @@ def test_damper_rows_are_line_rows_and_the_floor_of_eqs_3_4(panda, rng, case: st
         mask = task._support[jid]
         C, lower = np.empty((k, nv)), np.empty(k)
         rate = -min(task.xi / (task.rho0 - task.rho_s), 1.0 / dt)
-        top = kern.damper_rows(w, n, panda.kinematics.J, mask, q, q_prev, w_prev, C_prev,
-                               lower if closing is None else closing, rate, task.rho_s,
-                               1.0 / dt, MARGIN_CAP * (task.rho0 - task.rho_s), dt,
-                               closing is not None, True, C, lower)
+        par = np.array([rate, task.rho_s, 1.0 / dt, MARGIN_CAP * (task.rho0 - task.rho_s)])
+        Cp = np.full((k, nv), np.nan)  # the solver's rows (Feed): the same rows written
+        top = kern.damper_rows(w, panda.kinematics.J, mask, q, q_prev, w_prev, C_prev,
+                               lower if closing is None else closing, par, dt,
+                               closing is not None, True, C, Cp, lower)
+        assert np.array_equal(Cp, C)
         np.testing.assert_allclose(C, C0, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(lower, lower0, rtol=1e-12, atol=1e-12)
         if case == "nan":
@@ -144,9 +150,9 @@ def test_damper_rows_are_line_rows_and_the_floor_of_eqs_3_4(panda, rng, case: st
             assert top == MARGIN_CAP * (task.rho0 - task.rho_s)
         # without the margin: Eq. (3) alone (the rows the same)
         C2, lower2 = np.empty((k, nv)), np.empty(k)
-        top2 = kern.damper_rows(w, n, panda.kinematics.J, mask, q, q, w, C2,
-                                lower2 if closing is None else closing, rate, task.rho_s,
-                                1.0 / dt, 0.0, 0.0, closing is not None, False, C2, lower2)
+        top2 = kern.damper_rows(w, panda.kinematics.J, mask, q, q, w, C2,
+                                lower2 if closing is None else closing, par, 0.0,
+                                closing is not None, False, C2, C2, lower2)
         assert top2 == 0.0 and np.array_equal(C2, C)
         want = np.array(floor_lower_list(w[:, 0].tolist(), task.rho0, task.rho_s, task.xi, dt,
                                          None if closing is None else closing.tolist()))
@@ -194,7 +200,7 @@ class _Counted:
         self.calls = {True: 0, False: 0}
 
     def damper_rows(self, *a: Any) -> float:
-        self.calls[bool(a[15])] += 1
+        self.calls[bool(a[11])] += 1
         top: float = self._rows(*a)
         return top
 
@@ -302,3 +308,79 @@ def test_no_kernels_with_taskqp_numba_0() -> None:
     got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.split()
     assert got == ["True", "True"]
+
+
+class _Unfed(StackItem):
+    """The same task, its terms without their feed: the QP plan copies the damper rows."""
+
+    def __init__(self, item: StackItem) -> None:
+        super().__init__(priority=item.priority, name=item.name)
+        self.item = item
+
+    def bind(self, robot: Any) -> None:
+        self.item.bind(robot)
+
+    def serve(self, use: Any) -> None:
+        self.item.serve(use)
+
+    def terms(self, robot: Any, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        return [dataclasses.replace(term, feed=None) for term in self.item.terms(robot, q, t, dt)]
+
+    def errors(self) -> dict[str, float]:
+        return self.item.errors()
+
+
+@pytest.mark.parametrize("scene", ["bench", "moving"])
+def test_the_floor_written_into_the_plan_is_the_floor_copied(panda, scene: str) -> None:
+    """The compiled floor written straight into the QP plan's rows (Feed) against the same
+    task's terms copied by the plan, at the same configurations: the plan's rows and
+    bounds bit for bit, q̇ to 1e-9; on the bench scene and on moving obstacles whose
+    pairs enter and leave ρ₀ (a new row count is copied and padded, then fed again)."""
+    _kernels()
+    q0 = panda.neutral()
+    p0, quat0 = panda.frame_pose(q0, "panda_hand")
+    center = p0 + np.array([0.0, 0.15, -0.1])
+
+    def make() -> tuple[list[StackItem], ObstacleAvoidance]:
+        if scene == "bench":
+            obstacles: list[Any] = [Sphere(center + np.array([0.0, 0.10, 0.0]), 0.08)]
+            avoid = ObstacleAvoidance(obstacles, 0.6, 1e-4, hard=True, rho_s=0.05, xi=0.5,
+                                      capacity=10)
+        else:
+            obstacles = [Sphere(center, 0.05), Box(center + np.array([0.0, 0.2, 0.0]),
+                                                   [0.1, 0.1, 0.1])]
+            avoid = ObstacleAvoidance(obstacles, 0.25, 1e-4, hard=True, rho_s=0.03, xi=0.5,
+                                      capacity=4, per="shape")
+        pose = PoseTask("panda_hand", p0, quat0, kv=bench_qp.KV, kw=bench_qp.KV)
+        return [pose, PostureTask(q0.copy(), gain=1.0, weight=bench_qp.POSTURE_WEIGHT),
+                JointLimits(), avoid], avoid
+
+    a, fed = make()
+    b, copied = make()
+    ca = Controller(panda, a, solver="qp", damping=0.01, dt=0.01)
+    cb = Controller(panda, [*b[:3], _Unfed(copied)], solver="qp", damping=0.01, dt=0.01)
+    q = q0.copy()
+    written, sizes = 0, set()
+    for k in range(300):
+        t = 0.01 * k
+        for stack in (a, b):
+            stack[0].set_target(bench_qp.target(p0, t))  # type: ignore[attr-defined]
+            if scene == "moving":
+                for j, o in enumerate(stack[3]._obstacles):  # type: ignore[attr-defined]
+                    o.set_pose(center + 0.15 * np.array([np.sin(1.1 * t + j),
+                                                         np.cos(0.9 * t) - 0.5,
+                                                         0.3 * np.sin(2.3 * t + 2 * j)]))
+        x, y = ca.step(q, t).copy(), cb.step(q, t).copy()
+        pa, pb = ca.solver.plan, cb.solver.plan  # type: ignore[attr-defined]
+        assert np.array_equal(pa.C, pb.C) and np.array_equal(pa.lu, pb.lu)
+        np.testing.assert_allclose(x, y, rtol=0.0, atol=1e-9)
+        assert fed.errors() == copied.errors()
+        written += fed._feed is not None and fed._feed.written is not None
+        sizes.add(ca.last_terms[3].rows)
+        q = panda.integrate(q, x, 0.01)
+    assert fed._kernels is not None and copied._feed is not None
+    assert copied._feed.written is None or copied._feed.offer is None
+    if scene == "bench":
+        assert written >= 290
+    else:
+        assert len(sizes) >= 3 and 100 <= written < 300
