@@ -35,7 +35,7 @@ import numpy as np
 
 from taskqp.compiled import OPTIONS, build
 
-__all__ = ["DamperKernels", "gather_rows_numpy", "kernels"]
+__all__ = ["HEAD", "DamperKernels", "gather_rows_numpy", "kernels", "state_size"]
 
 
 # ------------------------------------------------------------------ numpy twins
@@ -68,28 +68,52 @@ def _gather_rows(view: Any, idx: Any, w: Any, n: Any) -> float:
     return s
 
 
-def _damper_rows(w: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev: Any, C_prev: Any,
-                 closing: Any, par: Any, h: float, use_c: bool, use_m: bool, C: Any, Cp: Any,
-                 lower: Any) -> float:
-    """The damper's rows ``C`` (k, nv) and bounds ``lower`` (k,) m/s (see the module
+#: floats before the per-row parts of a floor state (:func:`state_size`): −γ/dt (1/s),
+#: ρ_s (m), 1/dt (1/s), the margin cap m_max (m), the rows reserved (capacity)
+HEAD = 5
+
+
+def state_size(nv: int, capacity: int) -> int:
+    """Length of the one float array :func:`_damper_rows` keeps its state in: the
+    :data:`HEAD` constants, then q of its last call (nv), ρᵢ of its last rows
+    (capacity, m), the closing speeds cᵢ of this call (capacity, m/s) and two row buffers
+    (capacity × nv each) that calls fill in turn — the last call's rows are the margin's
+    C_prev while this call writes the other buffer."""
+    return HEAD + nv + 2 * capacity + 2 * capacity * nv
+
+
+def _damper_rows(w: Any, J: Any, mask: Any, q: Any, st: Any, Cp: Any, lower: Any, h: float,
+                 side: int, use_c: bool, use_m: bool) -> float:
+    """The damper's rows (k, nv) and bounds ``lower`` (k,) m/s (see the module
     docstring), from the table rows ``w`` (k, 10) — the unit normals
     ``nᵢ = (p_r − p_o)/ρ`` formed from them as :func:`_gather_rows` does (the same two
     float operations: the same values) —, the joints' spatial Jacobian ``J`` (6, nv)
     (pinocchio's ``data.J``) and the support rows ``mask`` (k, nv) (1.0 where the
-    velocity moves the row's body). ``par`` (4,): ``rate`` = −γ/dt (1/s), ``rho_s`` (m),
-    ``inv_dt`` = 1/dt (1/s) and the margin cap m_max (m); ``h`` the last cycle's dt (s);
-    ``use_c``: the closing speeds ``closing`` (k,) m/s count; ``use_m``: the margin is
-    measured. The rows also go to ``Cp`` (k, nv) (the solver's rows, :class:`~taskqp.
-    terms.Feed`; or ``C`` itself).
+    velocity moves the row's body), at the configuration ``q`` (nv,).
 
-    With the margin (Eq. (4)): Δq = ``q − q_prev`` (nq = nv), the last rows ``C_prev``
-    (k, nv) and distances ``w_prev[:, 0]`` of the same pairs in the same order,
-    ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − h cᵢ − ρᵢ`` clipped to [0, m_max]; a NaN remainder
-    leaves every row without a margin (as :meth:`FloorMargin.margin_list`). Returns the
-    largest margin (m; NaN after a NaN remainder, 0 without the margin)."""
+    ``st`` is the floor's state (:func:`state_size`, for nv and the capacity it was made
+    for, k <= capacity): the constants (−γ/dt, ρ_s, 1/dt, m_max), the closing speeds cᵢ
+    (m/s, read when ``use_c``) and row buffer ``side`` (0 or 1), which receives the rows
+    (and ``Cp`` (k, nv) too: the solver's rows, :class:`~taskqp.terms.Feed`, or that
+    buffer itself). ``h`` is the last call's dt (s).
+
+    With the margin (``use_m``, Eq. (4)): Δq = ``q − q_prev`` with q_prev the q of the last
+    call, the last call's rows (buffer 1 − ``side``) and distances ρᵢ(k−1) of the same
+    pairs in the same order: ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − h cᵢ − ρᵢ`` clipped to
+    [0, m_max]; a NaN remainder leaves every row without a margin (as
+    :meth:`FloorMargin.margin_list`). Then q and the ρᵢ are kept in ``st`` for the next
+    call. Returns the largest margin (m; NaN after a NaN remainder, 0 without the
+    margin)."""
     k = w.shape[0]
     nv = J.shape[1]
-    rate, rho_s, inv_dt, cap = par[0], par[1], par[2], par[3]
+    rate, rho_s, inv_dt, cap = st[0], st[1], st[2], st[3]
+    cap_rows = int(st[4])
+    o_q = HEAD
+    o_rho = o_q + nv
+    o_c = o_rho + cap_rows
+    o_rows = o_c + cap_rows
+    o_new = o_rows + side * cap_rows * nv
+    o_old = o_rows + (1 - side) * cap_rows * nv
     for r in range(k):  # nᵀ[I | −S(p)] = [nᵀ, (p × n)ᵀ], then times J, masked
         rho = w[r, 0]
         n0 = (w[r, 4] - w[r, 7]) / rho
@@ -99,23 +123,25 @@ def _damper_rows(w: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev: Any, C_
         a0 = p1 * n2 - p2 * n1
         a1 = p2 * n0 - p0 * n2
         a2 = p0 * n1 - p1 * n0
+        row = o_new + r * nv
         for j in range(nv):
             if mask[r, j] != 0.0:
                 x = (n0 * J[0, j] + n1 * J[1, j] + n2 * J[2, j]
                      + a0 * J[3, j] + a1 * J[4, j] + a2 * J[5, j]) * mask[r, j]
             else:
                 x = 0.0
-            C[r, j] = x
+            st[row + j] = x
             Cp[r, j] = x
     top = 0.0
     if use_m:  # Eq. (4): the remainders first (a NaN anywhere: no margin at all)
         for r in range(k):
             s = 0.0
+            row = o_old + r * nv
             for j in range(nv):
-                s += C_prev[r, j] * (q[j] - q_prev[j])
-            x = s + w_prev[r, 0]
+                s += st[row + j] * (q[j] - st[o_q + j])
+            x = s + st[o_rho + r]
             if use_c:
-                x -= h * closing[r]
+                x -= h * st[o_c + r]
             x -= w[r, 0]
             if x > 0.0:
                 if x > cap:
@@ -132,10 +158,14 @@ def _damper_rows(w: Any, J: Any, mask: Any, q: Any, q_prev: Any, w_prev: Any, C_
     for r in range(k):  # Eq. (3)
         b = (w[r, 0] - rho_s) * rate
         if use_c:
-            b += closing[r]
+            b += st[o_c + r]
         if use_m:
             b += lower[r] * inv_dt
         lower[r] = b
+    for j in range(nv):  # kept for the next call's margin
+        st[o_q + j] = q[j]
+    for r in range(k):
+        st[o_rho + r] = w[r, 0]
     return top
 
 
@@ -158,8 +188,7 @@ class DamperKernels:
                                       **opts)(_gather_rows)
         f_j = nt.Array(f8, 2, "F")
         b1 = nt.boolean
-        sigs = [f8(c2, jt, c2, c1, c1, c2, c2, c1, c1, f8, b1, b1, c2, c2, c1)
-                for jt in (f_j, c2, a2)]
+        sigs = [f8(c2, jt, c2, c1, c1, c2, c1, f8, nt.intp, b1, b1) for jt in (f_j, c2, a2)]
         self.damper_rows = numba.njit(sigs, **opts)(_damper_rows)
 
 

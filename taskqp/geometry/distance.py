@@ -201,7 +201,8 @@ class PairOrder:
     """The rows of one cycle in pair order (:meth:`DistanceQuery.compute_in_pair_order`):
     every shape–obstacle pair within ρ₀, shape-major, so their keys ``shape · n_o +
     obstacle`` rise. ``w`` (k, 10): coal's results of the rows (ρ, coal's normal, the
-    robot point, the obstacle point; m); ``normals`` (k, 3) unit, obstacle → robot;
+    robot point, the obstacle point; m); ``normals`` (k, 3) unit, obstacle → robot
+    (read-only: the query keeps them as the pairs' last normals);
     ``distances`` the ρᵢ as floats (m) and ``closest`` their minimum; ``clearance``,
     ``penetrating``, ``pairs_checked``, ``empty_obstacles`` as in
     :class:`AvoidancePoints`. The index arrays are read-only and the same objects while
@@ -677,7 +678,8 @@ class DistanceQuery:
         if got is None:
             return None
         rows, w, n = got
-        self._prev.write_rows(rows, rows.cols[3], n)
+        n.flags.writeable = False  # (this cycle's own normals: held, not copied)
+        self._prev.write_rows(rows, rows.cols[3], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
         return PairOrder(pp, rows, w, n, d_sel, closest, dmin, n_neg, len(dist), st.n_empty)
 

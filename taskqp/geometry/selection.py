@@ -284,12 +284,14 @@ class PreviousNormals:
         self.flush()
         self._table[a, b] = normals
 
-    def write_rows(self, key: object, flat: np.ndarray, normals: np.ndarray) -> None:
+    def write_rows(self, key: object, flat: np.ndarray, normals: np.ndarray,
+                   copy: bool = True) -> None:
         """Rows ``flat`` (a * n_b + b) get ``normals``; ``key`` names that set of
-        rows (the same object while the rows stay the same)."""
+        rows (the same object while the rows stay the same). ``copy=False``: ``normals``
+        is held as it is (a read-only array nobody changes)."""
         if key is not self._key:
             self.flush()
-        self._key, self._idx, self._n = key, flat, normals.copy()
+        self._key, self._idx, self._n = key, flat, normals.copy() if copy else normals
 
 
 def fallback_directions(prev: np.ndarray, a: np.ndarray, b: np.ndarray, centers_a: np.ndarray,

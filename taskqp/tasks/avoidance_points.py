@@ -151,7 +151,7 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError
-from taskqp.geometry.damper_kernels import DamperKernels
+from taskqp.geometry.damper_kernels import HEAD, DamperKernels, state_size
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
@@ -571,14 +571,17 @@ class AvoidancePointsTask(Task):
         #: floor's rows in key order, :meth:`_key_order`)
         self._order_of = ByArray()
         self._keys_named: dict[tuple[int, ...], np.ndarray] = {}  # sorted keys, one array
-        #: (the distances list FloorMargin kept, the (k, 10) rows they came from) of the last
-        #: compiled floor cycle (:meth:`floor_compiled`: ρ(k−1) read from the rows)
-        self._w_kept: tuple[list[float], np.ndarray] | None = None
         #: the last plan offer found to fit the compiled floor's rows (:meth:`floor_compiled`)
         self._offer_ok: Offer | None = None
-        #: the compiled floor's constants for (dt, ξ, ρ₀, ρ_s) ``_par_key``
-        self._par = np.zeros(4)
-        self._par_key: tuple[float, float, float, float] | None = None
+        #: the compiled floor's state (:meth:`_state_of`), made for ``_state_key``, its
+        #: closing speeds and two row buffers (views), the buffer of the last call, and the
+        #: distances list of the rows it kept (None: none kept)
+        self._state = np.zeros(0)
+        self._state_key: tuple[int, int, float, float, float, float] | None = None
+        self._closing_rows = self._state
+        self._row_buffers = (np.zeros((0, 0)), np.zeros((0, 0)))
+        self._side = 0
+        self._kept_by: list[float] | None = None
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -831,8 +834,9 @@ class AvoidancePointsTask(Task):
         inner = closest < rho_s + 0.5 * band
         margin = self._margin
         same = margin.same_rows(q, t, keys) if inner else None
-        w_prev = self._w_kept
-        in_kernel = same is not None and w_prev is not None and w_prev[0] is same[1]
+        st = self._state_of(nv, dt)
+        # the margin's last rows are the kernel's last call's (its other buffer, its q and ρ)
+        in_kernel = same is not None and self._kept_by is same[1]
         feed = self._feed
         offer = None if feed is None else feed.offer
         fed = False
@@ -845,39 +849,53 @@ class AvoidancePointsTask(Task):
                 self._offer_ok = offer if ok else None
             fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
                    and offer.priority == self.priority and offer.thread == get_ident())
-        C = np.empty((k, nv))
+        side = self._side = 1 - self._side
+        C = self._row_buffers[side][:k]
         if fed:
             assert offer is not None
             Cp, lower, upper = offer.rows
         else:
             Cp, lower, upper = C, np.empty(k), self._no_upper[:k]
         use_c = closing is not None
-        cl = closing if closing is not None else lower
-        key = (dt, self.xi, rho0, rho_s)
-        if key != self._par_key:  # −γ/dt (1/s), ρ_s (m), 1/dt (1/s), m_max (m)
-            self._par = np.array([-min(self.xi / band, 1.0 / dt), rho_s, 1.0 / dt,
-                                  MARGIN_CAP * band])
-            self._par_key = key
+        if use_c:
+            self._closing_rows[:k] = closing
         if in_kernel:
-            assert same is not None and w_prev is not None
-            q_prev, _, C_prev, h = same
-            margin.last_max = kern.damper_rows(w, J, mask, q, q_prev, w_prev[1], C_prev, cl,
-                                               self._par, h, use_c, True, C, Cp, lower)
+            assert same is not None
+            margin.last_max = kern.damper_rows(w, J, mask, q, st, Cp, lower, same[3], side,
+                                               use_c, True)
             margin.keep_list(q, t, dt, keys, distances, C)
         else:
-            kern.damper_rows(w, J, mask, q, q, w, C, cl, self._par, 0.0, use_c, False, C, Cp,
-                             lower)
+            kern.damper_rows(w, J, mask, q, st, Cp, lower, 0.0, side, use_c, False)
             if inner:  # a new set of pairs or a step of the clock: FloorMargin decides
                 lower = self._floor_lower(True, robot, q, t, dt, keys, distances,
                                           None if closing is None else closing.tolist(), C)
             else:
                 margin.reset()
-        self._w_kept = (distances, w) if inner else None
+        self._kept_by = distances if inner else None
         self._cycle = (points, 0, self._speed(closest))
         if feed is not None:
             feed.written = offer if fed else None
         return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
                            capacity=self.capacity, use=Use.QP, feed=feed)]
+
+    def _state_of(self, nv: int, dt: float) -> np.ndarray:
+        """The compiled floor's state (:func:`~taskqp.geometry.damper_kernels.state_size`)
+        for nv, the capacity and the cycle's dt (made again when one of them, ξ, ρ₀ or ρ_s
+        changed: then no row of the last call is kept)."""
+        key = (nv, self.capacity, dt, self.xi, self.rho0, self.rho_s)
+        if key != self._state_key:
+            cap = self.capacity
+            band = self.rho0 - self.rho_s
+            st = self._state = np.zeros(state_size(nv, cap))
+            st[:HEAD] = (-min(self.xi / band, 1.0 / dt), self.rho_s, 1.0 / dt,
+                         MARGIN_CAP * band, cap)
+            o_c = HEAD + nv + cap
+            self._closing_rows = st[o_c:o_c + cap]
+            rows = st[o_c + cap:].reshape(2, cap, nv)
+            self._row_buffers = (rows[0], rows[1])
+            self._state_key = key
+            self._kept_by = None
+        return self._state
 
     def _key_order(self, keys: np.ndarray
                    ) -> tuple[list[int] | None, np.ndarray | None, np.ndarray]:

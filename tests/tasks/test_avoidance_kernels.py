@@ -19,7 +19,13 @@ from numpy.lib.stride_tricks import as_strided
 
 from taskqp.controller import Controller
 from taskqp.eval import bench_qp
-from taskqp.geometry.damper_kernels import DamperKernels, gather_rows_numpy, kernels
+from taskqp.geometry.damper_kernels import (
+    HEAD,
+    DamperKernels,
+    gather_rows_numpy,
+    kernels,
+    state_size,
+)
 from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.obstacles import Box, Capsule, Sphere
 from taskqp.geometry.robot_geometry import RobotGeometry
@@ -118,7 +124,7 @@ def test_damper_rows_are_line_rows_and_the_floor_of_eqs_3_4(panda, rng, case: st
         w_prev = w.copy()
         w_prev[:, 0] += rng.normal(scale=1e-3 if case != "capped" else 0.5, size=k)
         if case == "capped":
-            w_prev[0, 0] += 1.0  # a remainder beyond the cap
+            w_prev[0, 0] = w[0, 0] + 1.0  # a remainder beyond the cap
         if case == "none":
             w_prev[:, 0] -= 1.0  # every remainder negative: no margin
         if case == "nan":
@@ -130,13 +136,22 @@ def test_damper_rows_are_line_rows_and_the_floor_of_eqs_3_4(panda, rng, case: st
         C0, lower0, top0 = _numpy_floor(task, panda, w, n, jid, closing, margin, q, 1.0 + dt,
                                         dt, keys)
         mask = task._support[jid]
-        C, lower = np.empty((k, nv)), np.empty(k)
         rate = -min(task.xi / (task.rho0 - task.rho_s), 1.0 / dt)
-        par = np.array([rate, task.rho_s, 1.0 / dt, MARGIN_CAP * (task.rho0 - task.rho_s)])
-        Cp = np.full((k, nv), np.nan)  # the solver's rows (Feed): the same rows written
-        top = kern.damper_rows(w, panda.kinematics.J, mask, q, q_prev, w_prev, C_prev,
-                               lower if closing is None else closing, par, dt,
-                               closing is not None, True, C, Cp, lower)
+        cap = k + int(rng.integers(0, 3))  # rows reserved beyond the k used
+        st = np.full(state_size(nv, cap), np.nan)
+        st[:HEAD] = (rate, task.rho_s, 1.0 / dt, MARGIN_CAP * (task.rho0 - task.rho_s), cap)
+        side = int(rng.integers(0, 2))
+        o_c = HEAD + nv + cap
+        rows = st[o_c + cap:].reshape(2, cap, nv)
+        st[HEAD:HEAD + nv] = q_prev  # the last call's q, ρ and rows (the other buffer)
+        st[HEAD + nv:HEAD + nv + k] = w_prev[:, 0]
+        rows[1 - side, :k] = C_prev
+        if closing is not None:
+            st[o_c:o_c + k] = closing
+        Cp, lower = np.full((k, nv), np.nan), np.empty(k)  # the solver's rows (Feed)
+        top = kern.damper_rows(w, panda.kinematics.J, mask, q, st, Cp, lower, dt, side,
+                               closing is not None, True)
+        C = rows[side, :k].copy()
         assert np.array_equal(Cp, C)
         np.testing.assert_allclose(C, C0, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(lower, lower0, rtol=1e-12, atol=1e-12)
@@ -148,12 +163,14 @@ def test_damper_rows_are_line_rows_and_the_floor_of_eqs_3_4(panda, rng, case: st
             np.testing.assert_array_equal(lower, (w[:, 0] - task.rho_s) * rate)
         if case == "capped":
             assert top == MARGIN_CAP * (task.rho0 - task.rho_s)
-        # without the margin: Eq. (3) alone (the rows the same)
-        C2, lower2 = np.empty((k, nv)), np.empty(k)
-        top2 = kern.damper_rows(w, panda.kinematics.J, mask, q, q, w, C2,
-                                lower2 if closing is None else closing, par, 0.0,
-                                closing is not None, False, C2, C2, lower2)
-        assert top2 == 0.0 and np.array_equal(C2, C)
+        # kept for the next call: this q and these distances
+        assert np.array_equal(st[HEAD:HEAD + nv], q)
+        assert np.array_equal(st[HEAD + nv:HEAD + nv + k], w[:, 0])
+        # without the margin: Eq. (3) alone (the same rows), into the other buffer
+        lower2 = np.empty(k)
+        top2 = kern.damper_rows(w, panda.kinematics.J, mask, q, st, rows[1 - side, :k],
+                                lower2, 0.0, 1 - side, closing is not None, False)
+        assert top2 == 0.0 and np.array_equal(rows[1 - side, :k], C)
         want = np.array(floor_lower_list(w[:, 0].tolist(), task.rho0, task.rho_s, task.xi, dt,
                                          None if closing is None else closing.tolist()))
         np.testing.assert_array_equal(lower2, want)
@@ -200,7 +217,7 @@ class _Counted:
         self.calls = {True: 0, False: 0}
 
     def damper_rows(self, *a: Any) -> float:
-        self.calls[bool(a[11])] += 1
+        self.calls[bool(a[10])] += 1
         top: float = self._rows(*a)
         return top
 
