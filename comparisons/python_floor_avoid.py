@@ -50,6 +50,7 @@ terms). The check above then holds to rounding (the kernels' sums run in another
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import math
 import time
@@ -98,8 +99,13 @@ def trajectory(robot: taskqp.Robot, cycles: int) -> tuple[list[np.ndarray], list
         qdot = ctrl.step(q, t)
         if k >= 50:
             qs.append(q.copy())
-            dampers.append(next(x for x in ctrl.last_terms if isinstance(x, Constraint)
-                                and x.name == f"{avoid.name}.damper"))
+            got = next(x for x in ctrl.last_terms if isinstance(x, Constraint)
+                       and x.name == f"{avoid.name}.damper")
+            # copies: a term's arrays may be views of the QP plan's rows (Feed), valid until
+            # the task's next cycle
+            assert got.C is not None
+            dampers.append(dataclasses.replace(got, C=got.C.copy(), lower=got.lower.copy(),
+                                               upper=got.upper.copy()))
         q = robot.integrate(q, qdot, DT)
     return qs, dampers
 

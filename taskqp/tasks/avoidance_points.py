@@ -573,6 +573,7 @@ class AvoidancePointsTask(Task):
         self._keys_named: dict[tuple[int, ...], np.ndarray] = {}  # sorted keys, one array
         #: the last plan offer found to fit the compiled floor's rows (:meth:`floor_compiled`)
         self._offer_ok: Offer | None = None
+        self._fed_floor: Constraint | None = None  # the fed cycles' term (rows: the offer)
         #: the compiled floor's state (:meth:`_state_of`), made for ``_state_key``, its
         #: closing speeds and two row buffers (views), the buffer of the last call, and the
         #: distances list of the rows it kept (None: none kept)
@@ -873,10 +874,22 @@ class AvoidancePointsTask(Task):
                 margin.reset()
         self._kept_by = distances if inner else None
         self._cycle = (points, 0, self._speed(closest))
-        if feed is not None:
-            feed.written = offer if fed else None
-        return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
-                           capacity=self.capacity, use=Use.QP, feed=feed)]
+        if not fed:
+            if feed is not None:
+                feed.written = None
+            return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
+                               capacity=self.capacity, use=Use.QP, feed=feed)]
+        term = self._fed_floor  # the offer's rows: one term kept while the offer stands
+        if term is None or term.C is not Cp or term.feed is not feed:
+            term = self._fed_floor = Constraint(self._damper_name, Cp, lower, upper,
+                                                self.priority, capacity=self.capacity,
+                                                use=Use.QP, feed=feed)
+        else:
+            term.name, term.priority, term.capacity = (self._damper_name, self.priority,
+                                                       self.capacity)
+        assert feed is not None
+        feed.written = offer
+        return [term]
 
     def _state_of(self, nv: int, dt: float) -> np.ndarray:
         """The compiled floor's state (:func:`~taskqp.geometry.damper_kernels.state_size`)
