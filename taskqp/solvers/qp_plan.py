@@ -172,7 +172,8 @@ class RowsSlot(_RowsBase):
         self.vacated = plan.vacated  # the plan's list of rows turned into padding
         self.feeds = True
         self.offer = NO_OFFER
-        self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
+        #: the plan's list of offers, at index (fill): this slot's offer, None without one
+        self.expect: list[Offer | None] | None = None
         self.index = -1
 
     def fill(self, t: Term) -> bool:
@@ -207,14 +208,16 @@ class RowsSlot(_RowsBase):
         if feed is not None:  # offered: the m rows just filled (their padding is the slot's)
             tid = get_ident()
             if offer.thread != tid or offer.rows[1].shape[0] != m:
-                offer = Offer(tid, self.priority, (self.C[:m], self.lower[:m], self.upper[:m]))
+                offer = self.offer = Offer(tid, self.priority,
+                                           (self.C[:m], self.lower[:m], self.upper[:m]))
             feed.offer = offer
-        elif offer is not NO_OFFER:  # (rows filled without a feed: no offer stands)
-            offer = NO_OFFER
-        if offer is not self.offer:
-            self.offer = offer
-            if self.expect is not None:
-                self.expect[self.index] = offer
+            want: Offer | None = offer
+        else:  # (rows filled without a feed: no offer stands, and none is expected)
+            self.offer = NO_OFFER
+            want = None
+        expect = self.expect
+        if expect is not None and expect[self.index] is not want:
+            expect[self.index] = want
         return True
 
     def _pad(self, m: int) -> None:
@@ -359,7 +362,8 @@ class Plan:
         self.fills: list[Callable[[Term], bool]] = []  # the slots' fill methods, bound once
         self.feeds = False  #: every slot feeds (Feed)
         #: some slot feeds: then ``expect`` holds each feeding slot's offer and None for
-        #: the others (fill's first test), ``rest`` the (index, fill) of the others
+        #: the others (fill's first test), ``rest`` the (index, fill) of the others and of
+        #: the padded-constraint slots
         self.fed = False
         self.expect: list[Offer | None] = []
         self.rest: list[tuple[int, Callable[[Term], bool]]] = []
@@ -418,8 +422,10 @@ class Plan:
         its producer (:class:`~taskqp.terms.Feed`: the same class, use and priority, the
         rows written for the term's weight) and no other term wrote anywhere, one
         comparison of the offers answers for the fed slots: there is nothing to copy or
-        check there, and only the slots that do not feed (:attr:`rest`) fill. A term
-        written into another term's slot answers False (:meth:`_unaliased`).
+        check there, and only the slots that do not feed and the padded-constraint slots
+        (:attr:`rest`; fed or copied by turns as the row count changes: their fill returns
+        at once when fed) fill. A term written into another term's slot answers False
+        (:meth:`_unaliased`).
         """
         if terms.__class__ is not list and not isinstance(terms, Sequence):
             return False  # build_plan says what is wrong
@@ -655,7 +661,13 @@ def build_plan(
     # (the slots write only their own entry, an Offer: the list is theirs as list[Offer])
     offers = cast(list[Offer], plan.expect)
     for i, slot in enumerate(plan.slots):
-        if isinstance(slot, ObjectiveSlot | IdentitySlot | RowsSlot) and slot.feeds:
+        if isinstance(slot, RowsSlot):  # fed or copied by turns: always filled (cheap when
+            # fed), None expected until it offers
+            slot.expect, slot.index = plan.expect, i
+            plan.fed = True
+            plan.expect[i] = None
+            plan.rest.append((i, plan.fills[i]))
+        elif isinstance(slot, ObjectiveSlot | IdentitySlot) and slot.feeds:
             slot.expect, slot.index = offers, i
             plan.fed = True
         else:

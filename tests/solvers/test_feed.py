@@ -456,14 +456,15 @@ def test_padded_rows_fed_as_their_row_count_changes(panda: taskqp.Robot) -> None
 
 def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -> None:
     """Plan.fill's first test with a slot that does not feed (the joint limits beside other
-    rows): the fed slots' fills are not called, the other one fills (and copies) as usual."""
+    rows): the fed slots' fills are not called, the other one fills (and copies) as usual,
+    and the padded rows' slot is called and finds its rows written."""
     q0 = panda.neutral()
     stack = [*_stack(panda, q0), PaddedRows()]
     ctrl = taskqp.Controller(panda, stack, solver="qp")
     for k in range(3):
         ctrl.step(q0 + 0.001 * k)
     plan = ctrl.solver.plan  # type: ignore[attr-defined]
-    assert not plan.feeds and plan.fed and [i for i, _ in plan.rest] == [2]
+    assert not plan.feeds and plan.fed and [i for i, _ in plan.rest] == [2, 3]
     fills: list[int] = []
     rest: list[int] = []
 
@@ -477,6 +478,7 @@ def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -
     plan.rest = [(i, spy(f, rest)) for i, f in plan.rest]
     ctrl.step(q0 + 0.01)  # (the padded rows keep their count on this cycle: fed)
     assert stack[3]._feed.written is not None  # type: ignore[attr-defined]
-    assert fills == [] and rest == [1] and ctrl.solver.plan is plan  # type: ignore[attr-defined]
+    # (the limits fill; the padded rows' slot, always called, finds them written)
+    assert fills == [] and rest == [1, 1] and ctrl.solver.plan is plan  # type: ignore[attr-defined]
     lower = stack[2].terms(panda, q0 + 0.01, 0.0, 0.01)[0].lower  # the limits were copied
     np.testing.assert_array_equal(plan.l[: panda.nv], lower)
