@@ -70,8 +70,9 @@ class Offer:
     objective ``(A, b)``, ``A = √w J`` (m, nv) and ``b = √w ẋ`` (m,); for joint bounds
     ``(LU, lower, upper)``, ``LU`` (2, nv) the block ``[lower; upper]`` and its two rows;
     for a padded constraint ``(C, lower, upper)``, the m rows the slot filled last (``C``
-    (m, nv)): the producer writes ``C`` and ``lower`` there only for a term of m rows
-    whose ``upper`` is the one the slot holds (the padding rows stay the slot's);
+    (m, nv)): the producer writes ``C`` and ``lower`` there only for a term of m rows,
+    and its term's ``C``, ``lower`` and ``upper`` are those views (the padding rows stay
+    the slot's);
     ``held``: the ``(J, w)`` whose ``√w J`` the objective rows already hold (a constant J),
     or None. Compared by identity only.
     """

@@ -157,8 +157,9 @@ class RowsSlot(_RowsBase):
     It offers its rows to the term's :class:`~taskqp.terms.Feed`: an
     :class:`~taskqp.terms.Offer` of ``(C, lower, upper)``, the m rows it filled last (a
     new offer whenever m changes; the padding below them stays the slot's). A producer
-    that wrote ``C`` and ``lower`` of a term of those m rows there (its ``upper`` as the
-    slot holds it) sets ``written`` to the offer, and the fill copies nothing."""
+    that wrote ``C`` and ``lower`` of a term of those m rows there sets ``written`` to the
+    offer and hands the offered views themselves as the term's ``C``, ``lower`` and
+    ``upper``; the fill then copies nothing."""
 
     __slots__ = ("capacity", "expect", "feeds", "index", "kind", "last", "nv", "offer",
                  "vacated")
@@ -182,15 +183,17 @@ class RowsSlot(_RowsBase):
         if type(t) is not self.kind or t.priority != self.priority or t.use is _REFERENCE:
             return False
         Ct, lt, ut = t.C, t.lower, t.upper
+        feed = t.feed
+        if feed is not None and feed.written is self.offer:
+            rows = self.offer.rows  # the producer's term holds the offered views themselves
+            if Ct is rows[0] and lt is rows[1] and ut is rows[2]:
+                return True
         if Ct is None:
             return False
         shape = lt.shape
         if len(shape) != 1 or ut.shape != shape:
             return False
         m = shape[0]
-        feed = t.feed
-        if feed is not None and feed.written is self.offer and m == self.last:
-            return True  # (the producer checked C's shape against the offer's rows)
         if m > self.capacity or Ct.shape != (m, self.nv):
             return False
         if m == self.capacity:
