@@ -144,17 +144,18 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
+from threading import get_ident
 from typing import Any, Literal
 
 import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError
-from taskqp.geometry.damper_kernels import DamperKernels
+from taskqp.geometry.damper_kernels import HEAD, DamperKernels, state_size
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Objective, Role, Term, Use
+from taskqp.terms import Constraint, Objective, Offer, Role, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["MARGIN_CAP", "MIN_DAMPER_BAND", "AvoidancePointsTask", "ByArray", "FloorMargin", "Form",
@@ -570,9 +571,18 @@ class AvoidancePointsTask(Task):
         #: floor's rows in key order, :meth:`_key_order`)
         self._order_of = ByArray()
         self._keys_named: dict[tuple[int, ...], np.ndarray] = {}  # sorted keys, one array
-        #: (the distances list FloorMargin kept, the (k, 10) rows they came from) of the last
-        #: compiled floor cycle (:meth:`floor_compiled`: ρ(k−1) read from the rows)
-        self._w_kept: tuple[list[float], np.ndarray] | None = None
+        #: the last plan offer found to fit the compiled floor's rows (:meth:`floor_compiled`)
+        self._offer_ok: Offer | None = None
+        self._fed_floor: Constraint | None = None  # the fed cycles' term (rows: the offer)
+        #: the compiled floor's state (:meth:`_state_of`), made for ``_state_key``, its
+        #: closing speeds and two row buffers (views), the buffer of the last call, and the
+        #: distances list of the rows it kept (None: none kept)
+        self._state = np.zeros(0)
+        self._state_key: tuple[int, int, float, float, float, float] | None = None
+        self._closing_rows = self._state
+        self._row_buffers = (np.zeros((0, 0)), np.zeros((0, 0)))
+        self._side = 0
+        self._kept_by: list[float] | None = None
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -792,56 +802,113 @@ class AvoidancePointsTask(Task):
         return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
                            capacity=self.capacity, use=Use.QP)]
 
-    def floor_compiled(self, kern: DamperKernels, w: np.ndarray, normals: np.ndarray,
-                       joint_ids: np.ndarray, distances: list[float], closest: float,
-                       keys: np.ndarray, points: int, closing: np.ndarray | None,
-                       robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+    def floor_compiled(self, kern: DamperKernels, w: np.ndarray, joint_ids: np.ndarray,
+                       distances: list[float], closest: float, keys: np.ndarray, points: int,
+                       closing: np.ndarray | None, robot: Robot, q: np.ndarray, t: float,
+                       dt: float) -> list[Term]:
         """:meth:`floor_in_key_order` of the rows :meth:`line_rows` makes, both in one
         call of the compiled :func:`~taskqp.geometry.damper_kernels.damper_rows`: ``w``
         (k, 10) the rows' distance results (ρ, coal's normal, robot point, obstacle point;
-        m), ``normals`` (k, 3) unit, ``joint_ids`` (k,) the joints carrying the robot
-        points; the rest as :meth:`floor_in_key_order` (``closing`` as an array). The
-        margin of Eq. (4) is formed in the kernel when the last cycle's rows are these
+        m; the unit normals ``(p_r − p_o)/ρ`` are formed again from them, as the query
+        forms them: rows without a plane), ``joint_ids`` (k,) the joints carrying the
+        robot points; the rest as :meth:`floor_in_key_order` (``closing`` as an array).
+        The margin of Eq. (4) is formed in the kernel when the last cycle's rows are these
         pairs in this order (:meth:`FloorMargin.same_rows`), else by
         :meth:`FloorMargin.margin_list` on the kernel's rows. Equal to the numpy path to
-        rounding (the sums run in another order), with the same decisions."""
+        rounding (the sums run in another order), with the same decisions.
+
+        When the QP plan offers the k rows it filled from this task last cycle
+        (:class:`~taskqp.terms.Feed`), the kernel writes the rows and their bounds into
+        them too and the plan copies nothing (not when :class:`FloorMargin` forms the
+        bounds: then the plan copies them)."""
         k = len(distances)
+        nv = self._nv
         J = robot.kinematics.J
         if J.ndim == 1:
-            J = J.reshape(6, robot.nv)
+            J = J.reshape(6, nv)
         mask = self._mask_of.get(joint_ids)
         if mask is None:
             mask = self._support[joint_ids]
             self._mask_of.put(joint_ids, mask)
-        rho_s, band = self.rho_s, self.rho0 - self.rho_s
+        rho_s, rho0 = self.rho_s, self.rho0
+        band = rho0 - rho_s
         inner = closest < rho_s + 0.5 * band
         margin = self._margin
         same = margin.same_rows(q, t, keys) if inner else None
-        w_prev = self._w_kept
-        C = np.empty((k, self._nv))
-        lower = np.empty(k)
+        st = self._state_of(nv, dt)
+        # the margin's last rows are the kernel's last call's (its other buffer, its q and ρ)
+        in_kernel = same is not None and self._kept_by is same[1]
+        feed = self._feed
+        offer = None if feed is None else feed.offer
+        fed = False
+        if offer is not None and (in_kernel or not inner):
+            if offer is not self._offer_ok:  # a new offer: its rows fit the kernel's?
+                rows = offer.rows
+                ok = (len(rows) == 3 and rows[0].ndim == 2 and rows[0].shape[1] == nv
+                      and rows[0].flags.c_contiguous and rows[1].flags.c_contiguous
+                      and rows[0].dtype == np.float64 and rows[1].dtype == np.float64)
+                self._offer_ok = offer if ok else None
+            fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
+                   and offer.priority == self.priority and offer.thread == get_ident())
+        side = self._side = 1 - self._side
+        C = self._row_buffers[side][:k]
+        if fed:
+            assert offer is not None
+            Cp, lower, upper = offer.rows
+        else:
+            Cp, lower, upper = C, np.empty(k), self._no_upper[:k]
         use_c = closing is not None
-        cl = closing if closing is not None else lower
-        rate = -min(self.xi / band, 1.0 / dt)
-        if same is not None and w_prev is not None and w_prev[0] is same[1]:
-            q_prev, _, C_prev, h = same
-            top = kern.damper_rows(w, normals, J, mask, q, q_prev, w_prev[1], C_prev, cl, rate,
-                                   rho_s, 1.0 / dt, MARGIN_CAP * band, h, use_c, True, C,
-                                   lower)
-            margin.last_max = top
+        if use_c:
+            self._closing_rows[:k] = closing
+        if in_kernel:
+            assert same is not None
+            margin.last_max = kern.damper_rows(w, J, mask, q, st, Cp, lower, same[3], side,
+                                               use_c, True)
             margin.keep_list(q, t, dt, keys, distances, C)
         else:
-            kern.damper_rows(w, normals, J, mask, q, q, w, C, cl, rate, rho_s, 1.0 / dt, 0.0,
-                             0.0, use_c, False, C, lower)
+            kern.damper_rows(w, J, mask, q, st, Cp, lower, 0.0, side, use_c, False)
             if inner:  # a new set of pairs or a step of the clock: FloorMargin decides
                 lower = self._floor_lower(True, robot, q, t, dt, keys, distances,
                                           None if closing is None else closing.tolist(), C)
             else:
                 margin.reset()
-        self._w_kept = (distances, w) if inner else None
+        self._kept_by = distances if inner else None
         self._cycle = (points, 0, self._speed(closest))
-        return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
-                           capacity=self.capacity, use=Use.QP)]
+        if not fed:
+            if feed is not None:
+                feed.written = None
+            return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
+                               capacity=self.capacity, use=Use.QP, feed=feed)]
+        term = self._fed_floor  # the offer's rows: one term kept while the offer stands
+        if term is None or term.C is not Cp or term.feed is not feed:
+            term = self._fed_floor = Constraint(self._damper_name, Cp, lower, upper,
+                                                self.priority, capacity=self.capacity,
+                                                use=Use.QP, feed=feed)
+        else:
+            term.name, term.priority, term.capacity = (self._damper_name, self.priority,
+                                                       self.capacity)
+        assert feed is not None
+        feed.written = offer
+        return [term]
+
+    def _state_of(self, nv: int, dt: float) -> np.ndarray:
+        """The compiled floor's state (:func:`~taskqp.geometry.damper_kernels.state_size`)
+        for nv, the capacity and the cycle's dt (made again when one of them, ξ, ρ₀ or ρ_s
+        changed: then no row of the last call is kept)."""
+        key = (nv, self.capacity, dt, self.xi, self.rho0, self.rho_s)
+        if key != self._state_key:
+            cap = self.capacity
+            band = self.rho0 - self.rho_s
+            st = self._state = np.zeros(state_size(nv, cap))
+            st[:HEAD] = (-min(self.xi / band, 1.0 / dt), self.rho_s, 1.0 / dt,
+                         MARGIN_CAP * band, cap)
+            o_c = HEAD + nv + cap
+            self._closing_rows = st[o_c:o_c + cap]
+            rows = st[o_c + cap:].reshape(2, cap, nv)
+            self._row_buffers = (rows[0], rows[1])
+            self._state_key = key
+            self._kept_by = None
+        return self._state
 
     def _key_order(self, keys: np.ndarray
                    ) -> tuple[list[int] | None, np.ndarray | None, np.ndarray]:
