@@ -980,7 +980,7 @@ class _Layout:
             if code in (_GOAL, _GOAL_EQ):  # a goal slot (_EqualitySlot: a hard equality)
                 if code == _GOAL and (t.__class__ is not Objective or t.role is not _TASK):
                     return None
-                if sources is None or (code == _GOAL and t.feed is not None):  # type: ignore[union-attr]
+                if sources is None or (code == _GOAL and t.feed is not None):
                     if not a.fill(t):
                         return None
                 else:
