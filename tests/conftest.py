@@ -51,6 +51,17 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(20261213)
 
 
+def require_kernels() -> None:
+    """Skip the calling test (or module, at module level) unless taskqp's compiled kernels
+    are on: numba installed and not switched off by ``TASKQP_NUMBA=0``."""
+    pytest.importorskip("numba")
+    from taskqp.compiled import numba_module
+
+    if numba_module() is None:
+        pytest.skip("the compiled kernels are switched off (TASKQP_NUMBA=0)",
+                    allow_module_level=True)
+
+
 def random_configuration(robot: taskqp.Robot, rng: np.random.Generator) -> np.ndarray:
     lo = np.where(np.isfinite(robot.lower), robot.lower, -np.pi)
     hi = np.where(np.isfinite(robot.upper), robot.upper, np.pi)

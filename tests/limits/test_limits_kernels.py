@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 import taskqp
 from taskqp.eval import bench_qp
@@ -12,7 +13,7 @@ from taskqp.limits import joint_limit_kernels as kernels_mod
 
 def _pair(robot: taskqp.Robot, **kw: float) -> tuple[taskqp.JointLimits, taskqp.JointLimits]:
     """The same limit twice: compiled bounds and the numpy path."""
-    pytest.importorskip("numba")
+    require_kernels()
     fast, slow = taskqp.JointLimits(**kw), taskqp.JointLimits(**kw)
     if fast._kernels is None:
         pytest.skip("numba kernels unavailable (TASKQP_NUMBA=0)")
@@ -40,7 +41,7 @@ def test_kernel_bounds_bit_equal_to_numpy_on_random_and_degenerate_q(panda) -> N
 
 
 def test_kernel_keeps_nan_as_the_clip_ufunc_does() -> None:
-    pytest.importorskip("numba")
+    require_kernels()
     kern = kernels_mod.kernels()
     if kern is None:
         pytest.skip("numba kernels unavailable (TASKQP_NUMBA=0)")

@@ -24,12 +24,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 from taskqp.solvers import qp_kernels
 from taskqp.solvers.qp import QPSolver
 from taskqp.terms import Constraint, JointBounds, Objective, Term
 
-pytest.importorskip("numba")
+require_kernels()
 
 
 @pytest.fixture(scope="module", autouse=True)

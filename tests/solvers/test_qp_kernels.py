@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 from taskqp.solvers import qp_kernels
 from taskqp.solvers.qp import QPSolver
@@ -29,7 +30,7 @@ from taskqp.solvers.qp_shortcut import (
 )
 from taskqp.terms import Constraint, JointBounds, Objective, Term
 
-pytest.importorskip("numba")
+require_kernels()
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.terms import Constraint, JointBounds, Objective, Role, Sense, SolveResult, Term, Use
@@ -29,7 +30,7 @@ def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str
     if request.param == "numpy":
         monkeypatch.setattr(reference, "kernels", lambda: None)
     else:
-        pytest.importorskip("numba")
+        require_kernels()
         if reference.kernels() is None:
             pytest.skip("the compiled kernels are switched off (TASKQP_NUMBA=0)")
     _EXACT[0] = request.param == "numpy"

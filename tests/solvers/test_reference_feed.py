@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 import taskqp
 from taskqp.solvers.objective_slot import ObjectiveSlot
@@ -93,7 +94,7 @@ def _controllers(panda: taskqp.Robot, compiled: bool, posture_priority: int = 0
 def test_fed_goal_rows_give_the_copied_answer_bit_for_bit(
         panda: taskqp.Robot, compiled: bool, posture_priority: int) -> None:
     if compiled:
-        pytest.importorskip("numba")
+        require_kernels()
     fed, plain, fed_stack = _controllers(panda, compiled, posture_priority)
     q0 = panda.neutral()
     p0 = panda.frame_pose(q0, "panda_hand")[0]
@@ -180,7 +181,7 @@ def test_same_shaped_goal_terms_that_swap_places_keep_their_rows(
     sees the move (a term written into another term's slot) and lays the terms out over a
     new buffer: the answer is that of the same terms copied."""
     if compiled:
-        pytest.importorskip("numba")
+        require_kernels()
     q0 = panda.neutral() + 0.05
     tasks = _two_poses(panda, q0)
     for task in tasks:
@@ -325,7 +326,7 @@ def test_the_arena_kernel_gives_the_numpy_answer(n: int) -> None:
     """The kernel reading everything from the solver's arena (no secondary term, the bounds
     written into the arena by their producer) against the numpy path on copies of the same
     terms: q̇ to rounding, the same status and info; and it was the arena kernel."""
-    pytest.importorskip("numba")
+    require_kernels()
     rng = np.random.default_rng(n)
     counter = [0]
     statuses: set[str] = set()
@@ -368,7 +369,7 @@ def test_the_fed_cycle_is_the_short_paths_answer(panda: taskqp.Robot) -> None:
     """ReferenceSolver._solve_fed (every term written into its offer, the arena's λ and 1/v
     current) against the same closed loop with it switched off (the short path's arena
     call): bit for bit, while the damping and the velocity limits change under it."""
-    pytest.importorskip("numba")
+    require_kernels()
     fed, other, stack = _controllers(panda, compiled=True)
     other_stack = [item.item for item in other.tasks]  # type: ignore[attr-defined]
     other = taskqp.Controller(panda, other_stack, solver="reference", damping=0.01, dt=0.01)

@@ -11,16 +11,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
-from taskqp.compiled import numba_module
 from taskqp.solvers import reference_kernels as rk
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.terms import JointBounds, Objective, Role, SolveResult, Term, Use
 
-pytest.importorskip("numba")
-if numba_module() is None:  # TASKQP_NUMBA=0: the solvers build no kernel to compare
-    pytest.skip("the compiled kernels are switched off (TASKQP_NUMBA=0)",
-                allow_module_level=True)
+require_kernels()  # (the module: without the kernels there is nothing to compare)
 
 EPS = float(np.finfo(float).eps)
 

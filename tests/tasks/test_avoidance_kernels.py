@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import random_configuration
+from conftest import random_configuration, require_kernels
 from numpy.lib.stride_tricks import as_strided
 
 from taskqp.controller import Controller
@@ -38,7 +38,7 @@ from taskqp.terms import Constraint, Term, Use
 
 
 def _kernels() -> DamperKernels:
-    pytest.importorskip("numba")
+    require_kernels()
     k = kernels()
     assert k is not None
     return k

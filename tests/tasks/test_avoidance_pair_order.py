@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import random_configuration
+from conftest import random_configuration, require_kernels
 
 from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.obstacles import Box, Capsule, Plane, Sphere
@@ -126,7 +126,7 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
     the same points; while pairs enter and leave ρ₀, rows swap their closest-first order,
     margins run and the capacity is raised once."""
     if path == "compiled":
-        pytest.importorskip("numba")
+        require_kernels()
     rng = np.random.default_rng(11)
     q = panda.neutral()
     panda.update(q)

@@ -7,6 +7,7 @@ from threading import get_ident
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 import taskqp
 from taskqp.eval import bench_qp
@@ -14,7 +15,7 @@ from taskqp.terms import Offer
 
 
 def _pair(**kw: object) -> tuple[taskqp.PoseTask, taskqp.PoseTask]:
-    pytest.importorskip("numba")
+    require_kernels()
     fast, slow = taskqp.PoseTask(**kw), taskqp.PoseTask(**kw)  # type: ignore[arg-type]
     if fast._kernels is None:
         pytest.skip("numba kernels unavailable (TASKQP_NUMBA=0)")
