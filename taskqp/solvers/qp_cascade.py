@@ -187,7 +187,8 @@ defines it (``tests/solvers/test_qp_kernels.py`` compares the two; ``Cascade._ke
 None`` forces the numpy path).
 
 The multi-level path has its kernel too (:func:`~taskqp.solvers.qp_kernels.cascade_shortcut`,
-:meth:`Cascade._run_compiled`): when no level is sticky, no time budget is set and the
+:meth:`Cascade._run_compiled`): on at most ``CASCADE_MAX_NV`` joints (its dense loops lose
+to numpy's BLAS products beyond), when no level is sticky, no time budget is set and the
 cycle was not handed over by a failed one-level solve, :meth:`Cascade.run` first tries the
 whole cascade in one call — per level the product ``N = BᵀB``, the Cholesky solve, the
 lifted step or the shortcuts over the rows in z, and the lock ``Z ← Z · null(A Z)`` with the
@@ -260,6 +261,10 @@ _NO_LEVELS: frozenset[int] = frozenset()
 _min, _sum = np.minimum.reduce, np.add.reduce  # without ndarray.min/sum's Python wrapper
 
 _gesdd = lapack.dgesdd  # the SVD np.linalg.svd calls, without its Python wrapper
+#: the most joints the compiled multi-level pass takes (:meth:`Cascade.run`): its dense
+#: loops (the products in Z-coordinates, the locks) beat numpy's BLAS calls on small chains
+#: and lose to them on long ones (``taskqp bench --only dof``)
+CASCADE_MAX_NV = 30
 _FEW_ROWS = 48  # up to this many rows, a pass over floats beats numpy's calls (_screen)
 
 
@@ -562,7 +567,7 @@ class Cascade:
             plan.write_damping(self.d)
         kern = self._kern
         if (kern is not None and failed is None and self.shortcut and not self.sticky
-                and self.budget is None):
+                and self.budget is None and self.nv <= CASCADE_MAX_NV):
             done = self._run_compiled(kern, plan, t0)
             if done is not None:
                 return done

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from conftest import require_kernels
 
-from taskqp.solvers import qp_kernels
+from taskqp.solvers import qp_cascade, qp_kernels
 from taskqp.solvers.qp import QPSolver
 from taskqp.terms import Constraint, JointBounds, Objective, Term
 
@@ -288,3 +288,26 @@ def test_cascade_kernel_equals_the_full_exact_solve(kern: qp_kernels.QPKernels,
             held += fast.active_set_shortcuts > before[1]
     assert exact.shortcuts == 0
     assert compared >= 150 and held >= 20, (compared, held)
+
+
+def test_long_chains_take_the_numpy_pass(kern: qp_kernels.QPKernels,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Beyond ``CASCADE_MAX_NV`` joints the multi-level cycle is numpy's (its BLAS products
+    beat the kernel's loops there): the kernel is never called and q̇ is the numpy path's bit
+    for bit; at the gate itself the kernel answers."""
+    rng = np.random.default_rng(5)
+    n = 9
+    mats = [rng.standard_normal((6, n)), rng.standard_normal((2, n)),
+            rng.standard_normal((2, n)), rng.standard_normal((1, n))]
+    for gate, called in ((n - 1, False), (n, True)):
+        monkeypatch.setattr(qp_cascade, "CASCADE_MAX_NV", gate)
+        fast, slow, counting = _pair(kern, n, damping=0.05)
+        for k in range(30):
+            terms = _levels_terms(k, mats, n, False)
+            a, b = fast.solve(terms), slow.solve(terms)
+            if not called:
+                np.testing.assert_array_equal(a.qdot, b.qdot)
+                assert a.status == b.status
+        assert bool(counting.status) is called
+        if called:
+            assert counting.status.count(qp_kernels.CASCADE_DONE) > 20
