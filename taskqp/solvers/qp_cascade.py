@@ -218,6 +218,7 @@ from scipy.linalg import lapack
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
 from taskqp.solvers.qp_kernels import (
     CASCADE_KEY,
+    CASCADE_NO_FREEDOM,
     INHERIT_MARGIN,
     ROUTE_FREE,
     ROUTE_GUESS,
@@ -265,6 +266,10 @@ _gesdd = lapack.dgesdd  # the SVD np.linalg.svd calls, without its Python wrappe
 #: loops (the products in Z-coordinates, the locks) beat numpy's BLAS calls on small chains
 #: and lose to them on long ones (``taskqp bench --only dof``)
 CASCADE_MAX_NV = 30
+#: the most cycles the compiled multi-level pass waits before it is tried again after
+#: finding no freedom left for a level (:class:`_KeptLevels`: 1, 3, 7, ... cycles while it
+#: keeps finding none)
+_MAX_BACKOFF = 63
 _FEW_ROWS = 48  # up to this many rows, a pass over floats beats numpy's calls (_screen)
 
 
@@ -312,9 +317,11 @@ class _KeptLevels:
     """What the compiled cascade (:meth:`Cascade._run_compiled`) keeps for one plan: the
     kernel's int arena ``iw`` and float arena ``g`` (qp_kernels.cascade_shortcut), the
     per-level block ``lev`` of ``iw``, the guess each level's codes hold (``loaded``) and
-    the answer's view ``q``."""
+    the answer's view ``q``; after the kernel found no freedom left for a level, ``skip``:
+    cycles left before it is tried again, ``backoff``: the wait after the next such decline
+    (doubled each time; both 0 after an answer)."""
 
-    __slots__ = ("g", "iw", "keys", "lev", "loaded", "plan", "q")
+    __slots__ = ("backoff", "g", "iw", "keys", "lev", "loaded", "plan", "q", "skip")
 
     def __init__(self, plan: Plan, rank_tol: float) -> None:
         self.plan = plan
@@ -330,6 +337,7 @@ class _KeptLevels:
         self.g[0] = rank_tol
         self.q = self.g[1:1 + n]
         self.keys: list[Key] = []
+        self.skip = self.backoff = 0
         self.rekey()
 
     def rekey(self) -> None:
@@ -608,6 +616,9 @@ class Cascade:
         kept = self._kept_levels
         if kept is None or kept.plan is not plan:
             kept = self._kept_levels = _KeptLevels(plan, self.rank_tol)
+        if kept.skip:  # it declined lately: the numpy pass, without the kernel's try first
+            kept.skip -= 1
+            return None
         lev, iw, loaded, keys = kept.lev, kept.iw, kept.loaded, kept.keys
         levels = plan.levels
         guesses: list[ActiveSet | None] = []
@@ -627,7 +638,14 @@ class Cascade:
             if status == CASCADE_KEY:  # the freedom each level reached: its next key
                 lev[:, 5] = np.where(lev[:, 9] >= 0, lev[:, 9], lev[:, 5])
                 kept.rekey()
+            elif status == CASCADE_NO_FREEDOM:  # a level above leaves no freedom: a
+                # structure that lasts, whose every cycle would pay for the kernel's try and
+                # the numpy pass (the other declines, rows binding that no shortcut answers,
+                # come and go within a few cycles: the kernel is tried again at once)
+                kept.backoff = min(2 * kept.backoff + 1, _MAX_BACKOFF)
+                kept.skip = kept.backoff
             return None
+        kept.backoff = 0
         if plan.vacated:
             for key, level in zip(keys, levels, strict=True):
                 self.backend.clear_duals((key, _slack_key(key, level)), plan.vacated)

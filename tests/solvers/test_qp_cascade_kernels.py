@@ -311,3 +311,35 @@ def test_long_chains_take_the_numpy_pass(kern: qp_kernels.QPKernels,
         assert bool(counting.status) is called
         if called:
             assert counting.status.count(qp_kernels.CASCADE_DONE) > 20
+
+
+def test_a_kernel_that_keeps_declining_is_tried_less_and_less(kern: qp_kernels.QPKernels
+                                                              ) -> None:
+    """A scene the kernel declines every cycle (level 0 of full rank: no freedom left for the
+    level below) pays for the kernel's try on a few cycles only (waits of 1, 3, 7, ... up to
+    63 cycles), and q̇ is the numpy pass's bit for bit; on a stack it answers it is tried
+    every cycle again."""
+    rng = np.random.default_rng(8)
+    n = 7
+    J0, J1 = rng.standard_normal((n, n)), rng.standard_normal((2, n))
+    fast, slow, counting = _pair(kern, n, damping=0.05)
+    for k in range(300):
+        terms: list[Term] = [
+            Objective("full", J0, np.sin(0.1 * k + np.arange(n)), 1.0, 0),
+            Objective("below", J1, np.cos(0.1 * k + np.arange(2)), 1.0, 1),
+            JointBounds("limits", -5.0 * np.ones(n), 5.0 * np.ones(n), 5.0 * np.ones(n)),
+        ]
+        a, b = fast.solve(terms), slow.solve(terms)
+        np.testing.assert_array_equal(a.qdot, b.qdot)
+        assert a.status == b.status
+    assert set(counting.status) <= {qp_kernels.CASCADE_NO_FREEDOM, qp_kernels.CASCADE_KEY}
+    assert 3 <= len(counting.status) <= 12, counting.status  # not 300 tries
+    # the same solver on a stack the kernel answers: once the wait is over, every cycle
+    mats = [rng.standard_normal((6, n)), J1, rng.standard_normal((2, n)),
+            rng.standard_normal((1, n))]
+    for k in range(130):
+        if k == 70:  # (more than the longest wait, 63 cycles)
+            tried = len(counting.status)
+        fast.solve(_levels_terms(k, mats, n, False))
+    assert len(counting.status) - tried == 60
+    assert qp_kernels.CASCADE_DONE in counting.status[tried:]
