@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import numpy as np
@@ -35,9 +34,7 @@ require_kernels()
 
 @pytest.fixture(scope="module", autouse=True)
 def kern() -> qp_kernels.QPKernels:
-    if os.environ.get("TASKQP_NUMBA", "1").strip() == "0":
-        pytest.skip("compiled kernels switched off (TASKQP_NUMBA=0)")
-    made = qp_kernels.kernels()
+    made = qp_kernels.kernels()  # (require_kernels: numba is here and switched on)
     assert made is not None  # numba is here: the kernel must build
     return made
 
