@@ -564,6 +564,7 @@ class ReferenceSolver:
         if code == LAW:  # a non-finite q̇ or bounds without velocity limits: as numpy's
             return self._finish(qd, limits, {"secondary": count})
         return None
+
     def _writable_rows(self, S: np.ndarray) -> np.ndarray:
         """A writable copy of read-only secondary rows ``S`` (a lower level's constant J,
         e.g. a posture's identity) for the kernel, whose signatures take writable arrays
@@ -1022,7 +1023,6 @@ class _Layout:
             order = self.lower_order
             secondary += lower if order is None else [lower[i] for i in order]
         return secondary, limits
-
 
     def _offer_bounds(self, t: JointBounds, i: int) -> None:
         """Offer the arena's rows [lower; upper] to the feed of ``t`` (term ``i``), made
