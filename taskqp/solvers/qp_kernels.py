@@ -285,6 +285,16 @@ def _refine(L: Any, S: Any, Yt: Any, x0: Any, C: Any, lo: Any, up: Any, w: Any, 
 
 
 # -------------------------------------------------------------- kernel
+def _finite_rows(C: Any, m: int, n: int) -> bool:
+    """Whether the rows ``C[:m, :n]`` hold no NaN/inf: their sum, in row order, is finite
+    (huge finite entries whose sum overflows fail it too)."""
+    total = 0.0
+    for i in range(m):
+        for t in range(n):
+            total += C[i, t]
+    return math.isfinite(total)
+
+
 def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: Any,
             refine: int, boxes: Any, work: Any, iwork: Any, x: Any) -> tuple[int, int]:
     """The one-level path's shortcuts (module docstring): ``M = Abdᵀ Abd`` (always written:
@@ -307,13 +317,8 @@ def _single(Abd: Any, M: Any, C: Any, lu: Any, d: float, check_c: bool, guess: A
             M[j, i] = s
     lo, up = lu[0], lu[1]
     m = lo.shape[0]
-    if check_c:
-        total = 0.0
-        for i in range(m):
-            for t in range(n):
-                total += C[i, t]
-        if not math.isfinite(total):
-            return -2, 0
+    if check_c and not _finite_rows(C, m, n):
+        return -2, 0
     trace = 0.0
     for i in range(n):
         trace += M[i, i]
@@ -636,13 +641,8 @@ def _cascade(Jxd: Any, C: Any, lu: Any, d: float, rank_tol: float, check_c: bool
     for i in range(m):  # Cascade._screen: no NaN bound, none crossed
         if not lo_all[i] <= up_all[i]:
             return 1
-    if check_c:
-        total = 0.0
-        for i in range(m):
-            for t in range(n):
-                total += C[i, t]
-        if not math.isfinite(total):
-            return 1
+    if check_c and not _finite_rows(C, m, n):
+        return 1
     nn = n * n
     Zb, Nb = work[:nn], work[nn:2 * nn]  # Z (n, n_z) and the next Z
     o = 2 * nn
@@ -904,8 +904,9 @@ def cascade_shortcut(f: Any, g: Any, iw: Any) -> int:
                     codes, g[1 + n:], g[1:1 + n])
 
 
-_HELPERS = ("_cholesky", "_solve", "_product", "_held_step", "_meets_kkt", "_refine",
-            "_clip_held", "_factored", "_single", "_full_rank", "_complement", "_cascade")
+_HELPERS = ("_cholesky", "_solve", "_product", "_finite_rows", "_held_step", "_meets_kkt",
+            "_refine", "_clip_held", "_factored", "_single", "_full_rank", "_complement",
+            "_cascade")
 
 
 class QPKernels:
