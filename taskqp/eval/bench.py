@@ -515,6 +515,7 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
     errors: dict[str, str] = {}
     best: dict[str, dict[str, Any]] = {}
     rounds: dict[str, list[float]] = {name: [] for name in names}
+    cycle_us: dict[str, list[np.ndarray]] = {name: [] for name in names}
     perf, thread = time.perf_counter, time.thread_time
     for _ in range(repeats):
         for name in names:
@@ -549,6 +550,7 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
                     Q[k] = q
             med = float(np.median(times[warmup:]))
             rounds[name].append(med)
+            cycle_us[name].append(times[warmup:])
             if name not in best or med < best[name]["median_us"]:
                 best[name] = {"times": times, "cpu": cpu, "Q": Q, "statuses": statuses,
                               "median_us": med}
@@ -564,6 +566,7 @@ def bench_self_collision(cycles: int = 800, warmup: int = 50, dt: float = 0.01,
         cpu_us = b["cpu"][warmup:]
         row.update(_stats(b["times"][warmup:], cpu_us if np.isfinite(cpu_us).all() else None))
         row["rounds_median_us"] = rounds[name]
+        row.update(bench_qp.minimum_over_rounds(cycle_us[name]))
         low = np.inf
         for k, q in enumerate(b["Q"]):
             probe_robot.update(q)
@@ -653,12 +656,16 @@ def _print_p99(report: dict[str, Any]) -> None:
     rows = [(n, r) for n, r in rows if "median_us" in r and r["median_us"] > 0]
     if not rows:
         return
-    print("\n[p99 / median] wall clock, and the thread's CPU time (the host's preemption of "
-          "the process left out)")
+    print("\n[p99 / median] wall clock; the thread's CPU time (the host's preemption of "
+          "the process left out); the per-cycle minimum over the rounds (the host's share "
+          "left out: bench_qp.minimum_over_rounds)")
     for name, r in rows:
         cpu = (f"{r['cpu_p99_us'] / r['cpu_median_us']:6.2f}" if r.get("cpu_median_us")
                else f"{'-':>6}")
-        print(f"  {name:<28} wall {r['p99_us'] / r['median_us']:6.2f}   cpu {cpu}")
+        low = (f"{r['min_rounds_p99_us'] / r['min_rounds_median_us']:6.2f} "
+               f"({r['min_rounds']} rounds)" if r.get("min_rounds_median_us") else "-")
+        print(f"  {name:<28} wall {r['p99_us'] / r['median_us']:6.2f}   cpu {cpu}   "
+              f"min over rounds {low}")
 
 
 def _print_table(report: dict[str, Any]) -> None:

@@ -34,7 +34,9 @@ solve, integrate ``q ← q ⊕ q̇ dt``. Measured for
 ``--repeats N`` runs the whole list N times in turn (interleaved: every variant
 once per round, so slow phases of a loaded machine hit all of them) and keeps,
 per variant, the round with the lowest median. Each row's ratio is given to
-taskqp, to pink/daqp and to roboplan of the same run.
+taskqp, to pink/daqp and to roboplan of the same run. ``min p99/med`` is the
+p99 over median of the per-cycle minimum over the rounds
+(:func:`minimum_over_rounds`: the code's own tail, the host's left out).
 
 The process is pinned to one core. Times are wall-clock per cycle (µs):
 median and 99th percentile after a warm-up; the ratio is peer / taskqp.
@@ -424,15 +426,37 @@ def summarise(name: str, res: dict[str, Any], warmup: int) -> dict[str, Any]:
     return row
 
 
+def minimum_over_rounds(rounds: list[np.ndarray]) -> dict[str, float]:
+    """The tail of the code without the host's: cycle by cycle, the least time (µs) of
+    that cycle over the rounds, and the median and 99th percentile of those minima.
+
+    Every round replays the same loop from the same start (a fresh controller, the
+    same targets), so cycle ``k`` does the same work in each round; what the host adds
+    (preemption, another process flushing the caches, a timer interrupt) lands on
+    cycles that differ from round to round, and the minimum drops it. A cycle that is
+    slow in every round (a replan, a fallback, the QP backend called where the
+    shortcut declines) stays slow. With one round the minima are that round's times.
+    Rounds of different lengths are cut to the shortest. The p99 ≤ 2 × median goal of
+    a quiet pinned core is judged on these (``min_rounds_p99_us`` /
+    ``min_rounds_median_us``) where the machine is shared."""
+    n = min(len(r) for r in rounds)
+    low = np.min(np.stack([np.asarray(r[:n], dtype=float) for r in rounds]), axis=0)
+    return {"min_rounds_median_us": float(np.median(low)),
+            "min_rounds_p99_us": float(np.percentile(low, 99)),
+            "min_rounds": len(rounds)}
+
+
 def run_interleaved(runs: list[tuple[str, Callable[[], dict[str, Any]]]], repeats: int,
                     warmup: int) -> list[dict[str, Any]]:
     """Every run once per round, ``repeats`` rounds; per run the round with the lowest
-    median (``rounds_median_us`` lists them all). A peer that is not installed gives a
-    row with ``error`` (one line) and is not retried."""
+    median (``rounds_median_us`` lists them all) and, over all rounds, the
+    :func:`minimum_over_rounds` of its cycle times. A peer that is not installed gives
+    a row with ``error`` (one line) and is not retried."""
     from taskqp.errors import PeerUnavailableError
 
     best: dict[str, dict[str, Any]] = {}
     medians: dict[str, list[float]] = {name: [] for name, _ in runs}
+    cycle_us: dict[str, list[np.ndarray]] = {name: [] for name, _ in runs}
     for _ in range(repeats):
         for name, fn in runs:
             if "error" in best.get(name, {}):
@@ -445,9 +469,13 @@ def run_interleaved(runs: list[tuple[str, Callable[[], dict[str, Any]]]], repeat
                 best[name] = {"name": name, "error": f"skipped, not installed: {exc}"}
                 continue
             medians[name].append(row["median_us"])
+            cycle_us[name].append(raw["times"][warmup:] * 1e-3)
             if name not in best or row["median_us"] < best[name]["median_us"]:
                 best[name] = row
     rows = [best[name] for name, _ in runs]
+    for r in rows:
+        if cycle_us.get(r["name"]):
+            r.update(minimum_over_rounds(cycle_us[r["name"]]))
     if repeats > 1:
         for r in rows:
             if "median_us" in r:
@@ -562,7 +590,8 @@ def _pinned(args: argparse.Namespace) -> int:
         f"dt={args.dt} s, pinned to CPU {core}"
         + (f"; best of {args.repeats} interleaved rounds" if args.repeats > 1 else "")
     )
-    print(f"{'run':<17}{'median µs':>11}{'p99 µs':>10}{'cpu p99/med':>12}{'× taskqp':>10}"
+    print(f"{'run':<17}{'median µs':>11}{'p99 µs':>10}{'cpu p99/med':>12}{'min p99/med':>12}"
+          f"{'× taskqp':>10}"
           f"{'× pink':>8}{'× roboplan':>11}{'track err mm':>14}  notes")
     for r in rows:
         if "error" in r:
@@ -580,6 +609,7 @@ def _pinned(args: argparse.Namespace) -> int:
         print(
             f"{r['name']:<17}{r['median_us']:>11.1f}{r['p99_us']:>10.1f}"
             f"{r.get('cpu_p99_us', math.nan) / r.get('cpu_median_us', math.nan):>12.2f}"
+            f"{r.get('min_rounds_p99_us', math.nan) / r.get('min_rounds_median_us', 1.0):>12.2f}"
             f"{r.get('ratio_to_taskqp', float('nan')):>10.2f}"
             f"{r.get('ratio_to_pink', float('nan')):>8.2f}"
             f"{r.get('ratio_to_roboplan', float('nan')):>11.2f}"

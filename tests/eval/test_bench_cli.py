@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from taskqp.cli.main import main
@@ -95,10 +97,59 @@ def test_rows_carry_the_threads_cpu_time_and_the_p99_table(
     assert "[p99 / median]" in out and "cpu p99/med" in out
     line = next(ln for ln in out.splitlines() if ln.strip().startswith("taskqp/reference ")
                 and "wall" in ln)
-    wall, cpu = (float(x) for x in line.split("wall")[1].split("cpu"))
+    got = re.search(r"wall\s+([\d.]+)\s+cpu\s+([\d.]+)\s+min over rounds\s+([\d.]+) "
+                    r"\((\d+) rounds\)", line)
+    assert got is not None, line
+    wall, cpu, low = (float(x) for x in got.groups()[:3])
     r = next(r for r in panda["results"] if r["name"] == "taskqp/reference")
     assert wall == pytest.approx(r["p99_us"] / r["median_us"], abs=0.01)
     assert cpu == pytest.approx(r["cpu_p99_us"] / r["cpu_median_us"], abs=0.01)
+    assert low == pytest.approx(r["min_rounds_p99_us"] / r["min_rounds_median_us"], abs=0.01)
+    assert int(got.group(4)) == r["min_rounds"] == 1
+
+
+def test_minimum_over_rounds_drops_the_hosts_spikes_and_keeps_the_codes() -> None:
+    """Cycle by cycle the least time over the rounds: a spike that lands on another cycle
+    in each round (the host) is gone, a cycle slow in every round (the code) stays; with
+    one round the statistics are that round's own; rounds are cut to the shortest."""
+    from taskqp.eval.bench_qp import minimum_over_rounds
+
+    rng = np.random.default_rng(3)
+    base = 10.0 + rng.random(400)
+    rounds = []
+    for _ in range(3):
+        r = base + rng.random(400) * 0.1
+        r[rng.choice(400, 40, replace=False)] += 50.0  # host: 10 % of cycles, other ones
+        rounds.append(r)
+    one = minimum_over_rounds(rounds[:1])
+    assert one["min_rounds"] == 1
+    assert one["min_rounds_p99_us"] == pytest.approx(np.percentile(rounds[0], 99))
+    assert one["min_rounds_p99_us"] > 50.0
+    low = minimum_over_rounds(rounds)
+    assert low["min_rounds"] == 3
+    assert low["min_rounds_p99_us"] < 11.2  # the spikes hit another cycle each round
+    assert low["min_rounds_median_us"] == pytest.approx(np.median(np.min(rounds, axis=0)))
+    slow = [r.copy() for r in rounds]
+    for r in slow:
+        r[::50] += 30.0  # the code: every 50th cycle in every round (2 %)
+    assert minimum_over_rounds(slow)["min_rounds_p99_us"] > 40.0
+    cut = minimum_over_rounds([rounds[0], rounds[1][:300]])
+    assert cut["min_rounds_median_us"] == pytest.approx(
+        np.median(np.minimum(rounds[0][:300], rounds[1][:300])))
+
+
+def test_interleaved_rounds_carry_the_minimum_over_rounds(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """With ``--repeats 2`` every row holds the per-cycle minimum over both rounds: its
+    median is at most the kept round's median."""
+    from taskqp.eval import bench_qp
+
+    assert bench_qp.main(["--only", "taskqp", "--cycles", "40", "--warmup", "10",
+                          "--repeats", "2", "--json"]) == 0
+    for r in json.loads(capsys.readouterr().out)["results"]:
+        assert r["min_rounds"] == 2
+        assert 0.0 < r["min_rounds_median_us"] <= r["median_us"] + 1e-9
+        assert r["min_rounds_median_us"] <= r["min_rounds_p99_us"]
 
 
 def test_set_target_is_timed_alone(capsys: pytest.CaptureFixture[str]) -> None:
