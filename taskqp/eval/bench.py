@@ -307,70 +307,97 @@ def _tunnel(spacing: float = 0.04, noise: float = 0.01, seed: int = 7) -> np.nda
     return P + rng.normal(scale=noise, size=P.shape)
 
 
-def bench_cloud_boom(cycles: int = 200, warmup: int = 30, dt: float = 0.02
-                     ) -> list[dict[str, Any]]:
+def bench_cloud_boom(cycles: int = 200, warmup: int = 30, dt: float = 0.02,
+                     repeats: int = 3) -> list[dict[str, Any]]:
     """The drill boom in the scanned tunnel (~10⁵ points, the speed issue's cloud
     benchmark): tool pose on a moving target + posture + joint limits + the hard
     damper on the cloud (ρ₀ = 0.4 m, as ``tasks/drill_tunnel.py``), QP mode. Rows
     ``boom static`` (the cloud built once) and ``boom replaced`` (a new scan every
-    cycle: ``set_points`` *inside* the timed cycle, ``set_points_us`` its share)."""
+    cycle: ``set_points`` *inside* the timed cycle, ``set_points_us`` its share).
+    The two take turns, ``repeats`` rounds of fresh loops; per row the round with the
+    lowest median is kept, and the per-cycle minimum over the rounds is added
+    (:func:`~taskqp.eval.bench_qp.minimum_over_rounds`)."""
+    frames = [_tunnel(seed=s) for s in range(4)]
+    kinds = ("boom static", "boom replaced")
+    best: dict[str, dict[str, Any]] = {}
+    cycle_us: dict[str, list[np.ndarray]] = {kind: [] for kind in kinds}
+    for _ in range(repeats):
+        for kind in kinds:
+            if "error" in best.get(kind, {}):
+                continue
+            row = _boom_round(kind, frames, cycles, warmup, dt)
+            total = row.pop("cycle_us", None)
+            if total is not None:
+                cycle_us[kind].append(total)
+            if kind not in best or ("median_us" in row
+                                    and row["median_us"] < best[kind]["median_us"]):
+                best[kind] = row
+    rows = [best[kind] for kind in kinds]
+    for r in rows:
+        if cycle_us[r["solver"]]:
+            r.update(bench_qp.minimum_over_rounds(cycle_us[r["solver"]]))
+    return rows
+
+
+def _boom_round(kind: str, frames: list[np.ndarray], cycles: int, warmup: int, dt: float
+                ) -> dict[str, Any]:
+    """One fresh loop of :func:`bench_cloud_boom`'s row ``kind``: its statistics, and its
+    cycle times (µs, after the warm-up) as ``cycle_us``; or ``error``."""
     from taskqp.geometry.obstacles import PointCloud
     from taskqp.tasks.avoidance import ObstacleAvoidance
 
-    frames = [_tunnel(seed=s) for s in range(4)]
-    rows = []
-    for kind in ("boom static", "boom replaced"):
-        robot = load_robot("drill_boom")
-        q0 = robot.neutral()
-        p0, quat0 = robot.frame_pose(q0, "tool")
-        pose = PoseTask("tool", p0, quat0, kv=1.5, kw=1.5, v_max=0.5, w_max=0.25)
-        cloud = PointCloud(frames[0], name="tunnel_scan")
-        avoid = ObstacleAvoidance([cloud], rho0=0.4, mu=2e-2, form="line", hard=True,
-                                  rho_s=0.1, xi=0.3)
-        tasks: list[StackItem] = [pose, avoid, PostureTask(q0.copy(), gain=0.5, priority=2),
-                                  JointLimits()]
-        row: dict[str, Any] = {"points": int(frames[0].shape[0]), "solver": kind}
-        try:
-            ctrl = Controller(robot, tasks, solver="qp", damping=0.02, dt=dt)
-            replaced = kind.endswith("replaced")
-            q = q0.copy()
-            total = np.empty(cycles + warmup)
-            share = np.empty(cycles + warmup)
-            cpu = np.empty(cycles + warmup)  # thread CPU time (µs) of the same calls
-            statuses: dict[str, int] = {}
-            perf, thread = time.perf_counter, time.thread_time
-            with quiet_runtime():  # as every other timed loop (_loop)
-                for k in range(cycles + warmup):
-                    t = k * dt
-                    w = 2 * np.pi * 0.2
-                    pose.set_target(p0 + 0.15 * np.array([0.0, np.sin(w * t), np.cos(w * t) - 1.0]))
-                    c0 = thread()
-                    t0 = perf()
-                    if replaced:
-                        cloud.set_points(frames[k % len(frames)])
-                    t1 = perf()
-                    qdot = ctrl.step(q, t)
-                    t2 = perf()
-                    cpu[k] = (thread() - c0) * 1e6
-                    total[k], share[k] = (t2 - t0) * 1e6, (t1 - t0) * 1e6
-                    statuses[ctrl.last_status] = statuses.get(ctrl.last_status, 0) + 1
-                    q = robot.integrate(q, qdot, dt)
-            row.update(_stats(total[warmup:], cpu[warmup:]))
-            row["set_points_us"] = float(np.median(share[warmup:]))
-            row["statuses"] = statuses
-            row["index"] = cloud.index_info.get("index")
-            row["min_clearance"] = float(avoid.errors().get("clearance", np.inf))
-        except TaskqpError as exc:
-            row["error"] = str(exc)
-        rows.append(row)
-    return rows
+    robot = load_robot("drill_boom")
+    q0 = robot.neutral()
+    p0, quat0 = robot.frame_pose(q0, "tool")
+    pose = PoseTask("tool", p0, quat0, kv=1.5, kw=1.5, v_max=0.5, w_max=0.25)
+    cloud = PointCloud(frames[0], name="tunnel_scan")
+    avoid = ObstacleAvoidance([cloud], rho0=0.4, mu=2e-2, form="line", hard=True,
+                              rho_s=0.1, xi=0.3)
+    tasks: list[StackItem] = [pose, avoid, PostureTask(q0.copy(), gain=0.5, priority=2),
+                              JointLimits()]
+    row: dict[str, Any] = {"points": int(frames[0].shape[0]), "solver": kind}
+    try:
+        ctrl = Controller(robot, tasks, solver="qp", damping=0.02, dt=dt)
+        replaced = kind.endswith("replaced")
+        q = q0.copy()
+        total = np.empty(cycles + warmup)
+        share = np.empty(cycles + warmup)
+        cpu = np.empty(cycles + warmup)  # thread CPU time (µs) of the same calls
+        statuses: dict[str, int] = {}
+        perf, thread = time.perf_counter, time.thread_time
+        with quiet_runtime():  # as every other timed loop (_loop)
+            for k in range(cycles + warmup):
+                t = k * dt
+                w = 2 * np.pi * 0.2
+                pose.set_target(p0 + 0.15 * np.array([0.0, np.sin(w * t), np.cos(w * t) - 1.0]))
+                c0 = thread()
+                t0 = perf()
+                if replaced:
+                    cloud.set_points(frames[k % len(frames)])
+                t1 = perf()
+                qdot = ctrl.step(q, t)
+                t2 = perf()
+                cpu[k] = (thread() - c0) * 1e6
+                total[k], share[k] = (t2 - t0) * 1e6, (t1 - t0) * 1e6
+                statuses[ctrl.last_status] = statuses.get(ctrl.last_status, 0) + 1
+                q = robot.integrate(q, qdot, dt)
+        row.update(_stats(total[warmup:], cpu[warmup:]))
+        row["set_points_us"] = float(np.median(share[warmup:]))
+        row["statuses"] = statuses
+        row["index"] = cloud.index_info.get("index")
+        row["min_clearance"] = float(avoid.errors().get("clearance", np.inf))
+        row["cycle_us"] = total[warmup:]
+    except TaskqpError as exc:
+        row["error"] = str(exc)
+    return row
 
 
 def bench_cloud(sizes: Sequence[int] = CLOUDS, cycles: int = 200, warmup: int = 30,
                 dt: float = 0.01, replace_max: int = 100_000, pink_max: int = 100_000,
-                boom: bool = True) -> list[dict[str, Any]]:
+                boom: bool = True, repeats: int = 3) -> list[dict[str, Any]]:
     """Part 4: cycle time against point-cloud size (QP with hard avoidance; pink), and
-    the drill boom in a scanned tunnel (:func:`bench_cloud_boom`; ``boom=False`` skips it).
+    the drill boom in a scanned tunnel (:func:`bench_cloud_boom`, ``repeats`` rounds;
+    ``boom=False`` skips it).
     In ``replaced`` rows ``set_points_us`` is the median time of the ``set_points`` call
     made before each (timed) step."""
     from taskqp.geometry.obstacles import PointCloud
@@ -432,7 +459,7 @@ def bench_cloud(sizes: Sequence[int] = CLOUDS, cycles: int = 200, warmup: int = 
                 row["error"] = str(exc)
             rows.append(row)
     if boom:
-        rows += bench_cloud_boom(cycles, warmup)
+        rows += bench_cloud_boom(cycles, warmup, repeats=repeats)
     return rows
 
 
@@ -753,8 +780,8 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--cycles", type=int, default=3000, help="Panda benchmark cycles")
     p.add_argument("--scaling-cycles", type=int, default=400, help="cycles per scaling point")
     p.add_argument("--repeats", type=int, default=3,
-                   help="interleaved rounds of the panda and selfcol parts (the best kept; "
-                   "default 3)")
+                   help="interleaved rounds of the panda, selfcol and drill-boom rows (the "
+                   "best kept, and the per-cycle minimum over them; default 3)")
     p.add_argument("--quick", action="store_true",
                    help="few cycles and sizes (a smoke test, not a measurement)")
     p.add_argument("--core", type=int, default=None, help="CPU to pin to (default: the last)")
@@ -806,7 +833,7 @@ def _bench(args: argparse.Namespace, parts: list[str]) -> int:
                 bar.advance()
             if "cloud" in parts:
                 report["cloud"] = bench_cloud((1000,) if quick else CLOUDS, max(30, sc // 2),
-                                              warm)
+                                              warm, repeats=1 if quick else args.repeats)
                 bar.advance()
             if "selfcol" in parts:
                 report["selfcol"] = bench_self_collision(

@@ -168,3 +168,18 @@ def test_set_target_is_timed_alone(capsys: pytest.CaptureFixture[str]) -> None:
     assert 0.0 < st["median_us"] <= st["p99_us"] < math.inf
     _print_table({"machine": {"cpu": "test cpu", "cores": 2}, "core": 0, "panda": panda})
     assert "PoseTask.set_target alone" in capsys.readouterr().out
+
+
+def test_boom_rows_take_turns_and_carry_the_minimum_over_rounds() -> None:
+    """The drill-boom rows (the cloud goal's) run ``repeats`` fresh rounds in turn: each
+    row keeps its lowest-median round and the per-cycle minimum over all rounds, and no
+    raw cycle array is left in the report."""
+    from taskqp.eval.bench import bench_cloud_boom
+
+    rows = bench_cloud_boom(cycles=6, warmup=2, repeats=2)
+    assert [r["solver"] for r in rows] == ["boom static", "boom replaced"]
+    for r in rows:
+        assert "error" not in r and "cycle_us" not in r
+        assert r["min_rounds"] == 2
+        assert 0.0 < r["min_rounds_median_us"] <= r["median_us"] + 1e-9
+        assert r["points"] > 50_000
