@@ -309,7 +309,8 @@ class ReferenceSolver:
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
         lay = self._layout  # the short path needs a layout of the common case (_Layout.common)
-        if lay is not None and self._arena_flags == 3:  # (the arena answered the last cycle)
+        if lay is not None and self._arena_flags == 3 and lay.tail is not None:
+            # (the arena answered the last cycle; the terms: goals and at most the bounds)
             result = self._solve_fed(terms, lay)
             if result is not None:
                 return result
@@ -330,8 +331,8 @@ class ReferenceSolver:
                 return result
         n = self.nv
         Jx = buf[:m]
-        if m >= n and groups and not self._redundancy.warned:
-            self._redundancy.check(Jx[:, :n], terms)
+        if m >= n and groups and new is not None and new.avoid and not self._redundancy.warned:
+            self._redundancy.check(Jx[:, :n], terms)  # (warns only for an avoidance objective)
         lam = self.damping
         note = None
         if self.damping_law is not None:
@@ -408,8 +409,8 @@ class ReferenceSolver:
             result = self._solve_compiled(kern, lay, terms, sources, groups, limits, lam)
             if result is not None:
                 return result
-        if groups and m >= n and not self._redundancy.warned:  # (it warns once)
-            self._redundancy.check(buf[:m, :n], terms)
+        if lay.avoid and groups and m >= n and not self._redundancy.warned:  # (it warns once,
+            self._redundancy.check(buf[:m, :n], terms)  # only for an avoidance objective)
         if groups:
             z = _secondary_sum(groups, lam * lam, n, self._kept)
             count = _count(groups)
@@ -457,22 +458,50 @@ class ReferenceSolver:
         cycle to the numpy path (its conditioning tests, arrays it does not take), the goal
         rows written either way. One secondary group of blocks of at most ``MAX_BLOCK``
         rows is solved in the kernel, several are summed by :func:`_secondary_sum` first.
-        With no secondary block and the goal rows in the buffer, the bounds none or written
-        by their producer into the arena's rows (:attr:`_Layout.bounds_offer`), the kernel
-        reads everything from the arena (:meth:`_arena_flags_for`)."""
+        With the goal rows in the buffer, the bounds none or written by their producer into
+        the arena's rows (:attr:`_Layout.bounds_offer`), the kernel reads everything from
+        the arena (:meth:`_arena_flags_for`) but the one group of secondary blocks, if any
+        (:meth:`Kernels.block`: four arguments instead of eleven)."""
         n, none = self.nv, self._none
         qd = np.empty(n)
         feed = None if limits is None else limits.feed
-        if not groups and not sources and (
-                limits is None or (feed is not None and feed.written is lay.bounds_offer)):
+        if not sources and (len(groups) == 0 or (len(groups) == 1 and groups[0][2] <= MAX_BLOCK)
+                            ) and (limits is None or (feed is not None
+                                                      and feed.written is lay.bounds_offer)):
             W = self._arena
             if lam != self._arena_lam:
                 W[0] = self._arena_lam = lam
-            flags = 0 if limits is None else self._arena_flags_for(limits.velocity)
+            if limits is None:
+                flags = 0
+            else:  # (1/v in the arena: 3 at once)
+                v = limits.velocity
+                flags = 3 if v is self._arena_vel and v is not None else self._arena_flags_for(v)
             if flags != self._arena_flags:
                 W[2] = self._arena_flags = flags
-            code, scale = kern.arena(W, qd)
-            return self._compiled_result(code, scale, qd, limits, 0)
+            if not groups:
+                code, scale = kern.arena(W, qd)
+                return self._compiled_result(code, scale, qd, limits, 0)
+            S, sx, b = groups[0]
+            if S.shape[1] != n or sx.shape[0] != S.shape[0]:
+                return self._unfilled(lay, terms, sources)
+            if not S.flags.writeable:  # (the kept copy at once: _writable_rows)
+                kept = self._ro_rows
+                S = kept[1] if kept is not None and kept[0] is S else self._writable_rows(S)
+            if W[3] != b:
+                W[3] = b
+            try:
+                code, scale = kern.block(W, S, sx, qd)
+            except TypeError:  # arrays of a dtype the kernel does not take: the numpy path
+                return self._unfilled(lay, terms, sources)
+            m = lay.m
+            if lay.avoid and m >= n and not self._redundancy.warned:  # (it warns once, only
+                self._redundancy.check(self._buf[:m, :n], terms)  # for an avoidance objective)
+            count = S.shape[0] // b
+            if code == DONE and limits is not None:  # (_compiled_result's common answers)
+                return SolveResult(qd, "ok", None, (_info_scaled, count, 1.0))
+            if code == SATURATED:
+                return SolveResult(qd, "ok:saturated", None, (_info_scaled, count, scale))
+            return self._compiled_result(code, scale, qd, limits, count)
         S, sx, b, z0 = self._no_rows, none, 1, none
         if groups:
             if len(groups) == 1 and groups[0][2] <= MAX_BLOCK:
@@ -510,8 +539,8 @@ class ReferenceSolver:
                     lower, upper, inv, qd)
         except TypeError:  # arrays of a dtype the kernel does not take: the numpy path
             return self._unfilled(lay, terms, sources)
-        if groups and m >= n and not self._redundancy.warned:  # (it warns once)
-            self._redundancy.check(self._buf[:m, :n], terms)
+        if lay.avoid and groups and m >= n and not self._redundancy.warned:  # (it warns once,
+            self._redundancy.check(self._buf[:m, :n], terms)  # only for an avoidance objective)
         return self._compiled_result(code, scale, qd, limits, _count(groups) if groups else 0)
 
     def _solve_fed(self, terms: Sequence[Term], lay: _Layout) -> SolveResult | None:
@@ -826,8 +855,8 @@ class _Layout:
     producer wrote its rows into its slot's offer, one comparison of the offers
     (:attr:`expect`) stands for the goal slots' checks and copies."""
 
-    __slots__ = ("_terms", "bounds_offer", "common", "expect", "lower_order", "m", "n_terms",
-                 "roles", "slots", "tail")
+    __slots__ = ("_terms", "avoid", "bounds_offer", "common", "expect", "lower_order", "m",
+                 "n_terms", "rest", "roles", "slots", "tail")
 
     def __init__(self, roles: list[tuple[int, Any]], m: int, lower_order: list[int] | None,
                  terms: Sequence[Term] | None = None) -> None:
@@ -838,6 +867,8 @@ class _Layout:
         self._terms = terms  # until bind() makes the goal slots
         #: at most one JointBounds (ReferenceSolver._solve_fast)
         self.common = sum(code == _BOUNDS for code, _ in roles) <= 1
+        #: an avoidance objective among the terms (only then can RedundancyWatch warn)
+        self.avoid = any(code == _AVOID for code, _ in roles)
         #: the goal slots (bind), when a compiled kernel can write their rows itself: at
         #: most MAX_SLOTS of them, each nv wide (ReferenceSolver._solve_compiled)
         self.slots: list[ObjectiveSlot | _EqualitySlot] | None = None
@@ -845,10 +876,13 @@ class _Layout:
         #: objective (bind; the slots keep it up to date): fill's first test
         self.expect: list[Offer | None] | None = None
         #: after that test, the one term left to check: the index of the JointBounds, -1
-        #: none (every term a goal objective); None: the test does not stand for the rest
+        #: none (every term a goal objective); None: other terms are left (:attr:`rest`)
         self.tail: int | None = None
-        #: the offer of the solver arena's rows [lower; upper] to that JointBounds' producer
-        #: (bind, :attr:`tail` ≥ 0), in :attr:`expect` too
+        #: after that test, the indices of the terms that are not goal objectives (fill
+        #: checks and gathers only those: the goal slots' rows stand written)
+        self.rest: list[int] = []
+        #: the offer of the solver arena's rows [lower; upper] to the layout's one
+        #: JointBounds' producer (bind), in :attr:`expect` too
         self.bounds_offer: Offer | None = None
 
     @classmethod
@@ -936,13 +970,16 @@ class _Layout:
                     expect[i] = a.offer
                     a.expect, a.index = expect, i
             self.expect = expect
-            others = [i for i, code in enumerate(codes) if code != _GOAL]
-            if not others:
-                self.tail = -1
-            elif len(others) == 1 and codes[others[0]] == _BOUNDS:
-                self.tail = i = others[0]
+            others = self.rest = [i for i, code in enumerate(codes) if code != _GOAL]
+            bounds = [i for i in others if codes[i] == _BOUNDS]
+            if len(bounds) == 1:
+                i = bounds[0]
                 self.bounds_offer = expect[i] = Offer(get_ident(), terms[i].priority,
                                                       (LU, LU[0], LU[1]))
+            if not others:
+                self.tail = -1
+            elif others == bounds:
+                self.tail = others[0]
 
     def fill(self, terms: Sequence[Term], sources: list[Any] | None = None
              ) -> tuple[list[Group], JointBounds | None] | None:
@@ -953,30 +990,35 @@ class _Layout:
         order (the compiled kernel writes them); a fed term's slot fills (and offers).
 
         First test (:attr:`expect`): every goal objective's producer wrote its rows into
-        its slot's offer (and no other term says it wrote anywhere): nothing to copy or
-        check but the joint bounds. A term written into the offer of another term's slot
-        (the terms moved) answers None: its arrays are views of rows this fill would write
-        over before they are read (the caller's new layout has a new buffer)."""
+        its slot's offer (and the joint bounds theirs, and no other term says it wrote
+        anywhere): nothing to copy or check but the other terms (:attr:`rest`; with only
+        the joint bounds, :attr:`tail`). A term written into the offer of another term's
+        slot (the terms moved) answers None: its arrays are views of rows this fill would
+        write over before they are read (the caller's new layout has a new buffer)."""
         if len(terms) != self.n_terms:
             return None
         expect = self.expect
+        indices: Sequence[int] = range(self.n_terms)
         if expect is not None:
-            tail = self.tail
-            if tail is not None and list(map(getattr, map(getattr, terms, _FEED, _NONE),
-                                             _WRITTEN, _NONE)) == expect:  # identities
-                if tail < 0:
-                    return [], None
-                t = terms[tail]
-                if t.__class__ is JointBounds and _fits_bounds(t, self.roles[tail][1]):
-                    return [], t
-                return None
-            if not _unaliased(terms, expect):
+            if list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE)) \
+                    == expect:  # identities
+                tail = self.tail
+                if tail is not None:
+                    if tail < 0:
+                        return [], None
+                    t = terms[tail]
+                    if t.__class__ is JointBounds and _fits_bounds(t, self.roles[tail][1]):
+                        return [], t
+                    return None
+                indices = self.rest  # the goal slots' rows stand written: the other terms
+            elif not _unaliased(terms, expect):
                 return None
         secondary: list[Group] = []
         lower: list[Group] = []
         limits: JointBounds | None = None
         roles = self.roles  # (as many as terms; indexed: zip's strict= keyword costs a call)
-        for i, t in enumerate(terms):
+        for i in indices:
+            t = terms[i]
             code, a = roles[i]
             if code in (_GOAL, _GOAL_EQ):  # a goal slot (_EqualitySlot: a hard equality)
                 if code == _GOAL and (t.__class__ is not Objective or t.role is not _TASK):
@@ -993,8 +1035,10 @@ class _Layout:
                 if t.__class__ is not JointBounds or not _fits_bounds(t, a):
                     return None
                 limits = t if limits is None else _intersect(limits, t)
-                if self.bounds_offer is not None and t.feed is not None:
-                    self._offer_bounds(t, i)
+                feed = t.feed
+                offer = self.bounds_offer
+                if offer is not None and feed is not None and feed.written is not offer:
+                    self._offer_bounds(t, i)  # (written into it: offered, thread and priority)
             elif code == _SKIP:
                 # (a JointBounds has no use: the class test comes first)
                 if t.__class__ is not a or t.use is not _QP:  # type: ignore[union-attr]

@@ -7,7 +7,8 @@ conditioning test, the ``dposv`` call, the avoidance blocks' batched solves, the
 scale and the clip. With numba installed (``pip install 'taskqp[fast]'``) one kernel,
 :meth:`Kernels.eq318`, does all of it from the goal rows, the secondary blocks and the
 bounds (:meth:`Kernels.arena` the same from one float arena, when there is no secondary
-block: the fewer arguments, the cheaper the call):
+block, :meth:`Kernels.block` with one group of blocks given: the fewer arguments, the
+cheaper the call):
 
 * the goal rows [√w J | √w ẋ] of up to :data:`MAX_SLOTS` slots written into the solver's
   buffer (:attr:`Kernels.filled`, the products of
@@ -62,7 +63,8 @@ MAX_BLOCK = 16
 MAX_SLOTS = 3
 
 #: the header of the reference solver's float arena (:meth:`Kernels.arena`): λ, m (the goal
-#: rows), the flags (1: joint bounds, 2: their velocity limits too) and a spare float; then
+#: rows), the flags (1: joint bounds, 2: their velocity limits too) and the secondary blocks'
+#: rows b (:meth:`Kernels.block`); then
 #: the bounds' lower and upper (n each), 1/v (n) and the buffer Bᵀ ((n + 1) × (m + n))
 HEAD = 4
 
@@ -171,10 +173,21 @@ def _eq318_arena(W: np.ndarray, out: np.ndarray) -> tuple[int, float]:
     """:func:`_eq318` with no secondary block and every input but ``out`` (n,) read from
     the solver's float arena ``W`` (:data:`HEAD`): two arguments to pass instead of
     eleven. The goal rows are the buffer's (their producers or the fill wrote them)."""
+    return _eq318_block(W, W[0:0].reshape((0, out.shape[0])), W[0:0], out)
+
+
+def _eq318_block(W: np.ndarray, S: np.ndarray, sx: np.ndarray, out: np.ndarray
+                 ) -> tuple[int, float]:
+    """:func:`_eq318` with the secondary blocks ``S`` (R, n), ``sx`` (R,) of ``b`` = W[3]
+    rows (R = 0: none) and every other input but ``out`` (n,) read from the solver's
+    float arena ``W`` (:data:`HEAD`): four arguments to pass instead of eleven (a goal
+    and a lower-level objective, the joint bounds written into the arena by their
+    producer)."""
     n = out.shape[0]
     lam = W[0]
     m = int(W[1])
     flags = int(W[2])
+    b = max(int(W[3]), 1)
     rows = m + n
     start = HEAD + 3 * n
     Bt = W[start : start + (n + 1) * rows].reshape((n + 1, rows))
@@ -182,7 +195,7 @@ def _eq318_arena(W: np.ndarray, out: np.ndarray) -> tuple[int, float]:
     lower = W[HEAD : HEAD + n] if flags & 1 else none
     upper = W[HEAD + n : HEAD + 2 * n] if flags & 1 else none
     inv = W[HEAD + 2 * n : HEAD + 3 * n] if flags & 2 else none
-    return _eq318(Bt, m, lam, none.reshape((0, n)), none, 1, none, lower, upper, inv, out)
+    return _eq318(Bt, m, lam, S, sx, b, none, lower, upper, inv, out)
 
 
 def _copy_rows(Bt: np.ndarray, J: np.ndarray, x: np.ndarray, sw: float, start: int,
@@ -268,6 +281,12 @@ class Kernels:
             numba.njit([nt.Tuple((i8, f8))(c2, i8, f8, *(slot * k), *tail)], **OPTIONS)(fn)
             for k, fn in ((1, _eq318_1), (2, _eq318_2), (3, _eq318_3))))
         self.eq318: Any = self.filled[0]
+        if not is_jitted(_eq318_block):  # (inlined into arena, compiled on its own too)
+            globals()["_eq318_block"] = numba.njit(
+                [nt.Tuple((i8, f8))(c1, a2, a1, c1)], inline="always", **OPTIONS)(_eq318_block)
+        #: :func:`_eq318_block`: the law and the bounds from the solver's arena, with the
+        #: secondary blocks given
+        self.block: Any = globals()["_eq318_block"]
         #: :func:`_eq318_arena`: the law and the bounds from the solver's arena
         self.arena: Any = numba.njit([nt.Tuple((i8, f8))(c1, c1)], **OPTIONS)(_eq318_arena)
 
