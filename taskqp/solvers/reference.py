@@ -461,13 +461,13 @@ class ReferenceSolver:
         With the goal rows in the buffer, the bounds none or written by their producer into
         the arena's rows (:attr:`_Layout.bounds_offer`), the kernel reads everything from
         the arena (:meth:`_arena_flags_for`) but the one group of secondary blocks, if any
-        (:meth:`Kernels.block`: four arguments instead of eleven)."""
+        (:meth:`Kernels.block`: four arguments instead of eleven), or their sum
+        (:meth:`Kernels.summed`, three)."""
         n, none = self.nv, self._none
         qd = np.empty(n)
         feed = None if limits is None else limits.feed
-        if not sources and (len(groups) == 0 or (len(groups) == 1 and groups[0][2] <= MAX_BLOCK)
-                            ) and (limits is None or (feed is not None
-                                                      and feed.written is lay.bounds_offer)):
+        if not sources and (limits is None or (feed is not None
+                                               and feed.written is lay.bounds_offer)):
             W = self._arena
             if lam != self._arena_lam:
                 W[0] = self._arena_lam = lam
@@ -482,21 +482,28 @@ class ReferenceSolver:
                 code, scale = kern.arena(W, qd)
                 return self._compiled_result(code, scale, qd, limits, 0)
             S, sx, b = groups[0]
-            if S.shape[1] != n or sx.shape[0] != S.shape[0]:
-                return self._unfilled(lay, terms, sources)
-            if not S.flags.writeable:  # (the kept copy at once: _writable_rows)
-                kept = self._ro_rows
-                S = kept[1] if kept is not None and kept[0] is S else self._writable_rows(S)
-            if W[3] != b:
-                W[3] = b
             try:
-                code, scale = kern.block(W, S, sx, qd)
+                if len(groups) == 1 and b <= MAX_BLOCK:
+                    if S.shape[1] != n or sx.shape[0] != S.shape[0]:
+                        return self._unfilled(lay, terms, sources)
+                    if not S.flags.writeable:  # (the kept copy at once: _writable_rows)
+                        kept = self._ro_rows
+                        S = kept[1] if kept is not None and kept[0] is S \
+                            else self._writable_rows(S)
+                    if W[3] != b:
+                        W[3] = b
+                    code, scale = kern.block(W, S, sx, qd)
+                    count = S.shape[0] // b
+                else:
+                    z = _secondary_sum(groups, lam * lam, n, self._kept)
+                    assert z is not None  # (groups: blocks)
+                    code, scale = kern.summed(W, z, qd)
+                    count = _count(groups)
             except TypeError:  # arrays of a dtype the kernel does not take: the numpy path
                 return self._unfilled(lay, terms, sources)
             m = lay.m
             if lay.avoid and m >= n and not self._redundancy.warned:  # (it warns once, only
                 self._redundancy.check(self._buf[:m, :n], terms)  # for an avoidance objective)
-            count = S.shape[0] // b
             if code == DONE and limits is not None:  # (_compiled_result's common answers)
                 return SolveResult(qd, "ok", None, (_info_scaled, count, 1.0))
             if code == SATURATED:

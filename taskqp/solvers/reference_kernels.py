@@ -7,8 +7,8 @@ conditioning test, the ``dposv`` call, the avoidance blocks' batched solves, the
 scale and the clip. With numba installed (``pip install 'taskqp[fast]'``) one kernel,
 :meth:`Kernels.eq318`, does all of it from the goal rows, the secondary blocks and the
 bounds (:meth:`Kernels.arena` the same from one float arena, when there is no secondary
-block, :meth:`Kernels.block` with one group of blocks given: the fewer arguments, the
-cheaper the call):
+block, :meth:`Kernels.block` with one group of blocks given, :meth:`Kernels.summed` with
+the secondary sum given: the fewer arguments, the cheaper the call):
 
 * the goal rows [√w J | √w ẋ] of up to :data:`MAX_SLOTS` slots written into the solver's
   buffer (:attr:`Kernels.filled`, the products of
@@ -173,16 +173,29 @@ def _eq318_arena(W: np.ndarray, out: np.ndarray) -> tuple[int, float]:
     """:func:`_eq318` with no secondary block and every input but ``out`` (n,) read from
     the solver's float arena ``W`` (:data:`HEAD`): two arguments to pass instead of
     eleven. The goal rows are the buffer's (their producers or the fill wrote them)."""
-    return _eq318_block(W, W[0:0].reshape((0, out.shape[0])), W[0:0], out)
+    none = W[0:0]
+    return _from_arena(W, none.reshape((0, out.shape[0])), none, none, out)
 
 
 def _eq318_block(W: np.ndarray, S: np.ndarray, sx: np.ndarray, out: np.ndarray
                  ) -> tuple[int, float]:
-    """:func:`_eq318` with the secondary blocks ``S`` (R, n), ``sx`` (R,) of ``b`` = W[3]
-    rows (R = 0: none) and every other input but ``out`` (n,) read from the solver's
-    float arena ``W`` (:data:`HEAD`): four arguments to pass instead of eleven (a goal
-    and a lower-level objective, the joint bounds written into the arena by their
-    producer)."""
+    """:func:`_eq318_arena` with the secondary blocks ``S`` (R, n), ``sx`` (R,) of ``b`` =
+    W[3] rows: four arguments instead of eleven (a goal and a lower-level objective, the
+    joint bounds written into the arena by their producer)."""
+    return _from_arena(W, S, sx, W[0:0], out)
+
+
+def _eq318_summed(W: np.ndarray, z0: np.ndarray, out: np.ndarray) -> tuple[int, float]:
+    """:func:`_eq318_arena` with the secondary sum ``z0`` (n,) made outside (blocks of more
+    than :data:`MAX_BLOCK` rows, several groups): three arguments instead of eleven."""
+    none = W[0:0]
+    return _from_arena(W, none.reshape((0, out.shape[0])), none, z0, out)
+
+
+def _from_arena(W: np.ndarray, S: np.ndarray, sx: np.ndarray, z0: np.ndarray,
+                out: np.ndarray) -> tuple[int, float]:
+    """:func:`_eq318` with λ, m, the flags, b (W[3]), the goal rows and the bounds read
+    from the solver's float arena ``W`` (:data:`HEAD`); the rest given."""
     n = out.shape[0]
     lam = W[0]
     m = int(W[1])
@@ -195,7 +208,7 @@ def _eq318_block(W: np.ndarray, S: np.ndarray, sx: np.ndarray, out: np.ndarray
     lower = W[HEAD : HEAD + n] if flags & 1 else none
     upper = W[HEAD + n : HEAD + 2 * n] if flags & 1 else none
     inv = W[HEAD + 2 * n : HEAD + 3 * n] if flags & 2 else none
-    return _eq318(Bt, m, lam, S, sx, b, none, lower, upper, inv, out)
+    return _eq318(Bt, m, lam, S, sx, b, z0, lower, upper, inv, out)
 
 
 def _copy_rows(Bt: np.ndarray, J: np.ndarray, x: np.ndarray, sw: float, start: int,
@@ -281,14 +294,16 @@ class Kernels:
             numba.njit([nt.Tuple((i8, f8))(c2, i8, f8, *(slot * k), *tail)], **OPTIONS)(fn)
             for k, fn in ((1, _eq318_1), (2, _eq318_2), (3, _eq318_3))))
         self.eq318: Any = self.filled[0]
-        if not is_jitted(_eq318_block):  # (inlined into arena, compiled on its own too)
-            globals()["_eq318_block"] = numba.njit(
-                [nt.Tuple((i8, f8))(c1, a2, a1, c1)], inline="always", **OPTIONS)(_eq318_block)
-        #: :func:`_eq318_block`: the law and the bounds from the solver's arena, with the
-        #: secondary blocks given
-        self.block: Any = globals()["_eq318_block"]
+        if not is_jitted(_from_arena):
+            globals()["_from_arena"] = numba.njit(inline="always", **OPTIONS)(_from_arena)
         #: :func:`_eq318_arena`: the law and the bounds from the solver's arena
         self.arena: Any = numba.njit([nt.Tuple((i8, f8))(c1, c1)], **OPTIONS)(_eq318_arena)
+        #: :func:`_eq318_block`: the same with the secondary blocks given
+        self.block: Any = numba.njit([nt.Tuple((i8, f8))(c1, a2, a1, c1)],
+                                     **OPTIONS)(_eq318_block)
+        #: :func:`_eq318_summed`: the same with the secondary sum given
+        self.summed: Any = numba.njit([nt.Tuple((i8, f8))(c1, c1, c1)],
+                                      **OPTIONS)(_eq318_summed)
 
 
 def kernels() -> Kernels | None:

@@ -5,8 +5,9 @@ _Layout.fill's first test (the goal producers wrote into their slots' offers) on
 terms that are not goal objectives are checked and gathered (:attr:`_Layout.rest`), the
 joint bounds are written by their producer into the solver's arena (:attr:`_Layout.
 bounds_offer`) and the compiled kernel reads all but the secondary blocks from there
-(:meth:`Kernels.block`). Checked here: the block kernel against the eleven-argument
-kernel it stands for (bit for bit: the same loop), the closed loop against the numpy
+(:meth:`Kernels.block`; :meth:`Kernels.summed` with the blocks' sum made by numpy).
+Checked here: these kernels against the eleven-argument kernel they stand for (bit for
+bit: the same loop), the closed loop against the numpy
 path (1e-9) and, on the numpy path, bit for bit against the same stack with every feed
 removed; that the goal slots are not asked; that the redundancy warning is not consulted
 without an avoidance objective.
@@ -75,7 +76,7 @@ class _Counting:
         return counted
 
 
-def test_block_kernel_is_the_eleven_argument_kernel_on_the_arena() -> None:
+def test_block_and_summed_kernels_are_the_eleven_argument_kernel_on_the_arena() -> None:
     require_kernels()
     solver = ReferenceSolver(3, 0.01)
     kern = solver._kernels
@@ -110,24 +111,35 @@ def test_block_kernel_is_the_eleven_argument_kernel_on_the_arena() -> None:
         none = np.zeros(0)
         want = np.full(n, -7.0)
         got = np.full(n, -7.0)
-        a = kern.eq318(Bt.copy(), m, lam, S, sx, b, none, lower if flags else none,
-                       upper if flags else none, inv if flags & 2 else none, want)
+        bounds = (lower if flags else none, upper if flags else none,
+                  inv if flags & 2 else none)
+        a = kern.eq318(Bt.copy(), m, lam, S, sx, b, none, *bounds, want)
         c = kern.block(W, S, sx, got)
         assert c[0] == a[0] and _bits(np.array(c[1])) == _bits(np.array(a[1]))
         if a[0] != NUMPY:
             np.testing.assert_array_equal(_bits(got), _bits(want))
         codes.add(a[0])
+        z0 = rng.normal(size=n)  # the secondary sum given (Kernels.summed)
+        if case % 23 == 7:
+            z0[-1] = np.nan
+        a = kern.eq318(Bt.copy(), m, lam, np.zeros((0, n)), none, 1, z0, *bounds, want)
+        c = kern.summed(W, z0, got)
+        assert c[0] == a[0] and _bits(np.array(c[1])) == _bits(np.array(a[1]))
+        if a[0] != NUMPY:
+            np.testing.assert_array_equal(_bits(got), _bits(want))
     assert len(codes) >= 3  # done, saturated and given back to numpy at least
 
 
-@pytest.mark.parametrize("n", [3, 12])
-def test_planar_chain_compiled_against_the_numpy_path(n: int) -> None:
+@pytest.mark.parametrize(("n", "kernel"), [(3, "block"), (12, "block"), (24, "summed")])
+def test_planar_chain_compiled_against_the_numpy_path(n: int, kernel: str) -> None:
+    """A posture of n ≤ MAX_BLOCK rows: its block solved in the kernel; beyond, its J̃ ẋ
+    summed by numpy first (the kept diagonal J̃ of the identity)."""
     require_kernels()
     fast, move, q0 = _planar(n, compiled=True)
     slow, move_slow, _ = _planar(n, compiled=False)
     solver = fast.solver
     assert isinstance(solver, ReferenceSolver)
-    spy = solver._kernels = _Counting(solver._kernels, "block")
+    spy = solver._kernels = _Counting(solver._kernels, kernel)
     qa, qb = q0.copy(), q0.copy()
     worst = 0.0
     for k in range(300):
@@ -141,7 +153,7 @@ def test_planar_chain_compiled_against_the_numpy_path(n: int) -> None:
         worst = max(worst, float(np.max(np.abs(a - b))))
         qa, qb = fast.robot.integrate(qa, a, 0.01), slow.robot.integrate(qb, b, 0.01)
     assert worst <= 1e-9
-    assert spy.calls >= 298  # the block kernel from the layout's first cycles on
+    assert spy.calls >= 298  # the arena's kernel from the layout's first cycles on
     lay = solver._layout
     assert lay is not None and lay.bounds_offer is not None
     bounds = fast.last_terms[-1]
