@@ -69,7 +69,10 @@ With ``P = [Z −q̇*; 0 1]`` ((n + 1) × (n_z + 1)) and ``B`` that block times
 ``H = ZᵀAᵀA Z + d ZᵀZ`` (= the H above), the right-hand side ``−g = (A Z)ᵀ(b −
 A q̇*) − d Zᵀq̇*`` and, in its last row, a probe that is NaN/inf when anything in
 A or b is (0·NaN = NaN); ``B``'s top-left block is ``A Z`` for the SVD. For the
-first level ``P = I`` and ``N`` is the block's product with itself.
+first level ``P = I`` and ``N`` is the block's product with itself. An infinite entry
+makes that NaN through ``0·inf`` or ``inf − inf`` in the products, which numpy reports as
+a ``RuntimeWarning`` ("invalid value encountered"); the cycle ends in the safe stop all the
+same (checking the rows' finiteness first would cost every cycle a pass over them).
 
 A level below the locks first tries its least-squares step ``q̇ = q̇* + Z z*``
 checked in q̇ against the rows as given (``qp_shortcut.lifted_minimiser``),

@@ -210,6 +210,11 @@ def test_infeasible_lower_level_is_relaxed_to_its_least_violation() -> None:
         assert least - 1e-6 <= got <= least + 1e-5
 
 
+# An infinite entry meets the zeros of P = [Z −q̇*; 0 1] (and the cancellations of the
+# products) as 0·inf or inf − inf, which numpy reports as "invalid value" RuntimeWarnings:
+# the NaN that results is the probe that stops the cycle (qp_cascade's module docstring,
+# "One product per level"). Which products warn depends on the BLAS kernel; NaN warns none.
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 @pytest.mark.parametrize("shortcut", [True, False])
 @pytest.mark.parametrize(("where", "value"), [("A", np.nan), ("b", np.nan), ("b", np.inf),
                                               ("A", np.inf)])
