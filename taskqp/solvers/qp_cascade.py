@@ -516,7 +516,7 @@ class Cascade:
         guess = self._guess(key, plan)
         if guess is not kept.loaded:  # (a refined W the kernel put there itself)
             codes = None
-            if guess is not None and guess.slack.shape[0] == kept.m:
+            if guess is not None and guess.m == kept.m:
                 codes = guess.codes
                 if codes is None:
                     codes = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)

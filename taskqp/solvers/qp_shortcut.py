@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import math
 from operator import le, mul
+from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack
@@ -98,26 +99,53 @@ class ActiveSet:
     (held at the upper bound, else the lower), ``free_sign`` (k,) bool (an equality,
     lo = up). Kept with it, for the checks: ``sign`` (k,) (+1 upper, −1 lower, 0 free:
     ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound in ``[lo; up]``, and
-    ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any)."""
+    ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any).
 
-    __slots__ = ("codes", "eye_t", "flat", "free_sign", "row_list", "rows", "sign", "sign_list",
-                 "slack", "upper", "zeros")
+    Those (and their float lists) are made at the first read of any of them
+    (:meth:`__getattr__`): the compiled kernels read a W only as its ``codes``, so a W
+    they found, or one a back-end's answer gave, costs them nothing more."""
+
+    __slots__ = ("codes", "eye_t", "flat", "free_sign", "m", "row_list", "rows", "sign",
+                 "sign_list", "slack", "upper", "zeros")
+
+    # the fields made on first read (_derive)
+    sign: np.ndarray
+    flat: np.ndarray
+    slack: np.ndarray
+    row_list: list[int]
+    sign_list: list[float]
+    zeros: list[float]
 
     def __init__(self, rows: np.ndarray, upper: np.ndarray, free_sign: np.ndarray,
                  m: int) -> None:
         self.rows, self.upper, self.free_sign = rows, upper, free_sign
-        self.sign = np.where(upper, 1.0, -1.0)
-        self.sign[free_sign] = 0.0
-        self.flat = rows + m * upper
-        self.slack = np.zeros(m)
-        self.slack[rows] = _HELD_TOL
-        # the same as floats, for the checks over a few rows (_meets_kkt_floats)
-        self.row_list: list[int] = rows.tolist()
-        self.sign_list: list[float] = self.sign.tolist()
-        self.zeros = [0.0] * len(self.row_list)
+        self.m = m
         self.eye_t: np.ndarray | None = None  # C_Wᵀ of identity rows (C None), made once
         #: the compiled kernel's form of W (qp_kernels.codes_of), made by its first reader
         self.codes: np.ndarray | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        """A field of :data:`_DERIVED` not made yet (a slot not set): all of them, now."""
+        if name not in _DERIVED:
+            raise AttributeError(name)
+        self._derive()
+        return object.__getattribute__(self, name)
+
+    def _derive(self) -> None:
+        """``sign``, ``flat``, ``slack`` and the float lists of the checks over a few rows
+        (:func:`_meets_kkt_floats`)."""
+        rows, upper, m = self.rows, self.upper, self.m
+        self.sign = np.where(upper, 1.0, -1.0)
+        self.sign[self.free_sign] = 0.0
+        self.flat = rows + m * upper
+        self.slack = np.zeros(m)
+        self.slack[rows] = _HELD_TOL
+        self.row_list = rows.tolist()
+        self.sign_list = self.sign.tolist()
+        self.zeros = [0.0] * len(self.row_list)
+
+
+_DERIVED = frozenset(("sign", "flat", "slack", "row_list", "sign_list", "zeros"))
 
 
 def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np.ndarray
@@ -199,7 +227,7 @@ def factored_shortcut(
     # rows that bound last cycle usually bind now: their step first (the solution is
     # unique, so whichever check passes gives it), the unconstrained minimiser next
     # (more held rows than variables are linearly dependent: no closed-form step)
-    usable = (guess is not None and guess.slack.shape[0] == m
+    usable = (guess is not None and guess.m == m
               and guess.rows.shape[0] <= x.shape[0])
     if usable:
         assert guess is not None
@@ -259,7 +287,7 @@ def active_set_minimiser(
     Arguments as :func:`feasible_minimiser`; None also when H is too ill-conditioned,
     the held rows are linearly dependent (more rows than variables, or their Schur
     complement is not positive definite) or anything is NaN/inf."""
-    fits = guess.slack.shape[0] == lo.shape[0] and guess.rows.shape[0] <= H.shape[0]
+    fits = guess.m == lo.shape[0] and guess.rows.shape[0] <= H.shape[0]
     found = _minimiser(H, r, d) if fits else None
     return None if found is None else _held(found[0], found[1], C, lo, up, guess)
 

@@ -296,3 +296,20 @@ def test_binding_rows_of_each_cascade_level_are_answered_by_the_guess() -> None:
         # both levels answered by their guesses: exact; otherwise proxsuite's tolerance
         np.testing.assert_allclose(a.qdot, b.qdot, rtol=0, atol=1e-9 if guessed == 2 else 1e-5)
     assert fast.active_set_shortcuts > 40
+
+
+@pytest.mark.parametrize("first", ["sign", "flat", "slack", "row_list", "sign_list", "zeros"])
+def test_active_set_fields_made_on_first_read_are_their_definitions(first: str) -> None:
+    """Whichever derived field is read first, all are (class docstring): sign +1 upper, −1
+    lower, 0 free; flat the index in [lo; up]; slack 1e-9 on held rows only; their lists."""
+    rows, upper = np.array([0, 3, 4]), np.array([True, False, True])
+    free = np.array([False, False, True])
+    w = ActiveSet(rows, upper, free, 6)
+    assert w.m == 6 and w.codes is None and w.eye_t is None
+    getattr(w, first)
+    np.testing.assert_array_equal(w.sign, [1.0, -1.0, 0.0])
+    np.testing.assert_array_equal(w.flat, [6, 3, 10])
+    np.testing.assert_array_equal(w.slack, [1e-9, 0.0, 0.0, 1e-9, 1e-9, 0.0])
+    assert w.row_list == [0, 3, 4] and w.sign_list == [1.0, -1.0, 0.0]
+    assert w.zeros == [0.0, 0.0, 0.0]
+    assert not hasattr(w, "not_a_field")  # (AttributeError for any other name)
