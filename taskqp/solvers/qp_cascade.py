@@ -203,8 +203,14 @@ shortcut; anything else — NaN/inf, crossed bounds, a level the shortcuts decli
 singular value within ``qp_kernels.RANK_TIE`` of the threshold, no freedom left with levels
 to go, another ``n_z`` than its guess was loaded for — returns a reason and the numpy pass
 below runs the cycle from the start, as it did before (``tests/solvers/
-test_qp_cascade_kernels.py``). The statuses, info, counters and guesses are the numpy
-path's; q̇ agrees to rounding.
+test_qp_cascade_kernels.py``). When the level the shortcuts decline is below the first
+(rows of its own start to bind), the numpy pass starts at that level instead
+(:meth:`Cascade._resume`): the levels above keep the kernel's answers (the routes the numpy
+pass takes there) and their books, and their locks are computed by the numpy pass's own
+products and SVD, so the declined level's QP is the one the numpy pass poses, in the same
+coordinates (its keys and warm starts). The statuses, info, counters and guesses are the
+numpy path's; q̇ agrees to rounding where the kernel answers, to the back-end's tolerance
+where a back-end ran.
 """
 
 from __future__ import annotations
@@ -221,10 +227,12 @@ from scipy.linalg import lapack
 from taskqp.solvers.qp_backends import Arr, Backend, Key, QPCall, make_backend
 from taskqp.solvers.qp_kernels import (
     CASCADE_KEY,
+    CASCADE_LEVEL,
     CASCADE_NO_FREEDOM,
     INHERIT_MARGIN,
     ROUTE_FREE,
     ROUTE_GUESS,
+    ROUTE_LIFTED,
     ROUTE_NONE,
     ROUTE_REFINED,
     QPKernels,
@@ -233,6 +241,9 @@ from taskqp.solvers.qp_kernels import (
     cascade_float_size,
     cascade_int_arena,
     cascade_levels,
+    cascade_reached,
+    cascade_refined,
+    cascade_views,
     codes_of,
     held_codes,
     int_arena,
@@ -319,12 +330,13 @@ class _Kept:
 class _KeptLevels:
     """What the compiled cascade (:meth:`Cascade._run_compiled`) keeps for one plan: the
     kernel's int arena ``iw`` and float arena ``g`` (qp_kernels.cascade_shortcut), the
-    per-level block ``lev`` of ``iw``, the guess each level's codes hold (``loaded``) and
-    the answer's view ``q``; after the kernel found no freedom left for a level, ``skip``:
+    per-level block ``lev`` of ``iw``, the guess each level's codes hold (``loaded``), the
+    answer's view ``q`` and that of the kernel's q̇* ``qd`` (after a decline: the last level
+    it answered); after the kernel found no freedom left for a level, ``skip``:
     cycles left before it is tried again, ``backoff``: the wait after the next such decline
     (doubled each time; both 0 after an answer)."""
 
-    __slots__ = ("backoff", "g", "iw", "keys", "lev", "loaded", "plan", "q", "skip")
+    __slots__ = ("backoff", "g", "iw", "keys", "lev", "loaded", "plan", "q", "qd", "skip")
 
     def __init__(self, plan: Plan, rank_tol: float) -> None:
         self.plan = plan
@@ -338,7 +350,7 @@ class _KeptLevels:
         self.loaded: list[ActiveSet | None] = [None] * len(plan.levels)
         self.g = np.zeros(cascade_float_size(n, mo, m))
         self.g[0] = rank_tol
-        self.q = self.g[1:1 + n]
+        self.q, self.qd = cascade_views(self.g, n)
         self.keys: list[Key] = []
         self.skip = self.backoff = 0
         self.rekey()
@@ -579,18 +591,25 @@ class Cascade:
         kern = self._kern
         if (kern is not None and failed is None and self.shortcut and not self.sticky
                 and self.budget is None and self.nv <= CASCADE_MAX_NV):
-            done = self._run_compiled(kern, plan, t0)
+            done = self._run_compiled(kern, plan, t0, qp)
             if done is not None:
                 return done
         r = _Run(plan, self.nv, failed)
         why = self._screen(plan, r)
         if why is not None:
             return self.safe_stop(plan, t0, why, r.iters)
+        return self._descend(plan, t0, qp, failed, r, 0)
+
+    def _descend(self, plan: Plan, t0: int, qp: QPCall, failed: int | None, r: _Run,
+                 first: int) -> SolveResult:
+        """The levels from ``first`` down (those above it booked in ``r``), and the result."""
         budget = self.budget
-        last = len(plan.levels) - 1
+        levels = plan.levels
+        last = len(levels) - 1
         clock = self.clock
         cost = self._level_costs(plan)
-        for k, lev in enumerate(plan.levels):
+        for k in range(first, last + 1):
+            lev = levels[k]
             start = clock()
             if k and budget is not None:
                 predicted = cost[k] if cost[k] > 0.0 else max(cost)
@@ -610,12 +629,15 @@ class Cascade:
                 break  # this level and all below dropped
         return self._finish(plan, t0, r)
 
-    def _run_compiled(self, kern: QPKernels, plan: Plan, t0: int) -> SolveResult | None:
+    def _run_compiled(self, kern: QPKernels, plan: Plan, t0: int, qp: QPCall
+                      ) -> SolveResult | None:
         """:meth:`run` in one call of the compiled cascade
         (:func:`~taskqp.solvers.qp_kernels.cascade_shortcut`) when every level is answered
-        by a shortcut, with the same routes, guesses and books; None for the numpy path
-        (anything else: a level the shortcuts decline, NaN/inf, crossed bounds, a rank
-        decision at its threshold, a freedom unlike the one the guesses were loaded for)."""
+        by a shortcut, with the same routes, guesses and books; when a level below the
+        first is the one the shortcuts decline, the numpy pass from that level on
+        (:meth:`_resume`); None for the numpy pass from the start (anything else: level 0
+        declined, NaN/inf, crossed bounds, a rank decision at its threshold, a freedom
+        unlike the one the guesses were loaded for)."""
         kept = self._kept_levels
         if kept is None or kept.plan is not plan:
             kept = self._kept_levels = _KeptLevels(plan, self.rank_tol)
@@ -638,7 +660,11 @@ class Cascade:
             guesses.append(guess)
         status = kern.cascade_shortcut(plan.arena, kept.g, iw)
         if status:
-            if status == CASCADE_KEY:  # the freedom each level reached: its next key
+            if status == CASCADE_LEVEL:
+                first = cascade_reached(iw)  # the level the shortcuts declined
+                if first:
+                    return self._resume(kept, plan, t0, qp, first, guesses)
+            elif status == CASCADE_KEY:  # the freedom each level reached: its next key
                 lev[:, 5] = np.where(lev[:, 9] >= 0, lev[:, 9], lev[:, 5])
                 kept.rekey()
             elif status == CASCADE_NO_FREEDOM:  # a level above leaves no freedom: a
@@ -666,6 +692,57 @@ class Cascade:
         nl = len(levels)
         return SolveResult(kept.q.copy(), "ok", None, (
             _info, self.backend, nl, nl, 0, 0, t0, self.clock(), self.backend.rebuilds))
+
+    def _resume(self, kept: _KeptLevels, plan: Plan, t0: int, qp: QPCall, first: int,
+                guesses: list[ActiveSet | None]) -> SolveResult | None:
+        """The numpy pass from level ``first`` on, the kernel having answered the levels
+        above it by their shortcuts (the routes the numpy pass takes there): their q̇*
+        from the kernel, their locks ``Z ← Z · null(A Z)`` computed as the numpy pass
+        computes them (its own products and ``dgesdd``: the same Z, so level ``first``'s
+        QP is the numpy pass's in the same coordinates, with the same keys and warm
+        starts), their books as the kernel's answer books them. None (the numpy pass from
+        the start) if those locks leave another freedom than the kernel's."""
+        levels = plan.levels
+        lev_iw = kept.lev
+        r = _Run(plan, self.nv, None)
+        below_lock = []  # whether level k had a lock above it (Z not None)
+        for k in range(first):
+            level = levels[k]
+            below_lock.append(r.Z is not None)
+            if level.o1 > level.o0:  # (k < first ≤ last: every level above locks)
+                if r.Z is None:
+                    B = None
+                else:
+                    P, PZ, Pq = level.lift(r.nz)
+                    PZ[...] = r.Z
+                    Pq[...] = 0.0  # (B's block A Z does not depend on it)
+                    B = level.Abd @ P
+                self._lock_level(r, level, B, r.nz)
+        if r.nz != int(lev_iw[first, 9]):  # pragma: no cover - the kernel's tie test
+            return None
+        r.qd = kept.qd.copy()  # q̇*_{first−1}
+        r.solved = first
+        exact = True  # (qp_kernels._cascade's: the lifted step keeps it, else the free
+        # minimiser of the first level solved)
+        keys = kept.keys
+        if plan.vacated:
+            for k in range(first):
+                self.backend.clear_duals((keys[k], _slack_key(keys[k], levels[k])),
+                                         plan.vacated)
+        for k, (route, size) in enumerate(lev_iw[:first, 7:9].tolist()):
+            guess = guesses[k]
+            held = None
+            if route == ROUTE_GUESS:
+                held = guess
+            elif route == ROUTE_REFINED:  # (not loaded: the kernel left the old W's codes)
+                w = cascade_refined(kept.iw, k)[:size].copy()
+                held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, levels[k].m1)
+                held.codes = w
+            if route != ROUTE_LIFTED:
+                exact = exact and not below_lock[k] and route == ROUTE_FREE
+            self._count(keys[k], plan, guess, held)
+        r.exact = exact
+        return self._descend(plan, t0, qp, None, r, first)
 
     def _level_costs(self, plan: Plan) -> list[float]:
         """The predicted cost (ns) of each level of ``plan`` (module docstring, item 3)."""
@@ -806,12 +883,16 @@ class Cascade:
         r.exact = r.exact and exact
         r.solved += 1
         if lock and lev.o1 > lev.o0:  # lock this level for the ones below
-            if B is None:
-                self._lock(r, lev.A, 0.0)
-            else:  # A Z, and the scale of A's rows (a lower bound on σ_max(A))
-                A = lev.A
-                self._lock(r, B[: lev.o1 - lev.o0, :nz], math.sqrt(_sum(A * A, None) / A.shape[0]))
+            self._lock_level(r, lev, B, nz)
         return True
+
+    def _lock_level(self, r: _Run, lev: Level, B: Arr | None, nz: int) -> None:
+        """Lock level ``lev`` (objective rows, ``B`` its block times ``P``: None for Z = I)."""
+        if B is None:
+            self._lock(r, lev.A, 0.0)
+        else:  # A Z, and the scale of A's rows (a lower bound on σ_max(A))
+            A = lev.A
+            self._lock(r, B[: lev.o1 - lev.o0, :nz], math.sqrt(_sum(A * A, None) / A.shape[0]))
 
     @staticmethod
     def _rows(lev: Level, plan: Plan, r: _Run) -> tuple[Arr, Arr, Arr, bool]:

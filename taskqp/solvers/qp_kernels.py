@@ -519,6 +519,29 @@ def cascade_codes(iw: np.ndarray, k: int) -> np.ndarray:
     return iw[g:g + n]
 
 
+def cascade_refined(iw: np.ndarray, k: int) -> np.ndarray:
+    """Level k's refined W region (n,) of the int arena (a view): the W the kernel found
+    in this call (``lev[k, 7] = ROUTE_REFINED``, ``lev[k, 8]`` codes), which it copies over
+    the guess only when every level passed."""
+    n, nl, nb = int(iw[0]), int(iw[5]), int(iw[6])
+    g = _CHEAD + nb + nl * _LEVEL + k * 2 * n + n
+    return iw[g:g + n]
+
+
+def cascade_reached(iw: np.ndarray) -> int:
+    """The last level the kernel's call reached (``lev[k, 9] ≥ 0``): after
+    ``CASCADE_LEVEL``, the one the shortcuts declined."""
+    reached = cascade_levels(iw)[:, 9].tolist()
+    return max(k for k, nz in enumerate(reached) if nz >= 0)
+
+
+def cascade_views(g: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's float arena's answer ``q`` (n,) and its q̇* ``qd`` (n,) (views; after a
+    ``CASCADE_LEVEL`` decline at level k, ``qd`` is q̇*_{k−1}, the last level answered)."""
+    o = 1 + n + 2 * n * n  # rank_tol, q, then the work space's Z and next Z (_cascade)
+    return g[1:1 + n], g[o:o + n]
+
+
 def load_level_guess(iw: np.ndarray, k: int, codes: np.ndarray | None) -> None:
     """Put level k's guess codes into the int arena: None is no guess (k = 0); more rows
     than variables a guess that cannot be held (k = −1: the rows route, not the lifted

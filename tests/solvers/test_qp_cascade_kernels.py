@@ -12,7 +12,9 @@
 * where the kernel answers, q̇ is the exact active-set back-end's with the shortcuts off
   (quadprog) to 1e-9, rows inactive, held or refined;
 * NaN in a lower level, crossed bounds, an infeasible level (relaxed, then sticky): the
-  kernel declines (or is not asked) and the statuses and info are the numpy path's.
+  kernel declines (or is not asked) and the statuses and info are the numpy path's;
+* a level below the first that the shortcuts decline: the numpy pass resumes there, with
+  the locks above it the full numpy pass's bit for bit.
 """
 
 from __future__ import annotations
@@ -340,3 +342,53 @@ def test_a_kernel_that_keeps_declining_is_tried_less_and_less(kern: qp_kernels.Q
         fast.solve(_levels_terms(k, mats, n, False))
     assert len(counting.status) - tried == 60
     assert qp_kernels.CASCADE_DONE in counting.status[tried:]
+
+
+def test_a_decline_below_level_0_resumes_the_numpy_pass_there(
+        kern: qp_kernels.QPKernels, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Level 1's own row binds on and off, level 0 is answered by its shortcuts: when the
+    kernel declines level 1 the numpy pass starts at level 1 (level 0 is not solved again),
+    with the kernel's q̇*₀ and the numpy pass's own lock, Z bit for bit the full numpy
+    pass's; the statuses, info and shortcut counts are the numpy path's, q̇ equal to the
+    back-end's tolerance (both ran it on level 1), or to 1e-9 where the kernel answered."""
+    rng = np.random.default_rng(97)
+    n = 7
+    J0, J1, R1 = (rng.standard_normal((3, n)), rng.standard_normal((2, n)),
+                  rng.standard_normal((1, n)))
+    fast, slow, counting = _pair(kern, n, damping=0.05)
+    seen: dict[int, list[tuple[int, np.ndarray | None]]] = {id(fast._cascade): [],
+                                                            id(slow._cascade): []}
+    solve_level = qp_cascade.Cascade._solve_level
+
+    def spy(self: qp_cascade.Cascade, k: int, lev: Any, plan: Any, r: Any, *args: Any) -> bool:
+        seen[id(self)].append((k, None if r.Z is None else r.Z.copy()))
+        return bool(solve_level(self, k, lev, plan, r, *args))
+
+    monkeypatch.setattr(qp_cascade.Cascade, "_solve_level", spy)
+    resumed = 0
+    for k in range(120):
+        terms: list[Term] = [
+            Objective("task0", J0, 0.2 * np.sin(0.05 * k + np.arange(3)), 1.0, 0),
+            Objective("task1", J1, 0.6 * np.cos(0.9 * k + np.arange(2)), 1.0, 1),
+            Objective("posture", np.eye(n), np.zeros(n), 0.1, 2),
+            JointBounds("limits", -2.0 * np.ones(n), 2.0 * np.ones(n)),
+            Constraint("rows1", R1, np.array([-0.1]), np.array([0.1]), priority=1),
+        ]
+        for s in seen.values():
+            s.clear()
+        before = len(counting.status)
+        a, b = fast.solve(terms), slow.solve(terms)
+        asked = counting.status[before:]
+        answered = asked == [qp_kernels.CASCADE_DONE]
+        _same(a, b, fast, slow, k, 1e-9 if answered else 1e-6)
+        mine, theirs = seen[id(fast._cascade)], seen[id(slow._cascade)]
+        if asked == [qp_kernels.CASCADE_LEVEL] and mine and mine[0][0] == 1:
+            resumed += 1
+            assert [lv for lv, _ in mine] == [lv for lv, _ in theirs][1:], k
+            for (_, z_mine), (_, z_theirs) in zip(mine, theirs[1:], strict=True):
+                assert z_mine is not None and z_theirs is not None
+                np.testing.assert_array_equal(z_mine, z_theirs)
+        elif answered:
+            assert not mine, k  # (the kernel's answer: no numpy level)
+    assert resumed >= 10, (resumed, counting.status)
+    assert counting.status.count(qp_kernels.CASCADE_DONE) >= 10, counting.status
