@@ -70,7 +70,7 @@ from __future__ import annotations
 
 import math
 from operator import le, mul
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.linalg import lapack
@@ -124,12 +124,13 @@ class ActiveSet:
         #: the compiled kernel's form of W (qp_kernels.codes_of), made by its first reader
         self.codes: np.ndarray | None = None
 
-    def __getattr__(self, name: str) -> Any:
-        """A field of :data:`_DERIVED` not made yet (a slot not set): all of them, now."""
-        if name not in _DERIVED:
-            raise AttributeError(name)
-        self._derive()
-        return object.__getattribute__(self, name)
+    if not TYPE_CHECKING:  # (hidden from the checker, which so still checks every name)
+        def __getattr__(self, name: str) -> Any:
+            """A field of :data:`_DERIVED` not made yet (a slot not set): all of them, now."""
+            if name not in _DERIVED:
+                raise AttributeError(name)
+            self._derive()
+            return object.__getattribute__(self, name)
 
     def _derive(self) -> None:
         """``sign``, ``flat``, ``slack`` and the float lists of the checks over a few rows
