@@ -4,13 +4,19 @@ A hard :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` served by the QP alone
 each cycle, pinocchio's distance results of its k shape–obstacle pairs (the (k, 10)
 rows of :class:`~taskqp.geometry.result_table.ResultTable`: ρ, coal's normal, the
 robot point, the obstacle point) into the damper's rows and bounds. numpy spends that
-on call overheads over (k, ·) arrays of a dozen rows; two kernels do it in two calls:
+on call overheads over (k, ·) arrays of a dozen rows; kernels do it in two calls:
 
 * :func:`gather_rows`: the rows of the chosen pairs copied out of the result table and
   the unit normals ``(p_r − p_o)/ρ`` — what
   :meth:`~taskqp.geometry.distance.DistanceQuery._chosen_rows` does with ``take`` and
   two array operations (the same operations: bit-equal), with the sum of the squared
   normal components for its finiteness test;
+* :func:`steady_rows`: the same gather of every computed pair with, first, the tests on
+  their distances that decide whether every pair is a row this cycle (the sum of the ρ
+  finite, min ρ within the horizon, max ρ within ρ₀, no touching contact) —
+  :meth:`~taskqp.geometry.distance.DistanceQuery._steady_cycle`'s one call, with
+  :func:`steady_rows_numpy` (Python's ``sum``/``min``/``max`` and
+  :func:`gather_rows_numpy`) as its twin;
 * :func:`damper_rows`: the rows nᵢᵀ J_Oi = [nᵢᵀ, (pᵢ × nᵢ)ᵀ] J over the columns that
   move the body (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.line_rows`;
   the normals formed again from the rows, as the gather forms them; the rows written
@@ -35,7 +41,14 @@ import numpy as np
 
 from taskqp.compiled import OPTIONS, build
 
-__all__ = ["HEAD", "DamperKernels", "gather_rows_numpy", "kernels", "state_size"]
+__all__ = [
+    "HEAD",
+    "DamperKernels",
+    "gather_rows_numpy",
+    "kernels",
+    "state_size",
+    "steady_rows_numpy",
+]
 
 
 # ------------------------------------------------------------------ numpy twins
@@ -48,6 +61,29 @@ def gather_rows_numpy(view: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np
     n /= w[:, :1]
     flat = n.reshape(-1)
     return w, n, float(flat.dot(flat))
+
+
+def steady_rows_numpy(view: np.ndarray, idx: np.ndarray, dist: list[float], rho0: float,
+                      horizon: float, eps: float
+                      ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The steady cycle of :meth:`DistanceQuery._pair_order` (every computed pair alone in
+    its group, ``idx`` (k,) all of them, ``dist`` their distances ρ (m) in that order):
+    ``(w, n, closest)`` — :func:`gather_rows_numpy`'s rows and unit normals, and min ρ —
+    when every pair is a row: the sum of the ρ finite, min ρ <= ``horizon``, max ρ <=
+    ``rho0``, no touching contact (min ρ <= ``eps`` and min |ρ| <= ``eps``, m) and
+    finite normals; else None (the query's general pair-order code decides)."""
+    total = sum(dist)
+    if total != total or total in (math.inf, -math.inf):  # a NaN or an inf somewhere
+        return None
+    dmin = min(dist)
+    if dmin > horizon or max(dist) > rho0:
+        return None
+    if dmin <= eps and min(map(abs, dist)) <= eps:
+        return None
+    w, n, s = gather_rows_numpy(view, idx)
+    if not math.isfinite(s):
+        return None
+    return w, n, dmin
 
 
 # ------------------------------------------------------------------ kernels
@@ -66,6 +102,39 @@ def _gather_rows(view: Any, idx: Any, w: Any, n: Any) -> float:
             n[r, c] = x
             s += x * x
     return s
+
+
+def _steady_rows(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: float,
+                 eps: float) -> float:
+    """:func:`steady_rows_numpy` into ``w`` (k, 10) and ``n`` (k, 3) (k >= 1): the same
+    tests on the same floats (the sum of the ρ in row order, as Python's ``sum``; min ρ,
+    max ρ, min |ρ|) and :func:`_gather_rows`' copy and normals. Returns min ρ (m), or NaN
+    where :func:`steady_rows_numpy` gives None (``w`` and ``n`` then undefined)."""
+    k = idx.shape[0]
+    total = 0.0
+    dmin = math.inf
+    dmax = -math.inf
+    amin = math.inf
+    for r in range(k):
+        x = view[idx[r], 0]
+        total += x
+        if x < dmin:
+            dmin = x
+        if x > dmax:
+            dmax = x
+        a = abs(x)
+        if a < amin:
+            amin = a
+    if total != total or total == math.inf or total == -math.inf:
+        return math.nan
+    if dmin > horizon or dmax > rho0:
+        return math.nan
+    if dmin <= eps and amin <= eps:
+        return math.nan
+    s = _gather_rows(view, idx, w, n)
+    if not math.isfinite(s):
+        return math.nan
+    return dmin
 
 
 #: floats before the per-row parts of a floor state (:func:`state_size`): −γ/dt (1/s),
@@ -174,6 +243,8 @@ class DamperKernels:
     signatures when made."""
 
     def __init__(self, numba: Any) -> None:
+        from numba.extending import is_jitted
+
         nt: Any = numba.types
         f8 = nt.float64
         a2 = nt.Array(f8, 2, "A")
@@ -184,8 +255,17 @@ class DamperKernels:
         # IEEE division as numpy's (ρ = 0 gives inf/NaN normals, refused by the caller)
         opts = {**OPTIONS, "error_model": "numpy"}
         # (a writeable table converts to the read-only type: one signature per index kind)
+        gather = globals()["_gather_rows"]
+        if is_jitted(gather):  # (made the inlined helper by an earlier build)
+            gather = gather.py_func
         self.gather_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2), f8(ro_a2, i1, c2, c2)],
-                                      **opts)(_gather_rows)
+                                      **opts)(gather)
+        # the gather, a jitted function under its module name (inlined into the steady
+        # kernel that names it) before that kernel is compiled
+        globals()["_gather_rows"] = numba.njit(inline="always", **opts)(gather)
+        self.steady_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2, f8, f8, f8),
+                                       f8(ro_a2, i1, c2, c2, f8, f8, f8)],
+                                      **opts)(_steady_rows)
         f_j = nt.Array(f8, 2, "F")
         b1 = nt.boolean
         sigs = [f8(c2, jt, c2, c1, c1, c2, c1, f8, nt.intp, b1, b1) for jt in (f_j, c2, a2)]

@@ -137,7 +137,12 @@ without its sort, the rows within ρ₀ as the pairs come (shape-major, so
 with ``per="shape"`` the keys ``shape · n_o + obstacle`` rise), the same
 read-only index arrays every cycle while the same pairs are within ρ₀
 (whatever their distances do), and ``last`` (closest first, the same as
-:meth:`~DistanceQuery.compute` gives) built only when read.
+:meth:`~DistanceQuery.compute` gives) built only when read. Once a cycle had every
+pair as a row, the next cycles take :meth:`DistanceQuery._steady_cycle` while no
+obstacle changed (their change count, :class:`ObstacleState`, the same; a new geometry
+version or obstacle list drops it): the layout, the pair set and the obstacles'
+placements are then known to be the last cycle's, and the tests on the distances, the
+copy of the rows and the normals are one compiled call.
 
 For the Panda against one sphere (12 shape pairs,
 ``python -m taskqp.eval.bench_qp --real-avoidance``'s scene) a cycle of
@@ -154,6 +159,7 @@ from typing import Any
 
 import coal
 import numpy as np
+import pinocchio as pin
 
 from taskqp.errors import InputError
 from taskqp.geometry.cloud_distance import (
@@ -163,7 +169,7 @@ from taskqp.geometry.cloud_distance import (
     segment_points_distance,
 )
 from taskqp.geometry.coal_loop import CoalLoop
-from taskqp.geometry.damper_kernels import DamperKernels, gather_rows_numpy
+from taskqp.geometry.damper_kernels import DamperKernels, gather_rows_numpy, steady_rows_numpy
 from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.narrow_phase import (
     EPS_WITNESS,
@@ -309,6 +315,13 @@ class DistanceQuery:
         self.obstacles: list[Obstacle] = []
         self._last: AvoidancePoints | None = None
         self._lazy: PairOrder | None = None  # a pair-order cycle whose last is not built
+        #: the steady pair-order cycle (:meth:`_steady_cycle`): the pair set and the rows of
+        #: every pair it computes, valid while the obstacles' change count is the one below
+        #: (a new geometry version or obstacle list drops it: both make the next cycle
+        #: call _reread)
+        self._steady: tuple[ObstaclePairs, PairRows] | None = None
+        self._steady_changes = -1
+        self._use_steady = True  # (tests set False: every cycle the general pair order)
         self.set_obstacles(obstacles)
         self.last = AvoidancePoints.empty()
         self._prev = PreviousNormals(0, 0)  # last normal per (shape, obstacle)
@@ -433,13 +446,21 @@ class DistanceQuery:
             return out
         st = self._state
         st.sync(self.obstacles)
-        lay = self._current_layout()
         dist: list[float] | None = None  # the pinocchio pairs' distances, once computed
+        steady = self._steady
+        if steady is not None and in_pair_order and st.changes == self._steady_changes:
+            got = self._steady_cycle(steady, robot, st)
+            if isinstance(got, PairOrder):
+                self._last, self._lazy = None, got
+                return got
+            dist = got  # not every pair a row this cycle: the general pair order decides
+        lay = self._current_layout()
         if not lay.bound_any and st.all_solid and lay.always_any:
             # every pair two primitives (the common case): one pass when it can
             pp0 = self._pinocchio_pairs()
             if pp0 is not None:
-                dist = pp0.compute(robot.model, robot.kinematics, lay.always)
+                if dist is None:
+                    dist = pp0.compute(robot.model, robot.kinematics, lay.always)
                 if pp0.table.ok:
                     if in_pair_order and not st.any_plane:
                         rows = self._pair_order(pp0, dist, st)
@@ -470,6 +491,7 @@ class DistanceQuery:
         self._prim = [s.kind in PRIMITIVES for s in geom.shapes_view]
         self._named = ([], [], [])  # (shape rows, their names, their links) of the last cycle
         self._names_of.clear()
+        self._steady = None
         shape = (len(geom), len(self.obstacles))
         if self._prev.shape != shape:
             self._prev = PreviousNormals(*shape)
@@ -662,7 +684,8 @@ class DistanceQuery:
         # pairs beyond the horizon (culled on their exact distance) are beyond rho0: no
         # row, and the clearance is dmin, exact, as the general path finds
         dmax = max(dist)
-        if pp.single_keys and dmax <= rho0:  # every pair a row (the steady state)
+        steady = pp.single_keys and dmax <= rho0
+        if steady:  # every pair a row (the steady state)
             chosen, d_sel, closest = pp.active_ids, dist, dmin
         else:  # the pairs within rho0 (not those of the fixed base, key < 0)
             ids = pp.active_ids
@@ -681,7 +704,46 @@ class DistanceQuery:
         n.flags.writeable = False  # (this cycle's own normals: held, not copied)
         self._prev.write_rows(rows, rows.cols[3], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
+        if steady and self._use_steady:  # the next cycles' path while nothing changes
+            self._steady, self._steady_changes = (pp, rows), st.changes
         return PairOrder(pp, rows, w, n, d_sel, closest, dmin, n_neg, len(dist), st.n_empty)
+
+    def _steady_cycle(self, steady: tuple[ObstaclePairs, PairRows], robot: Robot,
+                      st: ObstacleState) -> PairOrder | list[float]:
+        """:meth:`_pair_order`'s steady cycle — every computed pair a row — once a cycle
+        found it and while nothing changed since (the obstacles' change count the same,
+        the geometry's version too — a new one re-reads the shapes and drops the steady
+        state; then the layout, the pair set, its active pairs and the obstacles'
+        placements are the last cycle's: no check, no placement written): the two
+        pinocchio calls and, with the compiled kernels, one call
+        (:func:`~taskqp.geometry.damper_kernels.steady_rows`) for the tests on the
+        distances, the copy and the normals; else
+        :func:`~taskqp.geometry.damper_kernels.steady_rows_numpy`. The same result as
+        :meth:`_pair_order` (tests); the distances of the pairs when not every pair is a
+        row (the general code then takes them)."""
+        pp, rows = steady
+        pin.updateGeometryPlacements(robot.model, robot.kinematics, pp.gm, pp.gd)
+        pin.computeDistances(pp.gm, pp.gd)
+        view = pp.table.view
+        kern = self._kernels
+        if kern is None:
+            dist = pp.distances()
+            got = steady_rows_numpy(view, rows.idx, dist, self.rho0, self.horizon, EPS_WITNESS)
+            if got is None:
+                return dist
+            w, n, closest = got
+        else:
+            k = len(rows.a_list)
+            w, n = np.empty((k, 10)), np.empty((k, 3))
+            closest = kern.steady_rows(view, rows.idx, w, n, self.rho0, self.horizon,
+                                       EPS_WITNESS)
+            if closest != closest:
+                return pp.distances()
+            dist = w[:, 0].tolist()
+        n.flags.writeable = False  # (this cycle's own normals: held, not copied)
+        self._prev.write_rows(rows, rows.cols[3], n, copy=False)
+        n_neg = sum(x < 0 for x in dist) if closest < 0 else 0
+        return PairOrder(pp, rows, w, n, dist, closest, closest, n_neg, len(dist), st.n_empty)
 
     def _sorted_points(self, got: PairOrder) -> AvoidancePoints:
         """The :class:`AvoidancePoints` of a pair-order cycle, closest first: what

@@ -296,6 +296,13 @@ class PinocchioPairs:
         tab = self.table
         if not tab.ok and not tab.failed:
             tab.verify(pids)  # the first computation: check the table against coal
+        return self.distances()
+
+    def distances(self) -> list[float]:
+        """The distances (m) of the pairs the last :meth:`compute` computed, in pair order
+        (read again: the same list it returned while nothing computed since)."""
+        pids = self._pids
+        tab = self.table
         if tab.ok:
             dist: list[float] = tab.d.tolist() if self.all_active else tab.d[pids].tolist()
             return dist

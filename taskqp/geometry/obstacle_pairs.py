@@ -40,12 +40,15 @@ def add_shapes(gm: pin.GeometryModel, shapes: list[RobotShape]) -> None:
 class ObstacleState:
     """Broad-phase data of the obstacle list, re-read per obstacle when its
     ``version`` (pose or shape) changes. ``stamp`` counts changes of the set
-    of live obstacles (enabled and not empty), ``pose_stamp`` any change."""
+    of live obstacles (enabled and not empty), ``pose_stamp`` changes of the
+    obstacles' versions, ``changes`` the calls of :meth:`sync` that saw any
+    change (a version or an enabled flag): while it stays, nothing moved."""
 
     def __init__(self, obstacles: list[Obstacle]) -> None:
         n = len(obstacles)
         self.stamp = 0
         self.pose_stamp = 0
+        self.changes = 0
         self.version = [-1] * n
         self.enabled: list[bool | None] = [None] * n  # None: not read yet
         self.geometry_id = [0] * n
@@ -85,6 +88,8 @@ class ObstacleState:
                 structure = True
         if moved:
             self.pose_stamp += 1
+        if moved or structure:
+            self.changes += 1
         if structure:
             self.stamp += 1
             en = np.array(enabled, dtype=bool)

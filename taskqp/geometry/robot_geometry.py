@@ -418,7 +418,8 @@ class RobotGeometry:
         segment ends ``A``, ``B`` (n, 3) (capsules/spheres; m), bounding sphere
         centres ``centers`` (n, 3) and rotations ``R`` (n, 3, 3). Read them
         before the robot moves to another configuration."""
-        self.ensure_built()
+        if self._built_version != self.version:  # (ensure_built, inlined: every cycle)
+            self._build()
         self._pending = (robot or self.robot).kinematics  # oMi alone (no frames)
         self._stamp += 1
 
