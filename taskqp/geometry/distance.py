@@ -211,16 +211,21 @@ class PairOrder:
     (read-only: the query keeps them as the pairs' last normals);
     ``distances`` the ρᵢ as floats (m) and ``closest`` their minimum; ``clearance``,
     ``penetrating``, ``pairs_checked``, ``empty_obstacles`` as in
-    :class:`AvoidancePoints`. The index arrays are read-only and the same objects while
-    the same pairs are within ρ₀."""
+    :class:`AvoidancePoints`; ``joint_ids`` (k,) the pinocchio joints carrying the robot
+    points, ``keys`` (k,) the pair keys ``shape · n_o + obstacle``, rising (attributes: the
+    floor reads them every cycle). The index arrays are read-only and the same objects
+    while the same pairs are within ρ₀."""
 
-    __slots__ = ("clearance", "closest", "distances", "empty_obstacles", "normals", "pairs",
-                 "pairs_checked", "penetrating", "rows", "w")
+    __slots__ = ("clearance", "closest", "distances", "empty_obstacles", "joint_ids", "keys",
+                 "normals", "pairs", "pairs_checked", "penetrating", "rows", "w")
 
     def __init__(self, pairs: ObstaclePairs, rows: PairRows, w: np.ndarray, normals: np.ndarray,
                  distances: list[float], closest: float, clearance: float, penetrating: int,
                  pairs_checked: int, empty_obstacles: int) -> None:
         self.pairs, self.rows, self.w, self.normals = pairs, rows, w, normals
+        cols = rows.cols
+        self.joint_ids: np.ndarray = cols[2]
+        self.keys: np.ndarray = cols[3]
         self.distances, self.closest, self.clearance = distances, closest, clearance
         self.penetrating, self.pairs_checked = penetrating, pairs_checked
         self.empty_obstacles = empty_obstacles
@@ -239,11 +244,6 @@ class PairOrder:
         return self.w[:, 7:10]
 
     @property
-    def joint_ids(self) -> np.ndarray:
-        """(k,) the pinocchio joints carrying the robot points."""
-        return self.rows.cols[2]
-
-    @property
     def geometry_indices(self) -> np.ndarray:
         """(k,) indices into the RobotGeometry's shapes."""
         return self.rows.cols[0]
@@ -252,11 +252,6 @@ class PairOrder:
     def obstacle_indices(self) -> np.ndarray:
         """(k,) indices into the query's obstacle list."""
         return self.rows.cols[1]
-
-    @property
-    def keys(self) -> np.ndarray:
-        """(k,) the pair keys ``shape · n_o + obstacle``, rising."""
-        return self.rows.cols[3]
 
 
 class DistanceQuery:
@@ -739,7 +734,9 @@ class DistanceQuery:
                                        EPS_WITNESS)
             if closest != closest:
                 return pp.distances()
-            dist = w[:, 0].tolist()
+            # (the same floats as the rows' column 0; the table's column when every pair is
+            # computed: no slice made)
+            dist = pp.table.d.tolist() if pp.all_active else w[:, 0].tolist()
         n.flags.writeable = False  # (this cycle's own normals: held, not copied)
         self._prev.write_rows(rows, rows.cols[3], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if closest < 0 else 0
