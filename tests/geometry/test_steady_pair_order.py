@@ -3,7 +3,8 @@ as a row, the next cycles skip the layout and pair-set checks while the geometry
 and the obstacles' change count stay. Checked against the same query without it
 (``_use_steady = False``: every cycle the general pair order) bit for bit, with edits
 between two cycles — an obstacle moved, disabled, enabled, given a new shape, a new
-obstacle list, a robot shape excluded and included, a pair leaving ρ₀, a contact — each
+obstacle list, a robot shape excluded and included, a pair leaving ρ₀, a contact, a point
+cloud added, its points replaced, switched off — each
 of which a missed change would show; and the compiled test-and-gather kernel against its
 numpy twin on random and degenerate rows."""
 
@@ -20,6 +21,7 @@ from taskqp.geometry.damper_kernels import gather_rows_numpy, kernels, steady_ro
 from taskqp.geometry.distance import DistanceQuery, PairOrder
 from taskqp.geometry.narrow_phase import EPS_WITNESS
 from taskqp.geometry.obstacles import Box, Capsule, Sphere
+from taskqp.geometry.point_cloud import PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
 
 RHO0, HORIZON = 0.6, 1.2
@@ -86,6 +88,8 @@ def test_steady_cycle_sees_every_edit_between_two_cycles(panda, kernel: bool) ->
     if not kernel:
         fast._kernels = None
     steady = _counting(fast)
+    cloud_points = c + np.random.default_rng(3).uniform(-0.05, 0.05, (50, 3))
+    cloud = PointCloud(cloud_points, 0.02)
     k = [0]
 
     def step(n: int = 1) -> None:
@@ -109,6 +113,9 @@ def test_steady_cycle_sees_every_edit_between_two_cycles(panda, kernel: bool) ->
                  slow.add_obstacle(fast.obstacles[-1])),
         lambda: box.set_pose(p0 + np.array([0.0, 0.0, 0.02])),  # a contact: the general path
         lambda: box.set_pose(c + np.array([0.0, 0.0, 0.3])),
+        lambda: (fast.add_obstacle(cloud), slow.add_obstacle(cloud)),  # a point cloud
+        lambda: cloud.set_points(cloud_points + 0.05),  # its points replaced
+        lambda: setattr(cloud, "enabled", False),  # and switched off: primitives only again
     ]
     for edit in edits:
         before = steady[0]
@@ -116,7 +123,7 @@ def test_steady_cycle_sees_every_edit_between_two_cycles(panda, kernel: bool) ->
         step(1)  # the edit's cycle: the general pair order (its result checked above)
         assert steady[0] == before
         step(2)
-    assert steady[0] >= 2 * (len(edits) - 3)  # the steady path ran between the edits
+    assert steady[0] >= 2 * (len(edits) - 5)  # the steady path ran between the edits
 
 
 def test_steady_cycle_hands_over_when_a_pair_leaves_rho0(panda) -> None:
