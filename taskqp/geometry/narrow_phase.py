@@ -296,11 +296,16 @@ class PinocchioPairs:
         tab = self.table
         if not tab.ok and not tab.failed:
             tab.verify(pids)  # the first computation: check the table against coal
-        return self.distances()
+        if tab.ok:
+            dist: list[float] = tab.d.tolist() if self.all_active else tab.d[pids].tolist()
+            return dist
+        res = self.results
+        return [res[p].min_distance for p in pids]
 
     def distances(self) -> list[float]:
         """The distances (m) of the pairs the last :meth:`compute` computed, in pair order
-        (read again: the same list it returned while nothing computed since)."""
+        (read again: what it returned while nothing computed since; its last lines, kept
+        there too: no call in its cycle)."""
         pids = self._pids
         tab = self.table
         if tab.ok:
