@@ -302,6 +302,18 @@ class PinocchioPairs:
         res = self.results
         return [res[p].min_distance for p in pids]
 
+    def distances(self) -> list[float]:
+        """The distances (m) of the pairs the last :meth:`compute` computed, in pair order
+        (read again: what it returned while nothing computed since; its last lines, kept
+        there too: no call in its cycle)."""
+        pids = self._pids
+        tab = self.table
+        if tab.ok:
+            dist: list[float] = tab.d.tolist() if self.all_active else tab.d[pids].tolist()
+            return dist
+        res = self.results
+        return [res[p].min_distance for p in pids]
+
     def run(self, model: pin.Model, data: pin.Data, near: np.ndarray, rho0: float,
             horizon: float, dist: list[float] | None = None) -> PinBatch | None:
         """Exact distances of the pairs ``near`` marks (see :meth:`compute`;
