@@ -76,9 +76,9 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from collections.abc import Sequence
 from functools import partial
-from operator import attrgetter
 from typing import Any, Literal
 
 import numpy as np
@@ -528,57 +528,70 @@ class _CloudAges:
         self.stale, self.oldest = stale, oldest
 
 
-_version = attrgetter("version")  # an obstacle's pose-and-shape version
-
-
 class _ObstacleMotion:
     """Velocities of the obstacles, by finite differences of their poses between cycles."""
 
     def __init__(self) -> None:
-        self._last: dict[int, tuple[float, np.ndarray, np.ndarray, int]] = {}
-        self._order: tuple[int, ...] = ()  # ids of the obstacles the rows belong to
+        #: id -> (time seen, position (3,) m, rotation (3, 3), version, a weak reference to
+        #: the obstacle: an id freed and taken by a new obstacle is not its history)
+        self._last: dict[int, tuple[float, np.ndarray, np.ndarray, int,
+                                    weakref.ref[Obstacle]]] = {}
+        #: the obstacles the rows belong to, in order (held, so their ids stay theirs)
+        self._seen: list[Obstacle] = []
+        self._versions: list[int] = []  # their versions at the last call
         self.linear = np.zeros((0, 3))  # (n_obstacles, 3) m/s
         self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
         self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
         self.moving = False
-        #: (versions of the obstacles of ``_order``, the time of that call) while every
-        #: obstacle of the list sat still at the last calls: their entries' times lag
-        self._still: tuple[tuple[int, ...], float] | None = None
+        #: the time (s) of the last call while every obstacle of ``_seen`` sat still at the
+        #: last calls (their entries' times lag behind it), else None
+        self._still: float | None = None
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
         """Record the poses at time ``t`` (s) and update the velocity estimates.
 
         An obstacle whose pose version did not change since the last call is at
         rest: its rows are zero (and only rewritten when the list changed or
-        something moved in the previous cycle). While the same list sits still
-        cycle after cycle, only the time of the call is kept (the entries' times
-        are brought up to it when something changes)."""
-        order = tuple(map(id, obstacles))
-        versions = tuple(map(_version, obstacles))
+        something moved in the previous cycle). While the same list (the same
+        obstacles, by identity, in the same order) sits still cycle after cycle, only
+        the time of the call is kept (the entries' times are brought up to it when
+        something changes)."""
         still = self._still
+        seen = self._seen
         if still is not None:
-            if not self.moving and order == self._order and versions == still[0]:
-                self._still = (versions, t)  # all at rest, as at the last call
-                return
+            if len(obstacles) == len(seen):
+                for o, s, v in zip(obstacles, seen, self._versions, strict=True):
+                    if o is not s or o.version != v:
+                        break
+                else:
+                    self._still = t  # all at rest, as at the last call
+                    return
             last = self._last
-            for key in self._order:  # what the calls skipped above: the times seen
-                _, p_seen, R_seen, v_seen = last[key]
-                last[key] = (still[1], p_seen, R_seen, v_seen)
+            for obs in seen:  # what the calls skipped above: the times seen
+                key = id(obs)
+                _, p_seen, R_seen, v_seen, ref = last[key]
+                last[key] = (still, p_seen, R_seen, v_seen, ref)
             self._still = None
-        relist = order != self._order
+        relist = len(obstacles) != len(seen) or any(
+            o is not s for o, s in zip(obstacles, seen, strict=False))
         if relist:
-            self._order = order
-            self.linear, self.angular, self.origin = np.zeros((3, len(order), 3))
+            self._seen = seen = list(obstacles)
+            self.linear, self.angular, self.origin = np.zeros((3, len(seen), 3))
         elif self.moving:
             self.linear[:] = 0.0
             self.angular[:] = 0.0
         moving = False
         last = self._last
-        for i, obs in enumerate(obstacles):
-            key = order[i]
+        versions = []
+        for i, obs in enumerate(seen):
+            key = id(obs)
+            version = obs.version
+            versions.append(version)
             prev = last.get(key)
-            if prev is not None and prev[3] == obs.version:  # not moved since: at rest
-                last[key] = (t, prev[1], prev[2], prev[3])
+            if prev is not None and prev[4]() is not obs:  # another obstacle's id, now free
+                prev = None
+            if prev is not None and prev[3] == version:  # not moved since: at rest
+                last[key] = (t, prev[1], prev[2], prev[3], prev[4])
                 if relist:
                     self.origin[i] = prev[1]
                 continue
@@ -588,11 +601,13 @@ class _ObstacleMotion:
                 self.linear[i] = (p - prev[1]) / step
                 self.angular[i] = pin.log3(R @ prev[2].T) / step
                 moving = moving or bool(self.linear[i].any() or self.angular[i].any())
-            last[key] = (t, p.copy(), R.copy(), obs.version)
+            last[key] = (t, p.copy(), R.copy(), version,
+                         prev[4] if prev is not None else weakref.ref(obs))
             self.origin[i] = p
+        self._versions = versions
         self.moving = moving
         if not moving:  # all at rest: the next calls may skip while nothing changes
-            self._still = (versions, t)
+            self._still = t
 
     def approach(self, ap: AvoidancePoints | PairOrder, k: int) -> np.ndarray | None:
         """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in

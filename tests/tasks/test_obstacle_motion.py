@@ -40,8 +40,7 @@ def test_the_estimate_is_the_pose_change_since_each_obstacle_was_last_seen() -> 
                 o.set_pose(o.position.copy())
         still = motion._still
         motion.observe(obstacles, t)
-        skipped += still is not None and motion._still is not None and motion._still[1] == t \
-            and still[0] == motion._still[0]
+        skipped += still is not None and motion._still == t
         lin = np.zeros((len(obstacles), 3))
         ang = np.zeros((len(obstacles), 3))
         for i, o in enumerate(obstacles):
@@ -57,3 +56,65 @@ def test_the_estimate_is_the_pose_change_since_each_obstacle_was_last_seen() -> 
         assert motion.moving == bool(lin.any() or ang.any())
         assert np.array_equal(motion.origin, np.array([seen[id(o)][1] for o in obstacles]))
     assert skipped > 100  # the still path ran
+
+
+def test_a_new_obstacle_in_a_freed_id_slot_has_no_history() -> None:
+    """An obstacle dropped from the list and freed may leave its id to a new one: the new
+    obstacle starts without a velocity (not the old one's pose difference), and while the
+    list sits still, an edit of the list in place, a move without a new list, or a
+    replacement by an obstacle with the old one's version is seen at the next call."""
+    a = Sphere([0.0, 0.0, 0.0], 0.1)
+    motion = _ObstacleMotion()
+    motion.observe([a], 0.0)
+    motion.observe([a], 0.01)  # at rest: the still path from now on
+    assert motion._still == 0.01
+    motion.observe([], 0.015)  # a leaves the list (and the task forgets it)
+    old = id(a)
+    del a
+    keep = []
+    b = Sphere([1.0, 0.0, 0.0], 0.1)
+    for _ in range(5000):  # CPython gives a freed slot to a new object of its size soon
+        if id(b) == old:
+            break
+        keep.append(b)
+        b = Sphere([1.0, 0.0, 0.0], 0.1)
+    assert id(b) == old  # (the case under test: the same id, another obstacle)
+    motion.observe([b], 0.02)
+    assert not motion.moving and not motion.linear.any()
+    assert np.array_equal(motion.origin, [[1.0, 0.0, 0.0]])
+    b.set_pose([1.0, 0.01, 0.0])
+    motion.observe([b], 0.03)
+    assert np.allclose(motion.linear, [[0.0, 1.0, 0.0]])  # from b's own last pose
+    motion.observe([b], 0.04)
+    motion.observe([b], 0.05)  # still again
+    assert motion._still == 0.05
+    # the same list object edited in place
+    c = Sphere([0.0, 2.0, 0.0], 0.1)
+    listed = [b]
+    motion.observe(listed, 0.06)
+    listed[0] = c
+    motion.observe(listed, 0.07)
+    assert np.array_equal(motion.origin, [[0.0, 2.0, 0.0]])
+    # c moved in place between two still calls (the same list, a new version)
+    motion.observe(listed, 0.08)
+    c.set_pose([0.0, 2.0, 0.02])
+    motion.observe(listed, 0.09)
+    assert motion.moving and np.allclose(motion.linear, [[0.0, 0.0, 2.0]])
+    # moving then still: the rows go back to zero
+    motion.observe(listed, 0.10)
+    assert not motion.moving and not motion.linear.any()
+    # the clock going back while still, then a move: no velocity over a negative step
+    motion.observe(listed, 0.11)
+    c.set_pose([0.0, 2.0, 0.05])
+    motion.observe(listed, 0.0)
+    assert not motion.moving and not motion.linear.any()
+    # another obstacle with c's version number replaces it: seen although versions match
+    d = Sphere([3.0, 0.0, 0.0], 0.1)
+    while d.version < c.version:
+        d.set_pose([3.0, 0.0, 0.0])
+    motion.observe(listed, 0.01)
+    motion.observe(listed, 0.02)
+    assert motion._still == 0.02 and d.version == c.version
+    listed[0] = d
+    motion.observe(listed, 0.03)
+    assert np.array_equal(motion.origin, [[3.0, 0.0, 0.0]]) and motion._still == 0.03
