@@ -227,6 +227,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._keys_of = ByArray()
         #: the number of link–obstacle groups of a read-only pair-key array (per="link")
         self._groups_of = ByArray()
+        self._groups_last: tuple[np.ndarray, int] | None = None  # (keys, groups) last cycle
         #: the compiled damper rows (None: numpy), chosen once here, never in a cycle
         self._kernels: DamperKernels | None = damper_kernels()
 
@@ -315,6 +316,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._obstacles = list(obstacles)
         self._margin.reset()  # pair keys count obstacles: a new list starts afresh
         self._keys_of.clear()
+        self._groups_of.clear()
+        self._groups_last = None
         if self.query is not None:
             self.query.set_obstacles(self._obstacles)
 
@@ -329,6 +332,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
                                    horizon=self.horizon, per="shape" if self.hard else self.per)
         self._margin.reset()
         self._keys_of.clear()
+        self._groups_of.clear()
+        self._groups_last = None
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
             raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "
                              f"{robot.name!r} has nv = {robot.nv}")
@@ -345,8 +350,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self._watch_ages(t)
         if self.hard and self._serves is Use.QP:  # floor_only: the rows in key order
             rows = self.query.compute_in_pair_order(robot)
-            if rows is not None and len(rows) <= self.capacity:
-                return self._floor_terms(rows, robot, q, t, dt)
+            if rows is not None and (k := len(rows)) <= self.capacity:
+                return self._floor_terms(rows, k, robot, q, t, dt)
             ap = self.query.last
         else:
             ap = self.query.compute(robot)
@@ -372,28 +377,33 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._errors = None  # errors() builds the dict on demand
         return out
 
-    def _floor_terms(self, rows: PairOrder, robot: Robot, q: np.ndarray, t: float, dt: float
-                     ) -> list[Term]:
-        """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its rows in
-        pair order (:meth:`DistanceQuery.compute_in_pair_order`): the keys
+    def _floor_terms(self, rows: PairOrder, k: int, robot: Robot, q: np.ndarray, t: float,
+                     dt: float) -> list[Term]:
+        """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its ``k``
+        rows in pair order (:meth:`DistanceQuery.compute_in_pair_order`): the keys
         ``shape · n_o + obstacle`` rise along them, so they are the damper's rows in
         key order as they come — no sort, no permutation (:meth:`floor_in_key_order`)."""
         self._points = None  # the query's last, built when read
         self._summary = (rows.clearance, rows.penetrating, 0, rows.empty_obstacles)
         c = None
         if self.obstacle_velocity and self._motion.moving:
-            c = self._motion.approach(rows, len(rows))
+            c = self._motion.approach(rows, k)
         keys = rows.keys
-        groups = len(rows)  # the objective's points: one per link–obstacle pair
+        groups = k  # the objective's points: one per link–obstacle pair
         if self.per == "link":
-            got = self._groups_of.get(keys)
-            if got is None:
-                assert self.geometry is not None
-                n_o = max(len(self._obstacles), 1)
-                got = len(set((self.geometry.link_index[rows.geometry_indices] * n_o
-                               + rows.obstacle_indices).tolist()))
-                self._groups_of.put(keys, got)
-            groups = got
+            last = self._groups_last  # the last cycle's keys, most often these very ones
+            if last is not None and last[0] is keys:
+                groups = last[1]
+            else:
+                got = self._groups_of.get(keys)
+                if got is None:
+                    assert self.geometry is not None
+                    n_o = max(len(self._obstacles), 1)
+                    got = len(set((self.geometry.link_index[rows.geometry_indices] * n_o
+                                   + rows.obstacle_indices).tolist()))
+                    self._groups_of.put(keys, got)
+                groups = got
+                self._groups_last = None if keys.flags.writeable else (keys, got)
         kern = self._kernels
         if kern is not None:  # rows and bounds in one compiled call
             out = self.floor_compiled(kern, rows.w, rows.joint_ids, rows.distances,

@@ -431,22 +431,34 @@ class FloorMargin:
         self.last_max = top
         return out if top > 0.0 else None
 
-    def same_rows(self, q: np.ndarray, t: float, keys: np.ndarray
-                  ) -> tuple[np.ndarray, list[float], np.ndarray, float] | None:
-        """``(q_prev, ρ(k−1), C_prev, h)`` when :meth:`margin_list` would take the last
-        cycle's rows as they are — ``keys`` the very read-only array kept last cycle, a
-        step ``0 < t − t_prev <= 1.5 h`` of the clock (h the last cycle's dt, s) and nq =
-        nv — else None (then :meth:`margin_list` serves). Clears what a
-        :meth:`margin_list` call clears, for the caller that forms Eq. (4) itself and
-        sets :attr:`last_max`."""
+    def advance(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
+                distances: list[float], C: np.ndarray, kept: list[float] | None
+                ) -> float | None:
+        """For a caller that forms Eq. (4) itself from its own copy of the last rows (the
+        compiled floor): when :meth:`margin_list` would take the last cycle's rows as they
+        are — ``keys`` the very read-only array kept last cycle, a step
+        ``0 < t − t_prev <= 1.5 h`` of the clock (h the last cycle's dt, s) and nq = nv —
+        and they were kept with the distances list ``kept`` (this very list: the caller's
+        last rows are the ones kept here), this cycle's rows (``keys``, ``distances`` ρᵢ
+        m, ``C`` (k, nv)) are kept at once, as :meth:`keep_list` keeps them, and h is
+        returned; else nothing changes and None is returned (then :meth:`margin_list`
+        serves). The caller sets :attr:`last_max`."""
         q_prev, last = self._q, self._last
-        if q_prev is None or last is None or last[0] is not keys or keys.flags.writeable:
+        if q_prev is None or last is None or last[0] is not keys or last[1] is not kept \
+                or keys.flags.writeable:
             return None
-        if not (0.0 < t - self._t <= 1.5 * self._dt) or q_prev.shape != q.shape \
+        h = self._dt
+        if not (0.0 < t - self._t <= 1.5 * h) or q_prev.shape != q.shape \
                 or q.shape[0] != last[2].shape[1]:
             return None
+        # keep_list for the same keys array (no flush: the tables' rows stay one cycle old,
+        # as keep_list leaves them)
         self._regrouped = None
-        return q_prev, last[1], last[2], self._dt
+        self._tick += 1
+        self._last = (keys, distances, C)
+        q_prev[:] = q
+        self._t, self._dt = t, dt
+        return h
 
     def keep(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
              distances: np.ndarray, C: np.ndarray) -> None:
@@ -567,6 +579,8 @@ class AvoidancePointsTask(Task):
         self._support = np.zeros((0, 0))  # (njoints, nv): 1.0 where velocity k moves joint j
         #: support rows (k, nv) of a read-only joint-id array (:meth:`line_rows`)
         self._mask_of = ByArray()
+        #: (joint ids, support rows) of the compiled floor's last cycle (read-only ids)
+        self._mask_last: tuple[np.ndarray, np.ndarray] | None = None
         #: (perm, the same as an array, sorted keys) of a read-only key array (the
         #: floor's rows in key order, :meth:`_key_order`)
         self._order_of = ByArray()
@@ -602,6 +616,7 @@ class AvoidancePointsTask(Task):
         self._empty_J = np.zeros((0, robot.nv))
         self._support = support_mask(robot.model)
         self._mask_of.clear()
+        self._mask_last = None
         self._reserve_upper()
         self._damper_name = f"{self.name}.damper"
         self._empty_x = np.zeros(0)
@@ -813,7 +828,7 @@ class AvoidancePointsTask(Task):
         forms them: rows without a plane), ``joint_ids`` (k,) the joints carrying the
         robot points; the rest as :meth:`floor_in_key_order` (``closing`` as an array).
         The margin of Eq. (4) is formed in the kernel when the last cycle's rows are these
-        pairs in this order (:meth:`FloorMargin.same_rows`), else by
+        pairs in this order (:meth:`FloorMargin.advance`), else by
         :meth:`FloorMargin.margin_list` on the kernel's rows. Equal to the numpy path to
         rounding (the sums run in another order), with the same decisions.
 
@@ -826,18 +841,26 @@ class AvoidancePointsTask(Task):
         J = robot.kinematics.J
         if J.ndim == 1:
             J = J.reshape(6, nv)
-        mask = self._mask_of.get(joint_ids)
-        if mask is None:
-            mask = self._support[joint_ids]
-            self._mask_of.put(joint_ids, mask)
+        last = self._mask_last  # the last cycle's joint ids, most often these very ones
+        if last is not None and last[0] is joint_ids:
+            mask = last[1]
+        else:
+            mask = self._mask_of.get(joint_ids)
+            if mask is None:
+                mask = self._support[joint_ids]
+                self._mask_of.put(joint_ids, mask)
+            self._mask_last = None if joint_ids.flags.writeable else (joint_ids, mask)
         rho_s, rho0 = self.rho_s, self.rho0
         band = rho0 - rho_s
         inner = closest < rho_s + 0.5 * band
         margin = self._margin
-        same = margin.same_rows(q, t, keys) if inner else None
         st = self._state_of(nv, dt)
-        # the margin's last rows are the kernel's last call's (its other buffer, its q and ρ)
-        in_kernel = same is not None and self._kept_by is same[1]
+        side = self._side = 1 - self._side
+        C = self._row_buffers[side][:k]
+        # the margin's last rows are the kernel's last call's (its other buffer, its q and
+        # ρ): then this cycle's rows are kept at once and the kernel forms Eq. (4)
+        h = margin.advance(q, t, dt, keys, distances, C, self._kept_by) if inner else None
+        in_kernel = h is not None
         feed = self._feed
         offer = None if feed is None else feed.offer
         fed = False
@@ -850,8 +873,6 @@ class AvoidancePointsTask(Task):
                 self._offer_ok = offer if ok else None
             fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
                    and offer.priority == self.priority and offer.thread == get_ident())
-        side = self._side = 1 - self._side
-        C = self._row_buffers[side][:k]
         if fed:
             assert offer is not None
             Cp, lower, upper = offer.rows
@@ -860,11 +881,9 @@ class AvoidancePointsTask(Task):
         use_c = closing is not None
         if use_c:
             self._closing_rows[:k] = closing
-        if in_kernel:
-            assert same is not None
-            margin.last_max = kern.damper_rows(w, J, mask, q, st, Cp, lower, same[3], side,
+        if h is not None:
+            margin.last_max = kern.damper_rows(w, J, mask, q, st, Cp, lower, h, side,
                                                use_c, True)
-            margin.keep_list(q, t, dt, keys, distances, C)
         else:
             kern.damper_rows(w, J, mask, q, st, Cp, lower, 0.0, side, use_c, False)
             if inner:  # a new set of pairs or a step of the clock: FloorMargin decides
