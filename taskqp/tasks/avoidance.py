@@ -569,10 +569,15 @@ class _ObstacleMotion:
         still = self._still
         seen = self._seen
         if still is not None:
-            if len(obstacles) == len(seen):
-                for o, s, v in zip(obstacles, seen, self._versions, strict=True):
-                    if o is not s or o.version != v:
+            n = len(seen)
+            if len(obstacles) == n:  # (a plain index: making a zip or a range object costs
+                versions = self._versions  # ~1 µs on this interpreter, 10 times the test)
+                i = 0
+                while i < n:
+                    o = obstacles[i]
+                    if o is not seen[i] or o.version != versions[i]:
                         break
+                    i += 1
                 else:
                     self._still = t  # all at rest, as at the last call
                     return
