@@ -76,9 +76,9 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from collections.abc import Sequence
 from functools import partial
-from operator import attrgetter
 from typing import Any, Literal
 
 import numpy as np
@@ -227,6 +227,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._keys_of = ByArray()
         #: the number of link–obstacle groups of a read-only pair-key array (per="link")
         self._groups_of = ByArray()
+        self._groups_last: tuple[np.ndarray, int] | None = None  # (keys, groups) last cycle
         #: the compiled damper rows (None: numpy), chosen once here, never in a cycle
         self._kernels: DamperKernels | None = damper_kernels()
 
@@ -315,6 +316,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._obstacles = list(obstacles)
         self._margin.reset()  # pair keys count obstacles: a new list starts afresh
         self._keys_of.clear()
+        self._groups_of.clear()
+        self._groups_last = None
         if self.query is not None:
             self.query.set_obstacles(self._obstacles)
 
@@ -329,6 +332,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
                                    horizon=self.horizon, per="shape" if self.hard else self.per)
         self._margin.reset()
         self._keys_of.clear()
+        self._groups_of.clear()
+        self._groups_last = None
         if self._pairs is not None and self._pairs[0].shape[1] != robot.nv:
             raise InputError(f"{self.name}: pairs have {self._pairs[0].shape[1]} columns, robot "
                              f"{robot.name!r} has nv = {robot.nv}")
@@ -345,8 +350,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self._watch_ages(t)
         if self.hard and self._serves is Use.QP:  # floor_only: the rows in key order
             rows = self.query.compute_in_pair_order(robot)
-            if rows is not None and len(rows) <= self.capacity:
-                return self._floor_terms(rows, robot, q, t, dt)
+            if rows is not None and (k := len(rows)) <= self.capacity:
+                return self._floor_terms(rows, k, robot, q, t, dt)
             ap = self.query.last
         else:
             ap = self.query.compute(robot)
@@ -372,28 +377,33 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._errors = None  # errors() builds the dict on demand
         return out
 
-    def _floor_terms(self, rows: PairOrder, robot: Robot, q: np.ndarray, t: float, dt: float
-                     ) -> list[Term]:
-        """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its rows in
-        pair order (:meth:`DistanceQuery.compute_in_pair_order`): the keys
+    def _floor_terms(self, rows: PairOrder, k: int, robot: Robot, q: np.ndarray, t: float,
+                     dt: float) -> list[Term]:
+        """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its ``k``
+        rows in pair order (:meth:`DistanceQuery.compute_in_pair_order`): the keys
         ``shape · n_o + obstacle`` rise along them, so they are the damper's rows in
         key order as they come — no sort, no permutation (:meth:`floor_in_key_order`)."""
         self._points = None  # the query's last, built when read
         self._summary = (rows.clearance, rows.penetrating, 0, rows.empty_obstacles)
         c = None
         if self.obstacle_velocity and self._motion.moving:
-            c = self._motion.approach(rows, len(rows))
+            c = self._motion.approach(rows, k)
         keys = rows.keys
-        groups = len(rows)  # the objective's points: one per link–obstacle pair
+        groups = k  # the objective's points: one per link–obstacle pair
         if self.per == "link":
-            got = self._groups_of.get(keys)
-            if got is None:
-                assert self.geometry is not None
-                n_o = max(len(self._obstacles), 1)
-                got = len(set((self.geometry.link_index[rows.geometry_indices] * n_o
-                               + rows.obstacle_indices).tolist()))
-                self._groups_of.put(keys, got)
-            groups = got
+            last = self._groups_last  # the last cycle's keys, most often these very ones
+            if last is not None and last[0] is keys:
+                groups = last[1]
+            else:
+                got = self._groups_of.get(keys)
+                if got is None:
+                    assert self.geometry is not None
+                    n_o = max(len(self._obstacles), 1)
+                    got = len(set((self.geometry.link_index[rows.geometry_indices] * n_o
+                                   + rows.obstacle_indices).tolist()))
+                    self._groups_of.put(keys, got)
+                groups = got
+                self._groups_last = None if keys.flags.writeable else (keys, got)
         kern = self._kernels
         if kern is not None:  # rows and bounds in one compiled call
             out = self.floor_compiled(kern, rows.w, rows.joint_ids, rows.distances,
@@ -528,57 +538,75 @@ class _CloudAges:
         self.stale, self.oldest = stale, oldest
 
 
-_version = attrgetter("version")  # an obstacle's pose-and-shape version
-
-
 class _ObstacleMotion:
     """Velocities of the obstacles, by finite differences of their poses between cycles."""
 
     def __init__(self) -> None:
-        self._last: dict[int, tuple[float, np.ndarray, np.ndarray, int]] = {}
-        self._order: tuple[int, ...] = ()  # ids of the obstacles the rows belong to
+        #: id -> (time seen, position (3,) m, rotation (3, 3), version, a weak reference to
+        #: the obstacle: an id freed and taken by a new obstacle is not its history)
+        self._last: dict[int, tuple[float, np.ndarray, np.ndarray, int,
+                                    weakref.ref[Obstacle]]] = {}
+        #: the obstacles the rows belong to, in order (held, so their ids stay theirs)
+        self._seen: list[Obstacle] = []
+        self._versions: list[int] = []  # their versions at the last call
         self.linear = np.zeros((0, 3))  # (n_obstacles, 3) m/s
         self.angular = np.zeros((0, 3))  # (n_obstacles, 3) rad/s
         self.origin = np.zeros((0, 3))  # (n_obstacles, 3) m, where the angular velocity acts
         self.moving = False
-        #: (versions of the obstacles of ``_order``, the time of that call) while every
-        #: obstacle of the list sat still at the last calls: their entries' times lag
-        self._still: tuple[tuple[int, ...], float] | None = None
+        #: the time (s) of the last call while every obstacle of ``_seen`` sat still at the
+        #: last calls (their entries' times lag behind it), else None
+        self._still: float | None = None
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
         """Record the poses at time ``t`` (s) and update the velocity estimates.
 
         An obstacle whose pose version did not change since the last call is at
         rest: its rows are zero (and only rewritten when the list changed or
-        something moved in the previous cycle). While the same list sits still
-        cycle after cycle, only the time of the call is kept (the entries' times
-        are brought up to it when something changes)."""
-        order = tuple(map(id, obstacles))
-        versions = tuple(map(_version, obstacles))
+        something moved in the previous cycle). While the same list (the same
+        obstacles, by identity, in the same order) sits still cycle after cycle, only
+        the time of the call is kept (the entries' times are brought up to it when
+        something changes)."""
         still = self._still
+        seen = self._seen
         if still is not None:
-            if not self.moving and order == self._order and versions == still[0]:
-                self._still = (versions, t)  # all at rest, as at the last call
-                return
+            n = len(seen)
+            if len(obstacles) == n:  # (a plain index: making a zip or a range object costs
+                versions = self._versions  # ~1 µs on this interpreter, 10 times the test)
+                i = 0
+                while i < n:
+                    o = obstacles[i]
+                    if o is not seen[i] or o.version != versions[i]:
+                        break
+                    i += 1
+                else:
+                    self._still = t  # all at rest, as at the last call
+                    return
             last = self._last
-            for key in self._order:  # what the calls skipped above: the times seen
-                _, p_seen, R_seen, v_seen = last[key]
-                last[key] = (still[1], p_seen, R_seen, v_seen)
+            for obs in seen:  # what the calls skipped above: the times seen
+                key = id(obs)
+                _, p_seen, R_seen, v_seen, ref = last[key]
+                last[key] = (still, p_seen, R_seen, v_seen, ref)
             self._still = None
-        relist = order != self._order
+        relist = len(obstacles) != len(seen) or any(
+            o is not s for o, s in zip(obstacles, seen, strict=False))
         if relist:
-            self._order = order
-            self.linear, self.angular, self.origin = np.zeros((3, len(order), 3))
+            self._seen = seen = list(obstacles)
+            self.linear, self.angular, self.origin = np.zeros((3, len(seen), 3))
         elif self.moving:
             self.linear[:] = 0.0
             self.angular[:] = 0.0
         moving = False
         last = self._last
-        for i, obs in enumerate(obstacles):
-            key = order[i]
+        versions = []
+        for i, obs in enumerate(seen):
+            key = id(obs)
+            version = obs.version
+            versions.append(version)
             prev = last.get(key)
-            if prev is not None and prev[3] == obs.version:  # not moved since: at rest
-                last[key] = (t, prev[1], prev[2], prev[3])
+            if prev is not None and prev[4]() is not obs:  # another obstacle's id, now free
+                prev = None
+            if prev is not None and prev[3] == version:  # not moved since: at rest
+                last[key] = (t, prev[1], prev[2], prev[3], prev[4])
                 if relist:
                     self.origin[i] = prev[1]
                 continue
@@ -588,11 +616,13 @@ class _ObstacleMotion:
                 self.linear[i] = (p - prev[1]) / step
                 self.angular[i] = pin.log3(R @ prev[2].T) / step
                 moving = moving or bool(self.linear[i].any() or self.angular[i].any())
-            last[key] = (t, p.copy(), R.copy(), obs.version)
+            last[key] = (t, p.copy(), R.copy(), version,
+                         prev[4] if prev is not None else weakref.ref(obs))
             self.origin[i] = p
+        self._versions = versions
         self.moving = moving
         if not moving:  # all at rest: the next calls may skip while nothing changes
-            self._still = (versions, t)
+            self._still = t
 
     def approach(self, ap: AvoidancePoints | PairOrder, k: int) -> np.ndarray | None:
         """nᵢᵀ v_i (m/s) for the first ``k`` points: how fast each obstacle closes in
