@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 from hypothesis import settings
 
 import taskqp
+from taskqp.terms import JointBounds, Objective, Term
 
 # Property-based tests draw the same examples on every run: CI results are
 # reproducible, and a failure found once is found again.
@@ -60,6 +62,18 @@ def require_kernels() -> None:
     if numba_module() is None:
         pytest.skip("the compiled kernels are switched off (TASKQP_NUMBA=0)",
                     allow_module_level=True)
+
+
+def copied_term(term: Term) -> Term:
+    """``term`` with its own arrays and no feed (its arrays may be views of a solver's
+    rows, valid until the next cycle): a solver given it copies every value."""
+    if isinstance(term, Objective):
+        return dataclasses.replace(term, J=np.array(term.J), xdot=np.array(term.xdot),
+                                   feed=None)
+    if isinstance(term, JointBounds):
+        return dataclasses.replace(term, lower=np.array(term.lower),
+                                   upper=np.array(term.upper), feed=None)
+    return term
 
 
 def random_configuration(robot: taskqp.Robot, rng: np.random.Generator) -> np.ndarray:

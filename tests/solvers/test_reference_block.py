@@ -15,12 +15,11 @@ without an avoidance objective.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
 import pytest
-from conftest import require_kernels
+from conftest import copied_term, require_kernels
 
 from taskqp.controller import Controller
 from taskqp.eval import bench
@@ -28,22 +27,11 @@ from taskqp.solvers.objective_slot import ObjectiveSlot
 from taskqp.solvers.redundancy import RedundancyWatch
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.solvers.reference_kernels import HEAD, NUMPY, arena_size
-from taskqp.terms import JointBounds, Objective, Term
+from taskqp.terms import JointBounds
 
 
 def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
-
-
-def _unfed(term: Term) -> Term:
-    """``term`` with its own arrays and no feed: the solver copies every value."""
-    if isinstance(term, Objective):
-        return dataclasses.replace(term, J=np.array(term.J), xdot=np.array(term.xdot),
-                                   feed=None)
-    if isinstance(term, JointBounds):
-        return dataclasses.replace(term, lower=np.array(term.lower),
-                                   upper=np.array(term.upper), feed=None)
-    return term
 
 
 def _planar(n: int, compiled: bool) -> tuple[Controller, Any, np.ndarray]:
@@ -177,7 +165,7 @@ def test_fed_planar_chain_asks_no_goal_slot_and_gives_the_copied_answer(compiled
     for k in range(40):
         t = k * 0.01
         move(k, t)
-        copies = [_unfed(term) for term in fed.terms(q, t)]
+        copies = [copied_term(term) for term in fed.terms(q, t)]
         want = plain.solve(copies)
         saved = ObjectiveSlot.fill, ObjectiveSlot.accept
         if k >= 3:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import require_kernels
+from conftest import copied_term, require_kernels
 
 import taskqp
 from taskqp.solvers.objective_slot import ObjectiveSlot
@@ -41,18 +41,7 @@ class Unfed(StackItem):
 
     def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         out = self.item.terms(robot, q, t, dt)
-        return [_copy(term) for term in out]
-
-
-def _copy(term: Term) -> Term:
-    """``term`` with its own arrays and no feed (its arrays may be views of a solver's rows)."""
-    if isinstance(term, Objective):
-        return dataclasses.replace(term, J=np.array(term.J), xdot=np.array(term.xdot),
-                                   feed=None)
-    if isinstance(term, JointBounds):
-        return dataclasses.replace(term, lower=np.array(term.lower),
-                                   upper=np.array(term.upper), feed=None)
-    return term
+        return [copied_term(term) for term in out]
 
 
 def _stack(robot: taskqp.Robot, q0: np.ndarray, posture_priority: int = 0) -> list[StackItem]:
@@ -199,7 +188,7 @@ def test_same_shaped_goal_terms_that_swap_places_keep_their_rows(
         if k >= 4 and k % 4 == 0:
             terms.reverse()  # the same producers, the terms in each other's place
         written = [t.feed.written for t in terms]  # type: ignore[union-attr]
-        copies = [_copy(t) for t in terms]
+        copies = [copied_term(t) for t in terms]
         reference = ReferenceSolver(panda.nv, 0.05)
         reference._kernels = None
         want = reference.solve(copies)
@@ -343,7 +332,7 @@ def test_the_arena_kernel_gives_the_numpy_answer(n: int) -> None:
             terms = _random_cycle(rng, n, m, case, feeds)
             plain = ReferenceSolver(n, 0.05)
             plain._kernels = None
-            b = plain.solve([_copy(t) for t in terms])
+            b = plain.solve([copied_term(t) for t in terms])
             a = compiled.solve(terms)
             J = plain._buf[: plain._layout.m, :n] if plain._layout else np.zeros((0, n))
             kappa = float(np.vdot(J, J)) / 0.05**2 + n if np.isfinite(J).all() else 1.0
