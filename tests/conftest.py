@@ -76,6 +76,19 @@ def copied_term(term: Term) -> Term:
     return term
 
 
+def reference_path(ctrl: taskqp.Controller, compiled: bool) -> None:
+    """Put a reference-mode controller's solver on one path: its compiled kernels
+    (the test skips when they are off: no numba, or ``TASKQP_NUMBA=0``) or numpy."""
+    from taskqp.solvers.reference import ReferenceSolver
+
+    solver = ctrl.solver
+    assert isinstance(solver, ReferenceSolver)
+    if not compiled:
+        solver._kernels = None
+    elif solver._kernels is None:
+        pytest.skip("the compiled kernels are off (no numba, or TASKQP_NUMBA=0)")
+
+
 def random_configuration(robot: taskqp.Robot, rng: np.random.Generator) -> np.ndarray:
     lo = np.where(np.isfinite(robot.lower), robot.lower, -np.pi)
     hi = np.where(np.isfinite(robot.upper), robot.upper, np.pi)

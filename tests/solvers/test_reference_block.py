@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import copied_term, require_kernels
+from conftest import copied_term, reference_path, require_kernels
 
 from taskqp.controller import Controller
 from taskqp.eval import bench
@@ -37,12 +37,7 @@ def _bits(a: np.ndarray) -> np.ndarray:
 def _planar(n: int, compiled: bool) -> tuple[Controller, Any, np.ndarray]:
     robot, tasks, q0, move = bench._planar_setup(n, 0.01)
     ctrl = Controller(robot, tasks, solver="reference", damping=0.01, dt=0.01)
-    solver = ctrl.solver
-    assert isinstance(solver, ReferenceSolver)
-    if not compiled:
-        solver._kernels = None
-    elif solver._kernels is None:
-        pytest.skip("the compiled kernels are off (no numba, or TASKQP_NUMBA=0)")
+    reference_path(ctrl, compiled)
     return ctrl, move, q0
 
 

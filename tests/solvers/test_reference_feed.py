@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import copied_term, require_kernels
+from conftest import copied_term, reference_path, require_kernels
 
 import taskqp
 from taskqp.solvers.objective_slot import ObjectiveSlot
@@ -69,12 +69,7 @@ def _controllers(panda: taskqp.Robot, compiled: bool, posture_priority: int = 0
     plain = taskqp.Controller(panda, [Unfed(i) for i in plain_stack], solver="reference",
                               damping=0.01, dt=0.01)
     for ctrl in (fed, plain):
-        solver = ctrl.solver
-        assert isinstance(solver, ReferenceSolver)
-        if not compiled:
-            solver._kernels = None
-        elif solver._kernels is None:
-            pytest.skip("the compiled kernels are off (no numba, or TASKQP_NUMBA=0)")
+        reference_path(ctrl, compiled)
     return fed, plain, fed_stack
 
 
