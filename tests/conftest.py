@@ -10,6 +10,7 @@ import pytest
 from hypothesis import settings
 
 import taskqp
+from taskqp.stack import StackItem
 from taskqp.terms import JointBounds, Objective, Term
 
 # Property-based tests draw the same examples on every run: CI results are
@@ -74,6 +75,32 @@ def copied_term(term: Term) -> Term:
         return dataclasses.replace(term, lower=np.array(term.lower),
                                    upper=np.array(term.upper), feed=None)
     return term
+
+
+class Unfed(StackItem):
+    """The same item, its terms without their feed: the solver copies every value. With
+    ``arrays`` the terms' arrays are copied too (:func:`copied_term`; they may be views of
+    another controller's rows), else only the feed is dropped."""
+
+    def __init__(self, item: StackItem, *, arrays: bool = False) -> None:
+        super().__init__(priority=item.priority, name=item.name)
+        self.item = item
+        self.arrays = arrays
+
+    def bind(self, robot: taskqp.Robot) -> None:
+        self.item.bind(robot)
+
+    def serve(self, use: Any) -> None:
+        self.item.serve(use)
+
+    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
+        out = self.item.terms(robot, q, t, dt)
+        if self.arrays:
+            return [copied_term(term) for term in out]
+        return [dataclasses.replace(term, feed=None) for term in out]
+
+    def errors(self) -> dict[str, float]:
+        return self.item.errors()
 
 
 def reference_path(ctrl: taskqp.Controller, compiled: bool) -> None:

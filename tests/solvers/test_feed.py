@@ -8,37 +8,18 @@ tests check that the fed path was really taken, so none can pass without it.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import Unfed
 
 import taskqp
 from taskqp.errors import InputError
 from taskqp.stack import StackItem
 from taskqp.tasks.base import Task
 from taskqp.terms import JointBounds, Offer, Term
-
-
-class Unfed(StackItem):
-    """The same item, its terms without their feed: the plan copies every value."""
-
-    def __init__(self, item: StackItem) -> None:
-        super().__init__(priority=item.priority, name=item.name)
-        self.item = item
-
-    def bind(self, robot: taskqp.Robot) -> None:
-        self.item.bind(robot)
-
-    def serve(self, use: Any) -> None:
-        self.item.serve(use)
-
-    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        out = self.item.terms(robot, q, t, dt)
-        # copies: the item's own arrays may be views of the other controller's rows
-        return [dataclasses.replace(term, feed=None) for term in out]
 
 
 def _stack(robot: taskqp.Robot, q0: np.ndarray, **pose_kw: Any) -> list[StackItem]:

@@ -17,31 +17,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import copied_term, reference_path, require_kernels
+from conftest import Unfed, copied_term, reference_path, require_kernels
 
 import taskqp
 from taskqp.solvers.objective_slot import ObjectiveSlot
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.stack import StackItem
 from taskqp.terms import Feed, JointBounds, Objective, Term, Use
-
-
-class Unfed(StackItem):
-    """The same item, its terms without their feed (copies): the solver copies every value."""
-
-    def __init__(self, item: StackItem) -> None:
-        super().__init__(priority=item.priority, name=item.name)
-        self.item = item
-
-    def bind(self, robot: taskqp.Robot) -> None:
-        self.item.bind(robot)
-
-    def serve(self, use: Any) -> None:
-        self.item.serve(use)
-
-    def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        out = self.item.terms(robot, q, t, dt)
-        return [copied_term(term) for term in out]
 
 
 def _stack(robot: taskqp.Robot, q0: np.ndarray, posture_priority: int = 0) -> list[StackItem]:
@@ -66,8 +48,8 @@ def _controllers(panda: taskqp.Robot, compiled: bool, posture_priority: int = 0
     fed_stack = _stack(panda, q0, posture_priority)
     plain_stack = _stack(panda, q0, posture_priority)
     fed = taskqp.Controller(panda, fed_stack, solver="reference", damping=0.01, dt=0.01)
-    plain = taskqp.Controller(panda, [Unfed(i) for i in plain_stack], solver="reference",
-                              damping=0.01, dt=0.01)
+    plain = taskqp.Controller(panda, [Unfed(i, arrays=True) for i in plain_stack],
+                              solver="reference", damping=0.01, dt=0.01)
     for ctrl in (fed, plain):
         reference_path(ctrl, compiled)
     return fed, plain, fed_stack

@@ -6,7 +6,6 @@ capacity growth, margins) and in the bench's closed loop. Without numba they ski
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import subprocess
 import sys
@@ -14,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import random_configuration, require_kernels
+from conftest import Unfed, random_configuration, require_kernels
 from numpy.lib.stride_tricks import as_strided
 
 from taskqp.controller import Controller
@@ -34,7 +33,7 @@ from taskqp.stack import StackItem
 from taskqp.tasks import PoseTask, PostureTask
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.avoidance_points import MARGIN_CAP, FloorMargin, floor_lower_list
-from taskqp.terms import Constraint, Term, Use
+from taskqp.terms import Constraint, Use
 
 
 def _kernels() -> DamperKernels:
@@ -327,26 +326,6 @@ def test_no_kernels_with_taskqp_numba_0() -> None:
     assert got == ["True", "True"]
 
 
-class _Unfed(StackItem):
-    """The same task, its terms without their feed: the QP plan copies the damper rows."""
-
-    def __init__(self, item: StackItem) -> None:
-        super().__init__(priority=item.priority, name=item.name)
-        self.item = item
-
-    def bind(self, robot: Any) -> None:
-        self.item.bind(robot)
-
-    def serve(self, use: Any) -> None:
-        self.item.serve(use)
-
-    def terms(self, robot: Any, q: np.ndarray, t: float, dt: float) -> list[Term]:
-        return [dataclasses.replace(term, feed=None) for term in self.item.terms(robot, q, t, dt)]
-
-    def errors(self) -> dict[str, float]:
-        return self.item.errors()
-
-
 @pytest.mark.parametrize("scene", ["bench", "moving"])
 def test_the_floor_written_into_the_plan_is_the_floor_copied(panda, scene: str) -> None:
     """The compiled floor written straight into the QP plan's rows (Feed) against the same
@@ -375,7 +354,7 @@ def test_the_floor_written_into_the_plan_is_the_floor_copied(panda, scene: str) 
     a, fed = make()
     b, copied = make()
     ca = Controller(panda, a, solver="qp", damping=0.01, dt=0.01)
-    cb = Controller(panda, [*b[:3], _Unfed(copied)], solver="qp", damping=0.01, dt=0.01)
+    cb = Controller(panda, [*b[:3], Unfed(copied)], solver="qp", damping=0.01, dt=0.01)
     q = q0.copy()
     written, sizes = 0, set()
     for k in range(300):
