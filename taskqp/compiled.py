@@ -11,17 +11,19 @@ complete on its own; the tests compare both on the same inputs.
 :func:`build` makes one family of kernels once per process (compiled for fixed
 signatures with :data:`OPTIONS`, so loaded from numba's cache after the first time);
 a family that fails to build is logged and its callers take the numpy path.
+:func:`inline_helpers` makes the small loops a family's kernels call jitted functions
+inlined into them, under their own module names, before those kernels are compiled.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, MutableMapping
 from types import ModuleType
 from typing import Any, TypeVar
 
-__all__ = ["OPTIONS", "build", "numba_module"]
+__all__ = ["OPTIONS", "build", "inline_helpers", "numba_module"]
 
 log = logging.getLogger(__name__)
 
@@ -69,3 +71,18 @@ def build(name: str, make: Callable[[ModuleType], T]) -> T | None:
             made = None
     _BUILT[name] = made
     return made
+
+
+def inline_helpers(numba: ModuleType, namespace: MutableMapping[str, Any], names: Iterable[str],
+                   **options: Any) -> None:
+    """Replace each helper ``names`` of a kernel module (its ``globals()``: ``namespace``)
+    by a jitted function inlined into the kernels that call it (:data:`OPTIONS`, updated
+    by ``options``), so the kernels compiled afterwards find it under its name. A helper
+    already jitted (by an earlier build of the process) is kept."""
+    from numba.extending import is_jitted
+
+    opts = {**OPTIONS, **options}
+    for name in names:
+        fn = namespace[name]
+        if not is_jitted(fn):
+            namespace[name] = numba.njit(inline="always", **opts)(fn)

@@ -48,3 +48,26 @@ def test_without_numba_build_makes_nothing(monkeypatch: pytest.MonkeyPatch) -> N
     monkeypatch.setattr(compiled, "_BUILT", {})
     monkeypatch.setattr(compiled, "_NUMBA", {"numba": None})
     assert compiled.build("any", lambda nb: 1) is None
+
+
+def _twice(x: float) -> float:
+    return 2.0 * x
+
+
+def test_inline_helpers_jit_a_modules_helpers_once() -> None:
+    """A kernel module's helper is replaced under its name by a jitted function that a
+    kernel compiled afterwards calls (the same value), and a second build keeps it."""
+    numba = pytest.importorskip("numba")
+    from numba.extending import is_jitted
+
+    space = {"_twice": _twice}
+    compiled.inline_helpers(numba, space, ("_twice",))
+    helper = space["_twice"]
+    assert is_jitted(helper) and helper.py_func is _twice
+    compiled.inline_helpers(numba, space, ("_twice",))
+    assert space["_twice"] is helper
+
+    def kernel(x: float) -> float:
+        return helper(x) + 1.0
+
+    assert numba.njit(kernel)(3.0) == 7.0

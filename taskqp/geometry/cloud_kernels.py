@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.compiled import OPTIONS, build
+from taskqp.compiled import OPTIONS, build, inline_helpers
 
 __all__ = ["Kernels", "kernels", "nearest_bits_numpy", "scan_marked_numpy",
            "store_columns_numpy"]
@@ -671,19 +671,14 @@ class Kernels:
 
     def __init__(self) -> None:
         import numba
-        from numba.extending import is_jitted
 
         nt: Any = numba.types
 
         t0 = time.perf_counter()
         f8, i8 = nt.float64, nt.int64
         opts = OPTIONS
-        # the helpers the kernels call, made jitted functions (inlined into each kernel)
-        # under their module names before the kernels that name them are compiled
-        for name in ("_inv_length2", "_to_segment"):
-            fn = globals()[name]
-            if not is_jitted(fn):
-                globals()[name] = numba.njit(inline="always", **opts)(fn)
+        # the helpers the kernels call, inlined (before the kernels that name them)
+        inline_helpers(numba, globals(), ("_inv_length2", "_to_segment"))
         a2 = nt.Array(f8, 2, "A")
         c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
         store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.compiled import OPTIONS, build
+from taskqp.compiled import OPTIONS, build, inline_helpers
 
 __all__ = [
     "HEAD",
@@ -260,9 +260,8 @@ class DamperKernels:
             gather = gather.py_func
         self.gather_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2), f8(ro_a2, i1, c2, c2)],
                                       **opts)(gather)
-        # the gather, a jitted function under its module name (inlined into the steady
-        # kernel that names it) before that kernel is compiled
-        globals()["_gather_rows"] = numba.njit(inline="always", **opts)(gather)
+        # the gather, inlined into the steady kernel that names it (before it is compiled)
+        inline_helpers(numba, globals(), ("_gather_rows",), error_model="numpy")
         self.steady_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2, f8, f8, f8),
                                        f8(ro_a2, i1, c2, c2, f8, f8, f8)],
                                       **opts)(_steady_rows)

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.compiled import OPTIONS, build
+from taskqp.compiled import OPTIONS, build, inline_helpers
 from taskqp.laws import MAX_CONDITION
 from taskqp.solvers.dense_kernels import cho_solve as _solve
 from taskqp.solvers.dense_kernels import cholesky as _cholesky
@@ -937,15 +937,8 @@ class QPKernels:
     signature when made; ``single_shortcut`` is :func:`single_shortcut`."""
 
     def __init__(self, numba: Any) -> None:
-        from numba.extending import is_jitted
-
         nt: Any = numba.types
-        # the helpers, made jitted functions (inlined into the kernel) under their module
-        # names before the kernel that names them is compiled
-        for name in _HELPERS:
-            fn = globals()[name]
-            if not is_jitted(fn):
-                globals()[name] = numba.njit(inline="always", **OPTIONS)(fn)
+        inline_helpers(numba, globals(), _HELPERS)  # (before the kernel that names them)
         c1, i1 = nt.Array(nt.float64, 1, "C"), nt.Array(nt.int64, 1, "C")
         sig = nt.Tuple((nt.int64, nt.int64))(c1, i1)
         self.single_shortcut = numba.njit([sig], **OPTIONS)(single_shortcut)

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.compiled import OPTIONS, build
+from taskqp.compiled import OPTIONS, build, inline_helpers
 from taskqp.laws import MAX_CONDITION
 from taskqp.solvers.dense_kernels import cho_solve as _solve
 from taskqp.solvers.dense_kernels import cholesky as _cholesky
@@ -275,9 +275,7 @@ class Kernels:
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         # the helpers the kernels call, made jitted functions under their module names
         # before the kernels that name them are compiled
-        for name in ("_cholesky", "_solve"):  # (dense_kernels' loops, inlined)
-            if not is_jitted(globals()[name]):
-                globals()[name] = numba.njit(inline="always", **OPTIONS)(globals()[name])
+        inline_helpers(numba, globals(), ("_cholesky", "_solve"))  # (dense_kernels' loops)
         if not is_jitted(_cholesky_solve):
             globals()["_cholesky_solve"] = numba.njit(
                 nt.boolean(c2, c1, i8), inline="always", **OPTIONS)(_cholesky_solve)

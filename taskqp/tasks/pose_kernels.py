@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from taskqp.compiled import OPTIONS, build
+from taskqp.compiled import OPTIONS, build, inline_helpers
 
 __all__ = ["Kernels", "kernels", "pack"]
 
@@ -135,12 +135,10 @@ class Kernels:
     rows (``A`` (0, 0), ``b`` a fresh array): a signature each, every call an exact match."""
 
     def __init__(self, numba: Any) -> None:
-        from numba.extending import is_jitted
 
         nt = numba.types
         f8 = nt.float64
-        if not is_jitted(_bound3):  # the helper _pass calls, jitted under its module name
-            globals()["_bound3"] = numba.njit(inline="always", **OPTIONS)(_bound3)
+        inline_helpers(numba, globals(), ("_bound3",))  # the helper _pass calls
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         rows = ((nt.Array(f8, 2, "A"), nt.Array(f8, 1, "A")), (c2, c1))
         sigs = [nt.void(c1, pd, c1, j2, a2, b1, c1)
