@@ -210,14 +210,13 @@ class Controller:
             self._bind_new()
         terms: list[Term] = []
         dt = self.dt
-        lock = robot.lock  # kinematics and tasks share robot.data (threading: module docstring)
-        lock.acquire()  # (acquire/release: half the cost of a with block)
-        try:
+        # kinematics and tasks share robot.data (threading: module docstring). A with block,
+        # not acquire() then try: a signal's KeyboardInterrupt is raised right after a call
+        # returns, and between acquire() and try it left the lock held (the next step hung)
+        with robot.lock:
             robot.update(q)
             for task in tasks:
                 terms += task.terms(robot, q, t, dt)
-        finally:
-            lock.release()
         result = self.solver.solve(terms)
         qdot = result.qdot
         # solvers guarantee a finite command; belt and braces (a sum overflowing to inf
