@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import signal
 from typing import Any
 
 import numpy as np
@@ -148,3 +149,10 @@ def kernel_searches(monkeypatch: pytest.MonkeyPatch) -> list[str]:
 
     monkeypatch.setattr(dispatcher.Dispatcher, "_search_new_conversions", record)
     return seen
+
+
+def default_sigint() -> None:
+    """A ``preexec_fn`` for a child a test sends SIGINT: SIGINT's default action in it. A
+    pytest started in the background by a shell ignores SIGINT; its children inherit that,
+    and Python then keeps ignoring it (Ctrl-C would do nothing)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

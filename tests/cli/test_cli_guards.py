@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import default_sigint
 
 from taskqp.cli.main import main
 from taskqp.design.structure import design_main
@@ -257,14 +258,14 @@ def test_a_signal_ends_a_run_with_one_line(sig: int, code: int, said: str,
     task = _chatty(tmp_path, duration=3600.0)
     proc = subprocess.Popen([sys.executable, "-m", "taskqp", "run", str(task)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT)
+                            cwd=ROOT, preexec_fn=default_sigint)
     try:
         assert proc.stderr is not None
         line = proc.stderr.readline()  # blocks until the first cycle ran (or EOF)
         assert "chatty: running" in line
         os.kill(proc.pid, sig)
         _, err = proc.communicate(timeout=60)
-        assert proc.returncode == code
+        assert proc.returncode == code, err[-3000:]
         assert err.strip() == said and "Traceback" not in err
     finally:
         if proc.poll() is None:

@@ -29,6 +29,8 @@ pytest.importorskip("loop_rate_limiters")
 pytest.importorskip("mujoco")
 pytest.importorskip("rosbags")
 
+from conftest import default_sigint
+
 from taskqp.server.messages import decode_joint_state, decode_status
 from taskqp.server.transport import Keys, Link
 
@@ -67,7 +69,8 @@ class Loop:
              "--stale-cycles", str(STALE), "--ramp-time", str(RAMP), "--listen",
              self.endpoint, "--prefix", self.keys.prefix, "--status-every", "5",
              "--report", str(self.report), "--json", *extra],
-            stdout=subprocess.PIPE, stderr=self._log("server.err"), env=_env())
+            stdout=subprocess.PIPE, stderr=self._log("server.err"), env=_env(),
+            preexec_fn=default_sigint)
         self.sims: list[subprocess.Popen[bytes]] = []
         self.link = Link(connect=[self.endpoint])
         self.status_sub = self.link.subscribe(self.keys.status)
