@@ -57,6 +57,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from taskqp.compiled import numba_module
 from taskqp.errors import InputError
 from taskqp.solvers.objective_slot import NO_OFFER, ObjectiveSlot
 from taskqp.solvers.qp_backends import BIG
@@ -249,9 +250,12 @@ class IdentitySlot(_RowsBase):
         self.shape = (plan.nv,)
         self.C[...] = np.eye(plan.nv)
         self.LU = plan.lu[:, start : start + plan.nv]
-        # offered only as one contiguous block (the joint limits the plan's only rows): the
-        # strided block of a longer plan costs its producer more than the copies it saves
-        self.feeds = issubclass(self.kind, JointBounds) and bool(self.LU.flags.c_contiguous)
+        # offered as one contiguous block (the joint limits the plan's only rows), and as the
+        # strided block of a longer plan when the compiled kernels are on: JointLimits' kernel
+        # writes a strided block as fast as a contiguous one, where numpy's three ufuncs on
+        # it cost more than the two copies they save
+        self.feeds = issubclass(self.kind, JointBounds) and t.feed is not None and (
+            bool(self.LU.flags.c_contiguous) or numba_module() is not None)
         self.offer = NO_OFFER
         self.expect: list[Offer] | None = None  # the plan's list of offers, at index (fill)
         self.index = -1
@@ -627,7 +631,8 @@ def _slot(t: Term, place: tuple[int, int] | None, plan: Plan) -> Slot:
         return _SKIP
     start, rows = place
     if isinstance(t, Objective):
-        return ObjectiveSlot(t, start, plan.Jxd, feed=True)
+        return ObjectiveSlot(t, start, plan.Jxd, feed=t.feed is not None)  # (a term's producer
+        # with no Feed never writes an offer: expecting one would fail Plan.fill's first test)
     if isinstance(t, JointBounds) or t.C is None:
         slot = IdentitySlot(t, start, plan)
         if slot.joint_limits:

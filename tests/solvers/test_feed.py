@@ -345,9 +345,11 @@ def test_a_subclass_with_its_own_terms_is_not_fed(panda: taskqp.Robot) -> None:
     np.testing.assert_allclose(ctrl.last_terms[0].xdot, np.full(7, 0.6), rtol=1e-14)  # type: ignore
 
 
-def test_joint_limits_beside_other_rows_are_copied(panda: taskqp.Robot) -> None:
+def test_joint_limits_beside_other_rows(panda: taskqp.Robot) -> None:
     """With more constraint rows than the joint limits the plan's block [lower; upper] is
-    strided: not offered (the copies are cheaper), the same q̇ as unfed."""
+    strided: offered when the compiled kernels are on (JointLimits' kernel writes it in
+    place), copied on the numpy path (cheaper there); the same q̇ as unfed either way."""
+    from taskqp.compiled import numba_module
     from taskqp.terms import Constraint
 
     class Row(StackItem):
@@ -362,7 +364,12 @@ def test_joint_limits_beside_other_rows_are_copied(panda: taskqp.Robot) -> None:
     for k in range(5):
         q = q0 + 0.01 * k
         np.testing.assert_array_equal(ca.step(q), cb.step(q))
-    assert a[0]._feed.written is not None and a[2]._feed.written is None  # type: ignore
+    fed = a[2]._feed.written is not None  # type: ignore[attr-defined]
+    assert a[0]._feed.written is not None  # type: ignore[attr-defined]
+    assert fed is (numba_module() is not None and a[2]._kernels is not None)  # type: ignore
+    if fed:  # the term holds the offered rows: the plan's strided block [lower; upper]
+        rows = a[2]._feed.offer.rows  # type: ignore[attr-defined]
+        assert not rows[0].flags.c_contiguous and ca.last_terms[2].lower is rows[1]
 
 
 class PaddedRows(StackItem):
@@ -427,10 +434,11 @@ def test_padded_rows_fed_as_their_row_count_changes(panda: taskqp.Robot) -> None
 
 def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -> None:
     """Plan.fill's first test with a slot that does not feed (the joint limits beside other
-    rows): the fed slots' fills are not called, the other one fills (and copies) as usual,
-    and the padded rows' slot is called and finds its rows written."""
+    rows, their feed taken away): the fed slots' fills are not called, the other one fills
+    (and copies) as usual, and the padded rows' slot is called and finds its rows written."""
     q0 = panda.neutral()
-    stack = [*_stack(panda, q0), PaddedRows()]
+    pose, posture, limits = _stack(panda, q0)
+    stack = [pose, posture, Unfed(limits), PaddedRows()]
     ctrl = taskqp.Controller(panda, stack, solver="qp")
     for k in range(3):
         ctrl.step(q0 + 0.001 * k)
