@@ -240,7 +240,8 @@ class IdentitySlot(_RowsBase):
 
     A JointBounds slot offers its rows to the term's :class:`~taskqp.terms.Feed`: an
     :class:`~taskqp.terms.Offer` of ``(LU, lower, upper)``, ``LU`` (2, nv) the block
-    ``[lower; upper]`` of the plan's ``lu`` (when it is contiguous: the plan's only rows)."""
+    ``[lower; upper]`` of the plan's ``lu``: contiguous when the joint limits are the plan's
+    only rows, strided beside other rows (offered then only with the compiled kernels on)."""
 
     __slots__ = ("LU", "expect", "feeds", "index", "kind", "offer", "shape")
 
