@@ -366,7 +366,7 @@ def test_joint_limits_beside_other_rows(panda: taskqp.Robot) -> None:
         np.testing.assert_array_equal(ca.step(q), cb.step(q))
     fed = a[2]._feed.written is not None  # type: ignore[attr-defined]
     assert a[0]._feed.written is not None  # type: ignore[attr-defined]
-    assert fed is (numba_module() is not None and a[2]._kernels is not None)  # type: ignore
+    assert fed is (numba_module() is not None)  # (then its kernel, or numpy, writes it)
     if fed:  # the term holds the offered rows: the plan's strided block [lower; upper]
         rows = a[2]._feed.offer.rows  # type: ignore[attr-defined]
         assert not rows[0].flags.c_contiguous and ca.last_terms[2].lower is rows[1]
