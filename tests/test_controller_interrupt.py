@@ -38,19 +38,27 @@ class Interrupt:
                 raise KeyboardInterrupt
 
 
-def _controller(solver: str, avoid: bool) -> tuple[taskqp.Controller, taskqp.PoseTask]:
-    robot = taskqp.load_robot("panda")  # (each controller its own robot, data and lock)
+def _controller(solver: str, stack: str) -> tuple[taskqp.Controller, taskqp.PoseTask]:
+    """A fresh Panda (each controller its own robot, data and lock) with the bench's pose,
+    posture and limits ("plain"), plus a hard obstacle damper ("avoid"), plus a hard
+    self-collision damper over 42 capsule pairs ("selfcol"), or with the posture a
+    priority level below the pose ("levels": the multi-level cascade)."""
+    robot = taskqp.load_robot("panda")
     q = robot.neutral()
     p0, quat0 = robot.frame_pose(q, "panda_hand")
     pose = taskqp.PoseTask("panda_hand", p0, quat0, kv=bench_qp.KV, kw=bench_qp.KV)
-    tasks: list[Any] = [pose, taskqp.PostureTask(q.copy(), gain=1.0,
-                                                  weight=bench_qp.POSTURE_WEIGHT),
-                        taskqp.JointLimits()]
-    if avoid:
+    posture = taskqp.PostureTask(q.copy(), gain=1.0, weight=bench_qp.POSTURE_WEIGHT,
+                                 priority=1 if stack == "levels" else 0)
+    tasks: list[Any] = [pose, posture, taskqp.JointLimits()]
+    if stack == "avoid":
         centre = p0 + np.array([0.0, 0.25, -0.1])
         tasks.append(taskqp.ObstacleAvoidance([taskqp.Sphere(centre, 0.08)], 0.6, 1e-4,
                                               hard=True, rho_s=0.05, xi=0.5,
                                               obstacle_velocity=False, capacity=12))
+    if stack == "selfcol":
+        tasks.append(taskqp.SelfCollisionAvoidance(0.10, 2e-5, hard=True, rho_s=0.02, xi=0.3,
+                                                   exclude=(("panda_link1", "panda_link3"),),
+                                                   capacity=64))
     return taskqp.Controller(robot, tasks, solver=solver, damping=0.01, dt=DT), pose
 
 
@@ -60,15 +68,17 @@ def _step(ctrl: taskqp.Controller, pose: taskqp.PoseTask, q: np.ndarray, t: floa
     return ctrl.step(q, t)
 
 
-@pytest.mark.parametrize(("solver", "avoid", "atol"), [
-    ("reference", False, 0.0),  # (no state carried between cycles: the same floats)
-    ("qp", False, 1e-9),  # (warm starts: the same solution to the solver's tolerance)
-    ("qp", True, 1e-9),
+@pytest.mark.parametrize(("solver", "stack", "atol"), [
+    ("reference", "plain", 0.0),  # (no state carried between cycles: the same floats)
+    ("qp", "plain", 1e-9),  # (warm starts: the same solution to the solver's tolerance)
+    ("qp", "avoid", 1e-9),
+    ("qp", "selfcol", 1e-9),
+    ("qp", "levels", 1e-9),
 ])
 def test_a_cycle_interrupted_anywhere_leaves_the_controller_usable(
-        solver: str, avoid: bool, atol: float) -> None:
-    ctrl, pose = _controller(solver, avoid)
-    twin, twin_pose = _controller(solver, avoid)
+        solver: str, stack: str, atol: float) -> None:
+    ctrl, pose = _controller(solver, stack)
+    twin, twin_pose = _controller(solver, stack)
     robot = ctrl.robot
     p0 = pose.position.copy()
     q = robot.neutral()
