@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import signal
+import subprocess
 from typing import Any
 
 import numpy as np
@@ -151,8 +152,14 @@ def kernel_searches(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return seen
 
 
-def default_sigint() -> None:
-    """A ``preexec_fn`` for a child a test sends SIGINT: SIGINT's default action in it. A
-    pytest started in the background by a shell ignores SIGINT; its children inherit that,
-    and Python then keeps ignoring it (Ctrl-C would do nothing)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+def popen_sigint(*args: Any, **kwargs: Any) -> subprocess.Popen[Any]:
+    """``subprocess.Popen`` for a child a test sends SIGINT, with SIGINT's default action
+    in it. A pytest started in the background by a shell ignores SIGINT; a child inherits
+    that, and Python then keeps ignoring it (Ctrl-C would do nothing). While the child is
+    started the parent handles SIGINT itself, and a handled signal is reset to its default
+    action at exec (no ``preexec_fn``: it is unsafe beside threads)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen(*args, **kwargs)
+    finally:
+        signal.signal(signal.SIGINT, previous)

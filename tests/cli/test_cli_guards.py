@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import default_sigint
+from conftest import popen_sigint
 
 from taskqp.cli.main import main
 from taskqp.design.structure import design_main
@@ -256,9 +256,8 @@ def test_compare_exits_1_when_every_run_fails(tmp_path: Path,
 def test_a_signal_ends_a_run_with_one_line(sig: int, code: int, said: str,
                                            tmp_path: Path) -> None:
     task = _chatty(tmp_path, duration=3600.0)
-    proc = subprocess.Popen([sys.executable, "-m", "taskqp", "run", str(task)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT, preexec_fn=default_sigint)
+    proc = popen_sigint([sys.executable, "-m", "taskqp", "run", str(task)],
+                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         assert proc.stderr is not None
         line = proc.stderr.readline()  # blocks until the first cycle ran (or EOF)

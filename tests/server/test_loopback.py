@@ -29,7 +29,7 @@ pytest.importorskip("loop_rate_limiters")
 pytest.importorskip("mujoco")
 pytest.importorskip("rosbags")
 
-from conftest import default_sigint
+from conftest import popen_sigint
 
 from taskqp.server.messages import decode_joint_state, decode_status
 from taskqp.server.transport import Keys, Link
@@ -64,13 +64,12 @@ class Loop:
         self.task, self.robot, self.tmp = str(ROOT / "tasks" / task), robot, tmp
         self.report = tmp / "report"
         self.keys = Keys(f"t{self.port}")
-        self.server = subprocess.Popen(
+        self.server = popen_sigint(
             [sys.executable, "-m", "taskqp", "serve", self.task, "--rate", str(RATE),
              "--stale-cycles", str(STALE), "--ramp-time", str(RAMP), "--listen",
              self.endpoint, "--prefix", self.keys.prefix, "--status-every", "5",
              "--report", str(self.report), "--json", *extra],
-            stdout=subprocess.PIPE, stderr=self._log("server.err"), env=_env(),
-            preexec_fn=default_sigint)
+            stdout=subprocess.PIPE, stderr=self._log("server.err"), env=_env())
         self.sims: list[subprocess.Popen[bytes]] = []
         self.link = Link(connect=[self.endpoint])
         self.status_sub = self.link.subscribe(self.keys.status)

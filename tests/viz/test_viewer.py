@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-from conftest import default_sigint
+from conftest import popen_sigint
 
 import taskqp
 from taskqp import viz
@@ -335,8 +335,8 @@ def test_readme_viz_command_shows_the_robot_moving_then_holds(tmp_path):
     assert README_VIZ in readme
     argv = README_VIZ.split()
     cmd = [sys.executable, "-m", "taskqp", *argv[1:]]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, preexec_fn=default_sigint)
+    proc = popen_sigint(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                        text=True)
     seen: list[str] = []
     try:
         url = _readline_until(proc.stdout, "http://", seen).split("open ")[1].split()[0]
@@ -410,8 +410,7 @@ def test_server_stopped_on_ctrl_c_and_when_the_parent_is_killed():
     cmd = [sys.executable, "-m", "taskqp.cli.main", "run", str(PLANAR_LINE), "--viz",
            "--duration", "100000"]
     for how in (signal.SIGINT, signal.SIGKILL):
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                preexec_fn=default_sigint)
+        proc = popen_sigint(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             line = proc.stdout.readline()
             assert "http://" in line, line
