@@ -13,7 +13,7 @@ from hypothesis import settings
 
 import taskqp
 from taskqp.stack import StackItem
-from taskqp.terms import JointBounds, Objective, Term
+from taskqp.terms import JointBounds, Objective, Term, Use
 
 # Property-based tests draw the same examples on every run: CI results are
 # reproducible, and a failure found once is found again.
@@ -163,3 +163,43 @@ def popen_sigint(*args: Any, **kwargs: Any) -> subprocess.Popen[Any]:
         return subprocess.Popen(*args, **kwargs)
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def near_hand(robot: taskqp.Robot) -> np.ndarray:
+    """The centre (m) of the robot's third-last collision shape at its neutral
+    configuration (by the Panda's hand; the robot's kinematics left there): where the
+    hard-floor avoidance tests put their obstacles."""
+    from taskqp.geometry.robot_geometry import RobotGeometry
+
+    robot.update(robot.neutral())
+    geom = RobotGeometry(robot)
+    geom.update(robot)
+    centre: np.ndarray = geom.centers[len(geom) - 3].copy()
+    return centre
+
+
+def floor_task(robot: taskqp.Robot, obstacles: list[Any], **kwargs: Any) -> Any:
+    """A hard :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` (ρ₀ 0.25 m, μ 1e-4,
+    ρ_s 0.03 m, ξ 0.5 m/s; ``kwargs``: capacity, per, ...) serving the QP, bound to
+    ``robot``: the hard-floor avoidance tests' task."""
+    from taskqp.tasks.avoidance import ObstacleAvoidance
+
+    task = ObstacleAvoidance(obstacles, 0.25, 1e-4, hard=True, rho_s=0.03, xi=0.5, **kwargs)
+    task.serve(Use.QP)
+    task.bind(robot)
+    return task
+
+
+class CountedDamper:
+    """Damper kernels (``taskqp.geometry.damper_kernels.Kernels``) with each
+    ``damper_rows`` call recorded in :attr:`calls`: True when the margin ran in it."""
+
+    def __init__(self, kern: Any) -> None:
+        self.gather_rows = kern.gather_rows
+        self._rows = kern.damper_rows
+        self.calls: list[bool] = []
+
+    def damper_rows(self, *a: Any) -> float:
+        self.calls.append(bool(a[10]))
+        top: float = self._rows(*a)
+        return top

@@ -7,30 +7,13 @@ numba they skip."""
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
-from conftest import require_kernels
+from conftest import CountedDamper, floor_task, near_hand, require_kernels
 
 from taskqp.geometry.damper_kernels import kernels
 from taskqp.geometry.obstacles import Sphere
-from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.tasks.avoidance import ObstacleAvoidance
-from taskqp.terms import Constraint, Use
-
-
-class _Counted:
-    """The kernels, with the damper calls counted by whether the margin ran in them."""
-
-    def __init__(self, kern: Any) -> None:
-        self.gather_rows = kern.gather_rows
-        self._rows = kern.damper_rows
-        self.calls: list[bool] = []
-
-    def damper_rows(self, *a: Any) -> float:
-        self.calls.append(bool(a[10]))
-        top: float = self._rows(*a)
-        return top
+from taskqp.terms import Constraint
 
 
 def test_clock_and_list_events_leave_the_kernel_margin_and_match_numpy(panda) -> None:
@@ -38,20 +21,13 @@ def test_clock_and_list_events_leave_the_kernel_margin_and_match_numpy(panda) ->
     kern = kernels()
     assert kern is not None
     q = panda.neutral()
-    panda.update(q)
-    geom = RobotGeometry(panda)
-    geom.update(panda)
-    c = geom.centers[len(geom) - 3].copy()
+    c = near_hand(panda)
 
     def make() -> ObstacleAvoidance:
-        task = ObstacleAvoidance([Sphere(c + np.array([0.11, 0.0, 0.0]), 0.05)], 0.25, 1e-4,
-                                 hard=True, rho_s=0.03, xi=0.5, capacity=40)
-        task.serve(Use.QP)
-        task.bind(panda)
-        return task
+        return floor_task(panda, [Sphere(c + np.array([0.11, 0.0, 0.0]), 0.05)], capacity=40)
 
     fast, slow = make(), make()
-    counted = _Counted(kern)
+    counted = CountedDamper(kern)
     fast._kernels = counted  # type: ignore[assignment]
     slow._kernels = None
     rng = np.random.default_rng(3)

@@ -13,7 +13,14 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import Unfed, random_configuration, require_kernels
+from conftest import (
+    CountedDamper,
+    Unfed,
+    floor_task,
+    near_hand,
+    random_configuration,
+    require_kernels,
+)
 from numpy.lib.stride_tricks import as_strided
 
 from taskqp.controller import Controller
@@ -33,7 +40,7 @@ from taskqp.stack import StackItem
 from taskqp.tasks import PoseTask, PostureTask
 from taskqp.tasks.avoidance import ObstacleAvoidance
 from taskqp.tasks.avoidance_points import MARGIN_CAP, FloorMargin, floor_lower_list
-from taskqp.terms import Constraint, Use
+from taskqp.terms import Constraint
 
 
 def _kernels() -> DamperKernels:
@@ -207,20 +214,6 @@ def test_the_query_gives_the_same_rows_on_both_paths(panda, rng) -> None:
     assert taken >= 30
 
 
-class _Counted:
-    """The kernels, with the damper calls counted by whether the margin ran in them."""
-
-    def __init__(self, kern: DamperKernels) -> None:
-        self.gather_rows = kern.gather_rows
-        self._rows = kern.damper_rows
-        self.calls = {True: 0, False: 0}
-
-    def damper_rows(self, *a: Any) -> float:
-        self.calls[bool(a[10])] += 1
-        top: float = self._rows(*a)
-        return top
-
-
 @pytest.mark.parametrize("per", ["link", "shape"])
 def test_compiled_floor_is_the_numpy_floor_on_moving_obstacles(panda, per: str) -> None:
     """Two floor-only tasks in pair order, compiled and numpy, on the moving scene of
@@ -230,22 +223,15 @@ def test_compiled_floor_is_the_numpy_floor_on_moving_obstacles(panda, per: str) 
     kern = _kernels()
     rng = np.random.default_rng(11)
     q = panda.neutral()
-    panda.update(q)
-    geom = RobotGeometry(panda)
-    geom.update(panda)
-    c = geom.centers[len(geom) - 3].copy()
+    c = near_hand(panda)
 
     def make() -> ObstacleAvoidance:
-        obstacles = [Sphere(c + np.array([0.12, 0.0, 0.0]), 0.05),
-                     Box(c + np.array([0.0, 0.2, 0.0]), [0.1, 0.1, 0.1])]
-        task = ObstacleAvoidance(obstacles, 0.25, 1e-4, hard=True, rho_s=0.03, xi=0.5,
-                                 capacity=4, per=per)
-        task.serve(Use.QP)
-        task.bind(panda)
-        return task
+        return floor_task(panda, [Sphere(c + np.array([0.12, 0.0, 0.0]), 0.05),
+                                  Box(c + np.array([0.0, 0.2, 0.0]), [0.1, 0.1, 0.1])],
+                          capacity=4, per=per)
 
     fast, slow = make(), make()
-    counted = _Counted(kern)
+    counted = CountedDamper(kern)
     fast._kernels = counted  # type: ignore[assignment]
     slow._kernels = None
     sizes, margins = set(), 0
@@ -275,7 +261,7 @@ def test_compiled_floor_is_the_numpy_floor_on_moving_obstacles(panda, per: str) 
         sizes.add(ca.C.shape[0])
         margins += fast.errors()["floor_margin"] > 0.0
     assert len(sizes) >= 3 and margins > 20
-    assert counted.calls[True] > 100 and counted.calls[False] > 10
+    assert counted.calls.count(True) > 100 and counted.calls.count(False) > 10
     assert fast.capacity_growths == slow.capacity_growths == 1
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import random_configuration, require_kernels
+from conftest import floor_task, near_hand, random_configuration, require_kernels
 
 from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.obstacles import Box, Capsule, Plane, Sphere
@@ -129,19 +129,12 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         require_kernels()
     rng = np.random.default_rng(11)
     q = panda.neutral()
-    panda.update(q)
-    geom = RobotGeometry(panda)
-    geom.update(panda)
-    c = geom.centers[len(geom) - 3].copy()
+    c = near_hand(panda)
 
     def make() -> ObstacleAvoidance:
-        obstacles = [Sphere(c + np.array([0.12, 0.0, 0.0]), 0.05),
-                     Box(c + np.array([0.0, 0.2, 0.0]), [0.1, 0.1, 0.1])]
-        task = ObstacleAvoidance(obstacles, 0.25, 1e-4, hard=True, rho_s=0.03, xi=0.5,
-                                 capacity=4, per=per)
-        task.serve(Use.QP)
-        task.bind(panda)
-        return task
+        return floor_task(panda, [Sphere(c + np.array([0.12, 0.0, 0.0]), 0.05),
+                                  Box(c + np.array([0.0, 0.2, 0.0]), [0.1, 0.1, 0.1])],
+                          capacity=4, per=per)
 
     fast, slow = make(), make()
     if path == "numpy":
