@@ -149,7 +149,12 @@ class Constraint:
     cycles, like obstacle avoidance points, pads to it so the QP is not
     rebuilt when the count changes). ``feed``: the producer may write ``C`` and ``lower``
     straight into the solver's rows (:class:`Feed`; the QP plan offers a padded
-    constraint's rows).
+    constraint's rows). ``keys``: what each row stands for, one distinct int per row
+    (an obstacle point's or a link pair's key), or None. Rows with keys let the QP carry
+    the rows that bound last cycle over to a cycle whose rows moved (a pair entered and
+    the rows behind it shifted), so its active-set shortcut still starts from them
+    (:mod:`taskqp.solvers.qp_shortcut`); keys only steer that first guess, never the
+    answer, which the shortcut accepts only by the QP's optimality conditions.
     """
 
     name: str
@@ -161,6 +166,7 @@ class Constraint:
     capacity: int = 0
     use: Use = Use.BOTH
     feed: Feed | None = None  # the producer writes its rows into the solver's buffer (Feed)
+    keys: np.ndarray | None = None  # (m,) int, distinct: what each row stands for
 
     @property
     def rows(self) -> int:

@@ -255,6 +255,7 @@ from taskqp.solvers.qp_plan import IdentitySlot, Level, Plan
 from taskqp.solvers.qp_shortcut import (
     REFINE_STEPS,
     ActiveSet,
+    carried,
     factored_shortcut,
     guess_active_set,
     kept_minimiser,
@@ -433,7 +434,8 @@ class Cascade:
         self.active_set_shortcuts = 0  # ... of which by the active-set guess
         #: the binding rows of each QP's last back-end solution (qp_shortcut), by its key
         #: (level, n_z, rows) — the one-level path's QP is level 0's — with the plan version
-        self.guesses: dict[Key, tuple[int, ActiveSet]] = {}
+        #: with the plan version and the row keys' token (qp_plan.RowKeys) it was found at
+        self.guesses: dict[Key, tuple[int, ActiveSet, tuple[Arr | None, ...]]] = {}
         self.budget = budget  # time_budget_us
         self.clock = time.perf_counter_ns  # ns; tests inject a fake clock here
         self._cost: list[float] = []  # predicted ns of each level of the current plan
@@ -565,12 +567,24 @@ class Cascade:
         if held is not None:
             self.active_set_shortcuts += 1
             if held is not guess:
-                self.guesses[key] = (plan.version, held)
+                self.guesses[key] = (plan.version, held, plan.row_keys.token)
 
     def _guess(self, key: Key, plan: Plan) -> ActiveSet | None:
-        """The rows that bound at this QP's last back-end solution, if it was this plan's."""
+        """The rows that bound at this QP's last solution, if it was this plan's; moved
+        where their keys went when the rows moved since (qp_shortcut.carried)."""
         kept = self.guesses.get(key)
-        return kept[1] if kept is not None and kept[0] == plan.version else None
+        if kept is None or kept[0] != plan.version:
+            return None
+        ids = plan.row_keys
+        if kept[2] is ids.token:
+            return kept[1]
+        moves = ids.moves(kept[2])
+        guess = carried(kept[1], moves) if moves else kept[1]
+        if guess is None:
+            del self.guesses[key]
+        else:
+            self.guesses[key] = (plan.version, guess, ids.token)
+        return guess
 
     def _remember(self, key: Key, plan: Plan, C: Arr | None, z: Arr, lo: Arr, up: Arr) -> None:
         """After a back-end solve: the next cycle first tries the rows that bind at ``z``."""
@@ -580,7 +594,7 @@ class Cascade:
         if found is None:
             self.guesses.pop(key, None)
         else:
-            self.guesses[key] = (plan.version, found)
+            self.guesses[key] = (plan.version, found, plan.row_keys.token)
 
     # --------------------------------------------------------------- levels
     def run(self, plan: Plan, t0: int, qp: QPCall, failed: int | None = None) -> SolveResult:

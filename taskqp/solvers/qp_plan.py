@@ -28,6 +28,11 @@ Layout
   to its ``capacity`` with zero rows bounded by ±``BIG``, so a changing
   number of active points changes no size. A term that outgrows its capacity
   grows the reservation once (sticky, kept by the solver), then stays.
+* A padded constraint may say what its rows stand for (:attr:`~taskqp.terms.Constraint.keys`,
+  one int per row): :class:`RowKeys` holds the keys of every padded slot's last fill as one
+  token, so a solver's kept active-set guess can tell whether its row indices still mean
+  the same rows, and move them where their keys went when they do not
+  (:mod:`taskqp.solvers.qp_cascade`).
 * Each term has a typed slot (:class:`ObjectiveSlot`, :class:`RowsSlot`,
   :class:`IdentitySlot`, :class:`SkipSlot`) created at plan time, holding
   the views into the buffers its rows go to: a cycle's fill allocates nothing.
@@ -70,6 +75,7 @@ __all__ = [
     "Level",
     "ObjectiveSlot",
     "Plan",
+    "RowKeys",
     "RowsSlot",
     "SkipSlot",
     "Slot",
@@ -152,6 +158,36 @@ class _RowsBase:
         )
 
 
+class RowKeys:
+    """What the rows of a plan's padded constraints stand for (their terms'
+    :attr:`~taskqp.terms.Constraint.keys`): ``token`` is the tuple of each
+    :class:`RowsSlot`'s keys of its last fill (None for rows without keys), made anew only
+    when one of them changes (by identity: a task hands on the same read-only keys while
+    its rows are the same pairs), so one identity test of a kept token says whether the
+    row indices still mean what they meant then."""
+
+    __slots__ = ("slots", "token")
+
+    def __init__(self) -> None:
+        self.slots: list[RowsSlot] = []
+        self.token: tuple[np.ndarray | None, ...] = ()
+
+    def changed(self) -> None:
+        """A slot's keys changed: a new token."""
+        self.token = tuple(slot.keys for slot in self.slots)
+
+    def moves(self, token: tuple[np.ndarray | None, ...]
+              ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        """Each padded slot whose rows had keys in ``token`` (an older token of this plan)
+        and have keys now, other ones: ``(start, rows filled now, old keys, new keys)``."""
+        out = []
+        for slot, old in zip(self.slots, token, strict=False):
+            new = slot.keys
+            if old is not None and new is not None and new is not old:
+                out.append((slot.start, slot.last, old, new))
+        return out
+
+
 class RowsSlot(_RowsBase):
     """A :class:`~taskqp.terms.Constraint` with a matrix ``C``, padded to its capacity.
 
@@ -160,10 +196,12 @@ class RowsSlot(_RowsBase):
     new offer whenever m changes; the padding below them stays the slot's). A producer
     that wrote ``C`` and ``lower`` of a term of those m rows there sets ``written`` to the
     offer and hands the offered views themselves as the term's ``C``, ``lower`` and
-    ``upper``; the fill then copies nothing."""
+    ``upper``; the fill then copies nothing. ``keys``: the term's
+    :attr:`~taskqp.terms.Constraint.keys` of the last fill (the plan's :class:`RowKeys`
+    told when they change)."""
 
-    __slots__ = ("capacity", "expect", "feeds", "index", "kind", "last", "nv", "offer",
-                 "vacated")
+    __slots__ = ("capacity", "expect", "feeds", "ids", "index", "keys", "kind", "last", "nv",
+                 "offer", "vacated")
 
     def __init__(self, t: Constraint, start: int, capacity: int, plan: Plan) -> None:
         super().__init__(t.priority, start, capacity, plan)
@@ -172,6 +210,9 @@ class RowsSlot(_RowsBase):
         self.nv = plan.nv
         self.last = -1  # rows filled last cycle
         self.vacated = plan.vacated  # the plan's list of rows turned into padding
+        self.keys: np.ndarray | None = None
+        self.ids = plan.row_keys
+        self.ids.slots.append(self)
         self.feeds = True
         self.offer = NO_OFFER
         #: the plan's list of offers, at index (fill): this slot's offer, None without one
@@ -183,6 +224,10 @@ class RowsSlot(_RowsBase):
         its rows into this slot's offer); False when ``t`` does not fit."""
         if type(t) is not self.kind or t.priority != self.priority or t.use is _REFERENCE:
             return False
+        keys = t.keys
+        if keys is not self.keys:
+            self.keys = keys
+            self.ids.changed()
         Ct, lt, ut = t.C, t.lower, t.upper
         feed = t.feed
         if feed is not None and feed.written is self.offer:
@@ -353,6 +398,7 @@ class Plan:
         "neg_g",
         "nv",
         "rest",
+        "row_keys",
         "row_owner",
         "single",
         "slots",
@@ -384,6 +430,7 @@ class Plan:
         self.c_const = True
         self.c_eye = False  # C is exactly one identity block (one JointBounds, nothing else)
         self.row_owner = np.zeros(mc, dtype=int)
+        self.row_keys = RowKeys()  # what the padded rows stand for (RowsSlot.keys)
         # per level [A | b] then n rows [√d I | 0] written once per damping, so that one
         # product Abdᵀ Abd gives AᵀA + dI, Aᵀb and bᵀb at once (Level)
         # Jxd, M, C and lu are views of one float arena (qp_kernels: the compiled kernel
@@ -537,6 +584,14 @@ def _check_rows(t: Constraint | JointBounds, n: int) -> int:
             )
     else:
         _check_array(f"{t.name}: C", C, (m, n))
+    keys = t.keys if isinstance(t, Constraint) else None
+    if keys is not None:
+        if not isinstance(keys, np.ndarray) or keys.dtype.kind not in "iu" or keys.ndim != 1:
+            raise InputError(f"{t.name}: keys: expected a 1-D integer numpy array or None, "
+                             f"got {keys!r:.60}")
+        if keys.shape[0] != m:
+            raise InputError(f"{t.name}: keys: expected {m} keys (one per row), "
+                             f"got {keys.shape[0]}")
     return m
 
 

@@ -64,6 +64,13 @@ Cholesky factor. Starting from W = ∅ (no guess) the first step adds the row
 the unconstrained minimiser violates most. A refined W is accepted only by the
 same KKT checks, so an answer is the QP's solution or none; the caller keeps
 the W that passed as the next cycle's guess.
+
+When the rows move between cycles (obstacle points or link pairs enter the damper's
+reach and the rows behind them shift, the row count padded to the same size),
+:func:`carried` moves W with them, by the rows' keys
+(:attr:`~taskqp.terms.Constraint.keys`): a row index of last cycle's W is then the same
+pair this cycle, as it would be had no row moved. The keys steer the guess only; the
+checks above decide.
 """
 
 from __future__ import annotations
@@ -78,8 +85,8 @@ from scipy.linalg import lapack
 from taskqp.laws import MAX_CONDITION, well_conditioned
 
 __all__ = ["ACTIVE_TOL", "MAX_CONDITION", "REFINE_STEPS", "ActiveSet", "active_set_minimiser",
-           "factored_shortcut", "feasible_minimiser", "guess_active_set", "kept_minimiser",
-           "lifted_minimiser", "shortcut"]
+           "carried", "factored_shortcut", "feasible_minimiser", "guess_active_set",
+           "kept_minimiser", "lifted_minimiser", "shortcut"]
 
 _posv = lapack.dposv  # Cholesky factor and solve in one LAPACK call
 _potrs = lapack.dpotrs  # solve with a Cholesky factor
@@ -147,6 +154,31 @@ class ActiveSet:
 
 
 _DERIVED = frozenset(("sign", "flat", "slack", "row_list", "sign_list", "zeros"))
+
+
+def carried(guess: ActiveSet, moves: list[tuple[int, int, np.ndarray, np.ndarray]]
+            ) -> ActiveSet | None:
+    """W after its rows moved (module docstring): each move ``(start, k, old, new)`` is a
+    block of rows from ``start`` whose keys were ``old`` when W was found and are ``new``
+    now, ``k`` of them filled; a row of W in such a block goes where its key is now, and
+    leaves W when its key is gone (or is not among the ``k`` filled rows). Rows of no
+    move stay. None when no row is left."""
+    held: dict[int, tuple[bool, bool]] = {}  # (keys that repeat: a row held once)
+    for r, u, f in zip(guess.rows.tolist(), guess.upper.tolist(), guess.free_sign.tolist(),
+                       strict=True):
+        for start, k, old, new in moves:
+            i = r - start
+            if 0 <= i < old.shape[0]:
+                hit = np.flatnonzero(new[:k] == old[i])
+                r = start + int(hit[0]) if hit.shape[0] else -1
+                break
+        if r >= 0:
+            held.setdefault(r, (u, f))
+    if not held:
+        return None
+    rows = sorted(held)
+    return ActiveSet(np.array(rows), np.array([held[r][0] for r in rows]),
+                     np.array([held[r][1] for r in rows]), guess.m)
 
 
 def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np.ndarray

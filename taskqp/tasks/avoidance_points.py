@@ -762,9 +762,10 @@ class AvoidancePointsTask(Task):
                     upper = np.full(kc, np.inf)
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
+                kk = None
                 self._margin.reset()  # no row: nothing to compare at the next cycle
             out.append(Constraint(self._damper_name, C, lower, upper, self.priority,
-                                  capacity=self.capacity, use=Use.QP))
+                                  capacity=self.capacity, use=Use.QP, keys=kk))
         if dropped and not self._warned_capacity:
             self._log.warning("%s: %d active rows, capacity %d: the farthest %d are left out "
                               "of the hard constraint (overflow='drop')", self.name, k,
@@ -815,7 +816,7 @@ class AvoidancePointsTask(Task):
                                   robot, q, t, dt, keys, distances, closing, C)
         self._cycle = (points, 0, vmax)
         return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
-                           capacity=self.capacity, use=Use.QP)]
+                           capacity=self.capacity, use=Use.QP, keys=keys)]
 
     def floor_compiled(self, kern: DamperKernels, w: np.ndarray, joint_ids: np.ndarray,
                        distances: list[float], closest: float, keys: np.ndarray, points: int,
@@ -897,15 +898,15 @@ class AvoidancePointsTask(Task):
             if feed is not None:
                 feed.written = None
             return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
-                               capacity=self.capacity, use=Use.QP, feed=feed)]
+                               capacity=self.capacity, use=Use.QP, feed=feed, keys=keys)]
         term = self._fed_floor  # the offer's rows: one term kept while the offer stands
         if term is None or term.C is not Cp or term.feed is not feed:
             term = self._fed_floor = Constraint(self._damper_name, Cp, lower, upper,
                                                 self.priority, capacity=self.capacity,
-                                                use=Use.QP, feed=feed)
+                                                use=Use.QP, feed=feed, keys=keys)
         else:
-            term.name, term.priority, term.capacity = (self._damper_name, self.priority,
-                                                       self.capacity)
+            term.name, term.priority, term.capacity, term.keys = (
+                self._damper_name, self.priority, self.capacity, keys)
         assert feed is not None
         feed.written = offer
         return [term]

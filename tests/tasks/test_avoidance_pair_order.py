@@ -179,6 +179,13 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
                 {k: v for k, v in eb.items() if k != "floor_margin"}
             assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
         assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+        # the rows' keys (what each row stands for: the QP's guess follows them), rising
+        n_o = len(fast._obstacles)
+        pts = slow.points
+        want = np.sort(pts.geometry_indices * n_o + pts.obstacle_indices)[: ca.C.shape[0]]
+        for term in (ca, cb):
+            if want.shape[0]:
+                assert term.keys is not None and np.array_equal(term.keys, want)
         _same_points(fast.points, slow.points)
         sizes.add(ca.C.shape[0])
         margins += fast.errors()["floor_margin"] > 0.0

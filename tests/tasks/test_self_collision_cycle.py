@@ -9,6 +9,7 @@ import pytest
 
 import taskqp
 from taskqp.geometry import SelfDistanceQuery
+from taskqp.terms import Constraint
 
 EXCLUDE = [("panda_link1", "panda_link3")]
 
@@ -56,9 +57,13 @@ def test_kept_keys_give_the_same_terms_along_a_loop(panda, per) -> None:
             for f in ("J", "xdot", "C", "lower", "upper"):
                 if hasattr(a, f):
                     assert np.array_equal(getattr(a, f), getattr(b, f)), f
+        floor = [c for c in ours if isinstance(c, Constraint)]
         if keys is not None:
             fk, fg = fresh_keys(task)
             assert np.array_equal(keys, fk)
+            # the damper's rows in the order of their pair keys, which they carry
+            assert len(floor) == 1 and floor[0].keys is not None
+            assert np.array_equal(floor[0].keys, np.sort(fk))
             assert (groups is None) == (per == "shape")
             if groups is not None:
                 assert np.array_equal(groups, fg)
