@@ -355,6 +355,46 @@ def test_capacity_padding_varies_rows_without_rebuild(rng: np.random.Generator,
         np.testing.assert_allclose(res.qdot, ref, rtol=0, atol=1e-6)
 
 
+def test_vacated_rows_lose_their_multipliers_at_the_next_back_end_solve() -> None:
+    """clear_duals only notes the rows (a cycle a shortcut answers pays nothing); the next
+    solve of that QP restarts from its last x and z with those rows' multipliers zeroed,
+    rows vacated over several cycles all of them."""
+    from taskqp.solvers.qp_backends import ProxsuiteBackend
+
+    be = ProxsuiteBackend(1e-9, 100, 1e-5)
+    n, key = 3, (0, 3, 3)
+    H, g = np.eye(n), -np.ones(n)
+    C, lo, up = np.eye(n), np.full(n, -1.0), np.full(n, 0.5)  # every row binds at 0.5
+    x_first, _ = be.solve(key, H, g, C, lo, up, False, 0)
+    assert x_first is not None and np.allclose(x_first, 0.5)
+    qp = be.qps[key]
+    z_last = np.array(qp.results.z)
+    assert np.all(z_last > 0.1)
+    be.clear_duals((key, (9, 9, 9)), [0])  # (a key with no QP object: nothing)
+    be.clear_duals((key,), [2, 7])  # (row 7 is past the rows: ignored)
+    assert np.array_equal(np.array(qp.results.z), z_last)  # nothing done yet
+
+    class Spy:  # the QP object, its solve's warm start recorded
+        def __init__(self, inner: Any) -> None:
+            self.inner, self.seeds = inner, []
+
+        def solve(self, *args: Any) -> None:
+            self.seeds.append([np.array(a) for a in args if a is not None])
+            self.inner.solve(*args)
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self.inner, name)
+
+    be.qps[key] = spy = Spy(qp)
+    x, _ = be.solve(key, H, g, C, lo, up, False, 0)
+    assert x is not None and np.allclose(x, 0.5)
+    x0, z0 = spy.seeds[0]
+    assert np.array_equal(z0, [0.0, z_last[1], 0.0])
+    assert np.array_equal(x0, x_first)  # restarted from the last x
+    be.solve(key, H, g, C, lo, up, False, 0)  # no row vacated since: the plain warm start
+    assert spy.seeds[1] == []
+
+
 def test_outgrowing_capacity_grows_once(rng: np.random.Generator) -> None:
     """The back-end's QP objects (the shortcuts off: they may answer every QP here)."""
     n = 7

@@ -128,6 +128,7 @@ class ProxsuiteBackend:
         self._c_sent: dict[Key, int] = {}  # plan version whose C each QP holds
         self._cold: set[Key] = set()  # keys whose last solve failed
         self._seed: dict[Key, tuple[np.ndarray, np.ndarray]] = {}  # (x, z) to restart from
+        self._vacant: dict[Key, set[int]] = {}  # rows whose multipliers to zero (clear_duals)
 
     def reset(self) -> None:
         """Forget every QP object and warm start (``rebuilds`` keeps counting)."""
@@ -135,6 +136,7 @@ class ProxsuiteBackend:
         self._c_sent.clear()
         self._cold.clear()
         self._seed.clear()
+        self._vacant.clear()
 
     def spoilt(self, key: Key) -> bool:
         """Whether the last solve of ``key`` failed (its warm start is garbage)."""
@@ -147,6 +149,10 @@ class ProxsuiteBackend:
         """Solve ``min ½xᵀHx + gᵀx s.t. lo <= Cx <= up``; None when not solved (:data:`QPCall`)."""
         qp = self.qps.get(key)
         nin = C.shape[0]
+        if self._vacant and qp is not None:
+            vacant = self._vacant.pop(key, None)
+            if vacant:
+                self._zero_duals(key, qp, vacant)
         if qp is not None and key in self._cold and x0 is None and key not in self._seed:
             # its last solve failed: start over with a new object, whose equilibration
             # fits this problem (an update keeps the one of the first cycle, which a
@@ -235,17 +241,25 @@ class ProxsuiteBackend:
         positive value is never corrected and makes proxsuite report the QP
         infeasible. The warm start of each QP in ``keys`` (a level's QP and its
         slack step, whose constraint rows are the same) is re-seeded with the
-        previous x and z.
+        previous x and z — at its next solve, before it (the multipliers are those of its
+        last solve until then; a cycle a shortcut answers pays nothing here).
         """
         for k in keys:
-            qp = self.qps.get(k)
-            if qp is None:
-                continue
-            z = np.array(qp.results.z)
-            idx = [r for r in rows if r < z.shape[0]]
-            if idx and np.any(z[idx] != 0.0):
-                z[idx] = 0.0
-                self._seed[k] = (np.array(qp.results.x), z)
+            if k in self.qps:
+                got = self._vacant.get(k)
+                if got is None:
+                    self._vacant[k] = set(rows)
+                else:
+                    got.update(rows)
+
+    def _zero_duals(self, key: Key, qp: Any, rows: set[int]) -> None:
+        """:meth:`clear_duals`' re-seeding of ``key``'s warm start, before its solve."""
+        seed = self._seed.get(key)
+        z = np.array(qp.results.z) if seed is None else seed[1]
+        idx = [r for r in rows if r < z.shape[0]]
+        if idx and np.any(z[idx] != 0.0):
+            z[idx] = 0.0
+            self._seed[key] = (np.array(qp.results.x) if seed is None else seed[0], z)
 
 
 def _failures(name: str) -> tuple[type[BaseException], ...]:
