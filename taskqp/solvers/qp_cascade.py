@@ -544,9 +544,7 @@ class Cascade:
         if route == ROUTE_GUESS:
             held = guess
         elif route == ROUTE_REFINED:
-            w = held_codes(kept.iw, k)
-            held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, kept.m)
-            held.codes = w
+            held = ActiveSet.of_codes(held_codes(kept.iw, k), kept.m)
         kept.loaded = held  # (the kernel cleared its guess after the free minimiser)
         self._count(key, plan, guess, held)
         if held is None:
@@ -698,9 +696,7 @@ class Cascade:
             if route == ROUTE_GUESS:
                 held = guess
             elif route == ROUTE_REFINED:
-                w = cascade_codes(iw, k)[:size].copy()
-                held = ActiveSet(w >> 2, (w & 2) != 0, (w & 1) != 0, levels[k].m1)
-                held.codes = w
+                held = ActiveSet.of_codes(cascade_codes(iw, k)[:size].copy(), levels[k].m1)
                 loaded[k] = held
             self._count(keys[k], plan, guess, held)
         nl = len(levels)

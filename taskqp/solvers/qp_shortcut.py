@@ -110,18 +110,31 @@ class ActiveSet:
 
     Those (and their float lists) are made at the first read of any of them
     (:meth:`__getattr__`): the compiled kernels read a W only as its ``codes``, so a W
-    they found, or one a back-end's answer gave, costs them nothing more."""
+    they found, or one a back-end's answer gave, costs them nothing more; a W made of its
+    codes (:meth:`of_codes`) makes even ``rows``, ``upper`` and ``free_sign`` so."""
 
     __slots__ = ("codes", "eye_t", "flat", "free_sign", "m", "row_list", "rows", "sign",
                  "sign_list", "slack", "upper", "zeros")
 
-    # the fields made on first read (_derive)
+    # the fields made on first read (_derive; rows, upper and free_sign too, of a W made
+    # of its codes)
+    rows: np.ndarray
+    upper: np.ndarray
+    free_sign: np.ndarray
     sign: np.ndarray
     flat: np.ndarray
     slack: np.ndarray
     row_list: list[int]
     sign_list: list[float]
     zeros: list[float]
+
+    @classmethod
+    def of_codes(cls, codes: np.ndarray, m: int) -> ActiveSet:
+        """The W whose codes (k,) int64 are ``4·row + 2·upper + free``, rising (the compiled
+        kernels' form: :func:`taskqp.solvers.qp_kernels.codes_of`), kept as its codes."""
+        w = cls.__new__(cls)
+        w.m, w.eye_t, w.codes = m, None, codes
+        return w
 
     def __init__(self, rows: np.ndarray, upper: np.ndarray, free_sign: np.ndarray,
                  m: int) -> None:
@@ -133,10 +146,15 @@ class ActiveSet:
 
     if not TYPE_CHECKING:  # (hidden from the checker, which so still checks every name)
         def __getattr__(self, name: str) -> Any:
-            """A field of :data:`_DERIVED` not made yet (a slot not set): all of them, now."""
-            if name not in _DERIVED:
+            """A field of :data:`_DERIVED` not made yet (a slot not set): all of them, now
+            (``rows``, ``upper``, ``free_sign`` of a W made of its codes: those three)."""
+            if name in _OF_CODES:
+                w = self.codes
+                self.rows, self.upper, self.free_sign = w >> 2, (w & 2) != 0, (w & 1) != 0
+            elif name in _DERIVED:
+                self._derive()
+            else:
                 raise AttributeError(name)
-            self._derive()
             return object.__getattribute__(self, name)
 
     def _derive(self) -> None:
@@ -154,6 +172,7 @@ class ActiveSet:
 
 
 _DERIVED = frozenset(("sign", "flat", "slack", "row_list", "sign_list", "zeros"))
+_OF_CODES = frozenset(("rows", "upper", "free_sign"))
 
 
 def carried(guess: ActiveSet, moves: list[tuple[int, int, np.ndarray, np.ndarray]]
@@ -162,23 +181,32 @@ def carried(guess: ActiveSet, moves: list[tuple[int, int, np.ndarray, np.ndarray
     block of rows from ``start`` whose keys were ``old`` when W was found and are ``new``
     now, ``k`` of them filled; a row of W in such a block goes where its key is now, and
     leaves W when its key is gone (or is not among the ``k`` filled rows). Rows of no
-    move stay. None when no row is left."""
-    held: dict[int, tuple[bool, bool]] = {}  # (keys that repeat: a row held once)
-    for r, u, f in zip(guess.rows.tolist(), guess.upper.tolist(), guess.free_sign.tolist(),
-                       strict=True):
-        for start, k, old, new in moves:
+    move stay. None when no row is left. (Made with its codes: the compiled kernels read
+    it at once.)"""
+    blocks = []
+    for start, k, old, new in moves:  # each block's old keys, and where each key is now
+        where: dict[int, int] = {}
+        for i, key in enumerate(new[:k].tolist()):
+            where.setdefault(key, start + i)  # (a key that repeats: its first row)
+        blocks.append((start, old.tolist(), where))
+    # the held rows as codes 4·row + 2·upper + free (ActiveSet.of_codes)
+    src = guess.codes
+    held = src.tolist() if src is not None else [
+        4 * r + 2 * u + f for r, u, f in zip(guess.rows.tolist(), guess.upper.tolist(),
+                                             guess.free_sign.tolist(), strict=True)]
+    codes: set[int] = set()  # (a row held once: keys that repeat)
+    for c in held:
+        r = c >> 2
+        for start, old_keys, where in blocks:
             i = r - start
-            if 0 <= i < old.shape[0]:
-                hit = np.flatnonzero(new[:k] == old[i])
-                r = start + int(hit[0]) if hit.shape[0] else -1
+            if 0 <= i < len(old_keys):
+                r = where.get(old_keys[i], -1)
                 break
         if r >= 0:
-            held.setdefault(r, (u, f))
-    if not held:
+            codes.add(4 * r + (c & 3))
+    if not codes:
         return None
-    rows = sorted(held)
-    return ActiveSet(np.array(rows), np.array([held[r][0] for r in rows]),
-                     np.array([held[r][1] for r in rows]), guess.m)
+    return ActiveSet.of_codes(np.array(sorted(codes), dtype=np.int64), guess.m)
 
 
 def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np.ndarray

@@ -42,6 +42,12 @@ def test_carried_moves_each_row_to_where_its_key_went() -> None:
     assert got is None
     got = carried(_set([2, 3], [False, True], 8), [(2, 4, old, np.array([11, 10, 10, 11]))])
     assert got is not None and got.rows.tolist() == [2, 3] and got.upper.tolist() == [True, False]
+    # a W the compiled kernels read (kept as its codes) moves the same, codes and all
+    coded = ActiveSet.of_codes(np.array([1 * 4 + 2, 2 * 4, 3 * 4 + 1, 4 * 4 + 2]), 8)
+    got = carried(coded, [(2, 4, old, new)])
+    assert got is not None and got.codes is not None
+    assert got.codes.tolist() == [1 * 4 + 2, 3 * 4, 4 * 4 + 2]
+    assert got.rows.tolist() == [1, 3, 4] and got.free_sign.tolist() == [False, False, False]
 
 
 def test_row_keys_token_is_new_only_when_some_slot_keys_change() -> None:

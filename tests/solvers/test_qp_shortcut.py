@@ -298,15 +298,28 @@ def test_binding_rows_of_each_cascade_level_are_answered_by_the_guess() -> None:
     assert fast.active_set_shortcuts > 40
 
 
-@pytest.mark.parametrize("first", ["sign", "flat", "slack", "row_list", "sign_list", "zeros"])
-def test_active_set_fields_made_on_first_read_are_their_definitions(first: str) -> None:
+@pytest.mark.parametrize("made", ["arrays", "codes"])
+@pytest.mark.parametrize("first", ["sign", "flat", "slack", "row_list", "sign_list", "zeros",
+                                   "rows", "upper", "free_sign"])
+def test_active_set_fields_made_on_first_read_are_their_definitions(first: str, made: str
+                                                                    ) -> None:
     """Whichever derived field is read first, all are (class docstring): sign +1 upper, −1
-    lower, 0 free; flat the index in [lo; up]; slack 1e-9 on held rows only; their lists."""
+    lower, 0 free; flat the index in [lo; up]; slack 1e-9 on held rows only; their lists;
+    and a W made of its codes 4·row + 2·upper + free has the rows and sides they say."""
     rows, upper = np.array([0, 3, 4]), np.array([True, False, True])
     free = np.array([False, False, True])
-    w = ActiveSet(rows, upper, free, 6)
-    assert w.m == 6 and w.codes is None and w.eye_t is None
+    if made == "arrays":
+        w = ActiveSet(rows, upper, free, 6)
+        assert w.codes is None
+    else:
+        codes = np.array([0 * 4 + 2, 3 * 4, 4 * 4 + 2 + 1], dtype=np.int64)
+        w = ActiveSet.of_codes(codes, 6)
+        assert w.codes is codes
+    assert w.m == 6 and w.eye_t is None
     getattr(w, first)
+    np.testing.assert_array_equal(w.rows, rows)
+    np.testing.assert_array_equal(w.upper, upper)
+    np.testing.assert_array_equal(w.free_sign, free)
     np.testing.assert_array_equal(w.sign, [1.0, -1.0, 0.0])
     np.testing.assert_array_equal(w.flat, [6, 3, 10])
     np.testing.assert_array_equal(w.slack, [1e-9, 0.0, 0.0, 1e-9, 1e-9, 0.0])
