@@ -259,8 +259,8 @@ class ByArray:
     """What a task derived from a read-only per-row array (pair keys, groups), kept by
     the array's identity: the distance queries hand on the same read-only arrays while
     the same pairs come in the same order, and again when an order seen a few cycles
-    before comes back. At most ``size`` entries (all dropped when full); each holds its
-    array, so an id is never reused while its entry lives. Writeable arrays are not
+    before comes back. At most ``size`` entries (the oldest made goes first); each holds
+    its array, so an id is never reused while its entry lives. Writeable arrays are not
     kept (their owner may change them)."""
 
     __slots__ = ("_kept", "_size")
@@ -277,9 +277,10 @@ class ByArray:
     def put(self, a: np.ndarray, value: Any) -> None:
         if a.flags.writeable:
             return
-        if len(self._kept) >= self._size:
-            self._kept.clear()
-        self._kept[id(a)] = (a, value)
+        kept = self._kept
+        if len(kept) >= self._size and id(a) not in kept:
+            del kept[next(iter(kept))]
+        kept[id(a)] = (a, value)
 
     def clear(self) -> None:
         self._kept.clear()
@@ -297,16 +298,18 @@ def first_per_group(groups: np.ndarray) -> np.ndarray | None:
     return np.array(first, dtype=np.int64)
 
 
-def _permutation(old: np.ndarray, new: np.ndarray) -> list[int] | None:
-    """``perm`` with ``new[i] == old[perm[i]]`` for every i when ``new`` holds the keys of
-    ``old`` (distinct keys) in another order, else None."""
-    if old.shape != new.shape:
-        return None
+def _lookup(old: np.ndarray, new: np.ndarray) -> tuple[list[int], list[bool] | None] | None:
+    """Where each key of ``new`` was in ``old``: ``(idx, kept)`` with ``new[i] ==
+    old[idx[i]]`` where ``kept[i]`` (``idx[i]`` 0 elsewhere; ``kept`` None when every key
+    was there), None when none was."""
     at = {key: i for i, key in enumerate(old.tolist())}
-    perm = [at.get(key, -1) for key in new.tolist()]
-    if -1 in perm or len(at) != len(perm) or len(set(perm)) != len(perm):
+    idx = [at.get(key, -1) for key in new.tolist()]
+    if -1 not in idx:
+        return idx, None
+    kept = [i >= 0 for i in idx]
+    if not any(kept):
         return None
-    return perm
+    return [i if i >= 0 else 0 for i in idx], kept
 
 
 class FloorMargin:
@@ -318,18 +321,12 @@ class FloorMargin:
     :meth:`keep` stores the rows (ρᵢ, nᵢᵀ J_i) for the next cycle. While a cycle's keys
     are the very array of the last one (the distance query reuses its index arrays
     while the same pairs stay selected), the last rows are used as they are; otherwise
-    they go into tables indexed by key (grown when a larger key appears: no per-cycle
-    allocation of them) and are looked up there.
+    each row's pair is looked up among the last cycle's by its key, and a pair that was
+    not a row then has no margin this cycle.
     """
 
     def __init__(self) -> None:
-        self._stamp = np.zeros(0, dtype=np.int64)  # cycle tick at which each key was kept
-        self._pred = np.zeros(0)  # ρᵢ of each key's row, m
-        self._C = np.zeros((0, 0))  # nᵢᵀ J_i of each key's row, (size, nv)
-        self._tick = 0
         self._last: tuple[np.ndarray, list[float], np.ndarray] | None = None  # keys, ρ, C
-        #: keys found to be the last cycle's pairs reordered (by the margins of this cycle)
-        self._regrouped: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -338,28 +335,7 @@ class FloorMargin:
         self._t = math.nan
         self._dt = math.nan
         self._last = None
-        self._regrouped = None
         self.last_max = 0.0  #: largest margin of the last cycle (m)
-
-    def _tables(self, size: int, nv: int) -> None:
-        if self._stamp.shape[0] < size or self._C.shape[1] != nv:
-            size = max(size, 2 * self._stamp.shape[0])
-            self._stamp = np.zeros(size, dtype=np.int64)
-            self._pred = np.zeros(size)
-            self._C = np.zeros((size, nv))
-            self._q = None
-
-    def _flush(self) -> None:
-        """Write the last cycle's rows into the tables (before a lookup by key)."""
-        last = self._last
-        if last is None:
-            return
-        keys, pred, C = last
-        self._tables(int(_max(keys)) + 1, C.shape[1])
-        self._stamp[keys] = self._tick
-        self._pred[keys] = pred
-        self._C[keys] = C
-        self._last = None
 
     def margins(self, robot: Robot, q: np.ndarray, t: float, keys: np.ndarray,
                 distances: np.ndarray, closing: np.ndarray | None, cap: float
@@ -385,25 +361,18 @@ class FloorMargin:
             return None  # a gap in the clock (a new run, a skipped cycle): no estimate
         last = self._last
         kept: list[bool] | None = None
-        self._regrouped = None
+        if last is None:
+            return None
         # the same rows as last cycle, in order: the very same read-only array
-        if last is not None and last[0] is keys and not keys.flags.writeable:
+        if last[0] is keys and not keys.flags.writeable:
             _, pred, C = last
-        elif last is not None and (perm := _permutation(last[0], keys)) is not None:
-            # last cycle's pairs in another order: its rows, reordered (what the
-            # tables would give after a flush, without the flush)
-            C = last[2].take(perm, axis=0)
-            pred = [last[1][i] for i in perm]
-            self._regrouped = keys
-        else:
-            self._flush()
-            if int(_max(keys)) >= self._stamp.shape[0]:
-                return None  # a key never kept (a new obstacle list): no estimate yet
-            kept_a = self._stamp[keys] == self._tick
-            if not kept_a.any():
-                return None
-            kept = kept_a.tolist()
-            C, pred = self._C[keys], self._pred[keys].tolist()
+        else:  # each row's pair among last cycle's rows (kept: it was one of them)
+            found = _lookup(last[0], keys)
+            if found is None:
+                return None  # no pair of last cycle's: no estimate yet
+            idx, kept = found
+            C = last[2].take(idx, axis=0)
+            pred = [last[1][i] for i in idx]
         # the step that really happened (q ⊖ q_prev; a plain difference when nq = nv)
         dq = q - q_prev if q.shape[0] == C.shape[1] else pin.difference(robot.model, q_prev, q)
         short = C.dot(dq).tolist()  # Eq. (1) without its remainder, plus ρᵢ(k−1) ...
@@ -451,10 +420,7 @@ class FloorMargin:
         if not (0.0 < t - self._t <= 1.5 * h) or q_prev.shape != q.shape \
                 or q.shape[0] != last[2].shape[1]:
             return None
-        # keep_list for the same keys array (no flush: the tables' rows stay one cycle old,
-        # as keep_list leaves them)
-        self._regrouped = None
-        self._tick += 1
+        # keep_list for the same keys array
         self._last = (keys, distances, C)
         q_prev[:] = q
         self._t, self._dt = t, dt
@@ -470,11 +436,6 @@ class FloorMargin:
     def keep_list(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
                   distances: list[float], C: np.ndarray) -> None:
         """:meth:`keep` with the distances as a list (held, not copied: the caller's own)."""
-        if self._last is not None and self._last[0] is not keys \
-                and self._regrouped is not keys:  # (the same pairs reordered: all replaced)
-            self._flush()  # the tables must hold every key's latest row
-        self._regrouped = None
-        self._tick += 1
         # a read-only keys array is held as it is (the same-rows test is by identity);
         # a writeable one is copied (its owner may change it before the flush)
         held = keys if not keys.flags.writeable else keys.copy()
@@ -948,8 +909,8 @@ class AvoidancePointsTask(Task):
         if canon is None:
             canon = np.array(named, dtype=np.int64)
             canon.flags.writeable = False
-            if len(self._keys_named) >= 64:
-                self._keys_named.clear()
+            if len(self._keys_named) >= 64:  # (the oldest made goes first)
+                del self._keys_named[next(iter(self._keys_named))]
             self._keys_named[named] = canon
         order = (perm, None if perm is None else np.array(perm, dtype=np.intp), canon)
         self._order_of.put(keys, order)

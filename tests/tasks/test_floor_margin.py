@@ -1,6 +1,7 @@
 """The floor margin of Eq. (4) (taskqp/tasks/avoidance_points.py, FloorMargin): its
 same-rows path (the last cycle's rows used as they are, keys the very same array) gives
-what its table path gives, and both give the remainder computed by hand."""
+what its lookup path (each row's pair looked up among last cycle's by key) gives, and
+both give the remainder computed by hand."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ def _cycles(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, np.ndarr
     return out
 
 
-def test_same_rows_path_equals_table_path_and_the_hand_computed_remainder() -> None:
+def test_same_rows_path_equals_lookup_path_and_the_hand_computed_remainder() -> None:
     robot = load_robot("panda")
     rng = np.random.default_rng(3)
     keys = np.array([3, 0, 7, 5])
@@ -34,7 +35,7 @@ def test_same_rows_path_equals_table_path_and_the_hand_computed_remainder() -> N
     prev = None
     for k, (q, d, C, closing) in enumerate(_cycles(rng, 40)):
         t = k * dt
-        # the table path: a fresh copy of the keys every cycle (and now and then in
+        # the lookup path: a fresh copy of the keys every cycle (and now and then in
         # another order, as when the query selects the rows anew)
         order = rng.permutation(4) if k % 7 == 3 else np.arange(4)
         m_fast = fast.margins(robot, q, t, keys, d, closing, cap)
@@ -58,8 +59,6 @@ def test_same_rows_path_equals_table_path_and_the_hand_computed_remainder() -> N
         fast.keep(q, t, dt, keys, d, C)
         table.keep(q, t, dt, keys[order].copy(), d[order], C[order])
         prev = (q, d.copy(), C)
-    assert fast._stamp.shape[0] == 0  # the same-rows path never needed its key tables
-    assert table._stamp.shape[0] > 0
 
 
 def test_a_row_new_this_cycle_gets_no_margin_and_a_gap_resets() -> None:
@@ -71,8 +70,11 @@ def test_a_row_new_this_cycle_gets_no_margin_and_a_gap_resets() -> None:
     # key 0 was never kept: no estimate for it; key 1 was
     m = fm.margins(robot, q + 0.01, 0.01, np.array([1, 0]), np.array([0.0, 0.0]), None, 1.0)
     assert m is not None and m[0] > 0.0 and m[1] == 0.0
-    # a key beyond every key kept so far (a new obstacle list): no estimate yet
-    assert fm.margins(robot, q + 0.01, 0.01, np.array([1, 9]), np.array([0.0, 0.0]), None,
+    # a key beyond every key kept so far: no estimate for it, the others keep theirs
+    m = fm.margins(robot, q + 0.01, 0.01, np.array([1, 9]), np.array([0.0, 0.0]), None, 1.0)
+    assert m is not None and m[0] > 0.0 and m[1] == 0.0
+    # no key of last cycle's: no estimate at all
+    assert fm.margins(robot, q + 0.01, 0.01, np.array([5, 9]), np.array([0.0, 0.0]), None,
                       1.0) is None
     keys = np.array([1, 9])
     fm.keep(q + 0.01, 0.01, 0.01, keys, np.array([0.05, 0.05]), C)
@@ -80,10 +82,10 @@ def test_a_row_new_this_cycle_gets_no_margin_and_a_gap_resets() -> None:
     assert fm.margins(robot, q, 0.04, keys, np.array([0.0, 0.0]), None, 1.0) is None
 
 
-def test_reordered_rows_take_last_cycles_rows_without_the_tables() -> None:
+def test_reordered_and_changing_rows_take_last_cycles_rows_by_key() -> None:
     """The last cycle's pairs in another order (rows swapping places as the robot moves):
-    the margins are the table path's and the hand-computed ones, and the tables are never
-    needed; a set that changes goes through the tables, with the same margins."""
+    the margins are the hand-computed ones; a set that changes (a pair new this cycle
+    added) gives the same margins to the other rows and none to the new one."""
     robot = load_robot("panda")
     rng = np.random.default_rng(8)
     base = np.array([3, 0, 7, 5])
@@ -130,5 +132,3 @@ def test_reordered_rows_take_last_cycles_rows_without_the_tables() -> None:
         changing.keep(q, t, dt, keys_c, d_c, C_c)
         prev = {int(x): (float(d[i]), C[i].copy()) for i, x in enumerate(keys)}
         q_prev = q.copy()
-    assert swapped._stamp.shape[0] == 0  # reordered rows never needed the tables
-    assert changing._stamp.shape[0] > 0
