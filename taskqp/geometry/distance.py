@@ -762,8 +762,8 @@ class DistanceQuery:
         named = self._names_of.get(id(rows))
         if named is None or named[0] is not rows:  # the names of rows not seen before
             sh_l, names, links = rows.a_list, self._names, self._links
-            if len(self._names_of) >= ROWS_KEPT:
-                self._names_of.clear()
+            if len(self._names_of) >= ROWS_KEPT:  # (the oldest made goes first)
+                del self._names_of[next(iter(self._names_of))]
             named = self._names_of[id(rows)] = (rows, [names[i] for i in sh_l],
                                                 [links[i] for i in sh_l])
         return named[1], named[2]

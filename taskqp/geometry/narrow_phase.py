@@ -209,12 +209,11 @@ class PairRows:
     def __init__(self, pairs: list[int], sides: np.ndarray) -> None:
         self.pairs = pairs
         self.idx = np.array(pairs, dtype=np.intp)
-        rows = sides[self.idx]
-        self.cols = [np.ascontiguousarray(rows[:, c]) for c in range(rows.shape[1])]
-        for c in self.cols:
-            c.flags.writeable = False
-        self.a_list: list[int] = self.cols[0].tolist()
-        self.b_list: list[int] = self.cols[1].tolist()
+        block = sides[self.idx].T.copy()  # (columns, k): each column's values contiguous
+        block.flags.writeable = False  # (and so each row view of it)
+        self.cols: list[np.ndarray] = list(block)
+        self.a_list: list[int] = block[0].tolist()
+        self.b_list: list[int] = block[1].tolist()
 
 
 class PinocchioPairs:
@@ -357,21 +356,25 @@ class PinocchioPairs:
         w = tab.view.take(rows.idx, axis=0) if tab.ok else read_results(self.results, pairs)
         return w, rows
 
-    def pair_rows(self, pairs: list[int]) -> PairRows:
+    def pair_rows(self, pairs: list[int], last: bool = True) -> PairRows:
         """The index data of ``pairs``: the last call's when they are the same, else the
         one built when these pairs last came in this order (the rows change order as the
         robot moves and often come back to an order seen a few cycles before; the same
         :class:`PairRows` then hands on the same read-only arrays, whose derived data the
-        tasks and the robot keep by identity). At most :data:`ROWS_KEPT` are kept."""
+        tasks and the robot keep by identity). At most :data:`ROWS_KEPT` are kept (the
+        oldest made goes first). ``last=False``: a call aside from the cycle's own (the
+        rows of a result built late), which the next cycle's call is not compared with."""
         rows = self._last_rows
         if pairs != rows.pairs:
             key = tuple(pairs)
             kept = self._rows_kept
             got = kept.get(key)
             if got is None:
-                if len(kept) >= ROWS_KEPT:
-                    kept.clear()
+                if len(kept) >= ROWS_KEPT:  # (one dropped at a time: no burst of frees)
+                    del kept[next(iter(kept))]
                 got = kept[key] = PairRows(pairs, self.sides)
+            if not last:
+                return got
             rows = self._last_rows = got
         return rows
 

@@ -20,11 +20,24 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.model.robot import Robot
 
-__all__ = ["AvoidancePoints", "SelfAvoidancePoints"]
+__all__ = ["AvoidancePoints", "SelfAvoidancePoints", "relative_jacobians"]
 
 
 #: (joint_ids_a, joint_ids_b, the two concatenated) of the last call of _both_sides
 _last_sides: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+def relative_jacobians(robot: Robot, ja: np.ndarray, jb: np.ndarray, pa: np.ndarray,
+                       pb: np.ndarray) -> np.ndarray:
+    """``J_a(p_a) − J_b(p_b)`` (k, 3, nv): the linear Jacobians of ``p_a − p_b`` for points
+    ``pa``, ``pb`` (k, 3) m, world, fixed on the bodies of joints ``ja``, ``jb`` (k,) of one
+    robot (at the cycle's configuration), both sides in one call (k rows of a, then k
+    of b)."""
+    k = ja.shape[0]
+    J = robot.point_jacobians_unchecked(_both_sides(ja, jb), np.concatenate((pa, pb)))
+    Ja = J[:k]
+    Ja -= J[k:]
+    return Ja
 
 
 def _both_sides(ja: np.ndarray, jb: np.ndarray) -> np.ndarray:
@@ -123,14 +136,9 @@ class SelfAvoidancePoints:
         ``J_a(p_a) − J_b(p_b)``, (k, 3, nv) for one robot; for two robots
         ``[J_a(p_a), −J_b(p_b)]``, (k, 3, nv_a + nv_b) over the stacked
         velocities ``(q̇_a, q̇_b)``. Both robots at the cycle's configuration."""
-        if not self.two_robots:  # both sides in one call (k rows of a, then k of b)
-            ja, jb = self.joint_ids_a, self.joint_ids_b
-            k = ja.shape[0]
-            J = robot.point_jacobians_unchecked(_both_sides(ja, jb),
-                                                np.concatenate((self.points_a, self.points_b)))
-            Ja = J[:k]
-            Ja -= J[k:]
-            return Ja
+        if not self.two_robots:
+            return relative_jacobians(robot, self.joint_ids_a, self.joint_ids_b, self.points_a,
+                                      self.points_b)
         Ja = robot.point_jacobians_unchecked(self.joint_ids_a, self.points_a)
         if other is None:
             raise InputError("relative_jacobians: these points pair two robots; pass other=")

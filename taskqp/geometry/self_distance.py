@@ -82,6 +82,15 @@ from cycle to cycle; points, distances and normals are fresh. For the
 Panda's 42 capsule pairs of ``taskqp bench --only selfcol`` a cycle of
 :meth:`SelfDistanceQuery.compute` costs ~27 µs alone (~40 µs inside the
 controller loop), of which pinocchio and coal ~3 µs.
+
+*In pair order.* A reader that takes the rows in pair order — the hard damper served by
+the QP alone, whose rows go in the order of their pair keys ``a · n_b + b``, which rise
+along the pairs — calls :meth:`SelfDistanceQuery.compute_in_pair_order` instead: where the
+one pass applies, with ``per="shape"`` and one robot, the rows within ρ₀ in pair order
+(:class:`SelfPairOrder`), not sorted, so their index data (:class:`PairRows`) changes only
+when a pair enters or leaves ρ₀, not when two rows swap their distance order.
+:attr:`SelfDistanceQuery.last` — closest first, what :meth:`~SelfDistanceQuery.compute`
+gives, bit for bit — is then built when first read.
 """
 
 from __future__ import annotations
@@ -93,7 +102,7 @@ import numpy as np
 
 from taskqp.errors import InputError
 from taskqp.geometry.narrow_phase import EPS_WITNESS, PairRows, coal_normals
-from taskqp.geometry.results import SelfAvoidancePoints
+from taskqp.geometry.results import SelfAvoidancePoints, relative_jacobians
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.geometry.selection import (
     Per,
@@ -108,7 +117,51 @@ from taskqp.geometry.self_pairs import LinkPair, SelfPairSet, SelfPinocchioPairs
 from taskqp.model.robot import Robot
 from taskqp.validation import as_float
 
-__all__ = ["SelfAvoidancePoints", "SelfDistanceQuery", "SelfPairSet"]
+__all__ = ["SelfAvoidancePoints", "SelfDistanceQuery", "SelfPairOrder", "SelfPairSet"]
+
+
+class SelfPairOrder:
+    """The rows of one cycle in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`):
+    every shape pair within ρ₀, side a major, so their keys ``a · n_b + b`` rise.
+    ``w`` (k, 10): the pairs' results (ρ, coal's normal, the point on a, the point on b;
+    m); ``normals`` (k, 3) unit, b → a; ``distances`` the ρᵢ as floats (m) and
+    ``closest`` their minimum; ``clearance`` (exact: some pair is within the horizon),
+    ``penetrating`` and ``pairs_checked`` as in :class:`SelfAvoidancePoints`;
+    ``joint_ids_a``/``joint_ids_b`` (k,) the joints carrying the points, ``keys`` (k,) the
+    pair keys, rising (read-only, and the same objects while the same pairs are within
+    ρ₀)."""
+
+    __slots__ = ("clearance", "closest", "distances", "joint_ids_a", "joint_ids_b", "keys",
+                 "normals", "pairs_checked", "penetrating", "rows", "w")
+
+    def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray,
+                 distances: list[float], closest: float, clearance: float, penetrating: int,
+                 pairs_checked: int) -> None:
+        self.rows, self.w, self.normals = rows, w, normals
+        cols = rows.cols  # (a, b, joint of a, joint of b, a · n_b + b)
+        self.joint_ids_a: np.ndarray = cols[2]
+        self.joint_ids_b: np.ndarray = cols[3]
+        self.keys: np.ndarray = cols[4]
+        self.distances, self.closest, self.clearance = distances, closest, clearance
+        self.penetrating, self.pairs_checked = penetrating, pairs_checked
+
+    def __len__(self) -> int:
+        return len(self.distances)
+
+    @property
+    def points_a(self) -> np.ndarray:
+        """(k, 3) m, world."""
+        return self.w[:, 4:7]
+
+    @property
+    def points_b(self) -> np.ndarray:
+        """(k, 3) m, world."""
+        return self.w[:, 7:10]
+
+    def relative_jacobians(self, robot: Robot) -> np.ndarray:
+        """``J_a(p_a) − J_b(p_b)`` (k, 3, nv) (:meth:`SelfAvoidancePoints.relative_jacobians`)."""
+        return relative_jacobians(robot, self.joint_ids_a, self.joint_ids_b, self.points_a,
+                                  self.points_b)
 
 
 class SelfDistanceQuery:
@@ -148,7 +201,24 @@ class SelfDistanceQuery:
         self._links_b: list[str] = []
         # the rows of the last one-pass result and their link names
         self._named: tuple[PairRows | None, list[str], list[str]] = (None, [], [])
-        self.last = SelfAvoidancePoints.empty(two_robots=self.pairs.two_robots)
+        self._last: SelfAvoidancePoints | None = SelfAvoidancePoints.empty(
+            two_robots=self.pairs.two_robots)
+        self._lazy: SelfPairOrder | None = None  # the rows last returned in pair order
+
+    @property
+    def last(self) -> SelfAvoidancePoints:
+        """The avoidance points of the last cycle, closest first (built on first read after
+        a cycle in pair order: :meth:`compute_in_pair_order`)."""
+        got = self._last
+        if got is None:
+            lazy = self._lazy
+            assert lazy is not None
+            got = self._last = self._sorted(lazy)
+        return got
+
+    @last.setter
+    def last(self, value: SelfAvoidancePoints) -> None:
+        self._last, self._lazy = value, None
 
     def _narrow_phase(self) -> SelfPinocchioPairs:
         """The pinocchio pairs, rebuilt when a geometry changed."""
@@ -172,6 +242,24 @@ class SelfDistanceQuery:
         """All robot–robot avoidance points of this cycle (``update(q)`` must
         have run on ``robot`` and, for two robots, on ``other``; defaults:
         the geometries' robots)."""
+        out = self._run(robot, other, False)
+        assert isinstance(out, SelfAvoidancePoints)
+        return out
+
+    def compute_in_pair_order(self, robot: Robot | None = None) -> SelfPairOrder | None:
+        """The cycle of :meth:`compute` for a reader that takes the rows in pair order and
+        has no use for them closest first (the module docstring): where the one pass
+        applies (every pair two primitives, the result table in use), for one robot with
+        ``per="shape"``, some pair within ρ₀ and no touching contact, the rows within ρ₀
+        in pair order; :attr:`last` is then built when first read. None when it does not
+        apply: :meth:`compute` has run instead (read :attr:`last`)."""
+        out = self._run(robot, None, self.per == "shape" and self.other is None)
+        return out if isinstance(out, SelfPairOrder) else None
+
+    def _run(self, robot: Robot | None, other: Robot | None, in_pair_order: bool
+             ) -> SelfAvoidancePoints | SelfPairOrder:
+        """One cycle: the rows in pair order when asked and possible, else the avoidance
+        points (kept as :attr:`last` either way)."""
         geom = self.geometry
         robot = robot or geom.robot
         geom.update(robot)
@@ -191,6 +279,11 @@ class SelfDistanceQuery:
         dist: list[float] | None = None  # the pairs' distances, once computed
         if not ps.bounded.size:  # every pair two primitives: one pass when it can
             dist = pp.compute(robot.model, robot.kinematics, self._always)
+            if in_pair_order and pp.table.ok and pp.single_keys and pp.keys_rise:
+                rows = self._pair_order(pp, dist)
+                if rows is not None:
+                    self._last, self._lazy = None, rows
+                    return rows
             out = self._one_pass(pp, dist) if pp.table.ok else None
             if out is not None:
                 self.last = out
@@ -240,6 +333,61 @@ class SelfDistanceQuery:
             two_robots=two,
         )
         return self.last
+
+    def _pair_order(self, pp: SelfPinocchioPairs, dist: list[float]) -> SelfPairOrder | None:
+        """:meth:`_one_pass` in pair order (every pair its own group, the keys rising along
+        the pairs): the same rows, distances and normals, not sorted. None when a row
+        needs more (a non-finite value, a touching contact, no row within ρ₀)."""
+        total = sum(dist)
+        if total != total or total in (math.inf, -math.inf):  # a NaN or an inf somewhere
+            return None
+        rho0 = self.rho0
+        dmin = min(dist)
+        if dmin > rho0:  # no row (the clearance exact or a bound: the one pass says)
+            return None
+        if max(dist) <= rho0:  # every pair a row
+            chosen, d_sel, closest = pp.active_ids, dist, dmin
+        else:
+            sel = [r for r, dk in enumerate(dist) if dk <= rho0]
+            ids = pp.active_ids
+            chosen, d_sel = [ids[r] for r in sel], [dist[r] for r in sel]
+            closest = min(d_sel)
+        if closest <= EPS_WITNESS and min(map(abs, d_sel)) <= EPS_WITNESS:
+            return None  # touching: coal's normal or a fallback
+        rows = pp.pair_rows(chosen)
+        w = pp.table.view.take(rows.idx, 0)  # (k, 10) copy: d, coal's normal, p_a, p_b
+        pa, pb = w[:, 4:7], w[:, 7:10]
+        if closest > EPS_WITNESS:  # all apart: the unit difference (as the one pass)
+            n = pa - pb
+            n /= np.sqrt(np.vecdot(n, n))[:, None]
+        else:  # some penetrating, none touching
+            n, _ = coal_normals(d_sel, rows.b_list, pa, pb, None)
+        if not math.isfinite(float(np.add.reduce(n, None))):
+            return None
+        self._prev.write_rows(rows, rows.cols[4], n)
+        n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
+        return SelfPairOrder(rows, w, n, d_sel, closest, dmin, n_neg, len(dist))
+
+    def _sorted(self, po: SelfPairOrder) -> SelfAvoidancePoints:
+        """:attr:`last` of a cycle in pair order: its rows closest first (a stable sort by
+        distance: ties in key order, the one pass's order), as :meth:`_one_pass` gives
+        them."""
+        d = po.distances
+        order = sorted(range(len(d)), key=d.__getitem__)
+        pp = self._pp
+        assert pp is not None
+        pairs = po.rows.pairs
+        rows = pp.pair_rows([pairs[i] for i in order], last=False)
+        idx = np.array(order, dtype=np.intp)
+        w, n = po.w.take(idx, 0), po.normals.take(idx, 0)
+        if rows is not self._named[0]:
+            la, lb = self._links_a, self._links_b
+            self._named = (rows, [la[i] for i in rows.a_list], [lb[k] for k in rows.b_list])
+        _, links_a, links_b = self._named
+        c = rows.cols
+        return SelfAvoidancePoints(c[2], c[3], w[:, 4:7], w[:, 7:10], w[:, 0], n, c[0], c[1],
+                                   list(links_a), list(links_b), po.clearance, True,
+                                   po.penetrating, 0, po.pairs_checked, False)
 
     def _fallback(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Directions for shape pairs whose witness points coincide: the previous

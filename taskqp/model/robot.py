@@ -398,8 +398,8 @@ class Robot:
             out *= self._support[joint_ids][:, None, :]
         else:
             mask = np.repeat(self._support[joint_ids][:, None, :], 3, axis=1)
-            if len(self._masks) >= _MASKS_KEPT:
-                self._masks.clear()
+            if len(self._masks) >= _MASKS_KEPT:  # (the oldest made goes first)
+                del self._masks[next(iter(self._masks))]
             self._masks[id(joint_ids)] = (joint_ids, mask)
             out *= mask
         return out

@@ -63,6 +63,7 @@ once when it ends. Markers: the witness points of the closest pairs.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from functools import partial
 from typing import Any, Literal
@@ -73,13 +74,13 @@ from taskqp import laws
 from taskqp.errors import FrameError, InputError
 from taskqp.geometry.results import SelfAvoidancePoints
 from taskqp.geometry.robot_geometry import RobotGeometry
-from taskqp.geometry.self_distance import SelfDistanceQuery
+from taskqp.geometry.self_distance import SelfDistanceQuery, SelfPairOrder
 from taskqp.geometry.self_pairs import LinkPair
 from taskqp.geometry.self_pairs import _link_pairs as link_pairs
 from taskqp.model.robot import Robot
 from taskqp.stack import Marker, MarkerKind
-from taskqp.tasks.avoidance_points import AvoidancePointsTask, Form, freeze_rows
-from taskqp.terms import Term
+from taskqp.tasks.avoidance_points import AvoidancePointsTask, ByArray, Form, freeze_rows
+from taskqp.terms import Term, Use
 
 log = logging.getLogger("taskqp.tasks.self_collision")
 
@@ -201,7 +202,11 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             raise InputError(f"marked_pairs: expected an int >= 0, got {marked_pairs!r}")
         self.marked_pairs = marked_pairs
         self.query: SelfDistanceQuery | None = None
-        self.points: SelfAvoidancePoints = SelfAvoidancePoints.empty()
+        #: the last cycle's points, None after a cycle in pair order (the query's last)
+        self._points: SelfAvoidancePoints | None = SelfAvoidancePoints.empty()
+        #: (clearance, penetrating, pairs checked) of a cycle in pair order
+        self._summary: tuple[float, int, int] = (math.inf, 0, 0)
+        self._links_of = ByArray()  # link pairs among a pair-order cycle's rows, by keys
         self._errors: dict[str, float] | None = None
         #: (shapes_a, shapes_b, keys, groups) of the last cycle's rows (see _row_keys)
         self._keyed: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
@@ -215,7 +220,8 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self.query = SelfDistanceQuery(geometry, self.rho0, exclude=exclude,
                                        adjacent=self.adjacent, horizon=self.horizon,
                                        per="shape" if self.hard else self.per)
-        self.points = SelfAvoidancePoints.empty()
+        self._points = SelfAvoidancePoints.empty()
+        self._links_of.clear()
         self._errors = None
         self._keyed = None
         self._margin.reset()
@@ -242,12 +248,28 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         pairs = self.query.pairs
         return len(pairs.link_pairs) if self.query.per == "link" else len(pairs)
 
+    @property
+    def points(self) -> SelfAvoidancePoints:
+        """The avoidance points of the last cycle, closest first (one per shape pair within
+        ρ₀ with ``hard``, else per link pair with ``per="link"``)."""
+        got = self._points
+        if got is None:
+            assert self.query is not None
+            return self.query.last
+        return got
+
     def terms(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         if self.query is None or self._nv != robot.nv:
             self.bind(robot)
         assert self.query is not None
-        pts = self.query.compute(robot)
-        self.points = pts
+        if self.hard and self._serves is Use.QP:  # floor only: the rows in key order
+            rows = self.query.compute_in_pair_order(robot)
+            if rows is not None and (k := len(rows)) <= self.capacity:
+                return self._floor_terms(rows, k, robot, q, t, dt)
+            pts = self.query.last
+        else:
+            pts = self.query.compute(robot)
+        self._points = pts
         k = pts.distances.shape[0]
         J3 = pts.relative_jacobians(robot) if k else None  # (k, 3, nv)
         groups = keys = None
@@ -259,6 +281,37 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
                          partial(_deepest_pair, pts) if pts.penetrating else "")
         self._errors = None  # errors() builds the dict on demand
         return out
+
+    def _floor_terms(self, rows: SelfPairOrder, k: int, robot: Robot, q: np.ndarray, t: float,
+                     dt: float) -> list[Term]:
+        """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its ``k``
+        rows in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`): the pair keys
+        rise along them, so they are the damper's rows in key order as they come — no sort,
+        no permutation (:meth:`floor_in_key_order`); the same terms as the general path."""
+        self._points = None  # the query's last, built when read
+        self._summary = (rows.clearance, rows.penetrating, rows.pairs_checked)
+        keys = rows.keys
+        points = k  # the objective's points: one per link pair with per="link"
+        if self.per == "link":
+            got = self._links_of.get(keys)
+            if got is None:
+                assert self.query is not None
+                li = self.query.geometry.link_index.tolist()
+                pr = rows.rows
+                got = len({(li[a], li[b]) for a, b in zip(pr.a_list, pr.b_list, strict=True)})
+                self._links_of.put(keys, got)
+            points = got
+        J3 = rows.relative_jacobians(robot)  # (k, 3, nv)
+        C = np.matmul(rows.normals[:, None, :], J3).reshape(k, -1)  # n_i^T J_i
+        out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, points, None,
+                                      robot, q, t, dt)
+        if rows.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
+            self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
+        self._errors = None
+        return out
+
+    def _deepest_now(self) -> str:
+        return _deepest_pair(self.points)
 
     def _row_keys(self, pts: SelfAvoidancePoints) -> tuple[np.ndarray, np.ndarray | None]:
         """The floor's pair keys ``a·n + b`` (one per shape pair) and, with
@@ -294,12 +347,17 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         ``max_repulsive_speed`` (m/s), ``capacity`` and ``pairs_checked`` of the last
         cycle (before the first: the clearance is inf)."""
         if self._errors is None:
-            pts = self.points
-            err = self.cycle_errors(pts.clearance, pts.penetrating, pts.fallback_normals)
+            pts = self._points
+            if pts is None:  # a cycle in pair order: its summary (no fallback normal)
+                clearance, penetrating, checked = self._summary
+                err = self.cycle_errors(clearance, penetrating, 0)
+            else:
+                err = self.cycle_errors(pts.clearance, pts.penetrating, pts.fallback_normals)
+                checked = pts.pairs_checked
             self._errors = {"self_clearance": err["clearance"], **err,
                             "active_pairs": err["active_points"],
                             "capacity": float(self.capacity),
-                            "pairs_checked": float(pts.pairs_checked)}
+                            "pairs_checked": float(checked)}
         return self._errors
 
     def markers(self) -> list[Marker]:

@@ -1,0 +1,139 @@
+"""The self-collision floor in pair order (SelfDistanceQuery.compute_in_pair_order and
+SelfCollisionAvoidance._floor_terms): the shape pairs within ρ₀ as the pairs come (side a
+major, so their keys rise), no sort. Checked against the general path — the same
+query's ``compute`` and the base class's ``point_terms`` — along a closed loop whose
+pairs enter and leave ρ₀ and swap their distance order, with margins running; and the
+lazily built ``last``/``points`` (closest first) against ``compute``'s, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp.geometry import RobotGeometry, SelfDistanceQuery
+from taskqp.terms import Constraint, Use
+
+EXCLUDE = [("panda_link1", "panda_link3")]
+POINT_FIELDS = ("joint_ids_a", "joint_ids_b", "points_a", "points_b", "distances", "normals",
+                "shapes_a", "shapes_b")
+
+
+def _same_points(a, b) -> None:
+    assert len(a) == len(b)
+    for f in POINT_FIELDS:
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    for f in ("links_a", "links_b", "clearance", "clearance_exact", "penetrating",
+              "fallback_normals", "pairs_checked", "two_robots"):
+        assert getattr(a, f) == getattr(b, f), f
+
+
+def _floor(per: str) -> taskqp.SelfCollisionAvoidance:
+    task = taskqp.SelfCollisionAvoidance(0.1, 2e-5, hard=True, rho_s=0.02, xi=0.3,
+                                         exclude=EXCLUDE, per=per, capacity=4)
+    task.serve(Use.QP)
+    return task
+
+
+def _general(task: taskqp.SelfCollisionAvoidance) -> None:
+    """Make ``task``'s query take the general path (compute) every cycle."""
+    query = task.query
+    assert query is not None
+
+    def general(robot=None):
+        query.compute(robot)
+
+    query.compute_in_pair_order = general  # type: ignore[method-assign]
+
+
+def _loop(panda, n: int):
+    """The configurations of a closed loop folding the hand back past the shoulder (the
+    bench's self-collision motion): pairs enter and leave ρ₀."""
+    hand = taskqp.PoseTask("panda_hand", [-0.35, 0.25, 0.35], None, kv=1.5, v_max=0.3)
+    driver = taskqp.SelfCollisionAvoidance(0.1, 2e-5, hard=True, rho_s=0.02, xi=0.3,
+                                           exclude=EXCLUDE, capacity=64)
+    ctrl = taskqp.Controller(panda, [hand, driver, taskqp.JointLimits()], solver="qp", dt=0.01)
+    q = panda.neutral()
+    for k in range(n):
+        yield k, q
+        q = panda.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+
+
+def test_query_rows_in_pair_order_are_computes_rows_by_key_and_last_is_computes(panda
+                                                                                ) -> None:
+    fast = SelfDistanceQuery(RobotGeometry(panda), 0.1, exclude=EXCLUDE, per="shape")
+    slow = SelfDistanceQuery(RobotGeometry(panda), 0.1, exclude=EXCLUDE, per="shape")
+    n_s = len(fast.geometry)
+    taken = swaps = changes = 0
+    last_keys = None
+    for _, q in _loop(panda, 300):
+        panda.update(q)
+        rows = fast.compute_in_pair_order(panda)
+        want = slow.compute(panda)
+        if rows is None:  # compute ran instead
+            _same_points(fast.last, want)
+            continue
+        taken += 1
+        keys = want.shapes_a * n_s + want.shapes_b
+        order = np.argsort(keys, kind="stable")
+        assert np.array_equal(rows.keys, keys[order])  # the rows by key, rising
+        assert not rows.keys.flags.writeable
+        assert rows.distances == want.distances[order].tolist()
+        assert np.array_equal(rows.normals, want.normals[order])
+        assert np.array_equal(rows.points_a, want.points_a[order])
+        assert np.array_equal(rows.points_b, want.points_b[order])
+        assert np.array_equal(rows.joint_ids_a, want.joint_ids_a[order])
+        assert rows.closest == want.distances[0] and rows.clearance == want.clearance
+        assert rows.penetrating == want.penetrating
+        assert rows.pairs_checked == want.pairs_checked
+        swaps += not np.array_equal(order, np.arange(len(order)))
+        if last_keys is not None:
+            changes += rows.keys is not last_keys
+            if np.array_equal(rows.keys, last_keys):
+                assert rows.keys is last_keys  # the same pairs: the same read-only array
+        last_keys = rows.keys
+        _same_points(fast.last, want)  # closest first, built when read
+    assert taken > 200 and swaps > 20 and changes > 5
+
+
+@pytest.mark.parametrize("per", ["link", "shape"])
+def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) -> None:
+    """Two floor-only tasks, one in pair order, one through compute and point_terms: the
+    same damper (rows, bounds, keys) and logged values, bit for bit, and the same points
+    (read only now and then: the pair-order cycles build them lazily); the capacity is
+    raised once."""
+    fast, slow = _floor(per), _floor(per)
+    fast.bind(panda)
+    slow.bind(panda)
+    _general(slow)
+    ran = {"n": 0}
+    inner = fast._floor_terms
+
+    def counted(*a):
+        ran["n"] += 1
+        return inner(*a)
+
+    fast._floor_terms = counted  # type: ignore[method-assign]
+    margins = 0
+    seen = set()
+    for k, q in _loop(panda, 300):
+        t = 0.01 * k
+        panda.update(q)
+        a, b = fast.terms(panda, q, t, 0.01), slow.terms(panda, q, t, 0.01)
+        assert len(a) == len(b) == 1
+        ca, cb = a[0], b[0]
+        assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
+        assert ca.C is not None and cb.C is not None
+        assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+        assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+        assert (ca.keys is None) == (cb.keys is None)
+        if ca.keys is not None:
+            assert np.array_equal(ca.keys, cb.keys)
+        assert fast.errors() == slow.errors()
+        if k % 5 == 0:
+            _same_points(fast.points, slow.points)
+        seen.add(ca.C.shape[0])
+        margins += fast.errors()["floor_margin"] > 0.0
+    assert ran["n"] > 200  # the pair-order path ran
+    assert len(seen) >= 3 and margins > 5
+    assert fast.capacity_growths == slow.capacity_growths == 1
