@@ -46,3 +46,16 @@ def test_panda_bench_loops(kernel_searches: list[str], solver: str, obstacles: s
                                 real=obstacles == "real", solver=solver)
     assert res
     assert kernel_searches == []
+
+
+def test_panda_self_collision_loop(kernel_searches: list[str]) -> None:
+    """The bench's self-collision loop (hard pair floor in pair order, compiled)."""
+    from taskqp.controller import Controller
+
+    robot, tasks, sc = bench._self_collision_stack()
+    ctrl = Controller(robot, tasks, solver="qp", damping=0.01, dt=0.01)
+    q = robot.neutral()
+    for k in range(120):  # (pairs enter rho0 from about the 50th cycle)
+        q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+    assert len(sc.points) > 0 and sc._pair_tick > 50  # (the compiled pair floor ran)
+    assert kernel_searches == []

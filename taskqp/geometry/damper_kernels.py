@@ -26,7 +26,13 @@ on call overheads over (k, ·) arrays of a dozen rows; kernels do it in two call
   asked, the measured margin of its Eq. (4) from the last cycle's rows of the same
   pairs (:meth:`~taskqp.tasks.avoidance_points.FloorMargin.margin_list` and
   :func:`~taskqp.tasks.avoidance_points.floor_lower_list`). The sums of the products
-  run in another order than numpy's (BLAS): equal to rtol 1e-12, not bit for bit.
+  run in another order than numpy's (BLAS): equal to rtol 1e-12, not bit for bit;
+* :func:`pair_damper_rows`: the same for a pair of the robot's own shapes (the
+  self-collision floor of :class:`~taskqp.tasks.self_collision.SelfCollisionAvoidance`):
+  the rows nᵢᵀ (J_a(p_a) − J_b(p_b)), each side masked by the columns that move its body,
+  and Eq. (3)/(4)'s bounds, with the margin's memory — each pair's last row, distance and
+  the call that kept them — indexed by the pair's key (:func:`pair_state_size`), so rows
+  that come and go, or move, find their pair's last row with no lookup outside the kernel.
 
 :func:`kernels` makes them once per process (:func:`taskqp.compiled.build`), or gives
 None: then the numpy code named above is the path, and the definition.
@@ -46,6 +52,7 @@ __all__ = [
     "DamperKernels",
     "gather_rows_numpy",
     "kernels",
+    "pair_state_size",
     "state_size",
     "steady_rows_numpy",
 ]
@@ -140,6 +147,94 @@ def _steady_rows(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: floa
 #: floats before the per-row parts of a floor state (:func:`state_size`): −γ/dt (1/s),
 #: ρ_s (m), 1/dt (1/s), the margin cap m_max (m), the rows reserved (capacity)
 HEAD = 5
+
+
+def pair_state_size(nv: int, n_keys: int) -> int:
+    """Length of :func:`_pair_damper_rows`' state: the :data:`HEAD` constants (the last of
+    them ``n_keys``, the pair keys it can hold), q of its last call (nv), then per key: the
+    call that kept its row (a tick), its ρ (m) and its row (nv)."""
+    return HEAD + nv + n_keys * (2 + nv)
+
+
+def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: Any, st: Any,
+                      Cp: Any, lower: Any, tick: float, use_m: bool) -> float:
+    """The self-collision damper's rows (k, nv) into ``Cp`` and bounds ``lower`` (k,) m/s,
+    from the pairs' table rows ``w`` (k, 10: ρ, coal's normal, p_a, p_b; m) — the unit
+    normals ``nᵢ = (p_a − p_b)/ρ`` formed from them as :func:`_gather_rows` does —, the
+    joints' spatial Jacobian ``J`` (6, nv) and each side's support rows ``mask_a``,
+    ``mask_b`` (k, nv) at the configuration ``q``: row i is ``[nᵀ, (p_a × n)ᵀ] J ∘ mask_a
+    − [nᵀ, (p_b × n)ᵀ] J ∘ mask_b`` (the relative Jacobian of :func:`~taskqp.geometry.\
+    results.relative_jacobians` along n).
+
+    ``st`` is the state (:func:`pair_state_size`; −γ/dt, ρ_s, 1/dt, m_max, the keys it
+    holds), ``keys`` (k,) the rows' pair keys (distinct, below that bound), ``tick`` this
+    call's number. With the margin (``use_m``, Eq. (4)), row i whose key was kept by the
+    call before (tick − 1) gets ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − ρᵢ`` clipped to [0, m_max]
+    (Δq = ``q − q_prev``), the others none; a NaN remainder leaves every row without one.
+    Each row, its ρ and ``tick`` are then kept under its key, and q. Returns the largest
+    margin (m; NaN after a NaN remainder, 0 without the margin)."""
+    k = w.shape[0]
+    nv = J.shape[1]
+    rate, rho_s, inv_dt, cap = st[0], st[1], st[2], st[3]
+    n_keys = int(st[4])
+    o_q = HEAD
+    o_tick = o_q + nv
+    o_rho = o_tick + n_keys
+    o_rows = o_rho + n_keys
+    before = tick - 1.0
+    top = 0.0
+    for r in range(k):
+        rho = w[r, 0]
+        n0 = (w[r, 4] - w[r, 7]) / rho
+        n1 = (w[r, 5] - w[r, 8]) / rho
+        n2 = (w[r, 6] - w[r, 9]) / rho
+        p0, p1, p2 = w[r, 4], w[r, 5], w[r, 6]  # p_a × n
+        a0 = p1 * n2 - p2 * n1
+        a1 = p2 * n0 - p0 * n2
+        a2 = p0 * n1 - p1 * n0
+        p0, p1, p2 = w[r, 7], w[r, 8], w[r, 9]  # p_b × n
+        b0 = p1 * n2 - p2 * n1
+        b1 = p2 * n0 - p0 * n2
+        b2 = p0 * n1 - p1 * n0
+        key = keys[r]
+        row = o_rows + key * nv
+        had = use_m and st[o_tick + key] == before
+        s = 0.0
+        for j in range(nv):
+            lin = n0 * J[0, j] + n1 * J[1, j] + n2 * J[2, j]
+            x = 0.0
+            if mask_a[r, j] != 0.0:
+                x = (lin + a0 * J[3, j] + a1 * J[4, j] + a2 * J[5, j]) * mask_a[r, j]
+            if mask_b[r, j] != 0.0:
+                x -= (lin + b0 * J[3, j] + b1 * J[4, j] + b2 * J[5, j]) * mask_b[r, j]
+            if had:
+                s += st[row + j] * (q[j] - st[o_q + j])
+            st[row + j] = x
+            Cp[r, j] = x
+        x = 0.0
+        if had:  # Eq. (4): the remainder of the pair over the last step
+            x = s + st[o_rho + key] - rho
+            if x > 0.0:
+                if x > cap:
+                    x = cap
+                if x > top:
+                    top = x
+            elif x <= 0.0:
+                x = 0.0
+            else:
+                top = math.nan
+        lower[r] = x
+        st[o_rho + key] = rho
+        st[o_tick + key] = tick
+    use = use_m and top > 0.0
+    for r in range(k):  # Eq. (3)
+        b = (w[r, 0] - rho_s) * rate
+        if use:
+            b += lower[r] * inv_dt
+        lower[r] = b
+    for j in range(nv):  # kept for the next call's margin
+        st[o_q + j] = q[j]
+    return top
 
 
 def state_size(nv: int, capacity: int) -> int:
@@ -269,6 +364,9 @@ class DamperKernels:
         b1 = nt.boolean
         sigs = [f8(c2, jt, c2, c1, c1, c2, c1, f8, nt.intp, b1, b1) for jt in (f_j, c2, a2)]
         self.damper_rows = numba.njit(sigs, **opts)(_damper_rows)
+        ro_k = nt.Array(nt.int64, 1, "C", readonly=True)
+        sigs = [f8(c2, jt, c2, c2, ro_k, c1, c1, c2, c1, f8, b1) for jt in (f_j, c2, a2)]
+        self.pair_damper_rows = numba.njit(sigs, **opts)(_pair_damper_rows)
 
 
 def kernels() -> DamperKernels | None:

@@ -209,7 +209,7 @@ class PairRows:
     def __init__(self, pairs: list[int], sides: np.ndarray) -> None:
         self.pairs = pairs
         self.idx = np.array(pairs, dtype=np.intp)
-        block = sides[self.idx].T.copy()  # (columns, k): each column's values contiguous
+        block = sides.take(self.idx, 0).T.copy()  # (columns, k): each column contiguous
         block.flags.writeable = False  # (and so each row view of it)
         self.cols: list[np.ndarray] = list(block)
         self.a_list: list[int] = block[0].tolist()

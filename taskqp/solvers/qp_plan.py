@@ -174,7 +174,8 @@ class RowKeys:
 
     def changed(self) -> None:
         """A slot's keys changed: a new token."""
-        self.token = tuple(slot.keys for slot in self.slots)
+        slots = self.slots
+        self.token = (slots[0].keys,) if len(slots) == 1 else tuple(s.keys for s in slots)
 
     def moves(self, token: tuple[np.ndarray | None, ...]
               ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
@@ -397,6 +398,7 @@ class Plan:
         "names",
         "neg_g",
         "nv",
+        "padded",
         "rest",
         "row_keys",
         "row_owner",
@@ -421,6 +423,7 @@ class Plan:
         self.fed = False
         self.expect: list[Offer | None] = []
         self.rest: list[tuple[int, Callable[[Term], bool]]] = []
+        self.padded: set[int] = set()  # indices of the padded-constraint slots (RowsSlot)
         self.levels: list[Level] = []
         self.names: list[str] = []
         self.n_terms = 0
@@ -487,8 +490,9 @@ class Plan:
         if self.fed:
             # (every term of a feeding slot has a feed in steady state: getattr finds them;
             # a slot that does not feed expects None, what its term says it wrote)
-            if list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN,
-                        _NONE)) == self.expect:  # identities (no Offer.__eq__)
+            written = list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
+            if written == self.expect or self._rows_copied(written):  # (identities: no
+                # Offer.__eq__)
                 for i, fill in self.rest:  # noqa: SIM110 - the slots that do not feed copy
                     if not fill(terms[i]):
                         return False
@@ -499,6 +503,20 @@ class Plan:
             return False
         for t, fill in zip(terms, self.fills, strict=False):  # noqa: SIM110 - lengths checked
             if not fill(t):
+                return False
+        return True
+
+    def _rows_copied(self, written: list[Offer | None]) -> bool:
+        """Whether every term wrote what its slot expects but for padded-constraint terms
+        that wrote nothing (the rows they bring are copied: their slots, in :attr:`rest`,
+        fill either way) — the cycle a damper's row count changes, whose rows do not fit
+        the offer of last cycle's count."""
+        expect = self.expect
+        if len(written) != len(expect):
+            return False
+        padded = self.padded
+        for i, (w, e) in enumerate(zip(written, expect, strict=True)):
+            if w is not e and not (w is None and i in padded):
                 return False
         return True
 
@@ -731,6 +749,7 @@ def build_plan(
             plan.fed = True
             plan.expect[i] = None
             plan.rest.append((i, plan.fills[i]))
+            plan.padded.add(i)
         elif isinstance(slot, ObjectiveSlot | IdentitySlot) and slot.feeds:
             slot.expect, slot.index = offers, i
             plan.fed = True

@@ -185,9 +185,8 @@ def carried(guess: ActiveSet, moves: list[tuple[int, int, np.ndarray, np.ndarray
     it at once.)"""
     blocks = []
     for start, k, old, new in moves:  # each block's old keys, and where each key is now
-        where: dict[int, int] = {}
-        for i, key in enumerate(new[:k].tolist()):
-            where.setdefault(key, start + i)  # (a key that repeats: its first row)
+        # (new may hold fewer than k keys; a key that repeats: its last row)
+        where = dict(zip(new[:k].tolist(), range(start, start + k), strict=False))
         blocks.append((start, old.tolist(), where))
     # the held rows as codes 4·row + 2·upper + free (ActiveSet.of_codes)
     src = guess.codes

@@ -151,7 +151,7 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError
-from taskqp.geometry.damper_kernels import HEAD, DamperKernels, state_size
+from taskqp.geometry.damper_kernels import HEAD, DamperKernels, pair_state_size, state_size
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
@@ -426,6 +426,14 @@ class FloorMargin:
         self._t, self._dt = t, dt
         return h
 
+    def last_rows(self) -> tuple[np.ndarray, list[float], np.ndarray, np.ndarray, float, float
+                                 ] | None:
+        """``(keys, ρ, C, q, t, dt)`` of the rows kept last (None: none kept)."""
+        if self._last is None or self._q is None:
+            return None
+        keys, rho, C = self._last
+        return keys, rho, C, self._q, self._t, self._dt
+
     def keep(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
              distances: np.ndarray, C: np.ndarray) -> None:
         """Store this cycle's rows (``keys`` (kc,), ρᵢ (kc,) m, nᵢᵀ J_i (kc, nv)) for the
@@ -558,6 +566,13 @@ class AvoidancePointsTask(Task):
         self._row_buffers = (np.zeros((0, 0)), np.zeros((0, 0)))
         self._side = 0
         self._kept_by: list[float] | None = None
+        #: the compiled pair floor's state (:meth:`pair_floor_compiled`), made for
+        #: ``_pair_key``; the number of its last call, and the keys, t (s) and dt (s) of
+        #: the last call whose rows it keeps (None: its memory is FloorMargin's, or none)
+        self._pair_state = np.zeros(0)
+        self._pair_key: tuple[int, int, float, float, float, float] | None = None
+        self._pair_tick = 0.0
+        self._pair_last: tuple[np.ndarray, float, float] | None = None
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
@@ -823,20 +838,8 @@ class AvoidancePointsTask(Task):
         # ρ): then this cycle's rows are kept at once and the kernel forms Eq. (4)
         h = margin.advance(q, t, dt, keys, distances, C, self._kept_by) if inner else None
         in_kernel = h is not None
-        feed = self._feed
-        offer = None if feed is None else feed.offer
-        fed = False
-        if offer is not None and (in_kernel or not inner):
-            if offer is not self._offer_ok:  # a new offer: its rows fit the kernel's?
-                rows = offer.rows
-                ok = (len(rows) == 3 and rows[0].ndim == 2 and rows[0].shape[1] == nv
-                      and rows[0].flags.c_contiguous and rows[1].flags.c_contiguous
-                      and rows[0].dtype == np.float64 and rows[1].dtype == np.float64)
-                self._offer_ok = offer if ok else None
-            fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
-                   and offer.priority == self.priority and offer.thread == get_ident())
-        if fed:
-            assert offer is not None
+        offer = self._offer_for(k, nv) if in_kernel or not inner else None
+        if offer is not None:
             Cp, lower, upper = offer.rows
         else:
             Cp, lower, upper = C, np.empty(k), self._no_upper[:k]
@@ -855,14 +858,145 @@ class AvoidancePointsTask(Task):
                 margin.reset()
         self._kept_by = distances if inner else None
         self._cycle = (points, 0, self._speed(closest))
-        if not fed:
+        return self._floor_term(Cp, lower, upper, offer, keys)
+
+    def pair_floor_compiled(self, kern: DamperKernels, w: np.ndarray, joint_ids_a: np.ndarray,
+                            joint_ids_b: np.ndarray, distances: list[float], closest: float,
+                            keys: np.ndarray, n_keys: int, points: int, robot: Robot,
+                            q: np.ndarray, t: float, dt: float) -> list[Term]:
+        """:meth:`floor_in_key_order` of the rows nᵢᵀ (J_a(p_a) − J_b(p_b)) of k pairs of
+        the robot's own shapes (the self-collision floor), rows and bounds in one call of
+        the compiled :func:`~taskqp.geometry.damper_kernels.pair_damper_rows`: ``w`` (k,
+        10) the pairs' distance results (ρ, coal's normal, p_a, p_b; m), ``joint_ids_a``,
+        ``joint_ids_b`` (k,) the joints carrying the points, ``keys`` (k,) the pair keys,
+        rising, each below ``n_keys``; the rest as :meth:`floor_in_key_order` (no closing
+        speed). The kernel keeps the margin's memory of Eq. (4) by pair key, so a cycle
+        whose pairs changed costs it nothing more; the memory moves to and from
+        :class:`FloorMargin` when a cycle takes the numpy path (:meth:`pair_floor_handover`).
+        Equal to the numpy path to rounding (the sums run in another order), with the same
+        decisions. For a robot whose q and q̇ have one size (nq = nv)."""
+        k = len(distances)
+        nv = self._nv
+        J = robot.kinematics.J
+        if J.ndim == 1:
+            J = J.reshape(6, nv)
+        mask_a, mask_b = self._support_rows(joint_ids_a), self._support_rows(joint_ids_b)
+        band = self.rho0 - self.rho_s
+        inner = closest < self.rho_s + 0.5 * band
+        st = self._pair_state_of(nv, n_keys, dt)
+        margin = self._margin
+        if self._pair_last is None and margin.last_rows() is not None:
+            self._pair_take(st, nv)  # the numpy path kept last cycle's rows: in the state
+        last = self._pair_last
+        # FloorMargin.margin_list's clock: a step 0 < t − t_prev <= 1.5 h of the last dt
+        use_m = inner and last is not None and 0.0 < t - last[1] <= 1.5 * last[2]
+        offer = self._offer_for(k, nv)
+        if offer is not None:
+            Cp, lower, upper = offer.rows
+        else:
+            Cp, lower, upper = np.empty((k, nv)), np.empty(k), self._no_upper[:k]
+        self._pair_tick += 1.0
+        top = kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, Cp, lower,
+                                    self._pair_tick, use_m)
+        margin.last_max = top if use_m else 0.0
+        if inner:  # this cycle's rows kept for the next (in the state)
+            self._pair_last = (keys, t, dt)
+        else:  # no memory (the numpy path resets FloorMargin): the next call finds none
+            self._pair_last = None
+            self._pair_tick += 1.0
+        self._cycle = (points, 0, self._speed(closest))
+        return self._floor_term(Cp, lower, upper, offer, keys)
+
+    def pair_floor_handover(self) -> None:
+        """Before a cycle of the numpy path after :meth:`pair_floor_compiled`: the rows the
+        kernel kept go to :class:`FloorMargin` (whose margin the numpy path forms)."""
+        last = self._pair_last
+        if last is None:
+            return
+        keys, t, dt = last
+        st, nv = self._pair_state, self._nv
+        n_keys = int(st[4])
+        o_rho = HEAD + nv + n_keys
+        rows = st[o_rho + n_keys:].reshape(n_keys, nv)
+        q_prev = st[HEAD:HEAD + nv].copy()
+        self._margin.keep_list(q_prev, t, dt, keys, st[o_rho + keys].tolist(),
+                               rows.take(keys, axis=0))
+        self._pair_last = None
+        self._pair_tick += 1.0  # (the state's rows are FloorMargin's now)
+
+    def _pair_take(self, st: np.ndarray, nv: int) -> None:
+        """The rows FloorMargin kept last cycle into the pair state (as the kernel's last
+        call would have kept them); FloorMargin's memory then cleared."""
+        got = self._margin.last_rows()
+        assert got is not None
+        keys, rho, C, q_prev, t, dt = got
+        n_keys = int(st[4])
+        if q_prev.shape[0] == nv and C.shape[1] == nv and (keys.shape[0] == 0 or (
+                int(keys.min()) >= 0 and int(keys.max()) < n_keys)):
+            o_tick = HEAD + nv
+            o_rho = o_tick + n_keys
+            st[HEAD:HEAD + nv] = q_prev
+            st[o_tick + keys] = self._pair_tick
+            st[o_rho + keys] = rho
+            st[o_rho + n_keys:].reshape(n_keys, nv)[keys] = C
+            self._pair_last = (keys, t, dt)
+        self._margin.reset()
+
+    def _pair_state_of(self, nv: int, n_keys: int, dt: float) -> np.ndarray:
+        """The compiled pair floor's state (:func:`~taskqp.geometry.damper_kernels.\
+        pair_state_size`), made again (no row kept) when nv, the keys, dt, ξ, ρ₀ or ρ_s
+        changed."""
+        key = (nv, n_keys, dt, self.xi, self.rho0, self.rho_s)
+        if key != self._pair_key:
+            band = self.rho0 - self.rho_s
+            st = self._pair_state = np.zeros(pair_state_size(nv, n_keys))
+            st[:HEAD] = (-min(self.xi / band, 1.0 / dt), self.rho_s, 1.0 / dt,
+                         MARGIN_CAP * band, n_keys)
+            st[HEAD + nv:HEAD + nv + n_keys] = -1.0  # (no tick: no row kept)
+            self._pair_key = key
+            self._pair_last = None
+        return self._pair_state
+
+    def _support_rows(self, joint_ids: np.ndarray) -> np.ndarray:
+        """The support rows (k, nv) of the joints ``joint_ids`` (kept for read-only ids)."""
+        mask: np.ndarray | None = self._mask_of.get(joint_ids)
+        if mask is None:
+            mask = self._support.take(joint_ids, 0)
+            self._mask_of.put(joint_ids, mask)
+        return mask
+
+    def _offer_for(self, k: int, nv: int) -> Offer | None:
+        """The QP plan's offer of this task's damper rows when the compiled floor can write
+        its ``k`` rows and their bounds there (:class:`~taskqp.terms.Feed`: float64, C
+        order, k rows of nv, this priority and thread), else None."""
+        feed = self._feed
+        offer = None if feed is None else feed.offer
+        if offer is None:
+            return None
+        if offer is not self._offer_ok:  # a new offer: its rows fit the kernel's?
+            rows = offer.rows
+            ok = (len(rows) == 3 and rows[0].ndim == 2 and rows[0].shape[1] == nv
+                  and rows[0].flags.c_contiguous and rows[1].flags.c_contiguous
+                  and rows[0].dtype == np.float64 and rows[1].dtype == np.float64)
+            self._offer_ok = offer if ok else None
+        fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
+               and offer.priority == self.priority and offer.thread == get_ident())
+        return offer if fed else None
+
+    def _floor_term(self, C: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                    offer: Offer | None, keys: np.ndarray) -> list[Term]:
+        """The compiled floor's damper term of rows ``C``, bounds ``lower``, ``upper`` and
+        pair ``keys``: when they are ``offer``'s rows (written there), one term kept while
+        the offer stands, told written (the plan then copies nothing)."""
+        feed = self._feed
+        if offer is None:
             if feed is not None:
                 feed.written = None
-            return [Constraint(self._damper_name, Cp, lower, upper, self.priority,
+            return [Constraint(self._damper_name, C, lower, upper, self.priority,
                                capacity=self.capacity, use=Use.QP, feed=feed, keys=keys)]
         term = self._fed_floor  # the offer's rows: one term kept while the offer stands
-        if term is None or term.C is not Cp or term.feed is not feed:
-            term = self._fed_floor = Constraint(self._damper_name, Cp, lower, upper,
+        if term is None or term.C is not C or term.feed is not feed:
+            term = self._fed_floor = Constraint(self._damper_name, C, lower, upper,
                                                 self.priority, capacity=self.capacity,
                                                 use=Use.QP, feed=feed, keys=keys)
         else:

@@ -72,6 +72,8 @@ import numpy as np
 
 from taskqp import laws
 from taskqp.errors import FrameError, InputError
+from taskqp.geometry.damper_kernels import DamperKernels
+from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.results import SelfAvoidancePoints
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.geometry.self_distance import SelfDistanceQuery, SelfPairOrder
@@ -80,7 +82,7 @@ from taskqp.geometry.self_pairs import _link_pairs as link_pairs
 from taskqp.model.robot import Robot
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.avoidance_points import AvoidancePointsTask, ByArray, Form, freeze_rows
-from taskqp.terms import Term, Use
+from taskqp.terms import Feed, Term, Use
 
 log = logging.getLogger("taskqp.tasks.self_collision")
 
@@ -156,6 +158,8 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         How many of the closest pairs the viewer marks (both witness points).
     """
 
+    _feeding = True  # its damper's terms carry a Feed (StackItem.serve)
+
     def __init__(
         self,
         rho0: float,
@@ -207,6 +211,9 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         #: (clearance, penetrating, pairs checked) of a cycle in pair order
         self._summary: tuple[float, int, int] = (math.inf, 0, 0)
         self._links_of = ByArray()  # link pairs among a pair-order cycle's rows, by keys
+        self._feed = Feed()  # the QP plan's damper rows, when it offers them (floor_compiled)
+        #: the compiled floor (None: the numpy path; see pair_floor_compiled)
+        self._kernels: DamperKernels | None = damper_kernels()
         self._errors: dict[str, float] | None = None
         #: (shapes_a, shapes_b, keys, groups) of the last cycle's rows (see _row_keys)
         self._keyed: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
@@ -225,6 +232,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self._errors = None
         self._keyed = None
         self._margin.reset()
+        self._pair_key = self._pair_last = None  # (the compiled floor's state: made anew)
 
     def _outside_groups(self, geometry: RobotGeometry) -> list[LinkPair]:
         """With ``between``: every link pair of the geometry not joining the two groups."""
@@ -266,6 +274,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             rows = self.query.compute_in_pair_order(robot)
             if rows is not None and (k := len(rows)) <= self.capacity:
                 return self._floor_terms(rows, k, robot, q, t, dt)
+            self.pair_floor_handover()  # (the numpy path forms the margin this cycle)
             pts = self.query.last
         else:
             pts = self.query.compute(robot)
@@ -287,7 +296,9 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its ``k``
         rows in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`): the pair keys
         rise along them, so they are the damper's rows in key order as they come — no sort,
-        no permutation (:meth:`floor_in_key_order`); the same terms as the general path."""
+        no permutation; the same terms as the general path (:meth:`floor_in_key_order`), or
+        with the compiled kernels the same to rounding (:meth:`pair_floor_compiled`, for a
+        robot with nq = nv)."""
         self._points = None  # the query's last, built when read
         self._summary = (rows.clearance, rows.penetrating, rows.pairs_checked)
         keys = rows.keys
@@ -298,13 +309,23 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
                 assert self.query is not None
                 li = self.query.geometry.link_index.tolist()
                 pr = rows.rows
-                got = len({(li[a], li[b]) for a, b in zip(pr.a_list, pr.b_list, strict=True)})
+                got = len(set(zip(map(li.__getitem__, pr.a_list),
+                                  map(li.__getitem__, pr.b_list), strict=True)))
                 self._links_of.put(keys, got)
             points = got
-        J3 = rows.relative_jacobians(robot)  # (k, 3, nv)
-        C = np.matmul(rows.normals[:, None, :], J3).reshape(k, -1)  # n_i^T J_i
-        out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, points, None,
-                                      robot, q, t, dt)
+        kern = self._kernels
+        if kern is not None and robot.nq == robot.nv:
+            assert self.query is not None
+            n_s = len(self.query.geometry)
+            out = self.pair_floor_compiled(kern, rows.w, rows.joint_ids_a, rows.joint_ids_b,
+                                           rows.distances, rows.closest, keys, n_s * n_s,
+                                           points, robot, q, t, dt)
+        else:
+            self.pair_floor_handover()
+            J3 = rows.relative_jacobians(robot)  # (k, 3, nv)
+            C = np.matmul(rows.normals[:, None, :], J3).reshape(k, -1)  # n_i^T J_i
+            out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, points, None,
+                                          robot, q, t, dt)
         if rows.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
             self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
         self._errors = None

@@ -461,3 +461,42 @@ def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -
     assert fills == [] and rest == [1, 1] and ctrl.solver.plan is plan  # type: ignore[attr-defined]
     lower = stack[2].terms(panda, q0 + 0.01, 0.0, 0.01)[0].lower  # the limits were copied
     np.testing.assert_array_equal(plan.l[: panda.nv], lower)
+
+
+def test_padded_rows_of_a_new_count_are_copied_without_refilling_the_fed_slots(
+        panda: taskqp.Robot) -> None:
+    """The cycle a padded constraint's row count changes, its rows do not fit last cycle's
+    offer and come as the term's own arrays (nothing written): Plan.fill still takes its
+    first path — the fed slots' fills are not called, the padded slot copies the rows —
+    and the plan's rows are those rows, padded."""
+    q0 = panda.neutral()
+    stack = [*_stack(panda, q0), PaddedRows()]
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for k in range(5):  # the padded rows' sizes so far: 1, 1, 2, 2, 2 (written from the 2nd)
+        ctrl.step(q0 + 0.001 * k)
+    plan = ctrl.solver.plan  # type: ignore[attr-defined]
+    assert plan.fed and plan.padded == {3}  # (the limits feed only with the kernels on)
+    fills: list[int] = []
+    rest: list[int] = []
+
+    def spy(fill: Any, calls: list[int]) -> Any:
+        def wrapped(t: Term) -> bool:
+            calls.append(1)
+            return bool(fill(t))
+        return wrapped
+
+    plan.fills = [spy(f, fills) for f in plan.fills]
+    plan.rest = [(i, spy(f, rest)) for i, f in plan.rest]
+    padded = stack[3]
+    ctrl.step(q0 + 0.01)  # the 6th call: 3 rows now, not the offer's 2
+    assert padded._feed.written is None  # type: ignore[attr-defined]
+    assert fills == [] and len(rest) == len(plan.rest)  # the slots that do not feed
+    assert ctrl.solver.plan is plan  # type: ignore[attr-defined]
+    rng = np.random.default_rng(padded.k)  # type: ignore[attr-defined]  # (its rows)
+    C = rng.normal(size=(3, panda.nv))
+    lower = rng.uniform(-0.2, 0.05, 3)
+    start = panda.nv  # (the joint limits' rows first)
+    np.testing.assert_array_equal(plan.C[start:start + 3], C)
+    np.testing.assert_array_equal(plan.l[start:start + 3], lower)
+    assert np.all(plan.C[start + 3:start + 5] == 0.0)  # the padding below them
+    assert np.all(plan.l[start + 3:start + 5] < -1e10) and np.all(plan.u[start + 3:] > 1e10)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 import taskqp
 from taskqp.geometry import RobotGeometry, SelfDistanceQuery
@@ -96,13 +97,22 @@ def test_query_rows_in_pair_order_are_computes_rows_by_key_and_last_is_computes(
     assert taken > 200 and swaps > 20 and changes > 5
 
 
+@pytest.mark.parametrize("path", ["numpy", "compiled"])
 @pytest.mark.parametrize("per", ["link", "shape"])
-def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) -> None:
+def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, path: str
+                                                               ) -> None:
     """Two floor-only tasks, one in pair order, one through compute and point_terms: the
-    same damper (rows, bounds, keys) and logged values, bit for bit, and the same points
-    (read only now and then: the pair-order cycles build them lazily); the capacity is
-    raised once."""
+    same damper (rows, bounds, keys) and logged values, bit for bit on the numpy path (to
+    rounding with the compiled pair floor: its sums run in another order, and its margin's
+    memory is kept by pair key in the kernel's state), and the same points (read only now
+    and then: the pair-order cycles build them lazily); the capacity is raised once."""
+    if path == "compiled":
+        require_kernels()
     fast, slow = _floor(per), _floor(per)
+    if path == "numpy":
+        fast._kernels = None
+    else:
+        assert fast._kernels is not None
     fast.bind(panda)
     slow.bind(panda)
     _general(slow)
@@ -114,26 +124,51 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str) 
         return inner(*a)
 
     fast._floor_terms = counted  # type: ignore[method-assign]
-    margins = 0
+    # every seventh cycle the general path for the fast task too: the margin's memory
+    # moves from the kernel's state to FloorMargin and back (pair_floor_handover)
+    query = fast.query
+    assert query is not None
+    in_order = query.compute_in_pair_order
+    forced = {"k": -1}
+
+    def sometimes(robot=None):
+        if forced["k"] % 7 == 3:
+            query.compute(robot)
+            return None
+        return in_order(robot)
+
+    query.compute_in_pair_order = sometimes  # type: ignore[method-assign]
+    margins = handed = 0
     seen = set()
     for k, q in _loop(panda, 300):
         t = 0.01 * k
+        forced["k"] = k
         panda.update(q)
         a, b = fast.terms(panda, q, t, 0.01), slow.terms(panda, q, t, 0.01)
         assert len(a) == len(b) == 1
         ca, cb = a[0], b[0]
         assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
         assert ca.C is not None and cb.C is not None
-        assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+        if path == "numpy":
+            assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+            assert fast.errors() == slow.errors()
+        else:  # rows of unit normals times J (~1 m): rounding of the sums, ~1e-16 m
+            np.testing.assert_allclose(ca.C, cb.C, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(ca.lower, cb.lower, rtol=1e-12, atol=1e-12)
+            ea, eb = fast.errors(), slow.errors()
+            assert ea.keys() == eb.keys()
+            assert {k: v for k, v in ea.items() if k != "floor_margin"} == \
+                {k: v for k, v in eb.items() if k != "floor_margin"}
+            assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
         assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
         assert (ca.keys is None) == (cb.keys is None)
         if ca.keys is not None:
             assert np.array_equal(ca.keys, cb.keys)
-        assert fast.errors() == slow.errors()
         if k % 5 == 0:
             _same_points(fast.points, slow.points)
         seen.add(ca.C.shape[0])
         margins += fast.errors()["floor_margin"] > 0.0
+        handed += k % 7 in (3, 4) and fast.errors()["floor_margin"] > 0.0
     assert ran["n"] > 200  # the pair-order path ran
-    assert len(seen) >= 3 and margins > 5
+    assert len(seen) >= 3 and margins > 5 and handed > 2
     assert fast.capacity_growths == slow.capacity_growths == 1
