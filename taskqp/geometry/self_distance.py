@@ -129,7 +129,7 @@ class SelfPairOrder:
     ``penetrating`` and ``pairs_checked`` as in :class:`SelfAvoidancePoints`;
     ``joint_ids_a``/``joint_ids_b`` (k,) the joints carrying the points, ``keys`` (k,) the
     pair keys, rising (read-only, and the same objects while the same pairs are within
-    ρ₀)."""
+    ρ₀); ``normals`` is read-only too (the query keeps it as the pairs' last normals)."""
 
     __slots__ = ("clearance", "closest", "distances", "joint_ids_a", "joint_ids_b", "keys",
                  "normals", "pairs_checked", "penetrating", "rows", "w")
@@ -364,7 +364,8 @@ class SelfDistanceQuery:
             n, _ = coal_normals(d_sel, rows.b_list, pa, pb, None)
         if not math.isfinite(float(np.add.reduce(n, None))):
             return None
-        self._prev.write_rows(rows, rows.cols[4], n)
+        n.flags.writeable = False  # (this cycle's own normals: held, not copied)
+        self._prev.write_rows(rows, rows.cols[4], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
         return SelfPairOrder(rows, w, n, d_sel, closest, dmin, n_neg, len(dist))
 

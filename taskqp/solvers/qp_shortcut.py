@@ -183,11 +183,9 @@ def carried(guess: ActiveSet, moves: list[tuple[int, int, np.ndarray, np.ndarray
     leaves W when its key is gone (or is not among the ``k`` filled rows). Rows of no
     move stay. None when no row is left. (Made with its codes: the compiled kernels read
     it at once.)"""
-    blocks = []
-    for start, k, old, new in moves:  # each block's old keys, and where each key is now
-        # (new may hold fewer than k keys; a key that repeats: its last row)
-        where = dict(zip(new[:k].tolist(), range(start, start + k), strict=False))
-        blocks.append((start, old.tolist(), where))
+    # each block's old keys and new keys (a few held rows: a C-level search of the new
+    # keys for each beats building a map of them; a key that repeats: its first row)
+    blocks = [(start, old.tolist(), new[:k].tolist()) for start, k, old, new in moves]
     # the held rows as codes 4·row + 2·upper + free (ActiveSet.of_codes)
     src = guess.codes
     held = src.tolist() if src is not None else [
@@ -196,10 +194,11 @@ def carried(guess: ActiveSet, moves: list[tuple[int, int, np.ndarray, np.ndarray
     codes: set[int] = set()  # (a row held once: keys that repeat)
     for c in held:
         r = c >> 2
-        for start, old_keys, where in blocks:
+        for start, old_keys, new_keys in blocks:
             i = r - start
             if 0 <= i < len(old_keys):
-                r = where.get(old_keys[i], -1)
+                key = old_keys[i]
+                r = start + new_keys.index(key) if key in new_keys else -1
                 break
         if r >= 0:
             codes.add(4 * r + (c & 3))

@@ -41,8 +41,8 @@ def test_carried_moves_each_row_to_where_its_key_went() -> None:
     got = carried(_set([2, 3], [False, False], 8), [(2, 4, old, np.array([7, 7, 7, 7]))])
     assert got is None
     got = carried(_set([2, 3], [False, True], 8), [(2, 4, old, np.array([11, 10, 10, 11]))])
-    # (a key that repeats: its last row)
-    assert got is not None and got.rows.tolist() == [4, 5] and got.upper.tolist() == [False, True]
+    # (a key that repeats: its first row)
+    assert got is not None and got.rows.tolist() == [2, 3] and got.upper.tolist() == [True, False]
     # a W the compiled kernels read (kept as its codes) moves the same, codes and all
     coded = ActiveSet.of_codes(np.array([1 * 4 + 2, 2 * 4, 3 * 4 + 1, 4 * 4 + 2]), 8)
     got = carried(coded, [(2, 4, old, new)])
