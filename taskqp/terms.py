@@ -30,6 +30,7 @@ for angular rows, and the joint's own unit (rad/s or m/s) for joint rows.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -74,14 +75,20 @@ class Offer:
     and its term's ``C``, ``lower`` and ``upper`` are those views (the padding rows stay
     the slot's);
     ``held``: the ``(J, w)`` whose ``√w J`` the objective rows already hold (a constant J),
-    or None. Compared by identity only.
+    or None; ``resize``: for a padded constraint, ``resize(k)`` gives (and makes the
+    slot's) the offer of its first k rows, k within its capacity, for a producer whose
+    row count changed — rows beyond k become padding, rows the slot padded get
+    ``upper = +inf`` (the producer writes ``C`` and ``lower``, and ``upper`` where it is
+    not +inf) — or None when k does not fit. Compared by identity only.
     """
 
-    __slots__ = ("held", "priority", "rows", "thread")
+    __slots__ = ("held", "priority", "resize", "rows", "thread")
 
     def __init__(self, thread: int, priority: int, rows: tuple[np.ndarray, ...],
-                 held: tuple[np.ndarray, float] | None = None) -> None:
+                 held: tuple[np.ndarray, float] | None = None,
+                 resize: Callable[[int], Offer | None] | None = None) -> None:
         self.thread, self.priority, self.rows, self.held = thread, priority, rows, held
+        self.resize = resize
 
 
 class Feed:

@@ -258,8 +258,7 @@ class RowsSlot(_RowsBase):
         if feed is not None:  # offered: the m rows just filled (their padding is the slot's)
             tid = get_ident()
             if offer.thread != tid or offer.rows[1].shape[0] != m:
-                offer = self.offer = Offer(tid, self.priority,
-                                           (self.C[:m], self.lower[:m], self.upper[:m]))
+                offer = self.offer = self._offer(tid, m)
             feed.offer = offer
             want: Offer | None = offer
         else:  # (rows filled without a feed: no offer stands, and none is expected)
@@ -269,6 +268,31 @@ class RowsSlot(_RowsBase):
         if expect is not None and expect[self.index] is not want:
             expect[self.index] = want
         return True
+
+    def _offer(self, tid: int, m: int) -> Offer:
+        """An offer of the first m rows (:class:`~taskqp.terms.Offer`), resizable."""
+        return Offer(tid, self.priority, (self.C[:m], self.lower[:m], self.upper[:m]),
+                     resize=self._resize)
+
+    def _resize(self, k: int) -> Offer | None:
+        """``Offer.resize``: the offer of the first k rows, made this slot's; rows beyond k
+        padding, rows ``last..k`` open above (``upper = +inf``). None when k is not
+        within the capacity or no rows were filled yet."""
+        last = self.last
+        if not 0 <= k <= self.capacity or last < 0:
+            return None
+        if k == last:
+            return self.offer
+        if k > last:
+            self.upper[last:k] = np.inf
+        else:
+            self._pad(k)
+        self.last = k
+        offer = self.offer = self._offer(self.offer.thread, k)
+        expect = self.expect
+        if expect is not None:
+            expect[self.index] = offer
+        return offer
 
     def _pad(self, m: int) -> None:
         """Rows ``m..capacity`` become padding (the solver clears their multipliers)."""

@@ -968,11 +968,20 @@ class AvoidancePointsTask(Task):
     def _offer_for(self, k: int, nv: int) -> Offer | None:
         """The QP plan's offer of this task's damper rows when the compiled floor can write
         its ``k`` rows and their bounds there (:class:`~taskqp.terms.Feed`: float64, C
-        order, k rows of nv, this priority and thread), else None."""
+        order, k rows of nv, this priority and thread; an offer of another row count
+        resized to k: ``Offer.resize``, the damper's rows open above), else None."""
         feed = self._feed
-        offer = None if feed is None else feed.offer
-        if offer is None:
+        if feed is None:
             return None
+        offer = feed.offer
+        if offer is None or offer.priority != self.priority or offer.thread != get_ident():
+            return None
+        if offer.rows[1].shape[0] != k:  # another row count: the slot's first k rows
+            resize = offer.resize
+            offer = None if resize is None else resize(k)
+            if offer is None:
+                return None
+            feed.offer = offer
         if offer is not self._offer_ok:  # a new offer: its rows fit the kernel's?
             rows = offer.rows
             ok = (len(rows) == 3 and rows[0].ndim == 2 and rows[0].shape[1] == nv

@@ -375,13 +375,15 @@ def test_joint_limits_beside_other_rows(panda: taskqp.Robot) -> None:
 class PaddedRows(StackItem):
     """A padded constraint (capacity 5) of 1–5 rows that change every cycle, written into
     the plan's offered rows when they are its m rows (the protocol of
-    :class:`~taskqp.solvers.qp_plan.RowsSlot`), else handed over as its own arrays."""
+    :class:`~taskqp.solvers.qp_plan.RowsSlot`) — with ``resize``, also when they are not:
+    the offer resized to m rows (``Offer.resize``) — else handed over as its own arrays."""
 
-    def __init__(self) -> None:
+    def __init__(self, resize: bool = False) -> None:
         super().__init__(name="padded")
         self._feed = taskqp.terms.Feed()
         self.k = 0
         self.written = 0
+        self.resize = resize
 
     def terms(self, robot: taskqp.Robot, q: np.ndarray, t: float, dt: float) -> list[Term]:
         from taskqp.terms import Constraint
@@ -394,6 +396,9 @@ class PaddedRows(StackItem):
         feed = self._feed
         feed.written = None
         offer = feed.offer
+        if offer is not None and self.resize and offer.rows[1].shape[0] != m:
+            assert offer.resize is not None
+            offer = feed.offer = offer.resize(m)
         if offer is not None and offer.thread == threading.get_ident() \
                 and offer.rows[1].shape[0] == m:
             Cp, lp, up = offer.rows
@@ -405,15 +410,17 @@ class PaddedRows(StackItem):
         return [Constraint("padded", C, lower, np.full(m, np.inf), capacity=5, feed=feed)]
 
 
-def test_padded_rows_fed_as_their_row_count_changes(panda: taskqp.Robot) -> None:
+@pytest.mark.parametrize("resize", [False, True])
+def test_padded_rows_fed_as_their_row_count_changes(panda: taskqp.Robot, resize: bool
+                                                     ) -> None:
     """A constraint whose row count changes every few cycles, written into the plan's rows
     while the count stays (the slot offers the m rows it filled; a new count is copied and
-    padded, then offered again): the plan's rows and bounds bit for bit those of the same
-    rows copied, at the same configurations. (q̇ to 1e-9 only: the random rows make some
-    QPs ill-conditioned, and the back-end's answer to them varies in its last digits
-    from run to run, with the same buffers.)"""
+    padded, then offered again) — or, resizing the offer, at every count: the plan's rows
+    and bounds bit for bit those of the same rows copied, at the same configurations. (q̇
+    to 1e-9 only: the random rows make some QPs ill-conditioned, and the back-end's answer
+    to them varies in its last digits from run to run, with the same buffers.)"""
     q0 = panda.neutral()
-    a, b = [*_stack(panda, q0), PaddedRows()], [*_stack(panda, q0), PaddedRows()]
+    a, b = [*_stack(panda, q0), PaddedRows(resize)], [*_stack(panda, q0), PaddedRows()]
     ca = taskqp.Controller(panda, a, solver="qp", damping=0.01, dt=0.01)
     cb = taskqp.Controller(panda, [*(Unfed(i) for i in b)], solver="qp", damping=0.01,
                            dt=0.01)
@@ -429,7 +436,8 @@ def test_padded_rows_fed_as_their_row_count_changes(panda: taskqp.Robot) -> None
         assert np.array_equal(_bits(pa.Jxd), _bits(pb.Jxd))
         np.testing.assert_allclose(x, y, rtol=0.0, atol=1e-9)
         q = panda.integrate(q, x, 0.01)
-    assert a[3].written >= 30 and b[3].written == 0  # type: ignore[attr-defined]
+    assert a[3].written >= (59 if resize else 30)  # type: ignore[attr-defined]
+    assert b[3].written == 0  # type: ignore[attr-defined]
 
 
 def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -> None:
@@ -500,3 +508,29 @@ def test_padded_rows_of_a_new_count_are_copied_without_refilling_the_fed_slots(
     np.testing.assert_array_equal(plan.l[start:start + 3], lower)
     assert np.all(plan.C[start + 3:start + 5] == 0.0)  # the padding below them
     assert np.all(plan.l[start + 3:start + 5] < -1e10) and np.all(plan.u[start + 3:] > 1e10)
+
+
+def test_a_resized_offer_pads_and_opens_rows_and_refuses_beyond_the_capacity(
+        panda: taskqp.Robot) -> None:
+    """Offer.resize of a padded constraint's offer: k rows within the capacity become the
+    slot's offer (rows beyond k padding, listed as vacated; rows it padded before get an
+    open upper bound), k beyond the capacity none."""
+    q0 = panda.neutral()
+    stack = [*_stack(panda, q0), PaddedRows()]
+    ctrl = taskqp.Controller(panda, stack, solver="qp")
+    for k in range(3):  # sizes 1, 1, 2: the slot filled 2 rows last
+        ctrl.step(q0 + 0.001 * k)
+    plan = ctrl.solver.plan  # type: ignore[attr-defined]
+    offer = stack[3]._feed.offer  # type: ignore[attr-defined]
+    assert offer is not None and offer.resize is not None and offer.rows[1].shape[0] == 2
+    start = panda.nv
+    assert offer.resize(6) is None  # (capacity 5)
+    grown = offer.resize(4)
+    assert grown is not None and grown.rows[1].shape[0] == 4 and grown.resize is not None
+    assert np.all(plan.u[start + 2:start + 4] == np.inf)  # opened above
+    assert plan.l[start + 4] < -1e10 and plan.u[start + 4] > 1e10  # still padding
+    shrunk = grown.resize(1)
+    assert shrunk is not None and shrunk.rows[0].shape == (1, panda.nv)
+    assert plan.vacated == [start + 1, start + 2, start + 3]
+    assert np.all(plan.C[start + 1:start + 5] == 0.0) and np.all(plan.u[start + 1:] > 1e10)
+    assert grown.resize(1) is shrunk  # (the count it has: the offer it is)
