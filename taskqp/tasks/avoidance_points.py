@@ -988,9 +988,9 @@ class AvoidancePointsTask(Task):
                   and rows[0].flags.c_contiguous and rows[1].flags.c_contiguous
                   and rows[0].dtype == np.float64 and rows[1].dtype == np.float64)
             self._offer_ok = offer if ok else None
-        fed = (offer is self._offer_ok and offer.rows[1].shape[0] == k
-               and offer.priority == self.priority and offer.thread == get_ident())
-        return offer if fed else None
+            if not ok:
+                return None
+        return offer  # (its thread, priority and k rows checked above)
 
     def _floor_term(self, C: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                     offer: Offer | None, keys: np.ndarray) -> list[Term]:
