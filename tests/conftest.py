@@ -203,3 +203,57 @@ class CountedDamper:
         self.calls.append(bool(a[10]))
         top: float = self._rows(*a)
         return top
+
+
+def assert_same_floor(fast: Any, slow: Any, a: list[Term], b: list[Term], exact: bool
+                      ) -> tuple[Any, Any]:
+    """Two floor-only avoidance tasks' terms of one cycle, ``a`` and ``b``: one damper
+    constraint each, the same rows, bounds and logged values — bit for bit when ``exact``
+    (the numpy path), else to the rounding of a compiled floor (rows of unit normals
+    times J, ~1 m: its sums run in another order, ~1e-16 m) —, the same upper bounds and
+    capacity either way. Returns the two constraints."""
+    from taskqp.terms import Constraint
+
+    assert len(a) == len(b) == 1
+    ca, cb = a[0], b[0]
+    assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
+    assert ca.C is not None and cb.C is not None
+    if exact:
+        assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+        assert fast.errors() == slow.errors()
+    else:
+        np.testing.assert_allclose(ca.C, cb.C, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(ca.lower, cb.lower, rtol=1e-12, atol=1e-12)
+        ea, eb = fast.errors(), slow.errors()
+        assert ea.keys() == eb.keys()
+        assert {k: v for k, v in ea.items() if k != "floor_margin"} == \
+            {k: v for k, v in eb.items() if k != "floor_margin"}
+        assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
+    assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+    return ca, cb
+
+
+def count_calls(obj: Any, name: str) -> list[int]:
+    """Wrap method ``name`` of ``obj`` (on the instance) so that each call appends to the
+    list returned; the method still runs."""
+    calls: list[int] = []
+    inner = getattr(obj, name)
+
+    def counted(*a: Any, **kw: Any) -> Any:
+        calls.append(1)
+        return inner(*a, **kw)
+
+    setattr(obj, name, counted)
+    return calls
+
+
+def general_path(task: Any) -> None:
+    """Make a floor-only avoidance task's query take the general path (``compute``) every
+    cycle: its ``compute_in_pair_order`` runs ``compute`` and answers None."""
+    query = task.query
+    assert query is not None
+
+    def general(robot: Any = None) -> None:
+        query.compute(robot)
+
+    query.compute_in_pair_order = general

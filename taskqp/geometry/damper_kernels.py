@@ -149,6 +149,22 @@ def _steady_rows(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: floa
 HEAD = 5
 
 
+def _clipped(x: float, cap: float, top: float) -> tuple[float, float]:
+    """Eq. (4)'s remainder ``x`` (m) clipped to [0, ``cap``], and the running largest
+    margin ``top`` with it (NaN once a remainder is NaN): the clip of
+    :meth:`~taskqp.tasks.avoidance_points.FloorMargin.margin_list`."""
+    if x > 0.0:
+        if x > cap:
+            x = cap
+        if x > top:
+            top = x
+    elif x <= 0.0:
+        x = 0.0
+    else:
+        top = math.nan
+    return x, top
+
+
 def pair_state_size(nv: int, n_keys: int) -> int:
     """Length of :func:`_pair_damper_rows`' state: the :data:`HEAD` constants (the last of
     them ``n_keys``, the pair keys it can hold), q of its last call (nv), then per key: the
@@ -213,16 +229,7 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
             Cp[r, j] = x
         x = 0.0
         if had:  # Eq. (4): the remainder of the pair over the last step
-            x = s + st[o_rho + key] - rho
-            if x > 0.0:
-                if x > cap:
-                    x = cap
-                if x > top:
-                    top = x
-            elif x <= 0.0:
-                x = 0.0
-            else:
-                top = math.nan
+            x, top = _clipped(s + st[o_rho + key] - rho, cap, top)
         lower[r] = x
         st[o_rho + key] = rho
         st[o_tick + key] = tick
@@ -306,17 +313,7 @@ def _damper_rows(w: Any, J: Any, mask: Any, q: Any, st: Any, Cp: Any, lower: Any
             x = s + st[o_rho + r]
             if use_c:
                 x -= h * st[o_c + r]
-            x -= w[r, 0]
-            if x > 0.0:
-                if x > cap:
-                    x = cap
-                if x > top:
-                    top = x
-            elif x <= 0.0:
-                x = 0.0
-            else:
-                top = math.nan
-            lower[r] = x
+            lower[r], top = _clipped(x - w[r, 0], cap, top)
         if not top > 0.0:
             use_m = False
     for r in range(k):  # Eq. (3)
@@ -355,8 +352,9 @@ class DamperKernels:
             gather = gather.py_func
         self.gather_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2), f8(ro_a2, i1, c2, c2)],
                                       **opts)(gather)
-        # the gather, inlined into the steady kernel that names it (before it is compiled)
-        inline_helpers(numba, globals(), ("_gather_rows",), error_model="numpy")
+        # the gather and the margin's clip, inlined into the kernels that name them (before
+        # they are compiled)
+        inline_helpers(numba, globals(), ("_gather_rows", "_clipped"), error_model="numpy")
         self.steady_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2, f8, f8, f8),
                                        f8(ro_a2, i1, c2, c2, f8, f8, f8)],
                                       **opts)(_steady_rows)

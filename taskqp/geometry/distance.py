@@ -176,6 +176,7 @@ from taskqp.geometry.narrow_phase import (
     PRIMITIVES,
     ROWS_KEPT,
     Batch,
+    InPairOrder,
     PairRows,
     coal_normals,
     pinocchio_supports,
@@ -203,35 +204,27 @@ __all__ = ["AvoidancePoints", "DistanceQuery", "PairOrder", "avoidance_points",
            "segment_points_distance"]
 
 
-class PairOrder:
-    """The rows of one cycle in pair order (:meth:`DistanceQuery.compute_in_pair_order`):
-    every shape–obstacle pair within ρ₀, shape-major, so their keys ``shape · n_o +
-    obstacle`` rise. ``w`` (k, 10): coal's results of the rows (ρ, coal's normal, the
-    robot point, the obstacle point; m); ``normals`` (k, 3) unit, obstacle → robot
-    (read-only: the query keeps them as the pairs' last normals);
-    ``distances`` the ρᵢ as floats (m) and ``closest`` their minimum; ``clearance``,
-    ``penetrating``, ``pairs_checked``, ``empty_obstacles`` as in
+class PairOrder(InPairOrder):
+    """The rows of one cycle in pair order (:meth:`DistanceQuery.compute_in_pair_order`;
+    the fields of :class:`~taskqp.geometry.narrow_phase.InPairOrder`, the first side the
+    robot, the second the obstacle): every shape–obstacle pair within ρ₀, shape-major, so
+    their keys ``shape · n_o + obstacle`` rise; ``empty_obstacles`` as in
     :class:`AvoidancePoints`; ``joint_ids`` (k,) the pinocchio joints carrying the robot
-    points, ``keys`` (k,) the pair keys ``shape · n_o + obstacle``, rising (attributes: the
-    floor reads them every cycle). The index arrays are read-only and the same objects
-    while the same pairs are within ρ₀."""
+    points, ``keys`` (k,) the pair keys, rising. The index arrays are read-only and the
+    same objects while the same pairs are within ρ₀."""
 
-    __slots__ = ("clearance", "closest", "distances", "empty_obstacles", "joint_ids", "keys",
-                 "normals", "pairs", "pairs_checked", "penetrating", "rows", "w")
+    __slots__ = ("empty_obstacles", "joint_ids", "keys", "pairs")
 
     def __init__(self, pairs: ObstaclePairs, rows: PairRows, w: np.ndarray, normals: np.ndarray,
                  distances: list[float], closest: float, clearance: float, penetrating: int,
                  pairs_checked: int, empty_obstacles: int) -> None:
-        self.pairs, self.rows, self.w, self.normals = pairs, rows, w, normals
+        super().__init__(rows, w, normals, distances, closest, clearance, penetrating,
+                         pairs_checked)
+        self.pairs = pairs
         cols = rows.cols
         self.joint_ids: np.ndarray = cols[2]
         self.keys: np.ndarray = cols[3]
-        self.distances, self.closest, self.clearance = distances, closest, clearance
-        self.penetrating, self.pairs_checked = penetrating, pairs_checked
         self.empty_obstacles = empty_obstacles
-
-    def __len__(self) -> int:
-        return len(self.distances)
 
     @property
     def robot_points(self) -> np.ndarray:

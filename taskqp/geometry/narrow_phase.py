@@ -39,6 +39,7 @@ __all__ = [
     "Batch",
     "CoalBatch",
     "Entry",
+    "InPairOrder",
     "NormalRule",
     "PairRows",
     "PinBatch",
@@ -214,6 +215,30 @@ class PairRows:
         self.cols: list[np.ndarray] = list(block)
         self.a_list: list[int] = block[0].tolist()
         self.b_list: list[int] = block[1].tolist()
+
+
+class InPairOrder:
+    """Base of the rows of one cycle in pair order (``DistanceQuery.compute_in_pair_order``,
+    ``SelfDistanceQuery.compute_in_pair_order``): ``rows`` the pairs' index data
+    (:class:`PairRows`), ``w`` (k, 10) their results (ρ, coal's normal, the point on the
+    first side, the point on the second; m), ``normals`` (k, 3) unit, second side → first
+    (read-only: the query keeps them as the pairs' last normals), ``distances`` the ρᵢ as
+    floats (m) and ``closest`` their minimum; ``clearance``, ``penetrating`` and
+    ``pairs_checked`` as in the queries' results (attributes: the floor reads them every
+    cycle)."""
+
+    __slots__ = ("clearance", "closest", "distances", "normals", "pairs_checked",
+                 "penetrating", "rows", "w")
+
+    def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray,
+                 distances: list[float], closest: float, clearance: float, penetrating: int,
+                 pairs_checked: int) -> None:
+        self.rows, self.w, self.normals = rows, w, normals
+        self.distances, self.closest, self.clearance = distances, closest, clearance
+        self.penetrating, self.pairs_checked = penetrating, pairs_checked
+
+    def __len__(self) -> int:
+        return len(self.distances)
 
 
 class PinocchioPairs:

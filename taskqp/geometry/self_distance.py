@@ -101,7 +101,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from taskqp.errors import InputError
-from taskqp.geometry.narrow_phase import EPS_WITNESS, PairRows, coal_normals
+from taskqp.geometry.narrow_phase import EPS_WITNESS, InPairOrder, PairRows, coal_normals
 from taskqp.geometry.results import SelfAvoidancePoints, relative_jacobians
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.geometry.selection import (
@@ -120,33 +120,25 @@ from taskqp.validation import as_float
 __all__ = ["SelfAvoidancePoints", "SelfDistanceQuery", "SelfPairOrder", "SelfPairSet"]
 
 
-class SelfPairOrder:
-    """The rows of one cycle in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`):
-    every shape pair within ρ₀, side a major, so their keys ``a · n_b + b`` rise.
-    ``w`` (k, 10): the pairs' results (ρ, coal's normal, the point on a, the point on b;
-    m); ``normals`` (k, 3) unit, b → a; ``distances`` the ρᵢ as floats (m) and
-    ``closest`` their minimum; ``clearance`` (exact: some pair is within the horizon),
-    ``penetrating`` and ``pairs_checked`` as in :class:`SelfAvoidancePoints`;
-    ``joint_ids_a``/``joint_ids_b`` (k,) the joints carrying the points, ``keys`` (k,) the
-    pair keys, rising (read-only, and the same objects while the same pairs are within
-    ρ₀); ``normals`` is read-only too (the query keeps it as the pairs' last normals)."""
+class SelfPairOrder(InPairOrder):
+    """The rows of one cycle in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`;
+    the fields of :class:`~taskqp.geometry.narrow_phase.InPairOrder`, sides a and b):
+    every shape pair within ρ₀, side a major, so their keys ``a · n_b + b`` rise; the
+    ``clearance`` exact (some pair is within the horizon); ``joint_ids_a``/``joint_ids_b``
+    (k,) the joints carrying the points, ``keys`` (k,) the pair keys, rising (read-only,
+    and the same objects while the same pairs are within ρ₀)."""
 
-    __slots__ = ("clearance", "closest", "distances", "joint_ids_a", "joint_ids_b", "keys",
-                 "normals", "pairs_checked", "penetrating", "rows", "w")
+    __slots__ = ("joint_ids_a", "joint_ids_b", "keys")
 
     def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray,
                  distances: list[float], closest: float, clearance: float, penetrating: int,
                  pairs_checked: int) -> None:
-        self.rows, self.w, self.normals = rows, w, normals
+        super().__init__(rows, w, normals, distances, closest, clearance, penetrating,
+                         pairs_checked)
         cols = rows.cols  # (a, b, joint of a, joint of b, a · n_b + b)
         self.joint_ids_a: np.ndarray = cols[2]
         self.joint_ids_b: np.ndarray = cols[3]
         self.keys: np.ndarray = cols[4]
-        self.distances, self.closest, self.clearance = distances, closest, clearance
-        self.penetrating, self.pairs_checked = penetrating, pairs_checked
-
-    def __len__(self) -> int:
-        return len(self.distances)
 
     @property
     def points_a(self) -> np.ndarray:

@@ -372,6 +372,23 @@ def test_joint_limits_beside_other_rows(panda: taskqp.Robot) -> None:
         assert not rows[0].flags.c_contiguous and ca.last_terms[2].lower is rows[1]
 
 
+def _count_fills(plan: Any) -> tuple[list[int], list[int]]:
+    """Record each call of ``plan``'s slot fills (``fills``) and of its :attr:`rest`'s
+    (``rest``), one entry a call; the fills still run."""
+    fills: list[int] = []
+    rest: list[int] = []
+
+    def spy(fill: Any, calls: list[int]) -> Any:
+        def wrapped(t: Term) -> bool:
+            calls.append(1)
+            return bool(fill(t))
+        return wrapped
+
+    plan.fills = [spy(f, fills) for f in plan.fills]
+    plan.rest = [(i, spy(f, rest)) for i, f in plan.rest]
+    return fills, rest
+
+
 class PaddedRows(StackItem):
     """A padded constraint (capacity 5) of 1–5 rows that change every cycle, written into
     the plan's offered rows when they are its m rows (the protocol of
@@ -452,17 +469,7 @@ def test_a_fed_plan_fills_only_the_slots_that_do_not_feed(panda: taskqp.Robot) -
         ctrl.step(q0 + 0.001 * k)
     plan = ctrl.solver.plan  # type: ignore[attr-defined]
     assert not plan.feeds and plan.fed and [i for i, _ in plan.rest] == [2, 3]
-    fills: list[int] = []
-    rest: list[int] = []
-
-    def spy(fill: Any, calls: list[int]) -> Any:
-        def wrapped(t: Term) -> bool:
-            calls.append(1)
-            return bool(fill(t))
-        return wrapped
-
-    plan.fills = [spy(f, fills) for f in plan.fills]
-    plan.rest = [(i, spy(f, rest)) for i, f in plan.rest]
+    fills, rest = _count_fills(plan)
     ctrl.step(q0 + 0.01)  # (the padded rows keep their count on this cycle: fed)
     assert stack[3]._feed.written is not None  # type: ignore[attr-defined]
     # (the limits fill; the padded rows' slot, always called, finds them written)
@@ -484,17 +491,7 @@ def test_padded_rows_of_a_new_count_are_copied_without_refilling_the_fed_slots(
         ctrl.step(q0 + 0.001 * k)
     plan = ctrl.solver.plan  # type: ignore[attr-defined]
     assert plan.fed and plan.padded == {3}  # (the limits feed only with the kernels on)
-    fills: list[int] = []
-    rest: list[int] = []
-
-    def spy(fill: Any, calls: list[int]) -> Any:
-        def wrapped(t: Term) -> bool:
-            calls.append(1)
-            return bool(fill(t))
-        return wrapped
-
-    plan.fills = [spy(f, fills) for f in plan.fills]
-    plan.rest = [(i, spy(f, rest)) for i, f in plan.rest]
+    fills, rest = _count_fills(plan)
     padded = stack[3]
     ctrl.step(q0 + 0.01)  # the 6th call: 3 rows now, not the offer's 2
     assert padded._feed.written is None  # type: ignore[attr-defined]

@@ -9,13 +9,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import floor_task, near_hand, random_configuration, require_kernels
+from conftest import (
+    assert_same_floor,
+    count_calls,
+    floor_task,
+    general_path,
+    near_hand,
+    random_configuration,
+    require_kernels,
+)
 
 from taskqp.geometry.distance import DistanceQuery
 from taskqp.geometry.obstacles import Box, Capsule, Plane, Sphere
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.tasks.avoidance import ObstacleAvoidance
-from taskqp.terms import Constraint, Use
+from taskqp.terms import Use
 
 FIELDS = ("joint_ids", "robot_points", "obstacle_points", "distances", "normals",
           "geometry_indices", "obstacle_indices")
@@ -105,17 +113,6 @@ def test_pair_order_hands_over_to_compute_at_planes_contacts_and_empty_cycles(li
     assert per_link.compute_in_pair_order(link) is None and len(per_link.last) == 1
 
 
-def _general(task: ObstacleAvoidance) -> None:
-    """Make ``task``'s query take the general path (compute) every cycle."""
-    query = task.query
-    assert query is not None
-
-    def general(robot=None):
-        query.compute(robot)
-
-    query.compute_in_pair_order = general  # type: ignore[method-assign]
-
-
 @pytest.mark.parametrize("path", ["numpy", "compiled"])
 @pytest.mark.parametrize("per", ["link", "shape"])
 def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, path: str
@@ -141,15 +138,8 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         fast._kernels = None  # the numpy twin (the query's gather is bit-equal either way)
     else:
         assert fast._kernels is not None
-    _general(slow)
-    taken = {"n": 0}
-    inner = fast._floor_terms
-
-    def counted(*a):
-        taken["n"] += 1
-        return inner(*a)
-
-    fast._floor_terms = counted  # type: ignore[method-assign]
+    general_path(slow)
+    taken = count_calls(fast, "_floor_terms")
     sizes, margins, swaps = set(), 0, 0
     dq = rng.normal(scale=0.01, size=panda.nv)
     for k in range(300):
@@ -162,23 +152,8 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
             dq = rng.normal(scale=0.01, size=panda.nv)
         q = q + dq
         panda.update(q)
-        a, b = fast.terms(panda, q, t, 0.01), slow.terms(panda, q, t, 0.01)
-        assert len(a) == len(b) == 1
-        ca, cb = a[0], b[0]
-        assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
-        assert ca.C is not None and cb.C is not None
-        if path == "numpy":
-            assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
-            assert fast.errors() == slow.errors()
-        else:  # rows of unit normals times J (~1 m): rounding of the sums, ~1e-16 m
-            np.testing.assert_allclose(ca.C, cb.C, rtol=1e-12, atol=1e-14)
-            np.testing.assert_allclose(ca.lower, cb.lower, rtol=1e-12, atol=1e-12)
-            ea, eb = fast.errors(), slow.errors()
-            assert ea.keys() == eb.keys()
-            assert {k: v for k, v in ea.items() if k != "floor_margin"} == \
-                {k: v for k, v in eb.items() if k != "floor_margin"}
-            assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
-        assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+        ca, cb = assert_same_floor(fast, slow, fast.terms(panda, q, t, 0.01),
+                                   slow.terms(panda, q, t, 0.01), exact=path == "numpy")
         # the rows' keys (what each row stands for: the QP's guess follows them), rising
         n_o = len(fast._obstacles)
         pts = slow.points
@@ -192,7 +167,7 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         d = slow.points.distances
         swaps += len(d) > 1 and not np.array_equal(np.argsort(
             slow.points.geometry_indices * 2 + slow.points.obstacle_indices), np.arange(len(d)))
-    assert taken["n"] > 200  # the pair-order path ran
+    assert len(taken) > 200  # the pair-order path ran
     assert len(sizes) >= 3 and margins > 20 and swaps > 20
     assert fast.capacity_growths == slow.capacity_growths == 1
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import require_kernels
+from conftest import assert_same_floor, count_calls, general_path, require_kernels
 
 import taskqp
 from taskqp.geometry import RobotGeometry, SelfDistanceQuery
-from taskqp.terms import Constraint, Use
+from taskqp.terms import Use
 
 EXCLUDE = [("panda_link1", "panda_link3")]
 POINT_FIELDS = ("joint_ids_a", "joint_ids_b", "points_a", "points_b", "distances", "normals",
@@ -34,17 +34,6 @@ def _floor(per: str) -> taskqp.SelfCollisionAvoidance:
                                          exclude=EXCLUDE, per=per, capacity=4)
     task.serve(Use.QP)
     return task
-
-
-def _general(task: taskqp.SelfCollisionAvoidance) -> None:
-    """Make ``task``'s query take the general path (compute) every cycle."""
-    query = task.query
-    assert query is not None
-
-    def general(robot=None):
-        query.compute(robot)
-
-    query.compute_in_pair_order = general  # type: ignore[method-assign]
 
 
 def _loop(panda, n: int):
@@ -115,15 +104,8 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         assert fast._kernels is not None
     fast.bind(panda)
     slow.bind(panda)
-    _general(slow)
-    ran = {"n": 0}
-    inner = fast._floor_terms
-
-    def counted(*a):
-        ran["n"] += 1
-        return inner(*a)
-
-    fast._floor_terms = counted  # type: ignore[method-assign]
+    general_path(slow)
+    ran = count_calls(fast, "_floor_terms")
     # every seventh cycle the general path for the fast task too: the margin's memory
     # moves from the kernel's state to FloorMargin and back (pair_floor_handover)
     query = fast.query
@@ -144,23 +126,8 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         t = 0.01 * k
         forced["k"] = k
         panda.update(q)
-        a, b = fast.terms(panda, q, t, 0.01), slow.terms(panda, q, t, 0.01)
-        assert len(a) == len(b) == 1
-        ca, cb = a[0], b[0]
-        assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
-        assert ca.C is not None and cb.C is not None
-        if path == "numpy":
-            assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
-            assert fast.errors() == slow.errors()
-        else:  # rows of unit normals times J (~1 m): rounding of the sums, ~1e-16 m
-            np.testing.assert_allclose(ca.C, cb.C, rtol=1e-12, atol=1e-14)
-            np.testing.assert_allclose(ca.lower, cb.lower, rtol=1e-12, atol=1e-12)
-            ea, eb = fast.errors(), slow.errors()
-            assert ea.keys() == eb.keys()
-            assert {k: v for k, v in ea.items() if k != "floor_margin"} == \
-                {k: v for k, v in eb.items() if k != "floor_margin"}
-            assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
-        assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+        ca, cb = assert_same_floor(fast, slow, fast.terms(panda, q, t, 0.01),
+                                   slow.terms(panda, q, t, 0.01), exact=path == "numpy")
         assert (ca.keys is None) == (cb.keys is None)
         if ca.keys is not None:
             assert np.array_equal(ca.keys, cb.keys)
@@ -169,6 +136,6 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         seen.add(ca.C.shape[0])
         margins += fast.errors()["floor_margin"] > 0.0
         handed += k % 7 in (3, 4) and fast.errors()["floor_margin"] > 0.0
-    assert ran["n"] > 200  # the pair-order path ran
+    assert len(ran) > 200  # the pair-order path ran
     assert len(seen) >= 3 and margins > 5 and handed > 2
     assert fast.capacity_growths == slow.capacity_growths == 1
