@@ -183,12 +183,13 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
     results.relative_jacobians` along n).
 
     ``st`` is the state (:func:`pair_state_size`; −γ/dt, ρ_s, 1/dt, m_max, the keys it
-    holds), ``keys`` (k,) the rows' pair keys (distinct, below that bound), ``tick`` this
-    call's number. With the margin (``use_m``, Eq. (4)), row i whose key was kept by the
-    call before (tick − 1) gets ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − ρᵢ`` clipped to [0, m_max]
-    (Δq = ``q − q_prev``), the others none; a NaN remainder leaves every row without one.
-    Each row, its ρ and ``tick`` are then kept under its key, and q. Returns the largest
-    margin (m; NaN after a NaN remainder, 0 without the margin)."""
+    holds), ``keys`` (k,) the rows' pair keys (distinct, below that bound: a key outside
+    it is kept nowhere and gets no margin), ``tick`` this call's number. With the margin
+    (``use_m``, Eq. (4)), row i whose key was kept by the call before (tick − 1) gets
+    ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − ρᵢ`` clipped to [0, m_max] (Δq = ``q − q_prev``), the
+    others none; a NaN remainder leaves every row without one. Each row, its ρ and
+    ``tick`` are then kept under its key, and q. Returns the largest margin (m; NaN
+    after a NaN remainder, 0 without the margin)."""
     k = w.shape[0]
     nv = J.shape[1]
     rate, rho_s, inv_dt, cap = st[0], st[1], st[2], st[3]
@@ -213,8 +214,9 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
         b1 = p2 * n0 - p0 * n2
         b2 = p0 * n1 - p1 * n0
         key = keys[r]
+        kept = 0 <= key < n_keys  # (always, for the task's keys: a guard, not a branch taken)
         row = o_rows + key * nv
-        had = use_m and st[o_tick + key] == before
+        had = use_m and kept and st[o_tick + key] == before
         s = 0.0
         for j in range(nv):
             lin = n0 * J[0, j] + n1 * J[1, j] + n2 * J[2, j]
@@ -225,14 +227,16 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
                 x -= (lin + b0 * J[3, j] + b1 * J[4, j] + b2 * J[5, j]) * mask_b[r, j]
             if had:
                 s += st[row + j] * (q[j] - st[o_q + j])
-            st[row + j] = x
+            if kept:
+                st[row + j] = x
             Cp[r, j] = x
         x = 0.0
         if had:  # Eq. (4): the remainder of the pair over the last step
             x, top = _clipped(s + st[o_rho + key] - rho, cap, top)
         lower[r] = x
-        st[o_rho + key] = rho
-        st[o_tick + key] = tick
+        if kept:
+            st[o_rho + key] = rho
+            st[o_tick + key] = tick
     use = use_m and top > 0.0
     for r in range(k):  # Eq. (3)
         b = (w[r, 0] - rho_s) * rate

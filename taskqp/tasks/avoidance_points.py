@@ -916,13 +916,15 @@ class AvoidancePointsTask(Task):
         keys, t, dt = last
         st, nv = self._pair_state, self._nv
         n_keys = int(st[4])
+        self._pair_last = None
+        self._pair_tick += 1.0  # (the state's rows are FloorMargin's now)
+        if keys.shape[0] and not (int(keys.min()) >= 0 and int(keys.max()) < n_keys):
+            return  # (keys the state cannot hold were kept nowhere: no memory)
         o_rho = HEAD + nv + n_keys
         rows = st[o_rho + n_keys:].reshape(n_keys, nv)
         q_prev = st[HEAD:HEAD + nv].copy()
         self._margin.keep_list(q_prev, t, dt, keys, st[o_rho + keys].tolist(),
                                rows.take(keys, axis=0))
-        self._pair_last = None
-        self._pair_tick += 1.0  # (the state's rows are FloorMargin's now)
 
     def _pair_take(self, st: np.ndarray, nv: int) -> None:
         """The rows FloorMargin kept last cycle into the pair state (as the kernel's last

@@ -9,7 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import assert_same_floor, count_calls, general_path, require_kernels
+from conftest import (
+    assert_same_floor,
+    count_calls,
+    general_path,
+    random_configuration,
+    require_kernels,
+)
 
 import taskqp
 from taskqp.geometry import RobotGeometry, SelfDistanceQuery
@@ -139,3 +145,61 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
     assert len(ran) > 200  # the pair-order path ran
     assert len(seen) >= 3 and margins > 5 and handed > 2
     assert fast.capacity_growths == slow.capacity_growths == 1
+
+
+def test_pair_kernel_rows_are_the_relative_jacobian_and_a_key_out_of_range_is_kept_nowhere(
+        panda) -> None:
+    """pair_damper_rows on random witness points: each row is nᵀ(J_a(p_a) − J_b(p_b))
+    from robot.point_jacobians (an independent derivation, to rounding) and its bound
+    −(γ/dt)(ρ − ρ_s); a second call finds the first call's rows by key for Eq. (4),
+    except the row whose key lies outside the state (kept nowhere: no margin, nothing
+    written past the state)."""
+    require_kernels()
+    from taskqp.geometry.damper_kernels import HEAD, kernels, pair_state_size
+
+    kern = kernels()
+    assert kern is not None
+    rng = np.random.default_rng(4)
+    q = random_configuration(panda, rng)
+    panda.update(q)
+    nv, k, n_keys = panda.nv, 3, 10
+    ja = np.array([7, 5, 6], dtype=np.intp)
+    jb = np.array([2, 1, 3], dtype=np.intp)
+    pa, pb = rng.normal(scale=0.3, size=(k, 3)), rng.normal(scale=0.3, size=(k, 3))
+    rho = np.linalg.norm(pa - pb, axis=1)
+    w = np.zeros((k, 10))
+    w[:, 0], w[:, 4:7], w[:, 7:10] = rho, pa, pb
+    keys = np.array([2, 9, n_keys + 5], dtype=np.int64)
+    keys.flags.writeable = False
+    from taskqp.tasks.avoidance_points import support_mask
+
+    support = support_mask(panda.model)
+    mask_a, mask_b = support.take(ja, 0), support.take(jb, 0)
+    st = np.zeros(pair_state_size(nv, n_keys) + 64)  # (+64: a tail the kernel must not touch)
+    rate, rho_s = -5.0, 0.02
+    st[:HEAD] = (rate, rho_s, 100.0, 0.05, n_keys)
+    st[HEAD + nv:HEAD + nv + n_keys] = -1.0
+    tail = st[pair_state_size(nv, n_keys):].copy()
+    J = panda.kinematics.J
+    C, lower = np.empty((k, nv)), np.empty(k)
+    kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, C, lower, 1.0, False)
+    n = (pa - pb) / rho[:, None]
+    want = np.einsum("ki,kin->kn", n, panda.point_jacobians(q, ja, pa)
+                     - panda.point_jacobians(q, jb, pb))
+    np.testing.assert_allclose(C, want, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(lower, (rho - rho_s) * rate, rtol=1e-15)
+    q2 = q + 1e-3
+    panda.update(q2)
+    w2 = w.copy()
+    w2[:, 0] = rho - 0.01  # closer than the rows predict: a remainder on rows kept
+    C2, lower2 = np.empty((k, nv)), np.empty(k)
+    top = kern.pair_damper_rows(w2, panda.kinematics.J, mask_a, mask_b, keys, q2, st, C2,
+                                lower2, 2.0, True)
+    rem = C @ (q2 - q) + rho - w2[:, 0]
+    m = np.clip(rem, 0.0, 0.05)
+    assert m[0] > 0.0 and m[1] > 0.0
+    np.testing.assert_allclose(lower2[:2], (w2[:2, 0] - rho_s) * rate + 100.0 * m[:2],
+                               rtol=1e-9)
+    assert lower2[2] == (w2[2, 0] - rho_s) * rate  # (its key outside the state: no margin)
+    assert top == pytest.approx(max(m[:2]), rel=1e-9)
+    np.testing.assert_array_equal(st[pair_state_size(nv, n_keys):], tail)
