@@ -226,7 +226,12 @@ class RowsSlot(_RowsBase):
         if type(t) is not self.kind or t.priority != self.priority or t.use is _REFERENCE:
             return False
         keys = t.keys
-        if keys is not self.keys:
+        if keys is not self.keys:  # (new keys: of the kind build_plan checks, else a new plan,
+            # whose check names what is wrong)
+            if keys is not None and not (
+                    keys.__class__ is np.ndarray and keys.ndim == 1 and keys.dtype.kind in "iu"
+                    and t.lower.__class__ is np.ndarray and keys.shape == t.lower.shape):
+                return False
             self.keys = keys
             self.ids.changed()
         Ct, lt, ut = t.C, t.lower, t.upper
@@ -276,11 +281,13 @@ class RowsSlot(_RowsBase):
 
     def _resize(self, k: int) -> Offer | None:
         """``Offer.resize``: the offer of the first k rows, made this slot's; rows beyond k
-        padding, rows ``last..k`` open above (``upper = +inf``). None when k is not
-        within the capacity or no rows were filled yet."""
+        padding, rows ``last..k`` open above (``upper = +inf``). None when k is not a row
+        count within the capacity or no rows were filled yet."""
         last = self.last
-        if not 0 <= k <= self.capacity or last < 0:
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) \
+                or not 0 <= k <= self.capacity or last < 0:
             return None
+        k = int(k)
         if k == last:
             return self.offer
         if k > last:

@@ -522,6 +522,9 @@ def test_a_resized_offer_pads_and_opens_rows_and_refuses_beyond_the_capacity(
     assert offer is not None and offer.resize is not None and offer.rows[1].shape[0] == 2
     start = panda.nv
     assert offer.resize(6) is None  # (capacity 5)
+    for bad in (-1, 2.0, True, "3"):  # not a row count
+        assert offer.resize(bad) is None  # type: ignore[arg-type]
+    assert offer.resize(np.int64(2)) is offer  # (the count it has)
     grown = offer.resize(4)
     assert grown is not None and grown.rows[1].shape[0] == 4 and grown.resize is not None
     assert np.all(plan.u[start + 2:start + 4] == np.inf)  # opened above

@@ -134,3 +134,23 @@ def test_keys_of_the_wrong_kind_or_length_name_the_term(keys: object, what: str)
                       keys=keys)  # type: ignore[arg-type]
     with pytest.raises(InputError, match=f"rows: keys: .*{what}"):
         solver.solve([Objective("goal", np.eye(2), np.ones(2), 1.0, 0), term])
+
+
+@pytest.mark.parametrize(("later", "what"), [
+    ([0, 1], "integer"),
+    (np.array([0.0, 1.0]), "integer"),
+    (np.array([0, 1, 2]), "2 keys"),
+])
+def test_keys_that_turn_bad_after_good_cycles_name_the_term(later: object, what: str) -> None:
+    """Keys are checked when the plan is built; keys that change later to a kind the check
+    refuses make the plan build anew, and its check names the term."""
+    solver = QPSolver(2, 0.05)
+    goal = Objective("goal", np.eye(2), np.ones(2), 1.0, 0)
+    good = Constraint("rows", np.eye(2), -np.ones(2), np.ones(2), capacity=4,
+                      keys=np.array([3, 5]))
+    for _ in range(2):
+        assert solver.solve([goal, good]).status == "ok"
+    bad = Constraint("rows", np.eye(2), -np.ones(2), np.ones(2), capacity=4,
+                     keys=later)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match=f"rows: keys: .*{what}"):
+        solver.solve([goal, bad])
