@@ -53,6 +53,7 @@ __all__ = [
     "gather_rows_numpy",
     "kernels",
     "pair_state_size",
+    "pair_state_views",
     "state_size",
     "steady_rows_numpy",
 ]
@@ -170,6 +171,17 @@ def pair_state_size(nv: int, n_keys: int) -> int:
     them ``n_keys``, the pair keys it can hold), q of its last call (nv), then per key: the
     call that kept its row (a tick), its ρ (m) and its row (nv)."""
     return HEAD + nv + n_keys * (2 + nv)
+
+
+def pair_state_views(st: np.ndarray, nv: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The parts of a pair state ``st`` (:func:`pair_state_size`; its key count in
+    ``st[4]``) as views: q of its last call (nv,), and per key the call that kept its row
+    (n_keys,), its ρ (n_keys,) m and its row (n_keys, nv)."""
+    n_keys = int(st[4])
+    o = HEAD + nv
+    rows = st[o + 2 * n_keys:o + 2 * n_keys + n_keys * nv].reshape(n_keys, nv)
+    return st[HEAD:o], st[o:o + n_keys], st[o + n_keys:o + 2 * n_keys], rows
 
 
 def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: Any, st: Any,

@@ -151,7 +151,13 @@ import numpy as np
 import pinocchio as pin
 
 from taskqp.errors import InputError
-from taskqp.geometry.damper_kernels import HEAD, DamperKernels, pair_state_size, state_size
+from taskqp.geometry.damper_kernels import (
+    HEAD,
+    DamperKernels,
+    pair_state_size,
+    pair_state_views,
+    state_size,
+)
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
@@ -238,6 +244,11 @@ def floor_lower_list(distances: list[float], rho0: float, rho_s: float, xi: floa
         return [(x - rho_s) * rate + m * inv for x, m in zip(distances, margin, strict=True)]
     return [(x - rho_s) * rate + c + m * inv
             for x, c, m in zip(distances, closing, margin, strict=True)]
+
+
+def _within(keys: np.ndarray, n: int) -> bool:
+    """Every key of ``keys`` in [0, n) (the keys a pair state can hold)."""
+    return keys.shape[0] == 0 or (int(keys.min()) >= 0 and int(keys.max()) < n)
 
 
 def _use(task: AvoidancePointsTask) -> Use:
@@ -914,16 +925,13 @@ class AvoidancePointsTask(Task):
         if last is None:
             return
         keys, t, dt = last
-        st, nv = self._pair_state, self._nv
-        n_keys = int(st[4])
+        st = self._pair_state
         self._pair_last = None
         self._pair_tick += 1.0  # (the state's rows are FloorMargin's now)
-        if keys.shape[0] and not (int(keys.min()) >= 0 and int(keys.max()) < n_keys):
+        if not _within(keys, int(st[4])):
             return  # (keys the state cannot hold were kept nowhere: no memory)
-        o_rho = HEAD + nv + n_keys
-        rows = st[o_rho + n_keys:].reshape(n_keys, nv)
-        q_prev = st[HEAD:HEAD + nv].copy()
-        self._margin.keep_list(q_prev, t, dt, keys, st[o_rho + keys].tolist(),
+        q_prev, _, rho, rows = pair_state_views(st, self._nv)
+        self._margin.keep_list(q_prev.copy(), t, dt, keys, rho[keys].tolist(),
                                rows.take(keys, axis=0))
 
     def _pair_take(self, st: np.ndarray, nv: int) -> None:
@@ -932,15 +940,12 @@ class AvoidancePointsTask(Task):
         got = self._margin.last_rows()
         assert got is not None
         keys, rho, C, q_prev, t, dt = got
-        n_keys = int(st[4])
-        if q_prev.shape[0] == nv and C.shape[1] == nv and (keys.shape[0] == 0 or (
-                int(keys.min()) >= 0 and int(keys.max()) < n_keys)):
-            o_tick = HEAD + nv
-            o_rho = o_tick + n_keys
-            st[HEAD:HEAD + nv] = q_prev
-            st[o_tick + keys] = self._pair_tick
-            st[o_rho + keys] = rho
-            st[o_rho + n_keys:].reshape(n_keys, nv)[keys] = C
+        if q_prev.shape[0] == nv and C.shape[1] == nv and _within(keys, int(st[4])):
+            q_kept, tick, rho_kept, rows = pair_state_views(st, nv)
+            q_kept[:] = q_prev
+            tick[keys] = self._pair_tick
+            rho_kept[keys] = rho
+            rows[keys] = C
             self._pair_last = (keys, t, dt)
         self._margin.reset()
 
@@ -950,11 +955,9 @@ class AvoidancePointsTask(Task):
         changed."""
         key = (nv, n_keys, dt, self.xi, self.rho0, self.rho_s)
         if key != self._pair_key:
-            band = self.rho0 - self.rho_s
             st = self._pair_state = np.zeros(pair_state_size(nv, n_keys))
-            st[:HEAD] = (-min(self.xi / band, 1.0 / dt), self.rho_s, 1.0 / dt,
-                         MARGIN_CAP * band, n_keys)
-            st[HEAD + nv:HEAD + nv + n_keys] = -1.0  # (no tick: no row kept)
+            st[:HEAD] = self._floor_head(dt, n_keys)
+            pair_state_views(st, nv)[1][:] = -1.0  # (no tick: no row kept)
             self._pair_key = key
             self._pair_last = None
         return self._pair_state
@@ -1017,6 +1020,14 @@ class AvoidancePointsTask(Task):
         feed.written = offer
         return [term]
 
+    def _floor_head(self, dt: float, size: int) -> tuple[float, float, float, float, float]:
+        """The :data:`~taskqp.geometry.damper_kernels.HEAD` constants of a compiled floor's
+        state: −γ/dt (1/s, Eq. (3)), ρ_s (m), 1/dt (1/s), the margin cap m_max (m, Eq. (4))
+        and ``size`` (the rows or keys it holds)."""
+        band = self.rho0 - self.rho_s
+        return (-min(self.xi / band, 1.0 / dt), self.rho_s, 1.0 / dt, MARGIN_CAP * band,
+                float(size))
+
     def _state_of(self, nv: int, dt: float) -> np.ndarray:
         """The compiled floor's state (:func:`~taskqp.geometry.damper_kernels.state_size`)
         for nv, the capacity and the cycle's dt (made again when one of them, ξ, ρ₀ or ρ_s
@@ -1024,10 +1035,8 @@ class AvoidancePointsTask(Task):
         key = (nv, self.capacity, dt, self.xi, self.rho0, self.rho_s)
         if key != self._state_key:
             cap = self.capacity
-            band = self.rho0 - self.rho_s
             st = self._state = np.zeros(state_size(nv, cap))
-            st[:HEAD] = (-min(self.xi / band, 1.0 / dt), self.rho_s, 1.0 / dt,
-                         MARGIN_CAP * band, cap)
+            st[:HEAD] = self._floor_head(dt, cap)
             o_c = HEAD + nv + cap
             self._closing_rows = st[o_c:o_c + cap]
             rows = st[o_c + cap:].reshape(2, cap, nv)

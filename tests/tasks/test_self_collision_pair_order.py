@@ -155,7 +155,7 @@ def test_pair_kernel_rows_are_the_relative_jacobian_and_a_key_out_of_range_is_ke
     except the row whose key lies outside the state (kept nowhere: no margin, nothing
     written past the state)."""
     require_kernels()
-    from taskqp.geometry.damper_kernels import HEAD, kernels, pair_state_size
+    from taskqp.geometry.damper_kernels import HEAD, kernels, pair_state_size, pair_state_views
 
     kern = kernels()
     assert kern is not None
@@ -178,7 +178,7 @@ def test_pair_kernel_rows_are_the_relative_jacobian_and_a_key_out_of_range_is_ke
     st = np.zeros(pair_state_size(nv, n_keys) + 64)  # (+64: a tail the kernel must not touch)
     rate, rho_s = -5.0, 0.02
     st[:HEAD] = (rate, rho_s, 100.0, 0.05, n_keys)
-    st[HEAD + nv:HEAD + nv + n_keys] = -1.0
+    pair_state_views(st, nv)[1][:] = -1.0  # (no key kept)
     tail = st[pair_state_size(nv, n_keys):].copy()
     J = panda.kinematics.J
     C, lower = np.empty((k, nv)), np.empty(k)
