@@ -640,11 +640,7 @@ class AvoidancePointsTask(Task):
         blocks += _SHIFT0
         w = np.matmul(normals[:, None, :], blocks.reshape(k, 3, 6))  # (k, 1, 6)
         C: np.ndarray = w.reshape(k, 6) @ J
-        mask = self._mask_of.get(joint_ids)
-        if mask is None:
-            mask = self._support[joint_ids]
-            self._mask_of.put(joint_ids, mask)
-        C *= mask
+        C *= self._support_rows(joint_ids)
         return C
 
     def capacity_bound(self) -> int:
@@ -833,10 +829,7 @@ class AvoidancePointsTask(Task):
         if last is not None and last[0] is joint_ids:
             mask = last[1]
         else:
-            mask = self._mask_of.get(joint_ids)
-            if mask is None:
-                mask = self._support[joint_ids]
-                self._mask_of.put(joint_ids, mask)
+            mask = self._support_rows(joint_ids)
             self._mask_last = None if joint_ids.flags.writeable else (joint_ids, mask)
         rho_s, rho0 = self.rho_s, self.rho0
         band = rho0 - rho_s
