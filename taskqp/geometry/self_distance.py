@@ -96,7 +96,7 @@ gives, bit for bit — is then built when first read.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
@@ -346,16 +346,10 @@ class SelfDistanceQuery:
             closest = min(d_sel)
         if closest <= EPS_WITNESS and min(map(abs, d_sel)) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback
-        rows = pp.pair_rows(chosen)
-        w = pp.table.view.take(rows.idx, 0)  # (k, 10) copy: d, coal's normal, p_a, p_b
-        pa, pb = w[:, 4:7], w[:, 7:10]
-        if closest > EPS_WITNESS:  # all apart: the unit difference (as the one pass)
-            n = pa - pb
-            n /= np.sqrt(np.vecdot(n, n))[:, None]
-        else:  # some penetrating, none touching
-            n, _ = coal_normals(d_sel, rows.b_list, pa, pb, None)
-        if not math.isfinite(float(np.add.reduce(n, None))):
+        got = self._gather(pp, chosen, closest, lambda: d_sel)
+        if got is None:
             return None
+        rows, w, n = got
         n.flags.writeable = False  # (this cycle's own normals: held, not copied)
         self._prev.write_rows(rows, rows.cols[4], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
@@ -373,10 +367,7 @@ class SelfDistanceQuery:
         rows = pp.pair_rows([pairs[i] for i in order], last=False)
         idx = np.array(order, dtype=np.intp)
         w, n = po.w.take(idx, 0), po.normals.take(idx, 0)
-        if rows is not self._named[0]:
-            la, lb = self._links_a, self._links_b
-            self._named = (rows, [la[i] for i in rows.a_list], [lb[k] for k in rows.b_list])
-        _, links_a, links_b = self._named
+        links_a, links_b = self._link_names(rows)
         c = rows.cols
         return SelfAvoidancePoints(c[2], c[3], w[:, 4:7], w[:, 7:10], w[:, 0], n, c[0], c[1],
                                    list(links_a), list(links_b), po.clearance, True,
@@ -429,24 +420,43 @@ class SelfDistanceQuery:
         d0 = picks[0][0]
         if d0 <= EPS_WITNESS and min(abs(e[0]) for e in picks) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback
-        rows = pp.pair_rows([e[2] for e in picks])
-        w = pp.table.view.take(rows.idx, 0)  # (k, 10) copy: d, coal's normal, p_a, p_b
+        got = self._gather(pp, [e[2] for e in picks], d0, lambda: [e[0] for e in picks])
+        if got is None:
+            return None
+        rows, w, n = got
+        self._prev.write_rows(rows, rows.cols[4], n)
+        links_a, links_b = self._link_names(rows)
+        c = rows.cols
+        return SelfAvoidancePoints(c[2], c[3], w[:, 4:7], w[:, 7:10], w[:, 0], n, c[0], c[1],
+                                   list(links_a), list(links_b), clearance, exact, n_neg, 0,
+                                   len(dist), two)
+
+    def _gather(self, pp: SelfPinocchioPairs, pairs: list[int], closest: float,
+                distances: Callable[[], list[float]]
+                ) -> tuple[PairRows, np.ndarray, np.ndarray] | None:
+        """The rows of ``pairs`` (none touching; ``closest`` their smallest distance, m):
+        ``(their index data, their (k, 10) results copied from the table — ρ, coal's
+        normal, p_a, p_b —, the unit normals b → a)``: the witness points' unit
+        difference when all are apart, else :func:`coal_normals` on ``distances()``
+        (their distances, asked for only then). None when a normal is not finite."""
+        rows = pp.pair_rows(pairs)
+        w = pp.table.view.take(rows.idx, 0)
         pa, pb = w[:, 4:7], w[:, 7:10]
-        if d0 > EPS_WITNESS:  # all apart: the unit difference (coal_normals' first case)
+        if closest > EPS_WITNESS:  # all apart: the unit difference (coal_normals' first case)
             n = pa - pb
             n /= np.sqrt(np.vecdot(n, n))[:, None]
         else:  # some penetrating, none touching
-            n, _ = coal_normals([e[0] for e in picks], rows.b_list, pa, pb, None)
+            n, _ = coal_normals(distances(), rows.b_list, pa, pb, None)
         if not math.isfinite(float(np.add.reduce(n, None))):
             return None
-        self._prev.write_rows(rows, rows.cols[4], n)
+        return rows, w, n
+
+    def _link_names(self, rows: PairRows) -> tuple[list[str], list[str]]:
+        """The links of sides a and b of ``rows`` (kept for the last rows named)."""
         if rows is not self._named[0]:
             la, lb = self._links_a, self._links_b
             self._named = (rows, [la[i] for i in rows.a_list], [lb[k] for k in rows.b_list])
-        _, links_a, links_b = self._named
-        c = rows.cols
-        return SelfAvoidancePoints(c[2], c[3], pa, pb, w[:, 0], n, c[0], c[1], list(links_a),
-                                   list(links_b), clearance, exact, n_neg, 0, len(dist), two)
+        return self._named[1], self._named[2]
 
     def always_within(self, configurations: Iterable[np.ndarray], distance: float = 0.0,
                       robot: Robot | None = None) -> list[LinkPair]:
