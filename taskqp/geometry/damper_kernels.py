@@ -4,7 +4,7 @@ A hard :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` served by the QP alone
 each cycle, pinocchio's distance results of its k shape–obstacle pairs (the (k, 10)
 rows of :class:`~taskqp.geometry.result_table.ResultTable`: ρ, coal's normal, the
 robot point, the obstacle point) into the damper's rows and bounds. numpy spends that
-on call overheads over (k, ·) arrays of a dozen rows; kernels do it in two calls:
+on call overheads over (k, ·) arrays of a dozen rows; kernels do it in one or two calls:
 
 * :func:`gather_rows`: the rows of the chosen pairs copied out of the result table and
   the unit normals ``(p_r − p_o)/ρ`` — what
@@ -27,6 +27,10 @@ on call overheads over (k, ·) arrays of a dozen rows; kernels do it in two call
   pairs (:meth:`~taskqp.tasks.avoidance_points.FloorMargin.margin_list` and
   :func:`~taskqp.tasks.avoidance_points.floor_lower_list`). The sums of the products
   run in another order than numpy's (BLAS): equal to rtol 1e-12, not bit for bit;
+* :func:`steady_floor`: :func:`steady_rows` and :func:`damper_rows` in one call, for the
+  held cycle of a floor whose pairs, rows and offer stay the same
+  (:meth:`~taskqp.tasks.avoidance.ObstacleAvoidance._held_cycle`): the same floats as the
+  two calls;
 * :func:`pair_damper_rows`: the same for a pair of the robot's own shapes (the
   self-collision floor of :class:`~taskqp.tasks.self_collision.SelfCollisionAvoidance`):
   the rows nᵢᵀ (J_a(p_a) − J_b(p_b)), each side masked by the columns that move its body,
@@ -346,13 +350,33 @@ def _damper_rows(w: Any, J: Any, mask: Any, q: Any, st: Any, Cp: Any, lower: Any
     return top
 
 
+def _steady_floor(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: float,
+                  eps: float, J: Any, mask: Any, q: Any, st: Any, Cp: Any, lower: Any,
+                  h: float, side: int, inner_below: float, use_m: bool) -> tuple[float, float]:
+    """A held floor's cycle (:meth:`~taskqp.tasks.avoidance.ObstacleAvoidance._held_cycle`)
+    in one call: :func:`_steady_rows`' tests, copy and normals into ``w`` and ``n``, then
+    :func:`_damper_rows`' rows and bounds into ``Cp`` and ``lower`` (no closing speed),
+    with Eq. (4)'s margin when the closest pair is within the floor's inner band
+    (ρ < ``inner_below``, m) — as the floor decides from the same ρ. Returns (min ρ (m),
+    the largest margin (m)); (NaN, 0) when :func:`_steady_rows` finds a pair that is not a
+    row this cycle, (NaN, 1) when the margin is due but ``use_m`` is False (the last
+    rows cannot serve it: the floor's own decision is needed). Either NaN leaves ``st``,
+    ``Cp`` and ``lower`` untouched (``w`` and ``n`` undefined)."""
+    closest = _steady_rows(view, idx, w, n, rho0, horizon, eps)
+    if closest != closest:
+        return math.nan, 0.0
+    inner = closest < inner_below
+    if inner and not use_m:
+        return math.nan, 1.0
+    top = _damper_rows(w, J, mask, q, st, Cp, lower, h, side, False, inner)
+    return closest, top
+
+
 class DamperKernels:
     """The compiled kernels (numba), compiled or loaded from numba's cache for fixed
     signatures when made."""
 
     def __init__(self, numba: Any) -> None:
-        from numba.extending import is_jitted
-
         nt: Any = numba.types
         f8 = nt.float64
         a2 = nt.Array(f8, 2, "A")
@@ -363,24 +387,33 @@ class DamperKernels:
         # IEEE division as numpy's (ρ = 0 gives inf/NaN normals, refused by the caller)
         opts = {**OPTIONS, "error_model": "numpy"}
         # (a writeable table converts to the read-only type: one signature per index kind)
-        gather = globals()["_gather_rows"]
-        if is_jitted(gather):  # (made the inlined helper by an earlier build)
-            gather = gather.py_func
         self.gather_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2), f8(ro_a2, i1, c2, c2)],
-                                      **opts)(gather)
+                                      **opts)(_py_func(_gather_rows))
         # the gather and the margin's clip, inlined into the kernels that name them (before
         # they are compiled)
         inline_helpers(numba, globals(), ("_gather_rows", "_clipped"), error_model="numpy")
         self.steady_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2, f8, f8, f8),
                                        f8(ro_a2, i1, c2, c2, f8, f8, f8)],
-                                      **opts)(_steady_rows)
+                                      **opts)(_py_func(_steady_rows))
         f_j = nt.Array(f8, 2, "F")
         b1 = nt.boolean
         sigs = [f8(c2, jt, c2, c1, c1, c2, c1, f8, nt.intp, b1, b1) for jt in (f_j, c2, a2)]
-        self.damper_rows = numba.njit(sigs, **opts)(_damper_rows)
+        self.damper_rows = numba.njit(sigs, **opts)(_py_func(_damper_rows))
+        # the two, inlined into the held floor's one call (PairRows.idx: writeable)
+        inline_helpers(numba, globals(), ("_steady_rows", "_damper_rows"), error_model="numpy")
+        sigs = [nt.UniTuple(f8, 2)(ro_a2, i1, c2, c2, f8, f8, f8, jt, c2, c1, c1, c2, c1, f8,
+                                   nt.intp, f8, b1) for jt in (f_j, c2, a2)]
+        self.steady_floor = numba.njit(sigs, **opts)(_steady_floor)
         ro_k = nt.Array(nt.int64, 1, "C", readonly=True)
         sigs = [f8(c2, jt, c2, c2, ro_k, c1, c1, c2, c1, f8, b1) for jt in (f_j, c2, a2)]
         self.pair_damper_rows = numba.njit(sigs, **opts)(_pair_damper_rows)
+
+
+def _py_func(fn: Any) -> Any:
+    """``fn``'s Python function (a helper an earlier build made an inlined jitted one)."""
+    from numba.extending import is_jitted
+
+    return fn.py_func if is_jitted(fn) else fn
 
 
 def kernels() -> DamperKernels | None:

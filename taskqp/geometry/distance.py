@@ -438,8 +438,7 @@ class DistanceQuery:
         steady = self._steady
         if steady is not None and in_pair_order and st.changes == self._steady_changes:
             got = self._steady_cycle(steady, robot, st)
-            if isinstance(got, PairOrder):
-                self._last, self._lazy = None, got
+            if isinstance(got, PairOrder):  # (kept as last by steady_result)
                 return got
             dist = got  # not every pair a row this cycle: the general pair order decides
         lay = self._current_layout()
@@ -727,13 +726,53 @@ class DistanceQuery:
                                        EPS_WITNESS)
             if closest != closest:
                 return pp.distances()
-            # (the same floats as the rows' column 0; the table's column when every pair is
-            # computed: no slice made)
+            dist = None  # (steady_result: the same floats as the rows' column 0)
+        return self.steady_result(pp, rows, w, n, closest, dist)
+
+    def steady_result(self, pp: ObstaclePairs, rows: PairRows, w: np.ndarray, n: np.ndarray,
+                      closest: float, dist: list[float] | None = None) -> PairOrder:
+        """The steady cycle's result from its rows ``w`` (k, 10) and unit normals ``n``
+        (k, 3) — written by :meth:`_steady_cycle` or, after :meth:`steady_pairs`, by the
+        reader's own kernel — and min ρ ``closest`` (m); ``dist``: the ρᵢ as floats when
+        already made. Kept as :attr:`last` (built on first access)."""
+        if dist is None:  # (the table's column when every pair is computed: no slice made)
             dist = pp.table.d.tolist() if pp.all_active else w[:, 0].tolist()
         n.flags.writeable = False  # (this cycle's own normals: held, not copied)
         self._prev.write_rows(rows, rows.cols[3], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if closest < 0 else 0
-        return PairOrder(pp, rows, w, n, dist, closest, closest, n_neg, len(dist), st.n_empty)
+        got = PairOrder(pp, rows, w, n, dist, closest, closest, n_neg, len(dist),
+                        self._state.n_empty)
+        self._last, self._lazy = None, got
+        return got
+
+    def steady_pairs(self, robot: Robot, rows: PairRows) -> ObstaclePairs | None:
+        """For a reader that forms the steady cycle's rows itself (the held floor of
+        :meth:`~taskqp.tasks.avoidance.ObstacleAvoidance._held_cycle`): the cycle's start
+        as :meth:`compute_in_pair_order` makes it — the geometry marked, the obstacles
+        re-read — then, when the steady state of ``rows`` still holds (the same geometry
+        version, no obstacle changed), pinocchio's placements and distances of its pairs,
+        and the pair set (its result table: ``pp.table.view``); the reader then hands its
+        rows to :meth:`steady_result`. None when it does not hold (nothing else run:
+        :meth:`compute_in_pair_order` then takes the cycle)."""
+        geom = self.geometry
+        geom.update(robot)
+        st = self._state
+        st.sync(self.obstacles)
+        steady = self._steady
+        if (steady is None or steady[1] is not rows or st.changes != self._steady_changes
+                or self._cache_geometry_version != geom.version):
+            return None
+        pp = steady[0]
+        pin.updateGeometryPlacements(robot.model, robot.kinematics, pp.gm, pp.gd)
+        pin.computeDistances(pp.gm, pp.gd)
+        return pp
+
+    def steady_rows(self, rows: PairRows) -> bool:
+        """True when ``rows`` are the steady cycle's (:meth:`_steady_cycle`: every pair the
+        query computes a row) and that state still holds."""
+        steady = self._steady
+        return (steady is not None and steady[1] is rows
+                and self._state.changes == self._steady_changes)
 
     def _sorted_points(self, got: PairOrder) -> AvoidancePoints:
         """The :class:`AvoidancePoints` of a pair-order cycle, closest first: what

@@ -79,6 +79,7 @@ import math
 import weakref
 from collections.abc import Sequence
 from functools import partial
+from threading import get_ident
 from typing import Any, Literal
 
 import numpy as np
@@ -89,6 +90,7 @@ from taskqp.errors import InputError
 from taskqp.geometry.damper_kernels import DamperKernels
 from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.distance import AvoidancePoints, DistanceQuery, PairOrder
+from taskqp.geometry.narrow_phase import EPS_WITNESS, PairRows
 from taskqp.geometry.obstacles import Obstacle, PointCloud
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
@@ -100,7 +102,7 @@ from taskqp.tasks.avoidance_points import (
     Overflow,
     freeze_rows,
 )
-from taskqp.terms import Feed, Objective, Role, Term, Use
+from taskqp.terms import Constraint, Feed, Objective, Offer, Role, Term, Use
 from taskqp.validation import as_optional_float
 
 log = logging.getLogger("taskqp.tasks.avoidance")
@@ -230,6 +232,8 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._groups_last: tuple[np.ndarray, int] | None = None  # (keys, groups) last cycle
         #: the compiled damper rows (None: numpy), chosen once here, never in a cycle
         self._kernels: DamperKernels | None = damper_kernels()
+        #: the held floor of a steady cycle (:meth:`_held_cycle`); None: the full cycle
+        self._held: _HeldFloor | None = None
 
     # ---------------------------------------------------------- direct pairs
     @classmethod
@@ -315,11 +319,19 @@ class ObstacleAvoidance(AvoidancePointsTask):
         """Replace the obstacle list between cycles."""
         self._obstacles = list(obstacles)
         self._margin.reset()  # pair keys count obstacles: a new list starts afresh
+        self._held = None
         self._keys_of.clear()
         self._groups_of.clear()
         self._groups_last = None
         if self.query is not None:
             self.query.set_obstacles(self._obstacles)
+
+    def reset(self) -> None:
+        """Forget earlier cycles: the margin's last rows (the base class), the obstacles'
+        last poses (their velocity estimates start afresh) and the held floor cycle."""
+        super().reset()
+        self._motion = _ObstacleMotion()
+        self._held = None
 
     def add_obstacle(self, obstacle: Obstacle) -> None:
         self.set_obstacles([*self._obstacles, obstacle])
@@ -331,6 +343,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self.query = DistanceQuery(geometry, self._obstacles, self.rho0,
                                    horizon=self.horizon, per="shape" if self.hard else self.per)
         self._margin.reset()
+        self._held = None
         self._keys_of.clear()
         self._groups_of.clear()
         self._groups_last = None
@@ -344,10 +357,15 @@ class ObstacleAvoidance(AvoidancePointsTask):
         if self._pairs is not None:
             return self._pair_terms()
         assert self.query is not None
-        if self.hard and self.obstacle_velocity:
-            self._motion.observe(self._obstacles, t)
         if self.max_age is not None:
             self._watch_ages(t)
+        held = self._held
+        if held is not None:  # last cycle's pairs, rows and offer: one kernel call
+            out = self._held_cycle(held, robot, q, t, dt)
+            if out is not None:
+                return out
+        if self.hard and self.obstacle_velocity:
+            self._motion.observe(self._obstacles, t)
         if self.hard and self._serves is Use.QP:  # floor_only: the rows in key order
             rows = self.query.compute_in_pair_order(robot)
             if rows is not None and (k := len(rows)) <= self.capacity:
@@ -408,6 +426,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         if kern is not None:  # rows and bounds in one compiled call
             out = self.floor_compiled(kern, rows.w, rows.joint_ids, rows.distances,
                                       rows.closest, keys, groups, c, robot, q, t, dt)
+            self._held = self._hold(rows, groups, dt) if c is None else None
         else:
             C = self.line_rows(robot, rows.joint_ids, rows.robot_points, rows.normals)
             out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, groups,
@@ -416,6 +435,88 @@ class ObstacleAvoidance(AvoidancePointsTask):
             self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
         self._errors = None
         return out
+
+    def _hold(self, rows: PairOrder, groups: int, dt: float) -> _HeldFloor | None:
+        """After a compiled floor cycle: what :meth:`_held_cycle` needs to repeat it, when
+        it can — the rows the query's steady cycle (every pair it computes a row, the same
+        :class:`PairRows` while nothing changes), written into the QP plan's offer
+        (:class:`~taskqp.terms.Feed`), the support rows kept; else None."""
+        feed, term, last = self._feed, self._fed_floor, self._mask_last
+        assert self.query is not None
+        offer = None if feed is None else feed.written
+        if (feed is None or offer is None or term is None or last is None
+                or last[0] is not rows.joint_ids or not self.query.steady_rows(rows.rows)):
+            return None
+        k = len(rows)
+        buffers = self._row_buffers
+        band = self.rho0 - self.rho_s
+        return _HeldFloor(rows.rows, rows.keys, k, groups, last[1], feed, offer, term,
+                          self._held_key(dt), self._state, (buffers[0][:k], buffers[1][:k]),
+                          self.rho_s + 0.5 * band)
+
+    def _held_key(self, dt: float) -> tuple[Any, ...]:
+        """What a held floor is made for: the floor state's parameters (:meth:`_state_of`),
+        the term's name and priority, the thread, and what makes the task floor-only and
+        watch its obstacles' motion."""
+        return (dt, self.capacity, self.xi, self.rho0, self.rho_s, self.priority,
+                self._damper_name, get_ident(), self.hard, self._serves, self.obstacle_velocity)
+
+    def _held_cycle(self, held: _HeldFloor, robot: Robot, q: np.ndarray, t: float,
+                    dt: float) -> list[Term] | None:
+        """The floor cycle of :meth:`_floor_terms` → :meth:`floor_compiled` when nothing
+        but the configuration and the clock changed since the last cycle (its pairs, rows,
+        support rows, offer, floor state and parameters the same; every obstacle at rest
+        at the last cycle and since: :meth:`_ObstacleMotion.rest`): the query's
+        distances (:meth:`DistanceQuery.steady_pairs`), then one kernel call
+        (:func:`~taskqp.geometry.damper_kernels.steady_floor`) for the rows' tests,
+        copy and normals, the damper's rows and bounds written into the offer, and Eq.
+        (4)'s margin — the same floats as the full cycle's two calls, the same state kept
+        (the margin's rows, the query's result). None, the held floor dropped, when any of
+        it changed or the kernel finds the pairs or the margin need the full cycle."""
+        feed, offer = held.feed, held.offer
+        query = self.query
+        assert query is not None
+        if feed.offer is not offer or held.key != self._held_key(dt):
+            self._held = None
+            return None
+        pp = query.steady_pairs(robot, held.rows)
+        # no obstacle changed (steady_pairs): the motion's call finds them all at rest
+        if pp is None or (self.obstacle_velocity and not self._motion.rest(t)):
+            self._held = None
+            return None
+        margin, keys, k = self._margin, held.keys, held.k
+        h = margin.usable(q, t, keys, self._kept_by)
+        side = 1 - self._side
+        w, n = np.empty((k, 10)), np.empty((k, 3))
+        C, lower, _ = offer.rows
+        J = robot.kinematics.J
+        if J.ndim == 1:
+            J = J.reshape(6, self._nv)
+        assert self._kernels is not None
+        closest, top = self._kernels.steady_floor(
+            pp.table.view, held.rows.idx, w, n, query.rho0, query.horizon, EPS_WITNESS, J,
+            held.mask, q, held.state, C, lower, 0.0 if h is None else h, side,
+            held.inner_below, h is not None)
+        if closest != closest:  # not every pair a row, or the margin's own decision
+            self._held = None
+            return None
+        self._side = side
+        rows = query.steady_result(pp, held.rows, w, n, closest)
+        if closest < held.inner_below:  # Eq. (4)'s margin formed: these rows kept for it
+            margin.keep_same(q, t, dt, keys, rows.distances, held.buffers[side])
+            margin.last_max = top
+            self._kept_by = rows.distances
+        else:
+            margin.reset()
+            self._kept_by = None
+        self._points = None  # the query's last, built when read
+        self._summary = (rows.clearance, rows.penetrating, 0, rows.empty_obstacles)
+        self._cycle = (held.points, 0, self._speed(closest))
+        feed.written = offer
+        if rows.penetrating or self._overlap_cycles:
+            self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
+        self._errors = None
+        return [held.term]
 
     @property
     def points(self) -> AvoidancePoints:
@@ -538,6 +639,26 @@ class _CloudAges:
         self.stale, self.oldest = stale, oldest
 
 
+class _HeldFloor:
+    """A steady floor cycle's fixed parts (:meth:`ObstacleAvoidance._hold`): the query's
+    rows and their pair keys (k,), the objective's point count, the support rows (k, nv),
+    the task's feed, the QP plan's offer and the term fed through it, the key of what it
+    was made for
+    (:meth:`ObstacleAvoidance._held_key`), the floor state and its two row buffers' first
+    k rows, and the distance (m) below which Eq. (4)'s margin is formed."""
+
+    __slots__ = ("buffers", "feed", "inner_below", "k", "key", "keys", "mask", "offer",
+                 "points", "rows", "state", "term")
+
+    def __init__(self, rows: PairRows, keys: np.ndarray, k: int, points: int, mask: np.ndarray,
+                 feed: Feed, offer: Offer, term: Constraint, key: tuple[Any, ...],
+                 state: np.ndarray, buffers: tuple[np.ndarray, np.ndarray],
+                 inner_below: float) -> None:
+        self.rows, self.keys, self.k, self.points, self.mask = rows, keys, k, points, mask
+        self.feed, self.offer, self.term, self.key, self.state = feed, offer, term, key, state
+        self.buffers, self.inner_below = buffers, inner_below
+
+
 class _ObstacleMotion:
     """Velocities of the obstacles, by finite differences of their poses between cycles."""
 
@@ -556,6 +677,15 @@ class _ObstacleMotion:
         #: the time (s) of the last call while every obstacle of ``_seen`` sat still at the
         #: last calls (their entries' times lag behind it), else None
         self._still: float | None = None
+
+    def rest(self, t: float) -> bool:
+        """:meth:`observe`'s call at time ``t`` (s) for a caller that knows the obstacles
+        are the last call's, none changed since: True, the time kept, when they were all
+        at rest at the last call too; else False (nothing changes: call :meth:`observe`)."""
+        if self._still is None:
+            return False
+        self._still = t
+        return True
 
     def observe(self, obstacles: Sequence[Obstacle], t: float) -> None:
         """Record the poses at time ``t`` (s) and update the velocity estimates.

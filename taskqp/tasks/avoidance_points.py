@@ -423,6 +423,16 @@ class FloorMargin:
         m, ``C`` (k, nv)) are kept at once, as :meth:`keep_list` keeps them, and h is
         returned; else nothing changes and None is returned (then :meth:`margin_list`
         serves). The caller sets :attr:`last_max`."""
+        h = self.usable(q, t, keys, kept)
+        if h is not None:
+            self.keep_same(q, t, dt, keys, distances, C)
+        return h
+
+    def usable(self, q: np.ndarray, t: float, keys: np.ndarray, kept: list[float] | None
+               ) -> float | None:
+        """:meth:`advance`'s test alone (nothing changes): h, the last cycle's dt (s), when
+        the rows kept with the distances list ``kept`` for the very read-only ``keys``
+        serve Eq. (4) at ``q`` and time ``t`` (s); else None."""
         q_prev, last = self._q, self._last
         if q_prev is None or last is None or last[0] is not keys or last[1] is not kept \
                 or keys.flags.writeable:
@@ -431,11 +441,15 @@ class FloorMargin:
         if not (0.0 < t - self._t <= 1.5 * h) or q_prev.shape != q.shape \
                 or q.shape[0] != last[2].shape[1]:
             return None
-        # keep_list for the same keys array
-        self._last = (keys, distances, C)
-        q_prev[:] = q
-        self._t, self._dt = t, dt
         return h
+
+    def keep_same(self, q: np.ndarray, t: float, dt: float, keys: np.ndarray,
+                  distances: list[float], C: np.ndarray) -> None:
+        """:meth:`keep_list` for the keys array kept last cycle, after :meth:`usable` gave
+        h: this cycle's rows (``distances`` ρᵢ m, ``C`` (k, nv), held) kept for the next."""
+        self._last = (keys, distances, C)
+        self._q[:] = q  # type: ignore[index]  # (usable: not None)
+        self._t, self._dt = t, dt
 
     def last_rows(self) -> tuple[np.ndarray, list[float], np.ndarray, np.ndarray, float, float
                                  ] | None:
@@ -584,6 +598,15 @@ class AvoidancePointsTask(Task):
         self._pair_key: tuple[int, int, float, float, float, float] | None = None
         self._pair_tick = 0.0
         self._pair_last: tuple[np.ndarray, float, float] | None = None
+
+    def reset(self) -> None:
+        """Forget earlier cycles (:meth:`Controller.reset
+        <taskqp.controller.Controller.reset>`): Eq. (4)'s margin gets no last rows, and
+        the next cycle none (the compiled floors' memories included)."""
+        self._margin.reset()
+        self._kept_by = None
+        self._pair_last = None
+        self._pair_tick += 1.0  # (no row the pair floor's state holds is the last call's)
 
     # ------------------------------------------------------------- binding
     def bind_geometry(self, robot: Robot) -> RobotGeometry:
