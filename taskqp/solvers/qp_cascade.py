@@ -264,6 +264,8 @@ from taskqp.solvers.qp_shortcut import (
 )
 from taskqp.terms import SolveResult
 
+_I64 = np.dtype(np.int64)
+
 __all__ = ["Cascade"]
 
 # Rows of the levels above, seen from a lower level, admit the level above's answer with
@@ -577,12 +579,25 @@ class Cascade:
         if kept[2] is ids.token:
             return kept[1]
         moves = ids.moves(kept[2])
-        guess = carried(kept[1], moves) if moves else kept[1]
+        guess = self._carried(kept[1], moves) if moves else kept[1]
         if guess is None:
             del self.guesses[key]
         else:
             self.guesses[key] = (plan.version, guess, ids.token)
         return guess
+
+    def _carried(self, guess: ActiveSet, moves: list[tuple[int, int, Arr, Arr]]
+                 ) -> ActiveSet | None:
+        """qp_shortcut.carried; for one block of int64 keys and a guess kept as codes, by
+        the compiled :func:`~taskqp.solvers.qp_kernels.carry_codes` (the same set)."""
+        kern, codes = self._kern, guess.codes
+        if kern is not None and codes is not None and len(moves) == 1:
+            start, k, old, new = moves[0]
+            if old.dtype == _I64 and new.dtype == _I64 and codes.dtype == _I64:
+                out = np.empty(codes.shape[0], dtype=np.int64)
+                n = kern.carry_codes(codes, start, old, new, k, out)
+                return ActiveSet.of_codes(out[:n], guess.m) if n else None
+        return carried(guess, moves)
 
     def _remember(self, key: Key, plan: Plan, C: Arr | None, z: Arr, lo: Arr, up: Arr) -> None:
         """After a back-end solve: the next cycle first tries the rows that bind at ``z``."""

@@ -47,8 +47,8 @@ from taskqp.solvers.dense_kernels import cho_solve as _solve
 from taskqp.solvers.dense_kernels import cholesky as _cholesky
 
 __all__ = ["ROUTE_DECLINED", "ROUTE_FREE", "ROUTE_GUESS", "ROUTE_NONE", "ROUTE_REFINED",
-           "ROUTE_SKIP", "QPKernels", "arena_size", "arena_views", "codes_of", "held_codes",
-           "int_arena", "kernels", "load_guess"]
+           "ROUTE_SKIP", "QPKernels", "arena_size", "arena_views", "carry_codes", "codes_of",
+           "held_codes", "int_arena", "kernels", "load_guess"]
 
 #: C holds NaN/inf: the shortcuts are not tried (``Cascade.single``'s finiteness test)
 ROUTE_SKIP = -2
@@ -122,6 +122,41 @@ def load_guess(iw: np.ndarray, codes: np.ndarray | None) -> None:
         assert codes is not None
         iw[_HEAD + nb:_HEAD + nb + k] = codes
     iw[5] = k
+
+
+def carry_codes(codes: Any, start: int, old: Any, new: Any, k: int, out: Any
+                ) -> int:  # pragma: no cover - compiled
+    """:func:`~taskqp.solvers.qp_shortcut.carried` for one block of moved rows, on the
+    codes: each held code ``4·row + 2·upper + free`` whose row ``start + i`` had key
+    ``old[i]`` goes to ``start + j``, j the first of the ``k`` filled rows whose key
+    ``new[j]`` is that key, and leaves when there is none; a code outside the block stays.
+    The codes kept go to ``out`` (at least as long as ``codes``) sorted, each once (the
+    set ``carried`` builds); returns how many."""
+    n = 0
+    m_old = old.shape[0]
+    for t in range(codes.shape[0]):
+        c = codes[t]
+        r = c >> 2
+        i = r - start
+        if 0 <= i < m_old:
+            key = old[i]
+            r = -1
+            for j in range(k):
+                if new[j] == key:
+                    r = start + j
+                    break
+        if r >= 0:
+            x = 4 * r + (c & 3)
+            p = n  # insertion into the sorted codes so far, a repeat dropped
+            while p > 0 and out[p - 1] > x:
+                p -= 1
+            if p > 0 and out[p - 1] == x:
+                continue
+            for s in range(n, p, -1):
+                out[s] = out[s - 1]
+            out[p] = x
+            n += 1
+    return n
 
 
 # ------------------------------------------------------------- helpers
@@ -933,8 +968,9 @@ _HELPERS = ("_cholesky", "_solve", "_product", "_finite_rows", "_held_step", "_m
 
 
 class QPKernels:
-    """The compiled kernel (numba), compiled or loaded from numba's cache for its fixed
-    signature when made; ``single_shortcut`` is :func:`single_shortcut`."""
+    """The compiled kernels (numba), compiled or loaded from numba's cache for their fixed
+    signatures when made: :func:`single_shortcut`, :func:`cascade_shortcut` and
+    :func:`carry_codes`."""
 
     def __init__(self, numba: Any) -> None:
         nt: Any = numba.types
@@ -943,6 +979,12 @@ class QPKernels:
         sig = nt.Tuple((nt.int64, nt.int64))(c1, i1)
         self.single_shortcut = numba.njit([sig], **OPTIONS)(single_shortcut)
         self.cascade_shortcut = numba.njit([nt.int64(c1, c1, i1)], **OPTIONS)(cascade_shortcut)
+        # a guess's codes (int64, any layout) and the pair keys of a damper's rows
+        # (Constraint.keys: int64, read-only; a writable array converts to that type)
+        keys = nt.Array(nt.int64, 1, "A", readonly=True)
+        self.carry_codes = numba.njit(
+            [nt.intp(nt.Array(nt.int64, 1, "A"), nt.intp, keys, keys, nt.intp, i1)],
+            **OPTIONS)(carry_codes)
 
 
 def kernels() -> QPKernels | None:

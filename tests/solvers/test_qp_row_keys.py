@@ -154,3 +154,41 @@ def test_keys_that_turn_bad_after_good_cycles_name_the_term(later: object, what:
                      keys=later)  # type: ignore[arg-type]
     with pytest.raises(InputError, match=f"rows: keys: .*{what}"):
         solver.solve([goal, bad])
+
+
+def test_compiled_carry_is_carried_on_random_blocks() -> None:
+    """qp_kernels.carry_codes (the cascade's carry of a guess kept as codes, one block of
+    int64 keys) against qp_shortcut.carried: the same codes, sorted, each once, on random
+    blocks — keys that repeat, vanish, or sit beyond the rows filled, held rows outside
+    the block — with read-only and writable keys; Cascade._carried takes it and agrees."""
+    from taskqp.solvers.qp_kernels import kernels
+
+    kern = kernels()
+    if kern is None:
+        pytest.skip("no numba or TASKQP_NUMBA=0: the Python carry alone")
+    cascade = QPSolver(7, 0.05)._cascade
+    rng = np.random.default_rng(11)
+    moved = vanished = 0
+    for trial in range(2000):
+        m, cap, start = 30, 12, int(rng.integers(0, 10))
+        repeat = bool(trial % 3 == 0)
+        old = rng.choice(40, size=int(rng.integers(1, cap + 1)), replace=repeat)
+        new = rng.choice(40, size=cap, replace=repeat)
+        k = int(rng.integers(0, cap + 1))
+        rows = np.unique(rng.integers(0, m, size=int(rng.integers(1, 6))))
+        codes = rows * 4 + rng.integers(0, 2, rows.size) * 2 + rng.integers(0, 2, rows.size)
+        guess = ActiveSet.of_codes(codes.astype(np.int64), m)
+        if trial % 2:
+            old.flags.writeable = new.flags.writeable = False
+        want = carried(guess, [(start, k, old, new)])
+        out = np.empty(codes.size, dtype=np.int64)
+        n = kern.carry_codes(guess.codes, start, old, new, k, out)
+        got = cascade._carried(guess, [(start, k, old, new)])
+        if want is None:
+            assert n == 0 and got is None
+            vanished += 1
+            continue
+        assert np.array_equal(out[:n], want.codes)
+        assert got is not None and np.array_equal(got.codes, want.codes) and got.m == m
+        moved += not np.array_equal(want.codes, guess.codes)
+    assert moved > 500 and vanished > 50
