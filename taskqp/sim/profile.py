@@ -9,7 +9,9 @@ the median, p99 and mean of each part of :meth:`Controller.step
   (FK, joint Jacobians, frame placements);
 * ``task NAME`` — each stack item's ``terms`` (its error, Jacobian, rows), and
   inside it ``task NAME: distances`` for a task with a distance query (obstacle
-  and self-collision avoidance);
+  and self-collision avoidance; in a hard obstacle task's held cycle, pinocchio's
+  distances of its steady pairs, the tests on them being part of the task's one
+  kernel call);
 * ``solver`` — the solver's ``solve`` (assembly and solution);
 * ``other`` — the rest of the step: argument checks, the output guard, the
   per-cycle glue (the step's time minus the parts above).
@@ -156,9 +158,13 @@ class CycleProfile:
                 part = self._by_name.get(name) or self._part(name)
                 self._set(query, "compute", part)
                 # the QP-only damper's cycle asks for its rows in pair order (the one pass
-                # without compute(), so the two never nest)
-                if hasattr(query, "compute_in_pair_order"):
-                    self._set(query, "compute_in_pair_order", part)
+                # without compute(), so the two never nest), and its held cycle for the
+                # steady pairs' distances alone (ObstacleAvoidance._held_cycle: the rows'
+                # tests are in the task's one kernel call; a cycle handed back adds the
+                # pair-order call to the same part)
+                for attr in ("compute_in_pair_order", "steady_pairs"):
+                    if hasattr(query, attr):
+                        self._set(query, attr, part)
         n = len(self._step.times)  # this cycle's index
         if n == self.warmup - 1:  # the solver's counters before the first counted cycle
             self._start = self._solver_counts()

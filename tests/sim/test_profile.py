@@ -103,6 +103,39 @@ def test_distance_query_is_a_part_of_its_task() -> None:
     assert "distances" in prof.table(r)
 
 
+def test_held_floor_cycles_time_their_distances() -> None:
+    """The bench's real-avoidance scene, whose hard floor runs held cycles
+    (ObstacleAvoidance._held_cycle: the query's steady_pairs, then one kernel call): the
+    distance part is timed in those cycles too (its median is not 0)."""
+    from taskqp.eval import bench_qp
+
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+    p, quat = robot.frame_pose(q, "panda_hand")
+    centre = p + np.array([0.0, 0.25, -0.1])
+    avoid = taskqp.ObstacleAvoidance([taskqp.Sphere(centre, 0.08)], 0.6, 1e-4, hard=True,
+                                     rho_s=0.05, xi=0.5, capacity=12)
+    pose = taskqp.PoseTask("panda_hand", p, quat, kv=bench_qp.KV, kw=bench_qp.KV)
+    ctrl = taskqp.Controller(robot, [pose, taskqp.JointLimits(), avoid], solver="qp")
+    prof = CycleProfile(warmup=5).attach(ctrl)
+    held = []
+    inner = avoid._held_cycle
+
+    def counted(*a: object) -> object:
+        out = inner(*a)  # type: ignore[arg-type]
+        held.append(out is not None)
+        return out
+
+    avoid._held_cycle = counted  # type: ignore[method-assign]
+    for k in range(40):
+        pose.set_target(bench_qp.target(p, 0.01 * k))
+        q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+    assert sum(held) >= 30
+    by = {part["name"]: part for part in prof.report()["parts"]}
+    assert 0.0 < by["task obstacle_avoidance: distances"]["median_us"] < \
+        by["task obstacle_avoidance"]["median_us"]
+
+
 def test_solver_paths_count_the_shortcut_answers() -> None:
     """No inequality rows at all: every QP is answered by the unconstrained shortcut."""
     ctrl, q = _planar_controller("qp", [taskqp.PostureTask(np.zeros(3), gain=1.0)])
