@@ -92,3 +92,40 @@ def test_controllers_sharing_a_robot_in_threads_get_the_single_threaded_answers(
     finally:
         sys.setswitchinterval(interval)
     assert wrong == [0, 0]
+
+
+@pytest.mark.parametrize("solver", ["qp", "reference"])
+@pytest.mark.parametrize("avoid", ["obstacle", "self"])
+def test_a_strided_or_read_only_configuration_is_taken_as_a_copy(panda, solver: str,
+                                                                 avoid: str) -> None:
+    """q as a column of a matrix or a read-only view: the cycle (with the compiled damper
+    kernels, whose signatures name C-contiguous writeable arrays) gives the q̇ of a clean
+    copy — before, the QP's obstacle floor raised numba's TypeError."""
+    from taskqp.model.robot import _KERNEL_READY
+
+    q0 = panda.neutral()
+    assert np.zeros(3).flags.num & _KERNEL_READY == _KERNEL_READY
+    p, quat = panda.frame_pose(q0, "panda_hand")
+
+    ball = taskqp.Sphere(p + np.array([0.0, 0.25, -0.1]), 0.08)
+
+    def ctrl() -> taskqp.Controller:
+        item: taskqp.StackItem = (
+            taskqp.ObstacleAvoidance([ball], 0.6, 1e-4, hard=True, rho_s=0.05, xi=0.5,
+                                     capacity=12)
+            if avoid == "obstacle" else taskqp.SelfCollisionAvoidance(0.05, 1e-4, hard=True))
+        return taskqp.Controller(panda, [taskqp.PoseTask("panda_hand", p + 0.05, quat),
+                                         taskqp.JointLimits(), item], solver=solver)
+
+    clean, strided, frozen = ctrl(), ctrl(), ctrl()
+    q = q0.copy()
+    for k in range(6):
+        Q = np.stack([q, -q], axis=1)
+        ro = q.copy()
+        ro.flags.writeable = False
+        assert Q[:, 0].flags.num & _KERNEL_READY != _KERNEL_READY
+        assert ro.flags.num & _KERNEL_READY != _KERNEL_READY
+        want = clean.step(q.copy(), 0.01 * k)
+        np.testing.assert_allclose(strided.step(Q[:, 0], 0.01 * k), want, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(frozen.step(ro, 0.01 * k), want, rtol=0, atol=1e-9)
+        q = panda.integrate(q, want, 0.01)

@@ -67,6 +67,9 @@ FLOATING_BASE_ANGULAR_VELOCITY = 1.0
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _F64 = np.dtype(np.float64)
+#: numpy's flags C_CONTIGUOUS | ALIGNED | WRITEABLE (``ndarray.flags.num``): an array the
+#: compiled kernels take as it is
+_KERNEL_READY = 0x1 | 0x100 | 0x400
 _XYZQUAT_WXYZ = np.array([6, 3, 4, 5])  # SE3ToXYZQUAT gives (x, y, z, qx, qy, qz, qw)
 #: Shared id arrays whose support masks point_jacobians_unchecked keeps: a distance query
 #: keeps its row data for up to 32 orders of its pairs (distance.ROWS_KEPT), and so many
@@ -286,12 +289,16 @@ class Robot:
     def check_configuration(self, q: Any, name: str = "q") -> np.ndarray:
         """``q`` as a finite (nq,) float64 array, or InputError.
 
-        A float64 array of the right shape is returned as it is (no copy).
+        A C-contiguous, writeable float64 array of the right shape is returned as it is
+        (no copy); any other array of numbers — a column of a matrix, a read-only view —
+        as a checked copy, so the cycle's compiled kernels always get the layout their
+        signatures name.
         """
         if (
             q.__class__ is np.ndarray
             and q.dtype is _F64
             and q.shape == self._q_shape
+            and q.flags.num & _KERNEL_READY == _KERNEL_READY
             # a Python sum of the floats (cheaper than ndarray.sum at these sizes); NaN/inf
             # and huge-but-finite values (the sum overflows) take the slow path
             and math.isfinite(sum(q.tolist()))
