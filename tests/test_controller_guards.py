@@ -129,3 +129,17 @@ def test_a_strided_or_read_only_configuration_is_taken_as_a_copy(panda, solver: 
         np.testing.assert_allclose(strided.step(Q[:, 0], 0.01 * k), want, rtol=0, atol=1e-9)
         np.testing.assert_allclose(frozen.step(ro, 0.01 * k), want, rtol=0, atol=1e-9)
         q = panda.integrate(q, want, 0.01)
+
+
+def test_integrate_names_what_it_cannot_take(panda) -> None:
+    """Robot.integrate: a q or q̇ of the wrong shape, or no numbers, raises InputError
+    naming the shapes expected and given (pinocchio's own error before)."""
+    q = panda.neutral()
+    for args, given in (((q, np.zeros(6), 0.01), "qdot (6,)"),
+                        ((np.zeros(3), np.zeros(7), 0.01), "q (3,)"),
+                        ((q, "abc", 0.01), "qdot str"),
+                        ((q, np.zeros(7), "x"), "dt 'x'")):
+        with pytest.raises(taskqp.InputError, match="expected q of shape") as err:
+            panda.integrate(*args)
+        assert given in str(err.value)
+    np.testing.assert_array_equal(panda.integrate(q, np.ones(7), 0.5), q + 0.5)

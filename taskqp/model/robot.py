@@ -417,8 +417,17 @@ class Robot:
         return J
 
     def integrate(self, q: np.ndarray, qdot: np.ndarray, dt: float) -> np.ndarray:
-        """q ⊕ q̇·dt on the configuration manifold (revolute and prismatic alike)."""
-        q_next: np.ndarray = pin.integrate(self.model, q, qdot * dt)
+        """q ⊕ q̇·dt on the configuration manifold (revolute and prismatic alike): ``q``
+        (nq,), ``qdot`` (nv,), ``dt`` (s); a new array. Arguments pinocchio cannot take (a
+        wrong shape, no numbers) raise :class:`~taskqp.errors.InputError`; NaN and inf are
+        not checked (they flow into the result)."""
+        try:
+            q_next: np.ndarray = pin.integrate(self.model, q, qdot * dt)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise InputError(
+                f"integrate: expected q of shape ({self.nq},), qdot of shape ({self.nv},) "
+                f"and a time step in seconds; got q {_shape_of(q)}, qdot {_shape_of(qdot)}, "
+                f"dt {dt!r} ({type(exc).__name__})") from None
         return q_next
 
     def difference(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
@@ -428,6 +437,12 @@ class Robot:
 
     def __repr__(self) -> str:
         return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, ee_frame={self.ee_frame!r})"
+
+
+def _shape_of(x: Any) -> str:
+    """``x``'s shape for a message (its type when it has none)."""
+    shape = getattr(x, "shape", None)
+    return str(tuple(shape)) if shape is not None else type(x).__name__
 
 
 def one_coordinate(model: pin.Model) -> np.ndarray:
