@@ -643,9 +643,8 @@ class _HeldFloor:
     """A steady floor cycle's fixed parts (:meth:`ObstacleAvoidance._hold`): the query's
     rows and their pair keys (k,), the objective's point count, the support rows (k, nv),
     the task's feed, the QP plan's offer and the term fed through it, the key of what it
-    was made for
-    (:meth:`ObstacleAvoidance._held_key`), the floor state and its two row buffers' first
-    k rows, and the distance (m) below which Eq. (4)'s margin is formed."""
+    was made for (:meth:`ObstacleAvoidance._held_key`), the floor state and its two row
+    buffers' first k rows, and the distance (m) below which Eq. (4)'s margin is formed."""
 
     __slots__ = ("buffers", "feed", "inner_below", "k", "key", "keys", "mask", "offer",
                  "points", "rows", "state", "term")

@@ -601,8 +601,8 @@ class AvoidancePointsTask(Task):
 
     def reset(self) -> None:
         """Forget earlier cycles (:meth:`Controller.reset
-        <taskqp.controller.Controller.reset>`): Eq. (4)'s margin gets no last rows, and
-        the next cycle none (the compiled floors' memories included)."""
+        <taskqp.controller.Controller.reset>`): the next cycle finds no last rows for
+        Eq. (4)'s margin (the compiled floors' memories included)."""
         self._margin.reset()
         self._kept_by = None
         self._pair_last = None
