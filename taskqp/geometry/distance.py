@@ -756,20 +756,18 @@ class DistanceQuery:
         :meth:`compute_in_pair_order` then takes the cycle)."""
         geom = self.geometry
         geom.update(robot)
-        st = self._state
-        st.sync(self.obstacles)
-        steady = self._steady
-        if (steady is None or steady[1] is not rows or st.changes != self._steady_changes
-                or self._cache_geometry_version != geom.version):
+        self._state.sync(self.obstacles)
+        if not self.is_steady(rows) or self._cache_geometry_version != geom.version:
             return None
-        pp = steady[0]
+        assert self._steady is not None
+        pp = self._steady[0]
         pin.updateGeometryPlacements(robot.model, robot.kinematics, pp.gm, pp.gd)
         pin.computeDistances(pp.gm, pp.gd)
         return pp
 
-    def steady_rows(self, rows: PairRows) -> bool:
+    def is_steady(self, rows: PairRows) -> bool:
         """True when ``rows`` are the steady cycle's (:meth:`_steady_cycle`: every pair the
-        query computes a row) and that state still holds."""
+        query computes a row) and that state still holds (no obstacle changed since)."""
         steady = self._steady
         return (steady is not None and steady[1] is rows
                 and self._state.changes == self._steady_changes)

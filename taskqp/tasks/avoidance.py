@@ -445,14 +445,13 @@ class ObstacleAvoidance(AvoidancePointsTask):
         assert self.query is not None
         offer = None if feed is None else feed.written
         if (feed is None or offer is None or term is None or last is None
-                or last[0] is not rows.joint_ids or not self.query.steady_rows(rows.rows)):
+                or last[0] is not rows.joint_ids or not self.query.is_steady(rows.rows)):
             return None
         k = len(rows)
         buffers = self._row_buffers
-        band = self.rho0 - self.rho_s
         return _HeldFloor(rows.rows, rows.keys, k, groups, last[1], feed, offer, term,
                           self._held_key(dt), self._state, (buffers[0][:k], buffers[1][:k]),
-                          self.rho_s + 0.5 * band)
+                          self.inner_below())
 
     def _held_key(self, dt: float) -> tuple[Any, ...]:
         """What a held floor is made for: the floor state's parameters (:meth:`_state_of`),

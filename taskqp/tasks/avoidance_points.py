@@ -740,8 +740,7 @@ class AvoidancePointsTask(Task):
                 d = dl if kc == k else dl[:kc]
                 approach_a = closing(kc) if closing is not None else None
                 approach = None if approach_a is None else approach_a.tolist()
-                band = self.rho0 - self.rho_s
-                inner = d[0] < self.rho_s + 0.5 * band  # (d closest first)
+                inner = d[0] < self.inner_below()  # (d closest first)
                 kk = None
                 if keys is not None:
                     # the rows in the order of their pair keys, the same from cycle to
@@ -854,9 +853,7 @@ class AvoidancePointsTask(Task):
         else:
             mask = self._support_rows(joint_ids)
             self._mask_last = None if joint_ids.flags.writeable else (joint_ids, mask)
-        rho_s, rho0 = self.rho_s, self.rho0
-        band = rho0 - rho_s
-        inner = closest < rho_s + 0.5 * band
+        inner = closest < self.inner_below()
         margin = self._margin
         st = self._state_of(nv, dt)
         side = self._side = 1 - self._side
@@ -908,8 +905,7 @@ class AvoidancePointsTask(Task):
         if J.ndim == 1:
             J = J.reshape(6, nv)
         mask_a, mask_b = self._support_rows(joint_ids_a), self._support_rows(joint_ids_b)
-        band = self.rho0 - self.rho_s
-        inner = closest < self.rho_s + 0.5 * band
+        inner = closest < self.inner_below()
         st = self._pair_state_of(nv, n_keys, dt)
         margin = self._margin
         if self._pair_last is None and margin.last_rows() is not None:
@@ -1035,6 +1031,11 @@ class AvoidancePointsTask(Task):
         assert feed is not None
         feed.written = offer
         return [term]
+
+    def inner_below(self) -> float:
+        """The distance (m) below which a floor measures Eq. (4)'s margin: the inner half
+        of the damper band, ρ_s + ½(ρ₀ − ρ_s) (module docstring)."""
+        return self.rho_s + 0.5 * (self.rho0 - self.rho_s)
 
     def _floor_head(self, dt: float, size: int) -> tuple[float, float, float, float, float]:
         """The :data:`~taskqp.geometry.damper_kernels.HEAD` constants of a compiled floor's
