@@ -218,19 +218,36 @@ def assert_same_floor(fast: Any, slow: Any, a: list[Term], b: list[Term], exact:
     ca, cb = a[0], b[0]
     assert isinstance(ca, Constraint) and isinstance(cb, Constraint)
     assert ca.C is not None and cb.C is not None
+    (Ca, la, ua, _), (Cb, lb, ub, _) = live_rows(ca), live_rows(cb)
     if exact:
-        assert np.array_equal(ca.C, cb.C) and np.array_equal(ca.lower, cb.lower)
+        assert np.array_equal(Ca, Cb) and np.array_equal(la, lb)
         assert fast.errors() == slow.errors()
     else:
-        np.testing.assert_allclose(ca.C, cb.C, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(ca.lower, cb.lower, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(Ca, Cb, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(la, lb, rtol=1e-12, atol=1e-12)
         ea, eb = fast.errors(), slow.errors()
         assert ea.keys() == eb.keys()
         assert {k: v for k, v in ea.items() if k != "floor_margin"} == \
             {k: v for k, v in eb.items() if k != "floor_margin"}
         assert ea["floor_margin"] == pytest.approx(eb["floor_margin"], rel=1e-9, abs=1e-15)
-    assert np.array_equal(ca.upper, cb.upper) and ca.capacity == cb.capacity
+    assert np.array_equal(ua, ub) and ca.capacity == cb.capacity
     return ca, cb
+
+
+def live_rows(c: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """A damper constraint's rows that stand for a pair, ``(C, lower, upper, keys)``: all
+    of them, or of fixed rows (one per pair; self-collision with a capacity that holds every
+    pair) those whose key is not −1, after checking that the others are padding (a zero
+    row, ``lower = −inf``, ``upper = +inf``)."""
+    keys = c.keys
+    if keys is None or not (keys < 0).any():
+        return c.C, c.lower, c.upper, keys
+    pad = keys < 0
+    assert (keys[pad] == -1).all()
+    assert not c.C[pad].any()
+    assert (c.lower[pad] == -np.inf).all() and (c.upper[pad] == np.inf).all()
+    live = ~pad
+    return c.C[live], c.lower[live], c.upper[live], keys[live]
 
 
 def count_calls(obj: Any, name: str) -> list[int]:
@@ -253,7 +270,7 @@ def general_path(task: Any) -> None:
     query = task.query
     assert query is not None
 
-    def general(robot: Any = None) -> None:
+    def general(robot: Any = None, every_pair: bool = False) -> None:
         query.compute(robot)
 
     query.compute_in_pair_order = general

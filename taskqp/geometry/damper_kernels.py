@@ -36,7 +36,9 @@ on call overheads over (k, ·) arrays of a dozen rows; kernels do it in one or t
   the rows nᵢᵀ (J_a(p_a) − J_b(p_b)), each side masked by the columns that move its body,
   and Eq. (3)/(4)'s bounds, with the margin's memory — each pair's last row, distance and
   the call that kept them — indexed by the pair's key (:func:`pair_state_size`), so rows
-  that come and go, or move, find their pair's last row with no lookup outside the kernel.
+  that come and go, or move, find their pair's last row with no lookup outside the kernel;
+  a row whose pair is beyond ρ₀ is padding (the fixed rows of a floor with a row reserved
+  per pair).
 
 :func:`kernels` makes them once per process (:func:`taskqp.compiled.build`), or gives
 None: then the numpy code named above is the path, and the definition.
@@ -189,7 +191,8 @@ def pair_state_views(st: np.ndarray, nv: int
 
 
 def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: Any, st: Any,
-                      Cp: Any, lower: Any, tick: float, use_m: bool) -> float:
+                      Cp: Any, lower: Any, tick: float, use_m: bool, rho0: float, live: Any
+                      ) -> tuple[float, bool]:
     """The self-collision damper's rows (k, nv) into ``Cp`` and bounds ``lower`` (k,) m/s,
     from the pairs' table rows ``w`` (k, 10: ρ, coal's normal, p_a, p_b; m) — the unit
     normals ``nᵢ = (p_a − p_b)/ρ`` formed from them as :func:`_gather_rows` does —, the
@@ -204,8 +207,13 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
     (``use_m``, Eq. (4)), row i whose key was kept by the call before (tick − 1) gets
     ``rᵢ = (C_prev Δq)ᵢ + ρᵢ(k−1) − ρᵢ`` clipped to [0, m_max] (Δq = ``q − q_prev``), the
     others none; a NaN remainder leaves every row without one. Each row, its ρ and
-    ``tick`` are then kept under its key, and q. Returns the largest margin (m; NaN
-    after a NaN remainder, 0 without the margin)."""
+    ``tick`` are then kept under its key, and q.
+
+    A row whose pair is not within ``rho0`` (m; ρᵢ > ρ₀: a fixed row of a pair out of
+    reach) is padding: a zero row, ``lower = −inf``, nothing kept. ``live`` (>= k,) says
+    which rows are pairs within ρ₀; rewritten, and reported when it changed. Returns the
+    largest margin (m; NaN after a NaN remainder, 0 without the margin) and whether
+    ``live`` changed."""
     k = w.shape[0]
     nv = J.shape[1]
     rate, rho_s, inv_dt, cap = st[0], st[1], st[2], st[3]
@@ -216,8 +224,18 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
     o_rows = o_rho + n_keys
     before = tick - 1.0
     top = 0.0
+    changed = False
     for r in range(k):
         rho = w[r, 0]
+        inside = rho <= rho0
+        if live[r] != inside:
+            live[r] = inside
+            changed = True
+        if not inside:  # padding: a pair out of reach
+            for j in range(nv):
+                Cp[r, j] = 0.0
+            lower[r] = -math.inf
+            continue
         n0 = (w[r, 4] - w[r, 7]) / rho
         n1 = (w[r, 5] - w[r, 8]) / rho
         n2 = (w[r, 6] - w[r, 9]) / rho
@@ -255,13 +273,14 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
             st[o_tick + key] = tick
     use = use_m and top > 0.0
     for r in range(k):  # Eq. (3)
-        b = (w[r, 0] - rho_s) * rate
-        if use:
-            b += lower[r] * inv_dt
-        lower[r] = b
+        if live[r]:
+            b = (w[r, 0] - rho_s) * rate
+            if use:
+                b += lower[r] * inv_dt
+            lower[r] = b
     for j in range(nv):  # kept for the next call's margin
         st[o_q + j] = q[j]
-    return top
+    return top, changed
 
 
 def state_size(nv: int, capacity: int) -> int:
@@ -405,7 +424,9 @@ class DamperKernels:
                                    nt.intp, f8, b1) for jt in (f_j, c2, a2)]
         self.steady_floor = numba.njit(sigs, **opts)(_steady_floor)
         ro_k = nt.Array(nt.int64, 1, "C", readonly=True)
-        sigs = [f8(c2, jt, c2, c2, ro_k, c1, c1, c2, c1, f8, b1) for jt in (f_j, c2, a2)]
+        live = nt.Array(b1, 1, "C")
+        sigs = [nt.Tuple((f8, b1))(c2, jt, c2, c2, ro_k, c1, c1, c2, c1, f8, b1, f8, live)
+                for jt in (f_j, c2, a2)]
         self.pair_damper_rows = numba.njit(sigs, **opts)(_pair_damper_rows)
 
 

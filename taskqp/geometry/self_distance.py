@@ -88,9 +88,12 @@ the QP alone, whose rows go in the order of their pair keys ``a · n_b + b``, wh
 along the pairs — calls :meth:`SelfDistanceQuery.compute_in_pair_order` instead: where the
 one pass applies, with ``per="shape"`` and one robot, the rows within ρ₀ in pair order
 (:class:`SelfPairOrder`), not sorted, so their index data (:class:`PairRows`) changes only
-when a pair enters or leaves ρ₀, not when two rows swap their distance order.
-:attr:`SelfDistanceQuery.last` — closest first, what :meth:`~SelfDistanceQuery.compute`
-gives, bit for bit — is then built when first read.
+when a pair enters or leaves ρ₀, not when two rows swap their distance order. With
+``every_pair=True`` the rows are every pair of the set, within ρ₀ or not (``padded``: some
+are not), so their index data never changes: the fixed rows of a damper that reserves a row
+per pair. :attr:`SelfDistanceQuery.last` — closest first, what
+:meth:`~SelfDistanceQuery.compute` gives, bit for bit — is then built when first read (the
+pairs within ρ₀ only).
 """
 
 from __future__ import annotations
@@ -123,18 +126,21 @@ __all__ = ["SelfAvoidancePoints", "SelfDistanceQuery", "SelfPairOrder", "SelfPai
 class SelfPairOrder(InPairOrder):
     """The rows of one cycle in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`;
     the fields of :class:`~taskqp.geometry.narrow_phase.InPairOrder`, sides a and b):
-    every shape pair within ρ₀, side a major, so their keys ``a · n_b + b`` rise; the
-    ``clearance`` exact (some pair is within the horizon); ``joint_ids_a``/``joint_ids_b``
-    (k,) the joints carrying the points, ``keys`` (k,) the pair keys, rising (read-only,
-    and the same objects while the same pairs are within ρ₀)."""
+    every shape pair within ρ₀ — or, asked for every pair, every pair of the set
+    (``padded``: some of them beyond ρ₀; ``closest`` is then the smallest distance of all)
+    —, side a major, so their keys ``a · n_b + b`` rise; the ``clearance`` exact when
+    some pair is within the horizon (always, unless ``padded``);
+    ``joint_ids_a``/``joint_ids_b`` (k,) the joints carrying the points, ``keys`` (k,) the
+    pair keys, rising (read-only, and the same objects while the same pairs are rows)."""
 
-    __slots__ = ("joint_ids_a", "joint_ids_b", "keys")
+    __slots__ = ("joint_ids_a", "joint_ids_b", "keys", "padded")
 
     def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray,
                  distances: list[float], closest: float, clearance: float, penetrating: int,
-                 pairs_checked: int) -> None:
+                 pairs_checked: int, padded: bool = False) -> None:
         super().__init__(rows, w, normals, distances, closest, clearance, penetrating,
                          pairs_checked)
+        self.padded = padded
         cols = rows.cols  # (a, b, joint of a, joint of b, a · n_b + b)
         self.joint_ids_a: np.ndarray = cols[2]
         self.joint_ids_b: np.ndarray = cols[3]
@@ -238,18 +244,20 @@ class SelfDistanceQuery:
         assert isinstance(out, SelfAvoidancePoints)
         return out
 
-    def compute_in_pair_order(self, robot: Robot | None = None) -> SelfPairOrder | None:
+    def compute_in_pair_order(self, robot: Robot | None = None, every_pair: bool = False
+                              ) -> SelfPairOrder | None:
         """The cycle of :meth:`compute` for a reader that takes the rows in pair order and
         has no use for them closest first (the module docstring): where the one pass
         applies (every pair two primitives, the result table in use), for one robot with
         ``per="shape"``, some pair within ρ₀ and no touching contact, the rows within ρ₀
-        in pair order; :attr:`last` is then built when first read. None when it does not
-        apply: :meth:`compute` has run instead (read :attr:`last`)."""
-        out = self._run(robot, None, self.per == "shape" and self.other is None)
+        in pair order; :attr:`last` is then built when first read. ``every_pair``: every
+        pair of the set is a row, within ρ₀ or not, and no pair within ρ₀ is needed. None
+        when it does not apply: :meth:`compute` has run instead (read :attr:`last`)."""
+        out = self._run(robot, None, self.per == "shape" and self.other is None, every_pair)
         return out if isinstance(out, SelfPairOrder) else None
 
-    def _run(self, robot: Robot | None, other: Robot | None, in_pair_order: bool
-             ) -> SelfAvoidancePoints | SelfPairOrder:
+    def _run(self, robot: Robot | None, other: Robot | None, in_pair_order: bool,
+             every_pair: bool = False) -> SelfAvoidancePoints | SelfPairOrder:
         """One cycle: the rows in pair order when asked and possible, else the avoidance
         points (kept as :attr:`last` either way)."""
         geom = self.geometry
@@ -272,7 +280,7 @@ class SelfDistanceQuery:
         if not ps.bounded.size:  # every pair two primitives: one pass when it can
             dist = pp.compute(robot.model, robot.kinematics, self._always)
             if in_pair_order and pp.table.ok and pp.single_keys and pp.keys_rise:
-                rows = self._pair_order(pp, dist)
+                rows = self._pair_order(pp, dist, every_pair)
                 if rows is not None:
                     self._last, self._lazy = None, rows
                     return rows
@@ -326,18 +334,25 @@ class SelfDistanceQuery:
         )
         return self.last
 
-    def _pair_order(self, pp: SelfPinocchioPairs, dist: list[float]) -> SelfPairOrder | None:
+    def _pair_order(self, pp: SelfPinocchioPairs, dist: list[float], every_pair: bool = False
+                    ) -> SelfPairOrder | None:
         """:meth:`_one_pass` in pair order (every pair its own group, the keys rising along
-        the pairs): the same rows, distances and normals, not sorted. None when a row
-        needs more (a non-finite value, a touching contact, no row within ρ₀)."""
+        the pairs): the same rows, distances and normals, not sorted; ``every_pair``: every
+        pair a row (the previous normals then kept for every pair). None when a row needs
+        more (a non-finite value, a touching contact, no row within ρ₀ unless
+        ``every_pair``)."""
         total = sum(dist)
         if total != total or total in (math.inf, -math.inf):  # a NaN or an inf somewhere
             return None
         rho0 = self.rho0
         dmin = min(dist)
-        if dmin > rho0:  # no row (the clearance exact or a bound: the one pass says)
+        padded = False
+        if every_pair:  # every pair a row, within ρ₀ or not
+            chosen, d_sel, closest = pp.active_ids, dist, dmin
+            padded = max(dist) > rho0
+        elif dmin > rho0:  # no row (the clearance exact or a bound: the one pass says)
             return None
-        if max(dist) <= rho0:  # every pair a row
+        elif max(dist) <= rho0:  # every pair a row
             chosen, d_sel, closest = pp.active_ids, dist, dmin
         else:
             sel = [r for r, dk in enumerate(dist) if dk <= rho0]
@@ -353,14 +368,22 @@ class SelfDistanceQuery:
         n.flags.writeable = False  # (this cycle's own normals: held, not copied)
         self._prev.write_rows(rows, rows.cols[4], n, copy=False)
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
-        return SelfPairOrder(rows, w, n, d_sel, closest, dmin, n_neg, len(dist))
+        return SelfPairOrder(rows, w, n, d_sel, closest, dmin, n_neg, len(dist), padded)
 
     def _sorted(self, po: SelfPairOrder) -> SelfAvoidancePoints:
         """:attr:`last` of a cycle in pair order: its rows closest first (a stable sort by
         distance: ties in key order, the one pass's order), as :meth:`_one_pass` gives
-        them."""
+        them (the rows within ρ₀ of a padded cycle)."""
         d = po.distances
-        order = sorted(range(len(d)), key=d.__getitem__)
+        if po.padded:
+            rho0 = self.rho0
+            order = sorted([i for i, dk in enumerate(d) if dk <= rho0], key=d.__getitem__)
+            if not order:  # (the one pass's result without a row)
+                out = SelfAvoidancePoints.empty(po.clearance, po.clearance <= self.horizon)
+                out.penetrating, out.pairs_checked = po.penetrating, po.pairs_checked
+                return out
+        else:
+            order = sorted(range(len(d)), key=d.__getitem__)
         pp = self._pp
         assert pp is not None
         pairs = po.rows.pairs

@@ -598,6 +598,10 @@ class AvoidancePointsTask(Task):
         self._pair_key: tuple[int, int, float, float, float, float] | None = None
         self._pair_tick = 0.0
         self._pair_last: tuple[np.ndarray, float, float] | None = None
+        #: fixed rows (:meth:`fixed_keys`): which rows were pairs within ρ₀ last cycle, and
+        #: (the pair keys, the term's keys) for those flags (None: made again)
+        self._live = np.zeros(0, dtype=bool)
+        self._live_keys: tuple[np.ndarray, np.ndarray] | None = None
 
     def reset(self) -> None:
         """Forget earlier cycles (:meth:`Controller.reset
@@ -887,7 +891,8 @@ class AvoidancePointsTask(Task):
     def pair_floor_compiled(self, kern: DamperKernels, w: np.ndarray, joint_ids_a: np.ndarray,
                             joint_ids_b: np.ndarray, distances: list[float], closest: float,
                             keys: np.ndarray, n_keys: int, points: int, robot: Robot,
-                            q: np.ndarray, t: float, dt: float) -> list[Term]:
+                            q: np.ndarray, t: float, dt: float, fixed: bool = False
+                            ) -> list[Term]:
         """:meth:`floor_in_key_order` of the rows nᵢᵀ (J_a(p_a) − J_b(p_b)) of k pairs of
         the robot's own shapes (the self-collision floor), rows and bounds in one call of
         the compiled :func:`~taskqp.geometry.damper_kernels.pair_damper_rows`: ``w`` (k,
@@ -897,8 +902,11 @@ class AvoidancePointsTask(Task):
         speed). The kernel keeps the margin's memory of Eq. (4) by pair key, so a cycle
         whose pairs changed costs it nothing more; the memory moves to and from
         :class:`FloorMargin` when a cycle takes the numpy path (:meth:`pair_floor_handover`).
-        Equal to the numpy path to rounding (the sums run in another order), with the same
-        decisions. For a robot whose q and q̇ have one size (nq = nv)."""
+        ``fixed``: the rows are every pair of the task, within ρ₀ or not (``closest`` the
+        smallest distance of all); a row beyond ρ₀ is padding, and the term's keys are
+        :meth:`fixed_keys`. Equal to the numpy path to rounding (the sums run in another
+        order), with the same decisions. For a robot whose q and q̇ have one size
+        (nq = nv)."""
         k = len(distances)
         nv = self._nv
         J = robot.kinematics.J
@@ -918,9 +926,13 @@ class AvoidancePointsTask(Task):
             Cp, lower, upper = offer.rows
         else:
             Cp, lower, upper = np.empty((k, nv)), np.empty(k), self._no_upper[:k]
+        live = self._live
+        if live.shape[0] < k:
+            live = self._live = np.zeros(k, dtype=bool)
+            self._live_keys = None
         self._pair_tick += 1.0
-        top = kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, Cp, lower,
-                                    self._pair_tick, use_m)
+        top, changed = kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, Cp, lower,
+                                             self._pair_tick, use_m, self.rho0, live)
         margin.last_max = top if use_m else 0.0
         if inner:  # this cycle's rows kept for the next (in the state)
             self._pair_last = (keys, t, dt)
@@ -928,7 +940,23 @@ class AvoidancePointsTask(Task):
             self._pair_last = None
             self._pair_tick += 1.0
         self._cycle = (points, 0, self._speed(closest))
+        if fixed:
+            return self._floor_term(Cp, lower, upper, offer, self.fixed_keys(keys, live, changed))
+        self._live_keys = None  # (the flags of rows that move: no fixed rows' keys)
         return self._floor_term(Cp, lower, upper, offer, keys)
+
+    def fixed_keys(self, keys: np.ndarray, within: np.ndarray, changed: bool) -> np.ndarray:
+        """The damper term's keys of fixed rows (one row per pair, ``keys`` (k,) theirs):
+        the pair's key on a row whose pair is within ρ₀ (``within[:k]``), −1 on padding — a
+        row that stands for no pair, so a guess that held it drops it when the pair leaves
+        (:func:`~taskqp.solvers.qp_shortcut.carried`). The same read-only array while the
+        flags stay the same (``changed`` False) for the same ``keys``."""
+        got = self._live_keys
+        if changed or got is None or got[0] is not keys:
+            out = np.where(within[:keys.shape[0]], keys, -1)
+            freeze_rows(out)
+            got = self._live_keys = (keys, out)
+        return got[1]
 
     def pair_floor_handover(self) -> None:
         """Before a cycle of the numpy path after :meth:`pair_floor_compiled`: the rows the
@@ -942,7 +970,11 @@ class AvoidancePointsTask(Task):
         self._pair_tick += 1.0  # (the state's rows are FloorMargin's now)
         if not _within(keys, int(st[4])):
             return  # (keys the state cannot hold were kept nowhere: no memory)
-        q_prev, _, rho, rows = pair_state_views(st, self._nv)
+        q_prev, ticks, rho, rows = pair_state_views(st, self._nv)
+        kept = ticks[keys] == self._pair_tick - 1.0  # (fixed rows: padding kept nothing)
+        if not kept.all():
+            keys = keys[kept]
+            freeze_rows(keys)
         self._margin.keep_list(q_prev.copy(), t, dt, keys, rho[keys].tolist(),
                                rows.take(keys, axis=0))
 

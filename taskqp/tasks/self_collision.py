@@ -38,6 +38,15 @@ A hard constraint never drops a row: when more rows are active than
 return (its shape pairs with ``hard=True``), the QP replans once, and a
 warning says so (``capacity_growths`` counts it).
 
+*Fixed rows.* When the capacity holds every shape pair — by default, for up to
+:data:`FIXED_ROWS_MAX` pairs (the Panda's 42 capsule pairs), and after a
+growth — the QP-only floor reserves one row per pair, in pair order: the rows
+of pairs within ρ₀ are the damper's, the others padding (a zero row, lower
+bound −inf, key −1). The rows then never move as pairs enter and leave ρ₀: no
+new index data, no resized rows, and an active-set guess whose rows stay
+where they were (a pair that leaves drops out of it by its key). The QP is
+the same as with the rows of the pairs within ρ₀ alone.
+
 Which pairs
 -----------
 Every pair of links with shapes but adjacent ones (same or parent/child
@@ -82,11 +91,16 @@ from taskqp.geometry.self_pairs import _link_pairs as link_pairs
 from taskqp.model.robot import Robot
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.avoidance_points import AvoidancePointsTask, ByArray, Form, freeze_rows
-from taskqp.terms import Feed, Term, Use
+from taskqp.terms import Constraint, Feed, Term, Use
 
 log = logging.getLogger("taskqp.tasks.self_collision")
 
-__all__ = ["SelfCollisionAvoidance"]
+__all__ = ["CAPACITY", "FIXED_ROWS_MAX", "SelfCollisionAvoidance"]
+
+#: the most shape pairs whose rows the default capacity reserves all (fixed rows)
+FIXED_ROWS_MAX = 64
+#: the default capacity (damper rows) of a task with more pairs than that
+CAPACITY = 16
 
 
 def _exclusions(pairs: Any) -> list[LinkPair]:
@@ -144,8 +158,10 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         Only check pairs with one link in each group (the groups must not share a link).
     adjacent : bool
         Also check links on parent/child joints (default False).
-    capacity : int
+    capacity : int | None
         Damper rows reserved in the QP; raised when more pairs are active (never dropped).
+        None (default): every shape pair's row (fixed rows, the module docstring) when the
+        query has at most :data:`FIXED_ROWS_MAX` pairs, else 16.
     geometry : RobotGeometry | dict | None
         The robot's collision geometry, options for one, or None for ``RobotGeometry(robot)``.
     horizon : float | None
@@ -172,7 +188,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         exclude: Sequence[LinkPair] = (),
         between: tuple[Sequence[str], Sequence[str]] | None = None,
         adjacent: bool = False,
-        capacity: int = 16,
+        capacity: int | None = None,
         geometry: RobotGeometry | dict[str, Any] | None = None,
         horizon: float | None = None,
         per: Literal["link", "shape"] = "link",
@@ -183,9 +199,11 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         name: str | None = None,
     ) -> None:
         super().__init__(rho0, mu, form=form, hard=hard, rho_s=rho_s, xi=xi, rho_min=rho_min,
-                         capacity=capacity, overflow="grow", geometry=geometry,
+                         capacity=CAPACITY if capacity is None else capacity, overflow="grow",
+                         geometry=geometry,
                          priority=priority, weight=weight, name=name or "self_collision",
                          logger=log, subject="robot links")
+        self._auto_capacity = capacity is None  # (decided at bind, from the pair count)
         self.exclude = _exclusions(exclude)
         self.between: tuple[tuple[str, ...], tuple[str, ...]] | None = None
         if between is not None:
@@ -217,6 +235,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self._errors: dict[str, float] | None = None
         #: (shapes_a, shapes_b, keys, groups) of the last cycle's rows (see _row_keys)
         self._keyed: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self._fixed_rows: SelfPairOrder | None = None  # the last cycle of fixed rows
 
     # ------------------------------------------------------------------ task
     def bind(self, robot: Robot) -> None:
@@ -227,6 +246,10 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self.query = SelfDistanceQuery(geometry, self.rho0, exclude=exclude,
                                        adjacent=self.adjacent, horizon=self.horizon,
                                        per="shape" if self.hard else self.per)
+        if self._auto_capacity:
+            n = len(self.query.pairs)
+            self.capacity = n if 0 < n <= FIXED_ROWS_MAX else CAPACITY
+            self._reserve_upper()
         self._points = SelfAvoidancePoints.empty()
         self._links_of.clear()
         self._errors = None
@@ -271,9 +294,13 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             self.bind(robot)
         assert self.query is not None
         if self.hard and self._serves is Use.QP:  # floor only: the rows in key order
-            rows = self.query.compute_in_pair_order(robot)
+            # fixed rows (a row reserved per pair) when the capacity holds every pair
+            fixed = self.capacity >= len(self.query.pairs)
+            if self._no_upper.shape[0] < self.capacity:  # (the capacity raised by hand)
+                self._reserve_upper()
+            rows = self.query.compute_in_pair_order(robot, fixed)
             if rows is not None and (k := len(rows)) <= self.capacity:
-                return self._floor_terms(rows, k, robot, q, t, dt)
+                return self._floor_terms(rows, k, robot, q, t, dt, fixed)
             self.pair_floor_handover()  # (the numpy path forms the margin this cycle)
             pts = self.query.last
         else:
@@ -292,18 +319,22 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         return out
 
     def _floor_terms(self, rows: SelfPairOrder, k: int, robot: Robot, q: np.ndarray, t: float,
-                     dt: float) -> list[Term]:
+                     dt: float, fixed: bool = False) -> list[Term]:
         """The cycle of a floor-only task (:attr:`floor_only`) whose query gave its ``k``
         rows in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`): the pair keys
         rise along them, so they are the damper's rows in key order as they come — no sort,
         no permutation; the same terms as the general path (:meth:`floor_in_key_order`), or
         with the compiled kernels the same to rounding (:meth:`pair_floor_compiled`, for a
-        robot with nq = nv)."""
+        robot with nq = nv). ``fixed``: the rows are every pair (the module docstring's
+        fixed rows), those beyond ρ₀ padding."""
         self._points = None  # the query's last, built when read
         self._summary = (rows.clearance, rows.penetrating, rows.pairs_checked)
         keys = rows.keys
         points = k  # the objective's points: one per link pair with per="link"
-        if self.per == "link":
+        if fixed:
+            points = -1  # (counted when errors() asks: _fixed_points)
+            self._fixed_rows = rows
+        elif self.per == "link":
             got = self._links_of.get(keys)
             if got is None:
                 assert self.query is not None
@@ -319,17 +350,63 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             n_s = len(self.query.geometry)
             out = self.pair_floor_compiled(kern, rows.w, rows.joint_ids_a, rows.joint_ids_b,
                                            rows.distances, rows.closest, keys, n_s * n_s,
-                                           points, robot, q, t, dt)
+                                           points, robot, q, t, dt, fixed)
         else:
             self.pair_floor_handover()
             J3 = rows.relative_jacobians(robot)  # (k, 3, nv)
             C = np.matmul(rows.normals[:, None, :], J3).reshape(k, -1)  # n_i^T J_i
-            out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, points, None,
-                                          robot, q, t, dt)
+            if fixed:
+                out = self._fixed_floor(C, rows, robot, q, t, dt)
+            else:
+                out = self.floor_in_key_order(C, rows.distances, rows.closest, keys, points,
+                                              None, robot, q, t, dt)
         if rows.penetrating or self._overlap_cycles:  # else log_overlap has nothing to say
             self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
         self._errors = None
         return out
+
+    def _fixed_floor(self, C: np.ndarray, rows: SelfPairOrder, robot: Robot, q: np.ndarray,
+                     t: float, dt: float) -> list[Term]:
+        """The numpy path of fixed rows (``C`` (k, nv) the rows nᵢᵀ J_i of every pair):
+        :meth:`floor_in_key_order` of the pairs within ρ₀, in their rows; the other rows
+        padding (zero, ``lower = −inf``) — what :meth:`pair_floor_compiled` writes with
+        ``fixed``. The term's keys are :meth:`fixed_keys`."""
+        k = C.shape[0]
+        d = rows.distances
+        rho0 = self.rho0
+        within = np.fromiter([dk <= rho0 for dk in d], bool, k)
+        live = self._live
+        if live.shape[0] < k:
+            live = self._live = np.zeros(k, dtype=bool)
+            self._live_keys = None
+        changed = not np.array_equal(live[:k], within)
+        live[:k] = within
+        term_keys = self.fixed_keys(rows.keys, live, changed)
+        sel = np.flatnonzero(within)
+        inner_keys = rows.keys[sel]  # (a new array: the margin finds its rows by key)
+        freeze_rows(inner_keys)
+        (term,) = self.floor_in_key_order(C[sel], [d[i] for i in sel.tolist()], rows.closest,
+                                          inner_keys, -1, None, robot, q, t, dt)
+        assert isinstance(term, Constraint)
+        Cf = np.zeros_like(C)
+        Cf[sel] = term.C
+        lower = np.full(k, -math.inf)
+        lower[sel] = term.lower
+        return [Constraint(self._damper_name, Cf, lower, self._no_upper[:k], self.priority,
+                           capacity=self.capacity, use=Use.QP, keys=term_keys)]
+
+    def _fixed_points(self) -> int:
+        """The objective's points of the last cycle of fixed rows: its pairs within ρ₀ (per
+        link pair with ``per="link"``)."""
+        rows = self._fixed_rows
+        assert rows is not None and self.query is not None
+        d, rho0 = rows.distances, self.rho0
+        if self.per == "link":
+            li = self.query.geometry.link_index.tolist()
+            pr = rows.rows
+            return len({(li[a], li[b]) for a, b, dk in zip(pr.a_list, pr.b_list, d, strict=True)
+                        if dk <= rho0})
+        return sum(map(rho0.__ge__, d))
 
     def _deepest_now(self) -> str:
         return _deepest_pair(self.points)
@@ -369,6 +446,8 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         cycle (before the first: the clearance is inf)."""
         if self._errors is None:
             pts = self._points
+            if self._cycle[0] < 0:  # fixed rows: the points counted now
+                self._cycle = (self._fixed_points(), *self._cycle[1:])
             if pts is None:  # a cycle in pair order: its summary (no fallback normal)
                 clearance, penetrating, checked = self._summary
                 err = self.cycle_errors(clearance, penetrating, 0)

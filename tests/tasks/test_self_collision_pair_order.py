@@ -13,6 +13,7 @@ from conftest import (
     assert_same_floor,
     count_calls,
     general_path,
+    live_rows,
     random_configuration,
     require_kernels,
 )
@@ -119,14 +120,14 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
     in_order = query.compute_in_pair_order
     forced = {"k": -1}
 
-    def sometimes(robot=None):
+    def sometimes(robot=None, every_pair=False):
         if forced["k"] % 7 == 3:
             query.compute(robot)
             return None
-        return in_order(robot)
+        return in_order(robot, every_pair)
 
     query.compute_in_pair_order = sometimes  # type: ignore[method-assign]
-    margins = handed = 0
+    margins = handed = fixed = 0
     seen = set()
     for k, q in _loop(panda, 300):
         t = 0.01 * k
@@ -135,16 +136,19 @@ def test_floor_terms_in_pair_order_are_point_terms_bit_for_bit(panda, per: str, 
         ca, cb = assert_same_floor(fast, slow, fast.terms(panda, q, t, 0.01),
                                    slow.terms(panda, q, t, 0.01), exact=path == "numpy")
         assert (ca.keys is None) == (cb.keys is None)
+        live_keys = live_rows(ca)[3]
         if ca.keys is not None:
-            assert np.array_equal(ca.keys, cb.keys)
+            assert np.array_equal(live_keys, cb.keys)
         if k % 5 == 0:
             _same_points(fast.points, slow.points)
-        seen.add(ca.C.shape[0])
+        seen.add(cb.C.shape[0])
+        fixed += ca.C.shape[0] == len(query.pairs) != cb.C.shape[0]
         margins += fast.errors()["floor_margin"] > 0.0
         handed += k % 7 in (3, 4) and fast.errors()["floor_margin"] > 0.0
     assert len(ran) > 200  # the pair-order path ran
     assert len(seen) >= 3 and margins > 5 and handed > 2
     assert fast.capacity_growths == slow.capacity_growths == 1
+    assert fixed > 100  # (grown to every pair: fixed rows, those beyond ρ₀ padding)
 
 
 def test_pair_kernel_rows_are_the_relative_jacobian_and_a_key_out_of_range_is_kept_nowhere(
@@ -182,7 +186,9 @@ def test_pair_kernel_rows_are_the_relative_jacobian_and_a_key_out_of_range_is_ke
     tail = st[pair_state_size(nv, n_keys):].copy()
     J = panda.kinematics.J
     C, lower = np.empty((k, nv)), np.empty(k)
-    kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, C, lower, 1.0, False)
+    live = np.zeros(k, dtype=bool)
+    kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, C, lower, 1.0, False, np.inf, live)
+    assert live.all()
     n = (pa - pb) / rho[:, None]
     want = np.einsum("ki,kin->kn", n, panda.point_jacobians(q, ja, pa)
                      - panda.point_jacobians(q, jb, pb))
@@ -193,8 +199,9 @@ def test_pair_kernel_rows_are_the_relative_jacobian_and_a_key_out_of_range_is_ke
     w2 = w.copy()
     w2[:, 0] = rho - 0.01  # closer than the rows predict: a remainder on rows kept
     C2, lower2 = np.empty((k, nv)), np.empty(k)
-    top = kern.pair_damper_rows(w2, panda.kinematics.J, mask_a, mask_b, keys, q2, st, C2,
-                                lower2, 2.0, True)
+    top, changed = kern.pair_damper_rows(w2, panda.kinematics.J, mask_a, mask_b, keys, q2, st,
+                                         C2, lower2, 2.0, True, np.inf, live)
+    assert not changed
     rem = C @ (q2 - q) + rho - w2[:, 0]
     m = np.clip(rem, 0.0, 0.05)
     assert m[0] > 0.0 and m[1] > 0.0
