@@ -45,6 +45,7 @@ from taskqp.compiled import OPTIONS, build, inline_helpers
 from taskqp.laws import MAX_CONDITION
 from taskqp.solvers.dense_kernels import cho_solve as _solve
 from taskqp.solvers.dense_kernels import cholesky as _cholesky
+from taskqp.solvers.qp_shortcut import EQUALITY_BAND
 
 __all__ = ["ROUTE_DECLINED", "ROUTE_FREE", "ROUTE_GUESS", "ROUTE_NONE", "ROUTE_REFINED",
            "ROUTE_SKIP", "QPKernels", "arena_size", "arena_views", "carry_codes", "codes_of",
@@ -285,7 +286,7 @@ def _refine(L: Any, S: Any, Yt: Any, x0: Any, C: Any, lo: Any, up: Any, w: Any, 
                     pos = i
                     break
             code = 4 * worst + (2 if cx[worst] > up[worst] else 0) + \
-                (1 if up[worst] - lo[worst] <= 0.0 else 0)
+                (1 if up[worst] - lo[worst] <= EQUALITY_BAND else 0)
             for i in range(k, pos, -1):
                 w[i] = w[i - 1]
             w[pos] = code

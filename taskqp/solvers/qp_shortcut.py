@@ -50,7 +50,14 @@ conditions hold: every other row within its bounds (exact comparison), every
 held row at its bound (to 1e-9, the rounding of the solve), and the multipliers
 of the right sign — λᵢ ≥ 0 for a row held at its upper bound, λᵢ ≤ 0 at its
 lower bound, either for an equality (lo = up). A strictly convex QP has one
-solution, so any x passing these checks is it. A wrong guess (a row that lets
+solution, so any x passing these checks is it. A row whose bounds lie within
+:data:`EQUALITY_BAND` of each other counts as an equality too: a lower level sees the
+equalities of the levels above widened by 1e-10 on each side (``qp_cascade._rows``:
+they must admit the answer above as the back-end computed it), and which edge of that
+band such a row binds at flips from cycle to cycle, so a guess that held it by its
+side failed on a sign that means nothing. Held at the edge it binds, with a
+multiplier of either sign, it gives the solution of the QP with that row an equality
+there: within the band (m/s, rad/s) of the widened QP's own solution. A wrong guess (a row that lets
 go, a new row that binds) fails a check and the back-end solves as before. A
 guess with more rows than variables is linearly dependent (``C_W Y`` singular)
 and goes to the back-end at once.
@@ -84,9 +91,9 @@ from scipy.linalg import lapack
 
 from taskqp.laws import MAX_CONDITION, well_conditioned
 
-__all__ = ["ACTIVE_TOL", "MAX_CONDITION", "REFINE_STEPS", "ActiveSet", "active_set_minimiser",
-           "carried", "factored_shortcut", "feasible_minimiser", "guess_active_set",
-           "kept_minimiser", "lifted_minimiser", "shortcut"]
+__all__ = ["ACTIVE_TOL", "EQUALITY_BAND", "MAX_CONDITION", "REFINE_STEPS", "ActiveSet",
+           "active_set_minimiser", "carried", "factored_shortcut", "feasible_minimiser",
+           "guess_active_set", "kept_minimiser", "lifted_minimiser", "shortcut"]
 
 _posv = lapack.dposv  # Cholesky factor and solve in one LAPACK call
 _potrs = lapack.dpotrs  # solve with a Cholesky factor
@@ -99,14 +106,18 @@ _HELD_TOL = 1e-9
 _FEW_ROWS = 48  # guess_active_set: up to this many rows, a loop over floats
 #: Refinements of a failed guess before the back-end runs (module docstring).
 REFINE_STEPS = 3
+#: Bounds closer than this (m/s, rad/s) make a row an equality (a multiplier of either
+#: sign; module docstring): twice the width of an equality of a level above seen below.
+EQUALITY_BAND = 4e-10
 
 
 class ActiveSet:
     """A guess W of the binding rows of ``m`` rows: ``rows`` (k,) int, ``upper`` (k,) bool
-    (held at the upper bound, else the lower), ``free_sign`` (k,) bool (an equality,
-    lo = up). Kept with it, for the checks: ``sign`` (k,) (+1 upper, −1 lower, 0 free:
-    ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound in ``[lo; up]``, and
-    ``slack`` (m,) the rounding a row may show past its bounds (only held rows have any).
+    (held at the upper bound, else the lower), ``free_sign`` (k,) bool (an equality:
+    up − lo <= :data:`EQUALITY_BAND`). Kept with it, for the checks: ``sign`` (k,) (+1
+    upper, −1 lower, 0 free: ``sign · λ ≥ 0``), ``flat`` (k,) the index of each held bound
+    in ``[lo; up]``, and ``slack`` (m,) the rounding a row may show past its bounds (only
+    held rows have any).
 
     Those (and their float lists) are made at the first read of any of them
     (:meth:`__getattr__`): the compiled kernels read a W only as its ``codes``, so a W
@@ -223,7 +234,7 @@ def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np
             if high or c - lw <= tol:
                 rows.append(i)
                 upper.append(high)
-                free.append(u - lw <= 0.0)
+                free.append(u - lw <= EQUALITY_BAND)
         if not rows:
             return None
         return ActiveSet(np.array(rows), np.array(upper), np.array(free), m)
@@ -233,7 +244,7 @@ def guess_active_set(C: np.ndarray | None, x: np.ndarray, lo: np.ndarray, up: np
     if not hit.any():
         return None
     idx = np.flatnonzero(hit)
-    return ActiveSet(idx, high_[idx], (up[idx] - lo[idx]) <= 0.0, m)
+    return ActiveSet(idx, high_[idx], (up[idx] - lo[idx]) <= EQUALITY_BAND, m)
 
 
 def _minimiser(H: np.ndarray, r: np.ndarray, d: float
@@ -432,7 +443,7 @@ def _refined(c: np.ndarray, x0: np.ndarray, C: np.ndarray | None, lo: np.ndarray
                 return None
             rows.append(worst)
             upper.append(bool(cx[worst] > up[worst]))
-            free.append(bool(up[worst] - lo[worst] <= 0.0))
+            free.append(bool(up[worst] - lo[worst] <= EQUALITY_BAND))
         elif lam is not None and sign is not None and float(np.min(lam * sign)) < 0.0:
             i = int(np.argmin(lam * sign))  # the row that pulls the wrong way: let it go
             del rows[i], upper[i], free[i]
