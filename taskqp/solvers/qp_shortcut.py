@@ -50,17 +50,19 @@ conditions hold: every other row within its bounds (exact comparison), every
 held row at its bound (to 1e-9, the rounding of the solve), and the multipliers
 of the right sign — λᵢ ≥ 0 for a row held at its upper bound, λᵢ ≤ 0 at its
 lower bound, either for an equality (lo = up). A strictly convex QP has one
-solution, so any x passing these checks is it. A row whose bounds lie within
-:data:`EQUALITY_BAND` of each other counts as an equality too: a lower level sees the
-equalities of the levels above widened by 1e-10 on each side (``qp_cascade._rows``:
-they must admit the answer above as the back-end computed it), and which edge of that
-band such a row binds at flips from cycle to cycle, so a guess that held it by its
-side failed on a sign that means nothing. Held at the edge it binds, with a
-multiplier of either sign, it gives the solution of the QP with that row an equality
-there: within the band (m/s, rad/s) of the widened QP's own solution. A wrong guess (a row that lets
+solution, so any x passing these checks is it. A wrong guess (a row that lets
 go, a new row that binds) fails a check and the back-end solves as before. A
 guess with more rows than variables is linearly dependent (``C_W Y`` singular)
 and goes to the back-end at once.
+
+A row whose bounds lie within :data:`EQUALITY_BAND` of each other counts as an
+equality too. A lower level sees the equalities of the levels above widened by
+1e-10 on each side (``qp_cascade._rows``: they must admit the answer above as the
+back-end computed it), and which edge of that band such a row binds at flips from
+cycle to cycle, so a guess that held it by its side failed on a sign that means
+nothing. Held at the edge it binds, with a multiplier of either sign, it gives the
+solution of the QP with that row an equality there: a held row within the band
+(2e-10 m/s or rad/s) of the widened QP's own solution, q̇ within ~1e-8.
 
 When neither the guess nor the unconstrained minimiser passes, the guess is
 refined a few times (:data:`REFINE_STEPS`) before the back-end runs: the most
