@@ -611,9 +611,7 @@ class DistanceQuery:
             d_sel = [e[0] for e in picks]
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
         if not chosen:
-            out = AvoidancePoints.empty(clearance, exact=exact)
-            out.penetrating, out.pairs_checked, out.empty_obstacles = n_neg, len(dist), st.n_empty
-            return out
+            return AvoidancePoints.empty(clearance, exact, n_neg, len(dist), st.n_empty)
         # closest first: only a closest row within EPS_WITNESS can start a touching contact
         if d_sel is not None and d_sel[0] <= EPS_WITNESS \
                 and min(abs(x) for x in d_sel) <= EPS_WITNESS:
@@ -827,10 +825,8 @@ class DistanceQuery:
         normals = self._plane_normals if self._state.any_plane else coal_normals
         sel = select(batches, lbs, far, lb_clouds, self.horizon, normals, self._fallback)
         if sel.a_list is None:
-            out = AvoidancePoints.empty(sel.clearance, exact=sel.exact)
-            out.penetrating, out.pairs_checked, out.empty_obstacles = (sel.penetrating, sel.pairs,
-                                                                       empty)
-            return out
+            return AvoidancePoints.empty(sel.clearance, sel.exact, sel.penetrating, sel.pairs,
+                                         empty)
         sh, ob, sh_l = sel.a, sel.b, sel.a_list
         sides = sel.sides
         if sides is None:

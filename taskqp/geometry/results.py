@@ -83,11 +83,14 @@ class AvoidancePoints:
         return int(self.distances.shape[0])
 
     @classmethod
-    def empty(cls, clearance: float = math.inf, exact: bool = True) -> AvoidancePoints:
+    def empty(cls, clearance: float = math.inf, exact: bool = True, penetrating: int = 0,
+              pairs_checked: int = 0, empty_obstacles: int = 0) -> AvoidancePoints:
+        """No avoidance point; the cycle's clearance (m) and counts as given."""
         z3 = np.zeros((0, 3))
         zi = np.zeros(0, dtype=np.int64)
         return cls(zi, z3, z3.copy(), np.zeros(0), z3.copy(), zi.copy(), zi.copy(),
-                   clearance=clearance, clearance_exact=exact)
+                   clearance=clearance, clearance_exact=exact, penetrating=penetrating,
+                   pairs_checked=pairs_checked, empty_obstacles=empty_obstacles)
 
 
 @dataclass(slots=True)
@@ -125,11 +128,14 @@ class SelfAvoidancePoints:
 
     @classmethod
     def empty(cls, clearance: float = math.inf, exact: bool = True,
-              two_robots: bool = False) -> SelfAvoidancePoints:
+              two_robots: bool = False, penetrating: int = 0, pairs_checked: int = 0
+              ) -> SelfAvoidancePoints:
+        """No avoidance point; the cycle's clearance (m) and counts as given."""
         z3 = np.zeros((0, 3))
         zi = np.zeros(0, dtype=np.int64)
         return cls(zi, zi.copy(), z3, z3.copy(), np.zeros(0), z3.copy(), zi.copy(), zi.copy(),
-                   clearance=clearance, clearance_exact=exact, two_robots=two_robots)
+                   clearance=clearance, clearance_exact=exact, penetrating=penetrating,
+                   pairs_checked=pairs_checked, two_robots=two_robots)
 
     def relative_jacobians(self, robot: Robot, other: Robot | None = None) -> np.ndarray:
         """Linear Jacobians of ``p_a − p_b`` (both points fixed on their bodies):

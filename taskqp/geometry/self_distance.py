@@ -302,8 +302,8 @@ class SelfDistanceQuery:
         sel = select([] if pb is None else [pb], lbs, far, math.inf, hz, coal_normals,
                      self._fallback)
         if sel.a_list is None:
-            out = SelfAvoidancePoints.empty(sel.clearance, sel.exact, two_robots=two)
-            out.penetrating, out.pairs_checked = sel.penetrating, sel.pairs
+            out = SelfAvoidancePoints.empty(sel.clearance, sel.exact, two, sel.penetrating,
+                                            sel.pairs)
             self.last = out
             return out
         sa, sb = sel.a, sel.b
@@ -379,9 +379,8 @@ class SelfDistanceQuery:
             rho0 = self.rho0
             order = sorted([i for i, dk in enumerate(d) if dk <= rho0], key=d.__getitem__)
             if not order:  # (the one pass's result without a row)
-                out = SelfAvoidancePoints.empty(po.clearance, po.clearance <= self.horizon)
-                out.penetrating, out.pairs_checked = po.penetrating, po.pairs_checked
-                return out
+                return SelfAvoidancePoints.empty(po.clearance, po.clearance <= self.horizon,
+                                                 False, po.penetrating, po.pairs_checked)
         else:
             order = sorted(range(len(d)), key=d.__getitem__)
         pp = self._pp
@@ -437,9 +436,7 @@ class SelfDistanceQuery:
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
         two = self.pairs.two_robots
         if not picks:
-            out = SelfAvoidancePoints.empty(clearance, exact, two_robots=two)
-            out.penetrating, out.pairs_checked = n_neg, len(dist)
-            return out
+            return SelfAvoidancePoints.empty(clearance, exact, two, n_neg, len(dist))
         d0 = picks[0][0]
         if d0 <= EPS_WITNESS and min(abs(e[0]) for e in picks) <= EPS_WITNESS:
             return None  # touching: coal's normal or a fallback

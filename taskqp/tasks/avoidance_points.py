@@ -636,9 +636,18 @@ class AvoidancePointsTask(Task):
         self._empty_x = np.zeros(0)
         return self.geometry
 
-    def _reserve_upper(self) -> None:
-        self._no_upper = np.full(self.capacity, np.inf)  # the damper's rows are one-sided
+    def _reserve_upper(self, size: int | None = None) -> None:
+        """The damper's upper bounds, +inf (its rows are one-sided): ``size`` (default the
+        capacity) of them, read-only."""
+        self._no_upper = np.full(self.capacity if size is None else size, np.inf)
         self._no_upper.flags.writeable = False
+
+    def _upper(self, k: int) -> np.ndarray:
+        """The first k upper bounds of :meth:`_reserve_upper` (made again, longer, for a
+        capacity raised by hand after bind)."""
+        if self._no_upper.shape[0] < k:
+            self._reserve_upper(max(k, self.capacity))
+        return self._no_upper[:k]
 
     @property
     def floor_only(self) -> bool:
@@ -766,9 +775,7 @@ class AvoidancePointsTask(Task):
                 lower = self._floor_lower(
                     kk is not None and robot is not None and q is not None and inner,
                     robot, q, t, dt, kk, d, approach, C)
-                upper = self._no_upper[:kc]
-                if upper.shape[0] < kc:  # capacity raised after bind
-                    upper = np.full(kc, np.inf)
+                upper = self._upper(kc)
             else:
                 C, lower, upper = self._empty_J, self._empty_x, self._empty_x
                 kk = None
@@ -824,7 +831,7 @@ class AvoidancePointsTask(Task):
         lower = self._floor_lower(closest < self.rho_s + 0.5 * (self.rho0 - self.rho_s),
                                   robot, q, t, dt, keys, distances, closing, C)
         self._cycle = (points, 0, vmax)
-        return [Constraint(self._damper_name, C, lower, self._no_upper[:k], self.priority,
+        return [Constraint(self._damper_name, C, lower, self._upper(k), self.priority,
                            capacity=self.capacity, use=Use.QP, keys=keys)]
 
     def floor_compiled(self, kern: DamperKernels, w: np.ndarray, joint_ids: np.ndarray,
@@ -870,7 +877,7 @@ class AvoidancePointsTask(Task):
         if offer is not None:
             Cp, lower, upper = offer.rows
         else:
-            Cp, lower, upper = C, np.empty(k), self._no_upper[:k]
+            Cp, lower, upper = C, np.empty(k), self._upper(k)
         use_c = closing is not None
         if use_c:
             self._closing_rows[:k] = closing
@@ -925,11 +932,8 @@ class AvoidancePointsTask(Task):
         if offer is not None:
             Cp, lower, upper = offer.rows
         else:
-            Cp, lower, upper = np.empty((k, nv)), np.empty(k), self._no_upper[:k]
-        live = self._live
-        if live.shape[0] < k:
-            live = self._live = np.zeros(k, dtype=bool)
-            self._live_keys = None
+            Cp, lower, upper = np.empty((k, nv)), np.empty(k), self._upper(k)
+        live = self.live_flags(k)
         self._pair_tick += 1.0
         top, changed = kern.pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, Cp, lower,
                                              self._pair_tick, use_m, self.rho0, live)
@@ -944,6 +948,15 @@ class AvoidancePointsTask(Task):
             return self._floor_term(Cp, lower, upper, offer, self.fixed_keys(keys, live, changed))
         self._live_keys = None  # (the flags of rows that move: no fixed rows' keys)
         return self._floor_term(Cp, lower, upper, offer, keys)
+
+    def live_flags(self, k: int) -> np.ndarray:
+        """The flags (>= k,) of which fixed rows were pairs within ρ₀ at the last cycle
+        (:meth:`fixed_keys`); made again, all False, when too short (no keys kept then)."""
+        live = self._live
+        if live.shape[0] < k:
+            live = self._live = np.zeros(k, dtype=bool)
+            self._live_keys = None
+        return live
 
     def fixed_keys(self, keys: np.ndarray, within: np.ndarray, changed: bool) -> np.ndarray:
         """The damper term's keys of fixed rows (one row per pair, ``keys`` (k,) theirs):

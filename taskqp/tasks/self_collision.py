@@ -73,7 +73,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from functools import partial
 from typing import Any, Literal
 
@@ -296,8 +296,6 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         if self.hard and self._serves is Use.QP:  # floor only: the rows in key order
             # fixed rows (a row reserved per pair) when the capacity holds every pair
             fixed = self.capacity >= len(self.query.pairs)
-            if self._no_upper.shape[0] < self.capacity:  # (the capacity raised by hand)
-                self._reserve_upper()
             rows = self.query.compute_in_pair_order(robot, fixed)
             if rows is not None and (k := len(rows)) <= self.capacity:
                 return self._floor_terms(rows, k, robot, q, t, dt, fixed)
@@ -337,11 +335,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         elif self.per == "link":
             got = self._links_of.get(keys)
             if got is None:
-                assert self.query is not None
-                li = self.query.geometry.link_index.tolist()
-                pr = rows.rows
-                got = len(set(zip(map(li.__getitem__, pr.a_list),
-                                  map(li.__getitem__, pr.b_list), strict=True)))
+                got = self._link_pairs(rows)
                 self._links_of.put(keys, got)
             points = got
         kern = self._kernels
@@ -375,10 +369,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         d = rows.distances
         rho0 = self.rho0
         within = np.fromiter([dk <= rho0 for dk in d], bool, k)
-        live = self._live
-        if live.shape[0] < k:
-            live = self._live = np.zeros(k, dtype=bool)
-            self._live_keys = None
+        live = self.live_flags(k)
         changed = not np.array_equal(live[:k], within)
         live[:k] = within
         term_keys = self.fixed_keys(rows.keys, live, changed)
@@ -392,21 +383,29 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         Cf[sel] = term.C
         lower = np.full(k, -math.inf)
         lower[sel] = term.lower
-        return [Constraint(self._damper_name, Cf, lower, self._no_upper[:k], self.priority,
+        return [Constraint(self._damper_name, Cf, lower, self._upper(k), self.priority,
                            capacity=self.capacity, use=Use.QP, keys=term_keys)]
 
     def _fixed_points(self) -> int:
         """The objective's points of the last cycle of fixed rows: its pairs within ρ₀ (per
         link pair with ``per="link"``)."""
         rows = self._fixed_rows
-        assert rows is not None and self.query is not None
-        d, rho0 = rows.distances, self.rho0
+        assert rows is not None
         if self.per == "link":
-            li = self.query.geometry.link_index.tolist()
-            pr = rows.rows
-            return len({(li[a], li[b]) for a, b, dk in zip(pr.a_list, pr.b_list, d, strict=True)
-                        if dk <= rho0})
-        return sum(map(rho0.__ge__, d))
+            return self._link_pairs(rows, self.rho0)
+        return sum(map(self.rho0.__ge__, rows.distances))
+
+    def _link_pairs(self, rows: SelfPairOrder, within: float | None = None) -> int:
+        """How many link pairs the shape pairs of ``rows`` join (of those within ``within``
+        m when given): the objective's points with ``per="link"``."""
+        assert self.query is not None
+        li = self.query.geometry.link_index.tolist()
+        pr = rows.rows
+        pairs: Iterable[tuple[int, int]] = zip(map(li.__getitem__, pr.a_list),
+                                               map(li.__getitem__, pr.b_list), strict=True)
+        if within is not None:
+            pairs = [p for p, dk in zip(pairs, rows.distances, strict=True) if dk <= within]
+        return len(set(pairs))
 
     def _deepest_now(self) -> str:
         return _deepest_pair(self.points)
