@@ -43,6 +43,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.limits.joint_limits import JointLimits
 from taskqp.model.robot import Robot
+from taskqp.replay import CycleReplay, prepare, replayable_stack
 from taskqp.solvers.base import Solver
 from taskqp.solvers.qp import QPSolver
 from taskqp.solvers.reference import ReferenceSolver
@@ -86,6 +87,10 @@ class Controller:
     solver_options: passed to the QP solver (tolerances, iteration cap, ...).
     """
 
+    #: replay the fed cycles of a replayable stack (:mod:`taskqp.replay`; the same q̇ bit
+    #: for bit: tests set it False on a controller before its stack changes, to compare)
+    _allow_replay = True
+
     def __init__(
         self,
         robot: Robot,
@@ -126,6 +131,8 @@ class Controller:
                 raise InputError(f"{', '.join(given)}: apply to solver='qp' only")
             self.solver = ReferenceSolver(robot.nv, self.damping, law or "eq318",  # type: ignore[arg-type]
                                           damping_law)
+            if self._allow_replay:
+                prepare()  # (the replayed cycle's kernel, not inside a cycle)
         else:
             if law is not None:
                 raise InputError("law: applies to solver='reference' only (the QP has no law)")
@@ -142,6 +149,7 @@ class Controller:
         #: the terms of the last cycle: valid until the next step (module docstring)
         self.last_terms: list[Term] = []
         self.last_result: SolveResult | None = None
+        self._replay = self._new_replay()
 
     def _bind_new(self) -> None:
         """Bind the stack's items not bound yet (``ctrl.tasks`` may change between cycles)."""
@@ -163,6 +171,16 @@ class Controller:
         # AccelerationLimit) get each step's final q̇ through observe_command(qdot)
         self._observers = [obs for item in stack
                            if callable(obs := getattr(item, "observe_command", None))]
+        solver = getattr(self, "solver", None)  # (None while __init__ binds the first stack)
+        self._replay = None if solver is None else self._new_replay()
+
+    def _new_replay(self) -> CycleReplay | None:
+        """The replay of this stack's fed cycles (:mod:`taskqp.replay`), or None: the
+        closed form on a stack whose every item can replay its fed path."""
+        stack = self._snapshot
+        if not self._allow_replay or not replayable_stack(stack, self.solver):
+            return None
+        return CycleReplay(stack, self.solver, self.robot)
 
     def reset(self) -> None:
         """Start afresh, as after a pause or a robot's restart: the solver forgets its warm
@@ -172,6 +190,8 @@ class Controller:
         self.solver.reset()
         for item in as_stack(self.tasks):
             item.reset()
+        if self._replay is not None:
+            self._replay.disarm()
         self.last_terms = []
         self.last_result = None
 
@@ -209,15 +229,27 @@ class Controller:
         if tasks != self._snapshot:  # identity comparison of the items (one C loop)
             self._bind_new()
         terms: list[Term] = []
+        answer: SolveResult | None
         dt = self.dt
         # kinematics and tasks share robot.data (threading: module docstring). A with block,
         # not acquire() then try: a signal's KeyboardInterrupt is raised right after a call
         # returns, and between acquire() and try it left the lock held (the next step hung)
         with robot.lock:
             robot.update(q)
-            for task in tasks:
-                terms += task.terms(robot, q, t, dt)
-        result = self.solver.solve(terms)
+            replay = self._replay  # (taskqp.replay: the fed cycle without its checks)
+            got = replay.run(robot, q, t, dt) if replay is not None and replay.armed else None
+            if got is None:
+                for task in tasks:
+                    terms += task.terms(robot, q, t, dt)
+                answer = None
+            else:
+                terms, answer = got
+        if answer is not None:
+            result = answer
+        else:
+            result = self.solver.solve(terms)
+            if replay is not None and not replay.armed:
+                replay.arm(terms)
         qdot = result.qdot
         # solvers guarantee a finite command; belt and braces (a sum overflowing to inf
         # means entries near 1e308, an unbounded command, and takes the safe stop too)

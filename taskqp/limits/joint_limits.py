@@ -156,3 +156,28 @@ class JointLimits(Limit):
         lower, upper = vmin.copy(), vmax.copy()
         lower[vi], upper[vi] = bounds[0], bounds[1]
         return [JointBounds(self.name, lower, upper, vmax, self.priority, feed)]
+
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides the fed bounds besides the gain and dt (read afresh by :meth:`replay`)
+    replay_state = ("position", "priority", "name", "_kernels", "_packed", "_vmax",
+                    "_feed.offer")
+
+    def replayable(self) -> bool:
+        """Whether the last :meth:`terms` wrote the offered rows by the compiled bounds."""
+        feed = self._feed
+        return (feed is not None and feed.written is not None and feed.written is feed.offer
+                and self._kernels is not None)
+
+    @property
+    def replay_packed(self) -> np.ndarray:
+        """The compiled bounds' constants (4, m): q_min + margin, q_max − margin, −v, v."""
+        return self._packed
+
+    def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
+        """The fed bounds of the last cycle again, into the same rows and term
+        (:class:`~taskqp.replay.CycleReplay`: the state of :attr:`replay_state` the same)."""
+        kern = self._kernels
+        if kern is None:  # (the numpy path: terms() decides)
+            return False
+        kern.bounds(self._packed, q, self.gain / dt, self._feed.offer.rows[0])  # type: ignore[union-attr]
+        return True

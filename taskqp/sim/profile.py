@@ -13,6 +13,9 @@ the median, p99 and mean of each part of :meth:`Controller.step
   distances of its steady pairs, the tests on them being part of the task's one
   kernel call);
 * ``solver`` — the solver's ``solve`` (assembly and solution);
+* ``replayed cycle`` — in a closed-form cycle replayed by :mod:`taskqp.replay` (the fed
+  cycle of an unchanged stack), the tasks' writes and the solver's answer together; the
+  task and solver parts count nothing in such a cycle;
 * ``other`` — the rest of the step: argument checks, the output guard, the
   per-cycle glue (the step's time minus the parts above).
 
@@ -105,6 +108,9 @@ class CycleProfile:
         for task in ctrl.tasks:
             self._set(task, "terms", self._part(f"task {task.name}"))
         self._set(ctrl.solver, "solve", self._part("solver"))
+        replay = getattr(ctrl, "_replay", None)  # (taskqp.replay: its cycles in one part)
+        if replay is not None:
+            self._set(replay, "run", self._part("replayed cycle"))
         step = ctrl.step
 
         def cycle(q: Any, t: float = 0.0) -> np.ndarray:

@@ -243,6 +243,7 @@ class ReferenceSolver:
         self._no_rows = np.zeros((0, self.nv))  # and no secondary blocks
         #: a read-only constant S and its writable copy (:meth:`_writable_rows`)
         self._ro_rows: tuple[np.ndarray, np.ndarray] | None = None
+        self._fed_cycle = False  # the last solve was answered by _solve_fed (replayable)
 
     def _allocate(self, rows: int) -> None:
         """A zero buffer of ``rows`` × (nv + 1), stored column-major (its transpose is
@@ -309,10 +310,12 @@ class ReferenceSolver:
 
     def solve(self, terms: Sequence[Term]) -> SolveResult:
         lay = self._layout  # the short path needs a layout of the common case (_Layout.common)
+        self._fed_cycle = False
         if lay is not None and self._arena_flags == 3 and lay.tail is not None:
             # (the arena answered the last cycle; the terms: goals and at most the bounds)
             result = self._solve_fed(terms, lay)
             if result is not None:
+                self._fed_cycle = True
                 return result
         short = self.nv > 0 and self.damping_law is None and self.law == "eq318"
         if lay is not None and lay.common and short:
@@ -566,13 +569,42 @@ class ReferenceSolver:
         t = terms[tail]
         if t.__class__ is not JointBounds or t.velocity is not self._arena_vel:
             return None
+        return self.replay()
+
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides :meth:`_solve_fed`'s way besides the terms' rows (their producers
+    #: wrote them into the layout's offers: their own state holds the offers)
+    replay_state = ("damping", "damping_law", "law", "_kernels", "_arena", "_arena_lam",
+                    "_arena_flags", "_arena_vel", "_layout")
+
+    def replayable(self) -> bool:
+        """Whether the last :meth:`solve` was answered from the arena (:meth:`_solve_fed`)."""
+        return self._fed_cycle
+
+    def replay(self) -> SolveResult | None:
+        """The answer of :meth:`_solve_fed` from the arena as it stands: the kernel's q̇
+        when it is plain or saturated, else None (:meth:`solve` then decides)."""
         qd = np.empty(self.nv)
-        code, scale = kern.arena(self._arena, qd)
+        code, scale = self._kernels.arena(self._arena, qd)  # type: ignore[union-attr]
+        return self.arena_answer(code, scale, qd)
+
+    @staticmethod
+    def arena_answer(code: int, scale: float, qd: np.ndarray) -> SolveResult | None:
+        """The result of the arena kernel's (code, scale) and q̇ ``qd``: :data:`DONE` and
+        :data:`SATURATED` answer; None for the other codes (:meth:`solve` decides)."""
         if code == DONE:  # (info_src positional: fewer steps than a keyword)
             return SolveResult(qd, "ok", None, (_info_scaled, 0, 1.0))
         if code == SATURATED:
             return SolveResult(qd, "ok:saturated", None, (_info_scaled, 0, scale))
         return None
+
+    @property
+    def arena(self) -> np.ndarray:
+        """The float arena the compiled short path reads
+        (:mod:`~taskqp.solvers.reference_kernels`: λ, m, flags, b, the bounds' rows, 1/v,
+        then the buffer Bᵀ of (nv + 1) × (m + nv)); the goal slots' and the bounds' offers
+        are views of it."""
+        return self._arena
 
     def _arena_flags_for(self, velocity: np.ndarray | None) -> int:
         """The arena's flags for joint bounds with velocity limits ``velocity`` (1: bounds,

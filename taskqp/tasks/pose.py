@@ -300,6 +300,57 @@ class PoseTask(Task):
         self._pose = out
         return [Objective(self.name, J, xdot, weight, self.priority, feed=feed)]
 
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides the compiled fed pass besides the goal, the quaternion and the
+    #: feed-forward (read afresh by :meth:`replay`, as :meth:`terms` reads them)
+    replay_state = ("_kernels", "_fid", "_nv", "hard", "weight", "weight.__class__",
+                    "priority", "name", "kv", "kw", "v_max", "w_max", "_feed.offer")
+
+    def replayable(self) -> bool:
+        """Whether the last :meth:`terms` wrote the offered rows by the compiled pass."""
+        feed = self._feed
+        return (feed is not None and feed.written is not None and feed.written is feed.offer
+                and self._kernels is not None and self._fused and self._nv > 1
+                and self.quaternion is not None and not self.hard)
+
+    def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
+        """The compiled fed pass of the last cycle again, into the same rows and term
+        (:class:`~taskqp.replay.CycleReplay`: the state of :attr:`replay_state` the same);
+        False: :meth:`terms` decides this cycle."""
+        got = self.replay_inputs(robot)
+        if got is None:
+            return False
+        xq, J, par = got
+        out = np.empty(13)
+        A, b = self._feed.offer.rows  # type: ignore[union-attr]
+        try:
+            self._kernels.pass_(xq, self.position, par, J, A, b, out)  # type: ignore[union-attr]
+        except TypeError:
+            return False
+        self.replayed(out, J)
+        return True
+
+    def replay_inputs(self, robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """A replayed pass's inputs besides the goal: the frame's pose (x, y, z, qx, qy,
+        qz, qw), its Jacobian (6, nv) and the pass's constants (made again for a new
+        quaternion or feed-forward); None for a task no longer 6-D."""
+        quat, ff = self.quaternion, self.feedforward
+        held = self._par
+        if held[0] is not quat or held[1] is not ff:  # (the gains: in replay_state)
+            if quat is None:
+                return None
+            gains = (self.kv, self.kw, self.v_max, self.w_max)
+            held = self._par = (quat, ff, gains, pose_kernels.pack(quat, *gains, ff))
+        fid, model, data = self._fid, robot.model, robot.kinematics
+        return (_XYZQUAT(_FRAME_PLACEMENT(model, data, fid)),
+                _FRAME_JACOBIAN(model, data, fid, _LWA), held[3])
+
+    def replayed(self, out: np.ndarray, J: np.ndarray) -> None:
+        """A replayed pass's outputs kept: e and the pose (``out``, 13), the term's J."""
+        self._error = (out,)
+        self._pose = out
+        self._fed.J = J  # type: ignore[union-attr]  # (its ẋ: the rows b, as before)
+
     def _no_kernels(self, exc: TypeError) -> None:
         """The float pass from now on (arrays the compiled pass has no signature for: a
         mismatch costs far more than the pass), logged once."""

@@ -108,6 +108,40 @@ class PostureTask(Task):
             return self._fed_objective(eye, xdot, w, feed, offer)
         return [Objective(self.name, eye, xdot, w, self.priority, feed=feed)]
 
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides the fed rows besides the target, the gain and the feed-forward (read
+    #: afresh by :meth:`replay`, as :meth:`terms` reads them)
+    replay_state = ("v_max", "hard", "weight", "weight.__class__", "priority", "name",
+                    "_eye", "_feed.offer")
+
+    def replayable(self) -> bool:
+        """Whether the last :meth:`terms` wrote the offered rows."""
+        feed = self._feed
+        return feed is not None and feed.written is not None and feed.written is feed.offer
+
+    def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
+        """The fed rows of the last cycle again, into the same rows and term
+        (:class:`~taskqp.replay.CycleReplay`: the state of :attr:`replay_state` the same)."""
+        # (terms()' fed cycle: the same operations)
+        e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
+        self.last_error = e
+        xdot = e * self.gain if self.gain != 1.0 else e
+        if self.feedforward is not None:
+            xdot = xdot + self.feedforward
+        np.multiply(xdot, self._root[1], self._feed.offer.rows[1])  # type: ignore[union-attr]
+        self._fed.xdot = xdot  # type: ignore[union-attr]
+        return True
+
+    @property
+    def replay_root(self) -> np.ndarray:
+        """√w in every row (nv,): the factor of the fed rows while the weight stays."""
+        return self._root[1]
+
+    def replayed(self, e: np.ndarray, xdot: np.ndarray) -> None:
+        """A replayed cycle's outputs kept: e (:attr:`last_error`) and the term's ẋ."""
+        self.last_error = e
+        self._fed.xdot = xdot  # type: ignore[union-attr]
+
     def measures(self) -> tuple[str, ...]:
         return ("posture_error",)
 

@@ -77,6 +77,37 @@ def test_accounting_with_an_injected_clock(monkeypatch: pytest.MonkeyPatch) -> N
     assert "50.0" in prof.table(r)
 
 
+def test_a_replayed_cycle_is_a_part_of_its_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A closed-form cycle replayed (taskqp.replay) is timed as "replayed cycle": the tasks'
+    terms and the solver's solve are not called in it. A clock that moves 1 ns a read
+    shows which parts ran."""
+    from taskqp.solvers.reference import ReferenceSolver
+
+    if ReferenceSolver(2)._kernels is None:
+        pytest.skip("the replay needs the compiled kernels")
+    ticks = [0]
+
+    def clock() -> int:
+        ticks[0] += 1
+        return ticks[0]
+
+    monkeypatch.setattr(profile_module, "_clock", clock)
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+    p0, quat0 = robot.frame_pose(q, "panda_hand")
+    ctrl = taskqp.Controller(robot, [taskqp.PoseTask("panda_hand", p0, quat0),
+                                     taskqp.PostureTask(q.copy(), weight=1e-4),
+                                     taskqp.JointLimits()], solver="reference")
+    prof = CycleProfile(warmup=5).attach(ctrl)
+    _run(ctrl, q, 25)
+    parts = {p["name"]: p for p in prof.report()["parts"]}
+    assert parts["replayed cycle"]["median_us"] > 0.0
+    for name in ("task pose", "task posture", "task joint_limits", "solver"):
+        assert parts[name]["median_us"] == 0.0, name
+    prof.detach()
+    assert "run" not in vars(ctrl._replay)
+
+
 def test_distance_query_is_a_part_of_its_task() -> None:
     robot = taskqp.load_robot("panda")
     q = robot.neutral()

@@ -341,6 +341,7 @@ def test_the_fed_cycle_is_the_short_paths_answer(panda: taskqp.Robot) -> None:
     other = taskqp.Controller(panda, other_stack, solver="reference", damping=0.01, dt=0.01)
     solver, plain = fed.solver, other.solver
     assert isinstance(solver, ReferenceSolver) and isinstance(plain, ReferenceSolver)
+    fed._replay = None  # (the replay of its cycles would skip _solve_fed: test_cycle_replay)
     plain._solve_fed = lambda terms, lay: None  # type: ignore[method-assign]
     taken = [0]
     inner = solver._solve_fed

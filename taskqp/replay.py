@@ -1,0 +1,275 @@
+"""Replay of a control cycle that went through the Feed protocol from end to end.
+
+A cycle of the closed form on the common stack — a 6-D pose task, a posture, joint limits
+— takes the shortest way the Feed protocol (:class:`~taskqp.terms.Feed`) allows: every
+task writes its rows straight into the reference solver's float arena, and the solver
+answers from that arena in one compiled call. What a cycle still spends is mostly the
+checks that choose that way — the same few dozen attribute reads and comparisons, made
+again every cycle by every task and by the solver.
+
+:class:`CycleReplay` makes those checks once. After a cycle in which every item and the
+solver took their fed path (each says so: ``replayable()``), it notes what decided it —
+the objects named by each one's ``replay_state`` — and from then on, while none of them
+has changed (compared by ``==`` with identity first: a float set to an equal value
+counts as the same, an array or an offer only as the same object) and the cycle runs in
+the thread of that cycle, runs only each one's ``replay()``: the fed path's own writes
+(pinocchio's frame pose and Jacobian, the compiled passes into the arena, the terms and
+errors the task reports) and the solver's arena call. The per-cycle inputs — ``q``,
+``t``, ``dt``, the targets set by ``set_target``, the gains and feed-forwards of the
+posture and the limits — are read afresh every cycle, as the full path reads them. On
+the common stack itself (at most one of each of the three, in any order, nq = nv)
+:class:`CommonCycle` makes those writes and the arena's answer one compiled call
+(:mod:`taskqp.replay_kernels`).
+
+The answer is the full path's, bit for bit: the same kernels on the same inputs, the same
+terms, errors and status (the tests run both side by side while changing every
+parameter). Anything else — a changed parameter, another thread, a task that cannot
+replay, an arena answer other than the plain or saturated q̇ — runs the cycle the full
+way (for the last, the rows already written: the solver's ``solve`` decides). After a
+replay that found a change, the next attempt to note the state again waits a few
+cycles, doubling up to :data:`MAX_WAIT`, so that a stack whose parameters change every
+cycle pays little for the attempts (a change after :data:`MAX_WAIT` replays starts the
+wait afresh). Items opt in with the three members of :class:`Replayable`
+(``replay_state``, ``replayable()``, ``replay(robot, q, t, dt)``; the solver's
+``replay()`` takes no argument); an item without them (a user's task) keeps the whole
+stack on the full path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from operator import attrgetter, call
+from threading import get_ident
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from taskqp import replay_kernels
+from taskqp.limits.joint_limits import JointLimits
+from taskqp.solvers.reference import ReferenceSolver
+from taskqp.solvers.reference_kernels import HEAD
+from taskqp.tasks.pose import PoseTask
+from taskqp.tasks.posture import PostureTask
+
+if TYPE_CHECKING:
+    from taskqp.model.robot import Robot
+    from taskqp.terms import SolveResult, Term
+
+__all__ = ["MAX_WAIT", "CommonCycle", "CycleReplay", "Replayable", "prepare",
+           "replayable_stack"]
+
+#: the most cycles a replay that found a change waits before noting the state again
+MAX_WAIT = 64
+
+
+@runtime_checkable
+class Replayable(Protocol):
+    """What a stack item (or the solver) offers :class:`CycleReplay`."""
+
+    #: attribute names (dotted: attributes of attributes) whose values decide the fed path
+    replay_state: tuple[str, ...]
+
+    def replayable(self) -> bool:
+        """Whether the last cycle took the path ``replay`` repeats (an item's
+        ``replay(robot, q, t, dt) -> bool`` writes its fed rows again, False: it cannot;
+        the solver's ``replay()`` answers from them, None: its ``solve`` decides)."""
+        ...
+
+
+def prepare() -> None:
+    """Make the common stack's compiled cycle (:mod:`taskqp.replay_kernels`) now: a
+    controller of the closed form calls it when it is built, so that no cycle compiles."""
+    replay_kernels.kernels()
+
+
+def replayable_stack(items: Sequence[Any], solver: Any) -> bool:
+    """Whether every item and the solver have the replay members (their classes may say
+    ``replay_state = ()``: never)."""
+    return all(isinstance(x, Replayable) and x.replay_state for x in (*items, solver))
+
+
+class CycleReplay:
+    """The replay of one controller's cycle (module docstring): :meth:`arm` after a full
+    cycle, :meth:`run` for the next ones. (No ``__slots__``: a profile times :meth:`run`
+    by a wrapper set on the instance, :class:`~taskqp.sim.profile.CycleProfile`.)"""
+
+    def __init__(self, items: Sequence[Any], solver: Any, robot: Robot) -> None:
+        self._robot = robot
+        self._common: CommonCycle | None = None  # the one-call cycle (arm), if it fits
+        self._items = (*items, solver)
+        self._getters = tuple(attrgetter(*x.replay_state) for x in self._items)
+        self._replays: tuple[Callable[[Robot, np.ndarray, float, float], bool], ...] = tuple(
+            item.replay for item in items)
+        self._solver = solver
+        self._snapshot: list[Any] = []
+        self._armed = False
+        self._thread = 0
+        self._wait = 1  # cycles to wait before noting again after a change
+        self._waited = 0
+        self._runs = 0  # replays since the state was noted
+        self._terms: list[Term] = []  # the fed terms (the same objects every such cycle)
+
+    @property
+    def armed(self) -> bool:
+        """Whether the next :meth:`run` may replay."""
+        return self._armed
+
+    def disarm(self) -> None:
+        """The next cycles run the full way until :meth:`arm` notes the state again."""
+        self._armed = False
+
+    def arm(self, terms: list[Term]) -> None:
+        """After a full cycle of ``terms``: note the state when every item and the solver
+        took their fed path (and the wait after a change is over)."""
+        if self._waited < self._wait:
+            self._waited += 1
+            return
+        for x in self._items:
+            if not x.replayable():
+                return
+        try:
+            self._snapshot = list(map(call, self._getters, self._items))
+        except AttributeError:  # (an item's feed gone: it is not fed)
+            return
+        self._terms = list(terms)
+        self._thread = get_ident()
+        self._armed = True
+        self._runs = 0
+        self._common = CommonCycle.build(self._items[:-1], self._solver, self._robot)
+
+    def run(self, robot: Robot, q: np.ndarray, t: float, dt: float
+            ) -> tuple[list[Term], SolveResult | None] | None:
+        """The cycle's terms and the solver's answer (None: :meth:`solve` of the terms is
+        the answer, the rows written), or None with nothing answered: the full way."""
+        try:
+            same = (list(map(call, self._getters, self._items)) == self._snapshot
+                    and get_ident() == self._thread)
+        except (ValueError, AttributeError):  # (an array replaced: == has no single truth)
+            same = False
+        if not same:  # a change: wait longer before noting again, unless it came late
+            self._armed = False
+            self._waited = 0
+            self._wait = 1 if self._runs >= MAX_WAIT else min(2 * self._wait, MAX_WAIT)
+            return None
+        self._runs += 1
+        common = self._common
+        if common is not None:
+            answer = common.run(robot, q, dt)
+            if answer is not False:
+                return self._terms.copy(), answer  # type: ignore[return-value]
+            self._common = None  # (what it cannot take: the items' replays from now on)
+        for replay in self._replays:
+            if not replay(robot, q, t, dt):
+                self._armed = False
+                return None
+        return self._terms.copy(), self._solver.replay()
+
+
+class CommonCycle:
+    """The replayed cycle of the common stack in one compiled call
+    (:mod:`taskqp.replay_kernels`): at most one 6-D :class:`~taskqp.tasks.pose.PoseTask`,
+    one :class:`~taskqp.tasks.posture.PostureTask` and one
+    :class:`~taskqp.limits.joint_limits.JointLimits`, in any order, under the
+    :class:`~taskqp.solvers.reference.ReferenceSolver`, on a robot with nq = nv. Made by
+    :meth:`build` when the items' fed rows are where the kernel finds them (columns of the
+    arena's buffer, the arena's bound rows); :meth:`run` is the items' replays and the
+    solver's in one call, the same floats."""
+
+    __slots__ = ("_W", "_cols", "_cycle", "_limits", "_n", "_none", "_packed", "_pose",
+                 "_posture", "_root")
+
+    def __init__(self, cycle: Any, W: np.ndarray, cols: np.ndarray, pose: PoseTask | None,
+                 posture: PostureTask | None, limits: JointLimits | None, n: int) -> None:
+        self._cycle, self._W, self._cols, self._n = cycle, W, cols, n
+        self._pose, self._posture, self._limits = pose, posture, limits
+        self._none = np.zeros(0)
+        self._root = self._none if posture is None else posture.replay_root
+        self._packed = np.zeros((4, 0)) if limits is None else limits.replay_packed
+
+    @classmethod
+    def build(cls, items: Sequence[Any], solver: Any, robot: Robot) -> CommonCycle | None:
+        """The one-call cycle of ``items`` (their last cycle fed), or None when they are
+        not the common stack or their rows are not where the kernel reads them."""
+        kern = replay_kernels.kernels()
+        if kern is None or not isinstance(solver, ReferenceSolver) or robot.nq != robot.nv:
+            return None
+        found: dict[type, Any] = {}
+        for item in items:
+            kind = type(item)
+            if kind not in (PoseTask, PostureTask, JointLimits) or kind in found:
+                return None
+            found[kind] = item
+        pose, posture, limits = (found.get(k) for k in (PoseTask, PostureTask, JointLimits))
+        W, n = solver.arena, robot.nv
+        rows = int(W[1]) + n  # the buffer Bᵀ: (n + 1) × rows after the header and bounds
+        start = HEAD + 3 * n
+        base = W.ctypes.data
+
+        def column(view: np.ndarray, length: int) -> int:
+            """s of a row view Bᵀ[n, s : s + length] of the arena's buffer (−1: not one)."""
+            s = (view.ctypes.data - base) // 8 - start - n * rows
+            fits = (view.shape == (length,) and view.strides == (8,) and s >= 0
+                    and s + length <= rows)
+            return s if fits else -1
+
+        cols = np.full(3, -1, dtype=np.int64)
+        if pose is not None:
+            A, b = pose._feed.offer.rows
+            cols[0] = s = column(b, 6)
+            if s < 0 or A.shape != (6, n) or A.strides != (8, 8 * rows) \
+                    or A.ctypes.data != base + 8 * (start + s):
+                return None
+        if posture is not None:
+            cols[1] = column(posture._feed.offer.rows[1], n)
+            if cols[1] < 0 or posture.replay_root.shape != (n,):
+                return None
+        if limits is not None:
+            LU = limits._feed.offer.rows[0]
+            if (LU.shape != (2, n) or LU.strides != (8 * n, 8) or LU.ctypes.data != base
+                    + 8 * HEAD or limits.replay_packed.shape != (4, n)):
+                return None
+            cols[2] = 1
+        return cls(kern.cycle, W, cols, pose, posture, limits, n)
+
+    def run(self, robot: Robot, q: np.ndarray, dt: float) -> SolveResult | bool | None:
+        """The cycle (the rows written, the items' outputs kept) and the solver's answer
+        (None: :meth:`~taskqp.solvers.reference.ReferenceSolver.solve` decides), or False:
+        arrays the kernel does not take (nothing kept; the full way)."""
+        none, n = self._none, self._n
+        pose, posture = self._pose, self._posture
+        xq = J = par = out = none
+        pd = tq = ff = e = xdot = none
+        gain = klim = 1.0
+        if pose is not None:
+            got = pose.replay_inputs(robot)
+            if got is None:
+                return False
+            xq, J, par = got
+            pd = pose.position
+            if pd.__class__ is not np.ndarray or pd.shape != (3,):
+                return False
+            out = np.empty(13)
+        if posture is not None:
+            tq, gain, given = posture.target_q, posture.gain, posture.feedforward
+            shape = self._root.shape
+            if tq.__class__ is not np.ndarray or tq.shape != shape or not (
+                    given is None or (given.__class__ is np.ndarray and given.shape == shape)):
+                return False
+            e = np.empty(n)
+            if given is not None:
+                ff = given
+            xdot = np.empty(n) if (gain != 1.0 or given is not None) else none
+        if self._limits is not None:
+            klim = self._limits.gain / dt
+        qd = np.empty(n)
+        try:
+            code, scale = self._cycle(self._W, self._cols, q, xq, J, pd, par,
+                                      tq, ff, gain, self._root, self._packed, klim, out, e,
+                                      xdot, qd)
+        except TypeError:  # arrays or numbers the kernel has no signature for
+            return False
+        if pose is not None:
+            pose.replayed(out, J)
+        if posture is not None:
+            posture.replayed(e, e if xdot is none else xdot)
+        return ReferenceSolver.arena_answer(code, scale, qd)

@@ -1,0 +1,100 @@
+"""The common stack's replayed cycle in one compiled call (numba, optional).
+
+On the common stack of the closed form — at most one 6-D :class:`~taskqp.tasks.pose.
+PoseTask`, one :class:`~taskqp.tasks.posture.PostureTask` and one
+:class:`~taskqp.limits.joint_limits.JointLimits` — a replayed cycle
+(:mod:`taskqp.replay`) is three compiled passes and the solver's arena call, each its own
+call from Python. :func:`_cycle` makes them one call: the pose task's pass
+(:func:`taskqp.tasks.pose_kernels._pass`) into its rows of the arena's buffer, the
+posture's rows (e = q_target − q, ẋ = gain e + ẋ_ff, √w ẋ: numpy's operations in numpy's
+order), the joint limits' bounds (:func:`taskqp.limits.joint_limit_kernels._bounds`)
+into the arena's bound rows, then Eq. 3.18 from the arena
+(:func:`taskqp.solvers.reference_kernels._from_arena`). The same functions inlined, no
+fastmath: the same floats as the separate calls.
+
+The arena's layout is :mod:`taskqp.solvers.reference_kernels`' (:data:`~taskqp.solvers.
+reference_kernels.HEAD`, the bounds' rows, 1/v, then the buffer Bᵀ of (n + 1) × (m + n));
+a task's rows are columns of Bᵀ, given by their first column (−1: no such task).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from taskqp.compiled import OPTIONS, build, inline_helpers
+from taskqp.limits import joint_limit_kernels
+from taskqp.limits.joint_limit_kernels import _bounds
+from taskqp.solvers import reference_kernels
+from taskqp.solvers.reference_kernels import HEAD
+from taskqp.tasks import pose_kernels
+from taskqp.tasks.pose_kernels import _pass
+
+__all__ = ["Kernels", "kernels"]
+
+_from_arena = reference_kernels._from_arena  # (made the jitted helper by its kernels)
+
+
+def _cycle(W: Any, cols: Any, q: Any, xq: Any, J: Any, pd: Any, par: Any, tq: Any, ff: Any,
+           gain: float, root: Any, packed: Any, klim: float, out: Any, e: Any, xdot: Any,
+           qd: Any) -> tuple[int, float]:  # pragma: no cover - compiled
+    """The fed writes of the tasks of ``cols`` (first columns in Bᵀ of the pose's and the
+    posture's rows, 1 or −1 for the joint limits' bounds) and the arena's answer into
+    ``qd``: (code, scale) of :func:`~taskqp.solvers.reference_kernels._eq318`.
+
+    The pose: frame pose ``xq``, Jacobian ``J``, goal ``pd``, constants ``par``, e and the
+    pose into ``out`` (13). The posture: target ``tq``, ``gain``, feed-forward ``ff`` (or
+    none), √w in every row ``root``; e into ``e``, ẋ into ``xdot`` (none: ẋ is e). The
+    joint limits: constants ``packed`` (4, m), k = gain/dt ``klim``."""
+    n = q.shape[0]
+    rows = int(W[1]) + n
+    start = HEAD + 3 * n
+    Bt = W[start : start + (n + 1) * rows].reshape((n + 1, rows))
+    s = cols[0]
+    if s >= 0:
+        _pass(xq, pd, par, J, Bt[:n, s : s + 6].T, Bt[n, s : s + 6], out)
+    s = cols[1]
+    if s >= 0:
+        scaled = gain != 1.0
+        fed = ff.shape[0] != 0
+        keep = xdot.shape[0] != 0
+        for i in range(n):
+            d = tq[i] - q[i]
+            e[i] = d
+            if scaled:
+                d = d * gain
+            if fed:
+                d = d + ff[i]
+            if keep:
+                xdot[i] = d
+            Bt[n, s + i] = d * root[i]
+    if cols[2] >= 0:
+        _bounds(packed, q, klim, W[HEAD : HEAD + 2 * n].reshape((2, n)))
+    none = W[0:0]
+    return _from_arena(W, none.reshape((0, n)), none, none, qd)
+
+
+class Kernels:
+    """``cycle(...)`` (:func:`_cycle`) for the goals and feed-forward of any layout, the
+    rest (pinocchio's Jacobian included) C-contiguous."""
+
+    def __init__(self, numba: Any) -> None:
+        # the kernels whose helpers _cycle inlines, made first (their helpers jitted)
+        if (pose_kernels.kernels() is None or joint_limit_kernels.kernels() is None
+                or reference_kernels.kernels() is None):
+            raise RuntimeError("the pose, joint-limit or reference kernels are unavailable")
+        globals()["_from_arena"] = reference_kernels._from_arena
+        inline_helpers(numba, globals(), ("_pass", "_bounds"))
+        nt = numba.types
+        f8 = nt.float64
+        c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
+        a1 = nt.Array(f8, 1, "A")
+        i1 = nt.Array(nt.int64, 1, "C")
+        sig = nt.Tuple((nt.int64, f8))(c1, i1, c1, c1, c2, a1, c1, a1, a1, f8, c1, c2, f8,
+                                       c1, c1, c1, c1)
+        self.cycle = numba.njit([sig], **OPTIONS)(_cycle)
+
+
+def kernels() -> Kernels | None:
+    """The compiled cycle, or None (:func:`taskqp.compiled.build`)."""
+    return build("replayed cycle", Kernels)
+

@@ -1,0 +1,276 @@
+"""The replay of fed reference cycles (taskqp.replay): the full path's answer, bit for bit.
+
+Two controllers on two copies of the same robot and stack, one replaying and one not,
+run side by side while every parameter the fed path reads is changed in turn: their q̇,
+status, info, errors and terms must agree exactly every cycle, and the replaying one
+must really replay (most cycles)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+import taskqp
+from taskqp.controller import Controller
+from taskqp.limits import JointLimits
+from taskqp.replay import MAX_WAIT, CommonCycle, CycleReplay
+from taskqp.solvers.reference import ReferenceSolver
+from taskqp.tasks import PoseTask, PostureTask, Task
+
+pytestmark = pytest.mark.skipif(
+    ReferenceSolver(2)._kernels is None, reason="the replay needs the compiled kernels")
+
+_Stack = tuple[taskqp.Robot, PoseTask, PostureTask, JointLimits, Controller]
+
+
+def _near_limits(robot: taskqp.Robot) -> np.ndarray:
+    """The ready pose with joints 4 and 6 within 1.5 and 2 cm of a limit (rad): their
+    position bounds are not cut by the velocity limits there, so they shape q̇."""
+    q = robot.neutral()
+    q[3] = robot.upper[3] - 0.015
+    q[5] = robot.lower[5] + 0.02
+    return q
+
+
+def _stack(replay: bool) -> _Stack:
+    robot = taskqp.load_robot("panda")
+    q = _near_limits(robot)
+    p0, quat0 = robot.frame_pose(q, "panda_hand")
+    pose = PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0)
+    posture = PostureTask(q.copy(), gain=1.0, weight=1e-4)
+    limits = JointLimits()
+    ctrl = Controller(robot, [pose, posture, limits], solver="reference", damping=0.01,
+                      dt=0.01)
+    if not replay:
+        ctrl._allow_replay = False
+        ctrl._replay = None
+    return robot, pose, posture, limits, ctrl
+
+
+@pytest.fixture(params=["one call", "each item"])
+def replays(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
+            ) -> tuple[list[int], bool]:
+    """([cycles replayed] by CycleReplay.run, whether in one call), in both ways: the
+    common stack's one compiled call (CommonCycle) and each item's replay (CommonCycle's
+    build made to refuse)."""
+    if request.param == "each item":
+        monkeypatch.setattr(CommonCycle, "build", classmethod(lambda cls, *a: None))
+    count = [0]
+    inner = CycleReplay.run
+
+    def run(self: CycleReplay, *args: Any) -> Any:
+        got = inner(self, *args)
+        count[0] += got is not None
+        return got
+
+    monkeypatch.setattr(CycleReplay, "run", run)
+    return count, request.param == "one call"
+
+
+def _same_cycle(a: Controller, b: Controller, qa: np.ndarray, qb: np.ndarray, k: int) -> None:
+    ra, rb = a.last_result, b.last_result
+    assert ra is not None and rb is not None
+    np.testing.assert_array_equal(qa.view(np.int64), qb.view(np.int64), err_msg=f"cycle {k}")
+    assert ra.status == rb.status, k
+    assert ra.info == rb.info, k
+    assert a.errors() == b.errors(), k
+    assert [(t.name, type(t).__name__, t.priority) for t in a.last_terms] == \
+        [(t.name, type(t).__name__, t.priority) for t in b.last_terms], k
+    for ta, tb in zip(a.last_terms, b.last_terms, strict=True):
+        for field in ("J", "xdot", "lower", "upper", "velocity"):
+            va, vb = getattr(ta, field, None), getattr(tb, field, None)
+            if isinstance(va, np.ndarray):
+                np.testing.assert_array_equal(va, vb, err_msg=f"cycle {k} {ta.name}.{field}")
+        if hasattr(ta, "weight"):
+            assert ta.weight == tb.weight and type(ta.weight) is type(tb.weight), k
+
+
+#: the changes made to both stacks in turn, every parameter the fed path reads, and
+#: whether the stack replays after it (a hard task, an int weight, λ = 0, joint limits
+#: without position bounds, a position-only task, other levels: not the fed way)
+_CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
+    (lambda s: setattr(s[1], "kv", 5.0), True),
+    (lambda s: setattr(s[1], "kw", 4.0), True),
+    (lambda s: s[1].set_target(s[1].position, np.array([0.0, 1.0, 0.0, 0.0])), True),
+    (lambda s: s[1].set_target(s[1].position + 0.01, velocity=np.full(6, 0.01)), True),
+    (lambda s: setattr(s[1], "weight", 2.0), False),
+    (lambda s: setattr(s[1], "weight", 1.0), True),
+    (lambda s: setattr(s[1], "weight", 1), False),  # an int: the unfed path
+    (lambda s: setattr(s[1], "weight", 1.0), True),
+    (lambda s: setattr(s[1], "v_max", 0.05), True),
+    (lambda s: setattr(s[1], "w_max", 0.1), True),
+    (lambda s: (setattr(s[1], "v_max", None), setattr(s[1], "w_max", None)), True),
+    (lambda s: s[2].set_target(s[2].target_q + 0.1), True),
+    (lambda s: setattr(s[2], "gain", 2.0), True),
+    (lambda s: setattr(s[2], "weight", 1e-3), True),
+    (lambda s: setattr(s[2], "feedforward", np.full(7, 0.01)), True),
+    (lambda s: setattr(s[2], "v_max", 0.5), False),
+    (lambda s: (setattr(s[2], "v_max", None), setattr(s[2], "feedforward", None)), True),
+    (lambda s: setattr(s[3], "gain", 0.5), True),
+    (lambda s: setattr(s[4], "dt", 0.005), True),
+    (lambda s: setattr(s[4].solver, "damping", 0.05), True),
+    (lambda s: setattr(s[1], "priority", 1), False),
+    (lambda s: setattr(s[1], "priority", 0), True),
+    (lambda s: setattr(s[1], "hard", True), False),
+    (lambda s: setattr(s[1], "hard", False), True),
+    (lambda s: s[4].reset(), True),
+    (lambda s: setattr(s[1], "name", "hand"), True),
+    (lambda s: setattr(s[3], "name", "limits"), True),
+    (lambda s: setattr(s[2], "name", "rest"), True),
+    (lambda s: setattr(s[3], "position", False), False),
+    (lambda s: setattr(s[3], "position", True), True),
+    (lambda s: setattr(s[2], "priority", 1), False),
+    (lambda s: setattr(s[2], "priority", 0), True),
+    (lambda s: s[2].bind(s[0]), True),  # new constant rows
+    (lambda s: s[3].bind(s[0]), True),  # new bounds' constants
+    (lambda s: setattr(s[4], "tasks", [s[3], s[2], s[1]]), True),  # another order
+    (lambda s: setattr(s[4].solver, "damping", 0.0), False),  # λ = 0: not the arena's way
+    (lambda s: setattr(s[4].solver, "damping", 0.01), True),
+    (lambda s: s[1].__setattr__("quaternion", None), False),  # position only: other rows
+]
+#: cycles between two changes: more than a wait's longest plus MAX_WAIT replays
+_SPACING = 2 * MAX_WAIT + 8
+
+
+def test_the_replay_is_the_full_path_bit_for_bit_while_everything_changes(
+        replays: tuple[list[int], bool]) -> None:
+    A, B = _stack(True), _stack(False)
+    count = replays[0]
+    qa, qb = _near_limits(A[0]), _near_limits(B[0])
+    p0 = A[1].position.copy()
+    replaying = True
+    near = np.inf  # the closest a joint came to a limit (rad)
+    for k in range(_SPACING * (len(_CHANGES) + 1)):
+        i, at = divmod(k, _SPACING)
+        if at == 0 and 0 < i <= len(_CHANGES):
+            change, after = _CHANGES[i - 1]
+            replay = A[4]._replay
+            # each change is made while the replay runs, so that it is the replay that
+            # finds it (when the stack replayed before it)
+            assert replay is not None and replay.armed is replaying, i
+            for s in (A, B):
+                change(s)
+            replaying = after
+        for s in (A, B):
+            s[1].set_target(p0 + 0.05 * np.array([0.0, np.sin(0.02 * k), np.cos(0.02 * k) - 1]))
+        da, db = A[4].step(qa, 0.01 * k), B[4].step(qb, 0.01 * k)
+        _same_cycle(A[4], B[4], da, db, k)
+        qa, qb = A[0].integrate(qa, da, 0.01), B[0].integrate(qb, db, 0.01)
+        near = min(near, float(np.min(np.minimum(qa - A[0].lower, A[0].upper - qa))))
+        if k == _SPACING * 30 + 20:  # a jump in q (a restart elsewhere)
+            qa, qb = qa + 0.05, qb + 0.05
+    assert count[0] > 0.6 * k, count[0]  # it did replay, most of the time
+    assert near < 0.01  # (the position bounds were in play)
+
+
+def test_a_steady_loop_replays_every_cycle_after_the_first_ones(
+        replays: tuple[list[int], bool]) -> None:
+    robot, pose, _, _, ctrl = _stack(True)
+    count, one_call = replays
+    q = robot.neutral()
+    p0 = pose.position.copy()
+    for k in range(300):
+        pose.set_target(p0 + 0.05 * np.array([0.0, np.sin(0.02 * k), 0.0]))
+        q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+    assert count[0] >= 296, count[0]
+    assert ctrl.last_status == "ok"
+    assert ctrl._replay is not None
+    assert (ctrl._replay._common is not None) is one_call
+
+
+def test_a_parameter_changed_every_cycle_costs_few_attempts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a change found by a replay, the next notes wait 2, 4, ... MAX_WAIT cycles:
+    a gain changed every cycle makes about one attempt per MAX_WAIT cycles, and gives the
+    full path's q̇."""
+    attempts = [0]
+    inner = CycleReplay.run
+
+    def run(self: CycleReplay, *args: Any) -> Any:
+        attempts[0] += 1
+        return inner(self, *args)
+
+    monkeypatch.setattr(CycleReplay, "run", run)
+    A, B = _stack(True), _stack(False)
+    qa = qb = A[0].neutral()
+    for k in range(20 * MAX_WAIT):
+        A[1].kv = B[1].kv = 10.0 + 1e-3 * k
+        da, db = A[4].step(qa, 0.01 * k), B[4].step(qb, 0.01 * k)
+        np.testing.assert_array_equal(da, db)
+        qa, qb = A[0].integrate(qa, da, 0.01), B[0].integrate(qb, db, 0.01)
+    assert 10 <= attempts[0] <= 20 + 6, attempts[0]
+
+
+def test_a_stack_with_a_task_of_its_own_or_the_qp_does_not_replay() -> None:
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+
+    class Mine(Task):
+        def error(self, robot: taskqp.Robot, q: np.ndarray) -> np.ndarray:
+            return np.zeros(1)
+
+        def jacobian(self, robot: taskqp.Robot, q: np.ndarray) -> np.ndarray:
+            return np.ones((1, robot.nv))
+
+    mine = Controller(robot, [PostureTask(q.copy()), Mine(), JointLimits()])
+    assert mine._replay is None
+    qp = Controller(robot, [PostureTask(q.copy()), JointLimits()], solver="qp")
+    assert qp._replay is None
+    ref = Controller(robot, [PostureTask(q.copy()), JointLimits()])
+    assert ref._replay is not None
+    ref.tasks = [*ref.tasks, Mine()]  # a new stack: its own (no) replay
+    ref.step(q)
+    assert ref._replay is None
+
+
+def test_another_thread_takes_the_full_path() -> None:
+    """The offers are a thread's: a cycle stepped in another thread is not replayed, and
+    gives the full path's q̇."""
+    A, B = _stack(True), _stack(False)
+    qa = A[0].neutral()
+    for k in range(10):
+        da, db = A[4].step(qa, 0.01 * k), B[4].step(qa, 0.01 * k)
+        np.testing.assert_array_equal(da, db)
+        qa = A[0].integrate(qa, da, 0.01)
+    assert A[4]._replay is not None and A[4]._replay.armed
+    got: dict[str, np.ndarray] = {}
+    worker = threading.Thread(target=lambda: got.update(a=A[4].step(qa, 0.2),
+                                                       b=B[4].step(qa, 0.2)))
+    worker.start()
+    worker.join()
+    np.testing.assert_array_equal(got["a"], got["b"])
+    assert not A[4]._replay.armed
+
+
+#: the public attributes of each replaying class that its replay reads afresh every cycle
+#: or that no cycle reads (bind-time settings, reporting); every other public attribute
+#: must be in its ``replay_state``. A new attribute fails here until it is placed.
+_NOT_IN_STATE = {
+    PoseTask: {"position", "quaternion", "feedforward",  # afresh
+               "frame", "gain", "goal", "tolerance"},  # bind-time, unused by the pass, reports
+    PostureTask: {"target_q", "gain", "feedforward",  # afresh
+                  "goal", "tolerance", "last_error"},  # reports
+    JointLimits: {"gain",  # afresh
+                  "margin", "velocity", "velocity_scale"},  # bind-time
+    ReferenceSolver: {"nv"},
+}
+
+
+@pytest.mark.parametrize("cls", list(_NOT_IN_STATE), ids=lambda c: c.__name__)
+def test_every_public_attribute_is_placed(cls: type) -> None:
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+    p, quat = robot.frame_pose(q, "panda_hand")
+    ctrl = Controller(robot, [PoseTask("panda_hand", p, quat), PostureTask(q.copy()),
+                              JointLimits()])
+    ctrl.step(q)
+    obj = ctrl.solver if cls is ReferenceSolver else next(
+        x for x in ctrl.tasks if type(x) is cls)
+    public = {k for k in vars(obj) if not k.startswith("_")}
+    state = {name.split(".")[0] for name in cls.replay_state}  # type: ignore[attr-defined]
+    assert public - state == _NOT_IN_STATE[cls], public - state
+
