@@ -26,10 +26,11 @@ terms, errors and status (the tests run both side by side while changing every
 parameter). Anything else — a changed parameter, another thread, a task that cannot
 replay, an arena answer other than the plain or saturated q̇ — runs the cycle the full
 way (for the last, the rows already written: the solver's ``solve`` decides). After a
-replay that found a change, the next attempt to note the state again waits a few
-cycles, doubling up to :data:`MAX_WAIT`, so that a stack whose parameters change every
-cycle pays little for the attempts (a change after :data:`MAX_WAIT` replays starts the
-wait afresh). Items opt in with the three members of :class:`Replayable`
+replay that found a change, and after a cycle that did not take the fed path, the next
+attempt to note the state again waits a few cycles, doubling up to :data:`MAX_WAIT`, so
+that a stack whose parameters change every cycle, or whose items do not feed (a
+position-only pose task), pays little for the attempts (a change after :data:`MAX_WAIT`
+replays starts the wait afresh). Items opt in with the three members of :class:`Replayable`
 (``replay_state``, ``replayable()``, ``replay(robot, q, t, dt)``; the solver's
 ``replay()`` takes no argument); an item without them (a user's task) keeps the whole
 stack on the full path.
@@ -102,21 +103,17 @@ class CycleReplay:
             item.replay for item in items)
         self._solver = solver
         self._snapshot: list[Any] = []
-        self._armed = False
+        #: whether the next :meth:`run` may replay (read by the controller every cycle)
+        self.armed = False
         self._thread = 0
         self._wait = 1  # cycles to wait before noting again after a change
         self._waited = 0
         self._runs = 0  # replays since the state was noted
         self._terms: list[Term] = []  # the fed terms (the same objects every such cycle)
 
-    @property
-    def armed(self) -> bool:
-        """Whether the next :meth:`run` may replay."""
-        return self._armed
-
     def disarm(self) -> None:
         """The next cycles run the full way until :meth:`arm` notes the state again."""
-        self._armed = False
+        self.armed = False
 
     def arm(self, terms: list[Term]) -> None:
         """After a full cycle of ``terms``: note the state when every item and the solver
@@ -126,16 +123,23 @@ class CycleReplay:
             return
         for x in self._items:
             if not x.replayable():
+                self._back_off()  # (a stack whose items do not feed: rare attempts)
                 return
         try:
             self._snapshot = list(map(call, self._getters, self._items))
         except AttributeError:  # (an item's feed gone: it is not fed)
+            self._back_off()
             return
         self._terms = list(terms)
         self._thread = get_ident()
-        self._armed = True
+        self.armed = True
         self._runs = 0
         self._common = CommonCycle.build(self._items[:-1], self._solver, self._robot)
+
+    def _back_off(self) -> None:
+        """Wait twice as long (up to :data:`MAX_WAIT` cycles) before the next note."""
+        self._waited = 0
+        self._wait = min(2 * self._wait, MAX_WAIT)
 
     def run(self, robot: Robot, q: np.ndarray, t: float, dt: float
             ) -> tuple[list[Term], SolveResult | None] | None:
@@ -147,9 +151,10 @@ class CycleReplay:
         except (ValueError, AttributeError):  # (an array replaced: == has no single truth)
             same = False
         if not same:  # a change: wait longer before noting again, unless it came late
-            self._armed = False
-            self._waited = 0
-            self._wait = 1 if self._runs >= MAX_WAIT else min(2 * self._wait, MAX_WAIT)
+            self.armed = False
+            if self._runs >= MAX_WAIT:
+                self._wait = 1
+            self._back_off()
             return None
         self._runs += 1
         common = self._common
@@ -160,7 +165,7 @@ class CycleReplay:
             self._common = None  # (what it cannot take: the items' replays from now on)
         for replay in self._replays:
             if not replay(robot, q, t, dt):
-                self._armed = False
+                self.armed = False
                 return None
         return self._terms.copy(), self._solver.replay()
 

@@ -176,7 +176,7 @@ def test_a_steady_loop_replays_every_cycle_after_the_first_ones(
     for k in range(300):
         pose.set_target(p0 + 0.05 * np.array([0.0, np.sin(0.02 * k), 0.0]))
         q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
-    assert count[0] >= 296, count[0]
+    assert count[0] >= 294, count[0]  # (the first cycles make the offers and the note)
     assert ctrl.last_status == "ok"
     assert ctrl._replay is not None
     assert (ctrl._replay._common is not None) is one_call

@@ -73,7 +73,9 @@ def _chatty(folder: Path, duration: float = 0.2) -> Path:
     return path
 
 
-def _cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+def _cli(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    # (the first runs on a fresh machine compile the numba kernels: over 2 minutes seen on
+    # a loaded 2-core host for the QP's, before their cache exists)
     return subprocess.run([sys.executable, "-m", "taskqp", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT)
 
