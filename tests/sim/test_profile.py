@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_kernels
 
 import taskqp
 from taskqp.cli.main import main
@@ -81,10 +82,7 @@ def test_a_replayed_cycle_is_a_part_of_its_own(monkeypatch: pytest.MonkeyPatch) 
     """A closed-form cycle replayed (taskqp.replay) is timed as "replayed cycle": the tasks'
     terms and the solver's solve are not called in it. A clock that moves 1 ns a read
     shows which parts ran."""
-    from taskqp.solvers.reference import ReferenceSolver
-
-    if ReferenceSolver(2)._kernels is None:
-        pytest.skip("the replay needs the compiled kernels")
+    require_kernels()  # (the replay is the compiled path's)
     ticks = [0]
 
     def clock() -> int:
@@ -140,6 +138,7 @@ def test_held_floor_cycles_time_their_distances() -> None:
     distance part is timed in those cycles too (its median is not 0)."""
     from taskqp.eval import bench_qp
 
+    require_kernels()  # (the held cycle is the compiled floor's)
     robot = taskqp.load_robot("panda")
     q = robot.neutral()
     p, quat = robot.frame_pose(q, "panda_hand")
