@@ -74,8 +74,8 @@ def _cycle(W: Any, cols: Any, q: Any, xq: Any, J: Any, pd: Any, par: Any, tq: An
 
 
 class Kernels:
-    """``cycle(...)`` (:func:`_cycle`) for the goals and feed-forward of any layout, the
-    rest (pinocchio's Jacobian included) C-contiguous."""
+    """``cycle(...)`` (:func:`_cycle`) for C-contiguous writable arrays (pinocchio's
+    Jacobian and frame pose included)."""
 
     def __init__(self, numba: Any) -> None:
         # the kernels whose helpers _cycle inlines, made first (their helpers jitted)
@@ -87,9 +87,12 @@ class Kernels:
         nt = numba.types
         f8 = nt.float64
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
-        a1 = nt.Array(f8, 1, "A")
         i1 = nt.Array(nt.int64, 1, "C")
-        sig = nt.Tuple((nt.int64, f8))(c1, i1, c1, c1, c2, a1, c1, a1, a1, f8, c1, c2, f8,
+        # every array C-contiguous and writable, as set_target, the constructors and the
+        # controller's check make them: one signature that each call matches exactly (a
+        # layout it does not name would cost a conversion search a call, ~3 µs); another
+        # array raises numba's TypeError, and the items' own replays take over
+        sig = nt.Tuple((nt.int64, f8))(c1, i1, c1, c1, c2, c1, c1, c1, c1, f8, c1, c2, f8,
                                        c1, c1, c1, c1)
         self.cycle = numba.njit([sig], **OPTIONS)(_cycle)
 
