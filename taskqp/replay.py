@@ -242,7 +242,8 @@ class CommonCycle:
         arrays the kernel does not take (nothing kept; the full way)."""
         none, n = self._none, self._n
         pose, posture = self._pose, self._posture
-        xq = J = par = out = none
+        xq = par = out = none
+        J = self._packed[:0]  # (no pose: a (0, m) array for the kernel's 2-D argument)
         pd = tq = ff = e = xdot = none
         gain = klim = 1.0
         if pose is not None:

@@ -221,7 +221,15 @@ def test_a_stack_with_a_task_of_its_own_or_the_qp_does_not_replay() -> None:
     qp = Controller(robot, [PostureTask(q.copy()), JointLimits()], solver="qp")
     assert qp._replay is None
     ref = Controller(robot, [PostureTask(q.copy()), JointLimits()])
+    full = Controller(robot, [PostureTask(q.copy()), JointLimits()])
+    full._replay = None
     assert ref._replay is not None
+    qa = q + 0.3
+    for k in range(20):  # (no pose task: the one call still serves)
+        da, db = ref.step(qa, 0.01 * k), full.step(qa, 0.01 * k)
+        np.testing.assert_array_equal(da, db)
+        qa = robot.integrate(qa, da, 0.01)
+    assert ref._replay._common is not None
     ref.tasks = [*ref.tasks, Mine()]  # a new stack: its own (no) replay
     ref.step(q)
     assert ref._replay is None
