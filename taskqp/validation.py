@@ -12,6 +12,8 @@ argument (or the file field) and the problem:
 - quaternions ``(w, x, y, z)``: :func:`as_quaternion` (renormalised copy),
   :func:`quaternion_view` (unit norm checked, not renormalised);
 - geometry inputs: :func:`check_extent`, :func:`as_points`, :func:`as_index_array`;
+- attributes checked whenever they are assigned, after construction too:
+  :class:`Checked` (a task's gain, weight, target, ...);
 - TOML files and their fields: :func:`read_toml`, :func:`check_keys`,
   :func:`field_number`, :func:`field_numbers`, :func:`field_string`,
   :func:`field_quaternion`, :func:`angle_unit_scale`. A file reader raises
@@ -26,9 +28,9 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, overload
 
 import numpy as np
 
@@ -43,6 +45,40 @@ MAX_EXTENT = 1e7
 
 #: How far from one the norm of a unit quaternion may be (renormalised within it).
 UNIT_TOL = 1e-6
+
+
+_T = TypeVar("_T")
+
+
+class Checked(Generic[_T]):
+    """An attribute checked whenever it is assigned: ``obj.attr = value`` stores
+    ``check(obj, value)`` — the clean value, or an :class:`InputError` naming the attribute
+    and nothing changed — in the instance's ``__dict__``, in the constructor as after it.
+
+    Reading the attribute is a plain instance-dict read (the descriptor has no ``__get__``
+    at run time, so the per-cycle reads of a task's gains and targets cost nothing more);
+    a per-cycle writer that has already checked a value (``set_target``'s fast path) may
+    store it in ``__dict__`` itself.
+    """
+
+    __slots__ = ("check", "name")
+
+    def __init__(self, check: Callable[[Any, Any], _T]) -> None:
+        self.check = check
+        self.name = ""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        obj.__dict__[self.name] = self.check(obj, value)
+
+    if TYPE_CHECKING:  # what a read gives, for the type checker only (no __get__ at run time)
+        @overload
+        def __get__(self, obj: None, owner: type) -> Checked[_T]: ...
+        @overload
+        def __get__(self, obj: object, owner: type) -> _T: ...
+        def __get__(self, obj: object, owner: type) -> Any: ...
 
 
 # ----------------------------------------------------------------------------

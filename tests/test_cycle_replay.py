@@ -90,7 +90,7 @@ def _same_cycle(a: Controller, b: Controller, qa: np.ndarray, qb: np.ndarray, k:
 
 
 #: the changes made to both stacks in turn, every parameter the fed path reads, and
-#: whether the stack replays after it (a hard task, an int weight, λ = 0, joint limits
+#: whether the stack replays after it (a hard task, λ = 0, joint limits
 #: without position bounds, a position-only task, other levels: not the fed way)
 _CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
     (lambda s: setattr(s[1], "kv", 5.0), True),
@@ -99,7 +99,7 @@ _CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
     (lambda s: s[1].set_target(s[1].position + 0.01, velocity=np.full(6, 0.01)), True),
     (lambda s: setattr(s[1], "weight", 2.0), False),
     (lambda s: setattr(s[1], "weight", 1.0), True),
-    (lambda s: setattr(s[1], "weight", 1), False),  # an int: the unfed path
+    (lambda s: setattr(s[1], "weight", 1), True),  # an int: checked into the float 1.0
     (lambda s: setattr(s[1], "weight", 1.0), True),
     (lambda s: setattr(s[1], "v_max", 0.05), True),
     (lambda s: setattr(s[1], "w_max", 0.1), True),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from threading import get_ident
+from typing import Any
 
 import numpy as np
 
@@ -12,9 +13,16 @@ from taskqp.limits.base import Limit
 from taskqp.model.robot import Robot
 from taskqp.terms import Feed, JointBounds, Term
 from taskqp.ufuncs import clip as _clip
-from taskqp.validation import as_float
+from taskqp.validation import Checked, as_float
 
 _bounds_numpy = joint_limit_kernels.bounds_numpy
+
+
+def _check_gain(limits: JointLimits, value: Any) -> float:
+    gain = as_float("gain", value, minimum=0.0, strict=True)
+    if gain > 1.0:
+        raise InputError(f"gain: must be in (0, 1] (1 stops exactly at the limit), got {value}")
+    return gain
 
 
 class JointLimits(Limit):
@@ -44,6 +52,8 @@ class JointLimits(Limit):
     arithmetic that defines them.
     """
 
+    #: checked whenever assigned (in (0, 1]); may change between cycles
+    gain = Checked(_check_gain)
     _feeding = True  # its terms carry a Feed (StackItem.serve)
 
     def __init__(
@@ -60,9 +70,7 @@ class JointLimits(Limit):
         super().__init__(priority=priority, name=name or "joint_limits")
         self.position = bool(position)
         self.velocity = bool(velocity)
-        self.gain = as_float("gain", gain, minimum=0.0, strict=True)
-        if self.gain > 1.0:
-            raise InputError(f"gain: must be in (0, 1] (1 stops exactly at the limit), got {gain}")
+        self.gain = gain
         self.margin = as_float("margin", margin, minimum=0.0)
         self.velocity_scale = as_float("velocity_scale", velocity_scale, minimum=0.0, strict=True)
         self._vmax = np.empty(0)

@@ -37,9 +37,10 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from taskqp import laws
+from taskqp.errors import InputError
 from taskqp.stack import StackItem
 from taskqp.terms import Constraint, Feed, Objective, Offer, Sense, Term
-from taskqp.validation import as_float, as_optional_float
+from taskqp.validation import Checked, as_float, as_optional_float, as_vector
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
@@ -61,6 +62,23 @@ def contract_terms(fn: _F) -> _F:
 def follows_contract(terms: Callable[..., Any]) -> bool:
     """Whether a class's ``terms`` is :meth:`Task.terms` or marked :func:`contract_terms`."""
     return terms is Task.terms or bool(getattr(terms, "__taskqp_contract__", False))
+
+def _check_weight(task: Task, value: Any) -> float:
+    return as_float("weight", value, minimum=0.0, strict=True)
+
+
+def _check_gain(task: Task, value: Any) -> float:
+    return as_float("gain", value, minimum=0.0)
+
+
+def _check_v_max(task: Task, value: Any) -> float | None:
+    return as_optional_float("v_max", value, minimum=0.0, strict=True)
+
+
+def _check_feedforward(task: Task, value: Any) -> np.ndarray | None:
+    return None if value is None else as_vector("feedforward", value,
+                                                task.feedforward_rows())
+
 
 #: One row group of a task's velocity: rows [start, stop), gain (1/s), bound (task units/s).
 Group = tuple[int, int, float, float | None]
@@ -84,7 +102,17 @@ class Task(StackItem):
         True for frame tasks, False for posture-like tasks).
     tolerance : float or None
         Goal tolerance on ‖e‖ (task units; None: ``simulate``'s position tolerance).
+
+    ``weight``, ``gain``, ``v_max`` and ``feedforward`` (None, or ẋ_ff of the task's
+    rows, task units/s) may be assigned between cycles; each assignment is checked
+    (:class:`~taskqp.validation.Checked`: an :class:`~taskqp.errors.InputError` naming
+    the attribute, nothing changed).
     """
+
+    weight = Checked(_check_weight)
+    gain = Checked(_check_gain)
+    v_max = Checked(_check_v_max)
+    feedforward = Checked(_check_feedforward)
 
     #: class default of ``goal``: does reaching the run's goal mean driving this error to zero?
     has_goal = False
@@ -112,7 +140,7 @@ class Task(StackItem):
         self.hard = bool(hard)
         self.goal = type(self).has_goal if goal is None else bool(goal)
         self.tolerance = as_optional_float("tolerance", tolerance, minimum=0.0, strict=True)
-        self.feedforward: np.ndarray | None = None
+        self.feedforward = None
         self.last_error: np.ndarray | None = None  # e of the last cycle
         self._row_gains: tuple[tuple[Group, ...], np.ndarray] | None = None
 
@@ -140,6 +168,11 @@ class Task(StackItem):
         feed.written = offer
         return [term]
 
+    def feedforward_rows(self) -> int | None:
+        """The length a ``feedforward`` must have (the task's rows), None when it is known
+        only at the first cycle (:meth:`velocity` then checks it)."""
+        return None
+
     def groups(self) -> tuple[Group, ...] | None:
         """Row groups with their own gain and bound; None: one group (``gain``, ``v_max``)."""
         return None
@@ -148,6 +181,9 @@ class Task(StackItem):
         """ẋ = bound(gain · e + ẋ_ff, v_max) per row group (Eqs 3.8/3.10, 3.12/3.13)."""
         groups = self.groups()
         ff = self.feedforward
+        if ff is not None and ff.shape != e.shape:  # (a length the task knew only now)
+            raise InputError(f"{self.name}: feedforward of shape {ff.shape}, the task has "
+                             f"{e.shape[0]} rows")
         if groups is None:
             if self.v_max is None:
                 xdot = self.gain * e

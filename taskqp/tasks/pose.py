@@ -17,7 +17,14 @@ from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks import pose_kernels
 from taskqp.tasks.base import Group, Task, contract_terms
 from taskqp.terms import Constraint, Feed, Objective, Sense, Term
-from taskqp.validation import MAX_EXTENT, as_float, as_optional_float, as_quaternion, as_vector
+from taskqp.validation import (
+    MAX_EXTENT,
+    Checked,
+    as_float,
+    as_optional_float,
+    as_quaternion,
+    as_vector,
+)
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
@@ -44,6 +51,26 @@ def _in_workspace(p: np.ndarray) -> np.ndarray:
     return p
 
 
+def _check_position(task: PoseTask, value: Any) -> np.ndarray:
+    return _in_workspace(as_vector("position", value, 3))
+
+
+def _check_quaternion(task: PoseTask, value: Any) -> np.ndarray | None:
+    return None if value is None else as_quaternion("quaternion", value)
+
+
+def _check_kv(task: PoseTask, value: Any) -> float:
+    return as_float("kv", value, minimum=0.0)
+
+
+def _check_kw(task: PoseTask, value: Any) -> float:
+    return as_float("kw", value, minimum=0.0)
+
+
+def _check_w_max(task: PoseTask, value: Any) -> float | None:
+    return as_optional_float("w_max", value, minimum=0.0, strict=True)
+
+
 class PoseTask(Task):
     """End-effector path control, Eqs 3.8–3.13.
 
@@ -56,7 +83,17 @@ class PoseTask(Task):
     treat J q̇ = ẋ as an equality constraint. The run's goal: position within
     ``position_tolerance`` (m) and orientation within ``orientation_tolerance``
     (rad) of ``simulate``.
+
+    ``position``, ``quaternion`` (None: position only), ``kv``, ``kw``, ``w_max`` and the
+    base class's parameters may also be assigned between cycles, each checked on
+    assignment (an :class:`~taskqp.errors.InputError` naming it, nothing changed).
     """
+
+    position = Checked(_check_position)
+    quaternion = Checked(_check_quaternion)
+    kv = Checked(_check_kv)
+    kw = Checked(_check_kw)
+    w_max = Checked(_check_w_max)
 
     has_goal = True
     _feeding = True  # its terms carry a Feed (StackItem.serve)
@@ -84,10 +121,10 @@ class PoseTask(Task):
                          goal=goal, name=name or "pose")
         self.frame = frame
         self.kv = self.gain
-        self.kw = as_float("kw", kw, minimum=0.0)
-        self.w_max = as_optional_float("w_max", w_max, minimum=0.0, strict=True)
-        self.position = _in_workspace(as_vector("position", position, 3))
-        self.quaternion = None if quaternion is None else as_quaternion("quaternion", quaternion)
+        self.kw = kw
+        self.w_max = w_max
+        self.position = position
+        self.quaternion = quaternion
         self._fid = -1  # pinocchio frame index (bind)
         cls = type(self)  # a subclass that changes a step of the contract gets the base terms
         self._fused = (cls.error is PoseTask.error and cls.error_at is PoseTask.error_at
@@ -149,6 +186,9 @@ class PoseTask(Task):
     def rows(self) -> int:
         return 3 if self.quaternion is None else 6
 
+    def feedforward_rows(self) -> int:
+        return self.rows
+
     def set_target(self, position: Any, quaternion: Any = None, *,
                    velocity: Any = None) -> None:
         """New goal: position (3,) m and, for a 6-D task, quaternion (w, x, y, z).
@@ -167,8 +207,9 @@ class PoseTask(Task):
             # the per-cycle path (a clean position array): the same checks in plain floats
             x, y, z = position.tolist()
             if abs(x) <= MAX_EXTENT and abs(y) <= MAX_EXTENT and abs(z) <= MAX_EXTENT:  # NaN: no
-                self.position = position.copy()
-                self.feedforward = None
+                d = self.__dict__  # (checked: stored as the Checked attributes store)
+                d["position"] = position.copy()
+                d["feedforward"] = None
                 return
         position, quaternion = pose_parts(position, quaternion)  # pin.SE3 / 4x4 accepted
         p = _in_workspace(as_vector("position", position, 3))
@@ -181,7 +222,7 @@ class PoseTask(Task):
                     "build it with a quaternion to control orientation"
                 )
             quat = as_quaternion("quaternion", quaternion)
-        self.position, self.feedforward, self.quaternion = p, ff, quat
+        self.__dict__.update(position=p, feedforward=ff, quaternion=quat)  # (all checked)
 
     def bind(self, robot: Robot) -> None:
         if self.frame is None:

@@ -11,7 +11,7 @@ import numpy as np
 from taskqp.errors import InputError
 from taskqp.tasks.base import Task, contract_terms
 from taskqp.terms import Feed, Objective, Term
-from taskqp.validation import as_vector
+from taskqp.validation import Checked, as_vector
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
@@ -19,12 +19,22 @@ if TYPE_CHECKING:
 __all__ = ["PostureTask"]
 
 
+def _check_target(task: PostureTask, value: Any) -> np.ndarray:
+    return as_vector("target_q", value, task._nq)
+
+
 class PostureTask(Task):
     """Joint-space attraction: e = q_target ⊖ q, J = I, ẋ = gain e (gain in 1/s).
 
     Used at a low priority (or a small weight) to resolve redundancy; not a
-    goal of the run unless built with ``goal=True``.
+    goal of the run unless built with ``goal=True``. ``target_q`` (nq,) may be assigned
+    between cycles as :meth:`set_target` sets it, checked on assignment (of the robot's
+    nq once bound), and ``feedforward`` is of the robot's nv.
     """
+
+    target_q = Checked(_check_target)
+    _nq: int | None = None  # the robot's nq (bind): target_q's length
+    _nv: int | None = None  # the robot's nv (bind): feedforward's length
 
     _feeding = True  # its terms carry a Feed (StackItem.serve)
 
@@ -57,12 +67,20 @@ class PostureTask(Task):
                 f"target_q: expected shape ({robot.nq},) for robot {robot.name!r}, "
                 f"got {self.target_q.shape}"
             )
+        if self.feedforward is not None and self.feedforward.shape != (robot.nv,):
+            raise InputError(f"feedforward: expected shape ({robot.nv},) for robot "
+                             f"{robot.name!r}, got {self.feedforward.shape}")
+        self._nq, self._nv = robot.nq, robot.nv
         self._eye = np.eye(robot.nv)
         self._eye.flags.writeable = False  # a constant J (the QP plan copies it once)
         self._root = (math.nan, np.empty(0))  # made again for these rows (terms)
 
     def set_target(self, target_q: Any) -> None:
-        self.target_q = as_vector("target_q", target_q, self.target_q.shape[0])
+        """New target (nq,): of the length of the one it replaces."""
+        self.__dict__["target_q"] = as_vector("target_q", target_q, self.target_q.shape[0])
+
+    def feedforward_rows(self) -> int | None:
+        return self._nv
 
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         """q_target ⊖ q (nv,), rad or m (pinocchio ``difference`` when nq != nv)."""

@@ -215,7 +215,10 @@ def test_a_bad_weight_after_fed_cycles_is_still_refused(panda: taskqp.Robot) -> 
         ctrl.step(q0)
     for i, bad in ((1, -1.0), (0, -1.0)):
         keep = stack[i].weight  # type: ignore[attr-defined]
-        stack[i].weight = bad  # type: ignore[attr-defined]
+        with pytest.raises(InputError, match="weight"):  # refused where it is assigned
+            stack[i].weight = bad  # type: ignore[attr-defined]
+        assert stack[i].weight == keep  # type: ignore[attr-defined]
+        stack[i].__dict__["weight"] = bad  # (past the check) still refused by the solver
         with pytest.raises(InputError, match="weight"):
             ctrl.step(q0)
         stack[i].weight = keep  # type: ignore[attr-defined]
