@@ -882,3 +882,37 @@ def test_time_budget_bounds_the_wall_time_with_an_injected_clock(rng: np.random.
     res = s.solve(terms)
     assert res.info is not None and res.info["levels_solved"] == 4
     assert float(res.info["solve_us"]) <= 450.0 * 1.1
+
+
+@pytest.mark.parametrize("stack", ["one level", "two levels"])
+def test_damping_changed_between_cycles_is_the_damping_of_the_next_ones(
+        panda: taskqp.Robot, stack: str) -> None:
+    """solver.damping assigned mid-run: the next cycles are those of a solver built with
+    it (at the same q), on the one-level path and in the cascade; a bad value is refused
+    and changes nothing."""
+    q = panda.neutral()
+    p, quat = panda.frame_pose(q, "panda_hand")
+
+    def make(damping: float) -> Controller:
+        low = 1 if stack == "two levels" else 0
+        goal = p + np.array([0.2, -0.3, 0.1])
+        return Controller(panda, [PoseTask("panda_hand", goal, quat, kv=5.0),
+                                  PostureTask(q, weight=1e-3, priority=low), JointLimits()],
+                          solver="qp", damping=damping, dt=0.01)
+
+    changed, built = make(0.01), make(0.3)
+    qa = q.copy()
+    for _ in range(5):
+        qa = panda.integrate(qa, changed.step(qa), 0.01)
+    assert isinstance(changed.solver, QPSolver)
+    with pytest.raises(InputError, match="damping"):
+        changed.solver.damping = -1.0
+    assert changed.solver.damping == 0.01
+    before = changed.step(qa)
+    changed.solver.damping = 0.3
+    assert changed.solver.settings()["damping"] == 0.3
+    for _ in range(20):
+        da, db = changed.step(qa), built.step(qa)
+        np.testing.assert_allclose(da, db, rtol=0.0, atol=1e-6)
+        qa = panda.integrate(qa, da, 0.01)
+    assert not np.allclose(before, da, atol=1e-3)  # (it did change the answer)

@@ -114,7 +114,7 @@ class QPSolver:
         shortcut: bool = True,
     ) -> None:
         self.nv = _count("nv", nv)
-        self.damping = as_float("damping", damping, minimum=0.0)
+        self._damping = as_float("damping", damping, minimum=0.0)
         self.eps_abs = as_float("eps_abs", eps_abs, minimum=0.0, strict=True)
         if self.eps_abs > MAX_EPS_ABS:  # q̇ = 0 would pass as optimal ("ok") at eps_abs = 1
             raise InputError(f"eps_abs: must be <= {MAX_EPS_ABS:g} (rad/s-level residuals), "
@@ -127,12 +127,7 @@ class QPSolver:
             raise InputError(f"rank_tol: must be < {MAX_RANK_TOL:g} (relative singular value; "
                              f"the default is 1e-9), got {rank_tol!r}")  # strict priority lost
         self.mu_in = as_float("mu_in", mu_in, minimum=0.0, strict=True)
-        d = max(self.damping**2, self.regularization)
-        if d <= 0.0:
-            raise InputError(
-                "damping and regularization are both 0: the QPs would not be "
-                "strictly convex; give regularization > 0"
-            )
+        d = self._damping_term(self._damping)
         if not isinstance(backend, str) or backend.lower() not in BACKENDS:
             raise SolverError(
                 f"backend: unknown QP back-end {backend!r}; choose one of {', '.join(BACKENDS)}"
@@ -156,6 +151,28 @@ class QPSolver:
         self._caps: dict[tuple[int, str], int] = {}  # sticky row reservations
         self._plan: Plan | None = None
         self._plan_version = 0
+
+    def _damping_term(self, damping: float) -> float:
+        """d = max(λ², ε) of every level (Eq. 3.5), or InputError when it would be 0."""
+        d = max(damping**2, self.regularization)
+        if d <= 0.0:
+            raise InputError(
+                "damping and regularization are both 0: the QPs would not be "
+                "strictly convex; give regularization > 0"
+            )
+        return d
+
+    @property
+    def damping(self) -> float:
+        """λ >= 0 of Eq. 3.5; may be changed between cycles (every level's damping rows
+        are written again at the next solve)."""
+        return self._damping
+
+    @damping.setter
+    def damping(self, value: float) -> None:
+        lam = as_float("damping", value, minimum=0.0)
+        self._cascade.d = self._damping_term(lam)
+        self._damping = lam
 
     @staticmethod
     def _budget(value: Any) -> float | None:
