@@ -175,8 +175,8 @@ class Controller:
         self._replay = None if solver is None else self._new_replay()
 
     def _new_replay(self) -> CycleReplay | None:
-        """The replay of this stack's fed cycles (:mod:`taskqp.replay`), or None. There is
-        one for the closed form only, on a stack whose every item can replay its fed path."""
+        """The replay of this stack's fed cycles (:mod:`taskqp.replay`), or None: there is
+        one, for either solver, on a stack whose every item can replay its fed path."""
         stack = self._snapshot
         if not self._allow_replay or not replayable_stack(stack, self.solver):
             return None

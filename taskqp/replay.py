@@ -1,11 +1,13 @@
 """Replay of a control cycle that went through the Feed protocol from end to end.
 
-A cycle of the closed form on the common stack — a 6-D pose task, a posture, joint limits
-— takes the shortest way the Feed protocol (:class:`~taskqp.terms.Feed`) allows: every
-task writes its rows straight into the reference solver's float arena, and the solver
-answers from that arena in one compiled call. What a cycle still spends is mostly the
-checks that choose that way — the same few dozen attribute reads and comparisons, made
-again every cycle by every task and by the solver.
+A cycle on the common stack — a 6-D pose task, a posture, joint limits — takes the
+shortest way the Feed protocol (:class:`~taskqp.terms.Feed`) allows: every task writes
+its rows straight into the solver's buffers (the reference solver's float arena, the QP
+plan's rows), and the solver answers from them (the arena in one compiled call; the QP's
+one-level shortcut kernel, or proxsuite). What a cycle still spends is mostly the checks
+that choose that way — the same few dozen attribute reads and comparisons, made again
+every cycle by every task and by the solver (and, in QP mode, the plan's fill, which
+compares every term's written offer with the one it expects).
 
 :class:`CycleReplay` makes those checks once. After a cycle in which every item and the
 solver took their fed path (each says so: ``replayable()``), it notes what decided it —
@@ -14,18 +16,21 @@ has changed (compared by ``==`` with identity first: a float set to an equal val
 counts as the same, an array or an offer only as the same object) and the cycle runs in
 the thread of that cycle, runs only each one's ``replay()``: the fed path's own writes
 (pinocchio's frame pose and Jacobian, the compiled passes into the arena, the terms and
-errors the task reports) and the solver's arena call. The per-cycle inputs — ``q``,
-``t``, ``dt``, the targets set by ``set_target``, the gains and feed-forwards of the
+errors the task reports) and the solver's answer from the rows (the reference solver's
+arena call; the QP solver's solve of its plan without the fill). The per-cycle inputs —
+``q``, ``t``, ``dt``, the targets set by ``set_target``, the gains and feed-forwards of the
 posture and the limits — are read afresh every cycle, as the full path reads them. On
 the common stack itself (at most one of each of the three, in any order, nq = nv)
 :class:`CommonCycle` makes those writes and the arena's answer one compiled call
 (:mod:`taskqp.replay_kernels`).
 
-The answer is the full path's, bit for bit: the same kernels on the same inputs, the same
-terms, errors and status (the tests run both side by side while changing every
-parameter). Anything else — a changed parameter, another thread, a task that cannot
-replay, an arena answer other than the plain or saturated q̇ — runs the cycle the full
-way (for the last, the rows already written: the solver's ``solve`` decides). After a
+The answer is the full path's: the same kernels on the same inputs, the same terms,
+errors and status, bit for bit (the tests run both side by side while changing every
+parameter; in QP mode proxsuite's own rounding depends on where its buffers lie, so two
+solvers agree to its tolerance whenever it iterates). Anything else — a changed
+parameter, another thread, a task that cannot replay, an arena answer other than the
+plain or saturated q̇ — runs the cycle the full way (for the last, the rows already
+written: the solver's ``solve`` decides). After a
 replay that found a change, and after a cycle that did not take the fed path, the next
 attempt to note the state again waits a few cycles, doubling up to :data:`MAX_WAIT`, so
 that a stack whose parameters change every cycle, or whose items do not feed (a

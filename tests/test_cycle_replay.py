@@ -1,12 +1,15 @@
-"""The replay of fed reference cycles (taskqp.replay): the full path's answer, bit for bit.
+"""The replay of fed cycles (taskqp.replay): the full path's answer.
 
 Two controllers on two copies of the same robot and stack, one replaying and one not,
 run side by side while every parameter the fed path reads is changed in turn: their q̇,
-status, info, errors and terms must agree exactly every cycle, and the replaying one
-must really replay (most cycles)."""
+status, info, errors and terms must agree every cycle — bit for bit in the closed form;
+in QP mode the rows the tasks write bit for bit and q̇ within proxsuite's rounding (its
+floats depend on where its buffers lie) — and the replaying one must really replay
+(most cycles)."""
 
 from __future__ import annotations
 
+import copy
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -18,6 +21,7 @@ import taskqp
 from taskqp.controller import Controller
 from taskqp.limits import JointLimits
 from taskqp.replay import MAX_WAIT, CommonCycle, CycleReplay
+from taskqp.solvers.qp import QPSolver
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.tasks import PoseTask, PostureTask, Task
 
@@ -36,15 +40,14 @@ def _near_limits(robot: taskqp.Robot) -> np.ndarray:
     return q
 
 
-def _stack(replay: bool) -> _Stack:
+def _stack(replay: bool, solver: str = "reference") -> _Stack:
     robot = taskqp.load_robot("panda")
     q = _near_limits(robot)
     p0, quat0 = robot.frame_pose(q, "panda_hand")
     pose = PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0)
     posture = PostureTask(q.copy(), gain=1.0, weight=1e-4)
     limits = JointLimits()
-    ctrl = Controller(robot, [pose, posture, limits], solver="reference", damping=0.01,
-                      dt=0.01)
+    ctrl = Controller(robot, [pose, posture, limits], solver=solver, damping=0.01, dt=0.01)
     if not replay:
         ctrl._allow_replay = False
         ctrl._replay = None
@@ -71,12 +74,29 @@ def replays(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
     return count, request.param == "one call"
 
 
-def _same_cycle(a: Controller, b: Controller, qa: np.ndarray, qb: np.ndarray, k: int) -> None:
+#: the info of a QP cycle that two solvers share whatever the rounding of proxsuite's
+#: iterations (proxsuite's floats depend on where its buffers lie: two QP objects given
+#: the same problem can differ in the last bits, and so take another iteration or not)
+_QP_INFO = ("backend", "levels", "levels_solved")
+
+
+def _same_cycle(a: Controller, b: Controller, qa: np.ndarray, qb: np.ndarray, k: int,
+                exact: bool = True) -> None:
+    """The same cycle: q̇, status, info, errors and terms, bit for bit (``exact``: the
+    closed form), or — the QP, whose back-end's rounding depends on the heap — q̇ within
+    1e-6 rad/s (ten times proxsuite's tolerance) and the rows the tasks wrote bit for bit
+    (at the same q)."""
     ra, rb = a.last_result, b.last_result
     assert ra is not None and rb is not None
-    np.testing.assert_array_equal(qa.view(np.int64), qb.view(np.int64), err_msg=f"cycle {k}")
+    if exact:
+        np.testing.assert_array_equal(qa.view(np.int64), qb.view(np.int64),
+                                      err_msg=f"cycle {k}")
+        assert ra.info == rb.info, k
+    else:
+        np.testing.assert_allclose(qa, qb, rtol=0.0, atol=1e-6, err_msg=f"cycle {k}")
+        ia, ib = ra.info or {}, rb.info or {}
+        assert [ia.get(x) for x in _QP_INFO] == [ib.get(x) for x in _QP_INFO], k
     assert ra.status == rb.status, k
-    assert ra.info == rb.info, k
     assert a.errors() == b.errors(), k
     assert [(t.name, type(t).__name__, t.priority) for t in a.last_terms] == \
         [(t.name, type(t).__name__, t.priority) for t in b.last_terms], k
@@ -92,7 +112,7 @@ def _same_cycle(a: Controller, b: Controller, qa: np.ndarray, qb: np.ndarray, k:
 #: the changes made to both stacks in turn, every parameter the fed path reads, and
 #: whether the stack replays after it (a hard task, λ = 0, joint limits
 #: without position bounds, a position-only task, other levels: not the fed way)
-_CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
+_CHANGES: list[tuple[Callable[[_Stack], Any], bool | tuple[bool, bool]]] = [
     (lambda s: setattr(s[1], "kv", 5.0), True),
     (lambda s: setattr(s[1], "kw", 4.0), True),
     (lambda s: s[1].set_target(s[1].position, np.array([0.0, 1.0, 0.0, 0.0])), True),
@@ -113,7 +133,7 @@ _CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
     (lambda s: setattr(s[3], "gain", 0.5), True),
     (lambda s: setattr(s[4], "dt", 0.005), True),
     (lambda s: setattr(s[4].solver, "damping", 0.05), True),
-    (lambda s: setattr(s[1], "priority", 1), False),
+    (lambda s: setattr(s[1], "priority", 1), (False, True)),  # (QP: two levels, fed)
     (lambda s: setattr(s[1], "priority", 0), True),
     (lambda s: setattr(s[1], "hard", True), False),
     (lambda s: setattr(s[1], "hard", False), True),
@@ -123,12 +143,12 @@ _CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
     (lambda s: setattr(s[2], "name", "rest"), True),
     (lambda s: setattr(s[3], "position", False), False),
     (lambda s: setattr(s[3], "position", True), True),
-    (lambda s: setattr(s[2], "priority", 1), False),
+    (lambda s: setattr(s[2], "priority", 1), (False, True)),
     (lambda s: setattr(s[2], "priority", 0), True),
     (lambda s: s[2].bind(s[0]), True),  # new constant rows
     (lambda s: s[3].bind(s[0]), True),  # new bounds' constants
     (lambda s: setattr(s[4], "tasks", [s[3], s[2], s[1]]), True),  # another order
-    (lambda s: setattr(s[4].solver, "damping", 0.0), False),  # λ = 0: not the arena's way
+    (lambda s: setattr(s[4].solver, "damping", 0.0), (False, True)),  # λ = 0: no arena
     (lambda s: setattr(s[4].solver, "damping", 0.01), True),
     (lambda s: s[1].__setattr__("quaternion", None), False),  # position only: other rows
 ]
@@ -136,9 +156,10 @@ _CHANGES: list[tuple[Callable[[_Stack], Any], bool]] = [
 _SPACING = 2 * MAX_WAIT + 8
 
 
-def test_the_replay_is_the_full_path_bit_for_bit_while_everything_changes(
-        replays: tuple[list[int], bool]) -> None:
-    A, B = _stack(True), _stack(False)
+@pytest.mark.parametrize("solver", ["reference", "qp"])
+def test_the_replay_is_the_full_path_while_everything_changes(
+        replays: tuple[list[int], bool], solver: str) -> None:
+    A, B = _stack(True, solver), _stack(False, solver)
     count = replays[0]
     qa, qb = _near_limits(A[0]), _near_limits(B[0])
     p0 = A[1].position.copy()
@@ -148,6 +169,8 @@ def test_the_replay_is_the_full_path_bit_for_bit_while_everything_changes(
         i, at = divmod(k, _SPACING)
         if at == 0 and 0 < i <= len(_CHANGES):
             change, after = _CHANGES[i - 1]
+            if isinstance(after, tuple):  # (reference, qp)
+                after = after[solver == "qp"]
             replay = A[4]._replay
             # each change is made while the replay runs, so that it is the replay that
             # finds it (when the stack replayed before it)
@@ -158,8 +181,10 @@ def test_the_replay_is_the_full_path_bit_for_bit_while_everything_changes(
         for s in (A, B):
             s[1].set_target(p0 + 0.05 * np.array([0.0, np.sin(0.02 * k), np.cos(0.02 * k) - 1]))
         da, db = A[4].step(qa, 0.01 * k), B[4].step(qb, 0.01 * k)
-        _same_cycle(A[4], B[4], da, db, k)
+        _same_cycle(A[4], B[4], da, db, k, exact=solver == "reference")
         qa, qb = A[0].integrate(qa, da, 0.01), B[0].integrate(qb, db, 0.01)
+        if solver == "qp":  # (the same q for both: the rows they write must be the same)
+            qb = qa.copy()
         near = min(near, float(np.min(np.minimum(qa - A[0].lower, A[0].upper - qa))))
         if k == _SPACING * 30 + 20:  # a jump in q (a restart elsewhere)
             qa, qb = qa + 0.05, qb + 0.05
@@ -167,9 +192,10 @@ def test_the_replay_is_the_full_path_bit_for_bit_while_everything_changes(
     assert near < 0.01  # (the position bounds were in play)
 
 
+@pytest.mark.parametrize("solver", ["reference", "qp"])
 def test_a_steady_loop_replays_every_cycle_after_the_first_ones(
-        replays: tuple[list[int], bool]) -> None:
-    robot, pose, _, _, ctrl = _stack(True)
+        replays: tuple[list[int], bool], solver: str) -> None:
+    robot, pose, _, _, ctrl = _stack(True, solver)
     count, one_call = replays
     q = robot.neutral()
     p0 = pose.position.copy()
@@ -179,7 +205,8 @@ def test_a_steady_loop_replays_every_cycle_after_the_first_ones(
     assert count[0] >= 294, count[0]  # (the first cycles make the offers and the note)
     assert ctrl.last_status == "ok"
     assert ctrl._replay is not None
-    assert (ctrl._replay._common is not None) is one_call
+    # (the QP's one call: not yet)
+    assert (ctrl._replay._common is not None) is (one_call and solver == "reference")
 
 
 def test_a_parameter_changed_every_cycle_costs_few_attempts(
@@ -205,7 +232,7 @@ def test_a_parameter_changed_every_cycle_costs_few_attempts(
     assert 10 <= attempts[0] <= 20 + 6, attempts[0]
 
 
-def test_a_stack_with_a_task_of_its_own_or_the_qp_does_not_replay() -> None:
+def test_a_stack_with_a_task_of_its_own_does_not_replay() -> None:
     robot = taskqp.load_robot("panda")
     q = robot.neutral()
 
@@ -218,8 +245,6 @@ def test_a_stack_with_a_task_of_its_own_or_the_qp_does_not_replay() -> None:
 
     mine = Controller(robot, [PostureTask(q.copy()), Mine(), JointLimits()])
     assert mine._replay is None
-    qp = Controller(robot, [PostureTask(q.copy()), JointLimits()], solver="qp")
-    assert qp._replay is None
     ref = Controller(robot, [PostureTask(q.copy()), JointLimits()])
     full = Controller(robot, [PostureTask(q.copy()), JointLimits()])
     full._replay = None
@@ -233,6 +258,37 @@ def test_a_stack_with_a_task_of_its_own_or_the_qp_does_not_replay() -> None:
     ref.tasks = [*ref.tasks, Mine()]  # a new stack: its own (no) replay
     ref.step(q)
     assert ref._replay is None
+
+
+def test_a_qp_stack_replays_its_fed_cycles() -> None:
+    """A posture and joint limits alone (one level) and a pose above a posture (two
+    levels: the cascade) replay in QP mode, with the full path's answer."""
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+    p, quat = robot.frame_pose(q, "panda_hand")
+    for stack in ([PostureTask(q + 0.3), JointLimits()],
+                  [PoseTask("panda_hand", p + 0.05, quat), PostureTask(q, priority=1),
+                   JointLimits()]):
+        rep = Controller(robot, stack, solver="qp")
+        full = Controller(robot, [copy.deepcopy(x) for x in stack], solver="qp")
+        full._replay = None
+        assert rep._replay is not None
+        replayed = [0]
+        inner = rep._replay.run
+
+        def run(*args: Any, inner: Any = inner, replayed: list[int] = replayed) -> Any:
+            got = inner(*args)
+            replayed[0] += got is not None
+            return got
+
+        rep._replay.run = run  # type: ignore[method-assign]
+        qa = q.copy()
+        for k in range(200):
+            da, db = rep.step(qa, 0.01 * k), full.step(qa, 0.01 * k)
+            np.testing.assert_allclose(da, db, rtol=0.0, atol=1e-6)
+            assert rep.last_status == full.last_status
+            qa = robot.integrate(qa, da, 0.01)
+        assert replayed[0] > 150, replayed[0]
 
 
 def test_another_thread_takes_the_full_path() -> None:
@@ -265,6 +321,8 @@ _NOT_IN_STATE = {
     JointLimits: {"gain",  # afresh
                   "margin", "velocity", "velocity_scale"},  # bind-time
     ReferenceSolver: {"nv"},
+    QPSolver: {"nv", "eps_abs", "max_iter", "regularization", "rank_tol", "mu_in",  # init
+               "replans", "cycles"},  # counts
 }
 
 
@@ -274,9 +332,9 @@ def test_every_public_attribute_is_placed(cls: type) -> None:
     q = robot.neutral()
     p, quat = robot.frame_pose(q, "panda_hand")
     ctrl = Controller(robot, [PoseTask("panda_hand", p, quat), PostureTask(q.copy()),
-                              JointLimits()])
+                              JointLimits()], solver="qp" if cls is QPSolver else "reference")
     ctrl.step(q)
-    obj = ctrl.solver if cls is ReferenceSolver else next(
+    obj = ctrl.solver if cls in (ReferenceSolver, QPSolver) else next(
         x for x in ctrl.tasks if type(x) is cls)
     public = {k for k in vars(obj) if not k.startswith("_")}
     state = {name.split(".")[0] for name in cls.replay_state}  # type: ignore[attr-defined]

@@ -256,6 +256,33 @@ class QPSolver:
         finally:
             plan.vacated.clear()
 
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides the replayed solve besides the plan's rows (the plan itself, the seam
+    #: every QP goes through, the shortcut switch and the cascade)
+    replay_state = ("_plan", "_qp", "shortcut", "_cascade", "backend")
+
+    def replayable(self) -> bool:
+        """Whether the last fill found every term's rows written by its producer, on a plan
+        whose every slot feeds (none copies from its term): the next such cycle needs no
+        fill."""
+        plan = self._plan
+        return (plan is not None and plan.fed and plan.filled_fed and not plan.rest
+                and len(plan.expect) > 0)
+
+    def replay(self) -> SolveResult:
+        """:meth:`solve` of the last cycle's terms after they wrote their rows again (the
+        fill of a plan whose every slot is fed reads nothing else: it is skipped)."""
+        t0 = self._cascade.clock()
+        plan = self._plan
+        assert plan is not None
+        self.cycles += 1
+        try:
+            if plan.single and not self._sticky:
+                return self._cascade.single(plan, t0, self._qp)
+            return self._cascade.run(plan, t0, self._qp)
+        finally:
+            plan.vacated.clear()
+
     # -------------------------------------------------------------- internals
     def _replan(self, terms: Sequence[Term]) -> Plan:
         """A new plan for ``terms`` (validated), filled with their values."""

@@ -420,6 +420,7 @@ class Plan:
         "expect",
         "fed",
         "feeds",
+        "filled_fed",
         "fills",
         "key0",
         "l",
@@ -452,6 +453,8 @@ class Plan:
         #: the others (fill's first test), ``rest`` the (index, fill) of the others and of
         #: the padded-constraint slots
         self.fed = False
+        #: the last fill found every feeding slot's rows written by their producers
+        self.filled_fed = False
         self.expect: list[Offer | None] = []
         self.rest: list[tuple[int, Callable[[Term], bool]]] = []
         self.padded: set[int] = set()  # indices of the padded-constraint slots (RowsSlot)
@@ -524,12 +527,14 @@ class Plan:
             written = list(map(getattr, map(getattr, terms, _FEED, _NONE), _WRITTEN, _NONE))
             if written == self.expect or self._rows_copied(written):  # (identities: no
                 # Offer.__eq__)
-                for i, fill in self.rest:  # noqa: SIM110 - the slots that do not feed copy
+                for i, fill in self.rest:
                     if not fill(terms[i]):
                         return False
+                self.filled_fed = True
                 return True
             if not self._unaliased(terms):
                 return False
+        self.filled_fed = False
         if len(terms) != self.n_terms:
             return False
         for t, fill in zip(terms, self.fills, strict=False):  # noqa: SIM110 - lengths checked

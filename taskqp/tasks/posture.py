@@ -99,11 +99,11 @@ class PostureTask(Task):
         Offered the QP plan's rows (:class:`~taskqp.terms.Feed`) while they hold √w I for
         this J and weight, √w ẋ is written straight into them (the product the plan's fill
         makes) and the term is the same object every such cycle."""
-        if not self._plain or self.v_max is not None or self.hard:
-            return super().terms(robot, q, t, dt)
         feed = self._feed
         if feed is not None:
             feed.written = None  # until the rows are written below
+        if not self._plain or self.v_max is not None or self.hard:
+            return super().terms(robot, q, t, dt)
         e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
         self.last_error = e
         # ẋ may be e itself: nothing writes into a term's arrays or into last_error
