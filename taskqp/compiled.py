@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterable, MutableMapping
 from types import ModuleType
 from typing import Any, TypeVar
 
-__all__ = ["OPTIONS", "build", "inline_helpers", "numba_module"]
+__all__ = ["OPTIONS", "build", "built", "inline_helpers", "numba_module"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,12 @@ def build(name: str, make: Callable[[ModuleType], T]) -> T | None:
             made = None
     _BUILT[name] = made
     return made
+
+
+def built(name: str) -> Any:
+    """The kernels ``name`` if this process has made them (:func:`build`), else None:
+    never makes them (for code that must not compile, such as a control cycle)."""
+    return _BUILT.get(name)
 
 
 def inline_helpers(numba: ModuleType, namespace: MutableMapping[str, Any], names: Iterable[str],

@@ -131,8 +131,6 @@ class Controller:
                 raise InputError(f"{', '.join(given)}: apply to solver='qp' only")
             self.solver = ReferenceSolver(robot.nv, self.damping, law or "eq318",  # type: ignore[arg-type]
                                           damping_law)
-            if self._allow_replay:
-                prepare()  # (the replayed cycle's kernel, not inside a cycle)
         else:
             if law is not None:
                 raise InputError("law: applies to solver='reference' only (the QP has no law)")
@@ -146,6 +144,8 @@ class Controller:
                                  f"{', '.join(sorted(known))}")
             self.solver = QPSolver(robot.nv, self.damping, backend or "proxsuite",
                                    **solver_options)
+        if self._allow_replay:
+            prepare(self._snapshot, self.solver)  # (the replayed cycle's kernel, not in one)
         #: the terms of the last cycle: valid until the next step (module docstring)
         self.last_terms: list[Term] = []
         self.last_result: SolveResult | None = None

@@ -52,6 +52,7 @@ import numpy as np
 
 from taskqp import replay_kernels
 from taskqp.limits.joint_limits import JointLimits
+from taskqp.solvers.qp import QPSolver
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.solvers.reference_kernels import HEAD
 from taskqp.tasks.pose import PoseTask
@@ -59,10 +60,11 @@ from taskqp.tasks.posture import PostureTask
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
+    from taskqp.solvers.qp_plan import Plan
     from taskqp.terms import SolveResult, Term
 
-__all__ = ["MAX_WAIT", "CommonCycle", "CycleReplay", "Replayable", "prepare",
-           "replayable_stack"]
+__all__ = ["MAX_WAIT", "CommonCycle", "CycleReplay", "QPCommonCycle", "Replayable",
+           "prepare", "replayable_stack"]
 
 #: the most cycles a replay that found a change waits before noting the state again
 MAX_WAIT = 64
@@ -82,16 +84,41 @@ class Replayable(Protocol):
         ...
 
 
-def prepare() -> None:
-    """Make the common stack's compiled cycle (:mod:`taskqp.replay_kernels`) now: a
-    controller of the closed form calls it when it is built, so that no cycle compiles."""
-    replay_kernels.kernels()
+def prepare(items: Sequence[Any], solver: Any) -> None:
+    """Make the common stack's compiled cycle (:mod:`taskqp.replay_kernels`) now, so that
+    no cycle compiles: a controller calls it when it is built. The closed form's is made
+    for every stack (a stack changed later may be the common one); the QP's only for a
+    common stack (its first compile takes seconds), which a stack changed later into one
+    does without (each item's replay serves it)."""
+    if isinstance(solver, ReferenceSolver):
+        replay_kernels.kernels()
+    elif isinstance(solver, QPSolver) and _common_items(items) is not None:
+        replay_kernels.qp_cycle_kernels()
+
+
+def _common_items(items: Sequence[Any]
+                  ) -> tuple[PoseTask | None, PostureTask | None, JointLimits | None] | None:
+    """The pose task, posture and joint limits of a common stack (at most one of each,
+    none of another class, subclasses neither), or None."""
+    found: dict[type, Any] = {}
+    for item in items:
+        kind = type(item)
+        if kind not in (PoseTask, PostureTask, JointLimits) or kind in found:
+            return None
+        found[kind] = item
+    return found.get(PoseTask), found.get(PostureTask), found.get(JointLimits)
 
 
 def replayable_stack(items: Sequence[Any], solver: Any) -> bool:
     """Whether every item and the solver have the replay members (their classes may say
     ``replay_state = ()``: never)."""
     return all(isinstance(x, Replayable) and x.replay_state for x in (*items, solver))
+
+
+def _offered(item: Any) -> tuple[np.ndarray, ...]:
+    """The rows of the offer an item's last cycle wrote (its feed's: it fed)."""
+    rows: tuple[np.ndarray, ...] = item._feed.offer.rows
+    return rows
 
 
 class CycleReplay:
@@ -180,10 +207,11 @@ class CommonCycle:
     (:mod:`taskqp.replay_kernels`): at most one 6-D :class:`~taskqp.tasks.pose.PoseTask`,
     one :class:`~taskqp.tasks.posture.PostureTask` and one
     :class:`~taskqp.limits.joint_limits.JointLimits`, in any order, under the
-    :class:`~taskqp.solvers.reference.ReferenceSolver`, on a robot with nq = nv. Made by
-    :meth:`build` when the items' fed rows are where the kernel finds them (columns of the
-    arena's buffer, the arena's bound rows); :meth:`run` is the items' replays and the
-    solver's in one call, the same floats."""
+    :class:`~taskqp.solvers.reference.ReferenceSolver` (this class) or the
+    :class:`~taskqp.solvers.qp.QPSolver` on its one-level path (:class:`QPCommonCycle`),
+    on a robot with nq = nv. Made by :meth:`build` when the items' fed rows are where the
+    kernel finds them (columns of the arena's buffer, the arena's bound rows); :meth:`run`
+    is the items' replays and the solver's in one call, the same floats."""
 
     __slots__ = ("_W", "_cols", "_cycle", "_limits", "_n", "_none", "_packed", "_pose",
                  "_posture", "_root")
@@ -200,16 +228,15 @@ class CommonCycle:
     def build(cls, items: Sequence[Any], solver: Any, robot: Robot) -> CommonCycle | None:
         """The one-call cycle of ``items`` (their last cycle fed), or None when they are
         not the common stack or their rows are not where the kernel reads them."""
-        kern = replay_kernels.kernels()
-        if kern is None or not isinstance(solver, ReferenceSolver) or robot.nq != robot.nv:
+        found = _common_items(items) if robot.nq == robot.nv else None
+        if found is None:
             return None
-        found: dict[type, Any] = {}
-        for item in items:
-            kind = type(item)
-            if kind not in (PoseTask, PostureTask, JointLimits) or kind in found:
-                return None
-            found[kind] = item
-        pose, posture, limits = (found.get(k) for k in (PoseTask, PostureTask, JointLimits))
+        if isinstance(solver, QPSolver):
+            return QPCommonCycle.build_qp(found, solver, robot)
+        kern = replay_kernels.kernels()
+        if kern is None or not isinstance(solver, ReferenceSolver):
+            return None
+        pose, posture, limits = found
         W, n = solver.arena, robot.nv
         rows = int(W[1]) + n  # the buffer Bᵀ: (n + 1) × rows after the header and bounds
         start = HEAD + 3 * n
@@ -224,27 +251,27 @@ class CommonCycle:
 
         cols = np.full(3, -1, dtype=np.int64)
         if pose is not None:
-            A, b = pose._feed.offer.rows
+            A, b = _offered(pose)
             cols[0] = s = column(b, 6)
             if s < 0 or A.shape != (6, n) or A.strides != (8, 8 * rows) \
                     or A.ctypes.data != base + 8 * (start + s):
                 return None
         if posture is not None:
-            cols[1] = column(posture._feed.offer.rows[1], n)
+            cols[1] = column(_offered(posture)[1], n)
             if cols[1] < 0 or posture.replay_root.shape != (n,):
                 return None
         if limits is not None:
-            LU = limits._feed.offer.rows[0]
+            LU = _offered(limits)[0]
             if (LU.shape != (2, n) or LU.strides != (8 * n, 8) or LU.ctypes.data != base
                     + 8 * HEAD or limits.replay_packed.shape != (4, n)):
                 return None
             cols[2] = 1
         return cls(kern.cycle, W, cols, pose, posture, limits, n)
 
-    def run(self, robot: Robot, q: np.ndarray, dt: float) -> SolveResult | bool | None:
-        """The cycle (the rows written, the items' outputs kept) and the solver's answer
-        (None: :meth:`~taskqp.solvers.reference.ReferenceSolver.solve` decides), or False:
-        arrays the kernel does not take (nothing kept; the full way)."""
+    def _inputs(self, robot: Robot, dt: float) -> tuple[Any, ...] | None:
+        """The kernel's per-cycle arguments from the items: (xq, J, pd, par, tq, ff, gain,
+        klim, out, e, xdot), the outputs' arrays new (empty ones for an absent task), or
+        None: arrays the kernel does not take."""
         none, n = self._none, self._n
         pose, posture = self._pose, self._posture
         xq = par = out = none
@@ -254,33 +281,137 @@ class CommonCycle:
         if pose is not None:
             got = pose.replay_inputs(robot)
             if got is None:
-                return False
+                return None
             xq, J, par = got
             pd = pose.position
             if pd.__class__ is not np.ndarray or pd.shape != (3,):
-                return False
+                return None
             out = np.empty(13)
         if posture is not None:
             tq, gain, given = posture.target_q, posture.gain, posture.feedforward
             shape = self._root.shape
             if tq.__class__ is not np.ndarray or tq.shape != shape or not (
                     given is None or (given.__class__ is np.ndarray and given.shape == shape)):
-                return False
+                return None
             e = np.empty(n)
             if given is not None:
                 ff = given
             xdot = np.empty(n) if (gain != 1.0 or given is not None) else none
         if self._limits is not None:
             klim = self._limits.gain / dt
-        qd = np.empty(n)
+        return xq, J, pd, par, tq, ff, gain, klim, out, e, xdot
+
+    def _kept(self, out: np.ndarray, J: np.ndarray, e: np.ndarray, xdot: np.ndarray) -> None:
+        """The items' outputs of a cycle the kernel ran."""
+        if self._pose is not None:
+            self._pose.replayed(out, J)
+        if self._posture is not None:
+            self._posture.replayed(e, e if xdot is self._none else xdot)
+
+    def run(self, robot: Robot, q: np.ndarray, dt: float) -> SolveResult | bool | None:
+        """The cycle (the rows written, the items' outputs kept) and the solver's answer
+        (None: :meth:`~taskqp.solvers.reference.ReferenceSolver.solve` decides), or False:
+        arrays the kernel does not take (nothing kept; the full way)."""
+        got = self._inputs(robot, dt)
+        if got is None:
+            return False
+        xq, J, pd, par, tq, ff, gain, klim, out, e, xdot = got
+        qd = np.empty(self._n)
         try:
             code, scale = self._cycle(self._W, self._cols, q, xq, J, pd, par,
                                       tq, ff, gain, self._root, self._packed, klim, out, e,
                                       xdot, qd)
         except TypeError:  # arrays or numbers the kernel has no signature for
             return False
-        if pose is not None:
-            pose.replayed(out, J)
-        if posture is not None:
-            posture.replayed(e, e if xdot is none else xdot)
+        self._kept(out, J, e, xdot)
         return ReferenceSolver.arena_answer(code, scale, qd)
+
+
+class QPCommonCycle(CommonCycle):
+    """:class:`CommonCycle` under the :class:`~taskqp.solvers.qp.QPSolver`: the items'
+    writes into the one-level plan's rows and the plan's shortcuts in one compiled call
+    (:func:`taskqp.replay_kernels._qp_cycle`), the answer booked as the one-level path
+    books it (:meth:`~taskqp.solvers.qp_cascade.Cascade.single_answer`). ``_W`` is the
+    plan's float arena, ``_cols`` the first rows of the pose's and the posture's rows and
+    the first column of the bounds (−1: no such task)."""
+
+    __slots__ = ("_plan", "_solver")
+    _plan: Plan
+    _solver: QPSolver
+
+    @classmethod
+    def build_qp(cls, found: tuple[PoseTask | None, PostureTask | None, JointLimits | None],
+                 solver: QPSolver, robot: Robot) -> QPCommonCycle | None:
+        """The one-call cycle of a common stack under ``solver`` (the plan's one level),
+        or None (the kernel not made when the controller was built, rows elsewhere)."""
+        kern = replay_kernels.qp_cycle_kernels(make=False)  # (never compiled in a cycle)
+        plan = solver.plan
+        if kern is None or plan is None or not plan.single:
+            return None
+        pose, posture, limits = found
+        n = robot.nv
+        f, Jxd, lu = plan.arena, plan.Jxd, plan.lu
+        mo, m = Jxd.shape[0], lu.shape[1]
+        step = 8 * (n + 1)  # bytes from a row of [A | b] to the next
+        if (Jxd.shape[1] != n + 1 or Jxd.ctypes.data != f.ctypes.data + 8
+                or lu.ctypes.data != f.ctypes.data + 8 * (1 + mo * (n + 1) + (n + 1) ** 2 + m * n)
+                or lu.strides != (8 * m, 8)):
+            return None  # (not the arena layout qp_kernels.single_shortcut reads)
+
+        def row(at: int, length: int) -> int:
+            """The first row of ``length`` rows of [A | b] whose A starts at byte ``at``."""
+            r, rest = divmod(at - Jxd.ctypes.data, step)
+            return r if rest == 0 and r >= 0 and r + length <= mo else -1
+
+        rows = np.full(3, -1, dtype=np.int64)
+        if pose is not None:
+            A, b = _offered(pose)
+            rows[0] = r = row(A.ctypes.data, 6)
+            if (r < 0 or A.shape != (6, n) or A.strides != (step, 8) or b.shape != (6,)
+                    or b.strides != (step,) or b.ctypes.data != A.ctypes.data + 8 * n):
+                return None
+        if posture is not None:
+            b = _offered(posture)[1]
+            rows[1] = r = row(b.ctypes.data - 8 * n, n)
+            if (r < 0 or b.shape != (n,) or b.strides != (step,)
+                    or posture.replay_root.shape != (n,)):
+                return None
+        if limits is not None:
+            LU = _offered(limits)[0]
+            c, rest = divmod(LU.ctypes.data - lu.ctypes.data, 8)
+            if (rest or not 0 <= c <= m - n or LU.shape != (2, n) or LU.strides != lu.strides
+                    or limits.replay_packed.shape != (4, n)):
+                return None
+            rows[2] = c
+        made = cls(kern.qp_cycle, f, rows, pose, posture, limits, n)
+        made._solver, made._plan = solver, plan
+        return made
+
+    def run(self, robot: Robot, q: np.ndarray, dt: float) -> SolveResult | bool | None:
+        """:meth:`CommonCycle.run` in QP mode: the shortcut's answer, None when no
+        shortcut answered (the rows written: :meth:`~taskqp.solvers.qp.QPSolver.solve`
+        decides, by the back-end), or False: the one-level path is not the way (a relaxed
+        level kept: the cascade's) or arrays the kernel does not take."""
+        solver, plan = self._solver, self._plan
+        cascade = solver._cascade
+        if (solver._sticky or plan.vacated or not cascade.shortcut or cascade._kern is None
+                or solver.plan is not plan):
+            return False  # (a relaxed level kept, no kernel: QPSolver.replay from now on)
+        if plan.damp != cascade.d:  # the damping rows [√d I | 0] of a new λ, as single does
+            plan.write_damping(cascade.d)
+        got = self._inputs(robot, dt)
+        if got is None:
+            return False
+        xq, J, pd, par, tq, ff, gain, klim, out, e, xdot = got
+        t0 = cascade.clock()
+        kept, guess = cascade.single_guess(plan)
+        try:
+            route, k = self._cycle(self._W, kept.iw, self._cols, q, xq, J, pd, par, tq, ff,
+                                   gain, self._root, self._packed, klim, out, e, xdot)
+        except TypeError:  # arrays or numbers the kernel has no signature for
+            return False
+        self._kept(out, J, e, xdot)
+        answer = cascade.single_answer(route, k, kept, guess, t0)
+        if answer is not None:
+            solver.cycles += 1
+        return answer

@@ -20,7 +20,7 @@ import pytest
 import taskqp
 from taskqp.controller import Controller
 from taskqp.limits import JointLimits
-from taskqp.replay import MAX_WAIT, CommonCycle, CycleReplay
+from taskqp.replay import MAX_WAIT, CommonCycle, CycleReplay, QPCommonCycle
 from taskqp.solvers.qp import QPSolver
 from taskqp.solvers.reference import ReferenceSolver
 from taskqp.tasks import PoseTask, PostureTask, Task
@@ -205,8 +205,7 @@ def test_a_steady_loop_replays_every_cycle_after_the_first_ones(
     assert count[0] >= 294, count[0]  # (the first cycles make the offers and the note)
     assert ctrl.last_status == "ok"
     assert ctrl._replay is not None
-    # (the QP's one call: not yet)
-    assert (ctrl._replay._common is not None) is (one_call and solver == "reference")
+    assert (ctrl._replay._common is not None) is one_call
 
 
 def test_a_parameter_changed_every_cycle_costs_few_attempts(
@@ -289,6 +288,45 @@ def test_a_qp_stack_replays_its_fed_cycles() -> None:
             assert rep.last_status == full.last_status
             qa = robot.integrate(qa, da, 0.01)
         assert replayed[0] > 150, replayed[0]
+
+
+def test_a_qp_one_call_the_shortcut_declines_goes_to_the_back_end(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """QP mode's one call (QPCommonCycle) when no shortcut answers: the rows written, the
+    solver's solve decides (proxsuite) — the full path's answer; a new damping's rows are
+    written first, as the one-level path writes them."""
+    outcomes: list[str] = []
+    inner = QPCommonCycle.run
+
+    def run(self: QPCommonCycle, *args: Any) -> Any:
+        got = inner(self, *args)
+        outcomes.append("declined" if got is False else "back-end" if got is None else "ok")
+        return got
+
+    monkeypatch.setattr(QPCommonCycle, "run", run)
+    A, B = _stack(True, "qp"), _stack(False, "qp")
+    solves = [0]
+    qp_call = A[4].solver._qp  # type: ignore[attr-defined]
+
+    def counted(*args: Any) -> Any:
+        solves[0] += 1
+        return qp_call(*args)
+
+    A[4].solver._qp = counted  # type: ignore[attr-defined]
+    q = _near_limits(A[0])
+    p0 = A[1].position.copy()
+    for k in range(1500):
+        if k == 700:
+            for s in (A, B):
+                s[4].solver.damping = 0.2  # type: ignore[attr-defined]
+        for s in (A, B):  # a fast circle: the joint limits bind and let go
+            s[1].set_target(p0 + 0.3 * np.array([0.0, np.sin(0.2 * k), np.cos(0.2 * k) - 1]))
+        da, db = A[4].step(q, 0.01 * k), B[4].step(q, 0.01 * k)
+        _same_cycle(A[4], B[4], da, db, k, exact=False)
+        q = A[0].integrate(q, da, 0.01)
+    assert outcomes.count("ok") > 1400, outcomes.count("ok")
+    assert outcomes.count("back-end") > 0 and solves[0] > 0
+    assert "declined" not in outcomes  # (the new damping's rows: written by the one call)
 
 
 def test_another_thread_takes_the_full_path() -> None:

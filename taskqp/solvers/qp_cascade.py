@@ -469,7 +469,10 @@ class Cascade:
             self.backend.clear_duals((key, _slack_key(key, plan.levels[0])), plan.vacated)
         kern = self._kern if self.shortcut else None
         if kern is not None:  # the Gram product and the shortcuts in one compiled call
-            done = self._single_compiled(kern, plan, t0)
+            # (qp_kernels.single_shortcut, the same routes; plan.M written either way)
+            kept, guess = self.single_guess(plan)
+            route, k = kern.single_shortcut(plan.arena, kept.iw)
+            done = self.single_answer(route, k, kept, guess, t0)
             if done is not None:
                 return done
         else:
@@ -522,14 +525,13 @@ class Cascade:
         return SolveResult(z, "ok", None, (_info, self.backend, 1, 1, iters, 0, t0, self.clock(),
                                              self.backend.rebuilds))
 
-    def _single_compiled(self, kern: QPKernels, plan: Plan, t0: int) -> SolveResult | None:
-        """:meth:`single`'s Gram product and its shortcuts in one call of
-        the compiled kernel (:func:`~taskqp.solvers.qp_kernels.single_shortcut`, the same
-        routes); the answer, or None for the back-end (``plan.M`` written either way)."""
+    def single_guess(self, plan: Plan) -> tuple[_Kept, ActiveSet | None]:
+        """The one-level path's kept buffers for ``plan`` and the guess, its codes loaded
+        into their int arena (what the compiled kernel reads: :meth:`single`, and a
+        replayed cycle's one call, :mod:`taskqp.replay`)."""
         kept = self._kept if self._kept is not None and self._kept.plan is plan else \
             self._keep(plan)
-        key = plan.key0
-        guess = self._guess(key, plan)
+        guess = self._guess(plan.key0, plan)
         if guess is not kept.loaded:  # (a refined W the kernel put there itself)
             codes = None
             if guess is not None and guess.m == kept.m:
@@ -538,9 +540,16 @@ class Cascade:
                     codes = guess.codes = codes_of(guess.rows, guess.upper, guess.free_sign)
             load_guess(kept.iw, codes)
             kept.loaded = guess
-        route, k = kern.single_shortcut(plan.arena, kept.iw)
+        return kept, guess
+
+    def single_answer(self, route: int, k: int, kept: _Kept, guess: ActiveSet | None,
+                      t0: int) -> SolveResult | None:
+        """The answer of the compiled kernel's ``route`` (k rows held) after
+        :meth:`single_guess`, booked; None when no shortcut answered (the back-end)."""
         if route < ROUTE_FREE or route == ROUTE_NONE:
             return None
+        plan = kept.plan
+        key = plan.key0
         z = kept.x.copy()
         held = None
         if route == ROUTE_GUESS:
