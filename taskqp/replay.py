@@ -283,12 +283,12 @@ class CommonCycle:
             if got is None:
                 return None
             xq, J, par = got
-            pd = pose.position
+            pd = pose._position
             if pd.__class__ is not np.ndarray or pd.shape != (3,):
                 return None
             out = np.empty(13)
         if posture is not None:
-            tq, gain, given = posture.target_q, posture.gain, posture.feedforward
+            tq, gain, given = posture._target_q, posture._gain, posture._feedforward
             shape = self._root.shape
             if tq.__class__ is not np.ndarray or tq.shape != shape or not (
                     given is None or (given.__class__ is np.ndarray and given.shape == shape)):
@@ -298,7 +298,7 @@ class CommonCycle:
                 ff = given
             xdot = np.empty(n) if (gain != 1.0 or given is not None) else none
         if self._limits is not None:
-            klim = self._limits.gain / dt
+            klim = self._limits._gain / dt
         return xq, J, pd, par, tq, ff, gain, klim, out, e, xdot
 
     def _kept(self, out: np.ndarray, J: np.ndarray, e: np.ndarray, xdot: np.ndarray) -> None:

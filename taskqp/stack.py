@@ -19,7 +19,7 @@ import numpy as np
 
 from taskqp.errors import InputError
 from taskqp.terms import Feed, Use
-from taskqp.validation import Checked, as_priority
+from taskqp.validation import as_priority
 
 if TYPE_CHECKING:
     from taskqp.model.robot import Robot
@@ -47,24 +47,8 @@ class Marker:
     label: str = ""
 
 
-def _check_priority(item: StackItem, value: Any) -> int:
-    return as_priority(value)
-
-
-def _check_name(item: StackItem, value: Any) -> str:
-    if not isinstance(value, str) or not value:
-        raise InputError(f"name: expected a non-empty string, got {value!r}")
-    return value
-
-
 class StackItem:
-    """Base of everything a controller's stack holds (see the module docstring).
-
-    ``priority`` (int >= 0) and ``name`` (a non-empty string) are checked whenever they
-    are assigned (:class:`~taskqp.validation.Checked`)."""
-
-    priority = Checked(_check_priority)
-    name = Checked(_check_name)
+    """Base of everything a controller's stack holds (see the module docstring)."""
 
     #: which solver reads the terms, as :meth:`serve` heard it (None: never told)
     _serves: Use | None = None

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Callable, Iterable, Sequence
+from operator import attrgetter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, overload
 
@@ -53,32 +54,38 @@ _T = TypeVar("_T")
 class Checked(Generic[_T]):
     """An attribute checked whenever it is assigned: ``obj.attr = value`` stores
     ``check(obj, value)`` — the clean value, or an :class:`InputError` naming the attribute
-    and nothing changed — in the instance's ``__dict__``, in the constructor as after it.
+    and nothing changed — in the constructor as after it.
 
-    Reading the attribute is a plain instance-dict read (the descriptor has no ``__get__``
-    at run time, so the per-cycle reads of a task's gains and targets cost nothing more);
-    a per-cycle writer that has already checked a value (``set_target``'s fast path) may
-    store it in ``__dict__`` itself.
+    The value is kept in the instance under the private name ``_attr``, which code run
+    every cycle reads (and a writer that has already checked a value, such as
+    ``set_target``'s fast path, writes) directly: a read of ``obj.attr`` is a property's
+    (a C getter, ~30 ns more than a plain read). The class attribute becomes that property
+    when the class is made (``__set_name__``). (Not a descriptor that stores into
+    ``obj.__dict__``: on CPython 3.11 making an instance's ``__dict__`` turns every
+    attribute of it into a dict entry, ~3× slower to read and write.)
     """
 
-    __slots__ = ("check", "name")
+    __slots__ = ("check",)
 
     def __init__(self, check: Callable[[Any, Any], _T]) -> None:
         self.check = check
-        self.name = ""
 
     def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
+        private, check = "_" + name, self.check
 
-    def __set__(self, obj: Any, value: Any) -> None:
-        obj.__dict__[self.name] = self.check(obj, value)
+        def assign(obj: Any, value: Any) -> None:
+            setattr(obj, private, check(obj, value))
 
-    if TYPE_CHECKING:  # what a read gives, for the type checker only (no __get__ at run time)
+        setattr(owner, name, property(attrgetter(private), assign,
+                                      doc=f"{name}: checked when assigned ({private})"))
+
+    if TYPE_CHECKING:  # what a read and an assignment are, for the type checker
         @overload
         def __get__(self, obj: None, owner: type) -> Checked[_T]: ...
         @overload
         def __get__(self, obj: object, owner: type) -> _T: ...
         def __get__(self, obj: object, owner: type) -> Any: ...
+        def __set__(self, obj: object, value: Any) -> None: ...
 
 
 # ----------------------------------------------------------------------------

@@ -359,7 +359,8 @@ _NOT_IN_STATE = {
     JointLimits: {"gain",  # afresh
                   "margin", "velocity", "velocity_scale"},  # bind-time
     ReferenceSolver: {"nv"},
-    QPSolver: {"nv", "eps_abs", "max_iter", "regularization", "rank_tol", "mu_in",  # init
+    QPSolver: {"damping",  # afresh (the cascade's d: its rows written when it changed)
+               "nv", "eps_abs", "max_iter", "regularization", "rank_tol", "mu_in",  # init
                "replans", "cycles"},  # counts
 }
 
@@ -374,7 +375,12 @@ def test_every_public_attribute_is_placed(cls: type) -> None:
     ctrl.step(q)
     obj = ctrl.solver if cls in (ReferenceSolver, QPSolver) else next(
         x for x in ctrl.tasks if type(x) is cls)
-    public = {k for k in vars(obj) if not k.startswith("_")}
+    # (a parameter checked on assignment, taskqp.validation.Checked, is a property of
+    # the class kept under its private name: public by its property)
+    checked = {k for k in dir(cls) if isinstance(getattr(cls, k), property)
+               and "_" + k in vars(obj)}
+    public = {k for k in vars(obj) if not k.startswith("_")} | checked
     state = {name.split(".")[0] for name in cls.replay_state}  # type: ignore[attr-defined]
+    state = {s[1:] if s[1:] in checked else s for s in state}
     assert public - state == _NOT_IN_STATE[cls], public - state
 

@@ -54,6 +54,7 @@ class JointLimits(Limit):
 
     #: checked whenever assigned (in (0, 1]); may change between cycles
     gain = Checked(_check_gain)
+    _gain: float
     _feeding = True  # its terms carry a Feed (StackItem.serve)
 
     def __init__(
@@ -122,7 +123,7 @@ class JointLimits(Limit):
             feed.written = None  # until the rows are written below
         if not self.position:
             return [JointBounds(self.name, vmin, vmax, vmax, self.priority, feed)]
-        k = self.gain / dt
+        k = self._gain / dt
         kern = self._kernels
         if kern is None:
             scale = self._scale  # gain/dt in every entry (an array product is cheaper)
@@ -187,5 +188,5 @@ class JointLimits(Limit):
         kern = self._kernels
         if kern is None:  # (the numpy path: terms() decides)
             return False
-        kern.bounds(self._packed, q, self.gain / dt, self._feed.offer.rows[0])  # type: ignore[union-attr]
+        kern.bounds(self._packed, q, self._gain / dt, self._feed.offer.rows[0])  # type: ignore[union-attr]
         return True

@@ -113,6 +113,11 @@ class Task(StackItem):
     gain = Checked(_check_gain)
     v_max = Checked(_check_v_max)
     feedforward = Checked(_check_feedforward)
+    # (their values, as the cycle reads them)
+    _weight: float
+    _gain: float
+    _v_max: float | None
+    _feedforward: np.ndarray | None
 
     #: class default of ``goal``: does reaching the run's goal mean driving this error to zero?
     has_goal = False
@@ -180,15 +185,15 @@ class Task(StackItem):
     def velocity(self, e: np.ndarray) -> np.ndarray:
         """ẋ = bound(gain · e + ẋ_ff, v_max) per row group (Eqs 3.8/3.10, 3.12/3.13)."""
         groups = self.groups()
-        ff = self.feedforward
+        ff = self._feedforward
         if ff is not None and ff.shape != e.shape:  # (a length the task knew only now)
             raise InputError(f"{self.name}: feedforward of shape {ff.shape}, the task has "
                              f"{e.shape[0]} rows")
         if groups is None:
-            if self.v_max is None:
-                xdot = self.gain * e
+            if self._v_max is None:
+                xdot = self._gain * e
                 return xdot if ff is None else xdot + ff
-            groups = ((0, e.shape[0], self.gain, self.v_max),)
+            groups = ((0, e.shape[0], self._gain, self._v_max),)
         elif all(g[3] is None for g in groups):  # no bound: per-row gains, one array op
             cached = self._row_gains
             if cached is None or cached[0] != groups:
@@ -216,7 +221,7 @@ class Task(StackItem):
         xdot = self.velocity(e)
         if self.hard:
             return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
-        return [Objective(self.name, J, xdot, self.weight, self.priority)]
+        return [Objective(self.name, J, xdot, self._weight, self.priority)]
 
     def measures(self) -> tuple[str, ...]:
         """The keys :meth:`errors` reports (known before the first cycle)."""

@@ -94,6 +94,11 @@ class PoseTask(Task):
     kv = Checked(_check_kv)
     kw = Checked(_check_kw)
     w_max = Checked(_check_w_max)
+    _position: np.ndarray
+    _quaternion: np.ndarray | None
+    _kv: float
+    _kw: float
+    _w_max: float | None
 
     has_goal = True
     _feeding = True  # its terms carry a Feed (StackItem.serve)
@@ -120,7 +125,7 @@ class PoseTask(Task):
         super().__init__(gain=kv, v_max=v_max, priority=priority, weight=weight, hard=hard,
                          goal=goal, name=name or "pose")
         self.frame = frame
-        self.kv = self.gain
+        self.kv = self._gain
         self.kw = kw
         self.w_max = w_max
         self.position = position
@@ -173,18 +178,18 @@ class PoseTask(Task):
         return np.array(self._pose[-4:])
 
     def _make_groups(self) -> tuple[Group, ...]:
-        linear: Group = (0, 3, self.kv, self.v_max)
-        if self.quaternion is None:
+        linear: Group = (0, 3, self._kv, self._v_max)
+        if self._quaternion is None:
             return (linear,)
-        return (linear, (3, 6, self.kw, self.w_max))
+        return (linear, (3, 6, self._kw, self._w_max))
 
     @property
     def oriented(self) -> bool:
-        return self.quaternion is not None
+        return self._quaternion is not None
 
     @property
     def rows(self) -> int:
-        return 3 if self.quaternion is None else 6
+        return 3 if self._quaternion is None else 6
 
     def feedforward_rows(self) -> int:
         return self.rows
@@ -207,14 +212,13 @@ class PoseTask(Task):
             # the per-cycle path (a clean position array): the same checks in plain floats
             x, y, z = position.tolist()
             if abs(x) <= MAX_EXTENT and abs(y) <= MAX_EXTENT and abs(z) <= MAX_EXTENT:  # NaN: no
-                d = self.__dict__  # (checked: stored as the Checked attributes store)
-                d["position"] = position.copy()
-                d["feedforward"] = None
+                self._position = position.copy()  # (checked: stored as Checked stores it)
+                self._feedforward = None
                 return
         position, quaternion = pose_parts(position, quaternion)  # pin.SE3 / 4x4 accepted
         p = _in_workspace(as_vector("position", position, 3))
         ff = None if velocity is None else as_vector("velocity", velocity, self.rows)
-        quat = self.quaternion
+        quat = self._quaternion
         if quaternion is not None:
             if quat is None:
                 raise InputError(
@@ -222,7 +226,7 @@ class PoseTask(Task):
                     "build it with a quaternion to control orientation"
                 )
             quat = as_quaternion("quaternion", quaternion)
-        self.__dict__.update(position=p, feedforward=ff, quaternion=quat)  # (all checked)
+        self._position, self._feedforward, self._quaternion = p, ff, quat  # (all checked)
 
     def bind(self, robot: Robot) -> None:
         if self.frame is None:
@@ -249,7 +253,7 @@ class PoseTask(Task):
         if feed is not None:
             feed.written = None  # until the rows are written below
         data = robot.kinematics  # this frame's placement alone is asked for
-        if (self._kernels is not None and self._nv > 1 and self.quaternion is not None
+        if (self._kernels is not None and self._nv > 1 and self._quaternion is not None
                 and not self.hard):
             got = self._compiled(robot, data, feed)
             if got is not None:
@@ -258,35 +262,35 @@ class PoseTask(Task):
         if qw < 0.0:
             qx, qy, qz, qw = -qx, -qy, -qz, -qw
         self._pose = (x, y, z, qw, qx, qy, qz)
-        xd, yd, zd = self.position.tolist()
+        xd, yd, zd = self._position.tolist()
         e = [xd - x, yd - y, zd - z]
-        kv = self.kv
-        ff = None if self.feedforward is None else self.feedforward.tolist()
+        kv = self._kv
+        ff = None if self._feedforward is None else self._feedforward.tolist()
         if ff is None:
             v = [kv * e[0], kv * e[1], kv * e[2]]
         else:
             v = [kv * e[0] + ff[0], kv * e[1] + ff[1], kv * e[2] + ff[2]]
-        if self.v_max is not None:
-            v = _bound(v, self.v_max)
+        if self._v_max is not None:
+            v = _bound(v, self._v_max)
         J = _FRAME_JACOBIAN(robot.model, data, self._fid, _LWA)
         if J.ndim == 1:  # pinocchio gives (6,) when nv == 1
             J = J.reshape(6, 1)
-        if self.quaternion is None:
+        if self._quaternion is None:
             J = J[:3]
         else:
-            eo = _quaternion_error([qw, qx, qy, qz], self.quaternion.tolist())
+            eo = _quaternion_error([qw, qx, qy, qz], self._quaternion.tolist())
             e += eo
-            kw = self.kw
+            kw = self._kw
             if ff is None:
                 w = [kw * eo[0], kw * eo[1], kw * eo[2]]
             else:
                 w = [kw * eo[0] + ff[3], kw * eo[1] + ff[4], kw * eo[2] + ff[5]]
-            v += w if self.w_max is None else _bound(w, self.w_max)
+            v += w if self._w_max is None else _bound(w, self._w_max)
         self._error = e  # last_error makes it an array when read
         if self.hard:
             xdot = np.array(v)
             return [Constraint(self.name, J, xdot, xdot, self.priority, Sense.EQUALITY)]
-        weight = self.weight
+        weight = self._weight
         if feed is None:  # the closed form alone reads the term
             return [Objective(self.name, J, np.array(v), weight, self.priority)]
         offer = feed.offer
@@ -306,8 +310,8 @@ class PoseTask(Task):
         its signatures (the float pass then serves)."""
         kern = self._kernels
         assert kern is not None
-        quat, ff = self.quaternion, self.feedforward
-        gains = (self.kv, self.kw, self.v_max, self.w_max)
+        quat, ff = self._quaternion, self._feedforward
+        gains = (self._kv, self._kw, self._v_max, self._w_max)
         held = self._par
         if held[0] is not quat or held[1] is not ff or held[2] != gains:
             assert quat is not None
@@ -316,14 +320,14 @@ class PoseTask(Task):
         xq = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, fid))
         J = _FRAME_JACOBIAN(robot.model, data, fid, _LWA)
         out = np.empty(13)
-        weight = self.weight
+        weight = self._weight
         offer = None if feed is None else feed.offer
         if (offer is not None and weight.__class__ is float and weight == 1.0 and self._feeds
                 and offer.priority == self.priority and offer.thread == get_ident()):
             A, b = offer.rows  # the rows [√w J | √w ẋ] of the solver (Feed)
             if A.shape == J.shape:
                 try:
-                    kern.pass_(xq, self.position, held[3], J, A, b, out)
+                    kern.pass_(xq, self._position, held[3], J, A, b, out)
                 except TypeError as exc:  # no signature for these arrays
                     self._no_kernels(exc)
                     return None
@@ -333,7 +337,7 @@ class PoseTask(Task):
                 return self._fed_objective(J, b, weight, feed, offer)
         xdot = np.empty(6)
         try:
-            kern.pass_(xq, self.position, held[3], J, self._noA, xdot, out)
+            kern.pass_(xq, self._position, held[3], J, self._noA, xdot, out)
         except TypeError as exc:
             self._no_kernels(exc)
             return None
@@ -344,15 +348,15 @@ class PoseTask(Task):
     # ------------------------------------------------- replay (taskqp.replay)
     #: what decides the compiled fed pass besides the goal, the quaternion and the
     #: feed-forward (read afresh by :meth:`replay`, as :meth:`terms` reads them)
-    replay_state = ("_kernels", "_fid", "_nv", "hard", "weight", "weight.__class__",
-                    "priority", "name", "kv", "kw", "v_max", "w_max", "_feed.offer")
+    replay_state = ("_kernels", "_fid", "_nv", "hard", "_weight", "_weight.__class__",
+                    "priority", "name", "_kv", "_kw", "_v_max", "_w_max", "_feed.offer")
 
     def replayable(self) -> bool:
         """Whether the last :meth:`terms` wrote the offered rows by the compiled pass."""
         feed = self._feed
         return (feed is not None and feed.written is not None and feed.written is feed.offer
                 and self._kernels is not None and self._fused and self._nv > 1
-                and self.quaternion is not None and not self.hard)
+                and self._quaternion is not None and not self.hard)
 
     def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
         """The compiled fed pass of the last cycle again, into the same rows and term
@@ -365,7 +369,7 @@ class PoseTask(Task):
         out = np.empty(13)
         A, b = self._feed.offer.rows  # type: ignore[union-attr]
         try:
-            self._kernels.pass_(xq, self.position, par, J, A, b, out)  # type: ignore[union-attr]
+            self._kernels.pass_(xq, self._position, par, J, A, b, out)  # type: ignore[union-attr]
         except TypeError:
             return False
         self.replayed(out, J)
@@ -375,12 +379,12 @@ class PoseTask(Task):
         """A replayed pass's inputs besides the goal: the frame's pose (x, y, z, qx, qy,
         qz, qw), its Jacobian (6, nv) and the pass's constants (made again for a new
         quaternion or feed-forward); None for a task no longer 6-D."""
-        quat, ff = self.quaternion, self.feedforward
+        quat, ff = self._quaternion, self._feedforward
         held = self._par
         if held[0] is not quat or held[1] is not ff:  # (the gains: in replay_state)
             if quat is None:
                 return None
-            gains = (self.kv, self.kw, self.v_max, self.w_max)
+            gains = (self._kv, self._kw, self._v_max, self._w_max)
             held = self._par = (quat, ff, gains, pose_kernels.pack(quat, *gains, ff))
         fid, model, data = self._fid, robot.model, robot.kinematics
         return (_XYZQUAT(_FRAME_PLACEMENT(model, data, fid)),
@@ -410,18 +414,18 @@ class PoseTask(Task):
     def error_at(self, p: np.ndarray, quat: np.ndarray) -> np.ndarray:
         """The error of :meth:`error` at a given frame pose (p (3,) m, quat w, x, y, z)."""
         x, y, z = np.asarray(p, dtype=np.float64).tolist()
-        xd, yd, zd = self.position.tolist()
+        xd, yd, zd = self._position.tolist()
         e = [xd - x, yd - y, zd - z]
-        if self.quaternion is not None:
+        if self._quaternion is not None:
             e += laws.quaternion_error_floats(np.asarray(quat, dtype=np.float64).tolist(),
-                                              self.quaternion.tolist())
+                                              self._quaternion.tolist())
         return np.array(e)
 
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         """World-aligned frame Jacobian (6, nv), or its linear rows (3, nv)."""
         assert self.frame is not None, "bind() not called"
         J = robot.frame_jacobian(None, self.frame)
-        return J if self.quaternion is not None else J[:3]
+        return J if self._quaternion is not None else J[:3]
 
     def groups(self) -> tuple[Group, ...]:
         return self._make_groups()
@@ -432,7 +436,7 @@ class PoseTask(Task):
 
     # ------------------------------------------------------------- reporting
     def measures(self) -> tuple[str, ...]:
-        return ("position_error",) if self.quaternion is None else (
+        return ("position_error",) if self._quaternion is None else (
             "position_error", "orientation_error")
 
     def errors(self) -> dict[str, float]:
@@ -441,8 +445,8 @@ class PoseTask(Task):
         if e is None:
             return {}
         err = {"position_error": float(np.sqrt(e[:3] @ e[:3]))}
-        if self.quaternion is not None:
-            err["orientation_error"] = quaternion_angle(self.current_quaternion, self.quaternion)
+        if self._quaternion is not None:
+            err["orientation_error"] = quaternion_angle(self.current_quaternion, self._quaternion)
         return err
 
     def goal_met(self, position_tolerance: float, orientation_tolerance: float) -> bool:
@@ -453,4 +457,4 @@ class PoseTask(Task):
             err.get("orientation_error", 0.0) <= orientation_tolerance)
 
     def markers(self) -> list[Marker]:
-        return [Marker(MarkerKind.FRAME, self.position, self.quaternion)]
+        return [Marker(MarkerKind.FRAME, self._position, self._quaternion)]

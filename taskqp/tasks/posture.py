@@ -33,6 +33,7 @@ class PostureTask(Task):
     """
 
     target_q = Checked(_check_target)
+    _target_q: np.ndarray
     _nq: int | None = None  # the robot's nq (bind): target_q's length
     _nv: int | None = None  # the robot's nv (bind): feedforward's length
 
@@ -62,14 +63,14 @@ class PostureTask(Task):
         self._feeds = cls.terms is PostureTask.terms
 
     def bind(self, robot: Robot) -> None:
-        if self.target_q.shape != (robot.nq,):
+        if self._target_q.shape != (robot.nq,):
             raise InputError(
                 f"target_q: expected shape ({robot.nq},) for robot {robot.name!r}, "
-                f"got {self.target_q.shape}"
+                f"got {self._target_q.shape}"
             )
-        if self.feedforward is not None and self.feedforward.shape != (robot.nv,):
+        if self._feedforward is not None and self._feedforward.shape != (robot.nv,):
             raise InputError(f"feedforward: expected shape ({robot.nv},) for robot "
-                             f"{robot.name!r}, got {self.feedforward.shape}")
+                             f"{robot.name!r}, got {self._feedforward.shape}")
         self._nq, self._nv = robot.nq, robot.nv
         self._eye = np.eye(robot.nv)
         self._eye.flags.writeable = False  # a constant J (the QP plan copies it once)
@@ -77,15 +78,15 @@ class PostureTask(Task):
 
     def set_target(self, target_q: Any) -> None:
         """New target (nq,): of the length of the one it replaces."""
-        self.__dict__["target_q"] = as_vector("target_q", target_q, self.target_q.shape[0])
+        self._target_q = as_vector("target_q", target_q, self._target_q.shape[0])
 
     def feedforward_rows(self) -> int | None:
         return self._nv
 
     def error(self, robot: Robot, q: np.ndarray) -> np.ndarray:
         """q_target ⊖ q (nv,), rad or m (pinocchio ``difference`` when nq != nv)."""
-        e: np.ndarray = (self.target_q - q if robot.nq == robot.nv
-                         else robot.difference(q, self.target_q))
+        e: np.ndarray = (self._target_q - q if robot.nq == robot.nv
+                         else robot.difference(q, self._target_q))
         return e
 
     def jacobian(self, robot: Robot, q: np.ndarray) -> np.ndarray:
@@ -102,15 +103,15 @@ class PostureTask(Task):
         feed = self._feed
         if feed is not None:
             feed.written = None  # until the rows are written below
-        if not self._plain or self.v_max is not None or self.hard:
+        if not self._plain or self._v_max is not None or self.hard:
             return super().terms(robot, q, t, dt)
-        e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
+        e = self._target_q - q if robot.nq == robot.nv else robot.difference(q, self._target_q)
         self.last_error = e
         # ẋ may be e itself: nothing writes into a term's arrays or into last_error
-        xdot = e * self.gain if self.gain != 1.0 else e
-        if self.feedforward is not None:
-            xdot = xdot + self.feedforward
-        w, eye = self.weight, self._eye
+        xdot = e * self._gain if self._gain != 1.0 else e
+        if self._feedforward is not None:
+            xdot = xdot + self._feedforward
+        w, eye = self._weight, self._eye
         if feed is None:  # the closed form alone reads the term
             return [Objective(self.name, eye, xdot, w, self.priority)]
         offer = feed.offer
@@ -129,7 +130,7 @@ class PostureTask(Task):
     # ------------------------------------------------- replay (taskqp.replay)
     #: what decides the fed rows besides the target, the gain and the feed-forward (read
     #: afresh by :meth:`replay`, as :meth:`terms` reads them)
-    replay_state = ("v_max", "hard", "weight", "weight.__class__", "priority", "name",
+    replay_state = ("_v_max", "hard", "_weight", "_weight.__class__", "priority", "name",
                     "_eye", "_feed.offer")
 
     def replayable(self) -> bool:
@@ -141,11 +142,11 @@ class PostureTask(Task):
         """The fed rows of the last cycle again, into the same rows and term
         (:class:`~taskqp.replay.CycleReplay`: the state of :attr:`replay_state` the same)."""
         # (terms()' fed cycle: the same operations)
-        e = self.target_q - q if robot.nq == robot.nv else robot.difference(q, self.target_q)
+        e = self._target_q - q if robot.nq == robot.nv else robot.difference(q, self._target_q)
         self.last_error = e
-        xdot = e * self.gain if self.gain != 1.0 else e
-        if self.feedforward is not None:
-            xdot = xdot + self.feedforward
+        xdot = e * self._gain if self._gain != 1.0 else e
+        if self._feedforward is not None:
+            xdot = xdot + self._feedforward
         np.multiply(xdot, self._root[1], self._feed.offer.rows[1])  # type: ignore[union-attr]
         self._fed.xdot = xdot  # type: ignore[union-attr]
         return True

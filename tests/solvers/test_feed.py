@@ -218,7 +218,8 @@ def test_a_bad_weight_after_fed_cycles_is_still_refused(panda: taskqp.Robot) -> 
         with pytest.raises(InputError, match="weight"):  # refused where it is assigned
             stack[i].weight = bad  # type: ignore[attr-defined]
         assert stack[i].weight == keep  # type: ignore[attr-defined]
-        stack[i].__dict__["weight"] = bad  # (past the check) still refused by the solver
+        stack[i]._weight = bad  # type: ignore[attr-defined]  # (past the check) still
+        # refused by the solver
         with pytest.raises(InputError, match="weight"):
             ctrl.step(q0)
         stack[i].weight = keep  # type: ignore[attr-defined]

@@ -57,10 +57,6 @@ _BAD: list[tuple[_Make, str, Any, str]] = [
     (_pose, "gain", "fast", "gain"),
     (_pose, "feedforward", np.zeros(3), "feedforward"),  # a 6-D task: 6 rows
     (_pose, "feedforward", np.full(6, np.nan), "feedforward"),
-    (_pose, "priority", -1, "priority"),
-    (_pose, "priority", 1.5, "priority"),
-    (_pose, "name", "", "name"),
-    (_pose, "name", 3, "name"),
     (_posture, "target_q", np.zeros(3), "target_q"),  # the Panda's nq is 7
     (_posture, "target_q", np.full(7, np.inf), "target_q"),
     (_posture, "feedforward", np.zeros(3), "feedforward"),  # (numpy's ValueError before)
@@ -68,7 +64,6 @@ _BAD: list[tuple[_Make, str, Any, str]] = [
     (_posture, "weight", -1e-3, "weight"),
     (_limits, "gain", 0.0, "gain"),
     (_limits, "gain", 1.5, "gain"),
-    (_limits, "priority", None, "priority"),
 ]
 
 
@@ -164,10 +159,13 @@ def test_a_feedforward_of_the_wrong_length_is_refused_at_the_first_cycle(
     assert term.xdot.tolist() == [1.5, 1.0, 1.0]  # type: ignore[union-attr]
 
 
-def test_reads_of_a_checked_attribute_are_plain_instance_reads() -> None:
-    """No ``__get__``: a read is the instance dict's (the per-cycle reads cost nothing
-    more), and the class holds the descriptor."""
-    assert not hasattr(Checked, "__get__")
+def test_a_checked_attribute_is_a_property_over_its_private_name() -> None:
+    """The class holds a property (Checked made it), the value lives under the private
+    name the cycle reads, and the instance's ``__dict__`` is never made (on CPython 3.11
+    making it slows every attribute of the object)."""
     pose = PoseTask(None, [0.0, 0.0, 0.0])
-    assert pose.position is pose.__dict__["position"]
-    assert isinstance(PoseTask.__dict__["position"], Checked)
+    assert isinstance(PoseTask.__dict__["position"], property)
+    assert pose.position is pose._position
+    pose.position = [1.0, 2.0, 3.0]
+    assert pose._position.tolist() == [1.0, 2.0, 3.0]
+    assert not any(isinstance(v, Checked) for c in PoseTask.__mro__ for v in vars(c).values())

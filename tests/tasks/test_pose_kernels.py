@@ -80,7 +80,7 @@ def test_the_float_pass_serves_what_the_compiled_pass_does_not_take(panda: taskq
     for task in (fast, slow):
         task.bind(panda)
         # (past the check, which would make it float64) no signature for float32
-        task.__dict__["position"] = task.position.astype(np.float32)
+        task._position = task.position.astype(np.float32)
     (ta,), (tb,) = fast.terms(panda, q, 0.0, 0.01), slow.terms(panda, q, 0.0, 0.01)
     assert fast._kernels is None
     assert _bits(ta.xdot) == _bits(tb.xdot)
