@@ -39,6 +39,26 @@ __all__ = ["Kernels", "QPCycleKernels", "kernels", "qp_cycle_kernels"]
 _from_arena = reference_kernels._from_arena  # (made the jitted helper by its kernels)
 
 
+def _posture(q: Any, tq: Any, ff: Any, gain: float, root: Any, e: Any, xdot: Any,
+             b: Any) -> None:  # pragma: no cover - compiled
+    """The posture's fed rows (``PostureTask.terms``, numpy's operations in numpy's
+    order): e = q_target − q into ``e``, ẋ = gain e + ẋ_ff (``ff`` empty: none) into
+    ``xdot`` (empty: ẋ is e), √w ẋ into ``b``."""
+    scaled = gain != 1.0
+    fed = ff.shape[0] != 0
+    keep = xdot.shape[0] != 0
+    for i in range(q.shape[0]):
+        d = tq[i] - q[i]
+        e[i] = d
+        if scaled:
+            d = d * gain
+        if fed:
+            d = d + ff[i]
+        if keep:
+            xdot[i] = d
+        b[i] = d * root[i]
+
+
 def _cycle(W: Any, cols: Any, q: Any, xq: Any, J: Any, pd: Any, par: Any, tq: Any, ff: Any,
            gain: float, root: Any, packed: Any, klim: float, out: Any, e: Any, xdot: Any,
            qd: Any) -> tuple[int, float]:  # pragma: no cover - compiled
@@ -59,19 +79,7 @@ def _cycle(W: Any, cols: Any, q: Any, xq: Any, J: Any, pd: Any, par: Any, tq: An
         _pass(xq, pd, par, J, Bt[:n, s : s + 6].T, Bt[n, s : s + 6], out)
     s = cols[1]
     if s >= 0:
-        scaled = gain != 1.0
-        fed = ff.shape[0] != 0
-        keep = xdot.shape[0] != 0
-        for i in range(n):
-            d = tq[i] - q[i]
-            e[i] = d
-            if scaled:
-                d = d * gain
-            if fed:
-                d = d + ff[i]
-            if keep:
-                xdot[i] = d
-            Bt[n, s + i] = d * root[i]
+        _posture(q, tq, ff, gain, root, e, xdot, Bt[n, s : s + n])
     if cols[2] >= 0:
         _bounds(packed, q, klim, W[HEAD : HEAD + 2 * n].reshape((2, n)))
     none = W[0:0]
@@ -97,25 +105,27 @@ def _qp_cycle(f: Any, iw: Any, rows: Any, q: Any, xq: Any, J: Any, pd: Any, par:
         _pass(xq, pd, par, J, Abd[r:r + 6, :n], Abd[r:r + 6, n], out)
     r = rows[1]
     if r >= 0:
-        scaled = gain != 1.0
-        fed = ff.shape[0] != 0
-        keep = xdot.shape[0] != 0
-        for i in range(n):
-            d = tq[i] - q[i]
-            e[i] = d
-            if scaled:
-                d = d * gain
-            if fed:
-                d = d + ff[i]
-            if keep:
-                xdot[i] = d
-            Abd[r + i, n] = d * root[i]
+        _posture(q, tq, ff, gain, root, e, xdot, Abd[r:r + n, n])
     c = rows[2]
     if c >= 0:
         o = 1 + mo * (n + 1) + (n + 1) * (n + 1) + m * n
         lu = f[o:o + 2 * m].reshape((2, m))
         _bounds(packed, q, klim, lu[:, c:c + n])
     return _single_shortcut(f, iw)
+
+
+def _prepared(numba: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """The shared helpers jitted (inlined into the kernels), and the types of their
+    signatures: (numba.types, float64, C arrays of 1 and 2 dimensions, int64 C array).
+
+    Every array is C-contiguous and writable, as set_target, the constructors and the
+    controller's check make them: one signature that each call matches exactly (a layout
+    it does not name would cost a conversion search a call, ~3 µs); another array raises
+    numba's TypeError, and the items' own replays take over."""
+    inline_helpers(numba, globals(), ("_pass", "_bounds", "_posture"))
+    nt = numba.types
+    f8 = nt.float64
+    return nt, f8, nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C"), nt.Array(nt.int64, 1, "C")
 
 
 class Kernels:
@@ -128,15 +138,7 @@ class Kernels:
                 or reference_kernels.kernels() is None):
             raise RuntimeError("the pose, joint-limit or reference kernels are unavailable")
         globals()["_from_arena"] = reference_kernels._from_arena
-        inline_helpers(numba, globals(), ("_pass", "_bounds"))
-        nt = numba.types
-        f8 = nt.float64
-        c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
-        i1 = nt.Array(nt.int64, 1, "C")
-        # every array C-contiguous and writable, as set_target, the constructors and the
-        # controller's check make them: one signature that each call matches exactly (a
-        # layout it does not name would cost a conversion search a call, ~3 µs); another
-        # array raises numba's TypeError, and the items' own replays take over
+        nt, f8, c1, c2, i1 = _prepared(numba)
         sig = nt.Tuple((nt.int64, f8))(c1, i1, c1, c1, c2, c1, c1, c1, c1, f8, c1, c2, f8,
                                        c1, c1, c1, c1)
         self.cycle = numba.njit([sig], **OPTIONS)(_cycle)
@@ -153,11 +155,7 @@ class QPCycleKernels:
         # the QP kernels' own compiled function, called, not inlined (inlining its helpers
         # made this kernel's first compile take ~40 s, against ~6 s)
         globals()["_single_shortcut"] = kern.single_shortcut
-        inline_helpers(numba, globals(), ("_pass", "_bounds"))
-        nt = numba.types
-        f8 = nt.float64
-        c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
-        i1 = nt.Array(nt.int64, 1, "C")
+        nt, f8, c1, c2, i1 = _prepared(numba)
         sig = nt.Tuple((nt.int64, nt.int64))(c1, i1, i1, c1, c1, c2, c1, c1, c1, c1, f8, c1,
                                              c2, f8, c1, c1, c1)
         self.qp_cycle = numba.njit([sig], **OPTIONS)(_qp_cycle)
