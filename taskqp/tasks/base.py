@@ -63,6 +63,7 @@ def follows_contract(terms: Callable[..., Any]) -> bool:
     """Whether a class's ``terms`` is :meth:`Task.terms` or marked :func:`contract_terms`."""
     return terms is Task.terms or bool(getattr(terms, "__taskqp_contract__", False))
 
+
 def _check_weight(task: Task, value: Any) -> float:
     return as_float("weight", value, minimum=0.0, strict=True)
 
