@@ -248,6 +248,11 @@ class QPSolver:
         plan = self._plan
         if plan is None or not plan.fill(terms):  # the structure changed: replan
             plan = self._replan(terms)
+        return self._solve_plan(plan, t0)
+
+    def _solve_plan(self, plan: Plan, t0: int) -> SolveResult:
+        """The filled ``plan``'s answer (started at ``t0``, ns): the one-level path, or
+        the cascade when it has levels below or one was relaxed last cycle."""
         self.cycles += 1
         try:
             if plan.single and not self._sticky:
@@ -265,9 +270,8 @@ class QPSolver:
         """Whether the last fill found every term's rows written by its producer, on a plan
         whose every slot feeds (none copies from its term): the next such cycle needs no
         fill."""
-        plan = self._plan
-        return (plan is not None and plan.fed and plan.filled_fed and not plan.rest
-                and len(plan.expect) > 0)
+        plan = self._plan  # (filled_fed is only ever set on a plan some slot of which feeds)
+        return plan is not None and plan.filled_fed and not plan.rest
 
     def replay(self) -> SolveResult:
         """:meth:`solve` of the last cycle's terms after they wrote their rows again (the
@@ -275,13 +279,7 @@ class QPSolver:
         t0 = self._cascade.clock()
         plan = self._plan
         assert plan is not None
-        self.cycles += 1
-        try:
-            if plan.single and not self._sticky:
-                return self._cascade.single(plan, t0, self._qp)
-            return self._cascade.run(plan, t0, self._qp)
-        finally:
-            plan.vacated.clear()
+        return self._solve_plan(plan, t0)
 
     # -------------------------------------------------------------- internals
     def _replan(self, terms: Sequence[Term]) -> Plan:

@@ -140,9 +140,9 @@ class Task(StackItem):
         name: str | None = None,
     ) -> None:
         super().__init__(priority=priority, name=name)
-        self.weight = as_float("weight", weight, minimum=0.0, strict=True)
-        self.gain = as_float("gain", gain, minimum=0.0)
-        self.v_max = as_optional_float("v_max", v_max, minimum=0.0, strict=True)
+        self.weight = weight  # (each checked by its Checked property)
+        self.gain = gain
+        self.v_max = v_max
         self.hard = bool(hard)
         self.goal = type(self).has_goal if goal is None else bool(goal)
         self.tolerance = as_optional_float("tolerance", tolerance, minimum=0.0, strict=True)

@@ -216,7 +216,7 @@ class PoseTask(Task):
                 self._feedforward = None
                 return
         position, quaternion = pose_parts(position, quaternion)  # pin.SE3 / 4x4 accepted
-        p = _in_workspace(as_vector("position", position, 3))
+        p = _check_position(self, position)
         ff = None if velocity is None else as_vector("velocity", velocity, self.rows)
         quat = self._quaternion
         if quaternion is not None:
@@ -225,7 +225,7 @@ class PoseTask(Task):
                     f"{self.name}: quaternion given to a position-only PoseTask; "
                     "build it with a quaternion to control orientation"
                 )
-            quat = as_quaternion("quaternion", quaternion)
+            quat = _check_quaternion(self, quaternion)
         self._position, self._feedforward, self._quaternion = p, ff, quat  # (all checked)
 
     def bind(self, robot: Robot) -> None:

@@ -52,7 +52,7 @@ class PostureTask(Task):
     ) -> None:
         super().__init__(gain=gain, priority=priority, weight=weight, goal=goal,
                          tolerance=tolerance, name=name or "posture")
-        self.target_q = as_vector("target_q", target_q)
+        self.target_q = target_q  # (checked by its Checked property)
         self._eye = np.empty((0, 0))
         cls = type(self)
         self._plain = (cls.error is PostureTask.error and cls.jacobian is PostureTask.jacobian
