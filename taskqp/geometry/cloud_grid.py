@@ -421,12 +421,20 @@ def same_reach(reach: np.ndarray, kept: np.ndarray, key: bytes) -> bool:
 
 
 def max_move2(A: np.ndarray, B: np.ndarray, ends0: np.ndarray,
-              ends: np.ndarray | None = None) -> float:
+              ends: np.ndarray | None = None, kern: Any = None) -> float:
     """The largest squared displacement (m²) of the ends of segments A–B ((K, 3) each)
-    from ``ends0`` (2K, 3: the A then the B of earlier segments); ``ends``: A and B
-    stacked, if at hand."""
+    from ``ends0`` (2K, 3: the A then the B of earlier segments); NaN when some end's is.
+    ``ends``: A and B stacked, if at hand; ``kern``: the compiled kernels
+    (:class:`~taskqp.geometry.cloud_kernels.Kernels`), which take the same sums in one
+    pass (this is their twin), or None."""
+    if kern is not None:
+        got: float = kern.max_move2(A, B, ends0)
+        return got
     d = (np.concatenate((A, B)) if ends is None else ends) - ends0
-    return float(np.einsum("ij,ij->i", d, d).max(initial=0.0))
+    d *= d
+    m2 = d[:, 0] + d[:, 1]  # this order (cloud_kernels repeats it)
+    m2 += d[:, 2]
+    return float(m2.max(initial=0.0))
 
 
 class MarkPlan:
@@ -454,7 +462,8 @@ class MarkPlan:
         ``reach`` (``extra``: and cover ``extra`` m beyond it)."""
         if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
-        return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
+        return math.sqrt(max_move2(A, B, self.ends, ends, self.marks.kern)) + extra <= \
+            self.margin
 
 
 class Marks:
@@ -500,7 +509,7 @@ class Marks:
         cover ``extra`` m beyond it); ``ends``: A and B stacked, if at hand."""
         if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
-        return math.sqrt(max_move2(A, B, self.ends, ends)) + extra <= self.margin
+        return math.sqrt(max_move2(A, B, self.ends, ends, self.kern)) + extra <= self.margin
 
     def mark(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
              max_cells: int) -> None:
@@ -914,19 +923,22 @@ class Shell:
     The points are kept as one row per segment with shell points (``X`` (g, w, 3), w the
     most points of a segment), a shorter row padded with copies of its own first point:
     a copy is the same point, so neither the nearest distance nor the first nearest
-    point of a row changes, and a query is a few whole-array operations.
+    point of a row changes, and a query is a few whole-array operations — or, with the
+    compiled kernels, one call that also makes the motion test (:meth:`answer`).
     """
 
-    __slots__ = ("A", "B", "X", "ends", "margin", "owners", "reach", "reach_key")
+    __slots__ = ("A", "B", "X", "ends", "kern", "margin", "margin2", "owners", "reach",
+                 "reach_key")
 
     def __init__(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
                  X: np.ndarray, seg: np.ndarray, d2: np.ndarray, dist: np.ndarray,
-                 pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 pairs: tuple[np.ndarray, np.ndarray] | None = None, kern: Any = None) -> None:
         """``X`` the candidate points, ``seg`` (k,) the segments with candidates, ``dist``
         (k,) their nearest axis distances, ``d2`` the squared distances: a (k, n) matrix
         (row i: segment ``seg[i]``), or with ``pairs`` = (segments, points), grouped by
-        segment, one per pair."""
-        self._keep(A, B, reach, margin)
+        segment, one per pair; ``kern``: the compiled kernels
+        (:class:`~taskqp.geometry.cloud_kernels.Kernels`) that answer, or None (numpy)."""
+        self._keep(A, B, reach, margin, kern)
         lim2 = self.limits(reach, margin, seg, dist)
         if pairs is None:
             n = d2.shape[1]
@@ -955,10 +967,13 @@ class Shell:
         pos += starts[:, None]
         self.X = X.take(cols.take(pos), axis=0) if g else np.zeros((0, 0, 3))
 
-    def _keep(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float) -> None:
+    def _keep(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
+              kern: Any) -> None:
         self.A, self.B, self.reach, self.margin = A.copy(), B.copy(), reach.copy(), margin
+        self.margin2 = margin * margin
         self.reach_key = self.reach.tobytes()
         self.ends = np.concatenate((A, B))
+        self.kern = kern
 
     @staticmethod
     def limits(reach: np.ndarray, margin: float, seg: np.ndarray, dist: np.ndarray
@@ -973,13 +988,13 @@ class Shell:
 
     @classmethod
     def of_rows(cls, A: np.ndarray, B: np.ndarray, reach: np.ndarray, margin: float,
-                owners: np.ndarray, X: np.ndarray) -> Shell:
+                owners: np.ndarray, X: np.ndarray, kern: Any = None) -> Shell:
         """The shell whose rows ``X`` (g, w, 3) — segment ``owners[i]``'s points in row i,
         padded with its first point — were found already (the compiled kernels'
         :meth:`~taskqp.geometry.cloud_kernels.Kernels.nearest_shell`, for segments A–B,
-        ``reach``, ``margin``, m)."""
+        ``reach``, ``margin``, m); ``kern`` as for the constructor."""
         sh = cls.__new__(cls)
-        sh._keep(A, B, reach, margin)
+        sh._keep(A, B, reach, margin, kern)
         sh.owners, sh.X = owners, X
         return sh
 
@@ -989,11 +1004,29 @@ class Shell:
         margin of where the shell was taken, with the same ``reach``."""
         if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return False
-        return max_move2(A, B, self.ends, ends) <= self.margin * self.margin
+        return max_move2(A, B, self.ends, ends) <= self.margin2
+
+    def answer(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, ends: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`nearest` while the shell is :meth:`valid` for segments A–B (``ends``: A
+        and B stacked) and ``reach``, else None: with the compiled kernels one call
+        (:meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_nearest`, bit-equal to
+        :meth:`valid` and :meth:`nearest`)."""
+        kern = self.kern
+        if kern is None or self.owners.size == 0:
+            return self.nearest(A, B) if self.valid(A, B, reach, ends) else None
+        if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
+            return None
+        g, X, d, foot = kern.shell_nearest(self.X, self.owners, A, B, self.ends, self.margin2)
+        if g < 0:
+            return None
+        return self.owners.copy(), X, d, foot
 
     def nearest(self, A: np.ndarray, B: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(segments with shell points, their nearest points, exact axis distances, feet)."""
+        """(segments with shell points, their nearest points, exact axis distances, feet):
+        the twin of the compiled :meth:`answer` — the arithmetic of
+        :func:`nearest_pairs`, axis by axis in its order."""
         g = self.owners.size
         if g == 0:
             e = np.zeros((0, 3))
@@ -1002,16 +1035,21 @@ class Shell:
         Ao = A.take(self.owners, axis=0)
         Do = B.take(self.owners, axis=0)
         Do -= Ao
-        L2 = np.einsum("ij,ij->i", Do, Do)
+        L2 = Do[:, 0] * Do[:, 0] + Do[:, 1] * Do[:, 1]
+        L2 += Do[:, 2] * Do[:, 2]
         inv = np.divide(1.0, L2, out=np.zeros(g), where=L2 > 0)
         W = X - Ao[:, None, :]
-        t = np.einsum("gwi,gi->gw", W, Do)
+        t = W[:, :, 0] * Do[:, None, 0]
+        t += W[:, :, 1] * Do[:, None, 1]
+        t += W[:, :, 2] * Do[:, None, 2]
         t *= inv[:, None]
         np.maximum(t, 0.0, out=t)
         np.minimum(t, 1.0, out=t)
         F = t[:, :, None] * Do[:, None, :]
         W -= F  # the point minus its foot
-        d2 = np.einsum("gwi,gwi->gw", W, W)
+        W *= W
+        d2 = W[:, :, 0] + W[:, :, 1]
+        d2 += W[:, :, 2]
         j = d2.argmin(axis=1)  # the first nearest point of each row
         j += np.arange(0, g * X.shape[1], X.shape[1])
         F = F.reshape(-1, 3).take(j, axis=0)

@@ -36,6 +36,16 @@ small arrays, which made them the cycle time's spikes. Four more kernels do that
 * :meth:`Kernels.gather`: the points of the marked cells from the cell index
   (:meth:`~taskqp.geometry.cloud_grid.CellIndex.gather`).
 
+Most cycles of a cloud that stays put are answered by its shell alone; two kernels make
+those cycles one call each:
+
+* :attr:`Kernels.shell_nearest`: the shell's motion test and its nearest points
+  (:meth:`~taskqp.geometry.cloud_grid.Shell.answer`; its twin is
+  :meth:`~taskqp.geometry.cloud_grid.Shell.valid` then
+  :meth:`~taskqp.geometry.cloud_grid.Shell.nearest`, bit for bit);
+* :attr:`Kernels.max_move2`: the marks' motion test
+  (:func:`~taskqp.geometry.cloud_grid.max_move2`, its twin).
+
 The choice is made once per process, at the first :func:`kernels` call (the first
 :class:`~taskqp.geometry.point_cloud.PointCloud`), never at ``import taskqp`` and
 never inside a control cycle: numba importable and the environment variable
@@ -584,6 +594,65 @@ def _near_shell(X: Any, bits: Any, A: Any, B: Any, bit: Any, reach: Any, margin:
     return segs[:m], win[:m], dist[:m], foot[:m], own, out
 
 
+def _move2(A: Any, B: Any, ends0: Any) -> float:
+    # cloud_grid.max_move2: the largest squared displacement of the ends of segments A-B
+    # from ends0 (2K, 3), its arithmetic in its order; NaN when some displacement is NaN
+    K = A.shape[0]
+    mv = 0.0
+    for s in range(2 * K):
+        E = A if s < K else B
+        k = s if s < K else s - K
+        d0 = E[k, 0] - ends0[s, 0]
+        d1 = E[k, 1] - ends0[s, 1]
+        d2 = E[k, 2] - ends0[s, 2]
+        m2: float = d0 * d0 + d1 * d1
+        m2 += d2 * d2
+        if m2 != m2:
+            return m2
+        if m2 > mv:
+            mv = m2
+    return mv
+
+
+def _shell_nearest(X: Any, owners: Any, A: Any, B: Any, ends0: Any, margin2: float) -> Any:
+    # cloud_grid.Shell.valid's motion test and Shell.nearest: -1 (and empty arrays) when
+    # an end of A-B moved more than sqrt(margin2) from ends0 (or a move is NaN), else the
+    # rows' count g and, for row q (segment owners[q]), its first nearest point among
+    # X[q] (g, w, 3), the exact distance and the foot: _to_segment's arithmetic, which is
+    # the numpy twin's, in its order
+    g = owners.shape[0]
+    w = X.shape[1]
+    pts = np.empty((g, 3))
+    dist = np.empty(g)
+    foot = np.empty((g, 3))
+    mv = _move2(A, B, ends0)
+    if not mv <= margin2:
+        return -1, pts, dist, foot
+    for q in range(g):
+        k = owners[q]
+        a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
+        e0, e1, e2 = B[k, 0] - a0, B[k, 1] - a1, B[k, 2] - a2
+        il = _inv_length2(e0, e1, e2)
+        best = math.inf
+        at = 0
+        t_at = 0.0
+        for i in range(w):
+            d2, t = _to_segment(X[q, i, 0] - a0, X[q, i, 1] - a1, X[q, i, 2] - a2,
+                                e0, e1, e2, il)
+            if d2 < best:  # strict: the first least (finite: the points are validated)
+                best = d2
+                at = i
+                t_at = t
+        pts[q, 0] = X[q, at, 0]
+        pts[q, 1] = X[q, at, 1]
+        pts[q, 2] = X[q, at, 2]
+        dist[q] = math.sqrt(best)
+        foot[q, 0] = t_at * e0 + a0
+        foot[q, 1] = t_at * e1 + a1
+        foot[q, 2] = t_at * e2 + a2
+    return g, pts, dist, foot
+
+
 def _gather(P: Any, starts: Any, ukeys: Any, ubits: Any) -> Any:
     # cloud_grid.CellIndex.gather: the points (rows of P) of the cells ukeys, cell by cell
     # in that order, and each point's bits (its cell's entry of ubits)
@@ -678,7 +747,7 @@ class Kernels:
         f8, i8 = nt.float64, nt.int64
         opts = OPTIONS
         # the helpers the kernels call, inlined (before the kernels that name them)
-        inline_helpers(numba, globals(), ("_inv_length2", "_to_segment"))
+        inline_helpers(numba, globals(), ("_inv_length2", "_to_segment", "_move2"))
         a2 = nt.Array(f8, 2, "A")
         c2, c1 = nt.Array(f8, 2, "C"), nt.Array(f8, 1, "C")
         store_sig = nt.Tuple((f8, f8, nt.boolean))(a2, c2, c2, c2, i8)
@@ -700,6 +769,14 @@ class Kernels:
         self._mark = numba.njit(mark_sigs, **opts)(_mark)
         self._near_shell = numba.njit(shell_sigs, **opts)(_near_shell)
         self._gather = numba.njit(gather_sigs, **opts)(_gather)
+        ic1 = nt.Array(nt.intp, 1, "C")
+        #: cloud_grid.max_move2(A, B, ends0) (any layouts of the (K, 3) and (2K, 3) arrays)
+        self.max_move2 = numba.njit([f8(a2, a2, a2)], **opts)(
+            getattr(_move2, "py_func", _move2))  # (the helper's own function: inlined above)
+        #: cloud_grid.Shell.answer: (g or -1, points, distances, feet)
+        self.shell_nearest = numba.njit(
+            [nt.Tuple((i8, c2, c1, c2))(nt.Array(f8, 3, "C"), ic1, a2, a2, a2, f8)],
+            **opts)(_shell_nearest)
         i1 = nt.Array(i8, 1, "C")
         self._cells_cols = numba.njit(
             [nt.Tuple((i8, nt.Array(nt.intp, 1, "C"), i1))(

@@ -477,8 +477,9 @@ class PointCloud(Obstacle):
         self._queries += 1
         sh = self._shell
         ends = np.concatenate((A, B))
-        if sh is not None and sh.valid(A, B, reach, ends):
-            segs, X, d, foot = sh.nearest(A, B)
+        got = sh.answer(A, B, reach, ends) if sh is not None else None
+        if got is not None:
+            segs, X, d, foot = got
             self.shell_hits += 1
             self._mark_ahead(A, B, reach, ends)
         else:
@@ -554,9 +555,10 @@ class PointCloud(Obstacle):
                 assert self._lattice is not None
                 margin = SHELL * self._lattice.cell
                 if compiled:  # its rows found with the nearest points (Kernels.nearest_shell)
-                    self._shell = Shell.of_rows(A, B, reach, margin, *rows)
+                    owners, rows_x = rows
+                    self._shell = Shell.of_rows(A, B, reach, margin, owners, rows_x, kern)
                 else:
-                    self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs)
+                    self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs, kern)
             if segs.size:
                 X = X[j]
             self._prev_axis = np.full(A.shape[0], math.inf)
@@ -744,7 +746,7 @@ class PointCloud(Obstacle):
         h_ends, margin, h_reach, key, X, bits = held
         if 2 * A.shape[0] != h_ends.shape[0] or not same_reach(reach, h_reach, key):
             return None
-        if math.sqrt(max_move2(A, B, h_ends, ends)) + extra > margin:
+        if math.sqrt(max_move2(A, B, h_ends, ends, self._kern)) + extra > margin:
             return None
         return X, bits
 

@@ -185,6 +185,79 @@ def test_nearest_shell_equals_its_twins(rng, dtype: str, K: int) -> None:
                 np.testing.assert_array_equal(g, w)
 
 
+@pytest.mark.parametrize("K", [1, 5, 11])
+def test_shell_answer_equals_valid_and_nearest(rng, K: int) -> None:
+    """A shell's compiled answer (the motion test and the nearest points in one call)
+    equals the numpy path's valid() then nearest(), bit for bit: segments moved within
+    the margin, beyond it, exactly at it, by NaN, with another reach or another count of
+    segments (None), and segments of zero length; the numpy answer is also the nearest
+    point of each row by brute force."""
+    k = compiled()
+    X = rng.uniform(-2, 2, (600, 3))
+    bits = np.full(600, 0xFF, dtype=np.uint8)
+    margin = 0.05
+    for trial in range(40):
+        A = rng.uniform(-1, 1, (K, 3))
+        B = A + rng.uniform(-0.5, 0.5, (K, 3))
+        if trial % 3 == 0:
+            B[0] = A[0]  # a sphere
+        reach = rng.uniform(0.2, 1.0, K)
+        owners, rows = k.nearest_shell(X, bits, A, B, reach, margin)[4:]
+        fast = Shell.of_rows(A, B, reach, margin, owners, rows, k)
+        slow = Shell.of_rows(A, B, reach, margin, owners, rows)
+        step = rng.normal(0.0, 1.0, (K, 3))
+        step /= np.linalg.norm(step, axis=1)[:, None]
+        for move, r in ((0.3 * margin, reach), (0.999 * margin, reach), (1.2 * margin, reach),
+                        (0.0, reach), (0.1 * margin, reach + 0.1), (0.1 * margin, reach[:-1])):
+            Ah, Bh = A + move * step, B - move * step
+            if trial % 5 == 1:
+                Ah[-1, 1] = np.nan
+            if r.shape[0] != K:
+                Ah, Bh = Ah[:-1], Bh[:-1]
+            ends = np.concatenate((Ah, Bh))
+            got, want = fast.answer(Ah, Bh, r, ends), slow.answer(Ah, Bh, r, ends)
+            if move > margin or trial % 5 == 1 or r is not reach:
+                assert got is None and want is None
+                continue
+            assert got is not None and want is not None
+            for g, w in zip(got, want, strict=True):
+                np.testing.assert_array_equal(g, w)
+            segs, P, d, foot = want
+            for q, kk in enumerate(segs):  # brute force over the row's points
+                e = Bh[kk] - Ah[kk]
+                t = np.clip((rows[q] - Ah[kk]) @ e / max(e @ e, 1e-300), 0.0, 1.0)
+                dd = np.linalg.norm(rows[q] - (Ah[kk] + t[:, None] * e), axis=1)
+                assert d[q] == pytest.approx(dd.min(), abs=1e-12)
+                assert np.linalg.norm(P[q] - (foot[q])) == pytest.approx(d[q], abs=1e-12)
+    # the margin exactly: moved by the margin along an axis (a squared move of margin²)
+    A = np.zeros((1, 3))
+    B = np.array([[1.0, 0.0, 0.0]])
+    owners, rows = k.nearest_shell(X, bits, A, B, np.ones(1), 0.5)[4:]
+    fast = Shell.of_rows(A, B, np.ones(1), 0.5, owners, rows, k)
+    slow = Shell.of_rows(A, B, np.ones(1), 0.5, owners, rows)
+    for dz in (0.5, np.nextafter(0.5, 1.0)):
+        Ah, Bh = A + [0, 0, dz], B + [0, 0, dz]
+        ends = np.concatenate((Ah, Bh))
+        got, want = fast.answer(Ah, Bh, np.ones(1), ends), slow.answer(Ah, Bh, np.ones(1), ends)
+        assert (got is None) == (want is None) == (dz > 0.5)
+
+
+def test_max_move2_equals_the_numpy_twin(rng) -> None:
+    """The compiled largest squared move equals the numpy twin, bit for bit (and NaN
+    for a NaN end), for (K, 3) segments of any layout."""
+    k = compiled()
+    for K in (1, 4, 13):
+        A, B = rng.normal(size=(K, 3)), rng.normal(size=(K, 3))
+        ends0 = np.concatenate((A, B)) + rng.normal(0, 1e-3, (2 * K, 3))
+        assert k.max_move2(A, B, ends0) == cloud_grid.max_move2(A, B, ends0)
+        wide = np.asfortranarray(np.hstack((A, B)))
+        assert k.max_move2(wide[:, :3], wide[:, 3:], ends0) == \
+            cloud_grid.max_move2(wide[:, :3], wide[:, 3:], ends0)
+        B[-1, 2] = np.nan
+        assert math.isnan(k.max_move2(A, B, ends0))
+        assert math.isnan(cloud_grid.max_move2(A, B, ends0))
+
+
 @pytest.mark.parametrize("K", [3, 12, 40])
 def test_gather_equals_the_numpy_gather(rng, K: int) -> None:
     """The points of the marked cells and their bits, gathered from a cell index: the
