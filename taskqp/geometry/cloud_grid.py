@@ -63,6 +63,7 @@ __all__ = [
     "refine",
     "same_reach",
     "unique_rows",
+    "within_reach",
 ]
 
 #: Most cells per side of the cube lattice (the cells grow for wider clouds).
@@ -909,6 +910,18 @@ def refine(X: np.ndarray, A: np.ndarray, B: np.ndarray, cap: np.ndarray, add: fl
     return X.take(np.flatnonzero(marks.table.take(keys)), axis=0)
 
 
+def within_reach(segs: np.ndarray, X: np.ndarray, d: np.ndarray, foot: np.ndarray,
+                 reach: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rows (segments ``segs``, points ``X``, distances ``d``, m, feet ``foot``) whose
+    distance is within their segment's ``reach`` (m; a few rows: plain numbers)."""
+    reach_l = reach.tolist()
+    ok = [i for i, (k, dk) in enumerate(zip(segs.tolist(), d.tolist(), strict=True))
+          if dk <= reach_l[k]]
+    if len(ok) == segs.size:
+        return segs, X, d, foot
+    return segs[ok], X[ok], d[ok], foot[ok]
+
+
 class Shell:
     """The points that can be nearest to each segment while the segments stay
     within ``margin`` (m) of where the shell was taken (a cloud that stays put).
@@ -1008,19 +1021,23 @@ class Shell:
 
     def answer(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, ends: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """:meth:`nearest` while the shell is :meth:`valid` for segments A–B (``ends``: A
-        and B stacked) and ``reach``, else None: with the compiled kernels one call
-        (:meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_nearest`, bit-equal to
-        :meth:`valid` and :meth:`nearest`)."""
+        """While the shell is :meth:`valid` for segments A–B (``ends``: A and B stacked)
+        and ``reach``, the rows of :meth:`nearest` whose distance is within their
+        segment's reach (what a cloud's query answers); else None. With the compiled
+        kernels one call (:meth:`~taskqp.geometry.cloud_kernels.Kernels.shell_nearest`,
+        bit-equal to this numpy path)."""
         kern = self.kern
         if kern is None or self.owners.size == 0:
-            return self.nearest(A, B) if self.valid(A, B, reach, ends) else None
+            if not self.valid(A, B, reach, ends):
+                return None
+            return within_reach(*self.nearest(A, B), reach)
         if A.shape != self.A.shape or not same_reach(reach, self.reach, self.reach_key):
             return None
-        g, X, d, foot = kern.shell_nearest(self.X, self.owners, A, B, self.ends, self.margin2)
-        if g < 0:
+        m, segs, X, d, foot = kern.shell_nearest(self.X, self.owners, A, B, self.ends,
+                                                 self.margin2, reach)
+        if m < 0:
             return None
-        return self.owners.copy(), X, d, foot
+        return segs, X, d, foot
 
     def nearest(self, A: np.ndarray, B: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

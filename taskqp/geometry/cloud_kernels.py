@@ -614,20 +614,24 @@ def _move2(A: Any, B: Any, ends0: Any) -> float:
     return mv
 
 
-def _shell_nearest(X: Any, owners: Any, A: Any, B: Any, ends0: Any, margin2: float) -> Any:
-    # cloud_grid.Shell.valid's motion test and Shell.nearest: -1 (and empty arrays) when
-    # an end of A-B moved more than sqrt(margin2) from ends0 (or a move is NaN), else the
-    # rows' count g and, for row q (segment owners[q]), its first nearest point among
-    # X[q] (g, w, 3), the exact distance and the foot: _to_segment's arithmetic, which is
-    # the numpy twin's, in its order
+def _shell_nearest(X: Any, owners: Any, A: Any, B: Any, ends0: Any, margin2: float,
+                   reach: Any) -> Any:
+    # cloud_grid.Shell.answer: its motion test (-1 and empty arrays when an end of A-B
+    # moved more than sqrt(margin2) from ends0, or a move is NaN), else, for row q
+    # (segment owners[q]), its first nearest point among X[q] (g, w, 3), the exact
+    # distance and the foot (_to_segment's arithmetic, the numpy twin's, in its order),
+    # kept when the distance is within the segment's reach: their count m, segments,
+    # points, distances and feet
     g = owners.shape[0]
     w = X.shape[1]
+    segs = np.empty(g, dtype=np.intp)
     pts = np.empty((g, 3))
     dist = np.empty(g)
     foot = np.empty((g, 3))
     mv = _move2(A, B, ends0)
     if not mv <= margin2:
-        return -1, pts, dist, foot
+        return -1, segs[:0], pts[:0], dist[:0], foot[:0]
+    m = 0
     for q in range(g):
         k = owners[q]
         a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
@@ -643,14 +647,19 @@ def _shell_nearest(X: Any, owners: Any, A: Any, B: Any, ends0: Any, margin2: flo
                 best = d2
                 at = i
                 t_at = t
-        pts[q, 0] = X[q, at, 0]
-        pts[q, 1] = X[q, at, 1]
-        pts[q, 2] = X[q, at, 2]
-        dist[q] = math.sqrt(best)
-        foot[q, 0] = t_at * e0 + a0
-        foot[q, 1] = t_at * e1 + a1
-        foot[q, 2] = t_at * e2 + a2
-    return g, pts, dist, foot
+        dk = math.sqrt(best)
+        if not dk <= reach[k]:
+            continue
+        segs[m] = k
+        pts[m, 0] = X[q, at, 0]
+        pts[m, 1] = X[q, at, 1]
+        pts[m, 2] = X[q, at, 2]
+        dist[m] = dk
+        foot[m, 0] = t_at * e0 + a0
+        foot[m, 1] = t_at * e1 + a1
+        foot[m, 2] = t_at * e2 + a2
+        m += 1
+    return m, segs[:m], pts[:m], dist[:m], foot[:m]
 
 
 def _gather(P: Any, starts: Any, ukeys: Any, ubits: Any) -> Any:
@@ -773,9 +782,10 @@ class Kernels:
         #: cloud_grid.max_move2(A, B, ends0) (any layouts of the (K, 3) and (2K, 3) arrays)
         self.max_move2 = numba.njit([f8(a2, a2, a2)], **opts)(
             getattr(_move2, "py_func", _move2))  # (the helper's own function: inlined above)
-        #: cloud_grid.Shell.answer: (g or -1, points, distances, feet)
+        #: cloud_grid.Shell.answer: (m or -1, segments, points, distances, feet)
         self.shell_nearest = numba.njit(
-            [nt.Tuple((i8, c2, c1, c2))(nt.Array(f8, 3, "C"), ic1, a2, a2, a2, f8)],
+            [nt.Tuple((i8, ic1, c2, c1, c2))(nt.Array(f8, 3, "C"), ic1, a2, a2, a2, f8,
+                                             nt.Array(f8, 1, "A"))],
             **opts)(_shell_nearest)
         i1 = nt.Array(i8, 1, "C")
         self._cells_cols = numba.njit(

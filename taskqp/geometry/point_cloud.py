@@ -44,6 +44,7 @@ from taskqp.geometry.cloud_grid import (
     refine,
     same_reach,
     unique_rows,
+    within_reach,
 )
 from taskqp.geometry.cloud_kdtree import KD_MIN, AxisSamples, kd_nearest
 from taskqp.geometry.cloud_kernels import Kernels, kernels
@@ -478,97 +479,91 @@ class PointCloud(Obstacle):
         sh = self._shell
         ends = np.concatenate((A, B))
         got = sh.answer(A, B, reach, ends) if sh is not None else None
-        if got is not None:
-            segs, X, d, foot = got
+        if got is not None:  # (its rows within reach already)
             self.shell_hits += 1
             self._mark_ahead(A, B, reach, ends)
-        else:
-            reach_l = reach.tolist()
-            finite = all(math.isfinite(r) for r in reach_l)
-            indexed = self._points.shape[0] != 0 and (
-                self._index is not None or self._scans >= SCANS_BEFORE_INDEX
-                or not finite)
-            tight = reach if indexed else self._tight_reach(reach, cell)
-            kern = self._kern
-            if indexed and samples is not None and finite and \
-                    self._near_count(A, B, reach, cell, ends) > KD_MIN:
-                # many points near the segments: the tree's search (exact either way;
-                # the points are counted from the cell index, not gathered)
-                self._shell = None
-                self._prev_axis = np.zeros(0)
-                assert self._index is not None
-                return kd_nearest(self._kd(), self._index.points, A, B, samples)
-            while True:
-                X, bits = self._candidates(A, B, tight, cell, indexed, finite, ends)
-                n = X.shape[0]
-                d2: np.ndarray
-                pairs: tuple[np.ndarray, np.ndarray] | None = None
-                compiled = kern is not None and bits is not None and \
-                    (not indexed or n <= REFINE_MIN)
-                if compiled:
-                    assert kern is not None and bits is not None
-                    # one compiled pass over the (point, segment) pairs the bits name, which
-                    # for indexed points also takes the shell's rows from them
-                    d2 = np.zeros(0)
-                    if indexed:
-                        assert self._lattice is not None
-                        segs, j, d, foot, *rows = kern.nearest_shell(
-                            X, bits, A, B, reach, SHELL * self._lattice.cell)
-                    else:
-                        segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
-                else:
-                    pairs, segs = self._pairs_of(bits, n, A.shape[0])
-                    if pairs is not None:  # one distance per point and segment near it
-                        segs, j, d, foot, d2 = nearest_pairs(X, A, B, *pairs)
-                    else:
-                        if n == 0 or segs.size == 0:
-                            segs = segs[:0]
-                            d, foot, X, d2 = np.zeros(0), np.zeros((0, 3)), X[:0], np.zeros((0, 0))
-                        else:
-                            if n > REFINE_MIN:  # a dense wall within reach: thin it first
-                                assert self._lattice is not None
-                                m = SHELL * self._lattice.cell
-                                cap = reach[segs] + m if indexed else tight[segs]
-                                X = refine(X, A[segs], B[segs], cap, 2.0 * m if indexed else 0.0,
-                                           self._lattice.cell, MAX_MARKED)
-                            if X.shape[0]:
-                                j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs],
-                                                                     squared=indexed)
-                            else:
-                                segs = segs[:0]
-                                d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
-                if tight is reach:  # not tightened: exact as it is
-                    break
-                # a tightened reach is exact only where a point lies within it (a few
-                # numbers per segment: plain floats)
-                tight_l = tight.tolist()
-                found = [False] * A.shape[0]
-                for k, dk in zip(segs.tolist(), d.tolist(), strict=True):
-                    found[k] = dk <= tight_l[k]
-                short = [t < r and not f for t, r, f in zip(tight_l, reach_l, found, strict=True)]
-                if not any(short):
-                    break
-                tight = np.array([r if sh else t for t, r, sh in zip(tight_l, reach_l, short,
-                                                                     strict=True)])
-                self.widened += 1
-            if indexed:
-                assert self._lattice is not None
-                margin = SHELL * self._lattice.cell
-                if compiled:  # its rows found with the nearest points (Kernels.nearest_shell)
-                    owners, rows_x = rows
-                    self._shell = Shell.of_rows(A, B, reach, margin, owners, rows_x, kern)
-                else:
-                    self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs, kern)
-            if segs.size:
-                X = X[j]
-            self._prev_axis = np.full(A.shape[0], math.inf)
-            self._prev_axis[segs] = d
+            return got
         reach_l = reach.tolist()
-        ok = [i for i, (k, dk) in enumerate(zip(segs.tolist(), d.tolist(), strict=True))
-              if dk <= reach_l[k]]
-        if len(ok) == segs.size:
-            return segs, X, d, foot
-        return segs[ok], X[ok], d[ok], foot[ok]
+        finite = all(math.isfinite(r) for r in reach_l)
+        indexed = self._points.shape[0] != 0 and (
+            self._index is not None or self._scans >= SCANS_BEFORE_INDEX
+            or not finite)
+        tight = reach if indexed else self._tight_reach(reach, cell)
+        kern = self._kern
+        if indexed and samples is not None and finite and \
+                self._near_count(A, B, reach, cell, ends) > KD_MIN:
+            # many points near the segments: the tree's search (exact either way;
+            # the points are counted from the cell index, not gathered)
+            self._shell = None
+            self._prev_axis = np.zeros(0)
+            assert self._index is not None
+            return kd_nearest(self._kd(), self._index.points, A, B, samples)
+        while True:
+            X, bits = self._candidates(A, B, tight, cell, indexed, finite, ends)
+            n = X.shape[0]
+            d2: np.ndarray
+            pairs: tuple[np.ndarray, np.ndarray] | None = None
+            compiled = kern is not None and bits is not None and \
+                (not indexed or n <= REFINE_MIN)
+            if compiled:
+                assert kern is not None and bits is not None
+                # one compiled pass over the (point, segment) pairs the bits name, which
+                # for indexed points also takes the shell's rows from them
+                d2 = np.zeros(0)
+                if indexed:
+                    assert self._lattice is not None
+                    segs, j, d, foot, *rows = kern.nearest_shell(
+                        X, bits, A, B, reach, SHELL * self._lattice.cell)
+                else:
+                    segs, j, d, foot = kern.nearest_bits(X, bits, A, B)
+            else:
+                pairs, segs = self._pairs_of(bits, n, A.shape[0])
+                if pairs is not None:  # one distance per point and segment near it
+                    segs, j, d, foot, d2 = nearest_pairs(X, A, B, *pairs)
+                else:
+                    if n == 0 or segs.size == 0:
+                        segs = segs[:0]
+                        d, foot, X, d2 = np.zeros(0), np.zeros((0, 3)), X[:0], np.zeros((0, 0))
+                    else:
+                        if n > REFINE_MIN:  # a dense wall within reach: thin it first
+                            assert self._lattice is not None
+                            m = SHELL * self._lattice.cell
+                            cap = reach[segs] + m if indexed else tight[segs]
+                            X = refine(X, A[segs], B[segs], cap, 2.0 * m if indexed else 0.0,
+                                       self._lattice.cell, MAX_MARKED)
+                        if X.shape[0]:
+                            j, d, foot, d2 = nearest_on_segments(X, A[segs], B[segs],
+                                                                 squared=indexed)
+                        else:
+                            segs = segs[:0]
+                            d, foot, d2 = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 0))
+            if tight is reach:  # not tightened: exact as it is
+                break
+            # a tightened reach is exact only where a point lies within it (a few
+            # numbers per segment: plain floats)
+            tight_l = tight.tolist()
+            found = [False] * A.shape[0]
+            for k, dk in zip(segs.tolist(), d.tolist(), strict=True):
+                found[k] = dk <= tight_l[k]
+            short = [t < r and not f for t, r, f in zip(tight_l, reach_l, found, strict=True)]
+            if not any(short):
+                break
+            tight = np.array([r if sh else t for t, r, sh in zip(tight_l, reach_l, short,
+                                                                 strict=True)])
+            self.widened += 1
+        if indexed:
+            assert self._lattice is not None
+            margin = SHELL * self._lattice.cell
+            if compiled:  # its rows found with the nearest points (Kernels.nearest_shell)
+                owners, rows_x = rows
+                self._shell = Shell.of_rows(A, B, reach, margin, owners, rows_x, kern)
+            else:
+                self._shell = Shell(A, B, reach, margin, X, segs, d2, d, pairs, kern)
+        if segs.size:
+            X = X[j]
+        self._prev_axis = np.full(A.shape[0], math.inf)
+        self._prev_axis[segs] = d
+        return within_reach(segs, X, d, foot, reach)
 
     def _pairs_of(self, bits: np.ndarray | None, n: int, K: int
                   ) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray]:

@@ -188,20 +188,22 @@ def test_nearest_shell_equals_its_twins(rng, dtype: str, K: int) -> None:
 @pytest.mark.parametrize("K", [1, 5, 11])
 def test_shell_answer_equals_valid_and_nearest(rng, K: int) -> None:
     """A shell's compiled answer (the motion test and the nearest points in one call)
-    equals the numpy path's valid() then nearest(), bit for bit: segments moved within
-    the margin, beyond it, exactly at it, by NaN, with another reach or another count of
-    segments (None), and segments of zero length; the numpy answer is also the nearest
-    point of each row by brute force."""
+    equals the numpy path's valid() then nearest() and the rows within reach, bit for
+    bit: segments moved within the margin, beyond it, exactly at it, by NaN, with
+    another reach or another count of segments (None), and segments of zero length; the
+    numpy answer is also each row's nearest point by brute force, kept when within its
+    segment's reach."""
     k = compiled()
     X = rng.uniform(-2, 2, (600, 3))
     bits = np.full(600, 0xFF, dtype=np.uint8)
     margin = 0.05
+    dropped = 0
     for trial in range(40):
         A = rng.uniform(-1, 1, (K, 3))
         B = A + rng.uniform(-0.5, 0.5, (K, 3))
         if trial % 3 == 0:
             B[0] = A[0]  # a sphere
-        reach = rng.uniform(0.2, 1.0, K)
+        reach = rng.uniform(0.05, 1.0, K)
         owners, rows = k.nearest_shell(X, bits, A, B, reach, margin)[4:]
         fast = Shell.of_rows(A, B, reach, margin, owners, rows, k)
         slow = Shell.of_rows(A, B, reach, margin, owners, rows)
@@ -223,12 +225,20 @@ def test_shell_answer_equals_valid_and_nearest(rng, K: int) -> None:
             for g, w in zip(got, want, strict=True):
                 np.testing.assert_array_equal(g, w)
             segs, P, d, foot = want
-            for q, kk in enumerate(segs):  # brute force over the row's points
+            row_of = {int(kk): q for q, kk in enumerate(owners)}
+            for kk in owners:  # brute force over each row's points: kept when within reach
+                q = row_of[int(kk)]
                 e = Bh[kk] - Ah[kk]
                 t = np.clip((rows[q] - Ah[kk]) @ e / max(e @ e, 1e-300), 0.0, 1.0)
-                dd = np.linalg.norm(rows[q] - (Ah[kk] + t[:, None] * e), axis=1)
-                assert d[q] == pytest.approx(dd.min(), abs=1e-12)
-                assert np.linalg.norm(P[q] - (foot[q])) == pytest.approx(d[q], abs=1e-12)
+                dd = np.linalg.norm(rows[q] - (Ah[kk] + t[:, None] * e), axis=1).min()
+                kept = np.flatnonzero(segs == kk)
+                assert kept.size == (1 if dd <= r[kk] - 1e-12 else kept.size)
+                assert kept.size == (0 if dd > r[kk] + 1e-12 else kept.size)
+                if kept.size:
+                    i = int(kept[0])
+                    assert d[i] == pytest.approx(dd, abs=1e-12)
+                    assert np.linalg.norm(P[i] - foot[i]) == pytest.approx(d[i], abs=1e-12)
+            dropped += owners.size - segs.size
     # the margin exactly: moved by the margin along an axis (a squared move of margin²)
     A = np.zeros((1, 3))
     B = np.array([[1.0, 0.0, 0.0]])
@@ -240,6 +250,7 @@ def test_shell_answer_equals_valid_and_nearest(rng, K: int) -> None:
         ends = np.concatenate((Ah, Bh))
         got, want = fast.answer(Ah, Bh, np.ones(1), ends), slow.answer(Ah, Bh, np.ones(1), ends)
         assert (got is None) == (want is None) == (dz > 0.5)
+    assert dropped > 0  # some rows lay beyond their reach (a shell keeps reach + margin)
 
 
 def test_max_move2_equals_the_numpy_twin(rng) -> None:
