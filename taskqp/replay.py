@@ -38,7 +38,11 @@ position-only pose task), pays little for the attempts (a change after :data:`MA
 replays starts the wait afresh). Items opt in with the three members of :class:`Replayable`
 (``replay_state``, ``replayable()``, ``replay(robot, q, t, dt)``; the solver's
 ``replay()`` takes no argument); an item without them (a user's task) keeps the whole
-stack on the full path.
+stack on the full path. :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` has them for
+its held floor (QP mode, hard: the damper's rows of a steady cycle written into the
+plan's offer in one kernel call), so a stack with obstacle avoidance replays too, each
+item's way; the plan's padded constraint slot then copies nothing
+(:attr:`~taskqp.solvers.qp_plan.RowsSlot.fed_last`) and its fill is skipped as well.
 """
 
 from __future__ import annotations

@@ -384,3 +384,114 @@ def test_every_public_attribute_is_placed(cls: type) -> None:
     state = {s[1:] if s[1:] in checked else s for s in state}
     assert public - state == _NOT_IN_STATE[cls], public - state
 
+
+
+# ------------------------------------------------- a stack with obstacle avoidance (QP)
+_AvoidStack = tuple[taskqp.Robot, PoseTask, Any, Any, Controller]
+
+
+def _avoid_stack(replay: bool) -> _AvoidStack:
+    """The bench's real-avoidance stack: pose, posture, joint limits and the hard floor of
+    ObstacleAvoidance on a sphere the hand's circle comes near (QP mode)."""
+    from taskqp.geometry.obstacles import Sphere
+    from taskqp.tasks.avoidance import ObstacleAvoidance
+
+    robot = taskqp.load_robot("panda")
+    q = robot.neutral()
+    p0, quat0 = robot.frame_pose(q, "panda_hand")
+    pose = PoseTask("panda_hand", p0, quat0, kv=10.0, kw=10.0)
+    sphere = Sphere(p0 + np.array([0.0, 0.25, -0.1]), 0.08)
+    avoid = ObstacleAvoidance([sphere], 0.6, 1e-4, hard=True, rho_s=0.05, xi=0.5,
+                              capacity=12)
+    ctrl = Controller(robot, [pose, PostureTask(q.copy(), gain=1.0, weight=1e-4),
+                              JointLimits(), avoid], solver="qp", damping=0.01, dt=0.01)
+    if not replay:
+        ctrl._allow_replay = False
+        ctrl._replay = None
+    return robot, pose, avoid, sphere, ctrl
+
+
+#: changes to both avoidance stacks in turn: what the held floor is made for (its key),
+#: the obstacle's pose (moved, then at rest), an age watch (never replayed), the pose
+#: task's gains, the solver's damping and the cycle's dt
+_AVOID_CHANGES: list[Callable[[_AvoidStack], Any]] = [
+    lambda s: setattr(s[2], "xi", 0.4),
+    lambda s: setattr(s[2], "rho_s", 0.06),
+    lambda s: s[3].set_pose(s[3].position + np.array([0.0, -0.01, 0.0])),
+    lambda s: setattr(s[2], "capacity", 14),
+    lambda s: setattr(s[2], "max_age", 10.0),
+    lambda s: setattr(s[2], "max_age", None),
+    lambda s: setattr(s[2], "obstacle_velocity", False),
+    lambda s: setattr(s[2], "obstacle_velocity", True),
+    lambda s: setattr(s[1], "kv", 5.0),
+    lambda s: setattr(s[4].solver, "damping", 0.05),
+    lambda s: setattr(s[4], "dt", 0.005),
+    lambda s: setattr(s[2], "priority", 1),
+    lambda s: setattr(s[2], "priority", 0),
+]
+
+
+def test_a_stack_with_obstacle_avoidance_replays_its_held_floor() -> None:
+    """With ObstacleAvoidance's hard floor (held: ObstacleAvoidance._held_cycle) the QP
+    stack replays: the same cycle as the full path — q̇ within proxsuite's rounding, the
+    damper's rows and bounds bit for bit at the same q, status, errors — while what the
+    held floor is made for, the obstacle, the solver and the clock change in turn; it
+    replays most cycles, and never while an age watch is set."""
+    A, B = _avoid_stack(True), _avoid_stack(False)
+    assert A[4]._replay is not None
+    replayed = [0]
+    inner = A[4]._replay.run
+
+    def run(*args: Any) -> Any:
+        got = inner(*args)
+        replayed[0] += got is not None
+        return got
+
+    A[4]._replay.run = run  # type: ignore[method-assign]
+    q = A[0].neutral()
+    p0 = A[1].position.copy()
+    spacing = MAX_WAIT + 40
+    active = 0
+    for k in range(spacing * (len(_AVOID_CHANGES) + 1)):
+        i, at = divmod(k, spacing)
+        if at == 0 and 0 < i <= len(_AVOID_CHANGES):
+            for s in (A, B):
+                _AVOID_CHANGES[i - 1](s)
+        watched = A[2].max_age is not None
+        for s in (A, B):
+            s[1].set_target(p0 + 0.15 * np.array([0.0, np.sin(0.02 * k), np.cos(0.02 * k) - 1]))
+        before = replayed[0]
+        da, db = A[4].step(q, 0.01 * k), B[4].step(q.copy(), 0.01 * k)
+        _same_cycle(A[4], B[4], da, db, k, exact=False)
+        for ta, tb in zip(A[4].last_terms, B[4].last_terms, strict=True):
+            if ta.name == A[2]._damper_name:
+                np.testing.assert_array_equal(ta.C, tb.C, err_msg=f"cycle {k}")
+                active += ta.C.shape[0] > 0
+        if watched:
+            assert replayed[0] == before, k  # (the watch runs in terms(): the full way)
+        q = A[0].integrate(q, da, 0.01)
+    assert active > 0.8 * k, active  # (the floor's rows were in play)
+    assert replayed[0] > 0.5 * k, replayed[0]
+    assert A[4].last_status == B[4].last_status
+
+
+def test_a_subclass_of_obstacle_avoidance_with_its_own_terms_does_not_replay() -> None:
+    """A subclass that overrides terms() keeps the full path every cycle."""
+    from taskqp.tasks.avoidance import ObstacleAvoidance
+
+    robot, pose, _, sphere, _ = _avoid_stack(False)
+    calls = [0]
+
+    class Mine(ObstacleAvoidance):
+        def terms(self, *args: Any) -> Any:
+            calls[0] += 1
+            return super().terms(*args)
+
+    mine = Mine([sphere], 0.6, 1e-4, hard=True, rho_s=0.05, xi=0.5, capacity=12)
+    q = robot.neutral()
+    ctrl = Controller(robot, [pose, PostureTask(q.copy(), weight=1e-4), JointLimits(), mine],
+                      solver="qp", damping=0.01, dt=0.01)
+    for k in range(100):
+        q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+    assert calls[0] == 100
+    assert ctrl._replay is None or not ctrl._replay.armed

@@ -268,10 +268,12 @@ class QPSolver:
 
     def replayable(self) -> bool:
         """Whether the last fill found every term's rows written by its producer, on a plan
-        whose every slot feeds (none copies from its term): the next such cycle needs no
-        fill."""
+        whose every slot feeds (none copies from its term; a padded constraint's slot took
+        the producer's rows as they were, :attr:`~taskqp.solvers.qp_plan.RowsSlot.fed_last`):
+        the next such cycle needs no fill."""
         plan = self._plan  # (filled_fed is only ever set on a plan some slot of which feeds)
-        return plan is not None and plan.filled_fed and not plan.rest
+        return plan is not None and plan.filled_fed and all(
+            getattr(getattr(fill, "__self__", None), "fed_last", False) for _, fill in plan.rest)
 
     def replay(self) -> SolveResult:
         """:meth:`solve` of the last cycle's terms after they wrote their rows again (the

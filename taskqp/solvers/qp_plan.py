@@ -201,8 +201,8 @@ class RowsSlot(_RowsBase):
     :attr:`~taskqp.terms.Constraint.keys` of the last fill (the plan's :class:`RowKeys`
     told when they change)."""
 
-    __slots__ = ("capacity", "expect", "feeds", "ids", "index", "keys", "kind", "last", "nv",
-                 "offer", "vacated")
+    __slots__ = ("capacity", "expect", "fed_last", "feeds", "ids", "index", "keys", "kind",
+                 "last", "nv", "offer", "vacated")
 
     def __init__(self, t: Constraint, start: int, capacity: int, plan: Plan) -> None:
         super().__init__(t.priority, start, capacity, plan)
@@ -216,6 +216,8 @@ class RowsSlot(_RowsBase):
         self.ids.slots.append(self)
         self.feeds = True
         self.offer = NO_OFFER
+        #: the last fill found the producer's rows in the offer and copied nothing
+        self.fed_last = False
         #: the plan's list of offers, at index (fill): this slot's offer, None without one
         self.expect: list[Offer | None] | None = None
         self.index = -1
@@ -239,7 +241,9 @@ class RowsSlot(_RowsBase):
         if feed is not None and feed.written is self.offer:
             rows = self.offer.rows  # the producer's term holds the offered views themselves
             if Ct is rows[0] and lt is rows[1] and ut is rows[2]:
+                self.fed_last = True
                 return True
+        self.fed_last = False
         if Ct is None:
             return False
         shape = lt.shape

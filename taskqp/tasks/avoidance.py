@@ -517,6 +517,27 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._errors = None
         return [held.term]
 
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides that :meth:`terms` goes straight to the held floor cycle (its own
+    #: checks, made again by :meth:`replay`: the held floor's key, offer, pairs, motion)
+    replay_state = ("query", "_nv", "_pairs", "max_age", "_held", "_feed.offer")
+
+    def replayable(self) -> bool:
+        """Whether the last :meth:`terms` wrote the damper's rows into the QP plan's offer
+        and left a held floor for the next cycle (:meth:`_held_cycle`): the class's own
+        :meth:`terms` (not a subclass's), no pair list, no age watch."""
+        held = self._held
+        return (held is not None and held.feed.written is held.offer
+                and type(self).terms is ObstacleAvoidance.terms
+                and self._pairs is None and self.max_age is None)
+
+    def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
+        """The held floor cycle again (:class:`~taskqp.replay.CycleReplay`: the state of
+        :attr:`replay_state` the same, so :meth:`terms` would go straight to it), into the
+        same offer and term; False, the held floor dropped: :meth:`terms` decides."""
+        held = self._held
+        return held is not None and self._held_cycle(held, robot, q, t, dt) is not None
+
     @property
     def points(self) -> AvoidancePoints:
         """The avoidance points of the last cycle (closest first; every shape–obstacle

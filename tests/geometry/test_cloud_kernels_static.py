@@ -246,7 +246,8 @@ def test_shell_answer_equals_valid_and_nearest(rng, K: int) -> None:
     fast = Shell.of_rows(A, B, np.ones(1), 0.5, owners, rows, k)
     slow = Shell.of_rows(A, B, np.ones(1), 0.5, owners, rows)
     for dz in (0.5, np.nextafter(0.5, 1.0)):
-        Ah, Bh = A + [0, 0, dz], B + [0, 0, dz]
+        lift = np.array([0.0, 0.0, dz])
+        Ah, Bh = A + lift, B + lift
         ends = np.concatenate((Ah, Bh))
         got, want = fast.answer(Ah, Bh, np.ones(1), ends), slow.answer(Ah, Bh, np.ones(1), ends)
         assert (got is None) == (want is None) == (dz > 0.5)
