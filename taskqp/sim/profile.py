@@ -11,11 +11,11 @@ the median, p99 and mean of each part of :meth:`Controller.step
   inside it ``task NAME: distances`` for a task with a distance query (obstacle
   and self-collision avoidance; in a hard obstacle task's held cycle, pinocchio's
   distances of its steady pairs, the tests on them being part of the task's one
-  kernel call);
+  kernel call; in a replayed cycle, below, they are inside ``replayed cycle``);
 * ``solver`` — the solver's ``solve`` (assembly and solution);
-* ``replayed cycle`` — in a closed-form cycle replayed by :mod:`taskqp.replay` (the fed
-  cycle of an unchanged stack), the tasks' writes and the solver's answer together; the
-  task and solver parts count nothing in such a cycle;
+* ``replayed cycle`` — in a cycle replayed by :mod:`taskqp.replay` (the fed cycle of an
+  unchanged stack, either solver), the tasks' writes and the solver's answer together;
+  the task and solver parts count nothing in such a cycle;
 * ``other`` — the rest of the step: argument checks, the output guard, the
   per-cycle glue (the step's time minus the parts above).
 

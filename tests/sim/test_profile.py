@@ -135,7 +135,8 @@ def test_distance_query_is_a_part_of_its_task() -> None:
 def test_held_floor_cycles_time_their_distances() -> None:
     """The bench's real-avoidance scene, whose hard floor runs held cycles
     (ObstacleAvoidance._held_cycle: the query's steady_pairs, then one kernel call): the
-    distance part is timed in those cycles too (its median is not 0)."""
+    distance part is timed in those cycles too (its median is not 0), inside the part
+    that ran them (the task's, or the replayed cycle's)."""
     from taskqp.eval import bench_qp
 
     require_kernels()  # (the held cycle is the compiled floor's)
@@ -162,8 +163,13 @@ def test_held_floor_cycles_time_their_distances() -> None:
         q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
     assert sum(held) >= 30
     by = {part["name"]: part for part in prof.report()["parts"]}
-    assert 0.0 < by["task obstacle_avoidance: distances"]["median_us"] < \
-        by["task obstacle_avoidance"]["median_us"]
+    assert by["task obstacle_avoidance: distances"]["median_us"] > 0.0
+    # each cycle's distances inside the part that ran the held floor: the task's terms,
+    # or (the stack replays its held floors: taskqp.replay) the replayed cycle
+    parts = {p.name: np.asarray(p.times[5:]) for p in prof._parts}
+    around = parts["task obstacle_avoidance"] + parts["replayed cycle"]
+    assert (parts["task obstacle_avoidance: distances"] <= around).all()
+    assert by["replayed cycle"]["median_us"] > 0.0
 
 
 def test_solver_paths_count_the_shortcut_answers() -> None:
