@@ -837,19 +837,13 @@ class Kernels:
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """:func:`nearest_bits_numpy` in one pass over the points (bit-equal to it)."""
         K = A.shape[0]
-        key = (bits.dtype.str, K)
-        bit = self._bits.get(key)
-        if bit is None:  # segment k's bit in the points' bits: k mod their width
-            width = 8 * bits.dtype.itemsize
-            bit = self._bits[key] = np.ones(1, dtype=bits.dtype) << \
-                (np.arange(K) % width).astype(bits.dtype)
+        bit = self._bit(bits.dtype, K)
         segs, win = np.empty(K, dtype=np.intp), np.empty(K, dtype=np.intp)
         dist, foot = np.empty(K), np.empty((K, 3))
         m = self._nearest(np.ascontiguousarray(X.T), np.ascontiguousarray(bits),
                           np.ascontiguousarray(A), np.ascontiguousarray(B), bit, segs, win,
                           dist, foot)
         return segs[:m], win[:m], dist[:m], foot[:m]
-
 
     def cells_near(self, A: np.ndarray, B: np.ndarray, reach: np.ndarray, inv: float,
                    f0: int, side: int, cell: float, slack: float, max_cells: int, flat: int

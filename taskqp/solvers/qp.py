@@ -272,8 +272,7 @@ class QPSolver:
         the producer's rows as they were, :attr:`~taskqp.solvers.qp_plan.RowsSlot.fed_last`):
         the next such cycle needs no fill."""
         plan = self._plan  # (filled_fed is only ever set on a plan some slot of which feeds)
-        return plan is not None and plan.filled_fed and all(
-            getattr(getattr(fill, "__self__", None), "fed_last", False) for _, fill in plan.rest)
+        return plan is not None and plan.filled_fed and plan.rest_fed()
 
     def replay(self) -> SolveResult:
         """:meth:`solve` of the last cycle's terms after they wrote their rows again (the

@@ -546,6 +546,14 @@ class Plan:
                 return False
         return True
 
+    def rest_fed(self) -> bool:
+        """Whether the last fill of every slot in :attr:`rest` copied nothing: each is a
+        padded constraint's slot that found its producer's rows in its offer
+        (:attr:`RowsSlot.fed_last`)."""
+        slots = self.slots
+        return all(isinstance(slot := slots[i], RowsSlot) and slot.fed_last
+                   for i, _ in self.rest)
+
     def _rows_copied(self, written: list[Offer | None]) -> bool:
         """Whether every term wrote what its slot expects but for padded-constraint terms
         that wrote nothing (the rows they bring are copied: their slots, in :attr:`rest`,
