@@ -38,7 +38,14 @@ on call overheads over (k, ·) arrays of a dozen rows; kernels do it in one or t
   the call that kept them — indexed by the pair's key (:func:`pair_state_size`), so rows
   that come and go, or move, find their pair's last row with no lookup outside the kernel;
   a row whose pair is beyond ρ₀ is padding (the fixed rows of a floor with a row reserved
-  per pair).
+  per pair);
+* :func:`steady_pair_floor`: the held cycle of a self-collision floor with fixed rows
+  (:meth:`~taskqp.tasks.self_collision.SelfCollisionAvoidance._held_cycle`): the tests
+  on the pairs' distances and witness points that the query's pair-order cycle makes,
+  the rows' copy out of the result table and :func:`pair_damper_rows` in one call — the
+  same floats as :func:`pair_damper_rows` on the query's rows. The unit normals the
+  query reports are formed only when read (:class:`~taskqp.geometry.self_distance.\
+  SelfPairOrder`).
 
 :func:`kernels` makes them once per process (:func:`taskqp.compiled.build`), or gives
 None: then the numpy code named above is the path, and the definition.
@@ -283,6 +290,58 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
     return top, changed
 
 
+def _steady_pair_floor(view: Any, idx: Any, w: Any, eps: float, J: Any, mask_a: Any,
+                       mask_b: Any, keys: Any, q: Any, st: Any, Cp: Any, lower: Any,
+                       tick: float, clock: bool, inner_below: float, rho0: float, live: Any
+                       ) -> tuple[float, float, bool]:
+    """A held self-collision floor's cycle (fixed rows: every pair a row,
+    :meth:`~taskqp.tasks.self_collision.SelfCollisionAvoidance._held_cycle`) in one call:
+    the tests of :meth:`~taskqp.geometry.self_distance.SelfDistanceQuery._pair_order` on
+    the pairs' distances ``view[idx, 0]`` (m) — the sum of the ρ finite (in row order, as
+    Python's ``sum``), no touching contact (min ρ <= ``eps`` and min |ρ| <= ``eps``) —,
+    the rows copied into ``w`` (k, 10) with the test of
+    :meth:`~taskqp.geometry.self_distance.SelfDistanceQuery._gather` that the unit normals
+    will be finite (the witness points' differences finite, their squared length > 0),
+    then :func:`_pair_damper_rows` into ``Cp`` and ``lower``, with Eq. (4)'s margin when
+    the closest pair is within the inner band (min ρ < ``inner_below``, m) and the clock
+    allows it (``clock``: the last cycle kept its rows one step ago) — as
+    :meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.pair_floor_compiled`
+    decides from the same ρ. Returns (min ρ (m), the largest margin (m), whether ``live``
+    changed); min ρ is NaN when a test fails, ``st``, ``Cp``, ``lower`` and ``live`` then
+    untouched (``w`` undefined)."""
+    k = idx.shape[0]
+    total = 0.0
+    dmin = math.inf
+    amin = math.inf
+    for r in range(k):
+        x = view[idx[r], 0]
+        total += x
+        if x < dmin:
+            dmin = x
+        a = abs(x)
+        if a < amin:
+            amin = a
+    if total != total or total == math.inf or total == -math.inf:
+        return math.nan, 0.0, False
+    if dmin <= eps and amin <= eps:  # touching: coal's normal or a fallback
+        return math.nan, 0.0, False
+    for r in range(k):
+        p = idx[r]
+        for c in range(10):
+            w[r, c] = view[p, c]
+        s = 0.0
+        for c in range(3):
+            d = w[r, 4 + c] - w[r, 7 + c]
+            if not math.isfinite(d):
+                return math.nan, 0.0, False
+            s += d * d
+        if not s > 0.0:  # coinciding witness points: no unit normal
+            return math.nan, 0.0, False
+    top, changed = _pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, Cp, lower, tick,
+                                     clock and dmin < inner_below, rho0, live)
+    return dmin, top, changed
+
+
 def state_size(nv: int, capacity: int) -> int:
     """Length of the one float array :func:`_damper_rows` keeps its state in: the
     :data:`HEAD` constants, then q of its last call (nv), ρᵢ of its last rows
@@ -427,7 +486,12 @@ class DamperKernels:
         live = nt.Array(b1, 1, "C")
         sigs = [nt.Tuple((f8, b1))(c2, jt, c2, c2, ro_k, c1, c1, c2, c1, f8, b1, f8, live)
                 for jt in (f_j, c2, a2)]
-        self.pair_damper_rows = numba.njit(sigs, **opts)(_pair_damper_rows)
+        self.pair_damper_rows = numba.njit(sigs, **opts)(_py_func(_pair_damper_rows))
+        # the same rows inlined into the held self-collision floor's one call
+        inline_helpers(numba, globals(), ("_pair_damper_rows",), error_model="numpy")
+        sigs = [nt.Tuple((f8, f8, b1))(ro_a2, i1, c2, f8, jt, c2, c2, ro_k, c1, c1, c2, c1, f8,
+                                       b1, f8, f8, live) for jt in (f_j, c2, a2)]
+        self.steady_pair_floor = numba.njit(sigs, **opts)(_steady_pair_floor)
 
 
 def _py_func(fn: Any) -> Any:

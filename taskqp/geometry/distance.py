@@ -213,13 +213,13 @@ class PairOrder(InPairOrder):
     points, ``keys`` (k,) the pair keys, rising. The index arrays are read-only and the
     same objects while the same pairs are within ρ₀."""
 
-    __slots__ = ("empty_obstacles", "joint_ids", "keys", "pairs")
+    __slots__ = ("empty_obstacles", "joint_ids", "keys", "normals", "pairs")
 
     def __init__(self, pairs: ObstaclePairs, rows: PairRows, w: np.ndarray, normals: np.ndarray,
                  distances: list[float], closest: float, clearance: float, penetrating: int,
                  pairs_checked: int, empty_obstacles: int) -> None:
-        super().__init__(rows, w, normals, distances, closest, clearance, penetrating,
-                         pairs_checked)
+        super().__init__(rows, w, distances, closest, clearance, penetrating, pairs_checked)
+        self.normals = normals
         self.pairs = pairs
         cols = rows.cols
         self.joint_ids: np.ndarray = cols[2]

@@ -227,13 +227,14 @@ class InPairOrder:
     ``pairs_checked`` as in the queries' results (attributes: the floor reads them every
     cycle)."""
 
-    __slots__ = ("clearance", "closest", "distances", "normals", "pairs_checked",
-                 "penetrating", "rows", "w")
+    __slots__ = ("clearance", "closest", "distances", "pairs_checked", "penetrating", "rows",
+                 "w")
 
-    def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray,
-                 distances: list[float], closest: float, clearance: float, penetrating: int,
-                 pairs_checked: int) -> None:
-        self.rows, self.w, self.normals = rows, w, normals
+    normals: np.ndarray  # (each subclass's: a slot, or formed when read)
+
+    def __init__(self, rows: PairRows, w: np.ndarray, distances: list[float], closest: float,
+                 clearance: float, penetrating: int, pairs_checked: int) -> None:
+        self.rows, self.w = rows, w
         self.distances, self.closest, self.clearance = distances, closest, clearance
         self.penetrating, self.pairs_checked = penetrating, pairs_checked
 

@@ -263,7 +263,7 @@ class PreviousNormals:
         self._flat = self._table.reshape(-1, 3)  # a view: row a * n_b + b
         self._key: object = None
         self._idx = _ZI
-        self._n: np.ndarray | None = None
+        self._n: np.ndarray | Callable[[], np.ndarray] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -276,22 +276,27 @@ class PreviousNormals:
         return self._table
 
     def flush(self) -> None:
-        if self._n is not None:
-            self._flat[self._idx] = self._n
+        n = self._n
+        if n is not None:
+            self._flat[self._idx] = n if isinstance(n, np.ndarray) else n()
             self._n, self._key = None, None
 
     def write(self, a: np.ndarray, b: np.ndarray, normals: np.ndarray) -> None:
         self.flush()
         self._table[a, b] = normals
 
-    def write_rows(self, key: object, flat: np.ndarray, normals: np.ndarray,
-                   copy: bool = True) -> None:
+    def write_rows(self, key: object, flat: np.ndarray,
+                   normals: np.ndarray | Callable[[], np.ndarray], copy: bool = True) -> None:
         """Rows ``flat`` (a * n_b + b) get ``normals``; ``key`` names that set of
         rows (the same object while the rows stay the same). ``copy=False``: ``normals``
-        is held as it is (a read-only array nobody changes)."""
+        is held as it is (a read-only array nobody changes, or a function that gives it,
+        called when the table is written)."""
         if key is not self._key:
             self.flush()
-        self._key, self._idx, self._n = key, flat, normals.copy() if copy else normals
+        if copy:
+            assert isinstance(normals, np.ndarray)
+            normals = normals.copy()
+        self._key, self._idx, self._n = key, flat, normals
 
 
 def fallback_directions(prev: np.ndarray, a: np.ndarray, b: np.ndarray, centers_a: np.ndarray,

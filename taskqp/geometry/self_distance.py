@@ -123,6 +123,15 @@ from taskqp.validation import as_float
 __all__ = ["SelfAvoidancePoints", "SelfDistanceQuery", "SelfPairOrder", "SelfPairSet"]
 
 
+def unit_normals(w: np.ndarray) -> np.ndarray:
+    """The unit normals b → a (k, 3) of result rows ``w`` (k, 10: ρ, coal's normal, p_a,
+    p_b; m): the witness points' unit difference ``(p_a − p_b)/|p_a − p_b|`` (a new
+    array; non-finite where the points coincide)."""
+    n: np.ndarray = w[:, 4:7] - w[:, 7:10]
+    n /= np.sqrt(np.vecdot(n, n))[:, None]
+    return n
+
+
 class SelfPairOrder(InPairOrder):
     """The rows of one cycle in pair order (:meth:`SelfDistanceQuery.compute_in_pair_order`;
     the fields of :class:`~taskqp.geometry.narrow_phase.InPairOrder`, sides a and b):
@@ -131,20 +140,39 @@ class SelfPairOrder(InPairOrder):
     —, side a major, so their keys ``a · n_b + b`` rise; the ``clearance`` exact when
     some pair is within the horizon (always, unless ``padded``);
     ``joint_ids_a``/``joint_ids_b`` (k,) the joints carrying the points, ``keys`` (k,) the
-    pair keys, rising (read-only, and the same objects while the same pairs are rows)."""
+    pair keys, rising (read-only, and the same objects while the same pairs are rows).
+    ``normals`` given as None are formed from ``w`` when first read
+    (:func:`unit_normals`: the same floats as when given)."""
 
-    __slots__ = ("joint_ids_a", "joint_ids_b", "keys", "padded")
+    __slots__ = ("_normals", "joint_ids_a", "joint_ids_b", "keys", "padded")
 
-    def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray,
+    def __init__(self, rows: PairRows, w: np.ndarray, normals: np.ndarray | None,
                  distances: list[float], closest: float, clearance: float, penetrating: int,
                  pairs_checked: int, padded: bool = False) -> None:
-        super().__init__(rows, w, normals, distances, closest, clearance, penetrating,
-                         pairs_checked)
+        super().__init__(rows, w, distances, closest, clearance, penetrating, pairs_checked)
+        self._normals = normals
         self.padded = padded
         cols = rows.cols  # (a, b, joint of a, joint of b, a · n_b + b)
         self.joint_ids_a: np.ndarray = cols[2]
         self.joint_ids_b: np.ndarray = cols[3]
         self.keys: np.ndarray = cols[4]
+
+    @property
+    def normals(self) -> np.ndarray:
+        """(k, 3) unit, b → a (read-only)."""
+        n = self._normals
+        if n is None:
+            n = self._normals = unit_normals(self.w)
+            n.flags.writeable = False
+        return n
+
+    @normals.setter
+    def normals(self, value: np.ndarray) -> None:
+        self._normals = value
+
+    def normals_later(self) -> np.ndarray:
+        """:attr:`normals` (a callable for a reader that may never need them)."""
+        return self.normals
 
     @property
     def points_a(self) -> np.ndarray:
@@ -370,6 +398,41 @@ class SelfDistanceQuery:
         n_neg = sum(x < 0 for x in dist) if dmin < 0 else 0
         return SelfPairOrder(rows, w, n, d_sel, closest, dmin, n_neg, len(dist), padded)
 
+    def steady_pairs(self, robot: Robot, pp: SelfPinocchioPairs
+                     ) -> list[float] | None:
+        """For a reader that forms the rows of every pair itself (the held floor of
+        :meth:`~taskqp.tasks.self_collision.SelfCollisionAvoidance._held_cycle`): the
+        cycle's start as :meth:`compute_in_pair_order` makes it — the geometry marked —,
+        then, while ``pp`` is still the query's pinocchio pairs (no geometry changed),
+        pinocchio's distances of every pair (m, in pair order; the rows in ``pp.table``).
+        None when it is not (nothing computed: :meth:`compute_in_pair_order` then takes
+        the cycle)."""
+        self.geometry.update(robot)
+        if pp is not self._pp or self.pairs.stale():
+            return None
+        return pp.compute(robot.model, robot.kinematics, self._always)
+
+    def steady_result(self, pp: SelfPinocchioPairs, rows: PairRows, w: np.ndarray,
+                      dist: list[float], closest: float) -> SelfPairOrder:
+        """The result of a cycle of every pair (``compute_in_pair_order(every_pair=True)``)
+        from the rows ``w`` (k, 10) the reader copied out of ``pp.table`` after
+        :meth:`steady_pairs` (``rows`` every pair's, ``dist`` their ρ, ``closest`` the
+        smallest; the reader's kernel made :meth:`_pair_order`'s tests): the same
+        :class:`SelfPairOrder`, its normals formed when read while no pair is within
+        :data:`~taskqp.geometry.narrow_phase.EPS_WITNESS`, and the pairs' last normals
+        with it. Kept as :attr:`last` (built on first access)."""
+        normals = None  # (all apart: the unit differences, when read)
+        if closest <= EPS_WITNESS:  # some penetrating, none touching (the reader's test)
+            normals, _ = coal_normals(dist, rows.b_list, w[:, 4:7], w[:, 7:10], None)
+            normals.flags.writeable = False
+        n_neg = sum(x < 0 for x in dist) if closest < 0 else 0
+        got = SelfPairOrder(rows, w, normals, dist, closest, closest, n_neg, len(dist),
+                            max(dist) > self.rho0)
+        self._prev.write_rows(rows, rows.cols[4],
+                              got.normals_later if normals is None else normals, copy=False)
+        self._last, self._lazy = None, got
+        return got
+
     def _sorted(self, po: SelfPairOrder) -> SelfAvoidancePoints:
         """:attr:`last` of a cycle in pair order: its rows closest first (a stable sort by
         distance: ties in key order, the one pass's order), as :meth:`_one_pass` gives
@@ -461,12 +524,10 @@ class SelfDistanceQuery:
         (their distances, asked for only then). None when a normal is not finite."""
         rows = pp.pair_rows(pairs)
         w = pp.table.view.take(rows.idx, 0)
-        pa, pb = w[:, 4:7], w[:, 7:10]
         if closest > EPS_WITNESS:  # all apart: the unit difference (coal_normals' first case)
-            n = pa - pb
-            n /= np.sqrt(np.vecdot(n, n))[:, None]
+            n = unit_normals(w)
         else:  # some penetrating, none touching
-            n, _ = coal_normals(distances(), rows.b_list, pa, pb, None)
+            n, _ = coal_normals(distances(), rows.b_list, w[:, 4:7], w[:, 7:10], None)
         if not math.isfinite(float(np.add.reduce(n, None))):
             return None
         return rows, w, n

@@ -75,6 +75,7 @@ import logging
 import math
 from collections.abc import Iterable, Sequence
 from functools import partial
+from threading import get_ident
 from typing import Any, Literal
 
 import numpy as np
@@ -83,15 +84,16 @@ from taskqp import laws
 from taskqp.errors import FrameError, InputError
 from taskqp.geometry.damper_kernels import DamperKernels
 from taskqp.geometry.damper_kernels import kernels as damper_kernels
+from taskqp.geometry.narrow_phase import EPS_WITNESS, PairRows
 from taskqp.geometry.results import SelfAvoidancePoints
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.geometry.self_distance import SelfDistanceQuery, SelfPairOrder
-from taskqp.geometry.self_pairs import LinkPair
+from taskqp.geometry.self_pairs import LinkPair, SelfPinocchioPairs
 from taskqp.geometry.self_pairs import _link_pairs as link_pairs
 from taskqp.model.robot import Robot
 from taskqp.stack import Marker, MarkerKind
 from taskqp.tasks.avoidance_points import AvoidancePointsTask, ByArray, Form, freeze_rows
-from taskqp.terms import Constraint, Feed, Term, Use
+from taskqp.terms import Constraint, Feed, Offer, Term, Use
 
 log = logging.getLogger("taskqp.tasks.self_collision")
 
@@ -236,6 +238,8 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         #: (shapes_a, shapes_b, keys, groups) of the last cycle's rows (see _row_keys)
         self._keyed: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
         self._fixed_rows: SelfPairOrder | None = None  # the last cycle of fixed rows
+        #: the held floor of a cycle of fixed rows (:meth:`_held_cycle`); None: the full cycle
+        self._held: _HeldPairFloor | None = None
 
     # ------------------------------------------------------------------ task
     def bind(self, robot: Robot) -> None:
@@ -256,6 +260,11 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self._keyed = None
         self._margin.reset()
         self._pair_key = self._pair_last = None  # (the compiled floor's state: made anew)
+        self._held = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._held = None
 
     def _outside_groups(self, geometry: RobotGeometry) -> list[LinkPair]:
         """With ``between``: every link pair of the geometry not joining the two groups."""
@@ -293,6 +302,11 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         if self.query is None or self._nv != robot.nv:
             self.bind(robot)
         assert self.query is not None
+        held = self._held
+        if held is not None:  # last cycle's fixed rows and offer: one kernel call
+            got = self._held_cycle(held, robot, q, t, dt)
+            if got is not None:
+                return got
         if self.hard and self._serves is Use.QP:  # floor only: the rows in key order
             # fixed rows (a row reserved per pair) when the capacity holds every pair
             fixed = self.capacity >= len(self.query.pairs)
@@ -345,6 +359,8 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             out = self.pair_floor_compiled(kern, rows.w, rows.joint_ids_a, rows.joint_ids_b,
                                            rows.distances, rows.closest, keys, n_s * n_s,
                                            points, robot, q, t, dt, fixed)
+            if fixed:
+                self._held = self._hold(rows, dt)
         else:
             self.pair_floor_handover()
             J3 = rows.relative_jacobians(robot)  # (k, 3, nv)
@@ -358,6 +374,112 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
         self._errors = None
         return out
+
+    def _hold(self, rows: SelfPairOrder, dt: float) -> _HeldPairFloor | None:
+        """After a compiled cycle of fixed rows: what :meth:`_held_cycle` needs to repeat it
+        — every pair's rows, written into the QP plan's offer (:class:`~taskqp.terms.Feed`)
+        —, else None."""
+        feed, term, query = self._feed, self._fed_floor, self.query
+        assert feed is not None and query is not None
+        offer = feed.written
+        pp = query._pp
+        if (offer is None or term is None or term.C is not offer.rows[0] or pp is None
+                or rows.rows.pairs is not pp.active_ids or self._pair_state.shape[0] == 0):
+            return None
+        return _HeldPairFloor(pp, rows.rows, rows.keys, self._support_rows(rows.joint_ids_a),
+                              self._support_rows(rows.joint_ids_b), feed, offer,
+                              self._held_key(dt), self._pair_state, self.inner_below())
+
+    def _held_key(self, dt: float) -> tuple[Any, ...]:
+        """What a held floor is made for: the pair floor state's parameters
+        (:meth:`_pair_state_of`), the term's name, priority and capacity, the thread, the
+        kernels, and what makes the task floor-only."""
+        return (dt, self.capacity, self.xi, self.rho0, self.rho_s, self.priority,
+                self._damper_name, get_ident(), self.hard, self._serves, self._kernels,
+                self._pair_key)
+
+    def _held_cycle(self, held: _HeldPairFloor, robot: Robot, q: np.ndarray, t: float,
+                    dt: float) -> list[Term] | None:
+        """The cycle of fixed rows of :meth:`_floor_terms` → :meth:`pair_floor_compiled`
+        when nothing but the configuration and the clock changed since the last cycle (its
+        pairs, offer, floor state and parameters the same): pinocchio's distances of every
+        pair (:meth:`SelfDistanceQuery.steady_pairs`), then one kernel call
+        (:func:`~taskqp.geometry.damper_kernels.steady_pair_floor`) for the query's tests,
+        the rows' copy, and the damper's rows and bounds written into the offer with Eq.
+        (4)'s margin — the same floats and the same state kept as the full cycle's (the
+        query's result, its normals formed when read). None, the held floor dropped, when
+        any of it changed or the kernel finds a pair that needs the full cycle (a touching
+        contact, a non-finite value)."""
+        feed, offer = held.feed, held.offer
+        if feed.offer is not offer or held.key != self._held_key(dt):
+            self._held = None
+            return None
+        last = self._pair_last
+        if last is None and self._margin.last_rows() is not None:
+            self._held = None  # (FloorMargin's memory: the full cycle moves it)
+            return None
+        query = self.query
+        assert query is not None and self._kernels is not None
+        pp = held.pp
+        dist = query.steady_pairs(robot, pp)
+        if dist is None:
+            self._held = None
+            return None
+        rows, keys = held.rows, held.keys
+        k = keys.shape[0]
+        J = robot.kinematics.J
+        if J.ndim == 1:
+            J = J.reshape(6, self._nv)
+        w = np.empty((k, 10))
+        C, lower, upper = offer.rows
+        # FloorMargin.margin_list's clock: a step 0 < t − t_prev <= 1.5 h of the last dt
+        clock = last is not None and 0.0 < t - last[1] <= 1.5 * last[2]
+        tick = self._pair_tick + 1.0
+        live = self.live_flags(k)
+        closest, top, changed = self._kernels.steady_pair_floor(
+            pp.table.view, rows.idx, w, EPS_WITNESS, J, held.mask_a, held.mask_b, keys, q,
+            held.state, C, lower, tick, clock, held.inner_below, self.rho0, live)
+        if closest != closest:  # a pair the full cycle must see (nothing written)
+            self._held = None
+            return None
+        self._pair_tick = tick
+        if closest < held.inner_below:  # this cycle's rows kept for the next (in the state)
+            self._margin.last_max = top if clock else 0.0
+            self._pair_last = (keys, t, dt)
+        else:
+            self._margin.last_max = 0.0
+            self._pair_last = None
+            self._pair_tick += 1.0
+        got = query.steady_result(pp, rows, w, dist, closest)
+        self._points = None  # the query's last, built when read
+        self._summary = (got.clearance, got.penetrating, got.pairs_checked)
+        self._fixed_rows = got
+        self._cycle = (-1, 0, self._speed(closest))  # (points counted by errors())
+        out = self._floor_term(C, lower, upper, offer, self.fixed_keys(keys, live, changed))
+        if got.penetrating or self._overlap_cycles:
+            self.log_overlap(got.penetrating, got.clearance, t, self._deepest_now)
+        self._errors = None
+        return out
+
+    # ------------------------------------------------- replay (taskqp.replay)
+    #: what decides that :meth:`terms` goes straight to the held floor cycle (its own
+    #: checks, made again by :meth:`replay`: the held floor's key, offer and pairs)
+    replay_state = ("query", "_nv", "_held", "_feed.offer")
+
+    def replayable(self) -> bool:
+        """Whether the last :meth:`terms` wrote the damper's fixed rows into the QP plan's
+        offer and left a held floor for the next cycle (:meth:`_held_cycle`), with the
+        class's own :meth:`terms` (not a subclass's)."""
+        held = self._held
+        return (held is not None and held.feed.written is held.offer
+                and type(self).terms is SelfCollisionAvoidance.terms)
+
+    def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
+        """The held floor cycle again (:class:`~taskqp.replay.CycleReplay`: the state of
+        :attr:`replay_state` the same, so :meth:`terms` would go straight to it), into the
+        same offer and term; False, the held floor dropped: :meth:`terms` decides."""
+        held = self._held
+        return held is not None and self._held_cycle(held, robot, q, t, dt) is not None
 
     def _fixed_floor(self, C: np.ndarray, rows: SelfPairOrder, robot: Robot, q: np.ndarray,
                      t: float, dt: float) -> list[Term]:
@@ -474,3 +596,21 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         return (f"SelfCollisionAvoidance(name={self.name!r}, {pairs}, rho0={self.rho0:g}, "
                 f"mu={self.mu:g}, form={self.form!r}, hard={self.hard})")
 
+
+
+class _HeldPairFloor:
+    """A cycle of fixed rows' fixed parts (:meth:`SelfCollisionAvoidance._hold`): the
+    query's pinocchio pairs, every pair's rows and their pair keys (k,), each side's
+    support rows (k, nv), the task's feed, the QP plan's offer, the key of what it was
+    made for (:meth:`SelfCollisionAvoidance._held_key`), the pair floor's state and the
+    distance (m) below which Eq. (4)'s margin is formed."""
+
+    __slots__ = ("feed", "inner_below", "key", "keys", "mask_a", "mask_b", "offer", "pp",
+                 "rows", "state")
+
+    def __init__(self, pp: SelfPinocchioPairs, rows: PairRows, keys: np.ndarray,
+                 mask_a: np.ndarray, mask_b: np.ndarray, feed: Feed, offer: Offer,
+                 key: tuple[Any, ...], state: np.ndarray, inner_below: float) -> None:
+        self.pp, self.rows, self.keys, self.mask_a, self.mask_b = pp, rows, keys, mask_a, mask_b
+        self.feed, self.offer, self.key, self.state = feed, offer, key, state
+        self.inner_below = inner_below
