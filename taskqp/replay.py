@@ -33,8 +33,8 @@ plain or saturated q̇ — runs the cycle the full way (for the last, the rows a
 written: the solver's ``solve`` decides). After a
 replay that found a change, and after a cycle that did not take the fed path, the next
 attempt to note the state again waits a few cycles, doubling up to :data:`MAX_WAIT`, so
-that a stack whose parameters change every cycle, or whose items do not feed (a
-position-only pose task), pays little for the attempts (a change after :data:`MAX_WAIT`
+that a stack whose parameters change every cycle, or whose items do not feed (a hard
+pose task), pays little for the attempts (a change after :data:`MAX_WAIT`
 replays starts the wait afresh). Items opt in with the three members of :class:`Replayable`
 (``replay_state``, ``replayable()``, ``replay(robot, q, t, dt)``; the solver's
 ``replay()`` takes no argument); an item without them (a user's task) keeps the whole

@@ -150,7 +150,7 @@ _CHANGES: list[tuple[Callable[[_Stack], Any], bool | tuple[bool, bool]]] = [
     (lambda s: setattr(s[4], "tasks", [s[3], s[2], s[1]]), True),  # another order
     (lambda s: setattr(s[4].solver, "damping", 0.0), (False, True)),  # λ = 0: no arena
     (lambda s: setattr(s[4].solver, "damping", 0.01), True),
-    (lambda s: s[1].__setattr__("quaternion", None), False),  # position only: other rows
+    (lambda s: s[1].__setattr__("quaternion", None), True),  # position only: its own pass
 ]
 #: cycles between two changes: more than a wait's longest plus MAX_WAIT replays
 _SPACING = 2 * MAX_WAIT + 8

@@ -102,7 +102,8 @@ class PoseTask(Task):
 
     has_goal = True
     _feeding = True  # its terms carry a Feed (StackItem.serve)
-    _error: np.ndarray | list[float] | tuple[np.ndarray] | None = None  # e (see last_error)
+    #: e (see last_error); the compiled pass's: (its output, the rows of e)
+    _error: np.ndarray | list[float] | tuple[np.ndarray, int] | None = None
 
     def __init__(
         self,
@@ -141,7 +142,7 @@ class PoseTask(Task):
         self._feed = Feed()  # the solver's rows, when it offers them (terms; StackItem.serve)
         # a subclass with its own terms (which may change the term after this one) is not fed
         self._feeds = self._fused and cls.terms is PoseTask.terms
-        #: the compiled pass of a 6-D task (None: the float pass; tests set it to force one)
+        #: the compiled pass (None: the float pass; tests set it to force one)
         self._kernels = pose_kernels.kernels()
         self._nv = 0  # the robot's nv (bind): the compiled pass takes a (6, nv > 1) J
         # the kernel's constants and what they were made from (quaternion, feed-forward, gains)
@@ -157,8 +158,8 @@ class PoseTask(Task):
             arr = np.array(e)
             self._error = arr
             return arr
-        if isinstance(e, tuple):  # the compiled pass's output (13,): e is its first 6
-            arr = e[0][:6]
+        if isinstance(e, tuple):  # the compiled pass's output (13,): e is its first 6 (3)
+            arr = e[0][:e[1]]
             self._error = arr
             return arr
         return e
@@ -253,8 +254,7 @@ class PoseTask(Task):
         if feed is not None:
             feed.written = None  # until the rows are written below
         data = robot.kinematics  # this frame's placement alone is asked for
-        if (self._kernels is not None and self._nv > 1 and self._quaternion is not None
-                and not self.hard):
+        if self._kernels is not None and self._nv > 1 and not self.hard:
             got = self._compiled(robot, data, feed)
             if got is not None:
                 return got
@@ -305,45 +305,56 @@ class PoseTask(Task):
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
 
     def _compiled(self, robot: Robot, data: Any, feed: Feed | None) -> list[Term] | None:
-        """The 6-D soft task's term by the compiled pass (:mod:`taskqp.tasks.pose_kernels`,
-        the same floats as the pass of :meth:`terms`); None when the arrays do not fit
-        its signatures (the float pass then serves)."""
+        """The soft task's term by the compiled pass (:mod:`taskqp.tasks.pose_kernels`,
+        the same floats as the pass of :meth:`terms`; a position-only task's pass for
+        one); None when the arrays do not fit its signatures (the float pass then
+        serves)."""
         kern = self._kernels
         assert kern is not None
-        quat, ff = self._quaternion, self._feedforward
-        gains = (self._kv, self._kw, self._v_max, self._w_max)
-        held = self._par
-        if held[0] is not quat or held[1] is not ff or held[2] != gains:
-            assert quat is not None
-            held = self._par = (quat, ff, gains, pose_kernels.pack(quat, *gains, ff))
+        par = self._params()
+        oriented = self._quaternion is not None
+        pass_ = kern.pass_ if oriented else kern.pass_position
         fid = self._fid
         xq = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, fid))
         J = _FRAME_JACOBIAN(robot.model, data, fid, _LWA)
+        rows = 6 if oriented else 3
         out = np.empty(13)
         weight = self._weight
         offer = None if feed is None else feed.offer
         if (offer is not None and weight.__class__ is float and weight == 1.0 and self._feeds
                 and offer.priority == self.priority and offer.thread == get_ident()):
             A, b = offer.rows  # the rows [√w J | √w ẋ] of the solver (Feed)
-            if A.shape == J.shape:
+            if A.shape[0] == rows and A.shape[1] == J.shape[1]:
                 try:
-                    kern.pass_(xq, self._position, held[3], J, A, b, out)
+                    pass_(xq, self._position, par, J, A, b, out)
                 except TypeError as exc:  # no signature for these arrays
                     self._no_kernels(exc)
                     return None
-                self._error = (out,)  # last_error makes e when read
+                self._error = (out, rows)  # last_error makes e when read
                 self._pose = out  # (read from its end)
                 assert feed is not None
-                return self._fed_objective(J, b, weight, feed, offer)
-        xdot = np.empty(6)
+                return self._fed_objective(J if oriented else J[:3], b, weight, feed, offer)
+        xdot = np.empty(rows)
         try:
-            kern.pass_(xq, self._position, held[3], J, self._noA, xdot, out)
+            pass_(xq, self._position, par, J, self._noA, xdot, out)
         except TypeError as exc:
             self._no_kernels(exc)
             return None
-        self._error = (out,)
+        self._error = (out, rows)
         self._pose = out
-        return [Objective(self.name, J, xdot, weight, self.priority, feed=feed)]
+        return [Objective(self.name, J if oriented else J[:3], xdot, weight, self.priority,
+                          feed=feed)]
+
+    def _params(self) -> np.ndarray:
+        """The compiled pass's constants (:func:`~taskqp.tasks.pose_kernels.pack`), made
+        again for a new quaternion, feed-forward or gains."""
+        quat, ff = self._quaternion, self._feedforward
+        gains = (self._kv, self._kw, self._v_max, self._w_max)
+        held = self._par
+        if held[0] is not quat or held[1] is not ff or held[2] != gains:
+            held = self._par = (quat, ff, gains, pose_kernels.pack(quat, *gains, ff))
+        par: np.ndarray = held[3]
+        return par
 
     # ------------------------------------------------- replay (taskqp.replay)
     #: what decides the compiled fed pass besides the goal, the quaternion and the
@@ -356,43 +367,50 @@ class PoseTask(Task):
         feed = self._feed
         return (feed is not None and feed.written is not None and feed.written is feed.offer
                 and self._kernels is not None and self._fused and self._nv > 1
-                and self._quaternion is not None and not self.hard)
+                and not self.hard)
 
     def replay(self, robot: Robot, q: np.ndarray, t: float, dt: float) -> bool:
         """The compiled fed pass of the last cycle again, into the same rows and term
         (:class:`~taskqp.replay.CycleReplay`: the state of :attr:`replay_state` the same);
-        False: :meth:`terms` decides this cycle."""
-        got = self.replay_inputs(robot)
-        if got is None:
-            return False
-        xq, J, par = got
-        out = np.empty(13)
+        False: :meth:`terms` decides this cycle (also when the task turned 6-D or
+        position-only: the offered rows are the other count)."""
         A, b = self._feed.offer.rows  # type: ignore[union-attr]
+        kern = self._kernels
+        assert kern is not None
+        oriented = self._quaternion is not None
+        if A.shape[0] != (6 if oriented else 3):
+            return False
+        par = self._params()
+        fid, model, data = self._fid, robot.model, robot.kinematics
+        xq = _XYZQUAT(_FRAME_PLACEMENT(model, data, fid))
+        J = _FRAME_JACOBIAN(model, data, fid, _LWA)
+        out = np.empty(13)
         try:
-            self._kernels.pass_(xq, self._position, par, J, A, b, out)  # type: ignore[union-attr]
+            (kern.pass_ if oriented else kern.pass_position)(xq, self._position, par, J, A, b,
+                                                            out)
         except TypeError:
             return False
-        self.replayed(out, J)
+        if oriented:
+            self.replayed(out, J)
+        else:
+            self.replayed(out, J[:3], 3)
         return True
 
     def replay_inputs(self, robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """A replayed pass's inputs besides the goal: the frame's pose (x, y, z, qx, qy,
         qz, qw), its Jacobian (6, nv) and the pass's constants (made again for a new
         quaternion or feed-forward); None for a task no longer 6-D."""
-        quat, ff = self._quaternion, self._feedforward
-        held = self._par
-        if held[0] is not quat or held[1] is not ff:  # (the gains: in replay_state)
-            if quat is None:
-                return None
-            gains = (self._kv, self._kw, self._v_max, self._w_max)
-            held = self._par = (quat, ff, gains, pose_kernels.pack(quat, *gains, ff))
+        if self._quaternion is None:
+            return None
+        par = self._params()
         fid, model, data = self._fid, robot.model, robot.kinematics
         return (_XYZQUAT(_FRAME_PLACEMENT(model, data, fid)),
-                _FRAME_JACOBIAN(model, data, fid, _LWA), held[3])
+                _FRAME_JACOBIAN(model, data, fid, _LWA), par)
 
-    def replayed(self, out: np.ndarray, J: np.ndarray) -> None:
-        """A replayed pass's outputs kept: e and the pose (``out``, 13), the term's J."""
-        self._error = (out,)
+    def replayed(self, out: np.ndarray, J: np.ndarray, rows: int = 6) -> None:
+        """A replayed pass's outputs kept: e (``rows`` values) and the pose (``out``, 13),
+        the term's J."""
+        self._error = (out, rows)
         self._pose = out
         self._fed.J = J  # type: ignore[union-attr]  # (its ẋ: the rows b, as before)
 

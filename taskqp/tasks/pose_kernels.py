@@ -1,4 +1,4 @@
-"""The compiled pass of a 6-D :class:`~taskqp.tasks.pose.PoseTask` (numba, optional).
+"""The compiled pass of a :class:`~taskqp.tasks.pose.PoseTask` (numba, optional).
 
 :meth:`PoseTask.terms <taskqp.tasks.pose.PoseTask.terms>`' float pass is the definition:
 from the frame's pose ``(x, y, z, qx, qy, qz, qw)`` (pinocchio ``SE3ToXYZQUAT``, the
@@ -8,7 +8,8 @@ bound(kw e_O + ω_ff, w_max)] (Eqs 3.8/3.10, bounds 3.12/3.13 as
 :func:`taskqp.laws.bound_floats`), J and ẋ written into the QP plan's rows. Over six
 values Python's float work and the two row copies cost more than the arithmetic;
 :func:`_pass` is the same float operations in the same order (no fastmath: no
-contraction), so its e and ẋ are bit-equal to the float pass's.
+contraction), so its e and ẋ are bit-equal to the float pass's. A position-only task's
+pass is :func:`_pass_position` (the first three rows of each).
 
 Constants ``par`` (15,): ``q_d`` (w, x, y, z), kv, kw (1/s), v_max (m/s), w_max (rad/s)
 (−1: no bound), a feed-forward flag (1.0 or 0.0) and the feed-forward [ṗ_ff; ω_ff]
@@ -26,17 +27,19 @@ from taskqp.compiled import OPTIONS, build, inline_helpers
 __all__ = ["Kernels", "kernels", "pack"]
 
 
-def pack(quaternion: np.ndarray, kv: float, kw: float, v_max: float | None,
+def pack(quaternion: np.ndarray | None, kv: float, kw: float, v_max: float | None,
          w_max: float | None, feedforward: np.ndarray | None) -> np.ndarray:
-    """The kernel's constants ``par`` (15,) (module docstring)."""
+    """The kernel's constants ``par`` (15,) (module docstring; a position-only task: no
+    quaternion (zeros) and a feed-forward of 3 values)."""
     par = np.zeros(15)
-    par[0:4] = quaternion
+    if quaternion is not None:
+        par[0:4] = quaternion
     par[4], par[5] = kv, kw
     par[6] = -1.0 if v_max is None else v_max
     par[7] = -1.0 if w_max is None else w_max
     if feedforward is not None:
         par[8] = 1.0
-        par[9:15] = feedforward
+        par[9:9 + feedforward.shape[0]] = feedforward
     return par
 
 
@@ -128,8 +131,55 @@ def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
                 A[i, j] = J[i, j]
 
 
+def _pass_position(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
+                   out: Any) -> None:  # pragma: no cover - compiled
+    """:func:`_pass` of a position-only task: e = p_d − p (3, into ``out[:3]``), ẋ =
+    bound(kv e + ṗ_ff, v_max) (3, into ``b``), the pose (into ``out[6:]``) and, when ``A``
+    has rows, ``A = J[:3]``."""
+    qx = xq[3]
+    qy = xq[4]
+    qz = xq[5]
+    qw = xq[6]
+    if qw < 0.0:
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    x = xq[0]
+    y = xq[1]
+    z = xq[2]
+    out[6] = x
+    out[7] = y
+    out[8] = z
+    out[9] = qw
+    out[10] = qx
+    out[11] = qy
+    out[12] = qz
+    e0 = pd[0] - x
+    e1 = pd[1] - y
+    e2 = pd[2] - z
+    kv = par[4]
+    if par[8] != 0.0:
+        v0 = kv * e0 + par[9]
+        v1 = kv * e1 + par[10]
+        v2 = kv * e2 + par[11]
+    else:
+        v0 = kv * e0
+        v1 = kv * e1
+        v2 = kv * e2
+    v0, v1, v2 = _bound3(v0, v1, v2, par[6])
+    out[0] = e0
+    out[1] = e1
+    out[2] = e2
+    b[0] = v0
+    b[1] = v1
+    b[2] = v2
+    if A.shape[0] != 0:
+        for i in range(3):
+            for j in range(J.shape[1]):
+                A[i, j] = J[i, j]
+
+
 class Kernels:
-    """``pass_(xq, pd, par, J, A, b, out)`` (:func:`_pass`): ``xq``, ``par``, ``out``
+    """``pass_(xq, pd, par, J, A, b, out)`` (:func:`_pass`; ``pass_position`` the same for
+    a position-only task, :func:`_pass_position`): ``xq``, ``par``, ``out``
     C-contiguous, ``J`` pinocchio's (6, nv) Jacobian (row- or column-major), ``pd``
     contiguous or not, and either the QP plan's rows (``A``, ``b`` strided views) or no
     rows (``A`` (0, 0), ``b`` a fresh array): a signature each, every call an exact match."""
@@ -146,6 +196,7 @@ class Kernels:
                 for j2 in (c2, nt.Array(f8, 2, "F"))
                 for a2, b1 in rows]
         self.pass_ = numba.njit(sigs, **OPTIONS)(_pass)
+        self.pass_position = numba.njit(sigs, **OPTIONS)(_pass_position)
 
 
 def kernels() -> Kernels | None:

@@ -1,4 +1,5 @@
-"""The compiled pass of a 6-D PoseTask (taskqp.tasks.pose_kernels) against the float pass."""
+"""The compiled pass of a PoseTask, 6-D or position-only (taskqp.tasks.pose_kernels),
+against the float pass."""
 
 from __future__ import annotations
 
@@ -27,13 +28,15 @@ def _bits(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a).tobytes()
 
 
-@pytest.mark.parametrize(("bounded", "ff", "flip"),
-                         list(itertools.product([False, True], repeat=3)))
+@pytest.mark.parametrize(("bounded", "ff", "flip", "oriented"),
+                         list(itertools.product([False, True], repeat=4)))
 def test_compiled_pass_bit_equal_to_the_float_pass(panda: taskqp.Robot, bounded: bool, ff: bool,
-                                                   flip: bool) -> None:
+                                                   flip: bool, oriented: bool) -> None:
     """Random configurations and goals, the goal quaternion given with either sign, bounds
     that bind and that do not, a goal at the frame itself (e = 0), with and without the
-    QP plan's rows offered (Feed): e, ẋ, J and the pose bit for bit."""
+    QP plan's rows offered (Feed), 6-D and position-only: e, ẋ, J and the pose bit for
+    bit."""
+    rows = 6 if oriented else 3
     rng = np.random.default_rng(11)
     for case in range(60):
         q = panda.neutral() + rng.normal(scale=0.4, size=panda.nq)
@@ -46,23 +49,25 @@ def test_compiled_pass_bit_equal_to_the_float_pass(panda: taskqp.Robot, bounded:
             goal, dp = quat.copy(), np.zeros(3)
         if flip:
             goal = -goal
-        fast, slow = _pair(frame="panda_hand", position=p + dp, quaternion=goal, kv=3.0, kw=2.0,
+        fast, slow = _pair(frame="panda_hand", position=p + dp,
+                           quaternion=goal if oriented else None, kv=3.0, kw=2.0,
                            v_max=0.05 if bounded else None, w_max=0.1 if bounded else None)
         for task in (fast, slow):
             task.bind(panda)
             if ff:
-                task.set_target(task.position, velocity=np.linspace(-0.3, 0.4, 6))
+                task.set_target(task.position, velocity=np.linspace(-0.3, 0.4, rows))
         for fed in (False, True):
             outs = []
             for task in (fast, slow):
                 if fed:  # the plan's rows: strided views of an [A | b] buffer
-                    buf = np.zeros((6, panda.nv + 1))
+                    buf = np.zeros((rows, panda.nv + 1))
                     task._feed.offer = Offer(get_ident(), 0, (buf[:, :-1], buf[:, -1]))
                 (term,) = task.terms(panda, q, 0.0, 0.01)
                 assert (task._feed.written is not None) is fed
                 outs.append((term, buf.copy() if fed else None, task.last_error.copy(),
                              task.current_position, task.current_quaternion))
             (ta, ba, ea, pa, qa), (tb, bb, eb, pb, qb) = outs
+            assert ta.J.shape == (rows, panda.nv) and ta.xdot.shape == (rows,)
             assert _bits(ta.xdot) == _bits(tb.xdot) and _bits(ta.J) == _bits(tb.J)
             assert _bits(ea) == _bits(eb) and _bits(pa) == _bits(pb) and _bits(qa) == _bits(qb)
             if fed:
@@ -71,8 +76,8 @@ def test_compiled_pass_bit_equal_to_the_float_pass(panda: taskqp.Robot, bounded:
 
 
 def test_the_float_pass_serves_what_the_compiled_pass_does_not_take(panda: taskqp.Robot) -> None:
-    """A position-only or hard task takes the float pass; arrays without a signature
-    switch the task to it for good (logged), with the same term."""
+    """Arrays without a signature switch the task to the float pass for good (logged), with
+    the same term."""
     q = panda.neutral()
     panda.update(q)
     p, quat = panda.frame_pose(q, "panda_hand")
