@@ -37,7 +37,8 @@ that a stack whose parameters change every cycle, or whose items do not feed (a 
 pose task), pays little for the attempts (a change after :data:`MAX_WAIT`
 replays starts the wait afresh). Items opt in with the three members of :class:`Replayable`
 (``replay_state``, ``replayable()``, ``replay(robot, q, t, dt)``; the solver's
-``replay()`` takes no argument); an item without them (a user's task) keeps the whole
+``replay(terms)`` takes the cycle's terms, which the QP solver's padded slots read for
+their row keys); an item without them (a user's task) keeps the whole
 stack on the full path. :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` has them for
 its held floor (QP mode, hard: the damper's rows of a steady cycle written into the
 plan's offer in one kernel call), so a stack with obstacle avoidance replays too, each
@@ -84,7 +85,7 @@ class Replayable(Protocol):
     def replayable(self) -> bool:
         """Whether the last cycle took the path ``replay`` repeats (an item's
         ``replay(robot, q, t, dt) -> bool`` writes its fed rows again, False: it cannot;
-        the solver's ``replay()`` answers from them, None: its ``solve`` decides)."""
+        the solver's ``replay(terms)`` answers from them, None: its ``solve`` decides)."""
         ...
 
 
@@ -203,7 +204,7 @@ class CycleReplay:
             if not replay(robot, q, t, dt):
                 self.armed = False
                 return None
-        return self._terms.copy(), self._solver.replay()
+        return self._terms.copy(), self._solver.replay(self._terms)
 
 
 class CommonCycle:

@@ -293,7 +293,7 @@ def _pair_damper_rows(w: Any, J: Any, mask_a: Any, mask_b: Any, keys: Any, q: An
 def _steady_pair_floor(view: Any, idx: Any, w: Any, eps: float, J: Any, mask_a: Any,
                        mask_b: Any, keys: Any, q: Any, st: Any, Cp: Any, lower: Any,
                        tick: float, clock: bool, inner_below: float, rho0: float, live: Any
-                       ) -> tuple[float, float, bool]:
+                       ) -> tuple[float, float, float, bool]:
     """A held self-collision floor's cycle (fixed rows: every pair a row,
     :meth:`~taskqp.tasks.self_collision.SelfCollisionAvoidance._held_cycle`) in one call:
     the tests of :meth:`~taskqp.geometry.self_distance.SelfDistanceQuery._pair_order` on
@@ -306,25 +306,28 @@ def _steady_pair_floor(view: Any, idx: Any, w: Any, eps: float, J: Any, mask_a: 
     the closest pair is within the inner band (min ρ < ``inner_below``, m) and the clock
     allows it (``clock``: the last cycle kept its rows one step ago) — as
     :meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.pair_floor_compiled`
-    decides from the same ρ. Returns (min ρ (m), the largest margin (m), whether ``live``
-    changed); min ρ is NaN when a test fails, ``st``, ``Cp``, ``lower`` and ``live`` then
-    untouched (``w`` undefined)."""
+    decides from the same ρ. Returns (min ρ, max ρ (m), the largest margin (m), whether
+    ``live`` changed); min ρ is NaN when a test fails, ``st``, ``Cp``, ``lower`` and
+    ``live`` then untouched (``w`` undefined)."""
     k = idx.shape[0]
     total = 0.0
     dmin = math.inf
+    dmax = -math.inf
     amin = math.inf
     for r in range(k):
         x = view[idx[r], 0]
         total += x
         if x < dmin:
             dmin = x
+        if x > dmax:
+            dmax = x
         a = abs(x)
         if a < amin:
             amin = a
     if total != total or total == math.inf or total == -math.inf:
-        return math.nan, 0.0, False
+        return math.nan, math.nan, 0.0, False
     if dmin <= eps and amin <= eps:  # touching: coal's normal or a fallback
-        return math.nan, 0.0, False
+        return math.nan, math.nan, 0.0, False
     for r in range(k):
         p = idx[r]
         for c in range(10):
@@ -333,13 +336,13 @@ def _steady_pair_floor(view: Any, idx: Any, w: Any, eps: float, J: Any, mask_a: 
         for c in range(3):
             d = w[r, 4 + c] - w[r, 7 + c]
             if not math.isfinite(d):
-                return math.nan, 0.0, False
+                return math.nan, math.nan, 0.0, False
             s += d * d
         if not s > 0.0:  # coinciding witness points: no unit normal
-            return math.nan, 0.0, False
+            return math.nan, math.nan, 0.0, False
     top, changed = _pair_damper_rows(w, J, mask_a, mask_b, keys, q, st, Cp, lower, tick,
                                      clock and dmin < inner_below, rho0, live)
-    return dmin, top, changed
+    return dmin, dmax, top, changed
 
 
 def state_size(nv: int, capacity: int) -> int:
@@ -489,8 +492,8 @@ class DamperKernels:
         self.pair_damper_rows = numba.njit(sigs, **opts)(_py_func(_pair_damper_rows))
         # the same rows inlined into the held self-collision floor's one call
         inline_helpers(numba, globals(), ("_pair_damper_rows",), error_model="numpy")
-        sigs = [nt.Tuple((f8, f8, b1))(ro_a2, i1, c2, f8, jt, c2, c2, ro_k, c1, c1, c2, c1, f8,
-                                       b1, f8, f8, live) for jt in (f_j, c2, a2)]
+        sigs = [nt.Tuple((f8, f8, f8, b1))(ro_a2, i1, c2, f8, jt, c2, c2, ro_k, c1, c1, c2, c1,
+                                           f8, b1, f8, f8, live) for jt in (f_j, c2, a2)]
         self.steady_pair_floor = numba.njit(sigs, **opts)(_steady_pair_floor)
 
 

@@ -413,11 +413,12 @@ class SelfDistanceQuery:
         return pp.compute(robot.model, robot.kinematics, self._always)
 
     def steady_result(self, pp: SelfPinocchioPairs, rows: PairRows, w: np.ndarray,
-                      dist: list[float], closest: float) -> SelfPairOrder:
+                      dist: list[float], closest: float, padded: bool) -> SelfPairOrder:
         """The result of a cycle of every pair (``compute_in_pair_order(every_pair=True)``)
         from the rows ``w`` (k, 10) the reader copied out of ``pp.table`` after
         :meth:`steady_pairs` (``rows`` every pair's, ``dist`` their ρ, ``closest`` the
-        smallest; the reader's kernel made :meth:`_pair_order`'s tests): the same
+        smallest, ``padded`` whether some ρ > ρ₀; the reader's kernel made
+        :meth:`_pair_order`'s tests): the same
         :class:`SelfPairOrder`, its normals formed when read while no pair is within
         :data:`~taskqp.geometry.narrow_phase.EPS_WITNESS`, and the pairs' last normals
         with it. Kept as :attr:`last` (built on first access)."""
@@ -426,8 +427,7 @@ class SelfDistanceQuery:
             normals, _ = coal_normals(dist, rows.b_list, w[:, 4:7], w[:, 7:10], None)
             normals.flags.writeable = False
         n_neg = sum(x < 0 for x in dist) if closest < 0 else 0
-        got = SelfPairOrder(rows, w, normals, dist, closest, closest, n_neg, len(dist),
-                            max(dist) > self.rho0)
+        got = SelfPairOrder(rows, w, normals, dist, closest, closest, n_neg, len(dist), padded)
         self._prev.write_rows(rows, rows.cols[4],
                               got.normals_later if normals is None else normals, copy=False)
         self._last, self._lazy = None, got

@@ -274,12 +274,19 @@ class QPSolver:
         plan = self._plan  # (filled_fed is only ever set on a plan some slot of which feeds)
         return plan is not None and plan.filled_fed and plan.rest_fed()
 
-    def replay(self) -> SolveResult:
-        """:meth:`solve` of the last cycle's terms after they wrote their rows again (the
-        fill of a plan whose every slot is fed reads nothing else: it is skipped)."""
+    def replay(self, terms: Sequence[Term]) -> SolveResult:
+        """:meth:`solve` of the last cycle's ``terms`` after they wrote their rows again:
+        of the fill of a plan whose every slot is fed, only the padded constraints' slots
+        (:attr:`~taskqp.solvers.qp_plan.Plan.rest`), which take the terms' row keys (a
+        fixed row's key changes as its pair comes within reach or leaves it) and copy
+        nothing while their producers wrote their offers; :meth:`solve` when one does not
+        fit."""
         t0 = self._cascade.clock()
         plan = self._plan
         assert plan is not None
+        for i, fill in plan.rest:
+            if not fill(terms[i]):
+                return self.solve(terms)
         return self._solve_plan(plan, t0)
 
     # -------------------------------------------------------------- internals

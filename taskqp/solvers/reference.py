@@ -581,9 +581,10 @@ class ReferenceSolver:
         """Whether the last :meth:`solve` was answered from the arena (:meth:`_solve_fed`)."""
         return self._fed_cycle
 
-    def replay(self) -> SolveResult | None:
+    def replay(self, terms: Sequence[Term] | None = None) -> SolveResult | None:
         """The answer of :meth:`_solve_fed` from the arena as it stands: the kernel's q̇
-        when it is plain or saturated, else None (:meth:`solve` then decides)."""
+        when it is plain or saturated, else None (:meth:`solve` then decides; ``terms``,
+        the cycle's, are not read: the arena holds their rows)."""
         qd = np.empty(self.nv)
         code, scale = self._kernels.arena(self._arena, qd)  # type: ignore[union-attr]
         return self.arena_answer(code, scale, qd)

@@ -360,7 +360,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
                                            rows.distances, rows.closest, keys, n_s * n_s,
                                            points, robot, q, t, dt, fixed)
             if fixed:
-                self._held = self._hold(rows, dt)
+                self._held = self._hold(rows, robot, dt)
         else:
             self.pair_floor_handover()
             J3 = rows.relative_jacobians(robot)  # (k, 3, nv)
@@ -375,7 +375,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self._errors = None
         return out
 
-    def _hold(self, rows: SelfPairOrder, dt: float) -> _HeldPairFloor | None:
+    def _hold(self, rows: SelfPairOrder, robot: Robot, dt: float) -> _HeldPairFloor | None:
         """After a compiled cycle of fixed rows: what :meth:`_held_cycle` needs to repeat it
         — every pair's rows, written into the QP plan's offer (:class:`~taskqp.terms.Feed`)
         —, else None."""
@@ -387,8 +387,9 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
                 or rows.rows.pairs is not pp.active_ids or self._pair_state.shape[0] == 0):
             return None
         return _HeldPairFloor(pp, rows.rows, rows.keys, self._support_rows(rows.joint_ids_a),
-                              self._support_rows(rows.joint_ids_b), feed, offer,
-                              self._held_key(dt), self._pair_state, self.inner_below())
+                              self._support_rows(rows.joint_ids_b), feed, offer, term,
+                              self._held_key(dt), self._pair_state, self.inner_below(),
+                              self.live_flags(len(rows)), robot.kinematics, self._nv)
 
     def _held_key(self, dt: float) -> tuple[Any, ...]:
         """What a held floor is made for: the pair floor state's parameters
@@ -411,7 +412,8 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         any of it changed or the kernel finds a pair that needs the full cycle (a touching
         contact, a non-finite value)."""
         feed, offer = held.feed, held.offer
-        if feed.offer is not offer or held.key != self._held_key(dt):
+        if (feed.offer is not offer or held.key != self._held_key(dt)
+                or self._fed_floor is not held.term or self._live is not held.live):
             self._held = None
             return None
         last = self._pair_last
@@ -425,18 +427,18 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         if dist is None:
             self._held = None
             return None
-        rows, keys = held.rows, held.keys
-        k = keys.shape[0]
-        J = robot.kinematics.J
-        if J.ndim == 1:
-            J = J.reshape(6, self._nv)
-        w = np.empty((k, 10))
-        C, lower, upper = offer.rows
+        rows, keys, live = held.rows, held.keys, held.live
+        data = robot.kinematics
+        J = held.J  # (a view of data.J, which pinocchio writes in place)
+        if data is not held.data:
+            J = data.J.reshape(6, self._nv)
+            held.data, held.J = data, J
+        w = np.empty((keys.shape[0], 10))
+        C, lower, _ = offer.rows
         # FloorMargin.margin_list's clock: a step 0 < t − t_prev <= 1.5 h of the last dt
         clock = last is not None and 0.0 < t - last[1] <= 1.5 * last[2]
         tick = self._pair_tick + 1.0
-        live = self.live_flags(k)
-        closest, top, changed = self._kernels.steady_pair_floor(
+        closest, farthest, top, changed = self._kernels.steady_pair_floor(
             pp.table.view, rows.idx, w, EPS_WITNESS, J, held.mask_a, held.mask_b, keys, q,
             held.state, C, lower, tick, clock, held.inner_below, self.rho0, live)
         if closest != closest:  # a pair the full cycle must see (nothing written)
@@ -450,16 +452,18 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             self._margin.last_max = 0.0
             self._pair_last = None
             self._pair_tick += 1.0
-        got = query.steady_result(pp, rows, w, dist, closest)
+        got = query.steady_result(pp, rows, w, dist, closest, farthest > self.rho0)
         self._points = None  # the query's last, built when read
         self._summary = (got.clearance, got.penetrating, got.pairs_checked)
         self._fixed_rows = got
         self._cycle = (-1, 0, self._speed(closest))  # (points counted by errors())
-        out = self._floor_term(C, lower, upper, offer, self.fixed_keys(keys, live, changed))
+        term = held.term  # (its name, priority and capacity: in the held key)
+        term.keys = self.fixed_keys(keys, live, changed)
+        feed.written = offer
         if got.penetrating or self._overlap_cycles:
             self.log_overlap(got.penetrating, got.clearance, t, self._deepest_now)
         self._errors = None
-        return out
+        return [term]
 
     # ------------------------------------------------- replay (taskqp.replay)
     #: what decides that :meth:`terms` goes straight to the held floor cycle (its own
@@ -601,16 +605,21 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
 class _HeldPairFloor:
     """A cycle of fixed rows' fixed parts (:meth:`SelfCollisionAvoidance._hold`): the
     query's pinocchio pairs, every pair's rows and their pair keys (k,), each side's
-    support rows (k, nv), the task's feed, the QP plan's offer, the key of what it was
-    made for (:meth:`SelfCollisionAvoidance._held_key`), the pair floor's state and the
-    distance (m) below which Eq. (4)'s margin is formed."""
+    support rows (k, nv), the task's feed, the QP plan's offer and the term fed through
+    it, the key of what it was made for (:meth:`SelfCollisionAvoidance._held_key`), the
+    pair floor's state, the distance (m) below which Eq. (4)'s margin is formed, the fixed
+    rows' flags (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.live_flags`),
+    and the joints' Jacobian (6, nv) of pinocchio's data last read (a view, written in
+    place by pinocchio)."""
 
-    __slots__ = ("feed", "inner_below", "key", "keys", "mask_a", "mask_b", "offer", "pp",
-                 "rows", "state")
+    __slots__ = ("J", "data", "feed", "inner_below", "key", "keys", "live", "mask_a",
+                 "mask_b", "offer", "pp", "rows", "state", "term")
 
     def __init__(self, pp: SelfPinocchioPairs, rows: PairRows, keys: np.ndarray,
                  mask_a: np.ndarray, mask_b: np.ndarray, feed: Feed, offer: Offer,
-                 key: tuple[Any, ...], state: np.ndarray, inner_below: float) -> None:
+                 term: Constraint, key: tuple[Any, ...], state: np.ndarray,
+                 inner_below: float, live: np.ndarray, data: Any, nv: int) -> None:
         self.pp, self.rows, self.keys, self.mask_a, self.mask_b = pp, rows, keys, mask_a, mask_b
-        self.feed, self.offer, self.key, self.state = feed, offer, key, state
-        self.inner_below = inner_below
+        self.feed, self.offer, self.term, self.key, self.state = feed, offer, term, key, state
+        self.inner_below, self.live = inner_below, live
+        self.data, self.J = data, data.J.reshape(6, nv)

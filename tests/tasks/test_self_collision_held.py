@@ -39,7 +39,7 @@ def _stack(held: bool, oriented: bool = False) -> _Stack:
     sc = taskqp.SelfCollisionAvoidance(0.1, 2e-5, hard=True, rho_s=0.02, xi=0.3,
                                        exclude=EXCLUDE)
     if not held:
-        sc._hold = lambda rows, dt: None  # type: ignore[method-assign]
+        sc._hold = lambda rows, robot, dt: None  # type: ignore[method-assign]
     ctrl = taskqp.Controller(robot, [pose, taskqp.PostureTask(q.copy(), gain=1.0, weight=1e-2),
                                      sc, taskqp.JointLimits()],
                              solver="qp", damping=0.01, dt=0.01)
@@ -81,6 +81,13 @@ def _same(a: _Stack, b: _Stack, da: np.ndarray, db: np.ndarray, k: int) -> None:
     assert (pa.links_a, pa.links_b, pa.clearance) == (pb.links_a, pb.links_b, pb.clearance), k
     assert [m.position.tolist() for m in a[2].markers()] == \
         [m.position.tolist() for m in b[2].markers()], k
+    for s in (a, b):  # the plan knows what the damper's rows stand for (its row keys)
+        plan = s[3].solver.plan
+        assert plan is not None
+        (i,) = [i for i, t in enumerate(s[3].last_terms) if t is _damper(s[3], s[2])]
+        assert plan.slots[i].keys is (ta.keys if s is a else tb.keys), k
+    ca, cb = a[3].solver._cascade, b[3].solver._cascade
+    assert (ca.shortcuts, ca.active_set_shortcuts) == (cb.shortcuts, cb.active_set_shortcuts), k
 
 
 def _penetrating(robot: taskqp.Robot, sc: taskqp.SelfCollisionAvoidance) -> np.ndarray:
@@ -214,6 +221,8 @@ def test_the_held_kernel_gives_pair_damper_rows_on_the_same_rows(margin: bool) -
                                          held.mask_a, held.mask_b, held.keys, q_next, st, C,
                                          lower, sc._pair_tick + 1.0, True, inner_below,
                                          sc.rho0, live)
+            assert got[1] == w[:, 0].max()
+            got = (got[0], *got[2:])
         else:
             top, changed = kern.pair_damper_rows(w, J, held.mask_a, held.mask_b, held.keys,
                                                  q_next, st, C, lower, sc._pair_tick + 1.0,
