@@ -495,3 +495,34 @@ def test_a_subclass_of_obstacle_avoidance_with_its_own_terms_does_not_replay() -
         q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
     assert calls[0] == 100
     assert ctrl._replay is None or not ctrl._replay.armed
+
+
+def test_a_replay_declined_after_the_held_floor_ran_runs_it_once() -> None:
+    """A replay declined after ObstacleAvoidance's held floor replayed (one more replay
+    that declines every 5th cycle, last) goes the full way, which asks the floor again: it
+    gives the same term, computed once — the full path's rows and bounds bit for bit."""
+    A, B = _avoid_stack(True), _avoid_stack(False)
+    replay = A[4]._replay
+    assert replay is not None
+    seen = [0]
+
+    def late(*args: Any) -> bool:
+        seen[0] += 1
+        return seen[0] % 5 != 0
+
+    replay._replays = (*replay._replays, late)
+    q = A[0].neutral()
+    p0 = A[1].position.copy()
+    margins = 0
+    for k in range(300):
+        for s in (A, B):
+            s[1].set_target(p0 + 0.15 * np.array([0.0, np.sin(0.02 * k), np.cos(0.02 * k) - 1]))
+        da, db = A[4].step(q, 0.01 * k), B[4].step(q.copy(), 0.01 * k)
+        _same_cycle(A[4], B[4], da, db, k, exact=False)
+        for ta, tb in zip(A[4].last_terms, B[4].last_terms, strict=True):
+            if ta.name == A[2]._damper_name:
+                np.testing.assert_array_equal(ta.C, tb.C, err_msg=f"cycle {k}")
+        margins += A[2]._margin.last_max > 0.0
+        q = A[0].integrate(q, da, 0.01)
+    assert seen[0] // 5 > 20, seen[0]
+    assert margins > 20, margins

@@ -87,7 +87,7 @@ import pinocchio as pin
 
 from taskqp import laws
 from taskqp.errors import InputError
-from taskqp.geometry.damper_kernels import DamperKernels
+from taskqp.geometry.damper_kernels import HEAD, DamperKernels
 from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.distance import AvoidancePoints, DistanceQuery, PairOrder
 from taskqp.geometry.narrow_phase import EPS_WITNESS, PairRows
@@ -478,6 +478,9 @@ class ObstacleAvoidance(AvoidancePointsTask):
         if feed.offer is not offer or held.key != self._held_key(dt):
             self._held = None
             return None
+        if t == held.t and np.array_equal(q, held.q):  # this cycle's again: written already
+            feed.written = offer
+            return [held.term]
         pp = query.steady_pairs(robot, held.rows)
         # no obstacle changed (steady_pairs): the motion's call finds them all at rest
         if pp is None or (self.obstacle_velocity and not self._motion.rest(t)):
@@ -511,6 +514,7 @@ class ObstacleAvoidance(AvoidancePointsTask):
         self._points = None  # the query's last, built when read
         self._summary = (rows.clearance, rows.penetrating, 0, rows.empty_obstacles)
         self._cycle = (held.points, 0, self._speed(closest))
+        held.t = t
         feed.written = offer
         if rows.penetrating or self._overlap_cycles:
             self.log_overlap(rows.penetrating, rows.clearance, t, self._deepest_now)
@@ -664,10 +668,13 @@ class _HeldFloor:
     rows and their pair keys (k,), the objective's point count, the support rows (k, nv),
     the task's feed, the QP plan's offer and the term fed through it, the key of what it
     was made for (:meth:`ObstacleAvoidance._held_key`), the floor state and its two row
-    buffers' first k rows, and the distance (m) below which Eq. (4)'s margin is formed."""
+    buffers' first k rows, and the distance (m) below which Eq. (4)'s margin is formed. A
+    held cycle asked again at the time and configuration of the last one (a cycle whose
+    replay another item declined: the full way then asks every task) gives its term
+    again, nothing computed: a floor's cycle runs once per cycle."""
 
     __slots__ = ("buffers", "feed", "inner_below", "k", "key", "keys", "mask", "offer",
-                 "points", "rows", "state", "term")
+                 "points", "q", "rows", "state", "t", "term")
 
     def __init__(self, rows: PairRows, keys: np.ndarray, k: int, points: int, mask: np.ndarray,
                  feed: Feed, offer: Offer, term: Constraint, key: tuple[Any, ...],
@@ -676,6 +683,9 @@ class _HeldFloor:
         self.rows, self.keys, self.k, self.points, self.mask = rows, keys, k, points, mask
         self.feed, self.offer, self.term, self.key, self.state = feed, offer, term, key, state
         self.buffers, self.inner_below = buffers, inner_below
+        #: the time (s) of the last held cycle (NaN: none yet), and the state's view of its q
+        self.t = math.nan
+        self.q = state[HEAD:HEAD + mask.shape[1]]
 
 
 class _ObstacleMotion:

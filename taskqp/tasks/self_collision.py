@@ -82,7 +82,7 @@ import numpy as np
 
 from taskqp import laws
 from taskqp.errors import FrameError, InputError
-from taskqp.geometry.damper_kernels import DamperKernels
+from taskqp.geometry.damper_kernels import DamperKernels, pair_state_views
 from taskqp.geometry.damper_kernels import kernels as damper_kernels
 from taskqp.geometry.narrow_phase import EPS_WITNESS, PairRows
 from taskqp.geometry.results import SelfAvoidancePoints
@@ -416,6 +416,9 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
                 or self._fed_floor is not held.term or self._live is not held.live):
             self._held = None
             return None
+        if t == held.t and np.array_equal(q, held.q):  # this cycle's again: written already
+            feed.written = offer
+            return [held.term]
         last = self._pair_last
         if last is None and self._margin.last_rows() is not None:
             self._held = None  # (FloorMargin's memory: the full cycle moves it)
@@ -457,6 +460,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         self._summary = (got.clearance, got.penetrating, got.pairs_checked)
         self._fixed_rows = got
         self._cycle = (-1, 0, self._speed(closest))  # (points counted by errors())
+        held.t = t
         term = held.term  # (its name, priority and capacity: in the held key)
         term.keys = self.fixed_keys(keys, live, changed)
         feed.written = offer
@@ -610,10 +614,13 @@ class _HeldPairFloor:
     pair floor's state, the distance (m) below which Eq. (4)'s margin is formed, the fixed
     rows' flags (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.live_flags`),
     and the joints' Jacobian (6, nv) of pinocchio's data last read (a view, written in
-    place by pinocchio)."""
+    place by pinocchio). A held cycle asked again at the time and configuration of the
+    last one (a cycle whose replay another item declined: the full way then asks every
+    task) gives its term again, nothing computed: the floor's cycle runs once per cycle
+    (its margin's clock and memory advance once)."""
 
     __slots__ = ("J", "data", "feed", "inner_below", "key", "keys", "live", "mask_a",
-                 "mask_b", "offer", "pp", "rows", "state", "term")
+                 "mask_b", "offer", "pp", "q", "rows", "state", "t", "term")
 
     def __init__(self, pp: SelfPinocchioPairs, rows: PairRows, keys: np.ndarray,
                  mask_a: np.ndarray, mask_b: np.ndarray, feed: Feed, offer: Offer,
@@ -623,3 +630,6 @@ class _HeldPairFloor:
         self.feed, self.offer, self.term, self.key, self.state = feed, offer, term, key, state
         self.inner_below, self.live = inner_below, live
         self.data, self.J = data, data.J.reshape(6, nv)
+        #: the time (s) of the last held cycle (NaN: none yet), and the state's view of its q
+        self.t = math.nan
+        self.q = pair_state_views(state, nv)[0]

@@ -234,3 +234,41 @@ def test_the_held_kernel_gives_pair_damper_rows_on_the_same_rows(margin: bool) -
     for x, y in zip(a1, a2, strict=True):
         np.testing.assert_array_equal(x, y)
     assert np.isfinite(a1[1]).any()
+
+
+def _declining_every(ctrl: taskqp.Controller, n: int) -> list[int]:
+    """After every item of ``ctrl``'s replay ran, one more that declines every n-th cycle
+    (a replay declined late: the full way then asks every task again); [declines]."""
+    replay = ctrl._replay
+    assert replay is not None
+    count, seen = [0], [0]
+
+    def late(*args: Any) -> bool:
+        seen[0] += 1
+        if seen[0] % n:
+            return True
+        count[0] += 1
+        return False
+
+    replay._replays = (*replay._replays, late)
+    return count
+
+
+@pytest.mark.parametrize("oriented", [False, True], ids=["position", "pose"])
+def test_a_replay_declined_after_the_floor_ran_runs_the_floor_once(oriented: bool) -> None:
+    """A cycle whose replay is declined after the held floor's replay ran goes the full
+    way, which asks the floor again: it gives the same term, its margin's clock and memory
+    advanced once — the full path's answer (bounds bit for bit)."""
+    require_kernels()
+    A, B = _stack(True, oriented), _stack(False, oriented)
+    declined = _declining_every(A[3], 5)
+    robot = A[0]
+    q = robot.neutral()
+    margins = 0
+    for k in range(400):
+        da, db = A[3].step(q, 0.01 * k), B[3].step(q.copy(), 0.01 * k)
+        _same(A, B, da, db, k)
+        margins += A[2]._margin.last_max > 0.0
+        q = robot.integrate(q, da, 0.01)
+    assert declined[0] > 20, declined[0]
+    assert margins > 20, margins  # (Eq. (4)'s margin in play: what a second run loses)
