@@ -41,9 +41,14 @@ replays starts the wait afresh). Items opt in with the three members of :class:`
 their row keys); an item without them (a user's task) keeps the whole
 stack on the full path. :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` has them for
 its held floor (QP mode, hard: the damper's rows of a steady cycle written into the
-plan's offer in one kernel call), so a stack with obstacle avoidance replays too, each
-item's way; the plan's padded constraint slot then copies nothing
-(:attr:`~taskqp.solvers.qp_plan.RowsSlot.fed_last`) and its fill is skipped as well.
+plan's offer in one kernel call), and
+:class:`~taskqp.tasks.self_collision.SelfCollisionAvoidance` for its held floor of
+fixed rows, so a stack with either replays too, each item's way; the plan's padded
+constraint slots then copy nothing (:attr:`~taskqp.solvers.qp_plan.RowsSlot.fed_last`):
+their fill only takes the terms' row keys (a fixed row's key changes as its pair comes
+within reach or leaves it), in the QP solver's ``replay(terms)``. A held floor asked
+again in the same cycle (a replay declined after it ran: the full way asks every task)
+gives its term again, computed once.
 """
 
 from __future__ import annotations

@@ -125,18 +125,14 @@ def _gather_rows(view: Any, idx: Any, w: Any, n: Any) -> float:
     return s
 
 
-def _steady_rows(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: float,
-                 eps: float) -> float:
-    """:func:`steady_rows_numpy` into ``w`` (k, 10) and ``n`` (k, 3) (k >= 1): the same
-    tests on the same floats (the sum of the ρ in row order, as Python's ``sum``; min ρ,
-    max ρ, min |ρ|) and :func:`_gather_rows`' copy and normals. Returns min ρ (m), or NaN
-    where :func:`steady_rows_numpy` gives None (``w`` and ``n`` then undefined)."""
-    k = idx.shape[0]
+def _extremes(view: Any, idx: Any) -> tuple[float, float, float, float]:
+    """Of the distances ``view[idx, 0]`` (m): their sum in row order (as Python's
+    ``sum``), min, max and min |ρ|."""
     total = 0.0
     dmin = math.inf
     dmax = -math.inf
     amin = math.inf
-    for r in range(k):
+    for r in range(idx.shape[0]):
         x = view[idx[r], 0]
         total += x
         if x < dmin:
@@ -146,6 +142,16 @@ def _steady_rows(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: floa
         a = abs(x)
         if a < amin:
             amin = a
+    return total, dmin, dmax, amin
+
+
+def _steady_rows(view: Any, idx: Any, w: Any, n: Any, rho0: float, horizon: float,
+                 eps: float) -> float:
+    """:func:`steady_rows_numpy` into ``w`` (k, 10) and ``n`` (k, 3) (k >= 1): the same
+    tests on the same floats (the sum of the ρ in row order, as Python's ``sum``; min ρ,
+    max ρ, min |ρ|) and :func:`_gather_rows`' copy and normals. Returns min ρ (m), or NaN
+    where :func:`steady_rows_numpy` gives None (``w`` and ``n`` then undefined)."""
+    total, dmin, dmax, amin = _extremes(view, idx)
     if total != total or total == math.inf or total == -math.inf:
         return math.nan
     if dmin > horizon or dmax > rho0:
@@ -309,26 +315,12 @@ def _steady_pair_floor(view: Any, idx: Any, w: Any, eps: float, J: Any, mask_a: 
     decides from the same ρ. Returns (min ρ, max ρ (m), the largest margin (m), whether
     ``live`` changed); min ρ is NaN when a test fails, ``st``, ``Cp``, ``lower`` and
     ``live`` then untouched (``w`` undefined)."""
-    k = idx.shape[0]
-    total = 0.0
-    dmin = math.inf
-    dmax = -math.inf
-    amin = math.inf
-    for r in range(k):
-        x = view[idx[r], 0]
-        total += x
-        if x < dmin:
-            dmin = x
-        if x > dmax:
-            dmax = x
-        a = abs(x)
-        if a < amin:
-            amin = a
+    total, dmin, dmax, amin = _extremes(view, idx)
     if total != total or total == math.inf or total == -math.inf:
         return math.nan, math.nan, 0.0, False
     if dmin <= eps and amin <= eps:  # touching: coal's normal or a fallback
         return math.nan, math.nan, 0.0, False
-    for r in range(k):
+    for r in range(idx.shape[0]):
         p = idx[r]
         for c in range(10):
             w[r, c] = view[p, c]
@@ -472,7 +464,8 @@ class DamperKernels:
                                       **opts)(_py_func(_gather_rows))
         # the gather and the margin's clip, inlined into the kernels that name them (before
         # they are compiled)
-        inline_helpers(numba, globals(), ("_gather_rows", "_clipped"), error_model="numpy")
+        inline_helpers(numba, globals(), ("_gather_rows", "_clipped", "_extremes"),
+                       error_model="numpy")
         self.steady_rows = numba.njit([f8(ro_a2, ro_i1, c2, c2, f8, f8, f8),
                                        f8(ro_a2, i1, c2, c2, f8, f8, f8)],
                                       **opts)(_py_func(_steady_rows))

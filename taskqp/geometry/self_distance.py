@@ -94,6 +94,13 @@ are not), so their index data never changes: the fixed rows of a damper that res
 per pair. :attr:`SelfDistanceQuery.last` — closest first, what
 :meth:`~SelfDistanceQuery.compute` gives, bit for bit — is then built when first read (the
 pairs within ρ₀ only).
+
+*Held.* A reader that forms the rows of every pair itself (the held floor of
+:class:`~taskqp.tasks.self_collision.SelfCollisionAvoidance`) asks
+:meth:`SelfDistanceQuery.steady_pairs` for pinocchio's distances alone while the pairs
+stay the same, makes the pair-order cycle's tests in its own kernel, and hands the rows
+to :meth:`SelfDistanceQuery.steady_result`: the same :class:`SelfPairOrder`, whose unit
+normals are formed when first read.
 """
 
 from __future__ import annotations

@@ -60,9 +60,12 @@ def _bound3(a: float, b: float, c: float, top: float
     return a, b, c
 
 
-def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
-          out: Any) -> None:  # pragma: no cover - compiled
-    """e, ẋ (into ``b``), the pose (into ``out``) and, when ``A`` has rows, ``A = J``."""
+def _linear(xq: Any, pd: Any, par: Any, out: Any, b: Any, J: Any, A: Any, rows: int
+            ) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
+    """The part both passes share: the frame's pose into ``out[6:]`` (its quaternion
+    taken with qw >= 0), e_p = p_d − p into ``out[:3]``, ẋ_p = bound(kv e_p + ṗ_ff,
+    v_max) into ``b[:3]`` and, when ``A`` has rows, its first ``rows`` rows = J's;
+    returns the quaternion (w, x, y, z)."""
     x = xq[0]
     y = xq[1]
     z = xq[2]
@@ -72,79 +75,6 @@ def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
     qw = xq[6]
     if qw < 0.0:
         qx, qy, qz, qw = -qx, -qy, -qz, -qw
-    out[6] = x
-    out[7] = y
-    out[8] = z
-    out[9] = qw
-    out[10] = qx
-    out[11] = qy
-    out[12] = qz
-    e0 = pd[0] - x
-    e1 = pd[1] - y
-    e2 = pd[2] - z
-    kv = par[4]
-    ff = par[8] != 0.0
-    if ff:
-        v0 = kv * e0 + par[9]
-        v1 = kv * e1 + par[10]
-        v2 = kv * e2 + par[11]
-    else:
-        v0 = kv * e0
-        v1 = kv * e1
-        v2 = kv * e2
-    v0, v1, v2 = _bound3(v0, v1, v2, par[6])
-    # Eq. 3.9 (quaternion_error_floats): the goal flipped to the short way
-    wd = par[0]
-    xd = par[1]
-    yd = par[2]
-    zd = par[3]
-    if qw * wd + qx * xd + qy * yd + qz * zd < 0.0:
-        wd, xd, yd, zd = -wd, -xd, -yd, -zd
-    o0 = qw * xd - wd * qx - (yd * qz - zd * qy)
-    o1 = qw * yd - wd * qy - (zd * qx - xd * qz)
-    o2 = qw * zd - wd * qz - (xd * qy - yd * qx)
-    kw = par[5]
-    if ff:
-        w0 = kw * o0 + par[12]
-        w1 = kw * o1 + par[13]
-        w2 = kw * o2 + par[14]
-    else:
-        w0 = kw * o0
-        w1 = kw * o1
-        w2 = kw * o2
-    w0, w1, w2 = _bound3(w0, w1, w2, par[7])
-    out[0] = e0
-    out[1] = e1
-    out[2] = e2
-    out[3] = o0
-    out[4] = o1
-    out[5] = o2
-    b[0] = v0
-    b[1] = v1
-    b[2] = v2
-    b[3] = w0
-    b[4] = w1
-    b[5] = w2
-    if A.shape[0] != 0:
-        for i in range(6):
-            for j in range(J.shape[1]):
-                A[i, j] = J[i, j]
-
-
-def _pass_position(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
-                   out: Any) -> None:  # pragma: no cover - compiled
-    """:func:`_pass` of a position-only task: e = p_d − p (3, into ``out[:3]``), ẋ =
-    bound(kv e + ṗ_ff, v_max) (3, into ``b``), the pose (into ``out[6:]``) and, when ``A``
-    has rows, ``A = J[:3]``."""
-    qx = xq[3]
-    qy = xq[4]
-    qz = xq[5]
-    qw = xq[6]
-    if qw < 0.0:
-        qx, qy, qz, qw = -qx, -qy, -qz, -qw
-    x = xq[0]
-    y = xq[1]
-    z = xq[2]
     out[6] = x
     out[7] = y
     out[8] = z
@@ -172,9 +102,50 @@ def _pass_position(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
     b[1] = v1
     b[2] = v2
     if A.shape[0] != 0:
-        for i in range(3):
+        for i in range(rows):
             for j in range(J.shape[1]):
                 A[i, j] = J[i, j]
+    return qw, qx, qy, qz
+
+
+def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
+          out: Any) -> None:  # pragma: no cover - compiled
+    """e, ẋ (into ``b``), the pose (into ``out``) and, when ``A`` has rows, ``A = J``."""
+    qw, qx, qy, qz = _linear(xq, pd, par, out, b, J, A, 6)
+    # Eq. 3.9 (quaternion_error_floats): the goal flipped to the short way
+    wd = par[0]
+    xd = par[1]
+    yd = par[2]
+    zd = par[3]
+    if qw * wd + qx * xd + qy * yd + qz * zd < 0.0:
+        wd, xd, yd, zd = -wd, -xd, -yd, -zd
+    o0 = qw * xd - wd * qx - (yd * qz - zd * qy)
+    o1 = qw * yd - wd * qy - (zd * qx - xd * qz)
+    o2 = qw * zd - wd * qz - (xd * qy - yd * qx)
+    kw = par[5]
+    if par[8] != 0.0:
+        w0 = kw * o0 + par[12]
+        w1 = kw * o1 + par[13]
+        w2 = kw * o2 + par[14]
+    else:
+        w0 = kw * o0
+        w1 = kw * o1
+        w2 = kw * o2
+    w0, w1, w2 = _bound3(w0, w1, w2, par[7])
+    out[3] = o0
+    out[4] = o1
+    out[5] = o2
+    b[3] = w0
+    b[4] = w1
+    b[5] = w2
+
+
+def _pass_position(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
+                   out: Any) -> None:  # pragma: no cover - compiled
+    """:func:`_pass` of a position-only task: e = p_d − p (3, into ``out[:3]``), ẋ =
+    bound(kv e + ṗ_ff, v_max) (3, into ``b``), the pose (into ``out[6:]``) and, when ``A``
+    has rows, ``A = J[:3]``."""
+    _linear(xq, pd, par, out, b, J, A, 3)
 
 
 class Kernels:
@@ -188,7 +159,9 @@ class Kernels:
 
         nt = numba.types
         f8 = nt.float64
-        inline_helpers(numba, globals(), ("_bound3",))  # the helper _pass calls
+        # the helpers the passes call (_linear calls _bound3: jitted first)
+        inline_helpers(numba, globals(), ("_bound3",))
+        inline_helpers(numba, globals(), ("_linear",))
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         rows = ((nt.Array(f8, 2, "A"), nt.Array(f8, 1, "A")), (c2, c1))
         sigs = [nt.void(c1, pd, c1, j2, a2, b1, c1)

@@ -47,6 +47,16 @@ new index data, no resized rows, and an active-set guess whose rows stay
 where they were (a pair that leaves drops out of it by its key). The QP is
 the same as with the rows of the pairs within ρ₀ alone.
 
+*The held cycle.* With the compiled kernels, after a cycle of fixed rows
+written into the QP plan's offer the task holds its floor: while nothing but q
+and t changes (the same geometry, offer and parameters), the next cycle is
+pinocchio's distances of every pair and one kernel call
+(:func:`~taskqp.geometry.damper_kernels.steady_pair_floor`: the query's tests,
+the rows' copy, the damper's rows and bounds with Eq. (4)'s margin), the same
+floats and state as the full cycle; anything the kernel cannot take (a
+touching contact, a non-finite value) goes the full way. The task has
+:mod:`taskqp.replay`'s members, so its stack replays.
+
 Which pairs
 -----------
 Every pair of links with shapes but adjacent ones (same or parent/child

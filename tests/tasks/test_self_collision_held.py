@@ -151,26 +151,32 @@ def test_the_held_floor_is_the_full_cycle_while_everything_changes(oriented: boo
     assert overlapping >= 2, overlapping  # (held cycles with capsules overlapping)
 
 
-def test_the_held_floor_hands_over_at_touching_and_non_finite_distances() -> None:
-    """A touching contact or a NaN distance in the result table: the kernel writes nothing
-    and the held floor is dropped (the full cycle then takes it: coal's normal, fallbacks,
-    its own refusal)."""
+def _held_after(cycles: int) -> tuple[taskqp.Robot, taskqp.SelfCollisionAvoidance, Any, Any,
+                                      np.ndarray]:
+    """The bench stack after ``cycles`` cycles: (robot, task, its held floor, the damper
+    kernels, the configuration q of the next cycle)."""
     require_kernels()
     robot, _, sc, ctrl = _stack(True)
     q = robot.neutral()
-    for k in range(5):
+    for k in range(cycles):
         q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
     held = sc._held
     assert held is not None
     kern = damper_kernels()
     assert kern is not None
+    return robot, sc, held, kern, q
+
+
+def test_the_held_floor_hands_over_at_touching_and_non_finite_distances() -> None:
+    """A touching contact or a NaN distance in the result table: the kernel writes nothing
+    and the held floor is dropped (the full cycle then takes it: coal's normal, fallbacks,
+    its own refusal)."""
+    robot, sc, held, kern, q = _held_after(5)
     view = held.pp.table.view
     k = held.keys.shape[0]
     J = robot.kinematics.J
     for spoil in ("touch", "nan", "coincide"):
         tab = np.array(view)  # (a copy of the table rows, spoiled)
-        tab.flags.writeable = False
-        tab = np.array(tab)
         row = held.rows.idx[3]
         if spoil == "touch":
             tab[row, 0] = 0.0
@@ -195,15 +201,7 @@ def test_the_held_kernel_gives_pair_damper_rows_on_the_same_rows(margin: bool) -
     """steady_pair_floor on the table = pair_damper_rows on the rows copied out of it, bit
     for bit (rows, bounds, state, flags, the largest margin), with and without Eq. (4)'s
     margin, after a first call that kept rows for it."""
-    require_kernels()
-    robot, _, sc, ctrl = _stack(True)
-    q = robot.neutral()
-    for k in range(40):
-        q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
-    held = sc._held
-    assert held is not None
-    kern = damper_kernels()
-    assert kern is not None
+    robot, sc, held, kern, q = _held_after(40)
     view, idx = held.pp.table.view, held.rows.idx
     k, nv = held.keys.shape[0], robot.nv
     J = robot.kinematics.J
