@@ -465,7 +465,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
             self._margin.last_max = 0.0
             self._pair_last = None
             self._pair_tick += 1.0
-        got = query.steady_result(pp, rows, w, dist, closest, farthest > self.rho0)
+        got = query.steady_result(pp, rows, w, dist, closest, farthest > query.rho0)
         self._points = None  # the query's last, built when read
         self._summary = (got.clearance, got.penetrating, got.pairs_checked)
         self._fixed_rows = got

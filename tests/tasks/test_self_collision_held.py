@@ -108,6 +108,7 @@ def _penetrating(robot: taskqp.Robot, sc: taskqp.SelfCollisionAvoidance) -> np.n
 _CHANGES: list[Callable[[_Stack], Any]] = [
     lambda s: setattr(s[2], "xi", 0.4),
     lambda s: setattr(s[2], "rho_s", 0.03),
+    lambda s: setattr(s[2], "rho0", 0.12),
     lambda s: setattr(s[3], "dt", 0.005),
     lambda s: setattr(s[2], "priority", 1),
     lambda s: setattr(s[2], "priority", 0),
