@@ -526,3 +526,24 @@ def test_a_replay_declined_after_the_held_floor_ran_runs_it_once() -> None:
         q = A[0].integrate(q, da, 0.01)
     assert seen[0] // 5 > 20, seen[0]
     assert margins > 20, margins
+
+
+def test_a_step_again_at_the_same_time_sees_an_obstacle_moved_since() -> None:
+    """A held floor asked again at the same t and q gives its last term only when nothing
+    else changed: an obstacle moved between two steps at the same t and q makes its rows
+    anew (the bounds of the moved distances), in either controller."""
+    for replay in (True, False):
+        robot, _, avoid, sphere, ctrl = _avoid_stack(replay)
+        q = robot.neutral()
+        for k in range(60):
+            q = robot.integrate(q, ctrl.step(q, 0.01 * k), 0.01)
+        t = 0.6
+        ctrl.step(q, t)
+        first = [t_.lower.copy() for t_ in ctrl.last_terms if t_.name == avoid._damper_name]
+        ctrl.step(q, t)  # nothing changed: the same rows
+        again = [t_.lower.copy() for t_ in ctrl.last_terms if t_.name == avoid._damper_name]
+        np.testing.assert_array_equal(first[0], again[0])
+        sphere.set_pose(sphere.position + np.array([0.0, -0.02, 0.0]))
+        ctrl.step(q, t)
+        moved = [t_.lower.copy() for t_ in ctrl.last_terms if t_.name == avoid._damper_name]
+        assert first[0].shape == moved[0].shape and not np.array_equal(first[0], moved[0])

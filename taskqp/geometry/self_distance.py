@@ -253,6 +253,12 @@ class SelfDistanceQuery:
     def last(self, value: SelfAvoidancePoints) -> None:
         self._last, self._lazy = value, None
 
+    @property
+    def pinocchio_pairs(self) -> SelfPinocchioPairs | None:
+        """The pairs' pinocchio GeometryModel and result table of the last cycle (None
+        before the first; made anew when a geometry changes)."""
+        return self._pp
+
     def _narrow_phase(self) -> SelfPinocchioPairs:
         """The pinocchio pairs, rebuilt when a geometry changed."""
         ps = self.pairs

@@ -478,14 +478,14 @@ class ObstacleAvoidance(AvoidancePointsTask):
         if feed.offer is not offer or held.key != self._held_key(dt):
             self._held = None
             return None
-        if t == held.t and np.array_equal(q, held.q):  # this cycle's again: written already
-            feed.written = offer
-            return [held.term]
         pp = query.steady_pairs(robot, held.rows)
         # no obstacle changed (steady_pairs): the motion's call finds them all at rest
         if pp is None or (self.obstacle_velocity and not self._motion.rest(t)):
             self._held = None
             return None
+        if t == held.t and np.array_equal(q, held.q):  # this cycle's again (nothing else
+            feed.written = offer  # changed: the same distances): its rows written already
+            return [held.term]
         margin, keys, k = self._margin, held.keys, held.k
         h = margin.usable(q, t, keys, self._kept_by)
         side = 1 - self._side

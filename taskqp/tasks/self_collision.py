@@ -392,7 +392,7 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         feed, term, query = self._feed, self._fed_floor, self.query
         assert feed is not None and query is not None
         offer = feed.written
-        pp = query._pp
+        pp = query.pinocchio_pairs
         if (offer is None or term is None or term.C is not offer.rows[0] or pp is None
                 or rows.rows.pairs is not pp.active_ids or self._pair_state.shape[0] == 0):
             return None
@@ -426,9 +426,6 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
                 or self._fed_floor is not held.term or self._live is not held.live):
             self._held = None
             return None
-        if t == held.t and np.array_equal(q, held.q):  # this cycle's again: written already
-            feed.written = offer
-            return [held.term]
         last = self._pair_last
         if last is None and self._margin.last_rows() is not None:
             self._held = None  # (FloorMargin's memory: the full cycle moves it)
@@ -440,6 +437,9 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         if dist is None:
             self._held = None
             return None
+        if t == held.t and np.array_equal(q, held.q):  # this cycle's again (nothing else
+            feed.written = offer  # changed: the same distances): its rows written already
+            return [held.term]
         rows, keys, live = held.rows, held.keys, held.live
         data = robot.kinematics
         J = held.J  # (a view of data.J, which pinocchio writes in place)
