@@ -99,6 +99,7 @@ from taskqp.tasks.avoidance_points import (
     AvoidancePointsTask,
     ByArray,
     Form,
+    HeldFloor,
     Overflow,
     freeze_rows,
 )
@@ -483,9 +484,9 @@ class ObstacleAvoidance(AvoidancePointsTask):
         if pp is None or (self.obstacle_velocity and not self._motion.rest(t)):
             self._held = None
             return None
-        if t == held.t and np.array_equal(q, held.q):  # this cycle's again (nothing else
-            feed.written = offer  # changed: the same distances): its rows written already
-            return [held.term]
+        again = held.again(t, q)  # (this cycle's again: nothing else changed)
+        if again is not None:
+            return again
         margin, keys, k = self._margin, held.keys, held.k
         h = margin.usable(q, t, keys, self._kept_by)
         side = 1 - self._side
@@ -663,29 +664,22 @@ class _CloudAges:
         self.stale, self.oldest = stale, oldest
 
 
-class _HeldFloor:
-    """A steady floor cycle's fixed parts (:meth:`ObstacleAvoidance._hold`): the query's
-    rows and their pair keys (k,), the objective's point count, the support rows (k, nv),
-    the task's feed, the QP plan's offer and the term fed through it, the key of what it
-    was made for (:meth:`ObstacleAvoidance._held_key`), the floor state and its two row
-    buffers' first k rows, and the distance (m) below which Eq. (4)'s margin is formed. A
-    held cycle asked again at the time and configuration of the last one (a cycle whose
-    replay another item declined: the full way then asks every task) gives its term
-    again, nothing computed: a floor's cycle runs once per cycle."""
+class _HeldFloor(HeldFloor):
+    """A steady floor cycle's fixed parts (:meth:`ObstacleAvoidance._hold`): those of
+    :class:`~taskqp.tasks.avoidance_points.HeldFloor` (the key of
+    :meth:`ObstacleAvoidance._held_key`), and the query's rows, their count k, the
+    objective's point count, the support rows (k, nv) and the floor state's two row
+    buffers' first k rows."""
 
-    __slots__ = ("buffers", "feed", "inner_below", "k", "key", "keys", "mask", "offer",
-                 "points", "q", "rows", "state", "t", "term")
+    __slots__ = ("buffers", "k", "mask", "points", "rows")
 
     def __init__(self, rows: PairRows, keys: np.ndarray, k: int, points: int, mask: np.ndarray,
                  feed: Feed, offer: Offer, term: Constraint, key: tuple[Any, ...],
                  state: np.ndarray, buffers: tuple[np.ndarray, np.ndarray],
                  inner_below: float) -> None:
-        self.rows, self.keys, self.k, self.points, self.mask = rows, keys, k, points, mask
-        self.feed, self.offer, self.term, self.key, self.state = feed, offer, term, key, state
-        self.buffers, self.inner_below = buffers, inner_below
-        #: the time (s) of the last held cycle (NaN: none yet), and the state's view of its q
-        self.t = math.nan
-        self.q = state[HEAD:HEAD + mask.shape[1]]
+        super().__init__(keys, feed, offer, term, key, state, inner_below,
+                         state[HEAD:HEAD + mask.shape[1]])
+        self.rows, self.k, self.points, self.mask, self.buffers = rows, k, points, mask, buffers
 
 
 class _ObstacleMotion:

@@ -161,11 +161,12 @@ from taskqp.geometry.damper_kernels import (
 from taskqp.geometry.robot_geometry import RobotGeometry
 from taskqp.model.robot import Robot
 from taskqp.tasks.base import Task
-from taskqp.terms import Constraint, Objective, Offer, Role, Term, Use
+from taskqp.terms import Constraint, Feed, Objective, Offer, Role, Term, Use
 from taskqp.validation import as_float
 
 __all__ = ["MARGIN_CAP", "MIN_DAMPER_BAND", "AvoidancePointsTask", "ByArray", "FloorMargin", "Form",
-           "Overflow", "first_per_group", "floor_lower", "floor_lower_list", "freeze_rows"]
+           "HeldFloor", "Overflow", "first_per_group", "floor_lower", "floor_lower_list",
+           "freeze_rows"]
 
 log = logging.getLogger("taskqp.tasks.avoidance_points")
 
@@ -321,6 +322,37 @@ def _lookup(old: np.ndarray, new: np.ndarray) -> tuple[list[int], list[bool] | N
     if not any(kept):
         return None
     return [i if i >= 0 else 0 for i in idx], kept
+
+
+class HeldFloor:
+    """What a held floor cycle keeps of the cycle that made it (the held floors of
+    :class:`~taskqp.tasks.avoidance.ObstacleAvoidance` and
+    :class:`~taskqp.tasks.self_collision.SelfCollisionAvoidance` add their own parts):
+    its rows' pair keys (k,), the task's feed, the QP plan's offer and the term fed
+    through it, the key of what it was made for, the compiled floor's state and the
+    distance (m) below which Eq. (4)'s margin is formed; ``t`` the time (s) of its last
+    held cycle (NaN: none yet) and ``q`` the state's view of that cycle's
+    configuration."""
+
+    __slots__ = ("feed", "inner_below", "key", "keys", "offer", "q", "state", "t", "term")
+
+    def __init__(self, keys: np.ndarray, feed: Feed, offer: Offer, term: Constraint,
+                 key: tuple[Any, ...], state: np.ndarray, inner_below: float,
+                 q: np.ndarray) -> None:
+        self.keys, self.feed, self.offer, self.term, self.key = keys, feed, offer, term, key
+        self.state, self.inner_below, self.q = state, inner_below, q
+        self.t = math.nan
+
+    def again(self, t: float, q: np.ndarray) -> list[Term] | None:
+        """The term again, its rows written already, when asked at the time and
+        configuration of the last held cycle (a cycle whose replay another item declined:
+        the full way then asks every task), else None. Called after the held cycle's own
+        checks found nothing else changed: a floor's cycle runs once per cycle, its
+        margin's clock and memory advancing once."""
+        if t == self.t and np.array_equal(q, self.q):
+            self.feed.written = self.offer
+            return [self.term]
+        return None
 
 
 class FloorMargin:

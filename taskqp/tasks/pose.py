@@ -255,7 +255,7 @@ class PoseTask(Task):
             feed.written = None  # until the rows are written below
         data = robot.kinematics  # this frame's placement alone is asked for
         if self._kernels is not None and self._nv > 1 and not self.hard:
-            got = self._compiled(robot, data, feed)
+            got = self._compiled(robot, feed)
             if got is not None:
                 return got
         x, y, z, qx, qy, qz, qw = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, self._fid)).tolist()
@@ -304,7 +304,7 @@ class PoseTask(Task):
             return self._fed_objective(J, b, weight, feed, offer)
         return [Objective(self.name, J, np.array(v), weight, self.priority, feed=feed)]
 
-    def _compiled(self, robot: Robot, data: Any, feed: Feed | None) -> list[Term] | None:
+    def _compiled(self, robot: Robot, feed: Feed | None) -> list[Term] | None:
         """The soft task's term by the compiled pass (:mod:`taskqp.tasks.pose_kernels`,
         the same floats as the pass of :meth:`terms`; a position-only task's pass for
         one); None when the arrays do not fit its signatures (the float pass then
@@ -314,9 +314,7 @@ class PoseTask(Task):
         par = self._params()
         oriented = self._quaternion is not None
         pass_ = kern.pass_ if oriented else kern.pass_position
-        fid = self._fid
-        xq = _XYZQUAT(_FRAME_PLACEMENT(robot.model, data, fid))
-        J = _FRAME_JACOBIAN(robot.model, data, fid, _LWA)
+        xq, J = self._frame(robot)
         rows = 6 if oriented else 3
         out = np.empty(13)
         weight = self._weight
@@ -344,6 +342,14 @@ class PoseTask(Task):
         self._pose = out
         return [Objective(self.name, J if oriented else J[:3], xdot, weight, self.priority,
                           feed=feed)]
+
+    def _frame(self, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's pose (x, y, z, qx, qy, qz, qw) and world-aligned Jacobian (6, nv)
+        as pinocchio gives them (its placement alone updated): the compiled pass's
+        inputs."""
+        model, data, fid = robot.model, robot.kinematics, self._fid
+        return (_XYZQUAT(_FRAME_PLACEMENT(model, data, fid)),
+                _FRAME_JACOBIAN(model, data, fid, _LWA))
 
     def _params(self) -> np.ndarray:
         """The compiled pass's constants (:func:`~taskqp.tasks.pose_kernels.pack`), made
@@ -381,9 +387,7 @@ class PoseTask(Task):
         if A.shape[0] != (6 if oriented else 3):
             return False
         par = self._params()
-        fid, model, data = self._fid, robot.model, robot.kinematics
-        xq = _XYZQUAT(_FRAME_PLACEMENT(model, data, fid))
-        J = _FRAME_JACOBIAN(model, data, fid, _LWA)
+        xq, J = self._frame(robot)
         out = np.empty(13)
         try:
             (kern.pass_ if oriented else kern.pass_position)(xq, self._position, par, J, A, b,
@@ -402,10 +406,8 @@ class PoseTask(Task):
         quaternion or feed-forward); None for a task no longer 6-D."""
         if self._quaternion is None:
             return None
-        par = self._params()
-        fid, model, data = self._fid, robot.model, robot.kinematics
-        return (_XYZQUAT(_FRAME_PLACEMENT(model, data, fid)),
-                _FRAME_JACOBIAN(model, data, fid, _LWA), par)
+        xq, J = self._frame(robot)
+        return xq, J, self._params()
 
     def replayed(self, out: np.ndarray, J: np.ndarray, rows: int = 6) -> None:
         """A replayed pass's outputs kept: e (``rows`` values) and the pose (``out``, 13),

@@ -60,6 +60,16 @@ def _bound3(a: float, b: float, c: float, top: float
     return a, b, c
 
 
+def _gained(k: float, a: float, b: float, c: float, par: Any, at: int
+            ) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """Eqs 3.8/3.10's P term on three errors: ``k·a + par[at]`` … with the feed-forward
+    (``par[8]`` set; its three values from ``par[at]``), else ``k·a`` … (the float
+    pass's operations)."""
+    if par[8] != 0.0:
+        return k * a + par[at], k * b + par[at + 1], k * c + par[at + 2]
+    return k * a, k * b, k * c
+
+
 def _linear(xq: Any, pd: Any, par: Any, out: Any, b: Any, J: Any, A: Any, rows: int
             ) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
     """The part both passes share: the frame's pose into ``out[6:]`` (its quaternion
@@ -85,15 +95,7 @@ def _linear(xq: Any, pd: Any, par: Any, out: Any, b: Any, J: Any, A: Any, rows: 
     e0 = pd[0] - x
     e1 = pd[1] - y
     e2 = pd[2] - z
-    kv = par[4]
-    if par[8] != 0.0:
-        v0 = kv * e0 + par[9]
-        v1 = kv * e1 + par[10]
-        v2 = kv * e2 + par[11]
-    else:
-        v0 = kv * e0
-        v1 = kv * e1
-        v2 = kv * e2
+    v0, v1, v2 = _gained(par[4], e0, e1, e2, par, 9)
     v0, v1, v2 = _bound3(v0, v1, v2, par[6])
     out[0] = e0
     out[1] = e1
@@ -122,15 +124,7 @@ def _pass(xq: Any, pd: Any, par: Any, J: Any, A: Any, b: Any,
     o0 = qw * xd - wd * qx - (yd * qz - zd * qy)
     o1 = qw * yd - wd * qy - (zd * qx - xd * qz)
     o2 = qw * zd - wd * qz - (xd * qy - yd * qx)
-    kw = par[5]
-    if par[8] != 0.0:
-        w0 = kw * o0 + par[12]
-        w1 = kw * o1 + par[13]
-        w2 = kw * o2 + par[14]
-    else:
-        w0 = kw * o0
-        w1 = kw * o1
-        w2 = kw * o2
+    w0, w1, w2 = _gained(par[5], o0, o1, o2, par, 12)
     w0, w1, w2 = _bound3(w0, w1, w2, par[7])
     out[3] = o0
     out[4] = o1
@@ -159,8 +153,8 @@ class Kernels:
 
         nt = numba.types
         f8 = nt.float64
-        # the helpers the passes call (_linear calls _bound3: jitted first)
-        inline_helpers(numba, globals(), ("_bound3",))
+        # the helpers the passes call (_linear calls _gained and _bound3: jitted first)
+        inline_helpers(numba, globals(), ("_bound3", "_gained"))
         inline_helpers(numba, globals(), ("_linear",))
         c1, c2 = nt.Array(f8, 1, "C"), nt.Array(f8, 2, "C")
         rows = ((nt.Array(f8, 2, "A"), nt.Array(f8, 1, "A")), (c2, c1))

@@ -102,7 +102,13 @@ from taskqp.geometry.self_pairs import LinkPair, SelfPinocchioPairs
 from taskqp.geometry.self_pairs import _link_pairs as link_pairs
 from taskqp.model.robot import Robot
 from taskqp.stack import Marker, MarkerKind
-from taskqp.tasks.avoidance_points import AvoidancePointsTask, ByArray, Form, freeze_rows
+from taskqp.tasks.avoidance_points import (
+    AvoidancePointsTask,
+    ByArray,
+    Form,
+    HeldFloor,
+    freeze_rows,
+)
 from taskqp.terms import Constraint, Feed, Offer, Term, Use
 
 log = logging.getLogger("taskqp.tasks.self_collision")
@@ -437,9 +443,9 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
         if dist is None:
             self._held = None
             return None
-        if t == held.t and np.array_equal(q, held.q):  # this cycle's again (nothing else
-            feed.written = offer  # changed: the same distances): its rows written already
-            return [held.term]
+        again = held.again(t, q)  # (this cycle's again: nothing else changed)
+        if again is not None:
+            return again
         rows, keys, live = held.rows, held.keys, held.live
         data = robot.kinematics
         J = held.J  # (a view of data.J, which pinocchio writes in place)
@@ -616,30 +622,22 @@ class SelfCollisionAvoidance(AvoidancePointsTask):
 
 
 
-class _HeldPairFloor:
-    """A cycle of fixed rows' fixed parts (:meth:`SelfCollisionAvoidance._hold`): the
-    query's pinocchio pairs, every pair's rows and their pair keys (k,), each side's
-    support rows (k, nv), the task's feed, the QP plan's offer and the term fed through
-    it, the key of what it was made for (:meth:`SelfCollisionAvoidance._held_key`), the
-    pair floor's state, the distance (m) below which Eq. (4)'s margin is formed, the fixed
-    rows' flags (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.live_flags`),
+class _HeldPairFloor(HeldFloor):
+    """A cycle of fixed rows' fixed parts (:meth:`SelfCollisionAvoidance._hold`): those of
+    :class:`~taskqp.tasks.avoidance_points.HeldFloor` (the key of
+    :meth:`SelfCollisionAvoidance._held_key`, the pair floor's state), and the query's
+    pinocchio pairs, every pair's rows, each side's support rows (k, nv), the fixed
+    rows' flags (:meth:`~taskqp.tasks.avoidance_points.AvoidancePointsTask.live_flags`)
     and the joints' Jacobian (6, nv) of pinocchio's data last read (a view, written in
-    place by pinocchio). A held cycle asked again at the time and configuration of the
-    last one (a cycle whose replay another item declined: the full way then asks every
-    task) gives its term again, nothing computed: the floor's cycle runs once per cycle
-    (its margin's clock and memory advance once)."""
+    place by pinocchio)."""
 
-    __slots__ = ("J", "data", "feed", "inner_below", "key", "keys", "live", "mask_a",
-                 "mask_b", "offer", "pp", "q", "rows", "state", "t", "term")
+    __slots__ = ("J", "data", "live", "mask_a", "mask_b", "pp", "rows")
 
     def __init__(self, pp: SelfPinocchioPairs, rows: PairRows, keys: np.ndarray,
                  mask_a: np.ndarray, mask_b: np.ndarray, feed: Feed, offer: Offer,
                  term: Constraint, key: tuple[Any, ...], state: np.ndarray,
                  inner_below: float, live: np.ndarray, data: Any, nv: int) -> None:
-        self.pp, self.rows, self.keys, self.mask_a, self.mask_b = pp, rows, keys, mask_a, mask_b
-        self.feed, self.offer, self.term, self.key, self.state = feed, offer, term, key, state
-        self.inner_below, self.live = inner_below, live
+        super().__init__(keys, feed, offer, term, key, state, inner_below,
+                         pair_state_views(state, nv)[0])
+        self.pp, self.rows, self.mask_a, self.mask_b, self.live = pp, rows, mask_a, mask_b, live
         self.data, self.J = data, data.J.reshape(6, nv)
-        #: the time (s) of the last held cycle (NaN: none yet), and the state's view of its q
-        self.t = math.nan
-        self.q = pair_state_views(state, nv)[0]
